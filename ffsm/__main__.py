@@ -1,0 +1,3 @@
+from ffsm.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,238 @@
+"""N copies of the manipulator task stepped in one vectorised NumPy call.
+
+This is the engine under both gymnasium envs (:mod:`plant.env`) and the training
+collector: :class:`ManipulatorBatch` holds N states, steps them together and resets the
+ones asked for. It has no gymnasium dependency.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from plant.collision import min_link_distance
+from plant.dynamics import PlantState, kinematics, step
+from plant.kinematics import arm_kinematics_B, check_array
+from plant.observation import OBS_DIM, build_observation
+from plant.params import (
+    DEFAULT_PARAMS,
+    N_JOINTS,
+    PAPER_BASE_POSITION,
+    PAPER_TARGET_DIRECTION,
+    PAPER_TARGET_POSITION,
+    RobotParams,
+)
+from plant.potential import DEFAULT_REWARD, RewardParams, collision_penalty, is_success
+
+REWARDS = ("apf", "potential")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Settings of the manipulator task (defaults: the paper's, Sections 4.1–4.2)."""
+
+    dt: float = 0.03
+    """Control step, s (Section 4.1)."""
+    max_steps: int = 8000
+    """Truncation after this many steps (Section 4.1: 8000 steps = 240 s)."""
+    qdot_max: float = 0.15
+    """Joint-rate limit, rad/s, for each of joints 2..8 (the paper gives none)."""
+    start_low: float = -np.pi / 2
+    """Lower bound of the uniform random start angle of every joint, rad."""
+    start_high: float = np.pi / 2
+    """Upper bound of the uniform random start angle of every joint, rad."""
+    start_min_distance: float = 0.2
+    """Random starts with ``d_min`` at or below this are rejected, m."""
+    terminate_on_collision: bool = True
+    """End the episode when ``d_min <= reward.d_collision`` (self-collision)."""
+    reward: str = "apf"
+    """``"apf"``: r = U_{t+1} - U_t (Eq. 18); ``"potential"``: r = U_{t+1} (Ref. [36])."""
+    shaping_gamma: float = 1.0
+    """With ``reward="apf"``: r = γ_s U_{t+1} - U_t; 1 is the paper's Eq. (18), a learner's
+    discount makes it the potential-based shaping of Ng et al. (1999)."""
+    success_distance: float = 0.05
+    """Success when ``d_et`` is below this, m (Section 4.2)."""
+    success_angle: float = float(np.deg2rad(1.0))
+    """... and ``a_et`` below this, rad (Section 4.2: 1°)."""
+    target_position: tuple[float, float, float] = PAPER_TARGET_POSITION
+    """Default target point in I, m."""
+    target_direction: tuple[float, float, float] = PAPER_TARGET_DIRECTION
+    """Default target pointing vector in I."""
+    base_position: tuple[float, float, float] = PAPER_BASE_POSITION
+    """Base CoM at the start (Table 3), m; the base starts at rest with identity attitude."""
+    reward_params: RewardParams = field(default_factory=lambda: DEFAULT_REWARD)
+    """Coefficients of Eqs. (17) and (21)."""
+
+    def __post_init__(self) -> None:
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward: expected one of {REWARDS}, got {self.reward!r}")
+        if not (self.dt > 0 and self.qdot_max > 0 and self.max_steps > 0):
+            raise ValueError("dt, qdot_max and max_steps must be positive")
+
+
+def full_joint_angles(value: object, name: str = "joint_angles") -> np.ndarray:
+    """Accept 6 angles (joints 2..7, as the paper lists them; joint 8 = 0) or 7; ``(..., 7)``."""
+    arr = np.asarray(value, dtype=float) if not isinstance(value, np.ndarray) else value.astype(float)
+    if arr.ndim >= 1 and arr.shape[-1] == 6:
+        arr = np.concatenate((arr, np.zeros(arr.shape[:-1] + (1,))), axis=-1)
+    return check_array(name, arr, (N_JOINTS,))
+
+
+class ManipulatorBatch:
+    """N independent episodes of the task, stepped together.
+
+    Every array attribute has the batch axis first. ``step`` does not reset finished
+    episodes: the caller resets them (``reset(indices)``).
+    """
+
+    def __init__(self, num_envs: int, config: EnvConfig = EnvConfig(), params: RobotParams = DEFAULT_PARAMS,
+                 seed: int | None = None) -> None:
+        self.num_envs = int(num_envs)
+        self.config = config
+        self.params = params
+        self.rng = np.random.default_rng(seed)
+        n = self.num_envs
+        self.joint_lower, self.joint_upper = params.joint_limits
+        self.state = PlantState(np.zeros((n, 3)), np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), np.zeros((n, N_JOINTS)))
+        self.last_action = np.zeros((n, N_JOINTS))
+        self.target_position = np.tile(np.asarray(config.target_position, float), (n, 1))
+        td = np.asarray(config.target_direction, float)
+        self.target_direction = np.tile(td / np.linalg.norm(td), (n, 1))
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.collision_episodes = 0
+        """Number of finished episodes that ended in (or contained) a self-collision."""
+        self._collided = np.zeros(n, dtype=bool)
+        self._arm = arm_kinematics_B(self.state.joint_angles, params)
+        self.obs = np.zeros((n, OBS_DIM))
+        self.derived: dict[str, np.ndarray] = {}
+
+    # -- starts -----------------------------------------------------------------------
+    def sample_starts(self, count: int, rng: np.random.Generator | None = None) -> np.ndarray:
+        """``count`` random collision-free start configurations ``(count, 7)`` (rejection)."""
+        rng = self.rng if rng is None else rng
+        return sample_starts(count, rng, self.config, self.params)
+
+    def reset(
+        self,
+        indices: np.ndarray | None = None,
+        joint_angles: np.ndarray | None = None,
+        target_position: np.ndarray | None = None,
+        target_direction: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Start new episodes for ``indices`` (all by default); returns the full observation batch."""
+        idx = np.arange(self.num_envs) if indices is None else np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size == 0:
+            return self.obs
+        k = idx.size
+        if joint_angles is None:
+            q0 = self.sample_starts(k)
+        else:
+            q0 = np.broadcast_to(full_joint_angles(joint_angles), (k, N_JOINTS))
+        if target_position is not None:
+            self.target_position[idx] = check_array("target_position", target_position, (3,))
+        if target_direction is not None:
+            td = check_array("target_direction", target_direction, (3,))
+            n = np.linalg.norm(td, axis=-1, keepdims=True)
+            if np.any(n < 1e-9):
+                raise ValueError("target_direction: expected a non-zero vector")
+            self.target_direction[idx] = td / n
+        r0 = self.state.base_position.copy()
+        quat = self.state.base_quaternion_wxyz.copy()
+        phi = self.state.joint_angles.copy()
+        r0[idx] = self.config.base_position
+        quat[idx] = (1.0, 0.0, 0.0, 0.0)
+        phi[idx] = q0
+        self.state = PlantState(r0, quat, phi)
+        self.last_action[idx] = 0.0
+        self.steps[idx] = 0
+        self._collided[idx] = False
+        self._arm = arm_kinematics_B(self.state.joint_angles, self.params)
+        self._observe()
+        return self.obs
+
+    # -- stepping ---------------------------------------------------------------------
+    def clip_action(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Clip to the action space, then to what keeps each joint inside its range.
+
+        Returns ``(rates_applied, action_clipped, joint_limit_active)``.
+        """
+        a = np.asarray(action, dtype=float)
+        if a.shape != (self.num_envs, N_JOINTS):
+            raise ValueError(f"action: expected shape ({self.num_envs}, {N_JOINTS}), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("action: expected finite joint rates, got NaN or infinity")
+        lim = self.config.qdot_max
+        clipped = np.clip(a, -lim, lim)
+        dt = self.config.dt
+        phi = self.state.joint_angles
+        lo = (self.joint_lower - phi) / dt
+        hi = (self.joint_upper - phi) / dt
+        applied = np.clip(clipped, np.minimum(lo, 0.0), np.maximum(hi, 0.0))
+        return applied, np.any(clipped != a, axis=-1), np.any(applied != clipped, axis=-1)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """Step every episode by one control step; returns ``(obs, reward, terminated, truncated, info)``."""
+        cfg = self.config
+        applied, action_clipped, limit_active = self.clip_action(action)
+        U_prev = self.derived["potential"]
+        self.state, self._arm = step(self.state, applied, cfg.dt, self.params, self._arm)
+        self.last_action = applied
+        self.steps += 1
+        self._observe()
+        der = self.derived
+        U = der["potential"]
+        if cfg.reward == "apf":
+            r_main = cfg.shaping_gamma * U - U_prev  # Eq. (18)
+        else:
+            r_main = U.copy()  # Ref. [36]: the potential itself
+        r_col = collision_penalty(der["d_min"], cfg.reward_params)  # Eq. (21)
+        reward = r_main + r_col  # Eq. (22)
+        success = is_success(der["d_et"], der["a_et"], cfg.success_distance, cfg.success_angle)
+        collision = der["d_min"] <= cfg.reward_params.d_collision
+        self._collided |= collision
+        terminated = success | (collision & cfg.terminate_on_collision)
+        truncated = (self.steps >= cfg.max_steps) & ~terminated
+        self.collision_episodes += int(np.sum(self._collided & (terminated | truncated)))
+        info = self.info()
+        info.update(
+            reward_apf=r_main, reward_collision=r_col, is_success=success, self_collision=collision,
+            action_clipped=action_clipped, joint_limit_active=limit_active, applied_action=applied,
+        )
+        return self.obs, reward, terminated, truncated, info
+
+    def info(self) -> dict[str, np.ndarray]:
+        """Per-episode quantities of the current state (batch axis first)."""
+        der = self.derived
+        return {
+            "ee_position": self._kin.ee_position,
+            "ee_direction": self._kin.ee_direction,
+            "base_position": self.state.base_position,
+            "base_quaternion_wxyz": self.state.base_quaternion_wxyz,
+            "joint_angles": self.state.joint_angles,
+            "d_et": der["d_et"],
+            "a_et": der["a_et"],
+            "d_min": der["d_min"],
+            "closest_pair": der["closest_pair"],
+            "potential": der["potential"],
+            "steps": self.steps.copy(),
+        }
+
+    def _observe(self) -> None:
+        self._kin = kinematics(self.state, self.params, self._arm)
+        self.obs, self.derived = build_observation(
+            self.state, self._kin, self.last_action, self.target_position, self.target_direction,
+            self.config.reward_params,
+        )
+
+
+def sample_starts(count: int, rng: np.random.Generator, config: EnvConfig = EnvConfig(),
+                  params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
+    """``count`` uniform random starts in ``[start_low, start_high]^7`` with ``d_min`` above
+    ``config.start_min_distance`` (rejection sampling, vectorised)."""
+    out = np.empty((0, N_JOINTS))
+    while out.shape[0] < count:
+        q = rng.uniform(config.start_low, config.start_high, size=(max(2 * (count - out.shape[0]), 8), N_JOINTS))
+        d, _ = min_link_distance(arm_kinematics_B(q, params, jacobians=False).joint_positions)
+        out = np.concatenate((out, q[d > config.start_min_distance]))
+    return out[:count]

@@ -1,0 +1,160 @@
+"""State of the free-floating system and its integration under commanded joint rates.
+
+The state is ``(base_position r_0 in I, base attitude q_IB as a unit quaternion wxyz,
+joint angles φ of joints 2..8)``; the joint rates are the input, held constant over a
+step (zero-order hold, as a rate-controlled arm is commanded).
+
+Integration, exact where the physics allows it:
+
+* joint angles: ``φ(t + h) = φ + h φ̇`` (exact for a held rate);
+* attitude: ``q̇_IB = ½ q_IB ⊗ (0, ω_0^B(φ(t)))`` with ``ω_0^B`` from the generalized
+  Jacobian, which depends on the joint angles only; classical RK4 over the known joint
+  path ``φ(t)``, then renormalised (error measured in ``bench/`` and in the tests);
+* base position: zero linear momentum keeps the system CoM fixed, so ``r_0`` follows from
+  the CoM: ``r_0 = r_g - R_I_B c_g(φ)``; the CoM therefore does not drift at all.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant.kinematics import (
+    ArmKinematicsB,
+    arm_kinematics_B,
+    check_array,
+    quat_multiply,
+    quat_to_rotation,
+    rotate_twist_map,
+)
+from plant.params import DEFAULT_PARAMS, RobotParams
+
+
+@dataclass(frozen=True)
+class PlantState:
+    """One state (or a batch of states) of the free-floating system, all in I."""
+
+    base_position: np.ndarray
+    """Base CoM ``r_0`` in I, ``(..., 3)``, m."""
+    base_quaternion_wxyz: np.ndarray
+    """Base attitude ``q_IB`` (rotates B into I), unit quaternion ``wxyz``, ``(..., 4)``."""
+    joint_angles: np.ndarray
+    """Angles of joints 2..8, ``(..., 7)``, rad."""
+
+    @classmethod
+    def checked(cls, base_position: object, base_quaternion_wxyz: object, joint_angles: object) -> "PlantState":
+        """Build a state from user input, raising ``ValueError`` on wrong shapes or values."""
+        r0 = check_array("base_position", base_position, (3,))
+        q = check_array("base_quaternion_wxyz", base_quaternion_wxyz, (4,))
+        phi = check_array("joint_angles", joint_angles, (7,))
+        n = np.linalg.norm(q, axis=-1)
+        if np.any(np.abs(n - 1.0) > 1e-6):
+            raise ValueError(f"base_quaternion_wxyz: expected a unit quaternion (norm 1 ± 1e-6), got norm {n}")
+        return cls(r0, q / n[..., None], phi)
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Kinematics of a state in I (see :class:`plant.kinematics.ArmKinematicsB` for B)."""
+
+    arm: ArmKinematicsB
+    """The same quantities in B."""
+    R_I_B: np.ndarray
+    """Base attitude as a rotation matrix, ``(..., 3, 3)``."""
+    joint_positions: np.ndarray
+    """Joints 1..8 and the tip in I, ``(..., 9, 3)``."""
+    joint_axes: np.ndarray
+    """Axes of joints 2..8 in I, ``(..., 7, 3)``."""
+    link_coms: np.ndarray
+    """CoMs of links 1..8 in I, ``(..., 8, 3)``."""
+    ee_position: np.ndarray
+    """End-effector tip ``p_e`` in I, ``(..., 3)``."""
+    ee_direction: np.ndarray
+    """End-effector pointing vector in I, ``(..., 3)``."""
+    com: np.ndarray
+    """System CoM ``r_g`` in I, ``(..., 3)``."""
+    H_base__I: np.ndarray
+    """Base twist ``[v_0; ω_0]`` in I per joint rate, ``(..., 6, 7)``."""
+    J_gen_E__I: np.ndarray
+    """Generalized Jacobian of the end-effector, rows ``[v_e; ω_e]`` in I, ``(..., 6, 7)``."""
+    J_E__I: np.ndarray
+    """Fixed-base Jacobian of the end-effector (Eq. 6) in I, ``(..., 6, 7)``."""
+
+
+def _rotate(R: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return np.einsum("...ab,...kb->...ka", R, x)
+
+
+def kinematics(state: PlantState, params: RobotParams = DEFAULT_PARAMS, arm: ArmKinematicsB | None = None) -> Kinematics:
+    """All kinematic quantities of ``state`` in I (pass ``arm`` to reuse a B-frame result)."""
+    if arm is None:
+        arm = arm_kinematics_B(state.joint_angles, params)
+    R = quat_to_rotation(state.base_quaternion_wxyz)
+    r0 = state.base_position
+    joints = r0[..., None, :] + _rotate(R, arm.joint_positions)
+    return Kinematics(
+        arm=arm,
+        R_I_B=R,
+        joint_positions=joints,
+        joint_axes=_rotate(R, arm.joint_axes),
+        link_coms=r0[..., None, :] + _rotate(R, arm.link_coms),
+        ee_position=joints[..., 8, :],
+        ee_direction=np.einsum("...ab,...b->...a", R, arm.ee_direction),
+        com=r0 + np.einsum("...ab,...b->...a", R, arm.com),
+        H_base__I=rotate_twist_map(R, arm.H_base__B),
+        J_gen_E__I=rotate_twist_map(R, arm.J_gen_E__B),
+        J_E__I=rotate_twist_map(R, arm.J_E__B),
+    )
+
+
+def _attitude_rate(q_wxyz: np.ndarray, omega_B: np.ndarray) -> np.ndarray:
+    pure = np.concatenate((np.zeros(omega_B.shape[:-1] + (1,)), omega_B), axis=-1)
+    return 0.5 * quat_multiply(q_wxyz, pure)
+
+
+def step(
+    state: PlantState,
+    joint_rates: np.ndarray,
+    dt: float,
+    params: RobotParams = DEFAULT_PARAMS,
+    arm_start: ArmKinematicsB | None = None,
+) -> tuple[PlantState, ArmKinematicsB]:
+    """Advance ``state`` by ``dt`` seconds under constant ``joint_rates`` ``(..., 7)`` rad/s.
+
+    Returns the new state and its B-frame kinematics (pass it back as ``arm_start`` of the
+    next step to save one evaluation). Zero momentum is assumed, as in Eq. (12).
+    """
+    qd = np.asarray(joint_rates, dtype=float)
+    phi = state.joint_angles
+    if arm_start is None:
+        arm_start = arm_kinematics_B(phi, params)
+    arm_mid = arm_kinematics_B(phi + 0.5 * dt * qd, params)
+    arm_end = arm_kinematics_B(phi + dt * qd, params)
+    w_of = lambda arm: np.einsum("...ij,...j->...i", arm.H_base__B[..., 3:, :], qd)  # noqa: E731
+    w0, w1, w2 = w_of(arm_start), w_of(arm_mid), w_of(arm_end)
+    q = state.base_quaternion_wxyz
+    k1 = _attitude_rate(q, w0)
+    k2 = _attitude_rate(q + 0.5 * dt * k1, w1)
+    k3 = _attitude_rate(q + 0.5 * dt * k2, w1)
+    k4 = _attitude_rate(q + dt * k3, w2)
+    q_new = q + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    q_new = q_new / np.linalg.norm(q_new, axis=-1, keepdims=True)
+    # The system CoM is fixed (zero linear momentum): recover r_0 from it.
+    R_old = quat_to_rotation(q)
+    com_I = state.base_position + np.einsum("...ab,...b->...a", R_old, arm_start.com)
+    R_new = quat_to_rotation(q_new)
+    r0_new = com_I - np.einsum("...ab,...b->...a", R_new, arm_end.com)
+    return PlantState(r0_new, q_new, phi + dt * qd), arm_end
+
+
+def base_velocity(kin: Kinematics, joint_rates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Base linear and angular velocity in I under ``joint_rates``: ``(v_0, ω_0)``."""
+    tw = np.einsum("...ij,...j->...i", kin.H_base__I, joint_rates)
+    return tw[..., :3], tw[..., 3:]
+
+
+def ee_velocity(kin: Kinematics, joint_rates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """End-effector linear and angular velocity in I under ``joint_rates``: ``(v_e, ω_e)``."""
+    tw = np.einsum("...ij,...j->...i", kin.J_gen_E__I, joint_rates)
+    return tw[..., :3], tw[..., 3:]
