@@ -1,0 +1,53 @@
+"""The contract between a trained policy file and the runtime (no torch, no onnxruntime).
+
+A policy is one self-contained ONNX file:
+
+* input ``observation``: float32 ``(batch, OBS_DIM)``, the raw observation of
+  :func:`plant.observation.build_observation` in physical units (normalisation is inside);
+* output ``joint_rates``: float32 ``(batch, 7)``, rad/s, already scaled to the limits;
+* ``metadata_props`` with the keys below (string values; JSON where noted).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from plant.observation import OBS_DIM, OBSERVATION_LAYOUT
+
+FORMAT_VERSION = "1"
+INPUT_NAME = "observation"
+OUTPUT_NAME = "joint_rates"
+ACTION_DIM = 7
+
+KEY_FORMAT_VERSION = "ffsm.format_version"
+KEY_OBSERVATION_LAYOUT = "ffsm.observation_layout"  # JSON: [[name, size, unit], ...]
+KEY_ACTION_LIMIT = "ffsm.action_limit"  # float, rad/s, symmetric for every joint
+KEY_DT = "ffsm.dt"  # float, s
+KEY_TARGET_DOMAIN = "ffsm.target_domain"  # JSON, see below
+KEY_TRAINING_CONFIG = "ffsm.training_config"  # JSON
+KEY_EVALUATION = "ffsm.evaluation"  # JSON
+KEY_GIT_COMMIT = "ffsm.git_commit"
+KEY_MODEL_VERSION = "ffsm.model_version"
+
+REQUIRED_KEYS = (KEY_FORMAT_VERSION, KEY_OBSERVATION_LAYOUT, KEY_ACTION_LIMIT, KEY_DT, KEY_TARGET_DOMAIN)
+
+
+def layout_json() -> str:
+    """The observation layout as stored in a model's metadata."""
+    return json.dumps([list(row) for row in OBSERVATION_LAYOUT])
+
+
+def single_target_domain(position: tuple[float, float, float], direction: tuple[float, float, float],
+                         position_tolerance: float = 1e-3, angle_tolerance: float = 1e-3) -> dict[str, Any]:
+    """Target domain of a policy trained for one target: ``{"kind": "single", ...}``.
+
+    The other kind is ``{"kind": "box", "position_low": [...], "position_high": [...],
+    "direction": [...], "max_angle": rad}``: target points in an axis-aligned box, pointing
+    within ``max_angle`` of ``direction``.
+    """
+    return {"kind": "single", "position": list(position), "direction": list(direction),
+            "position_tolerance": position_tolerance, "angle_tolerance": angle_tolerance}
+
+
+__all__ = ["OBS_DIM", "OBSERVATION_LAYOUT", "FORMAT_VERSION", "INPUT_NAME", "OUTPUT_NAME", "REQUIRED_KEYS"]
