@@ -201,6 +201,11 @@ class ManipulatorBatch:
         )
         return self.obs, reward, terminated, truncated, info
 
+    @property
+    def kin(self):  # noqa: ANN201 - plant.dynamics.Kinematics
+        """Kinematics (in I) of the current states."""
+        return self._kin
+
     def info(self) -> dict[str, np.ndarray]:
         """Per-episode quantities of the current state (batch axis first)."""
         der = self.derived
