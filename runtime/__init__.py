@@ -1,0 +1,22 @@
+"""The deployable policy runtime: ONNX policy, state estimator, safety filter, controller.
+
+Imports numpy, onnxruntime and the plant's kinematics, collision and observation modules
+only (never torch, training or gymnasium)::
+
+    from runtime import Controller, Policy
+    controller = Controller(Policy("models/policy.onnx"))
+    result = controller.act(state)            # stateless
+    session = controller.session(state)       # stateful, with the estimator
+    result = session.step(joint_angles=measured)
+"""
+
+from runtime.config import RuntimeConfig
+from runtime.controller import Controller, ControlResult, ControlSession
+from runtime.estimator import Estimate, StateEstimator
+from runtime.policy import Policy, PolicyLike, PolicyLoadError, TargetDomain, TargetOutsideDomain
+from runtime.safety import SafetyFilter, SafetyReport
+
+__all__ = [
+    "Controller", "ControlResult", "ControlSession", "Estimate", "Policy", "PolicyLike", "PolicyLoadError",
+    "RuntimeConfig", "SafetyFilter", "SafetyReport", "StateEstimator", "TargetDomain", "TargetOutsideDomain",
+]

@@ -1,0 +1,76 @@
+"""The runtime's one configuration: limits, margins, filter gains, estimator noise."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+UNIFORM_5DEG_STD = math.radians(5.0) / math.sqrt(3.0)
+"""Standard deviation of a uniform error on [-5°, +5°] (Section 4.4), rad: a / √3."""
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Settings of :class:`runtime.Controller`, :class:`runtime.StateEstimator` and
+    :class:`runtime.SafetyFilter`. SI units; defaults follow the paper where it has a value."""
+
+    # -- safety filter -------------------------------------------------------------------
+    d_safe: float = 0.1
+    """Minimum link distance that a command may never predict to cross, m (the paper's
+    minimum safety distance, Eq. 21: two cylinder radii)."""
+    d_margin: float = 0.02
+    """The barrier aims at ``d_safe + d_margin``, m: room for the estimation error and the
+    curvature of ``d(φ)`` that the linear prediction leaves out."""
+    barrier_gamma: float = 1.0
+    """γ of the barrier constraint ``ḋ ≥ -γ (d - d_safe - d_margin)``, 1/s (capped at 1/dt)."""
+    d_active: float = 0.3
+    """Link pairs farther apart than this are not constrained, m."""
+    rate_limit: float | None = None
+    """Joint-rate limit, rad/s; ``None``: the policy's ``action_limit``. A value above the
+    policy's limit is refused (the filter never widens what the policy was trained for)."""
+    joint_margin: float = 0.0
+    """Commands keep each joint this far inside its range at the end of the step, rad."""
+    projection_iterations: int = 60
+    """Dykstra iterations of the projection onto the rate box and the barrier half-spaces."""
+    backoff_scales: tuple[float, ...] = (0.5, 0.25, 0.1)
+    """If the projected command fails the exact one-step check, these fractions of it are
+    tried in order before the filter stops the arm."""
+
+    # -- state estimator ------------------------------------------------------------------
+    measurement_noise_std: float = UNIFORM_5DEG_STD
+    """Standard deviation of the joint-angle measurement error, rad (default: uniform ±5°)."""
+    process_noise_std: float = 1.0e-3
+    """Standard deviation of the per-step joint-angle error of the prediction ``φ + dt φ̇_cmd``
+    (rate tracking of the joint servos), rad per step."""
+    initial_std: float | None = None
+    """Standard deviation of the first joint-angle estimate, rad; ``None``: the measurement's."""
+    gate_sigma: float = 4.0
+    """Innovation gate: a joint measurement farther than this many innovation standard
+    deviations from the prediction is rejected as an outlier."""
+    max_rejections: int = 8
+    """After this many consecutive rejections of one joint the estimate of that joint is
+    re-initialised from the measurement (the prediction, not the sensor, is then wrong)."""
+    com_gain_min: float = 0.01
+    """Smallest gain of the running estimate of the conserved system CoM from measured base
+    positions (the gain is 1/n for the n-th measurement until it reaches this value)."""
+
+    # -- controller -----------------------------------------------------------------------
+    check_target_domain: bool = True
+    """Refuse a target outside the model's declared target domain."""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "d_safe": self.d_safe > 0, "d_margin": self.d_margin >= 0, "barrier_gamma": self.barrier_gamma > 0,
+            "d_active": self.d_active > self.d_safe + self.d_margin, "joint_margin": self.joint_margin >= 0,
+            "projection_iterations": self.projection_iterations >= 1,
+            "measurement_noise_std": self.measurement_noise_std > 0, "process_noise_std": self.process_noise_std > 0,
+            "gate_sigma": self.gate_sigma > 0, "max_rejections": self.max_rejections >= 1,
+            "com_gain_min": 0 < self.com_gain_min <= 1,
+            "rate_limit": self.rate_limit is None or self.rate_limit > 0,
+            "initial_std": self.initial_std is None or self.initial_std > 0,
+            "backoff_scales": all(0 < s < 1 for s in self.backoff_scales),
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"RuntimeConfig: invalid value of {', '.join(bad)} "
+                             f"(d_active must exceed d_safe + d_margin; gains, noises and limits positive)")
