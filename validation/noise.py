@@ -1,0 +1,99 @@
+"""Measurement-error models for closed-loop validation.
+
+The controller never sees the plant's true state: it sees a *measurement* of it. The
+paper's robustness test (Section 4.4) adds a uniform random error in [-5°, +5°] to every
+joint-angle input at every step; :class:`NoiseConfig` reproduces that and goes past it
+(Gaussian noise, a constant bias, dropouts, outliers). Base position and attitude are
+measured exactly (the paper perturbs only the joint angles).
+
+All draws come from one explicit ``np.random.Generator``, one ``(N, 7)`` block per step for
+the whole batch, so a campaign is reproducible from its seed whatever plant or transport
+(in-process, FMU, HTTP) runs it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Errors added to the joint-angle measurements, every step, every joint."""
+
+    uniform_deg: float = 0.0
+    """Half-width of a uniform error in [-a, +a], deg (paper Section 4.4: 5)."""
+    gaussian_deg: float = 0.0
+    """Standard deviation of a zero-mean Gaussian error, deg."""
+    bias_deg: float = 0.0
+    """Constant error added to every joint angle at every step, deg."""
+    dropout_prob: float = 0.0
+    """Probability that a whole measurement is missing at a step (the estimator must cope)."""
+    outlier_prob: float = 0.0
+    """Probability, per joint and step, of an outlier."""
+    outlier_deg: float = 30.0
+    """Size of an outlier (random sign), deg."""
+
+    def __post_init__(self) -> None:
+        for name in ("uniform_deg", "gaussian_deg", "outlier_deg"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: expected a finite value >= 0, got {v}")
+        if not np.isfinite(self.bias_deg):
+            raise ValueError(f"bias_deg: expected a finite value, got {self.bias_deg}")
+        for name in ("dropout_prob", "outlier_prob"):
+            v = getattr(self, name)
+            if not (0.0 <= v <= 1.0):
+                raise ValueError(f"{name}: expected a probability in [0, 1], got {v}")
+
+    @property
+    def is_zero(self) -> bool:
+        """True when measurements are exact."""
+        return (self.uniform_deg == 0 and self.gaussian_deg == 0 and self.bias_deg == 0
+                and self.dropout_prob == 0 and self.outlier_prob == 0)
+
+    def describe(self) -> str:
+        """Short human-readable summary, e.g. ``"uniform ±5°"``."""
+        parts = []
+        if self.uniform_deg:
+            parts.append(f"uniform ±{self.uniform_deg:g}°")
+        if self.gaussian_deg:
+            parts.append(f"gaussian σ={self.gaussian_deg:g}°")
+        if self.bias_deg:
+            parts.append(f"bias {self.bias_deg:+g}°")
+        if self.dropout_prob:
+            parts.append(f"dropout p={self.dropout_prob:g}")
+        if self.outlier_prob:
+            parts.append(f"outliers p={self.outlier_prob:g} ±{self.outlier_deg:g}°")
+        return ", ".join(parts) if parts else "none"
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+PAPER_MONTECARLO_NOISE = NoiseConfig(uniform_deg=5.0)
+"""Section 4.4: uniform [-5°, +5°] on every joint-angle input at every step."""
+
+
+def draw_joint_errors(config: NoiseConfig, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """One step's joint-angle errors for ``n`` runs: ``(errors (n, 7) rad, valid (n,) bool)``.
+
+    ``valid[i]`` is False where run ``i``'s measurement dropped out. The number of draws
+    does not depend on the values, so the stream stays aligned across runs.
+    """
+    err = np.zeros((n, 7))
+    if config.uniform_deg:
+        err += rng.uniform(-1.0, 1.0, size=(n, 7)) * np.deg2rad(config.uniform_deg)
+    if config.gaussian_deg:
+        err += rng.standard_normal((n, 7)) * np.deg2rad(config.gaussian_deg)
+    if config.bias_deg:
+        err += np.deg2rad(config.bias_deg)
+    if config.outlier_prob:
+        hit = rng.random((n, 7)) < config.outlier_prob
+        sign = np.where(rng.random((n, 7)) < 0.5, -1.0, 1.0)
+        err += hit * sign * np.deg2rad(config.outlier_deg)
+    valid = np.ones(n, dtype=bool)
+    if config.dropout_prob:
+        valid = rng.random(n) >= config.dropout_prob
+    return err, valid

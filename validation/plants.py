@@ -1,0 +1,135 @@
+"""Plants the harness can drive, batched: the NumPy plant and the FMU plant (through fmpy).
+
+Both hold ``n`` runs and advance the active ones by one step under joint-rate commands.
+The harness reads the true state back (:class:`plant.dynamics.PlantState`) and computes
+every judged quantity from it with the plant's kinematics, so both plants are judged by
+the same code.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from plant.dynamics import PlantState, step
+from plant.kinematics import ArmKinematicsB, arm_kinematics_B
+from plant.params import DEFAULT_PARAMS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION, RobotParams
+
+PLANTS = ("numpy", "fmu")
+
+
+class BatchPlant(Protocol):
+    name: str
+    state: PlantState
+    """Full batch ``(n, ...)``."""
+
+    def reset(self, joint_angles: np.ndarray, base_position: np.ndarray) -> None: ...
+
+    def step(self, idx: np.ndarray, rates: np.ndarray) -> tuple[PlantState, ArmKinematicsB | None]:
+        """Advance runs ``idx`` by one step; their new states and, if known, their B-frame kinematics."""
+        ...
+
+
+class NumpyPlant:
+    """The plant integrator :func:`plant.dynamics.step`, all active runs in one call."""
+
+    name = "numpy"
+
+    def __init__(self, dt: float = 0.03, params: RobotParams = DEFAULT_PARAMS) -> None:
+        self.dt = dt
+        self.params = params
+
+    def reset(self, joint_angles: np.ndarray, base_position: np.ndarray) -> None:
+        phi = np.array(joint_angles, dtype=float)
+        n = phi.shape[0]
+        self.state = PlantState(np.tile(np.asarray(base_position, float), (n, 1)),
+                                np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), phi)
+        self._arm: ArmKinematicsB | None = None
+        self._arm_idx: np.ndarray | None = None
+
+    def step(self, idx: np.ndarray, rates: np.ndarray) -> tuple[PlantState, ArmKinematicsB]:
+        s = self.state
+        sub = PlantState(s.base_position[idx], s.base_quaternion_wxyz[idx], s.joint_angles[idx])
+        arm0 = self._arm if self._arm_idx is not None and np.array_equal(self._arm_idx, idx) else None
+        new, arm = step(sub, rates, self.dt, self.params, arm0)
+        s.base_position[idx] = new.base_position
+        s.base_quaternion_wxyz[idx] = new.base_quaternion_wxyz
+        s.joint_angles[idx] = new.joint_angles
+        self._arm, self._arm_idx = arm, idx.copy()
+        return new, arm
+
+
+class FmuPlant:
+    """``n`` instances of the plant FMU (:mod:`plant.fmu`), run by fmpy in this process."""
+
+    name = "fmu"
+
+    def __init__(self, fmu_path: str | Path, dt: float = 0.03,
+                 target_position: tuple[float, float, float] = PAPER_TARGET_POSITION,
+                 target_direction: tuple[float, float, float] = PAPER_TARGET_DIRECTION) -> None:
+        from fmpy import extract, read_model_description
+
+        self.path = Path(fmu_path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"FMU {self.path} not found (build it with: ffsm fmu build --out {self.path})")
+        self.dt = dt
+        self.md = read_model_description(str(self.path))
+        self.unzipdir = extract(str(self.path))
+        self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+        self.target_position, self.target_direction = target_position, target_direction
+        self.instances: list = []
+        from plant.fmu import input_names, state_output_names
+
+        self._in = [self.vr[k] for k in input_names()]
+        self._out = [self.vr[k] for k in state_output_names()]
+
+    def reset(self, joint_angles: np.ndarray, base_position: np.ndarray) -> None:
+        from fmpy.fmi2 import FMU2Slave
+        from plant.fmu import parameter_values
+
+        self.close()
+        phi = np.array(joint_angles, dtype=float)
+        n = phi.shape[0]
+        for i in range(n):
+            fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=self.unzipdir,
+                            modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=f"run{i}")
+            fmu.instantiate()
+            fmu.setupExperiment(startTime=0.0)
+            fmu.enterInitializationMode()
+            params = parameter_values(phi[i], base_position, self.target_position, self.target_direction)
+            fmu.setReal([self.vr[k] for k in params], list(params.values()))
+            fmu.exitInitializationMode()
+            self.instances.append(fmu)
+        self.time = np.zeros(n)
+        self.state = PlantState(np.zeros((n, 3)), np.zeros((n, 4)), np.zeros((n, 7)))
+        for i in range(n):
+            self._read(i)
+
+    def _read(self, i: int) -> None:
+        y = self.instances[i].getReal(self._out)
+        self.state.base_position[i] = y[0:3]
+        self.state.base_quaternion_wxyz[i] = y[3:7]
+        self.state.joint_angles[i] = y[7:14]
+
+    def step(self, idx: np.ndarray, rates: np.ndarray) -> tuple[PlantState, None]:
+        for j, i in enumerate(idx):
+            fmu = self.instances[i]
+            fmu.setReal(self._in, [float(v) for v in rates[j]])
+            fmu.doStep(currentCommunicationPoint=float(self.time[i]), communicationStepSize=self.dt)
+            self.time[i] += self.dt
+            self._read(i)
+        s = self.state
+        return PlantState(s.base_position[idx], s.base_quaternion_wxyz[idx], s.joint_angles[idx]), None
+
+    def close(self) -> None:
+        for fmu in self.instances:
+            fmu.terminate()
+            fmu.freeInstance()
+        self.instances = []
+
+
+def arm_of(state: PlantState, arm: ArmKinematicsB | None, params: RobotParams = DEFAULT_PARAMS) -> ArmKinematicsB:
+    """B-frame kinematics of ``state`` (reusing ``arm`` when the plant already computed it)."""
+    return arm if arm is not None else arm_kinematics_B(state.joint_angles, params, jacobians=False)
