@@ -106,7 +106,7 @@ class TargetDomain:
             ok_a = angle <= self.spec["angle_tolerance"]
             why_p = f"is {{:.4g}} m from the one target position {p0.tolist()} the model was trained for " \
                     f"(tolerance {self.spec['position_tolerance']} m)"
-            why_a = f"direction is {{:.4g}} rad from the trained target direction {d0.tolist()} " \
+            why_a = f"is {{:.4g}} rad from the trained target direction {d0.tolist()} " \
                     f"(tolerance {self.spec['angle_tolerance']} rad)"
             measure_p = dist
         else:
@@ -115,7 +115,7 @@ class TargetDomain:
             ok_a = angle <= self.spec["max_angle"]
             measure_p = np.linalg.norm(np.maximum(lo - p, 0) + np.maximum(p - hi, 0), axis=-1)
             why_p = f"is {{:.4g}} m outside the trained target box [{lo.tolist()}, {hi.tolist()}]"
-            why_a = f"direction is {{:.4g}} rad from {d0.tolist()} (trained up to {self.spec['max_angle']} rad)"
+            why_a = f"is {{:.4g}} rad from {d0.tolist()} (trained up to {self.spec['max_angle']} rad)"
         reasons = []
         for i in np.flatnonzero(~(ok_p & ok_a)):
             parts = []
