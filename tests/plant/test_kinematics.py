@@ -1,0 +1,181 @@
+"""Invariants of the free-floating model: Jacobians vs finite differences, momentum, CoM."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from plant.collision import min_link_distance
+from plant.dynamics import PlantState, base_velocity, kinematics, step
+from plant.kinematics import arm_kinematics_B, check_array, momentum, rotation_angle_of_quat
+from plant.params import (
+    DEFAULT_PARAMS,
+    PAPER_START_FIG13,
+    PAPER_START_MONTECARLO,
+    PAPER_START_TEST_1,
+    PAPER_START_TEST_2,
+    PAPER_TARGET_DIRECTION,
+    PAPER_TARGET_POSITION,
+    RobotParams,
+)
+from plant.potential import task_errors
+
+PAPER_STARTS = [PAPER_START_TEST_1, PAPER_START_TEST_2, PAPER_START_MONTECARLO, PAPER_START_FIG13]
+
+
+def _state(q, n=None):
+    q = np.asarray(q, float)
+    b = q.shape[:-1]
+    return PlantState(np.broadcast_to([0.0, 0.0, 1.0], b + (3,)).copy(),
+                      np.broadcast_to([1.0, 0.0, 0.0, 0.0], b + (4,)).copy(), q)
+
+
+def test_table1_parameters():
+    p = DEFAULT_PARAMS
+    assert p.base_mass == 3000 and p.total_mass == 3070
+    assert p.link_lengths == (0.3, 0.2, 0.2, 1.0, 1.0, 0.2, 0.2, 0.3)
+    # Inertias from Table 1 are those of 0.05 m cylinders: I_axial = m r^2 / 2.
+    np.testing.assert_allclose(np.array(p.link_inertia_axial), 0.5 * p.masses * 0.05**2)
+    # Reference configuration: stretched along +y from the +y face.
+    arm = arm_kinematics_B(np.zeros(7))
+    np.testing.assert_allclose(arm.ee_position, [0, 0.5 + sum(p.link_lengths), 0], atol=1e-12)
+    np.testing.assert_allclose(arm.ee_direction, [0, 1, 0], atol=1e-12)
+
+
+def test_generalized_jacobian_matches_finite_differences_of_integrated_motion():
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-1.5, 1.5, (6, 7))
+    qd = rng.uniform(-0.15, 0.15, (6, 7))
+    st = _state(q)
+    kin = kinematics(st)
+    v_e = np.einsum("nij,nj->ni", kin.J_gen_E__I, qd)
+    v0, w0 = base_velocity(kin, qd)
+    errs = []
+    for h in (1e-2, 1e-3):
+        sp, _ = step(st, qd, h)
+        sm, _ = step(st, -qd, h)
+        kp, km = kinematics(sp), kinematics(sm)
+        fd_pe = (kp.ee_position - km.ee_position) / (2 * h)
+        fd_r0 = (sp.base_position - sm.base_position) / (2 * h)
+        # Pointing-vector rate is ω_e × n_e.
+        fd_n = (kp.ee_direction - km.ee_direction) / (2 * h)
+        n_rate = np.cross(v_e[:, 3:], kin.ee_direction)
+        errs.append(max(np.abs(fd_pe - v_e[:, :3]).max(), np.abs(fd_r0 - v0).max(), np.abs(fd_n - n_rate).max()))
+    assert errs[0] < 1e-5
+    # Central differences: error shrinks as O(h^2) (factor 100 for h / 10).
+    assert errs[1] < errs[0] / 50
+
+
+def test_momentum_of_eq8_is_zero_under_the_generalized_jacobian():
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-np.pi, np.pi, (20, 7))
+    qd = rng.uniform(-0.15, 0.15, (20, 7))
+    st = _state(q)
+    kin = kinematics(st)
+    v0, w0 = base_velocity(kin, qd)
+    P, H = momentum(q, st.base_position, st.base_quaternion_wxyz, v0, w0, qd)
+    # Scale: the momenta of the arm's links alone.
+    P_arm, H_arm = momentum(q, st.base_position, st.base_quaternion_wxyz, 0 * v0, 0 * w0, qd)
+    assert np.all(np.linalg.norm(P, axis=-1) <= 1e-9 * np.linalg.norm(P_arm, axis=-1))
+    assert np.all(np.linalg.norm(H, axis=-1) <= 1e-9 * np.linalg.norm(H_arm, axis=-1))
+    # A wrong base twist is detected: the zero-base-motion guess has non-zero momentum.
+    assert np.all(np.linalg.norm(P_arm, axis=-1) > 1e-3)
+
+
+def test_long_rollout_conserves_com_and_momentum():
+    rng = np.random.default_rng(5)
+    st = _state(np.array(PAPER_START_TEST_1 + (0.0,)))
+    com0 = kinematics(st).com
+    dt = 0.03
+    max_rel = 0.0
+    for k in range(8000):  # 240 s of random rates
+        if k % 100 == 0:
+            qd = rng.uniform(-0.15, 0.15, 7)
+        st, _ = step(st, qd, dt)
+        if k % 400 == 0:
+            kin = kinematics(st)
+            v0, w0 = base_velocity(kin, qd)
+            P, H = momentum(st.joint_angles, st.base_position, st.base_quaternion_wxyz, v0, w0, qd)
+            Pa, Ha = momentum(st.joint_angles, st.base_position, st.base_quaternion_wxyz, 0 * v0, 0 * w0, qd)
+            max_rel = max(max_rel, np.linalg.norm(P) / np.linalg.norm(Pa), np.linalg.norm(H) / np.linalg.norm(Ha))
+    assert np.linalg.norm(kinematics(st).com - com0) <= 1e-9
+    assert max_rel <= 1e-9
+    assert abs(np.linalg.norm(st.base_quaternion_wxyz) - 1) < 1e-12
+
+
+def test_attitude_integration_error_against_a_fine_reference():
+    rng = np.random.default_rng(6)
+    q = rng.uniform(-1.2, 1.2, 7)
+    qd = rng.uniform(-0.15, 0.15, 7)
+    coarse = fine = _state(q)
+    for _ in range(100):  # 3 s
+        coarse, _ = step(coarse, qd, 0.03)
+        for _ in range(8):
+            fine, _ = step(fine, qd, 0.03 / 8)
+    dq = np.abs(coarse.base_quaternion_wxyz - fine.base_quaternion_wxyz).max()
+    assert dq < 1e-10
+    assert rotation_angle_of_quat(coarse.base_quaternion_wxyz) > 1e-4  # the base did turn
+
+
+def test_fixed_base_limit():
+    heavy = replace(DEFAULT_PARAMS, base_mass=1e12, base_inertia_diag=(1e12, 1e12, 1e12))
+    q = np.random.default_rng(7).uniform(-1.5, 1.5, (5, 7))
+    arm = arm_kinematics_B(q, heavy)
+    np.testing.assert_allclose(arm.J_gen_E__B, arm.J_E__B, atol=1e-8)
+    np.testing.assert_allclose(arm.H_base__B, 0.0, atol=1e-9)
+    light = arm_kinematics_B(q)
+    assert np.abs(light.J_gen_E__B - light.J_E__B).max() > 1e-4  # the 3000 kg base does move
+
+
+def test_batch_dimensions_match_single_calls():
+    q = np.random.default_rng(8).uniform(-2, 2, (2, 3, 7))
+    batched = arm_kinematics_B(q)
+    for i in range(2):
+        for j in range(3):
+            single = arm_kinematics_B(q[i, j])
+            np.testing.assert_allclose(batched.J_gen_E__B[i, j], single.J_gen_E__B, atol=1e-14)
+            np.testing.assert_allclose(batched.joint_positions[i, j], single.joint_positions, atol=1e-14)
+
+
+@pytest.mark.parametrize("start", PAPER_STARTS)
+def test_paper_starts_are_collision_free(start):
+    arm = arm_kinematics_B(np.array(start + (0.0,)))
+    d, _ = min_link_distance(arm.joint_positions)
+    assert 0.3 < d < 0.45  # the modelling check of the geometry: 0.36-0.39 m
+
+
+def test_fig13_start_is_closer_than_first_test_start():
+    d = []
+    for s in (PAPER_START_TEST_1, PAPER_START_FIG13):
+        kin = kinematics(_state(np.array(s + (0.0,))))
+        d.append(task_errors(kin.ee_position, kin.ee_direction, np.array(PAPER_TARGET_POSITION),
+                             np.array(PAPER_TARGET_DIRECTION))[0])
+    np.testing.assert_allclose(d, [2.86, 2.27], atol=0.01)
+
+
+def test_end_effector_roll_does_not_change_position_or_pointing():
+    q = np.random.default_rng(9).uniform(-1, 1, 7)
+    a = arm_kinematics_B(q)
+    q2 = q.copy()
+    q2[6] += 1.0
+    b = arm_kinematics_B(q2)
+    np.testing.assert_allclose(a.ee_position, b.ee_position, atol=1e-12)
+    np.testing.assert_allclose(a.ee_direction, b.ee_direction, atol=1e-12)
+
+
+@pytest.mark.parametrize("bad, msg", [
+    (np.ones(6), "shape"), (np.array([np.nan] * 7), "finite"), ("abc", "numbers"), (np.ones((2, 8)), "shape"),
+])
+def test_bad_input_names_the_argument(bad, msg):
+    with pytest.raises(ValueError, match=f"joint_angles.*{msg}"):
+        check_array("joint_angles", bad, (7,))
+
+
+def test_plant_state_rejects_non_unit_quaternion():
+    with pytest.raises(ValueError, match="base_quaternion_wxyz"):
+        PlantState.checked([0, 0, 1], [1, 1, 0, 0], np.zeros(7))
+
+
+def test_params_validation():
+    with pytest.raises(ValueError):
+        RobotParams(link_masses=(1.0,) * 7)

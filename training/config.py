@@ -1,0 +1,143 @@
+"""Training configuration: one documented field per hyperparameter, and the presets."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every setting of a training run (saved beside each checkpoint and in the ONNX file)."""
+
+    preset: str = "fast"
+    """Name of the preset these values came from."""
+    seed: int = 1
+    """Seed of every random generator of the run (env starts, noise, network init)."""
+    reward: str = "apf"
+    """``"apf"``: r = U_{t+1} - U_t (Eq. 18); ``"potential"``: r = U_{t+1} (Ref. [36])."""
+    shaping_gamma: float | None = None
+    """γ_s of r = γ_s U_{t+1} - U_t; ``None`` uses 1 (Eq. 18), a number such as ``gamma``
+    gives potential-based shaping (Ng et al. 1999)."""
+    num_envs: int = 16
+    """Episodes stepped together by the batched env."""
+    max_episode_steps: int = 2000
+    """Training episodes are truncated after this many steps (evaluation uses 8000)."""
+    max_episodes: int = 100_000
+    """Stop after this many finished training episodes."""
+    total_steps: int = 3_000_000
+    """Stop after this many env steps (summed over the batched envs)."""
+    wall_time_s: float = 7200.0
+    """Stop after this much wall time (all sessions of a resumed run together), s."""
+    hidden: int = 256
+    """Units per hidden layer (two hidden layers in actor and critic)."""
+    critic_layer_norm: bool = True
+    """LayerNorm after each hidden layer of the critic."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critic."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """Soft target update rate."""
+    buffer_size: int = 500_000
+    """Replay buffer capacity, transitions."""
+    batch_size: int = 256
+    """Minibatch size of each update."""
+    learning_starts: int = 20_000
+    """Env steps collected before the first update (the paper: when the buffer is full)."""
+    updates_per_step: float = 1.0 / 16.0
+    """Gradient updates per env transition (update-to-data ratio)."""
+    exploration_noise: float = 0.2
+    """Std of the Gaussian action noise, as a fraction of the rate limit."""
+    warmup_policy: str = "teacher"
+    """Actions before ``learning_starts``: ``"teacher"`` (noisy teacher) or ``"random"``."""
+    twin_critics: bool = True
+    """TD3: two critics, the smaller target value is used."""
+    target_policy_noise: float = 0.2
+    """TD3: std of the target-policy smoothing noise (fraction of the limit); 0 = off."""
+    target_noise_clip: float = 0.5
+    """TD3: clip of the target-policy smoothing noise (fraction of the limit)."""
+    policy_delay: int = 2
+    """TD3: actor and target updates every this many critic updates; 1 = DDPG."""
+    teacher: str = "dls-barrier"
+    """Demonstrator for the behaviour-cloning term: ``"dls-barrier"``, ``"dls"`` or ``"none"``."""
+    bc_weight_start: float = 2.5
+    """β of the actor loss -Q/|Q| + β ‖π(s) - a_teacher(s)‖² / qdot_max² at the start."""
+    bc_weight_end: float = 1.0
+    """β at the end of ``bc_decay_steps`` (kept from then on; never zero by default)."""
+    bc_decay_steps: int = 2_000_000
+    """Env steps over which β goes linearly from start to end."""
+    pretrain_actor_updates: int = 3000
+    """Behaviour-cloning updates of the actor on the warm-up data before RL."""
+    pretrain_critic_updates: int = 3000
+    """TD updates of the critic on the warm-up data before the actor uses it."""
+    obs_clip: float = 10.0
+    """Normalised observations are clipped to ±this (inside the exported graph too)."""
+    eval_every_steps: int = 100_000
+    """Deterministic held-out evaluation every this many env steps."""
+    eval_episodes: int = 100
+    """Held-out starts per evaluation."""
+    eval_max_steps: int = 4000
+    """Step cap of the periodic evaluation episodes."""
+    eval_seed: int = 10_007
+    """Seed of the held-out starts (never used for training starts)."""
+    checkpoint_every_steps: int = 100_000
+    """Checkpoint (with replay buffer) every this many env steps."""
+    torch_threads: int = 1
+    """torch intra-op threads (one is fastest for these small networks)."""
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"training config: unknown fields {sorted(unknown)}")
+        return cls(**data)
+
+
+PAPER = TrainConfig(
+    preset="paper",
+    reward="apf",
+    num_envs=1,
+    max_episode_steps=8000,
+    max_episodes=5000,
+    total_steps=32_000_000,
+    wall_time_s=float("inf"),
+    hidden=200,
+    critic_layer_norm=False,
+    actor_lr=1e-3,
+    critic_lr=1e-3,
+    buffer_size=80_000,
+    batch_size=32,
+    learning_starts=80_000,
+    updates_per_step=1.0,
+    exploration_noise=0.1,
+    warmup_policy="random",
+    twin_critics=False,
+    target_policy_noise=0.0,
+    policy_delay=1,
+    teacher="none",
+    bc_weight_start=0.0,
+    bc_weight_end=0.0,
+    pretrain_actor_updates=0,
+    pretrain_critic_updates=0,
+)
+"""Section 4.1 exactly: 2×200 networks, lr 1e-3, buffer 80,000, minibatch 32, 8000 steps
+per episode, 5000 episodes, learning starts when the buffer is full; plain DDPG."""
+
+FAST = TrainConfig()
+"""Tuned for this 2-core CPU (see models/policy.md for what differs from the paper and why)."""
+
+PRESETS = {"paper": PAPER, "fast": FAST}
+
+
+def preset(name: str, **overrides: Any) -> TrainConfig:
+    if name not in PRESETS:
+        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {name!r}")
+    return replace(PRESETS[name], **overrides)

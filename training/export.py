@@ -1,0 +1,101 @@
+"""Export a trained actor to one self-contained ONNX file with the ffsm metadata.
+
+The graph takes the raw observation (Eq. 16 layout, physical units, float32, any batch
+size) and returns the joint rates in rad/s: normalisation and action scaling are inside.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import onnx
+import torch
+
+from plant import model_format as mf
+from plant.batch import EnvConfig
+from plant.observation import OBS_DIM
+from training.config import TrainConfig
+from training.networks import Actor
+
+OPSET = 18
+
+
+class _Exported(torch.nn.Module):
+    def __init__(self, actor: Actor) -> None:
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.actor(observation)
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def export_actor(actor: Actor, path: str | Path, cfg: TrainConfig | None = None, env_cfg: EnvConfig = EnvConfig(),
+                 evaluation: dict[str, Any] | None = None, version: str = "0.1.0") -> Path:
+    """Write ``actor`` to ``path`` (one file, opset ≥ 18, dynamic batch) with its metadata."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = _Exported(actor.eval()).eval()
+    example = torch.zeros(2, OBS_DIM)
+    batch = torch.export.Dim("batch", min=1, max=1 << 20)
+    onnx_program = torch.onnx.export(
+        model, (example,), dynamo=True, input_names=[mf.INPUT_NAME], output_names=[mf.OUTPUT_NAME],
+        dynamic_shapes={"observation": {0: batch}}, opset_version=OPSET, external_data=False, verbose=False,
+    )
+    proto = onnx_program.model_proto
+    meta = {
+        mf.KEY_FORMAT_VERSION: mf.FORMAT_VERSION,
+        mf.KEY_OBSERVATION_LAYOUT: mf.layout_json(),
+        mf.KEY_ACTION_LIMIT: repr(float(actor.action_limit)),
+        mf.KEY_DT: repr(float(env_cfg.dt)),
+        mf.KEY_TARGET_DOMAIN: json.dumps(mf.single_target_domain(env_cfg.target_position, env_cfg.target_direction)),
+        mf.KEY_TRAINING_CONFIG: cfg.to_json() if cfg is not None else "{}",
+        mf.KEY_EVALUATION: json.dumps(evaluation or {}),
+        mf.KEY_GIT_COMMIT: git_commit(),
+        mf.KEY_MODEL_VERSION: version,
+    }
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = k, v
+    proto.producer_name = "ffsm"
+    onnx.checker.check_model(proto, full_check=True)
+    onnx.save_model(proto, str(path), save_as_external_data=False)
+    return path
+
+
+def load_actor(checkpoint: str | Path) -> tuple[Actor, TrainConfig]:
+    """The actor of a ``best_actor.pt`` file (or a run folder) and its training config."""
+    p = Path(checkpoint)
+    if p.is_dir():
+        p = p / "best_actor.pt"
+    d = torch.load(p, weights_only=False)
+    cfg = TrainConfig.from_dict(d["config"])
+    env_cfg = EnvConfig()
+    actor = Actor(OBS_DIM, 7, cfg.hidden, env_cfg.qdot_max, cfg.obs_clip)
+    actor.load_state_dict(d["actor"])
+    return actor.eval(), cfg
+
+
+def export_run(run: str | Path, out: str | Path, evaluation_json: str | None = None) -> Path:
+    actor, cfg = load_actor(run)
+    evaluation = json.loads(Path(evaluation_json).read_text()) if evaluation_json else None
+    if evaluation is not None:
+        evaluation = {k: v for k, v in evaluation.items() if k != "records"}
+    return export_actor(actor, out, cfg, evaluation=evaluation)
+
+
+def sha256_of(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

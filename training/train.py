@@ -1,0 +1,242 @@
+"""The training loop: collect on the batched env, update the learner, evaluate, checkpoint.
+
+A run folder holds ``config.json``, ``episodes.jsonl`` (one line per finished training
+episode), ``eval.jsonl`` (the periodic held-out evaluations), ``checkpoint.pt`` +
+``replay.npz`` (the latest state, to resume exactly) and ``best_actor.pt`` (the actor
+with the best held-out success so far, which is what gets exported).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from plant.batch import EnvConfig
+from plant.observation import OBS_DIM
+from training.collector import Collector
+from training.config import TrainConfig
+from training.evaluate import held_out_starts, run_episodes
+from training.learner import Learner
+from training.replay import ReplayBuffer
+
+ACT_DIM = 7
+
+
+def env_config(cfg: TrainConfig) -> EnvConfig:
+    gs = 1.0 if cfg.shaping_gamma is None else float(cfg.shaping_gamma)
+    return EnvConfig(max_steps=cfg.max_episode_steps, reward=cfg.reward, shaping_gamma=gs)
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, out_dir: str | Path) -> None:
+        self.cfg = cfg
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        torch.set_num_threads(cfg.torch_threads)
+        torch.manual_seed(cfg.seed)
+        self.env_cfg = env_config(cfg)
+        self.collector = Collector(cfg.num_envs, self.env_cfg, seed=cfg.seed, teacher=cfg.teacher)
+        self.learner = Learner(cfg, OBS_DIM, ACT_DIM, self.env_cfg.qdot_max)
+        self.buffer = ReplayBuffer(cfg.buffer_size, OBS_DIM, ACT_DIM)
+        self.rng = np.random.default_rng(cfg.seed + 1)
+        self.torch_gen = torch.Generator().manual_seed(cfg.seed + 2)
+        self.env_steps = 0
+        self.episodes = 0
+        self.update_credit = 0.0
+        self.pretrained = False
+        self.wall_used = 0.0
+        self.best_success = -1.0
+        self.best_collision = 1.0
+        self.recent: list[dict] = []
+        self.last_eval_step = 0
+        self.last_ckpt_step = 0
+        self.eval_starts = held_out_starts(cfg.eval_episodes, cfg.eval_seed, self.env_cfg)
+
+    # -- schedule ------------------------------------------------------------------------
+    def bc_weight(self) -> float:
+        c = self.cfg
+        if c.teacher == "none":
+            return 0.0
+        f = min(1.0, self.env_steps / max(1, c.bc_decay_steps))
+        return c.bc_weight_start + f * (c.bc_weight_end - c.bc_weight_start)
+
+    def _act(self, obs: np.ndarray, teacher: np.ndarray) -> np.ndarray:
+        c = self.cfg
+        lim = self.env_cfg.qdot_max
+        n = obs.shape[0]
+        if self.buffer.size < c.learning_starts and not self.pretrained:
+            base = teacher if (c.warmup_policy == "teacher" and c.teacher != "none") else self.rng.uniform(-lim, lim, (n, ACT_DIM))
+        else:
+            with torch.no_grad():
+                base = self.learner.actor(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(float)
+        noise = self.rng.normal(0.0, c.exploration_noise * lim, size=(n, ACT_DIM))
+        return np.clip(base + noise, -lim, lim)
+
+    # -- phases --------------------------------------------------------------------------
+    def _pretrain(self) -> None:
+        """Fit the observation normaliser, clone the teacher into the actor, fit the critic."""
+        c = self.cfg
+        obs = torch.from_numpy(self.buffer.obs[: self.buffer.size])
+        self.learner.actor.normalizer.fit(obs)
+        self.learner.sync_normalizer()
+        for _ in range(c.pretrain_actor_updates):
+            self.learner.actor_update(self.buffer.sample(c.batch_size, self.rng), bc_weight=1.0, rl=False)
+        self.learner.actor_target.load_state_dict(self.learner.actor.state_dict())
+        for _ in range(c.pretrain_critic_updates):
+            self.learner.critic_update(self.buffer.sample(c.batch_size, self.rng), self.torch_gen)
+            with torch.no_grad():
+                for net, tgt in self._critic_pairs():
+                    for p, pt in zip(net.parameters(), tgt.parameters(), strict=True):
+                        pt.mul_(1.0 - c.tau).add_(p, alpha=c.tau)
+        self.pretrained = True
+
+    def _critic_pairs(self) -> list:
+        pairs = [(self.learner.qf1, self.learner.qf1_target)]
+        if self.cfg.twin_critics:
+            pairs.append((self.learner.qf2, self.learner.qf2_target))
+        return pairs
+
+    def evaluate(self) -> dict:
+        actor = self.learner.actor
+
+        def policy(o: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                return actor(torch.from_numpy(o)).numpy()
+
+        res = run_episodes(policy, self.eval_starts, self.env_cfg, self.cfg.eval_max_steps)
+        rec = {"env_steps": self.env_steps, "episodes": self.episodes, "wall_s": round(self.wall_used, 1),
+               "updates": self.learner.num_updates, **res.summary()}
+        with open(self.out / "eval.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        better = (res.success_rate > self.best_success) or (
+            res.success_rate == self.best_success and res.collision_rate < self.best_collision)
+        if better:
+            self.best_success, self.best_collision = res.success_rate, res.collision_rate
+            torch.save({"actor": actor.state_dict(), "eval": rec, "config": asdict(self.cfg)}, self.out / "best_actor.pt")
+        return rec
+
+    # -- loop ----------------------------------------------------------------------------
+    def stop_reason(self) -> str | None:
+        c = self.cfg
+        if self.env_steps >= c.total_steps:
+            return "total_steps"
+        if self.episodes >= c.max_episodes:
+            return "max_episodes"
+        if self.wall_used >= c.wall_time_s:
+            return "wall_time"
+        return None
+
+    def iteration(self) -> list[dict]:
+        """One batched env step and the updates it pays for."""
+        c = self.cfg
+        col = self.collector
+        action = self._act(col.obs, col.teacher_act)
+        trans, finished = col.step(action)
+        self.buffer.add(**trans)
+        self.env_steps += c.num_envs
+        self.episodes += len(finished)
+        if self.buffer.size >= c.learning_starts and not self.pretrained:
+            self._pretrain()
+        if self.pretrained:
+            self.update_credit += c.updates_per_step * c.num_envs
+            beta = self.bc_weight()
+            while self.update_credit >= 1.0:
+                self.learner.update(self.buffer.sample(c.batch_size, self.rng), beta, self.torch_gen)
+                self.update_credit -= 1.0
+        return finished
+
+    def run(self, progress: bool = True) -> str:
+        from tqdm import tqdm
+
+        c = self.cfg
+        (self.out / "config.json").write_text(c.to_json())
+        total = c.total_steps if math.isfinite(c.total_steps) else None
+        bar = tqdm(total=total, initial=self.env_steps, unit="step", disable=not progress, mininterval=2.0)
+        t_start = time.perf_counter()
+        wall0 = self.wall_used
+        rate_t, rate_s = t_start, self.env_steps
+        ep_file = open(self.out / "episodes.jsonl", "a")
+        try:
+            while (reason := self.stop_reason()) is None:
+                finished = self.iteration()
+                now = time.perf_counter()
+                self.wall_used = wall0 + (now - t_start)
+                for rec in finished:
+                    rec.update(episode=self.episodes, env_steps=self.env_steps, wall_s=round(self.wall_used, 1))
+                    ep_file.write(json.dumps(rec) + "\n")
+                    self.recent = (self.recent + [rec])[-100:]
+                bar.update(c.num_envs)
+                if now - rate_t > 5.0:
+                    sps = (self.env_steps - rate_s) / (now - rate_t)
+                    rate_t, rate_s = now, self.env_steps
+                    succ = np.mean([r["success"] for r in self.recent]) if self.recent else 0.0
+                    coll = np.mean([r["self_collision"] for r in self.recent]) if self.recent else 0.0
+                    bar.set_postfix(episodes=self.episodes, success100=f"{succ:.0%}", collide100=f"{coll:.0%}",
+                                    steps_s=f"{sps:.0f}", best_eval=f"{max(self.best_success, 0):.0%}")
+                    ep_file.flush()
+                if self.pretrained and self.env_steps - self.last_eval_step >= c.eval_every_steps:
+                    self.last_eval_step = self.env_steps
+                    rec = self.evaluate()
+                    bar.write(f"eval @ {self.env_steps} steps ({self.wall_used / 60:.1f} min): "
+                              f"success {rec['success_rate']:.0%}, collision {rec['collision_rate']:.0%}")
+                if self.env_steps - self.last_ckpt_step >= c.checkpoint_every_steps:
+                    self.last_ckpt_step = self.env_steps
+                    self.save()
+        finally:
+            ep_file.close()
+            bar.close()
+        self.evaluate()
+        self.save()
+        return reason
+
+    # -- checkpoints ---------------------------------------------------------------------
+    def save(self) -> None:
+        state = {
+            "config": asdict(self.cfg), "learner": self.learner.state_dict(), "collector": self.collector.state_dict(),
+            "rng": self.rng.bit_generator.state, "torch_gen": self.torch_gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "counters": {"env_steps": self.env_steps, "episodes": self.episodes, "update_credit": self.update_credit,
+                         "pretrained": self.pretrained, "wall_used": self.wall_used, "best_success": self.best_success,
+                         "best_collision": self.best_collision, "last_eval_step": self.last_eval_step,
+                         "last_ckpt_step": self.last_ckpt_step},
+            "recent": self.recent,
+        }
+        tmp = self.out / "checkpoint.pt.tmp"
+        torch.save(state, tmp)
+        np.savez(self.out / "replay.tmp.npz", **{k: np.asarray(v) for k, v in self.buffer.state_dict().items()})
+        (self.out / "replay.tmp.npz").replace(self.out / "replay.npz")
+        tmp.replace(self.out / "checkpoint.pt")
+
+    def load(self) -> None:
+        state = torch.load(self.out / "checkpoint.pt", weights_only=False)
+        saved = TrainConfig.from_dict(state["config"])
+        if replace(saved, wall_time_s=self.cfg.wall_time_s, total_steps=self.cfg.total_steps) != replace(
+                self.cfg, wall_time_s=self.cfg.wall_time_s, total_steps=self.cfg.total_steps):
+            raise ValueError(f"{self.out}: the checkpoint was made with another config; resume with the same "
+                             "preset and options (only wall_time_s and total_steps may change)")
+        self.learner.load_state_dict(state["learner"])
+        self.collector.load_state_dict(state["collector"])
+        self.rng.bit_generator.state = state["rng"]
+        self.torch_gen.set_state(state["torch_gen"])
+        torch.set_rng_state(state["torch_rng"])
+        for k, v in state["counters"].items():
+            setattr(self, k, v)
+        self.recent = state["recent"]
+        with np.load(self.out / "replay.npz") as z:
+            self.buffer.load_state_dict({k: z[k] for k in z.files})
+
+
+def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> Trainer:
+    trainer = Trainer(cfg, out_dir)
+    if resume:
+        if not (Path(out_dir) / "checkpoint.pt").exists():
+            raise FileNotFoundError(f"{out_dir}/checkpoint.pt: nothing to resume")
+        trainer.load()
+    trainer.run(progress=progress)
+    return trainer
