@@ -1,0 +1,159 @@
+"""The state estimator against the true state of a plant rollout (paper Section 4.4 noise)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from plant.batch import sample_starts
+from plant.dynamics import PlantState, step
+from plant.kinematics import quat_multiply, rotation_angle_of_quat, system_com
+from runtime import RuntimeConfig, StateEstimator
+
+DT = 0.03
+NOISE = np.deg2rad(5.0)
+
+
+def _rollout(n: int, steps: int, seed: int):
+    """True states and the commands that produced them: smooth random joint rates ≤ 0.15 rad/s."""
+    rng = np.random.default_rng(seed)
+    q0 = sample_starts(n, rng)
+    state = PlantState(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q0)
+    freq = rng.uniform(0.05, 0.5, (n, 7))
+    phase = rng.uniform(0, 2 * np.pi, (n, 7))
+    states, commands = [state], []
+    arm = None
+    for k in range(steps):
+        u = 0.15 * np.sin(2 * np.pi * freq * k * DT + phase)
+        state, arm = step(state, u, DT, arm_start=arm)
+        states.append(state)
+        commands.append(u)
+    return states, commands, rng
+
+
+def _quat_angle_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    conj = b * np.array([1.0, -1.0, -1.0, -1.0])
+    return rotation_angle_of_quat(quat_multiply(conj, a))
+
+
+def _run(states, commands, rng, config=RuntimeConfig(), outliers=0.0, drop=0.0, quat=True, gap=None):
+    n = states[0].joint_angles.shape[0]
+    noisy = lambda s: s.joint_angles + rng.uniform(-NOISE, NOISE, (n, 7))  # noqa: E731
+    first = states[0]
+    est = StateEstimator(PlantState(first.base_position, first.base_quaternion_wxyz, noisy(first)), DT, config)
+    raw_err, est_err, att_err, pos_err, flags = [], [], [], [], []
+    for k, u in enumerate(commands, start=1):
+        true = states[k]
+        z = noisy(true)
+        spikes = rng.random((n, 7)) < outliers
+        z = np.where(spikes, true.joint_angles + rng.choice([-1, 1], (n, 7)) * np.deg2rad(30.0), z)
+        mask = rng.random((n, 7)) >= drop
+        if gap is not None and gap[0] <= k < gap[1]:
+            out = est.update(u, None, base_quaternion_wxyz=true.base_quaternion_wxyz if quat else None)
+        else:
+            out = est.update(u, z, mask, base_quaternion_wxyz=true.base_quaternion_wxyz if quat else None)
+        raw_err.append(z - true.joint_angles)
+        est_err.append(out.state.joint_angles - true.joint_angles)
+        att_err.append(_quat_angle_error(out.state.base_quaternion_wxyz, true.base_quaternion_wxyz))
+        pos_err.append(np.linalg.norm(out.state.base_position - true.base_position, axis=-1))
+        flags.append((out, spikes, mask))
+    return (np.array(raw_err), np.array(est_err), np.array(att_err), np.array(pos_err), flags)
+
+
+def _rms(x: np.ndarray, skip: int = 50) -> float:
+    return float(np.sqrt(np.mean(x[skip:] ** 2)))
+
+
+def test_three_times_lower_joint_error_under_uniform_5deg_noise() -> None:
+    states, commands, rng = _rollout(n=32, steps=400, seed=0)
+    raw, est, att, pos, _ = _run(states, commands, rng)
+    ratio = _rms(raw) / _rms(est)
+    assert _rms(raw) == pytest.approx(NOISE / np.sqrt(3), rel=0.05)  # the noise is what Section 4.4 says
+    assert ratio >= 3.0, f"RMS error {np.rad2deg(_rms(est)):.3f}° vs raw {np.rad2deg(_rms(raw)):.3f}°"
+    # The worst joint too, not only the average.
+    assert np.max(np.sqrt(np.mean(est[50:] ** 2, axis=(0, 1)))) < _rms(raw) / 3
+    assert att.max() < 1e-12  # measured attitude used as is
+    # Base position from the conserved CoM: consistent with the estimated joint angles.
+    assert pos.max() < 0.01
+
+
+def test_base_attitude_and_position_from_the_model_without_base_measurements() -> None:
+    states, commands, rng = _rollout(n=8, steps=300, seed=1)
+    raw, est, att, pos, flags = _run(states, commands, rng, quat=False)
+    assert _rms(raw) / _rms(est) >= 3.0
+    # Propagating the base attitude with ω_0 = H_base φ̇_cmd (Eq. 12) tracks the true attitude.
+    assert att.max() < 2e-3, att.max()
+    out = flags[-1][0]
+    com_est = system_com(out.state.joint_angles, out.state.base_position, out.state.base_quaternion_wxyz)
+    com_true = system_com(states[0].joint_angles, states[0].base_position, states[0].base_quaternion_wxyz)
+    np.testing.assert_allclose(com_est, np.broadcast_to(com_true, com_est.shape), atol=0.02)
+
+
+def test_outliers_are_rejected_by_the_innovation_gate() -> None:
+    states, commands, rng = _rollout(n=16, steps=300, seed=2)
+    raw, est, _, _, flags = _run(states, commands, np.random.default_rng(7), outliers=0.05)
+    _, est_nogate, _, _, _ = _run(states, commands, np.random.default_rng(7), outliers=0.05,
+                                  config=RuntimeConfig(gate_sigma=1e9))
+    assert _rms(raw) / _rms(est) >= 3.0
+    assert _rms(est) < 0.6 * _rms(est_nogate)
+    spikes = np.array([f[1] for f in flags[50:]])
+    rejected = np.array([f[0].rejected for f in flags[50:]])
+    assert rejected[spikes].mean() > 0.99  # the 30° spikes are caught
+    assert rejected[~spikes].mean() < 0.01  # and the ±5° measurements are not
+
+
+def test_dropped_measurements_keep_predicting() -> None:
+    states, commands, rng = _rollout(n=16, steps=300, seed=3)
+    raw, est, _, _, flags = _run(states, commands, rng, drop=0.3, gap=(100, 160))
+    assert _rms(raw) / _rms(est) >= 3.0
+    gap = np.array([f[0].missing for f in flags[99:159]])
+    assert gap.all()
+    # During the 60-step gap the prediction with the known commands holds the estimate and its
+    # variance grows by σ_q² per step.
+    stds = np.array([f[0].joint_std for f in flags[99:159]])
+    assert np.all(np.diff(stds, axis=0) > 0)
+    assert np.sqrt(np.mean(est[100:160] ** 2)) < _rms(raw) / 3
+    missing = np.array([f[0].missing for f in flags[:99]])
+    masks = np.array([f[2] for f in flags[:99]])
+    np.testing.assert_array_equal(missing, ~masks)
+
+
+def test_reinitialises_after_repeated_rejections() -> None:
+    """If the prediction is wrong (the arm did not follow the command), the estimator must not
+    reject the truth forever."""
+    q = np.array([[0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0]])
+    state = PlantState(np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0, 0, 0]]), q)
+    config = RuntimeConfig(max_rejections=5)
+    est = StateEstimator(state, DT, config)
+    moved = q + np.array([[0.0, 0.0, 0.0, np.deg2rad(40.0), 0.0, 0.0, 0.0]])
+    for k in range(1, 6):
+        out = est.update(None, moved)
+        assert out.rejected[0, 3]
+        assert out.reinitialised[0, 3] == (k == 5)
+    np.testing.assert_allclose(out.state.joint_angles, moved, atol=1e-3)
+
+
+def test_single_and_batched_agree() -> None:
+    q = np.array([0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0])
+    single = StateEstimator(PlantState(np.array([0, 0, 1.0]), np.array([1.0, 0, 0, 0]), q), DT)
+    batch = StateEstimator(PlantState(np.tile([0, 0, 1.0], (3, 1)), np.tile([1.0, 0, 0, 0], (3, 1)),
+                                      np.tile(q, (3, 1))), DT)
+    u = np.full(7, 0.1)
+    z = q + 0.01
+    a = single.update(u, z)
+    b = batch.update(np.tile(u, (3, 1)), np.tile(z, (3, 1)))
+    for i in range(3):
+        np.testing.assert_allclose(b.state.joint_angles[i], a.state.joint_angles[0], rtol=0, atol=1e-15)
+
+
+def test_bad_measurements_raise() -> None:
+    q = np.zeros((2, 7))
+    est = StateEstimator(PlantState(np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1)), q), DT)
+    with pytest.raises(ValueError, match=r"joint_angles: expected shape \(2, 7\)"):
+        est.update(None, np.zeros((2, 6)))
+    with pytest.raises(ValueError, match="finite values where the mask"):
+        est.update(None, np.full((2, 7), np.nan))
+    z = np.full((2, 7), np.nan)
+    est.update(None, z, joint_mask=np.zeros(2, bool))  # NaN where absent is fine
+    with pytest.raises(ValueError, match="unit quaternions"):
+        est.update(None, base_quaternion_wxyz=np.tile([2.0, 0, 0, 0], (2, 1)))
