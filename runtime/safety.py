@@ -94,18 +94,24 @@ def _dykstra(y0: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray, boun
     gg = np.maximum((G * G).sum(-1), 1e-12)
     x = y0.copy()
     inc = np.zeros((m, len(pairs) + 1, N_JOINTS))
-    for _ in range(iterations):
+    live = np.ones(m, dtype=bool)  # rows still iterating (a converged row is frozen, so that a
+    for _ in range(iterations):  # run's command does not depend on the other runs of the batch)
+        xs, incs = x[live], inc[live]
+        Gs, bs, acts, ggs = G[live], bound[live], active[live], gg[live]
         for slot, k in enumerate(pairs):
-            y = x + inc[:, slot]
-            s = (G[:, k] * y).sum(-1) - bound[:, k]
-            step = np.where(active[:, k] & (s < 0), s / gg[:, k], 0.0)
-            x = y - step[:, None] * G[:, k]
-            inc[:, slot] = y - x
-        y = x + inc[:, -1]
-        x = np.clip(y, lo, hi)
-        inc[:, -1] = y - x
-        slack = (G * x[:, None, :]).sum(-1) - bound
-        if not np.any(active & (slack < -1e-10)):
+            y = xs + incs[:, slot]
+            s = (Gs[:, k] * y).sum(-1) - bs[:, k]
+            step = np.where(acts[:, k] & (s < 0), s / ggs[:, k], 0.0)
+            xs = y - step[:, None] * Gs[:, k]
+            incs[:, slot] = y - xs
+        y = xs + incs[:, -1]
+        xs = np.clip(y, lo[live], hi[live])
+        incs[:, -1] = y - xs
+        x[live], inc[live] = xs, incs
+        slack = (Gs * xs[:, None, :]).sum(-1) - bs
+        converged = ~np.any(acts & (slack < -1e-10), axis=-1)
+        live[np.flatnonzero(live)[converged]] = False
+        if not live.any():
             break
     return x
 
