@@ -1,0 +1,134 @@
+"""``ffsm validate`` and ``ffsm demo`` (heavy imports inside the handlers)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+DEMO_OUT = Path("runs/demo")
+
+
+def _noise(args: argparse.Namespace):  # noqa: ANN202 - NoiseConfig | None
+    from validation.noise import NoiseConfig
+
+    given = {k: getattr(args, k) for k in ("uniform_deg", "gaussian_deg", "bias_deg", "dropout_prob", "outlier_prob",
+                                           "outlier_deg") if getattr(args, k) is not None}
+    if not given:
+        return None
+    return NoiseConfig(**given)
+
+
+def _print_results(summaries: list, traces: list, plots: Path | None, json_path: Path | None,
+                   show_runs: bool = True) -> None:
+    from validation.plots import write_plots
+    from validation.report import format_runs, format_table, write_json
+
+    print(format_table(summaries))
+    if show_runs:
+        for s in summaries:
+            if s["runs"] <= 10:
+                print(f"\n{s['scenario']} / {s['controller']} ({s['plant']} plant, {s['stack']} stack):")
+                print(format_runs(s))
+    if json_path is not None:
+        print(f"\nJSON report: {write_json(json_path, summaries)}")
+    if plots is not None:
+        n = 0
+        for s, tr in zip(summaries, traces, strict=True):
+            n += len(write_plots(s, tr, plots))
+        print(f"plots: {n} PNG files in {plots}")
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.harness import LoopConfig
+    from validation.scenarios import SCENARIOS
+
+    scenarios = tuple(args.scenario or ["paper"])
+    if "all" in scenarios:
+        scenarios = SCENARIOS
+    opts = CampaignOptions(
+        scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=Path(args.model),
+        plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url, stack=args.stack,
+        runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
+        loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
+    )
+    summaries, traces = run_campaign(opts)
+    _print_results(summaries, traces, None if args.plots is None else Path(args.plots),
+                   None if args.json is None else Path(args.json))
+    failed = [f"{s['scenario']}/{s['controller']}" for s in summaries if not s["passed"]]
+    if failed:
+        print(f"\nFAILED: {', '.join(failed)} (criterion not met)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.pipeline import DEFAULT_MODEL
+
+    out = Path(args.out)
+    model = Path(args.model)
+    if model.is_file():
+        print(f"ffsm demo: closed-loop validation of the shipped policy {model} on the NumPy plant\n"
+              f"  the paper's starts (noise-free) and a {args.runs}-run Monte Carlo (±5° joint-angle error)\n")
+        s1, t1 = run_campaign(CampaignOptions(scenarios=("paper",), controllers=("policy",), model=model))
+        s2, t2 = run_campaign(CampaignOptions(scenarios=("montecarlo",), controllers=("policy",), model=model,
+                                              runs=args.runs))
+        summaries, traces = s1 + s2, t1 + t2
+    else:
+        print(f"ffsm demo: no shipped policy at {model} (default {DEFAULT_MODEL}); running the paper's starts with "
+              f"the gjm-dls baseline (generalized-Jacobian damped least squares) instead\n")
+        summaries, traces = run_campaign(CampaignOptions(scenarios=("paper",), controllers=("gjm-dls",)))
+    _print_results(summaries, traces, out / "plots", out / "validation.json")
+    print(f"\nplots are in {(out / 'plots').resolve()}")
+    return 0 if all(s["passed"] for s in summaries) else 1
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    from validation.pipeline import DEFAULT_MODEL
+
+    p.add_argument("--model", default=str(DEFAULT_MODEL), help="ONNX policy file (default %(default)s)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from validation.pipeline import CONTROLLERS, STACKS
+    from validation.plants import PLANTS
+    from validation.scenarios import SCENARIOS
+
+    p = sub.add_parser("validate", help="closed-loop validation of a policy or a baseline against the plant",
+                       description="Drive a controller against the plant in closed loop on the paper's scenarios; "
+                                   "exit status 1 when a scenario's criterion fails.")
+    p.add_argument("--scenario", action="append", choices=[*SCENARIOS, "all"],
+                   help="scenario (repeatable; default paper)")
+    p.add_argument("--controller", action="append", choices=CONTROLLERS,
+                   help="controller (repeatable; default policy)")
+    _add_common(p)
+    p.add_argument("--plant", default="numpy", choices=PLANTS, help="plant (default %(default)s)")
+    p.add_argument("--fmu", help="FMU file for --plant fmu (default: build one into a temporary folder)")
+    p.add_argument("--url", help="base URL of a running ffsm service: drive its sessions API over HTTP")
+    p.add_argument("--stack", default="auto", choices=STACKS,
+                   help="in-process controller stack (default: the runtime's when available)")
+    p.add_argument("--runs", type=int, help="runs per scenario (default: paper 4, montecarlo 1000, random 200)")
+    p.add_argument("--seed", type=int, default=0, help="seed of random starts and measurement errors")
+    p.add_argument("--max-steps", type=int, default=8000, help="steps before a run times out (default %(default)s)")
+    p.add_argument("--noise-deg", dest="uniform_deg", type=float,
+                   help="uniform joint-angle error ±deg every step (montecarlo default 5)")
+    p.add_argument("--gaussian-deg", dest="gaussian_deg", type=float, help="Gaussian joint-angle error σ, deg")
+    p.add_argument("--bias-deg", dest="bias_deg", type=float, help="constant joint-angle bias, deg")
+    p.add_argument("--dropout", dest="dropout_prob", type=float, help="probability a measurement is missing")
+    p.add_argument("--outlier-prob", dest="outlier_prob", type=float, help="probability of an outlier per joint")
+    p.add_argument("--outlier-deg", dest="outlier_deg", type=float, help="outlier size, deg (default 30)")
+    p.add_argument("--min-success-rate", type=float,
+                   help="criterion for every scenario (default: paper and montecarlo 1.0, random 0.9)")
+    p.add_argument("--apf-prediction", default="linear", choices=["linear", "exact"],
+                   help="how apf-greedy scores its 3^7 candidates (default %(default)s)")
+    p.add_argument("--json", help="write the JSON report here")
+    p.add_argument("--plots", help="write PNG plots into this folder")
+    p.set_defaults(func=_validate)
+
+    d = sub.add_parser("demo", help="the paper scenario and a Monte Carlo with the shipped policy (or gjm-dls)")
+    _add_common(d)
+    d.add_argument("--runs", type=int, default=100, help="Monte Carlo runs (default %(default)s)")
+    d.add_argument("--out", default=str(DEMO_OUT), help="folder for the JSON report and plots (default %(default)s)")
+    d.set_defaults(func=_demo)

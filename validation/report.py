@@ -1,0 +1,151 @@
+"""Summaries of closed-loop campaigns: the per-scenario figures, the terminal table, the JSON report.
+
+JSON report (``--json FILE``)::
+
+    {"format": "ffsm.validation/1", "passed": bool,
+     "scenarios": [{"scenario", "controller", "stack", "plant", "runs", "successes",
+                    "success_rate", "passed", "criterion", ..., "records": [{...per run...}]}]}
+
+A record has ``run``, ``label``, ``start_joint_angles`` (rad), ``success``, ``outcome``
+(``success`` / ``collision`` / ``stuck`` / ``timeout``), ``self_collision``,
+``time_to_converge_s`` (null unless success), ``final_d_et_m``, ``final_a_et_deg``,
+``min_link_distance_m``, ``base_position_change_m``, ``base_attitude_change_deg``,
+``safety_interventions`` (steps where the safety filter changed the command) and ``steps``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from validation.harness import LoopConfig, LoopResult
+from validation.scenarios import Scenario
+
+REPORT_FORMAT = "ffsm.validation/1"
+SCENARIO_FIELDS = ("scenario", "controller", "stack", "plant", "runs", "successes", "success_rate", "passed",
+                   "criterion", "collisions", "stuck", "timeouts", "mean_time_to_converge_s",
+                   "median_time_to_converge_s", "max_time_to_converge_s", "mean_base_attitude_change_deg",
+                   "max_base_attitude_change_deg", "mean_base_position_change_m", "min_link_distance_m",
+                   "runs_with_interventions", "controller_us_per_step", "wall_s", "runs_per_s", "noise", "seed",
+                   "dt", "max_steps", "records")
+"""Keys of every scenario entry of the JSON report."""
+RECORD_FIELDS = ("run", "label", "start_joint_angles", "success", "outcome", "self_collision", "time_to_converge_s",
+                 "final_d_et_m", "final_a_et_deg", "min_link_distance_m", "base_position_change_m",
+                 "base_attitude_change_deg", "safety_interventions", "steps")
+"""Keys of every per-run record."""
+
+
+def _stat(values: list[float], fn: Any) -> float | None:
+    return float(fn(values)) if values else None
+
+
+def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: str, plant: str, seed: int,
+              config: LoopConfig) -> dict[str, Any]:
+    """The scenario entry of the report (see the module docstring)."""
+    recs = []
+    for rec, label in zip(result.records, scenario.labels, strict=True):
+        recs.append({"run": rec["run"], "label": label, **{k: v for k, v in rec.items() if k != "run"}})
+    n = len(recs)
+    ok = [r for r in recs if r["success"]]
+    times = [r["time_to_converge_s"] for r in ok]
+    att = [r["base_attitude_change_deg"] for r in recs]
+    rate = len(ok) / n
+    passed = rate >= scenario.min_success_rate
+    return {
+        "scenario": scenario.name,
+        "description": scenario.description,
+        "controller": controller,
+        "stack": stack,
+        "plant": plant,
+        "runs": n,
+        "successes": len(ok),
+        "success_rate": rate,
+        "passed": bool(passed),
+        "criterion": f"success rate >= {scenario.min_success_rate:g} (success: d_et < {config.success_distance:g} m "
+                     f"and a_et < {np.rad2deg(config.success_angle):g} deg, links never <= {config.d_collision:g} m)",
+        "min_success_rate": scenario.min_success_rate,
+        "collisions": sum(r["self_collision"] for r in recs),
+        "stuck": sum(r["outcome"] == "stuck" for r in recs),
+        "timeouts": sum(r["outcome"] == "timeout" for r in recs),
+        "mean_time_to_converge_s": _stat(times, np.mean),
+        "median_time_to_converge_s": _stat(times, np.median),
+        "max_time_to_converge_s": _stat(times, np.max),
+        "mean_base_attitude_change_deg": _stat(att, np.mean),
+        "max_base_attitude_change_deg": _stat(att, np.max),
+        "mean_base_position_change_m": _stat([r["base_position_change_m"] for r in recs], np.mean),
+        "min_link_distance_m": _stat([r["min_link_distance_m"] for r in recs], np.min),
+        "runs_with_interventions": sum(r["safety_interventions"] > 0 for r in recs),
+        "controller_us_per_step": result.controller_us_per_step,
+        "wall_s": result.wall_s,
+        "runs_per_s": n / result.wall_s if result.wall_s > 0 else None,
+        "noise": scenario.noise.to_dict(),
+        "noise_text": scenario.noise.describe(),
+        "seed": seed,
+        "dt": config.dt,
+        "max_steps": config.max_steps,
+        "records": recs,
+    }
+
+
+def _fmt(v: float | None, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+TABLE_HEADER = ("scenario", "controller", "plant", "runs", "success", "coll.", "stuck", "t_conv mean [s]",
+                "base att. max [deg]", "min link [m]", "µs/step", "wall [s]", "pass")
+
+
+def table_rows(summaries: list[dict[str, Any]]) -> list[tuple[str, ...]]:
+    rows = []
+    for s in summaries:
+        rows.append((
+            s["scenario"], s["controller"], s["plant"], str(s["runs"]),
+            f"{s['successes']} ({100 * s['success_rate']:.1f} %)", str(s["collisions"]), str(s["stuck"]),
+            _fmt(s["mean_time_to_converge_s"], ".1f"), _fmt(s["max_base_attitude_change_deg"], ".2f"),
+            _fmt(s["min_link_distance_m"], ".3f"), _fmt(s["controller_us_per_step"], ".0f"),
+            _fmt(s["wall_s"], ".1f"), "yes" if s["passed"] else "NO",
+        ))
+    return rows
+
+
+def format_table(summaries: list[dict[str, Any]]) -> str:
+    """A plain-text table of the scenario summaries."""
+    rows = [TABLE_HEADER, *table_rows(summaries)]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(TABLE_HEADER))]
+    line = lambda r: "  ".join(c.rjust(w) if i >= 3 else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True)))
+    out = [line(rows[0]), "  ".join("-" * w for w in widths)]
+    out += [line(r) for r in rows[1:]]
+    return "\n".join(out)
+
+
+def format_markdown(summaries: list[dict[str, Any]]) -> str:
+    """The same table in Markdown (for docs/validation.md)."""
+    rows = table_rows(summaries)
+    out = ["| " + " | ".join(TABLE_HEADER) + " |", "|" + "---|" * len(TABLE_HEADER)]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def format_runs(summary: dict[str, Any], limit: int = 10) -> str:
+    """Per-run lines of a small scenario (the paper's four starts)."""
+    lines = []
+    for r in summary["records"][:limit]:
+        t = "-" if r["time_to_converge_s"] is None else f"{r['time_to_converge_s']:.2f} s"
+        lines.append(f"  {r['label']:<14} {r['outcome']:<9} t={t:<9} d_et={r['final_d_et_m']:.4f} m "
+                     f"a_et={r['final_a_et_deg']:.3f} deg  min link {r['min_link_distance_m']:.3f} m  "
+                     f"base {r['base_position_change_m']:.4f} m / {r['base_attitude_change_deg']:.2f} deg  "
+                     f"filter {r['safety_interventions']}")
+    return "\n".join(lines)
+
+
+def write_json(path: str | Path, summaries: list[dict[str, Any]], extra: dict[str, Any] | None = None) -> Path:
+    """Write the JSON report; returns its path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"format": REPORT_FORMAT, "passed": all(s["passed"] for s in summaries), "scenarios": summaries,
+           **(extra or {})}
+    path.write_text(json.dumps(doc, indent=1))
+    return path

@@ -1,0 +1,100 @@
+"""The validation scenarios (paper Sections 4.3–4.4, plus random starts) and their criteria.
+
+| scenario | starts | measurement error | criterion (default) |
+|---|---|---|---|
+| ``paper`` | Table 3's two test configurations, Fig. 13's, Section 4.4's | none | every run succeeds (paper: converged after about 23 s, links always > 0.1 m apart) |
+| ``montecarlo`` | Section 4.4's start, 1000 runs | uniform ±5° on every joint angle, every step | every run succeeds (paper: all 1000 terminal states in the target zone) |
+| ``random`` | N random collision-free starts (uniform ±π/2, d_min > 0.2 m) | none | success rate ≥ 90 % (the paper's training success rate) |
+
+Every scenario accepts other noise (``--noise-deg`` and the rest of :class:`NoiseConfig`), a
+number of runs and a criterion of its own (``--min-success-rate``). A run that collides
+never counts as a success.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from plant.batch import EnvConfig, sample_starts
+from plant.params import (
+    PAPER_START_FIG13,
+    PAPER_START_MONTECARLO,
+    PAPER_START_TEST_1,
+    PAPER_START_TEST_2,
+)
+from validation.noise import PAPER_MONTECARLO_NOISE, NoiseConfig
+
+SCENARIOS = ("paper", "montecarlo", "random")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Starts, measurement error and pass criterion of one campaign."""
+
+    name: str
+    """``paper``, ``montecarlo`` or ``random``."""
+    starts: np.ndarray
+    """Start joint angles of joints 2..8, ``(runs, 7)`` rad."""
+    labels: tuple[str, ...]
+    """One label per run (for tables and plot legends)."""
+    noise: NoiseConfig
+    """Measurement error of the joint angles."""
+    min_success_rate: float
+    """The scenario passes when at least this fraction of runs succeeds."""
+    description: str
+
+    @property
+    def runs(self) -> int:
+        return int(self.starts.shape[0])
+
+
+def _full(q6: tuple[float, ...]) -> list[float]:
+    return [*q6, 0.0]
+
+
+PAPER_STARTS = {
+    "table3-test1": PAPER_START_TEST_1,
+    "table3-test2": PAPER_START_TEST_2,
+    "fig13": PAPER_START_FIG13,
+    "sec4.4": PAPER_START_MONTECARLO,
+}
+"""The paper's start configurations (joints 2..7, joint 8 = 0), rad."""
+
+
+def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: NoiseConfig | None = None,
+                  min_success_rate: float | None = None) -> Scenario:
+    """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default)."""
+    if name == "paper":
+        labels = tuple(PAPER_STARTS)
+        starts = np.array([_full(PAPER_STARTS[k]) for k in labels])
+        if runs is not None:
+            if not 1 <= runs <= len(labels):
+                raise ValueError(f"runs: the paper scenario has {len(labels)} starts, got {runs}")
+            starts, labels = starts[:runs], labels[:runs]
+        sc = Scenario(name, starts, labels, NoiseConfig(), 1.0,
+                      "Table 3's two test starts, Fig. 13's and Section 4.4's, exact measurements")
+    elif name == "montecarlo":
+        n = 1000 if runs is None else runs
+        if n < 1:
+            raise ValueError(f"runs: expected at least 1, got {n}")
+        starts = np.tile(_full(PAPER_START_MONTECARLO), (n, 1))
+        sc = Scenario(name, starts, tuple(f"mc{i}" for i in range(n)), PAPER_MONTECARLO_NOISE, 1.0,
+                      "Section 4.4's start, uniform ±5° error on every joint angle at every step")
+    elif name == "random":
+        n = 200 if runs is None else runs
+        if n < 1:
+            raise ValueError(f"runs: expected at least 1, got {n}")
+        starts = sample_starts(n, np.random.default_rng(seed), EnvConfig())
+        sc = Scenario(name, starts, tuple(f"rand{i}" for i in range(n)), NoiseConfig(), 0.9,
+                      "random collision-free starts, uniform in ±π/2 per joint, d_min > 0.2 m")
+    else:
+        raise ValueError(f"scenario: expected one of {SCENARIOS}, got {name!r}")
+    if noise is not None:
+        sc = replace(sc, noise=noise)
+    if min_success_rate is not None:
+        if not 0.0 <= min_success_rate <= 1.0:
+            raise ValueError(f"min_success_rate: expected a fraction in [0, 1], got {min_success_rate}")
+        sc = replace(sc, min_success_rate=min_success_rate)
+    return sc
