@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from plant.dynamics import PlantState, kinematics
 from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
@@ -178,9 +179,10 @@ class ControlSession:
         self.last_command = controller._rates("initial_rates", initial_rates, self.num_runs).copy()
         self.steps = 0
 
-    def step(self, joint_angles: object = None, joint_mask: object = None, base_quaternion_wxyz: object = None,
-             base_position: object = None, base_linear_velocity: object = None,
-             base_angular_velocity: object = None) -> ControlResult:
+    def step(self, joint_angles: ArrayLike | None = None, joint_mask: ArrayLike | None = None,
+             base_quaternion_wxyz: ArrayLike | None = None, base_position: ArrayLike | None = None,
+             base_linear_velocity: ArrayLike | None = None, base_angular_velocity: ArrayLike | None = None,
+             ) -> ControlResult:
         """The command for this instant from a (possibly partial) measurement; every argument
         may be ``None`` (a lost measurement: the estimator predicts)."""
         n = self.num_runs

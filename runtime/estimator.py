@@ -36,6 +36,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from plant.dynamics import PlantState
 from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array, quat_multiply, quat_to_rotation
@@ -130,11 +131,11 @@ class StateEstimator:
 
     def update(
         self,
-        commanded_rates: np.ndarray | None,
-        joint_angles: np.ndarray | None = None,
-        joint_mask: np.ndarray | None = None,
-        base_quaternion_wxyz: np.ndarray | None = None,
-        base_position: np.ndarray | None = None,
+        commanded_rates: ArrayLike | None,
+        joint_angles: ArrayLike | None = None,
+        joint_mask: ArrayLike | None = None,
+        base_quaternion_wxyz: ArrayLike | None = None,
+        base_position: ArrayLike | None = None,
     ) -> Estimate:
         """Advance the estimate by one step of ``dt`` and correct it with a measurement.
 

@@ -1,0 +1,146 @@
+"""The controller: observation → policy → safety filter, stateless and with the estimator."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from plant.batch import sample_starts
+from plant.collision import min_link_distance
+from plant.controllers import DLSConfig, dls_rates
+from plant.dynamics import PlantState, kinematics, step
+from plant.kinematics import arm_kinematics_B
+from plant.observation import build_observation, observation_slices
+from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+from runtime import Controller, Policy, PolicyLike, RuntimeConfig, TargetDomain, TargetOutsideDomain
+from tests.runtime.models import constant_model, save
+
+TP, TD = np.array(PAPER_TARGET_POSITION), np.array(PAPER_TARGET_DIRECTION)
+
+
+def _raw(policy: Policy, state: PlantState, last: np.ndarray) -> np.ndarray:
+    obs, _ = build_observation(state, kinematics(state), last, TP, TD)
+    return policy.infer(obs)
+
+
+def test_stateless_command_equals_raw_policy_output(policy: Policy, start_state: PlantState) -> None:
+    ctl = Controller(policy)
+    last = np.full(7, 0.01)
+    res = ctl.act(start_state, last_action=last)
+    assert not res.safety.intervened
+    np.testing.assert_array_equal(res.joint_rates, _raw(policy, start_state, last))
+    np.testing.assert_array_equal(res.joint_rates, res.proposed)
+    assert res.joint_rates.shape == (7,) and res.observation.shape == (52,)
+    assert res.model_id == policy.model_id
+
+
+def test_session_without_noise_equals_raw_policy_along_a_rollout(policy: Policy, start_state: PlantState) -> None:
+    ctl = Controller(policy)
+    session = ctl.session(start_state)
+    true, last = start_state, np.zeros(7)
+    for _ in range(60):
+        res = session.step(joint_angles=true.joint_angles, base_quaternion_wxyz=true.base_quaternion_wxyz,
+                           base_position=true.base_position)
+        assert not res.safety.intervened
+        np.testing.assert_allclose(res.joint_rates, _raw(policy, true, last), rtol=0, atol=1e-6)
+        np.testing.assert_allclose(res.state.joint_angles, true.joint_angles, atol=1e-12)
+        last = res.joint_rates
+        true, _ = step(true, last, ctl.dt)
+
+
+def test_batched_equals_single(policy: Policy) -> None:
+    rng = np.random.default_rng(3)
+    n = 12
+    q = sample_starts(n, rng)
+    state = PlantState(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q)
+    last = rng.uniform(-0.1, 0.1, (n, 7))
+    ctl = Controller(policy)
+    batch = ctl.act(state, last_action=last)
+    assert batch.joint_rates.shape == (n, 7) and batch.safety.d_min.shape == (n,)
+    for i in range(n):
+        one = ctl.act(PlantState(state.base_position[i], state.base_quaternion_wxyz[i], q[i]), last_action=last[i])
+        np.testing.assert_allclose(one.joint_rates, batch.joint_rates[i], rtol=0, atol=1e-7)
+        a, b = one.row(), batch.row(i)
+        assert a["safety"]["active"] == b["safety"]["active"] and a["done"] == b["done"]
+        assert a["d_et"] == pytest.approx(b["d_et"], abs=1e-12)
+        assert a["safety"]["d_min"] == pytest.approx(b["safety"]["d_min"], abs=1e-12)
+
+
+def test_target_outside_the_domain_is_refused(policy: Policy, start_state: PlantState) -> None:
+    ctl = Controller(policy)
+    with pytest.raises(TargetOutsideDomain, match="target_position is 0.3 m from the one target position"):
+        ctl.act(start_state, target_position=TP + [0.3, 0, 0])
+    with pytest.raises(TargetOutsideDomain, match="target_direction"):
+        ctl.session(start_state, target_direction=[1.0, 0, 0])
+    ctl.act(start_state, target_position=TP + [0.0005, 0, 0])  # within the tolerance
+    Controller(policy, RuntimeConfig(check_target_domain=False)).act(start_state, target_position=TP + [0.3, 0, 0])
+    with pytest.raises(ValueError, match="target_direction: expected a non-zero vector"):
+        ctl.act(start_state, target_direction=[0, 0, 0])
+
+
+def test_measured_base_velocities_replace_the_model_ones(policy: Policy, start_state: PlantState) -> None:
+    ctl = Controller(policy)
+    res = ctl.act(start_state, base_linear_velocity=[1e-3, 0, 0], base_angular_velocity=[0, 2e-3, 0])
+    sl = observation_slices()
+    np.testing.assert_array_equal(res.observation[sl["base_linear_velocity"]], [1e-3, 0, 0])
+    np.testing.assert_array_equal(res.observation[sl["base_angular_velocity"]], [0, 2e-3, 0])
+
+
+def test_non_finite_policy_output_stops_the_arm(tmp_path, start_state: PlantState) -> None:
+    policy = Policy(save(constant_model([0.1, float("nan"), 0, 0, 0, 0, 0]), tmp_path / "nan.onnx"))
+    res = Controller(policy).act(start_state)
+    np.testing.assert_array_equal(res.joint_rates, np.zeros(7))
+    assert res.row()["safety"]["active"] == ["non_finite", "stop"]
+
+
+def test_controller_refuses_an_object_without_the_protocol() -> None:
+    with pytest.raises(TypeError, match=r"lacks \['action_limit', 'dt'"):
+        Controller(type("P", (), {"infer": lambda self, o: o})())
+
+
+@dataclass
+class DLSBaseline:
+    """A classical baseline behind the same estimator and filter: damped least squares on the
+    generalized Jacobian, reading the state back from the observation (PolicyLike protocol)."""
+
+    action_limit: float = 0.15
+    dt: float = 0.03
+    target_domain: TargetDomain = field(default_factory=lambda: TargetDomain("any"))
+    model_id: str = "dls-baseline"
+    version: str = "1"
+
+    def infer(self, observation: np.ndarray) -> np.ndarray:
+        sl = observation_slices()
+        state = PlantState(observation[:, sl["base_position"]], observation[:, sl["base_quaternion_wxyz"]],
+                           observation[:, sl["joint_angles"]])
+        kin = kinematics(state)
+        return dls_rates(kin, observation[:, sl["target_position"]], observation[:, sl["target_direction"]],
+                         DLSConfig(qdot_max=self.action_limit))
+
+
+def test_batched_closed_loop_with_a_baseline_under_measurement_noise() -> None:
+    """The validation use: N noisy Monte Carlo runs in one batched loop through the session;
+    the true plant stays collision-free and the tips approach the target."""
+    baseline = DLSBaseline()
+    assert isinstance(baseline, PolicyLike)
+    n, rng = 24, np.random.default_rng(11)
+    q0 = sample_starts(n, rng)
+    true = PlantState(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q0)
+    session = Controller(baseline).session(true)
+    noise = np.deg2rad(5.0)
+    d0 = None
+    arm = None
+    for _ in range(250):
+        res = session.step(joint_angles=true.joint_angles + rng.uniform(-noise, noise, (n, 7)),
+                           base_quaternion_wxyz=true.base_quaternion_wxyz)
+        if d0 is None:
+            d0 = res.d_et
+        assert np.all(np.abs(res.joint_rates) <= 0.15)
+        true, arm = step(true, res.joint_rates, 0.03, arm_start=arm)
+        d_true, _ = min_link_distance(arm.joint_positions)
+        assert np.all(d_true >= 0.1), d_true.min()
+    kin = kinematics(true, arm=arm_kinematics_B(true.joint_angles))
+    d_end = np.linalg.norm(kin.ee_position - TP, axis=-1)
+    assert np.median(d_end) < 0.8 * np.median(d0)
