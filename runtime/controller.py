@@ -185,12 +185,8 @@ class ControlSession:
              ) -> ControlResult:
         """The command for this instant from a (possibly partial) measurement; every argument
         may be ``None`` (a lost measurement: the estimator predicts)."""
-        n = self.num_runs
-        q = None if joint_angles is None else np.atleast_2d(np.asarray(joint_angles, dtype=float))
-        if q is not None and q.shape not in ((1, N_JOINTS), (n, N_JOINTS)):
-            raise ValueError(f"joint_angles: expected shape (7,) or ({n}, 7), got {np.shape(joint_angles)}")
         rates = None if self.steps == 0 else self.last_command
-        est = self.estimator.update(rates, q, joint_mask, base_quaternion_wxyz, base_position)
+        est = self.estimator.update(rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position)
         result = self.controller.control(est.state, est.arm, self.last_command, self.target_position,
                                          self.target_direction, base_linear_velocity, base_angular_velocity, est)
         self.last_command = np.array(result.joint_rates, copy=True)
