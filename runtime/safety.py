@@ -15,7 +15,10 @@ The command is the Euclidean projection of the proposal onto the intersection of
 active pair, converging for several), only for the runs where the clipped proposal violates
 a half-space. Then every command is checked exactly: the forward kinematics after the step
 ``φ + dt φ̇`` must give ``d_min ≥ d_safe`` when ``d_min`` is at least ``d_safe`` now, and must not
-decrease ``d_min`` when the state is already inside the unsafe set. A command that fails is
+decrease ``d_min`` when the state is already inside the unsafe set. The check is skipped where
+a bound already proves it: a joint step ``Δφ_j`` moves every point of the links beyond joint j
+by at most ``ℓ_j |Δφ_j|`` (``ℓ_j``: the length of the chain from joint j to the tip), so no
+distance can fall by more than ``Σ_j ℓ_j |Δφ_j|``. A command that fails is
 scaled back by ``backoff_scales``; if none passes, the arm stops (zero rates keep every
 distance unchanged, so a stop always passes).
 """
@@ -57,7 +60,10 @@ class SafetyReport:
     d_min: np.ndarray
     """Minimum link distance now (Eq. 20), m."""
     d_min_predicted: np.ndarray
-    """Minimum link distance after one step of the command sent (exact forward kinematics), m."""
+    """Minimum link distance after one step of the command sent, m: from the exact forward
+    kinematics where ``predicted_exact``, else first order ``min_k (d_k + dt ∂d_k/∂φ · φ̇)``."""
+    predicted_exact: np.ndarray
+    """``d_min_predicted`` comes from the exact kinematics (not needed where the bound proves safety)."""
     closest_pair: np.ndarray
     """Index into :data:`plant.collision.PAIR_NAMES` of the closest pair now."""
     change_norm: np.ndarray
@@ -82,6 +88,7 @@ class SafetyReport:
             "active": self.active_constraints(i), "intervened": bool(at(self.intervened)),
             "stopped": bool(at(self.stopped)), "non_finite_proposal": bool(at(self.non_finite)),
             "d_min": float(at(self.d_min)), "d_min_predicted": float(at(self.d_min_predicted)),
+            "predicted_exact": bool(at(self.predicted_exact)),
             "closest_pair": PAIR_NAMES[int(at(self.closest_pair))], "change_norm": float(at(self.change_norm)),
         }
 
@@ -138,6 +145,8 @@ class SafetyFilter:
         self.upper = upper - config.joint_margin
         self.d_target = config.d_safe + config.d_margin
         self.gamma = min(config.barrier_gamma, 1.0 / self.dt)
+        # ℓ_j: length of the chain from joint j (2..8) to the tip: links j..8.
+        self.chain_length = np.cumsum(params.lengths[::-1])[::-1][1:]
 
     def __call__(self, proposed: np.ndarray, joint_angles: np.ndarray,
                  arm: ArmKinematicsB | None = None) -> tuple[np.ndarray, SafetyReport]:
@@ -177,9 +186,16 @@ class SafetyFilter:
             rows = np.flatnonzero(project)
             cmd[rows] = _dykstra(u[rows], lo[rows], hi[rows], G[rows], bound[rows], active[rows],
                                  cfg.projection_iterations)
-        # Exact one-step check; back off, then stop.
-        d_next = _min_distance(phi + dt * cmd, self.params)
-        ok = self._safe(d_now, d_next)
+        # Exact one-step check where the displacement bound does not prove safety; back off, then stop.
+        d_next = np.min(d + dt * np.einsum("nkj,nj->nk", G, cmd), axis=-1)
+        drop_bound = dt * np.abs(cmd) @ self.chain_length
+        check = np.where(d_now >= cfg.d_safe, d_now - drop_bound < cfg.d_safe, np.any(cmd != 0, axis=-1))
+        exact = check.copy()
+        ok = np.ones_like(check)
+        if np.any(check):
+            rows = np.flatnonzero(check)
+            d_next[rows] = _min_distance(phi[rows] + dt * cmd[rows], self.params)
+            ok[rows] = self._safe(d_now[rows], d_next[rows])
         backed_off = np.zeros_like(ok)
         if not np.all(ok):
             for scale in cfg.backoff_scales:
@@ -197,11 +213,12 @@ class SafetyFilter:
         if np.any(~ok):
             cmd[~ok] = 0.0
             d_next[~ok] = d_now[~ok]  # zero rates leave every distance unchanged
+        exact |= np.all(cmd == 0, axis=-1)  # zero rates: the distances stay exactly as they are
         changed = np.any(cmd != u_box, axis=-1)
         report = SafetyReport(
             non_finite=non_finite, rate_limited=rate_limited & ~non_finite, joint_limited=joint_limited & ~non_finite,
             collision_active=(project | backed_off) & changed, backed_off=backed_off, stopped=stopped,
-            d_min=d_now, d_min_predicted=d_next, closest_pair=closest,
+            d_min=d_now, d_min_predicted=d_next, predicted_exact=exact, closest_pair=closest,
             change_norm=np.linalg.norm(cmd - np.where(finite, u_in, 0.0), axis=-1),
         )
         return (cmd[0] if single else cmd), report

@@ -73,7 +73,10 @@ def test_property_filtered_command_is_safe() -> None:
         assert np.all(cmd[nf] == 0) and np.all(rep.non_finite == nf) and np.all(rep.stopped[nf])
         # the report is honest
         np.testing.assert_allclose(rep.d_min, d_now, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(rep.d_min_predicted, d_next, rtol=0, atol=1e-12)
+        ex = rep.predicted_exact
+        np.testing.assert_allclose(rep.d_min_predicted[ex], d_next[ex], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rep.d_min_predicted[~ex], d_next[~ex], rtol=0, atol=2e-4)  # first order
+        assert np.all(ex | (d_now >= 0.1))  # inside the unsafe set the check is always exact
         np.testing.assert_allclose(rep.change_norm, np.linalg.norm(cmd - np.where(np.isfinite(u), u, 0), axis=-1))
         assert np.all(rep.stopped == (np.all(cmd == 0, axis=-1) & (rep.stopped | np.any(u != 0, axis=-1))))
         seen["states"] += n

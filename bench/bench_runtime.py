@@ -1,0 +1,132 @@
+"""Latency of one control step of the runtime and of its parts (batch 1), plus batched throughput.
+
+Prints one JSON object: p50 / p99 in µs per part. Uses models/policy.onnx when it exists,
+else a 2×200 tanh MLP with the same contract (built with onnx.helper).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "models" / "policy.onnx"
+
+
+def _mlp_2x200(path: Path) -> Path:
+    from onnx import TensorProto, helper, numpy_helper
+
+    from plant import model_format as mf
+    from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+
+    rng = np.random.default_rng(0)
+    sizes = [mf.OBS_DIM, 200, 200, mf.ACTION_DIM]
+    nodes, inits, x = [], [], mf.INPUT_NAME
+    for i in range(3):
+        w = (rng.standard_normal((sizes[i], sizes[i + 1])) / np.sqrt(sizes[i])).astype(np.float32)
+        inits += [numpy_helper.from_array(w, f"W{i}"), numpy_helper.from_array(np.zeros(sizes[i + 1], np.float32), f"b{i}")]
+        nodes += [helper.make_node("Gemm", [x, f"W{i}", f"b{i}"], [f"g{i}"]),
+                  helper.make_node("Relu" if i < 2 else "Tanh", [f"g{i}"], [f"a{i}"])]
+        x = f"a{i}"
+    inits.append(numpy_helper.from_array(np.array(0.15, np.float32), "lim"))
+    nodes.append(helper.make_node("Mul", [x, "lim"], [mf.OUTPUT_NAME]))
+    graph = helper.make_graph(nodes, "mlp", [helper.make_tensor_value_info(mf.INPUT_NAME, TensorProto.FLOAT, ["n", 52])],
+                              [helper.make_tensor_value_info(mf.OUTPUT_NAME, TensorProto.FLOAT, ["n", 7])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    meta = {mf.KEY_FORMAT_VERSION: mf.FORMAT_VERSION, mf.KEY_OBSERVATION_LAYOUT: mf.layout_json(),
+            mf.KEY_ACTION_LIMIT: "0.15", mf.KEY_DT: "0.03",
+            mf.KEY_TARGET_DOMAIN: json.dumps(mf.single_target_domain(PAPER_TARGET_POSITION, PAPER_TARGET_DIRECTION)),
+            mf.KEY_MODEL_VERSION: "bench-2x200"}
+    for k, v in meta.items():
+        e = model.metadata_props.add()
+        e.key, e.value = k, v
+    path.write_bytes(model.SerializeToString())
+    return path
+
+
+def _timeit(fn, repeat: int, warmup: int = 20) -> dict[str, float]:
+    for _ in range(warmup):
+        fn()
+    t = np.empty(repeat)
+    clock = time.perf_counter_ns
+    for i in range(repeat):
+        t0 = clock()
+        fn()
+        t[i] = clock() - t0
+    t /= 1e3
+    return {"p50_us": round(float(np.percentile(t, 50)), 1), "p99_us": round(float(np.percentile(t, 99)), 1),
+            "mean_us": round(float(t.mean()), 1), "n": repeat}
+
+
+def main(repeat: int = 2000) -> dict:
+    import onnxruntime as ort
+
+    from plant.dynamics import PlantState
+    from plant.kinematics import arm_kinematics_B
+    from plant.params import PAPER_BASE_POSITION, PAPER_START_TEST_1
+    from runtime import Controller, Policy, SafetyFilter, StateEstimator
+
+    tmp = tempfile.TemporaryDirectory()
+    path = SHIPPED if SHIPPED.exists() else _mlp_2x200(Path(tmp.name) / "mlp.onnx")
+    policy = Policy(path)
+    q = np.array(list(PAPER_START_TEST_1) + [0.0])
+    state = PlantState(np.array(PAPER_BASE_POSITION, float), np.array([1.0, 0, 0, 0]), q)
+    ctl = Controller(policy)
+    obs = ctl.act(state).observation[None].astype(np.float32)
+    rng = np.random.default_rng(0)
+    out: dict = {"model": "models/policy.onnx" if path == SHIPPED else "2x200 MLP (stand-in)",
+                 "onnxruntime": ort.__version__, "numpy": np.__version__}
+
+    # onnxruntime floor: a bare session, plain run and IO binding.
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    out["ort_run_floor"] = _timeit(lambda: sess.run(["joint_rates"], {"observation": obs}), repeat)
+    binding = sess.io_binding()
+    binding.bind_cpu_input("observation", obs)
+    binding.bind_output("joint_rates")
+    out["ort_iobinding_floor"] = _timeit(lambda: sess.run_with_iobinding(binding), repeat)
+    out["policy_infer"] = _timeit(lambda: policy.infer(obs), repeat)
+
+    est = StateEstimator(state, policy.dt)
+    u = np.full((1, 7), 0.01)
+    out["estimator_update"] = _timeit(lambda: est.update(u, q + rng.uniform(-0.087, 0.087, 7)), repeat)
+    filt = SafetyFilter(policy.action_limit, policy.dt)
+    arm = arm_kinematics_B(q[None])
+    out["safety_filter_free"] = _timeit(lambda: filt(u, q[None], arm), repeat)
+    # A configuration close to a self-collision: the projection is active.
+    q_close = np.array([[0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0]])
+    u_close = np.array([[0.0, 0.0, 0.0, 0.15, 0.0, 0.02, 0.0]])
+    for _ in range(400):  # fold the elbow until the barrier holds it
+        q_close = q_close + policy.dt * filt(u_close, q_close)[0]
+    arm_close = arm_kinematics_B(q_close)
+    out["safety_filter_active"] = _timeit(lambda: filt(u_close, q_close, arm_close), repeat // 2)
+    out["safety_filter_active"]["constraint"] = filt(u_close, q_close, arm_close)[1].row()["active"]
+    out["kinematics_with_jacobians"] = _timeit(lambda: arm_kinematics_B(q[None]), repeat)
+    out["controller_act_stateless"] = _timeit(lambda: ctl.act(state), repeat)
+    session = ctl.session(state)
+    out["session_step"] = _timeit(lambda: session.step(joint_angles=q + rng.uniform(-0.087, 0.087, 7),
+                                                       base_quaternion_wxyz=state.base_quaternion_wxyz), repeat)
+    # Batched: 1000 Monte Carlo runs per call.
+    n = 1000
+    batch = PlantState(np.tile(state.base_position, (n, 1)), np.tile(state.base_quaternion_wxyz, (n, 1)),
+                       np.tile(q, (n, 1)))
+    bs = ctl.session(batch)
+    qn = np.tile(q, (n, 1))
+    r = _timeit(lambda: bs.step(joint_angles=qn + rng.uniform(-0.087, 0.087, (n, 7))), 30, warmup=3)
+    out["session_step_batch1000"] = r | {"per_run_us": round(r["p50_us"] / n, 2)}
+    out["aim"] = "whole step <= 100 us p50, <= 300 us p99 (issue 3)"
+    tmp.cleanup()
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 2000)
