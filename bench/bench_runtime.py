@@ -35,7 +35,7 @@ def _mlp_2x200(path: Path) -> Path:
         x = f"a{i}"
     inits.append(numpy_helper.from_array(np.array(0.15, np.float32), "lim"))
     nodes.append(helper.make_node("Mul", [x, "lim"], [mf.OUTPUT_NAME]))
-    graph = helper.make_graph(nodes, "mlp", [helper.make_tensor_value_info(mf.INPUT_NAME, TensorProto.FLOAT, ["n", 52])],
+    graph = helper.make_graph(nodes, "mlp", [helper.make_tensor_value_info(mf.INPUT_NAME, TensorProto.FLOAT, ["n", mf.OBS_DIM])],
                               [helper.make_tensor_value_info(mf.OUTPUT_NAME, TensorProto.FLOAT, ["n", 7])], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8

@@ -40,7 +40,7 @@ class ControlResult:
     safety: SafetyReport
     """What the safety filter did."""
     observation: np.ndarray
-    """The observation the policy saw, ``(N, 52)``."""
+    """The observation the policy saw, ``(N, OBS_DIM)``."""
     state: PlantState
     """The state the step was computed for (the estimate in a session)."""
     d_et: np.ndarray

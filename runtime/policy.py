@@ -144,7 +144,7 @@ class PolicyLike(Protocol):
     """What :class:`runtime.Controller` needs from a policy.
 
     ``infer`` maps a batch of observations of :func:`plant.observation.build_observation`
-    ``(N, 52)`` to proposed joint rates ``(N, 7)`` in rad/s; it must not keep state between
+    ``(N, OBS_DIM)`` to proposed joint rates ``(N, 7)`` in rad/s; it must not keep state between
     calls (the controller may call it for any batch). The attributes describe it.
     """
 
@@ -166,7 +166,7 @@ class Policy:
     """An ONNX policy file, checked against :mod:`plant.model_format` when it is loaded.
 
     The onnxruntime session is created once; :meth:`infer` is thread-safe (onnxruntime's
-    ``run`` is) and takes a single observation ``(52,)`` or a batch ``(N, 52)``.
+    ``run`` is) and takes a single observation ``(OBS_DIM,)`` or a batch ``(N, OBS_DIM)``.
     """
 
     def __init__(self, path: str | Path, *, intra_op_threads: int = 1) -> None:
@@ -282,8 +282,8 @@ class Policy:
         return np.concatenate([self._session.run(self._out_names, {mf.INPUT_NAME: row[None]})[0] for row in obs32])
 
     def infer(self, observation: np.ndarray) -> np.ndarray:
-        """Proposed joint rates, rad/s: ``(7,)`` for an observation ``(52,)``, ``(N, 7)`` for
-        ``(N, 52)`` (float64 out; the model computes in float32)."""
+        """Proposed joint rates, rad/s: ``(7,)`` for an observation ``(OBS_DIM,)``, ``(N, 7)`` for
+        ``(N, OBS_DIM)`` (float64 out; the model computes in float32)."""
         obs = np.asarray(observation)
         single = obs.ndim == 1
         obs2 = obs[None] if single else obs

@@ -12,7 +12,7 @@ from plant.collision import min_link_distance
 from plant.controllers import DLSConfig, dls_rates
 from plant.dynamics import PlantState, kinematics, step
 from plant.kinematics import arm_kinematics_B
-from plant.observation import build_observation, observation_slices
+from plant.observation import OBS_DIM, build_observation, observation_slices
 from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 from runtime import Controller, Policy, PolicyLike, RuntimeConfig, TargetDomain, TargetOutsideDomain
 from tests.runtime.models import constant_model, save
@@ -32,7 +32,7 @@ def test_stateless_command_equals_raw_policy_output(policy: Policy, start_state:
     assert not res.safety.intervened
     np.testing.assert_array_equal(res.joint_rates, _raw(policy, start_state, last))
     np.testing.assert_array_equal(res.joint_rates, res.proposed)
-    assert res.joint_rates.shape == (7,) and res.observation.shape == (52,)
+    assert res.joint_rates.shape == (7,) and res.observation.shape == (OBS_DIM,)
     assert res.model_id == policy.model_id
 
 

@@ -52,8 +52,8 @@ def test_infer_is_thread_safe(policy: Policy) -> None:
 
 
 def test_infer_rejects_wrong_observation_shape(policy: Policy) -> None:
-    with pytest.raises(ValueError, match=r"observation: expected shape \(52,\)"):
-        policy.infer(np.zeros((2, 51)))
+    with pytest.raises(ValueError, match=rf"observation: expected shape \({mf.OBS_DIM},\)"):
+        policy.infer(np.zeros((2, mf.OBS_DIM - 1)))
 
 
 # -- bad model files --------------------------------------------------------------------------
@@ -92,7 +92,8 @@ def test_directory_instead_of_file(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
-    ({"obs_dim": 51}, r"'observation' must have shape \(batch, 52\), got \['batch', 51\]"),
+    ({"obs_dim": mf.OBS_DIM - 1},
+     rf"'observation' must have shape \(batch, {mf.OBS_DIM}\), got \['batch', {mf.OBS_DIM - 1}\]"),
     ({"act_dim": 6}, r"'joint_rates' must have shape \(batch, 7\)"),
     ({"input_name": "obs"}, r"exactly one input named 'observation', got \['obs'\]"),
     ({"batch": 4}, r"batch axis must be dynamic or 1, got 4"),
