@@ -52,7 +52,7 @@ class SpaceManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Observation space
 
-    ``Box(-inf, inf, (52,), float32)``, physical units (Eq. 16 plus three features, see
+    ``Box(-inf, inf, (59,), float32)``, physical units (Eq. 16 plus four features, see
     :mod:`plant.observation`):
 
     | index | name | size | unit |
@@ -74,6 +74,7 @@ class SpaceManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
     | 49 | a_et | 1 | rad |
     | 50 | potential | 1 | 1 |
     | 51 | d_min | 1 | m |
+    | 52-58 | dls_rates | 7 | rad/s |
 
     ## Rewards
 
