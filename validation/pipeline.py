@@ -152,8 +152,16 @@ class OnnxRatePolicy:
         return self.session.run([self.output_name], {self.input_name: x})[0].astype(float)
 
 
-CONTROLLERS = ("policy", "gjm-dls", "apf-greedy")
-"""Names accepted by ``--controller``."""
+CONTROLLERS = ("policy", "gjm-dls", "apf-greedy", "zero")
+"""Names accepted by ``--controller`` (``zero`` commands no motion: a controller the
+validation must reject, to show that it does)."""
+
+
+class ZeroPolicy:
+    """Commands zero rates: never reaches the target (the harness must report it ``stuck``)."""
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return np.zeros((np.atleast_2d(obs).shape[0], 7))
 
 DEFAULT_MODEL = Path("models/policy.onnx")
 
@@ -169,6 +177,8 @@ def make_rate_policy(name: str, model: str | Path = DEFAULT_MODEL, qdot_max: flo
         return GjmDls(qdot_max=qdot_max)
     if name == "apf-greedy":
         return ApfGreedy(ApfConfig(qdot_max=qdot_max, dt=dt, prediction=apf_prediction))
+    if name == "zero":
+        return ZeroPolicy()
     raise ValueError(f"controller: expected one of {CONTROLLERS}, got {name!r}")
 
 

@@ -1,0 +1,99 @@
+"""``ffsm validate`` / ``ffsm demo``: exit status, JSON report fields, PNG plots."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from validation.report import RECORD_FIELDS, REPORT_FORMAT, SCENARIO_FIELDS
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def ffsm(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ffsm", *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=cwd)
+
+
+def _check_pngs(folder: Path) -> list[Path]:
+    import matplotlib.image as mpimg
+
+    pngs = sorted(folder.glob("*.png"))
+    assert pngs
+    for p in pngs:
+        assert p.read_bytes()[:8] == PNG_MAGIC
+        img = mpimg.imread(p)
+        assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
+    return pngs
+
+
+def test_paper_run_report_and_plots(tmp_path: Path) -> None:
+    out = tmp_path / "report.json"
+    plots = tmp_path / "plots"
+    res = ffsm("validate", "--scenario", "paper", "--runs", "1", "--controller", "gjm-dls", "--json", str(out),
+               "--plots", str(plots))
+    assert res.returncode == 0, res.stderr
+    assert "paper" in res.stdout and "gjm-dls" in res.stdout and "table3-test1" in res.stdout
+    doc = json.loads(out.read_text())
+    assert doc["format"] == REPORT_FORMAT and doc["passed"] is True
+    (sc,) = doc["scenarios"]
+    assert set(SCENARIO_FIELDS) <= set(sc)
+    assert sc["scenario"] == "paper" and sc["runs"] == 1 and sc["successes"] == 1 and sc["success_rate"] == 1.0
+    (rec,) = sc["records"]
+    assert set(RECORD_FIELDS) <= set(rec)
+    assert rec["success"] and rec["min_link_distance_m"] > 0.1 and rec["time_to_converge_s"] > 0
+    names = {p.name for p in _check_pngs(plots)}
+    for suffix in ("distance_angle", "min_link_distance", "table3-test1_base", "table3-test1_joints"):
+        assert f"paper_gjm-dls_{suffix}.png" in names
+
+
+def test_bad_controller_fails_with_nonzero_exit(tmp_path: Path) -> None:
+    out = tmp_path / "bad.json"
+    res = ffsm("validate", "--scenario", "paper", "--controller", "zero", "--json", str(out))
+    assert res.returncode == 1
+    assert "FAILED: paper/zero" in res.stderr
+    doc = json.loads(out.read_text())
+    sc = doc["scenarios"][0]
+    assert doc["passed"] is False and sc["passed"] is False and sc["successes"] == 0
+    assert {r["outcome"] for r in sc["records"]} == {"stuck"}
+
+
+def test_montecarlo_dispersion_plot_and_noise_options(tmp_path: Path) -> None:
+    out = tmp_path / "mc.json"
+    res = ffsm("validate", "--scenario", "montecarlo", "--runs", "6", "--controller", "gjm-dls", "--json", str(out),
+               "--plots", str(tmp_path / "p"), "--noise-deg", "5", "--dropout", "0.1", "--seed", "2")
+    assert res.returncode == 0, res.stderr
+    sc = json.loads(out.read_text())["scenarios"][0]
+    assert sc["noise"]["uniform_deg"] == 5 and sc["noise"]["dropout_prob"] == 0.1 and sc["runs"] == 6
+    assert sc["success_rate"] == 1.0
+    assert (tmp_path / "p" / "montecarlo_gjm-dls_dispersion.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_bad_arguments_are_refused() -> None:
+    res = ffsm("validate", "--scenario", "paper", "--runs", "9", "--controller", "gjm-dls")
+    assert res.returncode == 2 and "paper scenario has 4 starts" in res.stderr
+    res = ffsm("validate", "--scenario", "montecarlo", "--runs", "2", "--controller", "gjm-dls", "--dropout", "2")
+    assert res.returncode == 2 and "dropout_prob" in res.stderr
+
+
+def test_paper_scenario_with_the_shipped_policy(shipped_policy: Path, tmp_path: Path) -> None:
+    out = tmp_path / "policy.json"
+    res = ffsm("validate", "--scenario", "paper", "--controller", "policy", "--model", str(shipped_policy),
+               "--json", str(out))
+    sc = json.loads(out.read_text())["scenarios"][0]
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert sc["success_rate"] == 1.0 and sc["min_link_distance_m"] > 0.1
+
+
+@pytest.mark.slow
+def test_demo_without_policy_runs_the_baseline(tmp_path: Path) -> None:
+    res = ffsm("demo", "--model", str(tmp_path / "absent.onnx"), "--out", str(tmp_path / "demo"))
+    assert res.returncode == 0, res.stderr
+    assert "gjm-dls" in res.stdout and "plots are in" in res.stdout
+    doc = json.loads((tmp_path / "demo" / "validation.json").read_text())
+    assert [s["scenario"] for s in doc["scenarios"]] == ["paper"]
+    _check_pngs(tmp_path / "demo" / "plots")
