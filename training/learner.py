@@ -82,7 +82,7 @@ class Learner:
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()
-        return float(loss), float(q1.mean())
+        return float(loss.detach()), float(q1.detach().mean())
 
     def actor_update(self, b: Batch, bc_weight: float, rl: bool = True) -> tuple[float, float]:
         pi = self.actor(b.obs)
