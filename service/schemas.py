@@ -1,0 +1,152 @@
+"""Request and response bodies of the HTTP API (pydantic, strict: numbers only, finite, bounded)."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+TWO_PI = 2.0 * math.pi
+_Angle = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-TWO_PI, le=TWO_PI)]
+_Big = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-1e4, le=1e4)]
+_Unit = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-1.001, le=1.001)]
+_Rate = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-10.0, le=10.0)]
+_Speed = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-100.0, le=100.0)]
+
+JointAngles = Annotated[list[_Angle], Field(min_length=7, max_length=7,
+                                            description="Angles of joints 2..8, rad, |φ| ≤ 2π.")]
+BasePosition = Annotated[list[_Big], Field(min_length=3, max_length=3,
+                                           description="Base CoM r_0 in the inertial frame I, m.")]
+Quaternion = Annotated[list[_Unit], Field(min_length=4, max_length=4, description=(
+    "Base attitude q_IB, unit quaternion in wxyz order (norm 1 ± 1e-3)."))]
+JointRates = Annotated[list[_Rate], Field(min_length=7, max_length=7, description=(
+    "The joint-rate command being applied (the last one sent), rad/s."))]
+LinearVelocity = Annotated[list[_Speed], Field(min_length=3, max_length=3, description=(
+    "Base linear velocity in I, m/s (derived from the model when absent)."))]
+AngularVelocity = Annotated[list[_Speed], Field(min_length=3, max_length=3, description=(
+    "Base angular velocity in I, rad/s (derived from the model when absent)."))]
+TargetPosition = Annotated[list[_Big], Field(min_length=3, max_length=3, description=(
+    "Target point in I, m (default: the paper's, Section 4.1)."))]
+TargetDirection = Annotated[list[_Big], Field(min_length=3, max_length=3, description=(
+    "Target pointing vector in I, non-zero (normalised by the server)."))]
+
+
+def _check_quaternion(v: list[float] | None) -> list[float] | None:
+    if v is not None and abs(math.sqrt(sum(x * x for x in v)) - 1.0) > 1e-3:
+        raise ValueError("expected a unit quaternion (norm 1 ± 1e-3)")
+    return v
+
+
+def _check_direction(v: list[float] | None) -> list[float] | None:
+    if v is not None and math.sqrt(sum(x * x for x in v)) < 1e-9:
+        raise ValueError("expected a non-zero direction vector")
+    return v
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ActRequest(_Strict):
+    """A whole measured state (stateless ``POST /v1/act``; also the initial state of a session)."""
+
+    joint_angles: JointAngles
+    base_position: BasePosition
+    base_quaternion_wxyz: Quaternion
+    joint_rates: JointRates | None = None
+    base_linear_velocity: LinearVelocity | None = None
+    base_angular_velocity: AngularVelocity | None = None
+    target_position: TargetPosition | None = None
+    target_direction: TargetDirection | None = None
+
+    _q = field_validator("base_quaternion_wxyz")(_check_quaternion)
+    _d = field_validator("target_direction")(_check_direction)
+
+
+class SessionCreate(ActRequest):
+    """Initial state and target of a session (the same fields as ``/v1/act``)."""
+
+
+class StepRequest(_Strict):
+    """One measurement of a session; every field is optional (``{}``: the measurement was lost)."""
+
+    joint_angles: JointAngles | None = None
+    base_position: BasePosition | None = None
+    base_quaternion_wxyz: Quaternion | None = None
+    base_linear_velocity: LinearVelocity | None = None
+    base_angular_velocity: AngularVelocity | None = None
+
+    _q = field_validator("base_quaternion_wxyz")(_check_quaternion)
+
+
+class SafetyOut(BaseModel):
+    active: list[str] = Field(description="Constraints that acted: rate_limit, joint_limit, self_collision, "
+                                          "backoff, stop, non_finite.")
+    intervened: bool
+    stopped: bool
+    non_finite_proposal: bool
+    d_min: float = Field(description="Minimum link distance now (Eq. 20), m.")
+    d_min_predicted: float = Field(description="Minimum link distance after one step of the command, m.")
+    predicted_exact: bool
+    closest_pair: str
+    change_norm: float = Field(description="‖sent − proposed‖, rad/s.")
+
+
+class ActResponse(BaseModel):
+    joint_rates: list[float] = Field(description="The safe command, rad/s, joints 2..8.")
+    safety: SafetyOut
+    d_et: float = Field(description="Distance tip–target, m.")
+    a_et: float = Field(description="Angle pointing vector–target direction, rad.")
+    done: bool = Field(description="Section 4.2's success criterion met.")
+    model_id: str = Field(description="sha256 of the ONNX policy file.")
+    model_version: str
+
+
+class EstimateOut(BaseModel):
+    joint_angles: list[float]
+    joint_std: list[float]
+    base_position: list[float]
+    base_quaternion_wxyz: list[float]
+    rejected_joints: list[int] = Field(description="Joints (0-based) whose measurement the gate rejected.")
+    missing_joints: list[int]
+
+
+class StepResponse(ActResponse):
+    session_id: str
+    step: int
+    estimate: EstimateOut
+
+
+class SessionCreated(BaseModel):
+    id: str
+    idle_timeout_s: float
+
+
+class ModelInfo(BaseModel):
+    id: str
+    version: str
+    format_version: str
+    observation_layout: list[list[Any]]
+    action_limit: float
+    dt: float
+    target_domain: dict[str, Any]
+    training_config: Any = None
+    evaluation: Any = None
+    git_commit: str | None = None
+
+
+class Status(BaseModel):
+    status: str
+    model_id: str | None = None
+    reason: str | None = None
+
+
+class ErrorItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ErrorBody(BaseModel):
+    detail: list[ErrorItem] | str

@@ -1,0 +1,58 @@
+"""Settings of the HTTP service (environment variables with the prefix ``FFSM_``)."""
+
+from __future__ import annotations
+
+import ipaddress
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class ServiceSettings(BaseSettings):
+    """Every field can be set by ``FFSM_<NAME>`` (e.g. ``FFSM_MODEL_PATH``, ``FFSM_API_TOKEN``)."""
+
+    model_config = SettingsConfigDict(env_prefix="FFSM_", frozen=True, extra="ignore")
+
+    model_path: Path = Path("models/policy.onnx")
+    """The ONNX policy served (the shipped model by default)."""
+    api_token: SecretStr | None = None
+    """If set, every route except ``/healthz`` and ``/readyz`` needs ``Authorization: Bearer <token>``."""
+    host: str = "127.0.0.1"
+    """Bind address of ``ffsm serve``."""
+    port: int = Field(default=8000, ge=0, le=65535)
+    """TCP port of ``ffsm serve``."""
+    allow_insecure_bind: bool = False
+    """Allow binding a non-loopback address without an API token (refused otherwise)."""
+    max_body_bytes: int = Field(default=64 * 1024, ge=1024)
+    """Largest request body accepted; larger is 413."""
+    max_sessions: int = Field(default=1024, ge=1)
+    """Most stateful sessions held at once; creating one more is 429."""
+    session_idle_s: float = Field(default=300.0, gt=0)
+    """A session unused for this long expires (then 404)."""
+    log_level: str = Field(default="info", pattern="^(critical|error|warning|info|debug|trace)$")
+    """Uvicorn log level."""
+    intra_op_threads: int = Field(default=1, ge=1, le=64)
+    """onnxruntime threads per inference (1 is fastest for batch 1)."""
+
+    @property
+    def token(self) -> str | None:
+        return None if self.api_token is None or not self.api_token.get_secret_value() else \
+            self.api_token.get_secret_value()
+
+
+def is_loopback(host: str) -> bool:
+    """``True`` for ``localhost`` and loopback IP addresses."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> ServiceSettings:
+    """The settings from the environment, read once (``get_settings.cache_clear()`` re-reads)."""
+    return ServiceSettings()
