@@ -70,6 +70,9 @@ class TrainConfig:
     """β at the end of ``bc_decay_steps`` (kept from then on; never zero by default)."""
     bc_decay_steps: int = 2_000_000
     """Env steps over which β goes linearly from start to end."""
+    actor_q_weight: float = 1.0
+    """Weight of the critic's -Q/|Q| term in the actor loss; 0 leaves behaviour cloning on the
+    replay states alone (DAgger-like: the student's states, the teacher's labels)."""
     pretrain_actor_updates: int = 3000
     """Behaviour-cloning updates of the actor on the warm-up data before RL."""
     pretrain_critic_updates: int = 3000

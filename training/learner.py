@@ -88,10 +88,10 @@ class Learner:
         pi = self.actor(b.obs)
         bc = ((pi - b.teacher_action) / self.action_limit).pow(2).sum(-1).mean()
         loss = bc_weight * bc
-        if rl:
+        if rl and self.cfg.actor_q_weight > 0:
             q1, _ = self._q(self._norm(b.obs), pi)
             lam = 1.0 / q1.abs().mean().detach().clamp_min(1e-6)
-            loss = loss - lam * q1.mean()
+            loss = loss - self.cfg.actor_q_weight * lam * q1.mean()
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.actor_opt.step()
