@@ -1,6 +1,6 @@
 """Classical baselines that run in the same closed loop as the learned policy.
 
-Both are *rate policies* with the learned policy's contract: from observations ``(k, 52)``
+Both are *rate policies* with the learned policy's contract: from observations ``(k, OBS_DIM)``
 (:func:`plant.observation.build_observation`, physical units) they return joint rates
 ``(k, 7)`` in rad/s; the estimator and the safety filter around them are the same as
 around the learned policy (see :mod:`validation.pipeline`).

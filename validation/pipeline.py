@@ -5,7 +5,7 @@ batch of runs, then ``step`` with the measurements of the runs still going. Two
 implementations:
 
 * :class:`StackController` — estimator, rate policy, safety filter, in this process. The
-  policy is anything with the rate-policy contract (``obs (k, 52) -> rates (k, 7)``): the
+  policy is anything with the rate-policy contract (``obs (k, OBS_DIM) -> rates (k, 7)``): the
   ONNX policy or a baseline of :mod:`validation.baselines`, so that all of them are judged
   behind the same estimator and safety filter. It uses the runtime's ``Controller`` when
   that is available (:func:`make_controller`), and otherwise the small stand-in
@@ -31,7 +31,7 @@ from plant.params import DEFAULT_PARAMS, RobotParams
 
 
 class RatePolicy(Protocol):
-    """Observation ``(k, 52)`` float, physical units -> joint rates ``(k, 7)`` rad/s."""
+    """Observation ``(k, OBS_DIM)`` float, physical units -> joint rates ``(k, 7)`` rad/s."""
 
     def __call__(self, obs: np.ndarray) -> np.ndarray: ...
 

@@ -1,0 +1,122 @@
+"""Closed-loop validation speed: Monte Carlo throughput and the FMU's overhead per step.
+
+Prints one JSON object:
+
+* ``montecarlo``: a Section 4.4 campaign (uniform ±5° joint-angle error) of ``--runs`` runs
+  (default 200; ``--runs 1000`` for the paper's size) with the shipped policy when
+  models/policy.onnx exists, else gjm-dls: wall time, runs/s, run-steps/s, controller µs per
+  run-step;
+* ``fmu``: one plant step through fmpy (setReal + doStep + getReal) vs the same NumPy plant
+  step called directly, µs per step, and their difference (the FMU's overhead);
+* ``paper``: the four paper starts with gjm-dls on the NumPy plant, wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+SHIPPED = ROOT / "models" / "policy.onnx"
+
+
+def bench_montecarlo(runs: int) -> dict:
+    from validation.campaign import CampaignOptions, run_campaign
+
+    controller = "policy" if SHIPPED.is_file() else "gjm-dls"
+    (s,), _ = run_campaign(CampaignOptions(scenarios=("montecarlo",), controllers=(controller,), model=SHIPPED,
+                                           runs=runs))
+    steps = sum(r["steps"] for r in s["records"])
+    return {"controller": controller, "runs": runs, "wall_s": round(s["wall_s"], 2),
+            "runs_per_s": round(runs / s["wall_s"], 2), "run_steps_per_s": round(steps / s["wall_s"]),
+            "controller_us_per_run_step": round(s["controller_us_per_step"], 1), "success_rate": s["success_rate"]}
+
+
+def bench_fmu(steps: int = 300, rounds: int = 5) -> dict:
+    """Interleaved rounds of the FMU through fmpy and of the same slave class called directly;
+    the minimum per-step time of each (the machine is shared: the minimum is the least disturbed)."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+
+    from plant.dynamics import PlantState, step
+    from plant.fmu import build_fmu, input_names, state_output_names
+    from plant.fmu_slave import SpaceManipulator
+    from plant.params import PAPER_START_TEST_1
+
+    rates = 0.1 * np.sin(np.arange(steps)[:, None] * 0.01 + np.arange(7))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = build_fmu(Path(tmp))
+        md = read_model_description(str(path))
+        vr = {v.name: v.valueReference for v in md.modelVariables}
+        vin, vout = [vr[k] for k in input_names()], [vr[k] for k in state_output_names()]
+        fmu_t, direct_t, io_t = [], [], []
+        for _ in range(rounds):
+            fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(path)),
+                            modelIdentifier=md.coSimulation.modelIdentifier, instanceName="bench")
+            fmu.instantiate()
+            fmu.setupExperiment(startTime=0.0)
+            fmu.enterInitializationMode()
+            fmu.exitInitializationMode()
+            t0 = time.perf_counter()
+            for k in range(steps):
+                fmu.setReal(vin, [float(v) for v in rates[k]])
+                fmu.doStep(currentCommunicationPoint=k * 0.03, communicationStepSize=0.03)
+                fmu.getReal(vout)
+            fmu_t.append((time.perf_counter() - t0) / steps)
+            t0 = time.perf_counter()
+            for k in range(steps):
+                fmu.setReal(vin, [float(v) for v in rates[k]])
+                fmu.getReal(vout)
+            io_t.append((time.perf_counter() - t0) / steps)
+            fmu.terminate()
+            fmu.freeInstance()
+            slave = SpaceManipulator(instance_name="direct", resources=tmp)
+            slave.exit_initialization_mode()
+            t0 = time.perf_counter()
+            for k in range(steps):
+                slave.set_real(vin, [float(v) for v in rates[k]])
+                slave.do_step(k * 0.03, 0.03)
+                slave.get_real(vout)
+            direct_t.append((time.perf_counter() - t0) / steps)
+    s = PlantState(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0, 0, 0]), np.array([*PAPER_START_TEST_1, 0.0]))
+    arm, np_t = None, []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for k in range(steps):
+            s, arm = step(s, rates[k], 0.03, arm_start=arm)
+        np_t.append((time.perf_counter() - t0) / steps)
+    us = lambda v: round(1e6 * min(v), 1)  # noqa: E731
+    return {"steps_per_round": steps, "rounds": rounds, "fmu_via_fmpy_us_per_step": us(fmu_t),
+            "slave_direct_us_per_step": us(direct_t),
+            "fmi_overhead_us_per_step": round(1e6 * (min(fmu_t) - min(direct_t)), 1),
+            "fmpy_setReal_getReal_us": us(io_t), "numpy_plant_step_us": us(np_t),
+            "note": "the slave also computes its task outputs (kinematics, d_et, a_et, d_min) every step"}
+
+
+def bench_paper() -> dict:
+    from validation.campaign import CampaignOptions, run_campaign
+
+    (s,), _ = run_campaign(CampaignOptions(scenarios=("paper",), controllers=("gjm-dls",)))
+    return {"controller": "gjm-dls", "runs": 4, "wall_s": round(s["wall_s"], 2),
+            "controller_us_per_run_step": round(s["controller_us_per_step"], 1)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=200, help="Monte Carlo runs (paper: 1000)")
+    args = ap.parse_args()
+    out = {"montecarlo": bench_montecarlo(args.runs), "fmu": bench_fmu(), "paper": bench_paper()}
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
