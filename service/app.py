@@ -135,8 +135,8 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
 
     # -- liveness and readiness (no token) ------------------------------------------------------
     @app.get("/healthz", response_model=schemas.Status, tags=["ops"])
-    async def healthz() -> dict[str, str]:
-        return {"status": "ok"}
+    async def healthz() -> Response:
+        return JSONResponse({"status": "ok"})
 
     @app.get("/readyz", response_model=schemas.Status, tags=["ops"],
              responses={503: {"model": schemas.Status, "description": "Model not loaded or self-test failed."}})
@@ -221,11 +221,11 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
         return respond(result, {
             "session_id": session_id, "step": int(entry.session.steps),
             "estimate": {
-                "joint_angles": est.state.joint_angles[0].tolist(), "joint_std": est.joint_std[0].tolist(),
-                "base_position": est.state.base_position[0].tolist(),
-                "base_quaternion_wxyz": est.state.base_quaternion_wxyz[0].tolist(),
-                "rejected_joints": np.flatnonzero(est.rejected[0]).tolist(),
-                "missing_joints": np.flatnonzero(est.missing[0]).tolist(),
+                "joint_angles": first(est.state.joint_angles), "joint_std": first(est.joint_std),
+                "base_position": first(est.state.base_position),
+                "base_quaternion_wxyz": first(est.state.base_quaternion_wxyz),
+                "rejected_joints": np.flatnonzero(first(est.rejected)).tolist(),
+                "missing_joints": np.flatnonzero(first(est.missing)).tolist(),
             },
         })
 
@@ -241,6 +241,11 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
         return Response(status_code=204)
 
     return app
+
+
+def first(x: np.ndarray) -> list[Any]:
+    """Run 0 of a (possibly squeezed single-run) array as a list."""
+    return np.atleast_2d(x)[0].tolist()  # type: ignore[no-any-return]
 
 
 def _target_error(exc: TargetOutsideDomain) -> JSONResponse:
