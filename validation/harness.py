@@ -186,9 +186,10 @@ def run_closed_loop(
         record_trace(plant.state, idx[idx < n_trace])
     wall = time.perf_counter() - t_wall
     final = plant.state
-    close = getattr(plant, "close", None)
-    if close is not None:
-        close()
+    for owner in (plant, controller):
+        close = getattr(owner, "close", None)
+        if close is not None:
+            close()
     timed_out = active & (reason != "collision")
     reason[timed_out] = "timeout"
     collided = min_d <= config.d_collision

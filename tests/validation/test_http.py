@@ -1,0 +1,87 @@
+"""HTTP mode (``--url``): the sessions API of a real uvicorn server equals the in-process controller."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("uvicorn", reason="the serve extra is not installed")
+pytest.importorskip("httpx", reason="httpx is not installed")
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(toy_policy: Path):
+    import httpx
+
+    try:
+        import service.app  # noqa: F401
+    except ImportError as exc:
+        pytest.skip(f"the service has not landed: {exc}")
+    port = _free_port()
+    env = {**os.environ, "FFSM_MODEL_PATH": str(toy_policy), "FFSM_LOG_LEVEL": "warning"}
+    env.pop("FFSM_API_TOKEN", None)
+    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.app:app_from_env", "--host",
+                             "127.0.0.1", "--port", str(port), "--log-level", "warning"], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            if proc.poll() is not None:
+                pytest.fail(f"uvicorn exited: {proc.stdout.read().decode()[-2000:]}")
+            try:
+                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                pytest.fail("the service did not become ready within 60 s")
+            time.sleep(0.2)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def test_http_mode_equals_in_process(server: str, toy_policy: Path) -> None:
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.harness import LoopConfig
+    from validation.noise import NoiseConfig
+
+    common = dict(scenarios=("paper",), controllers=("policy",), model=toy_policy, runs=2,
+                  loop=LoopConfig(max_steps=80), noise=NoiseConfig(uniform_deg=5.0, dropout_prob=0.1), seed=4)
+    (local,), _ = run_campaign(CampaignOptions(**common, stack="runtime"))
+    (remote,), _ = run_campaign(CampaignOptions(**common, url=server))
+    assert local["stack"] == "runtime" and remote["stack"] == "http"
+    assert local["runs"] == remote["runs"] == 2
+    for a, b in zip(local["records"], remote["records"], strict=True):
+        assert a["steps"] == b["steps"] == 80
+        for key, va in a.items():
+            if isinstance(va, float):
+                assert va == pytest.approx(b[key], rel=1e-9, abs=1e-9), key
+            else:
+                assert va == b[key], key
+
+
+def test_http_mode_refuses_a_baseline(server: str) -> None:
+    from validation.http_client import HttpController
+
+    with pytest.raises(ValueError, match="--controller policy"):
+        HttpController(server, "gjm-dls")

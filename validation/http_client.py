@@ -1,0 +1,75 @@
+"""The closed loop over HTTP: drive a running ffsm service through its sessions API.
+
+One session per run (``POST /v1/sessions`` with the first measurement and the target), then
+one ``POST /v1/sessions/{id}/step`` per run and step with the measurement (the joint angles
+left out where the measurement dropped out); the command is the response's
+``joint_rates``. The service serves its own policy, so ``--controller`` must be ``policy``
+(the model is whatever the service loaded; its id is recorded in :attr:`model_id`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from validation.pipeline import Measurement, StepOutput
+
+INTERVENTIONS = frozenset({"joint_limit", "self_collision", "backoff", "stop", "non_finite"})
+"""Safety-filter actions counted as interventions (the rate clip is not one: as in process)."""
+
+
+class HttpController:
+    """A :class:`validation.pipeline.LoopController` backed by the service at ``url``."""
+
+    stack = "http"
+
+    def __init__(self, url: str, name: str = "policy", token: str | None = None, timeout_s: float = 30.0) -> None:
+        import httpx
+
+        if name != "policy":
+            raise ValueError(f"controller: over HTTP the service's own policy is driven; use --controller policy, "
+                             f"got {name!r}")
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.client = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s)
+        self.name = name
+        self.model_id: str | None = None
+        self.sessions: list[str | None] = []
+
+    def _post(self, path: str, body: dict) -> dict:
+        r = self.client.post(path, json=body)
+        if r.status_code >= 400:
+            raise RuntimeError(f"service {self.client.base_url}{path}: HTTP {r.status_code}: {r.text[:500]}")
+        return r.json()
+
+    def reset(self, n: int, target_position: np.ndarray, target_direction: np.ndarray) -> None:
+        self.close()
+        self.target_position = np.broadcast_to(np.asarray(target_position, float), (n, 3))
+        self.target_direction = np.broadcast_to(np.asarray(target_direction, float), (n, 3))
+        self.sessions = [None] * n
+
+    def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput:
+        rates = np.zeros((len(idx), 7))
+        intervened = np.zeros(len(idx), dtype=bool)
+        for j, i in enumerate(idx):
+            base = {"base_position": measurement.base_position[j].tolist(),
+                    "base_quaternion_wxyz": measurement.base_quaternion_wxyz[j].tolist()}
+            if self.sessions[i] is None:
+                created = self._post("/v1/sessions", {
+                    **base, "joint_angles": measurement.joint_angles[j].tolist(),
+                    "target_position": self.target_position[i].tolist(),
+                    "target_direction": self.target_direction[i].tolist()})
+                self.sessions[i] = created["id"]
+            body = dict(base)
+            if measurement.valid[j]:
+                body["joint_angles"] = measurement.joint_angles[j].tolist()
+            out = self._post(f"/v1/sessions/{self.sessions[i]}/step", body)
+            rates[j] = out["joint_rates"]
+            intervened[j] = bool(INTERVENTIONS & set(out["safety"]["active"]))
+            self.model_id = out.get("model_id", self.model_id)
+        return StepOutput(rates, intervened)
+
+    def close(self) -> None:
+        """Delete the sessions of the last campaign."""
+        for sid in self.sessions:
+            if sid is not None:
+                self.client.delete(f"/v1/sessions/{sid}")
+        self.sessions = []
