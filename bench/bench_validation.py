@@ -8,7 +8,9 @@ Prints one JSON object:
   run-step;
 * ``fmu``: one plant step through fmpy (setReal + doStep + getReal) vs the same NumPy plant
   step called directly, µs per step, and their difference (the FMU's overhead);
-* ``paper``: the four paper starts with gjm-dls on the NumPy plant, wall time.
+* ``paper``: the four paper starts with gjm-dls on the NumPy plant, wall time;
+* ``step_latency_us_batch1``: median µs of one control step (estimator + controller + safety
+  filter) for a single arm, per controller.
 """
 
 from __future__ import annotations
@@ -101,6 +103,35 @@ def bench_fmu(steps: int = 300, rounds: int = 5) -> dict:
             "note": "the slave also computes its task outputs (kinematics, d_et, a_et, d_min) every step"}
 
 
+def bench_latency(steps: int = 150) -> dict:
+    """Median µs of one closed-loop control step for a single arm (batch 1), per controller:
+    estimator + policy + safety filter (the runtime's stack), from the Section 4.4 start."""
+    from plant.params import PAPER_START_MONTECARLO
+    from validation.harness import LoopConfig, run_closed_loop
+    from validation.pipeline import make_controller
+    from validation.plants import NumpyPlant
+
+    names = ["gjm-dls", "apf-greedy"] + (["policy"] if SHIPPED.is_file() else [])
+    out = {}
+    for name in names:
+        ctrl = make_controller(name, SHIPPED)
+        plant = NumpyPlant()
+
+        times: list[float] = []
+        step = ctrl.step
+
+        def timed(idx, m, _step=step, _times=times):  # noqa: ANN001, ANN202
+            t0 = time.perf_counter()
+            r = _step(idx, m)
+            _times.append(time.perf_counter() - t0)
+            return r
+
+        ctrl.step = timed  # type: ignore[method-assign]
+        run_closed_loop(ctrl, plant, np.array([[*PAPER_START_MONTECARLO, 0.0]]), config=LoopConfig(max_steps=steps))
+        out[name] = round(1e6 * float(np.median(times)), 1)
+    return out
+
+
 def bench_paper() -> dict:
     from validation.campaign import CampaignOptions, run_campaign
 
@@ -113,7 +144,8 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=200, help="Monte Carlo runs (paper: 1000)")
     args = ap.parse_args()
-    out = {"montecarlo": bench_montecarlo(args.runs), "fmu": bench_fmu(), "paper": bench_paper()}
+    out = {"montecarlo": bench_montecarlo(args.runs), "fmu": bench_fmu(), "paper": bench_paper(),
+           "step_latency_us_batch1": bench_latency()}
     print(json.dumps(out))
     return 0
 
