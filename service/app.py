@@ -100,14 +100,13 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
     async def require_token(
         credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_BEARER)],
     ) -> None:
-        if token is None:
-            return
         given = credentials.credentials.encode() if credentials is not None else b""
-        if not hmac.compare_digest(given, token):  # constant time
+        if token is None or not hmac.compare_digest(given, token):  # constant time
             raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or wrong bearer token",
                                 headers={"WWW-Authenticate": "Bearer"})
 
-    auth = [Depends(require_token)]
+    # Without a token the schema declares no security (the server is loopback-only then).
+    auth = [Depends(require_token)] if token is not None else []
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
