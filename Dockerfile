@@ -1,0 +1,34 @@
+# ffsm service image: the ONNX policy runtime behind FastAPI/uvicorn (no torch, no gymnasium).
+#
+#   docker build -t ffsm-service .            # needs models/policy.onnx (the shipped policy)
+#   docker run --rm -p 8000:8000 -e FFSM_API_TOKEN="$(openssl rand -hex 32)" ffsm-service
+#
+# Inside the container the server binds 0.0.0.0:8000 and refuses to start without FFSM_API_TOKEN.
+ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+
+FROM ${PYTHON_IMAGE} AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+COPY service/requirements.txt /tmp/requirements.txt
+RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir -r /tmp/requirements.txt
+
+FROM ${PYTHON_IMAGE}
+RUN groupadd --system --gid 10001 ffsm \
+    && useradd --system --uid 10001 --gid ffsm --no-create-home --shell /usr/sbin/nologin ffsm
+COPY --from=build /opt/venv /opt/venv
+WORKDIR /app
+COPY plant/ plant/
+COPY runtime/ runtime/
+COPY service/ service/
+COPY models/policy.onnx models/policy.onnx
+ENV PATH="/opt/venv/bin:${PATH}" \
+    PYTHONPATH=/app \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    FFSM_MODEL_PATH=/app/models/policy.onnx \
+    FFSM_HOST=0.0.0.0 \
+    FFSM_PORT=8000
+USER 10001:10001
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=3s --start-period=20s --retries=3 \
+    CMD ["python", "-c", "import os, sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:' + os.environ.get('FFSM_PORT', '8000') + '/healthz', timeout=2).status == 200 else 1)"]
+CMD ["python", "-m", "service"]
