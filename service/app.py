@@ -25,6 +25,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from plant.dynamics import PlantState
 from runtime import Controller, ControlResult, Policy, PolicyLike, PolicyLoadError, RuntimeConfig, TargetOutsideDomain
 from service import schemas
+from service.batching import ActBatcher
 from service.metrics import Metrics, MetricsMiddleware
 from service.sessions import SessionLimitReached, SessionStore
 from service.settings import ServiceSettings, get_settings
@@ -47,6 +48,7 @@ class ServiceState:
     metrics: Metrics
     controller: Controller | None = None
     sessions: SessionStore | None = None
+    batcher: ActBatcher | None = None
     ready_reason: str = "starting"
 
 
@@ -83,6 +85,7 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
         def expired(n: int) -> None:
             metrics.sessions_expired += n
 
+        svc.batcher = ActBatcher(svc.controller, settings.act_max_batch)
         svc.sessions = SessionStore(settings.max_sessions, settings.session_idle_s, on_expire=expired)
         metrics.model = {"id": str(pol.model_id), "version": str(pol.version)}
         svc.ready_reason = ""
@@ -167,15 +170,14 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
     # -- the command --------------------------------------------------------------------------------
     @app.post("/v1/act", response_model=schemas.ActResponse, dependencies=auth, responses=ERRORS, tags=["control"])
     async def act(body: schemas.ActRequest) -> Response:
-        ctl = controller()
-        state = PlantState(np.asarray(body.base_position), np.asarray(body.base_quaternion_wxyz),
-                           np.asarray(body.joint_angles))
+        controller()
+        assert svc.batcher is not None
         try:
-            result = ctl.act(state, body.joint_rates, body.target_position, body.target_direction,
-                             body.base_linear_velocity, body.base_angular_velocity)
+            row = await svc.batcher.act(body)
         except TargetOutsideDomain as exc:
             return _target_error(exc)
-        return respond(result)
+        metrics.observe_safety(row["safety"]["active"])
+        return _dumps(row)
 
     @app.post("/v1/sessions", response_model=schemas.SessionCreated, status_code=201, dependencies=auth,
               responses=ERRORS | {429: {"model": schemas.ErrorBody, "description": "Session limit reached."}},

@@ -33,6 +33,8 @@ class ServiceSettings(BaseSettings):
     """A session unused for this long expires (then 404)."""
     log_level: str = Field(default="info", pattern="^(critical|error|warning|info|debug|trace)$")
     """Uvicorn log level."""
+    act_max_batch: int = Field(default=64, ge=1, le=4096)
+    """Concurrent ``/v1/act`` requests stacked into one batched controller call (1: no batching)."""
     intra_op_threads: int = Field(default=1, ge=1, le=64)
     """onnxruntime threads per inference (1 is fastest for batch 1)."""
 
