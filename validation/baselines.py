@@ -27,7 +27,7 @@ import numpy as np
 from plant.collision import min_link_distance, pair_distance_gradients
 from plant.controllers import DLSConfig, dls_rates
 from plant.dynamics import Kinematics, PlantState, kinematics
-from plant.kinematics import arm_kinematics_B, check_array, cross, quat_to_rotation
+from plant.kinematics import arm_kinematics_B, check_array, quat_to_rotation
 from plant.observation import OBS_DIM, observation_slices
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from plant.potential import DEFAULT_REWARD, RewardParams, potential, task_errors
@@ -113,25 +113,40 @@ class ApfGreedy:
         dphi = self.delta * self.moves  # (C, 7)
         td = target_direction / np.linalg.norm(target_direction, axis=-1, keepdims=True)
         if self.config.prediction == "linear":
-            J = kin.J_gen_E__I  # (k, 6, 7), rows [v; ω]
-            dx = np.einsum("kij,cj->kci", J, dphi)  # (k, C, 6)
-            p_e = kin.ee_position[:, None, :] + dx[..., :3]
-            n_e = kin.ee_direction[:, None, :] + cross(dx[..., 3:], kin.ee_direction[:, None, :])
-            d, g = pair_distance_gradients(kin.arm.joint_positions, kin.arm.joint_axes)
-            d_pred = (d[:, None, :] + np.einsum("kpj,cj->kcp", g, dphi)).min(-1)
-        else:
-            q = state.joint_angles[:, None, :] + dphi[None, :, :]  # (k, C, 7)
-            arm = arm_kinematics_B(q, self.params, jacobians=False)
-            d_pred, _ = min_link_distance(arm.joint_positions)
-            # Base motion to first order: attitude δθ = H_ω δφ (in B), CoM fixed.
-            w_B = np.einsum("kij,cj->kci", kin.arm.H_base__B[:, 3:, :], dphi)
-            R_step = _small_rotation(w_B)  # (k, C, 3, 3)
-            R_new = kin.R_I_B[:, None] @ R_step
-            com_I = kin.com[:, None, :]
-            r0 = com_I - np.einsum("kcab,kcb->kca", R_new, arm.com)
-            p_e = r0 + np.einsum("kcab,kcb->kca", R_new, arm.ee_position)
-            n_e = np.einsum("kcab,kcb->kca", R_new, arm.ee_direction)
+            return self._scores_linear(kin, target_position, td, dphi)
+        q = state.joint_angles[:, None, :] + dphi[None, :, :]  # (k, C, 7)
+        arm = arm_kinematics_B(q, self.params, jacobians=False)
+        d_pred, _ = min_link_distance(arm.joint_positions)
+        # Base motion to first order: attitude δθ = H_ω δφ (in B), CoM fixed.
+        w_B = np.einsum("kij,cj->kci", kin.arm.H_base__B[:, 3:, :], dphi)
+        R_step = _small_rotation(w_B)  # (k, C, 3, 3)
+        R_new = kin.R_I_B[:, None] @ R_step
+        com_I = kin.com[:, None, :]
+        r0 = com_I - np.einsum("kcab,kcb->kca", R_new, arm.com)
+        p_e = r0 + np.einsum("kcab,kcb->kca", R_new, arm.ee_position)
+        n_e = np.einsum("kcab,kcb->kca", R_new, arm.ee_direction)
         d_et, a_et = task_errors(p_e, n_e, target_position[:, None, :], td[:, None, :])
+        U = potential(d_et, a_et, self.reward)
+        return np.where(d_pred > self.config.d_safe, U, -np.inf)
+
+    def _scores_linear(self, kin: Kinematics, tp: np.ndarray, td: np.ndarray, dphi: np.ndarray) -> np.ndarray:
+        """First-order scoring, component-major ``(k, 3, C)`` arrays and two plain GEMMs."""
+        k, C = tp.shape[0], dphi.shape[0]
+        dx = (kin.J_gen_E__I.reshape(k * 6, 7) @ dphi.T).reshape(k, 6, C)  # [δp; δθ] per candidate
+        p = kin.ee_position[:, :, None] + dx[:, :3]
+        n0 = kin.ee_direction[:, :, None]
+        w = dx[:, 3:]
+        n = n0 + np.stack((w[:, 1] * n0[:, 2] - w[:, 2] * n0[:, 1], w[:, 2] * n0[:, 0] - w[:, 0] * n0[:, 2],
+                           w[:, 0] * n0[:, 1] - w[:, 1] * n0[:, 0]), axis=1)  # δθ × n
+        e = p - tp[:, :, None]
+        d_et = np.sqrt((e * e).sum(axis=1))
+        t = td[:, :, None]
+        dot = (n * t).sum(axis=1)
+        cr = np.stack((n[:, 1] * t[:, 2] - n[:, 2] * t[:, 1], n[:, 2] * t[:, 0] - n[:, 0] * t[:, 2],
+                       n[:, 0] * t[:, 1] - n[:, 1] * t[:, 0]), axis=1)
+        a_et = np.arctan2(np.sqrt((cr * cr).sum(axis=1)), dot)  # scale-free: |n| cancels
+        d, g = pair_distance_gradients(kin.arm.joint_positions, kin.arm.joint_axes)
+        d_pred = (d.reshape(k * 9, 1) + g.reshape(k * 9, 7) @ dphi.T).reshape(k, 9, C).min(axis=1)
         U = potential(d_et, a_et, self.reward)
         return np.where(d_pred > self.config.d_safe, U, -np.inf)
 
