@@ -66,9 +66,12 @@ class ControlResult:
 
 
 def _squeeze(obj: Any) -> Any:
-    """Drop the batch axis (of size 1) from every array of a (nested) frozen dataclass."""
+    """Drop the batch axis (of size 1) from every array of a (nested) frozen dataclass; the
+    estimate's B-frame kinematics (``Estimate.arm``) stay batched ``(1, ...)``."""
     if isinstance(obj, np.ndarray):
         return obj[0]
+    if isinstance(obj, ArmKinematicsB):
+        return obj
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return dataclasses.replace(obj, **{f.name: _squeeze(getattr(obj, f.name))
                                           for f in dataclasses.fields(obj) if f.init})
@@ -143,7 +146,7 @@ class Controller:
         proposed = np.asarray(self.policy.infer(obs), dtype=float)
         if proposed.shape != (n, N_JOINTS):
             raise RuntimeError(f"policy {self.policy.model_id}: returned shape {proposed.shape}, expected ({n}, 7)")
-        command, report = self.safety(proposed, state.joint_angles, arm)
+        command, report = self.safety.filter_batch(proposed, state.joint_angles, arm)
         done = is_success(der["d_et"], der["a_et"], self.success_distance, self.success_angle)
         return ControlResult(command, proposed, report, obs, state, der["d_et"], der["a_et"], done,
                              str(self.policy.model_id), str(self.policy.version), estimate)

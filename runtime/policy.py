@@ -78,46 +78,63 @@ class TargetDomain:
     def to_json(self) -> dict[str, Any]:
         return {"kind": self.kind, **{k: v for k, v in self.spec.items() if k != "kind"}}
 
+    def __post_init__(self) -> None:
+        put = object.__setattr__  # frozen: derived arrays, computed once
+        spec = self.spec
+        put(self, "_d0", _unit(np.asarray(spec["direction"], float)) if "direction" in spec else None)
+        put(self, "_p0", np.asarray(spec["position"], float) if "position" in spec else None)
+        put(self, "_lo", np.asarray(spec["position_low"], float) if "position_low" in spec else None)
+        put(self, "_hi", np.asarray(spec["position_high"], float) if "position_high" in spec else None)
+        put(self, "_default", None)
+
     @property
     def default_target(self) -> tuple[np.ndarray, np.ndarray]:
         """The paper's target, or the domain's nominal target when the paper's is outside it."""
-        p, d = np.asarray(PAPER_TARGET_POSITION, float), np.asarray(PAPER_TARGET_DIRECTION, float)
-        if self.contains(p, d)[0]:
-            return p, d
-        if self.kind == "single":
-            return np.asarray(self.spec["position"], float), _unit(np.asarray(self.spec["direction"], float))
-        lo, hi = np.asarray(self.spec["position_low"], float), np.asarray(self.spec["position_high"], float)
-        return 0.5 * (lo + hi), _unit(np.asarray(self.spec["direction"], float))
+        if self._default is not None:  # type: ignore[attr-defined]
+            return self._default  # type: ignore[attr-defined, no-any-return]
+        p, d = np.asarray(PAPER_TARGET_POSITION, float), _unit(np.asarray(PAPER_TARGET_DIRECTION, float))
+        if not self.contains(p, d)[0]:
+            if self.kind == "single":
+                p, d = self._p0, self._d0  # type: ignore[attr-defined]
+            else:
+                p, d = 0.5 * (self._lo + self._hi), self._d0  # type: ignore[attr-defined]
+        object.__setattr__(self, "_default", (p, d))
+        return p, d
 
     def violations(self, position: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, list[str]]:
         """``(inside (N,), reasons)``: which targets are inside, and a sentence per outside one."""
         p = np.atleast_2d(np.asarray(position, float))
         d = _unit(np.atleast_2d(np.asarray(direction, float)))
         n = max(p.shape[0], d.shape[0])
-        p, d = np.broadcast_to(p, (n, 3)), np.broadcast_to(d, (n, 3))
         if self.kind == "any":
             return np.ones(n, bool), []
-        d0 = _unit(np.asarray(self.spec["direction"], float))
+        d0: np.ndarray = self._d0  # type: ignore[attr-defined]
         angle = np.arccos(np.clip(d @ d0, -1.0, 1.0))
         if self.kind == "single":
-            p0 = np.asarray(self.spec["position"], float)
-            dist = np.linalg.norm(p - p0, axis=-1)
-            ok_p = dist <= self.spec["position_tolerance"]
+            p0: np.ndarray = self._p0  # type: ignore[attr-defined]
+            measure_p = np.linalg.norm(p - p0, axis=-1)
+            ok_p = measure_p <= self.spec["position_tolerance"]
             ok_a = angle <= self.spec["angle_tolerance"]
+        else:
+            lo, hi = self._lo, self._hi  # type: ignore[attr-defined]
+            ok_p = np.all((p >= lo) & (p <= hi), axis=-1)
+            ok_a = angle <= self.spec["max_angle"]
+            measure_p = np.linalg.norm(np.maximum(lo - p, 0) + np.maximum(p - hi, 0), axis=-1)
+        ok = np.broadcast_to(ok_p & ok_a, (n,))
+        if ok.all():
+            return ok, []
+        if self.kind == "single":
             why_p = f"is {{:.4g}} m from the one target position {p0.tolist()} the model was trained for " \
                     f"(tolerance {self.spec['position_tolerance']} m)"
             why_a = f"is {{:.4g}} rad from the trained target direction {d0.tolist()} " \
                     f"(tolerance {self.spec['angle_tolerance']} rad)"
-            measure_p = dist
         else:
-            lo, hi = np.asarray(self.spec["position_low"], float), np.asarray(self.spec["position_high"], float)
-            ok_p = np.all((p >= lo) & (p <= hi), axis=-1)
-            ok_a = angle <= self.spec["max_angle"]
-            measure_p = np.linalg.norm(np.maximum(lo - p, 0) + np.maximum(p - hi, 0), axis=-1)
             why_p = f"is {{:.4g}} m outside the trained target box [{lo.tolist()}, {hi.tolist()}]"
             why_a = f"is {{:.4g}} rad from {d0.tolist()} (trained up to {self.spec['max_angle']} rad)"
+        ok_p, ok_a = np.broadcast_to(ok_p, (n,)), np.broadcast_to(ok_a, (n,))
+        measure_p, angle = np.broadcast_to(measure_p, (n,)), np.broadcast_to(angle, (n,))
         reasons = []
-        for i in np.flatnonzero(~(ok_p & ok_a)):
+        for i in np.flatnonzero(~ok):
             parts = []
             if not ok_p[i]:
                 parts.append("target_position " + why_p.format(measure_p[i]))
@@ -125,7 +142,7 @@ class TargetDomain:
                 parts.append("target_direction " + why_a.format(angle[i]))
             prefix = f"run {i}: " if n > 1 else ""
             reasons.append(prefix + "; ".join(parts))
-        return ok_p & ok_a, reasons
+        return ok, reasons
 
     def contains(self, position: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """Boolean ``(N,)``: which targets lie inside the domain."""

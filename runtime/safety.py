@@ -155,7 +155,6 @@ class SafetyFilter:
         ``arm``: the B-frame kinematics at ``joint_angles`` if already computed. The command
         has the proposal's shape; the report is always batched ``(N,)``.
         """
-        cfg, dt = self.config, self.dt
         single = np.ndim(proposed) == 1
         u_in = np.atleast_2d(np.asarray(proposed, dtype=float))
         if u_in.ndim != 2 or u_in.shape[1] != N_JOINTS:
@@ -163,6 +162,12 @@ class SafetyFilter:
         phi = np.broadcast_to(np.atleast_2d(check_array("joint_angles", joint_angles, (N_JOINTS,))), u_in.shape)
         if arm is None:
             arm = arm_kinematics_B(phi, self.params, jacobians=False)
+        cmd, report = self.filter_batch(u_in, phi, arm)
+        return (cmd[0] if single else cmd), report
+
+    def filter_batch(self, u_in: np.ndarray, phi: np.ndarray, arm: ArmKinematicsB) -> tuple[np.ndarray, SafetyReport]:
+        """:meth:`__call__` on already-checked ``(N, 7)`` float arrays (the controller's path)."""
+        cfg, dt = self.config, self.dt
         finite = np.isfinite(u_in)
         non_finite = ~finite.all(axis=-1)
         u = np.where(non_finite[:, None], 0.0, u_in)
@@ -221,7 +226,7 @@ class SafetyFilter:
             d_min=d_now, d_min_predicted=d_next, predicted_exact=exact, closest_pair=closest,
             change_norm=np.linalg.norm(cmd - np.where(finite, u_in, 0.0), axis=-1),
         )
-        return (cmd[0] if single else cmd), report
+        return cmd, report
 
     def _safe(self, d_now: np.ndarray, d_next: np.ndarray) -> np.ndarray:
         d_safe = self.config.d_safe
