@@ -53,7 +53,7 @@ def _geometry(link: Element, kind: str, origin_xyz: tuple[float, float, float], 
     for tag in ("visual", "collision"):
         el = SubElement(link, tag)
         SubElement(el, "origin", xyz=_vec(origin_xyz), rpy=_vec(rpy))
-        SubElement(SubElement(el, "geometry"), kind, **shape)
+        SubElement(SubElement(el, "geometry"), kind, attrib=dict(shape))
 
 
 def urdf_string(params: RobotParams = DEFAULT_PARAMS, qdot_max: float = 0.15, effort: float = 100.0) -> str:
