@@ -20,9 +20,9 @@ def _noise(args: argparse.Namespace):  # noqa: ANN202 - NoiseConfig | None
 
 
 def _print_results(summaries: list, traces: list, plots: Path | None, json_path: Path | None,
-                   show_runs: bool = True) -> None:
+                   show_runs: bool = True, markdown: Path | None = None) -> None:
     from validation.plots import write_plots
-    from validation.report import format_runs, format_table, write_json
+    from validation.report import format_comparison, format_runs, format_table, write_json
 
     print(format_table(summaries))
     if show_runs:
@@ -32,6 +32,10 @@ def _print_results(summaries: list, traces: list, plots: Path | None, json_path:
                 print(format_runs(s))
     if json_path is not None:
         print(f"\nJSON report: {write_json(json_path, summaries)}")
+    if markdown is not None:
+        markdown.parent.mkdir(parents=True, exist_ok=True)
+        markdown.write_text(format_comparison(summaries) + "\n")
+        print(f"Markdown table: {markdown}")
     if plots is not None:
         n = 0
         for s, tr in zip(summaries, traces, strict=True):
@@ -55,7 +59,8 @@ def _validate(args: argparse.Namespace) -> int:
     )
     summaries, traces = run_campaign(opts)
     _print_results(summaries, traces, None if args.plots is None else Path(args.plots),
-                   None if args.json is None else Path(args.json))
+                   None if args.json is None else Path(args.json),
+                   markdown=None if args.markdown is None else Path(args.markdown))
     failed = [f"{s['scenario']}/{s['controller']}" for s in summaries if not s["passed"]]
     if failed:
         print(f"\nFAILED: {', '.join(failed)} (criterion not met)", file=sys.stderr)
@@ -125,6 +130,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="how apf-greedy scores its 3^7 candidates (default %(default)s)")
     p.add_argument("--json", help="write the JSON report here")
     p.add_argument("--plots", help="write PNG plots into this folder")
+    p.add_argument("--markdown", help="write the side-by-side Markdown table (the README's) here")
     p.set_defaults(func=_validate)
 
     d = sub.add_parser("demo", help="the paper scenario and a Monte Carlo with the shipped policy (or gjm-dls)")

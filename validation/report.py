@@ -129,6 +129,24 @@ def format_markdown(summaries: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+COMPARISON_HEADER = ("scenario", "controller", "runs", "success rate", "collisions", "stuck / timeout",
+                     "mean t_conv [s]", "base attitude change mean / max [deg]", "min link distance [m]",
+                     "controller µs per run-step")
+
+
+def format_comparison(summaries: list[dict[str, Any]]) -> str:
+    """The side-by-side Markdown table of policy vs baselines (the README's)."""
+    out = ["| " + " | ".join(COMPARISON_HEADER) + " |", "|" + "---|" * len(COMPARISON_HEADER)]
+    for s in summaries:
+        att = f"{_fmt(s['mean_base_attitude_change_deg'], '.2f')} / {_fmt(s['max_base_attitude_change_deg'], '.2f')}"
+        out.append("| " + " | ".join((
+            s["scenario"] + ("" if s["noise_text"] == "none" else f" ({s['noise_text']})"), f"`{s['controller']}`",
+            str(s["runs"]), f"{100 * s['success_rate']:.1f} %", str(s["collisions"]), f"{s['stuck']} / {s['timeouts']}",
+            _fmt(s["mean_time_to_converge_s"], ".1f"), att, _fmt(s["min_link_distance_m"], ".3f"),
+            _fmt(s["controller_us_per_step"], ".0f"))) + " |")
+    return "\n".join(out)
+
+
 def format_runs(summary: dict[str, Any], limit: int = 10) -> str:
     """Per-run lines of a small scenario (the paper's four starts)."""
     lines = []

@@ -97,3 +97,13 @@ def test_demo_without_policy_runs_the_baseline(tmp_path: Path) -> None:
     doc = json.loads((tmp_path / "demo" / "validation.json").read_text())
     assert [s["scenario"] for s in doc["scenarios"]] == ["paper"]
     _check_pngs(tmp_path / "demo" / "plots")
+
+
+def test_markdown_comparison_table(tmp_path: Path) -> None:
+    md = tmp_path / "table.md"
+    res = ffsm("validate", "--scenario", "paper", "--runs", "1", "--controller", "zero", "--controller", "gjm-dls",
+               "--markdown", str(md))
+    assert res.returncode == 1  # zero fails the criterion
+    lines = md.read_text().splitlines()
+    assert lines[0].startswith("| scenario | controller | runs | success rate")
+    assert len(lines) == 4 and "`zero`" in lines[2] and "`gjm-dls`" in lines[3] and "100.0 %" in lines[3]
