@@ -8,6 +8,8 @@ the same code.
 
 from __future__ import annotations
 
+import shutil
+import weakref
 from pathlib import Path
 from typing import Protocol
 
@@ -77,6 +79,7 @@ class FmuPlant:
         self.dt = dt
         self.md = read_model_description(str(self.path))
         self.unzipdir = extract(str(self.path))
+        weakref.finalize(self, shutil.rmtree, self.unzipdir, True)  # the extracted copy is ours
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.target_position, self.target_direction = target_position, target_direction
         self.instances: list = []
@@ -87,6 +90,7 @@ class FmuPlant:
 
     def reset(self, joint_angles: np.ndarray, base_position: np.ndarray) -> None:
         from fmpy.fmi2 import FMU2Slave
+
         from plant.fmu import parameter_values
 
         self.close()

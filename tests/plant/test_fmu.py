@@ -62,7 +62,10 @@ def _recorded_rates(q0: np.ndarray, steps: int) -> tuple[np.ndarray, list[PlantS
 
 def _instance(fmu_path: Path) -> tuple[FMU2Slave, dict[str, int]]:
     md = read_model_description(str(fmu_path))
-    fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(fmu_path)),
+    unzipped = fmu_path.parent / "unzipped"
+    if not unzipped.exists():
+        extract(str(fmu_path), unzipdir=str(unzipped))
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=str(unzipped),
                     modelIdentifier=md.coSimulation.modelIdentifier, instanceName="test")
     fmu.instantiate()
     return fmu, {v.name: v.valueReference for v in md.modelVariables}
