@@ -37,7 +37,7 @@ def test_operation_conforms_to_its_schema(api_schema, method: str, path: str) ->
     operation = api_schema[path][method]
 
     @given(case=operation.as_strategy())
-    @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+    @settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
     def run(case) -> None:
         # Every default check except positive_data_acceptance: JSON Schema cannot say "unit
         # quaternion" or "inside the model's target domain", so schema-valid bodies may rightly be 422.
