@@ -109,7 +109,17 @@ def main(repeat: int = 2000) -> dict:
     arm_close = arm_kinematics_B(q_close)
     out["safety_filter_active"] = _timeit(lambda: filt(u_close, q_close, arm_close), repeat // 2)
     out["safety_filter_active"]["constraint"] = filt(u_close, q_close, arm_close)[1].row()["active"]
-    out["kinematics_with_jacobians"] = _timeit(lambda: arm_kinematics_B(q[None]), repeat)
+    # The parts of one stateless step at batch 1 (plant code the runtime calls).
+    from plant.dynamics import kinematics
+    from plant.observation import build_observation
+
+    st1 = PlantState(state.base_position[None], state.base_quaternion_wxyz[None], q[None])
+    arm1 = arm_kinematics_B(q[None])
+    kin1 = kinematics(st1, arm=arm1)
+    tp, td = policy.target_domain.default_target
+    out["plant_arm_kinematics_with_jacobians"] = _timeit(lambda: arm_kinematics_B(q[None]), repeat)
+    out["plant_kinematics_in_I"] = _timeit(lambda: kinematics(st1, arm=arm1), repeat)
+    out["plant_build_observation"] = _timeit(lambda: build_observation(st1, kin1, u, tp[None], td[None]), repeat)
     out["controller_act_stateless"] = _timeit(lambda: ctl.act(state), repeat)
     session = ctl.session(state)
     out["session_step"] = _timeit(lambda: session.step(joint_angles=q + rng.uniform(-0.087, 0.087, 7),

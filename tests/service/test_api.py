@@ -260,3 +260,24 @@ def test_unsafe_state_is_reported_and_never_worsened(client) -> None:
     assert s["d_min_predicted"] >= s["d_min"]
     assert s["predicted_exact"] is True
     assert "self_collision" in s["active"] or "stop" in s["active"] or s["d_min_predicted"] > s["d_min"]
+
+
+def test_default_model_path_is_the_shipped_model(monkeypatch) -> None:
+    from service.settings import ServiceSettings
+
+    monkeypatch.delenv("FFSM_MODEL_PATH", raising=False)
+    assert str(ServiceSettings().model_path) == "models/policy.onnx"
+
+
+def test_shipped_model_serves() -> None:
+    from pathlib import Path
+
+    shipped = Path(__file__).resolve().parents[2] / "models" / "policy.onnx"
+    if not shipped.exists():
+        pytest.skip(f"the shipped model {shipped} does not exist yet (the training package exports it)")
+    with make_client(shipped) as c:
+        assert c.get("/readyz").json()["status"] == "ready"
+        r = c.post("/v1/act", json=STATE)
+        assert r.status_code in (200, 422), r.text  # 422 only if the paper's target is outside its domain
+        if r.status_code == 200:
+            assert len(r.json()["joint_rates"]) == 7
