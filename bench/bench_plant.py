@@ -34,9 +34,9 @@ def main() -> None:
         b = ManipulatorBatch(n, EnvConfig(terminate_on_collision=False, max_steps=10**9), seed=0)
         b.reset()
         a = rng.uniform(-0.01, 0.01, (n, 7))
-        us = _median_us(lambda: b.step(a), 5, max(3, 2000 // n))
+        us = _median_us(lambda b=b, a=a: b.step(a), 5, max(3, 2000 // n))
         out[f"batch_{n}_us_per_env_step"] = round(us / n, 2)
-    # Integration error: one 0.03 s RK4 step vs 64 substeps, over 240 s of random rates.
+    # Integration error: one 0.03 s RK4 step vs 16 substeps, over 24 s of random rates.
     q = rng.uniform(-1.2, 1.2, (16, 7))
     st_c = st_f = PlantState(np.tile([0, 0, 1.0], (16, 1)), np.tile([1.0, 0, 0, 0], (16, 1)), q)
     qd = rng.uniform(-0.15, 0.15, (16, 7))

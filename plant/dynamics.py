@@ -43,7 +43,7 @@ class PlantState:
     """Angles of joints 2..8, ``(..., 7)``, rad."""
 
     @classmethod
-    def checked(cls, base_position: object, base_quaternion_wxyz: object, joint_angles: object) -> "PlantState":
+    def checked(cls, base_position: object, base_quaternion_wxyz: object, joint_angles: object) -> PlantState:
         """Build a state from user input, raising ``ValueError`` on wrong shapes or values."""
         r0 = check_array("base_position", base_position, (3,))
         q = check_array("base_quaternion_wxyz", base_quaternion_wxyz, (4,))

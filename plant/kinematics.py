@@ -138,17 +138,19 @@ def arm_kinematics_B(
     q = np.asarray(joint_angles, dtype=float)
     batch = q.shape[:-1]
     c, s = np.cos(q), np.sin(q)
+    # Elementary rotations of joints 2..8 about their reference axes, all at once.
+    k, a, i1, i2 = params.rotation_index
+    Rj = np.zeros(batch + (N_JOINTS, 3, 3))
+    Rj[..., k, a, a] = 1.0
+    Rj[..., k, i1, i1] = c
+    Rj[..., k, i2, i2] = c
+    Rj[..., k, i2, i1] = s
+    Rj[..., k, i1, i2] = -s
     R = np.empty(batch + (N_LINKS, 3, 3))
     R[..., 0, :, :] = np.eye(3)  # link 1 is fixed to the base
-    for k in range(N_JOINTS):
-        prev = R[..., k, :, :]
-        new = R[..., k + 1, :, :]
-        a = params.axis_index[k]
-        i1, i2 = (a + 1) % 3, (a + 2) % 3
-        ck, sk = c[..., k, None], s[..., k, None]
-        new[..., :, a] = prev[..., :, a]
-        new[..., :, i1] = ck * prev[..., :, i1] + sk * prev[..., :, i2]
-        new[..., :, i2] = ck * prev[..., :, i2] - sk * prev[..., :, i1]
+    R[..., 1, :, :] = Rj[..., 0, :, :]
+    for j in range(1, N_JOINTS):
+        R[..., j + 1, :, :] = R[..., j, :, :] @ Rj[..., j, :, :]
     dirs = R[..., :, :, 1]  # link axes (reference direction +y), (..., 8, 3)
     L = params.lengths
     steps = L[:, None] * dirs
@@ -170,43 +172,45 @@ def arm_kinematics_B(
 
     p_j = joints[..., 1:N_LINKS, :]  # positions of joints 2..8, (..., 7, 3)
     # Reverse cumulative sums over the links moved by joint j (links j..8, index >= j-1).
-    rev_m = np.cumsum(m[::-1])[::-1][1:]  # (7,)
-    rev_mc = np.flip(np.cumsum(np.flip(mc, -2), axis=-2), -2)[..., 1:, :]  # (..., 7, 3)
-    inertia = R @ params.inertias_ref @ np.swapaxes(R, -1, -2)  # I_i in B, (..., 8, 3, 3)
+    rev_m = params.rev_masses  # (7,)
+    rev_mc = np.cumsum(mc[..., ::-1, :], axis=-2)[..., ::-1, :]  # Σ_{i≥k} m_i c_i, (..., 8, 3)
+    RI = R @ params.inertias_ref
+    inertia = RI @ np.swapaxes(R, -1, -2)  # I_i in B, (..., 8, 3, 3)
     mcc = mc[..., :, None] * coms[..., None, :]  # m_i c_i c_i^T
-    rev_mcc = np.flip(np.cumsum(np.flip(mcc, -3), axis=-3), -3)
-    rev_I = np.flip(np.cumsum(np.flip(inertia, -3), axis=-3), -3)
-    rev_mc2 = np.einsum("...ii->...", rev_mcc)  # Σ m_i |c_i|^2
+    # I_i - m_i c_i c_i^T and its reverse sum; the trace term m_i |c_i|^2 separately.
+    K = inertia - mcc
+    rev_K = np.cumsum(K[..., ::-1, :, :], axis=-3)[..., ::-1, :, :]
+    mc2 = (mc * coms).sum(-1)  # m_i |c_i|^2, (..., 8)
+    rev_mc2 = np.cumsum(mc2[..., ::-1], axis=-1)[..., ::-1]
+    W1 = rev_mc[..., 1:, :]  # links moved by joint j, (..., 7, 3)
     # Eq. (10): J_Pφ columns z_j × Σ_i m_i (c_i - p_j).
-    S = rev_mc - rev_m[:, None] * p_j
-    J_Pphi = cross(axes, S)  # (..., 7, 3)
-    # Eq. (10): P_φ columns Σ_i (I_i z_j + m_i c_i × (z_j × (c_i - p_j))).
-    Iz = np.einsum("...jab,...jb->...ja", rev_I[..., 1:, :, :], axes)
-    zc = np.einsum("...ja,...ja->...j", axes, rev_mc[..., :, :])  # z_j · Σ m_i c_i
-    term = (
-        axes * (rev_mc2[..., 1:] - np.einsum("...ja,...ja->...j", rev_mc, p_j))[..., None]
-        - np.einsum("...jab,...jb->...ja", rev_mcc[..., 1:, :, :], axes)
-        + p_j * zc[..., None]
-    )
-    P_phi = Iz + term  # (..., 7, 3), angular momentum about the base CoM per joint rate
+    J_Pphi = cross(axes, W1 - rev_m[:, None] * p_j)  # (..., 7, 3)
+    # Eq. (10): P_φ columns Σ_i (I_i z_j + m_i c_i × (z_j × (c_i - p_j)))
+    #   = (Σ I_i - Σ m_i c_i c_i^T) z_j + z_j (Σ m_i |c_i|^2 - W1·p_j) + p_j (W1·z_j).
+    P_phi = (
+        (rev_K[..., 1:, :, :] @ axes[..., None])[..., 0]
+        + axes * (rev_mc2[..., 1:] - (W1 * p_j).sum(-1))[..., None]
+        + p_j * (W1 * axes).sum(-1)[..., None]
+    )  # (..., 7, 3), angular momentum about the base CoM per joint rate
     # System inertia about the base CoM (P_ω of Eq. 9) and, by the parallel-axis
-    # theorem, about the system CoM: A = I_w + M c̃_g c̃_g.
+    # theorem, about the system CoM: A = I_w + M c̃_g c̃_g = I_w + M (c c^T - |c|^2 E).
     eye = np.eye(3)
-    I_w = params.base_inertia + rev_I[..., 0, :, :] + rev_mc2[..., 0, None, None] * eye - rev_mcc[..., 0, :, :]
-    A = I_w + M * (np.einsum("...a,...b->...ab", com, com) - (com * com).sum(-1)[..., None, None] * eye)
+    cc = com[..., :, None] * com[..., None, :]
+    A = (params.base_inertia + rev_K[..., 0, :, :] + M * cc
+         + (rev_mc2[..., 0] - M * (com * com).sum(-1))[..., None, None] * eye)
     # Zero momentum (Eq. 9 = 0), solved by the Schur complement of the linear block:
     #   v_0 = c_g × ω_0 - J_Pφ φ̇ / M,  A ω_0 = -(P_φ - c_g × J_Pφ) φ̇.
-    rhs = P_phi - cross(com[..., None, :], J_Pphi)
-    G_w = -np.linalg.solve(A, np.swapaxes(rhs, -1, -2))  # (..., 3, 7)
-    G_v = skew(com) @ G_w - np.swapaxes(J_Pphi, -1, -2) / M
-    H_base = np.concatenate((G_v, G_w), axis=-2)
+    rhs = P_phi - cross(com[..., None, :], J_Pphi)  # (..., 7, 3)
+    w_cols = -np.linalg.solve(A[..., None, :, :], rhs[..., :, :, None])[..., 0]  # ω_0 per joint, (..., 7, 3)
+    v_cols = cross(com[..., None, :], w_cols) - J_Pphi / M
+    H_base = np.swapaxes(np.concatenate((v_cols, w_cols), axis=-1), -1, -2)
     # Eq. (6): fixed-base Jacobian of the end-effector tip.
     p_e = joints[..., N_LINKS, :]
-    J_v = np.swapaxes(cross(axes, p_e[..., None, :] - p_j), -1, -2)
-    J_w = np.swapaxes(axes, -1, -2)
-    J_fixed = np.concatenate((J_v, J_w), axis=-2)
+    Jv_cols = cross(axes, p_e[..., None, :] - p_j)
+    J_fixed = np.swapaxes(np.concatenate((Jv_cols, axes), axis=-1), -1, -2)
     # Eq. (12): v_e = v_0 + ω_0 × p_e + J_v φ̇,  ω_e = ω_0 + J_w φ̇.
-    J_gen = np.concatenate((G_v - skew(p_e) @ G_w + J_v, G_w + J_w), axis=-2)
+    ve_cols = v_cols + cross(w_cols, p_e[..., None, :]) + Jv_cols
+    J_gen = np.swapaxes(np.concatenate((ve_cols, w_cols + axes), axis=-1), -1, -2)
     return ArmKinematicsB(R, joints, coms, axes, com, H_base, J_fixed, J_gen)
 
 

@@ -78,6 +78,8 @@ class RobotParams:
     axes_ref: np.ndarray = field(init=False, repr=False, compare=False)
     axis_index: np.ndarray = field(init=False, repr=False, compare=False)
     total_mass: float = field(init=False, repr=False, compare=False)
+    rev_masses: np.ndarray = field(init=False, repr=False, compare=False)
+    rotation_index: tuple[np.ndarray, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         put = object.__setattr__
@@ -99,6 +101,9 @@ class RobotParams:
         put(self, "axes_ref", axes)
         put(self, "axis_index", np.array(["xyz".index(a) for a in self.joint_axes_ref]))
         put(self, "total_mass", float(self.base_mass + masses.sum()))
+        ai = np.array(["xyz".index(a) for a in self.joint_axes_ref])
+        put(self, "rotation_index", (np.arange(N_JOINTS), ai, (ai + 1) % 3, (ai + 2) % 3))
+        put(self, "rev_masses", np.cumsum(masses[::-1])[::-1][1:].copy())  # mass moved by joints 2..8
 
     @property
     def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
