@@ -147,10 +147,21 @@ class StateEstimator:
         n, cfg = self.num_runs, self.config
         u = np.zeros((n, N_JOINTS)) if commanded_rates is None else np.broadcast_to(
             check_array("commanded_rates", commanded_rates, (N_JOINTS,)), (n, N_JOINTS))
+        # Validate the whole measurement before anything changes.
+        qm = r0m = None
+        if base_quaternion_wxyz is not None:
+            qm = np.broadcast_to(check_array("base_quaternion_wxyz", base_quaternion_wxyz, (4,)), (n, 4))
+            norm = np.linalg.norm(qm, axis=-1, keepdims=True)
+            if np.any(np.abs(norm - 1.0) > 1e-3):
+                raise ValueError(f"base_quaternion_wxyz: expected unit quaternions (norm 1 ± 1e-3), got {norm.ravel()}")
+            qm = qm / norm
+        if base_position is not None:
+            r0m = np.broadcast_to(check_array("base_position", base_position, (3,)), (n, 3))
         # Predict with the known command.
         phi_pred = self.phi + self.dt * u
         P_pred = self.P + self.Q
-        omega_start = np.einsum("nij,nj->ni", self.arm.H_base__B[:, 3:, :], u)
+        propagate = base_quaternion_wxyz is None  # a measured attitude replaces the propagation
+        omega_start = np.einsum("nij,nj->ni", self.arm.H_base__B[:, 3:, :], u) if propagate else None
         # Correct with the measurement, behind the innovation gate.
         if joint_angles is None:
             present = np.zeros((n, N_JOINTS), dtype=bool)
@@ -182,20 +193,17 @@ class StateEstimator:
         self.phi, self.P = phi, P
         self.arm = arm_kinematics_B(phi, self.params)
         # Base attitude: measured, or propagated with the model's base rate (Eq. 12).
-        omega_end = np.einsum("nij,nj->ni", self.arm.H_base__B[:, 3:, :], u)
-        quat = quat_exp_body(self.quat, 0.5 * (omega_start + omega_end) * self.dt)
-        if base_quaternion_wxyz is not None:
-            qm = np.broadcast_to(check_array("base_quaternion_wxyz", base_quaternion_wxyz, (4,)), (n, 4))
-            norm = np.linalg.norm(qm, axis=-1, keepdims=True)
-            if np.any(np.abs(norm - 1.0) > 1e-3):
-                raise ValueError(f"base_quaternion_wxyz: expected unit quaternions (norm 1 ± 1e-3), got {norm.ravel()}")
-            quat = qm / norm
+        if qm is not None:
+            quat = qm
+        else:
+            assert omega_start is not None
+            omega_end = np.einsum("nij,nj->ni", self.arm.H_base__B[:, 3:, :], u)
+            quat = quat_exp_body(self.quat, 0.5 * (omega_start + omega_end) * self.dt)
         self.quat = quat
         R = quat_to_rotation(quat)
         c_g = _rot(R, self.arm.com)
         # Base position from the conserved system CoM, refined by measured base positions.
-        if base_position is not None:
-            r0m = np.broadcast_to(check_array("base_position", base_position, (3,)), (n, 3))
+        if r0m is not None:
             self._com_count += 1.0
             gain = np.maximum(1.0 / self._com_count, cfg.com_gain_min)[:, None]
             self.com = self.com + gain * (r0m + c_g - self.com)

@@ -157,3 +157,15 @@ def test_bad_measurements_raise() -> None:
     est.update(None, z, joint_mask=np.zeros(2, bool))  # NaN where absent is fine
     with pytest.raises(ValueError, match="unit quaternions"):
         est.update(None, base_quaternion_wxyz=np.tile([2.0, 0, 0, 0], (2, 1)))
+
+
+def test_a_rejected_call_leaves_the_estimate_unchanged() -> None:
+    q = np.array([[0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0]])
+    est = StateEstimator(PlantState(np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0, 0, 0]]), q), DT)
+    before = (est.phi.copy(), est.P.copy(), est.quat.copy(), est.com.copy())
+    with pytest.raises(ValueError, match="unit quaternions"):
+        est.update(np.full((1, 7), 0.1), q + 0.01, base_quaternion_wxyz=[[0.5, 0, 0, 0]])
+    with pytest.raises(ValueError, match="base_position"):
+        est.update(np.full((1, 7), 0.1), q + 0.01, base_position=[[0.0, np.nan, 0.0]])
+    for a, b in zip(before, (est.phi, est.P, est.quat, est.com), strict=True):
+        np.testing.assert_array_equal(a, b)
