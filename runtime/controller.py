@@ -188,6 +188,10 @@ class ControlSession:
              ) -> ControlResult:
         """The command for this instant from a (possibly partial) measurement; every argument
         may be ``None`` (a lost measurement: the estimator predicts)."""
+        for name, value in (("base_linear_velocity", base_linear_velocity),
+                            ("base_angular_velocity", base_angular_velocity)):
+            if value is not None:  # checked before the estimator moves on
+                check_array(name, value, (3,))
         rates = None if self.steps == 0 else self.last_command
         est = self.estimator.update(rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position)
         result = self.controller.control(est.state, est.arm, self.last_command, self.target_position,
