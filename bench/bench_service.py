@@ -106,6 +106,8 @@ def main(seconds: float = 3.0) -> dict:
         "floor_constant_get": ([sys.executable, "-c", FLOOR_APP], _request("GET", "/constant")),
         "healthz": ([sys.executable, "-m", "service", "--model", str(model)], _request("GET", "/healthz")),
         "act": ([sys.executable, "-m", "service", "--model", str(model)], _request("POST", "/v1/act", BODY)),
+        "act_without_batching": ([sys.executable, "-m", "service", "--model", str(model)],
+                                 _request("POST", "/v1/act", BODY)),
     }
     try:
         import uvloop  # noqa: F401
@@ -118,10 +120,12 @@ def main(seconds: float = 3.0) -> dict:
     for name, (argv, request) in targets.items():
         port = _free_port()
         argv = [*argv, str(port)] if name == "floor_constant_get" else [*argv, "--port", str(port)]
-        proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        run_env = env | ({"FFSM_ACT_MAX_BATCH": "1"} if name == "act_without_batching" else {})
+        proc = subprocess.Popen(argv, cwd=ROOT, env=run_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
             _wait(port, proc)
-            out[name] = {f"c{c}": runner(_load(port, request, c, seconds)) for c in (1, 32)}
+            conns = (32,) if name == "act_without_batching" else (1, 32)
+            out[name] = {f"c{c}": runner(_load(port, request, c, seconds)) for c in conns}
         finally:
             proc.terminate()
             proc.wait(20)
