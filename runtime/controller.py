@@ -65,17 +65,21 @@ class ControlResult:
         }
 
 
+_INIT_FIELDS: dict[type, tuple[str, ...]] = {}
+
+
 def _squeeze(obj: Any) -> Any:
     """Drop the batch axis (of size 1) from every array of a (nested) frozen dataclass; the
     estimate's B-frame kinematics (``Estimate.arm``) stay batched ``(1, ...)``."""
     if isinstance(obj, np.ndarray):
         return obj[0]
-    if isinstance(obj, ArmKinematicsB):
+    if isinstance(obj, ArmKinematicsB) or not dataclasses.is_dataclass(obj) or isinstance(obj, type):
         return obj
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return dataclasses.replace(obj, **{f.name: _squeeze(getattr(obj, f.name))
-                                          for f in dataclasses.fields(obj) if f.init})
-    return obj
+    cls = type(obj)
+    names = _INIT_FIELDS.get(cls)
+    if names is None:
+        names = _INIT_FIELDS[cls] = tuple(f.name for f in dataclasses.fields(cls) if f.init)
+    return cls(*[_squeeze(getattr(obj, name)) for name in names])  # fields in __init__ order
 
 
 class Controller:

@@ -170,39 +170,41 @@ class SafetyFilter:
         cfg, dt = self.config, self.dt
         finite = np.isfinite(u_in)
         non_finite = ~finite.all(axis=-1)
-        u = np.where(non_finite[:, None], 0.0, u_in)
+        any_non_finite = bool(non_finite.any())
+        u = np.where(non_finite[:, None], 0.0, u_in) if any_non_finite else u_in
+        u_finite = np.where(finite, u_in, 0.0) if any_non_finite else u_in
         lim = self.rate_limit
         lo = np.maximum(-lim, np.minimum((self.lower - phi) / dt, 0.0))
         hi = np.minimum(lim, np.maximum((self.upper - phi) / dt, 0.0))
         u_rate = np.clip(u, -lim, lim)
         u_box = np.clip(u_rate, lo, hi)
-        rate_limited = np.any(u_rate != u, axis=-1)
-        joint_limited = np.any(u_box != u_rate, axis=-1)
+        rate_limited = (u_rate != u).any(axis=-1)
+        joint_limited = (u_box != u_rate).any(axis=-1)
         # Barrier half-spaces of the close link pairs (Eq. 20 distances, gradients via the Jacobians).
         d, G = pair_distance_gradients(arm.joint_positions, arm.joint_axes)
         d_now = d.min(axis=-1)
         closest = d.argmin(axis=-1)
         bound = -self.gamma * (d - self.d_target)
         active = d < cfg.d_active
-        slack = np.einsum("nkj,nj->nk", G, u_box) - bound
-        project = np.any(active & (slack < -1e-12), axis=-1) & ~non_finite
+        slack = (G @ u_box[:, :, None])[:, :, 0] - bound
+        project = (active & (slack < -1e-12)).any(axis=-1) & ~non_finite
         cmd = u_box.copy()
-        if np.any(project):
+        if project.any():
             rows = np.flatnonzero(project)
             cmd[rows] = _dykstra(u[rows], lo[rows], hi[rows], G[rows], bound[rows], active[rows],
                                  cfg.projection_iterations)
         # Exact one-step check where the displacement bound does not prove safety; back off, then stop.
-        d_next = np.min(d + dt * np.einsum("nkj,nj->nk", G, cmd), axis=-1)
+        d_next = (d + dt * (G @ cmd[:, :, None])[:, :, 0]).min(axis=-1)
         drop_bound = dt * np.abs(cmd) @ self.chain_length
-        check = np.where(d_now >= cfg.d_safe, d_now - drop_bound < cfg.d_safe, np.any(cmd != 0, axis=-1))
+        check = np.where(d_now >= cfg.d_safe, d_now - drop_bound < cfg.d_safe, (cmd != 0).any(axis=-1))
         exact = check.copy()
         ok = np.ones_like(check)
-        if np.any(check):
+        if check.any():
             rows = np.flatnonzero(check)
             d_next[rows] = _min_distance(phi[rows] + dt * cmd[rows], self.params)
             ok[rows] = self._safe(d_now[rows], d_next[rows])
         backed_off = np.zeros_like(ok)
-        if not np.all(ok):
+        if not ok.all():
             for scale in cfg.backoff_scales:
                 rows = np.flatnonzero(~ok)
                 trial = scale * cmd[rows]
@@ -215,16 +217,16 @@ class SafetyFilter:
                 if np.all(ok):
                     break
         stopped = ~ok | non_finite
-        if np.any(~ok):
+        if not ok.all():
             cmd[~ok] = 0.0
             d_next[~ok] = d_now[~ok]  # zero rates leave every distance unchanged
-        exact |= np.all(cmd == 0, axis=-1)  # zero rates: the distances stay exactly as they are
-        changed = np.any(cmd != u_box, axis=-1)
+        exact |= (cmd == 0).all(axis=-1)  # zero rates: the distances stay exactly as they are
+        changed = (cmd != u_box).any(axis=-1)
         report = SafetyReport(
             non_finite=non_finite, rate_limited=rate_limited & ~non_finite, joint_limited=joint_limited & ~non_finite,
             collision_active=(project | backed_off) & changed, backed_off=backed_off, stopped=stopped,
             d_min=d_now, d_min_predicted=d_next, predicted_exact=exact, closest_pair=closest,
-            change_norm=np.linalg.norm(cmd - np.where(finite, u_in, 0.0), axis=-1),
+            change_norm=np.sqrt(((cmd - u_finite) ** 2).sum(axis=-1)),
         )
         return cmd, report
 
