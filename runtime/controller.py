@@ -185,22 +185,39 @@ class ControlSession:
         self.estimator = StateEstimator(st, controller.dt, controller.config, controller.params)
         self.last_command = controller._rates("initial_rates", initial_rates, self.num_runs).copy()
         self.steps = 0
+        """Number of :meth:`step` calls."""
+        self.run_steps = np.zeros(self.num_runs, dtype=np.int64)
+        """Steps taken by each run."""
 
     def step(self, joint_angles: ArrayLike | None = None, joint_mask: ArrayLike | None = None,
              base_quaternion_wxyz: ArrayLike | None = None, base_position: ArrayLike | None = None,
              base_linear_velocity: ArrayLike | None = None, base_angular_velocity: ArrayLike | None = None,
-             ) -> ControlResult:
+             rows: ArrayLike | None = None) -> ControlResult:
         """The command for this instant from a (possibly partial) measurement; every argument
-        may be ``None`` (a lost measurement: the estimator predicts)."""
+        may be ``None`` (a lost measurement: the estimator predicts). ``rows`` (run indices or a
+        boolean mask): step only these runs — finished Monte Carlo runs drop out of the batch —
+        with every array argument and the result for ``len(rows)`` runs."""
         for name, value in (("base_linear_velocity", base_linear_velocity),
                             ("base_angular_velocity", base_angular_velocity)):
             if value is not None:  # checked before the estimator moves on
                 check_array(name, value, (3,))
-        rates = None if self.steps == 0 else self.last_command
-        est = self.estimator.update(rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position)
-        result = self.controller.control(est.state, est.arm, self.last_command, self.target_position,
-                                         self.target_direction, base_linear_velocity, base_angular_velocity, est)
-        self.last_command = np.array(result.joint_rates, copy=True)
+        idx = self.estimator._rows(rows)
+        last = self.last_command if idx is None else self.last_command[idx]
+        first = (self.run_steps if idx is None else self.run_steps[idx]) == 0
+        rates = np.where(first[:, None], 0.0, last)  # the first step is the initial instant itself
+        est = self.estimator.update(rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position, rows=idx)
+        tp = self.target_position if idx is None else self.target_position[idx]
+        td = self.target_direction if idx is None else self.target_direction[idx]
+        result = self.controller.control(est.state, est.arm, last, tp, td, base_linear_velocity,
+                                         base_angular_velocity, est)
+        command = self.last_command.copy()
+        if idx is None:
+            command[:] = result.joint_rates
+            self.run_steps += 1
+        else:
+            command[idx] = result.joint_rates
+            self.run_steps[idx] += 1
+        self.last_command = command
         self.steps += 1
         return _squeeze(result) if self.single else result
 

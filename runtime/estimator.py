@@ -33,6 +33,7 @@ Everything is batched over runs: ``(N, 7)`` joint arrays, no loop over N.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -136,6 +137,7 @@ class StateEstimator:
         joint_mask: ArrayLike | None = None,
         base_quaternion_wxyz: ArrayLike | None = None,
         base_position: ArrayLike | None = None,
+        rows: ArrayLike | None = None,
     ) -> Estimate:
         """Advance the estimate by one step of ``dt`` and correct it with a measurement.
 
@@ -143,8 +145,13 @@ class StateEstimator:
         (``None``: zero). ``joint_angles`` ``(N, 7)`` rad, or ``None`` when the measurement was
         lost; ``joint_mask`` (``(N,)`` or ``(N, 7)`` bool) marks which entries are present.
         ``base_quaternion_wxyz`` ``(N, 4)`` and ``base_position`` ``(N, 3)`` are optional.
+        ``rows`` (indices into the ``N`` runs): advance only these runs (the others are left
+        as they are, e.g. finished Monte Carlo runs); every array argument then has ``len(rows)``
+        rows and so has the returned estimate.
         """
-        n, cfg = self.num_runs, self.config
+        cfg = self.config
+        idx = self._rows(rows)
+        n = self.num_runs if idx is None else idx.size
         u = np.zeros((n, N_JOINTS)) if commanded_rates is None else np.broadcast_to(
             check_array("commanded_rates", commanded_rates, (N_JOINTS,)), (n, N_JOINTS))
         # Validate the whole measurement before anything changes.
@@ -157,15 +164,9 @@ class StateEstimator:
             qm = qm / norm
         if base_position is not None:
             r0m = np.broadcast_to(check_array("base_position", base_position, (3,)), (n, 3))
-        # Predict with the known command.
-        phi_pred = self.phi + self.dt * u
-        P_pred = self.P + self.Q
-        propagate = base_quaternion_wxyz is None  # a measured attitude replaces the propagation
-        omega_start = np.einsum("nij,nj->ni", self.arm.H_base__B[:, 3:, :], u) if propagate else None
-        # Correct with the measurement, behind the innovation gate.
         if joint_angles is None:
             present = np.zeros((n, N_JOINTS), dtype=bool)
-            z = phi_pred
+            z = None
         else:
             try:
                 z = np.asarray(joint_angles, dtype=float)
@@ -177,7 +178,14 @@ class StateEstimator:
             present = _row_mask("joint_mask", joint_mask, n, N_JOINTS)
             if not np.all(np.isfinite(z[present])):
                 raise ValueError("joint_angles: expected finite values where the mask marks a measurement present")
-            z = np.where(present, z, phi_pred)
+        take = (lambda x: x) if idx is None else (lambda x: x[idx])  # noqa: E731
+        phi0, P0, quat0, com0 = take(self.phi), take(self.P), take(self.quat), take(self.com)
+        # Predict with the known command.
+        phi_pred = phi0 + self.dt * u
+        P_pred = P0 + self.Q
+        omega_start = None if qm is not None else np.einsum("nij,nj->ni", take(self.arm.H_base__B)[:, 3:, :], u)
+        # Correct with the measurement, behind the innovation gate.
+        z = phi_pred if z is None else np.where(present, z, phi_pred)
         y = z - phi_pred
         S = P_pred + self.R_meas
         rejected = present & (np.abs(y) > cfg.gate_sigma * np.sqrt(S))
@@ -185,27 +193,58 @@ class StateEstimator:
         K = np.where(accepted, P_pred / S, 0.0)
         phi = phi_pred + K * y
         P = (1.0 - K) * P_pred
-        self.rejections = np.where(rejected, self.rejections + 1, np.where(accepted, 0, self.rejections))
-        reinit = self.rejections >= cfg.max_rejections
+        rej = take(self.rejections)
+        rej = np.where(rejected, rej + 1, np.where(accepted, 0, rej))
+        reinit = rej >= cfg.max_rejections
         phi = np.where(reinit, z, phi)
         P = np.where(reinit, self.R_meas, P)
-        self.rejections[reinit] = 0
-        self.phi, self.P = phi, P
-        self.arm = arm_kinematics_B(phi, self.params)
+        rej[reinit] = 0
+        arm = arm_kinematics_B(phi, self.params)
         # Base attitude: measured, or propagated with the model's base rate (Eq. 12).
         if qm is not None:
             quat = qm
         else:
             assert omega_start is not None
-            omega_end = np.einsum("nij,nj->ni", self.arm.H_base__B[:, 3:, :], u)
-            quat = quat_exp_body(self.quat, 0.5 * (omega_start + omega_end) * self.dt)
-        self.quat = quat
-        R = quat_to_rotation(quat)
-        c_g = _rot(R, self.arm.com)
+            omega_end = np.einsum("nij,nj->ni", arm.H_base__B[:, 3:, :], u)
+            quat = quat_exp_body(quat0, 0.5 * (omega_start + omega_end) * self.dt)
+        c_g = _rot(quat_to_rotation(quat), arm.com)
         # Base position from the conserved system CoM, refined by measured base positions.
+        com = com0
         if r0m is not None:
-            self._com_count += 1.0
-            gain = np.maximum(1.0 / self._com_count, cfg.com_gain_min)[:, None]
-            self.com = self.com + gain * (r0m + c_g - self.com)
-        self.state = PlantState(self.com - c_g, quat, phi)
-        return Estimate(self.state, self.arm, np.sqrt(P), accepted, rejected, ~present, reinit)
+            count = take(self._com_count) + 1.0
+            gain = np.maximum(1.0 / count, cfg.com_gain_min)[:, None]
+            com = com0 + gain * (r0m + c_g - com0)
+        r0 = com - c_g
+        if idx is None:
+            self.phi, self.P, self.quat, self.com, self.rejections, self.arm = phi, P, quat, com, rej, arm
+            if r0m is not None:
+                self._com_count = count
+            self.state = PlantState(r0, quat, phi)
+        else:
+            def put(full: np.ndarray, part: np.ndarray) -> np.ndarray:
+                out = full.copy()  # never write into arrays handed out with an earlier estimate
+                out[idx] = part
+                return out
+
+            self.phi, self.P, self.quat = put(self.phi, phi), put(self.P, P), put(self.quat, quat)
+            self.com, self.rejections = put(self.com, com), put(self.rejections, rej)
+            if r0m is not None:
+                self._com_count = put(self._com_count, count)
+            self.arm = ArmKinematicsB(**{f.name: put(getattr(self.arm, f.name), getattr(arm, f.name))
+                                         for f in dataclasses.fields(ArmKinematicsB)})
+            self.state = PlantState(put(self.state.base_position, r0), self.quat, self.phi)
+        return Estimate(PlantState(r0, quat, phi), arm, np.sqrt(P), accepted, rejected, ~present, reinit)
+
+    def _rows(self, rows: ArrayLike | None) -> np.ndarray | None:
+        if rows is None:
+            return None
+        idx = np.asarray(rows)
+        if idx.dtype == bool:
+            if idx.shape != (self.num_runs,):
+                raise ValueError(f"rows: a boolean mask must have shape ({self.num_runs},), got {idx.shape}")
+            idx = np.flatnonzero(idx)
+        if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+            raise ValueError(f"rows: expected run indices (M,) or a boolean mask ({self.num_runs},)")
+        if idx.size and (idx.min() < 0 or idx.max() >= self.num_runs or np.unique(idx).size != idx.size):
+            raise ValueError(f"rows: expected distinct indices in [0, {self.num_runs}), got {idx.tolist()[:10]}")
+        return idx

@@ -144,3 +144,37 @@ def test_batched_closed_loop_with_a_baseline_under_measurement_noise() -> None:
     kin = kinematics(true, arm=arm_kinematics_B(true.joint_angles))
     d_end = np.linalg.norm(kin.ee_position - TP, axis=-1)
     assert np.median(d_end) < 0.8 * np.median(d0)
+
+
+def test_session_steps_only_the_rows_asked_for(policy: Policy) -> None:
+    """Finished runs drop out of a batched session: stepping rows [1, 3] of 6 gives exactly what
+    a session of those two runs alone gives, and leaves the other runs untouched."""
+    rng = np.random.default_rng(4)
+    n = 6
+    q0 = sample_starts(n, rng)
+    start = PlantState(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q0)
+    ctl = Controller(policy)
+    full = ctl.session(start)
+    sub = ctl.session(PlantState(start.base_position[[1, 3]], start.base_quaternion_wxyz[[1, 3]], q0[[1, 3]]))
+    noise = [rng.uniform(-0.08, 0.08, (n, 7)) for _ in range(12)]
+    for k in range(6):
+        full.step(joint_angles=q0 + noise[k])
+        sub.step(joint_angles=(q0 + noise[k])[[1, 3]])
+    frozen = full.estimator.state.joint_angles[[0, 2, 4, 5]].copy()
+    frozen_cmd = full.last_command[[0, 2, 4, 5]].copy()
+    for k in range(6, 12):
+        a = full.step(joint_angles=(q0 + noise[k])[[1, 3]], rows=[1, 3])
+        b = sub.step(joint_angles=(q0 + noise[k])[[1, 3]])
+        assert a.joint_rates.shape == (2, 7)
+        np.testing.assert_allclose(a.joint_rates, b.joint_rates, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(a.state.joint_angles, b.state.joint_angles, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(full.estimator.state.joint_angles[[0, 2, 4, 5]], frozen)
+    np.testing.assert_array_equal(full.last_command[[0, 2, 4, 5]], frozen_cmd)
+    assert full.run_steps.tolist() == [6, 12, 6, 12, 6, 6]
+    mask = np.zeros(n, bool)
+    mask[[0, 5]] = True
+    assert full.step(rows=mask).joint_rates.shape == (2, 7)
+    with pytest.raises(ValueError, match="distinct indices"):
+        full.step(rows=[1, 1])
+    with pytest.raises(ValueError, match=r"joint_angles: expected shape \(2, 7\)"):
+        full.step(joint_angles=q0, rows=[0, 1])
