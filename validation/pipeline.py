@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -246,7 +246,7 @@ class RuntimeLoopController:
         self.n = n
         self.target_position = np.asarray(target_position, float)
         self.target_direction = np.asarray(target_direction, float)
-        self.session = None
+        self.session: Any = None  # runtime.ControlSession, created at the first measurement
         self._meas = (np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)), np.zeros((n, 7)))
         self._valid = np.ones(n, dtype=bool)
 
@@ -303,7 +303,7 @@ def make_controller(name: str, model: str | Path = DEFAULT_MODEL, safety: Safety
             path = Path(model)
             if not path.is_file():
                 raise FileNotFoundError(f"policy model {path} not found (train one, or use --controller gjm-dls)")
-            pol = Policy(path)
+            pol: Any = Policy(path)
         else:
             pol = BaselinePolicy(make_rate_policy(name, model, safety.qdot_max, safety.dt, apf_prediction),
                                  name, safety.qdot_max, safety.dt)

@@ -99,7 +99,7 @@ TABLE_HEADER = ("scenario", "controller", "plant", "runs", "success", "coll.", "
 
 
 def table_rows(summaries: list[dict[str, Any]]) -> list[tuple[str, ...]]:
-    rows = []
+    rows: list[tuple[str, ...]] = []
     for s in summaries:
         rows.append((
             s["scenario"], s["controller"], s["plant"], str(s["runs"]),
