@@ -18,9 +18,11 @@ from typing import Annotated, Any
 
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Request, status
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from plant.dynamics import PlantState
 from runtime import Controller, ControlResult, Policy, PolicyLike, PolicyLoadError, RuntimeConfig, TargetOutsideDomain
@@ -118,6 +120,12 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
                  for e in exc.errors()]
         return JSONResponse({"detail": items}, status_code=422)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == 400:  # FastAPI's "error parsing the body" (e.g. not UTF-8): invalid input, 422
+            return _error(422, ["body"], f"invalid request body: {exc.detail}", "body_invalid")
+        return await http_exception_handler(request, exc)
+
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("ffsm service: unexpected error on %s %s", request.method, request.url.path)
@@ -168,7 +176,8 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
         return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4")
 
     # -- the command --------------------------------------------------------------------------------
-    @app.post("/v1/act", response_model=schemas.ActResponse, dependencies=auth, responses=ERRORS, tags=["control"])
+    @app.post("/v1/act", response_model=schemas.ActResponse, dependencies=auth, responses=ERRORS, tags=["control"],
+              operation_id="act")
     async def act(body: schemas.ActRequest) -> Response:
         controller()
         assert svc.batcher is not None
@@ -179,9 +188,13 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
         metrics.observe_safety(row["safety"]["active"])
         return _dumps(row)
 
+    links = {"step": {"operationId": "step_session", "parameters": {"session_id": "$response.body#/id"}},
+             "delete": {"operationId": "delete_session", "parameters": {"session_id": "$response.body#/id"}}}
+
     @app.post("/v1/sessions", response_model=schemas.SessionCreated, status_code=201, dependencies=auth,
-              responses=ERRORS | {429: {"model": schemas.ErrorBody, "description": "Session limit reached."}},
-              tags=["sessions"])
+              responses=ERRORS | {429: {"model": schemas.ErrorBody, "description": "Session limit reached."},
+                                  201: {"description": "Session created.", "links": links}},
+              tags=["sessions"], operation_id="create_session")
     async def create_session(body: schemas.SessionCreate) -> Response:
         ctl = controller()
         assert svc.sessions is not None
@@ -202,7 +215,7 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
 
     @app.post("/v1/sessions/{session_id}/step", response_model=schemas.StepResponse, dependencies=auth,
               responses=ERRORS | {404: {"model": schemas.ErrorBody, "description": "Unknown or expired session."}},
-              tags=["sessions"])
+              tags=["sessions"], operation_id="step_session")
     async def step_session(session_id: str, body: schemas.StepRequest) -> Response:
         controller()
         assert svc.sessions is not None
@@ -232,7 +245,7 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
 
     @app.delete("/v1/sessions/{session_id}", status_code=204, dependencies=auth,
                 responses=ERRORS | {404: {"model": schemas.ErrorBody, "description": "Unknown or expired session."}},
-                tags=["sessions"])
+                tags=["sessions"], operation_id="delete_session")
     async def delete_session(session_id: str) -> Response:
         controller()
         assert svc.sessions is not None

@@ -48,8 +48,16 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+_EXAMPLE_STATE = {"joint_angles": [0.635, -0.474, -0.423, -0.19, 0.727, -0.072, 0.0],
+                  "base_position": [0.0, 0.0, 1.0], "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}
+
+
 class ActRequest(_Strict):
     """A whole measured state (stateless ``POST /v1/act``; also the initial state of a session)."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        _EXAMPLE_STATE, _EXAMPLE_STATE | {"joint_rates": [0.0] * 7, "target_position": [0.5, 1.6, 1.0],
+                                          "target_direction": [0.0, 1.0, 0.0]}]})
 
     joint_angles: JointAngles
     base_position: BasePosition

@@ -111,6 +111,14 @@ def test_malformed_json_is_422(client, body: str) -> None:
     assert r.json()["detail"][0]["loc"][0] == "body"
 
 
+@pytest.mark.parametrize("body", [b"\xff\xfe\x00", b'{"joint_angles": "\xe9"}'])
+def test_undecodable_bodies_are_422(client, body: bytes) -> None:
+    for path in ("/v1/act", "/v1/sessions", "/v1/sessions/x/step"):
+        r = client.post(path, content=body, headers={"content-type": "application/json"})
+        assert r.status_code == 422, (path, r.status_code, r.text)
+        assert r.json()["detail"][0]["loc"] == ["body"]
+
+
 @pytest.mark.parametrize("megabytes", [5, 50])
 def test_large_bodies_are_413(client, megabytes: int) -> None:
     pad = " " * (megabytes * 1024 * 1024)

@@ -45,3 +45,23 @@ def test_operation_conforms_to_its_schema(api_schema, method: str, path: str) ->
                               excluded_checks=[checks.positive_data_acceptance])
 
     run()
+
+
+def test_stateful_session_workflows(api_schema) -> None:
+    """Schemathesis follows the OpenAPI links create → step → delete with real session ids."""
+    base = api_schema.as_state_machine()
+
+    class Workflow(base):  # type: ignore[misc, valid-type]
+        def get_call_kwargs(self, case):
+            return {"headers": {"Authorization": f"Bearer {TOKEN}"}}
+
+        def validate_response(self, response, case, additional_checks=None, **kwargs):
+            case.validate_response(response, excluded_checks=[checks.positive_data_acceptance],
+                                   headers={"Authorization": f"Bearer {TOKEN}"}, transport_kwargs=kwargs or None)
+
+    requests = api_schema.app.state.ffsm.metrics.requests
+    before = requests[("/v1/sessions/{session_id}/step", "POST", 200)]
+    Workflow.run(settings=settings(max_examples=25, stateful_step_count=6, deadline=None,
+                                   suppress_health_check=list(HealthCheck), derandomize=True))
+    # The links were followed: steps of sessions that exist succeeded.
+    assert requests[("/v1/sessions/{session_id}/step", "POST", 200)] > before
