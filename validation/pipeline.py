@@ -200,74 +200,37 @@ class BaselinePolicy:
         return self.rate_policy(np.atleast_2d(observation))
 
 
-class ActiveRowsPolicy:
-    """Wraps a ``PolicyLike`` so that only the rows of runs still going are inferred.
-
-    The runtime's session steps all of its runs; the policy (the expensive part for the APF
-    baseline) then evaluates only ``rows``, the others get zero (their commands are
-    discarded by :class:`RuntimeLoopController`).
-    """
-
-    def __init__(self, inner) -> None:  # noqa: ANN001 - a PolicyLike
-        self.inner = inner
-        self.action_limit = inner.action_limit
-        self.dt = inner.dt
-        self.target_domain = inner.target_domain
-        self.model_id = inner.model_id
-        self.version = inner.version
-        self.rows: np.ndarray | None = None
-
-    def infer(self, observation: np.ndarray) -> np.ndarray:
-        obs = np.atleast_2d(observation)
-        if self.rows is None or obs.shape[0] <= self.rows.size:
-            return np.asarray(self.inner.infer(obs), dtype=float)
-        out = np.zeros((obs.shape[0], 7))
-        if self.rows.size:
-            out[self.rows] = self.inner.infer(obs[self.rows])
-        return out
-
-
 class RuntimeLoopController:
     """The runtime's ``Controller`` and ``ControlSession`` (estimator + policy + safety filter)
     as a :class:`LoopController`.
 
-    A session steps all ``n`` runs together; runs that have ended keep being fed their last
-    measurement and their commands are discarded (the runtime's session has no way to drop
-    a run from its batch); their policy rows are not inferred (:class:`ActiveRowsPolicy`).
+    One session holds all ``n`` runs; each step advances only the runs still going
+    (``ControlSession.step(rows=...)``), so finished runs drop out of the batch.
     """
 
     def __init__(self, runtime_controller, name: str) -> None:  # noqa: ANN001 - runtime.Controller
         self.controller = runtime_controller
         self.name = name
-        pol = runtime_controller.policy
-        self._rows_policy = pol if isinstance(pol, ActiveRowsPolicy) else None
 
     def reset(self, n: int, target_position: np.ndarray, target_direction: np.ndarray) -> None:
         self.n = n
         self.target_position = np.asarray(target_position, float)
         self.target_direction = np.asarray(target_direction, float)
         self.session: Any = None  # runtime.ControlSession, created at the first measurement
-        self._meas = (np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)), np.zeros((n, 7)))
-        self._valid = np.ones(n, dtype=bool)
 
     def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput:
-        r0, q, phi = self._meas
-        r0[idx], q[idx], phi[idx] = measurement.base_position, measurement.base_quaternion_wxyz, \
-            measurement.joint_angles
-        self._valid[:] = False
-        self._valid[idx] = measurement.valid
+        m = measurement
         if self.session is None:
             if idx.size != self.n:
                 raise ValueError("the first step must measure every run")
-            self.session = self.controller.session(PlantState(r0.copy(), q.copy(), phi.copy()),
-                                                   self.target_position, self.target_direction)
-        if self._rows_policy is not None:
-            self._rows_policy.rows = idx
-        res = self.session.step(joint_angles=phi, joint_mask=self._valid.copy(), base_quaternion_wxyz=q,
-                                base_position=r0)
+            self.session = self.controller.session(
+                PlantState(m.base_position.copy(), m.base_quaternion_wxyz.copy(), m.joint_angles.copy()),
+                self.target_position, self.target_direction)
+        res = self.session.step(joint_angles=m.joint_angles, joint_mask=m.valid, base_quaternion_wxyz=m.base_quaternion_wxyz,
+                                base_position=m.base_position, rows=idx)
         rep = res.safety
         intervened = rep.collision_active | rep.joint_limited | rep.stopped | rep.non_finite | rep.backed_off
-        return StepOutput(np.asarray(res.joint_rates)[idx], np.asarray(intervened)[idx])
+        return StepOutput(np.asarray(res.joint_rates), np.asarray(intervened))
 
 
 STACKS = ("auto", "runtime", "standalone")
@@ -307,7 +270,7 @@ def make_controller(name: str, model: str | Path = DEFAULT_MODEL, safety: Safety
         else:
             pol = BaselinePolicy(make_rate_policy(name, model, safety.qdot_max, safety.dt, apf_prediction),
                                  name, safety.qdot_max, safety.dt)
-        ctrl: LoopController = RuntimeLoopController(Controller(ActiveRowsPolicy(pol)), name)
+        ctrl: LoopController = RuntimeLoopController(Controller(pol), name)
     else:
         ctrl = StackController(make_rate_policy(name, model, safety.qdot_max, safety.dt, apf_prediction), name, safety)
     ctrl.stack = "runtime" if use_runtime else "standalone"  # type: ignore[attr-defined]
