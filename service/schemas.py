@@ -48,7 +48,7 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-_EXAMPLE_STATE = {"joint_angles": [0.635, -0.474, -0.423, -0.19, 0.727, -0.072, 0.0],
+_EXAMPLE_STATE: dict[str, Any] = {"joint_angles": [0.635, -0.474, -0.423, -0.19, 0.727, -0.072, 0.0],
                   "base_position": [0.0, 0.0, 1.0], "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}
 
 
