@@ -48,9 +48,14 @@ def serve(args: argparse.Namespace) -> int:
         print(f"ffsm serve: error: {exc}", file=sys.stderr)
         return 2
 
+    import logging
+
     import uvicorn
 
     from service.app import create_app
+
+    level = "DEBUG" if settings.log_level == "trace" else settings.log_level.upper()
+    logging.basicConfig(level=level, format="%(levelname)s:     %(name)s: %(message)s")
 
     app = create_app(settings)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
