@@ -62,10 +62,6 @@ def _dumps(body: dict[str, Any]) -> Response:
     return Response(json.dumps(body, separators=(",", ":")), media_type="application/json")
 
 
-def _state_of(app: FastAPI) -> ServiceState:
-    return app.state.ffsm  # type: ignore[no-any-return]
-
-
 def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | None = None,
                config: RuntimeConfig = RuntimeConfig()) -> FastAPI:
     """The app; ``policy`` (for tests and baselines) replaces loading ``settings.model_path``."""
