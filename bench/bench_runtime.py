@@ -61,7 +61,7 @@ def _timeit(fn, repeat: int, warmup: int = 20) -> dict[str, float]:
         t[i] = clock() - t0
     t /= 1e3
     return {"p50_us": round(float(np.percentile(t, 50)), 1), "p99_us": round(float(np.percentile(t, 99)), 1),
-            "mean_us": round(float(t.mean()), 1), "n": repeat}
+            "mean_us": round(float(t.mean()), 1), "min_us": round(float(t.min()), 1), "n": repeat}
 
 
 def main(repeat: int = 2000) -> dict:
