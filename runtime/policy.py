@@ -291,6 +291,12 @@ class Policy:
         if out.shape != (1, mf.ACTION_DIM):
             raise PolicyLoadError(f"model file {str(self.path)!r}: self-test output has shape {out.shape}, "
                                   f"expected (1, {mf.ACTION_DIM})")
+        if not np.all(np.isfinite(out)):
+            raise PolicyLoadError(f"model file {str(self.path)!r}: self-test output is not finite: {out[0].tolist()}")
+        if np.any(np.abs(out) > self.action_limit * (1 + 1e-5)):
+            raise PolicyLoadError(f"model file {str(self.path)!r}: self-test output {out[0].tolist()} exceeds the "
+                                  f"declared action limit {self.action_limit} rad/s (outputs must be scaled inside "
+                                  "the graph)")
 
     # -- inference --------------------------------------------------------------------------
     def _run(self, obs32: np.ndarray) -> np.ndarray:

@@ -98,3 +98,30 @@ def constant_model(rates: list[float], metadata: dict[str, str] | None = None) -
 def save(model: onnx.ModelProto, path: Path) -> Path:
     path.write_bytes(model.SerializeToString())
     return path
+
+
+def sqrt_model(metadata: dict[str, str] | None = None) -> onnx.ModelProto:
+    """``joint_rates = 0.01 · sqrt(base_position_x)`` in every column: finite for x ≥ 0, NaN for x < 0
+    (a model that breaks only for some inputs, to test the filter's non-finite stop)."""
+    nodes = [
+        helper.make_node("Slice", [mf.INPUT_NAME, "zero", "one", "one"], ["x"]),  # (N, 1): base_position x
+        helper.make_node("Sqrt", ["x"], ["r"]),
+        helper.make_node("Mul", ["r", "gain"], ["g"]),
+        helper.make_node("Add", ["g", "zeros7"], [mf.OUTPUT_NAME]),
+    ]
+    inits = [numpy_helper.from_array(np.array([0], np.int64), "zero"),
+             numpy_helper.from_array(np.array([1], np.int64), "one"),
+             numpy_helper.from_array(np.array(0.01, np.float32), "gain"),
+             numpy_helper.from_array(np.zeros((1, mf.ACTION_DIM), np.float32), "zeros7")]
+    graph = helper.make_graph(
+        nodes, "sqrt_policy",
+        [helper.make_tensor_value_info(mf.INPUT_NAME, TensorProto.FLOAT, ["batch", mf.OBS_DIM])],
+        [helper.make_tensor_value_info(mf.OUTPUT_NAME, TensorProto.FLOAT, ["batch", mf.ACTION_DIM])],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="ffsm-tests")
+    model.ir_version = 8
+    for key, val in (default_metadata() if metadata is None else metadata).items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, val
+    return model

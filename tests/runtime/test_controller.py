@@ -15,7 +15,7 @@ from plant.kinematics import arm_kinematics_B
 from plant.observation import OBS_DIM, build_observation, observation_slices
 from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 from runtime import Controller, Policy, PolicyLike, RuntimeConfig, TargetDomain, TargetOutsideDomain
-from tests.runtime.models import constant_model, save
+from tests.runtime.models import save, sqrt_model
 
 TP, TD = np.array(PAPER_TARGET_POSITION), np.array(PAPER_TARGET_DIRECTION)
 
@@ -89,8 +89,12 @@ def test_measured_base_velocities_replace_the_model_ones(policy: Policy, start_s
 
 
 def test_non_finite_policy_output_stops_the_arm(tmp_path, start_state: PlantState) -> None:
-    policy = Policy(save(constant_model([0.1, float("nan"), 0, 0, 0, 0, 0]), tmp_path / "nan.onnx"))
-    res = Controller(policy).act(start_state)
+    policy = Policy(save(sqrt_model(), tmp_path / "sqrt.onnx"))  # NaN for a negative base x
+    ctl = Controller(policy)
+    assert np.all(ctl.act(start_state).joint_rates == 0.0)  # x = 0: sqrt(0) = 0, finite
+    broken = PlantState(np.array([-0.5, 0.0, 1.0]), start_state.base_quaternion_wxyz, start_state.joint_angles)
+    res = ctl.act(broken)
+    assert np.isnan(res.proposed).all()
     np.testing.assert_array_equal(res.joint_rates, np.zeros(7))
     assert res.row()["safety"]["active"] == ["non_finite", "stop"]
 

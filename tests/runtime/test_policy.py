@@ -12,7 +12,7 @@ import pytest
 
 from plant import model_format as mf
 from runtime import Policy, PolicyLike, PolicyLoadError, TargetDomain, TargetOutsideDomain
-from tests.runtime.models import ACTION_LIMIT, DT, default_metadata, mlp_model, save
+from tests.runtime.models import ACTION_LIMIT, DT, constant_model, default_metadata, mlp_model, save
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "policy.onnx"
 
@@ -125,6 +125,17 @@ def test_wrong_metadata(tmp_path: Path, override: dict, message: str) -> None:
     with pytest.raises(PolicyLoadError, match=message) as info:
         Policy(path)
     assert "meta.onnx" in str(info.value)
+
+
+@pytest.mark.parametrize(("rates", "message"), [
+    ([0.3, 0, 0, 0, 0, 0, 0], r"exceeds the declared action limit 0.15 rad/s"),
+    ([float("nan")] + [0.0] * 6, r"self-test output is not finite"),
+    ([float("inf")] + [0.0] * 6, r"self-test output is not finite"),
+])
+def test_self_test_refuses_outputs_outside_the_contract(tmp_path: Path, rates: list, message: str) -> None:
+    with pytest.raises(PolicyLoadError, match=message) as info:
+        Policy(save(constant_model(rates), tmp_path / "const.onnx"))
+    assert "const.onnx" in str(info.value)
 
 
 def test_load_error_is_a_value_error(tmp_path: Path) -> None:
