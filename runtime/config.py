@@ -57,6 +57,9 @@ class RuntimeConfig:
     # -- controller -----------------------------------------------------------------------
     check_target_domain: bool = True
     """Refuse a target outside the model's declared target domain."""
+    control_dt: float | None = None
+    """The control period of the system the runtime drives, s; if set, a policy whose ``dt``
+    differs (by more than 1e-9 s) is refused when the controller is built."""
 
     def __post_init__(self) -> None:
         checks = {
@@ -69,6 +72,7 @@ class RuntimeConfig:
             "rate_limit": self.rate_limit is None or self.rate_limit > 0,
             "initial_std": self.initial_std is None or self.initial_std > 0,
             "backoff_scales": all(0 < s < 1 for s in self.backoff_scales),
+            "control_dt": self.control_dt is None or self.control_dt > 0,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:

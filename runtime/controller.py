@@ -92,6 +92,9 @@ class Controller:
                    if not hasattr(policy, a)]
         if missing:
             raise TypeError(f"policy: lacks {missing} of the PolicyLike protocol")
+        if config.control_dt is not None and abs(float(policy.dt) - config.control_dt) > 1e-9:
+            raise ValueError(f"policy {policy.model_id}: its dt is {policy.dt} s, the system runs at "
+                             f"control_dt = {config.control_dt} s")
         self.policy = policy
         self.config = config
         self.params = params

@@ -99,6 +99,12 @@ def test_non_finite_policy_output_stops_the_arm(tmp_path, start_state: PlantStat
     assert res.row()["safety"]["active"] == ["non_finite", "stop"]
 
 
+def test_controller_refuses_a_policy_for_another_control_period(policy: Policy) -> None:
+    Controller(policy, RuntimeConfig(control_dt=0.03))
+    with pytest.raises(ValueError, match=r"its dt is 0.03 s, the system runs at control_dt = 0.05 s"):
+        Controller(policy, RuntimeConfig(control_dt=0.05))
+
+
 def test_controller_refuses_an_object_without_the_protocol() -> None:
     with pytest.raises(TypeError, match=r"lacks \['action_limit', 'dt'"):
         Controller(type("P", (), {"infer": lambda self, o: o})())
