@@ -58,7 +58,7 @@ def export_actor(actor: Actor, path: str | Path, cfg: TrainConfig | None = None,
     meta = {
         mf.KEY_FORMAT_VERSION: mf.FORMAT_VERSION,
         mf.KEY_OBSERVATION_LAYOUT: mf.layout_json(),
-        mf.KEY_ACTION_LIMIT: repr(float(actor.action_limit)),
+        mf.KEY_ACTION_LIMIT: repr(float(env_cfg.qdot_max)),  # the env's limit, not its float32 copy
         mf.KEY_DT: repr(float(env_cfg.dt)),
         mf.KEY_TARGET_DOMAIN: json.dumps(mf.single_target_domain(env_cfg.target_position, env_cfg.target_direction)),
         mf.KEY_TRAINING_CONFIG: cfg.to_json() if cfg is not None else "{}",
