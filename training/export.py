@@ -55,6 +55,14 @@ def export_actor(actor: Actor, path: str | Path, cfg: TrainConfig | None = None,
         dynamic_shapes={"observation": {0: batch}}, opset_version=OPSET, external_data=False, verbose=False,
     )
     proto = onnx_program.model_proto
+    # The exporter annotates nodes with source locations (absolute paths of this machine):
+    # they say nothing about the model, so they do not ship.
+    for node in proto.graph.node:
+        del node.metadata_props[:]
+    for value in list(proto.graph.value_info) + list(proto.graph.input) + list(proto.graph.output):
+        del value.metadata_props[:]
+    for init in proto.graph.initializer:
+        del init.metadata_props[:]
     meta = {
         mf.KEY_FORMAT_VERSION: mf.FORMAT_VERSION,
         mf.KEY_OBSERVATION_LAYOUT: mf.layout_json(),
