@@ -126,6 +126,9 @@ def test_export_is_one_file_with_metadata(tmp_path):
     for key in mf.REQUIRED_KEYS + (mf.KEY_TRAINING_CONFIG, mf.KEY_GIT_COMMIT, mf.KEY_EVALUATION, mf.KEY_MODEL_VERSION):
         assert key in meta
     assert json.loads(meta[mf.KEY_TRAINING_CONFIG])["preset"] == "fast"
+    # No source locations of the exporting machine travel with the model.
+    assert all(len(node.metadata_props) == 0 for node in model.graph.node)
+    assert b"training/networks.py" not in path.read_bytes()
     dim = model.graph.input[0].type.tensor_type.shape.dim
     assert dim[0].dim_param and dim[1].dim_value == OBS_DIM
 
