@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from plant.collision import min_link_distance
+from plant.controllers import DLSConfig
 from plant.dynamics import PlantState, kinematics, step
 from plant.kinematics import arm_kinematics_B, check_array
 from plant.observation import OBS_DIM, build_observation
@@ -227,7 +228,7 @@ class ManipulatorBatch:
         self._kin = kinematics(self.state, self.params, self._arm)
         self.obs, self.derived = build_observation(
             self.state, self._kin, self.last_action, self.target_position, self.target_direction,
-            self.config.reward_params,
+            self.config.reward_params, DLSConfig(qdot_max=self.config.qdot_max),
         )
 
 

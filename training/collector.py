@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from plant.batch import EnvConfig, ManipulatorBatch
-from plant.controllers import DLSConfig, barrier_project, dls_rates
+from plant.controllers import barrier_project
 from plant.dynamics import PlantState
 
 
@@ -13,7 +13,7 @@ def teacher_action(env: ManipulatorBatch, kind: str) -> np.ndarray:
     """The demonstrator's rates at the env's current states, ``(N, 7)``."""
     if kind == "none":
         return np.zeros((env.num_envs, 7))
-    qd = dls_rates(env.kin, env.target_position, env.target_direction, DLSConfig(qdot_max=env.config.qdot_max))
+    qd = env.derived["dls_rates"]  # the observation builder's DLS command at the env's rate limit
     if kind == "dls-barrier":
         qd, _, _ = barrier_project(qd, env.kin, gamma=1.0, d_safe=0.12, dt=env.config.dt)
         qd = np.clip(qd, -env.config.qdot_max, env.config.qdot_max)

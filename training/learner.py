@@ -98,9 +98,11 @@ class Learner:
         return float(loss.detach()), float(bc.detach())
 
     @torch.no_grad()
-    def soft_update(self) -> None:
+    def soft_update(self, actor: bool = True) -> None:
+        """Polyak-average the targets toward the online networks (critics only with ``actor=False``)."""
         tau = self.cfg.tau
-        pairs = [(self.actor, self.actor_target), (self.qf1, self.qf1_target)]
+        pairs = [(self.actor, self.actor_target)] if actor else []
+        pairs.append((self.qf1, self.qf1_target))
         if self.cfg.twin_critics:
             pairs.append((self.qf2, self.qf2_target))
         for net, tgt in pairs:

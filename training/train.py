@@ -90,17 +90,8 @@ class Trainer:
         self.learner.actor_target.load_state_dict(self.learner.actor.state_dict())
         for _ in range(c.pretrain_critic_updates):
             self.learner.critic_update(self.buffer.sample(c.batch_size, self.rng), self.torch_gen)
-            with torch.no_grad():
-                for net, tgt in self._critic_pairs():
-                    for p, pt in zip(net.parameters(), tgt.parameters(), strict=True):
-                        pt.mul_(1.0 - c.tau).add_(p, alpha=c.tau)
+            self.learner.soft_update(actor=False)
         self.pretrained = True
-
-    def _critic_pairs(self) -> list:
-        pairs = [(self.learner.qf1, self.learner.qf1_target)]
-        if self.cfg.twin_critics:
-            pairs.append((self.learner.qf2, self.learner.qf2_target))
-        return pairs
 
     def evaluate(self) -> dict:
         actor = self.learner.actor
