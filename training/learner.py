@@ -1,9 +1,11 @@
 """The DDPG learner, with TD3's three changes as switches and a behaviour-cloning term.
 
-Paper names: ``actor`` μ(s|θ^μ), ``actor_target`` μ'(s|θ^μ'), ``qf1`` Q(s,a|θ^Q),
-``qf1_target`` Q'(s,a|θ^Q'); the label is ``next_q_value = r + γ (1 - done) Q'(s', μ'(s'))``.
-TD3 switches: ``twin_critics`` (``qf2``), ``target_policy_noise``, ``policy_delay``.
-The actor loss is ``-Q(s, μ(s)) / mean|Q|  +  β ‖μ(s) - a_teacher(s)‖² / qdot_max²``
+Paper names: ``actor`` μ(s|θ^μ), ``actor_target`` μ'(s|θ^μ'), ``critics[i]`` Q_i(s,a|θ^Q),
+``critic_targets[i]`` Q'_i(s,a|θ^Q'); the label is
+``next_q_value = r + γ (1 - done) min_i Q'_i(s', ã')`` with ``ã' = μ'(s')`` (DDPG) or the
+smoothed target action (TD3). TD3 switches: ``twin_critics`` (two critics in the ensemble
+instead of one), ``target_policy_noise``, ``policy_delay``.
+The actor loss is ``-Q_1(s, μ(s)) / mean|Q_1|  +  β ‖μ(s) - a_teacher(s)‖² / qdot_max²``
 (TD3+BC's normalisation); β = 0 is plain DDPG / TD3.
 """
 
@@ -11,85 +13,116 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from training.config import TrainConfig
 from training.networks import Actor, Critic
 from training.replay import Batch
 
 
-@dataclass
+@dataclass(frozen=True)
 class UpdateStats:
+    """What one :meth:`Learner.update` measured on its minibatch (the trainer logs their means)."""
+
     critic_loss: float
-    actor_loss: float | None
+    """Σ over the critics of the mean squared TD error."""
     q_mean: float
-    bc_loss: float | None
+    """Mean of Q_1(s, a) over the minibatch (replayed actions, before the update)."""
+    actor_loss: float | None = None
+    """The actor loss ``-λ Q_1(s, μ(s)) + β·bc``; ``None`` on steps without an actor update."""
+    bc_loss: float | None = None
+    """The behaviour-cloning term ``mean ‖μ(s) - a_teacher‖² / qdot_max²`` (before β); ``None`` likewise."""
 
 
 class Learner:
+    """Actor, critic ensemble, their targets and optimisers; one method per update rule.
+
+    :param cfg: the run's hyperparameters; the learner reads ``hidden``, ``obs_clip``,
+        ``critic_layer_norm``, ``actor_lr``, ``critic_lr``, ``twin_critics``, ``gamma``, ``tau``,
+        ``target_policy_noise``, ``target_noise_clip``, ``policy_delay`` and ``actor_q_weight``.
+    :param obs_dim: observation size (``plant.observation.OBS_DIM``).
+    :param act_dim: action size (``plant.params.N_JOINTS``).
+    :param action_limit: the joint-rate limit ``qdot_max`` in rad/s: the actor's output scale,
+        the unit of the exploration and smoothing noise, and the critics' action scale.
+
+    Attributes: ``actor`` and ``actor_target`` (:class:`~training.networks.Actor`, the online
+    actor's normaliser is the one both critics see); ``critics`` and ``critic_targets``
+    (``nn.ModuleList`` of one critic, or two with ``twin_critics``; index 0 is the one the actor
+    climbs); ``actor_opt`` (Adam on the actor's MLP, not its frozen normaliser) and
+    ``critic_opt`` (Adam on every critic); ``num_updates`` (calls of :meth:`update` so far,
+    which sets the policy-delay phase).
+    """
+
     def __init__(self, cfg: TrainConfig, obs_dim: int, act_dim: int, action_limit: float) -> None:
         self.cfg = cfg
         self.action_limit = float(action_limit)
         self.actor = Actor(obs_dim, act_dim, cfg.hidden, action_limit, cfg.obs_clip)
         self.actor_target = copy.deepcopy(self.actor)
-        self.qf1 = Critic(obs_dim, act_dim, cfg.hidden, cfg.critic_layer_norm)
-        self.qf1_target = copy.deepcopy(self.qf1)
-        critic_params = list(self.qf1.parameters())
-        if cfg.twin_critics:
-            self.qf2 = Critic(obs_dim, act_dim, cfg.hidden, cfg.critic_layer_norm)
-            self.qf2_target = copy.deepcopy(self.qf2)
-            critic_params += list(self.qf2.parameters())
+        n_critics = 2 if cfg.twin_critics else 1
+        self.critics = nn.ModuleList(Critic(obs_dim, act_dim, cfg.hidden, cfg.critic_layer_norm)
+                                     for _ in range(n_critics))
+        self.critic_targets = copy.deepcopy(self.critics)
         self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.critic_lr)
+        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=cfg.critic_lr)
         self.num_updates = 0
 
     # -- helpers -----------------------------------------------------------------------
     def _norm(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor.normalizer(obs)
 
-    def _q(self, obs_n: torch.Tensor, act: torch.Tensor, target: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def _q_values(self, critics: nn.ModuleList, obs_n: torch.Tensor, act: torch.Tensor) -> list[torch.Tensor]:
+        """Q_i(s, a) of every critic of ``critics``, each ``(B,)``; ``act`` in rad/s."""
         a = act / self.action_limit
-        q1 = (self.qf1_target if target else self.qf1)(obs_n, a)
-        q2 = None
-        if self.cfg.twin_critics:
-            q2 = (self.qf2_target if target else self.qf2)(obs_n, a)
-        return q1, q2
+        return [q(obs_n, a) for q in critics]
 
     def sync_normalizer(self) -> None:
         """Copy the actor's (frozen) normaliser into its target."""
         self.actor_target.normalizer.load_state_dict(self.actor.normalizer.state_dict())
 
+    def target_action(self, next_obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """μ'(s'), with TD3's smoothing: ``clip(μ'(s') + clip(σε, ±c)·qdot_max, ±qdot_max)``, ε ~ N(0, 1)."""
+        cfg = self.cfg
+        next_a = self.actor_target(next_obs)
+        if cfg.target_policy_noise > 0:
+            noise = torch.randn(next_a.shape, generator=generator) * cfg.target_policy_noise
+            noise = noise.clamp(-cfg.target_noise_clip, cfg.target_noise_clip) * self.action_limit
+            next_a = (next_a + noise).clamp(-self.action_limit, self.action_limit)
+        return next_a
+
+    @torch.no_grad()
+    def td_target(self, b: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The critics' label ``r + γ (1 - done) min_i Q'_i(s', ã')``, ``(B,)``."""
+        next_a = self.target_action(b.next_obs, generator)
+        q_next = self._q_values(self.critic_targets, self._norm(b.next_obs), next_a)
+        q_t = torch.stack(q_next).min(0).values
+        return b.reward + self.cfg.gamma * (1.0 - b.done) * q_t
+
     # -- updates -----------------------------------------------------------------------
     def critic_update(self, b: Batch, generator: torch.Generator | None = None) -> tuple[float, float]:
-        cfg = self.cfg
-        with torch.no_grad():
-            next_n = self._norm(b.next_obs)
-            next_a = self.actor_target(b.next_obs)
-            if cfg.target_policy_noise > 0:
-                noise = torch.randn(next_a.shape, generator=generator) * cfg.target_policy_noise
-                noise = noise.clamp(-cfg.target_noise_clip, cfg.target_noise_clip) * self.action_limit
-                next_a = (next_a + noise).clamp(-self.action_limit, self.action_limit)
-            q1_t, q2_t = self._q(next_n, next_a, target=True)
-            q_t = torch.minimum(q1_t, q2_t) if q2_t is not None else q1_t
-            next_q_value = b.reward + cfg.gamma * (1.0 - b.done) * q_t
-        obs_n = self._norm(b.obs)
-        q1, q2 = self._q(obs_n, b.action)
-        loss = F.mse_loss(q1, next_q_value)
-        if q2 is not None:
-            loss = loss + F.mse_loss(q2, next_q_value)
+        """One Adam step of every critic toward :meth:`td_target`; returns (loss, mean Q_1(s, a))."""
+        next_q_value = self.td_target(b, generator)
+        qs = self._q_values(self.critics, self._norm(b.obs), b.action)
+        loss = sum((F.mse_loss(q, next_q_value) for q in qs[1:]), F.mse_loss(qs[0], next_q_value))
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()
-        return float(loss.detach()), float(q1.detach().mean())
+        return float(loss.detach()), float(qs[0].detach().mean())
 
     def actor_update(self, b: Batch, bc_weight: float, rl: bool = True) -> tuple[float, float]:
+        """One Adam step of the actor on ``-λ Q_1(s, μ(s)) + β·bc`` (``rl=False``: on ``β·bc`` alone).
+
+        λ = 1 / mean|Q_1(s, μ(s))| is a constant of the step (no gradient flows through it);
+        bc = mean over the batch of ``‖μ(s) - a_teacher‖² / qdot_max²``. Returns (loss, bc).
+        """
         pi = self.actor(b.obs)
         bc = ((pi - b.teacher_action) / self.action_limit).pow(2).sum(-1).mean()
         loss = bc_weight * bc
         if rl and self.cfg.actor_q_weight > 0:
-            q1, _ = self._q(self._norm(b.obs), pi)
+            q1 = self.critics[0](self._norm(b.obs), pi / self.action_limit)
             lam = 1.0 / q1.abs().mean().detach().clamp_min(1e-6)
             loss = loss - self.cfg.actor_q_weight * lam * q1.mean()
         self.actor_opt.zero_grad(set_to_none=True)
@@ -101,43 +134,39 @@ class Learner:
     def soft_update(self, actor: bool = True) -> None:
         """Polyak-average the targets toward the online networks (critics only with ``actor=False``)."""
         tau = self.cfg.tau
-        pairs = [(self.actor, self.actor_target)] if actor else []
-        pairs.append((self.qf1, self.qf1_target))
-        if self.cfg.twin_critics:
-            pairs.append((self.qf2, self.qf2_target))
+        pairs: list[tuple[nn.Module, nn.Module]] = [(self.actor, self.actor_target)] if actor else []
+        pairs += zip(self.critics, self.critic_targets, strict=True)
         for net, tgt in pairs:
             for p, pt in zip(net.parameters(), tgt.parameters(), strict=True):
                 pt.mul_(1.0 - tau).add_(p, alpha=tau)
 
     def update(self, b: Batch, bc_weight: float, generator: torch.Generator | None = None) -> UpdateStats:
         """One learner step: a critic update; every ``policy_delay`` steps an actor and target update."""
-        closs, qm = self.critic_update(b, generator)
+        critic_loss, q_mean = self.critic_update(b, generator)
         self.num_updates += 1
-        aloss = bcl = None
-        if self.num_updates % self.cfg.policy_delay == 0:
-            aloss, bcl = self.actor_update(b, bc_weight)
-            self.soft_update()
-        return UpdateStats(closs, aloss, qm, bcl)
+        if self.num_updates % self.cfg.policy_delay != 0:
+            return UpdateStats(critic_loss, q_mean)
+        actor_loss, bc_loss = self.actor_update(b, bc_weight)
+        self.soft_update()
+        return UpdateStats(critic_loss, q_mean, actor_loss, bc_loss)
 
     # -- persistence ---------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        d = {"actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
-             "qf1": self.qf1.state_dict(), "qf1_target": self.qf1_target.state_dict(),
-             "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-             "num_updates": self.num_updates}
-        if self.cfg.twin_critics:
-            d["qf2"] = self.qf2.state_dict()
-            d["qf2_target"] = self.qf2_target.state_dict()
+    def state_dict(self) -> dict[str, Any]:
+        """Networks, optimisers and ``num_updates``; critic i is saved as ``qf{i}`` / ``qf{i}_target``."""
+        d: dict[str, Any] = {"actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
+                             "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+                             "num_updates": self.num_updates}
+        for i, (q, q_target) in enumerate(zip(self.critics, self.critic_targets, strict=True), start=1):
+            d[f"qf{i}"] = q.state_dict()
+            d[f"qf{i}_target"] = q_target.state_dict()
         return d
 
-    def load_state_dict(self, d: dict) -> None:
+    def load_state_dict(self, d: dict[str, Any]) -> None:
         self.actor.load_state_dict(d["actor"])
         self.actor_target.load_state_dict(d["actor_target"])
-        self.qf1.load_state_dict(d["qf1"])
-        self.qf1_target.load_state_dict(d["qf1_target"])
-        if self.cfg.twin_critics:
-            self.qf2.load_state_dict(d["qf2"])
-            self.qf2_target.load_state_dict(d["qf2_target"])
+        for i, (q, q_target) in enumerate(zip(self.critics, self.critic_targets, strict=True), start=1):
+            q.load_state_dict(d[f"qf{i}"])
+            q_target.load_state_dict(d[f"qf{i}_target"])
         self.actor_opt.load_state_dict(d["actor_opt"])
         self.critic_opt.load_state_dict(d["critic_opt"])
         self.num_updates = int(d["num_updates"])

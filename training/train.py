@@ -3,7 +3,9 @@
 A run folder holds ``config.json``, ``episodes.jsonl`` (one line per finished training
 episode), ``eval.jsonl`` (the periodic held-out evaluations), ``checkpoint.pt`` +
 ``replay.npz`` (the latest state, to resume exactly) and ``best_actor.pt`` (the actor
-with the best held-out success so far, which is what gets exported).
+with the best held-out success so far, which is what gets exported). Each ``eval.jsonl``
+line also carries the means of the learner's :class:`~training.learner.UpdateStats` over the
+updates since the previous line (``critic_loss``, ``q_mean``, ``actor_loss``, ``bc_loss``).
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -19,13 +21,48 @@ import torch
 
 from plant.batch import EnvConfig
 from plant.observation import OBS_DIM
+from plant.params import N_JOINTS
 from training.collector import Collector
 from training.config import TrainConfig
 from training.evaluate import held_out_starts, run_episodes
-from training.learner import Learner
+from training.learner import Learner, UpdateStats
 from training.replay import ReplayBuffer
 
-ACT_DIM = 7
+_STAT_NAMES = tuple(f.name for f in fields(UpdateStats))
+
+
+class UpdateMeans:
+    """Running means of the learner's :class:`UpdateStats` since the last :meth:`pop`
+    (a ``None`` field, an update without an actor step, is left out of that field's mean)."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+        self.reset()
+
+    def reset(self) -> None:
+        self.sums = dict.fromkeys(_STAT_NAMES, 0.0)
+        self.counts = dict.fromkeys(_STAT_NAMES, 0)
+
+    def add(self, stats: UpdateStats) -> None:
+        for name in _STAT_NAMES:
+            value = getattr(stats, name)
+            if value is not None:
+                self.sums[name] += value
+                self.counts[name] += 1
+
+    def pop(self) -> dict[str, float | None]:
+        """The means (``None`` for a field with no value yet), and start again."""
+        means = {k: (self.sums[k] / self.counts[k] if self.counts[k] else None) for k in _STAT_NAMES}
+        self.reset()
+        return means
+
+    def state_dict(self) -> dict[str, dict]:
+        return {"sums": dict(self.sums), "counts": dict(self.counts)}
+
+    def load_state_dict(self, d: dict[str, dict]) -> None:
+        self.sums.update(d["sums"])
+        self.counts.update(d["counts"])
 
 
 def env_config(cfg: TrainConfig) -> EnvConfig:
@@ -34,6 +71,20 @@ def env_config(cfg: TrainConfig) -> EnvConfig:
 
 
 class Trainer:
+    """One training run: the batched collector, the learner, the replay buffer, the schedule.
+
+    :param cfg: the run's settings (saved as ``config.json`` and in every checkpoint).
+    :param out_dir: the run folder (created if missing); see the module docstring for its files.
+
+    :meth:`iteration` is one batched env step plus the updates it pays for; :meth:`run` loops
+    it until :meth:`stop_reason`, evaluating and checkpointing on the way; :meth:`save` /
+    :meth:`load` checkpoint everything, random generators included, so that a resumed run
+    continues exactly. Counters: ``env_steps`` (summed over the envs), ``episodes``
+    (finished training episodes), ``wall_used`` (s, all sessions), ``best_success`` /
+    ``best_collision`` (of the best held-out evaluation so far), ``pretrained`` (the warm-up
+    and behaviour-cloning pretraining are done), ``update_credit`` (fractional updates owed).
+    """
+
     def __init__(self, cfg: TrainConfig, out_dir: str | Path) -> None:
         self.cfg = cfg
         self.out = Path(out_dir)
@@ -42,8 +93,8 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.env_cfg = env_config(cfg)
         self.collector = Collector(cfg.num_envs, self.env_cfg, seed=cfg.seed, teacher=cfg.teacher)
-        self.learner = Learner(cfg, OBS_DIM, ACT_DIM, self.env_cfg.qdot_max)
-        self.buffer = ReplayBuffer(cfg.buffer_size, OBS_DIM, ACT_DIM)
+        self.learner = Learner(cfg, OBS_DIM, N_JOINTS, self.env_cfg.qdot_max)
+        self.buffer = ReplayBuffer(cfg.buffer_size, OBS_DIM, N_JOINTS)
         self.rng = np.random.default_rng(cfg.seed + 1)
         self.torch_gen = torch.Generator().manual_seed(cfg.seed + 2)
         self.env_steps = 0
@@ -54,6 +105,7 @@ class Trainer:
         self.best_success = -1.0
         self.best_collision = 1.0
         self.recent: list[dict] = []
+        self.update_means = UpdateMeans()
         self.last_eval_step = 0
         self.last_ckpt_step = 0
         self.eval_starts = held_out_starts(cfg.eval_episodes, cfg.eval_seed, self.env_cfg)
@@ -71,11 +123,11 @@ class Trainer:
         lim = self.env_cfg.qdot_max
         n = obs.shape[0]
         if self.buffer.size < c.learning_starts and not self.pretrained:
-            base = teacher if (c.warmup_policy == "teacher" and c.teacher != "none") else self.rng.uniform(-lim, lim, (n, ACT_DIM))
+            base = teacher if (c.warmup_policy == "teacher" and c.teacher != "none") else self.rng.uniform(-lim, lim, (n, N_JOINTS))
         else:
             with torch.no_grad():
                 base = self.learner.actor(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(float)
-        noise = self.rng.normal(0.0, c.exploration_noise * lim, size=(n, ACT_DIM))
+        noise = self.rng.normal(0.0, c.exploration_noise * lim, size=(n, N_JOINTS))
         return np.clip(base + noise, -lim, lim)
 
     # -- phases --------------------------------------------------------------------------
@@ -102,7 +154,7 @@ class Trainer:
 
         res = run_episodes(policy, self.eval_starts, self.env_cfg, self.cfg.eval_max_steps)
         rec = {"env_steps": self.env_steps, "episodes": self.episodes, "wall_s": round(self.wall_used, 1),
-               "updates": self.learner.num_updates, **res.summary()}
+               "updates": self.learner.num_updates, **res.summary(), **self.update_means.pop()}
         with open(self.out / "eval.jsonl", "a") as f:
             f.write(json.dumps(rec) + "\n")
         better = (res.success_rate > self.best_success) or (
@@ -138,7 +190,8 @@ class Trainer:
             self.update_credit += c.updates_per_step * c.num_envs
             beta = self.bc_weight()
             while self.update_credit >= 1.0:
-                self.learner.update(self.buffer.sample(c.batch_size, self.rng), beta, self.torch_gen)
+                self.update_means.add(self.learner.update(self.buffer.sample(c.batch_size, self.rng), beta,
+                                                          self.torch_gen))
                 self.update_credit -= 1.0
         return finished
 
@@ -196,7 +249,7 @@ class Trainer:
                          "pretrained": self.pretrained, "wall_used": self.wall_used, "best_success": self.best_success,
                          "best_collision": self.best_collision, "last_eval_step": self.last_eval_step,
                          "last_ckpt_step": self.last_ckpt_step},
-            "recent": self.recent,
+            "recent": self.recent, "update_means": self.update_means.state_dict(),
         }
         tmp = self.out / "checkpoint.pt.tmp"
         torch.save(state, tmp)
@@ -219,6 +272,7 @@ class Trainer:
         for k, v in state["counters"].items():
             setattr(self, k, v)
         self.recent = state["recent"]
+        self.update_means.load_state_dict(state["update_means"])
         with np.load(self.out / "replay.npz") as z:
             self.buffer.load_state_dict({k: z[k] for k in z.files})
 

@@ -39,6 +39,11 @@ def test_smoke_training_both_rewards(tmp_path, reward):
     assert rows and {"return", "success", "self_collision", "final_d_et", "final_a_et_deg", "steps"} <= set(rows[0])
     evals = (tmp_path / reward / "eval.jsonl").read_text().splitlines()
     assert len(evals) >= 1 and "success_rate" in json.loads(evals[0])
+    # The learner's statistics since the previous evaluation travel with each evaluation.
+    last = json.loads(evals[-1])
+    for key in ("critic_loss", "q_mean", "actor_loss", "bc_loss"):
+        assert np.isfinite(last[key]), key
+    assert last["critic_loss"] >= 0 and last["bc_loss"] >= 0
     assert (tmp_path / reward / "best_actor.pt").exists()
 
 
@@ -62,7 +67,9 @@ def test_paper_preset_is_the_papers_settings():
 
 
 def _params(tr):
-    return torch.cat([p.detach().flatten() for p in list(tr.learner.actor.parameters()) + list(tr.learner.qf1.parameters())])
+    ln = tr.learner
+    nets = (ln.actor, ln.actor_target, ln.critics, ln.critic_targets)
+    return torch.cat([p.detach().flatten() for net in nets for p in net.parameters()])
 
 
 def test_resume_gives_the_same_next_update(tmp_path):
@@ -79,6 +86,7 @@ def test_resume_gives_the_same_next_update(tmp_path):
         b.iteration()
     assert a.learner.num_updates == b.learner.num_updates
     assert torch.equal(_params(a), _params(b))
+    assert a.update_means.pop() == b.update_means.pop()
     np.testing.assert_array_equal(a.collector.obs, b.collector.obs)
 
 
