@@ -12,7 +12,8 @@ from plant.batch import EnvConfig, ManipulatorBatch, full_joint_angles, sample_s
 from plant.params import PAPER_START_FIG13, PAPER_START_MONTECARLO, PAPER_START_TEST_1, PAPER_START_TEST_2
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
-"""float32 observations ``(N, 52)`` → joint rates ``(N, 7)`` rad/s."""
+"""float32 observations ``(N, OBS_DIM)`` (:data:`plant.observation.OBS_DIM`, the layout of
+:func:`plant.observation.build_observation`) → joint rates ``(N, 7)`` rad/s."""
 
 PAPER_STARTS = {
     "table3_test1": PAPER_START_TEST_1,
@@ -22,19 +23,32 @@ PAPER_STARTS = {
 }
 
 
-@dataclass
+@dataclass(frozen=True)
 class EvalResult:
+    """The outcome of :func:`run_episodes`: one deterministic episode per start."""
+
     episodes: int
+    """Number of episodes (= starts)."""
     success_rate: float
+    """Fraction that reached the success criterion before colliding or timing out."""
     collision_rate: float
+    """Fraction that ended in self-collision without success."""
     timeout_rate: float
+    """Fraction that did neither within the step cap."""
     median_time_to_success_s: float | None
+    """Median simulated time to success over the successful episodes, s (``None``: none succeeded)."""
     mean_final_d_et: float
+    """Mean tip-to-target distance at the end of each episode, m."""
     records: list[dict]
+    """One dict per episode: start, success, self_collision, steps, time_s, final_d_et,
+    final_a_et_deg, min_link_distance."""
+    wall_s: float
+    """Wall time of the whole batched rollout, s (machine-dependent)."""
 
     def summary(self) -> dict:
+        """The rates and means, without the per-episode records and the wall time."""
         d = asdict(self)
-        d.pop("records")
+        del d["records"], d["wall_s"]
         return d
 
 
@@ -95,7 +109,7 @@ def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvC
         for i in range(n)
     ]
     t_succ = steps[success] * dt
-    res = EvalResult(
+    return EvalResult(
         episodes=n,
         success_rate=float(success.mean()),
         collision_rate=float(collision.mean()),
@@ -103,9 +117,8 @@ def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvC
         median_time_to_success_s=float(np.median(t_succ)) if success.any() else None,
         mean_final_d_et=float(final_d.mean()),
         records=records,
+        wall_s=wall,
     )
-    res.wall_s = wall  # type: ignore[attr-defined]
-    return res
 
 
 def paper_configurations(policy: PolicyFn, env_cfg: EnvConfig = EnvConfig()) -> dict[str, dict]:

@@ -1,49 +1,36 @@
-"""``ffsm evaluate``: an ONNX policy, run by onnxruntime on the env, without safety filter."""
+"""``ffsm evaluate``: an ONNX policy, loaded and checked by :class:`runtime.Policy`, run on the
+env through :meth:`runtime.Policy.infer` alone (no estimator, no safety filter)."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-import numpy as np
-
 from plant.batch import EnvConfig
+from runtime import Policy
 from training.evaluate import held_out_starts, paper_configurations, run_episodes
 
 
-def onnx_policy(model: str | Path):  # noqa: ANN201 - a PolicyFn
-    import onnxruntime as ort
-
-    if not Path(model).is_file():
-        raise FileNotFoundError(f"{model}: no such model file")
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    sess = ort.InferenceSession(str(model), opts, providers=["CPUExecutionProvider"])
-    name = sess.get_inputs()[0].name
-
-    def policy(obs: np.ndarray) -> np.ndarray:
-        return sess.run(None, {name: np.ascontiguousarray(obs, dtype=np.float32)})[0]
-
-    return policy
+def _print_table(head: tuple[str, ...], rows: list[tuple[str, ...]]) -> None:
+    widths = [max(len(x) for x in col) for col in zip(head, *rows, strict=True)]
+    for row in (head, tuple("-" * w for w in widths), *rows):
+        print("  ".join(x.ljust(w) for x, w in zip(row, widths, strict=True)))
 
 
 def evaluate_model(model: str, episodes: int, seed: int, json_path: str | None, max_steps: int = 8000) -> int:
-    policy = onnx_policy(model)
-    env_cfg = EnvConfig()
+    """Run ``model`` on ``episodes`` held-out random starts and on the paper's starts; print a
+    table and, with ``json_path``, write the summary and every episode's record there."""
+    policy = Policy(model)
+    env_cfg = EnvConfig(dt=policy.dt, qdot_max=policy.action_limit)
     starts = held_out_starts(episodes, seed, env_cfg)
-    res = run_episodes(policy, starts, env_cfg, max_steps, progress=True)
-    paper = paper_configurations(policy, env_cfg)
+    res = run_episodes(policy.infer, starts, env_cfg, max_steps, progress=True)
+    paper = paper_configurations(policy.infer, env_cfg)
     rows = [("random starts", f"{res.episodes}", f"{res.success_rate:.1%}", f"{res.collision_rate:.1%}",
              f"{res.median_time_to_success_s or float('nan'):.1f}")]
-    for k, r in paper.items():
-        rows.append((k, "1", "yes" if r["success"] else "no", "yes" if r["self_collision"] else "no", f"{r['time_s']:.1f}"))
-    head = ("scenario", "episodes", "success", "self-collision", "time to converge (median) s")
-    widths = [max(len(str(x)) for x in col) for col in zip(head, *rows, strict=True)]
-    line = lambda r: "  ".join(str(x).ljust(w) for x, w in zip(r, widths, strict=True))  # noqa: E731
-    print(line(head))
-    print(line(tuple("-" * w for w in widths)))
-    for r in rows:
-        print(line(r))
+    for name, rec in paper.items():
+        rows.append((name, "1", "yes" if rec["success"] else "no", "yes" if rec["self_collision"] else "no",
+                     f"{rec['time_s']:.1f}"))
+    _print_table(("scenario", "episodes", "success", "self-collision", "time to converge (median) s"), rows)
     if json_path:
         out = {"model": model, "seed": seed, "max_steps": max_steps, **res.summary(), "wall_s": res.wall_s,
                "paper_configurations": paper, "records": res.records}
