@@ -4,24 +4,71 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+import types
+import typing
+from dataclasses import fields
+from typing import Any
+
+# Spellings kept from before the flags were generated from TrainConfig.
+_ALIASES = {"wall_time_s": ("--wall-time",)}
+
+
+def _optional(kind: type) -> typing.Callable[[str], Any]:
+    def parse(text: str) -> Any:
+        return None if text.lower() == "none" else kind(text)
+
+    parse.__name__ = f"{kind.__name__} or none"
+    return parse
+
+
+def add_config_flags(p: argparse.ArgumentParser) -> None:
+    """One ``--<field>`` per :class:`~training.config.TrainConfig` field (``preset`` excepted: that
+    is ``--preset``), typed from its annotation, with its docstring as help (CleanRL/tyro style).
+    Every flag defaults to "not given", so that the preset's value stands unless it is given."""
+    from training.config import TrainConfig, field_docs
+
+    docs = field_docs(TrainConfig)
+    hints = typing.get_type_hints(TrainConfig)
+    group = p.add_argument_group("training config (defaults: the preset's values)")
+    for f in fields(TrainConfig):
+        if f.name == "preset":
+            continue
+        kind = hints[f.name]
+        kw: dict[str, Any] = {"dest": f.name, "default": argparse.SUPPRESS,
+                              "help": docs[f.name].replace("%", "%%")}
+        if kind is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif isinstance(kind, types.UnionType) and type(None) in typing.get_args(kind):
+            (inner,) = (a for a in typing.get_args(kind) if a is not type(None))
+            kw.update(type=_optional(inner), metavar=inner.__name__.upper())
+        else:
+            kw["type"] = kind
+            if "choices" in f.metadata:
+                kw["choices"] = f.metadata["choices"]
+            else:
+                kw["metavar"] = kind.__name__.upper()
+        group.add_argument(f"--{f.name.replace('_', '-')}", *_ALIASES.get(f.name, ()), **kw)
+
+
+def config_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The TrainConfig fields given on the command line: the ``--<field>`` flags, then ``--set``."""
+    from training.config import TrainConfig
+
+    given = vars(args)
+    overrides = {f.name: given[f.name] for f in fields(TrainConfig) if f.name != "preset" and f.name in given}
+    for item in args.set or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set: expected FIELD=JSON, got {item!r}")
+        overrides[key] = json.loads(value)
+    return overrides
 
 
 def _train(args: argparse.Namespace) -> int:
     from training.config import preset
     from training.train import train
 
-    overrides = {"reward": args.reward}
-    if args.seed is not None:
-        overrides["seed"] = args.seed
-    if args.wall_time is not None:
-        overrides["wall_time_s"] = args.wall_time
-    if args.total_steps is not None:
-        overrides["total_steps"] = args.total_steps
-    for item in args.set or []:
-        key, _, value = item.partition("=")
-        overrides[key] = json.loads(value)
-    cfg = preset(args.preset, **overrides)
+    cfg = preset(args.preset, **config_overrides(args))
     trainer = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
     print(json.dumps({"out": str(args.out), "env_steps": trainer.env_steps, "episodes": trainer.episodes,
                       "updates": trainer.learner.num_updates, "wall_s": round(trainer.wall_used, 1),
@@ -52,16 +99,16 @@ def _plots(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from training.config import PRESETS
+
     p = sub.add_parser("train", help="train a policy (DDPG/TD3 + APF reward)")
-    p.add_argument("--preset", default="fast", help="paper | fast")
-    p.add_argument("--reward", default="apf", choices=["apf", "potential"])
+    p.add_argument("--preset", default="fast", choices=sorted(PRESETS), help="starting values (default %(default)s)")
     p.add_argument("--out", required=True, help="run folder (config, metrics, checkpoints)")
-    p.add_argument("--seed", type=int)
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
-    p.add_argument("--wall-time", type=float, help="wall-time budget of the run in s (all sessions together)")
-    p.add_argument("--total-steps", type=int, help="env-step budget")
-    p.add_argument("--set", action="append", metavar="FIELD=JSON", help="override a TrainConfig field")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--set", action="append", metavar="FIELD=JSON",
+                   help="override a TrainConfig field with a JSON value (after the --<field> flags)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_config_flags(p)
     p.set_defaults(func=_train)
 
     p = sub.add_parser("export", help="export a run's best actor to one ONNX file")
@@ -83,6 +130,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="folder for the PNG files")
     p.set_defaults(func=_plots)
 
-
-if __name__ == "__main__":
-    sys.exit(0)

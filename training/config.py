@@ -2,9 +2,20 @@
 
 from __future__ import annotations
 
+import ast
+import inspect
 import json
-from dataclasses import asdict, dataclass, fields, replace
+import textwrap
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
+
+from plant.batch import REWARDS
+
+TEACHERS = ("dls-barrier", "dls", "none")
+"""Demonstrators of the behaviour-cloning term (:func:`training.collector.teacher_action`)."""
+WARMUP_POLICIES = ("teacher", "random")
+"""Actions before ``learning_starts``."""
 
 
 @dataclass(frozen=True)
@@ -15,7 +26,7 @@ class TrainConfig:
     """Name of the preset these values came from."""
     seed: int = 1
     """Seed of every random generator of the run (env starts, noise, network init)."""
-    reward: str = "apf"
+    reward: str = field(default="apf", metadata={"choices": REWARDS})
     """``"apf"``: r = U_{t+1} - U_t (Eq. 18); ``"potential"``: r = U_{t+1} (Ref. [36])."""
     shaping_gamma: float | None = None
     """γ_s of r = γ_s U_{t+1} - U_t; ``None`` uses 1 (Eq. 18), a number such as ``gamma``
@@ -52,7 +63,7 @@ class TrainConfig:
     """Gradient updates per env transition (update-to-data ratio)."""
     exploration_noise: float = 0.2
     """Std of the Gaussian action noise, as a fraction of the rate limit."""
-    warmup_policy: str = "teacher"
+    warmup_policy: str = field(default="teacher", metadata={"choices": WARMUP_POLICIES})
     """Actions before ``learning_starts``: ``"teacher"`` (noisy teacher) or ``"random"``."""
     twin_critics: bool = True
     """TD3: two critics, the smaller target value is used."""
@@ -62,7 +73,7 @@ class TrainConfig:
     """TD3: clip of the target-policy smoothing noise (fraction of the limit)."""
     policy_delay: int = 2
     """TD3: actor and target updates every this many critic updates; 1 = DDPG."""
-    teacher: str = "dls-barrier"
+    teacher: str = field(default="dls-barrier", metadata={"choices": TEACHERS})
     """Demonstrator for the behaviour-cloning term: ``"dls-barrier"``, ``"dls"`` or ``"none"``."""
     bc_weight_start: float = 2.5
     """β of the actor loss -Q/|Q| + β ‖π(s) - a_teacher(s)‖² / qdot_max² at the start."""
@@ -92,16 +103,39 @@ class TrainConfig:
     torch_threads: int = 1
     """torch intra-op threads (one is fastest for these small networks)."""
 
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            choices = f.metadata.get("choices")
+            if choices is not None and getattr(self, f.name) not in choices:
+                raise ValueError(f"{f.name}: expected one of {list(choices)}, got {getattr(self, f.name)!r}")
+
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
+    def check_names(cls, names: Iterable[str]) -> None:
+        """Raise ``ValueError`` naming every one of ``names`` that is not a field."""
+        unknown = set(names) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"training config: unknown fields {sorted(unknown)}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        cls.check_names(data)
         return cls(**data)
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring written under each field of the dataclass ``cls`` (house style), by name."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0]
+    if not isinstance(body, ast.ClassDef):
+        raise TypeError(f"field_docs: {cls!r} is not a class")
+    docs = {}
+    for stmt, nxt in zip(body.body, body.body[1:], strict=False):
+        if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name) and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
+            docs[stmt.target.id] = inspect.cleandoc(nxt.value.value)
+    return docs
 
 
 PAPER = TrainConfig(
@@ -141,6 +175,8 @@ PRESETS = {"paper": PAPER, "fast": FAST}
 
 
 def preset(name: str, **overrides: Any) -> TrainConfig:
+    """The preset ``name`` with ``overrides`` (field names of :class:`TrainConfig`) applied."""
     if name not in PRESETS:
         raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {name!r}")
+    TrainConfig.check_names(overrides)
     return replace(PRESETS[name], **overrides)
