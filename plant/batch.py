@@ -8,23 +8,26 @@ ones asked for. It has no gymnasium dependency.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from plant.collision import min_link_distance
 from plant.controllers import DLSConfig
-from plant.dynamics import PlantState, kinematics, step
-from plant.kinematics import arm_kinematics_B, check_array
-from plant.observation import OBS_DIM, build_observation
+from plant.dynamics import Kinematics, PlantState, kinematics, step
+from plant.kinematics import arm_kinematics_B, arm_pose_B, check_array
+from plant.observation import OBS_DIM, ObservationParams, build_observation
 from plant.params import (
+    CONTROL_DT,
     DEFAULT_PARAMS,
+    JOINT_RATE_LIMIT,
     N_JOINTS,
     PAPER_BASE_POSITION,
     PAPER_TARGET_DIRECTION,
     PAPER_TARGET_POSITION,
     RobotParams,
 )
-from plant.potential import DEFAULT_REWARD, RewardParams, collision_penalty, is_success
+from plant.potential import DEFAULT_REWARD, DEFAULT_SUCCESS, RewardParams, SuccessCriterion, collision_penalty
 
 REWARDS = ("apf", "potential")
 
@@ -33,11 +36,11 @@ REWARDS = ("apf", "potential")
 class EnvConfig:
     """Settings of the manipulator task (defaults: the paper's, Sections 4.1–4.2)."""
 
-    dt: float = 0.03
+    dt: float = CONTROL_DT
     """Control step, s (Section 4.1)."""
     max_steps: int = 8000
     """Truncation after this many steps (Section 4.1: 8000 steps = 240 s)."""
-    qdot_max: float = 0.15
+    qdot_max: float = JOINT_RATE_LIMIT
     """Joint-rate limit, rad/s, for each of joints 2..8 (the paper gives none)."""
     start_low: float = -np.pi / 2
     """Lower bound of the uniform random start angle of every joint, rad."""
@@ -52,10 +55,8 @@ class EnvConfig:
     shaping_gamma: float = 1.0
     """With ``reward="apf"``: r = γ_s U_{t+1} - U_t; 1 is the paper's Eq. (18), a learner's
     discount makes it the potential-based shaping of Ng et al. (1999)."""
-    success_distance: float = 0.05
-    """Success when ``d_et`` is below this, m (Section 4.2)."""
-    success_angle: float = float(np.deg2rad(1.0))
-    """... and ``a_et`` below this, rad (Section 4.2: 1°)."""
+    success: SuccessCriterion = DEFAULT_SUCCESS
+    """When an episode has reached its target (Section 4.2)."""
     target_position: tuple[float, float, float] = PAPER_TARGET_POSITION
     """Default target point in I, m."""
     target_direction: tuple[float, float, float] = PAPER_TARGET_DIRECTION
@@ -70,6 +71,12 @@ class EnvConfig:
             raise ValueError(f"reward: expected one of {REWARDS}, got {self.reward!r}")
         if not (self.dt > 0 and self.qdot_max > 0 and self.max_steps > 0):
             raise ValueError("dt, qdot_max and max_steps must be positive")
+
+    @property
+    def observation_params(self) -> ObservationParams:
+        """The parameters of this task's observation: DLS at the env's ``qdot_max``, ``K_d`` and
+        ``K_a`` of its reward (an exported policy records them)."""
+        return ObservationParams(DLSConfig(qdot_max=self.qdot_max), self.reward_params.K_d, self.reward_params.K_a)
 
 
 def full_joint_angles(value: object, name: str = "joint_angles") -> np.ndarray:
@@ -105,6 +112,7 @@ class ManipulatorBatch:
         """Number of finished episodes that ended in (or contained) a self-collision."""
         self._collided = np.zeros(n, dtype=bool)
         self._arm = arm_kinematics_B(self.state.joint_angles, params)
+        self._observation_params = config.observation_params
         self.obs = np.zeros((n, OBS_DIM))
         self.derived: dict[str, np.ndarray] = {}
 
@@ -189,7 +197,7 @@ class ManipulatorBatch:
             r_main = U.copy()  # Ref. [36]: the potential itself
         r_col = collision_penalty(der["d_min"], cfg.reward_params)  # Eq. (21)
         reward = r_main + r_col  # Eq. (22)
-        success = is_success(der["d_et"], der["a_et"], cfg.success_distance, cfg.success_angle)
+        success = cfg.success.met(der["d_et"], der["a_et"])
         collision = der["d_min"] <= cfg.reward_params.d_collision
         self._collided |= collision
         terminated = success | (collision & cfg.terminate_on_collision)
@@ -203,7 +211,7 @@ class ManipulatorBatch:
         return self.obs, reward, terminated, truncated, info
 
     @property
-    def kin(self):  # noqa: ANN201 - plant.dynamics.Kinematics
+    def kin(self) -> Kinematics:
         """Kinematics (in I) of the current states."""
         return self._kin
 
@@ -228,8 +236,36 @@ class ManipulatorBatch:
         self._kin = kinematics(self.state, self.params, self._arm)
         self.obs, self.derived = build_observation(
             self.state, self._kin, self.last_action, self.target_position, self.target_direction,
-            self.config.reward_params, DLSConfig(qdot_max=self.config.qdot_max),
+            self._observation_params,
         )
+
+    # -- persistence (exact resume) -------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Everything that defines the episodes in progress and the random stream, as arrays and
+        plain values (``load_state_dict`` of a batch of the same size continues exactly)."""
+        return {"base_position": self.state.base_position, "base_quaternion_wxyz": self.state.base_quaternion_wxyz,
+                "joint_angles": self.state.joint_angles, "last_action": self.last_action, "steps": self.steps,
+                "target_position": self.target_position, "target_direction": self.target_direction,
+                "collided": self._collided, "collision_episodes": self.collision_episodes,
+                "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s episodes and random stream (the observation is rebuilt)."""
+        n = self.num_envs
+        if np.shape(d["joint_angles"]) != (n, N_JOINTS):
+            raise ValueError(f"state_dict: joint_angles of shape {np.shape(d['joint_angles'])} for a batch of "
+                             f"{n} envs, expected ({n}, {N_JOINTS})")
+        self.rng.bit_generator.state = d["rng"]
+        self.target_position = np.array(d["target_position"], dtype=float)
+        self.target_direction = np.array(d["target_direction"], dtype=float)
+        self.state = PlantState(np.array(d["base_position"], dtype=float), np.array(d["base_quaternion_wxyz"], dtype=float),
+                                np.array(d["joint_angles"], dtype=float))
+        self.last_action = np.array(d["last_action"], dtype=float)
+        self.steps = np.array(d["steps"], dtype=np.int64)
+        self._collided = np.array(d["collided"], dtype=bool)
+        self.collision_episodes = int(d["collision_episodes"])
+        self._arm = arm_kinematics_B(self.state.joint_angles, self.params)
+        self._observe()
 
 
 def sample_starts(count: int, rng: np.random.Generator, config: EnvConfig = EnvConfig(),
@@ -239,6 +275,6 @@ def sample_starts(count: int, rng: np.random.Generator, config: EnvConfig = EnvC
     out = np.empty((0, N_JOINTS))
     while out.shape[0] < count:
         q = rng.uniform(config.start_low, config.start_high, size=(max(2 * (count - out.shape[0]), 8), N_JOINTS))
-        d, _ = min_link_distance(arm_kinematics_B(q, params, jacobians=False).joint_positions)
+        d, _ = min_link_distance(arm_pose_B(q, params).joint_positions)
         out = np.concatenate((out, q[d > config.start_min_distance]))
     return out[:count]

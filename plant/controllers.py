@@ -17,6 +17,7 @@ import numpy as np
 from plant.collision import pair_distance_gradients
 from plant.dynamics import Kinematics
 from plant.kinematics import cross
+from plant.params import JOINT_RATE_LIMIT
 
 
 @dataclass(frozen=True)
@@ -29,7 +30,7 @@ class DLSConfig:
     """Desired angular rate per radian of pointing error, 1/s."""
     damping: float = 0.05
     """Damping λ of ``J^T (J J^T + λ² E)^{-1}``."""
-    qdot_max: float = 0.15
+    qdot_max: float = JOINT_RATE_LIMIT
     """Rates are scaled down uniformly so that none exceeds this, rad/s."""
 
 

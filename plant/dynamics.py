@@ -23,12 +23,16 @@ import numpy as np
 from plant.kinematics import (
     ArmKinematicsB,
     arm_kinematics_B,
+    base_position_from_com,
     check_array,
+    check_quaternion,
     quat_multiply,
     quat_to_rotation,
+    rotate_points,
     rotate_twist_map,
+    rotate_vector,
 )
-from plant.params import DEFAULT_PARAMS, RobotParams
+from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 
 
 @dataclass(frozen=True)
@@ -44,14 +48,30 @@ class PlantState:
 
     @classmethod
     def checked(cls, base_position: object, base_quaternion_wxyz: object, joint_angles: object) -> PlantState:
-        """Build a state from user input, raising ``ValueError`` on wrong shapes or values."""
+        """Build a state from user input, raising ``ValueError`` that names the field on wrong
+        shapes, non-finite values or a quaternion that is not unit (:func:`check_quaternion`)."""
         r0 = check_array("base_position", base_position, (3,))
-        q = check_array("base_quaternion_wxyz", base_quaternion_wxyz, (4,))
-        phi = check_array("joint_angles", joint_angles, (7,))
-        n = np.linalg.norm(q, axis=-1)
-        if np.any(np.abs(n - 1.0) > 1e-6):
-            raise ValueError(f"base_quaternion_wxyz: expected a unit quaternion (norm 1 ± 1e-6), got norm {n}")
-        return cls(r0, q / n[..., None], phi)
+        q = check_quaternion("base_quaternion_wxyz", base_quaternion_wxyz)
+        phi = check_array("joint_angles", joint_angles, (N_JOINTS,))
+        return cls(r0, q, phi)
+
+
+def batched_state(state: PlantState) -> tuple[PlantState, bool]:
+    """The checked boundary form of a state given by a caller: ``(state with (N, ...) float
+    arrays, single)``, ``single`` when the joint angles were one run ``(7,)``.
+
+    Every field is checked as in :meth:`PlantState.checked` (``ValueError`` naming the field);
+    base position and attitude broadcast over the runs.
+    """
+    checked = PlantState.checked(state.base_position, state.base_quaternion_wxyz, state.joint_angles)
+    phi = checked.joint_angles
+    if phi.ndim > 2:
+        raise ValueError(f"joint_angles: expected (7,) or (N, 7), got {phi.shape}")
+    single = phi.ndim == 1
+    n = 1 if single else phi.shape[0]
+    r0 = np.broadcast_to(checked.base_position, (n, 3)).astype(float)
+    q = np.broadcast_to(checked.base_quaternion_wxyz, (n, 4)).astype(float)
+    return PlantState(r0, q, np.atleast_2d(phi).astype(float)), single
 
 
 @dataclass(frozen=True)
@@ -82,26 +102,22 @@ class Kinematics:
     """Fixed-base Jacobian of the end-effector (Eq. 6) in I, ``(..., 6, 7)``."""
 
 
-def _rotate(R: np.ndarray, x: np.ndarray) -> np.ndarray:
-    return np.einsum("...ab,...kb->...ka", R, x)
-
-
 def kinematics(state: PlantState, params: RobotParams = DEFAULT_PARAMS, arm: ArmKinematicsB | None = None) -> Kinematics:
     """All kinematic quantities of ``state`` in I (pass ``arm`` to reuse a B-frame result)."""
     if arm is None:
         arm = arm_kinematics_B(state.joint_angles, params)
     R = quat_to_rotation(state.base_quaternion_wxyz)
     r0 = state.base_position
-    joints = r0[..., None, :] + _rotate(R, arm.joint_positions)
+    joints = r0[..., None, :] + rotate_points(R, arm.joint_positions)
     return Kinematics(
         arm=arm,
         R_I_B=R,
         joint_positions=joints,
-        joint_axes=_rotate(R, arm.joint_axes),
-        link_coms=r0[..., None, :] + _rotate(R, arm.link_coms),
+        joint_axes=rotate_points(R, arm.joint_axes),
+        link_coms=r0[..., None, :] + rotate_points(R, arm.link_coms),
         ee_position=joints[..., 8, :],
-        ee_direction=np.einsum("...ab,...b->...a", R, arm.ee_direction),
-        com=r0 + np.einsum("...ab,...b->...a", R, arm.com),
+        ee_direction=rotate_vector(R, arm.ee_direction),
+        com=r0 + rotate_vector(R, arm.com),
         H_base__I=rotate_twist_map(R, arm.H_base__B),
         J_gen_E__I=rotate_twist_map(R, arm.J_gen_E__B),
         J_E__I=rotate_twist_map(R, arm.J_E__B),
@@ -131,8 +147,10 @@ def step(
         arm_start = arm_kinematics_B(phi, params)
     arm_mid = arm_kinematics_B(phi + 0.5 * dt * qd, params)
     arm_end = arm_kinematics_B(phi + dt * qd, params)
-    w_of = lambda arm: np.einsum("...ij,...j->...i", arm.H_base__B[..., 3:, :], qd)  # noqa: E731
-    w0, w1, w2 = w_of(arm_start), w_of(arm_mid), w_of(arm_end)
+    def omega_0__B(arm: ArmKinematicsB) -> np.ndarray:  # Eq. (12), angular rows of H_base in B
+        return np.einsum("...ij,...j->...i", arm.H_base__B[..., 3:, :], qd)
+
+    w0, w1, w2 = omega_0__B(arm_start), omega_0__B(arm_mid), omega_0__B(arm_end)
     q = state.base_quaternion_wxyz
     k1 = _attitude_rate(q, w0)
     k2 = _attitude_rate(q + 0.5 * dt * k1, w1)
@@ -141,10 +159,8 @@ def step(
     q_new = q + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     q_new = q_new / np.linalg.norm(q_new, axis=-1, keepdims=True)
     # The system CoM is fixed (zero linear momentum): recover r_0 from it.
-    R_old = quat_to_rotation(q)
-    com_I = state.base_position + np.einsum("...ab,...b->...a", R_old, arm_start.com)
-    R_new = quat_to_rotation(q_new)
-    r0_new = com_I - np.einsum("...ab,...b->...a", R_new, arm_end.com)
+    com_I = state.base_position + rotate_vector(quat_to_rotation(q), arm_start.com)
+    r0_new = base_position_from_com(com_I, quat_to_rotation(q_new), arm_end.com)
     return PlantState(r0_new, q_new, phi + dt * qd), arm_end
 
 

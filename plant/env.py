@@ -1,10 +1,10 @@
-"""Gymnasium envs of the free-floating space manipulator (``ffsm/SpaceManipulator-v0``).
+"""Gymnasium envs of the free-floating space manipulator (``ffsm/SpaceManipulator-v1``).
 
 Importing this module registers the env id::
 
     import gymnasium as gym
-    import plant.env  # registers ffsm/SpaceManipulator-v0
-    env = gym.make("ffsm/SpaceManipulator-v0")
+    import plant.env  # registers ffsm/SpaceManipulator-v1
+    env = gym.make("ffsm/SpaceManipulator-v1")
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from plant.batch import EnvConfig, ManipulatorBatch
 from plant.observation import OBS_DIM
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 
-ENV_ID = "ffsm/SpaceManipulator-v0"
+ENV_ID = "ffsm/SpaceManipulator-v1"
 
 
 def _spaces(config: EnvConfig) -> tuple[spaces.Box, spaces.Box]:
@@ -111,6 +111,13 @@ class SpaceManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
 
     Attributes: ``dt`` (s), ``qdot_max`` (rad/s), ``joint_lower`` / ``joint_upper`` (rad),
     ``start_low`` / ``start_high`` (rad).
+
+    ## Version History
+
+    * v1: the observation gained ``dls_rates`` (59 values instead of 52); its ``dls_rates`` and
+      ``potential`` features follow ``EnvConfig.observation_params`` (DLS at the env's
+      ``qdot_max``), which an exported policy records; success is one ``EnvConfig.success``.
+    * v0: initial version, a 52-value observation (no longer registered).
     """
 
     metadata = {"render_modes": []}
@@ -181,8 +188,8 @@ class SpaceManipulatorVectorEnv(VectorEnv):
         self.dt = self.config.dt
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        if seed is not None:
-            self.batch.rng = np.random.default_rng(seed if isinstance(seed, int) else seed[0])
+        if seed is not None:  # one stream for the batch; a list of seeds is its entropy, every entry counts
+            self.batch.rng = np.random.default_rng(seed)
         options = options or {}
         obs = self.batch.reset(None, options.get("joint_angles"), options.get("target_position"), options.get("target_direction"))
         return obs.astype(np.float32), self.batch.info()

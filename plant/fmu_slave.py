@@ -31,7 +31,7 @@ from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Re
 from plant.collision import min_link_distance
 from plant.dynamics import PlantState, kinematics, step
 from plant.kinematics import arm_kinematics_B
-from plant.params import PAPER_BASE_POSITION, PAPER_START_TEST_1, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+from plant.params import PAPER_BASE_POSITION, PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 from plant.potential import task_errors
 
 JOINTS = tuple(range(2, 9))
@@ -46,7 +46,7 @@ class SpaceManipulator(Fmi2Slave):
 
     def __init__(self, **kwargs) -> None:  # noqa: ANN003 - pythonfmu passes instance_name, resources, ...
         super().__init__(**kwargs)
-        start = (*PAPER_START_TEST_1, 0.0)
+        start = PAPER_STARTS["table3-test1"]
         par = dict(causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed, initial=Fmi2Initial.exact)
         out = dict(causality=Fmi2Causality.output, variability=Fmi2Variability.continuous,
                    initial=Fmi2Initial.exact)

@@ -38,11 +38,52 @@ def check_array(name: str, value: object, tail: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
+QUATERNION_NORM_TOLERANCE = 1e-3
+"""How far from 1 the norm of a given attitude quaternion may be (float32 sensor data and
+rounded JSON both stay far inside it); within it the quaternion is normalised, outside it
+refused. The one tolerance of every quaternion check."""
+
+
+def check_quaternion(name: str, value: object, tol: float = QUATERNION_NORM_TOLERANCE) -> np.ndarray:
+    """Return ``value`` as unit quaternions ``(..., 4)`` or raise ``ValueError``.
+
+    Shape and finiteness as :func:`check_array`; the norm must be within ``tol`` of 1 (a zero
+    or non-unit quaternion is refused, never normalised into NaN), and the result is normalised.
+    """
+    q = check_array(name, value, (4,))
+    norm = np.linalg.norm(q, axis=-1)
+    bad = np.abs(norm - 1.0) > tol
+    if np.any(bad):
+        found = np.atleast_1d(norm)[np.atleast_1d(bad)]
+        raise ValueError(f"{name}: expected a unit quaternion (w, x, y, z) with norm 1 ± {tol:g}, "
+                         f"got norm {float(found[0]):.6g}")
+    return q / norm[..., None]
+
+
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product over the last axis (broadcasting), faster than ``np.cross`` for small arrays."""
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle between vectors ``a`` and ``b`` over the last axis, rad in ``[0, π]``; scale-free.
+
+    ``atan2(|a × b|, a · b)`` is accurate near 0 and π, where ``arccos`` of the dot product is not.
+    """
+    c = cross(a, b)
+    return np.arctan2(np.sqrt((c * c).sum(-1)), (a * b).sum(-1))
+
+
+def rotate_vector(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``R @ v`` for rotations ``(..., 3, 3)`` and vectors ``(..., 3)``."""
+    return np.einsum("...ab,...b->...a", R, v)
+
+
+def rotate_points(R: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``R @ x_k`` for rotations ``(..., 3, 3)`` and a set of vectors ``(..., K, 3)``."""
+    return np.einsum("...ab,...kb->...ka", R, x)
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -86,17 +127,34 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
+def quat_exp(rotation_vector: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``wxyz`` ``(..., 4)`` of the rotation vector θ ``(..., 3)`` (angle ``|θ|`` about
+    ``θ/|θ|``): ``(cos(|θ|/2), sin(|θ|/2) θ/|θ|)``, exact at θ = 0."""
+    theta = np.asarray(rotation_vector, dtype=float)
+    angle = np.linalg.norm(theta, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(|θ|/2)/|θ| with its limit 1/2 at 0.
+    k = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
+    return np.concatenate((np.cos(half), k * theta), axis=-1)
+
+
+def quat_rotate_body(q_wxyz: np.ndarray, rotation_vector_B: np.ndarray) -> np.ndarray:
+    """``q ⊗ exp(θ)``: attitude ``q`` (wxyz) turned by the body-frame rotation vector θ ``(..., 3)``,
+    renormalised."""
+    out = quat_multiply(q_wxyz, quat_exp(rotation_vector_B))
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
 def rotation_angle_of_quat(q_wxyz: np.ndarray) -> np.ndarray:
     """Rotation angle (rad) of a unit quaternion ``wxyz`` relative to identity, shape ``(...)``."""
     return 2.0 * np.arctan2(np.linalg.norm(q_wxyz[..., 1:], axis=-1), np.abs(q_wxyz[..., 0]))
 
 
 @dataclass(frozen=True)
-class ArmKinematicsB:
-    """Kinematics of the arm expressed in the base frame ``B`` (origin at the base CoM).
+class ArmPoseB:
+    """Pose of the arm expressed in the base frame ``B`` (origin at the base CoM).
 
-    Shapes carry the batch axes first. Link ``k`` (1..8) is index ``k-1``; joint ``j``
-    (2..8) is column ``j-2`` of the Jacobians.
+    Shapes carry the batch axes first. Link ``k`` (1..8) is index ``k-1``.
     """
 
     link_rotations: np.ndarray
@@ -106,15 +164,9 @@ class ArmKinematicsB:
     link_coms: np.ndarray
     """Centres of mass of links 1..8, ``(..., 8, 3)``, m."""
     joint_axes: np.ndarray
-    """Unit axes of joints 2..8, ``(..., 7, 3)``."""
+    """Unit axes ``z_j`` of joints 2..8, ``(..., 7, 3)``."""
     com: np.ndarray
-    """System CoM ``r_g`` relative to the base CoM, ``(..., 3)``, m."""
-    H_base__B: np.ndarray
-    """Base twist per joint rate, rows ``[v_0; ω_0]``, ``(..., 6, 7)`` (Eq. 12, upper block)."""
-    J_E__B: np.ndarray
-    """Fixed-base end-effector Jacobian ``J_φ`` (Eq. 6), rows ``[v_e; ω_e]``, ``(..., 6, 7)``."""
-    J_gen_E__B: np.ndarray
-    """Generalized end-effector Jacobian (Eq. 12, lower block), ``(..., 6, 7)``."""
+    """System CoM ``c_g`` relative to the base CoM, ``(..., 3)``, m."""
 
     @property
     def ee_position(self) -> np.ndarray:
@@ -127,91 +179,106 @@ class ArmKinematicsB:
         return self.link_rotations[..., 7, :, 1]
 
 
-def arm_kinematics_B(
-    joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS, *, jacobians: bool = True
-) -> ArmKinematicsB:
-    """Forward kinematics, the system CoM and the Jacobians of Eqs. (1)–(12) in ``B``.
+@dataclass(frozen=True)
+class ArmKinematicsB(ArmPoseB):
+    """The pose plus the Jacobians of Eqs. (6)–(12) in ``B``; joint ``j`` (2..8) is column ``j-2``."""
+
+    H_base__B: np.ndarray
+    """Base twist per joint rate, rows ``[v_0; ω_0]``, ``(..., 6, 7)`` (Eq. 12, upper block)."""
+    J_E__B: np.ndarray
+    """Fixed-base end-effector Jacobian ``J_φ`` (Eq. 6), rows ``[v_e; ω_e]``, ``(..., 6, 7)``."""
+    J_gen_E__B: np.ndarray
+    """Generalized end-effector Jacobian (Eq. 12, lower block), ``(..., 6, 7)``."""
+
+
+def _reverse_cumsum(x: np.ndarray, axis: int) -> np.ndarray:
+    """``out[k] = Σ_{i ≥ k} x[i]`` along ``axis`` (the bodies moved by a joint are the outer ones)."""
+    return np.flip(np.cumsum(np.flip(x, axis), axis=axis), axis)
+
+
+def arm_pose_B(joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS) -> ArmPoseB:
+    """Forward kinematics and the system CoM (Eq. 1) in ``B``.
 
     ``joint_angles``: ``(..., 7)`` rad, joints 2..8. The base is at the origin of ``B`` with
-    identity attitude; move the result into ``I`` with :func:`to_inertial`.
+    identity attitude; move the result into ``I`` with :func:`plant.dynamics.kinematics`.
     """
     q = np.asarray(joint_angles, dtype=float)
     batch = q.shape[:-1]
     c, s = np.cos(q), np.sin(q)
     # Elementary rotations of joints 2..8 about their reference axes, all at once.
     k, a, i1, i2 = params.rotation_index
-    Rj = np.zeros(batch + (N_JOINTS, 3, 3))
-    Rj[..., k, a, a] = 1.0
-    Rj[..., k, i1, i1] = c
-    Rj[..., k, i2, i2] = c
-    Rj[..., k, i2, i1] = s
-    Rj[..., k, i1, i2] = -s
-    R = np.empty(batch + (N_LINKS, 3, 3))
-    R[..., 0, :, :] = np.eye(3)  # link 1 is fixed to the base
-    R[..., 1, :, :] = Rj[..., 0, :, :]
+    R_joint = np.zeros(batch + (N_JOINTS, 3, 3))
+    R_joint[..., k, a, a] = 1.0
+    R_joint[..., k, i1, i1] = c
+    R_joint[..., k, i2, i2] = c
+    R_joint[..., k, i2, i1] = s
+    R_joint[..., k, i1, i2] = -s
+    R_B_L = np.empty(batch + (N_LINKS, 3, 3))
+    R_B_L[..., 0, :, :] = np.eye(3)  # link 1 is fixed to the base
+    R_B_L[..., 1, :, :] = R_joint[..., 0, :, :]
     for j in range(1, N_JOINTS):
-        R[..., j + 1, :, :] = R[..., j, :, :] @ Rj[..., j, :, :]
-    dirs = R[..., :, :, 1]  # link axes (reference direction +y), (..., 8, 3)
-    L = params.lengths
-    steps = L[:, None] * dirs
+        R_B_L[..., j + 1, :, :] = R_B_L[..., j, :, :] @ R_joint[..., j, :, :]
+    link_dirs = R_B_L[..., :, :, 1]  # link axes (reference direction +y), (..., 8, 3)
+    link_vectors = params.lengths[:, None] * link_dirs
     joints = np.empty(batch + (N_LINKS + 1, 3))
     joints[..., 0, :] = params.mount_point_B
-    np.cumsum(steps, axis=-2, out=joints[..., 1:, :])
+    np.cumsum(link_vectors, axis=-2, out=joints[..., 1:, :])
     joints[..., 1:, :] += joints[..., :1, :]
-    coms = joints[..., :N_LINKS, :] + 0.5 * steps  # Eq. (1): a_j = b_j = L_j / 2
-    axes = R[..., np.arange(1, N_LINKS), :, params.axis_index]  # (7, ..., 3): own-axis column
-    axes = np.moveaxis(axes, 0, -2)  # (..., 7, 3)
-    m = params.masses
-    M = params.total_mass
-    mc = m[:, None] * coms
-    com = mc.sum(axis=-2) / M
-    if not jacobians:
-        nan = np.empty(batch + (6, N_JOINTS))
-        nan.fill(np.nan)
-        return ArmKinematicsB(R, joints, coms, axes, com, nan, nan, nan)
+    coms = joints[..., :N_LINKS, :] + 0.5 * link_vectors  # Eq. (1): a_j = b_j = L_j / 2
+    z = R_B_L[..., np.arange(1, N_LINKS), :, params.axis_index]  # (7, ..., 3): own-axis column
+    z = np.moveaxis(z, 0, -2)  # (..., 7, 3)
+    c_g = (params.masses[:, None] * coms).sum(axis=-2) / params.total_mass
+    return ArmPoseB(R_B_L, joints, coms, z, c_g)
 
+
+def arm_jacobians_B(pose: ArmPoseB, params: RobotParams = DEFAULT_PARAMS) -> ArmKinematicsB:
+    """The Jacobians of Eqs. (6)–(12) in ``B`` at ``pose`` (of :func:`arm_pose_B`).
+
+    Names follow the paper: ``J_Pφ`` and ``P_φ`` are the linear and angular momentum of the
+    arm per joint rate (Eq. 10), ``P_ω`` the system inertia about the base CoM (Eq. 9).
+    """
+    R_B_L, joints, coms, z, c_g = pose.link_rotations, pose.joint_positions, pose.link_coms, pose.joint_axes, pose.com
+    m, M = params.masses, params.total_mass
     p_j = joints[..., 1:N_LINKS, :]  # positions of joints 2..8, (..., 7, 3)
-    # Reverse cumulative sums over the links moved by joint j (links j..8, index >= j-1).
-    rev_m = params.rev_masses  # (7,)
-    rev_mc = np.cumsum(mc[..., ::-1, :], axis=-2)[..., ::-1, :]  # Σ_{i≥k} m_i c_i, (..., 8, 3)
-    RI = R @ params.inertias_ref
-    inertia = RI @ np.swapaxes(R, -1, -2)  # I_i in B, (..., 8, 3, 3)
-    mcc = mc[..., :, None] * coms[..., None, :]  # m_i c_i c_i^T
-    # I_i - m_i c_i c_i^T and its reverse sum; the trace term m_i |c_i|^2 separately.
-    K = inertia - mcc
-    rev_K = np.cumsum(K[..., ::-1, :, :], axis=-3)[..., ::-1, :, :]
-    mc2 = (mc * coms).sum(-1)  # m_i |c_i|^2, (..., 8)
-    rev_mc2 = np.cumsum(mc2[..., ::-1], axis=-1)[..., ::-1]
-    W1 = rev_mc[..., 1:, :]  # links moved by joint j, (..., 7, 3)
+    m_c = m[:, None] * coms  # m_i c_i, (..., 8, 3)
+    inertia = R_B_L @ params.inertias_ref @ np.swapaxes(R_B_L, -1, -2)  # I_i in B, (..., 8, 3, 3)
+    # I_i - m_i c_i c_i^T and m_i |c_i|^2, summed over the links i ≥ k moved by joint k.
+    inertia_minus_mcc = _reverse_cumsum(inertia - m_c[..., :, None] * coms[..., None, :], axis=-3)
+    m_c2 = _reverse_cumsum((m_c * coms).sum(-1), axis=-1)  # Σ m_i |c_i|^2, (..., 8)
+    m_moved = params.rev_masses  # Σ m_i over the links moved by joint j, (7,)
+    m_c_moved = _reverse_cumsum(m_c, axis=-2)[..., 1:, :]  # Σ m_i c_i over the links moved by joint j, (..., 7, 3)
     # Eq. (10): J_Pφ columns z_j × Σ_i m_i (c_i - p_j).
-    J_Pphi = cross(axes, W1 - rev_m[:, None] * p_j)  # (..., 7, 3)
+    J_Pphi = cross(z, m_c_moved - m_moved[:, None] * p_j)  # (..., 7, 3)
     # Eq. (10): P_φ columns Σ_i (I_i z_j + m_i c_i × (z_j × (c_i - p_j)))
-    #   = (Σ I_i - Σ m_i c_i c_i^T) z_j + z_j (Σ m_i |c_i|^2 - W1·p_j) + p_j (W1·z_j).
+    #   = (Σ I_i - Σ m_i c_i c_i^T) z_j + z_j (Σ m_i |c_i|^2 - W·p_j) + p_j (W·z_j),  W = Σ m_i c_i.
     P_phi = (
-        (rev_K[..., 1:, :, :] @ axes[..., None])[..., 0]
-        + axes * (rev_mc2[..., 1:] - (W1 * p_j).sum(-1))[..., None]
-        + p_j * (W1 * axes).sum(-1)[..., None]
+        (inertia_minus_mcc[..., 1:, :, :] @ z[..., None])[..., 0]
+        + z * (m_c2[..., 1:] - (m_c_moved * p_j).sum(-1))[..., None]
+        + p_j * (m_c_moved * z).sum(-1)[..., None]
     )  # (..., 7, 3), angular momentum about the base CoM per joint rate
     # System inertia about the base CoM (P_ω of Eq. 9) and, by the parallel-axis
-    # theorem, about the system CoM: A = I_w + M c̃_g c̃_g = I_w + M (c c^T - |c|^2 E).
-    eye = np.eye(3)
-    cc = com[..., :, None] * com[..., None, :]
-    A = (params.base_inertia + rev_K[..., 0, :, :] + M * cc
-         + (rev_mc2[..., 0] - M * (com * com).sum(-1))[..., None, None] * eye)
+    # theorem, about the system CoM: P_ω,g = P_ω + M c̃_g c̃_g = P_ω + M (c_g c_g^T - |c_g|^2 E).
+    P_omega_g = (params.base_inertia + inertia_minus_mcc[..., 0, :, :] + M * (c_g[..., :, None] * c_g[..., None, :])
+                 + (m_c2[..., 0] - M * (c_g * c_g).sum(-1))[..., None, None] * np.eye(3))
     # Zero momentum (Eq. 9 = 0), solved by the Schur complement of the linear block:
-    #   v_0 = c_g × ω_0 - J_Pφ φ̇ / M,  A ω_0 = -(P_φ - c_g × J_Pφ) φ̇.
-    rhs = P_phi - cross(com[..., None, :], J_Pphi)  # (..., 7, 3)
-    w_cols = -np.linalg.solve(A[..., None, :, :], rhs[..., :, :, None])[..., 0]  # ω_0 per joint, (..., 7, 3)
-    v_cols = cross(com[..., None, :], w_cols) - J_Pphi / M
-    H_base = np.swapaxes(np.concatenate((v_cols, w_cols), axis=-1), -1, -2)
+    #   v_0 = c_g × ω_0 - J_Pφ φ̇ / M,  P_ω,g ω_0 = -(P_φ - c_g × J_Pφ) φ̇.
+    H_momentum = P_phi - cross(c_g[..., None, :], J_Pphi)  # (..., 7, 3)
+    omega_0_cols = -np.linalg.solve(P_omega_g[..., None, :, :], H_momentum[..., :, :, None])[..., 0]  # (..., 7, 3)
+    v_0_cols = cross(c_g[..., None, :], omega_0_cols) - J_Pphi / M
+    H_base = np.swapaxes(np.concatenate((v_0_cols, omega_0_cols), axis=-1), -1, -2)
     # Eq. (6): fixed-base Jacobian of the end-effector tip.
     p_e = joints[..., N_LINKS, :]
-    Jv_cols = cross(axes, p_e[..., None, :] - p_j)
-    J_fixed = np.swapaxes(np.concatenate((Jv_cols, axes), axis=-1), -1, -2)
-    # Eq. (12): v_e = v_0 + ω_0 × p_e + J_v φ̇,  ω_e = ω_0 + J_w φ̇.
-    ve_cols = v_cols + cross(w_cols, p_e[..., None, :]) + Jv_cols
-    J_gen = np.swapaxes(np.concatenate((ve_cols, w_cols + axes), axis=-1), -1, -2)
-    return ArmKinematicsB(R, joints, coms, axes, com, H_base, J_fixed, J_gen)
+    J_v_cols = cross(z, p_e[..., None, :] - p_j)
+    J_fixed = np.swapaxes(np.concatenate((J_v_cols, z), axis=-1), -1, -2)
+    # Eq. (12): v_e = v_0 + ω_0 × p_e + J_v φ̇,  ω_e = ω_0 + J_ω φ̇.
+    v_e_cols = v_0_cols + cross(omega_0_cols, p_e[..., None, :]) + J_v_cols
+    J_gen = np.swapaxes(np.concatenate((v_e_cols, omega_0_cols + z), axis=-1), -1, -2)
+    return ArmKinematicsB(R_B_L, joints, coms, z, c_g, H_base, J_fixed, J_gen)
+
+
+def arm_kinematics_B(joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS) -> ArmKinematicsB:
+    """:func:`arm_pose_B` and :func:`arm_jacobians_B` of ``joint_angles`` ``(..., 7)``."""
+    return arm_jacobians_B(arm_pose_B(joint_angles, params), params)
 
 
 def rotate_twist_map(R_I_B: np.ndarray, J__B: np.ndarray) -> np.ndarray:
@@ -221,7 +288,7 @@ def rotate_twist_map(R_I_B: np.ndarray, J__B: np.ndarray) -> np.ndarray:
 
 def base_position_from_com(com_I: np.ndarray, R_I_B: np.ndarray, com__B: np.ndarray) -> np.ndarray:
     """Base CoM position ``r_0`` for a system CoM ``r_g`` in I: ``r_0 = r_g - R_I_B c_g``."""
-    return com_I - np.einsum("...ab,...b->...a", R_I_B, com__B)
+    return com_I - rotate_vector(R_I_B, com__B)
 
 
 def system_com(
@@ -229,9 +296,9 @@ def system_com(
     params: RobotParams = DEFAULT_PARAMS,
 ) -> np.ndarray:
     """System CoM ``r_g`` in I, ``(..., 3)``."""
-    kin = arm_kinematics_B(joint_angles, params, jacobians=False)
+    pose = arm_pose_B(joint_angles, params)
     R = quat_to_rotation(np.asarray(base_quaternion_wxyz, float))
-    return np.asarray(base_position, float) + np.einsum("...ab,...b->...a", R, kin.com)
+    return np.asarray(base_position, float) + rotate_vector(R, pose.com)
 
 
 def momentum(
@@ -248,13 +315,15 @@ def momentum(
     Built body by body from Eqs. (2)–(3), independently of the Jacobians of Eq. (12), so it
     checks them. All vectors in I; returns ``(P, H)``, each ``(..., 3)``.
     """
-    kin = arm_kinematics_B(joint_angles, params, jacobians=False)
+    kin = arm_pose_B(joint_angles, params)
     R = quat_to_rotation(np.asarray(base_quaternion_wxyz, float))
     r0 = np.asarray(base_position, float)
     v0 = np.asarray(base_linear_velocity, float)
     w0 = np.asarray(base_angular_velocity, float)
     qd = np.asarray(joint_rates, float)
-    rot = lambda x: np.einsum("...ab,...kb->...ka", R, x)  # noqa: E731
+    def rot(x: np.ndarray) -> np.ndarray:
+        return rotate_points(R, x)
+
     coms = r0[..., None, :] + rot(kin.link_coms)  # r_i, (..., 8, 3)
     joints = r0[..., None, :] + rot(kin.joint_positions[..., 1:8, :])  # p_j of joints 2..8
     axes = rot(kin.joint_axes)  # z_j in I

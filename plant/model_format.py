@@ -6,31 +6,57 @@ A policy is one self-contained ONNX file:
   :func:`plant.observation.build_observation` in physical units (normalisation is inside);
 * output ``joint_rates``: float32 ``(batch, 7)``, rad/s, already scaled to the limits;
 * ``metadata_props`` with the keys below (string values; JSON where noted).
+
+Format history: ``"2"`` adds ``ffsm.observation_params`` (the DLS gains, damping and rate limit
+behind the ``dls_rates`` feature and ``K_d``, ``K_a`` behind ``potential``); ``"1"`` files lack it,
+so the runtime cannot know which observation they were trained on and refuses them.
 """
 
 from __future__ import annotations
 
 import json
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, Protocol
 
 from plant.observation import OBS_DIM, OBSERVATION_LAYOUT
+from plant.params import N_JOINTS
 
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"
 INPUT_NAME = "observation"
 OUTPUT_NAME = "joint_rates"
-ACTION_DIM = 7
+ACTION_DIM = N_JOINTS
 
 KEY_FORMAT_VERSION = "ffsm.format_version"
 KEY_OBSERVATION_LAYOUT = "ffsm.observation_layout"  # JSON: [[name, size, unit], ...]
 KEY_ACTION_LIMIT = "ffsm.action_limit"  # float, rad/s, symmetric for every joint
 KEY_DT = "ffsm.dt"  # float, s
 KEY_TARGET_DOMAIN = "ffsm.target_domain"  # JSON, see below
+KEY_OBSERVATION_PARAMS = "ffsm.observation_params"  # JSON: plant.observation.ObservationParams.to_json()
 KEY_TRAINING_CONFIG = "ffsm.training_config"  # JSON
 KEY_EVALUATION = "ffsm.evaluation"  # JSON
 KEY_GIT_COMMIT = "ffsm.git_commit"
 KEY_MODEL_VERSION = "ffsm.model_version"
 
-REQUIRED_KEYS = (KEY_FORMAT_VERSION, KEY_OBSERVATION_LAYOUT, KEY_ACTION_LIMIT, KEY_DT, KEY_TARGET_DOMAIN)
+REQUIRED_KEYS = (KEY_FORMAT_VERSION, KEY_OBSERVATION_LAYOUT, KEY_ACTION_LIMIT, KEY_DT, KEY_TARGET_DOMAIN,
+                 KEY_OBSERVATION_PARAMS)
+
+
+class _ModelProto(Protocol):  # the part of onnx.ModelProto this module touches (no onnx import here)
+    @property
+    def metadata_props(self) -> Any: ...
+
+
+def set_metadata(model: _ModelProto, meta: Mapping[str, str]) -> None:
+    """Write ``meta`` into ``model.metadata_props`` (an ``onnx.ModelProto``), replacing entries with
+    the same keys and keeping the others: the one writer of a policy file's metadata."""
+    for key, value in meta.items():
+        if not isinstance(value, str):
+            raise TypeError(f"metadata {key!r}: values are strings (JSON where structured), got {type(value).__name__}")
+    kept = [(e.key, e.value) for e in model.metadata_props if e.key not in meta]
+    del model.metadata_props[:]
+    for key, value in [*kept, *meta.items()]:
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
 
 
 def layout_json() -> str:
@@ -50,4 +76,9 @@ def single_target_domain(position: tuple[float, float, float], direction: tuple[
             "position_tolerance": position_tolerance, "angle_tolerance": angle_tolerance}
 
 
-__all__ = ["OBS_DIM", "OBSERVATION_LAYOUT", "FORMAT_VERSION", "INPUT_NAME", "OUTPUT_NAME", "REQUIRED_KEYS"]
+__all__ = [
+    "OBS_DIM", "OBSERVATION_LAYOUT", "FORMAT_VERSION", "INPUT_NAME", "OUTPUT_NAME", "ACTION_DIM", "REQUIRED_KEYS",
+    "KEY_FORMAT_VERSION", "KEY_OBSERVATION_LAYOUT", "KEY_ACTION_LIMIT", "KEY_DT", "KEY_TARGET_DOMAIN",
+    "KEY_OBSERVATION_PARAMS", "KEY_TRAINING_CONFIG", "KEY_EVALUATION", "KEY_GIT_COMMIT", "KEY_MODEL_VERSION",
+    "layout_json", "single_target_domain", "set_metadata",
+]

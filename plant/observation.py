@@ -1,24 +1,36 @@
-"""The one observation builder (Eq. 16): the env and the runtime both call it.
+"""The one observation builder (Eq. 16) and its inverse: the env and the runtime both call it.
 
 Layout (physical units, float; a batch axis first where given). Eq. (16) lists
 ``r_0, θ_0, v_0, ω_0, φ, a, p_e, v_e, ω_e, p_t, d_et, a_et, U``; ffsm writes the base
 attitude as a quaternion (no Euler singularity), the target as point and pointing
-vector, and adds three features a learner needs and the state already determines:
-the end-effector pointing vector, the vector from the tip to the target, ``d_min``
-(Eq. 20), so that the policy can see how close the links are to each other, and
-``dls_rates``: the joint rates that resolved-motion-rate control with the generalized
-Jacobian would command for the current task error (:func:`plant.controllers.dls_rates`),
-a model-based feature that tells the policy which joint motion reduces the error.
+vector, and adds four features a learner needs and the state already determines:
+
+* ``ee_direction``: the end-effector pointing vector;
+* ``target_minus_ee``: the vector from the tip to the target;
+* ``d_min`` (Eq. 20), so that the policy can see how close the links are to each other;
+* ``dls_rates``: the joint rates that resolved-motion-rate control with the generalized
+  Jacobian would command for the current task error (:func:`plant.controllers.dls_rates`),
+  a model-based feature that tells the policy which joint motion reduces the error.
+
+Two features depend on parameters beyond the state and the target: ``dls_rates`` on the
+DLS gains, damping and rate limit, ``potential`` on ``K_d`` and ``K_a`` of Eq. (17). They are
+:class:`ObservationParams`, which a policy file records (:mod:`plant.model_format`) so that
+the runtime builds exactly the observation the policy was trained on.
 """
 
 from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from plant.collision import min_link_distance
 from plant.controllers import DLSConfig, dls_rates
 from plant.dynamics import Kinematics, PlantState, base_velocity, ee_velocity
-from plant.potential import DEFAULT_REWARD, RewardParams, potential, task_errors
+from plant.kinematics import check_array
+from plant.potential import RewardParams, potential, task_errors
 
 OBSERVATION_LAYOUT: tuple[tuple[str, int, str], ...] = (
     ("base_position", 3, "m"),
@@ -54,20 +66,84 @@ def observation_slices() -> dict[str, slice]:
     return out
 
 
+_SLICES = observation_slices()
+
+
+@dataclass(frozen=True)
+class ObservationParams:
+    """Everything besides the state and the target that defines the observation."""
+
+    dls: DLSConfig = field(default_factory=DLSConfig)
+    """Gains, damping and rate limit of the ``dls_rates`` feature."""
+    K_d: float = RewardParams.K_d
+    """Distance weight of Eq. (17) in the ``potential`` feature."""
+    K_a: float = RewardParams.K_a
+    """Alignment weight of Eq. (17) in the ``potential`` feature."""
+
+    def __post_init__(self) -> None:
+        d = self.dls
+        checks = {"dls.position_gain": d.position_gain > 0, "dls.pointing_gain": d.pointing_gain > 0,
+                  "dls.damping": d.damping >= 0, "dls.qdot_max": d.qdot_max > 0,
+                  "K_d": np.isfinite(self.K_d), "K_a": np.isfinite(self.K_a)}
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"observation params: invalid {', '.join(bad)} (gains and qdot_max must be > 0, "
+                             f"damping >= 0, K_d and K_a finite), got {self.to_json()}")
+
+    @property
+    def reward(self) -> RewardParams:
+        """Reward parameters with this ``K_d`` and ``K_a`` (only those enter the observation)."""
+        return RewardParams(K_d=self.K_d, K_a=self.K_a)
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain JSON: ``{"dls": {...}, "K_d": ..., "K_a": ...}``."""
+        return {"dls": dataclasses.asdict(self.dls), "K_d": self.K_d, "K_a": self.K_a}
+
+    @classmethod
+    def from_json(cls, value: object) -> ObservationParams:
+        """Parse :meth:`to_json`'s form; ``ValueError`` names a missing, unknown or invalid field."""
+        if not isinstance(value, dict):
+            raise ValueError(f"observation params: expected a JSON object, got {type(value).__name__}")
+        dls_fields = {f.name for f in dataclasses.fields(DLSConfig)}
+        want = {"dls", "K_d", "K_a"}
+        missing, unknown = sorted(want - set(value)), sorted(set(value) - want)
+        dls = value.get("dls", {})
+        if not isinstance(dls, dict):
+            raise ValueError(f"observation params: field 'dls' must be an object with {sorted(dls_fields)}, got {dls!r}")
+        if "dls" in value:
+            missing += [f"dls.{k}" for k in sorted(dls_fields - set(dls))]
+            unknown += [f"dls.{k}" for k in sorted(set(dls) - dls_fields)]
+        if missing or unknown:
+            raise ValueError(f"observation params: missing field(s) {missing}, unknown field(s) {unknown}; "
+                             f"this runtime reproduces exactly {sorted(want)} and dls.{sorted(dls_fields)}")
+        numbers = {f"dls.{k}": v for k, v in dls.items()} | {"K_d": value["K_d"], "K_a": value["K_a"]}
+        for name, v in numbers.items():
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise ValueError(f"observation params: field {name!r} must be a number, got {v!r}")
+        return cls(DLSConfig(**{k: float(v) for k, v in dls.items()}), float(value["K_d"]), float(value["K_a"]))
+
+
+DEFAULT_OBSERVATION_PARAMS = ObservationParams()
+
+
 def build_observation(
     state: PlantState,
     kin: Kinematics,
     last_action: np.ndarray,
     target_position: np.ndarray,
     target_direction: np.ndarray,
-    reward: RewardParams = DEFAULT_REWARD,
-    dls: DLSConfig = DLSConfig(),
+    params: ObservationParams = DEFAULT_OBSERVATION_PARAMS,
+    *,
+    base_linear_velocity: np.ndarray | None = None,
+    base_angular_velocity: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Observation ``(..., OBS_DIM)`` of ``state`` (with its kinematics ``kin``) and a target.
 
     ``last_action`` ``(..., 7)`` is the joint-rate command being applied (rad/s): the base
-    and end-effector velocities are those it produces (Eq. 12). Returns the observation and
-    the derived quantities ``d_et``, ``a_et``, ``potential``, ``d_min``, ``closest_pair``.
+    and end-effector velocities are those it produces (Eq. 12), except that measured base
+    velocities ``(..., 3)`` in I, where given, replace the model's. Returns the observation
+    and the derived quantities ``d_et``, ``a_et``, ``potential``, ``d_min``, ``closest_pair``,
+    ``dls_rates``.
     """
     qd = np.asarray(last_action, dtype=float)
     batch = state.joint_angles.shape[:-1]
@@ -75,11 +151,15 @@ def build_observation(
     td = np.asarray(target_direction, float)
     td = np.broadcast_to(td / np.linalg.norm(td, axis=-1, keepdims=True), batch + (3,))
     v0, w0 = base_velocity(kin, qd)
+    if base_linear_velocity is not None:
+        v0 = check_array("base_linear_velocity", base_linear_velocity, (3,))
+    if base_angular_velocity is not None:
+        w0 = check_array("base_angular_velocity", base_angular_velocity, (3,))
     ve, we = ee_velocity(kin, qd)
     d_et, a_et = task_errors(kin.ee_position, kin.ee_direction, tp, td)
-    U = potential(d_et, a_et, reward)
+    U = potential(d_et, a_et, params.reward)
     d_min, pair = min_link_distance(kin.arm.joint_positions)
-    rates_dls = dls_rates(kin, tp, td, dls)
+    rates_dls = dls_rates(kin, tp, td, params.dls)
     parts = (
         state.base_position, state.base_quaternion_wxyz, v0, w0, state.joint_angles, qd,
         kin.ee_position, kin.ee_direction, ve, we, tp, td, tp - kin.ee_position,
@@ -88,3 +168,35 @@ def build_observation(
     obs = np.concatenate([np.broadcast_to(p, batch + p.shape[-1:]) for p in parts], axis=-1)
     return obs, {"d_et": d_et, "a_et": a_et, "potential": U, "d_min": d_min, "closest_pair": pair,
                  "dls_rates": rates_dls}
+
+
+@dataclass(frozen=True)
+class ObservationParts:
+    """What :func:`unpack_observation` reads back from observations ``(k, OBS_DIM)``."""
+
+    state: PlantState
+    """The state, ``(k, ...)`` (the quaternion renormalised)."""
+    last_action: np.ndarray
+    """``(k, 7)`` rad/s."""
+    target_position: np.ndarray
+    """``(k, 3)`` m."""
+    target_direction: np.ndarray
+    """``(k, 3)``, unit."""
+    blocks: dict[str, np.ndarray]
+    """Every block of :data:`OBSERVATION_LAYOUT` by name, ``(k, size)``."""
+
+
+def unpack_observation(obs: np.ndarray) -> ObservationParts:
+    """The inverse of :func:`build_observation`: the state, command and target behind
+    observations ``(OBS_DIM,)`` or ``(k, OBS_DIM)``, and every block by name.
+
+    This is what lets a classical baseline sit behind the same estimator and safety filter as
+    the learned policy: both see the same observation and nothing else.
+    """
+    x = check_array("observation", obs, (OBS_DIM,)).reshape(-1, OBS_DIM)
+    blocks = {name: x[:, sl] for name, sl in _SLICES.items()}
+    q = blocks["base_quaternion_wxyz"]
+    state = PlantState(blocks["base_position"], q / np.linalg.norm(q, axis=-1, keepdims=True), blocks["joint_angles"])
+    td = blocks["target_direction"]
+    return ObservationParts(state, blocks["last_action"], blocks["target_position"],
+                            td / np.linalg.norm(td, axis=-1, keepdims=True), blocks)

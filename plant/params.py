@@ -113,15 +113,27 @@ class RobotParams:
 
 DEFAULT_PARAMS = RobotParams()
 
-# Paper's initial joint angles for joints 2..7 (joint 8 = 0), rad.
-PAPER_START_TEST_1 = (0.635, -0.474, -0.423, -0.190, 0.727, -0.072)
-"""Table 3, first test configuration (Section 4.3, Figs. 9–12)."""
-PAPER_START_TEST_2 = (0.648, 0.232, 0.546, 0.321, -0.389, -0.382)
-"""Table 3, second test configuration."""
-PAPER_START_MONTECARLO = tuple(float(v * np.pi) for v in (0.1, 0.1, 0.2, 0.5, 0.5, 0.3))
-"""Section 4.4, the Monte Carlo start (0.1π, 0.1π, 0.2π, 0.5π, 0.5π, 0.3π)."""
-PAPER_START_FIG13 = tuple(float(np.deg2rad(v)) for v in (-1.6, -12.0, -33.9, 6.4, 17.6, 39.5))
-"""Fig. 13's start; the paper prints 'rad' but the values are degrees."""
+CONTROL_DT = 0.03
+"""Control step of the plant and of every policy trained on it, s (Section 4.1)."""
+JOINT_RATE_LIMIT = 0.15
+"""Joint-rate limit of joints 2..8, rad/s (the paper gives none; see the README)."""
+SAFE_DISTANCE = 0.1
+"""Link-axis distance at which two links touch, m: two cylinder radii (Eq. 21's minimum
+safety distance). A self-collision is ``d_min <= SAFE_DISTANCE``."""
+BARRIER_MARGIN = 0.02
+"""The self-collision barrier aims at ``SAFE_DISTANCE + BARRIER_MARGIN``, m: room for the
+estimation error and the curvature of ``d(φ)`` that a linear prediction leaves out."""
+
+PAPER_STARTS: dict[str, tuple[float, ...]] = {
+    "table3-test1": (0.635, -0.474, -0.423, -0.190, 0.727, -0.072, 0.0),
+    "table3-test2": (0.648, 0.232, 0.546, 0.321, -0.389, -0.382, 0.0),
+    "sec4.4": tuple(float(v * np.pi) for v in (0.1, 0.1, 0.2, 0.5, 0.5, 0.3, 0.0)),
+    "fig13": tuple(float(np.deg2rad(v)) for v in (-1.6, -12.0, -33.9, 6.4, 17.6, 39.5, 0.0)),
+}
+"""The paper's start configurations, joints 2..8 in rad (the paper lists joints 2..7; joint 8,
+the end-effector roll, starts at 0): Table 3's two test configurations (Section 4.3,
+Figs. 9–12), Section 4.4's Monte Carlo start (0.1π, 0.1π, 0.2π, 0.5π, 0.5π, 0.3π) and
+Fig. 13's start (the paper prints 'rad' but the values are degrees)."""
 PAPER_BASE_POSITION = (0.0, 0.0, 1.0)
 """Base CoM at the start (Table 3), m."""
 PAPER_TARGET_POSITION = (0.5, 1.6, 1.0)

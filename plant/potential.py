@@ -6,6 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plant.kinematics import angle_between
+from plant.params import SAFE_DISTANCE
+
 
 @dataclass(frozen=True)
 class RewardParams:
@@ -19,7 +22,7 @@ class RewardParams:
     """Penalty coefficient of Eq. (21), 1/m^2."""
     k2: float = 20.0
     """Penalty coefficient of Eq. (21)."""
-    d_collision: float = 0.1
+    d_collision: float = SAFE_DISTANCE
     """Minimum safety distance of Eq. (21), m: at or below it the links are in contact."""
     d_warning: float = 0.2
     """Safety threshold of Eq. (21), m: above it there is no penalty."""
@@ -36,12 +39,7 @@ def task_errors(
     """``d_et`` (m) and ``a_et`` (rad) of Section 3.1: distance to the target point and the
     angle between the end-effector's pointing vector and the target vector."""
     d_et = np.linalg.norm(ee_position - target_position, axis=-1)
-    n_t = target_direction / np.linalg.norm(target_direction, axis=-1, keepdims=True)
-    n_e = ee_direction / np.linalg.norm(ee_direction, axis=-1, keepdims=True)
-    # atan2 of |cross| and dot is accurate near 0 and π (arccos is not).
-    c = (n_e * n_t).sum(-1)
-    s = np.linalg.norm(np.cross(n_e, n_t), axis=-1)
-    return d_et, np.arctan2(s, c)
+    return d_et, angle_between(ee_direction, target_direction)
 
 
 def potential(d_et: np.ndarray, a_et: np.ndarray, p: RewardParams = DEFAULT_REWARD) -> np.ndarray:
@@ -56,6 +54,25 @@ def collision_penalty(d_min: np.ndarray, p: RewardParams = DEFAULT_REWARD) -> np
     return np.where(d <= p.d_collision, p.collision_penalty_value, np.where(d <= p.d_warning, mid, 0.0))
 
 
-def is_success(d_et: np.ndarray, a_et: np.ndarray, d_tol: float = 0.05, a_tol: float = np.deg2rad(1.0)) -> np.ndarray:
-    """Section 4.2's criterion: ``d_et`` < 0.05 m and ``a_et`` < 1°."""
-    return (np.asarray(d_et) < d_tol) & (np.asarray(a_et) < a_tol)
+@dataclass(frozen=True)
+class SuccessCriterion:
+    """Section 4.2's success criterion: the tip within ``distance`` of the target point and its
+    pointing vector within ``angle`` of the target direction. The one criterion of the env, the
+    runtime's ``done`` flag, the evaluator and the validation harness."""
+
+    distance: float = 0.05
+    """Success when ``d_et`` is below this, m (Section 4.2)."""
+    angle: float = float(np.deg2rad(1.0))
+    """... and ``a_et`` below this, rad (Section 4.2: 1°)."""
+
+    def __post_init__(self) -> None:
+        if not (self.distance > 0 and 0 < self.angle <= np.pi):
+            raise ValueError(f"SuccessCriterion: distance must be > 0 m and angle in (0, π] rad, "
+                             f"got distance={self.distance}, angle={self.angle}")
+
+    def met(self, d_et: np.ndarray, a_et: np.ndarray) -> np.ndarray:
+        """``d_et < distance`` and ``a_et < angle``, elementwise."""
+        return (np.asarray(d_et) < self.distance) & (np.asarray(a_et) < self.angle)
+
+
+DEFAULT_SUCCESS = SuccessCriterion()

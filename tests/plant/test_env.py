@@ -12,8 +12,10 @@ from plant.batch import EnvConfig, ManipulatorBatch
 from plant.controllers import dls_rates
 from plant.env import ENV_ID, SpaceManipulatorEnv, SpaceManipulatorVectorEnv
 from plant.observation import OBS_DIM, OBSERVATION_LAYOUT
-from plant.params import PAPER_START_TEST_1
+from plant.params import PAPER_STARTS
 from plant.potential import collision_penalty, potential
+
+PAPER_START_TEST_1 = PAPER_STARTS["table3-test1"][:6]  # as the paper lists it: joints 2..7
 
 
 def test_check_env():
@@ -99,7 +101,7 @@ def test_determinism_under_seed():
 def test_reset_options_six_or_seven_angles_and_bad_input():
     env = SpaceManipulatorEnv()
     _, info = env.reset(options={"joint_angles": PAPER_START_TEST_1})
-    np.testing.assert_allclose(info["joint_angles"], PAPER_START_TEST_1 + (0.0,))
+    np.testing.assert_allclose(info["joint_angles"], PAPER_STARTS["table3-test1"])
     np.testing.assert_allclose(info["base_position"], [0, 0, 1])
     with pytest.raises(ValueError, match="joint_angles"):
         env.reset(options={"joint_angles": [0.1] * 5})
@@ -143,7 +145,7 @@ def test_vector_env_equals_single_envs():
 def test_vector_env_autoreset_same_step():
     vec = SpaceManipulatorVectorEnv(3, EnvConfig(max_steps=5), seed=0)
     vec.reset()
-    for k in range(5):
+    for _ in range(5):
         obs, r, term, trunc, info = vec.step(np.zeros((3, 7)))
     assert trunc.all() and info["_final_obs"].all()
     assert vec.batch.steps.tolist() == [0, 0, 0]
@@ -171,10 +173,10 @@ def test_target_reachable_with_dls_from_the_paper_start():
     env = SpaceManipulatorEnv()
     env.reset(options={"joint_angles": PAPER_START_TEST_1})
     b = env.batch
-    for k in range(3000):
+    for _ in range(3000):
         a = dls_rates(b.kin, b.target_position, b.target_direction)[0]
         _, _, term, trunc, info = env.step(a.astype(np.float32))
         if term or trunc:
             break
     assert info["is_success"] and not info["self_collision"]
-    assert 10.0 < k * 0.03 < 40.0  # paper: about 23 s
+    assert 10.0 < info["steps"] * env.dt < 40.0  # paper: about 23 s

@@ -20,7 +20,7 @@ from plant.dynamics import PlantState, kinematics, step  # noqa: E402
 from plant.fmu import build_fmu, input_names, parameter_values, source_tag, state_output_names, task_output_names  # noqa: E402
 from plant.params import (  # noqa: E402
     PAPER_BASE_POSITION,
-    PAPER_START_TEST_2,
+    PAPER_STARTS,
     PAPER_TARGET_DIRECTION,
     PAPER_TARGET_POSITION,
 )
@@ -72,7 +72,7 @@ def _instance(fmu_path: Path) -> tuple[FMU2Slave, dict[str, int]]:
 
 
 def test_fmu_reproduces_the_numpy_plant(fmu_path: Path) -> None:
-    q0 = np.array([*PAPER_START_TEST_2, 0.0])
+    q0 = np.array(PAPER_STARTS["table3-test2"])
     rates, states = _recorded_rates(q0, 400)
     fmu, vr = _instance(fmu_path)
     fmu.setupExperiment(startTime=0.0)

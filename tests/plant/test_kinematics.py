@@ -6,21 +6,29 @@ import numpy as np
 import pytest
 
 from plant.collision import min_link_distance
-from plant.dynamics import PlantState, base_velocity, kinematics, step
-from plant.kinematics import arm_kinematics_B, check_array, momentum, rotation_angle_of_quat
+from plant.dynamics import PlantState, base_velocity, batched_state, kinematics, step
+from plant.kinematics import (
+    angle_between,
+    arm_jacobians_B,
+    arm_kinematics_B,
+    arm_pose_B,
+    base_position_from_com,
+    check_array,
+    momentum,
+    quat_exp,
+    quat_rotate_body,
+    quat_to_rotation,
+    rotation_angle_of_quat,
+    system_com,
+)
 from plant.params import (
     DEFAULT_PARAMS,
-    PAPER_START_FIG13,
-    PAPER_START_MONTECARLO,
-    PAPER_START_TEST_1,
-    PAPER_START_TEST_2,
+    PAPER_STARTS,
     PAPER_TARGET_DIRECTION,
     PAPER_TARGET_POSITION,
     RobotParams,
 )
 from plant.potential import task_errors
-
-PAPER_STARTS = [PAPER_START_TEST_1, PAPER_START_TEST_2, PAPER_START_MONTECARLO, PAPER_START_FIG13]
 
 
 def _state(q, n=None):
@@ -84,7 +92,7 @@ def test_momentum_of_eq8_is_zero_under_the_generalized_jacobian():
 
 def test_long_rollout_conserves_com_and_momentum():
     rng = np.random.default_rng(5)
-    st = _state(np.array(PAPER_START_TEST_1 + (0.0,)))
+    st = _state(np.array(PAPER_STARTS["table3-test1"]))
     com0 = kinematics(st).com
     dt = 0.03
     max_rel = 0.0
@@ -137,17 +145,17 @@ def test_batch_dimensions_match_single_calls():
             np.testing.assert_allclose(batched.joint_positions[i, j], single.joint_positions, atol=1e-14)
 
 
-@pytest.mark.parametrize("start", PAPER_STARTS)
-def test_paper_starts_are_collision_free(start):
-    arm = arm_kinematics_B(np.array(start + (0.0,)))
+@pytest.mark.parametrize("name", PAPER_STARTS)
+def test_paper_starts_are_collision_free(name):
+    arm = arm_kinematics_B(np.array(PAPER_STARTS[name]))
     d, _ = min_link_distance(arm.joint_positions)
     assert 0.3 < d < 0.45  # the modelling check of the geometry: 0.36-0.39 m
 
 
 def test_fig13_start_is_closer_than_first_test_start():
     d = []
-    for s in (PAPER_START_TEST_1, PAPER_START_FIG13):
-        kin = kinematics(_state(np.array(s + (0.0,))))
+    for name in ("table3-test1", "fig13"):
+        kin = kinematics(_state(np.array(PAPER_STARTS[name])))
         d.append(task_errors(kin.ee_position, kin.ee_direction, np.array(PAPER_TARGET_POSITION),
                              np.array(PAPER_TARGET_DIRECTION))[0])
     np.testing.assert_allclose(d, [2.86, 2.27], atol=0.01)
@@ -171,11 +179,58 @@ def test_bad_input_names_the_argument(bad, msg):
         check_array("joint_angles", bad, (7,))
 
 
-def test_plant_state_rejects_non_unit_quaternion():
+@pytest.mark.parametrize("q, norm", [([1, 1, 0, 0], "1.41421"), ([0, 0, 0, 0], "0"), ([1.002, 0, 0, 0], "1.002")])
+def test_plant_state_rejects_non_unit_quaternion(q, norm):
+    with pytest.raises(ValueError, match=rf"base_quaternion_wxyz: expected a unit quaternion .* 1 ± 0\.001, got norm {norm}"):
+        PlantState.checked([0, 0, 1], q, np.zeros(7))
+
+
+def test_quaternion_within_tolerance_is_normalised():
+    st = PlantState.checked([0, 0, 1], [1.0005, 0, 0, 0], np.zeros(7))
+    np.testing.assert_allclose(st.base_quaternion_wxyz, [1, 0, 0, 0], atol=0)
+    st, single = batched_state(PlantState(np.array([0, 0, 1.0]), np.array([0.0, 0, 0, 1]), np.zeros((3, 7))))
+    assert not single and st.base_position.shape == (3, 3) and st.base_quaternion_wxyz.shape == (3, 4)
     with pytest.raises(ValueError, match="base_quaternion_wxyz"):
-        PlantState.checked([0, 0, 1], [1, 1, 0, 0], np.zeros(7))
+        batched_state(PlantState(np.zeros(3), np.zeros(4), np.zeros(7)))
+
+
+def test_quat_exp_matches_a_rotation_about_an_axis():
+    theta = np.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.5], [1e-14, 0.0, 0.0]])
+    q = quat_exp(theta)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-15)
+    np.testing.assert_allclose(rotation_angle_of_quat(q), np.linalg.norm(theta, axis=-1), atol=1e-15)
+    R = quat_to_rotation(q[1])
+    np.testing.assert_allclose(R @ theta[1], theta[1], atol=1e-15)  # the axis is fixed
+    # q ⊗ exp(θ) composes: two half turns make the whole one.
+    half = quat_rotate_body(quat_rotate_body(np.array([1.0, 0, 0, 0]), theta[1] / 2), theta[1] / 2)
+    np.testing.assert_allclose(half, q[1], atol=1e-15)
+
+
+def test_angle_between_is_scale_free_and_accurate_near_zero_and_pi():
+    a = np.array([1.0, 0.0, 0.0])
+    for angle in (0.0, 1e-9, 0.3, np.pi - 1e-9, np.pi):
+        b = 7.0 * np.array([np.cos(angle), np.sin(angle), 0.0])
+        np.testing.assert_allclose(angle_between(2.0 * a, b), angle, atol=1e-15)
+
+
+def test_pose_and_jacobians_split_equals_the_whole():
+    q = np.random.default_rng(4).uniform(-2, 2, (5, 7))
+    pose, whole = arm_pose_B(q), arm_kinematics_B(q)
+    assert not hasattr(pose, "H_base__B")
+    for name in ("link_rotations", "joint_positions", "link_coms", "joint_axes", "com"):
+        np.testing.assert_array_equal(getattr(pose, name), getattr(whole, name))
+    np.testing.assert_array_equal(arm_jacobians_B(pose).J_gen_E__B, whole.J_gen_E__B)
+
+
+def test_base_position_from_com_inverts_the_system_com():
+    rng = np.random.default_rng(5)
+    q = rng.uniform(-1, 1, 7)
+    st = PlantState(np.array([0.3, -0.1, 1.2]), quat_exp(np.array([0.1, 0.4, -0.2])), q)
+    com = system_com(st.joint_angles, st.base_position, st.base_quaternion_wxyz)
+    r0 = base_position_from_com(com, quat_to_rotation(st.base_quaternion_wxyz), arm_pose_B(q).com)
+    np.testing.assert_allclose(r0, st.base_position, atol=1e-15)
 
 
 def test_params_validation():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="link_masses and link_lengths must have 8 values"):
         RobotParams(link_masses=(1.0,) * 7)
