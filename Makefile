@@ -20,7 +20,7 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/ffsm demo
 
-test: $(STAMP)
+test: lint
 	$(BIN)/python -m pytest -q
 
 serve: $(STAMP)

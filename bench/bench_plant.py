@@ -10,6 +10,7 @@ import numpy as np
 
 from plant.batch import EnvConfig, ManipulatorBatch
 from plant.dynamics import PlantState, step
+from plant.params import CONTROL_DT, JOINT_RATE_LIMIT
 from plant.env import SpaceManipulatorEnv
 
 
@@ -36,14 +37,14 @@ def main() -> None:
         a = rng.uniform(-0.01, 0.01, (n, 7))
         us = _median_us(lambda b=b, a=a: b.step(a), 5, max(3, 2000 // n))
         out[f"batch_{n}_us_per_env_step"] = round(us / n, 2)
-    # Integration error: one 0.03 s RK4 step vs 16 substeps, over 24 s of random rates.
+    # Integration error: one control step of RK4 vs 16 substeps, over 24 s of random rates.
     q = rng.uniform(-1.2, 1.2, (16, 7))
     st_c = st_f = PlantState(np.tile([0, 0, 1.0], (16, 1)), np.tile([1.0, 0, 0, 0], (16, 1)), q)
-    qd = rng.uniform(-0.15, 0.15, (16, 7))
+    qd = rng.uniform(-JOINT_RATE_LIMIT, JOINT_RATE_LIMIT, (16, 7))
     for _ in range(800):  # 24 s (the error grows linearly; 240 s is 10x)
-        st_c, _ = step(st_c, qd, 0.03)
+        st_c, _ = step(st_c, qd, CONTROL_DT)
         for _ in range(16):
-            st_f, _ = step(st_f, qd, 0.03 / 16)
+            st_f, _ = step(st_f, qd, CONTROL_DT / 16)
     out["attitude_error_rad_after_24s"] = float(np.abs(st_c.base_quaternion_wxyz - st_f.base_quaternion_wxyz).max() * 2)
     out["base_position_error_m_after_24s"] = float(np.abs(st_c.base_position - st_f.base_position).max())
     print(json.dumps(out))
