@@ -10,8 +10,8 @@ import numpy as np
 
 from plant.batch import EnvConfig, ManipulatorBatch
 from plant.dynamics import PlantState, step
-from plant.params import CONTROL_DT, JOINT_RATE_LIMIT
 from plant.env import SpaceManipulatorEnv
+from plant.params import CONTROL_DT, JOINT_RATE_LIMIT
 
 
 def _median_us(fn, repeats: int, inner: int) -> float:
