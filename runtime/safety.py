@@ -26,11 +26,12 @@ distance unchanged, so a stop always passes).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from plant.collision import PAIR_NAMES, pair_distance_gradients, pair_distances
+from plant.barrier import BarrierHalfSpaces, CollisionBarrier
+from plant.collision import PAIR_NAMES, pair_distances
 from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from runtime.config import RuntimeConfig
@@ -71,8 +72,18 @@ class SafetyReport:
 
     @property
     def intervened(self) -> np.ndarray:
-        """``(N,)``: the command sent differs from the proposal."""
+        """``(N,)``: the command sent differs from the proposal in any way, the plain rate clip
+        included (for "the safety filter intervened" see :attr:`intervened_beyond_rate_clip`)."""
         return self.non_finite | self.rate_limited | self.joint_limited | self.collision_active | self.stopped
+
+    @property
+    def intervened_beyond_rate_clip(self) -> np.ndarray:
+        """``(N,)``: THE definition of "the safety filter intervened": a joint limit, the
+        collision barrier, a back-off, a stop or a non-finite proposal changed the command, i.e.
+        the command sent is not the plain rate clip of the proposal. Clipping an over-limit
+        proposal into ``|φ̇| ≤ rate_limit`` alone is not an intervention: the policy's own
+        output layer saturates there. Validation, the HTTP client and the service count this."""
+        return self.non_finite | self.joint_limited | self.collision_active | self.backed_off | self.stopped
 
     def active_constraints(self, i: int = 0) -> list[str]:
         """Names of the constraints that acted on run ``i``."""
@@ -86,6 +97,7 @@ class SafetyReport:
         at = lambda x: np.atleast_1d(x)[i]  # noqa: E731 (works for a squeezed single-run report too)
         return {
             "active": self.active_constraints(i), "intervened": bool(at(self.intervened)),
+            "intervened_beyond_rate_clip": bool(at(self.intervened_beyond_rate_clip)),
             "stopped": bool(at(self.stopped)), "non_finite_proposal": bool(at(self.non_finite)),
             "d_min": float(at(self.d_min)), "d_min_predicted": float(at(self.d_min_predicted)),
             "predicted_exact": bool(at(self.predicted_exact)),
@@ -93,40 +105,85 @@ class SafetyReport:
         }
 
 
-def _dykstra(y0: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray, bound: np.ndarray,
-             active: np.ndarray, iterations: int) -> np.ndarray:
-    """Project ``y0`` ``(M, 7)`` onto ``{lo ≤ x ≤ hi} ∩ {G_k · x ≥ bound_k for active k}``."""
-    m = y0.shape[0]
-    pairs = [k for k in range(G.shape[1]) if active[:, k].any()]
-    gg = np.maximum((G * G).sum(-1), 1e-12)
-    x = y0.copy()
-    inc = np.zeros((m, len(pairs) + 1, N_JOINTS))
-    live = np.ones(m, dtype=bool)  # rows still iterating (a converged row is frozen, so that a
-    for _ in range(iterations):  # run's command does not depend on the other runs of the batch)
-        xs, incs = x[live], inc[live]
-        Gs, bs, acts, ggs = G[live], bound[live], active[live], gg[live]
-        for slot, k in enumerate(pairs):
-            y = xs + incs[:, slot]
-            s = (Gs[:, k] * y).sum(-1) - bs[:, k]
-            step = np.where(acts[:, k] & (s < 0), s / ggs[:, k], 0.0)
-            xs = y - step[:, None] * Gs[:, k]
-            incs[:, slot] = y - xs
-        y = xs + incs[:, -1]
-        xs = np.clip(y, lo[live], hi[live])
-        incs[:, -1] = y - xs
-        x[live], inc[live] = xs, incs
-        slack = (Gs * xs[:, None, :]).sum(-1) - bs
-        converged = ~np.any(acts & (slack < -1e-10), axis=-1)
-        live[np.flatnonzero(live)[converged]] = False
-        if not live.any():
-            break
-    return x
+class Bounds(NamedTuple):
+    """Per-joint rate bounds ``lo ≤ φ̇ ≤ hi``, rad/s (floats or arrays broadcastable to ``(N, 7)``)."""
+
+    lo: np.ndarray | float
+    hi: np.ndarray | float
+
+    def clip(self, rates: np.ndarray) -> np.ndarray:
+        """``rates`` clipped into the bounds."""
+        return np.clip(rates, self.lo, self.hi)
+
+    def intersect(self, other: Bounds) -> Bounds:
+        """Both bounds at once."""
+        return Bounds(np.maximum(self.lo, other.lo), np.minimum(self.hi, other.hi))
+
+
+@dataclass(frozen=True)
+class RateBox:
+    """The joint-rate limit ``|φ̇| ≤ limit`` (rad/s), a constraint object giving its bounds."""
+
+    limit: float
+
+    def bounds(self) -> Bounds:
+        return Bounds(-self.limit, self.limit)
+
+
+@dataclass(frozen=True, eq=False)
+class JointRangeBox:
+    """The joint range at the end of the step, ``lower ≤ φ + dt φ̇ ≤ upper`` (rad, ``(7,)``);
+    a joint already outside may only move back (its bounds keep zero rates)."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+    dt: float
+
+    def bounds(self, joint_angles: np.ndarray) -> Bounds:
+        """The rate bounds ``(N, 7)`` at ``joint_angles`` ``(N, 7)``."""
+        return Bounds(np.minimum((self.lower - joint_angles) / self.dt, 0.0),
+                      np.maximum((self.upper - joint_angles) / self.dt, 0.0))
+
+
+@dataclass(frozen=True)
+class _Proposal:
+    """The policy's proposal, split by finiteness."""
+
+    rates: np.ndarray
+    """The proposal with its non-finite rows set to zero ``(N, 7)`` (what is filtered)."""
+    finite_part: np.ndarray
+    """The proposal with its non-finite entries set to zero ``(N, 7)`` (what ``change_norm`` compares)."""
+    non_finite: np.ndarray
+    """``(N,)``: the row has a NaN or an infinity."""
+
+    @classmethod
+    def of(cls, proposed: np.ndarray) -> _Proposal:
+        finite = np.isfinite(proposed)
+        non_finite = ~finite.all(axis=-1)
+        if not non_finite.any():
+            return cls(proposed, proposed, non_finite)
+        return cls(np.where(non_finite[:, None], 0.0, proposed), np.where(finite, proposed, 0.0), non_finite)
+
+
+@dataclass(frozen=True)
+class _Verdict:
+    """The one-step check of a command ``(N, 7)``."""
+
+    command: np.ndarray
+    d_min_predicted: np.ndarray
+    """``(N,)`` m: exact where ``exact``, else the first-order prediction."""
+    exact: np.ndarray
+    """``(N,)``: checked with the exact forward kinematics."""
+    safe: np.ndarray
+    """``(N,)``: the command passes (:meth:`SafetyFilter._safe`)."""
 
 
 class SafetyFilter:
     """Turns proposed joint rates into the command sent (see the module docstring).
 
-    ``rate_limit`` rad/s and ``dt`` s come from the policy; the rest from ``config``.
+    Built from three constraint objects, a :class:`RateBox`, a :class:`JointRangeBox` and the
+    :class:`plant.barrier.CollisionBarrier`; :meth:`filter_batch` then projects, verifies and
+    backs off. ``rate_limit`` rad/s and ``dt`` s come from the policy; the rest from ``config``.
     """
 
     def __init__(self, rate_limit: float, dt: float, config: RuntimeConfig = RuntimeConfig(),
@@ -141,10 +198,10 @@ class SafetyFilter:
         self.config = config
         self.params = params
         lower, upper = params.joint_limits
-        self.lower = lower + config.joint_margin
-        self.upper = upper - config.joint_margin
-        self.d_target = config.d_safe + config.d_margin
-        self.gamma = min(config.barrier_gamma, 1.0 / self.dt)
+        self.rate_box = RateBox(self.rate_limit)
+        self.joint_box = JointRangeBox(lower + config.joint_margin, upper - config.joint_margin, self.dt)
+        self.barrier = CollisionBarrier(gamma=config.barrier_gamma, d_safe=config.d_safe, d_margin=config.d_margin,
+                                        d_active=config.d_active, dt=self.dt)
         # ℓ_j: length of the chain from joint j (2..8) to the tip: links j..8.
         self.chain_length = np.cumsum(params.lengths[::-1])[::-1][1:]
 
@@ -167,68 +224,72 @@ class SafetyFilter:
 
     def filter_batch(self, u_in: np.ndarray, phi: np.ndarray, arm: ArmKinematicsB) -> tuple[np.ndarray, SafetyReport]:
         """:meth:`__call__` on already-checked ``(N, 7)`` float arrays (the controller's path)."""
-        cfg, dt = self.config, self.dt
-        finite = np.isfinite(u_in)
-        non_finite = ~finite.all(axis=-1)
-        any_non_finite = bool(non_finite.any())
-        u = np.where(non_finite[:, None], 0.0, u_in) if any_non_finite else u_in
-        u_finite = np.where(finite, u_in, 0.0) if any_non_finite else u_in
-        lim = self.rate_limit
-        lo = np.maximum(-lim, np.minimum((self.lower - phi) / dt, 0.0))
-        hi = np.minimum(lim, np.maximum((self.upper - phi) / dt, 0.0))
-        u_rate = np.clip(u, -lim, lim)
-        u_box = np.clip(u_rate, lo, hi)
-        rate_limited = (u_rate != u).any(axis=-1)
-        joint_limited = (u_box != u_rate).any(axis=-1)
-        # Barrier half-spaces of the close link pairs (Eq. 20 distances, gradients via the Jacobians).
-        d, G = pair_distance_gradients(arm.joint_positions, arm.joint_axes)
-        d_now = d.min(axis=-1)
-        closest = d.argmin(axis=-1)
-        bound = -self.gamma * (d - self.d_target)
-        active = d < cfg.d_active
-        slack = (G @ u_box[:, :, None])[:, :, 0] - bound
-        project = (active & (slack < -1e-12)).any(axis=-1) & ~non_finite
-        cmd = u_box.copy()
-        if project.any():
-            rows = np.flatnonzero(project)
-            cmd[rows] = _dykstra(u[rows], lo[rows], hi[rows], G[rows], bound[rows], active[rows],
-                                 cfg.projection_iterations)
-        # Exact one-step check where the displacement bound does not prove safety; back off, then stop.
-        d_next = (d + dt * (G @ cmd[:, :, None])[:, :, 0]).min(axis=-1)
-        drop_bound = dt * np.abs(cmd) @ self.chain_length
-        check = np.where(d_now >= cfg.d_safe, d_now - drop_bound < cfg.d_safe, (cmd != 0).any(axis=-1))
-        exact = check.copy()
+        proposal = _Proposal.of(u_in)
+        rate = self.rate_box.bounds()
+        box = rate.intersect(self.joint_box.bounds(phi))
+        u_rate = rate.clip(proposal.rates)
+        u_box = box.clip(u_rate)
+        half_spaces = self.barrier.half_spaces(arm)
+        d_now = half_spaces.distances.min(axis=-1)
+        cmd, projected = self._project(proposal, u_box, box, half_spaces)
+        verdict = self._verify(cmd, phi, half_spaces, d_now)
+        final, backed_off = self._back_off(verdict, phi, d_now)
+        nf = proposal.non_finite
+        report = SafetyReport(
+            non_finite=nf, rate_limited=(u_rate != proposal.rates).any(axis=-1) & ~nf,
+            joint_limited=(u_box != u_rate).any(axis=-1) & ~nf,
+            collision_active=(projected | backed_off) & (final.command != u_box).any(axis=-1),
+            backed_off=backed_off, stopped=~final.safe | nf, d_min=d_now, d_min_predicted=final.d_min_predicted,
+            predicted_exact=final.exact, closest_pair=half_spaces.distances.argmin(axis=-1),
+            change_norm=np.sqrt(((final.command - proposal.finite_part) ** 2).sum(axis=-1)),
+        )
+        return final.command, report
+
+    def _project(self, proposal: _Proposal, u_box: np.ndarray, box: Bounds,
+                 half_spaces: BarrierHalfSpaces) -> tuple[np.ndarray, np.ndarray]:
+        """Step 1: the projection onto the box ∩ the barrier (only where the box clip violates a
+        half-space; never for a non-finite proposal). Returns ``(command, projected (N,))``."""
+        lo, hi = (np.broadcast_to(b, u_box.shape) for b in box)
+        return self.barrier.project_onto(proposal.rates, u_box, half_spaces, lo, hi,
+                                         self.config.projection_iterations, eligible=~proposal.non_finite)
+
+    def _verify(self, cmd: np.ndarray, phi: np.ndarray, half_spaces: BarrierHalfSpaces,
+                d_now: np.ndarray) -> _Verdict:
+        """Step 2: the exact one-step check, where the displacement bound does not already prove
+        the command safe. Its mask is :attr:`_Verdict.safe`."""
+        dt, d_safe = self.dt, self.config.d_safe
+        d_next = (half_spaces.distances + dt * (half_spaces.gradients @ cmd[:, :, None])[:, :, 0]).min(axis=-1)
+        drop_bound = dt * np.abs(cmd) @ self.chain_length  # no distance falls by more than Σ_j ℓ_j |Δφ_j|
+        check = np.where(d_now >= d_safe, d_now - drop_bound < d_safe, (cmd != 0).any(axis=-1))
         ok = np.ones_like(check)
         if check.any():
             rows = np.flatnonzero(check)
             d_next[rows] = _min_distance(phi[rows] + dt * cmd[rows], self.params)
             ok[rows] = self._safe(d_now[rows], d_next[rows])
-        backed_off = np.zeros_like(ok)
+        return _Verdict(cmd, d_next, check, ok)
+
+    def _back_off(self, verdict: _Verdict, phi: np.ndarray, d_now: np.ndarray) -> tuple[_Verdict, np.ndarray]:
+        """Step 3: scale a failing command back by ``backoff_scales`` (each trial checked exactly),
+        else stop the arm (zero rates keep every distance, so a stop is always safe and exact).
+        Returns the final verdict (``~safe``: stopped) and the ``backed_off`` mask."""
+        backed_off = np.zeros_like(verdict.safe)
+        cmd, d_next, ok = verdict.command, verdict.d_min_predicted, verdict.safe
         if not ok.all():
-            for scale in cfg.backoff_scales:
+            cmd, d_next, ok = cmd.copy(), d_next.copy(), ok.copy()
+            for scale in self.config.backoff_scales:
                 rows = np.flatnonzero(~ok)
                 trial = scale * cmd[rows]
-                d_trial = _min_distance(phi[rows] + dt * trial, self.params)
+                d_trial = _min_distance(phi[rows] + self.dt * trial, self.params)
                 good = self._safe(d_now[rows], d_trial)
-                cmd[rows[good]] = trial[good]
-                d_next[rows[good]] = d_trial[good]
-                backed_off[rows[good]] = True
-                ok[rows[good]] = True
+                passed = rows[good]
+                cmd[passed], d_next[passed] = trial[good], d_trial[good]
+                backed_off[passed] = ok[passed] = True
                 if np.all(ok):
                     break
-        stopped = ~ok | non_finite
-        if not ok.all():
             cmd[~ok] = 0.0
-            d_next[~ok] = d_now[~ok]  # zero rates leave every distance unchanged
-        exact |= (cmd == 0).all(axis=-1)  # zero rates: the distances stay exactly as they are
-        changed = (cmd != u_box).any(axis=-1)
-        report = SafetyReport(
-            non_finite=non_finite, rate_limited=rate_limited & ~non_finite, joint_limited=joint_limited & ~non_finite,
-            collision_active=(project | backed_off) & changed, backed_off=backed_off, stopped=stopped,
-            d_min=d_now, d_min_predicted=d_next, predicted_exact=exact, closest_pair=closest,
-            change_norm=np.sqrt(((cmd - u_finite) ** 2).sum(axis=-1)),
-        )
-        return cmd, report
+            d_next[~ok] = d_now[~ok]
+        exact = verdict.exact | (cmd == 0).all(axis=-1)  # zero rates: the distances stay exactly as they are
+        return _Verdict(cmd, d_next, exact, ok), backed_off
 
     def _safe(self, d_now: np.ndarray, d_next: np.ndarray) -> np.ndarray:
         d_safe = self.config.d_safe

@@ -7,6 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from plant.barrier import CollisionBarrier
 from plant.collision import pair_distances
 from plant.kinematics import arm_kinematics_B
 from plant.params import RobotParams
@@ -75,10 +76,18 @@ def test_property_filtered_command_is_safe() -> None:
         np.testing.assert_allclose(rep.d_min, d_now, rtol=0, atol=1e-12)
         ex = rep.predicted_exact
         np.testing.assert_allclose(rep.d_min_predicted[ex], d_next[ex], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(rep.d_min_predicted[~ex], d_next[~ex], rtol=0, atol=2e-4)  # first order
+        # First order where not exact: its error is second order in the displacement bound
+        # Σ_j ℓ_j |Δφ_j| (at most 0.054 m per step here); measured ≤ 0.28 of its square.
+        drop = DT * np.abs(cmd) @ filt.chain_length
+        assert np.all(np.abs(rep.d_min_predicted - d_next)[~ex] <= 0.5 * drop[~ex] ** 2)
         assert np.all(ex | (d_now >= 0.1))  # inside the unsafe set the check is always exact
         np.testing.assert_allclose(rep.change_norm, np.linalg.norm(cmd - np.where(np.isfinite(u), u, 0), axis=-1))
-        assert np.all(rep.stopped == (np.all(cmd == 0, axis=-1) & (rep.stopped | np.any(u != 0, axis=-1))))
+        zero = np.all(cmd == 0, axis=-1)
+        assert np.all(zero[rep.stopped])  # a stop sends zero rates
+        assert np.all(rep.stopped[zero & np.any(u != 0, axis=-1)])  # only a stop zeroes a non-zero proposal
+        # "intervened" (beyond the rate clip) exactly where the command is not the plain rate clip
+        np.testing.assert_array_equal(rep.intervened_beyond_rate_clip,
+                                      np.any(cmd != np.clip(u, -LIMIT, LIMIT), axis=-1))
         seen["states"] += n
         seen["unsafe_now"] += int(unsafe.sum())
         seen["collision_active"] += int(rep.collision_active.sum())
@@ -97,6 +106,7 @@ def test_no_constraint_passes_the_proposal_unchanged() -> None:
     cmd, rep = SafetyFilter(LIMIT, DT)(u, q)
     np.testing.assert_array_equal(cmd, u)
     assert not rep.intervened[0] and rep.change_norm[0] == 0.0 and rep.row(0)["active"] == []
+    assert rep.row(0)["intervened_beyond_rate_clip"] is False
 
 
 def test_rate_limit_reported() -> None:
@@ -104,6 +114,7 @@ def test_rate_limit_reported() -> None:
     cmd, rep = SafetyFilter(LIMIT, DT)(np.full(7, 1.0), q)
     np.testing.assert_array_equal(cmd, np.full(7, LIMIT))
     assert rep.row(0)["active"] == ["rate_limit"]
+    assert rep.row(0)["intervened"] is True and rep.row(0)["intervened_beyond_rate_clip"] is False
     assert rep.row(0)["change_norm"] == pytest.approx(np.sqrt(7) * 0.85)
 
 
@@ -112,6 +123,7 @@ def test_joint_limit_within_the_step() -> None:
     q = np.array([2.499, 0, 0, 0.5, 0, 0, 0])
     cmd, rep = filt(np.array([0.1, 0, 0, 0, 0, 0, 0]), q)
     assert q[0] + DT * cmd[0] == pytest.approx(2.5) and "joint_limit" in rep.row()["active"]
+    assert rep.row()["intervened_beyond_rate_clip"] is True
 
 
 def test_barrier_slows_the_approach_to_a_collision() -> None:
@@ -129,6 +141,23 @@ def test_barrier_slows_the_approach_to_a_collision() -> None:
     assert d_trace.min() >= 0.1
     assert d_trace[-1] < 0.13  # it got close: the filter does not stop the arm early
     assert rep.collision_active[0]
+
+
+def test_command_is_the_barrier_projection_where_no_back_off_happens() -> None:
+    """The filter's projection is plant.barrier's: the same command wherever the exact check
+    passed it (no back-off, no stop), the box being the rate limit ∩ the joint range."""
+    rng = np.random.default_rng(11)
+    params = TIGHT
+    q = _states(rng, 3000, params)
+    u = _commands(rng, 3000, 3.0, 0.0)
+    cmd, rep = SafetyFilter(LIMIT, DT, RuntimeConfig(), params)(u, q)
+    lower, upper = params.joint_limits
+    lo = np.maximum(-LIMIT, np.minimum((lower - q) / DT, 0.0))
+    hi = np.minimum(LIMIT, np.maximum((upper - q) / DT, 0.0))
+    expected = CollisionBarrier(dt=DT).project(u, arm_kinematics_B(q, params, jacobians=False), lo, hi)
+    plain = ~rep.backed_off & ~rep.stopped
+    assert plain.sum() > 2000 and rep.collision_active[plain].sum() > 200 and rep.joint_limited[plain].sum() > 50
+    np.testing.assert_array_equal(cmd[plain], expected[plain])
 
 
 def test_single_equals_batched() -> None:
