@@ -36,12 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant.collision import pair_distance_gradients
-from plant.kinematics import ArmKinematicsB
-from plant.params import N_JOINTS
-
-SAFE_DISTANCE = 0.1  # replaced by plant.params.SAFE_DISTANCE once the plant constants land
-BARRIER_MARGIN = 0.02
-CONTROL_DT = 0.03
+from plant.kinematics import ArmPoseB
+from plant.params import BARRIER_MARGIN, CONTROL_DT, N_JOINTS, SAFE_DISTANCE
 
 FEASIBLE_TOL = 1e-12
 """A row needs projecting when its box-clipped rates violate an active half-space by more than
@@ -115,12 +111,12 @@ class CollisionBarrier:
         """``γ' = min(γ, 1/dt)``, 1/s."""
         return min(self.gamma, 1.0 / self.dt)
 
-    def half_spaces(self, arm: ArmKinematicsB) -> BarrierHalfSpaces:
+    def half_spaces(self, arm: ArmPoseB) -> BarrierHalfSpaces:
         """The half-spaces at the configurations of ``arm`` (B-frame pose, ``(N, ...)``)."""
         d, G = pair_distance_gradients(arm.joint_positions, arm.joint_axes)
         return BarrierHalfSpaces(d, G, -self.rate_gain * (d - self.d_target), d < self.d_active)
 
-    def project(self, rates: np.ndarray, arm: ArmKinematicsB, lo: np.ndarray | float, hi: np.ndarray | float,
+    def project(self, rates: np.ndarray, arm: ArmPoseB, lo: np.ndarray | float, hi: np.ndarray | float,
                 iterations: int = 60) -> np.ndarray:
         """``rates`` ``(N, 7)`` moved into ``lo ≤ φ̇ ≤ hi`` ∩ the barrier, ``(N, 7)`` (module docstring:
         the box clip where that is feasible, else Dykstra's first feasible iterate).

@@ -5,8 +5,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from plant.barrier import CollisionBarrier
+from plant.params import BARRIER_MARGIN, SAFE_DISTANCE
+
 UNIFORM_5DEG_STD = math.radians(5.0) / math.sqrt(3.0)
 """Standard deviation of a uniform error on [-5°, +5°] (Section 4.4), rad: a / √3."""
+
+_BARRIER = CollisionBarrier()
 
 
 @dataclass(frozen=True)
@@ -15,15 +20,17 @@ class RuntimeConfig:
     :class:`runtime.SafetyFilter`. SI units; defaults follow the paper where it has a value."""
 
     # -- safety filter -------------------------------------------------------------------
-    d_safe: float = 0.1
-    """Minimum link distance that a command may never predict to cross, m (the paper's
-    minimum safety distance, Eq. 21: two cylinder radii)."""
-    d_margin: float = 0.02
+    d_safe: float = SAFE_DISTANCE
+    """Contact distance of two links, m (two link radii: the paper's minimum safety distance,
+    Eq. 21). Its one meaning: the filter never sends a command whose predicted minimum link
+    distance after the step crosses below it (and, already below it, never lets it decrease).
+    The barrier itself aims higher, at ``d_safe + d_margin``."""
+    d_margin: float = BARRIER_MARGIN
     """The barrier aims at ``d_safe + d_margin``, m: room for the estimation error and the
     curvature of ``d(φ)`` that the linear prediction leaves out."""
-    barrier_gamma: float = 1.0
+    barrier_gamma: float = _BARRIER.gamma
     """γ of the barrier constraint ``ḋ ≥ -γ (d - d_safe - d_margin)``, 1/s (capped at 1/dt)."""
-    d_active: float = 0.3
+    d_active: float = _BARRIER.d_active
     """Link pairs farther apart than this are not constrained, m."""
     rate_limit: float | None = None
     """Joint-rate limit, rad/s; ``None``: the policy's ``action_limit``. A value above the
@@ -62,19 +69,21 @@ class RuntimeConfig:
     differs (by more than 1e-9 s) is refused when the controller is built."""
 
     def __post_init__(self) -> None:
-        checks = {
-            "d_safe": self.d_safe > 0, "d_margin": self.d_margin >= 0, "barrier_gamma": self.barrier_gamma > 0,
-            "d_active": self.d_active > self.d_safe + self.d_margin, "joint_margin": self.joint_margin >= 0,
-            "projection_iterations": self.projection_iterations >= 1,
-            "measurement_noise_std": self.measurement_noise_std > 0, "process_noise_std": self.process_noise_std > 0,
-            "gate_sigma": self.gate_sigma > 0, "max_rejections": self.max_rejections >= 1,
-            "com_gain_min": 0 < self.com_gain_min <= 1,
-            "rate_limit": self.rate_limit is None or self.rate_limit > 0,
-            "initial_std": self.initial_std is None or self.initial_std > 0,
-            "backoff_scales": all(0 < s < 1 for s in self.backoff_scales),
-            "control_dt": self.control_dt is None or self.control_dt > 0,
+        rules: dict[str, tuple[bool, str]] = {
+            "d_safe": (self.d_safe > 0, "> 0"), "d_margin": (self.d_margin >= 0, ">= 0"),
+            "barrier_gamma": (self.barrier_gamma > 0, "> 0"),
+            "d_active": (self.d_active > self.d_safe + self.d_margin, "> d_safe + d_margin"),
+            "rate_limit": (self.rate_limit is None or self.rate_limit > 0, "None or > 0"),
+            "joint_margin": (self.joint_margin >= 0, ">= 0"),
+            "projection_iterations": (self.projection_iterations >= 1, ">= 1"),
+            "backoff_scales": (all(0 < s < 1 for s in self.backoff_scales), "each in (0, 1)"),
+            "measurement_noise_std": (self.measurement_noise_std > 0, "> 0"),
+            "process_noise_std": (self.process_noise_std > 0, "> 0"),
+            "initial_std": (self.initial_std is None or self.initial_std > 0, "None or > 0"),
+            "gate_sigma": (self.gate_sigma > 0, "> 0"), "max_rejections": (self.max_rejections >= 1, ">= 1"),
+            "com_gain_min": (0 < self.com_gain_min <= 1, "in (0, 1]"),
+            "control_dt": (self.control_dt is None or self.control_dt > 0, "None or > 0"),
         }
-        bad = [name for name, ok in checks.items() if not ok]
+        bad = [f"{name} = {getattr(self, name)!r} (must be {rule})" for name, (ok, rule) in rules.items() if not ok]
         if bad:
-            raise ValueError(f"RuntimeConfig: invalid value of {', '.join(bad)} "
-                             f"(d_active must exceed d_safe + d_margin; gains, noises and limits positive)")
+            raise ValueError(f"RuntimeConfig: {'; '.join(bad)}")

@@ -16,13 +16,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from plant.dynamics import PlantState, kinematics
+from plant.dynamics import PlantState, batched_state, kinematics
 from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
 from plant.observation import OBS_DIM, build_observation, observation_slices
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
-from plant.potential import is_success
+from plant.potential import SuccessCriterion
 from runtime.config import RuntimeConfig
-from runtime.estimator import Estimate, StateEstimator, _batched_state
+from runtime.estimator import Estimate, StateEstimator
 from runtime.policy import PolicyLike
 from runtime.safety import SafetyFilter, SafetyReport
 
@@ -131,7 +131,7 @@ class Controller:
         velocities of the observation are derived from it by the model (Eq. 12) unless
         ``base_linear_velocity`` / ``base_angular_velocity`` ``(N, 3)`` are given.
         """
-        st, single = _batched_state(state)
+        st, single = batched_state(state)
         n = st.joint_angles.shape[0]
         last = self._rates("last_action", last_action, n)
         tp, td = self.resolve_target(target_position, target_direction, n)
@@ -154,7 +154,7 @@ class Controller:
         if proposed.shape != (n, N_JOINTS):
             raise RuntimeError(f"policy {self.policy.model_id}: returned shape {proposed.shape}, expected ({n}, 7)")
         command, report = self.safety.filter_batch(proposed, state.joint_angles, arm)
-        done = is_success(der["d_et"], der["a_et"], self.success_distance, self.success_angle)
+        done = SuccessCriterion(self.success_distance, self.success_angle).met(der["d_et"], der["a_et"])
         return ControlResult(command, proposed, report, obs, state, der["d_et"], der["a_et"], done,
                              str(self.policy.model_id), str(self.policy.version), estimate)
 
@@ -181,7 +181,7 @@ class ControlSession:
     def __init__(self, controller: Controller, initial_state: PlantState, target_position: object = None,
                  target_direction: object = None, initial_rates: object = None) -> None:
         self.controller = controller
-        st, self.single = _batched_state(initial_state)
+        st, self.single = batched_state(initial_state)
         self.num_runs = st.joint_angles.shape[0]
         self.target_position, self.target_direction = controller.resolve_target(
             target_position, target_direction, self.num_runs)
@@ -204,7 +204,7 @@ class ControlSession:
                             ("base_angular_velocity", base_angular_velocity)):
             if value is not None:  # checked before the estimator moves on
                 check_array(name, value, (3,))
-        idx = self.estimator._rows(rows)
+        idx = self.estimator.row_indices(rows)
         last = self.last_command if idx is None else self.last_command[idx]
         first = (self.run_steps if idx is None else self.run_steps[idx]) == 0
         rates = np.where(first[:, None], 0.0, last)  # the first step is the initial instant itself

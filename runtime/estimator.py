@@ -21,54 +21,45 @@ the raw noise.
 The base is then re-derived from the free-floating model rather than measured noise:
 
 * attitude: the measured quaternion when one is given (attitude sensors are precise; the
-  paper's noise is on the joints), else ``q ⊗ exp(ω̄_B dt)`` with ``ω_B = H_base__B φ̇_cmd``
+  paper's noise is on the joints; a quaternion whose norm is off 1 by more than
+  :data:`plant.kinematics.QUATERNION_NORM_TOLERANCE` is refused), else ``q ⊗ exp(ω̄_B dt)``
+  (:func:`plant.kinematics.quat_rotate_body`) with ``ω_B = H_base__B φ̇_cmd``
   (Eq. 12) averaged over the estimates at the start and end of the step;
-* position: the system CoM is conserved (zero linear momentum), so ``r_0 = r_g - R_I_B c_g(φ)``;
+* position: the system CoM is conserved (zero linear momentum), so ``r_0 = r_g - R_I_B c_g(φ)``
+  (:func:`plant.kinematics.base_position_from_com`);
   ``r_g`` is set from the initial state and refined by a running mean of measured base
   positions;
 * base velocities: ``[v_0; ω_0] = H_base φ̇_cmd`` (the controller's observation does this).
 
 Everything is batched over runs: ``(N, 7)`` joint arrays, no loop over N.
+
+:meth:`StateEstimator.update` is four named parts: :func:`_check_measurement` (the whole input,
+checked before anything changes: the quaternion with :func:`plant.kinematics.check_quaternion`),
+:func:`_kalman_joint_step` (the table above, a pure array function), :func:`_base_from_model`
+(the attitude and the CoM offset) and one :class:`_RunState` whose ``take(idx)`` / ``put(idx,
+part)`` serve both the all-runs update and ``rows=``.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from plant.dynamics import PlantState
-from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array, quat_multiply, quat_to_rotation
+from plant.dynamics import PlantState, batched_state
+from plant.kinematics import (
+    ArmKinematicsB,
+    arm_kinematics_B,
+    base_position_from_com,
+    check_array,
+    check_quaternion,
+    quat_rotate_body,
+    quat_to_rotation,
+    rotate_vector,
+)
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from runtime.config import RuntimeConfig
-
-
-def quat_exp_body(q_wxyz: np.ndarray, rotation_vector_B: np.ndarray) -> np.ndarray:
-    """``q ⊗ exp(θ/2)``: turn attitude ``q`` (wxyz) by the body-frame rotation vector θ ``(..., 3)``."""
-    angle = np.linalg.norm(rotation_vector_B, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    # sin(x)/x with its limit at 0.
-    k = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
-    dq = np.concatenate((np.cos(half), k * rotation_vector_B), axis=-1)
-    out = quat_multiply(q_wxyz, dq)
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
-
-
-def _rot(R: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return np.einsum("...ab,...b->...a", R, v)
-
-
-def _batched_state(state: PlantState) -> tuple[PlantState, bool]:
-    phi = check_array("joint_angles", state.joint_angles, (N_JOINTS,))
-    single = phi.ndim == 1
-    if phi.ndim > 2:
-        raise ValueError(f"joint_angles: expected (7,) or (N, 7), got {phi.shape}")
-    n = 1 if single else phi.shape[0]
-    r0 = np.broadcast_to(check_array("base_position", state.base_position, (3,)), (n, 3)).astype(float)
-    q = np.broadcast_to(check_array("base_quaternion_wxyz", state.base_quaternion_wxyz, (4,)), (n, 4)).astype(float)
-    return PlantState(r0, q / np.linalg.norm(q, axis=-1, keepdims=True), np.atleast_2d(phi).astype(float)), single
 
 
 def _row_mask(name: str, mask: object, n: int, width: int) -> np.ndarray:
@@ -102,6 +93,173 @@ class Estimate:
     """Joints re-initialised from the measurement after repeated rejections ``(N, 7)``."""
 
 
+# -- the measurement ----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Measurement:
+    """One update's inputs, checked and broadcast to the ``n`` runs it advances."""
+
+    rates: np.ndarray
+    """Commanded joint rates over the step just ended ``(n, 7)``, rad/s."""
+    joint_angles: np.ndarray | None
+    """Measured joint angles ``(n, 7)``, rad (``None``: no measurement)."""
+    present: np.ndarray
+    """``(n, 7)`` bool: the joint measurement is there."""
+    base_quaternion_wxyz: np.ndarray | None
+    """Measured unit attitude ``(n, 4)``, or ``None``."""
+    base_position: np.ndarray | None
+    """Measured base position ``(n, 3)``, m, or ``None``."""
+
+
+def _check_measurement(n: int, commanded_rates: ArrayLike | None, joint_angles: ArrayLike | None,
+                       joint_mask: ArrayLike | None, base_quaternion_wxyz: ArrayLike | None,
+                       base_position: ArrayLike | None) -> _Measurement:
+    """The whole measurement checked before anything changes (``ValueError`` naming the field)."""
+    u = np.zeros((n, N_JOINTS)) if commanded_rates is None else np.broadcast_to(
+        check_array("commanded_rates", commanded_rates, (N_JOINTS,)), (n, N_JOINTS))
+    qm = None if base_quaternion_wxyz is None else np.broadcast_to(
+        check_quaternion("base_quaternion_wxyz", base_quaternion_wxyz), (n, 4))
+    r0m = None if base_position is None else np.broadcast_to(
+        check_array("base_position", base_position, (3,)), (n, 3))
+    if joint_angles is None:
+        return _Measurement(u, None, np.zeros((n, N_JOINTS), dtype=bool), qm, r0m)
+    try:
+        z = np.asarray(joint_angles, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"joint_angles: expected numbers of shape ({n}, 7)") from None
+    if z.shape not in ((N_JOINTS,), (n, N_JOINTS)):
+        raise ValueError(f"joint_angles: expected shape ({n}, 7), got {z.shape}")
+    z = np.broadcast_to(z, (n, N_JOINTS))
+    present = _row_mask("joint_mask", joint_mask, n, N_JOINTS)
+    if not np.all(np.isfinite(z[present])):
+        raise ValueError("joint_angles: expected finite values where the mask marks a measurement present")
+    return _Measurement(u, z, present, qm, r0m)
+
+
+# -- the per-joint Kalman step ----------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _JointFilter:
+    """The constants of the per-joint Kalman filter."""
+
+    dt: float
+    """Step, s."""
+    process_var: float
+    """``σ_q²`` per step, rad²."""
+    measurement_var: float
+    """``σ_z²``, rad²."""
+    gate_sigma: float
+    """Innovation gate, in innovation standard deviations."""
+    max_rejections: int
+    """Consecutive rejections before a joint is re-initialised from its measurement."""
+
+    @classmethod
+    def of(cls, config: RuntimeConfig, dt: float) -> _JointFilter:
+        return cls(dt, config.process_noise_std ** 2, config.measurement_noise_std ** 2, config.gate_sigma,
+                   config.max_rejections)
+
+
+@dataclass(frozen=True)
+class _JointStep:
+    """The outcome of one Kalman step, every array ``(n, 7)``."""
+
+    phi: np.ndarray
+    P: np.ndarray
+    rejections: np.ndarray
+    accepted: np.ndarray
+    rejected: np.ndarray
+    reinitialised: np.ndarray
+
+
+def _kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u: np.ndarray,
+                       z: np.ndarray | None, present: np.ndarray, cfg: _JointFilter) -> _JointStep:
+    """One predict → gate → correct step of the scalar Kalman filters (module docstring's table),
+    element-wise over ``(n, 7)`` arrays; pure. ``z`` ``None``: no measurement (``present`` all
+    false)."""
+    phi_pred = phi + cfg.dt * u  # predict with the known command
+    P_pred = P + cfg.process_var
+    z = phi_pred if z is None else np.where(present, z, phi_pred)
+    y = z - phi_pred
+    S = P_pred + cfg.measurement_var
+    rejected = present & (np.abs(y) > cfg.gate_sigma * np.sqrt(S))
+    accepted = present & ~rejected
+    K = np.where(accepted, P_pred / S, 0.0)
+    rej = np.where(rejected, rejections + 1, np.where(accepted, 0, rejections))
+    reinit = rej >= cfg.max_rejections  # the prediction, not the sensor, is wrong: start again from z
+    phi_new = np.where(reinit, z, phi_pred + K * y)
+    P_new = np.where(reinit, cfg.measurement_var, (1.0 - K) * P_pred)
+    return _JointStep(phi_new, P_new, np.where(reinit, 0, rej), accepted, rejected, reinit)
+
+
+# -- the base from the model ------------------------------------------------------------------
+
+def _base_rate(H_base__B: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``ω_0`` in B of joint rates ``u`` ``(n, 7)`` with the base map ``(n, 6, 7)`` (Eq. 12), ``(n, 3)``."""
+    return np.einsum("nij,nj->ni", H_base__B[:, 3:, :], u)
+
+
+def _base_from_model(quat0: np.ndarray, H0_base__B: np.ndarray, arm1: ArmKinematicsB, u: np.ndarray, dt: float,
+                     measured_quat: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The base attitude after the step, and the system CoM relative to the base in I, ``R_I_B c_g``.
+
+    Attitude: the measured one if given, else ``q0 ⊗ exp(ω̄_B dt)`` with ``ω_B`` of Eq. (12)
+    averaged over the estimates at the start (base map ``H0_base__B``) and the end (``arm1``) of
+    the step. Returns ``(quat (n, 4), c_g__I (n, 3))``.
+    """
+    if measured_quat is not None:
+        quat = measured_quat
+    else:
+        omega_B = 0.5 * (_base_rate(H0_base__B, u) + _base_rate(arm1.H_base__B, u))
+        quat = quat_rotate_body(quat0, omega_B * dt)
+    return quat, rotate_vector(quat_to_rotation(quat), arm1.com)
+
+
+# -- the per-run state ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _RunState:
+    """Everything the estimator keeps per run, each ``(N, ...)``."""
+
+    phi: np.ndarray
+    """Joint-angle estimates ``(N, 7)``, rad."""
+    P: np.ndarray
+    """Their variances ``(N, 7)``, rad²."""
+    rejections: np.ndarray
+    """Consecutive rejections per joint ``(N, 7)``."""
+    quat: np.ndarray
+    """Base attitude ``(N, 4)`` wxyz."""
+    com: np.ndarray
+    """Estimate of the conserved system CoM ``r_g`` in I ``(N, 3)``, m."""
+    com_count: np.ndarray
+    """Base positions that went into ``com`` (the initial one included) ``(N,)``."""
+    base_position: np.ndarray
+    """Base position ``(N, 3)``, m."""
+    H_base__B: np.ndarray
+    """Base twist per joint rate at ``phi`` ``(N, 6, 7)`` (the next step's start, Eq. 12)."""
+
+    def take(self, idx: np.ndarray | None) -> _RunState:
+        """The runs ``idx`` (``None``: all, the same object)."""
+        if idx is None:
+            return self
+        return _RunState(*(getattr(self, f.name)[idx] for f in fields(self)))
+
+    def put(self, idx: np.ndarray | None, part: _RunState) -> _RunState:
+        """This state with the runs ``idx`` replaced by ``part`` (``None``: all, i.e. ``part``), in
+        new arrays, so that arrays handed out with an earlier estimate never change."""
+        if idx is None:
+            return part
+        out = []
+        for f in fields(self):
+            full = getattr(self, f.name).copy()
+            full[idx] = getattr(part, f.name)
+            out.append(full)
+        return _RunState(*out)
+
+    @property
+    def state(self) -> PlantState:
+        return PlantState(self.base_position, self.quat, self.phi)
+
+
 class StateEstimator:
     """Kalman filter per joint with a known input, and the base re-derived from the model.
 
@@ -113,22 +271,26 @@ class StateEstimator:
                  params: RobotParams = DEFAULT_PARAMS) -> None:
         if not dt > 0:
             raise ValueError(f"dt: expected a positive step, got {dt}")
-        state, self.single = _batched_state(initial_state)
+        state, self.single = batched_state(initial_state)
         self.dt = float(dt)
         self.config = config
         self.params = params
         self.num_runs = state.joint_angles.shape[0]
-        self.R_meas = config.measurement_noise_std ** 2
-        self.Q = config.process_noise_std ** 2
+        self._filter = _JointFilter.of(config, self.dt)
         p0 = (config.initial_std if config.initial_std is not None else config.measurement_noise_std) ** 2
-        self.phi = state.joint_angles.copy()
-        self.P = np.full_like(self.phi, p0)
-        self.quat = state.base_quaternion_wxyz.copy()
-        self.arm = arm_kinematics_B(self.phi, params)
-        self.com = state.base_position + _rot(quat_to_rotation(self.quat), self.arm.com)
-        self._com_count = np.ones(self.num_runs)
-        self.rejections = np.zeros(self.phi.shape, dtype=np.int64)
-        self.state = state
+        phi = state.joint_angles.copy()
+        quat = state.base_quaternion_wxyz.copy()
+        arm = arm_kinematics_B(phi, params)
+        self._run = _RunState(
+            phi=phi, P=np.full_like(phi, p0), rejections=np.zeros(phi.shape, dtype=np.int64), quat=quat,
+            com=state.base_position + rotate_vector(quat_to_rotation(quat), arm.com),
+            com_count=np.ones(self.num_runs), base_position=state.base_position, H_base__B=arm.H_base__B,
+        )
+
+    @property
+    def state(self) -> PlantState:
+        """The current estimate of every run ``(N, ·)``."""
+        return self._run.state
 
     def update(
         self,
@@ -149,93 +311,28 @@ class StateEstimator:
         as they are, e.g. finished Monte Carlo runs); every array argument then has ``len(rows)``
         rows and so has the returned estimate.
         """
-        cfg = self.config
-        idx = self._rows(rows)
+        idx = self.row_indices(rows)
         n = self.num_runs if idx is None else idx.size
-        u = np.zeros((n, N_JOINTS)) if commanded_rates is None else np.broadcast_to(
-            check_array("commanded_rates", commanded_rates, (N_JOINTS,)), (n, N_JOINTS))
-        # Validate the whole measurement before anything changes.
-        qm = r0m = None
-        if base_quaternion_wxyz is not None:
-            qm = np.broadcast_to(check_array("base_quaternion_wxyz", base_quaternion_wxyz, (4,)), (n, 4))
-            norm = np.linalg.norm(qm, axis=-1, keepdims=True)
-            if np.any(np.abs(norm - 1.0) > 1e-3):
-                raise ValueError(f"base_quaternion_wxyz: expected unit quaternions (norm 1 ± 1e-3), got {norm.ravel()}")
-            qm = qm / norm
-        if base_position is not None:
-            r0m = np.broadcast_to(check_array("base_position", base_position, (3,)), (n, 3))
-        if joint_angles is None:
-            present = np.zeros((n, N_JOINTS), dtype=bool)
-            z = None
-        else:
-            try:
-                z = np.asarray(joint_angles, dtype=float)
-            except (TypeError, ValueError):
-                raise ValueError(f"joint_angles: expected numbers of shape ({n}, 7)") from None
-            if z.shape not in ((N_JOINTS,), (n, N_JOINTS)):
-                raise ValueError(f"joint_angles: expected shape ({n}, 7), got {z.shape}")
-            z = np.broadcast_to(z, (n, N_JOINTS))
-            present = _row_mask("joint_mask", joint_mask, n, N_JOINTS)
-            if not np.all(np.isfinite(z[present])):
-                raise ValueError("joint_angles: expected finite values where the mask marks a measurement present")
-        take = (lambda x: x) if idx is None else (lambda x: x[idx])  # noqa: E731
-        phi0, P0, quat0, com0 = take(self.phi), take(self.P), take(self.quat), take(self.com)
-        # Predict with the known command.
-        phi_pred = phi0 + self.dt * u
-        P_pred = P0 + self.Q
-        omega_start = None if qm is not None else np.einsum("nij,nj->ni", take(self.arm.H_base__B)[:, 3:, :], u)
-        # Correct with the measurement, behind the innovation gate.
-        z = phi_pred if z is None else np.where(present, z, phi_pred)
-        y = z - phi_pred
-        S = P_pred + self.R_meas
-        rejected = present & (np.abs(y) > cfg.gate_sigma * np.sqrt(S))
-        accepted = present & ~rejected
-        K = np.where(accepted, P_pred / S, 0.0)
-        phi = phi_pred + K * y
-        P = (1.0 - K) * P_pred
-        rej = take(self.rejections)
-        rej = np.where(rejected, rej + 1, np.where(accepted, 0, rej))
-        reinit = rej >= cfg.max_rejections
-        phi = np.where(reinit, z, phi)
-        P = np.where(reinit, self.R_meas, P)
-        rej[reinit] = 0
-        arm = arm_kinematics_B(phi, self.params)
-        # Base attitude: measured, or propagated with the model's base rate (Eq. 12).
-        if qm is not None:
-            quat = qm
-        else:
-            assert omega_start is not None
-            omega_end = np.einsum("nij,nj->ni", arm.H_base__B[:, 3:, :], u)
-            quat = quat_exp_body(quat0, 0.5 * (omega_start + omega_end) * self.dt)
-        c_g = _rot(quat_to_rotation(quat), arm.com)
-        # Base position from the conserved system CoM, refined by measured base positions.
-        com = com0
-        if r0m is not None:
-            count = take(self._com_count) + 1.0
-            gain = np.maximum(1.0 / count, cfg.com_gain_min)[:, None]
-            com = com0 + gain * (r0m + c_g - com0)
-        r0 = com - c_g
-        if idx is None:
-            self.phi, self.P, self.quat, self.com, self.rejections, self.arm = phi, P, quat, com, rej, arm
-            if r0m is not None:
-                self._com_count = count
-            self.state = PlantState(r0, quat, phi)
-        else:
-            def put(full: np.ndarray, part: np.ndarray) -> np.ndarray:
-                out = full.copy()  # never write into arrays handed out with an earlier estimate
-                out[idx] = part
-                return out
+        m = _check_measurement(n, commanded_rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position)
+        before = self._run.take(idx)
+        joints = _kalman_joint_step(before.phi, before.P, before.rejections, m.rates, m.joint_angles, m.present,
+                                    self._filter)
+        arm = arm_kinematics_B(joints.phi, self.params)
+        quat, c_g = _base_from_model(before.quat, before.H_base__B, arm, m.rates, self.dt, m.base_quaternion_wxyz)
+        com, count = before.com, before.com_count
+        if m.base_position is not None:  # refine the conserved CoM with the measured base position
+            count = count + 1.0
+            gain = np.maximum(1.0 / count, self.config.com_gain_min)[:, None]
+            com = com + gain * (m.base_position + c_g - com)
+        r0 = base_position_from_com(com, quat_to_rotation(quat), arm.com)
+        after = _RunState(joints.phi, joints.P, joints.rejections, quat, com, count, r0, arm.H_base__B)
+        self._run = self._run.put(idx, after)
+        return Estimate(after.state, arm, np.sqrt(joints.P), joints.accepted, joints.rejected, ~m.present,
+                        joints.reinitialised)
 
-            self.phi, self.P, self.quat = put(self.phi, phi), put(self.P, P), put(self.quat, quat)
-            self.com, self.rejections = put(self.com, com), put(self.rejections, rej)
-            if r0m is not None:
-                self._com_count = put(self._com_count, count)
-            self.arm = ArmKinematicsB(**{f.name: put(getattr(self.arm, f.name), getattr(arm, f.name))
-                                         for f in dataclasses.fields(ArmKinematicsB)})
-            self.state = PlantState(put(self.state.base_position, r0), self.quat, self.phi)
-        return Estimate(PlantState(r0, quat, phi), arm, np.sqrt(P), accepted, rejected, ~present, reinit)
-
-    def _rows(self, rows: ArrayLike | None) -> np.ndarray | None:
+    def row_indices(self, rows: ArrayLike | None) -> np.ndarray | None:
+        """The run indices ``(M,)`` of ``rows`` (indices, or a boolean mask ``(N,)``); ``None``
+        for ``None`` (all runs). ``ValueError`` for indices out of range, repeated, or not integers."""
         if rows is None:
             return None
         idx = np.asarray(rows)

@@ -3,24 +3,33 @@
 In order, for every run of a batch (no loop over runs):
 
 1. **non-finite** proposals (NaN, ±inf anywhere in the row) → stop (zero rates), reported;
-2. **joint-rate limits**: the box ``|φ̇| ≤ rate_limit`` (the policy's action limit);
-3. **joint-position limits**: ``lower + m ≤ φ + dt φ̇ ≤ upper - m``, so that no command crosses a
-   limit within the step (a joint already outside may only move back);
-4. **self-collision**: for every link pair of Eq. (20) closer than ``d_active``, the barrier
-   constraint ``ḋ = (∂d/∂φ) φ̇ ≥ -γ' (d - d_safe - d_margin)`` with ``γ' = min(γ, 1/dt)``
-   (so that even the linear prediction ``d + dt ḋ`` stays above ``d_safe + d_margin``).
+2. **joint-rate limits** (:class:`RateBox`): ``|φ̇| ≤ rate_limit`` (the policy's action limit);
+3. **joint-position limits** (:class:`JointRangeBox`): ``lower + m ≤ φ + dt φ̇ ≤ upper - m``, so that
+   no command crosses a limit within the step (a joint already outside may only move back);
+4. **self-collision** (:class:`plant.barrier.CollisionBarrier`): for every link pair of Eq. (20)
+   closer than ``d_active``, ``ḋ = (∂d/∂φ) φ̇ ≥ -γ' (d - d_safe - d_margin)`` with
+   ``γ' = min(γ, 1/dt)`` (so that the linear prediction ``d + dt ḋ`` does not fall below
+   ``d_safe + d_margin``).
 
-The command is the Euclidean projection of the proposal onto the intersection of the box
-(2, 3) and the barrier half-spaces (4), by Dykstra's alternating projections (exact for one
-active pair, converging for several), only for the runs where the clipped proposal violates
-a half-space. Then every command is checked exactly: the forward kinematics after the step
-``φ + dt φ̇`` must give ``d_min ≥ d_safe`` when ``d_min`` is at least ``d_safe`` now, and must not
-decrease ``d_min`` when the state is already inside the unsafe set. The check is skipped where
-a bound already proves it: a joint step ``Δφ_j`` moves every point of the links beyond joint j
-by at most ``ℓ_j |Δφ_j|`` (``ℓ_j``: the length of the chain from joint j to the tip), so no
-distance can fall by more than ``Σ_j ℓ_j |Δφ_j|``. A command that fails is
-scaled back by ``backoff_scales``; if none passes, the arm stops (zero rates keep every
-distance unchanged, so a stop always passes).
+The two boxes give bounds ``lo, hi``; the barrier gives half-spaces. Then three steps:
+
+* :meth:`SafetyFilter._project`: where the box clip of the proposal violates a half-space, the
+  barrier's projection onto box ∩ half-spaces (:meth:`plant.barrier.CollisionBarrier.project`:
+  Dykstra's iterations, stopped at the first feasible iterate; the Euclidean projection for one
+  violated half-space with a box that does not bind), else the box clip;
+* :meth:`SafetyFilter._verify`: the exact check. The forward kinematics after the step
+  ``φ + dt φ̇`` must give ``d_min ≥ d_safe`` when ``d_min`` is at least ``d_safe`` now, and must
+  not decrease ``d_min`` when the state is already inside the unsafe set. ``d_safe`` is the
+  contact distance (two link radii): the one distance no command is ever predicted to cross;
+  the barrier aims ``d_margin`` above it. The check is skipped where a bound already proves it: a
+  joint step ``Δφ_j`` moves every point of the links beyond joint j by at most ``ℓ_j |Δφ_j|``
+  (``ℓ_j``: the length of the chain from joint j to the tip), so no distance can fall by more
+  than ``Σ_j ℓ_j |Δφ_j|``;
+* :meth:`SafetyFilter._back_off`: a command that fails is scaled back by ``backoff_scales``;
+  if none passes, the arm stops (zero rates keep every distance unchanged, so a stop always
+  passes).
+
+:attr:`SafetyReport.intervened_beyond_rate_clip` is what counts as an intervention.
 """
 
 from __future__ import annotations
@@ -32,13 +41,13 @@ import numpy as np
 
 from plant.barrier import BarrierHalfSpaces, CollisionBarrier
 from plant.collision import PAIR_NAMES, pair_distances
-from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
+from plant.kinematics import ArmPoseB, arm_pose_B, check_array
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from runtime.config import RuntimeConfig
 
 
 def _min_distance(joint_angles: np.ndarray, params: RobotParams) -> np.ndarray:
-    d, _, _ = pair_distances(arm_kinematics_B(joint_angles, params, jacobians=False).joint_positions)
+    d, _, _ = pair_distances(arm_pose_B(joint_angles, params).joint_positions)
     return d.min(axis=-1)
 
 
@@ -206,7 +215,7 @@ class SafetyFilter:
         self.chain_length = np.cumsum(params.lengths[::-1])[::-1][1:]
 
     def __call__(self, proposed: np.ndarray, joint_angles: np.ndarray,
-                 arm: ArmKinematicsB | None = None) -> tuple[np.ndarray, SafetyReport]:
+                 arm: ArmPoseB | None = None) -> tuple[np.ndarray, SafetyReport]:
         """``(command, report)`` for proposals ``(N, 7)`` (or ``(7,)``) at ``joint_angles``.
 
         ``arm``: the B-frame kinematics at ``joint_angles`` if already computed. The command
@@ -218,11 +227,11 @@ class SafetyFilter:
             raise ValueError(f"proposed: expected shape (7,) or (N, 7), got {np.shape(proposed)}")
         phi = np.broadcast_to(np.atleast_2d(check_array("joint_angles", joint_angles, (N_JOINTS,))), u_in.shape)
         if arm is None:
-            arm = arm_kinematics_B(phi, self.params, jacobians=False)
+            arm = arm_pose_B(phi, self.params)
         cmd, report = self.filter_batch(u_in, phi, arm)
         return (cmd[0] if single else cmd), report
 
-    def filter_batch(self, u_in: np.ndarray, phi: np.ndarray, arm: ArmKinematicsB) -> tuple[np.ndarray, SafetyReport]:
+    def filter_batch(self, u_in: np.ndarray, phi: np.ndarray, arm: ArmPoseB) -> tuple[np.ndarray, SafetyReport]:
         """:meth:`__call__` on already-checked ``(N, 7)`` float arrays (the controller's path)."""
         proposal = _Proposal.of(u_in)
         rate = self.rate_box.bounds()

@@ -3,18 +3,21 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from plant.barrier import CollisionBarrier
-from plant.kinematics import arm_kinematics_B
+from plant.kinematics import arm_pose_B
 
 BARRIER = CollisionBarrier()
 
 
 def _arm(q: np.ndarray):
-    return arm_kinematics_B(q, jacobians=False)
+    return arm_pose_B(q)
 
 
 def _rows_of(arm, rows: np.ndarray):
@@ -111,3 +114,12 @@ def test_bad_parameters_are_refused_by_name() -> None:
         CollisionBarrier(gamma=-1.0, dt=0.0)
     with pytest.raises(ValueError, match=r"rates: expected shape \(N, 7\), got \(7,\)"):
         BARRIER.project(np.zeros(7), _arm(np.zeros((1, 7))), -0.15, 0.15)
+
+
+def test_imports_numpy_only() -> None:
+    """plant.barrier is used by the runtime, the teacher and the baselines: it must not pull in
+    the runtime, torch, onnxruntime or gymnasium."""
+    code = ("import sys, plant.barrier; bad = [m for m in ('runtime', 'torch', 'onnxruntime', 'gymnasium') "
+            "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=os.environ.copy())
+    assert out.returncode == 0, out.stdout + out.stderr

@@ -9,6 +9,7 @@ from plant.batch import sample_starts
 from plant.dynamics import PlantState, step
 from plant.kinematics import quat_multiply, rotation_angle_of_quat, system_com
 from runtime import RuntimeConfig, StateEstimator
+from runtime.estimator import _check_measurement, _JointFilter, _kalman_joint_step
 
 DT = 0.03
 NOISE = np.deg2rad(5.0)
@@ -155,17 +156,99 @@ def test_bad_measurements_raise() -> None:
         est.update(None, np.full((2, 7), np.nan))
     z = np.full((2, 7), np.nan)
     est.update(None, z, joint_mask=np.zeros(2, bool))  # NaN where absent is fine
-    with pytest.raises(ValueError, match="unit quaternions"):
+    with pytest.raises(ValueError, match=r"base_quaternion_wxyz: expected a unit quaternion .*norm 1 ± 0\.001, got norm 2"):
         est.update(None, base_quaternion_wxyz=np.tile([2.0, 0, 0, 0], (2, 1)))
+    with pytest.raises(ValueError, match=r"base_quaternion_wxyz: .* got norm 0"):  # refused, never NaN
+        est.update(None, base_quaternion_wxyz=np.zeros(4))
+    with pytest.raises(ValueError, match=r"joint_mask: expected a boolean mask of shape \(2,\) or \(2, 7\)"):
+        est.update(None, np.zeros((2, 7)), joint_mask=np.ones(3, bool))
+    with pytest.raises(ValueError, match=r"commanded_rates: expected shape \(\.\.\., 7\)"):
+        est.update(np.zeros(6))
 
 
 def test_a_rejected_call_leaves_the_estimate_unchanged() -> None:
+    """After refused calls the estimator goes on exactly as a twin that never saw them."""
     q = np.array([[0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0]])
-    est = StateEstimator(PlantState(np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0, 0, 0]]), q), DT)
-    before = (est.phi.copy(), est.P.copy(), est.quat.copy(), est.com.copy())
-    with pytest.raises(ValueError, match="unit quaternions"):
+    start = PlantState(np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0, 0, 0]]), q)
+    est, twin = StateEstimator(start, DT), StateEstimator(start, DT)
+    with pytest.raises(ValueError, match="base_quaternion_wxyz: expected a unit quaternion"):
         est.update(np.full((1, 7), 0.1), q + 0.01, base_quaternion_wxyz=[[0.5, 0, 0, 0]])
-    with pytest.raises(ValueError, match="base_position"):
+    with pytest.raises(ValueError, match="base_position: expected finite values"):
         est.update(np.full((1, 7), 0.1), q + 0.01, base_position=[[0.0, np.nan, 0.0]])
-    for a, b in zip(before, (est.phi, est.P, est.quat, est.com), strict=True):
-        np.testing.assert_array_equal(a, b)
+    a = est.update(np.full((1, 7), 0.1), q + 0.01, base_position=[[0.0, 0.0, 1.0]])
+    b = twin.update(np.full((1, 7), 0.1), q + 0.01, base_position=[[0.0, 0.0, 1.0]])
+    for x, y in ((a.state.joint_angles, b.state.joint_angles), (a.state.base_position, b.state.base_position),
+                 (a.state.base_quaternion_wxyz, b.state.base_quaternion_wxyz), (a.joint_std, b.joint_std)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_rows_advance_only_those_runs_and_never_touch_earlier_estimates() -> None:
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-1, 1, (5, 7))
+    start = PlantState(np.tile([0.0, 0.0, 1.0], (5, 1)), np.tile([1.0, 0, 0, 0], (5, 1)), q)
+    est, twin = StateEstimator(start, DT), StateEstimator(start, DT)
+    first = est.update(np.full((5, 7), 0.1), q + 0.01)
+    twin.update(np.full((5, 7), 0.1), q + 0.01)
+    kept = first.state.joint_angles.copy()
+    rows = np.array([3, 1])
+    u, z, r0 = np.full((2, 7), -0.1), q[rows] - 0.02, np.array([[0.0, 0.01, 1.0], [0.0, 0.0, 1.01]])
+    part = est.update(u, z, base_position=r0, rows=rows)
+    np.testing.assert_array_equal(first.state.joint_angles, kept)  # handed out earlier: unchanged
+    full = twin.update(np.full((5, 7), -0.1), np.tile(z[:1], (5, 1)), base_position=np.tile(r0[:1], (5, 1)))
+    # Run 3 advanced as in a full update with the same inputs; the runs not asked for did not move.
+    np.testing.assert_array_equal(part.state.joint_angles[0], full.state.joint_angles[3])
+    np.testing.assert_array_equal(part.state.base_position[0], full.state.base_position[3])
+    others = [0, 2, 4]
+    np.testing.assert_array_equal(est.state.joint_angles[others], first.state.joint_angles[others])
+    np.testing.assert_array_equal(est.state.base_position[others], first.state.base_position[others])
+    np.testing.assert_array_equal(est.state.joint_angles[rows], part.state.joint_angles)
+
+
+def test_row_indices() -> None:
+    est = StateEstimator(PlantState(np.zeros((4, 3)), np.tile([1.0, 0, 0, 0], (4, 1)), np.zeros((4, 7))), DT)
+    assert est.row_indices(None) is None
+    np.testing.assert_array_equal(est.row_indices([2, 0]), [2, 0])
+    np.testing.assert_array_equal(est.row_indices(np.array([True, False, False, True])), [0, 3])
+    with pytest.raises(ValueError, match=r"rows: a boolean mask must have shape \(4,\), got \(3,\)"):
+        est.row_indices(np.ones(3, bool))
+    with pytest.raises(ValueError, match=r"rows: expected distinct indices in \[0, 4\), got \[1, 1\]"):
+        est.row_indices([1, 1])
+    with pytest.raises(ValueError, match=r"rows: expected distinct indices in \[0, 4\), got \[4\]"):
+        est.row_indices([4])
+    with pytest.raises(ValueError, match=r"rows: expected run indices \(M,\)"):
+        est.row_indices([0.5])
+
+
+def test_kalman_joint_step_by_hand() -> None:
+    """dt 0.1, σ_q² 0.01, σ_z² 0.04, gate 2σ, re-initialise after 2 rejections; every joint at
+    φ = 0, P = 0.05, commanded 1 rad/s: φ⁻ = 0.1, P⁻ = 0.06, S = 0.1, gate 2√0.1 = 0.632."""
+    cfg = _JointFilter(dt=0.1, process_var=0.01, measurement_var=0.04, gate_sigma=2.0, max_rejections=2)
+    phi, P, u = np.zeros((1, 4)), np.full((1, 4), 0.05), np.ones((1, 4))
+    rejections = np.array([[1, 0, 1, 1]])
+    z = np.array([[0.3, 1.1, 1.1, np.nan]])
+    present = np.array([[True, True, True, False]])
+    out = _kalman_joint_step(phi, P, rejections, u, z, present, cfg)
+    # a: y = 0.2 accepted, K = 0.6 → φ = 0.1 + 0.12, P = 0.4 · 0.06, its rejection count reset.
+    # b: y = 1.0 > 0.632 rejected → φ⁻, P⁻, count 1.  c: rejected a second time → re-initialised
+    # to z with P = σ_z², count 0.  d: missing → φ⁻, P⁻, count kept.
+    np.testing.assert_allclose(out.phi, [[0.22, 0.1, 1.1, 0.1]], rtol=1e-12)
+    np.testing.assert_allclose(out.P, [[0.024, 0.06, 0.04, 0.06]], rtol=1e-12)
+    np.testing.assert_array_equal(out.rejections, [[0, 1, 0, 1]])
+    np.testing.assert_array_equal(out.accepted, [[True, False, False, False]])
+    np.testing.assert_array_equal(out.rejected, [[False, True, True, False]])
+    np.testing.assert_array_equal(out.reinitialised, [[False, False, True, False]])
+    lost = _kalman_joint_step(phi, P, rejections, u, None, np.zeros((1, 4), bool), cfg)  # no measurement
+    np.testing.assert_allclose(lost.phi, np.full((1, 4), 0.1), rtol=1e-12)
+    np.testing.assert_allclose(lost.P, np.full((1, 4), 0.06), rtol=1e-12)
+    np.testing.assert_array_equal(lost.rejections, rejections)
+
+
+def test_check_measurement_broadcasts_and_normalises() -> None:
+    m = _check_measurement(3, None, np.arange(7.0), None, [0.0, 0.0, 0.0, 1.0005], [0.0, 0.0, 1.0])
+    assert m.rates.shape == (3, 7) and not m.rates.any()
+    assert m.joint_angles is not None and m.joint_angles.shape == (3, 7) and m.present.all()
+    assert m.base_quaternion_wxyz is not None and m.base_position is not None
+    np.testing.assert_array_equal(m.base_quaternion_wxyz, np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)))
+    assert m.base_position.shape == (3, 3)
+    lost = _check_measurement(3, np.zeros(7), None, None, None, None)
+    assert lost.joint_angles is None and not lost.present.any() and lost.base_quaternion_wxyz is None

@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 
 from plant.barrier import CollisionBarrier
 from plant.collision import pair_distances
-from plant.kinematics import arm_kinematics_B
-from plant.params import RobotParams
+from plant.kinematics import arm_pose_B
+from plant.params import BARRIER_MARGIN, SAFE_DISTANCE, RobotParams
 from runtime import RuntimeConfig, SafetyFilter
 
 LIMIT, DT = 0.15, 0.03
@@ -18,7 +18,7 @@ TIGHT = RobotParams(joint_lower=(-2.5, -2.0, -2.8, -2.2, -2.6, -2.0, -3.0), join
 
 
 def _d_min(q: np.ndarray, params: RobotParams) -> np.ndarray:
-    return pair_distances(arm_kinematics_B(q, params, jacobians=False).joint_positions)[0].min(-1)
+    return pair_distances(arm_pose_B(q, params).joint_positions)[0].min(-1)
 
 
 def _states(rng: np.random.Generator, n: int, params: RobotParams) -> np.ndarray:
@@ -154,7 +154,7 @@ def test_command_is_the_barrier_projection_where_no_back_off_happens() -> None:
     lower, upper = params.joint_limits
     lo = np.maximum(-LIMIT, np.minimum((lower - q) / DT, 0.0))
     hi = np.minimum(LIMIT, np.maximum((upper - q) / DT, 0.0))
-    expected = CollisionBarrier(dt=DT).project(u, arm_kinematics_B(q, params, jacobians=False), lo, hi)
+    expected = CollisionBarrier(dt=DT).project(u, arm_pose_B(q, params), lo, hi)
     plain = ~rep.backed_off & ~rep.stopped
     assert plain.sum() > 2000 and rep.collision_active[plain].sum() > 200 and rep.joint_limited[plain].sum() > 50
     np.testing.assert_array_equal(cmd[plain], expected[plain])
@@ -176,3 +176,22 @@ def test_config_cannot_widen_the_policy_limit() -> None:
     filt = SafetyFilter(LIMIT, DT, RuntimeConfig(rate_limit=0.1))
     cmd, _ = filt(np.full(7, 0.15), np.zeros(7) + 0.3)
     assert np.all(cmd <= 0.1)
+
+
+def test_config_defaults_read_the_plant_constants() -> None:
+    cfg, barrier = RuntimeConfig(), CollisionBarrier()
+    assert (cfg.d_safe, cfg.d_margin) == (SAFE_DISTANCE, BARRIER_MARGIN)
+    assert (cfg.barrier_gamma, cfg.d_active) == (barrier.gamma, barrier.d_active)
+    filt = SafetyFilter(LIMIT, DT)
+    assert filt.barrier == CollisionBarrier(dt=DT)
+
+
+def test_config_names_each_bad_field_with_its_value_and_rule() -> None:
+    with pytest.raises(ValueError, match=r"^RuntimeConfig: d_active = 0\.1 \(must be > d_safe \+ d_margin\); "
+                                         r"gate_sigma = 0\.0 \(must be > 0\)$"):
+        RuntimeConfig(d_active=0.1, gate_sigma=0.0)
+    with pytest.raises(ValueError, match=r"backoff_scales = \(0\.5, 1\.0\) \(must be each in \(0, 1\)\)"):
+        RuntimeConfig(backoff_scales=(0.5, 1.0))
+    with pytest.raises(ValueError, match=r"com_gain_min = 2\.0 \(must be in \(0, 1\]\)"):
+        RuntimeConfig(com_gain_min=2.0)
+
