@@ -2,34 +2,73 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
+from plant.barrier import CollisionBarrier
 from plant.batch import EnvConfig, ManipulatorBatch
-from plant.controllers import barrier_project
-from plant.dynamics import PlantState
+from plant.controllers import DLSConfig, dls_rates
+from plant.params import N_JOINTS
+from training.config import TEACHERS, TrainConfig
 
 
-def teacher_action(env: ManipulatorBatch, kind: str) -> np.ndarray:
-    """The demonstrator's rates at the env's current states, ``(N, 7)``."""
-    if kind == "none":
-        return np.zeros((env.num_envs, 7))
-    qd = env.derived["dls_rates"]  # the observation builder's DLS command at the env's rate limit
-    if kind == "dls-barrier":
-        qd, _, _ = barrier_project(qd, env.kin, gamma=1.0, d_safe=0.12, dt=env.config.dt)
-        qd = np.clip(qd, -env.config.qdot_max, env.config.qdot_max)
-    elif kind != "dls":
-        raise ValueError(f"teacher: expected dls-barrier, dls or none, got {kind!r}")
-    return qd
+@dataclass(frozen=True)
+class Teacher:
+    """The demonstrator of the behaviour-cloning term, read from :class:`TrainConfig`.
+
+    ``"dls"``: damped-least-squares rates toward the target (:func:`plant.controllers.dls_rates`);
+    ``"dls-barrier"``: those rates projected onto the rate box and the self-collision barrier
+    (:meth:`plant.barrier.CollisionBarrier.project`, the runtime safety filter's barrier);
+    ``"none"``: zeros.
+    """
+
+    kind: str
+    """One of :data:`training.config.TEACHERS`."""
+    dls: DLSConfig
+    """Gains, damping and rate limit of the teacher's DLS."""
+    barrier: CollisionBarrier
+    """The barrier of ``"dls-barrier"``."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in TEACHERS:
+            raise ValueError(f"teacher: expected one of {list(TEACHERS)}, got {self.kind!r}")
+
+    @classmethod
+    def from_config(cls, cfg: TrainConfig, env_cfg: EnvConfig) -> Teacher:
+        dls = DLSConfig(position_gain=cfg.teacher_position_gain, pointing_gain=cfg.teacher_pointing_gain,
+                        damping=cfg.teacher_damping, qdot_max=env_cfg.qdot_max)
+        barrier = CollisionBarrier(gamma=cfg.teacher_barrier_gamma, d_safe=cfg.teacher_d_safe,
+                                   d_margin=cfg.teacher_d_margin, d_active=cfg.teacher_d_active, dt=env_cfg.dt)
+        return cls(cfg.teacher, dls, barrier)
+
+    def act(self, env: ManipulatorBatch) -> np.ndarray:
+        """The demonstrator's rates at the env's current states, ``(N, 7)`` rad/s."""
+        if self.kind == "none":
+            return np.zeros((env.num_envs, N_JOINTS))
+        if self.dls == env.config.observation_params.dls:
+            qd = env.derived["dls_rates"]  # the observation's feature is this very DLS command
+        else:
+            qd = dls_rates(env.kin, env.target_position, env.target_direction, self.dls)
+        if self.kind == "dls-barrier":
+            qmax = env.config.qdot_max
+            qd = self.barrier.project(qd, env.kin.arm, -qmax, qmax)
+        return qd
 
 
 class Collector:
-    """Steps ``num_envs`` episodes together and resets the finished ones."""
+    """Steps ``num_envs`` episodes together and resets the finished ones.
 
-    def __init__(self, num_envs: int, env_cfg: EnvConfig, seed: int, teacher: str) -> None:
+    ``obs`` and ``teacher_act`` are the observations of the current states and the teacher's
+    action at them, ``(N, OBS_DIM)`` and ``(N, 7)``.
+    """
+
+    def __init__(self, num_envs: int, env_cfg: EnvConfig, seed: int, teacher: Teacher) -> None:
         self.env = ManipulatorBatch(num_envs, env_cfg, seed=seed)
         self.teacher = teacher
         self.obs = self.env.reset().copy()
-        self.teacher_act = teacher_action(self.env, teacher)
+        self.teacher_act = teacher.act(self.env)
         self.ep_return = np.zeros(num_envs)
         self.ep_collided = np.zeros(num_envs, bool)
 
@@ -43,45 +82,31 @@ class Collector:
         self.ep_collided |= info["self_collision"]
         trans = {"obs": obs, "action": info["applied_action"], "reward": reward, "next_obs": next_obs,
                  "done": term.astype(np.float32), "teacher_action": t_act}
-        finished = []
         done = term | trunc
-        for i in np.flatnonzero(done):
-            finished.append({"return": float(self.ep_return[i]), "success": bool(info["is_success"][i]),
-                             "self_collision": bool(self.ep_collided[i]), "final_d_et": float(info["d_et"][i]),
-                             "final_a_et_deg": float(np.rad2deg(info["a_et"][i])), "steps": int(info["steps"][i])})
+        finished = [self._episode_record(info, int(i)) for i in np.flatnonzero(done)]
         if done.any():
             idx = np.flatnonzero(done)
             self.env.reset(idx)
             self.ep_return[idx] = 0.0
             self.ep_collided[idx] = False
         self.obs = self.env.obs.copy()
-        self.teacher_act = teacher_action(self.env, self.teacher)
+        self.teacher_act = self.teacher.act(self.env)
         return trans, finished
 
+    def _episode_record(self, info: dict[str, np.ndarray], i: int) -> dict[str, Any]:
+        return {"return": float(self.ep_return[i]), "success": bool(info["is_success"][i]),
+                "self_collision": bool(self.ep_collided[i]), "final_d_et": float(info["d_et"][i]),
+                "final_a_et_deg": float(np.rad2deg(info["a_et"][i])), "steps": int(info["steps"][i])}
+
     # -- persistence (exact resume) -------------------------------------------------------
-    def state_dict(self) -> dict:
-        e = self.env
-        return {"base_position": e.state.base_position, "base_quaternion_wxyz": e.state.base_quaternion_wxyz,
-                "joint_angles": e.state.joint_angles, "last_action": e.last_action, "steps": e.steps,
-                "target_position": e.target_position, "target_direction": e.target_direction,
-                "collided": e._collided, "collision_episodes": e.collision_episodes,
-                "rng": e.rng.bit_generator.state, "ep_return": self.ep_return, "ep_collided": self.ep_collided}
+    def state_dict(self) -> dict[str, Any]:
+        """The env's :meth:`~plant.batch.ManipulatorBatch.state_dict` plus the running episode sums
+        ``ep_return`` and ``ep_collided`` (one flat dict, the layout of earlier checkpoints)."""
+        return {**self.env.state_dict(), "ep_return": self.ep_return, "ep_collided": self.ep_collided}
 
-    def load_state_dict(self, d: dict) -> None:
-        e = self.env
-        e.rng.bit_generator.state = d["rng"]
-        e.target_position[:] = d["target_position"]
-        e.target_direction[:] = d["target_direction"]
-        e.state = PlantState(np.array(d["base_position"]), np.array(d["base_quaternion_wxyz"]), np.array(d["joint_angles"]))
-        e.last_action = np.array(d["last_action"])
-        e.steps = np.array(d["steps"])
-        e._collided = np.array(d["collided"])
-        e.collision_episodes = int(d["collision_episodes"])
-        from plant.kinematics import arm_kinematics_B
-
-        e._arm = arm_kinematics_B(e.state.joint_angles, e.params)
-        e._observe()
-        self.obs = e.obs.copy()
-        self.teacher_act = teacher_action(e, self.teacher)
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        self.env.load_state_dict(d)
+        self.obs = self.env.obs.copy()
+        self.teacher_act = self.teacher.act(self.env)
         self.ep_return = np.array(d["ep_return"])
         self.ep_collided = np.array(d["ep_collided"])

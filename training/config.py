@@ -10,10 +10,13 @@ from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from plant.batch import REWARDS
+from plant.barrier import CollisionBarrier
+from plant.batch import REWARDS, EnvConfig
+from plant.controllers import DLSConfig
+from plant.params import BARRIER_MARGIN, JOINT_RATE_LIMIT, SAFE_DISTANCE
 
 TEACHERS = ("dls-barrier", "dls", "none")
-"""Demonstrators of the behaviour-cloning term (:func:`training.collector.teacher_action`)."""
+"""Demonstrators of the behaviour-cloning term (:class:`training.collector.Teacher`)."""
 WARMUP_POLICIES = ("teacher", "random")
 """Actions before ``learning_starts``."""
 
@@ -33,6 +36,10 @@ class TrainConfig:
     gives potential-based shaping (Ng et al. 1999)."""
     num_envs: int = 16
     """Episodes stepped together by the batched env."""
+    qdot_max: float = JOINT_RATE_LIMIT
+    """Joint-rate limit of the env, rad/s: the bound of every action, the actor's output scale,
+    the unit of the noises and the rate limit of the observation's ``dls_rates`` feature (the
+    exported model records it as its action limit and in its observation params)."""
     max_episode_steps: int = 2000
     """Training episodes are truncated after this many steps (evaluation uses 8000)."""
     max_episodes: int = 100_000
@@ -75,6 +82,21 @@ class TrainConfig:
     """TD3: actor and target updates every this many critic updates; 1 = DDPG."""
     teacher: str = field(default="dls-barrier", metadata={"choices": TEACHERS})
     """Demonstrator for the behaviour-cloning term: ``"dls-barrier"``, ``"dls"`` or ``"none"``."""
+    teacher_position_gain: float = DLSConfig.position_gain
+    """Teacher: DLS tip velocity per metre of position error, 1/s (the observation's
+    ``dls_rates`` is reused where the teacher's DLS equals the observation's)."""
+    teacher_pointing_gain: float = DLSConfig.pointing_gain
+    """Teacher: DLS angular rate per radian of pointing error, 1/s."""
+    teacher_damping: float = DLSConfig.damping
+    """Teacher: DLS damping λ."""
+    teacher_barrier_gamma: float = CollisionBarrier.gamma
+    """Teacher ``"dls-barrier"``: γ of the self-collision barrier ``ḋ ≥ -γ (d - d_safe - d_margin)``, 1/s."""
+    teacher_d_safe: float = SAFE_DISTANCE
+    """Teacher ``"dls-barrier"``: contact distance of two links, m."""
+    teacher_d_margin: float = BARRIER_MARGIN
+    """Teacher ``"dls-barrier"``: the barrier aims at ``d_safe + d_margin``, m."""
+    teacher_d_active: float = CollisionBarrier.d_active
+    """Teacher ``"dls-barrier"``: link pairs farther apart than this are not constrained, m."""
     bc_weight_start: float = 2.5
     """β of the actor loss -Q/|Q| + β ‖π(s) - a_teacher(s)‖² / qdot_max² at the start."""
     bc_weight_end: float = 1.0
@@ -108,6 +130,11 @@ class TrainConfig:
             choices = f.metadata.get("choices")
             if choices is not None and getattr(self, f.name) not in choices:
                 raise ValueError(f"{f.name}: expected one of {list(choices)}, got {getattr(self, f.name)!r}")
+
+    def env_config(self) -> EnvConfig:
+        """The training env: these settings, the env's defaults for everything else."""
+        gs = 1.0 if self.shaping_gamma is None else float(self.shaping_gamma)
+        return EnvConfig(max_steps=self.max_episode_steps, reward=self.reward, shaping_gamma=gs, qdot_max=self.qdot_max)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True)

@@ -19,10 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from plant.batch import EnvConfig
 from plant.observation import OBS_DIM
 from plant.params import N_JOINTS
-from training.collector import Collector
+from training.collector import Collector, Teacher
 from training.config import TrainConfig
 from training.evaluate import held_out_starts, run_episodes
 from training.learner import Learner, UpdateStats
@@ -65,11 +64,6 @@ class UpdateMeans:
         self.counts.update(d["counts"])
 
 
-def env_config(cfg: TrainConfig) -> EnvConfig:
-    gs = 1.0 if cfg.shaping_gamma is None else float(cfg.shaping_gamma)
-    return EnvConfig(max_steps=cfg.max_episode_steps, reward=cfg.reward, shaping_gamma=gs)
-
-
 class Trainer:
     """One training run: the batched collector, the learner, the replay buffer, the schedule.
 
@@ -91,8 +85,9 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(cfg.torch_threads)
         torch.manual_seed(cfg.seed)
-        self.env_cfg = env_config(cfg)
-        self.collector = Collector(cfg.num_envs, self.env_cfg, seed=cfg.seed, teacher=cfg.teacher)
+        self.env_cfg = cfg.env_config()
+        self.collector = Collector(cfg.num_envs, self.env_cfg, seed=cfg.seed,
+                                   teacher=Teacher.from_config(cfg, self.env_cfg))
         self.learner = Learner(cfg, OBS_DIM, N_JOINTS, self.env_cfg.qdot_max)
         self.buffer = ReplayBuffer(cfg.buffer_size, OBS_DIM, N_JOINTS)
         self.rng = np.random.default_rng(cfg.seed + 1)
@@ -253,7 +248,8 @@ class Trainer:
         }
         tmp = self.out / "checkpoint.pt.tmp"
         torch.save(state, tmp)
-        np.savez(self.out / "replay.tmp.npz", **{k: np.asarray(v) for k, v in self.buffer.state_dict().items()})
+        arrays = {k: np.asarray(v) for k, v in self.buffer.state_dict().items()}
+        np.savez(self.out / "replay.tmp.npz", **arrays)  # type: ignore[arg-type]  # numpy's stub binds ** to allow_pickle
         (self.out / "replay.tmp.npz").replace(self.out / "replay.npz")
         tmp.replace(self.out / "checkpoint.pt")
 
