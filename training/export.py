@@ -6,18 +6,19 @@ size) and returns the joint rates in rad/s: normalisation and action scaling are
 
 from __future__ import annotations
 
-import hashlib
 import json
 import subprocess
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import onnx
 import torch
 
 from plant import model_format as mf
 from plant.batch import EnvConfig
 from plant.observation import OBS_DIM
+from plant.params import N_JOINTS
 from training.config import TrainConfig
 from training.networks import Actor
 
@@ -42,9 +43,37 @@ def git_commit() -> str:
         return "unknown"
 
 
-def export_actor(actor: Actor, path: str | Path, cfg: TrainConfig | None = None, env_cfg: EnvConfig = EnvConfig(),
+def policy_metadata(env_cfg: EnvConfig, cfg: TrainConfig | None = None, evaluation: dict[str, Any] | None = None,
+                    version: str = "0.1.0") -> dict[str, str]:
+    """The ``metadata_props`` of a policy trained on ``env_cfg`` (:mod:`plant.model_format`): its
+    action limit and control step, the parameters of its observation, its target, its training
+    config and evaluation, the commit and a version."""
+    return {
+        mf.KEY_FORMAT_VERSION: mf.FORMAT_VERSION,
+        mf.KEY_OBSERVATION_LAYOUT: mf.layout_json(),
+        mf.KEY_ACTION_LIMIT: repr(float(env_cfg.qdot_max)),  # the env's limit, not its float32 copy
+        mf.KEY_DT: repr(float(env_cfg.dt)),
+        mf.KEY_OBSERVATION_PARAMS: json.dumps(env_cfg.observation_params.to_json()),
+        mf.KEY_TARGET_DOMAIN: json.dumps(mf.single_target_domain(env_cfg.target_position, env_cfg.target_direction)),
+        mf.KEY_TRAINING_CONFIG: cfg.to_json() if cfg is not None else "{}",
+        mf.KEY_EVALUATION: json.dumps(evaluation or {}),
+        mf.KEY_GIT_COMMIT: git_commit(),
+        mf.KEY_MODEL_VERSION: version,
+    }
+
+
+def export_actor(actor: Actor, path: str | Path, cfg: TrainConfig | None = None, env_cfg: EnvConfig | None = None,
                  evaluation: dict[str, Any] | None = None, version: str = "0.1.0") -> Path:
-    """Write ``actor`` to ``path`` (one file, opset ≥ 18, dynamic batch) with its metadata."""
+    """Write ``actor`` to ``path`` (one file, opset ≥ 18, dynamic batch) with its metadata.
+
+    ``env_cfg``: the env it was trained on (default: that of ``cfg``, :meth:`TrainConfig.env_config`,
+    or the default env without ``cfg``); its rate limit must be the actor's output scale.
+    """
+    if env_cfg is None:
+        env_cfg = cfg.env_config() if cfg is not None else EnvConfig()
+    if float(actor.action_limit) != np.float32(env_cfg.qdot_max):
+        raise ValueError(f"export: the actor's action limit {float(actor.action_limit)} rad/s differs from the "
+                         f"env's qdot_max {env_cfg.qdot_max} rad/s")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = _Exported(actor.eval()).eval()
@@ -54,6 +83,8 @@ def export_actor(actor: Actor, path: str | Path, cfg: TrainConfig | None = None,
         model, (example,), dynamo=True, input_names=[mf.INPUT_NAME], output_names=[mf.OUTPUT_NAME],
         dynamic_shapes={"observation": {0: batch}}, opset_version=OPSET, external_data=False, verbose=False,
     )
+    if onnx_program is None:
+        raise RuntimeError("export: torch.onnx.export returned no program")
     proto = onnx_program.model_proto
     # The exporter annotates nodes with source locations (absolute paths of this machine):
     # they say nothing about the model, so they do not ship.
@@ -63,21 +94,8 @@ def export_actor(actor: Actor, path: str | Path, cfg: TrainConfig | None = None,
         del value.metadata_props[:]
     for init in proto.graph.initializer:
         del init.metadata_props[:]
-    meta = {
-        mf.KEY_FORMAT_VERSION: mf.FORMAT_VERSION,
-        mf.KEY_OBSERVATION_LAYOUT: mf.layout_json(),
-        mf.KEY_ACTION_LIMIT: repr(float(env_cfg.qdot_max)),  # the env's limit, not its float32 copy
-        mf.KEY_DT: repr(float(env_cfg.dt)),
-        mf.KEY_TARGET_DOMAIN: json.dumps(mf.single_target_domain(env_cfg.target_position, env_cfg.target_direction)),
-        mf.KEY_TRAINING_CONFIG: cfg.to_json() if cfg is not None else "{}",
-        mf.KEY_EVALUATION: json.dumps(evaluation or {}),
-        mf.KEY_GIT_COMMIT: git_commit(),
-        mf.KEY_MODEL_VERSION: version,
-    }
     del proto.metadata_props[:]
-    for k, v in meta.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = k, v
+    mf.set_metadata(proto, policy_metadata(env_cfg, cfg, evaluation, version))
     proto.producer_name = "ffsm"
     onnx.checker.check_model(proto, full_check=True)
     onnx.save_model(proto, str(path), save_as_external_data=False)
@@ -91,8 +109,7 @@ def load_actor(checkpoint: str | Path) -> tuple[Actor, TrainConfig]:
         p = p / "best_actor.pt"
     d = torch.load(p, weights_only=False)
     cfg = TrainConfig.from_dict(d["config"])
-    env_cfg = EnvConfig()
-    actor = Actor(OBS_DIM, 7, cfg.hidden, env_cfg.qdot_max, cfg.obs_clip)
+    actor = Actor(OBS_DIM, N_JOINTS, cfg.hidden, cfg.env_config().qdot_max, cfg.obs_clip)
     actor.load_state_dict(d["actor"])
     return actor.eval(), cfg
 
@@ -104,6 +121,3 @@ def export_run(run: str | Path, out: str | Path, evaluation_json: str | None = N
         evaluation = {k: v for k, v in evaluation.items() if k != "records"}
     return export_actor(actor, out, cfg, evaluation=evaluation)
 
-
-def sha256_of(path: str | Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
