@@ -9,18 +9,11 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from plant.batch import EnvConfig, ManipulatorBatch, full_joint_angles, sample_starts
-from plant.params import PAPER_START_FIG13, PAPER_START_MONTECARLO, PAPER_START_TEST_1, PAPER_START_TEST_2
+from plant.params import PAPER_STARTS
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
 """float32 observations ``(N, OBS_DIM)`` (:data:`plant.observation.OBS_DIM`, the layout of
 :func:`plant.observation.build_observation`) → joint rates ``(N, 7)`` rad/s."""
-
-PAPER_STARTS = {
-    "table3_test1": PAPER_START_TEST_1,
-    "table3_test2": PAPER_START_TEST_2,
-    "section4.4_montecarlo": PAPER_START_MONTECARLO,
-    "fig13": PAPER_START_FIG13,
-}
 
 
 @dataclass(frozen=True)
@@ -57,24 +50,70 @@ def held_out_starts(n: int, seed: int, env_cfg: EnvConfig = EnvConfig()) -> np.n
     return sample_starts(n, np.random.default_rng(seed), env_cfg)
 
 
+@dataclass
+class _Rollout:
+    """The per-episode outcome of a batched rollout so far, ``(N,)`` arrays (episode i ends at its
+    first success, self-collision or truncation; later steps leave its entries alone)."""
+
+    starts: np.ndarray
+    done: np.ndarray
+    success: np.ndarray
+    collision: np.ndarray
+    steps: np.ndarray
+    final_d: np.ndarray
+    final_a: np.ndarray
+    min_d: np.ndarray
+
+    @classmethod
+    def begin(cls, starts: np.ndarray) -> _Rollout:
+        n = len(starts)
+        return cls(starts, np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, np.int64),
+                   np.zeros(n), np.zeros(n), np.full(n, np.inf))
+
+    def record_step(self, info: dict[str, np.ndarray], terminated: np.ndarray, truncated: np.ndarray) -> None:
+        live = ~self.done
+        self.min_d[live] = np.minimum(self.min_d[live], info["d_min"][live])
+        self.steps[live] += 1
+        self.final_d[live] = info["d_et"][live]
+        self.final_a[live] = info["a_et"][live]
+        self.success |= live & info["is_success"]
+        self.collision |= live & info["self_collision"] & ~info["is_success"]
+        self.done |= terminated | truncated
+
+    def result(self, dt: float, wall_s: float) -> EvalResult:
+        records = [
+            {"start": self.starts[i].tolist(), "success": bool(self.success[i]),
+             "self_collision": bool(self.collision[i]), "steps": int(self.steps[i]),
+             "time_s": float(self.steps[i] * dt), "final_d_et": float(self.final_d[i]),
+             "final_a_et_deg": float(np.rad2deg(self.final_a[i])), "min_link_distance": float(self.min_d[i])}
+            for i in range(len(self.starts))
+        ]
+        t_succ = self.steps[self.success] * dt
+        return EvalResult(
+            episodes=len(self.starts),
+            success_rate=float(self.success.mean()),
+            collision_rate=float(self.collision.mean()),
+            timeout_rate=float((~self.success & ~self.collision).mean()),
+            median_time_to_success_s=float(np.median(t_succ)) if self.success.any() else None,
+            mean_final_d_et=float(self.final_d.mean()),
+            records=records,
+            wall_s=wall_s,
+        )
+
+
 def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvConfig(),
                  max_steps: int = 8000, progress: bool = False) -> EvalResult:
     """Run one deterministic episode from each start (all together) until each ends.
 
-    An episode ends at success, at self-collision (``d_min ≤ 0.1 m``) or after ``max_steps``.
+    An episode ends at success (``env_cfg.success``, the :class:`plant.potential.SuccessCriterion`
+    the env reports as ``info["is_success"]``), at self-collision (``d_min ≤ d_collision``) or
+    after ``max_steps``.
     """
     cfg = replace(env_cfg, max_steps=max_steps, terminate_on_collision=True)
     starts = full_joint_angles(starts)
-    n = len(starts)
-    env = ManipulatorBatch(n, cfg)
+    env = ManipulatorBatch(len(starts), cfg)
     obs = env.reset(joint_angles=starts)
-    done = np.zeros(n, bool)
-    success = np.zeros(n, bool)
-    collision = np.zeros(n, bool)
-    steps = np.zeros(n, np.int64)
-    final_d = np.zeros(n)
-    final_a = np.zeros(n)
-    min_d = np.full(n, np.inf)
+    run = _Rollout.begin(starts)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -83,46 +122,21 @@ def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvC
     t0 = time.perf_counter()
     for _ in range(max_steps):
         act = np.asarray(policy(obs.astype(np.float32)), dtype=float)
-        act = np.where(done[:, None], 0.0, act)
-        obs, _, term, trunc, info = env.step(act)
-        live = ~done
-        min_d[live] = np.minimum(min_d[live], info["d_min"][live])
-        steps[live] += 1
-        final_d[live] = info["d_et"][live]
-        final_a[live] = info["a_et"][live]
-        success |= live & info["is_success"]
-        collision |= live & info["self_collision"] & ~info["is_success"]
-        done |= term | trunc
+        obs, _, term, trunc, info = env.step(np.where(run.done[:, None], 0.0, act))
+        run.record_step(info, term, trunc)
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(done=f"{done.mean():.0%}", success=f"{success.mean():.0%}")
-        if done.all():
+            bar.set_postfix(done=f"{run.done.mean():.0%}", success=f"{run.success.mean():.0%}")
+        if run.done.all():
             break
     if bar is not None:
         bar.close()
-    wall = time.perf_counter() - t0
-    dt = cfg.dt
-    records = [
-        {"start": starts[i].tolist(), "success": bool(success[i]), "self_collision": bool(collision[i]),
-         "steps": int(steps[i]), "time_s": float(steps[i] * dt), "final_d_et": float(final_d[i]),
-         "final_a_et_deg": float(np.rad2deg(final_a[i])), "min_link_distance": float(min_d[i])}
-        for i in range(n)
-    ]
-    t_succ = steps[success] * dt
-    return EvalResult(
-        episodes=n,
-        success_rate=float(success.mean()),
-        collision_rate=float(collision.mean()),
-        timeout_rate=float((~success & ~collision).mean()),
-        median_time_to_success_s=float(np.median(t_succ)) if success.any() else None,
-        mean_final_d_et=float(final_d.mean()),
-        records=records,
-        wall_s=wall,
-    )
+    return run.result(cfg.dt, time.perf_counter() - t0)
 
 
-def paper_configurations(policy: PolicyFn, env_cfg: EnvConfig = EnvConfig()) -> dict[str, dict]:
-    """The paper's start configurations (Table 3, Section 4.4, Fig. 13), 8000-step cap."""
-    names = list(PAPER_STARTS)
-    res = run_episodes(policy, np.array([PAPER_STARTS[k] for k in names]), env_cfg, 8000)
-    return {k: r for k, r in zip(names, res.records, strict=True)}
+def paper_configurations(policy: PolicyFn, env_cfg: EnvConfig = EnvConfig(),
+                         max_steps: int = 8000) -> dict[str, dict]:
+    """The paper's start configurations (:data:`plant.params.PAPER_STARTS`: Table 3, Section 4.4,
+    Fig. 13), one episode each with an 8000-step cap; the records by start name."""
+    res = run_episodes(policy, np.array(list(PAPER_STARTS.values())), env_cfg, max_steps)
+    return dict(zip(PAPER_STARTS, res.records, strict=True))

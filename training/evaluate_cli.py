@@ -4,6 +4,7 @@ env through :meth:`runtime.Policy.infer` alone (no estimator, no safety filter).
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 from plant.batch import EnvConfig
@@ -11,20 +12,22 @@ from runtime import Policy
 from training.evaluate import held_out_starts, paper_configurations, run_episodes
 
 
-def _print_table(head: tuple[str, ...], rows: list[tuple[str, ...]]) -> None:
+def _print_table(head: tuple[str, ...], rows: Sequence[tuple[str, ...]]) -> None:
     widths = [max(len(x) for x in col) for col in zip(head, *rows, strict=True)]
     for row in (head, tuple("-" * w for w in widths), *rows):
         print("  ".join(x.ljust(w) for x, w in zip(row, widths, strict=True)))
 
 
-def evaluate_model(model: str, episodes: int, seed: int, json_path: str | None, max_steps: int = 8000) -> int:
-    """Run ``model`` on ``episodes`` held-out random starts and on the paper's starts; print a
-    table and, with ``json_path``, write the summary and every episode's record there."""
+def evaluate_model(model: str, episodes: int, seed: int, json_path: str | None, max_steps: int = 8000,
+                   paper_max_steps: int = 8000) -> int:
+    """Run ``model`` on ``episodes`` held-out random starts (``max_steps`` each) and on the paper's
+    starts (``paper_max_steps``); print a table and, with ``json_path``, write the summary and every
+    episode's record there."""
     policy = Policy(model)
     env_cfg = EnvConfig(dt=policy.dt, qdot_max=policy.action_limit)
     starts = held_out_starts(episodes, seed, env_cfg)
     res = run_episodes(policy.infer, starts, env_cfg, max_steps, progress=True)
-    paper = paper_configurations(policy.infer, env_cfg)
+    paper = paper_configurations(policy.infer, env_cfg, paper_max_steps)
     rows = [("random starts", f"{res.episodes}", f"{res.success_rate:.1%}", f"{res.collision_rate:.1%}",
              f"{res.median_time_to_success_s or float('nan'):.1f}")]
     for name, rec in paper.items():

@@ -1,0 +1,68 @@
+"""The evaluator: its result record, the paper's starts from the plant's one table, and
+``ffsm evaluate`` through ``runtime.Policy``."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from plant.batch import EnvConfig
+from plant.observation import OBS_DIM
+from plant.params import PAPER_STARTS
+from training.config import preset
+from training.evaluate import paper_configurations, run_episodes
+from training.evaluate_cli import evaluate_model
+from training.export import export_actor
+from training.networks import Actor
+
+torch.set_num_threads(1)
+
+
+def _still(obs: np.ndarray) -> np.ndarray:
+    return np.zeros((len(obs), 7))
+
+
+def test_run_episodes_counts_each_outcome_once():
+    starts = np.array(list(PAPER_STARTS.values())[:3])
+    res = run_episodes(_still, starts, EnvConfig(), max_steps=5)
+    assert res.episodes == 3 and res.timeout_rate == 1.0 and res.success_rate == res.collision_rate == 0.0
+    assert res.median_time_to_success_s is None
+    assert [r["steps"] for r in res.records] == [5, 5, 5]
+    assert res.records[0]["time_s"] == pytest.approx(5 * EnvConfig().dt)
+    assert res.wall_s > 0
+    assert set(res.summary()) == {"episodes", "success_rate", "collision_rate", "timeout_rate",
+                                  "median_time_to_success_s", "mean_final_d_et"}
+
+
+def test_paper_configurations_are_the_plants_table_in_its_order():
+    out = paper_configurations(_still, EnvConfig(), max_steps=2)
+    assert list(out) == list(PAPER_STARTS) == ["table3-test1", "table3-test2", "sec4.4", "fig13"]
+    for name, rec in out.items():
+        np.testing.assert_array_equal(rec["start"], PAPER_STARTS[name])
+
+
+def test_export_refuses_an_actor_scaled_to_another_limit(tmp_path):
+    actor = Actor(OBS_DIM, 7, 16, 0.15, 10.0)
+    with pytest.raises(ValueError, match=r"action limit 0.15.* differs from the env's qdot_max 0.05"):
+        export_actor(actor, tmp_path / "p.onnx", preset("fast", qdot_max=0.05))
+
+
+def test_ffsm_evaluate_runs_the_model_at_its_own_limit(tmp_path, capsys):
+    torch.manual_seed(0)
+    actor = Actor(OBS_DIM, 7, 16, 0.05, 10.0)
+    model = export_actor(actor, tmp_path / "p.onnx", preset("fast", qdot_max=0.05))
+    out = tmp_path / "eval.json"
+    assert evaluate_model(str(model), episodes=3, seed=5, json_path=str(out), max_steps=20, paper_max_steps=30) == 0
+    table = capsys.readouterr().out
+    assert "random starts" in table and "table3-test1" in table
+    rec = json.loads(out.read_text())
+    assert rec["episodes"] == 3 and rec["max_steps"] == 20 and rec["wall_s"] > 0
+    assert list(rec["paper_configurations"]) == list(PAPER_STARTS)
+    assert all(r["steps"] <= 30 for r in rec["paper_configurations"].values())
+    assert len(rec["records"]) == 3 and all(r["steps"] <= 20 for r in rec["records"])
+
+
+def test_ffsm_evaluate_refuses_a_missing_model(tmp_path):
+    with pytest.raises(ValueError, match="not found"):
+        evaluate_model(str(tmp_path / "absent.onnx"), episodes=1, seed=0, json_path=None)
