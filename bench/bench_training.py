@@ -8,7 +8,6 @@ collection + updates, one torch thread.
 from __future__ import annotations
 
 import json
-import sys
 import tempfile
 import time
 
@@ -48,7 +47,7 @@ def _sb3() -> dict:
     class Timer(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
-            self.t0 = None
+            self.t0: float | None = None
             self.s0 = 0
 
         def _on_step(self) -> bool:
@@ -61,6 +60,8 @@ def _sb3() -> dict:
                  train_freq=1, gradient_steps=1, policy_kwargs={"net_arch": [200, 200]}, device="cpu", verbose=0)
     cb = Timer()
     model.learn(total_timesteps=10**7, callback=cb)
+    if cb.t0 is None:
+        raise RuntimeError("SB3 DDPG stopped before the warm-up ended")
     dt = time.perf_counter() - cb.t0
     steps = model.num_timesteps - cb.s0
     return {"env_steps_per_s": round(steps / dt, 1), "updates_per_s": round(steps / dt, 1),
@@ -79,4 +80,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

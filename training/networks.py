@@ -10,6 +10,9 @@ from torch import nn
 class ObsNormalizer(nn.Module):
     """``clip((obs - mean) / std, ±clip)`` with frozen statistics (set from warm-up data)."""
 
+    mean: torch.Tensor
+    std: torch.Tensor
+
     def __init__(self, dim: int, clip: float) -> None:
         super().__init__()
         self.register_buffer("mean", torch.zeros(dim))
@@ -40,6 +43,8 @@ def mlp(inp: int, hidden: int, out: int, layer_norm: bool = False) -> nn.Sequent
 
 class Actor(nn.Module):
     """μ(s): raw observation → joint rates in ``[-action_limit, action_limit]`` rad/s."""
+
+    action_limit: torch.Tensor
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, action_limit: float, obs_clip: float) -> None:
         super().__init__()

@@ -5,13 +5,18 @@ from dataclasses import fields, replace
 
 import pytest
 
-from ffsm.cli import build_parser
 from training.cli import config_overrides, register
 from training.config import FAST, PAPER, TrainConfig, field_docs, preset
 
 
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ffsm")
+    register(parser.add_subparsers(dest="command"))
+    return parser
+
+
 def _parse(*argv: str):
-    return build_parser().parse_args(["train", "--out", "run", *argv])
+    return _parser().parse_args(["train", "--out", "run", *argv])
 
 
 def _config(*argv: str) -> TrainConfig:
