@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -20,40 +21,44 @@ def _per_100(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (np.arange(1, n + 1) * 100), values[: n * 100].reshape(n, 100).mean(1)
 
 
-def plot_runs(runs: list[str], out: str) -> list[Path]:
-    """Write success_rate.png (Fig. 6), episode_reward.png (Fig. 7), self_collision.png (Fig. 8)
-    and, where the runs have them, held_out_eval.png; returns the paths."""
-    import matplotlib
+Runs = dict[str, tuple[list[dict], Path]]
+"""Label → (the run's episode records, its folder)."""
 
-    matplotlib.use("Agg")
+
+def _save(fig: Any, path: Path, paths: list[Path]) -> None:
     import matplotlib.pyplot as plt
 
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    data = {}
-    for r in runs:
-        p = Path(r)
-        cfg = json.loads((p / "config.json").read_text())
-        data[f"{p.name} ({cfg['reward']})"] = (_episodes(p), p)
-    paths = []
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    paths.append(path)
+
+
+def _rate_plots(data: Runs, out_dir: Path, paths: list[Path]) -> None:
+    """success_rate.png (Fig. 6) and self_collision.png (Fig. 8): rates per 100 episodes."""
+    import matplotlib.pyplot as plt
+
     specs = [("success_rate.png", "success", "success rate per 100 episodes", "Fig. 6"),
              ("self_collision.png", "self_collision", "self-collision rate per 100 episodes", "Fig. 8")]
-    for fname, key, ylabel, fig in specs:
-        fig_, ax = plt.subplots(figsize=(7, 4))
+    for fname, key, ylabel, fig_name in specs:
+        fig, ax = plt.subplots(figsize=(7, 4))
         for label, (eps, _) in data.items():
             x, y = _per_100(np.array([float(e[key]) for e in eps]))
             ax.plot(x, y, marker=".", label=label)
         ax.set_xlabel("episode")
         ax.set_ylabel(ylabel)
         ax.set_ylim(-0.02, 1.02)
-        ax.set_title(f"{ylabel} (cf. paper {fig})")
+        ax.set_title(f"{ylabel} (cf. paper {fig_name})")
         ax.grid(alpha=0.3)
         ax.legend()
-        fig_.tight_layout()
-        fig_.savefig(out_dir / fname, dpi=110)
-        plt.close(fig_)
-        paths.append(out_dir / fname)
-    fig_, axes = plt.subplots(len(data), 1, figsize=(7, 3.2 * len(data)), squeeze=False)
+        _save(fig, out_dir / fname, paths)
+
+
+def _reward_plot(data: Runs, out_dir: Path, paths: list[Path]) -> None:
+    """episode_reward.png (Fig. 7): every episode's return and a moving mean, one panel per run."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(data), 1, figsize=(7, 3.2 * len(data)), squeeze=False)
     for ax, (label, (eps, _)) in zip(axes[:, 0], data.items(), strict=True):
         ret = np.array([e["return"] for e in eps])
         ax.plot(np.arange(1, len(ret) + 1), ret, lw=0.5, alpha=0.5, label="episode reward")
@@ -65,26 +70,45 @@ def plot_runs(runs: list[str], out: str) -> list[Path]:
         ax.set_xlabel("episode")
         ax.grid(alpha=0.3)
         ax.legend()
-    fig_.tight_layout()
-    fig_.savefig(out_dir / "episode_reward.png", dpi=110)
-    plt.close(fig_)
-    paths.append(out_dir / "episode_reward.png")
-    evals = {label: p / "eval.jsonl" for label, (_, p) in data.items() if (p / "eval.jsonl").exists()}
+    _save(fig, out_dir / "episode_reward.png", paths)
+
+
+def _eval_plot(evals: dict[str, list[dict]], out_dir: Path, paths: list[Path]) -> None:
+    """held_out_eval.png: held-out success and self-collision against wall time."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, rows in evals.items():
+        t = [r["wall_s"] / 60 for r in rows]
+        ax.plot(t, [r["success_rate"] for r in rows], marker="o", label=f"{label} success")
+        ax.plot(t, [r["collision_rate"] for r in rows], marker="x", ls="--", label=f"{label} self-collision")
+    ax.set_xlabel("wall time (min)")
+    ax.set_ylabel("rate on held-out starts")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title("deterministic held-out evaluation")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    _save(fig, out_dir / "held_out_eval.png", paths)
+
+
+def plot_runs(runs: list[str], out: str) -> list[Path]:
+    """Write success_rate.png (Fig. 6), episode_reward.png (Fig. 7), self_collision.png (Fig. 8)
+    and, where the runs have them, held_out_eval.png; returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data: Runs = {}
+    for r in runs:
+        p = Path(r)
+        cfg = json.loads((p / "config.json").read_text())
+        data[f"{p.name} ({cfg['reward']})"] = (_episodes(p), p)
+    paths: list[Path] = []
+    _rate_plots(data, out_dir, paths)
+    _reward_plot(data, out_dir, paths)
+    evals = {label: [json.loads(line) for line in (p / "eval.jsonl").read_text().splitlines() if line.strip()]
+             for label, (_, p) in data.items() if (p / "eval.jsonl").exists()}
     if evals:
-        fig_, ax = plt.subplots(figsize=(7, 4))
-        for label, f in evals.items():
-            rows = [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
-            t = [r["wall_s"] / 60 for r in rows]
-            ax.plot(t, [r["success_rate"] for r in rows], marker="o", label=f"{label} success")
-            ax.plot(t, [r["collision_rate"] for r in rows], marker="x", ls="--", label=f"{label} self-collision")
-        ax.set_xlabel("wall time (min)")
-        ax.set_ylabel("rate on held-out starts")
-        ax.set_ylim(-0.02, 1.02)
-        ax.set_title("deterministic held-out evaluation")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig_.tight_layout()
-        fig_.savefig(out_dir / "held_out_eval.png", dpi=110)
-        plt.close(fig_)
-        paths.append(out_dir / "held_out_eval.png")
+        _eval_plot(evals, out_dir, paths)
     return paths

@@ -47,6 +47,16 @@ def test_smoke_training_both_rewards(tmp_path, reward):
     assert (tmp_path / reward / "best_actor.pt").exists()
 
 
+def test_plots_of_a_run(tmp_path):
+    from training.plots import plot_runs
+
+    train(_tiny(), tmp_path / "run", progress=False)
+    paths = plot_runs([str(tmp_path / "run")], str(tmp_path / "plots"))
+    assert sorted(p.name for p in paths) == ["episode_reward.png", "held_out_eval.png", "self_collision.png",
+                                             "success_rate.png"]
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in paths)
+
+
 def test_smoke_training_paper_preset_cli(tmp_path):
     """The paper preset (plain DDPG, random warm-up) runs through the CLI."""
     out = tmp_path / "paper"
