@@ -132,7 +132,7 @@ def main(repeat: int = 2000) -> dict:
     qn = np.tile(q, (n, 1))
     r = _timeit(lambda: bs.step(joint_angles=qn + rng.uniform(-0.087, 0.087, (n, 7))), 30, warmup=3)
     out["session_step_batch1000"] = r | {"per_run_us": round(r["p50_us"] / n, 2)}
-    out["aim"] = "whole step <= 100 us p50, <= 300 us p99 (issue 3)"
+    out["aim"] = "whole step <= 100 us p50, <= 300 us p99"
     tmp.cleanup()
     print(json.dumps(out))
     return out

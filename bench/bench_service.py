@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,26 +31,6 @@ async def constant():
     return {"status": "ok"}
 uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning", access_log=False)
 """
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait(port: int, proc: subprocess.Popen, timeout: float = 60) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=1):
-                time.sleep(0.5)
-                return
-        except OSError:
-            time.sleep(0.2)
-    raise RuntimeError("server did not start")
 
 
 async def _connection(port: int, request: bytes, stop_at: float, lat: list[float]) -> None:
@@ -92,11 +71,13 @@ def _request(method: str, path: str, body: bytes = b"") -> bytes:
 
 
 def main(seconds: float = 3.0) -> dict:
+    sys.path.insert(0, str(ROOT))
+    from tests._servers import free_port, wait_ready  # the one readiness helper of tests and benches
+
     tmp = tempfile.TemporaryDirectory()
     if SHIPPED.exists():
         model, model_name = SHIPPED, "models/policy.onnx"
     else:
-        sys.path.insert(0, str(ROOT))
         from bench.bench_runtime import _mlp_2x200
 
         model, model_name = _mlp_2x200(Path(tmp.name) / "mlp.onnx"), "2x200 MLP (stand-in)"
@@ -118,12 +99,12 @@ def main(seconds: float = 3.0) -> dict:
         out["client_loop"] = "asyncio"
         runner = asyncio.run
     for name, (argv, request) in targets.items():
-        port = _free_port()
+        port = free_port()
         argv = [*argv, str(port)] if name == "floor_constant_get" else [*argv, "--port", str(port)]
         run_env = env | ({"FFSM_ACT_MAX_BATCH": "1"} if name == "act_without_batching" else {})
         proc = subprocess.Popen(argv, cwd=ROOT, env=run_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
-            _wait(port, proc)
+            wait_ready(f"http://127.0.0.1:{port}/", 60, proc)
             conns = (32,) if name == "act_without_batching" else (1, 32)
             out[name] = {f"c{c}": runner(_load(port, request, c, seconds)) for c in conns}
         finally:
@@ -131,7 +112,7 @@ def main(seconds: float = 3.0) -> dict:
             proc.wait(20)
     for c in ("c1", "c32"):
         out[f"act_vs_floor_{c}"] = round(out["act"][c]["requests_per_s"] / out["floor_constant_get"][c]["requests_per_s"], 3)
-    out["aim"] = "act >= 80% of the floor's requests/s (issue 4)"
+    out["aim"] = "act >= 80% of the floor's requests/s"
     tmp.cleanup()
     print(json.dumps(out))
     return out

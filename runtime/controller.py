@@ -10,6 +10,7 @@ results without the batch axis).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,7 +24,7 @@ from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from plant.potential import is_success
 from runtime.config import RuntimeConfig
 from runtime.estimator import Estimate, StateEstimator, _batched_state
-from runtime.policy import PolicyLike
+from runtime.policy import PolicyLike, TargetOutsideDomain, TargetViolation
 from runtime.safety import SafetyFilter, SafetyReport
 
 _SLICES = observation_slices()
@@ -82,6 +83,42 @@ def _squeeze(obj: Any) -> Any:
     return cls(*[_squeeze(getattr(obj, name)) for name in names])  # fields in __init__ order
 
 
+@dataclass(frozen=True)
+class RunValues:
+    """An optional value per run: ``values`` ``(N, width)``, meaningful where ``given`` ``(N,)`` is set."""
+
+    values: np.ndarray
+    given: np.ndarray
+
+    @classmethod
+    def parse(cls, name: str, value: object, n: int, width: int) -> RunValues:
+        """From ``None`` (no run has one), ``(width,)`` (every run the same), ``(N, width)``, or a
+        sequence of ``N`` rows each ``(width,)`` or ``None`` (that run has none); checked finite."""
+        if value is None:
+            return cls(np.zeros((n, width)), np.zeros(n, bool))
+        given = np.ones(n, bool)
+        if isinstance(value, list | tuple) and any(row is None for row in value):
+            if len(value) != n:
+                raise ValueError(f"{name}: expected {n} rows (each ({width},) or None), got {len(value)}")
+            given = np.array([row is not None for row in value])
+            value = [np.zeros(width) if row is None else row for row in value]
+        arr = check_array(name, value, (width,))
+        if arr.shape not in ((width,), (n, width)):
+            raise ValueError(f"{name}: expected shape ({width},) or ({n}, {width}), got {arr.shape}")
+        return cls(np.broadcast_to(arr, (n, width)), given)
+
+    def take(self, idx: np.ndarray | None) -> RunValues:
+        """The runs ``idx`` (``None``: all)."""
+        return self if idx is None else RunValues(self.values[idx], self.given[idx])
+
+    def or_else(self, default: np.ndarray | Callable[[], np.ndarray]) -> np.ndarray:
+        """``(N, width)``: the given values, ``default`` (an array, or a function that makes it) elsewhere."""
+        if self.given.all():
+            return self.values
+        fallback = default() if callable(default) else default
+        return fallback if not self.given.any() else np.where(self.given[:, None], self.values, fallback)
+
+
 class Controller:
     """Runs a policy (anything with :class:`runtime.PolicyLike`'s attributes) behind the safety filter."""
 
@@ -104,21 +141,34 @@ class Controller:
         self.success_angle = success_angle
 
     # -- targets ---------------------------------------------------------------------------
-    def resolve_target(self, target_position: object, target_direction: object, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Targets ``(N, 3)`` and unit directions ``(N, 3)``: given, or the domain's default;
-        refused with :class:`runtime.TargetOutsideDomain` when outside the model's domain."""
+    def resolve_targets(self, target_position: object, target_direction: object, n: int
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[TargetViolation]]:
+        """``(targets (N, 3), unit directions (N, 3), inside (N,), violations)``.
+
+        Each argument is ``None`` (the domain's default target for every run), ``(3,)``,
+        ``(N, 3)``, or a sequence of ``N`` rows each ``(3,)`` or ``None`` (the default for that
+        run). ``inside`` says which runs' targets lie in the model's target domain (all of them
+        when ``RuntimeConfig.check_target_domain`` is off) and ``violations`` why each other one
+        does not. A malformed or zero direction raises ``ValueError``.
+        """
         dp, dd = self.policy.target_domain.default_target
-        tp = dp if target_position is None else check_array("target_position", target_position, (3,))
-        td = dd if target_direction is None else check_array("target_direction", target_direction, (3,))
+        tp = RunValues.parse("target_position", target_position, n, 3).or_else(np.broadcast_to(dp, (n, 3)))
+        td = RunValues.parse("target_direction", target_direction, n, 3).or_else(np.broadcast_to(dd, (n, 3)))
         norm = np.linalg.norm(td, axis=-1, keepdims=True)
         if np.any(norm < 1e-9):
             raise ValueError("target_direction: expected a non-zero vector")
-        tp = np.broadcast_to(tp, (n, 3)) if np.ndim(tp) == 1 else tp
-        td = np.broadcast_to(td / norm, (n, 3)) if np.ndim(td) == 1 else td / norm
-        if tp.shape != (n, 3) or td.shape != (n, 3):
-            raise ValueError(f"target_position / target_direction: expected (3,) or ({n}, 3), got {tp.shape}, {td.shape}")
-        if self.config.check_target_domain:
-            self.policy.target_domain.check(tp, td)
+        td = td / norm
+        if not self.config.check_target_domain:
+            return tp, td, np.ones(n, bool), []
+        inside, violations = self.policy.target_domain.violations(tp, td)
+        return tp, td, inside, violations
+
+    def _targets_inside(self, target_position: object, target_direction: object,
+                        n: int) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`resolve_targets`, refusing with :class:`runtime.TargetOutsideDomain` any target outside."""
+        tp, td, _, violations = self.resolve_targets(target_position, target_direction, n)
+        if violations:
+            raise TargetOutsideDomain(violations, n)
         return tp, td
 
     # -- one step ----------------------------------------------------------------------------
@@ -129,27 +179,31 @@ class Controller:
 
         ``last_action`` ``(N, 7)`` rad/s is the command being applied (zero if omitted); the base
         velocities of the observation are derived from it by the model (Eq. 12) unless
-        ``base_linear_velocity`` / ``base_angular_velocity`` ``(N, 3)`` are given.
+        ``base_linear_velocity`` / ``base_angular_velocity`` ``(N, 3)`` are given. Every optional
+        argument may also be a sequence of ``N`` rows with ``None`` for the runs that lack it.
         """
         st, single = _batched_state(state)
         n = st.joint_angles.shape[0]
-        last = self._rates("last_action", last_action, n)
-        tp, td = self.resolve_target(target_position, target_direction, n)
+        last = RunValues.parse("last_action", last_action, n, N_JOINTS).or_else(np.zeros((n, N_JOINTS)))
+        lin = RunValues.parse("base_linear_velocity", base_linear_velocity, n, 3)
+        ang = RunValues.parse("base_angular_velocity", base_angular_velocity, n, 3)
+        tp, td = self._targets_inside(target_position, target_direction, n)
         arm = arm_kinematics_B(st.joint_angles, self.params)
-        result = self.control(st, arm, last, tp, td, base_linear_velocity, base_angular_velocity)
+        result = self.control(st, arm, last, tp, td, lin, ang)
         return _squeeze(result) if single else result
 
     def control(self, state: PlantState, arm: ArmKinematicsB, last_action: np.ndarray, target_position: np.ndarray,
-                target_direction: np.ndarray, base_linear_velocity: object = None, base_angular_velocity: object = None,
-                estimate: Estimate | None = None) -> ControlResult:
-        """The step on already-checked batched inputs (``arm``: B-frame kinematics of ``state``)."""
+                target_direction: np.ndarray, base_linear_velocity: RunValues | None = None,
+                base_angular_velocity: RunValues | None = None, estimate: Estimate | None = None) -> ControlResult:
+        """The step on already-checked batched inputs (``arm``: B-frame kinematics of ``state``;
+        measured base velocities where given, the model's elsewhere)."""
         n = state.joint_angles.shape[0]
         kin = kinematics(state, self.params, arm)
         obs, der = build_observation(state, kin, last_action, target_position, target_direction)
-        for name, value in (("base_linear_velocity", base_linear_velocity),
-                            ("base_angular_velocity", base_angular_velocity)):
-            if value is not None:
-                obs[:, _SLICES[name]] = np.broadcast_to(check_array(name, value, (3,)), (n, 3))
+        for name, measured in (("base_linear_velocity", base_linear_velocity),
+                               ("base_angular_velocity", base_angular_velocity)):
+            if measured is not None:
+                obs[:, _SLICES[name]] = measured.or_else(obs[:, _SLICES[name]])
         proposed = np.asarray(self.policy.infer(obs), dtype=float)
         if proposed.shape != (n, N_JOINTS):
             raise RuntimeError(f"policy {self.policy.model_id}: returned shape {proposed.shape}, expected ({n}, 7)")
@@ -157,15 +211,6 @@ class Controller:
         done = is_success(der["d_et"], der["a_et"], self.success_distance, self.success_angle)
         return ControlResult(command, proposed, report, obs, state, der["d_et"], der["a_et"], done,
                              str(self.policy.model_id), str(self.policy.version), estimate)
-
-    @staticmethod
-    def _rates(name: str, value: object, n: int) -> np.ndarray:
-        if value is None:
-            return np.zeros((n, N_JOINTS))
-        arr = check_array(name, value, (N_JOINTS,))
-        if arr.shape not in ((N_JOINTS,), (n, N_JOINTS)):
-            raise ValueError(f"{name}: expected shape (7,) or ({n}, 7), got {arr.shape}")
-        return np.broadcast_to(arr, (n, N_JOINTS))
 
     def session(self, initial_state: PlantState, target_position: object = None, target_direction: object = None,
                 initial_rates: object = None) -> ControlSession:
@@ -183,10 +228,11 @@ class ControlSession:
         self.controller = controller
         st, self.single = _batched_state(initial_state)
         self.num_runs = st.joint_angles.shape[0]
-        self.target_position, self.target_direction = controller.resolve_target(
+        self.target_position, self.target_direction = controller._targets_inside(
             target_position, target_direction, self.num_runs)
         self.estimator = StateEstimator(st, controller.dt, controller.config, controller.params)
-        self.last_command = controller._rates("initial_rates", initial_rates, self.num_runs).copy()
+        self.last_command = RunValues.parse("initial_rates", initial_rates, self.num_runs, N_JOINTS).or_else(
+            np.zeros((self.num_runs, N_JOINTS))).copy()
         self.steps = 0
         """Number of :meth:`step` calls."""
         self.run_steps = np.zeros(self.num_runs, dtype=np.int64)
@@ -200,29 +246,32 @@ class ControlSession:
         may be ``None`` (a lost measurement: the estimator predicts). ``rows`` (run indices or a
         boolean mask): step only these runs — finished Monte Carlo runs drop out of the batch —
         with every array argument and the result for ``len(rows)`` runs."""
-        for name, value in (("base_linear_velocity", base_linear_velocity),
-                            ("base_angular_velocity", base_angular_velocity)):
-            if value is not None:  # checked before the estimator moves on
-                check_array(name, value, (3,))
         idx = self.estimator._rows(rows)
+        n = self.num_runs if idx is None else idx.size
+        # checked before the estimator moves on
+        lin = RunValues.parse("base_linear_velocity", base_linear_velocity, n, 3)
+        ang = RunValues.parse("base_angular_velocity", base_angular_velocity, n, 3)
         last = self.last_command if idx is None else self.last_command[idx]
         first = (self.run_steps if idx is None else self.run_steps[idx]) == 0
         rates = np.where(first[:, None], 0.0, last)  # the first step is the initial instant itself
         est = self.estimator.update(rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position, rows=idx)
         tp = self.target_position if idx is None else self.target_position[idx]
         td = self.target_direction if idx is None else self.target_direction[idx]
-        result = self.controller.control(est.state, est.arm, last, tp, td, base_linear_velocity,
-                                         base_angular_velocity, est)
-        command = self.last_command.copy()
+        result = self.controller.control(est.state, est.arm, last, tp, td, lin, ang, est)
+        self._record(idx, result.joint_rates)
+        return _squeeze(result) if self.single else result
+
+    def _record(self, idx: np.ndarray | None, joint_rates: np.ndarray) -> None:
+        """Remember the commands sent to runs ``idx`` (``None``: all) and count the step."""
+        command = self.last_command.copy()  # never write into arrays handed out with an earlier result
         if idx is None:
-            command[:] = result.joint_rates
+            command[:] = joint_rates
             self.run_steps += 1
         else:
-            command[idx] = result.joint_rates
+            command[idx] = joint_rates
             self.run_steps[idx] += 1
         self.last_command = command
         self.steps += 1
-        return _squeeze(result) if self.single else result
 
 
 __all__ = ["Controller", "ControlSession", "ControlResult", "OBS_DIM"]

@@ -11,12 +11,16 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import dataclass, field
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 import onnxruntime as ort
+from numpy.typing import ArrayLike
 
 from plant import model_format as mf
 from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
@@ -26,134 +30,293 @@ class PolicyLoadError(ValueError):
     """A model file is missing, corrupt or does not satisfy the policy file contract."""
 
 
+@dataclass(frozen=True)
+class TargetViolation:
+    """Why one target lies outside a :class:`TargetDomain`."""
+
+    row: int
+    """The run (row of the batch) it belongs to."""
+    fields: tuple[str, ...]
+    """The request fields outside the domain, ``"target_position"`` before ``"target_direction"``."""
+    sentence: str
+    """What is wrong and by how much, one clause per field (no run prefix)."""
+
+    @property
+    def field(self) -> str:
+        """The first field outside the domain (where an HTTP error points)."""
+        return self.fields[0]
+
+
 class TargetOutsideDomain(ValueError):
-    """A target the policy was never trained for."""
+    """A target the policy was never trained for; ``field`` names the first field outside the domain."""
+
+    def __init__(self, violations: Sequence[TargetViolation], num_runs: int = 1) -> None:
+        if not violations:
+            raise ValueError("TargetOutsideDomain: expected at least one violation")
+        self.violations = tuple(violations)
+        self.field = self.violations[0].field
+        shown = [(f"run {v.row}: " if num_runs > 1 else "") + v.sentence for v in self.violations[:5]]
+        more = len(self.violations) - len(shown)
+        super().__init__("target outside the model's target domain: " + " | ".join(shown)
+                         + (f" (and {more} more)" if more else ""))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-@dataclass(frozen=True)
-class TargetDomain:
-    """Targets a policy was trained for (the JSON of ``ffsm.target_domain``).
+def _vector(spec: Mapping[str, Any], key: str) -> tuple[float, float, float]:
+    value = spec.get(key)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.empty(0)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"target domain: {key!r} must be 3 finite numbers, got {value!r}")
+    return float(arr[0]), float(arr[1]), float(arr[2])
 
-    ``kind="single"``: one point and direction, with tolerances; ``kind="box"``: points in an
-    axis-aligned box, pointing within ``max_angle`` of ``direction``; ``kind="any"``: no
-    restriction (for classical baselines that work for any target).
+
+def _direction(spec: Mapping[str, Any]) -> tuple[float, float, float]:
+    d = _vector(spec, "direction")
+    if math.hypot(*d) < 1e-9:
+        raise ValueError("target domain: 'direction' must be non-zero")
+    return d
+
+
+def _number(spec: Mapping[str, Any], key: str, default: float | None, high: float = math.inf,
+            unit: str = "") -> float:
+    value = spec.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value <= high:
+        bound = "a non-negative number" if high == math.inf else f"in [0, {high:.6g}]{unit}"
+        raise ValueError(f"target domain: {key!r} must be {bound}, got {value!r}")
+    return float(value)
+
+
+def _known_keys(spec: Mapping[str, Any], kind: str, keys: tuple[str, ...]) -> None:
+    unknown = sorted(set(spec) - {"kind", *keys})
+    if unknown:
+        raise ValueError(f"target domain: unknown keys {unknown} for kind {kind!r} (expected {list(keys)})")
+
+
+class TargetDomain(ABC):
+    """Targets a policy was trained for (the JSON of ``ffsm.target_domain``): one of
+    :class:`SingleTarget`, :class:`BoxTarget` or :class:`AnyTarget`, made by :meth:`from_json`.
+
+    A kind supplies :meth:`errors` (how far a target is from the domain, in position and in
+    angle), the tolerances those errors are compared with, and a sentence per violation; the
+    checks below are shared.
     """
 
-    kind: str
-    spec: dict[str, Any] = field(default_factory=dict)
+    kind: ClassVar[str]
 
-    @classmethod
-    def from_json(cls, value: str | dict[str, Any]) -> TargetDomain:
+    @staticmethod
+    def from_json(value: str | Mapping[str, Any]) -> TargetDomain:
         """Parse and validate a target domain; raises ``ValueError`` saying what is wrong."""
-        spec = json.loads(value) if isinstance(value, str) else dict(value)
-        if not isinstance(spec, dict):
+        spec = json.loads(value) if isinstance(value, str) else value
+        if not isinstance(spec, Mapping):
             raise ValueError(f"target domain: expected a JSON object, got {type(spec).__name__}")
+        kinds: dict[str, Callable[[Mapping[str, Any]], TargetDomain]] = {
+            "single": SingleTarget.parse, "box": BoxTarget.parse, "any": AnyTarget.parse}
         kind = spec.get("kind")
-        need = {"single": {"position": 3, "direction": 3}, "box": {"position_low": 3, "position_high": 3,
-                                                                     "direction": 3}, "any": {}}
-        if kind not in need:
-            raise ValueError(f"target domain: kind must be one of {sorted(need)}, got {kind!r}")
-        for key, size in need[kind].items():
-            arr = np.asarray(spec.get(key, []), dtype=float)
-            if arr.shape != (size,) or not np.all(np.isfinite(arr)):
-                raise ValueError(f"target domain: {key!r} must be {size} finite numbers, got {spec.get(key)!r}")
-        if "direction" in need[kind] and np.linalg.norm(spec["direction"]) < 1e-9:
-            raise ValueError("target domain: 'direction' must be non-zero")
-        if kind == "single":
-            for key, default in (("position_tolerance", 1e-3), ("angle_tolerance", 1e-3)):
-                spec.setdefault(key, default)
-                if not (isinstance(spec[key], int | float) and spec[key] >= 0):
-                    raise ValueError(f"target domain: {key!r} must be a non-negative number")
-        if kind == "box":
-            if np.any(np.asarray(spec["position_low"]) > np.asarray(spec["position_high"])):
-                raise ValueError("target domain: position_low must not exceed position_high")
-            if not (isinstance(spec.get("max_angle"), int | float) and 0 <= spec["max_angle"] <= math.pi):
-                raise ValueError(f"target domain: 'max_angle' must be in [0, π] rad, got {spec.get('max_angle')!r}")
-        return cls(kind, spec)
+        if kind not in kinds:
+            raise ValueError(f"target domain: kind must be one of {sorted(kinds)}, got {kind!r}")
+        return kinds[kind](spec)
 
+    @abstractmethod
     def to_json(self) -> dict[str, Any]:
-        return {"kind": self.kind, **{k: v for k, v in self.spec.items() if k != "kind"}}
+        """The JSON object of ``ffsm.target_domain`` (what :meth:`from_json` reads back)."""
 
-    def __post_init__(self) -> None:
-        put = object.__setattr__  # frozen: derived arrays, computed once
-        spec = self.spec
-        put(self, "_d0", _unit(np.asarray(spec["direction"], float)) if "direction" in spec else None)
-        put(self, "_p0", np.asarray(spec["position"], float) if "position" in spec else None)
-        put(self, "_lo", np.asarray(spec["position_low"], float) if "position_low" in spec else None)
-        put(self, "_hi", np.asarray(spec["position_high"], float) if "position_high" in spec else None)
-        put(self, "_default", None)
+    @abstractmethod
+    def errors(self, position: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(position_error (N,) m, angle_error (N,) rad)`` of targets ``(N, 3)`` and unit directions ``(N, 3)``."""
 
-    @property
+    @abstractmethod
+    def tolerances(self) -> tuple[float, float]:
+        """The largest position error (m) and angle error (rad) inside the domain."""
+
+    @abstractmethod
+    def position_sentence(self, error: float) -> str:
+        """How a target point ``error`` m off is outside (follows the field name)."""
+
+    @abstractmethod
+    def angle_sentence(self, error: float) -> str:
+        """How a direction ``error`` rad off is outside (follows the field name)."""
+
+    @abstractmethod
+    def nominal_target(self) -> tuple[np.ndarray, np.ndarray]:
+        """A target inside the domain (used when the paper's is not)."""
+
+    @cached_property
     def default_target(self) -> tuple[np.ndarray, np.ndarray]:
         """The paper's target, or the domain's nominal target when the paper's is outside it."""
-        if self._default is not None:  # type: ignore[attr-defined]
-            return self._default  # type: ignore[attr-defined, no-any-return]
         p, d = np.asarray(PAPER_TARGET_POSITION, float), _unit(np.asarray(PAPER_TARGET_DIRECTION, float))
-        if not self.contains(p, d)[0]:
-            if self.kind == "single":
-                p, d = self._p0, self._d0  # type: ignore[attr-defined]
-            else:
-                p, d = 0.5 * (self._lo + self._hi), self._d0  # type: ignore[attr-defined]
-        object.__setattr__(self, "_default", (p, d))
-        return p, d
+        return (p, d) if self.contains(p, d)[0] else self.nominal_target()
 
-    def violations(self, position: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, list[str]]:
-        """``(inside (N,), reasons)``: which targets are inside, and a sentence per outside one."""
-        p = np.atleast_2d(np.asarray(position, float))
-        d = _unit(np.atleast_2d(np.asarray(direction, float)))
-        n = max(p.shape[0], d.shape[0])
-        if self.kind == "any":
-            return np.ones(n, bool), []
-        d0: np.ndarray = self._d0  # type: ignore[attr-defined]
-        angle = np.arccos(np.clip(d @ d0, -1.0, 1.0))
-        if self.kind == "single":
-            p0: np.ndarray = self._p0  # type: ignore[attr-defined]
-            measure_p = np.linalg.norm(p - p0, axis=-1)
-            ok_p = measure_p <= self.spec["position_tolerance"]
-            ok_a = angle <= self.spec["angle_tolerance"]
-        else:
-            lo, hi = self._lo, self._hi  # type: ignore[attr-defined]
-            ok_p = np.all((p >= lo) & (p <= hi), axis=-1)
-            ok_a = angle <= self.spec["max_angle"]
-            measure_p = np.linalg.norm(np.maximum(lo - p, 0) + np.maximum(p - hi, 0), axis=-1)
-        ok = np.broadcast_to(ok_p & ok_a, (n,))
-        if ok.all():
-            return ok, []
-        if self.kind == "single":
-            why_p = f"is {{:.4g}} m from the one target position {p0.tolist()} the model was trained for " \
-                    f"(tolerance {self.spec['position_tolerance']} m)"
-            why_a = f"is {{:.4g}} rad from the trained target direction {d0.tolist()} " \
-                    f"(tolerance {self.spec['angle_tolerance']} rad)"
-        else:
-            why_p = f"is {{:.4g}} m outside the trained target box [{lo.tolist()}, {hi.tolist()}]"
-            why_a = f"is {{:.4g}} rad from {d0.tolist()} (trained up to {self.spec['max_angle']} rad)"
-        ok_p, ok_a = np.broadcast_to(ok_p, (n,)), np.broadcast_to(ok_a, (n,))
-        measure_p, angle = np.broadcast_to(measure_p, (n,)), np.broadcast_to(angle, (n,))
-        reasons = []
-        for i in np.flatnonzero(~ok):
-            parts = []
-            if not ok_p[i]:
-                parts.append("target_position " + why_p.format(measure_p[i]))
-            if not ok_a[i]:
-                parts.append("target_direction " + why_a.format(angle[i]))
-            prefix = f"run {i}: " if n > 1 else ""
-            reasons.append(prefix + "; ".join(parts))
-        return ok, reasons
+    def violations(self, position: ArrayLike, direction: ArrayLike) -> tuple[np.ndarray, list[TargetViolation]]:
+        """``(inside (N,), violations)``: which targets are inside, and why each outside one is not."""
+        p, d = np.broadcast_arrays(np.atleast_2d(np.asarray(position, float)),
+                                   _unit(np.atleast_2d(np.asarray(direction, float))))
+        position_error, angle_error = self.errors(p, d)
+        position_tolerance, angle_tolerance = self.tolerances()
+        bad_p = position_error > position_tolerance
+        bad_a = angle_error > angle_tolerance
+        out = []
+        for i in np.flatnonzero(bad_p | bad_a):
+            fields, clauses = [], []
+            if bad_p[i]:
+                fields.append("target_position")
+                clauses.append("target_position " + self.position_sentence(float(position_error[i])))
+            if bad_a[i]:
+                fields.append("target_direction")
+                clauses.append("target_direction " + self.angle_sentence(float(angle_error[i])))
+            out.append(TargetViolation(int(i), tuple(fields), "; ".join(clauses)))
+        return ~(bad_p | bad_a), out
 
-    def contains(self, position: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    def contains(self, position: ArrayLike, direction: ArrayLike) -> np.ndarray:
         """Boolean ``(N,)``: which targets lie inside the domain."""
         return self.violations(position, direction)[0]
 
-    def check(self, position: np.ndarray, direction: np.ndarray) -> None:
+    def check(self, position: ArrayLike, direction: ArrayLike) -> None:
         """Raise :class:`TargetOutsideDomain` for any target outside the domain."""
-        _, reasons = self.violations(position, direction)
-        if reasons:
-            raise TargetOutsideDomain("target outside the model's target domain: " + " | ".join(reasons[:5])
-                                      + (f" (and {len(reasons) - 5} more)" if len(reasons) > 5 else ""))
+        inside, violations = self.violations(position, direction)
+        if violations:
+            raise TargetOutsideDomain(violations, inside.size)
+
+
+@dataclass(frozen=True)
+class SingleTarget(TargetDomain):
+    """One target point and pointing direction (what the exporter writes), with tolerances."""
+
+    kind: ClassVar[str] = "single"
+    position: tuple[float, float, float]
+    """The trained target point in I, m."""
+    direction: tuple[float, float, float]
+    """The trained pointing direction in I (any non-zero length)."""
+    position_tolerance: float = 1e-3
+    angle_tolerance: float = 1e-3
+
+    @classmethod
+    def parse(cls, spec: Mapping[str, Any]) -> SingleTarget:
+        _known_keys(spec, cls.kind, ("position", "direction", "position_tolerance", "angle_tolerance"))
+        return cls(_vector(spec, "position"), _direction(spec), _number(spec, "position_tolerance", 1e-3),
+                   _number(spec, "angle_tolerance", 1e-3))
+
+    def tolerances(self) -> tuple[float, float]:
+        return self.position_tolerance, self.angle_tolerance
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": self.kind, "position": list(self.position), "direction": list(self.direction),
+                "position_tolerance": self.position_tolerance, "angle_tolerance": self.angle_tolerance}
+
+    @cached_property
+    def _p0(self) -> np.ndarray:
+        return np.asarray(self.position, float)
+
+    @cached_property
+    def _d0(self) -> np.ndarray:
+        return _unit(np.asarray(self.direction, float))
+
+    def errors(self, position: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.linalg.norm(position - self._p0, axis=-1), _angle_to(direction, self._d0)
+
+    def position_sentence(self, error: float) -> str:
+        return (f"is {error:.4g} m from the one target position {list(self.position)} the model was trained for "
+                f"(tolerance {self.position_tolerance} m)")
+
+    def angle_sentence(self, error: float) -> str:
+        return (f"is {error:.4g} rad from the trained target direction {self._d0.tolist()} "
+                f"(tolerance {self.angle_tolerance} rad)")
+
+    def nominal_target(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._p0, self._d0
+
+
+@dataclass(frozen=True)
+class BoxTarget(TargetDomain):
+    """Target points in an axis-aligned box, pointing within ``max_angle`` of ``direction``."""
+
+    kind: ClassVar[str] = "box"
+    position_low: tuple[float, float, float]
+    """Lower corner of the box in I, m."""
+    position_high: tuple[float, float, float]
+    """Upper corner of the box in I, m."""
+    direction: tuple[float, float, float]
+    """The central pointing direction in I (any non-zero length)."""
+    max_angle: float
+    """Largest angle from ``direction``, rad, in [0, π]."""
+
+    @classmethod
+    def parse(cls, spec: Mapping[str, Any]) -> BoxTarget:
+        _known_keys(spec, cls.kind, ("position_low", "position_high", "direction", "max_angle"))
+        lo, hi = _vector(spec, "position_low"), _vector(spec, "position_high")
+        if any(a > b for a, b in zip(lo, hi, strict=True)):
+            raise ValueError("target domain: position_low must not exceed position_high")
+        return cls(lo, hi, _direction(spec), _number(spec, "max_angle", None, math.pi, " rad"))
+
+    def tolerances(self) -> tuple[float, float]:
+        return 0.0, self.max_angle  # errors() measures the distance outside the box
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": self.kind, "position_low": list(self.position_low), "position_high": list(self.position_high),
+                "direction": list(self.direction), "max_angle": self.max_angle}
+
+    @cached_property
+    def _box(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self.position_low, float), np.asarray(self.position_high, float)
+
+    @cached_property
+    def _d0(self) -> np.ndarray:
+        return _unit(np.asarray(self.direction, float))
+
+    def errors(self, position: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self._box
+        outside = np.maximum(lo - position, 0.0) + np.maximum(position - hi, 0.0)
+        return np.linalg.norm(outside, axis=-1), _angle_to(direction, self._d0)
+
+    def position_sentence(self, error: float) -> str:
+        return f"is {error:.4g} m outside the trained target box [{list(self.position_low)}, {list(self.position_high)}]"
+
+    def angle_sentence(self, error: float) -> str:
+        return f"is {error:.4g} rad from {self._d0.tolist()} (trained up to {self.max_angle} rad)"
+
+    def nominal_target(self) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self._box
+        return 0.5 * (lo + hi), self._d0
+
+
+@dataclass(frozen=True)
+class AnyTarget(TargetDomain):
+    """No restriction: for classical planners that work for any target."""
+
+    kind: ClassVar[str] = "any"
+
+    @classmethod
+    def parse(cls, spec: Mapping[str, Any]) -> AnyTarget:
+        _known_keys(spec, cls.kind, ())
+        return cls()
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": self.kind}
+
+    def tolerances(self) -> tuple[float, float]:
+        return math.inf, math.inf
+
+    def errors(self, position: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        zero = np.zeros(position.shape[0])
+        return zero, zero
+
+    def position_sentence(self, error: float) -> str:
+        return ""
+
+    def angle_sentence(self, error: float) -> str:
+        return ""
+
+    def nominal_target(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(PAPER_TARGET_POSITION, float), _unit(np.asarray(PAPER_TARGET_DIRECTION, float))
+
+
+def _angle_to(direction: np.ndarray, d0: np.ndarray) -> np.ndarray:
+    return np.arccos(np.clip(direction @ d0, -1.0, 1.0))
 
 
 @runtime_checkable
@@ -170,13 +333,18 @@ class PolicyLike(Protocol):
     dt: float
     """Control step it was designed for, s."""
     target_domain: TargetDomain
-    """Targets it knows (``TargetDomain("any")`` for a classical planner)."""
+    """Targets it knows (:class:`AnyTarget` for a classical planner)."""
     model_id: str
     """Identifier of the exact policy (the ONNX file's sha256 for :class:`Policy`)."""
     version: str
     """Human-readable version."""
 
     def infer(self, observation: np.ndarray) -> np.ndarray: ...
+
+    def describe(self) -> dict[str, Any]:
+        """What a client may see (``GET /v1/model``): at least ``id``, ``version``, ``format_version``,
+        ``observation_layout``, ``action_limit``, ``dt`` and ``target_domain`` (as JSON)."""
+        ...
 
 
 class Policy:

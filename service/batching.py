@@ -3,7 +3,8 @@
 Requests that reach the handler in the same event-loop turn are stacked into one batched
 controller call (``N`` runs through numpy together cost far less than ``N`` single calls: the
 runtime's per-call overhead is the numpy dispatch, not the arithmetic). Each request still gets
-exactly its own result; a request with a target outside the model's domain gets its own 422.
+exactly its own result; a request with a target outside the model's domain gets its own 422
+(the controller's :meth:`runtime.Controller.resolve_targets` says which rows are outside).
 No thread, no timer: the flush is scheduled with ``loop.call_soon`` so a lone request waits for
 nothing.
 """
@@ -19,12 +20,17 @@ from plant.dynamics import PlantState
 from runtime import Controller, TargetOutsideDomain
 from service.schemas import ActRequest
 
+Pending = tuple[ActRequest, "asyncio.Future[dict[str, Any]]"]
+
 
 class ActBatcher:
+    """Stacks the ``/v1/act`` requests of one event-loop turn into batched :meth:`Controller.act`
+    calls of at most ``max_batch`` rows; counts ``batches`` and ``batched_requests``."""
+
     def __init__(self, controller: Controller, max_batch: int = 64) -> None:
         self.controller = controller
         self.max_batch = max_batch
-        self._pending: list[tuple[ActRequest, asyncio.Future[dict[str, Any]]]] = []
+        self._pending: list[Pending] = []
         self._scheduled = False
         self.batches = 0
         self.batched_requests = 0
@@ -42,55 +48,39 @@ class ActBatcher:
     def _flush(self) -> None:
         self._scheduled = False
         pending, self._pending = self._pending, []
-        groups: dict[tuple[bool, bool], list[tuple[ActRequest, asyncio.Future[dict[str, Any]]]]] = {}
-        for item in pending:
-            body = item[0]
-            groups.setdefault((body.base_linear_velocity is None, body.base_angular_velocity is None), []).append(item)
-        for items in groups.values():
-            for start in range(0, len(items), self.max_batch):
-                self._run(items[start:start + self.max_batch])
+        for start in range(0, len(pending), self.max_batch):
+            items = pending[start:start + self.max_batch]
+            try:
+                self._run(items)
+            except Exception as exc:  # an unexpected failure fails the requests of this batch, not the loop
+                for _, fut in items:
+                    _fail(fut, exc)
 
-    def _run(self, items: list[tuple[ActRequest, asyncio.Future[dict[str, Any]]]]) -> None:
+    def _run(self, items: list[Pending]) -> None:
         ctl = self.controller
-        bodies = [b for b, _ in items]
-        default_p, default_d = ctl.policy.target_domain.default_target
-        try:
-            tp = np.array([b.target_position if b.target_position is not None else default_p for b in bodies], float)
-            td = np.array([b.target_direction if b.target_direction is not None else default_d for b in bodies], float)
-            td /= np.linalg.norm(td, axis=-1, keepdims=True)
-            inside = ctl.policy.target_domain.contains(tp, td) if ctl.config.check_target_domain else \
-                np.ones(len(bodies), bool)
-            for i in np.flatnonzero(~inside):
-                try:
-                    ctl.policy.target_domain.check(tp[i], td[i])
-                    raise TargetOutsideDomain("target outside the model's target domain")
-                except TargetOutsideDomain as exc:
-                    _set(items[i][1], exc=exc)
-            rows = np.flatnonzero(inside)
-            if rows.size == 0:
-                return
-            sel = [bodies[i] for i in rows]
-            state = PlantState(np.array([b.base_position for b in sel], float),
-                               np.array([b.base_quaternion_wxyz for b in sel], float),
-                               np.array([b.joint_angles for b in sel], float))
-            rates = np.array([b.joint_rates if b.joint_rates is not None else [0.0] * 7 for b in sel], float)
-            lin = None if sel[0].base_linear_velocity is None else np.array([b.base_linear_velocity for b in sel])
-            ang = None if sel[0].base_angular_velocity is None else np.array([b.base_angular_velocity for b in sel])
-            result = ctl.act(state, rates, tp[rows], td[rows], lin, ang)
-            self.batches += 1
-            self.batched_requests += rows.size
-            for k, i in enumerate(rows):
-                _set(items[i][1], result=result.row(k))
-        except Exception as exc:  # an unexpected failure fails the requests of this batch, not the loop
-            for _, fut in items:
-                _set(fut, exc=exc)
+        bodies = [body for body, _ in items]
+        tp, td, inside, violations = ctl.resolve_targets([b.target_position for b in bodies],
+                                                         [b.target_direction for b in bodies], len(bodies))
+        for violation in violations:  # each refused request gets its own error, as if it came alone
+            _fail(items[violation.row][1], TargetOutsideDomain([violation]))
+        rows = np.flatnonzero(inside)
+        if rows.size == 0:
+            return
+        sel = [bodies[i] for i in rows]
+        state = PlantState(np.array([b.base_position for b in sel], float),
+                           np.array([b.base_quaternion_wxyz for b in sel], float),
+                           np.array([b.joint_angles for b in sel], float))
+        result = ctl.act(state, [b.joint_rates for b in sel], tp[rows], td[rows],
+                         base_linear_velocity=[b.base_linear_velocity for b in sel],
+                         base_angular_velocity=[b.base_angular_velocity for b in sel])
+        self.batches += 1
+        self.batched_requests += rows.size
+        for k, i in enumerate(rows):
+            fut = items[i][1]
+            if not fut.done():  # the client went away
+                fut.set_result(result.row(k))
 
 
-def _set(fut: asyncio.Future[dict[str, Any]], result: dict[str, Any] | None = None,
-         exc: BaseException | None = None) -> None:
-    if fut.done():  # the client went away
-        return
-    if exc is not None:
+def _fail(fut: asyncio.Future[dict[str, Any]], exc: BaseException) -> None:
+    if not fut.done():  # the client went away
         fut.set_exception(exc)
-    else:
-        fut.set_result(result or {})

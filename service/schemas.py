@@ -5,7 +5,10 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from plant.dynamics import PlantState
 
 TWO_PI = 2.0 * math.pi
 _Angle = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-TWO_PI, le=TWO_PI)]
@@ -70,6 +73,11 @@ class ActRequest(_Strict):
 
     _q = field_validator("base_quaternion_wxyz")(_check_quaternion)
     _d = field_validator("target_direction")(_check_direction)
+
+    def plant_state(self) -> PlantState:
+        """The measured state as the runtime takes it."""
+        return PlantState(np.asarray(self.base_position, float), np.asarray(self.base_quaternion_wxyz, float),
+                          np.asarray(self.joint_angles, float))
 
 
 class SessionCreate(ActRequest):

@@ -6,19 +6,44 @@ import secrets
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+
+from runtime import ControlSession
 
 
 class SessionLimitReached(RuntimeError):
     """The store holds ``max_sessions`` live sessions."""
 
 
+@dataclass(frozen=True)
+class BaseVelocities:
+    """Measured base velocities in I, as a request gives them (``None``: derived from the model)."""
+
+    linear: list[float] | None = None
+    """m/s, ``(3,)``."""
+    angular: list[float] | None = None
+    """rad/s, ``(3,)``."""
+
+    def or_else(self, other: BaseVelocities) -> BaseVelocities:
+        """These velocities, each missing one taken from ``other``."""
+        return BaseVelocities(self.linear if self.linear is not None else other.linear,
+                              self.angular if self.angular is not None else other.angular)
+
+
 @dataclass
-class Entry:
-    session: Any
-    last_used: float
-    extra: dict[str, Any] = field(default_factory=dict)
+class SessionEntry:
+    """One stateful session of the HTTP API."""
+
+    session: ControlSession
+    initial_velocities: BaseVelocities
+    """The velocities given with the initial state: they serve the first step (the initial instant)."""
+    last_used: float = 0.0
+    """Clock time of the last use (the store sets it)."""
+
+    def step_velocities(self, measured: BaseVelocities) -> BaseVelocities:
+        """The base velocities of the next step: the measured ones; at the first step, the initial
+        state's where none were measured."""
+        return measured.or_else(self.initial_velocities) if self.session.steps == 0 else measured
 
 
 class SessionStore:
@@ -33,7 +58,7 @@ class SessionStore:
         self.idle_s = idle_s
         self.clock = clock
         self.on_expire = on_expire
-        self._items: OrderedDict[str, Entry] = OrderedDict()
+        self._items: OrderedDict[str, SessionEntry] = OrderedDict()
 
     def __len__(self) -> int:
         return len(self._items)
@@ -50,16 +75,18 @@ class SessionStore:
             self.on_expire(n)
         return n
 
-    def create(self, session: Any, **extra: Any) -> str:
+    def create(self, entry: SessionEntry) -> str:
+        """Hold ``entry`` under a new random id; :class:`SessionLimitReached` when full."""
         self.purge()
         if len(self._items) >= self.max_sessions:
             raise SessionLimitReached(f"the server holds its maximum of {self.max_sessions} sessions; "
                                       "delete one or wait for idle ones to expire")
         sid = secrets.token_urlsafe(16)
-        self._items[sid] = Entry(session, self.clock(), dict(extra))
+        entry.last_used = self.clock()
+        self._items[sid] = entry
         return sid
 
-    def get(self, sid: str) -> Entry | None:
+    def get(self, sid: str) -> SessionEntry | None:
         self.purge()
         entry = self._items.get(sid)
         if entry is not None:

@@ -15,6 +15,7 @@ from plant.kinematics import arm_kinematics_B
 from plant.observation import OBS_DIM, build_observation, observation_slices
 from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 from runtime import Controller, Policy, PolicyLike, RuntimeConfig, TargetDomain, TargetOutsideDomain
+from runtime.policy import AnyTarget
 from tests.runtime.models import save, sqrt_model
 
 TP, TD = np.array(PAPER_TARGET_POSITION), np.array(PAPER_TARGET_DIRECTION)
@@ -117,9 +118,13 @@ class DLSBaseline:
 
     action_limit: float = 0.15
     dt: float = 0.03
-    target_domain: TargetDomain = field(default_factory=lambda: TargetDomain("any"))
+    target_domain: TargetDomain = field(default_factory=AnyTarget)
     model_id: str = "dls-baseline"
     version: str = "1"
+
+    def describe(self) -> dict:
+        return {"id": self.model_id, "version": self.version, "format_version": "n/a", "observation_layout": [],
+                "action_limit": self.action_limit, "dt": self.dt, "target_domain": self.target_domain.to_json()}
 
     def infer(self, observation: np.ndarray) -> np.ndarray:
         sl = observation_slices()

@@ -1,13 +1,12 @@
 from __future__ import annotations
 
-import socket
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from tests._servers import free_port, wait_ready
 from tests.runtime.models import mlp_model, save
 
 
@@ -21,12 +20,6 @@ TOKEN = "s3cret-token-for-tests"
 @pytest.fixture(scope="session")
 def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return save(mlp_model(seed=0), tmp_path_factory.mktemp("service-models") / "policy.onnx")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def make_client(model_path: Path, **settings):
@@ -65,11 +58,7 @@ class LiveServer:
 
     def __enter__(self) -> LiveServer:
         self.thread.start()
-        deadline = time.monotonic() + 20
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.02)
+        wait_ready(f"{self.url}/healthz", 20, self.thread, interval=0.02)
         return self
 
     def __exit__(self, *exc: object) -> None:

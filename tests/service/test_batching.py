@@ -40,7 +40,7 @@ def test_concurrent_requests_are_batched_and_each_is_answered_alone(model_path) 
                 return await asyncio.gather(*[client.post("/v1/act", json=b) for b in bodies])
 
     responses = asyncio.run(run())
-    batcher = app.state.ffsm.batcher
+    batcher = app.state.ffsm.serving.batcher
     assert batcher.batches < batcher.batched_requests  # some requests shared a controller call
     ctl = Controller(Policy(model_path))
     for body, r in zip(bodies, responses, strict=True):
@@ -65,4 +65,4 @@ def test_batching_can_be_switched_off(model_path) -> None:
                 return await asyncio.gather(*[client.post("/v1/act", json=b) for b in bodies])
 
     assert all(r.status_code == 200 for r in asyncio.run(run()))
-    assert app.state.ffsm.batcher.batches == len(bodies)
+    assert app.state.ffsm.serving.batcher.batches == len(bodies)

@@ -14,13 +14,13 @@ import shlex
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 import pytest
 
-from tests.service.conftest import TOKEN, free_port
+from tests._servers import free_port, wait_ready
+from tests.service.conftest import TOKEN
 
 ROOT = Path(__file__).resolve().parents[2]
 DOCKERFILE = ROOT / "Dockerfile"
@@ -149,16 +149,8 @@ def test_image_content_in_a_clean_virtualenv(tmp_path: Path, model_path: Path) -
     proc = subprocess.Popen(argv, cwd=app, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                ready = httpx.get(f"{url}/readyz", timeout=2)
-                break
-            except httpx.TransportError:
-                if time.monotonic() > deadline or proc.poll() is not None:
-                    raise AssertionError(proc.stdout.read().decode() if proc.stdout else "") from None
-                time.sleep(0.3)
-        assert ready.status_code == 200 and ready.json()["status"] == "ready"
+        assert wait_ready(f"{url}/readyz", 90, proc) == 200
+        assert httpx.get(f"{url}/readyz", timeout=10).json()["status"] == "ready"
         act = httpx.post(f"{url}/v1/act", json=STATE, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=10)
         assert act.status_code == 200 and len(act.json()["joint_rates"]) == 7
         assert httpx.post(f"{url}/v1/act", json=STATE, timeout=10).status_code == 401

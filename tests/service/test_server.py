@@ -7,13 +7,13 @@ import os
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 import pytest
 
-from tests.service.conftest import TOKEN, free_port
+from tests._servers import free_port, wait_ready
+from tests.service.conftest import TOKEN
 
 STATE = {"joint_angles": [0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0], "base_position": [0.0, 0.0, 1.0],
          "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}
@@ -100,16 +100,7 @@ def test_serve_runs_uvicorn_on_loopback_by_default(model_path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "ffsm", "serve", "--port", str(port), "--model", str(model_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=_env(), cwd=ROOT)
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                r = httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2)
-                break
-            except httpx.TransportError:
-                if time.monotonic() > deadline or proc.poll() is not None:
-                    raise AssertionError(proc.stdout.read().decode() if proc.stdout else "no output") from None
-                time.sleep(0.2)
-        assert r.status_code == 200
+        assert wait_ready(f"http://127.0.0.1:{port}/readyz", 60, proc) == 200
         act = httpx.post(f"http://127.0.0.1:{port}/v1/act", json=STATE, timeout=5)
         assert act.status_code == 200  # no token configured: loopback only, no auth
         with pytest.raises(httpx.TransportError):  # bound to loopback only

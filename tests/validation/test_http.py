@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+
+from tests._servers import free_port, wait_ready
 
 pytest.importorskip("uvicorn", reason="the serve extra is not installed")
 pytest.importorskip("httpx", reason="httpx is not installed")
@@ -17,21 +17,13 @@ pytest.importorskip("httpx", reason="httpx is not installed")
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(toy_policy: Path):
-    import httpx
-
     try:
         import service.app  # noqa: F401
     except ImportError as exc:
         pytest.skip(f"the service has not landed: {exc}")
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "FFSM_MODEL_PATH": str(toy_policy), "FFSM_LOG_LEVEL": "warning"}
     env.pop("FFSM_API_TOKEN", None)
     proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.app:app_from_env", "--host",
@@ -39,18 +31,7 @@ def server(toy_policy: Path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            if proc.poll() is not None:
-                pytest.fail(f"uvicorn exited: {proc.stdout.read().decode()[-2000:]}")
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail("the service did not become ready within 60 s")
-            time.sleep(0.2)
+        assert wait_ready(f"{url}/readyz", 60, proc) == 200
         yield url
     finally:
         proc.terminate()

@@ -1,0 +1,33 @@
+"""The bodies the service sends besides the schemas' own: errors, and the one command emitter."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from fastapi.responses import JSONResponse, Response
+
+from service import schemas
+from service.metrics import Metrics
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": schemas.ErrorBody, "description": "Missing or wrong bearer token."},
+    413: {"model": schemas.ErrorBody, "description": "Body larger than the limit."},
+    422: {"model": schemas.ErrorBody, "description": "Invalid input; the message names the field."},
+}
+"""Error responses every protected operation declares."""
+
+NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": schemas.ErrorBody, "description": "Unknown or expired session."}}
+
+
+def error(status_code: int, loc: list[str | int], msg: str, kind: str) -> JSONResponse:
+    """``{"detail": [{"loc", "msg", "type"}]}``, the shape of FastAPI's validation errors."""
+    return JSONResponse({"detail": [{"loc": loc, "msg": msg, "type": kind}]}, status_code=status_code)
+
+
+def command(metrics: Metrics, row: dict[str, Any], extra: dict[str, Any] | None = None) -> Response:
+    """A command (:meth:`runtime.ControlResult.row`, plus ``extra``) as the response, counted in the
+    metrics: the one path by which ``/v1/act`` and session steps answer."""
+    metrics.observe_safety(row["safety"]["active"])
+    body = row | extra if extra else row
+    return Response(json.dumps(body, separators=(",", ":")), media_type="application/json")

@@ -1,0 +1,54 @@
+"""Liveness, readiness and metrics."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
+
+from plant.dynamics import PlantState
+from runtime import Controller
+from service import schemas
+from service.deps import MetricsDep, StateDep
+from service.responses import ERRORS
+
+probes = APIRouter(tags=["ops"])
+"""``/healthz`` and ``/readyz``: no token, so that orchestrators can probe."""
+router = APIRouter(tags=["ops"])
+"""``/metrics``: behind the token."""
+
+NEUTRAL_STATE = PlantState(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0]),
+                           np.array([0.3, -0.3, 0.3, 0.9, 0.3, -0.3, 0.0]))
+
+
+def self_test(controller: Controller) -> None:
+    """One command for the default target at a neutral state must come back finite."""
+    result = controller.act(NEUTRAL_STATE)
+    if result.joint_rates.shape != (7,) or not np.all(np.isfinite(result.joint_rates)):
+        raise RuntimeError("self-test: the controller returned no finite command")
+
+
+@probes.get("/healthz", response_model=schemas.Status)
+async def healthz() -> Response:
+    return JSONResponse({"status": "ok"})
+
+
+@probes.get("/readyz", response_model=schemas.Status,
+            responses={503: {"model": schemas.Status, "description": "Model not loaded or self-test failed."}})
+async def readyz(state: StateDep) -> Response:
+    if state.serving is None or state.ready_reason:
+        return JSONResponse({"status": "not ready", "reason": state.ready_reason or "model not loaded"}, 503)
+    controller = state.serving.controller
+    try:
+        self_test(controller)
+    except Exception as exc:  # report, never raise
+        return JSONResponse({"status": "not ready", "reason": f"self-test failed: {exc}"}, 503)
+    return JSONResponse({"status": "ready", "model_id": str(controller.policy.model_id)})
+
+
+@router.get("/metrics", response_class=PlainTextResponse, responses=ERRORS)
+async def metrics_text(state: StateDep, metrics: MetricsDep) -> PlainTextResponse:
+    if state.serving is not None:
+        state.serving.sessions.purge()
+        metrics.active_sessions = len(state.serving.sessions)
+    return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4")
