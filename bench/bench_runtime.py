@@ -22,7 +22,8 @@ def _mlp_2x200(path: Path) -> Path:
     from onnx import TensorProto, helper, numpy_helper
 
     from plant import model_format as mf
-    from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+    from plant.observation import DEFAULT_OBSERVATION_PARAMS
+    from plant.params import CONTROL_DT, JOINT_RATE_LIMIT, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 
     rng = np.random.default_rng(0)
     sizes = [mf.OBS_DIM, 200, 200, mf.ACTION_DIM]
@@ -33,19 +34,18 @@ def _mlp_2x200(path: Path) -> Path:
         nodes += [helper.make_node("Gemm", [x, f"W{i}", f"b{i}"], [f"g{i}"]),
                   helper.make_node("Relu" if i < 2 else "Tanh", [f"g{i}"], [f"a{i}"])]
         x = f"a{i}"
-    inits.append(numpy_helper.from_array(np.array(0.15, np.float32), "lim"))
+    inits.append(numpy_helper.from_array(np.array(JOINT_RATE_LIMIT, np.float32), "lim"))
     nodes.append(helper.make_node("Mul", [x, "lim"], [mf.OUTPUT_NAME]))
     graph = helper.make_graph(nodes, "mlp", [helper.make_tensor_value_info(mf.INPUT_NAME, TensorProto.FLOAT, ["n", mf.OBS_DIM])],
                               [helper.make_tensor_value_info(mf.OUTPUT_NAME, TensorProto.FLOAT, ["n", 7])], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
-    meta = {mf.KEY_FORMAT_VERSION: mf.FORMAT_VERSION, mf.KEY_OBSERVATION_LAYOUT: mf.layout_json(),
-            mf.KEY_ACTION_LIMIT: "0.15", mf.KEY_DT: "0.03",
-            mf.KEY_TARGET_DOMAIN: json.dumps(mf.single_target_domain(PAPER_TARGET_POSITION, PAPER_TARGET_DIRECTION)),
-            mf.KEY_MODEL_VERSION: "bench-2x200"}
-    for k, v in meta.items():
-        e = model.metadata_props.add()
-        e.key, e.value = k, v
+    mf.set_metadata(model, {
+        mf.KEY_FORMAT_VERSION: mf.FORMAT_VERSION, mf.KEY_OBSERVATION_LAYOUT: mf.layout_json(),
+        mf.KEY_ACTION_LIMIT: str(JOINT_RATE_LIMIT), mf.KEY_DT: str(CONTROL_DT),
+        mf.KEY_TARGET_DOMAIN: json.dumps(mf.single_target_domain(PAPER_TARGET_POSITION, PAPER_TARGET_DIRECTION)),
+        mf.KEY_OBSERVATION_PARAMS: json.dumps(DEFAULT_OBSERVATION_PARAMS.to_json()),
+        mf.KEY_MODEL_VERSION: "bench-2x200"})
     path.write_bytes(model.SerializeToString())
     return path
 
@@ -69,13 +69,13 @@ def main(repeat: int = 2000) -> dict:
 
     from plant.dynamics import PlantState
     from plant.kinematics import arm_kinematics_B
-    from plant.params import PAPER_BASE_POSITION, PAPER_START_TEST_1
+    from plant.params import PAPER_BASE_POSITION, PAPER_STARTS
     from runtime import Controller, Policy, SafetyFilter, StateEstimator
 
     tmp = tempfile.TemporaryDirectory()
     path = SHIPPED if SHIPPED.exists() else _mlp_2x200(Path(tmp.name) / "mlp.onnx")
     policy = Policy(path)
-    q = np.array(list(PAPER_START_TEST_1) + [0.0])
+    q = np.array(PAPER_STARTS["table3-test1"])
     state = PlantState(np.array(PAPER_BASE_POSITION, float), np.array([1.0, 0, 0, 0]), q)
     ctl = Controller(policy)
     obs = ctl.act(state).observation[None].astype(np.float32)
@@ -119,7 +119,8 @@ def main(repeat: int = 2000) -> dict:
     tp, td = policy.target_domain.default_target
     out["plant_arm_kinematics_with_jacobians"] = _timeit(lambda: arm_kinematics_B(q[None]), repeat)
     out["plant_kinematics_in_I"] = _timeit(lambda: kinematics(st1, arm=arm1), repeat)
-    out["plant_build_observation"] = _timeit(lambda: build_observation(st1, kin1, u, tp[None], td[None]), repeat)
+    out["plant_build_observation"] = _timeit(
+        lambda: build_observation(st1, kin1, u, tp[None], td[None], policy.observation_params), repeat)
     out["controller_act_stateless"] = _timeit(lambda: ctl.act(state), repeat)
     session = ctl.session(state)
     out["session_step"] = _timeit(lambda: session.step(joint_angles=q + rng.uniform(-0.087, 0.087, 7),

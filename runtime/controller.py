@@ -10,24 +10,21 @@ results without the batch axis).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from plant.dynamics import PlantState, kinematics
+from plant.dynamics import Kinematics, PlantState, base_velocity, batched_state, kinematics
 from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
-from plant.observation import OBS_DIM, build_observation, observation_slices
+from plant.observation import OBS_DIM, build_observation
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
-from plant.potential import is_success
+from plant.potential import DEFAULT_SUCCESS, SuccessCriterion
 from runtime.config import RuntimeConfig
-from runtime.estimator import Estimate, StateEstimator, _batched_state
+from runtime.estimator import Estimate, StateEstimator
 from runtime.policy import PolicyLike, TargetOutsideDomain, TargetViolation
 from runtime.safety import SafetyFilter, SafetyReport
-
-_SLICES = observation_slices()
 
 
 @dataclass(frozen=True)
@@ -49,7 +46,8 @@ class ControlResult:
     a_et: np.ndarray
     """Angle between the pointing vector and the target direction, ``(N,)`` rad."""
     done: np.ndarray
-    """Section 4.2's success criterion met (``d_et < 0.05`` m and ``a_et < 1°``), ``(N,)``."""
+    """The controller's success criterion met (by default Section 4.2's: ``d_et < 0.05`` m and
+    ``a_et < 1°``), ``(N,)``."""
     model_id: str
     version: str
     estimate: Estimate | None = None
@@ -111,22 +109,32 @@ class RunValues:
         """The runs ``idx`` (``None``: all)."""
         return self if idx is None else RunValues(self.values[idx], self.given[idx])
 
-    def or_else(self, default: np.ndarray | Callable[[], np.ndarray]) -> np.ndarray:
-        """``(N, width)``: the given values, ``default`` (an array, or a function that makes it) elsewhere."""
+    def or_else(self, default: np.ndarray) -> np.ndarray:
+        """``(N, width)``: the given values, ``default`` ``(N, width)`` elsewhere."""
         if self.given.all():
             return self.values
-        fallback = default() if callable(default) else default
-        return fallback if not self.given.any() else np.where(self.given[:, None], self.values, fallback)
+        return default if not self.given.any() else np.where(self.given[:, None], self.values, default)
+
+
+def _base_velocities(kin: Kinematics, last_action: np.ndarray, linear: RunValues,
+                     angular: RunValues) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The measured base velocities for :func:`plant.observation.build_observation` (``None``: no
+    run has one, the builder derives them by Eq. 12); runs without one get the model's."""
+    if linear.given.all() and angular.given.all():
+        return linear.values, angular.values
+    if not (linear.given.any() or angular.given.any()):
+        return None, None
+    v0, w0 = base_velocity(kin, last_action)
+    return linear.or_else(v0), angular.or_else(w0)
 
 
 class Controller:
     """Runs a policy (anything with :class:`runtime.PolicyLike`'s attributes) behind the safety filter."""
 
     def __init__(self, policy: PolicyLike, config: RuntimeConfig = RuntimeConfig(),
-                 params: RobotParams = DEFAULT_PARAMS, success_distance: float = 0.05,
-                 success_angle: float = float(np.deg2rad(1.0))) -> None:
-        missing = [a for a in ("infer", "action_limit", "dt", "target_domain", "model_id", "version")
-                   if not hasattr(policy, a)]
+                 params: RobotParams = DEFAULT_PARAMS, success: SuccessCriterion = DEFAULT_SUCCESS) -> None:
+        missing = [a for a in ("infer", "action_limit", "dt", "target_domain", "model_id", "version",
+                               "observation_params") if not hasattr(policy, a)]
         if missing:
             raise TypeError(f"policy: lacks {missing} of the PolicyLike protocol")
         if config.control_dt is not None and abs(float(policy.dt) - config.control_dt) > 1e-9:
@@ -137,8 +145,8 @@ class Controller:
         self.params = params
         self.dt = float(policy.dt)
         self.safety = SafetyFilter(float(policy.action_limit), self.dt, config, params)
-        self.success_distance = success_distance
-        self.success_angle = success_angle
+        self.success = success
+        """What ``ControlResult.done`` reports."""
 
     # -- targets ---------------------------------------------------------------------------
     def resolve_targets(self, target_position: object, target_direction: object, n: int
@@ -182,7 +190,7 @@ class Controller:
         ``base_linear_velocity`` / ``base_angular_velocity`` ``(N, 3)`` are given. Every optional
         argument may also be a sequence of ``N`` rows with ``None`` for the runs that lack it.
         """
-        st, single = _batched_state(state)
+        st, single = batched_state(state)  # checked: a zero or non-unit quaternion is refused here
         n = st.joint_angles.shape[0]
         last = RunValues.parse("last_action", last_action, n, N_JOINTS).or_else(np.zeros((n, N_JOINTS)))
         lin = RunValues.parse("base_linear_velocity", base_linear_velocity, n, 3)
@@ -199,16 +207,16 @@ class Controller:
         measured base velocities where given, the model's elsewhere)."""
         n = state.joint_angles.shape[0]
         kin = kinematics(state, self.params, arm)
-        obs, der = build_observation(state, kin, last_action, target_position, target_direction)
-        for name, measured in (("base_linear_velocity", base_linear_velocity),
-                               ("base_angular_velocity", base_angular_velocity)):
-            if measured is not None:
-                obs[:, _SLICES[name]] = measured.or_else(obs[:, _SLICES[name]])
+        none = RunValues.parse("", None, n, 3)
+        lin, ang = _base_velocities(kin, last_action, base_linear_velocity or none, base_angular_velocity or none)
+        obs, der = build_observation(state, kin, last_action, target_position, target_direction,
+                                     self.policy.observation_params, base_linear_velocity=lin,
+                                     base_angular_velocity=ang)
         proposed = np.asarray(self.policy.infer(obs), dtype=float)
         if proposed.shape != (n, N_JOINTS):
             raise RuntimeError(f"policy {self.policy.model_id}: returned shape {proposed.shape}, expected ({n}, 7)")
         command, report = self.safety.filter_batch(proposed, state.joint_angles, arm)
-        done = is_success(der["d_et"], der["a_et"], self.success_distance, self.success_angle)
+        done = self.success.met(der["d_et"], der["a_et"])
         return ControlResult(command, proposed, report, obs, state, der["d_et"], der["a_et"], done,
                              str(self.policy.model_id), str(self.policy.version), estimate)
 
@@ -226,7 +234,7 @@ class ControlSession:
     def __init__(self, controller: Controller, initial_state: PlantState, target_position: object = None,
                  target_direction: object = None, initial_rates: object = None) -> None:
         self.controller = controller
-        st, self.single = _batched_state(initial_state)
+        st, self.single = batched_state(initial_state)
         self.num_runs = st.joint_angles.shape[0]
         self.target_position, self.target_direction = controller._targets_inside(
             target_position, target_direction, self.num_runs)
@@ -246,7 +254,7 @@ class ControlSession:
         may be ``None`` (a lost measurement: the estimator predicts). ``rows`` (run indices or a
         boolean mask): step only these runs — finished Monte Carlo runs drop out of the batch —
         with every array argument and the result for ``len(rows)`` runs."""
-        idx = self.estimator._rows(rows)
+        idx = self.estimator.row_indices(rows)
         n = self.num_runs if idx is None else idx.size
         # checked before the estimator moves on
         lin = RunValues.parse("base_linear_velocity", base_linear_velocity, n, 3)

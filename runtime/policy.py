@@ -23,6 +23,8 @@ import onnxruntime as ort
 from numpy.typing import ArrayLike
 
 from plant import model_format as mf
+from plant.kinematics import angle_between
+from plant.observation import ObservationParams
 from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 
 
@@ -217,7 +219,7 @@ class SingleTarget(TargetDomain):
         return _unit(np.asarray(self.direction, float))
 
     def errors(self, position: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return np.linalg.norm(position - self._p0, axis=-1), _angle_to(direction, self._d0)
+        return np.linalg.norm(position - self._p0, axis=-1), angle_between(direction, self._d0)
 
     def position_sentence(self, error: float) -> str:
         return (f"is {error:.4g} m from the one target position {list(self.position)} the model was trained for "
@@ -271,7 +273,7 @@ class BoxTarget(TargetDomain):
     def errors(self, position: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self._box
         outside = np.maximum(lo - position, 0.0) + np.maximum(position - hi, 0.0)
-        return np.linalg.norm(outside, axis=-1), _angle_to(direction, self._d0)
+        return np.linalg.norm(outside, axis=-1), angle_between(direction, self._d0)
 
     def position_sentence(self, error: float) -> str:
         return f"is {error:.4g} m outside the trained target box [{list(self.position_low)}, {list(self.position_high)}]"
@@ -315,8 +317,6 @@ class AnyTarget(TargetDomain):
         return np.asarray(PAPER_TARGET_POSITION, float), _unit(np.asarray(PAPER_TARGET_DIRECTION, float))
 
 
-def _angle_to(direction: np.ndarray, d0: np.ndarray) -> np.ndarray:
-    return np.arccos(np.clip(direction @ d0, -1.0, 1.0))
 
 
 @runtime_checkable
@@ -338,6 +338,9 @@ class PolicyLike(Protocol):
     """Identifier of the exact policy (the ONNX file's sha256 for :class:`Policy`)."""
     version: str
     """Human-readable version."""
+    observation_params: ObservationParams
+    """What besides state and target defines the observation it reads (the ``dls_rates`` and
+    ``potential`` features); the controller builds the observation with it."""
 
     def infer(self, observation: np.ndarray) -> np.ndarray: ...
 
@@ -403,12 +406,13 @@ class Policy:
             raise PolicyLoadError(f"{where}: input batch axis must be dynamic or 1, got {ins[0].shape[0]}")
 
     def _check_metadata(self, where: str, meta: dict[str, str]) -> None:
+        version = meta.get(mf.KEY_FORMAT_VERSION, mf.FORMAT_VERSION)
+        if version != mf.FORMAT_VERSION:  # before the keys: an older format lacks some
+            raise PolicyLoadError(f"{where}: {mf.KEY_FORMAT_VERSION} is {version!r}, "
+                                  f"this runtime reads format {mf.FORMAT_VERSION!r}")
         missing = [k for k in mf.REQUIRED_KEYS if k not in meta]
         if missing:
             raise PolicyLoadError(f"{where}: metadata_props lack {missing} (required: {list(mf.REQUIRED_KEYS)})")
-        if meta[mf.KEY_FORMAT_VERSION] != mf.FORMAT_VERSION:
-            raise PolicyLoadError(f"{where}: {mf.KEY_FORMAT_VERSION} is {meta[mf.KEY_FORMAT_VERSION]!r}, "
-                                  f"this runtime reads format {mf.FORMAT_VERSION!r}")
         try:
             layout = json.loads(meta[mf.KEY_OBSERVATION_LAYOUT])
         except json.JSONDecodeError as exc:
@@ -424,6 +428,10 @@ class Policy:
             self.target_domain = TargetDomain.from_json(meta[mf.KEY_TARGET_DOMAIN])
         except (ValueError, TypeError) as exc:
             raise PolicyLoadError(f"{where}: {mf.KEY_TARGET_DOMAIN}: {exc}") from None
+        try:
+            self.observation_params = ObservationParams.from_json(json.loads(meta[mf.KEY_OBSERVATION_PARAMS]))
+        except ValueError as exc:  # json.JSONDecodeError is a ValueError too
+            raise PolicyLoadError(f"{where}: {mf.KEY_OBSERVATION_PARAMS}: {exc}") from None
         self.version = meta.get(mf.KEY_MODEL_VERSION, "unversioned")
         self.git_commit = meta.get(mf.KEY_GIT_COMMIT)
         self.training_config = self._optional_json(where, meta, mf.KEY_TRAINING_CONFIG)
@@ -490,5 +498,6 @@ class Policy:
             "format_version": self.metadata[mf.KEY_FORMAT_VERSION],
             "observation_layout": [list(r) for r in self.observation_layout],
             "action_limit": self.action_limit, "dt": self.dt, "target_domain": self.target_domain.to_json(),
+            "observation_params": self.observation_params.to_json(),
             "training_config": self.training_config, "evaluation": self.evaluation,
         }

@@ -9,6 +9,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from plant.dynamics import PlantState
+from plant.kinematics import QUATERNION_NORM_TOLERANCE, check_quaternion
 
 TWO_PI = 2.0 * math.pi
 _Angle = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-TWO_PI, le=TWO_PI)]
@@ -22,7 +23,7 @@ JointAngles = Annotated[list[_Angle], Field(min_length=7, max_length=7,
 BasePosition = Annotated[list[_Big], Field(min_length=3, max_length=3,
                                            description="Base CoM r_0 in the inertial frame I, m.")]
 Quaternion = Annotated[list[_Unit], Field(min_length=4, max_length=4, description=(
-    "Base attitude q_IB, unit quaternion in wxyz order (norm 1 ± 1e-3)."))]
+    f"Base attitude q_IB, unit quaternion in wxyz order (norm 1 ± {QUATERNION_NORM_TOLERANCE:g})."))]
 JointRates = Annotated[list[_Rate], Field(min_length=7, max_length=7, description=(
     "The joint-rate command being applied (the last one sent), rad/s."))]
 LinearVelocity = Annotated[list[_Speed], Field(min_length=3, max_length=3, description=(
@@ -36,8 +37,8 @@ TargetDirection = Annotated[list[_Big], Field(min_length=3, max_length=3, descri
 
 
 def _check_quaternion(v: list[float] | None) -> list[float] | None:
-    if v is not None and abs(math.sqrt(sum(x * x for x in v)) - 1.0) > 1e-3:
-        raise ValueError("expected a unit quaternion (norm 1 ± 1e-3)")
+    if v is not None:
+        check_quaternion("base_quaternion_wxyz", v)  # the runtime's one check and tolerance
     return v
 
 

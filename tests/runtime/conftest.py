@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from plant.dynamics import PlantState
-from plant.params import PAPER_BASE_POSITION, PAPER_START_TEST_1
+from plant.params import PAPER_BASE_POSITION, PAPER_STARTS
 from runtime import Policy
 from tests.runtime.models import mlp_model, save
 
@@ -21,5 +21,5 @@ def policy(policy_path) -> Policy:
 
 @pytest.fixture()
 def start_state() -> PlantState:
-    q = np.array(list(PAPER_START_TEST_1) + [0.0])
+    q = np.array(PAPER_STARTS["table3-test1"])
     return PlantState(np.array(PAPER_BASE_POSITION, float), np.array([1.0, 0.0, 0.0, 0.0]), q)

@@ -14,19 +14,23 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from plant import model_format as mf
-from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+from plant.observation import DEFAULT_OBSERVATION_PARAMS, ObservationParams
+from plant.params import CONTROL_DT, JOINT_RATE_LIMIT, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 
-ACTION_LIMIT = 0.15
-DT = 0.03
+ACTION_LIMIT = JOINT_RATE_LIMIT
+DT = CONTROL_DT
 
 
-def default_metadata(**overrides: str) -> dict[str, str]:
-    meta = {
+def default_metadata(observation_params: ObservationParams = DEFAULT_OBSERVATION_PARAMS,
+                     **overrides: str | None) -> dict[str, str]:
+    """The metadata of a trained model (format 2); ``overrides`` replace keys, ``None`` drops one."""
+    meta: dict[str, str | None] = {
         mf.KEY_FORMAT_VERSION: mf.FORMAT_VERSION,
         mf.KEY_OBSERVATION_LAYOUT: mf.layout_json(),
         mf.KEY_ACTION_LIMIT: str(ACTION_LIMIT),
         mf.KEY_DT: str(DT),
         mf.KEY_TARGET_DOMAIN: json.dumps(mf.single_target_domain(PAPER_TARGET_POSITION, PAPER_TARGET_DIRECTION)),
+        mf.KEY_OBSERVATION_PARAMS: json.dumps(observation_params.to_json()),
         mf.KEY_MODEL_VERSION: "test-0.1",
         mf.KEY_TRAINING_CONFIG: json.dumps({"algorithm": "test", "hidden": [16]}),
     }
@@ -60,11 +64,7 @@ def mlp_model(seed: int = 0, hidden: int = 16, obs_dim: int = mf.OBS_DIM, act_di
         [helper.make_tensor_value_info(mf.OUTPUT_NAME, TensorProto.FLOAT, [batch, act_dim])],
         inits,
     )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="ffsm-tests")
-    model.ir_version = 8
-    for key, value in (default_metadata() if metadata is None else metadata).items():
-        entry = model.metadata_props.add()
-        entry.key, entry.value = key, value
+    model = _model(graph, metadata)
     onnx.checker.check_model(model)
     return model
 
@@ -87,11 +87,13 @@ def constant_model(rates: list[float], metadata: dict[str, str] | None = None) -
         [helper.make_tensor_value_info(mf.OUTPUT_NAME, TensorProto.FLOAT, ["batch", mf.ACTION_DIM])],
         inits,
     )
+    return _model(graph, metadata)
+
+
+def _model(graph: onnx.GraphProto, metadata: dict[str, str] | None) -> onnx.ModelProto:
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="ffsm-tests")
     model.ir_version = 8
-    for key, val in (default_metadata() if metadata is None else metadata).items():
-        entry = model.metadata_props.add()
-        entry.key, entry.value = key, val
+    mf.set_metadata(model, default_metadata() if metadata is None else metadata)
     return model
 
 
@@ -119,9 +121,4 @@ def sqrt_model(metadata: dict[str, str] | None = None) -> onnx.ModelProto:
         [helper.make_tensor_value_info(mf.OUTPUT_NAME, TensorProto.FLOAT, ["batch", mf.ACTION_DIM])],
         inits,
     )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="ffsm-tests")
-    model.ir_version = 8
-    for key, val in (default_metadata() if metadata is None else metadata).items():
-        entry = model.metadata_props.add()
-        entry.key, entry.value = key, val
-    return model
+    return _model(graph, metadata)

@@ -12,11 +12,17 @@ from plant.collision import min_link_distance
 from plant.controllers import DLSConfig, dls_rates
 from plant.dynamics import PlantState, kinematics, step
 from plant.kinematics import arm_kinematics_B
-from plant.observation import OBS_DIM, build_observation, observation_slices
+from plant.observation import (
+    DEFAULT_OBSERVATION_PARAMS,
+    OBS_DIM,
+    ObservationParams,
+    build_observation,
+    observation_slices,
+)
 from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 from runtime import Controller, Policy, PolicyLike, RuntimeConfig, TargetDomain, TargetOutsideDomain
 from runtime.policy import AnyTarget
-from tests.runtime.models import save, sqrt_model
+from tests.runtime.models import default_metadata, mlp_model, save, sqrt_model
 
 TP, TD = np.array(PAPER_TARGET_POSITION), np.array(PAPER_TARGET_DIRECTION)
 
@@ -89,6 +95,84 @@ def test_measured_base_velocities_replace_the_model_ones(policy: Policy, start_s
     np.testing.assert_array_equal(res.observation[sl["base_angular_velocity"]], [0, 2e-3, 0])
 
 
+def test_per_run_optional_inputs_equal_single_calls(policy: Policy) -> None:
+    """Runs of one batch may each give or omit the command, the base velocities and the target:
+    each row then equals the stateless call for that run alone."""
+    rng = np.random.default_rng(5)
+    n = 6
+    q = sample_starts(n, rng)
+    state = PlantState(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q)
+    last = [None if i % 3 == 0 else rng.uniform(-0.1, 0.1, 7) for i in range(n)]
+    lin = [None if i % 2 else [1e-3 * i, 0.0, 0.0] for i in range(n)]
+    ang = [[0.0, 0.0, 1e-3] if i == 4 else None for i in range(n)]
+    tp = [None if i != 1 else TP + [0.0005, 0, 0] for i in range(n)]
+    ctl = Controller(policy)
+    batch = ctl.act(state, last, tp, None, lin, ang)
+    for i in range(n):
+        one = ctl.act(PlantState(state.base_position[i], state.base_quaternion_wxyz[i], q[i]), last[i], tp[i], None,
+                      lin[i], ang[i])
+        np.testing.assert_allclose(batch.observation[i], one.observation, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(batch.joint_rates[i], one.joint_rates, rtol=0, atol=1e-7)
+
+
+def test_resolve_targets_says_which_runs_are_outside(policy: Policy) -> None:
+    ctl = Controller(policy)
+    tp, td, inside, violations = ctl.resolve_targets([None, TP + [0.3, 0, 0], None], [None, None, [2.0, 0, 0]], 3)
+    assert inside.tolist() == [True, False, False]
+    assert [(v.row, v.field) for v in violations] == [(1, "target_position"), (2, "target_direction")]
+    np.testing.assert_array_equal(tp[[0, 2]], [TP, TP])
+    np.testing.assert_allclose(td, [TD, TD, [1.0, 0, 0]])  # unit directions
+    off = Controller(policy, RuntimeConfig(check_target_domain=False))
+    assert off.resolve_targets(TP + [0.3, 0, 0], None, 2)[2:] == (pytest.approx([True, True]), [])
+    with pytest.raises(ValueError, match=r"target_position: expected 3 rows \(each \(3,\) or None\), got 2"):
+        ctl.resolve_targets([None, TP], None, 3)
+
+
+@pytest.mark.parametrize(("quaternion", "norm"), [([0.0, 0.0, 0.0, 0.0], "0"), ([0.9, 0.0, 0.0, 0.0], "0.9"),
+                                                  ([1.0, 0.0, 0.0, 0.05], "1.00125")])
+def test_a_bad_quaternion_is_refused_at_the_boundary(policy: Policy, start_state: PlantState, quaternion: list,
+                                                     norm: str) -> None:
+    """Not normalised into NaN and blamed on the policy: refused, naming the field and the tolerance."""
+    ctl = Controller(policy)
+    bad = PlantState(start_state.base_position, np.array(quaternion), start_state.joint_angles)
+    message = rf"base_quaternion_wxyz: expected a unit quaternion .* norm 1 ± 0.001, got norm {norm}"
+    with pytest.raises(ValueError, match=message):
+        ctl.act(bad)
+    with pytest.raises(ValueError, match=message):
+        ctl.session(bad)
+    batch = PlantState(np.tile(start_state.base_position, (2, 1)), np.array([[1.0, 0, 0, 0], quaternion]),
+                       np.tile(start_state.joint_angles, (2, 1)))
+    with pytest.raises(ValueError, match=message):
+        ctl.act(batch)
+    session = ctl.session(start_state)
+    with pytest.raises(ValueError, match=r"base_quaternion_wxyz: .*norm 1 ± (0\.001|1e-3)"):
+        session.step(joint_angles=start_state.joint_angles, base_quaternion_wxyz=quaternion)
+    assert session.steps == 0
+    ctl.act(PlantState(start_state.base_position, np.array([1.0, 0, 0, 4e-4]), start_state.joint_angles))  # inside
+
+
+def test_the_observation_is_built_with_the_models_observation_params(tmp_path, start_state: PlantState) -> None:
+    """A model trained at a 0.05 rad/s rate limit sees a dls_rates feature that peaks at 0.05 rad/s
+    (not the default 0.15), exactly as the env built it."""
+    slow = ObservationParams(DLSConfig(qdot_max=0.05), K_d=5.0, K_a=50.0)
+    policies = {name: Policy(save(mlp_model(metadata=default_metadata(params)), tmp_path / f"{name}.onnx"))
+                for name, params in (("slow", slow), ("default", DEFAULT_OBSERVATION_PARAMS))}
+    n = 16
+    q = sample_starts(n, np.random.default_rng(6))
+    state = PlantState(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q)
+    sl = observation_slices()
+    peaks = {}
+    for name, pol in policies.items():
+        res = Controller(pol).act(state)
+        peaks[name] = np.abs(res.observation[:, sl["dls_rates"]]).max(axis=-1)
+        env_obs, _ = build_observation(state, kinematics(state), np.zeros((n, 7)), TP, TD, pol.observation_params)
+        np.testing.assert_array_equal(res.observation, env_obs)
+    np.testing.assert_allclose(peaks["slow"], 0.05, rtol=1e-12)  # far from the target: saturated at the limit
+    np.testing.assert_allclose(peaks["default"], 0.15, rtol=1e-12)
+    assert not np.allclose(Controller(policies["slow"]).act(state).observation[:, sl["potential"]],
+                           Controller(policies["default"]).act(state).observation[:, sl["potential"]])
+
+
 def test_non_finite_policy_output_stops_the_arm(tmp_path, start_state: PlantState) -> None:
     policy = Policy(save(sqrt_model(), tmp_path / "sqrt.onnx"))  # NaN for a negative base x
     ctl = Controller(policy)
@@ -121,6 +205,7 @@ class DLSBaseline:
     target_domain: TargetDomain = field(default_factory=AnyTarget)
     model_id: str = "dls-baseline"
     version: str = "1"
+    observation_params: ObservationParams = DEFAULT_OBSERVATION_PARAMS
 
     def describe(self) -> dict:
         return {"id": self.model_id, "version": self.version, "format_version": "n/a", "observation_layout": [],

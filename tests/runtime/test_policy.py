@@ -11,7 +11,10 @@ import onnxruntime as ort
 import pytest
 
 from plant import model_format as mf
+from plant.controllers import DLSConfig
+from plant.observation import DEFAULT_OBSERVATION_PARAMS, ObservationParams
 from runtime import Policy, PolicyLike, PolicyLoadError, TargetDomain, TargetOutsideDomain
+from runtime.policy import AnyTarget, BoxTarget, SingleTarget
 from tests.runtime.models import ACTION_LIMIT, DT, constant_model, default_metadata, mlp_model, save
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "policy.onnx"
@@ -23,12 +26,14 @@ def test_loads_and_exposes_metadata(policy: Policy, policy_path: Path) -> None:
     assert policy.model_id == hashlib.sha256(policy_path.read_bytes()).hexdigest()
     assert policy.action_limit == ACTION_LIMIT and policy.dt == DT
     assert policy.version == "test-0.1"
-    assert policy.target_domain.kind == "single"
+    assert isinstance(policy.target_domain, SingleTarget) and policy.target_domain.kind == "single"
+    assert policy.observation_params == DEFAULT_OBSERVATION_PARAMS
     assert isinstance(policy, PolicyLike)
     desc = policy.describe()
     json.dumps(desc)
     assert desc["observation_layout"] == json.loads(mf.layout_json())
     assert desc["training_config"] == {"algorithm": "test", "hidden": [16]}
+    assert ObservationParams.from_json(desc["observation_params"]) == DEFAULT_OBSERVATION_PARAMS
 
 
 def test_infer_matches_onnxruntime_single_and_batched(policy: Policy, policy_path: Path) -> None:
@@ -106,7 +111,9 @@ def test_wrong_io(tmp_path: Path, kwargs: dict, message: str) -> None:
 
 
 @pytest.mark.parametrize(("override", "message"), [
-    ({mf.KEY_FORMAT_VERSION: "2"}, r"ffsm.format_version is '2', this runtime reads format '1'"),
+    ({mf.KEY_FORMAT_VERSION: "1", mf.KEY_OBSERVATION_PARAMS: None},
+     r"ffsm.format_version is '1', this runtime reads format '2'"),
+    ({mf.KEY_OBSERVATION_PARAMS: None}, r"metadata_props lack \['ffsm.observation_params'\]"),
     ({mf.KEY_ACTION_LIMIT: None}, r"metadata_props lack \['ffsm.action_limit'\]"),
     ({mf.KEY_DT: None, mf.KEY_TARGET_DOMAIN: None}, r"lack \['ffsm.dt', 'ffsm.target_domain'\]"),
     ({mf.KEY_ACTION_LIMIT: "fast"}, r"ffsm.action_limit must be a number, got 'fast'"),
@@ -169,8 +176,73 @@ def test_box_target_domain() -> None:
                                 "direction": [0, 1, 0], "max_angle": 4})
 
 
+def test_target_errors_carry_the_field_and_the_run() -> None:
+    dom = TargetDomain.from_json(mf.single_target_domain((0.5, 1.6, 1.0), (0.0, 1.0, 0.0)))
+    p = np.array([[0.5, 1.6, 1.0], [0.5, 1.6, 1.0], [0.9, 1.6, 1.0], [0.9, 1.6, 1.0]])
+    d = np.array([[0, 1, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0]])
+    inside, violations = dom.violations(p, d)
+    assert inside.tolist() == [True, False, False, False]
+    assert [(v.row, v.fields) for v in violations] == [
+        (1, ("target_direction",)), (2, ("target_position",)), (3, ("target_position", "target_direction"))]
+    with pytest.raises(TargetOutsideDomain, match=r"^target outside the model's target domain: run 1: target_direction "
+                                                  r".* \| run 2: target_position .* \| run 3: target_position") as info:
+        dom.check(p, d)
+    assert info.value.field == "target_direction" and len(info.value.violations) == 3
+    with pytest.raises(TargetOutsideDomain, match=r"domain: target_direction is 1.571 rad") as info:
+        dom.check(p[1], d[1])  # one run: no run prefix
+    assert info.value.field == "target_direction"
+
+
+def test_target_domain_kinds_round_trip_and_refuse_unknown_keys() -> None:
+    single = mf.single_target_domain((0.5, 1.6, 1.0), (0.0, 2.0, 0.0))
+    box = {"kind": "box", "position_low": [0.0, 1.0, 0.5], "position_high": [1.0, 2.0, 1.5], "direction": [0, 1, 0],
+           "max_angle": 0.5}
+    for spec, cls in ((single, SingleTarget), (box, BoxTarget), ({"kind": "any"}, AnyTarget)):
+        dom = TargetDomain.from_json(json.dumps(spec))
+        assert type(dom) is cls and dom.to_json() == spec
+        assert TargetDomain.from_json(dom.to_json()) == dom
+    anywhere = AnyTarget()
+    assert anywhere.contains([[9.0, 9, 9], [-9, 0, 0]], [[1.0, 0, 0], [0, 0, -1]]).tolist() == [True, True]
+    with pytest.raises(ValueError, match=r"unknown keys \['position_tolerence'\] for kind 'single'"):
+        TargetDomain.from_json(single | {"position_tolerence": 0.1})
+    with pytest.raises(ValueError, match=r"'angle_tolerance' must be a non-negative number, got -1"):
+        TargetDomain.from_json(single | {"angle_tolerance": -1})
+    with pytest.raises(ValueError, match=r"'direction' must be non-zero"):
+        TargetDomain.from_json(box | {"direction": [0, 0, 0]})
+    with pytest.raises(ValueError, match=r"position_low must not exceed position_high"):
+        TargetDomain.from_json(box | {"position_low": [2, 0, 0]})
+    with pytest.raises(ValueError, match=r"expected a JSON object, got list"):
+        TargetDomain.from_json("[1, 2]")
+
+
+# -- observation parameters ------------------------------------------------------------------
+
+def test_observation_params_are_read_from_the_metadata(tmp_path: Path) -> None:
+    slow = ObservationParams(DLSConfig(qdot_max=0.05), K_d=5.0, K_a=50.0)
+    path = save(mlp_model(metadata=default_metadata(slow)), tmp_path / "slow.onnx")
+    assert Policy(path).observation_params == slow
+
+
+@pytest.mark.parametrize(("params", "message"), [
+    ({"dls": DEFAULT_OBSERVATION_PARAMS.to_json()["dls"], "K_d": 10.0},
+     r"ffsm.observation_params: .*missing field\(s\) \['K_a'\]"),
+    (DEFAULT_OBSERVATION_PARAMS.to_json() | {"K_x": 1.0}, r"ffsm.observation_params: .*unknown field\(s\) \['K_x'\]"),
+    (DEFAULT_OBSERVATION_PARAMS.to_json() | {"dls": {"qdot_max": 0.15}}, r"missing field\(s\) \['dls\.damping'"),
+    (DEFAULT_OBSERVATION_PARAMS.to_json() | {"dls": DEFAULT_OBSERVATION_PARAMS.to_json()["dls"] | {"qdot_max": -1}},
+     r"ffsm.observation_params: .*invalid dls.qdot_max"),
+    (DEFAULT_OBSERVATION_PARAMS.to_json() | {"K_a": "100"}, r"field 'K_a' must be a number"),
+    ("{oops", r"ffsm.observation_params: .*Expecting"),
+])
+def test_observation_params_that_the_runtime_cannot_reproduce_are_refused(tmp_path: Path, params: object,
+                                                                            message: str) -> None:
+    value = params if isinstance(params, str) else json.dumps(params)
+    path = save(mlp_model(metadata=default_metadata(**{mf.KEY_OBSERVATION_PARAMS: value})), tmp_path / "obs.onnx")
+    with pytest.raises(PolicyLoadError, match=message) as info:
+        Policy(path)
+    assert "obs.onnx" in str(info.value)
+
+
 def test_shipped_model_loads() -> None:
-    if not SHIPPED.exists():
-        pytest.skip(f"the shipped model {SHIPPED} does not exist yet (the training package exports it)")
     policy = Policy(SHIPPED)
     assert policy.infer(np.zeros(mf.OBS_DIM)).shape == (7,)
+    assert policy.observation_params == DEFAULT_OBSERVATION_PARAMS  # trained on the default env (0.15 rad/s)

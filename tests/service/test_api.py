@@ -281,11 +281,37 @@ def test_shipped_model_serves() -> None:
     from pathlib import Path
 
     shipped = Path(__file__).resolve().parents[2] / "models" / "policy.onnx"
-    if not shipped.exists():
-        pytest.skip(f"the shipped model {shipped} does not exist yet (the training package exports it)")
     with make_client(shipped) as c:
         assert c.get("/readyz").json()["status"] == "ready"
         r = c.post("/v1/act", json=STATE)
-        assert r.status_code in (200, 422), r.text  # 422 only if the paper's target is outside its domain
-        if r.status_code == 200:
-            assert len(r.json()["joint_rates"]) == 7
+        assert r.status_code == 200, r.text  # the paper's target is the one the shipped model was trained for
+        assert len(r.json()["joint_rates"]) == 7
+
+
+@pytest.mark.parametrize("quaternion", [[0.0, 0.0, 0.0, 0.0], [0.9, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.05]])
+def test_a_zero_or_non_unit_quaternion_is_422_naming_the_field_and_the_tolerance(client, quaternion: list) -> None:
+    sid = client.post("/v1/sessions", json=STATE).json()["id"]
+    for path, body in (("/v1/act", STATE | {"base_quaternion_wxyz": quaternion}),
+                       ("/v1/sessions", STATE | {"base_quaternion_wxyz": quaternion}),
+                       (f"/v1/sessions/{sid}/step", {"base_quaternion_wxyz": quaternion})):
+        r = client.post(path, json=body)
+        assert r.status_code == 422, (path, r.text)
+        item = r.json()["detail"][0]
+        assert item["loc"] == ["body", "base_quaternion_wxyz"] and item["type"] == "value_error", item
+        assert "base_quaternion_wxyz" in item["msg"] and "norm 1 ± 0.001" in item["msg"], item
+    assert client.post(f"/v1/sessions/{sid}/step", json={}).json()["step"] == 1  # the refused step did not count
+
+
+def test_a_baseline_policy_is_served_through_the_same_protocol() -> None:
+    """Any ``PolicyLike`` (here the DLS baseline of the runtime tests) serves /v1/model and /v1/act."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import ServiceSettings
+    from tests.runtime.test_controller import DLSBaseline
+
+    with TestClient(create_app(ServiceSettings(), policy=DLSBaseline())) as c:
+        info = c.get("/v1/model").json()
+        assert info["id"] == "dls-baseline" and info["target_domain"] == {"kind": "any"}
+        r = c.post("/v1/act", json=STATE | {"target_position": [1.0, 1.0, 1.0]})  # any target
+        assert r.status_code == 200 and r.json()["model_id"] == "dls-baseline"

@@ -45,7 +45,9 @@ def test_concurrent_requests_are_batched_and_each_is_answered_alone(model_path) 
     ctl = Controller(Policy(model_path))
     for body, r in zip(bodies, responses, strict=True):
         if "target_position" in body:
-            assert r.status_code == 422 and r.json()["detail"][0]["type"] == "target_outside_domain"
+            item = r.json()["detail"][0]
+            assert r.status_code == 422 and item["type"] == "target_outside_domain"
+            assert item["loc"] == ["body", "target_position"] and not item["msg"].count("run ")  # its own error
             continue
         assert r.status_code == 200, r.text
         single = ctl.act(PlantState(np.array(body["base_position"]), np.array(body["base_quaternion_wxyz"]),
