@@ -103,11 +103,10 @@ def test_serve_runs_uvicorn_on_loopback_by_default(model_path) -> None:
         assert wait_ready(f"http://127.0.0.1:{port}/readyz", 60, proc) == 200
         act = httpx.post(f"http://127.0.0.1:{port}/v1/act", json=STATE, timeout=5)
         assert act.status_code == 200  # no token configured: loopback only, no auth
-        with pytest.raises(httpx.TransportError):  # bound to loopback only
-            ip = socket.gethostbyname(socket.gethostname())
-            if ip.startswith("127."):
-                raise httpx.ConnectError("no non-loopback address on this machine")
-            httpx.get(f"http://{ip}:{port}/healthz", timeout=2)
+        ip = socket.gethostbyname(socket.gethostname())
+        if not ip.startswith("127."):  # a non-loopback address exists: the server must not answer on it
+            with pytest.raises(httpx.ConnectError, match=r"[Cc]onnection refused|Errno"):
+                httpx.get(f"http://{ip}:{port}/healthz", timeout=2)
     finally:
         proc.terminate()
         proc.wait(20)
