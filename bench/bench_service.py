@@ -14,7 +14,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Coroutine
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -90,8 +92,9 @@ def main(seconds: float = 3.0) -> dict:
         "act_without_batching": ([sys.executable, "-m", "service", "--model", str(model)],
                                  _request("POST", "/v1/act", BODY)),
     }
+    runner: Callable[[Coroutine[Any, Any, dict[str, float]]], dict[str, float]]
     try:
-        import uvloop  # noqa: F401
+        import uvloop
 
         out["client_loop"] = "uvloop"
         runner = uvloop.run

@@ -195,6 +195,15 @@ def test_session_lifecycle_with_lost_measurements(client) -> None:
     assert client.delete(f"/v1/sessions/{sid}").status_code == 404
 
 
+def test_the_initial_states_base_velocities_serve_the_first_step(client) -> None:
+    moving = STATE | {"base_angular_velocity": [0.0, 0.0, 0.05], "base_linear_velocity": [0.01, 0.0, 0.0]}
+    sid = client.post("/v1/sessions", json=moving).json()["id"]
+    first = client.post(f"/v1/sessions/{sid}/step", json={"base_linear_velocity": [0.0, 0.02, 0.0]}).json()
+    expected = client.post("/v1/act", json=moving | {"base_linear_velocity": [0.0, 0.02, 0.0]}).json()
+    assert first["joint_rates"] == pytest.approx(expected["joint_rates"], abs=1e-9)  # measured one wins
+    assert first["joint_rates"] != pytest.approx(client.post("/v1/act", json=STATE).json()["joint_rates"], abs=1e-9)
+
+
 @pytest.mark.parametrize("sid", ["nope", "0" * 22, "%20", "a" * 300])
 def test_unknown_session_ids_are_404(client, sid: str) -> None:
     r = client.post(f"/v1/sessions/{sid}/step", json={})
