@@ -40,12 +40,14 @@ def test_concurrent_requests_are_batched_and_each_is_answered_alone(model_path) 
                 return await asyncio.gather(*[client.post("/v1/act", json=b) for b in bodies])
 
     responses = asyncio.run(run())
-    batcher = app.state.ffsm.batcher
+    batcher = app.state.ffsm.serving.batcher
     assert batcher.batches < batcher.batched_requests  # some requests shared a controller call
     ctl = Controller(Policy(model_path))
     for body, r in zip(bodies, responses, strict=True):
         if "target_position" in body:
-            assert r.status_code == 422 and r.json()["detail"][0]["type"] == "target_outside_domain"
+            item = r.json()["detail"][0]
+            assert r.status_code == 422 and item["type"] == "target_outside_domain"
+            assert item["loc"] == ["body", "target_position"] and not item["msg"].count("run ")  # its own error
             continue
         assert r.status_code == 200, r.text
         single = ctl.act(PlantState(np.array(body["base_position"]), np.array(body["base_quaternion_wxyz"]),
@@ -65,4 +67,4 @@ def test_batching_can_be_switched_off(model_path) -> None:
                 return await asyncio.gather(*[client.post("/v1/act", json=b) for b in bodies])
 
     assert all(r.status_code == 200 for r in asyncio.run(run()))
-    assert app.state.ffsm.batcher.batches == len(bodies)
+    assert app.state.ffsm.serving.batcher.batches == len(bodies)
