@@ -51,10 +51,12 @@ def test_training_runs_at_the_configured_rate_limit(slow_policy):
 
 
 def test_the_model_file_records_the_rate_limit(slow_policy):
-    _, pol = slow_policy
+    tr, pol = slow_policy
     assert pol.action_limit == QDOT_MAX
     params = json.loads(pol.metadata[mf.KEY_OBSERVATION_PARAMS])
     assert params["dls"]["qdot_max"] == QDOT_MAX
+    assert pol.observation_params == tr.env_cfg.observation_params
+    assert pol.observation_params.dls.qdot_max == QDOT_MAX
     assert json.loads(pol.metadata[mf.KEY_TRAINING_CONFIG])["qdot_max"] == QDOT_MAX
     assert pol.metadata[mf.KEY_FORMAT_VERSION] == mf.FORMAT_VERSION == "2"
 
