@@ -5,11 +5,25 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 from plant.batch import EnvConfig
+from plant.potential import DEFAULT_REWARD
 from runtime import Policy
 from training.evaluate import held_out_starts, paper_configurations, run_episodes
+
+
+def env_of(policy: Policy) -> EnvConfig:
+    """The env to evaluate ``policy`` on: the default task at the model's control step, rate limit
+    and observation parameters (``ValueError`` if the env cannot build that observation)."""
+    op = policy.observation_params
+    reward = replace(DEFAULT_REWARD, K_d=op.K_d, K_a=op.K_a)
+    env_cfg = EnvConfig(dt=policy.dt, qdot_max=policy.action_limit, reward_params=reward)
+    if env_cfg.observation_params != op:
+        raise ValueError(f"{policy.path}: the env cannot build the observation of {op.to_json()} "
+                         f"(it builds {env_cfg.observation_params.to_json()})")
+    return env_cfg
 
 
 def _print_table(head: tuple[str, ...], rows: Sequence[tuple[str, ...]]) -> None:
@@ -24,7 +38,7 @@ def evaluate_model(model: str, episodes: int, seed: int, json_path: str | None, 
     starts (``paper_max_steps``); print a table and, with ``json_path``, write the summary and every
     episode's record there."""
     policy = Policy(model)
-    env_cfg = EnvConfig(dt=policy.dt, qdot_max=policy.action_limit)
+    env_cfg = env_of(policy)
     starts = held_out_starts(episodes, seed, env_cfg)
     res = run_episodes(policy.infer, starts, env_cfg, max_steps, progress=True)
     paper = paper_configurations(policy.infer, env_cfg, paper_max_steps)

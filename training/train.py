@@ -15,6 +15,7 @@ import math
 import time
 from dataclasses import asdict, fields, replace
 from pathlib import Path
+from typing import IO, Any
 
 import numpy as np
 import torch
@@ -190,7 +191,33 @@ class Trainer:
                 self.update_credit -= 1.0
         return finished
 
+    def _log_episodes(self, finished: list[dict], ep_file: IO[str]) -> None:
+        for rec in finished:
+            rec.update(episode=self.episodes, env_steps=self.env_steps, wall_s=round(self.wall_used, 1))
+            ep_file.write(json.dumps(rec) + "\n")
+            self.recent = (self.recent + [rec])[-100:]
+
+    def _progress_postfix(self, steps_per_s: float) -> dict[str, Any]:
+        """The progress bar's summary: the last 100 training episodes and the best evaluation."""
+        succ = np.mean([r["success"] for r in self.recent]) if self.recent else 0.0
+        coll = np.mean([r["self_collision"] for r in self.recent]) if self.recent else 0.0
+        return {"episodes": self.episodes, "success100": f"{succ:.0%}", "collide100": f"{coll:.0%}",
+                "steps_s": f"{steps_per_s:.0f}", "best_eval": f"{max(self.best_success, 0):.0%}"}
+
+    def _periodic(self, bar: Any) -> None:
+        """The evaluation and the checkpoint that are due after this iteration."""
+        c = self.cfg
+        if self.pretrained and self.env_steps - self.last_eval_step >= c.eval_every_steps:
+            self.last_eval_step = self.env_steps
+            rec = self.evaluate()
+            bar.write(f"eval @ {self.env_steps} steps ({self.wall_used / 60:.1f} min): "
+                      f"success {rec['success_rate']:.0%}, collision {rec['collision_rate']:.0%}")
+        if self.env_steps - self.last_ckpt_step >= c.checkpoint_every_steps:
+            self.last_ckpt_step = self.env_steps
+            self.save()
+
     def run(self, progress: bool = True) -> str:
+        """Iterate until :meth:`stop_reason`; then a last evaluation and checkpoint. Returns the reason."""
         from tqdm import tqdm
 
         c = self.cfg
@@ -206,27 +233,13 @@ class Trainer:
                 finished = self.iteration()
                 now = time.perf_counter()
                 self.wall_used = wall0 + (now - t_start)
-                for rec in finished:
-                    rec.update(episode=self.episodes, env_steps=self.env_steps, wall_s=round(self.wall_used, 1))
-                    ep_file.write(json.dumps(rec) + "\n")
-                    self.recent = (self.recent + [rec])[-100:]
+                self._log_episodes(finished, ep_file)
                 bar.update(c.num_envs)
                 if now - rate_t > 5.0:
-                    sps = (self.env_steps - rate_s) / (now - rate_t)
+                    bar.set_postfix(**self._progress_postfix((self.env_steps - rate_s) / (now - rate_t)))
                     rate_t, rate_s = now, self.env_steps
-                    succ = np.mean([r["success"] for r in self.recent]) if self.recent else 0.0
-                    coll = np.mean([r["self_collision"] for r in self.recent]) if self.recent else 0.0
-                    bar.set_postfix(episodes=self.episodes, success100=f"{succ:.0%}", collide100=f"{coll:.0%}",
-                                    steps_s=f"{sps:.0f}", best_eval=f"{max(self.best_success, 0):.0%}")
                     ep_file.flush()
-                if self.pretrained and self.env_steps - self.last_eval_step >= c.eval_every_steps:
-                    self.last_eval_step = self.env_steps
-                    rec = self.evaluate()
-                    bar.write(f"eval @ {self.env_steps} steps ({self.wall_used / 60:.1f} min): "
-                              f"success {rec['success_rate']:.0%}, collision {rec['collision_rate']:.0%}")
-                if self.env_steps - self.last_ckpt_step >= c.checkpoint_every_steps:
-                    self.last_ckpt_step = self.env_steps
-                    self.save()
+                self._periodic(bar)
         finally:
             ep_file.close()
             bar.close()

@@ -2,19 +2,25 @@
 ``ffsm evaluate`` through ``runtime.Policy``."""
 
 import json
+from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
 import torch
 
+from plant import model_format as mf
 from plant.batch import EnvConfig
 from plant.observation import OBS_DIM
 from plant.params import PAPER_STARTS
+from runtime import Policy
 from training.config import preset
 from training.evaluate import paper_configurations, run_episodes
-from training.evaluate_cli import evaluate_model
+from training.evaluate_cli import env_of, evaluate_model
 from training.export import export_actor
 from training.networks import Actor
+
+SHIPPED = Path(__file__).resolve().parents[2] / "models" / "policy.onnx"
 
 torch.set_num_threads(1)
 
@@ -66,3 +72,18 @@ def test_ffsm_evaluate_runs_the_model_at_its_own_limit(tmp_path, capsys):
 def test_ffsm_evaluate_refuses_a_missing_model(tmp_path):
     with pytest.raises(ValueError, match="not found"):
         evaluate_model(str(tmp_path / "absent.onnx"), episodes=1, seed=0, json_path=None)
+
+
+def test_the_shipped_model_is_evaluated_on_the_default_env():
+    assert env_of(Policy(SHIPPED)) == EnvConfig()
+
+
+def test_evaluation_refuses_a_model_whose_observation_the_env_cannot_build(tmp_path):
+    path = export_actor(Actor(OBS_DIM, 7, 16, 0.15, 10.0), tmp_path / "p.onnx", preset("fast"))
+    proto = onnx.load(str(path))
+    params = json.loads({p.key: p.value for p in proto.metadata_props}[mf.KEY_OBSERVATION_PARAMS])
+    params["dls"]["position_gain"] = 2.0
+    mf.set_metadata(proto, {mf.KEY_OBSERVATION_PARAMS: json.dumps(params)})
+    onnx.save_model(proto, str(path))
+    with pytest.raises(ValueError, match="the env cannot build the observation of .*'position_gain': 2.0"):
+        env_of(Policy(path))
