@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from plant.dynamics import Kinematics, PlantState, base_velocity, batched_state, kinematics
-from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
+from plant.kinematics import ArmKinematicsB, ArmPoseB, arm_kinematics_B, check_array
 from plant.observation import OBS_DIM, build_observation
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from plant.potential import DEFAULT_SUCCESS, SuccessCriterion
@@ -72,7 +72,7 @@ def _squeeze(obj: Any) -> Any:
     estimate's B-frame kinematics (``Estimate.arm``) stay batched ``(1, ...)``."""
     if isinstance(obj, np.ndarray):
         return obj[0]
-    if isinstance(obj, ArmKinematicsB) or not dataclasses.is_dataclass(obj) or isinstance(obj, type):
+    if isinstance(obj, ArmPoseB) or not dataclasses.is_dataclass(obj) or isinstance(obj, type):
         return obj
     cls = type(obj)
     names = _INIT_FIELDS.get(cls)
@@ -93,7 +93,7 @@ class RunValues:
         """From ``None`` (no run has one), ``(width,)`` (every run the same), ``(N, width)``, or a
         sequence of ``N`` rows each ``(width,)`` or ``None`` (that run has none); checked finite."""
         if value is None:
-            return cls(np.zeros((n, width)), np.zeros(n, bool))
+            return cls.absent(n, width)
         given = np.ones(n, bool)
         if isinstance(value, list | tuple) and any(row is None for row in value):
             if len(value) != n:
@@ -105,9 +105,10 @@ class RunValues:
             raise ValueError(f"{name}: expected shape ({width},) or ({n}, {width}), got {arr.shape}")
         return cls(np.broadcast_to(arr, (n, width)), given)
 
-    def take(self, idx: np.ndarray | None) -> RunValues:
-        """The runs ``idx`` (``None``: all)."""
-        return self if idx is None else RunValues(self.values[idx], self.given[idx])
+    @classmethod
+    def absent(cls, n: int, width: int) -> RunValues:
+        """No run has a value."""
+        return cls(np.zeros((n, width)), np.zeros(n, bool))
 
     def or_else(self, default: np.ndarray) -> np.ndarray:
         """``(N, width)``: the given values, ``default`` ``(N, width)`` elsewhere."""
@@ -207,8 +208,8 @@ class Controller:
         measured base velocities where given, the model's elsewhere)."""
         n = state.joint_angles.shape[0]
         kin = kinematics(state, self.params, arm)
-        none = RunValues.parse("", None, n, 3)
-        lin, ang = _base_velocities(kin, last_action, base_linear_velocity or none, base_angular_velocity or none)
+        lin, ang = _base_velocities(kin, last_action, base_linear_velocity or RunValues.absent(n, 3),
+                                    base_angular_velocity or RunValues.absent(n, 3))
         obs, der = build_observation(state, kin, last_action, target_position, target_direction,
                                      self.policy.observation_params, base_linear_velocity=lin,
                                      base_angular_velocity=ang)
