@@ -3,9 +3,8 @@
 * :func:`dls_rates`: resolved-motion-rate control with the generalized Jacobian
   (Umetani & Yoshida) on the 5-D task — tip position and pointing, roll about the
   pointing axis free — by damped least squares, rates scaled into the limit.
-* :func:`barrier_project`: the self-collision barrier of the safety filter: the
-  smallest change of a joint-rate command so that every link-pair distance satisfies
-  ``ḋ ≥ -γ (d - d_safe)`` over the step.
+
+The self-collision barrier and its projection live in :mod:`plant.barrier`.
 """
 
 from __future__ import annotations
@@ -14,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.collision import pair_distance_gradients
 from plant.dynamics import Kinematics
 from plant.kinematics import cross
 from plant.params import JOINT_RATE_LIMIT
@@ -50,40 +48,3 @@ def dls_rates(
     qd = np.einsum("...ji,...j->...i", J, np.linalg.solve(JJt, x[..., None])[..., 0])
     peak = np.max(np.abs(qd), axis=-1, keepdims=True)
     return qd * np.minimum(1.0, config.qdot_max / np.maximum(peak, 1e-12))
-
-
-def barrier_project(
-    rates: np.ndarray,
-    kin: Kinematics,
-    gamma: float,
-    d_safe: float,
-    dt: float,
-    d_active: float = 0.3,
-    iterations: int = 20,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Project joint rates ``(..., 7)`` onto the barrier half-spaces of the link pairs.
-
-    For every pair with distance ``d < d_active`` the constraint is ``g · φ̇ ≥ -γ' (d - d_safe)``
-    with ``g = ∂d/∂φ`` and ``γ' = min(γ, 1/dt)`` (so the linear prediction after one step stays
-    above ``d_safe``). Cyclic projections onto the active half-spaces give the nearest
-    feasible command for one constraint and a feasible one for several.
-    Returns ``(rates, pair_distances (..., 9), gradients (..., 9, 7))``.
-    """
-    d, g = pair_distance_gradients(kin.arm.joint_positions, kin.arm.joint_axes)
-    gam = min(gamma, 1.0 / dt)
-    bound = -gam * (d - d_safe)  # (..., 9)
-    active = d < d_active
-    q = np.array(rates, dtype=float, copy=True)
-    gg = np.maximum((g * g).sum(-1), 1e-12)
-    for _ in range(iterations):
-        slack = (g * q[..., None, :]).sum(-1) - bound  # ≥ 0 is feasible
-        viol = active & (slack < 0)
-        if not np.any(viol):
-            break
-        k = np.argmin(np.where(viol, slack / np.sqrt(gg), np.inf), axis=-1)
-        gk = np.take_along_axis(g, k[..., None, None], axis=-2)[..., 0, :]
-        sk = np.take_along_axis(slack, k[..., None], axis=-1)
-        gkk = np.take_along_axis(gg, k[..., None], axis=-1)
-        fix = np.any(viol, axis=-1, keepdims=True)
-        q = q - np.where(fix, sk / gkk, 0.0) * gk
-    return q, d, g
