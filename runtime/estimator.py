@@ -200,18 +200,18 @@ def _base_rate(H_base__B: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 def _base_from_model(quat0: np.ndarray, H0_base__B: np.ndarray, arm1: ArmKinematicsB, u: np.ndarray, dt: float,
                      measured_quat: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """The base attitude after the step, and the system CoM relative to the base in I, ``R_I_B c_g``.
+    """The base attitude after the step, as a quaternion and as ``R_I_B``.
 
-    Attitude: the measured one if given, else ``q0 ⊗ exp(ω̄_B dt)`` with ``ω_B`` of Eq. (12)
-    averaged over the estimates at the start (base map ``H0_base__B``) and the end (``arm1``) of
-    the step. Returns ``(quat (n, 4), c_g__I (n, 3))``.
+    The measured one if given, else ``q0 ⊗ exp(ω̄_B dt)`` with ``ω_B`` of Eq. (12) averaged over
+    the estimates at the start (base map ``H0_base__B``) and the end (``arm1``) of the step.
+    Returns ``(quat (n, 4), R_I_B (n, 3, 3))``.
     """
     if measured_quat is not None:
         quat = measured_quat
     else:
         omega_B = 0.5 * (_base_rate(H0_base__B, u) + _base_rate(arm1.H_base__B, u))
         quat = quat_rotate_body(quat0, omega_B * dt)
-    return quat, rotate_vector(quat_to_rotation(quat), arm1.com)
+    return quat, quat_to_rotation(quat)
 
 
 # -- the per-run state ------------------------------------------------------------------------
@@ -318,13 +318,13 @@ class StateEstimator:
         joints = _kalman_joint_step(before.phi, before.P, before.rejections, m.rates, m.joint_angles, m.present,
                                     self._filter)
         arm = arm_kinematics_B(joints.phi, self.params)
-        quat, c_g = _base_from_model(before.quat, before.H_base__B, arm, m.rates, self.dt, m.base_quaternion_wxyz)
+        quat, R_I_B = _base_from_model(before.quat, before.H_base__B, arm, m.rates, self.dt, m.base_quaternion_wxyz)
         com, count = before.com, before.com_count
         if m.base_position is not None:  # refine the conserved CoM with the measured base position
             count = count + 1.0
             gain = np.maximum(1.0 / count, self.config.com_gain_min)[:, None]
-            com = com + gain * (m.base_position + c_g - com)
-        r0 = base_position_from_com(com, quat_to_rotation(quat), arm.com)
+            com = com + gain * (m.base_position + rotate_vector(R_I_B, arm.com) - com)
+        r0 = base_position_from_com(com, R_I_B, arm.com)
         after = _RunState(joints.phi, joints.P, joints.rejections, quat, com, count, r0, arm.H_base__B)
         self._run = self._run.put(idx, after)
         return Estimate(after.state, arm, np.sqrt(joints.P), joints.accepted, joints.rejected, ~m.present,

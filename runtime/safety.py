@@ -258,7 +258,7 @@ class SafetyFilter:
                  half_spaces: BarrierHalfSpaces) -> tuple[np.ndarray, np.ndarray]:
         """Step 1: the projection onto the box ∩ the barrier (only where the box clip violates a
         half-space; never for a non-finite proposal). Returns ``(command, projected (N,))``."""
-        lo, hi = (np.broadcast_to(b, u_box.shape) for b in box)
+        lo, hi = np.asarray(box.lo), np.asarray(box.hi)  # (N, 7): the joint range's bounds are per run
         return self.barrier.project_onto(proposal.rates, u_box, half_spaces, lo, hi,
                                          self.config.projection_iterations, eligible=~proposal.non_finite)
 
