@@ -1,6 +1,6 @@
 """The deployable policy runtime: ONNX policy, state estimator, safety filter, controller.
 
-Imports numpy, onnxruntime and the plant's kinematics, collision and observation modules
+Imports numpy, onnxruntime and the plant's kinematics, collision, barrier and observation modules
 only (never torch, training or gymnasium)::
 
     from runtime import Controller, Policy
