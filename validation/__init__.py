@@ -3,8 +3,8 @@
 * :mod:`validation.harness` — the batched closed loop and how a run is judged;
 * :mod:`validation.scenarios` — ``paper``, ``montecarlo``, ``random`` and their criteria;
 * :mod:`validation.noise` — measurement errors (uniform, Gaussian, bias, dropouts, outliers);
-* :mod:`validation.pipeline` — estimator + policy + safety filter (the runtime's, or a
-  stand-in), the ONNX policy, the controller names;
+* :mod:`validation.pipeline` — the runtime's controller (estimator + policy + safety
+  filter) as the loop's controller, the baselines dressed as its policy, the controller names;
 * :mod:`validation.baselines` — ``gjm-dls`` and ``apf-greedy``;
 * :mod:`validation.plants` — the NumPy plant and the FMU plant (fmpy);
 * :mod:`validation.http_client` — the same loop over the service's sessions API;

@@ -12,10 +12,11 @@ from typing import Any
 
 import numpy as np
 
+from runtime import RuntimeConfig
 from validation.harness import LoopConfig, run_closed_loop
 from validation.noise import NoiseConfig
-from validation.pipeline import DEFAULT_MODEL, SafetyConfig, make_controller
-from validation.plants import PLANTS, FmuPlant, NumpyPlant
+from validation.pipeline import DEFAULT_MODEL, LoopController, make_controller
+from validation.plants import PLANTS, BatchPlant, FmuPlant, NumpyPlant
 from validation.report import summarize
 from validation.scenarios import make_scenario
 
@@ -36,8 +37,6 @@ class CampaignOptions:
     """FMU file for ``plant="fmu"``; ``None``: build one into a temporary folder."""
     url: str | None = None
     """Base URL of a running service: drive its sessions API instead of the in-process controller."""
-    stack: str = "auto"
-    """In-process stack: ``runtime``, ``standalone`` or ``auto``."""
     runs: int | None = None
     """Runs per scenario (``None``: the scenario's default)."""
     seed: int = 0
@@ -47,19 +46,28 @@ class CampaignOptions:
     min_success_rate: float | None = None
     """Criterion for every scenario (``None``: each scenario's default)."""
     loop: LoopConfig = LoopConfig()
-    """Step length, step limit, success thresholds."""
+    """Step length, step limit, success criterion."""
+    runtime: RuntimeConfig = RuntimeConfig()
+    """The in-process controller's settings (safety filter, estimator); its ``control_dt`` is
+    ``loop.dt``. Not used over HTTP (the service has its own)."""
     apf_prediction: str = "linear"
     """How ``apf-greedy`` scores its candidates (see :class:`validation.baselines.ApfConfig`)."""
+
+
+def _make_plant(loop: LoopConfig, fmu_path: Path | None) -> BatchPlant:
+    """The FMU plant of ``fmu_path``, or the NumPy plant where there is none."""
+    if fmu_path is None:
+        return NumpyPlant(loop.dt)
+    return FmuPlant(fmu_path, loop.dt, loop.target_position, loop.target_direction)
 
 
 def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list[dict[str, np.ndarray]]]]:
     """Run every scenario with every controller; returns the summaries and the traces of each."""
     if opts.plant not in PLANTS:
         raise ValueError(f"plant: expected one of {PLANTS}, got {opts.plant!r}")
-    safety = SafetyConfig(dt=opts.loop.dt)
     summaries, traces = [], []
     tmp: tempfile.TemporaryDirectory[str] | None = None
-    fmu_path = opts.fmu
+    fmu_path = opts.fmu if opts.plant == "fmu" else None
     if opts.plant == "fmu" and fmu_path is None:
         from plant.fmu import build_fmu
 
@@ -72,17 +80,13 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                 if opts.url is not None:
                     from validation.http_client import HttpController
 
-                    ctrl: Any = HttpController(opts.url, ctrl_name)
+                    ctrl: LoopController = HttpController(opts.url, ctrl_name)
                 else:
-                    ctrl = make_controller(ctrl_name, opts.model, safety, opts.apf_prediction, opts.stack)
-                if opts.plant == "fmu":
-                    assert fmu_path is not None
-                    plant: Any = FmuPlant(fmu_path, opts.loop.dt, opts.loop.target_position, opts.loop.target_direction)
-                else:
-                    plant = NumpyPlant(opts.loop.dt)
+                    ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt)
+                plant = _make_plant(opts.loop, fmu_path)
                 loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
                 res = run_closed_loop(ctrl, plant, sc.starts, sc.noise, opts.seed, loop)
-                summaries.append(summarize(sc, res, ctrl_name, getattr(ctrl, "stack", "?"), opts.plant, opts.seed, loop))
+                summaries.append(summarize(sc, res, ctrl_name, ctrl.stack, opts.plant, opts.seed, loop))
                 traces.append(res.traces)
     finally:
         if tmp is not None:

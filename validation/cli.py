@@ -5,11 +5,25 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from validation.noise import NoiseConfig
 
 DEMO_OUT = Path("runs/demo")
 
 
-def _noise(args: argparse.Namespace):  # noqa: ANN202 - NoiseConfig | None
+def _stack(value: str) -> str:
+    """``--stack``: ``runtime`` is the only in-process stack; ``auto`` (the old default) means it."""
+    if value in ("runtime", "auto"):
+        return "runtime"
+    if value == "standalone":
+        raise argparse.ArgumentTypeError("the standalone stack was removed: validation always drives the runtime's "
+                                         "controller (leave --stack out, or pass --stack runtime)")
+    raise argparse.ArgumentTypeError(f"expected 'runtime', got {value!r}")
+
+
+def _noise(args: argparse.Namespace) -> NoiseConfig | None:
     from validation.noise import NoiseConfig
 
     given = {k: getattr(args, k) for k in ("uniform_deg", "gaussian_deg", "bias_deg", "dropout_prob", "outlier_prob",
@@ -19,7 +33,8 @@ def _noise(args: argparse.Namespace):  # noqa: ANN202 - NoiseConfig | None
     return NoiseConfig(**given)
 
 
-def _print_results(summaries: list, traces: list, plots: Path | None, json_path: Path | None,
+def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, Any]]], plots: Path | None,
+                   json_path: Path | None,
                    show_runs: bool = True, markdown: Path | None = None) -> None:
     from validation.plots import write_plots
     from validation.report import format_comparison, format_runs, format_table, write_json
@@ -53,7 +68,7 @@ def _validate(args: argparse.Namespace) -> int:
         scenarios = SCENARIOS
     opts = CampaignOptions(
         scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=Path(args.model),
-        plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url, stack=args.stack,
+        plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
     )
@@ -97,7 +112,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from validation.pipeline import CONTROLLERS, STACKS
+    from validation.pipeline import CONTROLLERS
     from validation.plants import PLANTS
     from validation.scenarios import SCENARIOS
 
@@ -112,8 +127,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", default="numpy", choices=PLANTS, help="plant (default %(default)s)")
     p.add_argument("--fmu", help="FMU file for --plant fmu (default: build one into a temporary folder)")
     p.add_argument("--url", help="base URL of a running ffsm service: drive its sessions API over HTTP")
-    p.add_argument("--stack", default="auto", choices=STACKS,
-                   help="in-process controller stack (default: the runtime's when available)")
+    p.add_argument("--stack", default="runtime", type=_stack, metavar="runtime",
+                   help="in-process controller stack: runtime (the runtime's estimator, policy and safety filter) "
+                        "is the only one; kept so that scripts passing it keep working")
     p.add_argument("--runs", type=int, help="runs per scenario (default: paper 4, montecarlo 1000, random 200)")
     p.add_argument("--seed", type=int, default=0, help="seed of random starts and measurement errors")
     p.add_argument("--max-steps", type=int, default=8000, help="steps before a run times out (default %(default)s)")

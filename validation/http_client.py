@@ -3,24 +3,26 @@
 One session per run (``POST /v1/sessions`` with the first measurement and the target), then
 one ``POST /v1/sessions/{id}/step`` per run and step with the measurement (the joint angles
 left out where the measurement dropped out); the command is the response's
-``joint_rates``. The service serves its own policy, so ``--controller`` must be ``policy``
+``joint_rates``, and the safety filter intervened where the response's safety row says
+``intervened_beyond_rate_clip`` (:attr:`runtime.SafetyReport.intervened_beyond_rate_clip`, as in
+process). The service serves its own policy, so ``--controller`` must be ``policy``
 (the model is whatever the service loaded; its id is recorded in :attr:`model_id`).
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
+from plant.params import N_JOINTS
 from validation.pipeline import Measurement, StepOutput
-
-INTERVENTIONS = frozenset({"joint_limit", "self_collision", "backoff", "stop", "non_finite"})
-"""Safety-filter actions counted as interventions (the rate clip is not one: as in process)."""
 
 
 class HttpController:
     """A :class:`validation.pipeline.LoopController` backed by the service at ``url``."""
 
-    stack = "http"
+    stack: str = "http"
 
     def __init__(self, url: str, name: str = "policy", token: str | None = None, timeout_s: float = 30.0) -> None:
         import httpx
@@ -34,7 +36,7 @@ class HttpController:
         self.model_id: str | None = None
         self.sessions: list[str | None] = []
 
-    def _post(self, path: str, body: dict) -> dict:
+    def _post(self, path: str, body: dict[str, Any]) -> dict[str, Any]:
         r = self.client.post(path, json=body)
         if r.status_code >= 400:
             raise RuntimeError(f"service {self.client.base_url}{path}: HTTP {r.status_code}: {r.text[:500]}")
@@ -47,7 +49,7 @@ class HttpController:
         self.sessions = [None] * n
 
     def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput:
-        rates = np.zeros((len(idx), 7))
+        rates = np.zeros((len(idx), N_JOINTS))
         intervened = np.zeros(len(idx), dtype=bool)
         for j, i in enumerate(idx):
             base = {"base_position": measurement.base_position[j].tolist(),
@@ -63,7 +65,7 @@ class HttpController:
                 body["joint_angles"] = measurement.joint_angles[j].tolist()
             out = self._post(f"/v1/sessions/{self.sessions[i]}/step", body)
             rates[j] = out["joint_rates"]
-            intervened[j] = bool(INTERVENTIONS & set(out["safety"]["active"]))
+            intervened[j] = bool(out["safety"]["intervened_beyond_rate_clip"])
             self.model_id = out.get("model_id", self.model_id)
         return StepOutput(rates, intervened)
 

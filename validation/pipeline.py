@@ -1,33 +1,32 @@
 """What sits between a plant's measurement and its joint-rate command, for a batch of runs.
 
 A closed-loop controller for the harness implements :class:`LoopController`: ``reset`` for a
-batch of runs, then ``step`` with the measurements of the runs still going. Two
-implementations:
+batch of runs, ``step`` with the measurements of the runs still going, ``close`` at the end.
+Two implementations, both the deployed code path:
 
-* :class:`StackController` — estimator, rate policy, safety filter, in this process. The
-  policy is anything with the rate-policy contract (``obs (k, OBS_DIM) -> rates (k, 7)``): the
-  ONNX policy or a baseline of :mod:`validation.baselines`, so that all of them are judged
-  behind the same estimator and safety filter. It uses the runtime's ``Controller`` when
-  that is available (:func:`make_controller`), and otherwise the small stand-in
-  estimator and safety filter of this module, which do what the runtime documents:
-  pass measurements through, dead-reckon with the plant model over dropouts, clip the
-  rates and project them onto the self-collision barrier.
-* :class:`validation.http_client.HttpController` — the same, through the service's
-  sessions API.
+* :class:`RuntimeLoopController` — the runtime's :class:`runtime.Controller` (state estimator,
+  policy, safety filter) in this process, built by :func:`make_controller` with
+  ``RuntimeConfig(control_dt=dt)``. The policy is the ONNX policy (:class:`runtime.Policy`) or
+  a baseline of :mod:`validation.baselines` dressed as :class:`runtime.PolicyLike`
+  (:class:`BaselinePolicy`), so that all of them are judged behind the same estimator and
+  the same safety filter.
+* :class:`validation.http_client.HttpController` — the same, through the service's sessions API.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
-from plant.controllers import barrier_project
-from plant.dynamics import PlantState, kinematics
-from plant.observation import build_observation
-from plant.params import DEFAULT_PARAMS, RobotParams
+from plant.controllers import DLSConfig
+from plant.dynamics import PlantState
+from plant.observation import ObservationParams
+from plant.params import CONTROL_DT, JOINT_RATE_LIMIT, N_JOINTS
+from runtime import Controller, ControlSession, Policy, PolicyLike, RuntimeConfig, TargetDomain
+from validation.baselines import ApfConfig, ApfGreedy, GjmDls
 
 
 class RatePolicy(Protocol):
@@ -58,123 +57,50 @@ class StepOutput:
     rates: np.ndarray
     """Joint-rate command to apply, ``(k, 7)`` rad/s."""
     intervened: np.ndarray
-    """``(k,)`` bool: the safety filter changed the policy's command (beyond the rate clip)."""
+    """``(k,)`` bool: the safety filter intervened beyond the rate clip
+    (:attr:`runtime.SafetyReport.intervened_beyond_rate_clip`)."""
 
 
 class LoopController(Protocol):
     """A batch controller the harness drives; ``idx`` selects the active runs (0..n-1)."""
 
     name: str
+    """The controller's name (one of :data:`CONTROLLERS`)."""
+    stack: str
+    """Where it runs (``runtime`` in process, ``http`` through the service); in every report."""
 
     def reset(self, n: int, target_position: np.ndarray, target_direction: np.ndarray) -> None: ...
 
     def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput: ...
 
-
-@dataclass(frozen=True)
-class SafetyConfig:
-    """The safety filter between policy and plant."""
-
-    qdot_max: float = 0.15
-    """Every joint rate is clipped to ±qdot_max, rad/s."""
-    barrier_gamma: float = 1.0
-    """Decay rate γ of the barrier ``ḋ ≥ -γ (d - d_safe)``, 1/s."""
-    d_safe: float = 0.12
-    """Barrier distance, m (contact is at 0.1 m)."""
-    dt: float = 0.03
-    """Step length, s."""
-
-
-class StackController:
-    """Estimator + rate policy + safety filter for a batch of runs (in-process stand-in)."""
-
-    def __init__(self, policy: RatePolicy, name: str, safety: SafetyConfig = SafetyConfig(),
-                 params: RobotParams = DEFAULT_PARAMS) -> None:
-        self.policy = policy
-        self.name = name
-        self.safety = safety
-        self.params = params
-
-    def reset(self, n: int, target_position: np.ndarray, target_direction: np.ndarray) -> None:
-        self.target_position = np.broadcast_to(np.asarray(target_position, float), (n, 3)).copy()
-        td = np.broadcast_to(np.asarray(target_direction, float), (n, 3))
-        self.target_direction = td / np.linalg.norm(td, axis=-1, keepdims=True)
-        self.last_rates = np.zeros((n, 7))
-        self._phi = np.zeros((n, 7))
-        self._seen = np.zeros(n, dtype=bool)
-
-    def estimate_state(self, idx: np.ndarray, m: Measurement) -> PlantState:
-        """Pass measurements through; over a joint-angle dropout, predict the joints from the
-        previous estimate and the last command (dead reckoning); the base is measured."""
-        phi = m.joint_angles.copy()
-        lost = ~m.valid & self._seen[idx]  # the very first measurement is always used
-        phi[lost] = self._phi[idx][lost] + self.safety.dt * self.last_rates[idx][lost]
-        self._phi[idx] = phi
-        self._seen[idx] = True
-        return PlantState(m.base_position, m.base_quaternion_wxyz, phi)
-
-    def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput:
-        est = self.estimate_state(idx, measurement)
-        kin = kinematics(est, self.params)
-        obs, _ = build_observation(est, kin, self.last_rates[idx], self.target_position[idx],
-                                   self.target_direction[idx])
-        raw = np.asarray(self.policy(obs), dtype=float).reshape(len(idx), 7)
-        if not np.all(np.isfinite(raw)):
-            raise ValueError(f"{self.name}: the policy returned non-finite joint rates")
-        s = self.safety
-        clipped = np.clip(raw, -s.qdot_max, s.qdot_max)
-        safe, _, _ = barrier_project(clipped, kin, s.barrier_gamma, s.d_safe, s.dt)
-        peak = np.max(np.abs(safe), axis=-1, keepdims=True)
-        safe = safe * np.minimum(1.0, s.qdot_max / np.maximum(peak, 1e-12))
-        intervened = np.any(np.abs(safe - clipped) > 1e-12, axis=-1)
-        self.last_rates[idx] = safe
-        return StepOutput(safe, intervened)
-
-
-class OnnxRatePolicy:
-    """The shipped ONNX policy (:mod:`plant.model_format`) as a rate policy, via onnxruntime."""
-
-    def __init__(self, path: str | Path) -> None:
-        import onnxruntime as ort
-
-        from plant.model_format import INPUT_NAME, OUTPUT_NAME
-
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"policy model {path} not found (train one, or use --controller gjm-dls)")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = 1
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        self.input_name, self.output_name = INPUT_NAME, OUTPUT_NAME
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        x = np.ascontiguousarray(obs, dtype=np.float32)
-        return self.session.run([self.output_name], {self.input_name: x})[0].astype(float)
+    def close(self) -> None:
+        """Release what the campaign held (sessions); called once when the loop ends."""
+        ...
 
 
 CONTROLLERS = ("policy", "gjm-dls", "apf-greedy", "zero")
 """Names accepted by ``--controller`` (``zero`` commands no motion: a controller the
 validation must reject, to show that it does)."""
 
+STACKS = ("runtime",)
+"""The in-process stack (``--stack``): the runtime's controller, the only one."""
+
+DEFAULT_MODEL = Path("models/policy.onnx")
+
 
 class ZeroPolicy:
     """Commands zero rates: never reaches the target (the harness must report it ``stuck``)."""
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        return np.zeros((np.atleast_2d(obs).shape[0], 7))
-
-DEFAULT_MODEL = Path("models/policy.onnx")
+        return np.zeros((np.atleast_2d(obs).shape[0], N_JOINTS))
 
 
-def make_rate_policy(name: str, model: str | Path = DEFAULT_MODEL, qdot_max: float = 0.15, dt: float = 0.03,
+def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = CONTROL_DT,
                      apf_prediction: str = "linear") -> RatePolicy:
-    """The rate policy called ``name`` (one of :data:`CONTROLLERS`)."""
-    from validation.baselines import ApfConfig, ApfGreedy, GjmDls
-
-    if name == "policy":
-        return OnnxRatePolicy(model)
+    """The baseline called ``name`` (one of :data:`CONTROLLERS` except ``policy``); ``gjm-dls``
+    reads its rates from the observation, whose DLS rate limit :class:`BaselinePolicy` sets."""
     if name == "gjm-dls":
-        return GjmDls(qdot_max=qdot_max)
+        return GjmDls()
     if name == "apf-greedy":
         return ApfGreedy(ApfConfig(qdot_max=qdot_max, dt=dt, prediction=apf_prediction))
     if name == "zero":
@@ -183,21 +109,33 @@ def make_rate_policy(name: str, model: str | Path = DEFAULT_MODEL, qdot_max: flo
 
 
 class BaselinePolicy:
-    """A rate policy dressed in the runtime's ``PolicyLike`` attributes, so that the runtime's
-    ``Controller`` runs a baseline exactly as it runs the ONNX policy."""
+    """A baseline (a :class:`RatePolicy`) with the attributes of :class:`runtime.PolicyLike`, so
+    that the runtime's ``Controller`` runs it exactly as it runs the ONNX policy.
 
-    def __init__(self, rate_policy: RatePolicy, name: str, action_limit: float, dt: float) -> None:
-        from runtime.policy import TargetDomain
+    Its observation is the plant's default but for the ``dls_rates`` feature, computed at the
+    baseline's rate limit ``action_limit`` (what ``gjm-dls`` commands).
+    """
 
+    version = "baseline"
+
+    def __init__(self, rate_policy: RatePolicy, name: str, action_limit: float = JOINT_RATE_LIMIT,
+                 dt: float = CONTROL_DT) -> None:
         self.rate_policy = rate_policy
+        self.model_id = name
         self.action_limit = float(action_limit)
         self.dt = float(dt)
         self.target_domain = TargetDomain.from_json({"kind": "any"})
-        self.model_id = name
-        self.version = "baseline"
+        self.observation_params = ObservationParams(dls=DLSConfig(qdot_max=self.action_limit))
 
     def infer(self, observation: np.ndarray) -> np.ndarray:
+        """Joint rates ``(N, 7)`` rad/s of observations ``(N, OBS_DIM)`` (or ``(OBS_DIM,)``)."""
         return self.rate_policy(np.atleast_2d(observation))
+
+    def describe(self) -> dict[str, Any]:
+        """What a client may see of it (the keys of :meth:`runtime.Policy.describe` that apply)."""
+        return {"id": self.model_id, "version": self.version, "kind": "baseline", "path": None,
+                "action_limit": self.action_limit, "dt": self.dt, "target_domain": self.target_domain.to_json(),
+                "observation_params": self.observation_params.to_json()}
 
 
 class RuntimeLoopController:
@@ -208,15 +146,18 @@ class RuntimeLoopController:
     (``ControlSession.step(rows=...)``), so finished runs drop out of the batch.
     """
 
-    def __init__(self, runtime_controller, name: str) -> None:  # noqa: ANN001 - runtime.Controller
-        self.controller = runtime_controller
+    stack: str = "runtime"
+
+    def __init__(self, controller: Controller, name: str) -> None:
+        self.controller = controller
         self.name = name
+        self.session: ControlSession | None = None
 
     def reset(self, n: int, target_position: np.ndarray, target_direction: np.ndarray) -> None:
         self.n = n
         self.target_position = np.asarray(target_position, float)
         self.target_direction = np.asarray(target_direction, float)
-        self.session: Any = None  # runtime.ControlSession, created at the first measurement
+        self.session = None  # created at the first measurement
 
     def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput:
         m = measurement
@@ -226,52 +167,34 @@ class RuntimeLoopController:
             self.session = self.controller.session(
                 PlantState(m.base_position.copy(), m.base_quaternion_wxyz.copy(), m.joint_angles.copy()),
                 self.target_position, self.target_direction)
-        res = self.session.step(joint_angles=m.joint_angles, joint_mask=m.valid, base_quaternion_wxyz=m.base_quaternion_wxyz,
-                                base_position=m.base_position, rows=idx)
-        rep = res.safety
-        intervened = rep.collision_active | rep.joint_limited | rep.stopped | rep.non_finite | rep.backed_off
-        return StepOutput(np.asarray(res.joint_rates), np.asarray(intervened))
+        res = self.session.step(joint_angles=m.joint_angles, joint_mask=m.valid,
+                                base_quaternion_wxyz=m.base_quaternion_wxyz, base_position=m.base_position, rows=idx)
+        return StepOutput(np.asarray(res.joint_rates), np.asarray(res.safety.intervened_beyond_rate_clip))
+
+    def close(self) -> None:
+        """Drop the session of the last campaign."""
+        self.session = None
 
 
-STACKS = ("auto", "runtime", "standalone")
-"""``--stack``: the runtime's controller, the stand-in of this module, or the runtime when it
-can be imported."""
+def make_controller(name: str, model: str | Path = DEFAULT_MODEL, config: RuntimeConfig = RuntimeConfig(),
+                    apf_prediction: str = "linear", dt: float = CONTROL_DT) -> RuntimeLoopController:
+    """The runtime's controller (estimator + the named policy + safety filter) for a loop of step ``dt``.
 
-
-def runtime_available() -> bool:
-    """True when the runtime package provides ``Controller`` (it is built alongside)."""
-    try:
-        import runtime
-
-        return hasattr(runtime, "Controller")
-    except ImportError:
-        return False
-
-
-def make_controller(name: str, model: str | Path = DEFAULT_MODEL, safety: SafetyConfig = SafetyConfig(),
-                    apf_prediction: str = "linear", stack: str = "auto") -> LoopController:
-    """The closed-loop controller: estimator + the named rate policy + safety filter.
-
-    ``stack="runtime"`` runs it in the runtime's ``Controller`` (the deployed code path),
-    ``"standalone"`` in :class:`StackController`, ``"auto"`` the runtime when available. The
-    chosen stack is in the controller's ``stack`` attribute and in every report.
+    ``config`` holds the runtime's settings (safety filter, estimator); its ``control_dt`` is
+    set to ``dt``, so that a policy made for another step is refused. A baseline's rate limit
+    is ``config.rate_limit`` (default :data:`plant.params.JOINT_RATE_LIMIT`).
     """
-    if stack not in STACKS:
-        raise ValueError(f"stack: expected one of {STACKS}, got {stack!r}")
-    use_runtime = stack == "runtime" or (stack == "auto" and runtime_available())
-    if use_runtime:
-        from runtime import Controller, Policy
-
-        if name == "policy":
-            path = Path(model)
-            if not path.is_file():
-                raise FileNotFoundError(f"policy model {path} not found (train one, or use --controller gjm-dls)")
-            pol: Any = Policy(path)
-        else:
-            pol = BaselinePolicy(make_rate_policy(name, model, safety.qdot_max, safety.dt, apf_prediction),
-                                 name, safety.qdot_max, safety.dt)
-        ctrl: LoopController = RuntimeLoopController(Controller(pol), name)
+    if name not in CONTROLLERS:
+        raise ValueError(f"controller: expected one of {CONTROLLERS}, got {name!r}")
+    if config.control_dt is not None and abs(config.control_dt - dt) > 1e-9:
+        raise ValueError(f"config.control_dt is {config.control_dt} s, the loop runs at dt = {dt} s")
+    pol: PolicyLike
+    if name == "policy":
+        path = Path(model)
+        if not path.is_file():
+            raise FileNotFoundError(f"policy model {path} not found (train one, or use --controller gjm-dls)")
+        pol = Policy(path)
     else:
-        ctrl = StackController(make_rate_policy(name, model, safety.qdot_max, safety.dt, apf_prediction), name, safety)
-    ctrl.stack = "runtime" if use_runtime else "standalone"  # type: ignore[attr-defined]
-    return ctrl
+        qdot_max = JOINT_RATE_LIMIT if config.rate_limit is None else config.rate_limit
+        pol = BaselinePolicy(make_rate_policy(name, qdot_max, dt, apf_prediction), name, qdot_max, dt)
+    return RuntimeLoopController(Controller(pol, replace(config, control_dt=dt)), name)
