@@ -4,12 +4,16 @@ Every step, for all runs still going: the plant's true state is measured (with t
 errors of :mod:`validation.noise`), the controller answers with joint rates, the plant
 advances by ``dt``, and the run is judged on the *true* state:
 
-* ``success`` — ``d_et < 0.05 m`` and ``a_et < 1°`` (paper, Section 4.2); the run ends;
-* ``collision`` — minimum link distance ``≤ 0.1 m`` (Eq. 20); the run ends (configurable);
+* ``success`` — :class:`plant.potential.SuccessCriterion` (``d_et < 0.05 m`` and ``a_et < 1°``,
+  paper Section 4.2); the run ends;
+* ``collision`` — minimum link distance ``≤ SAFE_DISTANCE = 0.1 m`` (Eq. 20); the run ends
+  (configurable);
 * ``stuck`` — the applied command was exactly zero for ``stuck_steps`` steps in a row
   without success (with exact measurements the state then never changes again: the
   controller is in a fixed point, e.g. the APF planner in a local maximum of U);
 * ``timeout`` — ``max_steps`` steps (paper: 8000 = 240 s) without any of the above.
+
+Where one step meets several, :class:`Outcome` says which one counts.
 
 The plant and the controller are both batched: one NumPy plant call and one controller
 call per step for all active runs, so a 1000-run Monte Carlo costs about as many Python
@@ -20,15 +24,23 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from enum import Enum
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from plant.collision import min_link_distance
 from plant.dynamics import PlantState
-from plant.kinematics import ArmKinematicsB, quat_multiply, quat_to_rotation, rotation_angle_of_quat
-from plant.params import PAPER_BASE_POSITION, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
-from plant.potential import task_errors
+from plant.kinematics import ArmPoseB, quat_multiply, quat_to_rotation, rotate_vector, rotation_angle_of_quat
+from plant.params import (
+    CONTROL_DT,
+    N_JOINTS,
+    PAPER_BASE_POSITION,
+    PAPER_TARGET_DIRECTION,
+    PAPER_TARGET_POSITION,
+    SAFE_DISTANCE,
+)
+from plant.potential import DEFAULT_SUCCESS, SuccessCriterion, task_errors
 from validation.noise import NoiseConfig, draw_joint_errors
 from validation.pipeline import LoopController, Measurement
 from validation.plants import BatchPlant, arm_of
@@ -38,15 +50,13 @@ from validation.plants import BatchPlant, arm_of
 class LoopConfig:
     """Settings of a closed-loop campaign (defaults: the paper's)."""
 
-    dt: float = 0.03
+    dt: float = CONTROL_DT
     """Step length, s (Section 4.1)."""
     max_steps: int = 8000
     """A run that has not converged after this many steps times out (Section 4.1: 240 s)."""
-    success_distance: float = 0.05
-    """Success needs ``d_et`` below this, m (Section 4.2)."""
-    success_angle: float = float(np.deg2rad(1.0))
-    """... and ``a_et`` below this, rad (Section 4.2)."""
-    d_collision: float = 0.1
+    success: SuccessCriterion = DEFAULT_SUCCESS
+    """When a run has reached the target (Section 4.2: ``d_et < 0.05`` m and ``a_et < 1°``)."""
+    d_collision: float = SAFE_DISTANCE
     """Links at or closer than this are in contact, m (Eq. 21)."""
     stop_on_collision: bool = True
     """A self-collision ends the run (as a failure)."""
@@ -64,6 +74,11 @@ class LoopConfig:
     def __post_init__(self) -> None:
         if not (self.dt > 0 and self.max_steps > 0 and self.stuck_steps > 0):
             raise ValueError("dt, max_steps and stuck_steps must be positive")
+
+    def targets(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The target point ``(n, 3)`` and unit direction ``(n, 3)`` of every run."""
+        td = np.asarray(self.target_direction, float)
+        return np.tile(np.asarray(self.target_position, float), (n, 1)), np.tile(td / np.linalg.norm(td), (n, 1))
 
 
 @dataclass
@@ -90,15 +105,167 @@ class LoopResult:
         return 1e6 * self.controller_s / max(self.run_steps, 1)
 
 
-def true_errors(state: PlantState, arm: ArmKinematicsB, target_position: np.ndarray,
-                target_direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``d_et`` (m), ``a_et`` (rad) and ``d_min`` (m) of true states ``(k, ...)``."""
-    R = quat_to_rotation(state.base_quaternion_wxyz)
-    p_e = state.base_position + np.einsum("kab,kb->ka", R, arm.ee_position)
-    n_e = np.einsum("kab,kb->ka", R, arm.ee_direction)
-    d_et, a_et = task_errors(p_e, n_e, target_position, target_direction)
+class TrueErrors(NamedTuple):
+    """What the judge reads from true states ``(k, ...)``."""
+
+    d_et: np.ndarray
+    """Distance from the tip to the target point, ``(k,)`` m."""
+    a_et: np.ndarray
+    """Angle between the pointing vector and the target direction, ``(k,)`` rad."""
+    d_min: np.ndarray
+    """Minimum link distance (Eq. 20), ``(k,)`` m."""
+
+
+def true_errors(state: PlantState, arm: ArmPoseB, target_position: np.ndarray,
+                target_direction: np.ndarray) -> TrueErrors:
+    """``d_et``, ``a_et`` and ``d_min`` of true states ``(k, ...)`` with their B-frame pose ``arm``."""
+    R_I_B = quat_to_rotation(state.base_quaternion_wxyz)
+    p_E__I = state.base_position + rotate_vector(R_I_B, arm.ee_position)
+    d_et, a_et = task_errors(p_E__I, rotate_vector(R_I_B, arm.ee_direction), target_position, target_direction)
     d_min, _ = min_link_distance(arm.joint_positions)
-    return d_et, a_et, d_min
+    return TrueErrors(d_et, a_et, d_min)
+
+
+class Outcome(Enum):
+    """How a run ended.
+
+    Precedence: where one step meets several events, the first of ``collision``, ``stuck``,
+    ``success`` counts (:meth:`of_step`); the outcome of a run is that of the last step that
+    had an event (only a run that goes on after a collision, ``stop_on_collision=False``, can
+    have two). A run still going after ``max_steps`` times out, unless it collided.
+    """
+
+    COLLISION = "collision"
+    STUCK = "stuck"
+    SUCCESS = "success"
+    TIMEOUT = "timeout"
+
+    @classmethod
+    def of_step(cls, collision: np.ndarray, stuck: np.ndarray, success: np.ndarray) -> np.ndarray:
+        """The event of each run in one step, ``(k,)`` object array of :class:`Outcome` or ``None``."""
+        event = np.full(np.shape(success), None, dtype=object)
+        undecided = np.ones(np.shape(success), dtype=bool)
+        for outcome, happened in ((cls.COLLISION, collision), (cls.STUCK, stuck), (cls.SUCCESS, success)):
+            event[undecided & happened] = outcome  # the first in this order wins
+            undecided &= ~happened
+        return event
+
+
+TRACE_FIELDS: tuple[str, ...] = ("time", "d_et", "a_et", "d_min", "base_position", "base_rpy_deg", "joint_angles")
+"""Keys of every trace (see :attr:`LoopResult.traces`)."""
+
+
+@dataclass
+class _Trace:
+    """The time history of one traced run, one entry per step."""
+
+    rows: dict[str, list[Any]] = field(default_factory=lambda: {k: [] for k in TRACE_FIELDS})
+
+    def append(self, **values: Any) -> None:
+        for k, v in values.items():
+            self.rows[k].append(v)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.array(v) for k, v in self.rows.items()}
+
+
+@dataclass
+class RunTracker:
+    """Everything the harness keeps per run of a campaign of ``n`` runs: the judged errors now,
+    the closest link distance so far, the counters, the outcome, the traces of the first
+    ``config.trace_runs`` runs.
+
+    Built from the start state; :meth:`update` after every plant step with the runs it
+    advanced; :meth:`finish` when the loop ends; then :meth:`records` and :meth:`traces`.
+    """
+
+    config: LoopConfig
+    starts: np.ndarray
+    """Start joint angles ``(n, 7)`` rad."""
+    start: PlantState
+    """The true start state ``(n, ...)`` (copied)."""
+    errors: TrueErrors
+    """The judged errors of every run now, ``(n,)`` each (updated in place)."""
+
+    def __post_init__(self) -> None:
+        n = self.starts.shape[0]
+        self.start = PlantState(*(np.array(a, dtype=float) for a in (self.start.base_position,
+                                 self.start.base_quaternion_wxyz, self.start.joint_angles)))
+        self.errors = TrueErrors(*(np.array(a, dtype=float) for a in self.errors))
+        self.min_d = self.errors.d_min.copy()
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.interventions = np.zeros(n, dtype=np.int64)
+        self.zero_run = np.zeros(n, dtype=np.int64)
+        """Consecutive steps with an exactly zero command."""
+        self.outcome = np.full(n, None, dtype=object)
+        self.outcome[self.config.success.met(self.errors.d_et, self.errors.a_et)] = Outcome.SUCCESS
+        self.active = self.outcome == None  # noqa: E711 (elementwise)
+        self._traces = [_Trace() for _ in range(min(n, self.config.trace_runs))]
+        self._trace(np.arange(len(self._traces)), self.start, np.arange(len(self._traces)))
+
+    def update(self, idx: np.ndarray, state: PlantState, errors: TrueErrors, rates: np.ndarray,
+               intervened: np.ndarray) -> None:
+        """Runs ``idx`` ``(k,)`` took one step under ``rates`` ``(k, 7)`` to ``state`` ``(k, ...)``
+        with ``errors``; ``intervened`` ``(k,)``: the safety filter acted beyond the rate clip."""
+        cfg = self.config
+        self.steps[idx] += 1
+        self.interventions[idx] += np.asarray(intervened, dtype=bool)
+        self.zero_run[idx] = np.where(np.all(rates == 0.0, axis=-1), self.zero_run[idx] + 1, 0)
+        for now, new in zip(self.errors, errors, strict=True):
+            now[idx] = new
+        self.min_d[idx] = np.minimum(self.min_d[idx], errors.d_min)
+        success = cfg.success.met(errors.d_et, errors.a_et)
+        collision = errors.d_min <= cfg.d_collision
+        stuck = (self.zero_run[idx] >= cfg.stuck_steps) & ~success
+        event = Outcome.of_step(collision, stuck, success)
+        self.outcome[idx] = np.where(event == None, self.outcome[idx], event)  # noqa: E711 (elementwise)
+        done = success | stuck | (collision & cfg.stop_on_collision)
+        self.active[idx[done]] = False
+        traced = np.flatnonzero(idx < len(self._traces))
+        self._trace(idx[traced], state, traced)
+
+    def _trace(self, runs: np.ndarray, state: PlantState, rows: np.ndarray) -> None:
+        """Append the current values of ``runs`` (their states: rows ``rows`` of ``state``)."""
+        rpy = quat_to_rpy_deg(state.base_quaternion_wxyz[rows])
+        e = self.errors
+        for j, i, r in zip(range(len(runs)), runs, rows, strict=True):
+            self._traces[i].append(time=self.steps[i] * self.config.dt, d_et=e.d_et[i], a_et=e.a_et[i],
+                                   d_min=e.d_min[i], base_position=state.base_position[r].copy(),
+                                   base_rpy_deg=rpy[j], joint_angles=state.joint_angles[r].copy())
+
+    def finish(self) -> None:
+        """The loop has ended: runs still going time out, unless they collided."""
+        self.outcome[self.active & (self.outcome != Outcome.COLLISION)] = Outcome.TIMEOUT
+
+    def records(self, final: PlantState) -> list[dict[str, Any]]:
+        """One record per run (the keys of :data:`validation.report.RECORD_FIELDS` but ``label``)."""
+        collided = self.min_d <= self.config.d_collision
+        conj = self.start.base_quaternion_wxyz * np.array([1.0, -1.0, -1.0, -1.0])
+        att = np.rad2deg(rotation_angle_of_quat(quat_multiply(final.base_quaternion_wxyz, conj)))
+        dpos = np.linalg.norm(final.base_position - self.start.base_position, axis=-1)
+        records = []
+        for i in range(self.starts.shape[0]):
+            ok = self.outcome[i] is Outcome.SUCCESS and not collided[i]
+            records.append({
+                "run": i,
+                "start_joint_angles": [float(v) for v in self.starts[i]],
+                "success": bool(ok),
+                "outcome": self.outcome[i].value,
+                "self_collision": bool(collided[i]),
+                "time_to_converge_s": float(self.steps[i] * self.config.dt) if ok else None,
+                "final_d_et_m": float(self.errors.d_et[i]),
+                "final_a_et_deg": float(np.rad2deg(self.errors.a_et[i])),
+                "min_link_distance_m": float(self.min_d[i]),
+                "base_position_change_m": float(dpos[i]),
+                "base_attitude_change_deg": float(att[i]),
+                "safety_interventions": int(self.interventions[i]),
+                "steps": int(self.steps[i]),
+            })
+        return records
+
+    def traces(self) -> list[dict[str, np.ndarray]]:
+        """The time histories of the traced runs (see :attr:`LoopResult.traces`)."""
+        return [t.arrays() for t in self._traces]
 
 
 def quat_to_rpy_deg(q_wxyz: np.ndarray) -> np.ndarray:
@@ -110,6 +277,19 @@ def quat_to_rpy_deg(q_wxyz: np.ndarray) -> np.ndarray:
     return np.rad2deg(np.stack((roll, pitch, yaw), axis=-1))
 
 
+def _checked_starts(starts: np.ndarray) -> np.ndarray:
+    starts = np.asarray(starts, dtype=float)
+    if starts.ndim != 2 or starts.shape[1] != N_JOINTS or not np.all(np.isfinite(starts)):
+        raise ValueError(f"starts: expected finite joint angles of shape (n, {N_JOINTS}), got {starts.shape}")
+    return starts
+
+
+def _measure(state: PlantState, idx: np.ndarray, errors: np.ndarray, valid: np.ndarray) -> Measurement:
+    """What the controller sees of runs ``idx``: the true base, the joint angles plus ``errors``."""
+    return Measurement(state.base_position[idx].copy(), state.base_quaternion_wxyz[idx].copy(),
+                       state.joint_angles[idx] + errors[idx], valid[idx])
+
+
 def run_closed_loop(
     controller: LoopController,
     plant: BatchPlant,
@@ -118,105 +298,37 @@ def run_closed_loop(
     seed: int = 0,
     config: LoopConfig = LoopConfig(),
 ) -> LoopResult:
-    """Run every start ``(n, 7)`` in closed loop until it ends; see the module docstring."""
-    starts = np.asarray(starts, dtype=float)
-    if starts.ndim != 2 or starts.shape[1] != 7 or not np.all(np.isfinite(starts)):
-        raise ValueError(f"starts: expected finite joint angles of shape (n, 7), got {starts.shape}")
+    """Run every start ``(n, 7)`` in closed loop until it ends; see the module docstring.
+
+    The measurement errors of every step are drawn for all ``n`` runs, active or not, so that
+    a run's errors do not depend on when the others end.
+    """
+    starts = _checked_starts(starts)
     n = starts.shape[0]
     rng = np.random.default_rng(seed)
-    tp = np.tile(np.asarray(config.target_position, float), (n, 1))
-    td = np.asarray(config.target_direction, float)
-    td = np.tile(td / np.linalg.norm(td), (n, 1))
+    tp, td = config.targets(n)
     t_wall = time.perf_counter()
     plant.reset(starts, np.asarray(config.base_position, float))
     controller.reset(n, tp, td)
     s0 = plant.state
-    start_position = s0.base_position.copy()
-    start_quat = s0.base_quaternion_wxyz.copy()
-    d_et, a_et, d_min = true_errors(s0, arm_of(s0, None), tp, td)
-    min_d = d_min.copy()
-    steps = np.zeros(n, dtype=np.int64)
-    interventions = np.zeros(n, dtype=np.int64)
-    zero_run = np.zeros(n, dtype=np.int64)
-    reason = np.array([""] * n, dtype=object)
-    success = (d_et < config.success_distance) & (a_et < config.success_angle)
-    reason[success] = "success"
-    active = ~success
-    n_trace = min(n, config.trace_runs)
-    hist: list[list[np.ndarray]] = [[] for _ in range(n_trace)]
-
-    def record_trace(state: PlantState, which: np.ndarray) -> None:
-        rpy = quat_to_rpy_deg(state.base_quaternion_wxyz[which])
-        for j, i in enumerate(which):
-            hist[i].append(np.concatenate((
-                [steps[i] * config.dt, d_et[i], a_et[i], d_min[i]],
-                state.base_position[i], rpy[j], state.joint_angles[i])))
-
-    record_trace(s0, np.arange(n_trace))
-    controller_s = 0.0
-    loop_steps = 0
+    tracker = RunTracker(config, starts, s0, true_errors(s0, arm_of(s0, None), tp, td))
+    controller_s, loop_steps = 0.0, 0
     for _ in range(config.max_steps):
-        idx = np.flatnonzero(active)
+        idx = np.flatnonzero(tracker.active)
         if idx.size == 0:
             break
         loop_steps += 1
-        err, valid = draw_joint_errors(noise, rng, n)
-        s = plant.state
-        meas = Measurement(s.base_position[idx].copy(), s.base_quaternion_wxyz[idx].copy(),
-                           s.joint_angles[idx] + err[idx], valid[idx])
+        meas = _measure(plant.state, idx, *draw_joint_errors(noise, rng, n))
         t0 = time.perf_counter()
         out = controller.step(idx, meas)
         controller_s += time.perf_counter() - t0
         rates = np.asarray(out.rates, dtype=float)
         new, arm = plant.step(idx, rates)
-        steps[idx] += 1
-        interventions[idx] += np.asarray(out.intervened, dtype=bool)
-        zero_run[idx] = np.where(np.all(rates == 0.0, axis=-1), zero_run[idx] + 1, 0)
-        de, ae, dm = true_errors(new, arm_of(new, arm), tp[idx], td[idx])
-        d_et[idx], a_et[idx], d_min[idx] = de, ae, dm
-        min_d[idx] = np.minimum(min_d[idx], dm)
-        ok = (de < config.success_distance) & (ae < config.success_angle)
-        hit = dm <= config.d_collision
-        stuck = (zero_run[idx] >= config.stuck_steps) & ~ok
-        reason[idx[ok]] = "success"
-        reason[idx[stuck]] = "stuck"
-        reason[idx[hit]] = "collision"
-        done = ok | (hit & config.stop_on_collision) | stuck
-        active[idx[done]] = False
-        record_trace(plant.state, idx[idx < n_trace])
+        tracker.update(idx, new, true_errors(new, arm_of(new, arm), tp[idx], td[idx]), rates, out.intervened)
     wall = time.perf_counter() - t_wall
     final = plant.state
-    for owner in (plant, controller):
-        close = getattr(owner, "close", None)
-        if close is not None:
-            close()
-    timed_out = active & (reason != "collision")
-    reason[timed_out] = "timeout"
-    collided = min_d <= config.d_collision
-    conj = start_quat * np.array([1.0, -1.0, -1.0, -1.0])
-    att = np.rad2deg(rotation_angle_of_quat(quat_multiply(final.base_quaternion_wxyz, conj)))
-    dpos = np.linalg.norm(final.base_position - start_position, axis=-1)
-    records = []
-    for i in range(n):
-        ok_i = reason[i] == "success" and not collided[i]
-        records.append({
-            "run": i,
-            "start_joint_angles": [float(v) for v in starts[i]],
-            "success": bool(ok_i),
-            "outcome": str(reason[i]),
-            "self_collision": bool(collided[i]),
-            "time_to_converge_s": float(steps[i] * config.dt) if ok_i else None,
-            "final_d_et_m": float(d_et[i]),
-            "final_a_et_deg": float(np.rad2deg(a_et[i])),
-            "min_link_distance_m": float(min_d[i]),
-            "base_position_change_m": float(dpos[i]),
-            "base_attitude_change_deg": float(att[i]),
-            "safety_interventions": int(interventions[i]),
-            "steps": int(steps[i]),
-        })
-    traces = []
-    for i in range(n_trace):
-        h = np.array(hist[i])
-        traces.append({"time": h[:, 0], "d_et": h[:, 1], "a_et": h[:, 2], "d_min": h[:, 3],
-                       "base_position": h[:, 4:7], "base_rpy_deg": h[:, 7:10], "joint_angles": h[:, 10:17]})
-    return LoopResult(records, traces, wall, controller_s, int(steps.sum()), loop_steps)
+    plant.close()
+    controller.close()
+    tracker.finish()
+    return LoopResult(tracker.records(final), tracker.traces(), wall, controller_s, int(tracker.steps.sum()),
+                      loop_steps)

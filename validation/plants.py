@@ -11,26 +11,41 @@ from __future__ import annotations
 import shutil
 import weakref
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from plant.dynamics import PlantState, step
-from plant.kinematics import ArmKinematicsB, arm_kinematics_B
-from plant.params import DEFAULT_PARAMS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION, RobotParams
+from plant.kinematics import ArmKinematicsB, ArmPoseB, arm_pose_B
+from plant.params import (
+    CONTROL_DT,
+    DEFAULT_PARAMS,
+    N_JOINTS,
+    PAPER_TARGET_DIRECTION,
+    PAPER_TARGET_POSITION,
+    RobotParams,
+)
 
 PLANTS = ("numpy", "fmu")
 
 
 class BatchPlant(Protocol):
+    """``n`` runs of a plant, advanced together by the harness."""
+
     name: str
     state: PlantState
     """Full batch ``(n, ...)``."""
 
-    def reset(self, joint_angles: np.ndarray, base_position: np.ndarray) -> None: ...
+    def reset(self, joint_angles: np.ndarray, base_position: np.ndarray) -> None:
+        """Start ``n`` runs at joint angles ``(n, 7)`` rad, the base CoM at ``base_position`` (3,) m, at rest."""
+        ...
 
-    def step(self, idx: np.ndarray, rates: np.ndarray) -> tuple[PlantState, ArmKinematicsB | None]:
-        """Advance runs ``idx`` by one step; their new states and, if known, their B-frame kinematics."""
+    def step(self, idx: np.ndarray, rates: np.ndarray) -> tuple[PlantState, ArmPoseB | None]:
+        """Advance runs ``idx`` by one step; their new states and, if known, their B-frame pose."""
+        ...
+
+    def close(self) -> None:
+        """Release what the runs hold (simulator instances); called once when the loop ends."""
         ...
 
 
@@ -39,7 +54,7 @@ class NumpyPlant:
 
     name = "numpy"
 
-    def __init__(self, dt: float = 0.03, params: RobotParams = DEFAULT_PARAMS) -> None:
+    def __init__(self, dt: float = CONTROL_DT, params: RobotParams = DEFAULT_PARAMS) -> None:
         self.dt = dt
         self.params = params
 
@@ -62,13 +77,16 @@ class NumpyPlant:
         self._arm, self._arm_idx = arm, idx.copy()
         return new, arm
 
+    def close(self) -> None:
+        """Nothing to release (the state stays readable)."""
+
 
 class FmuPlant:
     """``n`` instances of the plant FMU (:mod:`plant.fmu`), run by fmpy in this process."""
 
     name = "fmu"
 
-    def __init__(self, fmu_path: str | Path, dt: float = 0.03,
+    def __init__(self, fmu_path: str | Path, dt: float = CONTROL_DT,
                  target_position: tuple[float, float, float] = PAPER_TARGET_POSITION,
                  target_direction: tuple[float, float, float] = PAPER_TARGET_DIRECTION) -> None:
         from fmpy import extract, read_model_description
@@ -82,7 +100,7 @@ class FmuPlant:
         weakref.finalize(self, shutil.rmtree, self.unzipdir, True)  # the extracted copy is ours
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.target_position, self.target_direction = target_position, target_direction
-        self.instances: list = []
+        self.instances: list[Any] = []  # fmpy FMU2Slave
         from plant.fmu import input_names, state_output_names
 
         self._in = [self.vr[k] for k in input_names()]
@@ -107,7 +125,7 @@ class FmuPlant:
             fmu.exitInitializationMode()
             self.instances.append(fmu)
         self.time = np.zeros(n)
-        self.state = PlantState(np.zeros((n, 3)), np.zeros((n, 4)), np.zeros((n, 7)))
+        self.state = PlantState(np.zeros((n, 3)), np.zeros((n, 4)), np.zeros((n, N_JOINTS)))
         for i in range(n):
             self._read(i)
 
@@ -134,6 +152,6 @@ class FmuPlant:
         self.instances = []
 
 
-def arm_of(state: PlantState, arm: ArmKinematicsB | None, params: RobotParams = DEFAULT_PARAMS) -> ArmKinematicsB:
-    """B-frame kinematics of ``state`` (reusing ``arm`` when the plant already computed it)."""
-    return arm if arm is not None else arm_kinematics_B(state.joint_angles, params, jacobians=False)
+def arm_of(state: PlantState, arm: ArmPoseB | None, params: RobotParams = DEFAULT_PARAMS) -> ArmPoseB:
+    """B-frame pose of ``state`` (reusing ``arm`` when the plant already computed it)."""
+    return arm if arm is not None else arm_pose_B(state.joint_angles, params)
