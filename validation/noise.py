@@ -17,6 +17,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from plant.params import N_JOINTS
+
 
 @dataclass(frozen=True)
 class NoiseConfig:
@@ -82,16 +84,16 @@ def draw_joint_errors(config: NoiseConfig, rng: np.random.Generator, n: int) -> 
     ``valid[i]`` is False where run ``i``'s measurement dropped out. The number of draws
     does not depend on the values, so the stream stays aligned across runs.
     """
-    err = np.zeros((n, 7))
+    err = np.zeros((n, N_JOINTS))
     if config.uniform_deg:
-        err += rng.uniform(-1.0, 1.0, size=(n, 7)) * np.deg2rad(config.uniform_deg)
+        err += rng.uniform(-1.0, 1.0, size=(n, N_JOINTS)) * np.deg2rad(config.uniform_deg)
     if config.gaussian_deg:
-        err += rng.standard_normal((n, 7)) * np.deg2rad(config.gaussian_deg)
+        err += rng.standard_normal((n, N_JOINTS)) * np.deg2rad(config.gaussian_deg)
     if config.bias_deg:
         err += np.deg2rad(config.bias_deg)
     if config.outlier_prob:
-        hit = rng.random((n, 7)) < config.outlier_prob
-        sign = np.where(rng.random((n, 7)) < 0.5, -1.0, 1.0)
+        hit = rng.random((n, N_JOINTS)) < config.outlier_prob
+        sign = np.where(rng.random((n, N_JOINTS)) < 0.5, -1.0, 1.0)
         err += hit * sign * np.deg2rad(config.outlier_deg)
     valid = np.ones(n, dtype=bool)
     if config.dropout_prob:

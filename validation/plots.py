@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 
-def _plt():  # noqa: ANN202 - matplotlib.pyplot
+def _plt() -> Any:  # matplotlib.pyplot
     import matplotlib
 
     matplotlib.use("Agg")

@@ -64,8 +64,8 @@ def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: st
         "successes": len(ok),
         "success_rate": rate,
         "passed": bool(passed),
-        "criterion": f"success rate >= {scenario.min_success_rate:g} (success: d_et < {config.success_distance:g} m "
-                     f"and a_et < {np.rad2deg(config.success_angle):g} deg, links never <= {config.d_collision:g} m)",
+        "criterion": f"success rate >= {scenario.min_success_rate:g} (success: d_et < {config.success.distance:g} m "
+                     f"and a_et < {np.rad2deg(config.success.angle):g} deg, links never <= {config.d_collision:g} m)",
         "min_success_rate": scenario.min_success_rate,
         "collisions": sum(r["self_collision"] for r in recs),
         "stuck": sum(r["outcome"] == "stuck" for r in recs),
@@ -115,17 +115,12 @@ def format_table(summaries: list[dict[str, Any]]) -> str:
     """A plain-text table of the scenario summaries."""
     rows = [TABLE_HEADER, *table_rows(summaries)]
     widths = [max(len(r[i]) for r in rows) for i in range(len(TABLE_HEADER))]
-    line = lambda r: "  ".join(c.rjust(w) if i >= 3 else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True)))
+
+    def line(r: tuple[str, ...]) -> str:
+        return "  ".join(c.rjust(w) if i >= 3 else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True)))
+
     out = [line(rows[0]), "  ".join("-" * w for w in widths)]
     out += [line(r) for r in rows[1:]]
-    return "\n".join(out)
-
-
-def format_markdown(summaries: list[dict[str, Any]]) -> str:
-    """The same table in Markdown (for docs/validation.md)."""
-    rows = table_rows(summaries)
-    out = ["| " + " | ".join(TABLE_HEADER) + " |", "|" + "---|" * len(TABLE_HEADER)]
-    out += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(out)
 
 

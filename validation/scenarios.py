@@ -18,12 +18,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from plant.batch import EnvConfig, sample_starts
-from plant.params import (
-    PAPER_START_FIG13,
-    PAPER_START_MONTECARLO,
-    PAPER_START_TEST_1,
-    PAPER_START_TEST_2,
-)
+from plant.params import PAPER_STARTS
 from validation.noise import PAPER_MONTECARLO_NOISE, NoiseConfig
 
 SCENARIOS = ("paper", "montecarlo", "random")
@@ -50,25 +45,19 @@ class Scenario:
         return int(self.starts.shape[0])
 
 
-def _full(q6: tuple[float, ...]) -> list[float]:
-    return [*q6, 0.0]
-
-
-PAPER_STARTS = {
-    "table3-test1": PAPER_START_TEST_1,
-    "table3-test2": PAPER_START_TEST_2,
-    "fig13": PAPER_START_FIG13,
-    "sec4.4": PAPER_START_MONTECARLO,
-}
-"""The paper's start configurations (joints 2..7, joint 8 = 0), rad."""
+PAPER_SCENARIO_STARTS: tuple[str, ...] = ("table3-test1", "table3-test2", "fig13", "sec4.4")
+"""The runs of the ``paper`` scenario, in order: keys of :data:`plant.params.PAPER_STARTS`
+(``--runs k`` keeps the first ``k``)."""
+MONTECARLO_START = "sec4.4"
+"""The start of every ``montecarlo`` run (Section 4.4)."""
 
 
 def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: NoiseConfig | None = None,
                   min_success_rate: float | None = None) -> Scenario:
     """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default)."""
     if name == "paper":
-        labels = tuple(PAPER_STARTS)
-        starts = np.array([_full(PAPER_STARTS[k]) for k in labels])
+        labels = PAPER_SCENARIO_STARTS
+        starts = np.array([PAPER_STARTS[k] for k in labels])
         if runs is not None:
             if not 1 <= runs <= len(labels):
                 raise ValueError(f"runs: the paper scenario has {len(labels)} starts, got {runs}")
@@ -79,7 +68,7 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         n = 1000 if runs is None else runs
         if n < 1:
             raise ValueError(f"runs: expected at least 1, got {n}")
-        starts = np.tile(_full(PAPER_START_MONTECARLO), (n, 1))
+        starts = np.tile(PAPER_STARTS[MONTECARLO_START], (n, 1))
         sc = Scenario(name, starts, tuple(f"mc{i}" for i in range(n)), PAPER_MONTECARLO_NOISE, 1.0,
                       "Section 4.4's start, uniform ±5° error on every joint angle at every step")
     elif name == "random":
