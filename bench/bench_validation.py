@@ -21,6 +21,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -51,7 +52,7 @@ def bench_fmu(steps: int = 300, rounds: int = 5) -> dict:
     from plant.dynamics import PlantState, step
     from plant.fmu import build_fmu, input_names, state_output_names
     from plant.fmu_slave import SpaceManipulator
-    from plant.params import PAPER_START_TEST_1
+    from plant.params import CONTROL_DT, PAPER_STARTS
 
     rates = 0.1 * np.sin(np.arange(steps)[:, None] * 0.01 + np.arange(7))
     with tempfile.TemporaryDirectory() as tmp:
@@ -70,7 +71,7 @@ def bench_fmu(steps: int = 300, rounds: int = 5) -> dict:
             t0 = time.perf_counter()
             for k in range(steps):
                 fmu.setReal(vin, [float(v) for v in rates[k]])
-                fmu.doStep(currentCommunicationPoint=k * 0.03, communicationStepSize=0.03)
+                fmu.doStep(currentCommunicationPoint=k * CONTROL_DT, communicationStepSize=CONTROL_DT)
                 fmu.getReal(vout)
             fmu_t.append((time.perf_counter() - t0) / steps)
             t0 = time.perf_counter()
@@ -85,15 +86,15 @@ def bench_fmu(steps: int = 300, rounds: int = 5) -> dict:
             t0 = time.perf_counter()
             for k in range(steps):
                 slave.set_real(vin, [float(v) for v in rates[k]])
-                slave.do_step(k * 0.03, 0.03)
+                slave.do_step(k * CONTROL_DT, CONTROL_DT)
                 slave.get_real(vout)
             direct_t.append((time.perf_counter() - t0) / steps)
-    s = PlantState(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0, 0, 0]), np.array([*PAPER_START_TEST_1, 0.0]))
+    s = PlantState(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0, 0, 0]), np.array(PAPER_STARTS["table3-test1"]))
     arm, np_t = None, []
     for _ in range(rounds):
         t0 = time.perf_counter()
         for k in range(steps):
-            s, arm = step(s, rates[k], 0.03, arm_start=arm)
+            s, arm = step(s, rates[k], CONTROL_DT, arm_start=arm)
         np_t.append((time.perf_counter() - t0) / steps)
     us = lambda v: round(1e6 * min(v), 1)  # noqa: E731
     return {"steps_per_round": steps, "rounds": rounds, "fmu_via_fmpy_us_per_step": us(fmu_t),
@@ -103,10 +104,31 @@ def bench_fmu(steps: int = 300, rounds: int = 5) -> dict:
             "note": "the slave also computes its task outputs (kinematics, d_et, a_et, d_min) every step"}
 
 
+class TimedController:
+    """A :class:`validation.pipeline.LoopController` that records how long each step of another takes."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.name, self.stack = inner.name, inner.stack
+        self.times: list[float] = []
+
+    def reset(self, n: int, target_position: np.ndarray, target_direction: np.ndarray) -> None:
+        self.inner.reset(n, target_position, target_direction)
+
+    def step(self, idx: np.ndarray, measurement: Any) -> Any:
+        t0 = time.perf_counter()
+        out = self.inner.step(idx, measurement)
+        self.times.append(time.perf_counter() - t0)
+        return out
+
+    def close(self) -> None:
+        self.inner.close()
+
+
 def bench_latency(steps: int = 150) -> dict:
     """Median µs of one closed-loop control step for a single arm (batch 1), per controller:
     estimator + policy + safety filter (the runtime's stack), from the Section 4.4 start."""
-    from plant.params import PAPER_START_MONTECARLO
+    from plant.params import PAPER_STARTS
     from validation.harness import LoopConfig, run_closed_loop
     from validation.pipeline import make_controller
     from validation.plants import NumpyPlant
@@ -114,21 +136,9 @@ def bench_latency(steps: int = 150) -> dict:
     names = ["gjm-dls", "apf-greedy"] + (["policy"] if SHIPPED.is_file() else [])
     out = {}
     for name in names:
-        ctrl = make_controller(name, SHIPPED)
-        plant = NumpyPlant()
-
-        times: list[float] = []
-        step = ctrl.step
-
-        def timed(idx, m, _step=step, _times=times):  # noqa: ANN001, ANN202
-            t0 = time.perf_counter()
-            r = _step(idx, m)
-            _times.append(time.perf_counter() - t0)
-            return r
-
-        ctrl.step = timed  # type: ignore[method-assign]
-        run_closed_loop(ctrl, plant, np.array([[*PAPER_START_MONTECARLO, 0.0]]), config=LoopConfig(max_steps=steps))
-        out[name] = round(1e6 * float(np.median(times)), 1)
+        ctrl = TimedController(make_controller(name, SHIPPED))
+        run_closed_loop(ctrl, NumpyPlant(), np.array([PAPER_STARTS["sec4.4"]]), config=LoopConfig(max_steps=steps))
+        out[name] = round(1e6 * float(np.median(ctrl.times)), 1)
     return out
 
 

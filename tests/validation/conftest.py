@@ -9,8 +9,7 @@ SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "models" / "policy.onnx"
 
 @pytest.fixture(scope="session")
 def shipped_policy() -> Path:
-    if not SHIPPED_POLICY.is_file():
-        pytest.skip(f"the shipped policy {SHIPPED_POLICY} is absent (the training issue ships it)")
+    """models/policy.onnx, part of the repository."""
     return SHIPPED_POLICY
 
 

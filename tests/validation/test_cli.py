@@ -34,15 +34,15 @@ def _check_pngs(folder: Path) -> list[Path]:
 def test_paper_run_report_and_plots(tmp_path: Path) -> None:
     out = tmp_path / "report.json"
     plots = tmp_path / "plots"
-    res = ffsm("validate", "--scenario", "paper", "--runs", "1", "--controller", "gjm-dls", "--json", str(out),
-               "--plots", str(plots))
+    res = ffsm("validate", "--scenario", "paper", "--runs", "1", "--controller", "gjm-dls", "--stack", "runtime",
+               "--json", str(out), "--plots", str(plots))
     assert res.returncode == 0, res.stderr
     assert "paper" in res.stdout and "gjm-dls" in res.stdout and "table3-test1" in res.stdout
     doc = json.loads(out.read_text())
     assert doc["format"] == REPORT_FORMAT and doc["passed"] is True
     (sc,) = doc["scenarios"]
     assert set(SCENARIO_FIELDS) <= set(sc)
-    assert sc["scenario"] == "paper" and sc["runs"] == 1 and sc["successes"] == 1 and sc["success_rate"] == 1.0
+    assert sc["scenario"] == "paper" and sc["stack"] == "runtime" and sc["runs"] == 1 and sc["successes"] == 1 and sc["success_rate"] == 1.0
     (rec,) = sc["records"]
     assert set(RECORD_FIELDS) <= set(rec)
     assert rec["success"] and rec["min_link_distance_m"] > 0.1 and rec["time_to_converge_s"] > 0
@@ -78,6 +78,8 @@ def test_bad_arguments_are_refused() -> None:
     assert res.returncode == 2 and "paper scenario has 4 starts" in res.stderr
     res = ffsm("validate", "--scenario", "montecarlo", "--runs", "2", "--controller", "gjm-dls", "--dropout", "2")
     assert res.returncode == 2 and "dropout_prob" in res.stderr
+    res = ffsm("validate", "--scenario", "paper", "--stack", "standalone")
+    assert res.returncode == 2 and "the standalone stack was removed" in res.stderr
 
 
 def test_paper_scenario_with_the_shipped_policy(shipped_policy: Path, tmp_path: Path) -> None:

@@ -1,24 +1,26 @@
-"""The closed-loop harness: batching, judging, the baselines, the stacks."""
+"""The closed-loop harness: batching, judging, the baselines, the runtime behind them."""
 
 from __future__ import annotations
-
-from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from plant.batch import EnvConfig, sample_starts
-from plant.dynamics import PlantState, kinematics
-from plant.observation import build_observation
-from plant.params import PAPER_START_MONTECARLO, PAPER_START_TEST_1, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+from plant.controllers import DLSConfig, dls_rates
+from plant.dynamics import PlantState, kinematics, step
+from plant.observation import DEFAULT_OBSERVATION_PARAMS, ObservationParams, build_observation, unpack_observation
+from plant.params import CONTROL_DT, PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION, SAFE_DISTANCE
+from plant.potential import potential, task_errors
+from runtime import Controller, Policy, RuntimeConfig
 from validation.baselines import ApfConfig, ApfGreedy, GjmDls, candidate_moves
-from validation.harness import LoopConfig, run_closed_loop
+from validation.harness import LoopConfig, Outcome, run_closed_loop
 from validation.noise import NoiseConfig
-from validation.pipeline import StackController, make_controller
+from validation.pipeline import BaselinePolicy, Measurement, RuntimeLoopController, StepOutput, make_controller
 from validation.plants import NumpyPlant
 
-MC = np.array([[*PAPER_START_MONTECARLO, 0.0]])
-TEST1 = np.array([[*PAPER_START_TEST_1, 0.0]])
+MC = np.array([PAPER_STARTS["sec4.4"]])
+TEST1 = np.array([PAPER_STARTS["table3-test1"]])
+TARGET = np.array(PAPER_TARGET_POSITION), np.array(PAPER_TARGET_DIRECTION)
 
 
 def _strip(rec: dict) -> dict:
@@ -47,13 +49,51 @@ def test_gjm_dls_reaches_the_target_from_the_montecarlo_start() -> None:
     assert tr["d_et"][-1] == pytest.approx(rec["final_d_et_m"])
 
 
-def test_batched_runs_equal_single_runs() -> None:
-    starts = sample_starts(3, np.random.default_rng(5), EnvConfig())
+def _fold(obs: np.ndarray) -> np.ndarray:
+    """Drives joint 5 (the elbow) at 1 rad/s: folds the arm onto itself."""
+    rates = np.zeros((np.atleast_2d(obs).shape[0], 7))
+    rates[:, 3] = 1.0
+    return rates
+
+
+class Unfiltered:
+    """A rate policy applied as it is: no estimator, no safety filter (to show what they prevent)."""
+
+    name = "unfiltered"
+    stack = "none"
+
+    def __init__(self, rate_policy) -> None:
+        self.rate_policy = rate_policy
+
+    def reset(self, n, target_position, target_direction) -> None:
+        pass
+
+    def step(self, idx, measurement) -> StepOutput:
+        rates = self.rate_policy(np.zeros((len(idx), 1)))
+        return StepOutput(rates, np.zeros(len(idx), bool))
+
+    def close(self) -> None:
+        pass
+
+
+def _fold_behind_the_runtime() -> RuntimeLoopController:
+    return RuntimeLoopController(Controller(BaselinePolicy(_fold, "fold", action_limit=1.0),
+                                            RuntimeConfig(control_dt=CONTROL_DT)), "fold")
+
+
+@pytest.mark.parametrize("controller", ["gjm-dls", "fold"])
+def test_batched_runs_equal_single_runs_through_the_runtime(controller: str) -> None:
+    """Each run's records do not depend on the other runs of the batch, also where the runtime's
+    safety filter acts (``fold``: every run meets the barrier, and runs end at different steps)."""
+    make = _fold_behind_the_runtime if controller == "fold" else lambda: make_controller("gjm-dls")
+    starts = sample_starts(4, np.random.default_rng(5), EnvConfig())
     cfg = LoopConfig(max_steps=200)
-    together = run_closed_loop(make_controller("gjm-dls", stack="standalone"), NumpyPlant(), starts, config=cfg)
-    for i in range(3):
-        alone = run_closed_loop(make_controller("gjm-dls", stack="standalone"), NumpyPlant(), starts[i:i + 1],
-                                config=cfg)
+    together = run_closed_loop(make(), NumpyPlant(), starts, config=cfg)
+    if controller == "fold":
+        assert all(r["safety_interventions"] > 0 for r in together.records)
+        assert len({r["steps"] for r in together.records}) > 1
+    for i in range(len(starts)):
+        alone = run_closed_loop(make(), NumpyPlant(), starts[i:i + 1], config=cfg)
         _close(_strip(together.records[i]), _strip(alone.records[0]))
 
 
@@ -67,25 +107,10 @@ def test_timeout_and_collision_are_failures() -> None:
     res = run_closed_loop(make_controller("gjm-dls"), NumpyPlant(), TEST1, config=LoopConfig(max_steps=30))
     assert res.records[0]["outcome"] == "timeout" and not res.records[0]["success"]
 
-    class Fold:
-        """Drives joint 5 (the elbow) to fold the arm onto itself, no safety filter."""
-
-        name = "fold"
-
-        def reset(self, n, target_position, target_direction):
-            pass
-
-        def step(self, idx, measurement):
-            from validation.pipeline import StepOutput
-
-            rates = np.zeros((len(idx), 7))
-            rates[:, 3] = 1.0
-            return StepOutput(rates, np.zeros(len(idx), bool))
-
-    res = run_closed_loop(Fold(), NumpyPlant(), TEST1, config=LoopConfig(max_steps=2000))
+    res = run_closed_loop(Unfiltered(_fold), NumpyPlant(), TEST1, config=LoopConfig(max_steps=2000))
     rec = res.records[0]
     assert rec["outcome"] == "collision" and rec["self_collision"] and not rec["success"]
-    assert rec["min_link_distance_m"] <= 0.1
+    assert rec["min_link_distance_m"] <= SAFE_DISTANCE
 
 
 def test_noise_reaches_the_controller_not_the_judge() -> None:
@@ -103,21 +128,34 @@ def test_dropouts_and_outliers_are_survived() -> None:
     assert all(r["success"] and not r["self_collision"] for r in res.records)
 
 
-def _obs_of(q: np.ndarray) -> np.ndarray:
+def _obs_of(q: np.ndarray, params: ObservationParams = DEFAULT_OBSERVATION_PARAMS) -> np.ndarray:
     n = q.shape[0]
     s = PlantState(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q)
-    obs, _ = build_observation(s, kinematics(s), np.zeros((n, 7)), np.array(PAPER_TARGET_POSITION),
-                               np.array(PAPER_TARGET_DIRECTION))
+    obs, _ = build_observation(s, kinematics(s), np.zeros((n, 7)), *TARGET, params)
     return obs
 
 
-def test_gjm_dls_from_the_observation_equals_dls_rates() -> None:
-    from plant.controllers import DLSConfig, dls_rates
+def _true_potential(state: PlantState) -> np.ndarray:
+    kin = kinematics(state)
+    return potential(*task_errors(kin.ee_position, kin.ee_direction, *TARGET))
 
+
+def test_gjm_dls_commands_dls_rates_at_the_baselines_rate_limit() -> None:
+    """gjm-dls reads the observation's dls_rates; the baseline's observation computes them at its
+    rate limit, as the DLS of the state behind the observation would."""
     q = sample_starts(5, np.random.default_rng(2), EnvConfig())
-    s = PlantState(np.tile([0.0, 0.0, 1.0], (5, 1)), np.tile([1.0, 0, 0, 0], (5, 1)), q)
-    want = dls_rates(kinematics(s), np.array(PAPER_TARGET_POSITION), np.array(PAPER_TARGET_DIRECTION), DLSConfig())
-    np.testing.assert_allclose(GjmDls()(_obs_of(q)), want, atol=1e-12)
+    for limit in (0.15, 0.05):
+        baseline = BaselinePolicy(GjmDls(), "gjm-dls", action_limit=limit)
+        assert baseline.observation_params == ObservationParams(dls=DLSConfig(qdot_max=limit))
+        obs = _obs_of(q, baseline.observation_params)
+        st = unpack_observation(obs).state
+        want = dls_rates(kinematics(st), *TARGET, DLSConfig(qdot_max=limit))
+        got = baseline.infer(obs)
+        np.testing.assert_allclose(got, want, atol=1e-12)
+        assert np.all(np.abs(got) <= limit + 1e-12) and np.any(np.abs(got) > 0.99 * limit)
+    described = baseline.describe()
+    assert described["id"] == "gjm-dls" and described["action_limit"] == 0.05
+    assert ObservationParams.from_json(described["observation_params"]) == baseline.observation_params
 
 
 def test_apf_candidates_and_predictions_agree() -> None:
@@ -125,20 +163,39 @@ def test_apf_candidates_and_predictions_agree() -> None:
     assert moves.shape == (3**7, 7) and not moves[0].any()
     assert len({tuple(m) for m in moves}) == 3**7
     q = sample_starts(6, np.random.default_rng(4), EnvConfig())
+    obs = _obs_of(q)
     lin = ApfGreedy(ApfConfig(prediction="linear"))
     exact = ApfGreedy(ApfConfig(prediction="exact"))
-    a, b = lin(_obs_of(q)), exact(_obs_of(q))
-    assert a.shape == (6, 7) and np.all(np.isin(a, (-0.15, 0.0, 0.15)))
-    # The two scorings choose the same move for the joints that matter (joint 8 never changes U).
-    agree = np.mean(np.all(a[:, :6] == b[:, :6], axis=-1))
-    assert agree >= 0.5
-    # The chosen move improves the true potential.
-    from validation.baselines import unpack_observation
+    parts = unpack_observation(obs)
+    kin = kinematics(parts.state)
+    U_lin = lin.scores(parts.state, kin, parts.target_position, parts.target_direction)
+    U_exact = exact.scores(parts.state, kin, parts.target_position, parts.target_direction)
+    # Both exclude the same candidates and predict U to O(δ²).
+    np.testing.assert_array_equal(np.isfinite(U_lin), np.isfinite(U_exact))
+    feasible = np.isfinite(U_exact)
+    assert np.abs(U_lin - U_exact)[feasible].max() < 5e-3
+    # The move the linear scorer picks is (to O(δ²)) the best move of the exact scorer.
+    rows = np.arange(len(q))
+    assert np.all(U_exact[rows, U_lin.argmax(-1)] >= U_exact.max(-1) - 1e-3)
 
-    st, kin, tp, td = unpack_observation(_obs_of(q))
-    U_now = exact.scores(st, kin, tp, td)[:, 0]
-    U_best = exact.scores(st, kin, tp, td).max(-1)
-    assert np.all(U_best >= U_now)
+
+@pytest.mark.parametrize("prediction", ["linear", "exact"])
+def test_apf_greedy_move_raises_the_true_potential(prediction: str) -> None:
+    """One step of the move each planner chose, on the plant, raises the true U of Eq. (17) by
+    (nearly) what the planner predicted."""
+    q = sample_starts(6, np.random.default_rng(4), EnvConfig())
+    n = len(q)
+    s = PlantState(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q)
+    planner = ApfGreedy(ApfConfig(prediction=prediction))
+    rates = planner(_obs_of(q))
+    assert rates.shape == (n, 7) and np.all(np.isin(rates, (-0.15, 0.0, 0.15))) and np.all(rates.any(-1))
+    parts = unpack_observation(_obs_of(q))
+    U = planner.scores(parts.state, kinematics(parts.state), parts.target_position, parts.target_direction)
+    predicted_gain = U.max(-1) - U[:, 0]  # candidate 0 is no move: the current U
+    after, _ = step(s, rates, CONTROL_DT)
+    true_gain = _true_potential(after) - _true_potential(s)
+    assert np.all(predicted_gain > 0)
+    assert np.all(true_gain >= 0.9 * predicted_gain), (true_gain, predicted_gain)
 
 
 @pytest.mark.slow
@@ -151,21 +208,61 @@ def test_apf_greedy_gets_stuck_in_a_local_minimum() -> None:
     assert rec["final_d_et_m"] > 1.0
 
 
-def test_runtime_and_standalone_stacks_agree_without_interventions() -> None:
-    cfg = LoopConfig(max_steps=300)
-    a = run_closed_loop(make_controller("gjm-dls", stack="runtime"), NumpyPlant(), MC, config=cfg)
-    b = run_closed_loop(make_controller("gjm-dls", stack="standalone"), NumpyPlant(), MC, config=cfg)
-    assert a.records[0]["safety_interventions"] == 0
-    _close(_strip(a.records[0]), _strip(b.records[0]), tol=1e-9)
+def test_the_runtimes_filter_never_lets_a_campaign_collide() -> None:
+    """The command that folds the arm onto itself (it collides unfiltered, see above) behind the
+    runtime's safety filter, with measurement errors: the links never touch, because the filter intervenes."""
+    ctrl = _fold_behind_the_runtime()
+    starts = np.concatenate((TEST1, sample_starts(3, np.random.default_rng(8), EnvConfig())))
+    res = run_closed_loop(ctrl, NumpyPlant(), starts, NoiseConfig(uniform_deg=1.0), seed=2,
+                          config=LoopConfig(max_steps=600))
+    for rec in res.records:
+        assert not rec["self_collision"] and rec["outcome"] != Outcome.COLLISION.value
+        assert rec["min_link_distance_m"] > SAFE_DISTANCE and rec["safety_interventions"] > 0
 
 
-def test_onnx_policy_runs_behind_both_stacks(toy_policy) -> None:
-    cfg = LoopConfig(max_steps=50)
-    for stack in ("runtime", "standalone"):
-        ctrl = make_controller("policy", toy_policy, stack=stack)
-        assert ctrl.stack == stack
-        res = run_closed_loop(ctrl, NumpyPlant(), MC, config=cfg)
-        assert res.records[0]["steps"] == 50 and res.records[0]["outcome"] in ("timeout", "collision")
+def test_onnx_policy_runs_behind_the_runtime(toy_policy) -> None:
+    ctrl = make_controller("policy", toy_policy)
+    assert ctrl.stack == "runtime" and isinstance(ctrl.controller.policy, Policy)
+    assert ctrl.controller.config.control_dt == CONTROL_DT
+    res = run_closed_loop(ctrl, NumpyPlant(), MC, config=LoopConfig(max_steps=50))
+    assert res.records[0]["steps"] == 50 and res.records[0]["outcome"] in ("timeout", "collision")
+
+
+def test_campaign_settings_reach_the_runtime() -> None:
+    cfg = RuntimeConfig(rate_limit=0.05, d_margin=0.03)
+    ctrl = make_controller("gjm-dls", config=cfg, dt=0.02)
+    assert ctrl.controller.config == RuntimeConfig(rate_limit=0.05, d_margin=0.03, control_dt=0.02)
+    assert ctrl.controller.policy.action_limit == 0.05 and ctrl.controller.policy.dt == 0.02
+    res = run_closed_loop(ctrl, NumpyPlant(0.02), MC, config=LoopConfig(dt=0.02, max_steps=20))
+    assert res.records[0]["steps"] == 20
+    with pytest.raises(ValueError, match="control_dt is 0.03 s, the loop runs at dt = 0.02 s"):
+        make_controller("gjm-dls", config=RuntimeConfig(control_dt=0.03), dt=0.02)
+
+
+def test_a_dropped_measurement_never_reaches_the_command() -> None:
+    """Where ``valid`` is False, whatever the joint angles say, the command is the same (the
+    runtime's estimator predicts)."""
+    out = []
+    for garbage in (99.0, -99.0):
+        ctrl = make_controller("gjm-dls")
+        ctrl.reset(1, *TARGET)
+        idx = np.array([0])
+        m = Measurement(np.array([[0.0, 0, 1]]), np.array([[1.0, 0, 0, 0]]), TEST1.copy(), np.array([True]))
+        ctrl.step(idx, m)
+        lost = Measurement(m.base_position, m.base_quaternion_wxyz, np.full((1, 7), garbage), np.array([False]))
+        out.append(ctrl.step(idx, lost).rates)
+        ctrl.close()
+        assert ctrl.session is None
+    np.testing.assert_array_equal(out[0], out[1])
+    assert np.all(np.isfinite(out[0])) and np.any(out[0] != 0)
+
+
+def test_outcome_precedence() -> None:
+    t, f = np.array([True]), np.array([False])
+    assert Outcome.of_step(t, t, t)[0] is Outcome.COLLISION
+    assert Outcome.of_step(f, t, t)[0] is Outcome.STUCK
+    assert Outcome.of_step(f, f, t)[0] is Outcome.SUCCESS
+    assert Outcome.of_step(f, f, f)[0] is None
 
 
 def test_missing_policy_says_what_to_do(tmp_path) -> None:
@@ -178,17 +275,3 @@ def test_bad_starts_raise() -> None:
         run_closed_loop(make_controller("zero"), NumpyPlant(), np.zeros((2, 6)))
     with pytest.raises(ValueError, match="controller"):
         make_controller("nope")
-
-
-def test_standalone_estimator_dead_reckons_over_dropouts() -> None:
-    from validation.pipeline import Measurement
-
-    c = StackController(GjmDls(), "gjm-dls")
-    c.reset(1, PAPER_TARGET_POSITION, PAPER_TARGET_DIRECTION)
-    idx = np.array([0])
-    m = Measurement(np.array([[0.0, 0, 1]]), np.array([[1.0, 0, 0, 0]]), TEST1.copy(), np.array([True]))
-    c.step(idx, m)
-    rates = c.last_rates.copy()
-    lost = replace(m, joint_angles=np.full((1, 7), 99.0), valid=np.array([False]))
-    est = c.estimate_state(idx, lost)
-    np.testing.assert_allclose(est.joint_angles, TEST1 + 0.03 * rates)

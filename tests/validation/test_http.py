@@ -27,10 +27,6 @@ def _free_port() -> int:
 def server(toy_policy: Path):
     import httpx
 
-    try:
-        import service.app  # noqa: F401
-    except ImportError as exc:
-        pytest.skip(f"the service has not landed: {exc}")
     port = _free_port()
     env = {**os.environ, "FFSM_MODEL_PATH": str(toy_policy), "FFSM_LOG_LEVEL": "warning"}
     env.pop("FFSM_API_TOKEN", None)
@@ -67,7 +63,7 @@ def test_http_mode_equals_in_process(server: str, toy_policy: Path) -> None:
 
     common = dict(scenarios=("paper",), controllers=("policy",), model=toy_policy, runs=2,
                   loop=LoopConfig(max_steps=80), noise=NoiseConfig(uniform_deg=5.0, dropout_prob=0.1), seed=4)
-    (local,), _ = run_campaign(CampaignOptions(**common, stack="runtime"))
+    (local,), _ = run_campaign(CampaignOptions(**common))
     (remote,), _ = run_campaign(CampaignOptions(**common, url=server))
     assert local["stack"] == "runtime" and remote["stack"] == "http"
     assert local["runs"] == remote["runs"] == 2

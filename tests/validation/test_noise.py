@@ -43,8 +43,13 @@ def test_reproducible_and_zero() -> None:
     assert cfg.describe().startswith("uniform ±5°")
 
 
-@pytest.mark.parametrize("kwargs", [{"uniform_deg": -1}, {"dropout_prob": 1.5}, {"outlier_prob": -0.1},
-                                    {"gaussian_deg": float("nan")}, {"bias_deg": float("inf")}])
-def test_bad_config_raises(kwargs) -> None:
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"uniform_deg": -1}, "uniform_deg: expected a finite value >= 0, got -1"),
+    ({"dropout_prob": 1.5}, r"dropout_prob: expected a probability in \[0, 1\], got 1.5"),
+    ({"outlier_prob": -0.1}, r"outlier_prob: expected a probability in \[0, 1\], got -0.1"),
+    ({"gaussian_deg": float("nan")}, "gaussian_deg: expected a finite value >= 0, got nan"),
+    ({"bias_deg": float("inf")}, "bias_deg: expected a finite value, got inf"),
+])
+def test_bad_config_raises(kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
         NoiseConfig(**kwargs)
