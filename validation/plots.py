@@ -19,6 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from plant.params import SAFE_DISTANCE
+from plant.potential import DEFAULT_REWARD, DEFAULT_SUCCESS, SuccessCriterion
+
 
 def _plt() -> Any:  # matplotlib.pyplot
     import matplotlib
@@ -33,8 +36,90 @@ def _slug(text: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "-" for c in text)
 
 
+def _distance_angle(plt: Any, traces: list[dict[str, np.ndarray]], labels: list[str], title: str,
+                    success: SuccessCriterion) -> Any:
+    """Figs. 9, 13: d_et and a_et vs time, with the success thresholds."""
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    for tr, lab in zip(traces, labels, strict=False):
+        ax1.plot(tr["time"], tr["d_et"], label=lab)
+        ax2.plot(tr["time"], np.rad2deg(tr["a_et"]), label=lab)
+    ax1.axhline(success.distance, color="k", ls="--", lw=0.8)
+    ax2.axhline(np.rad2deg(success.angle), color="k", ls="--", lw=0.8)
+    ax1.set_ylabel("d_et [m]")
+    ax2.set_ylabel("a_et [deg]")
+    ax2.set_xlabel("time [s]")
+    ax1.set_title(f"Distance and angle to the target — {title}")
+    ax1.legend(fontsize=7)
+    return fig
+
+
+def _min_link_distance(plt: Any, traces: list[dict[str, np.ndarray]], labels: list[str], title: str) -> Any:
+    """Fig. 10: the minimum link distance vs time, with contact and the warning distance of Eq. (21)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for tr, lab in zip(traces, labels, strict=False):
+        ax.plot(tr["time"], tr["d_min"], label=lab)
+    ax.axhline(SAFE_DISTANCE, color="r", ls="--", lw=1.0, label=f"minimum safety distance {SAFE_DISTANCE:g} m")
+    ax.axhline(DEFAULT_REWARD.d_warning, color="orange", ls="--", lw=1.0,
+               label=f"safety threshold {DEFAULT_REWARD.d_warning:g} m")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("minimum link distance [m]")
+    ax.set_title(f"Minimum distance between links — {title}", fontsize=9)
+    ax.legend(fontsize=7)
+    return fig
+
+
+def _base(plt: Any, tr: dict[str, np.ndarray], label: str, title: str) -> Any:
+    """Fig. 11: base position and attitude (roll, pitch, yaw) of one run vs time."""
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    for k, axis in enumerate("xyz"):
+        ax1.plot(tr["time"], tr["base_position"][:, k], label=f"r0_{axis}")
+    for k, axis in enumerate(("roll", "pitch", "yaw")):
+        ax2.plot(tr["time"], tr["base_rpy_deg"][:, k], label=axis)
+    ax1.set_ylabel("base position [m]")
+    ax2.set_ylabel("base attitude [deg]")
+    ax2.set_xlabel("time [s]")
+    ax1.set_title(f"Base position and attitude — {label}, {title}", fontsize=9)
+    ax1.legend(fontsize=7)
+    ax2.legend(fontsize=7)
+    return fig
+
+
+def _joints(plt: Any, tr: dict[str, np.ndarray], label: str, title: str) -> Any:
+    """Fig. 12: joint angles 2..8 of one run vs time."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for j in range(tr["joint_angles"].shape[1]):
+        ax.plot(tr["time"], np.rad2deg(tr["joint_angles"][:, j]), label=f"joint {j + 2}")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("joint angle [deg]")
+    ax.set_title(f"Joint angles — {label}, {title}", fontsize=9)
+    ax.legend(fontsize=7, ncol=4)
+    return fig
+
+
+def _dispersion(plt: Any, records: list[dict[str, Any]], title: str, success: SuccessCriterion) -> Any:
+    """Fig. 14: terminal d_et vs a_et of every run, with the target zone."""
+    d = np.array([r["final_d_et_m"] for r in records])
+    a = np.array([r["final_a_et_deg"] for r in records])
+    ok = np.array([r["success"] for r in records])
+    d_max, a_max = success.distance, float(np.rad2deg(success.angle))
+    fig, ax = plt.subplots(figsize=(6, 5))
+    ax.add_patch(plt.Rectangle((0, 0), d_max, a_max, color="tab:blue", alpha=0.15, label="target zone"))
+    ax.plot([d_max, d_max, 0.0], [0.0, a_max, a_max], color="tab:blue", lw=1.2)
+    ax.scatter(d[ok], a[ok], s=6, color="tab:green", label=f"success ({ok.sum()})")
+    if np.any(~ok):
+        ax.scatter(d[~ok], a[~ok], s=10, color="tab:red", marker="x", label=f"failure ({(~ok).sum()})")
+    ax.set_xlabel("terminal d_et [m]")
+    ax.set_ylabel("terminal a_et [deg]")
+    if np.all(ok):
+        ax.set_xlim(0, 1.2 * d_max)
+        ax.set_ylim(0, 1.2 * a_max)
+    ax.set_title(f"Terminal distance–angle dispersion — {title}", fontsize=9)
+    ax.legend(fontsize=7)
+    return fig
+
+
 def write_plots(summary: dict[str, Any], traces: list[dict[str, np.ndarray]], out_dir: str | Path,
-                per_run_limit: int = 4) -> list[Path]:
+                per_run_limit: int = 4, success: SuccessCriterion = DEFAULT_SUCCESS) -> list[Path]:
     """Write the plots of one scenario summary (see the module docstring); returns the paths."""
     plt = _plt()
     out = Path(out_dir)
@@ -42,80 +127,19 @@ def write_plots(summary: dict[str, Any], traces: list[dict[str, np.ndarray]], ou
     stem = f"{_slug(summary['scenario'])}_{_slug(summary['controller'])}"
     labels = [r["label"] for r in summary["records"]]
     title = f"{summary['scenario']} — {summary['controller']} ({summary['plant']} plant)"
-    paths: list[Path] = []
-
-    def save(fig: Any, name: str) -> None:
-        p = out / f"{name}.png"
-        fig.tight_layout()
-        fig.savefig(p, dpi=90)
-        plt.close(fig)
-        paths.append(p)
-
+    figures: list[tuple[Any, str]] = []
     if traces:
-        fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-        for tr, lab in zip(traces, labels, strict=False):
-            ax1.plot(tr["time"], tr["d_et"], label=lab)
-            ax2.plot(tr["time"], np.rad2deg(tr["a_et"]), label=lab)
-        ax1.axhline(0.05, color="k", ls="--", lw=0.8)
-        ax2.axhline(1.0, color="k", ls="--", lw=0.8)
-        ax1.set_ylabel("d_et [m]")
-        ax2.set_ylabel("a_et [deg]")
-        ax2.set_xlabel("time [s]")
-        ax1.set_title(f"Distance and angle to the target — {title}")
-        ax1.legend(fontsize=7)
-        save(fig, f"{stem}_distance_angle")
-
-        fig, ax = plt.subplots(figsize=(7, 4))
-        for tr, lab in zip(traces, labels, strict=False):
-            ax.plot(tr["time"], tr["d_min"], label=lab)
-        ax.axhline(0.1, color="r", ls="--", lw=1.0, label="minimum safety distance 0.1 m")
-        ax.axhline(0.2, color="orange", ls="--", lw=1.0, label="safety threshold 0.2 m")
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("minimum link distance [m]")
-        ax.set_title(f"Minimum distance between links — {title}", fontsize=9)
-        ax.legend(fontsize=7)
-        save(fig, f"{stem}_min_link_distance")
-
+        figures.append((_distance_angle(plt, traces, labels, title, success), "distance_angle"))
+        figures.append((_min_link_distance(plt, traces, labels, title), "min_link_distance"))
         for tr, lab in list(zip(traces, labels, strict=False))[:per_run_limit]:
-            fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-            for k, axis in enumerate("xyz"):
-                ax1.plot(tr["time"], tr["base_position"][:, k], label=f"r0_{axis}")
-            for k, axis in enumerate(("roll", "pitch", "yaw")):
-                ax2.plot(tr["time"], tr["base_rpy_deg"][:, k], label=axis)
-            ax1.set_ylabel("base position [m]")
-            ax2.set_ylabel("base attitude [deg]")
-            ax2.set_xlabel("time [s]")
-            ax1.set_title(f"Base position and attitude — {lab}, {title}", fontsize=9)
-            ax1.legend(fontsize=7)
-            ax2.legend(fontsize=7)
-            save(fig, f"{stem}_{_slug(lab)}_base")
-
-            fig, ax = plt.subplots(figsize=(7, 4))
-            for j in range(tr["joint_angles"].shape[1]):
-                ax.plot(tr["time"], np.rad2deg(tr["joint_angles"][:, j]), label=f"joint {j + 2}")
-            ax.set_xlabel("time [s]")
-            ax.set_ylabel("joint angle [deg]")
-            ax.set_title(f"Joint angles — {lab}, {title}", fontsize=9)
-            ax.legend(fontsize=7, ncol=4)
-            save(fig, f"{stem}_{_slug(lab)}_joints")
-
-    recs = summary["records"]
-    if len(recs) > 1:
-        d = np.array([r["final_d_et_m"] for r in recs])
-        a = np.array([r["final_a_et_deg"] for r in recs])
-        ok = np.array([r["success"] for r in recs])
-        fig, ax = plt.subplots(figsize=(6, 5))
-        ax.add_patch(plt.Rectangle((0, 0), 0.05, 1.0, color="tab:blue", alpha=0.15, label="target zone"))
-        ax.plot([0.05, 0.05, 0.0], [0.0, 1.0, 1.0], color="tab:blue", lw=1.2)
-        ax.scatter(d[ok], a[ok], s=6, color="tab:green", label=f"success ({ok.sum()})")
-        if np.any(~ok):
-            ax.scatter(d[~ok], a[~ok], s=10, color="tab:red", marker="x", label=f"failure ({(~ok).sum()})")
-        ax.set_xlabel("terminal d_et [m]")
-        ax.set_ylabel("terminal a_et [deg]")
-        if np.all(ok):
-            ax.set_xlim(0, 0.06)
-            ax.set_ylim(0, 1.2)
-        ax.set_title(f"Terminal distance–angle dispersion — {title}", fontsize=9)
-        ax.legend(fontsize=7)
-        save(fig, f"{stem}_dispersion")
+            figures.append((_base(plt, tr, lab, title), f"{_slug(lab)}_base"))
+            figures.append((_joints(plt, tr, lab, title), f"{_slug(lab)}_joints"))
+    if len(summary["records"]) > 1:
+        figures.append((_dispersion(plt, summary["records"], title, success), "dispersion"))
+    paths = []
+    for fig, name in figures:
+        paths.append(out / f"{stem}_{name}.png")
+        fig.tight_layout()
+        fig.savefig(paths[-1], dpi=90)
+        plt.close(fig)
     return paths
