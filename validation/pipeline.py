@@ -21,6 +21,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from plant import model_format as mf
 from plant.controllers import DLSConfig
 from plant.dynamics import PlantState
 from plant.observation import ObservationParams
@@ -132,8 +133,10 @@ class BaselinePolicy:
         return self.rate_policy(np.atleast_2d(observation))
 
     def describe(self) -> dict[str, Any]:
-        """What a client may see of it (the keys of :meth:`runtime.Policy.describe` that apply)."""
+        """What a client may see of it (``GET /v1/model``): the keys of :meth:`runtime.Policy.describe`
+        that apply; the format version and layout are those of the observation it reads."""
         return {"id": self.model_id, "version": self.version, "kind": "baseline", "path": None,
+                "format_version": mf.FORMAT_VERSION, "observation_layout": [list(r) for r in mf.OBSERVATION_LAYOUT],
                 "action_limit": self.action_limit, "dt": self.dt, "target_domain": self.target_domain.to_json(),
                 "observation_params": self.observation_params.to_json()}
 

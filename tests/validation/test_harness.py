@@ -8,6 +8,7 @@ import pytest
 from plant.batch import EnvConfig, sample_starts
 from plant.controllers import DLSConfig, dls_rates
 from plant.dynamics import PlantState, kinematics, step
+from plant.model_format import FORMAT_VERSION, OBSERVATION_LAYOUT
 from plant.observation import DEFAULT_OBSERVATION_PARAMS, ObservationParams, build_observation, unpack_observation
 from plant.params import CONTROL_DT, PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION, SAFE_DISTANCE
 from plant.potential import potential, task_errors
@@ -154,7 +155,9 @@ def test_gjm_dls_commands_dls_rates_at_the_baselines_rate_limit() -> None:
         np.testing.assert_allclose(got, want, atol=1e-12)
         assert np.all(np.abs(got) <= limit + 1e-12) and np.any(np.abs(got) > 0.99 * limit)
     described = baseline.describe()
-    assert described["id"] == "gjm-dls" and described["action_limit"] == 0.05
+    assert described["id"] == "gjm-dls" and described["action_limit"] == 0.05 and described["dt"] == CONTROL_DT
+    assert described["format_version"] == FORMAT_VERSION
+    assert [tuple(r) for r in described["observation_layout"]] == list(OBSERVATION_LAYOUT)
     assert ObservationParams.from_json(described["observation_params"]) == baseline.observation_params
 
 
