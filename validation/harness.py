@@ -228,7 +228,7 @@ class RunTracker:
         """Append the current values of ``runs`` (their states: rows ``rows`` of ``state``)."""
         rpy = quat_to_rpy_deg(state.base_quaternion_wxyz[rows])
         e = self.errors
-        for j, i, r in zip(range(len(runs)), runs, rows, strict=True):
+        for j, (i, r) in enumerate(zip(runs, rows, strict=True)):
             self._traces[i].append(time=self.steps[i] * self.config.dt, d_et=e.d_et[i], a_et=e.a_et[i],
                                    d_min=e.d_min[i], base_position=state.base_position[r].copy(),
                                    base_rpy_deg=rpy[j], joint_angles=state.joint_angles[r].copy())

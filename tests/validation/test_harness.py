@@ -10,7 +10,14 @@ from plant.controllers import DLSConfig, dls_rates
 from plant.dynamics import PlantState, kinematics, step
 from plant.model_format import FORMAT_VERSION, OBSERVATION_LAYOUT
 from plant.observation import DEFAULT_OBSERVATION_PARAMS, ObservationParams, build_observation, unpack_observation
-from plant.params import CONTROL_DT, PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION, SAFE_DISTANCE
+from plant.params import (
+    CONTROL_DT,
+    JOINT_RATE_LIMIT,
+    PAPER_STARTS,
+    PAPER_TARGET_DIRECTION,
+    PAPER_TARGET_POSITION,
+    SAFE_DISTANCE,
+)
 from plant.potential import potential, task_errors
 from runtime import Controller, Policy, RuntimeConfig
 from validation.baselines import ApfConfig, ApfGreedy, GjmDls, candidate_moves
@@ -42,8 +49,8 @@ def test_gjm_dls_reaches_the_target_from_the_montecarlo_start() -> None:
     rec = res.records[0]
     assert rec["success"] and rec["outcome"] == "success"
     assert rec["final_d_et_m"] < 0.05 and rec["final_a_et_deg"] < 1.0
-    assert rec["min_link_distance_m"] > 0.1
-    assert rec["time_to_converge_s"] == pytest.approx(rec["steps"] * 0.03)
+    assert rec["min_link_distance_m"] > SAFE_DISTANCE
+    assert rec["time_to_converge_s"] == pytest.approx(rec["steps"] * CONTROL_DT)
     assert 0 < rec["base_attitude_change_deg"] < 30 and 0 < rec["base_position_change_m"] < 0.2
     tr = res.traces[0]
     assert tr["time"].shape == (rec["steps"] + 1,) and tr["joint_angles"].shape == (rec["steps"] + 1, 7)
@@ -191,7 +198,7 @@ def test_apf_greedy_move_raises_the_true_potential(prediction: str) -> None:
     s = PlantState(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q)
     planner = ApfGreedy(ApfConfig(prediction=prediction))
     rates = planner(_obs_of(q))
-    assert rates.shape == (n, 7) and np.all(np.isin(rates, (-0.15, 0.0, 0.15))) and np.all(rates.any(-1))
+    assert rates.shape == (n, 7) and np.all(np.isin(rates, (-JOINT_RATE_LIMIT, 0.0, JOINT_RATE_LIMIT))) and np.all(rates.any(-1))
     parts = unpack_observation(_obs_of(q))
     U = planner.scores(parts.state, kinematics(parts.state), parts.target_position, parts.target_direction)
     predicted_gain = U.max(-1) - U[:, 0]  # candidate 0 is no move: the current U
