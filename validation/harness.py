@@ -197,9 +197,12 @@ class RunTracker:
         self.interventions = np.zeros(n, dtype=np.int64)
         self.zero_run = np.zeros(n, dtype=np.int64)
         """Consecutive steps with an exactly zero command."""
+        at_target = self.config.success.met(self.errors.d_et, self.errors.a_et)
         self.outcome = np.full(n, None, dtype=object)
-        self.outcome[self.config.success.met(self.errors.d_et, self.errors.a_et)] = Outcome.SUCCESS
-        self.active = self.outcome == None  # noqa: E711 (elementwise)
+        """Per run: the :class:`Outcome` so far, ``None`` while nothing has happened."""
+        self.outcome[at_target] = Outcome.SUCCESS
+        self.active = ~at_target
+        """Per run: still going."""
         self._traces = [_Trace() for _ in range(min(n, self.config.trace_runs))]
         self._trace(np.arange(len(self._traces)), self.start, np.arange(len(self._traces)))
 
@@ -217,8 +220,8 @@ class RunTracker:
         success = cfg.success.met(errors.d_et, errors.a_et)
         collision = errors.d_min <= cfg.d_collision
         stuck = (self.zero_run[idx] >= cfg.stuck_steps) & ~success
-        event = Outcome.of_step(collision, stuck, success)
-        self.outcome[idx] = np.where(event == None, self.outcome[idx], event)  # noqa: E711 (elementwise)
+        happened = collision | stuck | success
+        self.outcome[idx[happened]] = Outcome.of_step(collision, stuck, success)[happened]
         done = success | stuck | (collision & cfg.stop_on_collision)
         self.active[idx[done]] = False
         traced = np.flatnonzero(idx < len(self._traces))
