@@ -16,7 +16,9 @@ RUN groupadd --system --gid 10001 ffsm \
     && useradd --system --uid 10001 --gid ffsm --no-create-home --shell /usr/sbin/nologin ffsm
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
-COPY plant/ plant/
+# Only the plant modules the runtime imports (not the env, the FMU or the URDF writer).
+COPY plant/__init__.py plant/params.py plant/kinematics.py plant/dynamics.py plant/collision.py \
+     plant/potential.py plant/controllers.py plant/observation.py plant/model_format.py plant/barrier.py plant/
 COPY runtime/ runtime/
 COPY service/ service/
 COPY models/policy.onnx models/policy.onnx

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from plant.params import JOINT_RATE_LIMIT
+
 
 def _urdf(args: argparse.Namespace) -> int:
     from plant.urdf import write_urdf
@@ -22,7 +24,7 @@ def _fmu_build(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("urdf", help="write the robot as URDF (base, 8 links, masses, inertias, joints)")
     p.add_argument("--out", default="robot.urdf", help="output file (default %(default)s)")
-    p.add_argument("--qdot-max", type=float, default=0.15, help="joint velocity limit written, rad/s")
+    p.add_argument("--qdot-max", type=float, default=JOINT_RATE_LIMIT, help="joint velocity limit written, rad/s")
     p.set_defaults(func=_urdf)
 
     f = sub.add_parser("fmu", help="the plant as an FMI 2.0 co-simulation FMU")

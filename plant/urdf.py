@@ -25,7 +25,7 @@ import math
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement, indent, tostring
 
-from plant.params import DEFAULT_PARAMS, N_JOINTS, N_LINKS, RobotParams
+from plant.params import DEFAULT_PARAMS, JOINT_RATE_LIMIT, N_JOINTS, N_LINKS, RobotParams
 
 ROBOT_NAME = "ffsm_space_manipulator"
 JOINT_NAMES = tuple(f"joint{j}" for j in range(2, 2 + N_JOINTS))
@@ -56,7 +56,7 @@ def _geometry(link: Element, kind: str, origin_xyz: tuple[float, float, float], 
         SubElement(SubElement(el, "geometry"), kind, attrib=dict(shape))
 
 
-def urdf_string(params: RobotParams = DEFAULT_PARAMS, qdot_max: float = 0.15, effort: float = 100.0) -> str:
+def urdf_string(params: RobotParams = DEFAULT_PARAMS, qdot_max: float = JOINT_RATE_LIMIT, effort: float = 100.0) -> str:
     """The URDF document of the robot (see the module docstring)."""
     robot = Element("robot", name=ROBOT_NAME)
     d = params.link_direction_ref
@@ -97,7 +97,7 @@ def urdf_string(params: RobotParams = DEFAULT_PARAMS, qdot_max: float = 0.15, ef
     return header + tostring(robot, encoding="unicode") + "\n"
 
 
-def write_urdf(path: str | Path, params: RobotParams = DEFAULT_PARAMS, qdot_max: float = 0.15) -> Path:
+def write_urdf(path: str | Path, params: RobotParams = DEFAULT_PARAMS, qdot_max: float = JOINT_RATE_LIMIT) -> Path:
     """Write the URDF to ``path``; returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

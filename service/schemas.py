@@ -100,7 +100,10 @@ class StepRequest(_Strict):
 class SafetyOut(BaseModel):
     active: list[str] = Field(description="Constraints that acted: rate_limit, joint_limit, self_collision, "
                                           "backoff, stop, non_finite.")
-    intervened: bool
+    intervened: bool = Field(description="The command sent differs from the proposal in any way, the rate clip included.")
+    intervened_beyond_rate_clip: bool = Field(
+        description="The safety filter intervened: joint limit, self-collision barrier, back-off, stop or non-finite "
+                    "proposal (the plain rate clip does not count).")
     stopped: bool
     non_finite_proposal: bool
     d_min: float = Field(description="Minimum link distance now (Eq. 20), m.")

@@ -7,6 +7,7 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from plant.dynamics import PlantState
+from plant.params import N_JOINTS
 from runtime import Controller
 from service import schemas
 from service.deps import MetricsDep, StateDep
@@ -24,7 +25,7 @@ NEUTRAL_STATE = PlantState(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0
 def self_test(controller: Controller) -> None:
     """One command for the default target at a neutral state must come back finite."""
     result = controller.act(NEUTRAL_STATE)
-    if result.joint_rates.shape != (7,) or not np.all(np.isfinite(result.joint_rates)):
+    if result.joint_rates.shape != (N_JOINTS,) or not np.all(np.isfinite(result.joint_rates)):
         raise RuntimeError("self-test: the controller returned no finite command")
 
 

@@ -277,6 +277,11 @@ def test_unsafe_state_is_reported_and_never_worsened(client) -> None:
     assert s["d_min_predicted"] >= s["d_min"]
     assert s["predicted_exact"] is True
     assert "self_collision" in s["active"] or "stop" in s["active"] or s["d_min_predicted"] > s["d_min"]
+    # The one definition of "the filter intervened": anything beyond the plain rate clip.
+    beyond = set(s["active"]) - {"rate_limit"}
+    assert s["intervened_beyond_rate_clip"] is bool(beyond) and s["intervened"] is bool(s["active"])
+    assert "intervened_beyond_rate_clip" in client.get("/openapi.json").json()["components"]["schemas"]["SafetyOut"][
+        "properties"]
 
 
 def test_default_model_path_is_the_shipped_model(monkeypatch) -> None:

@@ -97,7 +97,7 @@ def _pip_install_args() -> tuple[str, Path]:
 
 
 @pytest.mark.slow
-def test_image_content_in_a_clean_virtualenv(tmp_path: Path, model_path: Path) -> None:
+def test_image_content_in_a_clean_virtualenv(tmp_path: Path) -> None:
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     py = venv / "bin" / "python"
@@ -118,17 +118,16 @@ def test_image_content_in_a_clean_virtualenv(tmp_path: Path, model_path: Path) -
     app.mkdir(parents=True)
     for word, rest in stage:
         if word == "COPY" and "--from" not in rest:
-            src, dest = rest.split()
-            target = app / dest
-            if src == "models/policy.onnx" and not (ROOT / src).exists():
-                src_path = model_path  # the shipped model does not exist yet: a test model in its place
-            else:
+            *sources, dest = rest.split()
+            assert len(sources) == 1 or dest.endswith("/"), rest  # Docker's rule for several sources
+            for src in sources:
                 src_path = ROOT / src
-            if src_path.is_dir():
-                shutil.copytree(src_path, target, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
-            else:
-                target.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy(src_path, target)
+                target = app / dest / Path(src).name if len(sources) > 1 else app / dest
+                if src_path.is_dir():
+                    shutil.copytree(src_path, target, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+                else:
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy(src_path, target)
     image_env = _env_of(stage)
     env = {"PATH": f"{venv / 'bin'}:/usr/bin:/bin", "HOME": str(tmp_path)}
     for key, value in image_env.items():
@@ -162,6 +161,16 @@ def test_image_content_in_a_clean_virtualenv(tmp_path: Path, model_path: Path) -
                                 "print([m for m in ('torch', 'gymnasium', 'training') if m in sys.modules])"],
                                cwd=app, env=env, capture_output=True, text=True, timeout=60)
         assert probe.stdout.strip() == "[]", probe.stdout + probe.stderr
+        # Every module in the image imports where gymnasium, pythonfmu and torch are not installed,
+        # and none of them pulls those in: the image holds only what the service imports.
+        modules = sorted(".".join(p.relative_to(app).with_suffix("").parts).removesuffix(".__init__")
+                         for p in app.rglob("*.py") if p.name != "__main__.py")
+        assert "plant.env" not in modules and "plant.fmu_slave" not in modules and "service.app" in modules
+        every = subprocess.run([str(py), "-c", "import importlib, sys; mods = sys.argv[1:]; "
+                                "[importlib.import_module(m) for m in mods]; "
+                                "print([m for m in ('torch', 'gymnasium', 'pythonfmu', 'training') if m in sys.modules])",
+                                *modules], cwd=app, env=env, capture_output=True, text=True, timeout=120)
+        assert every.returncode == 0 and every.stdout.strip() == "[]", every.stdout + every.stderr
     finally:
         proc.terminate()
         proc.wait(20)

@@ -249,6 +249,20 @@ def test_campaign_settings_reach_the_runtime() -> None:
         make_controller("gjm-dls", config=RuntimeConfig(control_dt=0.03), dt=0.02)
 
 
+def test_a_slower_baseline_proposes_within_its_own_limit_through_the_runtime() -> None:
+    """The campaign's rate limit reaches the baseline's observation: gjm-dls proposes at most
+    0.05 rad/s (its dls_rates feature is built at 0.05), so the rate box never has to clip it."""
+    ctrl = make_controller("gjm-dls", config=RuntimeConfig(rate_limit=0.05))
+    ctrl.reset(1, np.asarray(TARGET[0], float)[None], np.asarray(TARGET[1], float)[None])
+    q = MC[0]
+    m = Measurement(np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0, 0.0]]), q[None], np.array([True]))
+    ctrl.step(np.arange(1), m)
+    res = ctrl.session.step(joint_angles=q[None], base_quaternion_wxyz=m.base_quaternion_wxyz,
+                            base_position=m.base_position)
+    assert 0.049 < np.abs(res.proposed).max() <= 0.05 + 1e-12
+    assert not res.safety.rate_limited.any()
+
+
 def test_a_dropped_measurement_never_reaches_the_command() -> None:
     """Where ``valid`` is False, whatever the joint angles say, the command is the same (the
     runtime's estimator predicts)."""
