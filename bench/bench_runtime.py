@@ -11,8 +11,11 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from plant.params import N_JOINTS
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "models" / "policy.onnx"
@@ -64,40 +67,32 @@ def _timeit(fn, repeat: int, warmup: int = 20) -> dict[str, float]:
             "mean_us": round(float(t.mean()), 1), "min_us": round(float(t.min()), 1), "n": repeat}
 
 
-def main(repeat: int = 2000) -> dict:
+def _ort_floor(path: Path, policy: Any, obs: np.ndarray, repeat: int) -> dict[str, Any]:
+    """onnxruntime's own floor (a bare session, plain run and IO binding) against ``Policy.infer``."""
     import onnxruntime as ort
 
-    from plant.dynamics import PlantState
-    from plant.kinematics import arm_kinematics_B
-    from plant.params import PAPER_BASE_POSITION, PAPER_STARTS
-    from runtime import Controller, Policy, SafetyFilter, StateEstimator
-
-    tmp = tempfile.TemporaryDirectory()
-    path = SHIPPED if SHIPPED.exists() else _mlp_2x200(Path(tmp.name) / "mlp.onnx")
-    policy = Policy(path)
-    q = np.array(PAPER_STARTS["table3-test1"])
-    state = PlantState(np.array(PAPER_BASE_POSITION, float), np.array([1.0, 0, 0, 0]), q)
-    ctl = Controller(policy)
-    obs = ctl.act(state).observation[None].astype(np.float32)
-    rng = np.random.default_rng(0)
-    out: dict = {"model": "models/policy.onnx" if path == SHIPPED else "2x200 MLP (stand-in)",
-                 "onnxruntime": ort.__version__, "numpy": np.__version__}
-
-    # onnxruntime floor: a bare session, plain run and IO binding.
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
     sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    out["ort_run_floor"] = _timeit(lambda: sess.run(["joint_rates"], {"observation": obs}), repeat)
     binding = sess.io_binding()
     binding.bind_cpu_input("observation", obs)
     binding.bind_output("joint_rates")
-    out["ort_iobinding_floor"] = _timeit(lambda: sess.run_with_iobinding(binding), repeat)
-    out["policy_infer"] = _timeit(lambda: policy.infer(obs), repeat)
+    return {"ort_run_floor": _timeit(lambda: sess.run(["joint_rates"], {"observation": obs}), repeat),
+            "ort_iobinding_floor": _timeit(lambda: sess.run_with_iobinding(binding), repeat),
+            "policy_infer": _timeit(lambda: policy.infer(obs), repeat)}
 
+
+def _estimator_and_filter(policy: Any, state: Any, q: np.ndarray, rng: np.random.Generator,
+                          repeat: int) -> dict[str, Any]:
+    """The estimator's update, and the safety filter free and with its barrier active."""
+    from plant.kinematics import arm_kinematics_B
+    from runtime import SafetyFilter, StateEstimator
+
+    out: dict[str, Any] = {}
     est = StateEstimator(state, policy.dt)
-    u = np.full((1, 7), 0.01)
-    out["estimator_update"] = _timeit(lambda: est.update(u, q + rng.uniform(-0.087, 0.087, 7)), repeat)
+    u = np.full((1, N_JOINTS), 0.01)
+    out["estimator_update"] = _timeit(lambda: est.update(u, q + rng.uniform(-0.087, 0.087, N_JOINTS)), repeat)
     filt = SafetyFilter(policy.action_limit, policy.dt)
     arm = arm_kinematics_B(q[None])
     out["safety_filter_free"] = _timeit(lambda: filt(u, q[None], arm), repeat)
@@ -109,30 +104,65 @@ def main(repeat: int = 2000) -> dict:
     arm_close = arm_kinematics_B(q_close)
     out["safety_filter_active"] = _timeit(lambda: filt(u_close, q_close, arm_close), repeat // 2)
     out["safety_filter_active"]["constraint"] = filt(u_close, q_close, arm_close)[1].row()["active"]
-    # The parts of one stateless step at batch 1 (plant code the runtime calls).
-    from plant.dynamics import kinematics
+    return out
+
+
+def _plant_parts(policy: Any, state: Any, q: np.ndarray, repeat: int) -> dict[str, Any]:
+    """The plant code one stateless step at batch 1 calls: kinematics and the observation."""
+    from plant.dynamics import PlantState, kinematics
+    from plant.kinematics import arm_kinematics_B
     from plant.observation import build_observation
 
     st1 = PlantState(state.base_position[None], state.base_quaternion_wxyz[None], q[None])
     arm1 = arm_kinematics_B(q[None])
     kin1 = kinematics(st1, arm=arm1)
     tp, td = policy.target_domain.default_target
-    out["plant_arm_kinematics_with_jacobians"] = _timeit(lambda: arm_kinematics_B(q[None]), repeat)
-    out["plant_kinematics_in_I"] = _timeit(lambda: kinematics(st1, arm=arm1), repeat)
-    out["plant_build_observation"] = _timeit(
-        lambda: build_observation(st1, kin1, u, tp[None], td[None], policy.observation_params), repeat)
-    out["controller_act_stateless"] = _timeit(lambda: ctl.act(state), repeat)
+    u = np.full((1, N_JOINTS), 0.01)
+    return {"plant_arm_kinematics_with_jacobians": _timeit(lambda: arm_kinematics_B(q[None]), repeat),
+            "plant_kinematics_in_I": _timeit(lambda: kinematics(st1, arm=arm1), repeat),
+            "plant_build_observation": _timeit(
+                lambda: build_observation(st1, kin1, u, tp[None], td[None], policy.observation_params), repeat)}
+
+
+def _controller_steps(ctl: Any, state: Any, q: np.ndarray, rng: np.random.Generator, repeat: int) -> dict[str, Any]:
+    """Whole control steps: stateless, a session at batch 1, and a session of 1000 runs."""
+    from plant.dynamics import PlantState
+
+    out: dict[str, Any] = {"controller_act_stateless": _timeit(lambda: ctl.act(state), repeat)}
     session = ctl.session(state)
-    out["session_step"] = _timeit(lambda: session.step(joint_angles=q + rng.uniform(-0.087, 0.087, 7),
+    out["session_step"] = _timeit(lambda: session.step(joint_angles=q + rng.uniform(-0.087, 0.087, N_JOINTS),
                                                        base_quaternion_wxyz=state.base_quaternion_wxyz), repeat)
-    # Batched: 1000 Monte Carlo runs per call.
     n = 1000
     batch = PlantState(np.tile(state.base_position, (n, 1)), np.tile(state.base_quaternion_wxyz, (n, 1)),
                        np.tile(q, (n, 1)))
     bs = ctl.session(batch)
     qn = np.tile(q, (n, 1))
-    r = _timeit(lambda: bs.step(joint_angles=qn + rng.uniform(-0.087, 0.087, (n, 7))), 30, warmup=3)
+    r = _timeit(lambda: bs.step(joint_angles=qn + rng.uniform(-0.087, 0.087, (n, N_JOINTS))), 30, warmup=3)
     out["session_step_batch1000"] = r | {"per_run_us": round(r["p50_us"] / n, 2)}
+    return out
+
+
+def main(repeat: int = 2000) -> dict:
+    import onnxruntime as ort
+
+    from plant.dynamics import PlantState
+    from plant.params import PAPER_BASE_POSITION, PAPER_STARTS
+    from runtime import Controller, Policy
+
+    tmp = tempfile.TemporaryDirectory()
+    path = SHIPPED if SHIPPED.exists() else _mlp_2x200(Path(tmp.name) / "mlp.onnx")
+    policy = Policy(path)
+    q = np.array(PAPER_STARTS["table3-test1"])
+    state = PlantState(np.array(PAPER_BASE_POSITION, float), np.array([1.0, 0, 0, 0]), q)
+    ctl = Controller(policy)
+    obs = ctl.act(state).observation[None].astype(np.float32)
+    rng = np.random.default_rng(0)
+    out: dict = {"model": "models/policy.onnx" if path == SHIPPED else "2x200 MLP (stand-in)",
+                 "onnxruntime": ort.__version__, "numpy": np.__version__}
+    out |= _ort_floor(path, policy, obs, repeat)
+    out |= _estimator_and_filter(policy, state, q, rng, repeat)
+    out |= _plant_parts(policy, state, q, repeat)
+    out |= _controller_steps(ctl, state, q, rng, repeat)
     out["aim"] = "whole step <= 100 us p50, <= 300 us p99"
     tmp.cleanup()
     print(json.dumps(out))

@@ -152,8 +152,6 @@ def test_export_is_one_file_with_metadata(tmp_path):
 
 
 def test_shipped_model_matches_the_env_layout():
-    if not SHIPPED.exists():
-        pytest.skip("models/policy.onnx is not there")
     meta = {p.key: p.value for p in onnx.load(str(SHIPPED)).metadata_props}
     assert json.loads(meta[mf.KEY_OBSERVATION_LAYOUT]) == [list(r) for r in OBSERVATION_LAYOUT]
     assert float(meta[mf.KEY_ACTION_LIMIT]) == 0.15 and float(meta[mf.KEY_DT]) == 0.03
