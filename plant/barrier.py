@@ -27,6 +27,11 @@ unchanged); only the other rows iterate, and each row stops on its own, so that 
 not depend on the other rows of the batch.
 
 Shapes: ``N`` runs first; rates ``(N, 7)``, the 9 pairs of :data:`plant.params.LINK_PAIRS`.
+
+Production path: :meth:`CollisionBarrier.project_onto` runs the compiled kernel
+:func:`plant.kernels.project_onto` (row by row, the same Dykstra iterations);
+:meth:`CollisionBarrier.project_onto_reference` and :func:`dykstra` are the NumPy reference the
+tests hold it to.
 """
 
 from __future__ import annotations
@@ -35,14 +40,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plant import kernels
 from plant.collision import pair_distance_gradients
 from plant.kinematics import ArmPoseB
 from plant.params import BARRIER_MARGIN, CONTROL_DT, N_JOINTS, SAFE_DISTANCE
 
-FEASIBLE_TOL = 1e-12
+FEASIBLE_TOL = kernels.FEASIBLE_TOL
 """A row needs projecting when its box-clipped rates violate an active half-space by more than
 this (rad/s · m/rad = m/s)."""
-CONVERGED_TOL = 1e-10
+CONVERGED_TOL = kernels.CONVERGED_TOL
 """Dykstra stops iterating a row once no active half-space is violated by more than this."""
 
 
@@ -134,12 +140,29 @@ class CollisionBarrier:
     def project_onto(rates: np.ndarray, clipped: np.ndarray, half_spaces: BarrierHalfSpaces, lo: np.ndarray,
                      hi: np.ndarray, iterations: int = 60,
                      eligible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`project` with the half-spaces and the box clip ``clipped`` already computed.
+        """:meth:`project` with the half-spaces and the box clip ``clipped`` already computed (compiled).
 
         All arrays ``(N, ...)``. ``eligible`` ``(N,)``: only these rows may be projected (the
         others get ``clipped``). Returns ``(command (N, 7), projected (N,))``: a new array, and
         the rows that needed the projection.
         """
+        n = np.shape(clipped)[0]
+
+        def rows(x: np.ndarray, tail: tuple[int, ...], dtype: type = float) -> np.ndarray:
+            return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=dtype), (n,) + tail))
+
+        ok = np.ones(n, dtype=bool) if eligible is None else rows(eligible, (), bool)
+        hs = half_spaces
+        return kernels.project_onto(rows(rates, (N_JOINTS,)), rows(clipped, (N_JOINTS,)),
+                                    rows(hs.gradients, hs.gradients.shape[1:]), rows(hs.bound, hs.bound.shape[1:]),
+                                    rows(hs.active, hs.active.shape[1:], bool), rows(lo, (N_JOINTS,)),
+                                    rows(hi, (N_JOINTS,)), int(iterations), ok)
+
+    @staticmethod
+    def project_onto_reference(rates: np.ndarray, clipped: np.ndarray, half_spaces: BarrierHalfSpaces,
+                               lo: np.ndarray, hi: np.ndarray, iterations: int = 60,
+                               eligible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """NumPy reference of :meth:`project_onto`."""
         projected = half_spaces.violated(clipped)
         if eligible is not None:
             projected &= eligible

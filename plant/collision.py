@@ -4,12 +4,18 @@ Each link is its axis segment from its joint to the next joint (link 8: to the t
 Two links are in contact when their axes are closer than two cylinder radii (0.1 m).
 Distances depend on the joint angles only: a rigid motion of the whole arm (which is
 what the floating base adds) does not change them.
+
+Production path: :func:`pair_distances`, :func:`min_link_distance` and
+:func:`pair_distance_gradients` run the compiled kernels of :mod:`plant.kernels`;
+:func:`segment_distance`, :func:`pair_distances_reference` and
+:func:`pair_distance_gradients_reference` are the NumPy reference the tests hold them to.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from plant import kernels
 from plant.kinematics import cross
 from plant.params import LINK_PAIRS, N_JOINTS
 
@@ -50,11 +56,26 @@ def segment_distance(
     return np.sqrt((diff * diff).sum(-1)), s, t
 
 
+def _rows(name: str, x: np.ndarray, tail: tuple[int, int]) -> tuple[np.ndarray, tuple[int, ...]]:
+    x = np.asarray(x, dtype=float)
+    if x.ndim < 2 or x.shape[-2:] != tail:
+        raise ValueError(f"{name}: expected shape (..., {tail[0]}, {tail[1]}), got {x.shape}")
+    return np.ascontiguousarray(x.reshape((-1,) + tail)), x.shape[:-2]
+
+
 def pair_distances(joint_positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Distances of the link pairs of Eq. (20) from ``joint_positions`` ``(..., 9, 3)``.
+    """Distances of the link pairs of Eq. (20) from ``joint_positions`` ``(..., 9, 3)`` (compiled).
 
     Returns ``(d, s, t)``, each ``(..., 9)``, pairs in the order of ``LINK_PAIRS``.
     """
+    j, batch = _rows("joint_positions", joint_positions, (9, 3))
+    d, s, t = kernels.pair_distances(j)
+    shape = batch + (len(_PAIR_A),)
+    return d.reshape(shape), s.reshape(shape), t.reshape(shape)
+
+
+def pair_distances_reference(joint_positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """NumPy reference of :func:`pair_distances`."""
     starts = joint_positions[..., :-1, :]
     ends = joint_positions[..., 1:, :]
     return segment_distance(
@@ -72,7 +93,19 @@ def min_link_distance(joint_positions: np.ndarray) -> tuple[np.ndarray, np.ndarr
 def pair_distance_gradients(
     joint_positions: np.ndarray, joint_axes: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Pair distances and their gradients with respect to the 7 joint angles.
+    """Pair distances ``(..., 9)`` and their gradients ``(..., 9, 7)`` with respect to the 7 joint
+    angles (compiled; :func:`pair_distance_gradients_reference` has the equations)."""
+    j, batch = _rows("joint_positions", joint_positions, (9, 3))
+    z = np.ascontiguousarray(np.broadcast_to(np.asarray(joint_axes, dtype=float), batch + (N_JOINTS, 3))
+                             ).reshape(-1, N_JOINTS, 3)
+    d, G = kernels.pair_distance_gradients(j, z)
+    return d.reshape(batch + (len(_PAIR_A),)), G.reshape(batch + (len(_PAIR_A), N_JOINTS))
+
+
+def pair_distance_gradients_reference(
+    joint_positions: np.ndarray, joint_axes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """NumPy reference of :func:`pair_distance_gradients`: distances and their joint-angle gradients.
 
     ``joint_positions`` ``(..., 9, 3)``, ``joint_axes`` ``(..., 7, 3)`` in one frame.
     Returns ``(d, grad)`` of shapes ``(..., 9)`` and ``(..., 9, 7)``: ``ḋ = grad @ φ̇``.

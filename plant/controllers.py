@@ -5,6 +5,8 @@
   pointing axis free — by damped least squares, rates scaled into the limit.
 
 The self-collision barrier and its projection live in :mod:`plant.barrier`.
+:func:`dls_rates` runs the compiled kernel of :mod:`plant.kernels` (the 6×6 damped system solved by
+Cholesky); :func:`dls_rates_reference` is the NumPy reference the tests hold it to.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plant import kernels
 from plant.dynamics import Kinematics
 from plant.kinematics import cross
 from plant.params import JOINT_RATE_LIMIT
@@ -35,7 +38,23 @@ class DLSConfig:
 def dls_rates(
     kin: Kinematics, target_position: np.ndarray, target_direction: np.ndarray, config: DLSConfig = DLSConfig()
 ) -> np.ndarray:
-    """Joint rates ``(..., 7)`` toward the target with the generalized Jacobian ``J_gen_E__I``."""
+    """Joint rates ``(..., 7)`` toward the target with the generalized Jacobian ``J_gen_E__I`` (compiled)."""
+    batch = kin.ee_position.shape[:-1]
+
+    def rows(x: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), batch + tail)).reshape((-1,) + tail)
+
+    out = kernels.dls_rates(rows(kin.ee_position, (3,)), rows(kin.ee_direction, (3,)),
+                            rows(kin.J_gen_E__I, (6, 7)), rows(target_position, (3,)), rows(target_direction, (3,)),
+                            float(config.position_gain), float(config.pointing_gain), float(config.damping),
+                            float(config.qdot_max))
+    return out.reshape(batch + (7,))
+
+
+def dls_rates_reference(
+    kin: Kinematics, target_position: np.ndarray, target_direction: np.ndarray, config: DLSConfig = DLSConfig()
+) -> np.ndarray:
+    """NumPy reference of :func:`dls_rates`."""
     n_e = kin.ee_direction
     n_t = target_direction / np.linalg.norm(target_direction, axis=-1, keepdims=True)
     e_p = target_position - kin.ee_position

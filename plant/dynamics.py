@@ -12,6 +12,10 @@ Integration, exact where the physics allows it:
   path ``φ(t)``, then renormalised (error measured in ``bench/`` and in the tests);
 * base position: zero linear momentum keeps the system CoM fixed, so ``r_0`` follows from
   the CoM: ``r_0 = r_g - R_I_B c_g(φ)``; the CoM therefore does not drift at all.
+
+Production path: :func:`kinematics` and :func:`step` run the compiled kernels of
+:mod:`plant.kernels`; :func:`kinematics_reference` and :func:`step_reference` are the NumPy
+reference the tests hold them to.
 """
 
 from __future__ import annotations
@@ -20,9 +24,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plant import kernels
 from plant.kinematics import (
     ArmKinematicsB,
     arm_kinematics_B,
+    arm_kinematics_B_reference,
     base_position_from_com,
     check_array,
     check_quaternion,
@@ -32,7 +38,7 @@ from plant.kinematics import (
     rotate_twist_map,
     rotate_vector,
 )
-from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
+from plant.params import DEFAULT_PARAMS, N_JOINTS, N_LINKS, RobotParams
 
 
 @dataclass(frozen=True)
@@ -102,10 +108,43 @@ class Kinematics:
     """Fixed-base Jacobian of the end-effector (Eq. 6) in I, ``(..., 6, 7)``."""
 
 
+def _flat(x: np.ndarray, batch: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray:
+    """``x`` broadcast to ``batch + tail`` as C-contiguous float rows ``(N, *tail)`` for a kernel."""
+    x = np.asarray(x, dtype=float)
+    if x.shape != batch + tail:
+        x = np.broadcast_to(x, batch + tail)
+    return np.ascontiguousarray(x).reshape((-1,) + tail)
+
+
+def _arm_rows(arm: ArmKinematicsB, batch: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+    return (_flat(arm.link_rotations, batch, (N_LINKS, 3, 3)), _flat(arm.joint_positions, batch, (N_LINKS + 1, 3)),
+            _flat(arm.link_coms, batch, (N_LINKS, 3)), _flat(arm.joint_axes, batch, (N_JOINTS, 3)),
+            _flat(arm.com, batch, (3,)), _flat(arm.H_base__B, batch, (6, N_JOINTS)),
+            _flat(arm.J_E__B, batch, (6, N_JOINTS)), _flat(arm.J_gen_E__B, batch, (6, N_JOINTS)))
+
+
 def kinematics(state: PlantState, params: RobotParams = DEFAULT_PARAMS, arm: ArmKinematicsB | None = None) -> Kinematics:
-    """All kinematic quantities of ``state`` in I (pass ``arm`` to reuse a B-frame result)."""
+    """All kinematic quantities of ``state`` in I (pass ``arm`` to reuse a B-frame result); compiled
+    (:func:`kinematics_reference`). Finite state required (``ValueError`` naming the field)."""
     if arm is None:
         arm = arm_kinematics_B(state.joint_angles, params)
+    r0, q = np.asarray(state.base_position), np.asarray(state.base_quaternion_wxyz)
+    batch = np.broadcast_shapes(r0.shape[:-1], q.shape[:-1], arm.com.shape[:-1])
+    out = kernels.in_inertial_frame(_flat(r0, batch, (3,)), _flat(q, batch, (4,)), *_arm_rows(arm, batch))
+    R, joints, axes, coms, pe, ne, com, H, Jg, Jf = (x.reshape(batch + x.shape[1:]) for x in out)
+    if arm.com.shape[:-1] != batch:
+        arm = ArmKinematicsB(*(np.broadcast_to(getattr(arm, f), batch + getattr(arm, f).shape[arm.com.ndim - 1:])
+                               for f in ("link_rotations", "joint_positions", "link_coms", "joint_axes", "com",
+                                         "H_base__B", "J_E__B", "J_gen_E__B")))
+    return Kinematics(arm=arm, R_I_B=R, joint_positions=joints, joint_axes=axes, link_coms=coms, ee_position=pe,
+                      ee_direction=ne, com=com, H_base__I=H, J_gen_E__I=Jg, J_E__I=Jf)
+
+
+def kinematics_reference(state: PlantState, params: RobotParams = DEFAULT_PARAMS,
+                         arm: ArmKinematicsB | None = None) -> Kinematics:
+    """NumPy reference of :func:`kinematics`."""
+    if arm is None:
+        arm = arm_kinematics_B_reference(state.joint_angles, params)
     R = quat_to_rotation(state.base_quaternion_wxyz)
     r0 = state.base_position
     joints = r0[..., None, :] + rotate_points(R, arm.joint_positions)
@@ -139,14 +178,42 @@ def step(
     """Advance ``state`` by ``dt`` seconds under constant ``joint_rates`` ``(..., 7)`` rad/s.
 
     Returns the new state and its B-frame kinematics (pass it back as ``arm_start`` of the
-    next step to save one evaluation). Zero momentum is assumed, as in Eq. (12).
+    next step to save one evaluation). Zero momentum is assumed, as in Eq. (12). Compiled
+    (:func:`step_reference`); non-finite rates or state raise ``ValueError`` naming them.
     """
+    qd_in = np.asarray(joint_rates, dtype=float)
+    phi_in = np.asarray(state.joint_angles, dtype=float)
+    r0_in, q_in = np.asarray(state.base_position, dtype=float), np.asarray(state.base_quaternion_wxyz, dtype=float)
+    batch = np.broadcast_shapes(phi_in.shape[:-1], qd_in.shape[:-1], r0_in.shape[:-1], q_in.shape[:-1])
+    phi = _flat(phi_in, batch, (N_JOINTS,))
+    pv = kernels.packed_params(params)
+    if arm_start is None:
+        start = kernels.arm_kinematics(phi, pv)
+        H0, com0 = start[5], start[4]
+    else:
+        H0, com0 = _flat(arm_start.H_base__B, batch, (6, N_JOINTS)), _flat(arm_start.com, batch, (3,))
+    r0, q, phi_end, end = kernels.integrate(
+        _flat(r0_in, batch, (3,)), _flat(q_in, batch, (4,)), phi, _flat(qd_in, batch, (N_JOINTS,)), float(dt),
+        H0, com0, pv)
+    R, joints, coms, z, com, H, Jf, Jg = (x.reshape(batch + x.shape[1:]) for x in end)
+    return (PlantState(r0.reshape(batch + (3,)), q.reshape(batch + (4,)), phi_end.reshape(batch + (N_JOINTS,))),
+            ArmKinematicsB(R, joints, coms, z, com, H, Jf, Jg))
+
+
+def step_reference(
+    state: PlantState,
+    joint_rates: np.ndarray,
+    dt: float,
+    params: RobotParams = DEFAULT_PARAMS,
+    arm_start: ArmKinematicsB | None = None,
+) -> tuple[PlantState, ArmKinematicsB]:
+    """NumPy reference of :func:`step`."""
     qd = np.asarray(joint_rates, dtype=float)
     phi = state.joint_angles
     if arm_start is None:
-        arm_start = arm_kinematics_B(phi, params)
-    arm_mid = arm_kinematics_B(phi + 0.5 * dt * qd, params)
-    arm_end = arm_kinematics_B(phi + dt * qd, params)
+        arm_start = arm_kinematics_B_reference(phi, params)
+    arm_mid = arm_kinematics_B_reference(phi + 0.5 * dt * qd, params)
+    arm_end = arm_kinematics_B_reference(phi + dt * qd, params)
     def omega_0__B(arm: ArmKinematicsB) -> np.ndarray:  # Eq. (12), angular rows of H_base in B
         return np.einsum("...ij,...j->...i", arm.H_base__B[..., 3:, :], qd)
 

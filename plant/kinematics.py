@@ -9,6 +9,11 @@ twist is a linear function of the joint rates, ``[v_0; ω_0] = H_base @ φ̇``, 
 end-effector twist is ``[v_e; ω_e] = J_gen_E @ φ̇`` (the generalized Jacobian).
 Both depend only on the joint angles when expressed in ``B``; expressed in ``I`` they are
 rotated by the base attitude ``R_I_B``.
+
+Production path: :func:`arm_pose_B`, :func:`arm_jacobians_B` and :func:`arm_kinematics_B` run the
+compiled kernels of :mod:`plant.kernels`. :func:`arm_pose_B_reference` and
+:func:`arm_jacobians_B_reference` are the same equations in NumPy: the documented reference the
+tests hold the kernels to, called by no production code.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plant import kernels
 from plant.params import DEFAULT_PARAMS, N_JOINTS, N_LINKS, RobotParams
 
 
@@ -196,12 +202,54 @@ def _reverse_cumsum(x: np.ndarray, axis: int) -> np.ndarray:
     return np.flip(np.cumsum(np.flip(x, axis), axis=axis), axis)
 
 
-def arm_pose_B(joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS) -> ArmPoseB:
-    """Forward kinematics and the system CoM (Eq. 1) in ``B``.
+def _rows(name: str, value: object, width: int) -> tuple[np.ndarray, tuple[int, ...]]:
+    """``value`` as C-contiguous float rows ``(N, width)`` for a kernel, and its batch shape."""
+    x = np.asarray(value, dtype=float)
+    if x.ndim < 1 or x.shape[-1] != width:
+        raise ValueError(f"{name}: expected shape (..., {width}), got {x.shape}")
+    return np.ascontiguousarray(x.reshape(-1, width)), x.shape[:-1]
 
-    ``joint_angles``: ``(..., 7)`` rad, joints 2..8. The base is at the origin of ``B`` with
-    identity attitude; move the result into ``I`` with :func:`plant.dynamics.kinematics`.
+
+def arm_pose_B(joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS) -> ArmPoseB:
+    """Forward kinematics and the system CoM (Eq. 1) in ``B`` (compiled; :func:`arm_pose_B_reference`).
+
+    ``joint_angles``: ``(..., 7)`` rad, joints 2..8, finite (``ValueError`` otherwise). The base is at
+    the origin of ``B`` with identity attitude; move the result into ``I`` with
+    :func:`plant.dynamics.kinematics`.
     """
+    phi, batch = _rows("joint_angles", joint_angles, N_JOINTS)
+    R, joints, coms, z, com = kernels.arm_pose(phi, kernels.packed_params(params))
+    return ArmPoseB(R.reshape(batch + (N_LINKS, 3, 3)), joints.reshape(batch + (N_LINKS + 1, 3)),
+                    coms.reshape(batch + (N_LINKS, 3)), z.reshape(batch + (N_JOINTS, 3)), com.reshape(batch + (3,)))
+
+
+def _pose_rows(pose: ArmPoseB) -> tuple[np.ndarray, ...]:
+    n = int(np.prod(pose.com.shape[:-1], dtype=np.int64))
+    return tuple(np.ascontiguousarray(x, dtype=float).reshape((n,) + x.shape[x.ndim - k:]) for x, k in (
+        (pose.link_rotations, 3), (pose.joint_positions, 2), (pose.link_coms, 2), (pose.joint_axes, 2), (pose.com, 1)))
+
+
+def arm_jacobians_B(pose: ArmPoseB, params: RobotParams = DEFAULT_PARAMS) -> ArmKinematicsB:
+    """The Jacobians of Eqs. (6)–(12) in ``B`` at ``pose`` (compiled; :func:`arm_jacobians_B_reference`)."""
+    batch = pose.com.shape[:-1]
+    H, Jf, Jg = kernels.arm_jacobians(*_pose_rows(pose), kernels.packed_params(params))
+    shape = batch + (6, N_JOINTS)
+    return ArmKinematicsB(pose.link_rotations, pose.joint_positions, pose.link_coms, pose.joint_axes, pose.com,
+                          H.reshape(shape), Jf.reshape(shape), Jg.reshape(shape))
+
+
+def arm_kinematics_B(joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS) -> ArmKinematicsB:
+    """:func:`arm_pose_B` and :func:`arm_jacobians_B` of ``joint_angles`` ``(..., 7)``, in one compiled call."""
+    phi, batch = _rows("joint_angles", joint_angles, N_JOINTS)
+    R, joints, coms, z, com, H, Jf, Jg = kernels.arm_kinematics(phi, kernels.packed_params(params))
+    shape = batch + (6, N_JOINTS)
+    return ArmKinematicsB(R.reshape(batch + (N_LINKS, 3, 3)), joints.reshape(batch + (N_LINKS + 1, 3)),
+                          coms.reshape(batch + (N_LINKS, 3)), z.reshape(batch + (N_JOINTS, 3)),
+                          com.reshape(batch + (3,)), H.reshape(shape), Jf.reshape(shape), Jg.reshape(shape))
+
+
+def arm_pose_B_reference(joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS) -> ArmPoseB:
+    """NumPy reference of :func:`arm_pose_B` (forward kinematics and the system CoM, Eq. 1, in ``B``)."""
     q = np.asarray(joint_angles, dtype=float)
     batch = q.shape[:-1]
     c, s = np.cos(q), np.sin(q)
@@ -231,8 +279,8 @@ def arm_pose_B(joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS) -
     return ArmPoseB(R_B_L, joints, coms, z, c_g)
 
 
-def arm_jacobians_B(pose: ArmPoseB, params: RobotParams = DEFAULT_PARAMS) -> ArmKinematicsB:
-    """The Jacobians of Eqs. (6)–(12) in ``B`` at ``pose`` (of :func:`arm_pose_B`).
+def arm_jacobians_B_reference(pose: ArmPoseB, params: RobotParams = DEFAULT_PARAMS) -> ArmKinematicsB:
+    """NumPy reference of :func:`arm_jacobians_B`: the Jacobians of Eqs. (6)–(12) in ``B`` at ``pose``.
 
     Names follow the paper: ``J_Pφ`` and ``P_φ`` are the linear and angular momentum of the
     arm per joint rate (Eq. 10), ``P_ω`` the system inertia about the base CoM (Eq. 9).
@@ -276,9 +324,9 @@ def arm_jacobians_B(pose: ArmPoseB, params: RobotParams = DEFAULT_PARAMS) -> Arm
     return ArmKinematicsB(R_B_L, joints, coms, z, c_g, H_base, J_fixed, J_gen)
 
 
-def arm_kinematics_B(joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS) -> ArmKinematicsB:
-    """:func:`arm_pose_B` and :func:`arm_jacobians_B` of ``joint_angles`` ``(..., 7)``."""
-    return arm_jacobians_B(arm_pose_B(joint_angles, params), params)
+def arm_kinematics_B_reference(joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS) -> ArmKinematicsB:
+    """NumPy reference of :func:`arm_kinematics_B`."""
+    return arm_jacobians_B_reference(arm_pose_B_reference(joint_angles, params), params)
 
 
 def rotate_twist_map(R_I_B: np.ndarray, J__B: np.ndarray) -> np.ndarray:

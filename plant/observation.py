@@ -16,6 +16,10 @@ Two features depend on parameters beyond the state and the target: ``dls_rates``
 DLS gains, damping and rate limit, ``potential`` on ``K_d`` and ``K_a`` of Eq. (17). They are
 :class:`ObservationParams`, which a policy file records (:mod:`plant.model_format`) so that
 the runtime builds exactly the observation the policy was trained on.
+
+:func:`build_observation` runs one compiled kernel (:func:`plant.kernels.observation`: task
+errors, U, ``d_min``, ``dls_rates`` and the vector at once); :func:`build_observation_reference`
+is the NumPy reference the tests hold it to.
 """
 
 from __future__ import annotations
@@ -26,8 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from plant.collision import min_link_distance
-from plant.controllers import DLSConfig, dls_rates
+from plant import kernels
+from plant.collision import pair_distances_reference
+from plant.controllers import DLSConfig, dls_rates_reference
 from plant.dynamics import Kinematics, PlantState, base_velocity, ee_velocity
 from plant.kinematics import check_array
 from plant.potential import RewardParams, potential, task_errors
@@ -126,6 +131,10 @@ class ObservationParams:
 DEFAULT_OBSERVATION_PARAMS = ObservationParams()
 
 
+_NO_VELOCITY = np.zeros((1, 3))
+"""Stands in for a measured base velocity that was not given (the kernel then uses the model's)."""
+
+
 def build_observation(
     state: PlantState,
     kin: Kinematics,
@@ -145,6 +154,44 @@ def build_observation(
     and the derived quantities ``d_et``, ``a_et``, ``potential``, ``d_min``, ``closest_pair``,
     ``dls_rates``.
     """
+    batch = kin.ee_position.shape[:-1]
+
+    def rows(x: object, tail: tuple[int, ...]) -> np.ndarray:
+        a = np.asarray(x, dtype=float)
+        if a.shape != batch + tail:
+            a = np.broadcast_to(a, batch + tail)
+        return np.ascontiguousarray(a).reshape((-1,) + tail)
+
+    v0 = w0 = _NO_VELOCITY
+    if base_linear_velocity is not None:
+        v0 = rows(check_array("base_linear_velocity", base_linear_velocity, (3,)), (3,))
+    if base_angular_velocity is not None:
+        w0 = rows(check_array("base_angular_velocity", base_angular_velocity, (3,)), (3,))
+    d = params.dls
+    obs, d_et, a_et, U, d_min, pair, rates_dls = kernels.observation(
+        rows(state.base_position, (3,)), rows(state.base_quaternion_wxyz, (4,)), rows(state.joint_angles, (7,)),
+        rows(last_action, (7,)), rows(target_position, (3,)), rows(target_direction, (3,)),
+        v0, base_linear_velocity is not None, w0, base_angular_velocity is not None,
+        rows(kin.ee_position, (3,)), rows(kin.ee_direction, (3,)), rows(kin.H_base__I, (6, 7)),
+        rows(kin.J_gen_E__I, (6, 7)), rows(kin.arm.joint_positions, (9, 3)), float(d.position_gain),
+        float(d.pointing_gain), float(d.damping), float(d.qdot_max), float(params.K_d), float(params.K_a))
+    return obs.reshape(batch + (OBS_DIM,)), {
+        "d_et": d_et.reshape(batch), "a_et": a_et.reshape(batch), "potential": U.reshape(batch),
+        "d_min": d_min.reshape(batch), "closest_pair": pair.reshape(batch), "dls_rates": rates_dls.reshape(batch + (7,))}
+
+
+def build_observation_reference(
+    state: PlantState,
+    kin: Kinematics,
+    last_action: np.ndarray,
+    target_position: np.ndarray,
+    target_direction: np.ndarray,
+    params: ObservationParams = DEFAULT_OBSERVATION_PARAMS,
+    *,
+    base_linear_velocity: np.ndarray | None = None,
+    base_angular_velocity: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """NumPy reference of :func:`build_observation`."""
     qd = np.asarray(last_action, dtype=float)
     batch = state.joint_angles.shape[:-1]
     tp = np.broadcast_to(np.asarray(target_position, float), batch + (3,))
@@ -158,8 +205,10 @@ def build_observation(
     ve, we = ee_velocity(kin, qd)
     d_et, a_et = task_errors(kin.ee_position, kin.ee_direction, tp, td)
     U = potential(d_et, a_et, params.reward)
-    d_min, pair = min_link_distance(kin.arm.joint_positions)
-    rates_dls = dls_rates(kin, tp, td, params.dls)
+    d_pairs, _, _ = pair_distances_reference(kin.arm.joint_positions)
+    pair = np.argmin(d_pairs, axis=-1)
+    d_min = np.take_along_axis(d_pairs, pair[..., None], axis=-1)[..., 0]
+    rates_dls = dls_rates_reference(kin, tp, td, params.dls)
     parts = (
         state.base_position, state.base_quaternion_wxyz, v0, w0, state.joint_angles, qd,
         kin.ee_position, kin.ee_direction, ve, we, tp, td, tp - kin.ee_position,

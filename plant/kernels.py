@@ -1,0 +1,1016 @@
+"""The compiled per-arm hot path (Numba): the production implementation of the plant's equations.
+
+One implementation per equation in production: the public functions of :mod:`plant.kinematics`
+(``arm_pose_B``, ``arm_kinematics_B``), :mod:`plant.dynamics` (``kinematics``, ``step``),
+:mod:`plant.collision`, :mod:`plant.controllers` (``dls_rates``), :mod:`plant.observation`
+(``build_observation``), :mod:`plant.barrier` and :mod:`runtime.safety` call the kernels below.
+The NumPy versions of the same equations stay next to them as the documented reference
+(the ``*_reference`` function or method next to each production one): the tests hold every kernel to them (1e-12 relative on
+random states, batches and edge cases); no production code calls them.
+
+Every kernel takes batched, C-contiguous float64 arrays ``(N, ...)`` and loops over the runs in
+plain fixed-size loops over the 7 joints, 8 links and 9 pairs of Eq. (20). The loops are serial:
+at batch 1 (what flies, what the service answers) threads only cost, and the batched env at
+N = 256 is already a few µs per env on one core (``prange`` did not pay on the 2-core machine).
+
+Non-finite input never reaches the arithmetic unchecked: each kernel checks its inputs first and
+raises ``ValueError`` naming the argument (a NaN in a clamp or a comparison would otherwise turn
+into a silently wrong distance or command). The safety filter's proposal is the one exception by
+design: a non-finite proposal row is stopped and reported (:mod:`runtime.safety`).
+
+Compilation is cached on disk (``cache=True``) in ``NUMBA_CACHE_DIR`` when set, else next to this
+file (``__pycache__``), else numba's per-user folder; where no writable cache folder exists numba
+compiles in memory (a warning from numba, and :func:`warm_up` logs it). :func:`warm_up` compiles
+and runs every kernel once (``ffsm serve`` calls it before ``/readyz`` reports ready; the Docker
+build calls it so that a container starts warm).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from plant.params import LINK_PAIRS, N_JOINTS, N_LINKS, RobotParams
+
+log = logging.getLogger("ffsm.kernels")
+
+IN_MEMORY: list[str] = []
+"""Kernels that could not be cached on disk (no writable cache folder): compiled in memory."""
+
+
+def _kernel(fn: Any) -> Any:
+    """``numba.njit(cache=True)``; where no cache folder is writable (a read-only filesystem, a
+    missing or unwritable ``NUMBA_CACHE_DIR``), ``njit`` without the disk cache, logged once."""
+    try:
+        return njit(cache=True)(fn)
+    except RuntimeError as exc:  # numba: "cannot cache function ...: no locator available"
+        if not IN_MEMORY:
+            log.warning("compiled kernels: no writable cache folder (NUMBA_CACHE_DIR=%s: %s); compiling in "
+                        "memory, every process compiles again", os.environ.get("NUMBA_CACHE_DIR"), exc)
+        IN_MEMORY.append(fn.__name__)
+        return njit(cache=False)(fn)
+
+N_PAIRS = len(LINK_PAIRS)
+_PAIR_A = np.array([a - 1 for a, _ in LINK_PAIRS], dtype=np.int64)
+_PAIR_B = np.array([b - 1 for _, b in LINK_PAIRS], dtype=np.int64)
+SEGMENT_EPS = 1e-12
+"""``eps`` of :func:`plant.collision.segment_distance`."""
+FEASIBLE_TOL = 1e-12
+""":data:`plant.barrier.FEASIBLE_TOL` (kept here so that the kernels import nothing that imports them)."""
+CONVERGED_TOL = 1e-10
+""":data:`plant.barrier.CONVERGED_TOL`."""
+
+# -- the robot as one parameter vector ---------------------------------------------------------
+# Offsets into the packed vector of a RobotParams (one argument instead of eight).
+_P_MASS, _P_LEN, _P_INERT, _P_BASE_I, _P_MOUNT, _P_TOTAL, _P_REV, _P_AXIS = 0, 8, 16, 88, 97, 100, 101, 108
+_P_SIZE = 115
+
+
+def packed_params(params: RobotParams) -> np.ndarray:
+    """The constants of ``params`` the kernels use, as one read-only float vector (kept on ``params``)."""
+    v = params.__dict__.get("_kernel_vector")
+    if v is not None:
+        return v
+    v = np.zeros(_P_SIZE)
+    v[_P_MASS:_P_MASS + 8] = params.masses
+    v[_P_LEN:_P_LEN + 8] = params.lengths
+    v[_P_INERT:_P_INERT + 72] = params.inertias_ref.reshape(-1)
+    v[_P_BASE_I:_P_BASE_I + 9] = params.base_inertia.reshape(-1)
+    v[_P_MOUNT:_P_MOUNT + 3] = params.mount_point_B
+    v[_P_TOTAL] = params.total_mass
+    v[_P_REV:_P_REV + 7] = params.rev_masses
+    v[_P_AXIS:_P_AXIS + 7] = params.axis_index
+    v.setflags(write=False)
+    object.__setattr__(params, "_kernel_vector", v)  # a derived constant of the frozen params
+    return v
+
+
+# -- input checks ------------------------------------------------------------------------------
+
+@_kernel
+def _all_finite(x: np.ndarray) -> bool:
+    for v in x.reshape(-1):
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+# -- forward kinematics and the Jacobians (Eqs. 1, 6-12) ----------------------------------------
+
+@_kernel
+def _pose_row(phi: np.ndarray, pv: np.ndarray, R: np.ndarray, joints: np.ndarray, coms: np.ndarray,
+              z: np.ndarray, com: np.ndarray) -> None:
+    """Forward kinematics of one run in B (:func:`plant.kinematics.arm_pose_B_reference`)."""
+    for a in range(3):
+        for b in range(3):
+            R[0, a, b] = 1.0 if a == b else 0.0
+    for j in range(N_JOINTS):
+        ax = int(pv[_P_AXIS + j])
+        i1 = (ax + 1) % 3
+        i2 = (ax + 2) % 3
+        c = math.cos(phi[j])
+        s = math.sin(phi[j])
+        for r in range(3):  # R_{j+1} = R_j @ R_joint: only two columns mix
+            R[j + 1, r, ax] = R[j, r, ax]
+            R[j + 1, r, i1] = R[j, r, i1] * c + R[j, r, i2] * s
+            R[j + 1, r, i2] = R[j, r, i1] * (-s) + R[j, r, i2] * c
+    acc0 = 0.0
+    acc1 = 0.0
+    acc2 = 0.0
+    m0, m1, m2 = pv[_P_MOUNT], pv[_P_MOUNT + 1], pv[_P_MOUNT + 2]
+    joints[0, 0], joints[0, 1], joints[0, 2] = m0, m1, m2
+    total = pv[_P_TOTAL]
+    g0 = 0.0
+    g1 = 0.0
+    g2 = 0.0
+    for k in range(N_LINKS):
+        L = pv[_P_LEN + k]
+        v0, v1, v2 = L * R[k, 0, 1], L * R[k, 1, 1], L * R[k, 2, 1]
+        acc0 += v0
+        acc1 += v1
+        acc2 += v2
+        joints[k + 1, 0] = acc0 + m0
+        joints[k + 1, 1] = acc1 + m1
+        joints[k + 1, 2] = acc2 + m2
+        coms[k, 0] = joints[k, 0] + 0.5 * v0
+        coms[k, 1] = joints[k, 1] + 0.5 * v1
+        coms[k, 2] = joints[k, 2] + 0.5 * v2
+        m = pv[_P_MASS + k]
+        g0 += m * coms[k, 0]
+        g1 += m * coms[k, 1]
+        g2 += m * coms[k, 2]
+    com[0], com[1], com[2] = g0 / total, g1 / total, g2 / total
+    for j in range(N_JOINTS):
+        ax = int(pv[_P_AXIS + j])
+        for r in range(3):
+            z[j, r] = R[j + 1, r, ax]
+
+
+@_kernel
+def _cross(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float) -> tuple[float, float, float]:
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@_kernel
+def _solve3(A: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """``out = A^{-1} b`` of a 3×3 system by Gaussian elimination with partial pivoting."""
+    M = np.empty((3, 4))
+    for i in range(3):
+        for j in range(3):
+            M[i, j] = A[i, j]
+        M[i, 3] = b[i]
+    for col in range(3):
+        piv = col
+        for r in range(col + 1, 3):
+            if abs(M[r, col]) > abs(M[piv, col]):
+                piv = r
+        if piv != col:
+            for j in range(4):
+                M[col, j], M[piv, j] = M[piv, j], M[col, j]
+        for r in range(col + 1, 3):
+            f = M[r, col] / M[col, col]
+            for j in range(col, 4):
+                M[r, j] -= f * M[col, j]
+    for i in range(2, -1, -1):
+        acc = M[i, 3]
+        for j in range(i + 1, 3):
+            acc -= M[i, j] * out[j]
+        out[i] = acc / M[i, i]
+
+
+@_kernel
+def _jacobians_row(pv: np.ndarray, R: np.ndarray, joints: np.ndarray, coms: np.ndarray, z: np.ndarray,
+                   cg: np.ndarray, H: np.ndarray, Jf: np.ndarray, Jg: np.ndarray) -> None:
+    """The Jacobians of Eqs. (6)-(12) of one run (:func:`plant.kinematics.arm_jacobians_B_reference`)."""
+    M = pv[_P_TOTAL]
+    # Per link: m c, I_i - m c c^T, m |c|^2; reverse cumulative sums over the links moved.
+    S = np.zeros((N_LINKS, 3, 3))  # Σ_{i>=k} (I_i - m_i c_i c_i^T)
+    mc2 = np.zeros(N_LINKS)  # Σ_{i>=k} m_i |c_i|^2
+    W = np.zeros((N_LINKS, 3))  # Σ_{i>=k} m_i c_i
+    accS = np.zeros((3, 3))
+    accm = 0.0
+    accW = np.zeros(3)
+    for k in range(N_LINKS - 1, -1, -1):
+        m = pv[_P_MASS + k]
+        base = _P_INERT + 9 * k
+        # I_k in B: R_k @ I_ref_k @ R_k^T
+        T = np.empty((3, 3))
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                for c in range(3):
+                    acc += R[k, a, c] * pv[base + 3 * c + b]
+                T[a, b] = acc
+        mc0, mc1, mc2_ = m * coms[k, 0], m * coms[k, 1], m * coms[k, 2]
+        mcv = (mc0, mc1, mc2_)
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                for c in range(3):
+                    acc += T[a, c] * R[k, b, c]
+                accS[a, b] += acc - mcv[a] * coms[k, b]
+                S[k, a, b] = accS[a, b]
+        accm += mc0 * coms[k, 0] + mc1 * coms[k, 1] + mc2_ * coms[k, 2]
+        mc2[k] = accm
+        accW[0] += mc0
+        accW[1] += mc1
+        accW[2] += mc2_
+        W[k, 0], W[k, 1], W[k, 2] = accW[0], accW[1], accW[2]
+    c0, c1, c2 = cg[0], cg[1], cg[2]
+    cc = c0 * c0 + c1 * c1 + c2 * c2
+    P = np.empty((3, 3))
+    cgv = (c0, c1, c2)
+    for a in range(3):
+        for b in range(3):
+            P[a, b] = pv[_P_BASE_I + 3 * a + b] + S[0, a, b] + M * (cgv[a] * cgv[b])
+            if a == b:
+                P[a, b] += mc2[0] - M * cc
+    pe0, pe1, pe2 = joints[N_LINKS, 0], joints[N_LINKS, 1], joints[N_LINKS, 2]
+    h = np.empty(3)
+    w = np.empty(3)
+    for j in range(N_JOINTS):
+        p0, p1, p2 = joints[j + 1, 0], joints[j + 1, 1], joints[j + 1, 2]
+        z0, z1, z2 = z[j, 0], z[j, 1], z[j, 2]
+        W0, W1, W2 = W[j + 1, 0], W[j + 1, 1], W[j + 1, 2]
+        mm = pv[_P_REV + j]
+        jp0, jp1, jp2 = _cross(z0, z1, z2, W0 - mm * p0, W1 - mm * p1, W2 - mm * p2)  # Eq. (10): J_Pφ
+        wp = W0 * p0 + W1 * p1 + W2 * p2
+        wz = W0 * z0 + W1 * z1 + W2 * z2
+        k_z = mc2[j + 1] - wp
+        for a in range(3):  # Eq. (10): P_φ, minus c_g × J_Pφ
+            Sz = S[j + 1, a, 0] * z0 + S[j + 1, a, 1] * z1 + S[j + 1, a, 2] * z2
+            h[a] = Sz + z[j, a] * k_z + joints[j + 1, a] * wz
+        x0, x1, x2 = _cross(c0, c1, c2, jp0, jp1, jp2)
+        h[0] -= x0
+        h[1] -= x1
+        h[2] -= x2
+        _solve3(P, h, w)
+        w0, w1, w2 = -w[0], -w[1], -w[2]
+        y0, y1, y2 = _cross(c0, c1, c2, w0, w1, w2)
+        v0, v1, v2 = y0 - jp0 / M, y1 - jp1 / M, y2 - jp2 / M
+        H[0, j], H[1, j], H[2, j], H[3, j], H[4, j], H[5, j] = v0, v1, v2, w0, w1, w2
+        jv0, jv1, jv2 = _cross(z0, z1, z2, pe0 - p0, pe1 - p1, pe2 - p2)  # Eq. (6)
+        Jf[0, j], Jf[1, j], Jf[2, j], Jf[3, j], Jf[4, j], Jf[5, j] = jv0, jv1, jv2, z0, z1, z2
+        e0, e1, e2 = _cross(w0, w1, w2, pe0, pe1, pe2)  # Eq. (12)
+        Jg[0, j], Jg[1, j], Jg[2, j] = v0 + e0 + jv0, v1 + e1 + jv1, v2 + e2 + jv2
+        Jg[3, j], Jg[4, j], Jg[5, j] = w0 + z0, w1 + z1, w2 + z2
+
+
+@_kernel
+def arm_pose(phi: np.ndarray, pv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Forward kinematics in B of ``phi`` ``(N, 7)``: ``(R_B_L, joints, coms, axes, com)``."""
+    if not _all_finite(phi):
+        raise ValueError("joint_angles: expected finite values, got NaN or infinity")
+    n = phi.shape[0]
+    R = np.empty((n, N_LINKS, 3, 3))
+    joints = np.empty((n, N_LINKS + 1, 3))
+    coms = np.empty((n, N_LINKS, 3))
+    z = np.empty((n, N_JOINTS, 3))
+    com = np.empty((n, 3))
+    for i in range(n):
+        _pose_row(phi[i], pv, R[i], joints[i], coms[i], z[i], com[i])
+    return R, joints, coms, z, com
+
+
+@_kernel
+def arm_jacobians(R: np.ndarray, joints: np.ndarray, coms: np.ndarray, z: np.ndarray, com: np.ndarray,
+                  pv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The Jacobians ``(H_base, J_E, J_gen_E)`` ``(N, 6, 7)`` at a pose of :func:`arm_pose`."""
+    if not (_all_finite(R) and _all_finite(joints) and _all_finite(coms) and _all_finite(z) and _all_finite(com)):
+        raise ValueError("pose: expected finite values, got NaN or infinity")
+    n = joints.shape[0]
+    H = np.empty((n, 6, N_JOINTS))
+    Jf = np.empty((n, 6, N_JOINTS))
+    Jg = np.empty((n, 6, N_JOINTS))
+    for i in range(n):
+        _jacobians_row(pv, R[i], joints[i], coms[i], z[i], com[i], H[i], Jf[i], Jg[i])
+    return H, Jf, Jg
+
+
+@_kernel
+def arm_kinematics(phi: np.ndarray, pv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                              np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`arm_pose` and :func:`arm_jacobians`: ``(R_B_L, joints, coms, axes, com, H_base, J_E, J_gen_E)``."""
+    R, joints, coms, z, com = arm_pose(phi, pv)
+    n = phi.shape[0]
+    H = np.empty((n, 6, N_JOINTS))
+    Jf = np.empty((n, 6, N_JOINTS))
+    Jg = np.empty((n, 6, N_JOINTS))
+    for i in range(n):
+        _jacobians_row(pv, R[i], joints[i], coms[i], z[i], com[i], H[i], Jf[i], Jg[i])
+    return R, joints, coms, z, com, H, Jf, Jg
+
+
+# -- the state in I -----------------------------------------------------------------------------
+
+@_kernel
+def _quat_to_rotation(q: np.ndarray, R: np.ndarray) -> None:
+    w, x, y, zz = q[0], q[1], q[2], q[3]
+    R[0, 0] = 1 - 2 * (y * y + zz * zz)
+    R[0, 1] = 2 * (x * y - w * zz)
+    R[0, 2] = 2 * (x * zz + w * y)
+    R[1, 0] = 2 * (x * y + w * zz)
+    R[1, 1] = 1 - 2 * (x * x + zz * zz)
+    R[1, 2] = 2 * (y * zz - w * x)
+    R[2, 0] = 2 * (x * zz - w * y)
+    R[2, 1] = 2 * (y * zz + w * x)
+    R[2, 2] = 1 - 2 * (x * x + y * y)
+
+
+@_kernel
+def in_inertial_frame(r0: np.ndarray, q: np.ndarray, R_B_L: np.ndarray, joints: np.ndarray, coms: np.ndarray,
+                      z: np.ndarray, com: np.ndarray, H: np.ndarray, Jf: np.ndarray, Jg: np.ndarray) -> tuple:
+    """The B-frame kinematics moved into I (:func:`plant.dynamics.kinematics`): ``(R_I_B, joints, axes,
+    coms, ee_position, ee_direction, com, H_base, J_gen_E, J_E)``, all in I."""
+    if not _all_finite(r0):
+        raise ValueError("base_position: expected finite values, got NaN or infinity")
+    if not _all_finite(q):
+        raise ValueError("base_quaternion_wxyz: expected finite values, got NaN or infinity")
+    n = r0.shape[0]
+    RI = np.empty((n, 3, 3))
+    jI = np.empty((n, N_LINKS + 1, 3))
+    zI = np.empty((n, N_JOINTS, 3))
+    cI = np.empty((n, N_LINKS, 3))
+    pe = np.empty((n, 3))
+    ne = np.empty((n, 3))
+    gI = np.empty((n, 3))
+    HI = np.empty((n, 6, N_JOINTS))
+    JgI = np.empty((n, 6, N_JOINTS))
+    JfI = np.empty((n, 6, N_JOINTS))
+    for i in range(n):
+        R = RI[i]
+        _quat_to_rotation(q[i], R)
+        for a in range(3):
+            for k in range(N_LINKS + 1):
+                jI[i, k, a] = r0[i, a] + (R[a, 0] * joints[i, k, 0] + R[a, 1] * joints[i, k, 1]
+                                          + R[a, 2] * joints[i, k, 2])
+            for k in range(N_LINKS):
+                cI[i, k, a] = r0[i, a] + (R[a, 0] * coms[i, k, 0] + R[a, 1] * coms[i, k, 1]
+                                          + R[a, 2] * coms[i, k, 2])
+            for k in range(N_JOINTS):
+                zI[i, k, a] = R[a, 0] * z[i, k, 0] + R[a, 1] * z[i, k, 1] + R[a, 2] * z[i, k, 2]
+            pe[i, a] = jI[i, N_LINKS, a]
+            ne[i, a] = R[a, 0] * R_B_L[i, 7, 0, 1] + R[a, 1] * R_B_L[i, 7, 1, 1] + R[a, 2] * R_B_L[i, 7, 2, 1]
+            gI[i, a] = r0[i, a] + (R[a, 0] * com[i, 0] + R[a, 1] * com[i, 1] + R[a, 2] * com[i, 2])
+            for blk in range(0, 6, 3):
+                for j in range(N_JOINTS):
+                    HI[i, blk + a, j] = R[a, 0] * H[i, blk, j] + R[a, 1] * H[i, blk + 1, j] + R[a, 2] * H[i, blk + 2, j]
+                    JgI[i, blk + a, j] = (R[a, 0] * Jg[i, blk, j] + R[a, 1] * Jg[i, blk + 1, j]
+                                          + R[a, 2] * Jg[i, blk + 2, j])
+                    JfI[i, blk + a, j] = (R[a, 0] * Jf[i, blk, j] + R[a, 1] * Jf[i, blk + 1, j]
+                                          + R[a, 2] * Jf[i, blk + 2, j])
+    return RI, jI, zI, cI, pe, ne, gI, HI, JgI, JfI
+
+
+# -- integration (plant.dynamics.step) ----------------------------------------------------------
+
+@_kernel
+def _attitude_rate(q: np.ndarray, w: np.ndarray, out: np.ndarray) -> None:
+    """``½ q ⊗ (0, ω)``."""
+    aw, ax, ay, az = q[0], q[1], q[2], q[3]
+    bx, by, bz = w[0], w[1], w[2]
+    out[0] = 0.5 * (aw * 0.0 - ax * bx - ay * by - az * bz)
+    out[1] = 0.5 * (aw * bx + ax * 0.0 + ay * bz - az * by)
+    out[2] = 0.5 * (aw * by - ax * bz + ay * 0.0 + az * bx)
+    out[3] = 0.5 * (aw * bz + ax * by - ay * bx + az * 0.0)
+
+
+@_kernel
+def integrate(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, dt: float, H_start: np.ndarray,
+              com_start: np.ndarray, pv: np.ndarray) -> tuple:
+    """One step of :func:`plant.dynamics.step`: ``(r0, q, phi)`` after ``dt`` and the arm's B-frame
+    kinematics at the end (the tuple of :func:`arm_kinematics`)."""
+    if not _all_finite(qd):
+        raise ValueError("joint_rates: expected finite values, got NaN or infinity")
+    if not _all_finite(r0):
+        raise ValueError("base_position: expected finite values, got NaN or infinity")
+    if not _all_finite(q):
+        raise ValueError("base_quaternion_wxyz: expected finite values, got NaN or infinity")
+    n = phi.shape[0]
+    phi_mid = np.empty((n, N_JOINTS))
+    phi_end = np.empty((n, N_JOINTS))
+    for i in range(n):
+        for j in range(N_JOINTS):
+            phi_mid[i, j] = phi[i, j] + 0.5 * dt * qd[i, j]
+            phi_end[i, j] = phi[i, j] + dt * qd[i, j]
+    mid = arm_kinematics(phi_mid, pv)
+    end = arm_kinematics(phi_end, pv)
+    Hm, He, com_end = mid[5], end[5], end[4]
+    r_new = np.empty((n, 3))
+    q_new = np.empty((n, 4))
+    w = np.empty((3, 3))
+    k1 = np.empty(4)
+    k2 = np.empty(4)
+    k3 = np.empty(4)
+    k4 = np.empty(4)
+    qq = np.empty(4)
+    R0 = np.empty((3, 3))
+    R1 = np.empty((3, 3))
+    for i in range(n):
+        for a in range(3):  # ω_0 in B at the start, middle and end (Eq. 12)
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            for j in range(N_JOINTS):
+                s0 += H_start[i, 3 + a, j] * qd[i, j]
+                s1 += Hm[i, 3 + a, j] * qd[i, j]
+                s2 += He[i, 3 + a, j] * qd[i, j]
+            w[0, a], w[1, a], w[2, a] = s0, s1, s2
+        qi = q[i]
+        _attitude_rate(qi, w[0], k1)
+        for c in range(4):
+            qq[c] = qi[c] + 0.5 * dt * k1[c]
+        _attitude_rate(qq, w[1], k2)
+        for c in range(4):
+            qq[c] = qi[c] + 0.5 * dt * k2[c]
+        _attitude_rate(qq, w[1], k3)
+        for c in range(4):
+            qq[c] = qi[c] + dt * k3[c]
+        _attitude_rate(qq, w[2], k4)
+        nrm = 0.0
+        for c in range(4):
+            qq[c] = qi[c] + (dt / 6.0) * (k1[c] + 2.0 * k2[c] + 2.0 * k3[c] + k4[c])
+            nrm += qq[c] * qq[c]
+        nrm = math.sqrt(nrm)
+        for c in range(4):
+            q_new[i, c] = qq[c] / nrm
+        _quat_to_rotation(qi, R0)
+        _quat_to_rotation(q_new[i], R1)
+        for a in range(3):  # the system CoM is fixed: r_0 from it
+            g = r0[i, a] + (R0[a, 0] * com_start[i, 0] + R0[a, 1] * com_start[i, 1] + R0[a, 2] * com_start[i, 2])
+            r_new[i, a] = g - (R1[a, 0] * com_end[i, 0] + R1[a, 1] * com_end[i, 1] + R1[a, 2] * com_end[i, 2])
+    return r_new, q_new, phi_end, end
+
+
+# -- self-collision distances and gradients (Eq. 20) -------------------------------------------
+
+@_kernel
+def _clip01(x: float) -> float:
+    return min(max(x, 0.0), 1.0)
+
+
+@_kernel
+def _segment(joints: np.ndarray, ka: int, kb: int) -> tuple[float, float, float]:
+    """Distance between the axis segments of links ``ka`` and ``kb`` (0-based) and the closest
+    points' parameters ``(d, s, t)`` (:func:`plant.collision.segment_distance`)."""
+    eps = SEGMENT_EPS
+    d10, d11, d12 = joints[ka + 1, 0] - joints[ka, 0], joints[ka + 1, 1] - joints[ka, 1], joints[ka + 1, 2] - joints[ka, 2]
+    d20, d21, d22 = joints[kb + 1, 0] - joints[kb, 0], joints[kb + 1, 1] - joints[kb, 1], joints[kb + 1, 2] - joints[kb, 2]
+    r0, r1, r2 = joints[ka, 0] - joints[kb, 0], joints[ka, 1] - joints[kb, 1], joints[ka, 2] - joints[kb, 2]
+    a = d10 * d10 + d11 * d11 + d12 * d12
+    e = d20 * d20 + d21 * d21 + d22 * d22
+    f = d20 * r0 + d21 * r1 + d22 * r2
+    c = d10 * r0 + d11 * r1 + d12 * r2
+    b = d10 * d20 + d11 * d21 + d12 * d22
+    a_safe = a if a > eps else 1.0
+    e_safe = e if e > eps else 1.0
+    denom = a * e - b * b
+    parallel = denom <= eps * max(a * e, eps)
+    s = 0.0 if parallel else _clip01((b * f - c * e) / denom)
+    t = (b * s + f) / e_safe
+    if t < 0.0:
+        s = _clip01(-c / a_safe)
+    elif t > 1.0:
+        s = _clip01((b - c) / a_safe)
+    t = _clip01(t)
+    if not a > eps:
+        s = 0.0
+        if not e > eps:
+            t = 0.0
+    x0 = (joints[ka, 0] + s * d10) - (joints[kb, 0] + t * d20)
+    x1 = (joints[ka, 1] + s * d11) - (joints[kb, 1] + t * d21)
+    x2 = (joints[ka, 2] + s * d12) - (joints[kb, 2] + t * d22)
+    return math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), s, t
+
+
+@_kernel
+def _min_distance_row(joints: np.ndarray) -> tuple[float, int]:
+    best = np.inf
+    arg = 0
+    for k in range(N_PAIRS):
+        d, _, _ = _segment(joints, _PAIR_A[k], _PAIR_B[k])
+        if d < best:
+            best = d
+            arg = k
+    return best, arg
+
+
+@_kernel
+def pair_distances(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(d, s, t)`` ``(N, 9)`` of the pairs of Eq. (20) from joint positions ``(N, 9, 3)``."""
+    if not _all_finite(joints):
+        raise ValueError("joint_positions: expected finite values, got NaN or infinity")
+    n = joints.shape[0]
+    d = np.empty((n, N_PAIRS))
+    s = np.empty((n, N_PAIRS))
+    t = np.empty((n, N_PAIRS))
+    for i in range(n):
+        for k in range(N_PAIRS):
+            d[i, k], s[i, k], t[i, k] = _segment(joints[i], _PAIR_A[k], _PAIR_B[k])
+    return d, s, t
+
+
+@_kernel
+def _gradients_row(joints: np.ndarray, z: np.ndarray, d: np.ndarray, G: np.ndarray) -> None:
+    """Pair distances and ``∂d/∂φ`` of one run (:func:`plant.collision.pair_distance_gradients`)."""
+    for k in range(N_PAIRS):
+        ka, kb = _PAIR_A[k], _PAIR_B[k]
+        dk, s, t = _segment(joints, ka, kb)
+        d[k] = dk
+        xa0 = joints[ka, 0] + s * (joints[ka + 1, 0] - joints[ka, 0])
+        xa1 = joints[ka, 1] + s * (joints[ka + 1, 1] - joints[ka, 1])
+        xa2 = joints[ka, 2] + s * (joints[ka + 1, 2] - joints[ka, 2])
+        xb0 = joints[kb, 0] + t * (joints[kb + 1, 0] - joints[kb, 0])
+        xb1 = joints[kb, 1] + t * (joints[kb + 1, 1] - joints[kb, 1])
+        xb2 = joints[kb, 2] + t * (joints[kb + 1, 2] - joints[kb, 2])
+        dd = max(dk, 1e-12)
+        n0, n1, n2 = (xa0 - xb0) / dd, (xa1 - xb1) / dd, (xa2 - xb2) / dd
+        for j in range(N_JOINTS):
+            jn = j + 2  # joint j+2 acts when a < joint <= b (1-based links)
+            if jn > ka + 1 and jn <= kb + 1:
+                c0, c1, c2 = _cross(z[j, 0], z[j, 1], z[j, 2], xb0 - joints[j + 1, 0], xb1 - joints[j + 1, 1],
+                                    xb2 - joints[j + 1, 2])
+                G[k, j] = -(n0 * c0 + n1 * c1 + n2 * c2)
+            else:
+                G[k, j] = 0.0
+
+
+@_kernel
+def pair_distance_gradients(joints: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(d (N, 9), ∂d/∂φ (N, 9, 7))`` from joint positions ``(N, 9, 3)`` and axes ``(N, 7, 3)``."""
+    if not _all_finite(joints):
+        raise ValueError("joint_positions: expected finite values, got NaN or infinity")
+    if not _all_finite(z):
+        raise ValueError("joint_axes: expected finite values, got NaN or infinity")
+    n = joints.shape[0]
+    d = np.empty((n, N_PAIRS))
+    G = np.empty((n, N_PAIRS, N_JOINTS))
+    for i in range(n):
+        _gradients_row(joints[i], z[i], d[i], G[i])
+    return d, G
+
+
+# -- the task, U (Eq. 17), dls_rates and the observation ------------------------------------------
+
+@_kernel
+def _cholesky_solve6(A: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """``out = A^{-1} b`` for a symmetric positive definite 6×6 ``A`` (Cholesky)."""
+    L = np.zeros((6, 6))
+    for i in range(6):
+        for j in range(i + 1):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                L[i, i] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    y = np.empty(6)
+    for i in range(6):
+        acc = b[i]
+        for k in range(i):
+            acc -= L[i, k] * y[k]
+        y[i] = acc / L[i, i]
+    for i in range(5, -1, -1):
+        acc = y[i]
+        for k in range(i + 1, 6):
+            acc -= L[k, i] * out[k]
+        out[i] = acc / L[i, i]
+
+
+@_kernel
+def _dls_row(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td: np.ndarray, kp: float,
+             kw: float, lam: float, qmax: float, out: np.ndarray) -> None:
+    """:func:`plant.controllers.dls_rates_reference` of one run."""
+    tn = math.sqrt(td[0] * td[0] + td[1] * td[1] + td[2] * td[2])
+    t0, t1, t2 = td[0] / tn, td[1] / tn, td[2] / tn
+    n0, n1, n2 = ne[0], ne[1], ne[2]
+    ew0, ew1, ew2 = _cross(n0, n1, n2, t0, t1, t2)
+    J = np.empty((6, N_JOINTS))
+    nv = (n0, n1, n2)
+    for j in range(N_JOINTS):
+        J[0, j], J[1, j], J[2, j] = Jg[0, j], Jg[1, j], Jg[2, j]
+        for a in range(3):  # (E - n n^T) @ J_ω: roll about n_e is free
+            J[3 + a, j] = ((1.0 if a == 0 else 0.0) - nv[a] * n0) * Jg[3, j] \
+                + ((1.0 if a == 1 else 0.0) - nv[a] * n1) * Jg[4, j] \
+                + ((1.0 if a == 2 else 0.0) - nv[a] * n2) * Jg[5, j]
+    x = np.empty(6)
+    x[0], x[1], x[2] = kp * (tp[0] - pe[0]), kp * (tp[1] - pe[1]), kp * (tp[2] - pe[2])
+    x[3], x[4], x[5] = kw * ew0, kw * ew1, kw * ew2
+    A = np.empty((6, 6))
+    for a in range(6):
+        for b in range(6):
+            acc = 0.0
+            for j in range(N_JOINTS):
+                acc += J[a, j] * J[b, j]
+            A[a, b] = acc + (lam * lam if a == b else 0.0)
+    y = np.empty(6)
+    _cholesky_solve6(A, x, y)
+    peak = 0.0
+    for j in range(N_JOINTS):
+        acc = 0.0
+        for a in range(6):
+            acc += J[a, j] * y[a]
+        out[j] = acc
+        peak = max(peak, abs(acc))
+    scale = min(1.0, qmax / max(peak, 1e-12))
+    for j in range(N_JOINTS):
+        out[j] = out[j] * scale
+
+
+@_kernel
+def dls_rates(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td: np.ndarray, kp: float,
+              kw: float, lam: float, qmax: float) -> np.ndarray:
+    """:func:`plant.controllers.dls_rates` on ``(N, ·)`` arrays in I, ``(N, 7)``."""
+    if not _all_finite(pe):
+        raise ValueError("ee_position: expected finite values, got NaN or infinity")
+    if not _all_finite(ne):
+        raise ValueError("ee_direction: expected finite values, got NaN or infinity")
+    if not _all_finite(tp):
+        raise ValueError("target_position: expected finite values, got NaN or infinity")
+    if not _all_finite(td):
+        raise ValueError("target_direction: expected finite values, got NaN or infinity")
+    if not _all_finite(Jg):
+        raise ValueError("J_gen_E__I: expected finite values, got NaN or infinity")
+    n = pe.shape[0]
+    out = np.empty((n, N_JOINTS))
+    for i in range(n):
+        _dls_row(pe[i], ne[i], Jg[i], tp[i], td[i], kp, kw, lam, qmax, out[i])
+    return out
+
+
+@_kernel
+def observation(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, tp: np.ndarray, td: np.ndarray,
+                v0_given: np.ndarray, has_v0: bool, w0_given: np.ndarray, has_w0: bool, pe: np.ndarray,
+                ne: np.ndarray, HI: np.ndarray, JgI: np.ndarray, joints_B: np.ndarray, kp: float, kw: float,
+                lam: float, qmax: float, K_d: float, K_a: float) -> tuple:
+    """:func:`plant.observation.build_observation` on ``(N, ·)`` arrays: ``(obs (N, 59), d_et, a_et,
+    U, d_min, closest_pair, dls_rates)``; ``td`` is normalised here."""
+    if not _all_finite(r0):
+        raise ValueError("base_position: expected finite values, got NaN or infinity")
+    if not _all_finite(q):
+        raise ValueError("base_quaternion_wxyz: expected finite values, got NaN or infinity")
+    if not _all_finite(phi):
+        raise ValueError("joint_angles: expected finite values, got NaN or infinity")
+    if not _all_finite(qd):
+        raise ValueError("last_action: expected finite values, got NaN or infinity")
+    if not _all_finite(tp):
+        raise ValueError("target_position: expected finite values, got NaN or infinity")
+    if not _all_finite(td):
+        raise ValueError("target_direction: expected finite values, got NaN or infinity")
+    if not _all_finite(v0_given):
+        raise ValueError("base_linear_velocity: expected finite values, got NaN or infinity")
+    if not _all_finite(w0_given):
+        raise ValueError("base_angular_velocity: expected finite values, got NaN or infinity")
+    if not _all_finite(pe):
+        raise ValueError("ee_position: expected finite values, got NaN or infinity")
+    if not _all_finite(ne):
+        raise ValueError("ee_direction: expected finite values, got NaN or infinity")
+    if not (_all_finite(HI) and _all_finite(JgI) and _all_finite(joints_B)):
+        raise ValueError("kinematics: expected finite values, got NaN or infinity")
+    n = r0.shape[0]
+    obs = np.empty((n, 59))
+    d_et = np.empty(n)
+    a_et = np.empty(n)
+    U = np.empty(n)
+    d_min = np.empty(n)
+    pair = np.empty(n, dtype=np.int64)
+    dls = np.empty((n, N_JOINTS))
+    tdn = np.empty(3)
+    for i in range(n):
+        o = obs[i]
+        tn = math.sqrt(td[i, 0] * td[i, 0] + td[i, 1] * td[i, 1] + td[i, 2] * td[i, 2])
+        for a in range(3):
+            tdn[a] = td[i, a] / tn
+        for a in range(3):
+            o[a] = r0[i, a]
+        for a in range(4):
+            o[3 + a] = q[i, a]
+        for a in range(6):  # base twist (Eq. 12) and end-effector twist
+            sh = 0.0
+            sj = 0.0
+            for j in range(N_JOINTS):
+                sh += HI[i, a, j] * qd[i, j]
+                sj += JgI[i, a, j] * qd[i, j]
+            o[7 + a] = sh
+            o[33 + a] = sj
+        if has_v0:
+            for a in range(3):
+                o[7 + a] = v0_given[i, a]
+        if has_w0:
+            for a in range(3):
+                o[10 + a] = w0_given[i, a]
+        for j in range(N_JOINTS):
+            o[13 + j] = phi[i, j]
+            o[20 + j] = qd[i, j]
+        dx0, dx1, dx2 = pe[i, 0] - tp[i, 0], pe[i, 1] - tp[i, 1], pe[i, 2] - tp[i, 2]
+        de = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
+        c0, c1, c2 = _cross(ne[i, 0], ne[i, 1], ne[i, 2], tdn[0], tdn[1], tdn[2])
+        ae = math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2),
+                        ne[i, 0] * tdn[0] + ne[i, 1] * tdn[1] + ne[i, 2] * tdn[2])
+        u = -K_d * de + K_a / ((de + 1.0) * (ae + 1.0))  # Eq. (17)
+        dm, arg = _min_distance_row(joints_B[i])
+        for a in range(3):
+            o[27 + a] = pe[i, a]
+            o[30 + a] = ne[i, a]
+            o[39 + a] = tp[i, a]
+            o[42 + a] = tdn[a]
+            o[45 + a] = tp[i, a] - pe[i, a]
+        o[48], o[49], o[50], o[51] = de, ae, u, dm
+        _dls_row(pe[i], ne[i], JgI[i], tp[i], tdn, kp, kw, lam, qmax, dls[i])
+        for j in range(N_JOINTS):
+            o[52 + j] = dls[i, j]
+        d_et[i], a_et[i], U[i], d_min[i], pair[i] = de, ae, u, dm, arg
+    return obs, d_et, a_et, U, d_min, pair, dls
+
+
+# -- the barrier's projection (Dykstra) and the safety filter ------------------------------------
+
+@_kernel
+def _dykstra_row(start: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray, bound: np.ndarray,
+                 active: np.ndarray, iterations: int, x: np.ndarray) -> None:
+    """:func:`plant.barrier.dykstra_reference` of one row: writes the iterate into ``x``."""
+    pairs = np.empty(N_PAIRS, dtype=np.int64)
+    npairs = 0
+    for k in range(N_PAIRS):
+        if active[k]:
+            pairs[npairs] = k
+            npairs += 1
+    gg = np.empty(N_PAIRS)
+    for k in range(N_PAIRS):
+        acc = 0.0
+        for j in range(N_JOINTS):
+            acc += G[k, j] * G[k, j]
+        gg[k] = max(acc, 1e-12)
+    inc = np.zeros((npairs + 1, N_JOINTS))
+    y = np.empty(N_JOINTS)
+    for j in range(N_JOINTS):
+        x[j] = start[j]
+    for _ in range(iterations):
+        for slot in range(npairs):
+            k = pairs[slot]
+            s = 0.0
+            for j in range(N_JOINTS):
+                y[j] = x[j] + inc[slot, j]
+                s += G[k, j] * y[j]
+            s -= bound[k]
+            st = s / gg[k] if s < 0 else 0.0
+            for j in range(N_JOINTS):
+                x[j] = y[j] - st * G[k, j]
+                inc[slot, j] = y[j] - x[j]
+        for j in range(N_JOINTS):  # the box
+            yj = x[j] + inc[npairs, j]
+            x[j] = min(max(yj, lo[j]), hi[j])
+            inc[npairs, j] = yj - x[j]
+        feasible = True
+        for k in range(N_PAIRS):
+            if active[k]:
+                s = 0.0
+                for j in range(N_JOINTS):
+                    s += G[k, j] * x[j]
+                if s - bound[k] < -CONVERGED_TOL:
+                    feasible = False
+                    break
+        if feasible:
+            break
+
+
+@_kernel
+def _violated(u: np.ndarray, G: np.ndarray, bound: np.ndarray, active: np.ndarray, tol: float) -> bool:
+    for k in range(N_PAIRS):
+        if active[k]:
+            s = 0.0
+            for j in range(N_JOINTS):
+                s += G[k, j] * u[j]
+            if s - bound[k] < -tol:
+                return True
+    return False
+
+
+@_kernel
+def project_onto(rates: np.ndarray, clipped: np.ndarray, G: np.ndarray, bound: np.ndarray, active: np.ndarray,
+                 lo: np.ndarray, hi: np.ndarray, iterations: int, eligible: np.ndarray) -> tuple:
+    """:meth:`plant.barrier.CollisionBarrier.project_onto` on ``(N, ·)`` arrays: ``(command, projected)``."""
+    if not _all_finite(rates):
+        raise ValueError("rates: expected finite values, got NaN or infinity")
+    if not _all_finite(clipped):
+        raise ValueError("clipped: expected finite values, got NaN or infinity")
+    if not _all_finite(lo):
+        raise ValueError("lo: expected finite values, got NaN or infinity")
+    if not _all_finite(hi):
+        raise ValueError("hi: expected finite values, got NaN or infinity")
+    if not _all_finite(bound):
+        raise ValueError("bound: expected finite values, got NaN or infinity")
+    if not _all_finite(G):
+        raise ValueError("gradients: expected finite values, got NaN or infinity")
+    n = rates.shape[0]
+    cmd = clipped.copy()
+    projected = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        if eligible[i] and _violated(clipped[i], G[i], bound[i], active[i], FEASIBLE_TOL):
+            projected[i] = True
+            _dykstra_row(rates[i], lo[i], hi[i], G[i], bound[i], active[i], iterations, cmd[i])
+    return cmd, projected
+
+
+@_kernel
+def _min_distance_after(phi: np.ndarray, dt: float, u: np.ndarray, pv: np.ndarray, scratch: tuple) -> float:
+    """``d_min`` of Eq. (20) at ``phi + dt u`` (the exact forward kinematics)."""
+    R, joints, coms, z, com, p = scratch
+    for j in range(N_JOINTS):
+        p[j] = phi[j] + dt * u[j]
+    _pose_row(p, pv, R, joints, coms, z, com)
+    return _min_distance_row(joints)[0]
+
+
+@_kernel
+def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.ndarray, rate_limit: float,
+                  lower: np.ndarray, upper: np.ndarray, dt: float, gain: float, d_target: float, d_active: float,
+                  d_safe: float, iterations: int, chain_length: np.ndarray, backoff: np.ndarray,
+                  pv: np.ndarray) -> tuple:
+    """:meth:`runtime.safety.SafetyFilter.filter_batch` on ``(N, ·)`` arrays (its docstring's steps).
+
+    ``u_in`` may hold non-finite values (those rows are stopped); everything else is checked.
+    Returns ``(command, non_finite, rate_limited, joint_limited, collision_active, backed_off,
+    stopped, d_min, d_min_predicted, predicted_exact, closest_pair, change_norm)``.
+    """
+    if not _all_finite(phi):
+        raise ValueError("joint_angles: expected finite values, got NaN or infinity")
+    if not (_all_finite(joints) and _all_finite(z)):
+        raise ValueError("arm: expected finite joint positions and axes, got NaN or infinity")
+    n = u_in.shape[0]
+    cmd = np.empty((n, N_JOINTS))
+    nf = np.zeros(n, dtype=np.bool_)
+    rate_l = np.zeros(n, dtype=np.bool_)
+    joint_l = np.zeros(n, dtype=np.bool_)
+    coll = np.zeros(n, dtype=np.bool_)
+    backed = np.zeros(n, dtype=np.bool_)
+    stopped = np.zeros(n, dtype=np.bool_)
+    d_now_all = np.empty(n)
+    d_pred = np.empty(n)
+    exact = np.zeros(n, dtype=np.bool_)
+    closest = np.empty(n, dtype=np.int64)
+    change = np.empty(n)
+    rates = np.empty(N_JOINTS)
+    finite_part = np.empty(N_JOINTS)
+    lo = np.empty(N_JOINTS)
+    hi = np.empty(N_JOINTS)
+    u_box = np.empty(N_JOINTS)
+    d = np.empty(N_PAIRS)
+    G = np.empty((N_PAIRS, N_JOINTS))
+    bound = np.empty(N_PAIRS)
+    active = np.empty(N_PAIRS, dtype=np.bool_)
+    trial = np.empty(N_JOINTS)
+    scratch = (np.empty((N_LINKS, 3, 3)), np.empty((N_LINKS + 1, 3)), np.empty((N_LINKS, 3)),
+               np.empty((N_JOINTS, 3)), np.empty(3), np.empty(N_JOINTS))
+    for i in range(n):
+        c = cmd[i]
+        bad = False
+        for j in range(N_JOINTS):
+            if not math.isfinite(u_in[i, j]):
+                bad = True
+        for j in range(N_JOINTS):
+            v = u_in[i, j]
+            finite_part[j] = v if math.isfinite(v) else 0.0
+            rates[j] = 0.0 if bad else v
+        nf[i] = bad
+        # the two boxes
+        rl = False
+        jl = False
+        for j in range(N_JOINTS):
+            lo_j = min((lower[j] - phi[i, j]) / dt, 0.0)
+            hi_j = max((upper[j] - phi[i, j]) / dt, 0.0)
+            lo[j] = max(-rate_limit, lo_j)
+            hi[j] = min(rate_limit, hi_j)
+            ur = min(max(rates[j], -rate_limit), rate_limit)
+            ub = min(max(ur, lo[j]), hi[j])
+            rl = rl or ur != rates[j]
+            jl = jl or ub != ur
+            u_box[j] = ub
+        rate_l[i] = rl and not bad
+        joint_l[i] = jl and not bad
+        # the barrier's half-spaces
+        _gradients_row(joints[i], z[i], d, G)
+        d_now = np.inf
+        arg = 0
+        for k in range(N_PAIRS):
+            bound[k] = -gain * (d[k] - d_target)
+            active[k] = d[k] < d_active
+            if d[k] < d_now:
+                d_now = d[k]
+                arg = k
+        d_now_all[i] = d_now
+        closest[i] = arg
+        # step 1: the projection
+        for j in range(N_JOINTS):
+            c[j] = u_box[j]
+        projected = (not bad) and _violated(u_box, G, bound, active, FEASIBLE_TOL)
+        if projected:
+            _dykstra_row(rates, lo, hi, G, bound, active, iterations, c)
+        # step 2: the exact one-step check where the displacement bound does not prove it
+        d_next = np.inf
+        for k in range(N_PAIRS):
+            acc = 0.0
+            for j in range(N_JOINTS):
+                acc += G[k, j] * c[j]
+            d_next = min(d_next, d[k] + dt * acc)
+        nonzero = False
+        drop = 0.0
+        for j in range(N_JOINTS):
+            drop += (dt * abs(c[j])) * chain_length[j]
+            nonzero = nonzero or c[j] != 0.0
+        check = (d_now - drop < d_safe) if d_now >= d_safe else nonzero
+        ok = True
+        if check:
+            d_next = _min_distance_after(phi[i], dt, c, pv, scratch)
+            ok = (d_next >= d_safe) if d_now >= d_safe else (d_next >= d_now)
+        # step 3: back off, else stop
+        bo = False
+        if not ok:
+            for b in range(backoff.shape[0]):
+                for j in range(N_JOINTS):
+                    trial[j] = backoff[b] * c[j]
+                d_trial = _min_distance_after(phi[i], dt, trial, pv, scratch)
+                if (d_trial >= d_safe) if d_now >= d_safe else (d_trial >= d_now):
+                    for j in range(N_JOINTS):
+                        c[j] = trial[j]
+                    d_next = d_trial
+                    bo = ok = True
+                    break
+            if not ok:
+                for j in range(N_JOINTS):
+                    c[j] = 0.0
+                d_next = d_now
+        zero = True
+        differs = False
+        sq = 0.0
+        for j in range(N_JOINTS):
+            zero = zero and c[j] == 0.0
+            differs = differs or c[j] != u_box[j]
+            sq += (c[j] - finite_part[j]) ** 2
+        exact[i] = check or zero
+        backed[i] = bo
+        coll[i] = (projected or bo) and differs
+        stopped[i] = (not ok) or bad
+        d_pred[i] = d_next
+        change[i] = math.sqrt(sq)
+    return cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now_all, d_pred, exact, closest, change
+
+
+# -- compile and warm ---------------------------------------------------------------------------
+
+def cache_dir() -> str | None:
+    """Where the compiled kernels are cached: ``NUMBA_CACHE_DIR`` if set, else ``None`` (numba's
+    default: ``__pycache__`` next to this file, else its per-user folder)."""
+    return os.environ.get("NUMBA_CACHE_DIR") or None
+
+
+def warm_up() -> dict[str, Any]:
+    """Compile (or load from the cache) and run every kernel once on a small batch.
+
+    Returns ``{"seconds": …, "cache": "disk" | "memory", "cache_dir": …}``; logs the time and, where
+    no cache folder was writable (numba compiled in memory), says so.
+    """
+    from plant.params import DEFAULT_PARAMS
+
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pv = packed_params(DEFAULT_PARAMS)
+        phi = np.zeros((1, N_JOINTS))
+        phi[0, 3] = 2.5  # an elbow fold: the barrier, the projection and the exact check all run
+        u = np.full((1, N_JOINTS), 0.1)
+        R, joints, coms, z, com, H, Jf, Jg = arm_kinematics(phi, pv)
+        arm_jacobians(R, joints, coms, z, com, pv)
+        r0 = np.zeros((1, 3))
+        q = np.array([[1.0, 0.0, 0.0, 0.0]])
+        RI, jI, zI, cI, pe, ne, gI, HI, JgI, JfI = in_inertial_frame(r0, q, R, joints, coms, z, com, H, Jf, Jg)
+        integrate(r0, q, phi, u, 0.03, H, com, pv)
+        pair_distances(joints)
+        d, G = pair_distance_gradients(joints, z)
+        tp = np.array([[0.5, 1.6, 1.0]])
+        td = np.array([[0.0, 1.0, 0.0]])
+        observation(r0, q, phi, u, tp, td, r0, False, r0, False, pe, ne, HI, JgI, joints, 1.0, 1.0, 0.05, 0.15,
+                    10.0, 100.0)
+        dls_rates(pe, ne, JgI, tp, td, 1.0, 1.0, 0.05, 0.15)
+        lo, hi = np.full((1, 7), -0.15), np.full((1, 7), 0.15)
+        project_onto(u, u, G, d, d < 0.3, lo, hi, 60, np.ones(1, dtype=np.bool_))
+        lengths = np.cumsum(DEFAULT_PARAMS.lengths[::-1])[::-1][1:].copy()
+        safety_filter(u, phi, joints, z, 0.15, np.full(7, -np.pi), np.full(7, np.pi), 0.03, 1.0, 0.12, 0.3, 0.1,
+                      60, lengths, np.array([0.5, 0.25, 0.1]), pv)
+    seconds = time.perf_counter() - t0
+    failed = [str(w.message) for w in caught if "cache" in str(w.message).lower()]
+    mode = "memory" if IN_MEMORY or failed else "disk"
+    if mode == "memory":
+        log.warning("compiled kernels: compiled in memory in %.2f s (no writable cache folder; "
+                    "NUMBA_CACHE_DIR=%s)%s", seconds, cache_dir(), f": {failed[0]}" if failed else "")
+    else:
+        log.info("compiled kernels ready in %.2f s (cache: %s)", seconds, cache_dir() or "numba default")
+    return {"seconds": round(seconds, 3), "cache": mode, "cache_dir": cache_dir()}
