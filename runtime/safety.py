@@ -30,6 +30,10 @@ The two boxes give bounds ``lo, hi``; the barrier gives half-spaces. Then three 
   passes).
 
 :attr:`SafetyReport.intervened_beyond_rate_clip` is what counts as an intervention.
+
+Production path: :meth:`SafetyFilter.filter_batch` runs the three steps in one compiled kernel
+(:func:`plant.kernels.safety_filter`, row by row); :meth:`SafetyFilter.filter_batch_reference` is
+the NumPy reference (the methods below) that the tests hold it to.
 """
 
 from __future__ import annotations
@@ -39,15 +43,16 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from plant import kernels
 from plant.barrier import BarrierHalfSpaces, CollisionBarrier
-from plant.collision import PAIR_NAMES, pair_distances
-from plant.kinematics import ArmPoseB, arm_pose_B, check_array
+from plant.collision import PAIR_NAMES, pair_distance_gradients_reference, pair_distances_reference
+from plant.kinematics import ArmPoseB, arm_pose_B, arm_pose_B_reference, check_array
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from runtime.config import RuntimeConfig
 
 
 def _min_distance(joint_angles: np.ndarray, params: RobotParams) -> np.ndarray:
-    d, _, _ = pair_distances(arm_pose_B(joint_angles, params).joint_positions)
+    d, _, _ = pair_distances_reference(arm_pose_B_reference(joint_angles, params).joint_positions)
     return d.min(axis=-1)
 
 
@@ -212,7 +217,10 @@ class SafetyFilter:
         self.barrier = CollisionBarrier(gamma=config.barrier_gamma, d_safe=config.d_safe, d_margin=config.d_margin,
                                         d_active=config.d_active, dt=self.dt)
         # ℓ_j: length of the chain from joint j (2..8) to the tip: links j..8.
-        self.chain_length = np.cumsum(params.lengths[::-1])[::-1][1:]
+        self.chain_length = np.ascontiguousarray(np.cumsum(params.lengths[::-1])[::-1][1:])
+        self._lower = np.ascontiguousarray(self.joint_box.lower, dtype=float)
+        self._upper = np.ascontiguousarray(self.joint_box.upper, dtype=float)
+        self._backoff = np.asarray(config.backoff_scales, dtype=float).reshape(-1)
 
     def __call__(self, proposed: np.ndarray, joint_angles: np.ndarray,
                  arm: ArmPoseB | None = None) -> tuple[np.ndarray, SafetyReport]:
@@ -232,13 +240,32 @@ class SafetyFilter:
         return (cmd[0] if single else cmd), report
 
     def filter_batch(self, u_in: np.ndarray, phi: np.ndarray, arm: ArmPoseB) -> tuple[np.ndarray, SafetyReport]:
-        """:meth:`__call__` on already-checked ``(N, 7)`` float arrays (the controller's path)."""
+        """:meth:`__call__` on already-checked ``(N, 7)`` float arrays (the controller's path); compiled."""
+        n = u_in.shape[0]
+        b = self.barrier
+        joints = np.ascontiguousarray(np.broadcast_to(arm.joint_positions, (n, 9, 3)), dtype=float)
+        axes = np.ascontiguousarray(np.broadcast_to(arm.joint_axes, (n, N_JOINTS, 3)), dtype=float)
+        (cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now, d_pred, exact, closest,
+         change) = kernels.safety_filter(
+            np.ascontiguousarray(u_in, dtype=float), np.ascontiguousarray(phi, dtype=float), joints, axes,
+            self.rate_limit, self._lower, self._upper, self.dt, b.rate_gain, b.d_target, b.d_active,
+            self.config.d_safe, int(self.config.projection_iterations), self.chain_length, self._backoff,
+            kernels.packed_params(self.params))
+        return cmd, SafetyReport(non_finite=nf, rate_limited=rate_l, joint_limited=joint_l, collision_active=coll,
+                                 backed_off=backed, stopped=stopped, d_min=d_now, d_min_predicted=d_pred,
+                                 predicted_exact=exact, closest_pair=closest, change_norm=change)
+
+    def filter_batch_reference(self, u_in: np.ndarray, phi: np.ndarray,
+                               arm: ArmPoseB) -> tuple[np.ndarray, SafetyReport]:
+        """NumPy reference of :meth:`filter_batch` (steps :meth:`_project`, :meth:`_verify`, :meth:`_back_off`)."""
         proposal = _Proposal.of(u_in)
         rate = self.rate_box.bounds()
         box = rate.intersect(self.joint_box.bounds(phi))
         u_rate = rate.clip(proposal.rates)
         u_box = box.clip(u_rate)
-        half_spaces = self.barrier.half_spaces(arm)
+        d_pairs, grads = pair_distance_gradients_reference(arm.joint_positions, arm.joint_axes)
+        half_spaces = BarrierHalfSpaces(d_pairs, grads, -self.barrier.rate_gain * (d_pairs - self.barrier.d_target),
+                                        d_pairs < self.barrier.d_active)
         d_now = half_spaces.distances.min(axis=-1)
         cmd, projected = self._project(proposal, u_box, box, half_spaces)
         verdict = self._verify(cmd, phi, half_spaces, d_now)
@@ -259,8 +286,8 @@ class SafetyFilter:
         """Step 1: the projection onto the box ∩ the barrier (only where the box clip violates a
         half-space; never for a non-finite proposal). Returns ``(command, projected (N,))``."""
         lo, hi = np.asarray(box.lo), np.asarray(box.hi)  # (N, 7): the joint range's bounds are per run
-        return self.barrier.project_onto(proposal.rates, u_box, half_spaces, lo, hi,
-                                         self.config.projection_iterations, eligible=~proposal.non_finite)
+        return self.barrier.project_onto_reference(proposal.rates, u_box, half_spaces, lo, hi,
+                                                   self.config.projection_iterations, eligible=~proposal.non_finite)
 
     def _verify(self, cmd: np.ndarray, phi: np.ndarray, half_spaces: BarrierHalfSpaces,
                 d_now: np.ndarray) -> _Verdict:
