@@ -42,7 +42,7 @@ def dls_rates(
     batch = kin.ee_position.shape[:-1]
 
     def rows(x: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
-        return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), batch + tail)).reshape((-1,) + tail)
+        return kernels.rows(x, batch, tail)
 
     out = kernels.dls_rates(rows(kin.ee_position, (3,)), rows(kin.ee_direction, (3,)),
                             rows(kin.J_gen_E__I, (6, 7)), rows(target_position, (3,)), rows(target_direction, (3,)),

@@ -33,7 +33,7 @@ from plant.kinematics import (
     check_array,
     check_quaternion,
     quat_multiply,
-    quat_to_rotation,
+    quat_to_rotation_reference,
     rotate_points,
     rotate_twist_map,
     rotate_vector,
@@ -110,10 +110,7 @@ class Kinematics:
 
 def _flat(x: np.ndarray, batch: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray:
     """``x`` broadcast to ``batch + tail`` as C-contiguous float rows ``(N, *tail)`` for a kernel."""
-    x = np.asarray(x, dtype=float)
-    if x.shape != batch + tail:
-        x = np.broadcast_to(x, batch + tail)
-    return np.ascontiguousarray(x).reshape((-1,) + tail)
+    return kernels.rows(x, batch, tail)
 
 
 def _arm_rows(arm: ArmKinematicsB, batch: tuple[int, ...]) -> tuple[np.ndarray, ...]:
@@ -145,7 +142,7 @@ def kinematics_reference(state: PlantState, params: RobotParams = DEFAULT_PARAMS
     """NumPy reference of :func:`kinematics`."""
     if arm is None:
         arm = arm_kinematics_B_reference(state.joint_angles, params)
-    R = quat_to_rotation(state.base_quaternion_wxyz)
+    R = quat_to_rotation_reference(state.base_quaternion_wxyz)
     r0 = state.base_position
     joints = r0[..., None, :] + rotate_points(R, arm.joint_positions)
     return Kinematics(
@@ -226,8 +223,8 @@ def step_reference(
     q_new = q + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     q_new = q_new / np.linalg.norm(q_new, axis=-1, keepdims=True)
     # The system CoM is fixed (zero linear momentum): recover r_0 from it.
-    com_I = state.base_position + rotate_vector(quat_to_rotation(q), arm_start.com)
-    r0_new = base_position_from_com(com_I, quat_to_rotation(q_new), arm_end.com)
+    com_I = state.base_position + rotate_vector(quat_to_rotation_reference(q), arm_start.com)
+    r0_new = base_position_from_com(com_I, quat_to_rotation_reference(q_new), arm_end.com)
     return PlantState(r0_new, q_new, phi + dt * qd), arm_end
 
 

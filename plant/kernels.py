@@ -325,6 +325,18 @@ def _quat_to_rotation(q: np.ndarray, R: np.ndarray) -> None:
 
 
 @_kernel
+def quat_to_rotation(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(N, 3, 3)`` of unit quaternions ``(N, 4)`` wxyz (:func:`plant.kinematics.quat_to_rotation`)."""
+    if not _all_finite(q):
+        raise ValueError("quaternion: expected finite values, got NaN or infinity")
+    n = q.shape[0]
+    R = np.empty((n, 3, 3))
+    for i in range(n):
+        _quat_to_rotation(q[i], R[i])
+    return R
+
+
+@_kernel
 def in_inertial_frame(r0: np.ndarray, q: np.ndarray, R_B_L: np.ndarray, joints: np.ndarray, coms: np.ndarray,
                       z: np.ndarray, com: np.ndarray, H: np.ndarray, Jf: np.ndarray, Jg: np.ndarray) -> tuple:
     """The B-frame kinematics moved into I (:func:`plant.dynamics.kinematics`): ``(R_I_B, joints, axes,
@@ -964,7 +976,58 @@ def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.n
     return cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now_all, d_pred, exact, closest, change
 
 
+# -- the runtime's per-joint Kalman step -----------------------------------------------------------
+
+@_kernel
+def kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u: np.ndarray, z: np.ndarray,
+                      present: np.ndarray, dt: float, process_var: float, measurement_var: float, gate_sigma: float,
+                      max_rejections: int) -> tuple:
+    """:func:`runtime.estimator._kalman_joint_step_reference` element-wise on ``(n, 7)`` arrays: ``(phi, P,
+    rejections, accepted, rejected, reinitialised)``. ``z`` is read (and must be finite) only where
+    ``present``."""
+    if not (_all_finite(phi) and _all_finite(P)):
+        raise ValueError("joint estimate: expected finite values, got NaN or infinity")
+    if not _all_finite(u):
+        raise ValueError("commanded_rates: expected finite values, got NaN or infinity")
+    n, m = phi.shape
+    phi_new = np.empty((n, m))
+    P_new = np.empty((n, m))
+    rej_new = np.empty((n, m), dtype=np.int64)
+    acc = np.zeros((n, m), dtype=np.bool_)
+    rej = np.zeros((n, m), dtype=np.bool_)
+    reinit = np.zeros((n, m), dtype=np.bool_)
+    for i in range(n):
+        for j in range(m):
+            phi_pred = phi[i, j] + dt * u[i, j]  # predict with the known command
+            P_pred = P[i, j] + process_var
+            here = present[i, j]
+            if here and not math.isfinite(z[i, j]):
+                raise ValueError("joint_angles: expected finite values where the mask marks a measurement present")
+            zz = z[i, j] if here else phi_pred
+            y = zz - phi_pred
+            S = P_pred + measurement_var
+            rejected = here and abs(y) > gate_sigma * math.sqrt(S)
+            accepted = here and not rejected
+            K = P_pred / S if accepted else 0.0
+            r = rejections[i, j] + 1 if rejected else (0 if accepted else rejections[i, j])
+            again = r >= max_rejections  # the prediction, not the sensor, is wrong: start again from z
+            phi_new[i, j] = zz if again else phi_pred + K * y
+            P_new[i, j] = measurement_var if again else (1.0 - K) * P_pred
+            rej_new[i, j] = 0 if again else r
+            acc[i, j], rej[i, j], reinit[i, j] = accepted, rejected, again
+    return phi_new, P_new, rej_new, acc, rej, reinit
+
+
 # -- compile and warm ---------------------------------------------------------------------------
+
+def rows(x: object, batch: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray:
+    """``x`` broadcast to ``batch + tail`` as C-contiguous float64 rows ``(N, *tail)``: what every
+    kernel takes (no copy where ``x`` already is that)."""
+    shape = batch + tail
+    if not (isinstance(x, np.ndarray) and x.dtype == np.float64 and x.shape == shape and x.flags.c_contiguous):
+        x = np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), shape))
+    return x.reshape((-1,) + tail)
+
 
 def cache_dir() -> str | None:
     """Where the compiled kernels are cached: ``NUMBA_CACHE_DIR`` if set, else ``None`` (numba's
@@ -991,6 +1054,7 @@ def warm_up() -> dict[str, Any]:
         arm_jacobians(R, joints, coms, z, com, pv)
         r0 = np.zeros((1, 3))
         q = np.array([[1.0, 0.0, 0.0, 0.0]])
+        quat_to_rotation(q)
         RI, jI, zI, cI, pe, ne, gI, HI, JgI, JfI = in_inertial_frame(r0, q, R, joints, coms, z, com, H, Jf, Jg)
         integrate(r0, q, phi, u, 0.03, H, com, pv)
         pair_distances(joints)
@@ -1000,6 +1064,8 @@ def warm_up() -> dict[str, Any]:
         observation(r0, q, phi, u, tp, td, r0, False, r0, False, pe, ne, HI, JgI, joints, 1.0, 1.0, 0.05, 0.15,
                     10.0, 100.0)
         dls_rates(pe, ne, JgI, tp, td, 1.0, 1.0, 0.05, 0.15)
+        kalman_joint_step(phi, np.ones((1, 7)), np.zeros((1, 7), dtype=np.int64), u, phi,
+                          np.ones((1, 7), dtype=np.bool_), 0.03, 1e-6, 2.5e-3, 4.0, 8)
         lo, hi = np.full((1, 7), -0.15), np.full((1, 7), 0.15)
         project_onto(u, u, G, d, d < 0.3, lo, hi, 60, np.ones(1, dtype=np.bool_))
         lengths = np.cumsum(DEFAULT_PARAMS.lengths[::-1])[::-1][1:].copy()

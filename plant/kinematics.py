@@ -106,7 +106,14 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def quat_to_rotation(q_wxyz: np.ndarray) -> np.ndarray:
-    """Rotation matrix ``R_I_B`` of a unit quaternion (order ``wxyz``), shape ``(..., 3, 3)``."""
+    """Rotation matrix ``R_I_B`` of a unit quaternion (order ``wxyz``), shape ``(..., 3, 3)`` (compiled;
+    :func:`quat_to_rotation_reference`)."""
+    q, batch = _rows("base_quaternion_wxyz", q_wxyz, 4)
+    return kernels.quat_to_rotation(q).reshape(batch + (3, 3))
+
+
+def quat_to_rotation_reference(q_wxyz: np.ndarray) -> np.ndarray:
+    """NumPy reference of :func:`quat_to_rotation`."""
     w, x, y, z = (q_wxyz[..., i] for i in range(4))
     return np.stack(
         (
@@ -204,10 +211,10 @@ def _reverse_cumsum(x: np.ndarray, axis: int) -> np.ndarray:
 
 def _rows(name: str, value: object, width: int) -> tuple[np.ndarray, tuple[int, ...]]:
     """``value`` as C-contiguous float rows ``(N, width)`` for a kernel, and its batch shape."""
-    x = np.asarray(value, dtype=float)
+    x = value if isinstance(value, np.ndarray) and value.dtype == np.float64 else np.asarray(value, dtype=float)
     if x.ndim < 1 or x.shape[-1] != width:
         raise ValueError(f"{name}: expected shape (..., {width}), got {x.shape}")
-    return np.ascontiguousarray(x.reshape(-1, width)), x.shape[:-1]
+    return kernels.rows(x, x.shape[:-1], (width,)), x.shape[:-1]
 
 
 def arm_pose_B(joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS) -> ArmPoseB:

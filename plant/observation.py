@@ -157,10 +157,7 @@ def build_observation(
     batch = kin.ee_position.shape[:-1]
 
     def rows(x: object, tail: tuple[int, ...]) -> np.ndarray:
-        a = np.asarray(x, dtype=float)
-        if a.shape != batch + tail:
-            a = np.broadcast_to(a, batch + tail)
-        return np.ascontiguousarray(a).reshape((-1,) + tail)
+        return kernels.rows(x, batch, tail)
 
     v0 = w0 = _NO_VELOCITY
     if base_linear_velocity is not None:

@@ -47,6 +47,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import ArrayLike
 
+from plant import kernels
 from plant.dynamics import PlantState, batched_state
 from plant.kinematics import (
     ArmKinematicsB,
@@ -174,8 +175,21 @@ class _JointStep:
 def _kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u: np.ndarray,
                        z: np.ndarray | None, present: np.ndarray, cfg: _JointFilter) -> _JointStep:
     """One predict → gate → correct step of the scalar Kalman filters (module docstring's table),
-    element-wise over ``(n, 7)`` arrays; pure. ``z`` ``None``: no measurement (``present`` all
-    false)."""
+    element-wise over ``(n, 7)`` arrays; pure; compiled (:func:`plant.kernels.kalman_joint_step`,
+    reference :func:`_kalman_joint_step_reference`). ``z`` ``None``: no measurement."""
+    shape = np.shape(phi)
+    out = kernels.kalman_joint_step(
+        kernels.rows(phi, shape[:1], shape[1:]), kernels.rows(P, shape[:1], shape[1:]),
+        np.ascontiguousarray(np.broadcast_to(rejections, shape), dtype=np.int64), kernels.rows(u, shape[:1], shape[1:]),
+        kernels.rows(phi if z is None else z, shape[:1], shape[1:]),
+        np.ascontiguousarray(np.broadcast_to(present, shape), dtype=bool),
+        cfg.dt, cfg.process_var, cfg.measurement_var, cfg.gate_sigma, int(cfg.max_rejections))
+    return _JointStep(*out)
+
+
+def _kalman_joint_step_reference(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u: np.ndarray,
+                       z: np.ndarray | None, present: np.ndarray, cfg: _JointFilter) -> _JointStep:
+    """NumPy reference of :func:`_kalman_joint_step`."""
     phi_pred = phi + cfg.dt * u  # predict with the known command
     P_pred = P + cfg.process_var
     z = phi_pred if z is None else np.where(present, z, phi_pred)

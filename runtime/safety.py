@@ -243,11 +243,11 @@ class SafetyFilter:
         """:meth:`__call__` on already-checked ``(N, 7)`` float arrays (the controller's path); compiled."""
         n = u_in.shape[0]
         b = self.barrier
-        joints = np.ascontiguousarray(np.broadcast_to(arm.joint_positions, (n, 9, 3)), dtype=float)
-        axes = np.ascontiguousarray(np.broadcast_to(arm.joint_axes, (n, N_JOINTS, 3)), dtype=float)
+        joints = kernels.rows(arm.joint_positions, (n,), (9, 3))
+        axes = kernels.rows(arm.joint_axes, (n,), (N_JOINTS, 3))
         (cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now, d_pred, exact, closest,
          change) = kernels.safety_filter(
-            np.ascontiguousarray(u_in, dtype=float), np.ascontiguousarray(phi, dtype=float), joints, axes,
+            kernels.rows(u_in, (n,), (N_JOINTS,)), kernels.rows(phi, (n,), (N_JOINTS,)), joints, axes,
             self.rate_limit, self._lower, self._upper, self.dt, b.rate_gain, b.d_target, b.d_active,
             self.config.d_safe, int(self.config.projection_iterations), self.chain_length, self._backoff,
             kernels.packed_params(self.params))

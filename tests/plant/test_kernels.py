@@ -31,6 +31,8 @@ from plant.kinematics import (
     arm_pose_B,
     arm_pose_B_reference,
     quat_exp,
+    quat_to_rotation,
+    quat_to_rotation_reference,
 )
 from plant.observation import ObservationParams, build_observation, build_observation_reference
 from plant.params import PAPER_STARTS, RobotParams
@@ -309,3 +311,7 @@ def test_quaternion_helpers_unchanged_by_the_kernels() -> None:
     q = quat_exp(np.array([[0.3, -0.2, 0.9]]))
     st = PlantState(np.zeros((1, 3)), q, np.zeros((1, 7)))
     assert_rel(kinematics(st).R_I_B, kinematics_reference(st).R_I_B, "R_I_B")
+    qs = np.random.default_rng(9).standard_normal((4, 5, 4))
+    qs /= np.linalg.norm(qs, axis=-1, keepdims=True)
+    assert_rel(quat_to_rotation(qs), quat_to_rotation_reference(qs), "quat_to_rotation")
+    assert quat_to_rotation(qs[0, 0]).shape == (3, 3)

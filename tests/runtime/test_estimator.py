@@ -252,3 +252,32 @@ def test_check_measurement_broadcasts_and_normalises() -> None:
     assert m.base_position.shape == (3, 3)
     lost = _check_measurement(3, np.zeros(7), None, None, None, None)
     assert lost.joint_angles is None and not lost.present.any() and lost.base_quaternion_wxyz is None
+
+
+def test_kalman_joint_step_equals_the_reference() -> None:
+    """The compiled Kalman step (production) against its NumPy reference, gates, re-initialisations,
+    lost measurements and NaN where a measurement is absent included."""
+    from runtime.estimator import _kalman_joint_step_reference
+
+    rng = np.random.default_rng(11)
+    cfg = _JointFilter(0.03, 1e-6, 0.05**2, 4.0, 3)
+    n = 400
+    phi, P = rng.uniform(-2, 2, (n, 7)), rng.uniform(1e-6, 1e-2, (n, 7))
+    rejections = rng.integers(0, 3, (n, 7))
+    u = rng.uniform(-0.15, 0.15, (n, 7))
+    z = phi + rng.normal(0, 0.3, (n, 7))
+    present = rng.uniform(size=(n, 7)) < 0.8
+    z[~present] = np.nan
+    for zz, pr in ((z, present), (None, np.zeros((n, 7), bool))):
+        got, want = _kalman_joint_step(phi, P, rejections, u, zz, pr, cfg), _kalman_joint_step_reference(
+            phi, P, rejections, u, zz, pr, cfg)
+        for name in ("phi", "P"):
+            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-12, atol=0, err_msg=name)
+        for name in ("rejections", "accepted", "rejected", "reinitialised"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    assert got is not None and want.reinitialised.sum() == 0
+    assert _kalman_joint_step(phi, P, rejections, u, z, present, cfg).reinitialised.any()
+    bad = z.copy()
+    bad[present.nonzero()[0][0], present.nonzero()[1][0]] = np.nan
+    with pytest.raises(ValueError, match="joint_angles: expected finite values where the mask"):
+        _kalman_joint_step(phi, P, rejections, u, bad, present, cfg)
