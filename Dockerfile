@@ -17,7 +17,7 @@ RUN groupadd --system --gid 10001 ffsm \
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
 # Only the plant modules the runtime imports (not the env, the FMU or the URDF writer).
-COPY plant/__init__.py plant/params.py plant/kinematics.py plant/dynamics.py plant/collision.py \
+COPY plant/__init__.py plant/params.py plant/kernels.py plant/kinematics.py plant/dynamics.py plant/collision.py \
      plant/potential.py plant/controllers.py plant/observation.py plant/model_format.py plant/barrier.py plant/
 COPY runtime/ runtime/
 COPY service/ service/
@@ -28,7 +28,12 @@ ENV PATH="/opt/venv/bin:${PATH}" \
     PYTHONUNBUFFERED=1 \
     FFSM_MODEL_PATH=/app/models/policy.onnx \
     FFSM_HOST=0.0.0.0 \
-    FFSM_PORT=8000
+    FFSM_PORT=8000 \
+    NUMBA_CACHE_DIR=/app/.numba_cache
+# Compile the plant's kernels at build time into NUMBA_CACHE_DIR, owned by the service user (numba
+# loads a cache only from a folder it can write), so that a container starts warm.
+RUN python -c "from plant.kernels import warm_up; print(warm_up())" \
+    && chown -R 10001:10001 /app/.numba_cache
 USER 10001:10001
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=3s --start-period=20s --retries=3 \

@@ -2,7 +2,10 @@
 framework's floor (a constant ``GET`` of a bare FastAPI app) measured the same way.
 
 Servers run as separate uvicorn processes (uvloop + httptools when installed, as ``ffsm serve``);
-the load comes from one asyncio process with raw keep-alive HTTP/1.1 connections. Prints one JSON object.
+the load comes from one asyncio process with raw keep-alive HTTP/1.1 connections. Also: the time from
+the process start to ``/readyz`` 200 and the latency of the first ``POST /v1/act`` after it (the
+plant kernels warm in the lifespan), and how many sessions stepping at 33 Hz one worker serves with a
+p99 step latency under 10 ms. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -22,6 +25,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "models" / "policy.onnx"
+STEP_BODY = json.dumps({"joint_angles": [0.31, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0],
+                        "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}).encode()
+SESSION_COUNTS = (16, 32, 64, 128, 256)
 BODY = json.dumps({"joint_angles": [0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0], "base_position": [0.0, 0.0, 1.0],
                    "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}).encode()
 FLOOR_APP = """
@@ -63,6 +69,82 @@ async def _load(port: int, request: bytes, connections: int, seconds: float) -> 
     arr = np.array(lat) * 1e3
     return {"requests_per_s": round(len(arr) / wall, 1), "p50_ms": round(float(np.percentile(arr, 50)), 3),
             "p99_ms": round(float(np.percentile(arr, 99)), 3), "requests": len(arr)}
+
+
+async def _session_client(port: int, stop_at: float, period: float, lat: list[float]) -> None:
+    """One session: create it, then step it every ``period`` s (absolute schedule) until ``stop_at``."""
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+
+    async def call(request: bytes) -> bytes:
+        writer.write(request)
+        head = await reader.readuntil(b"\r\n\r\n")
+        if not head.startswith((b"HTTP/1.1 200", b"HTTP/1.1 201")):
+            raise RuntimeError(head[:100].decode(errors="replace"))
+        i = head.lower().index(b"content-length:")
+        return await reader.readexactly(int(head[i + 15:head.index(b"\r\n", i)]))
+
+    clock = time.perf_counter
+    try:
+        sid = json.loads(await call(_request("POST", "/v1/sessions", BODY)))["id"]
+        step = _request("POST", f"/v1/sessions/{sid}/step", STEP_BODY)
+        t_next = clock() + period * np.random.default_rng().uniform()  # spread the phases
+        while t_next < stop_at:
+            await asyncio.sleep(max(0.0, t_next - clock()))
+            t0 = clock()
+            await call(step)
+            lat.append(clock() - t0)
+            t_next += period
+    finally:
+        writer.close()
+
+
+async def _sessions(port: int, count: int, seconds: float, hz: float = 33.0) -> dict[str, float]:
+    lat: list[float] = []
+    stop = time.perf_counter() + seconds
+    await asyncio.gather(*[_session_client(port, stop, 1.0 / hz, lat) for _ in range(count)])
+    arr = np.array(lat) * 1e3
+    return {"p50_ms": round(float(np.percentile(arr, 50)), 3), "p99_ms": round(float(np.percentile(arr, 99)), 3),
+            "steps": len(arr), "steps_per_s": round(len(arr) / seconds, 1)}
+
+
+def _cold_start(model: Path, env: dict[str, str]) -> dict[str, float]:
+    """Process start → ``/readyz`` 200, then the first ``POST /v1/act`` on a fresh connection."""
+    import http.client
+
+    from tests._servers import free_port
+
+    port = free_port()
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "service", "--model", str(model), "--port", str(port)], cwd=ROOT,
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        while True:
+            try:
+                c = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+                c.request("GET", "/readyz")
+                if c.getresponse().status == 200:
+                    break
+            except OSError:
+                pass
+            if proc.poll() is not None or time.perf_counter() - t0 > 120:
+                raise RuntimeError("the service did not become ready")
+            time.sleep(0.02)
+        ready = time.perf_counter() - t0
+        c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+        t1 = time.perf_counter()
+        c.request("POST", "/v1/act", BODY, {"Content-Type": "application/json"})
+        resp = c.getresponse()
+        resp.read()
+        first = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        c.request("POST", "/v1/act", BODY, {"Content-Type": "application/json"})
+        c.getresponse().read()
+        second = time.perf_counter() - t2
+        return {"start_to_ready_s": round(ready, 3), "first_act_ms": round(first * 1e3, 3),
+                "second_act_ms": round(second * 1e3, 3), "status": resp.status}
+    finally:
+        proc.terminate()
+        proc.wait(20)
 
 
 def _request(method: str, path: str, body: bytes = b"") -> bytes:
@@ -113,6 +195,23 @@ def main(seconds: float = 3.0) -> dict:
         finally:
             proc.terminate()
             proc.wait(20)
+    out["cold_start"] = _cold_start(model, env)
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "service", "--model", str(model), "--port", str(port)], cwd=ROOT,
+                            env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        wait_ready(f"http://127.0.0.1:{port}/readyz", 60, proc)
+        sess: dict[str, Any] = {}
+        for count in SESSION_COUNTS:
+            sess[f"n{count}"] = runner(_sessions(port, count, seconds))
+            if sess[f"n{count}"]["p99_ms"] >= 10.0:
+                break
+        ok = [int(k[1:]) for k, v in sess.items() if v["p99_ms"] < 10.0]
+        out["sessions_33hz"] = sess | {"max_sessions_p99_under_10ms": max(ok) if ok else 0}
+    finally:
+        proc.terminate()
+        proc.wait(20)
     for c in ("c1", "c32"):
         out[f"act_vs_floor_{c}"] = round(out["act"][c]["requests_per_s"] / out["floor_constant_get"][c]["requests_per_s"], 3)
     out["aim"] = "act >= 80% of the floor's requests/s"

@@ -4,7 +4,9 @@
 the error handlers and includes the routers of :mod:`service.routes` (``ops``, ``control``,
 ``sessions``); the handlers reach the shared state through the dependencies of
 :mod:`service.deps`. Handlers that only compute are ``async def`` and run on the event loop (no
-thread-pool hop); the model is loaded in the lifespan and a failure stops start-up. Validation
+thread-pool hop); the lifespan compiles (or loads from the cache) the plant's kernels
+(:func:`plant.kernels.warm_up`) and loads the model, so ``/readyz`` is never ready on a cold
+kernel, and a failure stops start-up. Validation
 errors are 422 with the field named and the input never echoed (so a NaN in the body cannot make
 the error response itself fail); anything unexpected is a 500 without a traceback.
 """
@@ -22,6 +24,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from plant import kernels
 from runtime import Controller, Policy, PolicyLike, PolicyLoadError, RuntimeConfig, TargetOutsideDomain
 from service.batching import ActBatcher
 from service.deps import ServiceState, Serving, require_token
@@ -64,6 +67,8 @@ def _lifespan(state: ServiceState, policy: PolicyLike | None,
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        warm = kernels.warm_up()  # compile or load the plant's kernels before /readyz can say ready
+        log.info("ffsm service: plant kernels ready in %.2f s (%s cache)", warm["seconds"], warm["cache"])
         try:
             pol = policy if policy is not None else Policy(settings.model_path,
                                                            intra_op_threads=settings.intra_op_threads)

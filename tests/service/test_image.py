@@ -132,7 +132,15 @@ def test_image_content_in_a_clean_virtualenv(tmp_path: Path) -> None:
     env = {"PATH": f"{venv / 'bin'}:/usr/bin:/bin", "HOME": str(tmp_path)}
     for key, value in image_env.items():
         value = value.replace("${PATH}", "/usr/bin:/bin").replace("/opt/venv", str(venv))
-        env[key] = value.replace("/app", str(app)) if key in ("PYTHONPATH", "FFSM_MODEL_PATH") else value
+        env[key] = value.replace("/app", str(app)) if key in ("PYTHONPATH", "FFSM_MODEL_PATH", "NUMBA_CACHE_DIR") else value
+    # The final stage's build-time RUN (the plant kernels compiled into NUMBA_CACHE_DIR), as the image runs it.
+    for word, rest in stage:
+        if word == "RUN" and rest.startswith("python "):
+            build_step = shlex.split(rest.split("&&")[0])
+            done = subprocess.run([str(py), *build_step[1:]], cwd=app, env=env, capture_output=True, text=True,
+                                  timeout=600)
+            assert done.returncode == 0 and "'cache': 'disk'" in done.stdout, done.stdout + done.stderr[-2000:]
+    assert any(Path(env["NUMBA_CACHE_DIR"]).rglob("*.nbi")), "the kernels were not cached at build time"
     cmd = json.loads(next(rest for w, rest in stage if w == "CMD"))
     assert cmd[0] == "python"
     argv = [str(py), *cmd[1:]]
