@@ -101,6 +101,7 @@ def bench_fmu(steps: int = 300, rounds: int = 5) -> dict:
             "slave_direct_us_per_step": us(direct_t),
             "fmi_overhead_us_per_step": round(1e6 * (min(fmu_t) - min(direct_t)), 1),
             "fmpy_setReal_getReal_us": us(io_t), "numpy_plant_step_us": us(np_t),
+            "fmu_vs_plant_step": round(min(fmu_t) / min(np_t), 2),
             "note": "the slave also computes its task outputs (kinematics, d_et, a_et, d_min) every step"}
 
 
