@@ -85,11 +85,13 @@ def main() -> None:
     env = SpaceManipulatorEnv(EnvConfig(terminate_on_collision=False, max_steps=10**9))
     env.reset(seed=0)
     a1 = np.full(7, 0.01, np.float32)
-    out["single_env_us_per_step"] = round(_median_us(lambda: env.step(a1), 7, 2000), 1)
+    single = _median_us(lambda: env.step(a1), 7, 2000)
+    out["single_env_us_per_step"] = round(single, 1)
     pin_res = _pinocchio_us()
     out["pinocchio"] = pin_res
-    if "fk_centroidal_jacobian_us" in pin_res:
-        out["single_env_step_vs_pinocchio"] = round(out["single_env_us_per_step"] / pin_res["fk_centroidal_jacobian_us"], 1)
+    pin_us = pin_res.get("fk_centroidal_jacobian_us")
+    if isinstance(pin_us, float):
+        out["single_env_step_vs_pinocchio"] = round(single / pin_us, 1)
     for n in (64, 256, 1024):
         b = ManipulatorBatch(n, EnvConfig(terminate_on_collision=False, max_steps=10**9), seed=0)
         b.reset()

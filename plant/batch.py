@@ -12,11 +12,12 @@ from typing import Any
 
 import numpy as np
 
+from plant import kernels
 from plant.collision import min_link_distance
 from plant.controllers import DLSConfig
-from plant.dynamics import Kinematics, PlantState, kinematics, step
-from plant.kinematics import arm_kinematics_B, arm_pose_B, check_array
-from plant.observation import OBS_DIM, ObservationParams, build_observation
+from plant.dynamics import Kinematics, PlantState, kinematics
+from plant.kinematics import ArmKinematicsB, arm_kinematics_B, arm_pose_B, check_array
+from plant.observation import OBS_DIM, ObservationParams, build_observation, observation_slices
 from plant.params import (
     CONTROL_DT,
     DEFAULT_PARAMS,
@@ -30,6 +31,8 @@ from plant.params import (
 from plant.potential import DEFAULT_REWARD, DEFAULT_SUCCESS, RewardParams, SuccessCriterion, collision_penalty
 
 REWARDS = ("apf", "potential")
+_SLICES = observation_slices()
+_EE_POSITION, _EE_DIRECTION = _SLICES["ee_position"], _SLICES["ee_direction"]
 
 
 @dataclass(frozen=True)
@@ -102,6 +105,8 @@ class ManipulatorBatch:
         self.rng = np.random.default_rng(seed)
         n = self.num_envs
         self.joint_lower, self.joint_upper = params.joint_limits
+        self._joint_lower = np.ascontiguousarray(self.joint_lower, dtype=float)
+        self._joint_upper = np.ascontiguousarray(self.joint_upper, dtype=float)
         self.state = PlantState(np.zeros((n, 3)), np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), np.zeros((n, N_JOINTS)))
         self.last_action = np.zeros((n, N_JOINTS))
         self.target_position = np.tile(np.asarray(config.target_position, float), (n, 1))
@@ -112,6 +117,7 @@ class ManipulatorBatch:
         """Number of finished episodes that ended in (or contained) a self-collision."""
         self._collided = np.zeros(n, dtype=bool)
         self._arm = arm_kinematics_B(self.state.joint_angles, params)
+        self._kin: Kinematics | None = None
         self._observation_params = config.observation_params
         self.obs = np.zeros((n, OBS_DIM))
         self.derived: dict[str, np.ndarray] = {}
@@ -169,26 +175,18 @@ class ManipulatorBatch:
         a = np.asarray(action, dtype=float)
         if a.shape != (self.num_envs, N_JOINTS):
             raise ValueError(f"action: expected shape ({self.num_envs}, {N_JOINTS}), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError("action: expected finite joint rates, got NaN or infinity")
-        lim = self.config.qdot_max
-        clipped = np.clip(a, -lim, lim)
-        dt = self.config.dt
-        phi = self.state.joint_angles
-        lo = (self.joint_lower - phi) / dt
-        hi = (self.joint_upper - phi) / dt
-        applied = np.clip(clipped, np.minimum(lo, 0.0), np.maximum(hi, 0.0))
-        return applied, np.any(clipped != a, axis=-1), np.any(applied != clipped, axis=-1)
+        n = self.num_envs
+        return kernels.clip_action(kernels.rows(a, (n,), (N_JOINTS,)), kernels.rows(self.state.joint_angles, (n,),
+                                   (N_JOINTS,)), self._joint_lower, self._joint_upper, float(self.config.dt),
+                                   float(self.config.qdot_max))
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Step every episode by one control step; returns ``(obs, reward, terminated, truncated, info)``."""
         cfg = self.config
         applied, action_clipped, limit_active = self.clip_action(action)
         U_prev = self.derived["potential"]
-        self.state, self._arm = step(self.state, applied, cfg.dt, self.params, self._arm)
-        self.last_action = applied
+        self._step_and_observe(applied)
         self.steps += 1
-        self._observe()
         der = self.derived
         U = der["potential"]
         if cfg.reward == "apf":
@@ -212,15 +210,17 @@ class ManipulatorBatch:
 
     @property
     def kin(self) -> Kinematics:
-        """Kinematics (in I) of the current states."""
+        """Kinematics (in I) of the current states (computed on first access after a step)."""
+        if self._kin is None:
+            self._kin = kinematics(self.state, self.params, self._arm)
         return self._kin
 
     def info(self) -> dict[str, np.ndarray]:
         """Per-episode quantities of the current state (batch axis first)."""
         der = self.derived
         return {
-            "ee_position": self._kin.ee_position,
-            "ee_direction": self._kin.ee_direction,
+            "ee_position": self.obs[:, _EE_POSITION].copy(),
+            "ee_direction": self.obs[:, _EE_DIRECTION].copy(),
             "base_position": self.state.base_position,
             "base_quaternion_wxyz": self.state.base_quaternion_wxyz,
             "joint_angles": self.state.joint_angles,
@@ -231,6 +231,24 @@ class ManipulatorBatch:
             "potential": der["potential"],
             "steps": self.steps.copy(),
         }
+
+    def _step_and_observe(self, applied: np.ndarray) -> None:
+        """:func:`plant.dynamics.step` then :meth:`_observe`, in one compiled call
+        (:func:`plant.kernels.step_and_observe`: the same kernels, fused)."""
+        n, rows, st, op = self.num_envs, kernels.rows, self.state, self._observation_params
+        d = op.dls
+        r0, q, phi, end, obs, d_et, a_et, U, d_min, pair, dls = kernels.step_and_observe(
+            rows(st.base_position, (n,), (3,)), rows(st.base_quaternion_wxyz, (n,), (4,)),
+            rows(st.joint_angles, (n,), (N_JOINTS,)), rows(applied, (n,), (N_JOINTS,)), float(self.config.dt),
+            rows(self._arm.H_base__B, (n,), (6, N_JOINTS)), rows(self._arm.com, (n,), (3,)),
+            kernels.packed_params(self.params), rows(self.target_position, (n,), (3,)),
+            rows(self.target_direction, (n,), (3,)), float(d.position_gain), float(d.pointing_gain),
+            float(d.damping), float(d.qdot_max), float(op.K_d), float(op.K_a))
+        self.state, self._arm, self._kin = PlantState(r0, q, phi), ArmKinematicsB(*end), None
+        self.last_action = applied
+        self.obs = obs
+        self.derived = {"d_et": d_et, "a_et": a_et, "potential": U, "d_min": d_min, "closest_pair": pair,
+                        "dls_rates": dls}
 
     def _observe(self) -> None:
         self._kin = kinematics(self.state, self.params, self._arm)

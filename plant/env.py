@@ -161,7 +161,7 @@ def _unbatch(info: dict[str, np.ndarray]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in info.items():
         x = v[0]
-        out[k] = x.item() if np.ndim(x) == 0 else np.array(x)
+        out[k] = x.item() if x.ndim == 0 else x.copy()
     return out
 
 

@@ -159,9 +159,8 @@ def _cross(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float) -> 
 
 
 @_kernel
-def _solve3(A: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
-    """``out = A^{-1} b`` of a 3×3 system by Gaussian elimination with partial pivoting."""
-    M = np.empty((3, 4))
+def _solve3(A: np.ndarray, b: np.ndarray, out: np.ndarray, M: np.ndarray) -> None:
+    """``out = A^{-1} b`` of a 3×3 system by Gaussian elimination with partial pivoting (``M``: 3×4 scratch)."""
     for i in range(3):
         for j in range(3):
             M[i, j] = A[i, j]
@@ -197,11 +196,11 @@ def _jacobians_row(pv: np.ndarray, R: np.ndarray, joints: np.ndarray, coms: np.n
     accS = np.zeros((3, 3))
     accm = 0.0
     accW = np.zeros(3)
+    T = np.empty((3, 3))
     for k in range(N_LINKS - 1, -1, -1):
         m = pv[_P_MASS + k]
         base = _P_INERT + 9 * k
         # I_k in B: R_k @ I_ref_k @ R_k^T
-        T = np.empty((3, 3))
         for a in range(3):
             for b in range(3):
                 acc = 0.0
@@ -235,6 +234,7 @@ def _jacobians_row(pv: np.ndarray, R: np.ndarray, joints: np.ndarray, coms: np.n
     pe0, pe1, pe2 = joints[N_LINKS, 0], joints[N_LINKS, 1], joints[N_LINKS, 2]
     h = np.empty(3)
     w = np.empty(3)
+    scratch = np.empty((3, 4))
     for j in range(N_JOINTS):
         p0, p1, p2 = joints[j + 1, 0], joints[j + 1, 1], joints[j + 1, 2]
         z0, z1, z2 = z[j, 0], z[j, 1], z[j, 2]
@@ -251,7 +251,7 @@ def _jacobians_row(pv: np.ndarray, R: np.ndarray, joints: np.ndarray, coms: np.n
         h[0] -= x0
         h[1] -= x1
         h[2] -= x2
-        _solve3(P, h, w)
+        _solve3(P, h, w, scratch)
         w0, w1, w2 = -w[0], -w[1], -w[2]
         y0, y1, y2 = _cross(c0, c1, c2, w0, w1, w2)
         v0, v1, v2 = y0 - jp0 / M, y1 - jp1 / M, y2 - jp2 / M
@@ -697,50 +697,104 @@ def observation(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, 
     dls = np.empty((n, N_JOINTS))
     tdn = np.empty(3)
     for i in range(n):
-        o = obs[i]
-        tn = math.sqrt(td[i, 0] * td[i, 0] + td[i, 1] * td[i, 1] + td[i, 2] * td[i, 2])
-        for a in range(3):
-            tdn[a] = td[i, a] / tn
-        for a in range(3):
-            o[a] = r0[i, a]
-        for a in range(4):
-            o[3 + a] = q[i, a]
-        for a in range(6):  # base twist (Eq. 12) and end-effector twist
-            sh = 0.0
-            sj = 0.0
-            for j in range(N_JOINTS):
-                sh += HI[i, a, j] * qd[i, j]
-                sj += JgI[i, a, j] * qd[i, j]
-            o[7 + a] = sh
-            o[33 + a] = sj
-        if has_v0:
-            for a in range(3):
-                o[7 + a] = v0_given[i, a]
-        if has_w0:
-            for a in range(3):
-                o[10 + a] = w0_given[i, a]
-        for j in range(N_JOINTS):
-            o[13 + j] = phi[i, j]
-            o[20 + j] = qd[i, j]
-        dx0, dx1, dx2 = pe[i, 0] - tp[i, 0], pe[i, 1] - tp[i, 1], pe[i, 2] - tp[i, 2]
-        de = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
-        c0, c1, c2 = _cross(ne[i, 0], ne[i, 1], ne[i, 2], tdn[0], tdn[1], tdn[2])
-        ae = math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2),
-                        ne[i, 0] * tdn[0] + ne[i, 1] * tdn[1] + ne[i, 2] * tdn[2])
-        u = -K_d * de + K_a / ((de + 1.0) * (ae + 1.0))  # Eq. (17)
-        dm, arg = _min_distance_row(joints_B[i])
-        for a in range(3):
-            o[27 + a] = pe[i, a]
-            o[30 + a] = ne[i, a]
-            o[39 + a] = tp[i, a]
-            o[42 + a] = tdn[a]
-            o[45 + a] = tp[i, a] - pe[i, a]
-        o[48], o[49], o[50], o[51] = de, ae, u, dm
-        _dls_row(pe[i], ne[i], JgI[i], tp[i], tdn, kp, kw, lam, qmax, dls[i])
-        for j in range(N_JOINTS):
-            o[52 + j] = dls[i, j]
-        d_et[i], a_et[i], U[i], d_min[i], pair[i] = de, ae, u, dm, arg
+        d_et[i], a_et[i], U[i], d_min[i], pair[i] = _observation_row(
+            r0[i], q[i], phi[i], qd[i], tp[i], td[i], v0_given[i if has_v0 else 0], has_v0,
+            w0_given[i if has_w0 else 0], has_w0, pe[i], ne[i], HI[i], JgI[i], joints_B[i], kp, kw, lam, qmax, K_d,
+            K_a, obs[i], dls[i], tdn)
     return obs, d_et, a_et, U, d_min, pair, dls
+
+
+@_kernel
+def _observation_row(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, tp: np.ndarray,
+                     td: np.ndarray, v0: np.ndarray, has_v0: bool, w0: np.ndarray, has_w0: bool, pe: np.ndarray,
+                     ne: np.ndarray, HI: np.ndarray, JgI: np.ndarray, joints_B: np.ndarray, kp: float, kw: float,
+                     lam: float, qmax: float, K_d: float, K_a: float, o: np.ndarray, dls: np.ndarray,
+                     tdn: np.ndarray) -> tuple[float, float, float, float, int]:
+    """The observation of one run into ``o`` (59) and ``dls`` (7): ``(d_et, a_et, U, d_min, closest_pair)``."""
+    tn = math.sqrt(td[0] * td[0] + td[1] * td[1] + td[2] * td[2])
+    for a in range(3):
+        tdn[a] = td[a] / tn
+    for a in range(3):
+        o[a] = r0[a]
+    for a in range(4):
+        o[3 + a] = q[a]
+    for a in range(6):  # base twist (Eq. 12) and end-effector twist
+        sh = 0.0
+        sj = 0.0
+        for j in range(N_JOINTS):
+            sh += HI[a, j] * qd[j]
+            sj += JgI[a, j] * qd[j]
+        o[7 + a] = sh
+        o[33 + a] = sj
+    if has_v0:
+        for a in range(3):
+            o[7 + a] = v0[a]
+    if has_w0:
+        for a in range(3):
+            o[10 + a] = w0[a]
+    for j in range(N_JOINTS):
+        o[13 + j] = phi[j]
+        o[20 + j] = qd[j]
+    dx0, dx1, dx2 = pe[0] - tp[0], pe[1] - tp[1], pe[2] - tp[2]
+    de = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
+    c0, c1, c2 = _cross(ne[0], ne[1], ne[2], tdn[0], tdn[1], tdn[2])
+    ae = math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), ne[0] * tdn[0] + ne[1] * tdn[1] + ne[2] * tdn[2])
+    u = -K_d * de + K_a / ((de + 1.0) * (ae + 1.0))  # Eq. (17)
+    dm, arg = _min_distance_row(joints_B)
+    for a in range(3):
+        o[27 + a] = pe[a]
+        o[30 + a] = ne[a]
+        o[39 + a] = tp[a]
+        o[42 + a] = tdn[a]
+        o[45 + a] = tp[a] - pe[a]
+    o[48], o[49], o[50], o[51] = de, ae, u, dm
+    _dls_row(pe, ne, JgI, tp, tdn, kp, kw, lam, qmax, dls)
+    for j in range(N_JOINTS):
+        o[52 + j] = dls[j]
+    return de, ae, u, dm, arg
+
+
+@_kernel
+def step_and_observe(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, dt: float, H_start: np.ndarray,
+                     com_start: np.ndarray, pv: np.ndarray, tp: np.ndarray, td: np.ndarray, kp: float, kw: float,
+                     lam: float, qmax: float, K_d: float, K_a: float) -> tuple:
+    """:func:`integrate` and then the observation of the new state with ``qd`` as the last action (the
+    env's step: :func:`integrate`, :func:`in_inertial_frame` and :func:`observation` fused, the same
+    row functions). Returns ``(r0, q, phi, arm tuple, obs, d_et, a_et, U, d_min, closest_pair, dls)``."""
+    if not (_all_finite(tp) and _all_finite(td)):
+        raise ValueError("target: expected finite values, got NaN or infinity")
+    r_new, q_new, phi_end, end = integrate(r0, q, phi, qd, dt, H_start, com_start, pv)
+    RBL, joints, H, Jg = end[0], end[1], end[5], end[7]
+    n = r0.shape[0]
+    obs = np.empty((n, 59))
+    d_et = np.empty(n)
+    a_et = np.empty(n)
+    U = np.empty(n)
+    d_min = np.empty(n)
+    pair = np.empty(n, dtype=np.int64)
+    dls = np.empty((n, N_JOINTS))
+    tdn = np.empty(3)
+    R = np.empty((3, 3))
+    pe = np.empty(3)
+    ne = np.empty(3)
+    HI = np.empty((6, N_JOINTS))
+    JgI = np.empty((6, N_JOINTS))
+    none = np.zeros(3)
+    for i in range(n):
+        _quat_to_rotation(q_new[i], R)
+        for a in range(3):  # what the observation needs in I (as in_inertial_frame)
+            pe[a] = r_new[i, a] + (R[a, 0] * joints[i, N_LINKS, 0] + R[a, 1] * joints[i, N_LINKS, 1]
+                                   + R[a, 2] * joints[i, N_LINKS, 2])
+            ne[a] = R[a, 0] * RBL[i, 7, 0, 1] + R[a, 1] * RBL[i, 7, 1, 1] + R[a, 2] * RBL[i, 7, 2, 1]
+            for blk in range(0, 6, 3):
+                for j in range(N_JOINTS):
+                    HI[blk + a, j] = R[a, 0] * H[i, blk, j] + R[a, 1] * H[i, blk + 1, j] + R[a, 2] * H[i, blk + 2, j]
+                    JgI[blk + a, j] = (R[a, 0] * Jg[i, blk, j] + R[a, 1] * Jg[i, blk + 1, j]
+                                       + R[a, 2] * Jg[i, blk + 2, j])
+        d_et[i], a_et[i], U[i], d_min[i], pair[i] = _observation_row(
+            r_new[i], q_new[i], phi_end[i], qd[i], tp[i], td[i], none, False, none, False, pe, ne, HI, JgI,
+            joints[i], kp, kw, lam, qmax, K_d, K_a, obs[i], dls[i], tdn)
+    return r_new, q_new, phi_end, end, obs, d_et, a_et, U, d_min, pair, dls
 
 
 # -- the barrier's projection (Dykstra) and the safety filter ------------------------------------
@@ -976,6 +1030,32 @@ def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.n
     return cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now_all, d_pred, exact, closest, change
 
 
+# -- the env's action clip -------------------------------------------------------------------------
+
+@_kernel
+def clip_action(a: np.ndarray, phi: np.ndarray, lower: np.ndarray, upper: np.ndarray, dt: float,
+                limit: float) -> tuple:
+    """:meth:`plant.batch.ManipulatorBatch.clip_action`: ``(applied, action_clipped, joint_limit_active)``."""
+    if not _all_finite(a):
+        raise ValueError("action: expected finite joint rates, got NaN or infinity")
+    if not _all_finite(phi):
+        raise ValueError("joint_angles: expected finite values, got NaN or infinity")
+    n = a.shape[0]
+    applied = np.empty((n, N_JOINTS))
+    clipped_any = np.zeros(n, dtype=np.bool_)
+    limited_any = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        for j in range(N_JOINTS):
+            c = min(max(a[i, j], -limit), limit)
+            lo = min((lower[j] - phi[i, j]) / dt, 0.0)
+            hi = max((upper[j] - phi[i, j]) / dt, 0.0)
+            x = min(max(c, lo), hi)
+            applied[i, j] = x
+            clipped_any[i] = clipped_any[i] or c != a[i, j]
+            limited_any[i] = limited_any[i] or x != c
+    return applied, clipped_any, limited_any
+
+
 # -- the runtime's per-joint Kalman step -----------------------------------------------------------
 
 @_kernel
@@ -1064,6 +1144,8 @@ def warm_up() -> dict[str, Any]:
         observation(r0, q, phi, u, tp, td, r0, False, r0, False, pe, ne, HI, JgI, joints, 1.0, 1.0, 0.05, 0.15,
                     10.0, 100.0)
         dls_rates(pe, ne, JgI, tp, td, 1.0, 1.0, 0.05, 0.15)
+        clip_action(u, phi, np.full(7, -np.pi), np.full(7, np.pi), 0.03, 0.15)
+        step_and_observe(r0, q, phi, u, 0.03, H, com, pv, tp, td, 1.0, 1.0, 0.05, 0.15, 10.0, 100.0)
         kalman_joint_step(phi, np.ones((1, 7)), np.zeros((1, 7), dtype=np.int64), u, phi,
                           np.ones((1, 7), dtype=np.bool_), 0.03, 1e-6, 2.5e-3, 4.0, 8)
         lo, hi = np.full((1, 7), -0.15), np.full((1, 7), 0.15)

@@ -315,3 +315,26 @@ def test_quaternion_helpers_unchanged_by_the_kernels() -> None:
     qs /= np.linalg.norm(qs, axis=-1, keepdims=True)
     assert_rel(quat_to_rotation(qs), quat_to_rotation_reference(qs), "quat_to_rotation")
     assert quat_to_rotation(qs[0, 0]).shape == (3, 3)
+
+
+def test_the_env_step_equals_the_reference_step_and_observation() -> None:
+    """The batch's fused step-and-observe against step_reference + kinematics_reference +
+    build_observation_reference, over a few steps of random rates."""
+    from plant.batch import EnvConfig, ManipulatorBatch
+
+    rng = np.random.default_rng(10)
+    config = EnvConfig(terminate_on_collision=False)
+    batch = ManipulatorBatch(16, config, seed=3)
+    batch.reset()
+    st, arm = batch.state, arm_kinematics_B_reference(batch.state.joint_angles)
+    for _ in range(5):
+        applied, _, _ = batch.clip_action(rng.uniform(-0.2, 0.2, (16, 7)))
+        obs, *_ = batch.step(applied)
+        st, arm = step_reference(st, applied, config.dt, arm_start=arm)
+        want, der = build_observation_reference(st, kinematics_reference(st, arm=arm), applied,
+                                                batch.target_position, batch.target_direction,
+                                                config.observation_params)
+        assert_rel(obs, want, "observation")
+        assert_rel(batch.derived["dls_rates"], der["dls_rates"], "dls_rates")
+        for name in KIN_FIELDS:
+            assert_rel(getattr(batch.kin, name), getattr(kinematics_reference(st, arm=arm), name), name)
