@@ -755,16 +755,22 @@ def _observation_row(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndar
 
 
 @_kernel
-def step_and_observe(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, dt: float, H_start: np.ndarray,
-                     com_start: np.ndarray, pv: np.ndarray, tp: np.ndarray, td: np.ndarray, kp: float, kw: float,
-                     lam: float, qmax: float, K_d: float, K_a: float) -> tuple:
-    """:func:`integrate` and then the observation of the new state with ``qd`` as the last action (the
-    env's step: :func:`integrate`, :func:`in_inertial_frame` and :func:`observation` fused, the same
-    row functions). Returns ``(r0, q, phi, arm tuple, obs, d_et, a_et, U, d_min, closest_pair, dls)``."""
+def observe_from_B(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, tp: np.ndarray, td: np.ndarray,
+                   v0_given: np.ndarray, has_v0: bool, w0_given: np.ndarray, has_w0: bool, RBL: np.ndarray,
+                   joints: np.ndarray, H: np.ndarray, Jg: np.ndarray, kp: float, kw: float, lam: float, qmax: float,
+                   K_d: float, K_a: float) -> tuple:
+    """:func:`observation` from the B-frame kinematics (``R_B_L``, joints, ``H_base__B``, ``J_gen_E__B``):
+    only what the observation needs is moved into I (as :func:`in_inertial_frame` does)."""
+    if not (_all_finite(r0) and _all_finite(q) and _all_finite(phi)):
+        raise ValueError("state: expected finite values, got NaN or infinity")
+    if not _all_finite(qd):
+        raise ValueError("last_action: expected finite values, got NaN or infinity")
     if not (_all_finite(tp) and _all_finite(td)):
         raise ValueError("target: expected finite values, got NaN or infinity")
-    r_new, q_new, phi_end, end = integrate(r0, q, phi, qd, dt, H_start, com_start, pv)
-    RBL, joints, H, Jg = end[0], end[1], end[5], end[7]
+    if not (_all_finite(v0_given) and _all_finite(w0_given)):
+        raise ValueError("base velocities: expected finite values, got NaN or infinity")
+    if not (_all_finite(RBL) and _all_finite(joints) and _all_finite(H) and _all_finite(Jg)):
+        raise ValueError("arm: expected finite kinematics, got NaN or infinity")
     n = r0.shape[0]
     obs = np.empty((n, 59))
     d_et = np.empty(n)
@@ -779,12 +785,11 @@ def step_and_observe(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndar
     ne = np.empty(3)
     HI = np.empty((6, N_JOINTS))
     JgI = np.empty((6, N_JOINTS))
-    none = np.zeros(3)
     for i in range(n):
-        _quat_to_rotation(q_new[i], R)
+        _quat_to_rotation(q[i], R)
         for a in range(3):  # what the observation needs in I (as in_inertial_frame)
-            pe[a] = r_new[i, a] + (R[a, 0] * joints[i, N_LINKS, 0] + R[a, 1] * joints[i, N_LINKS, 1]
-                                   + R[a, 2] * joints[i, N_LINKS, 2])
+            pe[a] = r0[i, a] + (R[a, 0] * joints[i, N_LINKS, 0] + R[a, 1] * joints[i, N_LINKS, 1]
+                                + R[a, 2] * joints[i, N_LINKS, 2])
             ne[a] = R[a, 0] * RBL[i, 7, 0, 1] + R[a, 1] * RBL[i, 7, 1, 1] + R[a, 2] * RBL[i, 7, 2, 1]
             for blk in range(0, 6, 3):
                 for j in range(N_JOINTS):
@@ -792,8 +797,22 @@ def step_and_observe(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndar
                     JgI[blk + a, j] = (R[a, 0] * Jg[i, blk, j] + R[a, 1] * Jg[i, blk + 1, j]
                                        + R[a, 2] * Jg[i, blk + 2, j])
         d_et[i], a_et[i], U[i], d_min[i], pair[i] = _observation_row(
-            r_new[i], q_new[i], phi_end[i], qd[i], tp[i], td[i], none, False, none, False, pe, ne, HI, JgI,
-            joints[i], kp, kw, lam, qmax, K_d, K_a, obs[i], dls[i], tdn)
+            r0[i], q[i], phi[i], qd[i], tp[i], td[i], v0_given[i if has_v0 else 0], has_v0,
+            w0_given[i if has_w0 else 0], has_w0, pe, ne, HI, JgI, joints[i], kp, kw, lam, qmax, K_d, K_a, obs[i],
+            dls[i], tdn)
+    return obs, d_et, a_et, U, d_min, pair, dls
+
+
+@_kernel
+def step_and_observe(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, dt: float, H_start: np.ndarray,
+                     com_start: np.ndarray, pv: np.ndarray, tp: np.ndarray, td: np.ndarray, kp: float, kw: float,
+                     lam: float, qmax: float, K_d: float, K_a: float) -> tuple:
+    """:func:`integrate`, then :func:`observe_from_B` of the new state with ``qd`` as the last action
+    (the env's step). Returns ``(r0, q, phi, arm tuple, obs, d_et, a_et, U, d_min, closest_pair, dls)``."""
+    r_new, q_new, phi_end, end = integrate(r0, q, phi, qd, dt, H_start, com_start, pv)
+    none = np.zeros((1, 3))
+    obs, d_et, a_et, U, d_min, pair, dls = observe_from_B(r_new, q_new, phi_end, qd, tp, td, none, False, none, False,
+                                                          end[0], end[1], end[5], end[7], kp, kw, lam, qmax, K_d, K_a)
     return r_new, q_new, phi_end, end, obs, d_et, a_et, U, d_min, pair, dls
 
 
@@ -1104,8 +1123,16 @@ def rows(x: object, batch: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray
     """``x`` broadcast to ``batch + tail`` as C-contiguous float64 rows ``(N, *tail)``: what every
     kernel takes (no copy where ``x`` already is that)."""
     shape = batch + tail
-    if not (isinstance(x, np.ndarray) and x.dtype == np.float64 and x.shape == shape and x.flags.c_contiguous):
-        x = np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), shape))
+    if not (isinstance(x, np.ndarray) and x.dtype == np.float64):
+        x = np.asarray(x, dtype=float)
+    if x.shape != shape:
+        k = x.ndim
+        if k and x.shape == shape[len(shape) - k:] and x.size == math.prod(shape):
+            x = x.reshape(shape)  # only leading axes of length 1 are missing, e.g. (7,) for (1, 7)
+        else:
+            x = np.broadcast_to(x, shape)
+    if not x.flags.c_contiguous:
+        x = np.ascontiguousarray(x)
     return x.reshape((-1,) + tail)
 
 

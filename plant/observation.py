@@ -34,7 +34,7 @@ from plant import kernels
 from plant.collision import pair_distances_reference
 from plant.controllers import DLSConfig, dls_rates_reference
 from plant.dynamics import Kinematics, PlantState, base_velocity, ee_velocity
-from plant.kinematics import check_array
+from plant.kinematics import ArmKinematicsB, check_array
 from plant.potential import RewardParams, potential, task_errors
 
 OBSERVATION_LAYOUT: tuple[tuple[str, int, str], ...] = (
@@ -172,6 +172,43 @@ def build_observation(
         rows(kin.ee_position, (3,)), rows(kin.ee_direction, (3,)), rows(kin.H_base__I, (6, 7)),
         rows(kin.J_gen_E__I, (6, 7)), rows(kin.arm.joint_positions, (9, 3)), float(d.position_gain),
         float(d.pointing_gain), float(d.damping), float(d.qdot_max), float(params.K_d), float(params.K_a))
+    return obs.reshape(batch + (OBS_DIM,)), {
+        "d_et": d_et.reshape(batch), "a_et": a_et.reshape(batch), "potential": U.reshape(batch),
+        "d_min": d_min.reshape(batch), "closest_pair": pair.reshape(batch), "dls_rates": rates_dls.reshape(batch + (7,))}
+
+
+def observe(
+    state: PlantState,
+    arm: ArmKinematicsB,
+    last_action: np.ndarray,
+    target_position: np.ndarray,
+    target_direction: np.ndarray,
+    params: ObservationParams = DEFAULT_OBSERVATION_PARAMS,
+    *,
+    base_linear_velocity: np.ndarray | None = None,
+    base_angular_velocity: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """:func:`build_observation` from the B-frame kinematics ``arm`` of ``state`` (batched ``(N, ·)``):
+    the same observation and derived quantities, with only what they need moved into I, in one
+    compiled call (:func:`plant.kernels.observe_from_B`; the runtime's path)."""
+    batch = arm.com.shape[:-1]
+
+    def rows(x: object, tail: tuple[int, ...]) -> np.ndarray:
+        return kernels.rows(x, batch, tail)
+
+    v0 = w0 = _NO_VELOCITY
+    if base_linear_velocity is not None:
+        v0 = rows(check_array("base_linear_velocity", base_linear_velocity, (3,)), (3,))
+    if base_angular_velocity is not None:
+        w0 = rows(check_array("base_angular_velocity", base_angular_velocity, (3,)), (3,))
+    d = params.dls
+    obs, d_et, a_et, U, d_min, pair, rates_dls = kernels.observe_from_B(
+        rows(state.base_position, (3,)), rows(state.base_quaternion_wxyz, (4,)), rows(state.joint_angles, (7,)),
+        rows(last_action, (7,)), rows(target_position, (3,)), rows(target_direction, (3,)),
+        v0, base_linear_velocity is not None, w0, base_angular_velocity is not None,
+        rows(arm.link_rotations, (8, 3, 3)), rows(arm.joint_positions, (9, 3)), rows(arm.H_base__B, (6, 7)),
+        rows(arm.J_gen_E__B, (6, 7)), float(d.position_gain), float(d.pointing_gain), float(d.damping),
+        float(d.qdot_max), float(params.K_d), float(params.K_a))
     return obs.reshape(batch + (OBS_DIM,)), {
         "d_et": d_et.reshape(batch), "a_et": a_et.reshape(batch), "potential": U.reshape(batch),
         "d_min": d_min.reshape(batch), "closest_pair": pair.reshape(batch), "dls_rates": rates_dls.reshape(batch + (7,))}

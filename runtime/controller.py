@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from plant.dynamics import Kinematics, PlantState, base_velocity, batched_state, kinematics
+from plant.dynamics import PlantState, base_velocity, batched_state, kinematics
 from plant.kinematics import ArmKinematicsB, ArmPoseB, arm_kinematics_B, check_array
-from plant.observation import OBS_DIM, build_observation
+from plant.observation import OBS_DIM, observe
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from plant.potential import DEFAULT_SUCCESS, SuccessCriterion
 from runtime.config import RuntimeConfig
@@ -117,15 +117,15 @@ class RunValues:
         return default if not self.given.any() else np.where(self.given[:, None], self.values, default)
 
 
-def _base_velocities(kin: Kinematics, last_action: np.ndarray, linear: RunValues,
-                     angular: RunValues) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """The measured base velocities for :func:`plant.observation.build_observation` (``None``: no
-    run has one, the builder derives them by Eq. 12); runs without one get the model's."""
+def _base_velocities(state: PlantState, arm: ArmKinematicsB, params: RobotParams, last_action: np.ndarray,
+                     linear: RunValues, angular: RunValues) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The measured base velocities for :func:`plant.observation.observe` (``None``: no run has one,
+    the builder derives them by Eq. 12); runs without one get the model's."""
     if linear.given.all() and angular.given.all():
         return linear.values, angular.values
     if not (linear.given.any() or angular.given.any()):
         return None, None
-    v0, w0 = base_velocity(kin, last_action)
+    v0, w0 = base_velocity(kinematics(state, params, arm), last_action)
     return linear.or_else(v0), angular.or_else(w0)
 
 
@@ -207,12 +207,10 @@ class Controller:
         """The step on already-checked batched inputs (``arm``: B-frame kinematics of ``state``;
         measured base velocities where given, the model's elsewhere)."""
         n = state.joint_angles.shape[0]
-        kin = kinematics(state, self.params, arm)
-        lin, ang = _base_velocities(kin, last_action, base_linear_velocity or RunValues.absent(n, 3),
+        lin, ang = _base_velocities(state, arm, self.params, last_action, base_linear_velocity or RunValues.absent(n, 3),
                                     base_angular_velocity or RunValues.absent(n, 3))
-        obs, der = build_observation(state, kin, last_action, target_position, target_direction,
-                                     self.policy.observation_params, base_linear_velocity=lin,
-                                     base_angular_velocity=ang)
+        obs, der = observe(state, arm, last_action, target_position, target_direction, self.policy.observation_params,
+                           base_linear_velocity=lin, base_angular_velocity=ang)
         proposed = np.asarray(self.policy.infer(obs), dtype=float)
         if proposed.shape != (n, N_JOINTS):
             raise RuntimeError(f"policy {self.policy.model_id}: returned shape {proposed.shape}, expected ({n}, 7)")

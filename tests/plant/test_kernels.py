@@ -34,7 +34,7 @@ from plant.kinematics import (
     quat_to_rotation,
     quat_to_rotation_reference,
 )
-from plant.observation import ObservationParams, build_observation, build_observation_reference
+from plant.observation import ObservationParams, build_observation, build_observation_reference, observe
 from plant.params import PAPER_STARTS, RobotParams
 from runtime.config import RuntimeConfig
 from runtime.safety import SafetyFilter
@@ -150,6 +150,9 @@ def test_dls_rates_and_the_observation_equal_the_reference() -> None:
         assert_rel(obs, obs_ref, f"observation {sorted(kw)}")
         for name in der_ref:
             assert_rel(der[name], der_ref[name], name)
+        obs_B, der_B = observe(st, arm_kinematics_B(st.joint_angles), qd, tp, td, params, **kw)
+        assert_rel(obs_B, obs_ref, f"observe from B {sorted(kw)}")
+        np.testing.assert_array_equal(der_B["closest_pair"], der_ref["closest_pair"])
     # one run, unbatched; a single target broadcast over a batch
     one = PlantState(st.base_position[0], st.base_quaternion_wxyz[0], st.joint_angles[0])
     obs, _ = build_observation(one, kinematics(one), qd[0], tp[0], td[0])
