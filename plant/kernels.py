@@ -337,6 +337,31 @@ def quat_to_rotation(q: np.ndarray) -> np.ndarray:
 
 
 @_kernel
+def quat_rotate_body(q: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``q ⊗ exp(θ)`` renormalised, ``(N, 4)`` (:func:`plant.kinematics.quat_rotate_body`)."""
+    if not _all_finite(q):
+        raise ValueError("q_wxyz: expected finite values, got NaN or infinity")
+    if not _all_finite(theta):
+        raise ValueError("rotation_vector_B: expected finite values, got NaN or infinity")
+    n = q.shape[0]
+    out = np.empty((n, 4))
+    for i in range(n):
+        t0, t1, t2 = theta[i, 0], theta[i, 1], theta[i, 2]
+        angle = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+        half = 0.5 * angle
+        k = math.sin(half) / angle if angle > 1e-12 else 0.5  # sin(|θ|/2)/|θ|, limit 1/2 at 0
+        bw, bx, by, bz = math.cos(half), k * t0, k * t1, k * t2
+        aw, ax, ay, az = q[i, 0], q[i, 1], q[i, 2], q[i, 3]
+        w = aw * bw - ax * bx - ay * by - az * bz
+        x = aw * bx + ax * bw + ay * bz - az * by
+        y = aw * by - ax * bz + ay * bw + az * bx
+        z = aw * bz + ax * by - ay * bx + az * bw
+        nrm = math.sqrt(w * w + x * x + y * y + z * z)
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = w / nrm, x / nrm, y / nrm, z / nrm
+    return out
+
+
+@_kernel
 def in_inertial_frame(r0: np.ndarray, q: np.ndarray, R_B_L: np.ndarray, joints: np.ndarray, coms: np.ndarray,
                       z: np.ndarray, com: np.ndarray, H: np.ndarray, Jf: np.ndarray, Jg: np.ndarray) -> tuple:
     """The B-frame kinematics moved into I (:func:`plant.dynamics.kinematics`): ``(R_I_B, joints, axes,
@@ -1162,6 +1187,7 @@ def warm_up() -> dict[str, Any]:
         r0 = np.zeros((1, 3))
         q = np.array([[1.0, 0.0, 0.0, 0.0]])
         quat_to_rotation(q)
+        quat_rotate_body(q, r0)
         RI, jI, zI, cI, pe, ne, gI, HI, JgI, JfI = in_inertial_frame(r0, q, R, joints, coms, z, com, H, Jf, Jg)
         integrate(r0, q, phi, u, 0.03, H, com, pv)
         pair_distances(joints)

@@ -153,7 +153,17 @@ def quat_exp(rotation_vector: np.ndarray) -> np.ndarray:
 
 def quat_rotate_body(q_wxyz: np.ndarray, rotation_vector_B: np.ndarray) -> np.ndarray:
     """``q ⊗ exp(θ)``: attitude ``q`` (wxyz) turned by the body-frame rotation vector θ ``(..., 3)``,
-    renormalised."""
+    renormalised (compiled; :func:`quat_rotate_body_reference`)."""
+    q = np.asarray(q_wxyz, dtype=float)
+    theta = np.asarray(rotation_vector_B, dtype=float)
+    batch = np.broadcast_shapes(q.shape[:-1], theta.shape[:-1])
+    if q.shape[-1:] != (4,) or theta.shape[-1:] != (3,):
+        raise ValueError(f"quat_rotate_body: expected (..., 4) and (..., 3), got {q.shape} and {theta.shape}")
+    return kernels.quat_rotate_body(kernels.rows(q, batch, (4,)), kernels.rows(theta, batch, (3,))).reshape(batch + (4,))
+
+
+def quat_rotate_body_reference(q_wxyz: np.ndarray, rotation_vector_B: np.ndarray) -> np.ndarray:
+    """NumPy reference of :func:`quat_rotate_body`."""
     out = quat_multiply(q_wxyz, quat_exp(rotation_vector_B))
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
 

@@ -31,6 +31,8 @@ from plant.kinematics import (
     arm_pose_B,
     arm_pose_B_reference,
     quat_exp,
+    quat_rotate_body,
+    quat_rotate_body_reference,
     quat_to_rotation,
     quat_to_rotation_reference,
 )
@@ -318,6 +320,11 @@ def test_quaternion_helpers_unchanged_by_the_kernels() -> None:
     qs /= np.linalg.norm(qs, axis=-1, keepdims=True)
     assert_rel(quat_to_rotation(qs), quat_to_rotation_reference(qs), "quat_to_rotation")
     assert quat_to_rotation(qs[0, 0]).shape == (3, 3)
+    theta = np.random.default_rng(12).normal(0, 0.5, (4, 5, 3))
+    theta[0, 0] = 0.0  # the exact limit at θ = 0
+    theta[0, 1] = 1e-13
+    assert_rel(quat_rotate_body(qs, theta), quat_rotate_body_reference(qs, theta), "quat_rotate_body")
+    assert_rel(quat_rotate_body(qs[0, 0], theta), quat_rotate_body_reference(qs[0, 0], theta), "broadcast")
 
 
 def test_the_env_step_equals_the_reference_step_and_observation() -> None:
