@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 _HERE = Path(__file__).parent
-BUNDLED_MODULES = ("params", "kinematics", "dynamics", "collision", "potential")
+BUNDLED_MODULES = ("params", "kernels", "kinematics", "dynamics", "collision", "potential")
 """Plant modules copied into the FMU (what :mod:`plant.fmu_slave` imports, transitively)."""
 MODEL_NAME = "SpaceManipulator"
 JOINTS = tuple(range(2, 9))
@@ -69,6 +69,7 @@ def source_tag() -> str:
 
 
 def _rewrite(text: str, package: str) -> str:
+    text = re.sub(r"\bfrom\s+plant\s+import\b", f"from {package} import", text)
     return re.sub(r"\b(from|import)\s+plant\.", rf"\1 {package}.", text)
 
 

@@ -118,6 +118,8 @@ def test_fmu_modules_do_not_clash_with_the_host(fmu_path: Path) -> None:
     assert Path(plant.dynamics.__file__).resolve().parent == Path(__file__).resolve().parents[2] / "plant"
     fmu_dyn = sys.modules[f"_ffsm_fmu_plant_{tag}.dynamics"]
     assert fmu_dyn is not plant.dynamics and "resources" in fmu_dyn.__file__
+    fmu_kernels = sys.modules[f"_ffsm_fmu_plant_{tag}.kernels"]  # the compiled kernels travel inside the FMU
+    assert "resources" in fmu_kernels.__file__ and fmu_dyn.kernels is fmu_kernels
 
 
 @pytest.mark.slow
