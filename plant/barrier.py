@@ -148,14 +148,14 @@ class CollisionBarrier:
         """
         n = np.shape(clipped)[0]
 
-        def rows(x: np.ndarray, tail: tuple[int, ...], dtype: type = float) -> np.ndarray:
-            return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=dtype), (n,) + tail))
+        def rows(x: np.ndarray, tail: tuple[int, ...], dtype: type = np.float64) -> np.ndarray:
+            return kernels.rows(x, (n,), tail, dtype)
 
-        ok = np.ones(n, dtype=bool) if eligible is None else rows(eligible, (), bool)
+        ok = np.ones(n, dtype=bool) if eligible is None else rows(eligible, (), np.bool_)
         hs = half_spaces
         return kernels.project_onto(rows(rates, (N_JOINTS,)), rows(clipped, (N_JOINTS,)),
                                     rows(hs.gradients, hs.gradients.shape[1:]), rows(hs.bound, hs.bound.shape[1:]),
-                                    rows(hs.active, hs.active.shape[1:], bool), rows(lo, (N_JOINTS,)),
+                                    rows(hs.active, hs.active.shape[1:], np.bool_), rows(lo, (N_JOINTS,)),
                                     rows(hi, (N_JOINTS,)), int(iterations), ok)
 
     @staticmethod

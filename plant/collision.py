@@ -60,7 +60,7 @@ def _rows(name: str, x: np.ndarray, tail: tuple[int, int]) -> tuple[np.ndarray, 
     x = np.asarray(x, dtype=float)
     if x.ndim < 2 or x.shape[-2:] != tail:
         raise ValueError(f"{name}: expected shape (..., {tail[0]}, {tail[1]}), got {x.shape}")
-    return np.ascontiguousarray(x.reshape((-1,) + tail)), x.shape[:-2]
+    return kernels.rows(x, x.shape[:-2], tail), x.shape[:-2]
 
 
 def pair_distances(joint_positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -96,8 +96,7 @@ def pair_distance_gradients(
     """Pair distances ``(..., 9)`` and their gradients ``(..., 9, 7)`` with respect to the 7 joint
     angles (compiled; :func:`pair_distance_gradients_reference` has the equations)."""
     j, batch = _rows("joint_positions", joint_positions, (9, 3))
-    z = np.ascontiguousarray(np.broadcast_to(np.asarray(joint_axes, dtype=float), batch + (N_JOINTS, 3))
-                             ).reshape(-1, N_JOINTS, 3)
+    z = kernels.rows(joint_axes, batch, (N_JOINTS, 3))
     d, G = kernels.pair_distance_gradients(j, z)
     return d.reshape(batch + (len(_PAIR_A),)), G.reshape(batch + (len(_PAIR_A), N_JOINTS))
 

@@ -1144,20 +1144,21 @@ def kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u:
 
 # -- compile and warm ---------------------------------------------------------------------------
 
-def rows(x: object, batch: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray:
-    """``x`` broadcast to ``batch + tail`` as C-contiguous float64 rows ``(N, *tail)``: what every
-    kernel takes (no copy where ``x`` already is that)."""
+def rows(x: object, batch: tuple[int, ...], tail: tuple[int, ...], dtype: type = np.float64) -> np.ndarray:
+    """``x`` broadcast to ``batch + tail`` as writable C-contiguous rows ``(N, *tail)`` of ``dtype``: what
+    every kernel takes (no copy where ``x`` already is that). One array type per argument means one
+    compiled signature per kernel, the one :func:`warm_up` compiles: no request ever compiles."""
     shape = batch + tail
-    if not (isinstance(x, np.ndarray) and x.dtype == np.float64):
-        x = np.asarray(x, dtype=float)
+    if not (isinstance(x, np.ndarray) and x.dtype == dtype):
+        x = np.asarray(x, dtype=dtype)
     if x.shape != shape:
         k = x.ndim
         if k and x.shape == shape[len(shape) - k:] and x.size == math.prod(shape):
             x = x.reshape(shape)  # only leading axes of length 1 are missing, e.g. (7,) for (1, 7)
         else:
             x = np.broadcast_to(x, shape)
-    if not x.flags.c_contiguous:
-        x = np.ascontiguousarray(x)
+    if not (x.flags.c_contiguous and x.flags.writeable):
+        x = np.array(x, dtype=dtype, order="C")
     return x.reshape((-1,) + tail)
 
 
@@ -1182,6 +1183,7 @@ def warm_up() -> dict[str, Any]:
         phi = np.zeros((1, N_JOINTS))
         phi[0, 3] = 2.5  # an elbow fold: the barrier, the projection and the exact check all run
         u = np.full((1, N_JOINTS), 0.1)
+        arm_pose(phi, pv)
         R, joints, coms, z, com, H, Jf, Jg = arm_kinematics(phi, pv)
         arm_jacobians(R, joints, coms, z, com, pv)
         r0 = np.zeros((1, 3))
@@ -1197,6 +1199,7 @@ def warm_up() -> dict[str, Any]:
         observation(r0, q, phi, u, tp, td, r0, False, r0, False, pe, ne, HI, JgI, joints, 1.0, 1.0, 0.05, 0.15,
                     10.0, 100.0)
         dls_rates(pe, ne, JgI, tp, td, 1.0, 1.0, 0.05, 0.15)
+        observe_from_B(r0, q, phi, u, tp, td, r0, True, r0, False, R, joints, H, Jg, 1.0, 1.0, 0.05, 0.15, 10.0, 100.0)
         clip_action(u, phi, np.full(7, -np.pi), np.full(7, np.pi), 0.03, 0.15)
         step_and_observe(r0, q, phi, u, 0.03, H, com, pv, tp, td, 1.0, 1.0, 0.05, 0.15, 10.0, 100.0)
         kalman_joint_step(phi, np.ones((1, 7)), np.zeros((1, 7), dtype=np.int64), u, phi,

@@ -242,7 +242,7 @@ def arm_pose_B(joint_angles: np.ndarray, params: RobotParams = DEFAULT_PARAMS) -
 
 def _pose_rows(pose: ArmPoseB) -> tuple[np.ndarray, ...]:
     n = int(np.prod(pose.com.shape[:-1], dtype=np.int64))
-    return tuple(np.ascontiguousarray(x, dtype=float).reshape((n,) + x.shape[x.ndim - k:]) for x, k in (
+    return tuple(kernels.rows(np.reshape(x, (n,) + x.shape[x.ndim - k:]), (n,), x.shape[x.ndim - k:]) for x, k in (
         (pose.link_rotations, 3), (pose.joint_positions, 2), (pose.link_coms, 2), (pose.joint_axes, 2), (pose.com, 1)))
 
 

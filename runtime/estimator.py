@@ -172,12 +172,6 @@ class _JointStep:
     reinitialised: np.ndarray
 
 
-def _contiguous(x: np.ndarray, shape: tuple[int, ...], dtype: type) -> np.ndarray:
-    if isinstance(x, np.ndarray) and x.dtype == dtype and x.shape == shape and x.flags.c_contiguous:
-        return x
-    return np.ascontiguousarray(np.broadcast_to(x, shape), dtype=dtype)
-
-
 def _kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u: np.ndarray,
                        z: np.ndarray | None, present: np.ndarray, cfg: _JointFilter) -> _JointStep:
     """One predict → gate → correct step of the scalar Kalman filters (module docstring's table),
@@ -186,8 +180,8 @@ def _kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u
     shape = np.shape(phi)
     out = kernels.kalman_joint_step(
         kernels.rows(phi, shape[:1], shape[1:]), kernels.rows(P, shape[:1], shape[1:]),
-        _contiguous(rejections, shape, np.int64), kernels.rows(u, shape[:1], shape[1:]),
-        kernels.rows(phi if z is None else z, shape[:1], shape[1:]), _contiguous(present, shape, np.bool_),
+        kernels.rows(rejections, shape[:1], shape[1:], np.int64), kernels.rows(u, shape[:1], shape[1:]),
+        kernels.rows(phi if z is None else z, shape[:1], shape[1:]), kernels.rows(present, shape[:1], shape[1:], np.bool_),
         cfg.dt, cfg.process_var, cfg.measurement_var, cfg.gate_sigma, int(cfg.max_rejections))
     return _JointStep(*out)
 

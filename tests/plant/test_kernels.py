@@ -348,3 +348,45 @@ def test_the_env_step_equals_the_reference_step_and_observation() -> None:
         assert_rel(batch.derived["dls_rates"], der["dls_rates"], "dls_rates")
         for name in KIN_FIELDS:
             assert_rel(getattr(batch.kin, name), getattr(kinematics_reference(st, arm=arm), name), name)
+
+
+def test_one_compiled_signature_per_kernel_on_every_path() -> None:
+    """The env, the stateless and the session step, the filter with its barrier active, the
+    barrier's projection and the public functions with readonly or broadcast inputs all reach the
+    kernels with the signatures warm_up compiled: no call after the warm-up ever compiles."""
+    from numba.core.registry import CPUDispatcher
+
+    from plant.batch import EnvConfig, ManipulatorBatch
+    from runtime.controller import Controller
+    from runtime.policy import Policy
+
+    kernels.warm_up()
+
+    def signatures() -> dict[str, int]:
+        return {name: len(f.signatures) for name, f in vars(kernels).items() if isinstance(f, CPUDispatcher)}
+
+    after_warm_up = signatures()
+    rng = np.random.default_rng(13)
+    batch = ManipulatorBatch(4, EnvConfig(), seed=1)
+    batch.reset()
+    for _ in range(3):
+        batch.step(rng.uniform(-0.2, 0.2, (4, 7)))
+    _ = batch.kin
+    ctl = Controller(Policy(ROOT / "models" / "policy.onnx"))
+    st = PlantState(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0]), np.array(PAPER_STARTS["fig13"]))
+    ctl.act(st)
+    session = ctl.session(st)
+    for _ in range(3):
+        session.step(joint_angles=st.joint_angles + 0.01, base_position=st.base_position)
+    q = _close_states(rng, 8, 0.1, 0.15)
+    ro = np.broadcast_to(q, q.shape)  # readonly
+    arm = arm_pose_B(ro)
+    SafetyFilter(0.15, 0.03)(np.full((8, 7), 0.15), ro, arm)
+    barrier = CollisionBarrier()
+    barrier.project(np.full((8, 7), 0.15), arm, -0.15, 0.15)
+    hs = barrier.half_spaces(arm)
+    barrier.project_onto(np.zeros((8, 7)), np.zeros((8, 7)), hs, np.broadcast_to(-0.15, (8, 7)),
+                         np.broadcast_to(0.15, (8, 7)))
+    arm_jacobians_B(arm_pose_B(q.reshape(2, 4, 7)))
+    grown = {k: (after_warm_up[k], v) for k, v in signatures().items() if v != after_warm_up[k]}
+    assert not grown, f"kernels compiled again after the warm-up (before, after): {grown}"
