@@ -20,6 +20,8 @@ WORKDIR /app
 COPY plant/__init__.py plant/params.py plant/kinematics.py plant/dynamics.py plant/collision.py \
      plant/potential.py plant/controllers.py plant/observation.py plant/model_format.py plant/barrier.py plant/
 COPY runtime/ runtime/
+# The argument checks of the command line (stdlib only).
+COPY ffsm/__init__.py ffsm/args.py ffsm/
 COPY service/ service/
 COPY models/policy.onnx models/policy.onnx
 ENV PATH="/opt/venv/bin:${PATH}" \

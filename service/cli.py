@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import argparse
 import os
+import socket
 import sys
+from typing import Any
+
+from ffsm.args import CommandError, Parser, port, print_error
+
+# The settings ``ffsm serve`` sets from a flag; every other one is only an FFSM_<NAME> variable.
+_FLAGS = {"host": "--host", "port": "--port", "model_path": "--model", "allow_insecure_bind": "--allow-insecure-bind",
+          "log_level": "--log-level"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default=None, help="bind address (default FFSM_HOST or 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=None, help="TCP port (default FFSM_PORT or 8000)")
+    parser.add_argument("--port", type=port, default=None, help="TCP port, 1..65535 (default FFSM_PORT or 8000)")
     parser.add_argument("--model", default=None, help="ONNX policy (default FFSM_MODEL_PATH or models/policy.onnx)")
     parser.add_argument("--allow-insecure-bind", action="store_true", default=None,
                         help="allow a non-loopback address without FFSM_API_TOKEN")
@@ -36,8 +44,7 @@ def serve(args: argparse.Namespace) -> int:
     try:
         settings = ServiceSettings(**overrides)
     except ValidationError as exc:
-        print(f"ffsm serve: error: bad settings: {exc}", file=sys.stderr)
-        return 2
+        return print_error("serve", _one_line(exc.errors(), overrides))
     if not settings.token and not is_loopback(settings.host) and not settings.allow_insecure_bind:
         print(f"ffsm serve: error: refusing to bind {settings.host} without FFSM_API_TOKEN; set a token, bind "
               "127.0.0.1, or pass --allow-insecure-bind (FFSM_ALLOW_INSECURE_BIND=1)", file=sys.stderr)
@@ -47,6 +54,10 @@ def serve(args: argparse.Namespace) -> int:
     except PolicyLoadError as exc:
         print(f"ffsm serve: error: {exc}", file=sys.stderr)
         return 2
+    try:
+        _check_bind(settings.host, settings.port)
+    except CommandError as exc:
+        return print_error("serve", str(exc))
 
     import logging
 
@@ -65,8 +76,35 @@ def serve(args: argparse.Namespace) -> int:
     return 0 if server.started else 3
 
 
+def _one_line(errors: Any, overrides: dict[str, Any]) -> str:
+    """Pydantic's validation errors as one line, each naming the flag or variable that set it."""
+    parts = []
+    for err in errors:
+        name = str(err["loc"][0]) if err["loc"] else "settings"
+        where = _FLAGS[name] if name in overrides else f"FFSM_{name.upper()}"
+        parts.append(f"{where}: {err['msg'].lower()}, got {err['input']!r}")
+    return "; ".join(parts)
+
+
+def _check_bind(host: str, port_number: int) -> None:
+    """``CommandError`` naming ``--host``/``--port`` when nothing can listen on ``host:port``."""
+    try:
+        infos = socket.getaddrinfo(host, port_number, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        raise CommandError(f"--host: expected an address of this machine, cannot resolve {host!r} "
+                           f"({exc.strerror})") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does
+        try:
+            s.bind(address)
+        except OSError as exc:
+            raise CommandError(f"--host/--port: expected a free port on an address of this machine, cannot listen "
+                               f"on {host}:{port_number} ({exc.strerror})") from None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m service", description="Serve the ffsm policy over HTTP.")
+    parser = Parser(prog="python -m service", description="Serve the ffsm policy over HTTP.")
     add_arguments(parser)
     return serve(parser.parse_args(argv))
 

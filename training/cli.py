@@ -4,20 +4,48 @@ from __future__ import annotations
 
 import argparse
 import json
+import pickle
 import types
 import typing
 from dataclasses import fields
+from pathlib import Path
 from typing import Any
+
+from ffsm.args import (
+    CommandError,
+    existing_folder,
+    finite_float,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    probability,
+    readable_file,
+    writable_file,
+    writable_folder,
+)
 
 # Spellings kept from before the flags were generated from TrainConfig.
 _ALIASES = {"wall_time_s": ("--wall-time",)}
 
+# The accepted values of a TrainConfig field given as a flag. A field not named here: an int is a
+# count >= 1, a float a finite number >= 0 (gains, weights, noise fractions, margins).
+_FIELD_TYPES: dict[str, typing.Callable[[str], Any]] = {
+    **dict.fromkeys(("seed", "eval_seed", "learning_starts", "bc_decay_steps", "pretrain_actor_updates",
+                     "pretrain_critic_updates"), non_negative_int),
+    **dict.fromkeys(("qdot_max", "wall_time_s", "actor_lr", "critic_lr", "updates_per_step", "obs_clip",
+                     "teacher_barrier_gamma", "teacher_d_safe", "teacher_d_active"), positive_float),
+    **dict.fromkeys(("gamma", "tau"), probability),
+    "shaping_gamma": finite_float,
+}
+_DEFAULT_TYPES: dict[type, typing.Callable[[str], Any]] = {int: positive_int, float: non_negative_float}
 
-def _optional(kind: type) -> typing.Callable[[str], Any]:
+
+def _optional(parse_value: typing.Callable[[str], Any]) -> typing.Callable[[str], Any]:
     def parse(text: str) -> Any:
-        return None if text.lower() == "none" else kind(text)
+        return None if text.lower() == "none" else parse_value(text)
 
-    parse.__name__ = f"{kind.__name__} or none"
+    parse.__name__ = f"{parse_value.__name__} or none"
     return parse
 
 
@@ -40,9 +68,9 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
             kw["action"] = argparse.BooleanOptionalAction
         elif isinstance(kind, types.UnionType) and type(None) in typing.get_args(kind):
             (inner,) = (a for a in typing.get_args(kind) if a is not type(None))
-            kw.update(type=_optional(inner), metavar=inner.__name__.upper())
+            kw.update(type=_optional(_FIELD_TYPES.get(f.name, _DEFAULT_TYPES[inner])), metavar=inner.__name__.upper())
         else:
-            kw["type"] = kind
+            kw["type"] = _FIELD_TYPES.get(f.name, _DEFAULT_TYPES.get(kind, kind))
             if "choices" in f.metadata:
                 kw["choices"] = f.metadata["choices"]
             else:
@@ -60,8 +88,20 @@ def config_overrides(args: argparse.Namespace) -> dict[str, Any]:
         key, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"--set: expected FIELD=JSON, got {item!r}")
-        overrides[key] = json.loads(value)
+        try:
+            TrainConfig.check_names([key])
+        except ValueError as exc:
+            raise ValueError(f"--set {item}: {exc}") from None
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--set {item}: expected FIELD=JSON, the value is not JSON ({exc})") from None
     return overrides
+
+
+def _run_path(text: str) -> str:
+    """``--run`` of ``ffsm export``: a run folder, or its ``best_actor.pt``."""
+    return existing_folder(text) if not Path(text).is_file() else readable_file(text)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -69,7 +109,13 @@ def _train(args: argparse.Namespace) -> int:
     from training.train import train
 
     cfg = preset(args.preset, **config_overrides(args))
-    trainer = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    try:
+        trainer = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    except FileNotFoundError as exc:
+        if not args.resume or exc.filename is not None:
+            raise
+        raise CommandError(f"--resume: expected --out to be a run folder with a checkpoint ({exc}); leave --resume "
+                           "out to start a new run") from None
     print(json.dumps({"out": str(args.out), "env_steps": trainer.env_steps, "episodes": trainer.episodes,
                       "updates": trainer.learner.num_updates, "wall_s": round(trainer.wall_used, 1),
                       "best_eval_success": trainer.best_success}))
@@ -79,20 +125,53 @@ def _train(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from training.export import export_run
 
+    checkpoint = Path(args.run) / "best_actor.pt" if Path(args.run).is_dir() else Path(args.run)
+    if not checkpoint.is_file():
+        raise CommandError(f"--run: expected a run folder with best_actor.pt (or that file), {args.run!r} has none "
+                           "(a run writes it at its first held-out evaluation)")
+    if args.evaluation is not None:
+        try:
+            evaluation = json.loads(Path(args.evaluation).read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise CommandError(f"--evaluation: expected a JSON file (ffsm evaluate --json), {args.evaluation!r} is "
+                               f"not one ({exc})") from None
+        if not isinstance(evaluation, dict):
+            raise CommandError(f"--evaluation: expected a JSON object (ffsm evaluate --json), {args.evaluation!r} "
+                               f"holds a {type(evaluation).__name__}")
+    try:
+        from training.export import load_actor
+
+        load_actor(checkpoint)
+    except (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, TypeError, ValueError) as exc:
+        raise CommandError(f"--run: {str(checkpoint)!r} is not a readable actor checkpoint "
+                           f"({type(exc).__name__}: {exc})") from None
     path = export_run(args.run, args.out, evaluation_json=args.evaluation)
     print(f"wrote {path}")
     return 0
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    from runtime import PolicyLoadError
     from training.evaluate_cli import evaluate_model
 
-    return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps)
+    try:
+        return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps)
+    except PolicyLoadError as exc:
+        raise CommandError(f"--model: {exc}") from None
 
 
 def _plots(args: argparse.Namespace) -> int:
     from training.plots import plot_runs
 
+    for run in args.runs:
+        config = Path(run) / "config.json"
+        try:
+            json.loads(config.read_text())["reward"]
+        except FileNotFoundError:
+            raise CommandError(f"runs: expected run folders of ffsm train, {run!r} has no config.json") from None
+        except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise CommandError(f"runs: {str(config)!r} is not the config.json of a run ({type(exc).__name__}: "
+                               f"{exc})") from None
     for p in plot_runs(args.runs, args.out):
         print(p)
     return 0
@@ -103,7 +182,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("train", help="train a policy (DDPG/TD3 + APF reward)")
     p.add_argument("--preset", default="fast", choices=sorted(PRESETS), help="starting values (default %(default)s)")
-    p.add_argument("--out", required=True, help="run folder (config, metrics, checkpoints)")
+    p.add_argument("--out", type=writable_folder, required=True, help="run folder (config, metrics, checkpoints)")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
     p.add_argument("--set", action="append", metavar="FIELD=JSON",
                    help="override a TrainConfig field with a JSON value (after the --<field> flags)")
@@ -112,21 +191,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_train)
 
     p = sub.add_parser("export", help="export a run's best actor to one ONNX file")
-    p.add_argument("--run", required=True)
-    p.add_argument("--out", default="models/policy.onnx")
-    p.add_argument("--evaluation", help="JSON file of an evaluation to store in the metadata")
+    p.add_argument("--run", type=_run_path, required=True, help="run folder (its best_actor.pt) or a best_actor.pt")
+    p.add_argument("--out", type=writable_file, default="models/policy.onnx", help="ONNX file (default %(default)s)")
+    p.add_argument("--evaluation", type=readable_file,
+                   help="JSON file of an evaluation (ffsm evaluate --json) to store in the metadata")
     p.set_defaults(func=_export)
 
     p = sub.add_parser("evaluate", help="evaluate an ONNX policy on random held-out starts (no safety filter)")
     p.add_argument("--model", default="models/policy.onnx")
-    p.add_argument("--episodes", type=int, default=500)
-    p.add_argument("--seed", type=int, default=20_011)
-    p.add_argument("--max-steps", type=int, default=8000)
-    p.add_argument("--json", help="write the results here")
+    p.add_argument("--episodes", type=positive_int, default=500, help="random starts (>= 1; default %(default)s)")
+    p.add_argument("--seed", type=non_negative_int, default=20_011, help="seed of the starts (default %(default)s)")
+    p.add_argument("--max-steps", type=positive_int, default=8000,
+                   help="steps before an episode times out (>= 1; default %(default)s)")
+    p.add_argument("--json", type=writable_file, help="write the results here")
     p.set_defaults(func=_evaluate)
 
     p = sub.add_parser("plots", help="learning curves of run folders (Figs. 6-8)")
-    p.add_argument("runs", nargs="+")
-    p.add_argument("--out", required=True, help="folder for the PNG files")
+    p.add_argument("runs", nargs="+", type=existing_folder, help="run folders of ffsm train")
+    p.add_argument("--out", type=writable_folder, required=True, help="folder for the PNG files")
     p.set_defaults(func=_plots)
 

@@ -7,7 +7,21 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ffsm.args import (
+    CommandError,
+    finite_float,
+    http_url,
+    non_negative_float,
+    non_negative_int,
+    positive_int,
+    probability,
+    readable_file,
+    writable_file,
+    writable_folder,
+)
+
 if TYPE_CHECKING:
+    from validation.campaign import CampaignOptions
     from validation.noise import NoiseConfig
 
 DEMO_OUT = Path("runs/demo")
@@ -59,10 +73,12 @@ def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, 
 
 
 def _validate(args: argparse.Namespace) -> int:
-    from validation.campaign import CampaignOptions, run_campaign
+    from validation.campaign import CampaignOptions
     from validation.harness import LoopConfig
     from validation.scenarios import SCENARIOS
 
+    if args.fmu is not None:
+        _check_fmu(args.fmu, args.plant)
     scenarios = tuple(args.scenario or ["paper"])
     if "all" in scenarios:
         scenarios = SCENARIOS
@@ -72,7 +88,7 @@ def _validate(args: argparse.Namespace) -> int:
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
     )
-    summaries, traces = run_campaign(opts)
+    summaries, traces = _run(opts)
     _print_results(summaries, traces, None if args.plots is None else Path(args.plots),
                    None if args.json is None else Path(args.json),
                    markdown=None if args.markdown is None else Path(args.markdown))
@@ -83,8 +99,71 @@ def _validate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_fmu(path: str, plant: str) -> None:
+    """``--fmu``: only with ``--plant fmu``, and an FMU of this plant (a zip with its model description)."""
+    import xml.etree.ElementTree as ET
+    import zipfile
+
+    from plant.fmu import MODEL_NAME
+
+    if plant != "fmu":
+        raise CommandError(f"--fmu: is used with --plant fmu only, got --plant {plant}")
+    expected = f"--fmu: expected an FMU of ffsm fmu build (model {MODEL_NAME}), {path!r}"
+    try:
+        with zipfile.ZipFile(path) as z:
+            root = ET.fromstring(z.read("modelDescription.xml"))
+    except zipfile.BadZipFile:
+        raise CommandError(f"{expected} is not a zip archive") from None
+    except KeyError:
+        raise CommandError(f"{expected} has no modelDescription.xml") from None
+    except ET.ParseError as exc:
+        raise CommandError(f"{expected} has a corrupt modelDescription.xml ({exc})") from None
+    if root.get("modelName") != MODEL_NAME:
+        raise CommandError(f"{expected} is the model {root.get('modelName')!r}")
+
+
+def _check_service(url: str) -> None:
+    """``--url``: a service must answer ``GET /readyz`` with 200 before the campaign starts."""
+    import httpx
+
+    ready = url.rstrip("/") + "/readyz"
+    try:
+        r = httpx.get(ready, timeout=10.0)
+    except httpx.TransportError as exc:
+        raise CommandError(f"--url: expected a running ffsm service (ffsm serve), nothing answers at {url} "
+                           f"({type(exc).__name__}: {exc})") from None
+    if r.status_code != 200:
+        raise CommandError(f"--url: expected a ready ffsm service, GET {ready} answered HTTP {r.status_code}: "
+                           f"{r.text[:200]}")
+
+
+def _run(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
+    """:func:`validation.campaign.run_campaign`; with ``--url`` the service is checked first, and
+    the service failing or answering an error mid-run is one line (:class:`CommandError`)."""
+    from runtime import PolicyLoadError
+    from validation.campaign import run_campaign
+
+    if opts.url is None:
+        try:
+            return run_campaign(opts)
+        except PolicyLoadError as exc:
+            raise CommandError(f"--model: {exc}") from None
+    import httpx
+
+    from validation.http_client import ServiceError
+
+    _check_service(opts.url)
+    try:
+        return run_campaign(opts)
+    except httpx.TransportError as exc:
+        raise CommandError(f"--url: the service at {opts.url} stopped answering ({type(exc).__name__}: {exc})") \
+            from None
+    except ServiceError as exc:
+        raise CommandError(f"--url: {exc}") from None
+
+
 def _demo(args: argparse.Namespace) -> int:
-    from validation.campaign import CampaignOptions, run_campaign
+    from validation.campaign import CampaignOptions
     from validation.pipeline import DEFAULT_MODEL
 
     out = Path(args.out)
@@ -92,14 +171,14 @@ def _demo(args: argparse.Namespace) -> int:
     if model.is_file():
         print(f"ffsm demo: closed-loop validation of the shipped policy {model} on the NumPy plant\n"
               f"  the paper's starts (noise-free) and a {args.runs}-run Monte Carlo (±5° joint-angle error)\n")
-        s1, t1 = run_campaign(CampaignOptions(scenarios=("paper",), controllers=("policy",), model=model))
-        s2, t2 = run_campaign(CampaignOptions(scenarios=("montecarlo",), controllers=("policy",), model=model,
+        s1, t1 = _run(CampaignOptions(scenarios=("paper",), controllers=("policy",), model=model))
+        s2, t2 = _run(CampaignOptions(scenarios=("montecarlo",), controllers=("policy",), model=model,
                                               runs=args.runs))
         summaries, traces = s1 + s2, t1 + t2
     else:
         print(f"ffsm demo: no shipped policy at {model} (default {DEFAULT_MODEL}); running the paper's starts with "
               f"the gjm-dls baseline (generalized-Jacobian damped least squares) instead\n")
-        summaries, traces = run_campaign(CampaignOptions(scenarios=("paper",), controllers=("gjm-dls",)))
+        summaries, traces = _run(CampaignOptions(scenarios=("paper",), controllers=("gjm-dls",)))
     _print_results(summaries, traces, out / "plots", out / "validation.json")
     print(f"\nplots are in {(out / 'plots').resolve()}")
     return 0 if all(s["passed"] for s in summaries) else 1
@@ -125,32 +204,38 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="controller (repeatable; default policy)")
     _add_common(p)
     p.add_argument("--plant", default="numpy", choices=PLANTS, help="plant (default %(default)s)")
-    p.add_argument("--fmu", help="FMU file for --plant fmu (default: build one into a temporary folder)")
-    p.add_argument("--url", help="base URL of a running ffsm service: drive its sessions API over HTTP")
+    p.add_argument("--fmu", type=readable_file, help="FMU file for --plant fmu (default: build one into a temporary folder)")
+    p.add_argument("--url", type=http_url, help="base URL of a running ffsm service: drive its sessions API over HTTP")
     p.add_argument("--stack", default="runtime", type=_stack, metavar="runtime",
                    help="in-process controller stack: runtime (the runtime's estimator, policy and safety filter) "
                         "is the only one; kept so that scripts passing it keep working")
-    p.add_argument("--runs", type=int, help="runs per scenario (default: paper 4, montecarlo 1000, random 200)")
-    p.add_argument("--seed", type=int, default=0, help="seed of random starts and measurement errors")
-    p.add_argument("--max-steps", type=int, default=8000, help="steps before a run times out (default %(default)s)")
-    p.add_argument("--noise-deg", dest="uniform_deg", type=float,
-                   help="uniform joint-angle error ±deg every step (montecarlo default 5)")
-    p.add_argument("--gaussian-deg", dest="gaussian_deg", type=float, help="Gaussian joint-angle error σ, deg")
-    p.add_argument("--bias-deg", dest="bias_deg", type=float, help="constant joint-angle bias, deg")
-    p.add_argument("--dropout", dest="dropout_prob", type=float, help="probability a measurement is missing")
-    p.add_argument("--outlier-prob", dest="outlier_prob", type=float, help="probability of an outlier per joint")
-    p.add_argument("--outlier-deg", dest="outlier_deg", type=float, help="outlier size, deg (default 30)")
-    p.add_argument("--min-success-rate", type=float,
-                   help="criterion for every scenario (default: paper and montecarlo 1.0, random 0.9)")
+    p.add_argument("--runs", type=positive_int,
+                   help="runs per scenario, >= 1 (default: paper 4, its most; montecarlo 1000, random 200)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of random starts and measurement errors")
+    p.add_argument("--max-steps", type=positive_int, default=8000,
+                   help="steps before a run times out (>= 1; default %(default)s)")
+    p.add_argument("--noise-deg", dest="uniform_deg", type=non_negative_float,
+                   help="uniform joint-angle error ±deg every step, >= 0 (montecarlo default 5)")
+    p.add_argument("--gaussian-deg", dest="gaussian_deg", type=non_negative_float,
+                   help="Gaussian joint-angle error σ, deg (>= 0)")
+    p.add_argument("--bias-deg", dest="bias_deg", type=finite_float, help="constant joint-angle bias, deg")
+    p.add_argument("--dropout", dest="dropout_prob", type=probability,
+                   help="probability a measurement is missing, in [0, 1]")
+    p.add_argument("--outlier-prob", dest="outlier_prob", type=probability,
+                   help="probability of an outlier per joint, in [0, 1]")
+    p.add_argument("--outlier-deg", dest="outlier_deg", type=non_negative_float,
+                   help="outlier size, deg (>= 0; default 30)")
+    p.add_argument("--min-success-rate", type=probability,
+                   help="criterion for every scenario, in [0, 1] (default: paper and montecarlo 1.0, random 0.9)")
     p.add_argument("--apf-prediction", default="linear", choices=["linear", "exact"],
                    help="how apf-greedy scores its 3^7 candidates (default %(default)s)")
-    p.add_argument("--json", help="write the JSON report here")
-    p.add_argument("--plots", help="write PNG plots into this folder")
-    p.add_argument("--markdown", help="write the side-by-side Markdown table (the README's) here")
+    p.add_argument("--json", type=writable_file, help="write the JSON report here")
+    p.add_argument("--plots", type=writable_folder, help="write PNG plots into this folder")
+    p.add_argument("--markdown", type=writable_file, help="write the side-by-side Markdown table (the README's) here")
     p.set_defaults(func=_validate)
 
     d = sub.add_parser("demo", help="the paper scenario and a Monte Carlo with the shipped policy (or gjm-dls)")
     _add_common(d)
-    d.add_argument("--runs", type=int, default=100, help="Monte Carlo runs (default %(default)s)")
-    d.add_argument("--out", default=str(DEMO_OUT), help="folder for the JSON report and plots (default %(default)s)")
+    d.add_argument("--runs", type=positive_int, default=100, help="Monte Carlo runs (>= 1; default %(default)s)")
+    d.add_argument("--out", type=writable_folder, default=str(DEMO_OUT), help="folder for the JSON report and plots (default %(default)s)")
     d.set_defaults(func=_demo)

@@ -19,6 +19,10 @@ from plant.params import N_JOINTS
 from validation.pipeline import Measurement, StepOutput
 
 
+class ServiceError(RuntimeError):
+    """The service answered a request with an HTTP error status (the message has the status and body)."""
+
+
 class HttpController:
     """A :class:`validation.pipeline.LoopController` backed by the service at ``url``."""
 
@@ -39,7 +43,7 @@ class HttpController:
     def _post(self, path: str, body: dict[str, Any]) -> dict[str, Any]:
         r = self.client.post(path, json=body)
         if r.status_code >= 400:
-            raise RuntimeError(f"service {self.client.base_url}{path}: HTTP {r.status_code}: {r.text[:500]}")
+            raise ServiceError(f"service {self.client.base_url}{path}: HTTP {r.status_code}: {r.text[:500]}")
         return r.json()
 
     def reset(self, n: int, target_position: np.ndarray, target_direction: np.ndarray) -> None:
