@@ -65,7 +65,7 @@ def test_the_older_flags_keep_working():
 @pytest.mark.parametrize(("argv", "message"), [
     (["--preset", "bogus"], "invalid choice: 'bogus'"),
     (["--teacher", "oracle"], "invalid choice: 'oracle'"),
-    (["--hidden", "1.5"], "invalid int value: '1.5'"),
+    (["--hidden", "1.5"], "argument --hidden: expected a positive integer, got '1.5'"),
 ])
 def test_bad_flags_are_refused_by_the_parser(capsys, argv, message):
     with pytest.raises(SystemExit, match="2"):

@@ -77,7 +77,7 @@ def test_bad_arguments_are_refused() -> None:
     res = ffsm("validate", "--scenario", "paper", "--runs", "9", "--controller", "gjm-dls")
     assert res.returncode == 2 and "paper scenario has 4 starts" in res.stderr
     res = ffsm("validate", "--scenario", "montecarlo", "--runs", "2", "--controller", "gjm-dls", "--dropout", "2")
-    assert res.returncode == 2 and "dropout_prob" in res.stderr
+    assert res.returncode == 2 and "argument --dropout: expected a probability in [0, 1]" in res.stderr
     res = ffsm("validate", "--scenario", "paper", "--stack", "standalone")
     assert res.returncode == 2 and "the standalone stack was removed" in res.stderr
 
