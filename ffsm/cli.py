@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+from pathlib import Path
 
 from ffsm.args import CommandError, Parser, print_error
 
@@ -25,6 +26,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _argument_of(args: argparse.Namespace, filename: object) -> str:
+    """``"--out: "`` where ``filename`` is the path given to ``--out`` or lies below it, else ``""``."""
+    path = Path(str(filename))
+    for dest, value in vars(args).items():
+        for given in value if isinstance(value, list) else [value]:
+            if isinstance(given, str) and given and (path == Path(given) or Path(given) in path.parents):
+                return f"{dest}: " if dest == "runs" else f"--{dest.replace('_', '-')}: "
+    return ""
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -37,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         return print_error(command, str(exc))
     except OSError as exc:
         if exc.filename is not None:  # a file or folder the user named cannot be read or written
-            return print_error(command, f"{exc.filename}: {exc.strerror or exc}")
+            return print_error(command, f"{_argument_of(args, exc.filename)}{exc.filename}: {exc.strerror or exc}")
         if isinstance(exc, FileNotFoundError):  # raised by ffsm with a message naming the file
             return print_error(command, str(exc))
         raise

@@ -280,6 +280,28 @@ def test_a_bad_setting_from_the_environment_is_one_line(paths: Paths, monkeypatc
     check_refused(status, err, ["serve"], ("FFSM_PORT", "less than or equal to 65535", "99999"))
 
 
+@pytest.mark.skipif(not Path("/sys/kernel").is_dir(), reason="needs Linux sysfs")
+def test_an_output_refused_by_the_system_while_writing(capsys: pytest.CaptureFixture[str]) -> None:
+    """sysfs refuses to create a file even for root; whether the check or the write finds it, one line."""
+    status, err = run_in_process(["urdf", "--out", "/sys/ffsm-test.urdf"], capsys)
+    check_refused(status, err, ["urdf"], ("--out", "/sys/ffsm-test.urdf"))
+
+
+@pytest.mark.parametrize("bug", [KeyError("potential"), RuntimeError("broken invariant"),
+                                 OSError(5, "not about a file the user named")])
+def test_a_bug_is_not_dressed_as_a_user_error(bug: Exception, tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """Only the user's faults become one line: anything else still raises (and so prints its traceback)."""
+    import plant.urdf
+
+    def broken(*args: object, **kwargs: object) -> None:
+        raise bug
+
+    monkeypatch.setattr(plant.urdf, "write_urdf", broken)
+    with pytest.raises(type(bug), match=str(bug.args[-1])):
+        main(["urdf", "--out", str(tmp_path / "robot.urdf")])
+
+
 def test_every_subcommand_has_cases() -> None:
     from ffsm.cli import build_parser
 
