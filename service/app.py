@@ -39,7 +39,7 @@ DESCRIPTION = ("Next safe joint velocities of a free-floating 7-DOF space manipu
 
 def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | None = None,
                config: RuntimeConfig = RuntimeConfig()) -> FastAPI:
-    """The app; ``policy`` (for tests and baselines) replaces loading ``settings.model_path``."""
+    """The app; ``policy`` (for tests and baselines) replaces loading ``settings.model_file()``."""
     settings = settings or get_settings()
     state = ServiceState(settings, Metrics())
     app = FastAPI(title="ffsm", version="1", description=DESCRIPTION, max_body_size=settings.max_body_bytes,
@@ -65,8 +65,11 @@ def _lifespan(state: ServiceState, policy: PolicyLike | None,
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         try:
-            pol = policy if policy is not None else Policy(settings.model_path,
-                                                           intra_op_threads=settings.intra_op_threads)
+            if policy is None:
+                model = settings.model_file()
+                pol: PolicyLike = Policy(model.path, intra_op_threads=settings.intra_op_threads)
+            else:
+                model, pol = None, policy
             controller = Controller(pol, config)
             ops.self_test(controller)
         except (PolicyLoadError, ValueError, RuntimeError) as exc:
@@ -80,7 +83,8 @@ def _lifespan(state: ServiceState, policy: PolicyLike | None,
                                 SessionStore(settings.max_sessions, settings.session_idle_s, on_expire=expired))
         metrics.model = {"id": str(pol.model_id), "version": str(pol.version)}
         state.ready_reason = ""
-        log.info("ffsm service: serving model %s (%s)", pol.model_id, pol.version)
+        log.info("ffsm service: serving %s, version %s", model.describe() if model else f"model {pol.model_id}",
+                 pol.version)
         yield
         state.ready_reason = "shutting down"
 

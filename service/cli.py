@@ -10,7 +10,8 @@ import sys
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default=None, help="bind address (default FFSM_HOST or 127.0.0.1)")
     parser.add_argument("--port", type=int, default=None, help="TCP port (default FFSM_PORT or 8000)")
-    parser.add_argument("--model", default=None, help="ONNX policy (default FFSM_MODEL_PATH or models/policy.onnx)")
+    parser.add_argument("--model", default=None, help="ONNX policy (default FFSM_MODEL_PATH, else ./models/policy.onnx "
+                        "if present, else the shipped model)")
     parser.add_argument("--allow-insecure-bind", action="store_true", default=None,
                         help="allow a non-loopback address without FFSM_API_TOKEN")
     parser.add_argument("--log-level", default=None, help="uvicorn log level (default FFSM_LOG_LEVEL or info)")
@@ -27,7 +28,7 @@ def serve(args: argparse.Namespace) -> int:
     """Check the settings and the model, then run uvicorn; returns a non-zero code on a bad start."""
     from pydantic import ValidationError
 
-    from runtime import Policy, PolicyLoadError
+    from runtime import Policy, PolicyLoadError, resolve_model
     from service.settings import ServiceSettings, is_loopback
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("model_path", args.model),
@@ -43,10 +44,12 @@ def serve(args: argparse.Namespace) -> int:
               "127.0.0.1, or pass --allow-insecure-bind (FFSM_ALLOW_INSECURE_BIND=1)", file=sys.stderr)
         return 2
     try:
-        Policy(settings.model_path, intra_op_threads=settings.intra_op_threads)
+        model = resolve_model(args.model)
+        Policy(model.path, intra_op_threads=settings.intra_op_threads)
     except PolicyLoadError as exc:
         print(f"ffsm serve: error: {exc}", file=sys.stderr)
         return 2
+    print(f"ffsm serve: {model.describe()}", file=sys.stderr, flush=True)
 
     import logging
 

@@ -6,8 +6,10 @@ import ipaddress
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from runtime.model_file import ModelFile, resolve_model
 
 
 class ServiceSettings(BaseSettings):
@@ -15,8 +17,9 @@ class ServiceSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="FFSM_", frozen=True, extra="ignore")
 
-    model_path: Path = Path("models/policy.onnx")
-    """The ONNX policy served (the shipped model by default)."""
+    model_path: Path | None = None
+    """The ONNX policy served; unset: ``./models/policy.onnx`` if that file exists in the working folder, else the
+    shipped model (:func:`runtime.resolve_model`, the order of every ``ffsm`` command)."""
     api_token: SecretStr | None = None
     """If set, every route except ``/healthz`` and ``/readyz`` needs ``Authorization: Bearer <token>``."""
     host: str = "127.0.0.1"
@@ -37,6 +40,15 @@ class ServiceSettings(BaseSettings):
     """Concurrent ``/v1/act`` requests stacked into one batched controller call (1: no batching)."""
     intra_op_threads: int = Field(default=1, ge=1, le=64)
     """onnxruntime threads per inference (1 is fastest for batch 1)."""
+
+    @field_validator("model_path", mode="before")
+    @classmethod
+    def _empty_model_path_is_unset(cls, value: object) -> object:
+        return None if value == "" else value
+
+    def model_file(self) -> ModelFile:
+        """The served model file by :func:`runtime.resolve_model` (``PolicyLoadError`` naming the path if missing)."""
+        return resolve_model(self.model_path, origin="FFSM_MODEL_PATH or --model")
 
     @property
     def token(self) -> str | None:

@@ -118,7 +118,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_export)
 
     p = sub.add_parser("evaluate", help="evaluate an ONNX policy on random held-out starts (no safety filter)")
-    p.add_argument("--model", default="models/policy.onnx")
+    p.add_argument("--model", default=None, help="ONNX policy (default FFSM_MODEL_PATH, else ./models/policy.onnx if "
+                   "present, else the shipped model)")
     p.add_argument("--episodes", type=int, default=500)
     p.add_argument("--seed", type=int, default=20_011)
     p.add_argument("--max-steps", type=int, default=8000)

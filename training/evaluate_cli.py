@@ -10,7 +10,7 @@ from pathlib import Path
 
 from plant.batch import EnvConfig
 from plant.potential import DEFAULT_REWARD
-from runtime import Policy
+from runtime import Policy, resolve_model
 from training.evaluate import held_out_starts, paper_configurations, run_episodes
 
 
@@ -32,12 +32,14 @@ def _print_table(head: tuple[str, ...], rows: Sequence[tuple[str, ...]]) -> None
         print("  ".join(x.ljust(w) for x, w in zip(row, widths, strict=True)))
 
 
-def evaluate_model(model: str, episodes: int, seed: int, json_path: str | None, max_steps: int = 8000,
+def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str | None, max_steps: int = 8000,
                    paper_max_steps: int = 8000) -> int:
-    """Run ``model`` on ``episodes`` held-out random starts (``max_steps`` each) and on the paper's
-    starts (``paper_max_steps``); print a table and, with ``json_path``, write the summary and every
-    episode's record there."""
-    policy = Policy(model)
+    """Run ``model`` (``None``: by :func:`runtime.resolve_model`, which the first line names) on ``episodes``
+    held-out random starts (``max_steps`` each) and on the paper's starts (``paper_max_steps``); print a table
+    and, with ``json_path``, write the summary and every episode's record there."""
+    model_file = resolve_model(model)
+    print(f"ffsm evaluate: {model_file.describe()}", flush=True)
+    policy = Policy(model_file.path)
     env_cfg = env_of(policy)
     starts = held_out_starts(episodes, seed, env_cfg)
     res = run_episodes(policy.infer, starts, env_cfg, max_steps, progress=True)
@@ -49,7 +51,7 @@ def evaluate_model(model: str, episodes: int, seed: int, json_path: str | None, 
                      f"{rec['time_s']:.1f}"))
     _print_table(("scenario", "episodes", "success", "self-collision", "time to converge (median) s"), rows)
     if json_path:
-        out = {"model": model, "seed": seed, "max_steps": max_steps, **res.summary(), "wall_s": res.wall_s,
+        out = {"model": str(model_file.path), "model_sha256": model_file.sha256, "seed": seed, "max_steps": max_steps, **res.summary(), "wall_s": res.wall_s,
                "paper_configurations": paper, "records": res.records}
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(out, indent=1))

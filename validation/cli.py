@@ -67,7 +67,7 @@ def _validate(args: argparse.Namespace) -> int:
     if "all" in scenarios:
         scenarios = SCENARIOS
     opts = CampaignOptions(
-        scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=Path(args.model),
+        scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=_model(args, "validate"),
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
@@ -85,30 +85,36 @@ def _validate(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     from validation.campaign import CampaignOptions, run_campaign
-    from validation.pipeline import DEFAULT_MODEL
 
     out = Path(args.out)
-    model = Path(args.model)
-    if model.is_file():
-        print(f"ffsm demo: closed-loop validation of the shipped policy {model} on the NumPy plant\n"
-              f"  the paper's starts (noise-free) and a {args.runs}-run Monte Carlo (±5° joint-angle error)\n")
-        s1, t1 = run_campaign(CampaignOptions(scenarios=("paper",), controllers=("policy",), model=model))
-        s2, t2 = run_campaign(CampaignOptions(scenarios=("montecarlo",), controllers=("policy",), model=model,
-                                              runs=args.runs))
-        summaries, traces = s1 + s2, t1 + t2
-    else:
-        print(f"ffsm demo: no shipped policy at {model} (default {DEFAULT_MODEL}); running the paper's starts with "
-              f"the gjm-dls baseline (generalized-Jacobian damped least squares) instead\n")
-        summaries, traces = run_campaign(CampaignOptions(scenarios=("paper",), controllers=("gjm-dls",)))
+    model = _model(args, "demo")
+    print(f"  closed-loop validation of the policy on the NumPy plant: the paper's starts (noise-free) and a "
+          f"{args.runs}-run Monte Carlo (±5° joint-angle error)\n")
+    s1, t1 = run_campaign(CampaignOptions(scenarios=("paper",), controllers=("policy",), model=model))
+    s2, t2 = run_campaign(CampaignOptions(scenarios=("montecarlo",), controllers=("policy",), model=model,
+                                          runs=args.runs))
+    summaries, traces = s1 + s2, t1 + t2
     _print_results(summaries, traces, out / "plots", out / "validation.json")
     print(f"\nplots are in {(out / 'plots').resolve()}")
     return 0 if all(s["passed"] for s in summaries) else 1
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
+def _model(args: argparse.Namespace, command: str) -> Path:
+    """The policy file by :func:`runtime.resolve_model` (``--model``, ``FFSM_MODEL_PATH``, ``./models/policy.onnx``,
+    the shipped model), announced on the first line; not resolved when no in-process policy runs."""
+    from runtime import resolve_model
     from validation.pipeline import DEFAULT_MODEL
 
-    p.add_argument("--model", default=str(DEFAULT_MODEL), help="ONNX policy file (default %(default)s)")
+    if getattr(args, "url", None) is not None or "policy" not in (getattr(args, "controller", None) or ["policy"]):
+        return DEFAULT_MODEL  # unused: baselines only, or the service's own model over HTTP
+    model = resolve_model(args.model)
+    print(f"ffsm {command}: {model.describe()}", flush=True)
+    return model.path
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default=None, help="ONNX policy file (default FFSM_MODEL_PATH, else ./models/policy.onnx "
+                   "if present, else the shipped model)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -149,7 +155,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--markdown", help="write the side-by-side Markdown table (the README's) here")
     p.set_defaults(func=_validate)
 
-    d = sub.add_parser("demo", help="the paper scenario and a Monte Carlo with the shipped policy (or gjm-dls)")
+    d = sub.add_parser("demo", help="the paper scenario and a Monte Carlo with the shipped policy")
     _add_common(d)
     d.add_argument("--runs", type=int, default=100, help="Monte Carlo runs (default %(default)s)")
     d.add_argument("--out", default=str(DEMO_OUT), help="folder for the JSON report and plots (default %(default)s)")

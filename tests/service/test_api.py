@@ -12,7 +12,7 @@ import pytest
 from plant.dynamics import PlantState, kinematics
 from plant.observation import build_observation
 from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
-from runtime import Policy
+from runtime import Policy, PolicyLoadError
 from tests.service.conftest import TOKEN, make_client
 
 STATE = {"joint_angles": [0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0], "base_position": [0.0, 0.0, 1.0],
@@ -284,11 +284,20 @@ def test_unsafe_state_is_reported_and_never_worsened(client) -> None:
         "properties"]
 
 
-def test_default_model_path_is_the_shipped_model(monkeypatch) -> None:
+def test_default_model_path_is_the_shipped_model(monkeypatch, tmp_path) -> None:
+    from runtime.model_file import packaged_model
     from service.settings import ServiceSettings
 
     monkeypatch.delenv("FFSM_MODEL_PATH", raising=False)
-    assert str(ServiceSettings().model_path) == "models/policy.onnx"
+    monkeypatch.chdir(tmp_path)  # no ./models/policy.onnx here: the shipped model, from any folder
+    assert ServiceSettings().model_path is None
+    model = ServiceSettings().model_file()
+    assert (model.path, model.rule) == (packaged_model(), "packaged")
+    monkeypatch.setenv("FFSM_MODEL_PATH", "")  # empty counts as unset
+    assert ServiceSettings().model_file().rule == "packaged"
+    monkeypatch.setenv("FFSM_MODEL_PATH", str(tmp_path / "absent.onnx"))
+    with pytest.raises(PolicyLoadError, match=r"absent\.onnx' \(from FFSM_MODEL_PATH or --model\): not found"):
+        ServiceSettings().model_file()
 
 
 def test_shipped_model_serves() -> None:

@@ -92,13 +92,25 @@ def test_paper_scenario_with_the_shipped_policy(shipped_policy: Path, tmp_path: 
 
 
 @pytest.mark.slow
-def test_demo_without_policy_runs_the_baseline(tmp_path: Path) -> None:
-    res = ffsm("demo", "--model", str(tmp_path / "absent.onnx"), "--out", str(tmp_path / "demo"))
+def test_demo_from_another_folder_runs_the_shipped_policy(tmp_path: Path) -> None:
+    from runtime.model_file import packaged_model
+
+    res = ffsm("demo", "--runs", "3", "--out", "demo", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
-    assert "gjm-dls" in res.stdout and "plots are in" in res.stdout
+    first = res.stdout.splitlines()[0]
+    assert first.startswith(f"ffsm demo: model {packaged_model()} (sha256 ") and "packaged" in first, first
+    assert "plots are in" in res.stdout and "gjm-dls" not in res.stdout
     doc = json.loads((tmp_path / "demo" / "validation.json").read_text())
-    assert [s["scenario"] for s in doc["scenarios"]] == ["paper"]
+    assert [(s["scenario"], s["controller"]) for s in doc["scenarios"]] == [("paper", "policy"),
+                                                                            ("montecarlo", "policy")]
     _check_pngs(tmp_path / "demo" / "plots")
+
+
+def test_demo_with_a_missing_model_stops_naming_it(tmp_path: Path) -> None:
+    res = ffsm("demo", "--model", str(tmp_path / "absent.onnx"), "--out", str(tmp_path / "demo"))
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert f"model file '{tmp_path / 'absent.onnx'}' (from --model): not found" in res.stderr
+    assert not (tmp_path / "demo").exists()
 
 
 def test_markdown_comparison_table(tmp_path: Path) -> None:

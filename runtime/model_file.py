@@ -1,0 +1,127 @@
+"""Which ONNX policy file a command uses: the one resolution order of every ``ffsm`` command and the service.
+
+1. an explicit file: the command's ``--model`` flag, else the ``FFSM_MODEL_PATH`` environment variable
+   (an empty value counts as unset); a missing explicit file is an error naming the path and where it came from;
+2. else ``models/policy.onnx`` in the working folder, if it is a file (a repository checkout, or a model the user
+   put there);
+3. else the shipped model, package data of the distribution (``ffsm.models``: ``policy.onnx`` and its card
+   ``policy.md``). In a source tree that is not installed, the same file is ``models/policy.onnx`` beside the
+   packages.
+
+:func:`resolve_model` returns a :class:`ModelFile` (path, the rule that chose it, sha256); ``describe()`` is the
+line every command prints.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+from runtime.policy import PolicyLoadError
+
+ENV_VAR = "FFSM_MODEL_PATH"
+"""The environment variable that names the model explicitly (below a command's ``--model``)."""
+WORKING_FOLDER_MODEL = Path("models") / "policy.onnx"
+"""Rule 2: this path relative to the working folder."""
+PACKAGE = "ffsm.models"
+"""Rule 3: the package whose data is the shipped model."""
+MODEL_NAME = "policy.onnx"
+"""The shipped model's file name inside :data:`PACKAGE` (its card is ``policy.md``)."""
+
+RULES = ("explicit", "working folder", "packaged")
+"""The values of :attr:`ModelFile.rule`, in resolution order."""
+
+
+@dataclass(frozen=True)
+class ModelFile:
+    """A resolved model file."""
+
+    path: Path
+    """Absolute path of the ONNX file."""
+    rule: str
+    """Which rule chose it: one of :data:`RULES`."""
+    origin: str
+    """Where it came from, in words: ``--model``, ``FFSM_MODEL_PATH``, ``./models/policy.onnx``, ``package ffsm.models``."""
+    sha256: str
+    """sha256 of the file's bytes, 64 hex digits."""
+
+    @property
+    def sha256_prefix(self) -> str:
+        """The first 12 hex digits of :attr:`sha256` (what the commands print)."""
+        return self.sha256[:12]
+
+    def describe(self) -> str:
+        """``model <path> (sha256 <12 hex>, <rule>: <origin>)``: the line each command prints first."""
+        return f"model {self.path} (sha256 {self.sha256_prefix}, {self.rule}: {self.origin})"
+
+    def to_json(self) -> dict[str, str]:
+        """For reports: path, rule, origin and the full sha256."""
+        return {"path": str(self.path), "rule": self.rule, "origin": self.origin, "sha256": self.sha256}
+
+
+def packaged_model() -> Path:
+    """The shipped model's path: package data of :data:`PACKAGE`, or, in a source tree that is not installed,
+    ``models/policy.onnx`` beside the packages (:class:`~runtime.policy.PolicyLoadError` if neither exists)."""
+    try:
+        from importlib.resources import files
+
+        resource = files(PACKAGE) / MODEL_NAME
+        path = Path(str(resource))
+        if resource.is_file() and path.is_file():
+            return path.resolve()
+    except ModuleNotFoundError:  # ffsm is not installed with its package data (a source tree, the service image)
+        pass
+    source_tree = Path(__file__).resolve().parents[1] / WORKING_FOLDER_MODEL
+    if source_tree.is_file():
+        return source_tree
+    raise PolicyLoadError(f"the shipped model ({PACKAGE}/{MODEL_NAME}) is not installed and {source_tree} does "
+                            f"not exist; pass --model PATH or set {ENV_VAR}")
+
+
+def sha256_of(path: Path) -> str:
+    """sha256 of the file's bytes, 64 hex digits."""
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def resolve_model(explicit: str | os.PathLike[str] | None = None, *, origin: str = "--model",
+                  environ: Mapping[str, str] | None = None, cwd: str | os.PathLike[str] | None = None) -> ModelFile:
+    """The model file by the one resolution order (module docstring).
+
+    ``explicit`` is the command's ``--model`` value (``None`` or ``""``: not given), ``origin`` names where it came
+    from in messages. ``environ`` (default ``os.environ``) supplies ``FFSM_MODEL_PATH``, ``cwd`` (default the
+    working folder) the folder of rule 2. Raises :class:`~runtime.policy.PolicyLoadError` when the explicit
+    file is missing, not a file or unreadable, naming the path and its origin.
+    """
+    env = os.environ if environ is None else environ
+    base = Path.cwd() if cwd is None else Path(cwd)
+    given: tuple[Path, str] | None = None
+    if explicit is not None and str(explicit) != "":
+        given = Path(explicit), origin
+    elif env.get(ENV_VAR, ""):
+        given = Path(env[ENV_VAR]), ENV_VAR
+    if given is not None:
+        path, where = given
+        full = (base / path.expanduser()).resolve()
+        if not full.exists():
+            raise PolicyLoadError(f"model file {str(path)!r} (from {where}): not found")
+        if not full.is_file():
+            raise PolicyLoadError(f"model file {str(path)!r} (from {where}): not a file")
+        try:
+            digest = sha256_of(full)
+        except OSError as exc:
+            raise PolicyLoadError(f"model file {str(path)!r} (from {where}): cannot be read: "
+                                    f"{exc.strerror or exc}") from None
+        return ModelFile(full, "explicit", where, digest)
+    local = base / WORKING_FOLDER_MODEL
+    if local.is_file():
+        full = local.resolve()
+        return ModelFile(full, "working folder", f"./{WORKING_FOLDER_MODEL.as_posix()}", sha256_of(full))
+    shipped = packaged_model()
+    return ModelFile(shipped, "packaged", f"package {PACKAGE}", sha256_of(shipped))
