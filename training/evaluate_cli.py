@@ -51,8 +51,9 @@ def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str |
                      f"{rec['time_s']:.1f}"))
     _print_table(("scenario", "episodes", "success", "self-collision", "time to converge (median) s"), rows)
     if json_path:
-        out = {"model": str(model_file.path), "model_sha256": model_file.sha256, "seed": seed, "max_steps": max_steps, **res.summary(), "wall_s": res.wall_s,
-               "paper_configurations": paper, "records": res.records}
+        out = {"model": str(model_file.path), "model_sha256": model_file.sha256, "seed": seed,
+               "max_steps": max_steps, **res.summary(), "wall_s": res.wall_s, "paper_configurations": paper,
+               "records": res.records}
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(out, indent=1))
         print(f"wrote {json_path}")
