@@ -181,6 +181,12 @@ def writable_folder(text: str) -> str:
     return text
 
 
+def naming(flag: str, given: object, message: str) -> str:
+    """``message`` prefixed with ``flag`` where the value came from that flag (``given`` is not
+    ``None``) and the message does not already name it; else ``message`` as it is."""
+    return f"{flag}: {message}" if given is not None and flag not in message else message
+
+
 def print_error(command: str, message: str) -> int:
     """Print ``ffsm <command>: error: <message>`` as one line on stderr; returns exit status 2."""
     one_line = " ".join(message.split())

@@ -8,7 +8,7 @@ import socket
 import sys
 from typing import Any
 
-from ffsm.args import CommandError, Parser, port, print_error
+from ffsm.args import CommandError, Parser, naming, port, print_error
 
 # The settings ``ffsm serve`` sets from a flag; every other one is only an FFSM_<NAME> variable.
 _FLAGS = {"host": "--host", "port": "--port", "model_path": "--model", "allow_insecure_bind": "--allow-insecure-bind",
@@ -18,7 +18,8 @@ _FLAGS = {"host": "--host", "port": "--port", "model_path": "--model", "allow_in
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default=None, help="bind address (default FFSM_HOST or 127.0.0.1)")
     parser.add_argument("--port", type=port, default=None, help="TCP port, 1..65535 (default FFSM_PORT or 8000)")
-    parser.add_argument("--model", default=None, help="ONNX policy (default FFSM_MODEL_PATH or models/policy.onnx)")
+    parser.add_argument("--model", default=None, help="ONNX policy (default FFSM_MODEL_PATH, else ./models/policy.onnx "
+                        "if present, else the shipped model)")
     parser.add_argument("--allow-insecure-bind", action="store_true", default=None,
                         help="allow a non-loopback address without FFSM_API_TOKEN")
     parser.add_argument("--log-level", default=None, help="uvicorn log level (default FFSM_LOG_LEVEL or info)")
@@ -35,7 +36,7 @@ def serve(args: argparse.Namespace) -> int:
     """Check the settings and the model, then run uvicorn; returns a non-zero code on a bad start."""
     from pydantic import ValidationError
 
-    from runtime import Policy, PolicyLoadError
+    from runtime import Policy, PolicyLoadError, resolve_model
     from service.settings import ServiceSettings, is_loopback
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("model_path", args.model),
@@ -50,14 +51,15 @@ def serve(args: argparse.Namespace) -> int:
               "127.0.0.1, or pass --allow-insecure-bind (FFSM_ALLOW_INSECURE_BIND=1)", file=sys.stderr)
         return 2
     try:
-        Policy(settings.model_path, intra_op_threads=settings.intra_op_threads)
-    except PolicyLoadError as exc:
-        print(f"ffsm serve: error: {exc}", file=sys.stderr)
-        return 2
-    try:
         _check_bind(settings.host, settings.port)
     except CommandError as exc:
         return print_error("serve", str(exc))
+    try:
+        model = resolve_model(args.model)
+        Policy(model.path, intra_op_threads=settings.intra_op_threads)
+    except PolicyLoadError as exc:
+        return print_error("serve", naming("--model", args.model, str(exc)))
+    print(f"ffsm serve: {model.describe()}", file=sys.stderr, flush=True)
 
     import logging
 

@@ -15,6 +15,7 @@ from ffsm.args import (
     CommandError,
     existing_folder,
     finite_float,
+    naming,
     non_negative_float,
     non_negative_int,
     positive_float,
@@ -157,7 +158,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     try:
         return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps)
     except PolicyLoadError as exc:
-        raise CommandError(f"--model: {exc}") from None
+        raise CommandError(naming("--model", args.model, str(exc))) from None
 
 
 def _plots(args: argparse.Namespace) -> int:
@@ -198,7 +199,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_export)
 
     p = sub.add_parser("evaluate", help="evaluate an ONNX policy on random held-out starts (no safety filter)")
-    p.add_argument("--model", default="models/policy.onnx")
+    p.add_argument("--model", default=None, help="ONNX policy (default FFSM_MODEL_PATH, else ./models/policy.onnx if "
+                   "present, else the shipped model)")
     p.add_argument("--episodes", type=positive_int, default=500, help="random starts (>= 1; default %(default)s)")
     p.add_argument("--seed", type=non_negative_int, default=20_011, help="seed of the starts (default %(default)s)")
     p.add_argument("--max-steps", type=positive_int, default=8000,

@@ -11,6 +11,7 @@ from ffsm.args import (
     CommandError,
     finite_float,
     http_url,
+    naming,
     non_negative_float,
     non_negative_int,
     positive_int,
@@ -83,12 +84,12 @@ def _validate(args: argparse.Namespace) -> int:
     if "all" in scenarios:
         scenarios = SCENARIOS
     opts = CampaignOptions(
-        scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=Path(args.model),
+        scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=_model(args, "validate"),
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
     )
-    summaries, traces = _run(opts)
+    summaries, traces = _run(opts, args.model)
     _print_results(summaries, traces, None if args.plots is None else Path(args.plots),
                    None if args.json is None else Path(args.json),
                    markdown=None if args.markdown is None else Path(args.markdown))
@@ -137,7 +138,7 @@ def _check_service(url: str) -> None:
                            f"{r.text[:200]}")
 
 
-def _run(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
+def _run(opts: CampaignOptions, model_flag: str | None) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
     """:func:`validation.campaign.run_campaign`; with ``--url`` the service is checked first, and
     the service failing or answering an error mid-run is one line (:class:`CommandError`)."""
     from runtime import PolicyLoadError
@@ -147,7 +148,7 @@ def _run(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list[dict[st
         try:
             return run_campaign(opts)
         except PolicyLoadError as exc:
-            raise CommandError(f"--model: {exc}") from None
+            raise CommandError(naming("--model", model_flag, str(exc))) from None
     import httpx
 
     from validation.http_client import ServiceError
@@ -164,30 +165,36 @@ def _run(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list[dict[st
 
 def _demo(args: argparse.Namespace) -> int:
     from validation.campaign import CampaignOptions
-    from validation.pipeline import DEFAULT_MODEL
 
     out = Path(args.out)
-    model = Path(args.model)
-    if model.is_file():
-        print(f"ffsm demo: closed-loop validation of the shipped policy {model} on the NumPy plant\n"
-              f"  the paper's starts (noise-free) and a {args.runs}-run Monte Carlo (±5° joint-angle error)\n")
-        s1, t1 = _run(CampaignOptions(scenarios=("paper",), controllers=("policy",), model=model))
-        s2, t2 = _run(CampaignOptions(scenarios=("montecarlo",), controllers=("policy",), model=model,
-                                              runs=args.runs))
-        summaries, traces = s1 + s2, t1 + t2
-    else:
-        print(f"ffsm demo: no shipped policy at {model} (default {DEFAULT_MODEL}); running the paper's starts with "
-              f"the gjm-dls baseline (generalized-Jacobian damped least squares) instead\n")
-        summaries, traces = _run(CampaignOptions(scenarios=("paper",), controllers=("gjm-dls",)))
+    model = _model(args, "demo")
+    print(f"  closed-loop validation of the policy on the NumPy plant: the paper's starts (noise-free) and a "
+          f"{args.runs}-run Monte Carlo (±5° joint-angle error)\n")
+    s1, t1 = _run(CampaignOptions(scenarios=("paper",), controllers=("policy",), model=model), args.model)
+    s2, t2 = _run(CampaignOptions(scenarios=("montecarlo",), controllers=("policy",), model=model,
+                                  runs=args.runs), args.model)
+    summaries, traces = s1 + s2, t1 + t2
     _print_results(summaries, traces, out / "plots", out / "validation.json")
     print(f"\nplots are in {(out / 'plots').resolve()}")
     return 0 if all(s["passed"] for s in summaries) else 1
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
+def _model(args: argparse.Namespace, command: str) -> Path:
+    """The policy file by :func:`runtime.resolve_model` (``--model``, ``FFSM_MODEL_PATH``, ``./models/policy.onnx``,
+    the shipped model), announced on the first line; not resolved when no in-process policy runs."""
+    from runtime import resolve_model
     from validation.pipeline import DEFAULT_MODEL
 
-    p.add_argument("--model", default=str(DEFAULT_MODEL), help="ONNX policy file (default %(default)s)")
+    if getattr(args, "url", None) is not None or "policy" not in (getattr(args, "controller", None) or ["policy"]):
+        return DEFAULT_MODEL  # unused: baselines only, or the service's own model over HTTP
+    model = resolve_model(args.model)
+    print(f"ffsm {command}: {model.describe()}", flush=True)
+    return model.path
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default=None, help="ONNX policy file (default FFSM_MODEL_PATH, else ./models/policy.onnx "
+                   "if present, else the shipped model)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -234,7 +241,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--markdown", type=writable_file, help="write the side-by-side Markdown table (the README's) here")
     p.set_defaults(func=_validate)
 
-    d = sub.add_parser("demo", help="the paper scenario and a Monte Carlo with the shipped policy (or gjm-dls)")
+    d = sub.add_parser("demo", help="the paper scenario and a Monte Carlo with the shipped policy")
     _add_common(d)
     d.add_argument("--runs", type=positive_int, default=100, help="Monte Carlo runs (>= 1; default %(default)s)")
     d.add_argument("--out", type=writable_folder, default=str(DEMO_OUT), help="folder for the JSON report and plots (default %(default)s)")
