@@ -84,7 +84,8 @@ def _one_line(errors: Any, overrides: dict[str, Any]) -> str:
     for err in errors:
         name = str(err["loc"][0]) if err["loc"] else "settings"
         where = _FLAGS[name] if name in overrides else f"FFSM_{name.upper()}"
-        parts.append(f"{where}: {err['msg'].lower()}, got {err['input']!r}")
+        got = "" if name == "api_token" else f", got {err['input']!r}"  # never echo a secret
+        parts.append(f"{where}: {err['msg'].lower()}{got}")
     return "; ".join(parts)
 
 
