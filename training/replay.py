@@ -1,11 +1,29 @@
-"""Replay buffer with NumPy storage and typed batches."""
+"""Replay buffer with NumPy storage and typed batches, saved beside a checkpoint as ``replay-<hash>.npz``."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import hashlib
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+
+from training.atomic import atomic_write
+
+REPLAY_GLOB = "replay-*.npz"
+"""The names of saved replay buffers in a run folder (``replay-<first 16 hex digits of the content hash>.npz``)."""
+_KEYS = ("obs", "next_obs", "action", "teacher_action", "reward", "done", "pos", "size")
+
+
+def _content_hash(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 of a saved buffer's arrays (names, dtypes, shapes and bytes, in :data:`_KEYS` order)."""
+    h = hashlib.sha256()
+    for k in _KEYS:
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"{k}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.data)
+    return h.hexdigest()
 
 
 class Batch(NamedTuple):
@@ -66,3 +84,34 @@ class ReplayBuffer:
         for k in ("obs", "next_obs", "action", "teacher_action", "reward", "done"):
             getattr(self, k)[:n] = d[k]
         self.pos, self.size = int(d["pos"]), n
+
+    def save(self, folder: str | Path) -> dict[str, Any]:
+        """Write the buffer atomically to ``folder/replay-<hash>.npz`` (a new name for new contents,
+        so the file an older checkpoint names is never overwritten) and return its record for the
+        checkpoint: ``{"file": name, "sha256": content hash, "bytes": file size}``."""
+        arrays = {k: np.asarray(v) for k, v in self.state_dict().items()}
+        digest = _content_hash(arrays)
+        path = Path(folder) / f"replay-{digest[:16]}.npz"
+        atomic_write(path, lambda f: np.savez(f, **arrays))  # type: ignore[arg-type]  # numpy's stub binds ** to allow_pickle
+        return {"file": path.name, "sha256": digest, "bytes": path.stat().st_size}
+
+    def load(self, folder: str | Path, record: dict[str, Any]) -> None:
+        """Load the file of a :meth:`save` record from ``folder``, after checking that it is that
+        file: present, of the recorded size, readable, with the recorded content hash. Raises
+        ``ValueError`` naming the file and what is wrong (the buffer is unchanged then)."""
+        path = Path(folder) / record["file"]
+        if not path.is_file():
+            raise ValueError(f"{path}: missing")
+        size = path.stat().st_size
+        if size != record["bytes"]:
+            raise ValueError(f"{path}: {size} bytes, expected {record['bytes']} (truncated or replaced)")
+        try:
+            with np.load(path) as z:
+                arrays = {k: z[k] for k in _KEYS}
+        except Exception as exc:  # a damaged zip raises any of several types
+            raise ValueError(f"{path}: unreadable ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from exc
+        if _content_hash(arrays) != record["sha256"]:
+            raise ValueError(f"{path}: contents differ from the recorded sha256 {record['sha256'][:16]}…")
+        if int(arrays["size"]) > self.capacity:
+            raise ValueError(f"{path}: {int(arrays['size'])} transitions, more than the capacity {self.capacity}")
+        self.load_state_dict(arrays)

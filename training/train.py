@@ -2,16 +2,28 @@
 
 A run folder holds ``config.json``, ``episodes.jsonl`` (one line per finished training
 episode), ``eval.jsonl`` (the periodic held-out evaluations), ``checkpoint.pt`` +
-``replay.npz`` (the latest state, to resume exactly) and ``best_actor.pt`` (the actor
-with the best held-out success so far, which is what gets exported). Each ``eval.jsonl``
-line also carries the means of the learner's :class:`~training.learner.UpdateStats` over the
-updates since the previous line (``critic_loss``, ``q_mean``, ``actor_loss``, ``bc_loss``).
+``replay-<hash>.npz`` (the latest state, to resume exactly; the checkpoint names its replay
+file) and ``best_actor.pt`` (the actor with the best held-out success so far, which is what
+gets exported). Each ``eval.jsonl`` line also carries the means of the learner's
+:class:`~training.learner.UpdateStats` over the updates since the previous line
+(``critic_loss``, ``q_mean``, ``actor_loss``, ``bc_loss``).
+
+Every file but the two appended ``.jsonl`` files is written atomically
+(:func:`training.atomic.atomic_write`), and a checkpoint is written in an order that keeps the
+folder consistent at every instant, so that a run killed at any moment resumes exactly: the
+metrics are synced and their lengths recorded, the replay buffer goes to a new file, then
+``checkpoint.pt`` naming that file (with its size and content hash, the metrics' lengths and
+the best actor) replaces the old one, and only then is the old replay file deleted. On resume
+the metrics lines a killed run wrote after its checkpoint are cut off (the resumed run writes
+them again), ``best_actor.pt`` is rewritten from the checkpoint, and temporary and replay files
+that no checkpoint names are deleted.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from dataclasses import asdict, fields, replace
 from pathlib import Path
@@ -22,13 +34,29 @@ import torch
 
 from plant.observation import OBS_DIM
 from plant.params import N_JOINTS
+from training.atomic import atomic_write, atomic_write_text, remove_temporaries
 from training.collector import Collector, Teacher
 from training.config import TrainConfig
 from training.evaluate import held_out_starts, run_episodes
 from training.learner import Learner, UpdateStats
-from training.replay import ReplayBuffer
+from training.replay import REPLAY_GLOB, ReplayBuffer
 
 _STAT_NAMES = tuple(f.name for f in fields(UpdateStats))
+CHECKPOINT = "checkpoint.pt"
+BEST_ACTOR = "best_actor.pt"
+METRICS_FILES = ("episodes.jsonl", "eval.jsonl")
+"""The appended metrics files, cut back to their checkpointed length on resume."""
+CHECKPOINT_FORMAT = 2
+"""Version of ``checkpoint.pt``: 2 names its replay file and records the metrics' lengths and the best actor."""
+
+
+class CheckpointError(ValueError):
+    """A run folder cannot be resumed: the message names the file and what is wrong with it."""
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
 
 
 class UpdateMeans:
@@ -104,6 +132,10 @@ class Trainer:
         self.update_means = UpdateMeans()
         self.last_eval_step = 0
         self.last_ckpt_step = 0
+        self.best_actor: dict[str, Any] | None = None
+        """The contents of ``best_actor.pt`` (also stored in each checkpoint), once there is one."""
+        self.ep_file: IO[str] | None = None
+        """``episodes.jsonl`` while :meth:`run` appends to it."""
         self.eval_starts = held_out_starts(cfg.eval_episodes, cfg.eval_seed, self.env_cfg)
 
     # -- schedule ------------------------------------------------------------------------
@@ -157,8 +189,14 @@ class Trainer:
             res.success_rate == self.best_success and res.collision_rate < self.best_collision)
         if better:
             self.best_success, self.best_collision = res.success_rate, res.collision_rate
-            torch.save({"actor": actor.state_dict(), "eval": rec, "config": asdict(self.cfg)}, self.out / "best_actor.pt")
+            weights = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+            self.best_actor = {"actor": weights, "eval": rec, "config": asdict(self.cfg)}
+            self._write_best_actor()
         return rec
+
+    def _write_best_actor(self) -> None:
+        best = self.best_actor
+        atomic_write(self.out / BEST_ACTOR, lambda f: torch.save(best, f))
 
     # -- loop ----------------------------------------------------------------------------
     def stop_reason(self) -> str | None:
@@ -221,13 +259,13 @@ class Trainer:
         from tqdm import tqdm
 
         c = self.cfg
-        (self.out / "config.json").write_text(c.to_json())
+        atomic_write_text(self.out / "config.json", c.to_json())
         total = c.total_steps if math.isfinite(c.total_steps) else None
         bar = tqdm(total=total, initial=self.env_steps, unit="step", disable=not progress, mininterval=2.0)
         t_start = time.perf_counter()
         wall0 = self.wall_used
         rate_t, rate_s = t_start, self.env_steps
-        ep_file = open(self.out / "episodes.jsonl", "a")
+        ep_file = self.ep_file = open(self.out / "episodes.jsonl", "a")
         try:
             while (reason := self.stop_reason()) is None:
                 finished = self.iteration()
@@ -242,14 +280,37 @@ class Trainer:
                 self._periodic(bar)
         finally:
             ep_file.close()
+            self.ep_file = None
             bar.close()
         self.evaluate()
         self.save()
         return reason
 
     # -- checkpoints ---------------------------------------------------------------------
+    def _metrics_lengths(self) -> dict[str, int]:
+        """Sync the metrics files and return their lengths in bytes (0 for one not written yet)."""
+        if self.ep_file is not None:
+            self.ep_file.flush()
+        lengths = {}
+        for name in METRICS_FILES:
+            p = self.out / name
+            if p.exists():
+                with open(p, "rb") as f:
+                    os.fsync(f.fileno())
+            lengths[name] = p.stat().st_size if p.exists() else 0
+        return lengths
+
+    def _remove_replays_but(self, keep: str) -> None:
+        for p in self.out.glob(REPLAY_GLOB):
+            if p.name != keep:
+                p.unlink(missing_ok=True)
+
     def save(self) -> None:
+        """Checkpoint everything (see the module docstring for the order that keeps the folder consistent)."""
+        metrics = self._metrics_lengths()
+        replay = self.buffer.save(self.out)
         state = {
+            "format": CHECKPOINT_FORMAT, "replay": replay, "metrics": metrics, "best_actor": self.best_actor,
             "config": asdict(self.cfg), "learner": self.learner.state_dict(), "collector": self.collector.state_dict(),
             "rng": self.rng.bit_generator.state, "torch_gen": self.torch_gen.get_state(),
             "torch_rng": torch.get_rng_state(),
@@ -259,20 +320,39 @@ class Trainer:
                          "last_ckpt_step": self.last_ckpt_step},
             "recent": self.recent, "update_means": self.update_means.state_dict(),
         }
-        tmp = self.out / "checkpoint.pt.tmp"
-        torch.save(state, tmp)
-        arrays = {k: np.asarray(v) for k, v in self.buffer.state_dict().items()}
-        np.savez(self.out / "replay.tmp.npz", **arrays)  # type: ignore[arg-type]  # numpy's stub binds ** to allow_pickle
-        (self.out / "replay.tmp.npz").replace(self.out / "replay.npz")
-        tmp.replace(self.out / "checkpoint.pt")
+        atomic_write(self.out / CHECKPOINT, lambda f: torch.save(state, f))
+        self._remove_replays_but(replay["file"])
 
     def load(self) -> None:
-        state = torch.load(self.out / "checkpoint.pt", weights_only=False)
+        """Resume from the run folder's checkpoint, or raise :class:`CheckpointError` (one line naming the
+        file and what is wrong: missing, unreadable, another config, a replay or metrics file that does
+        not belong to it) before anything in the folder is changed."""
+        path = self.out / CHECKPOINT
+        if not path.is_file():
+            raise CheckpointError(f"{path}: missing, nothing to resume")
+        try:
+            state = torch.load(path, weights_only=False)
+        except Exception as exc:  # truncated or foreign files raise any of several types
+            raise CheckpointError(f"{path}: unreadable, truncated or not a checkpoint ({_first_line(exc)})") from exc
+        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+            found = state.get("format", "none") if isinstance(state, dict) else type(state).__name__
+            raise CheckpointError(f"{path}: checkpoint format {found}, expected {CHECKPOINT_FORMAT} (one that names "
+                                  "its replay file); start a new run folder")
         saved = TrainConfig.from_dict(state["config"])
         if replace(saved, wall_time_s=self.cfg.wall_time_s, total_steps=self.cfg.total_steps) != replace(
                 self.cfg, wall_time_s=self.cfg.wall_time_s, total_steps=self.cfg.total_steps):
-            raise ValueError(f"{self.out}: the checkpoint was made with another config; resume with the same "
-                             "preset and options (only wall_time_s and total_steps may change)")
+            raise CheckpointError(f"{path}: the checkpoint was made with another config; resume with the same "
+                                  "preset and options (only wall_time_s and total_steps may change)")
+        for name, length in state["metrics"].items():
+            p = self.out / name
+            have = p.stat().st_size if p.exists() else 0
+            if have < length:
+                found = f"{have} bytes, shorter than" if p.exists() else "missing, but"
+                raise CheckpointError(f"{p}: {found} the {length} bytes {path} recorded of it")
+        try:
+            self.buffer.load(self.out, state["replay"])
+        except ValueError as exc:
+            raise CheckpointError(f"{exc} (the replay buffer named by {path})") from exc
         self.learner.load_state_dict(state["learner"])
         self.collector.load_state_dict(state["collector"])
         self.rng.bit_generator.state = state["rng"]
@@ -282,15 +362,20 @@ class Trainer:
             setattr(self, k, v)
         self.recent = state["recent"]
         self.update_means.load_state_dict(state["update_means"])
-        with np.load(self.out / "replay.npz") as z:
-            self.buffer.load_state_dict({k: z[k] for k in z.files})
+        self.best_actor = state["best_actor"]
+        # The folder as it was at the checkpoint: what a killed run wrote after it goes.
+        remove_temporaries(self.out)
+        self._remove_replays_but(state["replay"]["file"])
+        for name, length in state["metrics"].items():
+            if (self.out / name).exists():
+                os.truncate(self.out / name, length)
+        if self.best_actor is not None:
+            self._write_best_actor()
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> Trainer:
     trainer = Trainer(cfg, out_dir)
     if resume:
-        if not (Path(out_dir) / "checkpoint.pt").exists():
-            raise FileNotFoundError(f"{out_dir}/checkpoint.pt: nothing to resume")
         trainer.load()
     trainer.run(progress=progress)
     return trainer
