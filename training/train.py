@@ -15,8 +15,9 @@ metrics are synced and their lengths recorded, the replay buffer goes to a new f
 ``checkpoint.pt`` naming that file (with its size and content hash, the metrics' lengths and
 the best actor) replaces the old one, and only then is the old replay file deleted. On resume
 the metrics lines a killed run wrote after its checkpoint are cut off (the resumed run writes
-them again), ``best_actor.pt`` is rewritten from the checkpoint, and temporary and replay files
-that no checkpoint names are deleted.
+them again), ``best_actor.pt`` is rewritten from the checkpoint (one newer than a checkpoint
+that has none yet is replaced by the resumed run's first evaluation), and temporary and replay
+files that no checkpoint names are deleted.
 """
 
 from __future__ import annotations
