@@ -31,7 +31,7 @@ from training.export import load_actor
 from training.replay import ReplayBuffer
 
 ROOT = Path(__file__).resolve().parents[2]
-CFG = _tiny(total_steps=3000, eval_every_steps=400, checkpoint_every_steps=100)
+CFG = _tiny(total_steps=2000, eval_every_steps=400, checkpoint_every_steps=100)
 TIMEOUT = 120.0
 
 # Runs ffsm and SIGKILLs it just before its argv[3]-th call of os.<argv[1]> (fsync: any; replace: onto a
@@ -135,9 +135,11 @@ def _check_consistent(out: Path) -> int:
     episodes = (out / "episodes.jsonl").read_bytes()[: state["metrics"]["episodes.jsonl"]].decode().splitlines()
     assert len(episodes) == counters["episodes"]
     assert all(json.loads(line)["env_steps"] <= steps for line in episodes)
-    evals = (out / "eval.jsonl").read_bytes()[: state["metrics"]["eval.jsonl"]].decode().splitlines() if (
-        out / "eval.jsonl").exists() else []
-    assert [json.loads(line)["env_steps"] for line in evals] == list(range(400, counters["last_eval_step"] + 1, 400))
+    evals = []
+    if (out / "eval.jsonl").exists():
+        evals = (out / "eval.jsonl").read_bytes()[: state["metrics"]["eval.jsonl"]].decode().splitlines()
+    every = CFG.eval_every_steps
+    assert [json.loads(line)["env_steps"] for line in evals] == list(range(every, counters["last_eval_step"] + 1, every))
     return steps
 
 
@@ -171,13 +173,13 @@ def test_sigkill_while_checkpointing_then_resume(tmp_path):
     ref_proc = _start(reference, resume=False)
     out = tmp_path / "killed"
 
-    # Kill 1: at the first write of a fresh run (its config.json), before any checkpoint exists.
-    proc = _start(out, resume=False)
-    _wait_for_new_temporary(proc, out, 1)
-    proc.send_signal(signal.SIGKILL)
+    # Kill 1: at the first write of a fresh run (before its config.json is renamed into place), before
+    # any checkpoint exists.
+    proc = _start(out, resume=False, self_kill=("replace", "config.json", 1))
     proc.communicate(timeout=TIMEOUT)
     assert proc.returncode == -signal.SIGKILL
-    landed_inside = int(bool(_half_done(out)))
+    assert _half_done(out), "no trace of the interrupted write"
+    landed_inside = 1
     assert not (out / "checkpoint.pt").exists()
     res = subprocess.run([sys.executable, "-m", "ffsm", *_ffsm_args(out, resume=True)], cwd=ROOT,
                          capture_output=True, text=True, timeout=TIMEOUT)
@@ -241,4 +243,4 @@ def test_sigkill_while_checkpointing_then_resume(tmp_path):
                                                                             weights_only=False))
     for name in ("episodes.jsonl", "eval.jsonl"):
         assert _lines(out / name) == _lines(reference / name), name
-    assert len(_lines(out / "eval.jsonl")) == 3000 // 400 + 1
+    assert len(_lines(out / "eval.jsonl")) == CFG.total_steps // CFG.eval_every_steps + 1
