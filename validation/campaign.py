@@ -15,7 +15,7 @@ import numpy as np
 from runtime import RuntimeConfig
 from validation.harness import LoopConfig, run_closed_loop
 from validation.noise import NoiseConfig
-from validation.pipeline import DEFAULT_MODEL, LoopController, make_controller
+from validation.pipeline import LoopController, make_controller
 from validation.plants import PLANTS, BatchPlant, FmuPlant, NumpyPlant
 from validation.report import summarize
 from validation.scenarios import make_scenario
@@ -29,8 +29,9 @@ class CampaignOptions:
     """Scenario names, in order."""
     controllers: tuple[str, ...] = ("policy",)
     """``policy`` (the ONNX model), ``gjm-dls``, ``apf-greedy``."""
-    model: Path = DEFAULT_MODEL
-    """The ONNX policy file."""
+    model: Path | None = None
+    """The ONNX policy file; ``None``: :func:`runtime.resolve_model`'s order (``FFSM_MODEL_PATH``,
+    ``./models/policy.onnx``, the shipped model)."""
     plant: str = "numpy"
     """``numpy`` or ``fmu``."""
     fmu: Path | None = None

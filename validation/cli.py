@@ -99,14 +99,13 @@ def _demo(args: argparse.Namespace) -> int:
     return 0 if all(s["passed"] for s in summaries) else 1
 
 
-def _model(args: argparse.Namespace, command: str) -> Path:
+def _model(args: argparse.Namespace, command: str) -> Path | None:
     """The policy file by :func:`runtime.resolve_model` (``--model``, ``FFSM_MODEL_PATH``, ``./models/policy.onnx``,
     the shipped model), announced on the first line; not resolved when no in-process policy runs."""
     from runtime import resolve_model
-    from validation.pipeline import DEFAULT_MODEL
 
     if getattr(args, "url", None) is not None or "policy" not in (getattr(args, "controller", None) or ["policy"]):
-        return DEFAULT_MODEL  # unused: baselines only, or the service's own model over HTTP
+        return None  # unused: baselines only, or the service's own model over HTTP
     model = resolve_model(args.model)
     print(f"ffsm {command}: {model.describe()}", flush=True)
     return model.path

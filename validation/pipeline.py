@@ -26,7 +26,7 @@ from plant.controllers import DLSConfig
 from plant.dynamics import PlantState
 from plant.observation import ObservationParams
 from plant.params import CONTROL_DT, JOINT_RATE_LIMIT, N_JOINTS
-from runtime import Controller, ControlSession, Policy, PolicyLike, RuntimeConfig, TargetDomain
+from runtime import Controller, ControlSession, Policy, PolicyLike, RuntimeConfig, TargetDomain, resolve_model
 from validation.baselines import ApfConfig, ApfGreedy, GjmDls
 
 
@@ -85,9 +85,6 @@ validation must reject, to show that it does)."""
 
 STACKS = ("runtime",)
 """The in-process stack (``--stack``): the runtime's controller, the only one."""
-
-DEFAULT_MODEL = Path("models/policy.onnx")
-
 
 class ZeroPolicy:
     """Commands zero rates: never reaches the target (the harness must report it ``stuck``)."""
@@ -179,7 +176,7 @@ class RuntimeLoopController:
         self.session = None
 
 
-def make_controller(name: str, model: str | Path = DEFAULT_MODEL, config: RuntimeConfig = RuntimeConfig(),
+def make_controller(name: str, model: str | Path | None = None, config: RuntimeConfig = RuntimeConfig(),
                     apf_prediction: str = "linear", dt: float = CONTROL_DT) -> RuntimeLoopController:
     """The runtime's controller (estimator + the named policy + safety filter) for a loop of step ``dt``.
 
@@ -193,10 +190,7 @@ def make_controller(name: str, model: str | Path = DEFAULT_MODEL, config: Runtim
         raise ValueError(f"config.control_dt is {config.control_dt} s, the loop runs at dt = {dt} s")
     pol: PolicyLike
     if name == "policy":
-        path = Path(model)
-        if not path.is_file():
-            raise FileNotFoundError(f"policy model {path} not found (train one, or use --controller gjm-dls)")
-        pol = Policy(path)
+        pol = Policy(resolve_model(model).path)  # None: the one resolution order of every command
     else:
         qdot_max = JOINT_RATE_LIMIT if config.rate_limit is None else config.rate_limit
         pol = BaselinePolicy(make_rate_policy(name, qdot_max, dt, apf_prediction), name, qdot_max, dt)

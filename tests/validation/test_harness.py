@@ -19,7 +19,7 @@ from plant.params import (
     SAFE_DISTANCE,
 )
 from plant.potential import potential, task_errors
-from runtime import Controller, Policy, RuntimeConfig
+from runtime import Controller, Policy, PolicyLoadError, RuntimeConfig, resolve_model
 from validation.baselines import ApfConfig, ApfGreedy, GjmDls, candidate_moves
 from validation.harness import LoopConfig, Outcome, run_closed_loop
 from validation.noise import NoiseConfig
@@ -289,9 +289,16 @@ def test_outcome_precedence() -> None:
     assert Outcome.of_step(f, f, f)[0] is None
 
 
-def test_missing_policy_says_what_to_do(tmp_path) -> None:
-    with pytest.raises(FileNotFoundError, match="gjm-dls"):
+def test_missing_policy_names_the_file(tmp_path) -> None:
+    with pytest.raises(PolicyLoadError, match=r"model file '.*absent\.onnx' \(from --model\): not found"):
         make_controller("policy", tmp_path / "absent.onnx")
+
+
+def test_the_default_policy_is_the_one_every_command_resolves(monkeypatch, tmp_path) -> None:
+    monkeypatch.delenv("FFSM_MODEL_PATH", raising=False)
+    monkeypatch.chdir(tmp_path)  # no ./models/policy.onnx here: the shipped model
+    ctrl = make_controller("policy")
+    assert ctrl.controller.policy.model_id == resolve_model(None).sha256
 
 
 def test_bad_starts_raise() -> None:
