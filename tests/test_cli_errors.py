@@ -150,7 +150,7 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["train"], ("--out", "required")),
     (["train", "--out", "{file}"], ("--out", "expected an output folder", "is a file")),
     (["train", "--out", "{under_file}"], ("--out", "expected an output folder", "cannot be created")),
-    (["train", "--out", "{empty_dir}", "--resume"], ("--resume", "checkpoint")),
+    (["train", "--out", "{empty_dir}", "--resume"], ("empty/checkpoint.pt", "missing, nothing to resume")),
     (["train", "--out", "{empty_dir}", "--preset", "bogus"], ("--preset", "invalid choice: 'bogus'")),
     (["train", "--out", "{empty_dir}", "--teacher", "oracle"], ("--teacher", "invalid choice: 'oracle'")),
     (["train", "--out", "{empty_dir}", "--hidden", "0"], ("--hidden", "expected a positive integer")),

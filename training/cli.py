@@ -110,13 +110,7 @@ def _train(args: argparse.Namespace) -> int:
     from training.train import train
 
     cfg = preset(args.preset, **config_overrides(args))
-    try:
-        trainer = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
-    except FileNotFoundError as exc:
-        if not args.resume or exc.filename is not None:
-            raise
-        raise CommandError(f"--resume: expected --out to be a run folder with a checkpoint ({exc}); leave --resume "
-                           "out to start a new run") from None
+    trainer = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
     print(json.dumps({"out": str(args.out), "env_steps": trainer.env_steps, "episodes": trainer.episodes,
                       "updates": trainer.learner.num_updates, "wall_s": round(trainer.wall_used, 1),
                       "best_eval_success": trainer.best_success}))
