@@ -19,6 +19,7 @@ from plant import model_format as mf
 from plant.batch import EnvConfig
 from plant.observation import OBS_DIM
 from plant.params import N_JOINTS
+from training.atomic import atomic_write
 from training.config import TrainConfig
 from training.networks import Actor
 
@@ -98,8 +99,8 @@ def export_actor(actor: Actor, path: str | Path, cfg: TrainConfig | None = None,
     mf.set_metadata(proto, policy_metadata(env_cfg, cfg, evaluation, version))
     proto.producer_name = "ffsm"
     onnx.checker.check_model(proto, full_check=True)
-    onnx.save_model(proto, str(path), save_as_external_data=False)
-    return path
+    # Atomic: a kill during the export never leaves a truncated model where a good one was.
+    return atomic_write(path, lambda f: f.write(proto.SerializeToString()))
 
 
 def load_actor(checkpoint: str | Path) -> tuple[Actor, TrainConfig]:

@@ -375,6 +375,12 @@ class Trainer:
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> Trainer:
+    out = Path(out_dir)
+    if not resume:
+        held = [name for name in ("checkpoint.pt", *METRICS_FILES) if (out / name).exists()]
+        if held:
+            raise CheckpointError(f"{out}: already holds a run ({', '.join(held)}); continue it with --resume "
+                                  f"or train into another --out folder")
     trainer = Trainer(cfg, out_dir)
     if resume:
         trainer.load()

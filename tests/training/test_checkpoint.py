@@ -163,6 +163,14 @@ def test_the_cli_refuses_a_truncated_checkpoint_in_one_line(run):
     assert line.startswith("ffsm train: error: ") and "checkpoint.pt: unreadable, truncated" in line
 
 
+def test_training_into_a_folder_that_holds_a_run_is_refused_without_resume(run):
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    with pytest.raises(CheckpointError, match=r"already holds a run \(checkpoint.pt, episodes.jsonl, eval.jsonl\); "
+                                              r"continue it with --resume"):
+        train(_cfg(), run, progress=False)
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before  # nothing appended or deleted
+
+
 def test_resume_puts_the_folder_back_as_it_was_at_the_checkpoint(run):
     """What a run killed after its checkpoint leaves behind goes: lines appended since, temporaries of
     half-done writes, a replay file no checkpoint names, a best actor newer than the checkpoint."""
