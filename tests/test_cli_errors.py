@@ -111,7 +111,7 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     # validate: counts, numbers, choices
     (["validate", "--runs", "0"], ("--runs", "expected a positive integer")),
     (["validate", "--runs", "-1"], ("--runs", "expected a positive integer")),
-    (["validate", "--controller", "gjm-dls", "--runs", "9"], ("runs", "the paper scenario has 4 starts, got 9")),
+    (["validate", "--controller", "gjm-dls", "--runs", "9"], ("--runs", "the paper scenario has 4 starts, expected 1..4, got 9")),
     (["validate", "--seed", "-1"], ("--seed", "expected an integer >= 0")),
     (["validate", "--max-steps", "0"], ("--max-steps", "expected a positive integer")),
     (["validate", "--noise-deg", "nan"], ("--noise-deg", "expected a finite number >= 0, got 'nan'")),

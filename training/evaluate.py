@@ -111,6 +111,8 @@ def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvC
     """
     cfg = replace(env_cfg, max_steps=max_steps, terminate_on_collision=True)
     starts = full_joint_angles(starts)
+    if starts.ndim != 2 or len(starts) == 0:
+        raise ValueError(f"starts: expected one or more start configurations (N >= 1, 7), got shape {starts.shape}")
     env = ManipulatorBatch(len(starts), cfg)
     obs = env.reset(joint_angles=starts)
     run = _Rollout.begin(starts)

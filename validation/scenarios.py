@@ -60,7 +60,7 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         starts = np.array([PAPER_STARTS[k] for k in labels])
         if runs is not None:
             if not 1 <= runs <= len(labels):
-                raise ValueError(f"runs: the paper scenario has {len(labels)} starts, got {runs}")
+                raise ValueError(f"--runs: the paper scenario has {len(labels)} starts, expected 1..{len(labels)}, got {runs}")
             starts, labels = starts[:runs], labels[:runs]
         sc = Scenario(name, starts, labels, NoiseConfig(), 1.0,
                       "Table 3's two test starts, Fig. 13's and Section 4.4's, exact measurements")

@@ -29,6 +29,11 @@ def _still(obs: np.ndarray) -> np.ndarray:
     return np.zeros((len(obs), 7))
 
 
+def test_run_episodes_refuses_no_starts():
+    with pytest.raises(ValueError, match=r"starts: expected one or more start configurations \(N >= 1, 7\), got shape \(0, 7\)"):
+        run_episodes(_still, np.zeros((0, 7)), EnvConfig(), max_steps=5)
+
+
 def test_run_episodes_counts_each_outcome_once():
     starts = np.array(list(PAPER_STARTS.values())[:3])
     res = run_episodes(_still, starts, EnvConfig(), max_steps=5)
