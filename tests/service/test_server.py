@@ -110,3 +110,24 @@ def test_serve_runs_uvicorn_on_loopback_by_default(model_path) -> None:
     finally:
         proc.terminate()
         proc.wait(20)
+
+
+@pytest.mark.slow
+def test_serve_warms_the_plant_kernels_before_it_reports_ready(model_path, tmp_path) -> None:
+    """With an empty kernel cache, `ffsm serve` compiles the kernels in its lifespan: /readyz is
+    not ready (no answer) until they are, the cache is written, and the log says so first."""
+    cache = tmp_path / "numba-cache"
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "ffsm", "serve", "--port", str(port), "--model", str(model_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=_env(NUMBA_CACHE_DIR=str(cache)),
+                            cwd=ROOT, text=True)
+    try:
+        assert wait_ready(f"http://127.0.0.1:{port}/readyz", 180, proc) == 200
+        assert any(cache.rglob("*.nbi")), "the kernels were not compiled into the cache before ready"
+        assert httpx.post(f"http://127.0.0.1:{port}/v1/act", json=STATE, timeout=5).status_code == 200
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=20)
+    warm = out.find("plant kernels ready")
+    assert warm >= 0 and "(disk cache)" in out, out[-3000:]
+    assert warm < out.find("serving model"), out[-3000:]
