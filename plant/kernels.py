@@ -11,7 +11,7 @@ random states, batches and edge cases); no production code calls them.
 Every kernel takes batched, C-contiguous float64 arrays ``(N, ...)`` and loops over the runs in
 plain fixed-size loops over the 7 joints, 8 links and 9 pairs of Eq. (20). The loops are serial:
 at batch 1 (what flies, what the service answers) threads only cost, and the batched env at
-N = 256 is already a few µs per env on one core (``prange`` did not pay on the 2-core machine).
+N = 256 is already ≈ 3.3 µs per env on one core (``prange`` was not tried: see the README).
 
 Non-finite input never reaches the arithmetic unchecked: each kernel checks its inputs first and
 raises ``ValueError`` naming the argument (a NaN in a clamp or a comparison would otherwise turn
