@@ -135,6 +135,37 @@ _NO_VELOCITY = np.zeros((1, 3))
 """Stands in for a measured base velocity that was not given (the kernel then uses the model's)."""
 
 
+def _kernel_inputs(batch: tuple[int, ...], state: PlantState, last_action: np.ndarray, target_position: np.ndarray,
+                   target_direction: np.ndarray, base_linear_velocity: np.ndarray | None,
+                   base_angular_velocity: np.ndarray | None, params: ObservationParams
+                   ) -> tuple[tuple[Any, ...], tuple[float, ...]]:
+    """The arguments both observation kernels share: the state, command, target and measured base
+    velocities as ``(N, ·)`` rows (the state and target first, then the velocities and their
+    flags), and the feature parameters."""
+    def rows(x: object, tail: tuple[int, ...]) -> np.ndarray:
+        return kernels.rows(x, batch, tail)
+
+    v0 = w0 = _NO_VELOCITY
+    if base_linear_velocity is not None:
+        v0 = rows(check_array("base_linear_velocity", base_linear_velocity, (3,)), (3,))
+    if base_angular_velocity is not None:
+        w0 = rows(check_array("base_angular_velocity", base_angular_velocity, (3,)), (3,))
+    d = params.dls
+    inputs = (rows(state.base_position, (3,)), rows(state.base_quaternion_wxyz, (4,)), rows(state.joint_angles, (7,)),
+              rows(last_action, (7,)), rows(target_position, (3,)), rows(target_direction, (3,)),
+              v0, base_linear_velocity is not None, w0, base_angular_velocity is not None)
+    return inputs, (float(d.position_gain), float(d.pointing_gain), float(d.damping), float(d.qdot_max),
+                    float(params.K_d), float(params.K_a))
+
+
+def _kernel_outputs(batch: tuple[int, ...], out: tuple[np.ndarray, ...]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The observation kernels' ``(obs, d_et, a_et, U, d_min, pair, dls_rates)`` reshaped to ``batch``."""
+    obs, d_et, a_et, U, d_min, pair, rates_dls = out
+    return obs.reshape(batch + (OBS_DIM,)), {
+        "d_et": d_et.reshape(batch), "a_et": a_et.reshape(batch), "potential": U.reshape(batch),
+        "d_min": d_min.reshape(batch), "closest_pair": pair.reshape(batch), "dls_rates": rates_dls.reshape(batch + (7,))}
+
+
 def build_observation(
     state: PlantState,
     kin: Kinematics,
@@ -155,26 +186,15 @@ def build_observation(
     ``dls_rates``.
     """
     batch = kin.ee_position.shape[:-1]
+    inputs, feature_params = _kernel_inputs(batch, state, last_action, target_position, target_direction,
+                                            base_linear_velocity, base_angular_velocity, params)
 
     def rows(x: object, tail: tuple[int, ...]) -> np.ndarray:
         return kernels.rows(x, batch, tail)
 
-    v0 = w0 = _NO_VELOCITY
-    if base_linear_velocity is not None:
-        v0 = rows(check_array("base_linear_velocity", base_linear_velocity, (3,)), (3,))
-    if base_angular_velocity is not None:
-        w0 = rows(check_array("base_angular_velocity", base_angular_velocity, (3,)), (3,))
-    d = params.dls
-    obs, d_et, a_et, U, d_min, pair, rates_dls = kernels.observation(
-        rows(state.base_position, (3,)), rows(state.base_quaternion_wxyz, (4,)), rows(state.joint_angles, (7,)),
-        rows(last_action, (7,)), rows(target_position, (3,)), rows(target_direction, (3,)),
-        v0, base_linear_velocity is not None, w0, base_angular_velocity is not None,
-        rows(kin.ee_position, (3,)), rows(kin.ee_direction, (3,)), rows(kin.H_base__I, (6, 7)),
-        rows(kin.J_gen_E__I, (6, 7)), rows(kin.arm.joint_positions, (9, 3)), float(d.position_gain),
-        float(d.pointing_gain), float(d.damping), float(d.qdot_max), float(params.K_d), float(params.K_a))
-    return obs.reshape(batch + (OBS_DIM,)), {
-        "d_et": d_et.reshape(batch), "a_et": a_et.reshape(batch), "potential": U.reshape(batch),
-        "d_min": d_min.reshape(batch), "closest_pair": pair.reshape(batch), "dls_rates": rates_dls.reshape(batch + (7,))}
+    return _kernel_outputs(batch, kernels.observation(
+        *inputs, rows(kin.ee_position, (3,)), rows(kin.ee_direction, (3,)), rows(kin.H_base__I, (6, 7)),
+        rows(kin.J_gen_E__I, (6, 7)), rows(kin.arm.joint_positions, (9, 3)), *feature_params))
 
 
 def observe(
@@ -192,26 +212,15 @@ def observe(
     the same observation and derived quantities, with only what they need moved into I, in one
     compiled call (:func:`plant.kernels.observe_from_B`; the runtime's path)."""
     batch = arm.com.shape[:-1]
+    inputs, feature_params = _kernel_inputs(batch, state, last_action, target_position, target_direction,
+                                            base_linear_velocity, base_angular_velocity, params)
 
     def rows(x: object, tail: tuple[int, ...]) -> np.ndarray:
         return kernels.rows(x, batch, tail)
 
-    v0 = w0 = _NO_VELOCITY
-    if base_linear_velocity is not None:
-        v0 = rows(check_array("base_linear_velocity", base_linear_velocity, (3,)), (3,))
-    if base_angular_velocity is not None:
-        w0 = rows(check_array("base_angular_velocity", base_angular_velocity, (3,)), (3,))
-    d = params.dls
-    obs, d_et, a_et, U, d_min, pair, rates_dls = kernels.observe_from_B(
-        rows(state.base_position, (3,)), rows(state.base_quaternion_wxyz, (4,)), rows(state.joint_angles, (7,)),
-        rows(last_action, (7,)), rows(target_position, (3,)), rows(target_direction, (3,)),
-        v0, base_linear_velocity is not None, w0, base_angular_velocity is not None,
-        rows(arm.link_rotations, (8, 3, 3)), rows(arm.joint_positions, (9, 3)), rows(arm.H_base__B, (6, 7)),
-        rows(arm.J_gen_E__B, (6, 7)), float(d.position_gain), float(d.pointing_gain), float(d.damping),
-        float(d.qdot_max), float(params.K_d), float(params.K_a))
-    return obs.reshape(batch + (OBS_DIM,)), {
-        "d_et": d_et.reshape(batch), "a_et": a_et.reshape(batch), "potential": U.reshape(batch),
-        "d_min": d_min.reshape(batch), "closest_pair": pair.reshape(batch), "dls_rates": rates_dls.reshape(batch + (7,))}
+    return _kernel_outputs(batch, kernels.observe_from_B(
+        *inputs, rows(arm.link_rotations, (8, 3, 3)), rows(arm.joint_positions, (9, 3)), rows(arm.H_base__B, (6, 7)),
+        rows(arm.J_gen_E__B, (6, 7)), *feature_params))
 
 
 def build_observation_reference(
