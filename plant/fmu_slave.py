@@ -20,7 +20,11 @@ Variables (FMI 2 has no arrays: one scalar per element):
 | ``ee_direction_x`` .. ``_z`` | output | 1 | end-effector pointing vector in I |
 | ``d_et``, ``a_et``, ``d_min`` | output | m, rad, m | distance and angle to the target, minimum link distance |
 
-``doStep`` advances the state with :func:`plant.dynamics.step` — the NumPy plant itself.
+``doStep`` advances the state and computes every output in one compiled call
+(:func:`plant.kernels.step_and_observe`: :func:`plant.dynamics.step` followed by the runtime's
+observation, whose blocks hold every output). The inputs live in the kernel's ``(1, 7)`` rate row
+and the outputs in one list, both indexed by pythonfmu's getters and setters: publishing is one
+``tolist``.
 """
 
 from __future__ import annotations
@@ -28,14 +32,29 @@ from __future__ import annotations
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Real
 
-from plant.collision import min_link_distance
-from plant.dynamics import PlantState, kinematics, step
-from plant.kinematics import arm_kinematics_B
-from plant.params import PAPER_BASE_POSITION, PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
-from plant.potential import task_errors
+from plant import kernels
+from plant.observation import DEFAULT_OBSERVATION_PARAMS, OBS_DIM, observation_slices
+from plant.params import (
+    DEFAULT_PARAMS,
+    N_JOINTS,
+    PAPER_BASE_POSITION,
+    PAPER_STARTS,
+    PAPER_TARGET_DIRECTION,
+    PAPER_TARGET_POSITION,
+)
 
 JOINTS = tuple(range(2, 9))
 XYZ = ("x", "y", "z")
+_BLOCKS = observation_slices()
+OUTPUT_INDEX = np.concatenate([np.arange(OBS_DIM)[_BLOCKS[name]] for name in (
+    "base_position", "base_quaternion_wxyz", "joint_angles", "ee_position", "ee_direction", "d_et", "a_et", "d_min")])
+"""Where each output (in the order of :func:`plant.fmu.state_output_names` and
+:func:`plant.fmu.task_output_names`) sits in the observation vector."""
+_D = DEFAULT_OBSERVATION_PARAMS
+FEATURE_PARAMS = (float(_D.dls.position_gain), float(_D.dls.pointing_gain), float(_D.dls.damping),
+                  float(_D.dls.qdot_max), float(_D.K_d), float(_D.K_a))
+"""The observation's feature parameters (they shape only features that are not outputs)."""
+_NONE = np.zeros((1, 3))
 
 
 class SpaceManipulator(Fmi2Slave):
@@ -62,48 +81,47 @@ class SpaceManipulator(Fmi2Slave):
         for k, a in enumerate(XYZ):
             setattr(self, f"target_d{a}", float(PAPER_TARGET_DIRECTION[k]))
             self.register_variable(Real(f"target_d{a}", description="target pointing vector in I", **par))
-        for j in JOINTS:
-            setattr(self, f"qdot_{j}", 0.0)
+        self._rates = np.zeros((1, N_JOINTS))
+        """The joint-rate inputs, as the kernel's ``(1, 7)`` row."""
+        for k, j in enumerate(JOINTS):
             self.register_variable(Real(f"qdot_{j}", causality=Fmi2Causality.input,
                                         variability=Fmi2Variability.continuous,
-                                        description=f"rate of joint {j}, rad/s"))
+                                        description=f"rate of joint {j}, rad/s",
+                                        getter=lambda k=k: float(self._rates[0, k]),
+                                        setter=lambda v, k=k: self._rates.__setitem__((0, k), v)))
         outputs = ([f"base_position_{a}" for a in XYZ] + [f"base_quaternion_{a}" for a in "wxyz"]
                    + [f"joint_angle_{j}" for j in JOINTS] + [f"ee_position_{a}" for a in XYZ]
                    + [f"ee_direction_{a}" for a in XYZ] + ["d_et", "a_et", "d_min"])
-        for name in outputs:
-            setattr(self, name, 0.0)
-            self.register_variable(Real(name, **out))
+        self._outputs = [0.0] * len(outputs)
+        """The outputs' values, in the order of ``outputs``."""
+        for k, name in enumerate(outputs):
+            self.register_variable(Real(name, getter=lambda k=k: self._outputs[k], **out))
         self._init_state()
 
     def _init_state(self) -> None:
-        phi = np.array([getattr(self, f"phi0_{j}") for j in JOINTS], dtype=float)
-        r0 = np.array([getattr(self, f"base0_{a}") for a in XYZ], dtype=float)
-        self._state = PlantState(r0, np.array([1.0, 0.0, 0.0, 0.0]), phi)
-        self._arm = arm_kinematics_B(phi)
-        self._publish()
+        phi = np.array([[getattr(self, f"phi0_{j}") for j in JOINTS]], dtype=float)
+        self._r0 = np.array([[getattr(self, f"base0_{a}") for a in XYZ]], dtype=float)
+        self._q = np.array([[1.0, 0.0, 0.0, 0.0]])
+        self._phi = phi
+        self._tp = np.array([[getattr(self, f"target_p{a}") for a in XYZ]], dtype=float)
+        self._td = np.array([[getattr(self, f"target_d{a}") for a in XYZ]], dtype=float)
+        self._pv = kernels.packed_params(DEFAULT_PARAMS)
+        self._arm = kernels.arm_kinematics(phi, self._pv)
+        R, joints, _, _, _, H, _, Jg = self._arm
+        obs = kernels.observe_from_B(self._r0, self._q, phi, self._rates, self._tp, self._td, _NONE, False, _NONE,
+                                     False, R, joints, H, Jg, *FEATURE_PARAMS)[0]
+        self._publish(obs)
 
-    def _publish(self) -> None:
-        s = self._state
-        kin = kinematics(s, arm=self._arm)
-        tp = np.array([getattr(self, f"target_p{a}") for a in XYZ], dtype=float)
-        td = np.array([getattr(self, f"target_d{a}") for a in XYZ], dtype=float)
-        d_et, a_et = task_errors(kin.ee_position, kin.ee_direction, tp, td)
-        d_min, _ = min_link_distance(self._arm.joint_positions)
-        for k, a in enumerate(XYZ):
-            setattr(self, f"base_position_{a}", float(s.base_position[k]))
-            setattr(self, f"ee_position_{a}", float(kin.ee_position[k]))
-            setattr(self, f"ee_direction_{a}", float(kin.ee_direction[k]))
-        for k, a in enumerate("wxyz"):
-            setattr(self, f"base_quaternion_{a}", float(s.base_quaternion_wxyz[k]))
-        for k, j in enumerate(JOINTS):
-            setattr(self, f"joint_angle_{j}", float(s.joint_angles[k]))
-        self.d_et, self.a_et, self.d_min = float(d_et), float(a_et), float(d_min)
+    def _publish(self, obs: np.ndarray) -> None:
+        self._outputs = obs[0, OUTPUT_INDEX].tolist()
 
     def exit_initialization_mode(self) -> None:
         self._init_state()
 
     def do_step(self, current_time: float, step_size: float) -> bool:
-        rates = np.array([getattr(self, f"qdot_{j}") for j in JOINTS], dtype=float)
-        self._state, self._arm = step(self._state, rates, step_size, arm_start=self._arm)
-        self._publish()
+        arm = self._arm
+        self._r0, self._q, self._phi, self._arm, obs, *_ = kernels.step_and_observe(
+            self._r0, self._q, self._phi, self._rates, float(step_size), arm[5], arm[4], self._pv, self._tp, self._td,
+            *FEATURE_PARAMS)
+        self._publish(obs)
         return True
