@@ -75,9 +75,13 @@ def batched_state(state: PlantState) -> tuple[PlantState, bool]:
         raise ValueError(f"joint_angles: expected (7,) or (N, 7), got {phi.shape}")
     single = phi.ndim == 1
     n = 1 if single else phi.shape[0]
-    r0 = np.broadcast_to(checked.base_position, (n, 3)).astype(float)
-    q = np.broadcast_to(checked.base_quaternion_wxyz, (n, 4)).astype(float)
-    return PlantState(r0, q, np.atleast_2d(phi).astype(float)), single
+    return PlantState(_runs(checked.base_position, n), _runs(checked.base_quaternion_wxyz, n),
+                      phi.reshape(1, N_JOINTS).copy() if single else phi.copy()), single
+
+
+def _runs(x: np.ndarray, n: int) -> np.ndarray:
+    """A checked float field ``(width,)`` or ``(N, width)`` as a new ``(n, width)`` array."""
+    return x.reshape(1, -1).repeat(n, axis=0) if x.ndim == 1 else np.broadcast_to(x, (n, x.shape[-1])).copy()
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ def check_array(name: str, value: object, tail: tuple[int, ...]) -> np.ndarray:
     if arr.ndim < len(tail) or arr.shape[arr.ndim - len(tail):] != tail:
         want = "(..., " + ", ".join(map(str, tail)) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name}: expected finite values, got NaN or infinity in {arr.tolist()}")
     return arr
 
@@ -57,9 +57,9 @@ def check_quaternion(name: str, value: object, tol: float = QUATERNION_NORM_TOLE
     or non-unit quaternion is refused, never normalised into NaN), and the result is normalised.
     """
     q = check_array(name, value, (4,))
-    norm = np.linalg.norm(q, axis=-1)
+    norm = np.sqrt(np.add.reduce(q * q, axis=-1))  # np.linalg.norm(q, axis=-1), without its dispatch
     bad = np.abs(norm - 1.0) > tol
-    if np.any(bad):
+    if bad.any():
         found = np.atleast_1d(norm)[np.atleast_1d(bad)]
         raise ValueError(f"{name}: expected a unit quaternion (w, x, y, z) with norm 1 ± {tol:g}, "
                          f"got norm {float(found[0]):.6g}")

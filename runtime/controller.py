@@ -64,7 +64,7 @@ class ControlResult:
         }
 
 
-_INIT_FIELDS: dict[type, tuple[str, ...]] = {}
+_INIT_FIELDS: dict[type, tuple[str, ...] | None] = {}
 
 
 def _squeeze(obj: Any) -> Any:
@@ -72,13 +72,15 @@ def _squeeze(obj: Any) -> Any:
     estimate's B-frame kinematics (``Estimate.arm``) stay batched ``(1, ...)``."""
     if isinstance(obj, np.ndarray):
         return obj[0]
-    if isinstance(obj, ArmPoseB) or not dataclasses.is_dataclass(obj) or isinstance(obj, type):
-        return obj
     cls = type(obj)
-    names = _INIT_FIELDS.get(cls)
+    try:
+        names = _INIT_FIELDS[cls]
+    except KeyError:  # once per type: its __init__ fields in order, None where it is left as it is
+        keep = issubclass(cls, ArmPoseB) or not dataclasses.is_dataclass(cls)
+        names = _INIT_FIELDS[cls] = None if keep else tuple(f.name for f in dataclasses.fields(cls) if f.init)
     if names is None:
-        names = _INIT_FIELDS[cls] = tuple(f.name for f in dataclasses.fields(cls) if f.init)
-    return cls(*[_squeeze(getattr(obj, name)) for name in names])  # fields in __init__ order
+        return obj
+    return cls(*[_squeeze(getattr(obj, name)) for name in names])
 
 
 @dataclass(frozen=True)
@@ -148,6 +150,10 @@ class Controller:
         self.safety = SafetyFilter(float(policy.action_limit), self.dt, config, params)
         self.success = success
         """What ``ControlResult.done`` reports."""
+        self._default_target: tuple[np.ndarray, np.ndarray] | None = None
+        tp, td, inside, _ = self.resolve_targets(None, None, 1)
+        if inside.all():  # the domain's default target, resolved and checked once: (1, 3) each
+            self._default_target = (tp, td)
 
     # -- targets ---------------------------------------------------------------------------
     def resolve_targets(self, target_position: object, target_direction: object, n: int
@@ -160,6 +166,9 @@ class Controller:
         when ``RuntimeConfig.check_target_domain`` is off) and ``violations`` why each other one
         does not. A malformed or zero direction raises ``ValueError``.
         """
+        if target_position is None and target_direction is None and self._default_target is not None:
+            tp, td = self._default_target
+            return np.repeat(tp, n, axis=0), np.repeat(td, n, axis=0), np.ones(n, bool), []
         dp, dd = self.policy.target_domain.default_target
         tp = RunValues.parse("target_position", target_position, n, 3).or_else(np.broadcast_to(dp, (n, 3)))
         td = RunValues.parse("target_direction", target_direction, n, 3).or_else(np.broadcast_to(dd, (n, 3)))

@@ -116,12 +116,11 @@ def _check_measurement(n: int, commanded_rates: ArrayLike | None, joint_angles: 
                        joint_mask: ArrayLike | None, base_quaternion_wxyz: ArrayLike | None,
                        base_position: ArrayLike | None) -> _Measurement:
     """The whole measurement checked before anything changes (``ValueError`` naming the field)."""
-    u = np.zeros((n, N_JOINTS)) if commanded_rates is None else np.broadcast_to(
-        check_array("commanded_rates", commanded_rates, (N_JOINTS,)), (n, N_JOINTS))
-    qm = None if base_quaternion_wxyz is None else np.broadcast_to(
-        check_quaternion("base_quaternion_wxyz", base_quaternion_wxyz), (n, 4))
-    r0m = None if base_position is None else np.broadcast_to(
-        check_array("base_position", base_position, (3,)), (n, 3))
+    u = np.zeros((n, N_JOINTS)) if commanded_rates is None else kernels.rows(
+        check_array("commanded_rates", commanded_rates, (N_JOINTS,)), (n,), (N_JOINTS,))
+    qm = None if base_quaternion_wxyz is None else kernels.rows(
+        check_quaternion("base_quaternion_wxyz", base_quaternion_wxyz), (n,), (4,))
+    r0m = None if base_position is None else kernels.rows(check_array("base_position", base_position, (3,)), (n,), (3,))
     if joint_angles is None:
         return _Measurement(u, None, np.zeros((n, N_JOINTS), dtype=bool), qm, r0m)
     try:
@@ -130,9 +129,9 @@ def _check_measurement(n: int, commanded_rates: ArrayLike | None, joint_angles: 
         raise ValueError(f"joint_angles: expected numbers of shape ({n}, 7)") from None
     if z.shape not in ((N_JOINTS,), (n, N_JOINTS)):
         raise ValueError(f"joint_angles: expected shape ({n}, 7), got {z.shape}")
-    z = np.broadcast_to(z, (n, N_JOINTS))
+    z = kernels.rows(z, (n,), (N_JOINTS,))
     present = _row_mask("joint_mask", joint_mask, n, N_JOINTS)
-    if not np.all(np.isfinite(z[present])):
+    if not (np.isfinite(z) if joint_mask is None else np.isfinite(z[present])).all():
         raise ValueError("joint_angles: expected finite values where the mask marks a measurement present")
     return _Measurement(u, z, present, qm, r0m)
 
