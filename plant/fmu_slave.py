@@ -50,10 +50,6 @@ OUTPUT_INDEX = np.concatenate([np.arange(OBS_DIM)[_BLOCKS[name]] for name in (
     "base_position", "base_quaternion_wxyz", "joint_angles", "ee_position", "ee_direction", "d_et", "a_et", "d_min")])
 """Where each output (in the order of :func:`plant.fmu.state_output_names` and
 :func:`plant.fmu.task_output_names`) sits in the observation vector."""
-_D = DEFAULT_OBSERVATION_PARAMS
-FEATURE_PARAMS = (float(_D.dls.position_gain), float(_D.dls.pointing_gain), float(_D.dls.damping),
-                  float(_D.dls.qdot_max), float(_D.K_d), float(_D.K_a))
-"""The observation's feature parameters (they shape only features that are not outputs)."""
 _NONE = np.zeros((1, 3))
 
 
@@ -109,7 +105,7 @@ class SpaceManipulator(Fmi2Slave):
         self._arm = kernels.arm_kinematics(phi, self._pv)
         R, joints, _, _, _, H, _, Jg = self._arm
         obs = kernels.observe_from_B(self._r0, self._q, phi, self._rates, self._tp, self._td, _NONE, False, _NONE,
-                                     False, R, joints, H, Jg, *FEATURE_PARAMS)[0]
+                                     False, R, joints, H, Jg, *DEFAULT_OBSERVATION_PARAMS.kernel_params)[0]
         self._publish(obs)
 
     def _publish(self, obs: np.ndarray) -> None:
@@ -122,6 +118,6 @@ class SpaceManipulator(Fmi2Slave):
         arm = self._arm
         self._r0, self._q, self._phi, self._arm, obs, *_ = kernels.step_and_observe(
             self._r0, self._q, self._phi, self._rates, float(step_size), arm[5], arm[4], self._pv, self._tp, self._td,
-            *FEATURE_PARAMS)
+            *DEFAULT_OBSERVATION_PARAMS.kernel_params)
         self._publish(obs)
         return True

@@ -25,6 +25,7 @@ is the NumPy reference the tests hold it to.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -95,6 +96,13 @@ class ObservationParams:
             raise ValueError(f"observation params: invalid {', '.join(bad)} (gains and qdot_max must be > 0, "
                              f"damping >= 0, K_d and K_a finite), got {self.to_json()}")
 
+    @functools.cached_property
+    def kernel_params(self) -> tuple[float, float, float, float, float, float]:
+        """``(kp, kw, lam, qmax, K_d, K_a)``: the feature parameters the observation kernels take."""
+        d = self.dls
+        return (float(d.position_gain), float(d.pointing_gain), float(d.damping), float(d.qdot_max),
+                float(self.K_d), float(self.K_a))
+
     @property
     def reward(self) -> RewardParams:
         """Reward parameters with this ``K_d`` and ``K_a`` (only those enter the observation)."""
@@ -150,12 +158,10 @@ def _kernel_inputs(batch: tuple[int, ...], state: PlantState, last_action: np.nd
         v0 = rows(check_array("base_linear_velocity", base_linear_velocity, (3,)), (3,))
     if base_angular_velocity is not None:
         w0 = rows(check_array("base_angular_velocity", base_angular_velocity, (3,)), (3,))
-    d = params.dls
     inputs = (rows(state.base_position, (3,)), rows(state.base_quaternion_wxyz, (4,)), rows(state.joint_angles, (7,)),
               rows(last_action, (7,)), rows(target_position, (3,)), rows(target_direction, (3,)),
               v0, base_linear_velocity is not None, w0, base_angular_velocity is not None)
-    return inputs, (float(d.position_gain), float(d.pointing_gain), float(d.damping), float(d.qdot_max),
-                    float(params.K_d), float(params.K_a))
+    return inputs, params.kernel_params
 
 
 def _kernel_outputs(batch: tuple[int, ...], out: tuple[np.ndarray, ...]) -> tuple[np.ndarray, dict[str, np.ndarray]]:

@@ -80,7 +80,7 @@ def _squeeze(obj: Any) -> Any:
         names = _INIT_FIELDS[cls] = None if keep else tuple(f.name for f in dataclasses.fields(cls) if f.init)
     if names is None:
         return obj
-    return cls(*[_squeeze(getattr(obj, name)) for name in names])
+    return cls(*[v[0] if type(v) is np.ndarray else _squeeze(v) for v in map(obj.__getattribute__, names)])
 
 
 @dataclass(frozen=True)
