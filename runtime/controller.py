@@ -89,6 +89,20 @@ class RunValues:
 
     values: np.ndarray
     given: np.ndarray
+    count: int = -1
+    """How many runs have a value (counted from ``given`` when not passed)."""
+
+    def __post_init__(self) -> None:
+        if self.count < 0:
+            object.__setattr__(self, "count", int(np.count_nonzero(self.given)))
+
+    @property
+    def all_given(self) -> bool:
+        return self.count == self.given.shape[0]
+
+    @property
+    def any_given(self) -> bool:
+        return self.count > 0
 
     @classmethod
     def parse(cls, name: str, value: object, n: int, width: int) -> RunValues:
@@ -96,36 +110,37 @@ class RunValues:
         sequence of ``N`` rows each ``(width,)`` or ``None`` (that run has none); checked finite."""
         if value is None:
             return cls.absent(n, width)
-        given = np.ones(n, bool)
+        given, count = np.ones(n, bool), n
         if isinstance(value, list | tuple) and any(row is None for row in value):
             if len(value) != n:
                 raise ValueError(f"{name}: expected {n} rows (each ({width},) or None), got {len(value)}")
             given = np.array([row is not None for row in value])
+            count = int(given.sum())
             value = [np.zeros(width) if row is None else row for row in value]
         arr = check_array(name, value, (width,))
         if arr.shape not in ((width,), (n, width)):
             raise ValueError(f"{name}: expected shape ({width},) or ({n}, {width}), got {arr.shape}")
-        return cls(np.broadcast_to(arr, (n, width)), given)
+        return cls(np.broadcast_to(arr, (n, width)), given, count)
 
     @classmethod
     def absent(cls, n: int, width: int) -> RunValues:
         """No run has a value."""
-        return cls(np.zeros((n, width)), np.zeros(n, bool))
+        return cls(np.zeros((n, width)), np.zeros(n, bool), 0)
 
     def or_else(self, default: np.ndarray) -> np.ndarray:
         """``(N, width)``: the given values, ``default`` ``(N, width)`` elsewhere."""
-        if self.given.all():
+        if self.all_given:
             return self.values
-        return default if not self.given.any() else np.where(self.given[:, None], self.values, default)
+        return default if not self.any_given else np.where(self.given[:, None], self.values, default)
 
 
 def _base_velocities(state: PlantState, arm: ArmKinematicsB, params: RobotParams, last_action: np.ndarray,
                      linear: RunValues, angular: RunValues) -> tuple[np.ndarray | None, np.ndarray | None]:
     """The measured base velocities for :func:`plant.observation.observe` (``None``: no run has one,
     the builder derives them by Eq. 12); runs without one get the model's."""
-    if linear.given.all() and angular.given.all():
+    if linear.all_given and angular.all_given:
         return linear.values, angular.values
-    if not (linear.given.any() or angular.given.any()):
+    if not (linear.any_given or angular.any_given):
         return None, None
     v0, w0 = base_velocity(kinematics(state, params, arm), last_action)
     return linear.or_else(v0), angular.or_else(w0)
