@@ -713,13 +713,7 @@ def observation(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, 
     if not (_all_finite(HI) and _all_finite(JgI) and _all_finite(joints_B)):
         raise ValueError("kinematics: expected finite values, got NaN or infinity")
     n = r0.shape[0]
-    obs = np.empty((n, 59))
-    d_et = np.empty(n)
-    a_et = np.empty(n)
-    U = np.empty(n)
-    d_min = np.empty(n)
-    pair = np.empty(n, dtype=np.int64)
-    dls = np.empty((n, N_JOINTS))
+    obs, d_et, a_et, U, d_min, pair, dls = _observation_outputs(n)
     tdn = np.empty(3)
     for i in range(n):
         d_et[i], a_et[i], U[i], d_min[i], pair[i] = _observation_row(
@@ -727,6 +721,14 @@ def observation(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, 
             w0_given[i if has_w0 else 0], has_w0, pe[i], ne[i], HI[i], JgI[i], joints_B[i], kp, kw, lam, qmax, K_d,
             K_a, obs[i], dls[i], tdn)
     return obs, d_et, a_et, U, d_min, pair, dls
+
+
+@_kernel
+def _observation_outputs(n: int) -> tuple:
+    """The arrays both observation kernels fill for ``n`` runs: ``(obs (n, 59), d_et, a_et, U, d_min,
+    closest_pair, dls_rates (n, 7))``."""
+    return (np.empty((n, 59)), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n, dtype=np.int64),
+            np.empty((n, N_JOINTS)))
 
 
 @_kernel
@@ -797,13 +799,7 @@ def observe_from_B(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarra
     if not (_all_finite(RBL) and _all_finite(joints) and _all_finite(H) and _all_finite(Jg)):
         raise ValueError("arm: expected finite kinematics, got NaN or infinity")
     n = r0.shape[0]
-    obs = np.empty((n, 59))
-    d_et = np.empty(n)
-    a_et = np.empty(n)
-    U = np.empty(n)
-    d_min = np.empty(n)
-    pair = np.empty(n, dtype=np.int64)
-    dls = np.empty((n, N_JOINTS))
+    obs, d_et, a_et, U, d_min, pair, dls = _observation_outputs(n)
     tdn = np.empty(3)
     R = np.empty((3, 3))
     pe = np.empty(3)
