@@ -937,11 +937,100 @@ def _min_distance_after(phi: np.ndarray, dt: float, u: np.ndarray, pv: np.ndarra
 
 
 @_kernel
+def _boxes_row(u: np.ndarray, phi: np.ndarray, rate_limit: float, lower: np.ndarray, upper: np.ndarray, dt: float,
+               rates: np.ndarray, finite_part: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               u_box: np.ndarray) -> tuple[bool, bool, bool]:
+    """One run's proposal through the rate box and the joint-range box: fills ``rates`` (the proposal,
+    zero if any entry is not finite), ``finite_part``, the box ``lo``/``hi`` and ``u_box`` (the
+    proposal clipped to both); returns ``(non_finite, rate_limited, joint_limited)``."""
+    bad = False
+    for j in range(N_JOINTS):
+        if not math.isfinite(u[j]):
+            bad = True
+    for j in range(N_JOINTS):
+        v = u[j]
+        finite_part[j] = v if math.isfinite(v) else 0.0
+        rates[j] = 0.0 if bad else v
+    rl = False
+    jl = False
+    for j in range(N_JOINTS):
+        lo_j = min((lower[j] - phi[j]) / dt, 0.0)
+        hi_j = max((upper[j] - phi[j]) / dt, 0.0)
+        lo[j] = max(-rate_limit, lo_j)
+        hi[j] = min(rate_limit, hi_j)
+        ur = min(max(rates[j], -rate_limit), rate_limit)
+        ub = min(max(ur, lo[j]), hi[j])
+        rl = rl or ur != rates[j]
+        jl = jl or ub != ur
+        u_box[j] = ub
+    return bad, rl and not bad, jl and not bad
+
+
+@_kernel
+def _barrier_row(joints: np.ndarray, z: np.ndarray, gain: float, d_target: float, d_active: float, d: np.ndarray,
+                 G: np.ndarray, bound: np.ndarray, active: np.ndarray) -> tuple[float, int]:
+    """One run's barrier half-spaces into ``d``, ``G``, ``bound``, ``active``; returns ``(d_min, closest pair)``."""
+    _gradients_row(joints, z, d, G)
+    d_now = np.inf
+    arg = 0
+    for k in range(N_PAIRS):
+        bound[k] = -gain * (d[k] - d_target)
+        active[k] = d[k] < d_active
+        if d[k] < d_now:
+            d_now = d[k]
+            arg = k
+    return d_now, arg
+
+
+@_kernel
+def _verify_row(c: np.ndarray, phi: np.ndarray, d: np.ndarray, G: np.ndarray, d_now: float, dt: float,
+                d_safe: float, chain_length: np.ndarray, pv: np.ndarray, scratch: tuple) -> tuple[bool, bool, float]:
+    """The exact one-step check of command ``c`` where the displacement bound does not prove it:
+    ``(checked exactly, safe, d_min predicted)`` (first order where not checked exactly)."""
+    d_next = np.inf
+    for k in range(N_PAIRS):
+        acc = 0.0
+        for j in range(N_JOINTS):
+            acc += G[k, j] * c[j]
+        d_next = min(d_next, d[k] + dt * acc)
+    nonzero = False
+    drop = 0.0
+    for j in range(N_JOINTS):
+        drop += (dt * abs(c[j])) * chain_length[j]
+        nonzero = nonzero or c[j] != 0.0
+    check = (d_now - drop < d_safe) if d_now >= d_safe else nonzero
+    ok = True
+    if check:
+        d_next = _min_distance_after(phi, dt, c, pv, scratch)
+        ok = (d_next >= d_safe) if d_now >= d_safe else (d_next >= d_now)
+    return check, ok, d_next
+
+
+@_kernel
+def _back_off_row(c: np.ndarray, phi: np.ndarray, d_now: float, dt: float, d_safe: float, backoff: np.ndarray,
+                  pv: np.ndarray, scratch: tuple, trial: np.ndarray) -> tuple[bool, float]:
+    """Scale the failed command ``c`` back by ``backoff`` until one passes the exact check, else stop
+    (``c`` = 0); returns ``(backed_off, d_min predicted)``."""
+    for b in range(backoff.shape[0]):
+        for j in range(N_JOINTS):
+            trial[j] = backoff[b] * c[j]
+        d_trial = _min_distance_after(phi, dt, trial, pv, scratch)
+        if (d_trial >= d_safe) if d_now >= d_safe else (d_trial >= d_now):
+            for j in range(N_JOINTS):
+                c[j] = trial[j]
+            return True, d_trial
+    for j in range(N_JOINTS):
+        c[j] = 0.0
+    return False, d_now  # zero rates leave every distance unchanged
+
+
+@_kernel
 def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.ndarray, rate_limit: float,
                   lower: np.ndarray, upper: np.ndarray, dt: float, gain: float, d_target: float, d_active: float,
                   d_safe: float, iterations: int, chain_length: np.ndarray, backoff: np.ndarray,
                   pv: np.ndarray) -> tuple:
-    """:meth:`runtime.safety.SafetyFilter.filter_batch` on ``(N, ·)`` arrays (its docstring's steps).
+    """:meth:`runtime.safety.SafetyFilter.filter_batch` on ``(N, ·)`` arrays (its docstring's steps):
+    per run the boxes, the barrier's half-spaces, the projection, the exact check, the back-off.
 
     ``u_in`` may hold non-finite values (those rows are stopped); everything else is checked.
     Returns ``(command, non_finite, rate_limited, joint_limited, collision_active, backed_off,
@@ -953,107 +1042,36 @@ def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.n
         raise ValueError("arm: expected finite joint positions and axes, got NaN or infinity")
     n = u_in.shape[0]
     cmd = np.empty((n, N_JOINTS))
-    nf = np.zeros(n, dtype=np.bool_)
-    rate_l = np.zeros(n, dtype=np.bool_)
-    joint_l = np.zeros(n, dtype=np.bool_)
-    coll = np.zeros(n, dtype=np.bool_)
-    backed = np.zeros(n, dtype=np.bool_)
-    stopped = np.zeros(n, dtype=np.bool_)
-    d_now_all = np.empty(n)
-    d_pred = np.empty(n)
+    nf, rate_l, joint_l = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
+    coll, backed, stopped = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
+    d_now_all, d_pred, change = np.empty(n), np.empty(n), np.empty(n)
     exact = np.zeros(n, dtype=np.bool_)
     closest = np.empty(n, dtype=np.int64)
-    change = np.empty(n)
-    rates = np.empty(N_JOINTS)
-    finite_part = np.empty(N_JOINTS)
-    lo = np.empty(N_JOINTS)
-    hi = np.empty(N_JOINTS)
-    u_box = np.empty(N_JOINTS)
-    d = np.empty(N_PAIRS)
-    G = np.empty((N_PAIRS, N_JOINTS))
-    bound = np.empty(N_PAIRS)
+    rates, finite_part, lo, hi = np.empty(N_JOINTS), np.empty(N_JOINTS), np.empty(N_JOINTS), np.empty(N_JOINTS)
+    u_box, trial = np.empty(N_JOINTS), np.empty(N_JOINTS)
+    d, G, bound = np.empty(N_PAIRS), np.empty((N_PAIRS, N_JOINTS)), np.empty(N_PAIRS)
     active = np.empty(N_PAIRS, dtype=np.bool_)
-    trial = np.empty(N_JOINTS)
     scratch = (np.empty((N_LINKS, 3, 3)), np.empty((N_LINKS + 1, 3)), np.empty((N_LINKS, 3)),
                np.empty((N_JOINTS, 3)), np.empty(3), np.empty(N_JOINTS))
     for i in range(n):
         c = cmd[i]
-        bad = False
-        for j in range(N_JOINTS):
-            if not math.isfinite(u_in[i, j]):
-                bad = True
-        for j in range(N_JOINTS):
-            v = u_in[i, j]
-            finite_part[j] = v if math.isfinite(v) else 0.0
-            rates[j] = 0.0 if bad else v
+        bad, rate_l[i], joint_l[i] = _boxes_row(u_in[i], phi[i], rate_limit, lower, upper, dt, rates, finite_part,
+                                                lo, hi, u_box)
         nf[i] = bad
-        # the two boxes
-        rl = False
-        jl = False
-        for j in range(N_JOINTS):
-            lo_j = min((lower[j] - phi[i, j]) / dt, 0.0)
-            hi_j = max((upper[j] - phi[i, j]) / dt, 0.0)
-            lo[j] = max(-rate_limit, lo_j)
-            hi[j] = min(rate_limit, hi_j)
-            ur = min(max(rates[j], -rate_limit), rate_limit)
-            ub = min(max(ur, lo[j]), hi[j])
-            rl = rl or ur != rates[j]
-            jl = jl or ub != ur
-            u_box[j] = ub
-        rate_l[i] = rl and not bad
-        joint_l[i] = jl and not bad
-        # the barrier's half-spaces
-        _gradients_row(joints[i], z[i], d, G)
-        d_now = np.inf
-        arg = 0
-        for k in range(N_PAIRS):
-            bound[k] = -gain * (d[k] - d_target)
-            active[k] = d[k] < d_active
-            if d[k] < d_now:
-                d_now = d[k]
-                arg = k
+        d_now, closest[i] = _barrier_row(joints[i], z[i], gain, d_target, d_active, d, G, bound, active)
         d_now_all[i] = d_now
-        closest[i] = arg
         # step 1: the projection
         for j in range(N_JOINTS):
             c[j] = u_box[j]
         projected = (not bad) and _violated(u_box, G, bound, active, FEASIBLE_TOL)
         if projected:
             _dykstra_row(rates, lo, hi, G, bound, active, iterations, c)
-        # step 2: the exact one-step check where the displacement bound does not prove it
-        d_next = np.inf
-        for k in range(N_PAIRS):
-            acc = 0.0
-            for j in range(N_JOINTS):
-                acc += G[k, j] * c[j]
-            d_next = min(d_next, d[k] + dt * acc)
-        nonzero = False
-        drop = 0.0
-        for j in range(N_JOINTS):
-            drop += (dt * abs(c[j])) * chain_length[j]
-            nonzero = nonzero or c[j] != 0.0
-        check = (d_now - drop < d_safe) if d_now >= d_safe else nonzero
-        ok = True
-        if check:
-            d_next = _min_distance_after(phi[i], dt, c, pv, scratch)
-            ok = (d_next >= d_safe) if d_now >= d_safe else (d_next >= d_now)
-        # step 3: back off, else stop
+        # step 2: the exact one-step check; step 3: back off, else stop
+        check, ok, d_next = _verify_row(c, phi[i], d, G, d_now, dt, d_safe, chain_length, pv, scratch)
         bo = False
         if not ok:
-            for b in range(backoff.shape[0]):
-                for j in range(N_JOINTS):
-                    trial[j] = backoff[b] * c[j]
-                d_trial = _min_distance_after(phi[i], dt, trial, pv, scratch)
-                if (d_trial >= d_safe) if d_now >= d_safe else (d_trial >= d_now):
-                    for j in range(N_JOINTS):
-                        c[j] = trial[j]
-                    d_next = d_trial
-                    bo = ok = True
-                    break
-            if not ok:
-                for j in range(N_JOINTS):
-                    c[j] = 0.0
-                d_next = d_now
+            bo, d_next = _back_off_row(c, phi[i], d_now, dt, d_safe, backoff, pv, scratch, trial)
+            ok = bo
         zero = True
         differs = False
         sq = 0.0
