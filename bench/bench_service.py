@@ -154,6 +154,28 @@ def _request(method: str, path: str, body: bytes = b"") -> bytes:
     return head.encode() + b"\r\n" + body
 
 
+def _sessions_sweep(model: Path, env: dict[str, str], seconds: float,
+                    runner: Callable[[Coroutine[Any, Any, dict[str, float]]], dict[str, float]]) -> dict[str, Any]:
+    """Sessions stepping at 33 Hz on one ``ffsm serve``: more and more of them until p99 reaches 10 ms."""
+    from tests._servers import free_port, wait_ready
+
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "service", "--model", str(model), "--port", str(port)], cwd=ROOT,
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        wait_ready(f"http://127.0.0.1:{port}/readyz", 60, proc)
+        sess: dict[str, Any] = {}
+        for count in SESSION_COUNTS:
+            sess[f"n{count}"] = runner(_sessions(port, count, seconds))
+            if sess[f"n{count}"]["p99_ms"] >= 10.0:
+                break
+        ok = [int(k[1:]) for k, v in sess.items() if v["p99_ms"] < 10.0]
+        return sess | {"max_sessions_p99_under_10ms": max(ok) if ok else 0}
+    finally:
+        proc.terminate()
+        proc.wait(20)
+
+
 def main(seconds: float = 3.0) -> dict:
     sys.path.insert(0, str(ROOT))
     from tests._servers import free_port, wait_ready  # the one readiness helper of tests and benches
@@ -196,22 +218,7 @@ def main(seconds: float = 3.0) -> dict:
             proc.terminate()
             proc.wait(20)
     out["cold_start"] = _cold_start(model, env)
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "service", "--model", str(model), "--port", str(port)], cwd=ROOT,
-                            env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        wait_ready(f"http://127.0.0.1:{port}/readyz", 60, proc)
-        sess: dict[str, Any] = {}
-        for count in SESSION_COUNTS:
-            sess[f"n{count}"] = runner(_sessions(port, count, seconds))
-            if sess[f"n{count}"]["p99_ms"] >= 10.0:
-                break
-        ok = [int(k[1:]) for k, v in sess.items() if v["p99_ms"] < 10.0]
-        out["sessions_33hz"] = sess | {"max_sessions_p99_under_10ms": max(ok) if ok else 0}
-    finally:
-        proc.terminate()
-        proc.wait(20)
+    out["sessions_33hz"] = _sessions_sweep(model, env, seconds, runner)
     for c in ("c1", "c32"):
         out[f"act_vs_floor_{c}"] = round(out["act"][c]["requests_per_s"] / out["floor_constant_get"][c]["requests_per_s"], 3)
     out["aim"] = "act >= 80% of the floor's requests/s"

@@ -187,7 +187,11 @@ def _solve3(A: np.ndarray, b: np.ndarray, out: np.ndarray, M: np.ndarray) -> Non
 @_kernel
 def _jacobians_row(pv: np.ndarray, R: np.ndarray, joints: np.ndarray, coms: np.ndarray, z: np.ndarray,
                    cg: np.ndarray, H: np.ndarray, Jf: np.ndarray, Jg: np.ndarray) -> None:
-    """The Jacobians of Eqs. (6)-(12) of one run (:func:`plant.kinematics.arm_jacobians_B_reference`)."""
+    """The Jacobians of Eqs. (6)-(12) of one run (:func:`plant.kinematics.arm_jacobians_B_reference`).
+
+    One function on purpose (76 lines): it reads top to bottom as Eqs. (10), (9) and (12) do, with
+    the reverse sums over the moved links written out as loops; cut into parts it would pass a
+    dozen per-link scratch arrays between them and lose that reading."""
     M = pv[_P_TOTAL]
     # Per link: m c, I_i - m c c^T, m |c|^2; reverse cumulative sums over the links moved.
     S = np.zeros((N_LINKS, 3, 3))  # Σ_{i>=k} (I_i - m_i c_i c_i^T)
@@ -423,7 +427,11 @@ def _attitude_rate(q: np.ndarray, w: np.ndarray, out: np.ndarray) -> None:
 def integrate(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, dt: float, H_start: np.ndarray,
               com_start: np.ndarray, pv: np.ndarray) -> tuple:
     """One step of :func:`plant.dynamics.step`: ``(r0, q, phi)`` after ``dt`` and the arm's B-frame
-    kinematics at the end (the tuple of :func:`arm_kinematics`)."""
+    kinematics at the end (the tuple of :func:`arm_kinematics`).
+
+    About 60 lines on purpose: the input checks, then per run the RK4 step of the attitude along
+    the joint path with its three Jacobian evaluations and the base position from the fixed CoM, in
+    the order of :func:`plant.dynamics.step_reference`, which it must match to 1e-12."""
     if not _all_finite(qd):
         raise ValueError("joint_rates: expected finite values, got NaN or infinity")
     if not _all_finite(r0):
