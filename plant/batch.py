@@ -60,6 +60,11 @@ class EnvConfig:
     discount makes it the potential-based shaping of Ng et al. (1999)."""
     success: SuccessCriterion = DEFAULT_SUCCESS
     """When an episode has reached its target (Section 4.2)."""
+    success_hold_steps: int = 0
+    """0: an episode terminates at the first step that meets ``success`` (Section 4.2). k > 0: it
+    terminates, as a success, only once ``success`` has held k more consecutive steps after the
+    first (the reward goes on meanwhile, and leaving the target zone starts the count again), so
+    that a learner is paid for converging and staying, not for crossing the threshold."""
     target_position: tuple[float, float, float] = PAPER_TARGET_POSITION
     """Default target point in I, m."""
     target_direction: tuple[float, float, float] = PAPER_TARGET_DIRECTION
@@ -74,6 +79,9 @@ class EnvConfig:
             raise ValueError(f"reward: expected one of {REWARDS}, got {self.reward!r}")
         if not (self.dt > 0 and self.qdot_max > 0 and self.max_steps > 0):
             raise ValueError("dt, qdot_max and max_steps must be positive")
+        if isinstance(self.success_hold_steps, bool) or not isinstance(self.success_hold_steps, (int, np.integer)) \
+                or self.success_hold_steps < 0:
+            raise ValueError(f"success_hold_steps: expected an integer >= 0, got {self.success_hold_steps!r}")
 
     @property
     def observation_params(self) -> ObservationParams:
@@ -113,6 +121,8 @@ class ManipulatorBatch:
         td = np.asarray(config.target_direction, float)
         self.target_direction = np.tile(td / np.linalg.norm(td), (n, 1))
         self.steps = np.zeros(n, dtype=np.int64)
+        self.success_steps = np.zeros(n, dtype=np.int64)
+        """Consecutive steps so far that met the success criterion, per episode."""
         self.collision_episodes = 0
         """Number of finished episodes that ended in (or contained) a self-collision."""
         self._collided = np.zeros(n, dtype=bool)
@@ -161,6 +171,7 @@ class ManipulatorBatch:
         self.state = PlantState(r0, quat, phi)
         self.last_action[idx] = 0.0
         self.steps[idx] = 0
+        self.success_steps[idx] = 0
         self._collided[idx] = False
         self._arm = arm_kinematics_B(self.state.joint_angles, self.params)
         self._observe()
@@ -196,14 +207,17 @@ class ManipulatorBatch:
         r_col = collision_penalty(der["d_min"], cfg.reward_params)  # Eq. (21)
         reward = r_main + r_col  # Eq. (22)
         success = cfg.success.met(der["d_et"], der["a_et"])
+        self.success_steps = np.where(success, self.success_steps + 1, 0)
+        converged = self.success_steps > cfg.success_hold_steps
         collision = der["d_min"] <= cfg.reward_params.d_collision
         self._collided |= collision
-        terminated = success | (collision & cfg.terminate_on_collision)
+        terminated = converged | (collision & cfg.terminate_on_collision)
         truncated = (self.steps >= cfg.max_steps) & ~terminated
         self.collision_episodes += int(np.sum(self._collided & (terminated | truncated)))
         info = self.info()
         info.update(
-            reward_apf=r_main, reward_collision=r_col, is_success=success, self_collision=collision,
+            reward_apf=r_main, reward_collision=r_col, is_success=success, converged=converged,
+            success_steps=self.success_steps.copy(), self_collision=collision,
             action_clipped=action_clipped, joint_limit_active=limit_active, applied_action=applied,
         )
         return self.obs, reward, terminated, truncated, info
@@ -263,6 +277,7 @@ class ManipulatorBatch:
         plain values (``load_state_dict`` of a batch of the same size continues exactly)."""
         return {"base_position": self.state.base_position, "base_quaternion_wxyz": self.state.base_quaternion_wxyz,
                 "joint_angles": self.state.joint_angles, "last_action": self.last_action, "steps": self.steps,
+                "success_steps": self.success_steps,
                 "target_position": self.target_position, "target_direction": self.target_direction,
                 "collided": self._collided, "collision_episodes": self.collision_episodes,
                 "rng": self.rng.bit_generator.state}
@@ -280,6 +295,7 @@ class ManipulatorBatch:
                                 np.array(d["joint_angles"], dtype=float))
         self.last_action = np.array(d["last_action"], dtype=float)
         self.steps = np.array(d["steps"], dtype=np.int64)
+        self.success_steps = np.array(d.get("success_steps", np.zeros(n)), dtype=np.int64)  # absent before the hold
         self._collided = np.array(d["collided"], dtype=bool)
         self.collision_episodes = int(d["collision_episodes"])
         self._arm = arm_kinematics_B(self.state.joint_angles, self.params)

@@ -96,7 +96,10 @@ class SpaceManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Episode end
 
-    * terminated, success: ``d_et < 0.05 m`` and ``a_et < 1°`` (``info["is_success"]``);
+    * terminated, success: ``d_et < 0.05 m`` and ``a_et < 1°`` (``info["is_success"]``, the
+      criterion at this step); with ``success_hold_steps = k > 0`` only once it has held k more
+      consecutive steps (``info["success_steps"]`` counts them, ``info["converged"]`` marks the
+      step that ends the episode; with k = 0, the default, ``converged`` equals ``is_success``);
     * terminated, self-collision: ``d_min ≤ 0.1 m`` when ``terminate_on_collision``
       (``info["self_collision"]``; ``env.unwrapped.collision_episodes`` counts them);
     * truncated: after ``max_steps`` steps (default 8000, 240 s at dt = 0.03 s).
@@ -114,6 +117,9 @@ class SpaceManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Version History
 
+    * v1, later: ``EnvConfig.success_hold_steps`` (default 0, the paper's criterion, so the
+      default env is unchanged): success after holding the target zone; ``info`` gained
+      ``converged`` and ``success_steps``.
     * v1: the observation gained ``dls_rates`` (59 values instead of 52); its ``dls_rates`` and
       ``potential`` features follow ``EnvConfig.observation_params`` (DLS at the env's
       ``qdot_max``), which an exported policy records; success is one ``EnvConfig.success``.

@@ -29,17 +29,12 @@ from ffsm.args import (
 # Spellings kept from before the flags were generated from TrainConfig.
 _ALIASES = {"wall_time_s": ("--wall-time",)}
 
-# The accepted values of a TrainConfig field given as a flag. A field not named here: an int is a
-# count >= 1, a float a finite number >= 0 (gains, weights, noise fractions, margins).
-_FIELD_TYPES: dict[str, typing.Callable[[str], Any]] = {
-    **dict.fromkeys(("seed", "eval_seed", "learning_starts", "bc_decay_steps", "pretrain_actor_updates",
-                     "pretrain_critic_updates"), non_negative_int),
-    **dict.fromkeys(("qdot_max", "wall_time_s", "actor_lr", "critic_lr", "updates_per_step", "obs_clip",
-                     "teacher_barrier_gamma", "teacher_d_safe", "teacher_d_active"), positive_float),
-    **dict.fromkeys(("gamma", "tau"), probability),
-    "shaping_gamma": finite_float,
+# The parser of each range of training.config.FIELD_RANGES (the one home of the fields' ranges).
+_RANGE_PARSERS: dict[tuple[str, type], typing.Callable[[str], Any]] = {
+    ("non_negative", int): non_negative_int, ("count", int): positive_int,
+    ("non_negative", float): non_negative_float, ("positive", float): positive_float,
+    ("probability", float): probability, ("finite", float): finite_float,
 }
-_DEFAULT_TYPES: dict[type, typing.Callable[[str], Any]] = {int: positive_int, float: non_negative_float}
 
 
 def _optional(parse_value: typing.Callable[[str], Any]) -> typing.Callable[[str], Any]:
@@ -54,7 +49,7 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
     """One ``--<field>`` per :class:`~training.config.TrainConfig` field (``preset`` excepted: that
     is ``--preset``), typed from its annotation, with its docstring as help (CleanRL/tyro style).
     Every flag defaults to "not given", so that the preset's value stands unless it is given."""
-    from training.config import TrainConfig, field_docs
+    from training.config import TrainConfig, field_docs, field_range
 
     docs = field_docs(TrainConfig)
     hints = typing.get_type_hints(TrainConfig)
@@ -69,9 +64,9 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
             kw["action"] = argparse.BooleanOptionalAction
         elif isinstance(kind, types.UnionType) and type(None) in typing.get_args(kind):
             (inner,) = (a for a in typing.get_args(kind) if a is not type(None))
-            kw.update(type=_optional(_FIELD_TYPES.get(f.name, _DEFAULT_TYPES[inner])), metavar=inner.__name__.upper())
+            kw.update(type=_optional(_RANGE_PARSERS[field_range(f.name, inner), inner]), metavar=inner.__name__.upper())
         else:
-            kw["type"] = _FIELD_TYPES.get(f.name, _DEFAULT_TYPES.get(kind, kind))
+            kw["type"] = _RANGE_PARSERS.get((field_range(f.name, kind), kind), kind)
             if "choices" in f.metadata:
                 kw["choices"] = f.metadata["choices"]
             else:

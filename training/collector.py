@@ -80,9 +80,9 @@ class Collector:
         next_obs = next_obs.copy()
         self.ep_return += reward
         self.ep_collided |= info["self_collision"]
-        trans = {"obs": obs, "action": info["applied_action"], "reward": reward, "next_obs": next_obs,
-                 "done": term.astype(np.float32), "teacher_action": t_act}
         done = term | trunc
+        trans = {"obs": obs, "action": info["applied_action"], "reward": reward, "next_obs": next_obs,
+                 "done": term.astype(np.float32), "teacher_action": t_act, "last": done}
         finished = [self._episode_record(info, int(i)) for i in np.flatnonzero(done)]
         if done.any():
             idx = np.flatnonzero(done)

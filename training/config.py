@@ -5,7 +5,10 @@ from __future__ import annotations
 import ast
 import inspect
 import json
+import math
 import textwrap
+import types
+import typing
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
@@ -19,6 +22,53 @@ TEACHERS = ("dls-barrier", "dls", "none")
 """Demonstrators of the behaviour-cloning term (:class:`training.collector.Teacher`)."""
 WARMUP_POLICIES = ("teacher", "random")
 """Actions before ``learning_starts``."""
+
+
+FIELD_RANGES: dict[str, str] = {
+    **dict.fromkeys(("seed", "eval_seed", "learning_starts", "bc_decay_steps", "pretrain_actor_updates",
+                     "pretrain_critic_updates", "success_hold_steps"), "non_negative"),
+    **dict.fromkeys(("qdot_max", "wall_time_s", "updates_per_step", "obs_clip",
+                     "teacher_barrier_gamma", "teacher_d_safe", "teacher_d_active", "residual_scale"), "positive"),
+    **dict.fromkeys(("gamma", "tau"), "probability"),
+    "shaping_gamma": "finite",
+}
+"""The accepted values of a :class:`TrainConfig` number, by field: ``"non_negative"`` (>= 0),
+``"positive"`` (> 0), ``"probability"`` (in [0, 1]), ``"finite"`` (any finite number). A field not
+named here: an ``int`` is a count >= 1, a ``float`` a number >= 0 (gains, weights, noise
+fractions, margins, learning rates: 0 freezes a network). Every number is finite, except ``wall_time_s`` (inf: no limit). The
+``ffsm train`` flags parse with the same ranges."""
+_RANGE_TEXT = {"non_negative": ">= 0", "positive": "> 0", "probability": "in [0, 1]", "finite": "finite",
+               "count": ">= 1"}
+_INFINITE_OK = frozenset({"wall_time_s"})
+
+
+def field_range(name: str, kind: type) -> str:
+    """The range name of field ``name`` of type ``kind`` (see :data:`FIELD_RANGES`)."""
+    return FIELD_RANGES.get(name, "count" if kind is int else "non_negative")
+
+
+def check_field(name: str, kind: Any, value: Any) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is of the field's type and range."""
+    if isinstance(kind, types.UnionType):  # ``float | None``
+        if value is None:
+            return
+        (kind,) = (a for a in typing.get_args(kind) if a is not type(None))
+    if kind is bool or kind is str:
+        if not isinstance(value, kind):
+            raise ValueError(f"{name}: expected a {kind.__name__}, got {value!r}")
+        return
+    if kind not in (int, float):
+        return
+    what = "an integer" if kind is int else ("a number" if name in _INFINITE_OK else "a finite number")
+    ok_type = isinstance(value, int) if kind is int else isinstance(value, (int, float))
+    if isinstance(value, bool) or not ok_type:
+        raise ValueError(f"{name}: expected {what}, got {value!r}")
+    rng = field_range(name, kind)
+    finite = math.isfinite(value) or (name in _INFINITE_OK and value == math.inf)
+    ok = finite and {"non_negative": value >= 0, "positive": value > 0, "probability": 0 <= value <= 1,
+                     "finite": True, "count": value >= 1}[rng]
+    if not ok:
+        raise ValueError(f"{name}: expected {what} {_RANGE_TEXT[rng]}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -69,7 +119,8 @@ class TrainConfig:
     updates_per_step: float = 1.0 / 16.0
     """Gradient updates per env transition (update-to-data ratio)."""
     exploration_noise: float = 0.2
-    """Std of the Gaussian action noise, as a fraction of the rate limit."""
+    """Std of the Gaussian action noise, as a fraction of the rate limit (with a residual actor's
+    fade, times that fade: the noise explores the correction)."""
     warmup_policy: str = field(default="teacher", metadata={"choices": WARMUP_POLICIES})
     """Actions before ``learning_starts``: ``"teacher"`` (noisy teacher) or ``"random"``."""
     twin_critics: bool = True
@@ -106,6 +157,30 @@ class TrainConfig:
     actor_q_weight: float = 1.0
     """Weight of the critic's -Q/|Q| term in the actor loss; 0 leaves behaviour cloning on the
     replay states alone (DAgger-like: the student's states, the teacher's labels)."""
+    bc_q_filter: bool = False
+    """Q-filtered demonstrations (Nair et al. 2018): the behaviour-cloning term counts only the
+    replayed states where the critic rates the teacher's action above the actor's,
+    ``Q_1(s, a_teacher) > Q_1(s, μ(s))``, so that the student may leave a worse teacher behind."""
+    n_step: int = 1
+    """Length of the critic's returns: ``Σ_{k<n} γ^k r_{t+k} + γ^n Q'(s_{t+n})``, cut at the end of
+    an episode (1: the one-step target of DDPG/TD3)."""
+    residual: bool = False
+    """Residual actor (Silver et al. 2018; Johannink et al. 2019): the output is the observation's
+    ``dls_rates`` (the classical DLS command, computed by the observation builder) plus a learned
+    correction that is zero at initialisation, clipped to ±qdot_max; inside the exported graph."""
+    residual_scale: float = 1.0
+    """Residual actor: the correction's bound, as a fraction of qdot_max."""
+    residual_fade_distance: float = 0.0
+    """Residual actor: with this and ``residual_fade_angle`` > 0 the correction is multiplied by
+    ``min(1, d_et / residual_fade_distance + a_et / residual_fade_angle)²``, so it vanishes
+    quadratically at the target and the DLS command's convergence rules the last approach, m
+    (0: no fade)."""
+    residual_fade_angle: float = 0.0
+    """Residual actor: the angle scale of that fade, rad (0: no fade)."""
+    success_hold_steps: int = 0
+    """Training episodes end in success only after the success criterion has held this many
+    consecutive steps (the reward goes on meanwhile, so the policy learns to converge and stay,
+    not to cross the threshold); 0: the first step that meets it ends the episode (the paper)."""
     pretrain_actor_updates: int = 3000
     """Behaviour-cloning updates of the actor on the warm-up data before RL."""
     pretrain_critic_updates: int = 3000
@@ -126,15 +201,30 @@ class TrainConfig:
     """torch intra-op threads (one is fastest for these small networks)."""
 
     def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
         for f in fields(self):
+            value = getattr(self, f.name)
             choices = f.metadata.get("choices")
-            if choices is not None and getattr(self, f.name) not in choices:
-                raise ValueError(f"{f.name}: expected one of {list(choices)}, got {getattr(self, f.name)!r}")
+            if choices is not None and value not in choices:
+                raise ValueError(f"{f.name}: expected one of {list(choices)}, got {value!r}")
+            check_field(f.name, hints[f.name], value)
+        if self.n_step > 1 and self.buffer_size % self.num_envs:
+            raise ValueError(f"buffer_size: n_step > 1 needs a multiple of num_envs ({self.num_envs}), "
+                             f"got {self.buffer_size}")
+        if self.residual and (self.residual_fade_distance > 0) != (self.residual_fade_angle > 0):
+            raise ValueError("residual_fade_distance, residual_fade_angle: expected both > 0 (a fade) or both 0 "
+                             f"(none), got {self.residual_fade_distance} and {self.residual_fade_angle}")
 
     def env_config(self) -> EnvConfig:
         """The training env: these settings, the env's defaults for everything else."""
         gs = 1.0 if self.shaping_gamma is None else float(self.shaping_gamma)
-        return EnvConfig(max_steps=self.max_episode_steps, reward=self.reward, shaping_gamma=gs, qdot_max=self.qdot_max)
+        return EnvConfig(max_steps=self.max_episode_steps, reward=self.reward, shaping_gamma=gs, qdot_max=self.qdot_max,
+                         success_hold_steps=self.success_hold_steps)
+
+    def eval_env_config(self) -> EnvConfig:
+        """The env of the periodic held-out evaluation: the training env, but an episode ends at
+        the first success (the paper's criterion, as ``ffsm evaluate`` measures it)."""
+        return replace(self.env_config(), success_hold_steps=0)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True)
@@ -198,7 +288,22 @@ per episode, 5000 episodes, learning starts when the buffer is full; plain DDPG.
 FAST = TrainConfig()
 """Tuned for this 2-core CPU (see models/policy.md for what differs from the paper and why)."""
 
-PRESETS = {"paper": PAPER, "fast": FAST}
+RESIDUAL = replace(
+    FAST,
+    preset="residual",
+    residual=True,
+    residual_fade_distance=0.05,
+    residual_fade_angle=math.radians(1.0),
+    bc_q_filter=True,
+    n_step=3,
+    success_hold_steps=100,
+)
+"""``fast`` with the levers that let the student pass its teacher and converge: a residual actor on
+the observation's DLS command (fading quadratically inside the success zone), Q-filtered
+behaviour cloning, 3-step returns, and training episodes that succeed only after holding the
+target zone 100 steps (3 s). One command per seed: ``ffsm train --preset residual --seed N``."""
+
+PRESETS = {"paper": PAPER, "fast": FAST, "residual": RESIDUAL}
 
 
 def preset(name: str, **overrides: Any) -> TrainConfig:

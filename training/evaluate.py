@@ -142,3 +142,70 @@ def paper_configurations(policy: PolicyFn, env_cfg: EnvConfig = EnvConfig(),
     Fig. 13), one episode each with an 8000-step cap; the records by start name."""
     res = run_episodes(policy, np.array(list(PAPER_STARTS.values())), env_cfg, max_steps)
     return dict(zip(PAPER_STARTS, res.records, strict=True))
+
+
+@dataclass(frozen=True)
+class SettleResult:
+    """The outcome of :func:`settle`: how close each episode stays after it first succeeded."""
+
+    episodes: int
+    """Number of episodes (= starts)."""
+    succeeded: int
+    """Episodes that met the success criterion before colliding or the step cap."""
+    after_s: float
+    """How long each successful episode ran on past its first success, s."""
+    median_a_et_deg: float | None
+    """Median over the successful episodes of a_et at the end, deg (``None``: none succeeded)."""
+    p90_a_et_deg: float | None
+    """90th percentile of the same, deg."""
+    median_d_et_mm: float | None
+    """Median over the successful episodes of d_et at the end, mm."""
+    p90_d_et_mm: float | None
+    """90th percentile of the same, mm."""
+    still_successful: float | None
+    """Fraction of the successful episodes that meet the criterion at the end."""
+    collided_after_success: int
+    """Successful episodes that self-collided while running on."""
+
+    def summary(self) -> dict:
+        return asdict(self)
+
+
+def settle(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvConfig(), max_steps: int = 8000,
+           after_s: float = 60.0) -> SettleResult:
+    """Run one deterministic episode from each start; an episode that meets the success criterion
+    runs on for ``after_s`` more, and its final ``a_et`` and ``d_et`` say whether the policy
+    converges onto the target or stops at the threshold. A self-collision ends an episode."""
+    cfg = replace(env_cfg, max_steps=10**9, terminate_on_collision=True, success_hold_steps=0)
+    starts = full_joint_angles(starts)
+    if starts.ndim != 2 or len(starts) == 0:
+        raise ValueError(f"starts: expected one or more start configurations (N >= 1, 7), got shape {starts.shape}")
+    extra = int(round(after_s / cfg.dt))
+    n = len(starts)
+    env = ManipulatorBatch(n, cfg)
+    obs = env.reset(joint_angles=starts)
+    first = np.full(n, -1, np.int64)
+    done = np.zeros(n, bool)
+    collided = np.zeros(n, bool)
+    final_d, final_a, final_met = np.zeros(n), np.zeros(n), np.zeros(n, bool)
+    for step in range(max_steps + extra):
+        act = np.asarray(policy(obs.astype(np.float32)), dtype=float)
+        obs, _, _, _, info = env.step(np.where(done[:, None], 0.0, act))
+        live = ~done
+        first = np.where(live & (first < 0) & info["is_success"], step, first)
+        collided |= live & info["self_collision"]
+        final_d = np.where(live, info["d_et"], final_d)
+        final_a = np.where(live, info["a_et"], final_a)
+        final_met = np.where(live, info["is_success"], final_met)
+        ended = collided | ((first >= 0) & (step >= first + extra)) | ((first < 0) & (step + 1 >= max_steps))
+        done |= live & ended
+        if done.all():
+            break
+    ok = first >= 0
+    a_deg, d_mm = np.rad2deg(final_a[ok]), 1000.0 * final_d[ok]
+
+    def stat(x: np.ndarray, q: float) -> float | None:
+        return float(np.percentile(x, q)) if x.size else None
+
+    return SettleResult(n, int(ok.sum()), after_s, stat(a_deg, 50), stat(a_deg, 90), stat(d_mm, 50), stat(d_mm, 90),
+                        float(final_met[ok].mean()) if ok.any() else None, int((collided & ok).sum()))

@@ -21,7 +21,7 @@ from plant.observation import OBS_DIM
 from plant.params import N_JOINTS
 from training.atomic import atomic_write
 from training.config import TrainConfig
-from training.networks import Actor
+from training.networks import Actor, make_actor
 
 OPSET = 18
 
@@ -110,7 +110,7 @@ def load_actor(checkpoint: str | Path) -> tuple[Actor, TrainConfig]:
         p = p / "best_actor.pt"
     d = torch.load(p, weights_only=False)
     cfg = TrainConfig.from_dict(d["config"])
-    actor = Actor(OBS_DIM, N_JOINTS, cfg.hidden, cfg.env_config().qdot_max, cfg.obs_clip)
+    actor = make_actor(cfg, OBS_DIM, N_JOINTS, cfg.env_config().qdot_max)
     actor.load_state_dict(d["actor"])
     return actor.eval(), cfg
 

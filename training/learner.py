@@ -6,7 +6,9 @@ Paper names: ``actor`` μ(s|θ^μ), ``actor_target`` μ'(s|θ^μ'), ``critics[i]
 smoothed target action (TD3). TD3 switches: ``twin_critics`` (two critics in the ensemble
 instead of one), ``target_policy_noise``, ``policy_delay``.
 The actor loss is ``-Q_1(s, μ(s)) / mean|Q_1|  +  β ‖μ(s) - a_teacher(s)‖² / qdot_max²``
-(TD3+BC's normalisation); β = 0 is plain DDPG / TD3.
+(TD3+BC's normalisation); β = 0 is plain DDPG / TD3. With ``bc_q_filter`` the second term counts
+only the states where ``Q_1(s, a_teacher) > Q_1(s, μ(s))`` (Nair et al. 2018). With n-step
+batches the label is ``R + γ^m (1 - done) min_i Q'_i(s_{t+m}, ã')`` (``Batch.discount`` = γ^m).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from training.config import TrainConfig
-from training.networks import Actor, Critic
+from training.networks import Critic, make_actor
 from training.replay import Batch
 
 
@@ -35,7 +37,11 @@ class UpdateStats:
     actor_loss: float | None = None
     """The actor loss ``-λ Q_1(s, μ(s)) + β·bc``; ``None`` on steps without an actor update."""
     bc_loss: float | None = None
-    """The behaviour-cloning term ``mean ‖μ(s) - a_teacher‖² / qdot_max²`` (before β); ``None`` likewise."""
+    """The behaviour-cloning term ``mean ‖μ(s) - a_teacher‖² / qdot_max²`` (before β; with the Q-filter
+    the filtered states count zero); ``None`` likewise."""
+    bc_fraction: float | None = None
+    """With ``bc_q_filter``: the fraction of the minibatch where the critic preferred the teacher's
+    action (the states imitated); ``None`` without the filter or without an actor step."""
 
 
 class Learner:
@@ -60,7 +66,7 @@ class Learner:
     def __init__(self, cfg: TrainConfig, obs_dim: int, act_dim: int, action_limit: float) -> None:
         self.cfg = cfg
         self.action_limit = float(action_limit)
-        self.actor = Actor(obs_dim, act_dim, cfg.hidden, action_limit, cfg.obs_clip)
+        self.actor = make_actor(cfg, obs_dim, act_dim, action_limit)
         self.actor_target = copy.deepcopy(self.actor)
         n_critics = 2 if cfg.twin_critics else 1
         self.critics = nn.ModuleList(Critic(obs_dim, act_dim, cfg.hidden, cfg.critic_layer_norm)
@@ -99,7 +105,8 @@ class Learner:
         next_a = self.target_action(b.next_obs, generator)
         q_next = self._q_values(self.critic_targets, self._norm(b.next_obs), next_a)
         q_t = torch.stack(q_next).min(0).values
-        return b.reward + self.cfg.gamma * (1.0 - b.done) * q_t
+        discount = self.cfg.gamma if b.discount is None else b.discount
+        return b.reward + discount * (1.0 - b.done) * q_t
 
     # -- updates -----------------------------------------------------------------------
     def critic_update(self, b: Batch, generator: torch.Generator | None = None) -> tuple[float, float]:
@@ -112,14 +119,26 @@ class Learner:
         self.critic_opt.step()
         return float(loss.detach()), float(qs[0].detach().mean())
 
-    def actor_update(self, b: Batch, bc_weight: float, rl: bool = True) -> tuple[float, float]:
+    def actor_update(self, b: Batch, bc_weight: float, rl: bool = True) -> tuple[float, float, float | None]:
         """One Adam step of the actor on ``-λ Q_1(s, μ(s)) + β·bc`` (``rl=False``: on ``β·bc`` alone).
 
         λ = 1 / mean|Q_1(s, μ(s))| is a constant of the step (no gradient flows through it);
-        bc = mean over the batch of ``‖μ(s) - a_teacher‖² / qdot_max²``. Returns (loss, bc).
+        bc = mean over the batch of ``‖μ(s) - a_teacher‖² / qdot_max²``, with ``bc_q_filter`` (and
+        ``rl``) times the mask ``Q_1(s, a_teacher) > Q_1(s, μ(s))``. Returns (loss, bc, the mask's
+        mean or ``None``).
         """
         pi = self.actor(b.obs)
-        bc = ((pi - b.teacher_action) / self.action_limit).pow(2).sum(-1).mean()
+        err = ((pi - b.teacher_action) / self.action_limit).pow(2).sum(-1)
+        fraction = None
+        if rl and self.cfg.bc_q_filter:
+            with torch.no_grad():
+                obs_n = self._norm(b.obs)
+                q_teacher = self.critics[0](obs_n, b.teacher_action / self.action_limit)
+                q_pi = self.critics[0](obs_n, pi.detach() / self.action_limit)
+                mask = (q_teacher > q_pi).to(err.dtype)
+            err = err * mask
+            fraction = float(mask.mean())
+        bc = err.mean()
         loss = bc_weight * bc
         if rl and self.cfg.actor_q_weight > 0:
             q1 = self.critics[0](self._norm(b.obs), pi / self.action_limit)
@@ -128,7 +147,7 @@ class Learner:
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.actor_opt.step()
-        return float(loss.detach()), float(bc.detach())
+        return float(loss.detach()), float(bc.detach()), fraction
 
     @torch.no_grad()
     def soft_update(self, actor: bool = True) -> None:
@@ -146,9 +165,9 @@ class Learner:
         self.num_updates += 1
         if self.num_updates % self.cfg.policy_delay != 0:
             return UpdateStats(critic_loss, q_mean)
-        actor_loss, bc_loss = self.actor_update(b, bc_weight)
+        actor_loss, bc_loss, bc_fraction = self.actor_update(b, bc_weight)
         self.soft_update()
-        return UpdateStats(critic_loss, q_mean, actor_loss, bc_loss)
+        return UpdateStats(critic_loss, q_mean, actor_loss, bc_loss, bc_fraction)
 
     # -- persistence ---------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

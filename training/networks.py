@@ -3,8 +3,19 @@ inside the actor, so the exported ONNX graph takes raw observations and returns 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 import torch
 from torch import nn
+
+from plant.observation import observation_slices
+
+if TYPE_CHECKING:
+    from training.config import TrainConfig
+
+_SLICES = observation_slices()
 
 
 class ObsNormalizer(nn.Module):
@@ -41,19 +52,77 @@ def mlp(inp: int, hidden: int, out: int, layer_norm: bool = False) -> nn.Sequent
     return nn.Sequential(*layers)
 
 
+@dataclass(frozen=True)
+class ResidualSpec:
+    """How a residual actor adds its correction to the observation's ``dls_rates`` feature."""
+
+    scale: float = 1.0
+    """Bound of the correction, as a fraction of the action limit."""
+    fade_distance: float = 0.0
+    """With ``fade_angle``: the correction is multiplied by ``min(1, d_et / fade_distance +
+    a_et / fade_angle)²`` (0 and 0: no fade), m."""
+    fade_angle: float = 0.0
+    """The angle scale of the fade, rad."""
+
+    def fade(self, d_et: Any, a_et: Any) -> Any:
+        """``min(1, d_et / fade_distance + a_et / fade_angle)²`` (1 without a fade), for tensors or
+        arrays of any shape."""
+        if self.fade_distance <= 0:
+            return d_et * 0 + 1
+        x = d_et / self.fade_distance + a_et / self.fade_angle
+        x = torch.clamp(x, max=1.0) if isinstance(x, torch.Tensor) else np.minimum(x, 1.0)
+        return x * x
+
+
+def observation_fade(spec: ResidualSpec | None, obs: np.ndarray) -> np.ndarray:
+    """The residual fade of raw observations ``(N, OBS_DIM)``, ``(N, 1)`` (ones without a fade)."""
+    if spec is None:
+        return np.ones((obs.shape[0], 1))
+    return np.asarray(spec.fade(obs[:, _SLICES["d_et"]].astype(float), obs[:, _SLICES["a_et"]].astype(float)))
+
+
 class Actor(nn.Module):
-    """μ(s): raw observation → joint rates in ``[-action_limit, action_limit]`` rad/s."""
+    """μ(s): raw observation → joint rates in ``[-action_limit, action_limit]`` rad/s.
+
+    Plain: ``tanh(net(norm(obs))) · action_limit``. Residual (``residual`` given):
+    ``clip(dls_rates + g · scale · action_limit · tanh(net(norm(obs))), ±action_limit)`` where
+    ``dls_rates`` is the observation's classical DLS command (read from the raw observation, so the
+    exported graph still takes the raw observation alone), ``g`` the fade of :class:`ResidualSpec`
+    (1 without one), and the last layer starts at zero, so the untrained actor *is* the DLS command.
+    """
 
     action_limit: torch.Tensor
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int, action_limit: float, obs_clip: float) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, action_limit: float, obs_clip: float,
+                 residual: ResidualSpec | None = None) -> None:
         super().__init__()
         self.normalizer = ObsNormalizer(obs_dim, obs_clip)
         self.net = mlp(obs_dim, hidden, act_dim)
         self.register_buffer("action_limit", torch.tensor(float(action_limit)))
+        self.residual = residual
+        if residual is not None:
+            last = self.net[-1]
+            assert isinstance(last, nn.Linear)
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(self.normalizer(obs))) * self.action_limit
+        out = torch.tanh(self.net(self.normalizer(obs)))
+        spec = self.residual
+        if spec is None:
+            return out * self.action_limit
+        correction = out * (spec.scale * self.action_limit)
+        if spec.fade_distance > 0:
+            correction = correction * spec.fade(obs[..., _SLICES["d_et"]], obs[..., _SLICES["a_et"]])
+        base = obs[..., _SLICES["dls_rates"]]
+        return torch.clamp(base + correction, -self.action_limit, self.action_limit)
+
+
+def make_actor(cfg: TrainConfig, obs_dim: int, act_dim: int, action_limit: float) -> Actor:
+    """The actor of a run of ``cfg`` (plain, or residual with ``cfg.residual``)."""
+    residual = (ResidualSpec(cfg.residual_scale, cfg.residual_fade_distance, cfg.residual_fade_angle)
+                if cfg.residual else None)
+    return Actor(obs_dim, act_dim, cfg.hidden, action_limit, cfg.obs_clip, residual)
 
 
 class Critic(nn.Module):

@@ -13,7 +13,7 @@ from training.atomic import atomic_write
 
 REPLAY_GLOB = "replay-*.npz"
 """The names of saved replay buffers in a run folder (``replay-<first 16 hex digits of the content hash>.npz``)."""
-_KEYS = ("obs", "next_obs", "action", "teacher_action", "reward", "done", "pos", "size")
+_KEYS = ("obs", "next_obs", "action", "teacher_action", "reward", "done", "last", "pos", "size")
 
 
 def _content_hash(arrays: dict[str, np.ndarray]) -> str:
@@ -37,10 +37,19 @@ class Batch(NamedTuple):
     """1 where the episode terminated (no bootstrap); truncation is not termination."""
     teacher_action: torch.Tensor
     """The demonstrator's action at ``obs`` (NaN-free; zeros when there is no teacher)."""
+    discount: torch.Tensor | None = None
+    """``γ^m`` of each n-step return (m ≤ n the steps summed into ``reward``; ``next_obs`` is the
+    state after them); ``None`` for one-step transitions (the learner's ``gamma``)."""
 
 
 class ReplayBuffer:
-    """Ring buffer of ``capacity`` transitions (float32)."""
+    """Ring buffer of ``capacity`` transitions (float32).
+
+    ``last`` marks the transitions after which an episode ended (terminated or truncated); with
+    it, :meth:`sample` forms n-step returns from transitions added ``stride`` apart (the batched
+    collector adds one transition per env per step, in env order, so the next step of the same
+    episode lies ``num_envs`` further on; ``capacity`` must then be a multiple of ``stride``).
+    """
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
         self.capacity = int(capacity)
@@ -50,12 +59,14 @@ class ReplayBuffer:
         self.teacher_action = np.zeros((capacity, act_dim), np.float32)
         self.reward = np.zeros(capacity, np.float32)
         self.done = np.zeros(capacity, np.float32)
+        self.last = np.zeros(capacity, bool)
         self.pos = 0
         self.size = 0
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, next_obs: np.ndarray,
-            done: np.ndarray, teacher_action: np.ndarray) -> None:
-        """Add a batch of transitions (leading axis = number of transitions)."""
+            done: np.ndarray, teacher_action: np.ndarray, last: np.ndarray | None = None) -> None:
+        """Add a batch of transitions (leading axis = number of transitions); ``last`` (bool, default
+        all false): an episode ended with this transition."""
         n = len(obs)
         idx = (self.pos + np.arange(n)) % self.capacity
         self.obs[idx] = obs
@@ -64,24 +75,47 @@ class ReplayBuffer:
         self.next_obs[idx] = next_obs
         self.done[idx] = done
         self.teacher_action[idx] = teacher_action
+        self.last[idx] = False if last is None else last
         self.pos = int((self.pos + n) % self.capacity)
         self.size = int(min(self.size + n, self.capacity))
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+    def sample(self, batch_size: int, rng: np.random.Generator, n_step: int = 1, gamma: float = 0.99,
+               stride: int = 1) -> Batch:
+        """``batch_size`` uniform random transitions; with ``n_step`` > 1 each is the n-step return
+        ``Σ_{k<m} γ^k r_{t+k}`` with ``next_obs``/``done`` of step ``t+m-1`` and ``discount = γ^m``,
+        ``m ≤ n_step`` cut where the episode ended or the buffer holds no later step yet."""
         idx = rng.integers(0, self.size, size=batch_size)
         t = torch.from_numpy
-        return Batch(t(self.obs[idx]), t(self.action[idx]), t(self.reward[idx]), t(self.next_obs[idx]),
-                     t(self.done[idx]), t(self.teacher_action[idx]))
+        if n_step == 1:
+            return Batch(t(self.obs[idx]), t(self.action[idx]), t(self.reward[idx]), t(self.next_obs[idx]),
+                         t(self.done[idx]), t(self.teacher_action[idx]))
+        if self.capacity % stride:
+            raise ValueError(f"sample: n-step returns need a capacity ({self.capacity}) that is a multiple of the "
+                             f"stride ({stride})")
+        ret = self.reward[idx].astype(np.float64)
+        end = idx.copy()
+        m = np.ones(batch_size)
+        age = (self.pos - 1 - idx) % self.capacity  # transitions written after idx
+        alive = ~self.last[idx]
+        for k in range(1, n_step):
+            j = (idx + k * stride) % self.capacity
+            alive &= age >= k * stride
+            ret += np.where(alive, gamma ** k * self.reward[j], 0.0)
+            end = np.where(alive, j, end)
+            m += alive
+            alive &= ~self.last[j]
+        return Batch(t(self.obs[idx]), t(self.action[idx]), t(ret.astype(np.float32)), t(self.next_obs[end]),
+                     t(self.done[end]), t(self.teacher_action[idx]), t((gamma ** m).astype(np.float32)))
 
     def state_dict(self) -> dict[str, np.ndarray | int]:
         n = self.size
         return {"obs": self.obs[:n], "next_obs": self.next_obs[:n], "action": self.action[:n],
                 "teacher_action": self.teacher_action[:n], "reward": self.reward[:n], "done": self.done[:n],
-                "pos": self.pos, "size": self.size}
+                "last": self.last[:n], "pos": self.pos, "size": self.size}
 
     def load_state_dict(self, d: dict) -> None:
         n = int(d["size"])
-        for k in ("obs", "next_obs", "action", "teacher_action", "reward", "done"):
+        for k in ("obs", "next_obs", "action", "teacher_action", "reward", "done", "last"):
             getattr(self, k)[:n] = d[k]
         self.pos, self.size = int(d["pos"]), n
 

@@ -40,15 +40,17 @@ from training.collector import Collector, Teacher
 from training.config import TrainConfig
 from training.evaluate import held_out_starts, run_episodes
 from training.learner import Learner, UpdateStats
-from training.replay import REPLAY_GLOB, ReplayBuffer
+from training.networks import observation_fade
+from training.replay import REPLAY_GLOB, Batch, ReplayBuffer
 
 _STAT_NAMES = tuple(f.name for f in fields(UpdateStats))
 CHECKPOINT = "checkpoint.pt"
 BEST_ACTOR = "best_actor.pt"
 METRICS_FILES = ("episodes.jsonl", "eval.jsonl")
 """The appended metrics files, cut back to their checkpointed length on resume."""
-CHECKPOINT_FORMAT = 2
-"""Version of ``checkpoint.pt``: 2 names its replay file and records the metrics' lengths and the best actor."""
+CHECKPOINT_FORMAT = 3
+"""Version of ``checkpoint.pt``: 2 names its replay file and records the metrics' lengths and the best actor;
+3: its replay buffer marks where episodes ended (for n-step returns)."""
 
 
 class CheckpointError(ValueError):
@@ -137,7 +139,9 @@ class Trainer:
         """The contents of ``best_actor.pt`` (also stored in each checkpoint), once there is one."""
         self.ep_file: IO[str] | None = None
         """``episodes.jsonl`` while :meth:`run` appends to it."""
-        self.eval_starts = held_out_starts(cfg.eval_episodes, cfg.eval_seed, self.env_cfg)
+        self.eval_env_cfg = cfg.eval_env_config()
+        """The env of the held-out evaluation (the paper's success criterion, no hold)."""
+        self.eval_starts = held_out_starts(cfg.eval_episodes, cfg.eval_seed, self.eval_env_cfg)
 
     # -- schedule ------------------------------------------------------------------------
     def bc_weight(self) -> float:
@@ -157,7 +161,14 @@ class Trainer:
             with torch.no_grad():
                 base = self.learner.actor(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(float)
         noise = self.rng.normal(0.0, c.exploration_noise * lim, size=(n, N_JOINTS))
+        # A residual actor explores its correction: the noise fades with it inside the success zone.
+        noise = noise * observation_fade(self.learner.actor.residual, obs)
         return np.clip(base + noise, -lim, lim)
+
+    def _sample(self) -> Batch:
+        """A minibatch of the run's ``batch_size``, with its ``n_step`` returns."""
+        c = self.cfg
+        return self.buffer.sample(c.batch_size, self.rng, c.n_step, c.gamma, c.num_envs)
 
     # -- phases --------------------------------------------------------------------------
     def _pretrain(self) -> None:
@@ -167,10 +178,10 @@ class Trainer:
         self.learner.actor.normalizer.fit(obs)
         self.learner.sync_normalizer()
         for _ in range(c.pretrain_actor_updates):
-            self.learner.actor_update(self.buffer.sample(c.batch_size, self.rng), bc_weight=1.0, rl=False)
+            self.learner.actor_update(self._sample(), bc_weight=1.0, rl=False)
         self.learner.actor_target.load_state_dict(self.learner.actor.state_dict())
         for _ in range(c.pretrain_critic_updates):
-            self.learner.critic_update(self.buffer.sample(c.batch_size, self.rng), self.torch_gen)
+            self.learner.critic_update(self._sample(), self.torch_gen)
             self.learner.soft_update(actor=False)
         self.pretrained = True
 
@@ -181,7 +192,7 @@ class Trainer:
             with torch.no_grad():
                 return actor(torch.from_numpy(o)).numpy()
 
-        res = run_episodes(policy, self.eval_starts, self.env_cfg, self.cfg.eval_max_steps)
+        res = run_episodes(policy, self.eval_starts, self.eval_env_cfg, self.cfg.eval_max_steps)
         rec = {"env_steps": self.env_steps, "episodes": self.episodes, "wall_s": round(self.wall_used, 1),
                "updates": self.learner.num_updates, **res.summary(), **self.update_means.pop()}
         with open(self.out / "eval.jsonl", "a") as f:
@@ -225,8 +236,7 @@ class Trainer:
             self.update_credit += c.updates_per_step * c.num_envs
             beta = self.bc_weight()
             while self.update_credit >= 1.0:
-                self.update_means.add(self.learner.update(self.buffer.sample(c.batch_size, self.rng), beta,
-                                                          self.torch_gen))
+                self.update_means.add(self.learner.update(self._sample(), beta, self.torch_gen))
                 self.update_credit -= 1.0
         return finished
 
@@ -338,7 +348,7 @@ class Trainer:
         if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
             found = state.get("format", "none") if isinstance(state, dict) else type(state).__name__
             raise CheckpointError(f"{path}: checkpoint format {found}, expected {CHECKPOINT_FORMAT} (one that names "
-                                  "its replay file); start a new run folder")
+                                  "its replay file and marks episode ends); start a new run folder")
         saved = TrainConfig.from_dict(state["config"])
         if replace(saved, wall_time_s=self.cfg.wall_time_s, total_steps=self.cfg.total_steps) != replace(
                 self.cfg, wall_time_s=self.cfg.wall_time_s, total_steps=self.cfg.total_steps):

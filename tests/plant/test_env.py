@@ -180,3 +180,45 @@ def test_target_reachable_with_dls_from_the_paper_start():
             break
     assert info["is_success"] and not info["self_collision"]
     assert 10.0 < info["steps"] * env.dt < 40.0  # paper: about 23 s
+
+
+def _dls_episode(config: EnvConfig, steps: int = 4000) -> list[dict]:
+    """The DLS command (the observation's ``dls_rates``) from the paper's first test start; the
+    ``info`` of every step up to the first termination."""
+    b = ManipulatorBatch(1, config)
+    b.reset(joint_angles=PAPER_STARTS["table3-test1"])
+    infos = []
+    for _ in range(steps):
+        _, _, term, trunc, info = b.step(b.derived["dls_rates"].copy())
+        infos.append({**{k: v[0] for k, v in info.items()}, "terminated": term[0], "truncated": trunc[0]})
+        if term[0] or trunc[0]:
+            break
+    return infos
+
+
+def test_success_hold_terminates_only_after_the_target_zone_held():
+    paper = _dls_episode(EnvConfig())
+    assert paper[-1]["terminated"] and paper[-1]["is_success"] and paper[-1]["converged"]
+    assert not any(i["is_success"] for i in paper[:-1])  # the paper: the first success ends it
+    held = _dls_episode(EnvConfig(success_hold_steps=50))
+    first = next(k for k, i in enumerate(held) if i["is_success"])
+    assert first == len(paper) - 1  # the same trajectory up to the first success
+    assert held[-1]["terminated"] and held[-1]["converged"] and len(held) == first + 51
+    assert [i["success_steps"] for i in held[first:]] == list(range(1, 52))
+    assert not any(i["converged"] or i["terminated"] for i in held[:-1])
+    # The DLS command converges: after the hold it is far inside the zone.
+    assert held[-1]["a_et"] < paper[-1]["a_et"] and held[-1]["d_et"] < paper[-1]["d_et"]
+
+
+def test_success_hold_count_restarts_when_the_zone_is_left():
+    b = ManipulatorBatch(1, EnvConfig(success_hold_steps=5))
+    b.reset(joint_angles=PAPER_STARTS["table3-test1"])
+    b.success_steps[:] = 3
+    _, _, term, _, info = b.step(np.zeros((1, 7)))  # the start is far from the target
+    assert info["success_steps"][0] == 0 and not info["converged"][0] and not term[0]
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True])
+def test_success_hold_steps_is_checked(bad):
+    with pytest.raises(ValueError, match="success_hold_steps: expected an integer >= 0"):
+        EnvConfig(success_hold_steps=bad)

@@ -152,7 +152,7 @@ def test_actor_loss_normalises_q_and_the_bc_term():
     ln.critics = nn.ModuleList([LinearQ([0.5, -1.0, 0.0], [2.0, -3.0], -0.4)])
     b = _batch()
     beta = 1.7
-    loss, bc = ln.actor_update(b, bc_weight=beta)
+    loss, bc, _ = ln.actor_update(b, bc_weight=beta)
 
     pi = torch.tanh(tb) * LIM                                      # the same for every row
     bc_want = (((pi - b.teacher_action) / LIM) ** 2).sum(-1).mean()
@@ -171,7 +171,7 @@ def test_actor_loss_without_rl_is_behaviour_cloning_alone():
     ln = _learner(actor_lr=0.0)
     _set_constant_actor(ln.actor, [0.0, 0.0])
     b = _batch()
-    loss, bc = ln.actor_update(b, bc_weight=2.0, rl=False)
+    loss, bc, _ = ln.actor_update(b, bc_weight=2.0, rl=False)
     assert bc == pytest.approx(2 * (0.1 / LIM) ** 2, rel=1e-6)
     assert loss == pytest.approx(2.0 * bc, rel=1e-6)
 

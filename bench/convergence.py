@@ -1,0 +1,110 @@
+"""Does a controller converge onto the target, and what does that buy under a joint-angle bias?
+
+Usage: ``python -m bench.convergence [--model FILE] [--controllers policy gjm-dls ...] [--episodes N]
+[--seed S] [--json FILE]``. Two figures per controller, on ``--episodes`` held-out random starts
+(uniform in ±π/2, collision-free; seed 30011 by default, which neither training nor any test uses):
+
+* **settle** (raw controller on the env, no estimator, no safety filter; the ONNX policy through
+  :meth:`runtime.Policy.infer`): each episode that meets the paper's criterion runs on 60 s, and
+  the median and 90th percentile of a_et and d_et at the end say whether it converges onto the
+  target or stops at the threshold (``training.evaluate.settle``);
+* **bias** (behind the runtime: estimator + safety filter, the validation harness's loop): the
+  success rate with a constant +1° error on the measured angle of joint 2, and on joint 5 (the
+  plant and the judge use the true angles; the controller converges onto what it measures).
+
+Slow (minutes per controller), so it is a script and not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from plant.batch import EnvConfig
+from plant.params import N_JOINTS
+from runtime import Policy, RuntimeConfig, resolve_model
+from training.evaluate import held_out_starts, settle
+from training.evaluate_cli import env_of
+from validation.harness import LoopConfig, run_closed_loop
+from validation.pipeline import CONTROLLERS, make_controller
+from validation.plants import NumpyPlant
+
+
+class _PerJoint(np.ndarray):
+    """Per-joint values whose truth is "any non-zero" (``draw_joint_errors`` tests ``if bias_deg``)."""
+
+    def __bool__(self) -> bool:
+        return bool(np.any(np.asarray(self)))
+
+
+@dataclass(frozen=True)
+class JointBias:
+    """A constant error on the measured angle of some joints (the fields
+    :func:`validation.noise.draw_joint_errors` reads; ``NoiseConfig.bias_deg`` biases every joint alike)."""
+
+    bias_deg: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))
+    uniform_deg: float = 0.0
+    gaussian_deg: float = 0.0
+    outlier_prob: float = 0.0
+    outlier_deg: float = 0.0
+    dropout_prob: float = 0.0
+
+
+def joint_bias(joint: int, deg: float) -> JointBias:
+    """``deg`` on joint ``joint`` (the paper's numbering, 2..8)."""
+    b = np.zeros(N_JOINTS)
+    b[joint - 2] = deg
+    return JointBias(b.view(_PerJoint))
+
+
+def rate_policy(name: str, model: str | None) -> tuple[object, EnvConfig]:
+    """The raw controller ``name`` as an observation → rates function, and its env."""
+    if name == "policy":
+        pol = Policy(resolve_model(model).path)
+        return pol.infer, env_of(pol)
+    from validation.pipeline import make_rate_policy
+
+    env_cfg = EnvConfig()
+    return make_rate_policy(name, env_cfg.qdot_max, env_cfg.dt, "linear"), env_cfg
+
+
+def measure(name: str, model: str | None, episodes: int, seed: int, bias_deg: float = 1.0) -> dict:
+    fn, env_cfg = rate_policy(name, model)
+    starts = held_out_starts(episodes, seed, env_cfg)
+    out: dict = {"controller": name, "episodes": episodes, "seed": seed,
+                 "settle_60s_raw": settle(fn, starts, env_cfg).summary()}  # type: ignore[arg-type]
+    loop = LoopConfig(trace_runs=0)
+    for joint in (2, 5):
+        ctrl = make_controller(name, model, RuntimeConfig(), "linear", loop.dt)
+        res = run_closed_loop(ctrl, NumpyPlant(loop.dt), starts, joint_bias(joint, bias_deg), seed, loop)  # type: ignore[arg-type]
+        ok = [r["success"] for r in res.records]
+        out[f"bias_{bias_deg:+g}deg_joint{joint}_runtime_success"] = float(np.mean(ok))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.convergence", description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default=None, help="ONNX policy (default: the runtime's resolution order)")
+    ap.add_argument("--controllers", nargs="+", default=["policy"], choices=CONTROLLERS)
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=30_011)
+    ap.add_argument("--bias-deg", type=float, default=1.0)
+    ap.add_argument("--json", help="write the results here")
+    args = ap.parse_args()
+    results = []
+    for name in args.controllers:
+        r = measure(name, args.model, args.episodes, args.seed, args.bias_deg)
+        print(json.dumps(r), flush=True)
+        results.append(r)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
