@@ -26,6 +26,12 @@ already satisfy every active half-space gets the box clip itself (a row inside b
 unchanged); only the other rows iterate, and each row stops on its own, so that its result does
 not depend on the other rows of the batch.
 
+**Boxes and the combined projection.** :class:`RateBox` (``|φ̇| ≤ limit``) and
+:class:`JointRangeBox` (``lower ≤ φ + dt φ̇ ≤ upper``) give per-joint rate :class:`Bounds`;
+:class:`SafeRates` intersects both and projects onto box ∩ barrier — the one projection that the
+runtime's safety filter (:mod:`runtime.safety`) and the joint-range-aware controller
+(:func:`plant.controllers.dls_limits_rates`) share.
+
 Shapes: ``N`` runs first; rates ``(N, 7)``, the 9 pairs of :data:`plant.params.LINK_PAIRS`.
 
 Production path: :meth:`CollisionBarrier.project_onto` runs the compiled kernel
@@ -37,6 +43,7 @@ tests hold it to.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -171,6 +178,86 @@ class CollisionBarrier:
             rows = np.flatnonzero(projected)
             command[rows] = dykstra(rates[rows], lo[rows], hi[rows], half_spaces.take(rows), iterations)
         return command, projected
+
+
+class Bounds(NamedTuple):
+    """Per-joint rate bounds ``lo ≤ φ̇ ≤ hi``, rad/s (floats or arrays broadcastable to ``(N, 7)``)."""
+
+    lo: np.ndarray | float
+    hi: np.ndarray | float
+
+    def clip(self, rates: np.ndarray) -> np.ndarray:
+        """``rates`` clipped into the bounds."""
+        return np.clip(rates, self.lo, self.hi)
+
+    def intersect(self, other: Bounds) -> Bounds:
+        """Both bounds at once."""
+        return Bounds(np.maximum(self.lo, other.lo), np.minimum(self.hi, other.hi))
+
+
+@dataclass(frozen=True)
+class RateBox:
+    """The joint-rate limit ``|φ̇| ≤ limit`` (rad/s), a constraint object giving its bounds."""
+
+    limit: float
+
+    def bounds(self) -> Bounds:
+        return Bounds(-self.limit, self.limit)
+
+
+@dataclass(frozen=True, eq=False)
+class JointRangeBox:
+    """The joint range at the end of the step, ``lower ≤ φ + dt φ̇ ≤ upper`` (rad, ``(7,)``);
+    a joint already outside may only move back (its bounds keep zero rates)."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+    dt: float
+
+    def bounds(self, joint_angles: np.ndarray) -> Bounds:
+        """The rate bounds ``(N, 7)`` at ``joint_angles`` ``(N, 7)``."""
+        return Bounds(np.minimum((self.lower - joint_angles) / self.dt, 0.0),
+                      np.maximum((self.upper - joint_angles) / self.dt, 0.0))
+
+
+@dataclass(frozen=True, eq=False)
+class SafeRates:
+    """The rate box ∩ the joint-range box ∩ the self-collision barrier, and the projection onto it.
+
+    ``SafeRates.of(rate_limit, dt, barrier, lower, upper)`` for the joint range ``[lower, upper]``
+    (rad, ``(7,)``, already shrunk by any margin).
+    """
+
+    rate_box: RateBox
+    joint_box: JointRangeBox
+    barrier: CollisionBarrier
+
+    @classmethod
+    def of(cls, rate_limit: float, barrier: CollisionBarrier, lower: np.ndarray, upper: np.ndarray) -> SafeRates:
+        """The set at the barrier's ``dt``; ``lower < upper`` rad ``(7,)``, ``rate_limit > 0`` rad/s."""
+        lo, hi = np.asarray(lower, dtype=float).reshape(-1), np.asarray(upper, dtype=float).reshape(-1)
+        if lo.shape != (N_JOINTS,) or hi.shape != (N_JOINTS,) or not np.all(lo < hi):
+            raise ValueError(f"SafeRates: expected joint limits lower < upper of shape (7,), got {lo} and {hi}")
+        if not rate_limit > 0:
+            raise ValueError(f"SafeRates: rate_limit must be > 0 rad/s, got {rate_limit!r}")
+        return cls(RateBox(float(rate_limit)), JointRangeBox(lo, hi, barrier.dt), barrier)
+
+    def bounds(self, joint_angles: np.ndarray) -> Bounds:
+        """Both boxes at ``joint_angles`` ``(N, 7)``: arrays ``(N, 7)`` rad/s."""
+        b = self.rate_box.bounds().intersect(self.joint_box.bounds(joint_angles))
+        return Bounds(np.asarray(b.lo), np.asarray(b.hi))
+
+    def project(self, rates: np.ndarray, joint_angles: np.ndarray, arm: ArmPoseB,
+                iterations: int = 60) -> tuple[np.ndarray, np.ndarray]:
+        """``rates`` ``(N, 7)`` moved into the set at ``joint_angles`` ``(N, 7)`` (B-frame pose ``arm``):
+        the box clip where it satisfies the barrier, else :meth:`CollisionBarrier.project_onto`
+        (compiled). Returns ``(command (N, 7), projected (N,))``."""
+        u = np.asarray(rates, dtype=float)
+        if u.ndim != 2 or u.shape[1] != N_JOINTS:
+            raise ValueError(f"rates: expected shape (N, 7), got {u.shape}")
+        box = self.bounds(np.broadcast_to(joint_angles, u.shape))
+        lo, hi = np.broadcast_to(box.lo, u.shape), np.broadcast_to(box.hi, u.shape)
+        return self.barrier.project_onto(u, np.clip(u, lo, hi), self.barrier.half_spaces(arm), lo, hi, iterations)
 
 
 def _half_space_sweep(x: np.ndarray, increments: np.ndarray, hs: BarrierHalfSpaces, gg: np.ndarray,

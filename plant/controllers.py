@@ -16,9 +16,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant import kernels
+from plant.barrier import CollisionBarrier, SafeRates
 from plant.dynamics import Kinematics
-from plant.kinematics import cross
-from plant.params import JOINT_RATE_LIMIT
+from plant.kinematics import check_array, cross
+from plant.params import DEFAULT_PARAMS, JOINT_RATE_LIMIT, N_JOINTS, RobotParams
 
 
 @dataclass(frozen=True)
@@ -67,3 +68,102 @@ def dls_rates_reference(
     qd = np.einsum("...ji,...j->...i", J, np.linalg.solve(JJt, x[..., None])[..., 0])
     peak = np.max(np.abs(qd), axis=-1, keepdims=True)
     return qd * np.minimum(1.0, config.qdot_max / np.maximum(peak, 1e-12))
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Settings of :func:`dls_limits_rates`, the DLS that respects the joint range and the barrier."""
+
+    dls: DLSConfig = DLSConfig()
+    """Gains, damping and rate limit of the task's DLS."""
+    barrier: CollisionBarrier = CollisionBarrier()
+    """The self-collision barrier (the runtime safety filter's by default)."""
+    joint_margin: float = 0.02
+    """The command keeps every joint this far inside its range, rad (the joint-range box)."""
+    limit_zone: float = 0.6
+    """Within this of a joint limit the joint is weighted down and pushed back, rad."""
+    min_weight: float = 0.05
+    """Weight of a joint at its limit moving toward it (1 far from the limits)."""
+    limit_gain: float = 0.1
+    """Null-space rate away from a joint limit, at the limit, rad/s (linear to 0 at ``limit_zone``)."""
+    barrier_gain: float = 0.1
+    """Null-space rate away from a close link pair at ``d_target``, rad/s (linear to 0 at ``d_active``)."""
+
+    def __post_init__(self) -> None:
+        rules = {
+            "joint_margin": (self.joint_margin >= 0, ">= 0"), "limit_zone": (self.limit_zone > 0, "> 0"),
+            "min_weight": (0 < self.min_weight <= 1, "in (0, 1]"), "limit_gain": (self.limit_gain >= 0, ">= 0"),
+            "barrier_gain": (self.barrier_gain >= 0, ">= 0"),
+        }
+        bad = [f"{name} = {getattr(self, name)!r} (must be {rule})" for name, (ok, rule) in rules.items() if not ok]
+        if bad:
+            raise ValueError(f"LimitsConfig: {'; '.join(bad)}")
+
+
+def _task(kin: Kinematics, target_position: np.ndarray, target_direction: np.ndarray,
+          config: DLSConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The 5-D task of :func:`dls_rates_reference`: its Jacobian ``(N, 6, 7)`` and desired rate ``(N, 6)``."""
+    n_e = kin.ee_direction
+    n_t = target_direction / np.linalg.norm(target_direction, axis=-1, keepdims=True)
+    e_w = cross(n_e, n_t)
+    P = np.eye(3) - n_e[..., :, None] * n_e[..., None, :]
+    J = np.concatenate((kin.J_gen_E__I[..., :3, :], P @ kin.J_gen_E__I[..., 3:, :]), axis=-2)
+    x = np.concatenate((config.position_gain * (target_position - kin.ee_position), config.pointing_gain * e_w), axis=-1)
+    return J, x
+
+
+def _weighted_dls(J: np.ndarray, w: np.ndarray, damping: float) -> np.ndarray:
+    """``W J^T (J W J^T + λ² E)^{-1}`` ``(N, 7, 6)`` with ``W = diag(w)`` ``(N, 7)``."""
+    WJt = w[:, :, None] * np.swapaxes(J, -1, -2)
+    A = J @ WJt + (damping**2) * np.eye(J.shape[-2])
+    return np.swapaxes(np.linalg.solve(A, np.swapaxes(WJt, -1, -2)), -1, -2)
+
+
+def dls_limits_rates(kin: Kinematics, joint_angles: np.ndarray, target_position: np.ndarray,
+                     target_direction: np.ndarray, config: LimitsConfig = LimitsConfig(),
+                     params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
+    """Joint rates ``(N, 7)`` toward the target that respect the joint range and the barrier.
+
+    Generalized-Jacobian DLS on the task of :func:`dls_rates`, in four steps:
+
+    1. joint weights (Chan & Dubey's weighted least norm): a joint within ``limit_zone`` of a
+       limit whose plain DLS rate heads toward it gets weight ``w = max(min_weight, s / zone)``
+       (``s``: its distance to that limit), so the task is carried by the other joints;
+    2. the weighted DLS ``q̇_t = W J^T (J W J^T + λ² E)^{-1} ẋ``;
+    3. null-space motion ``(E - W J^T (J W J^T + λ²)^{-1} J) W g``, ``g`` pushing each joint out of
+       its limit zone and every active link pair apart along ``∂d/∂φ``;
+    4. the sum scaled uniformly into the rate limit, then projected onto the rate box ∩ the joint
+       range (``joint_margin`` inside it) ∩ the barrier (:class:`plant.barrier.SafeRates`).
+
+    ``kin``: the kinematics at ``joint_angles`` ``(N, 7)`` rad (inside the range or on its edge).
+    """
+    phi = check_array("joint_angles", joint_angles, (N_JOINTS,))
+    if phi.ndim != 2 or phi.shape[0] != kin.ee_position.shape[0]:
+        raise ValueError(f"joint_angles: expected shape ({kin.ee_position.shape[0]}, 7), got {phi.shape}")
+    c, d = config, config.dls
+    lower, upper = params.joint_limits
+    J, x = _task(kin, target_position, target_direction, d)
+    # 1. weights from the plain DLS direction
+    qd0 = np.einsum("nij,nj->ni", _weighted_dls(J, np.ones_like(phi), d.damping), x)
+    room = np.where(qd0 >= 0, upper - phi, phi - lower)  # distance to the limit the joint heads for
+    w = np.clip(room / c.limit_zone, c.min_weight, 1.0)
+    # 2. weighted DLS
+    Jw = _weighted_dls(J, w, d.damping)
+    qd = np.einsum("nij,nj->ni", Jw, x)
+    # 3. null space: out of the limit zones, link pairs apart
+    g = c.limit_gain * (np.clip(1.0 - (phi - lower) / c.limit_zone, 0.0, 1.0)
+                        - np.clip(1.0 - (upper - phi) / c.limit_zone, 0.0, 1.0))
+    hs = c.barrier.half_spaces(kin.arm)
+    b = c.barrier
+    push = np.where(hs.active, np.clip((b.d_active - hs.distances) / (b.d_active - b.d_target), 0.0, 1.0), 0.0)
+    G_unit = hs.gradients / np.maximum(np.linalg.norm(hs.gradients, axis=-1, keepdims=True), 1e-9)
+    g = g + c.barrier_gain * np.einsum("nk,nkj->nj", push, G_unit)
+    z = w * g
+    qd = qd + z - np.einsum("nij,njk,nk->ni", Jw, J, z)
+    # 4. into the rate limit, then onto box ∩ range ∩ barrier
+    peak = np.max(np.abs(qd), axis=-1, keepdims=True)
+    qd = qd * np.minimum(1.0, d.qdot_max / np.maximum(peak, 1e-12))
+    safe = SafeRates.of(d.qdot_max, b, lower + c.joint_margin, upper - c.joint_margin)
+    lo, hi = safe.bounds(phi)
+    lo_n, hi_n = np.broadcast_to(lo, qd.shape), np.broadcast_to(hi, qd.shape)
+    return b.project_onto(qd, np.clip(qd, lo_n, hi_n), hs, lo_n, hi_n)[0]

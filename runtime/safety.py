@@ -3,15 +3,16 @@
 In order, for every run of a batch (no loop over runs):
 
 1. **non-finite** proposals (NaN, ±inf anywhere in the row) → stop (zero rates), reported;
-2. **joint-rate limits** (:class:`RateBox`): ``|φ̇| ≤ rate_limit`` (the policy's action limit);
-3. **joint-position limits** (:class:`JointRangeBox`): ``lower + m ≤ φ + dt φ̇ ≤ upper - m``, so that
+2. **joint-rate limits** (:class:`plant.barrier.RateBox`): ``|φ̇| ≤ rate_limit`` (the policy's action limit);
+3. **joint-position limits** (:class:`plant.barrier.JointRangeBox`): ``lower + m ≤ φ + dt φ̇ ≤ upper - m``, so that
    no command crosses a limit within the step (a joint already outside may only move back);
 4. **self-collision** (:class:`plant.barrier.CollisionBarrier`): for every link pair of Eq. (20)
    closer than ``d_active``, ``ḋ = (∂d/∂φ) φ̇ ≥ -γ' (d - d_safe - d_margin)`` with
    ``γ' = min(γ, 1/dt)`` (so that the linear prediction ``d + dt ḋ`` does not fall below
    ``d_safe + d_margin``).
 
-The two boxes give bounds ``lo, hi``; the barrier gives half-spaces. Then three steps:
+The two boxes give bounds ``lo, hi``; the barrier gives half-spaces (all three, and their
+intersection :class:`plant.barrier.SafeRates`, live in :mod:`plant.barrier`). Then three steps:
 
 * :meth:`SafetyFilter._project`: where the box clip of the proposal violates a half-space, the
   barrier's projection onto box ∩ half-spaces (:meth:`plant.barrier.CollisionBarrier.project`:
@@ -39,12 +40,12 @@ the NumPy reference (the methods below) that the tests hold it to.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from plant import kernels
-from plant.barrier import BarrierHalfSpaces, CollisionBarrier
+from plant.barrier import BarrierHalfSpaces, Bounds, CollisionBarrier, JointRangeBox, RateBox, SafeRates
 from plant.collision import PAIR_NAMES, pair_distance_gradients_reference, pair_distances_reference
 from plant.kinematics import ArmPoseB, arm_pose_B, arm_pose_B_reference, check_array
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
@@ -119,46 +120,6 @@ class SafetyReport:
         }
 
 
-class Bounds(NamedTuple):
-    """Per-joint rate bounds ``lo ≤ φ̇ ≤ hi``, rad/s (floats or arrays broadcastable to ``(N, 7)``)."""
-
-    lo: np.ndarray | float
-    hi: np.ndarray | float
-
-    def clip(self, rates: np.ndarray) -> np.ndarray:
-        """``rates`` clipped into the bounds."""
-        return np.clip(rates, self.lo, self.hi)
-
-    def intersect(self, other: Bounds) -> Bounds:
-        """Both bounds at once."""
-        return Bounds(np.maximum(self.lo, other.lo), np.minimum(self.hi, other.hi))
-
-
-@dataclass(frozen=True)
-class RateBox:
-    """The joint-rate limit ``|φ̇| ≤ limit`` (rad/s), a constraint object giving its bounds."""
-
-    limit: float
-
-    def bounds(self) -> Bounds:
-        return Bounds(-self.limit, self.limit)
-
-
-@dataclass(frozen=True, eq=False)
-class JointRangeBox:
-    """The joint range at the end of the step, ``lower ≤ φ + dt φ̇ ≤ upper`` (rad, ``(7,)``);
-    a joint already outside may only move back (its bounds keep zero rates)."""
-
-    lower: np.ndarray
-    upper: np.ndarray
-    dt: float
-
-    def bounds(self, joint_angles: np.ndarray) -> Bounds:
-        """The rate bounds ``(N, 7)`` at ``joint_angles`` ``(N, 7)``."""
-        return Bounds(np.minimum((self.lower - joint_angles) / self.dt, 0.0),
-                      np.maximum((self.upper - joint_angles) / self.dt, 0.0))
-
-
 @dataclass(frozen=True)
 class _Proposal:
     """The policy's proposal, split by finiteness."""
@@ -216,6 +177,7 @@ class SafetyFilter:
         self.joint_box = JointRangeBox(lower + config.joint_margin, upper - config.joint_margin, self.dt)
         self.barrier = CollisionBarrier(gamma=config.barrier_gamma, d_safe=config.d_safe, d_margin=config.d_margin,
                                         d_active=config.d_active, dt=self.dt)
+        self.safe_rates = SafeRates(self.rate_box, self.joint_box, self.barrier)
         # ℓ_j: length of the chain from joint j (2..8) to the tip: links j..8.
         self.chain_length = np.ascontiguousarray(np.cumsum(params.lengths[::-1])[::-1][1:])
         self._lower = np.ascontiguousarray(self.joint_box.lower, dtype=float)
@@ -260,7 +222,7 @@ class SafetyFilter:
         """NumPy reference of :meth:`filter_batch` (steps :meth:`_project`, :meth:`_verify`, :meth:`_back_off`)."""
         proposal = _Proposal.of(u_in)
         rate = self.rate_box.bounds()
-        box = rate.intersect(self.joint_box.bounds(phi))
+        box = self.safe_rates.bounds(phi)
         u_rate = rate.clip(proposal.rates)
         u_box = box.clip(u_rate)
         d_pairs, grads = pair_distance_gradients_reference(arm.joint_positions, arm.joint_axes)

@@ -9,7 +9,7 @@ import numpy as np
 
 from plant.barrier import CollisionBarrier
 from plant.batch import EnvConfig, ManipulatorBatch
-from plant.controllers import DLSConfig, dls_rates
+from plant.controllers import DLSConfig, LimitsConfig, dls_limits_rates, dls_rates
 from plant.params import N_JOINTS
 from training.config import TEACHERS, TrainConfig
 
@@ -21,6 +21,8 @@ class Teacher:
     ``"dls"``: damped-least-squares rates toward the target (:func:`plant.controllers.dls_rates`);
     ``"dls-barrier"``: those rates projected onto the rate box and the self-collision barrier
     (:meth:`plant.barrier.CollisionBarrier.project`, the runtime safety filter's barrier);
+    ``"dls-limits"``: the DLS that respects the joint range and the barrier
+    (:func:`plant.controllers.dls_limits_rates`, with this DLS and this barrier);
     ``"none"``: zeros.
     """
 
@@ -29,7 +31,12 @@ class Teacher:
     dls: DLSConfig
     """Gains, damping and rate limit of the teacher's DLS."""
     barrier: CollisionBarrier
-    """The barrier of ``"dls-barrier"``."""
+    """The barrier of ``"dls-barrier"`` and ``"dls-limits"``."""
+
+    @property
+    def limits(self) -> LimitsConfig:
+        """The settings of ``"dls-limits"``: its DLS and barrier, the rest at their defaults."""
+        return LimitsConfig(dls=self.dls, barrier=self.barrier)
 
     def __post_init__(self) -> None:
         if self.kind not in TEACHERS:
@@ -47,6 +54,9 @@ class Teacher:
         """The demonstrator's rates at the env's current states, ``(N, 7)`` rad/s."""
         if self.kind == "none":
             return np.zeros((env.num_envs, N_JOINTS))
+        if self.kind == "dls-limits":
+            return dls_limits_rates(env.kin, env.state.joint_angles, env.target_position, env.target_direction,
+                                    self.limits, env.params)
         if self.dls == env.config.observation_params.dls:
             qd = env.derived["dls_rates"]  # the observation's feature is this very DLS command
         else:

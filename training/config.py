@@ -15,7 +15,7 @@ from plant.batch import REWARDS, EnvConfig
 from plant.controllers import DLSConfig
 from plant.params import BARRIER_MARGIN, JOINT_RATE_LIMIT, SAFE_DISTANCE
 
-TEACHERS = ("dls-barrier", "dls", "none")
+TEACHERS = ("dls-barrier", "dls-limits", "dls", "none")
 """Demonstrators of the behaviour-cloning term (:class:`training.collector.Teacher`)."""
 WARMUP_POLICIES = ("teacher", "random")
 """Actions before ``learning_starts``."""
@@ -81,7 +81,9 @@ class TrainConfig:
     policy_delay: int = 2
     """TD3: actor and target updates every this many critic updates; 1 = DDPG."""
     teacher: str = field(default="dls-barrier", metadata={"choices": TEACHERS})
-    """Demonstrator for the behaviour-cloning term: ``"dls-barrier"``, ``"dls"`` or ``"none"``."""
+    """Demonstrator for the behaviour-cloning term: ``"dls-barrier"``, ``"dls-limits"`` (the DLS that
+    respects the joint range and the barrier, :func:`plant.controllers.dls_limits_rates`), ``"dls"``
+    or ``"none"``."""
     teacher_position_gain: float = DLSConfig.position_gain
     """Teacher: DLS tip velocity per metre of position error, 1/s (the observation's
     ``dls_rates`` is reused where the teacher's DLS equals the observation's)."""
@@ -90,13 +92,13 @@ class TrainConfig:
     teacher_damping: float = DLSConfig.damping
     """Teacher: DLS damping λ."""
     teacher_barrier_gamma: float = CollisionBarrier.gamma
-    """Teacher ``"dls-barrier"``: γ of the self-collision barrier ``ḋ ≥ -γ (d - d_safe - d_margin)``, 1/s."""
+    """Teacher ``"dls-barrier"`` / ``"dls-limits"``: γ of the self-collision barrier ``ḋ ≥ -γ (d - d_safe - d_margin)``, 1/s."""
     teacher_d_safe: float = SAFE_DISTANCE
-    """Teacher ``"dls-barrier"``: contact distance of two links, m."""
+    """Teacher ``"dls-barrier"`` / ``"dls-limits"``: contact distance of two links, m."""
     teacher_d_margin: float = BARRIER_MARGIN
-    """Teacher ``"dls-barrier"``: the barrier aims at ``d_safe + d_margin``, m."""
+    """Teacher ``"dls-barrier"`` / ``"dls-limits"``: the barrier aims at ``d_safe + d_margin``, m."""
     teacher_d_active: float = CollisionBarrier.d_active
-    """Teacher ``"dls-barrier"``: link pairs farther apart than this are not constrained, m."""
+    """Teacher ``"dls-barrier"`` / ``"dls-limits"``: link pairs farther apart than this are not constrained, m."""
     bc_weight_start: float = 2.5
     """β of the actor loss -Q/|Q| + β ‖π(s) - a_teacher(s)‖² / qdot_max² at the start."""
     bc_weight_end: float = 1.0

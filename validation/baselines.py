@@ -12,6 +12,12 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
   :func:`plant.controllers.dls_rates`, which the observation already carries as its
   ``dls_rates`` block (at the rate limit of the observation's
   :class:`plant.observation.ObservationParams`).
+* :class:`DlsLimits` (``dls-limits``): the DLS that respects the joint range and the
+  self-collision barrier (:func:`plant.controllers.dls_limits_rates`: joint weights and
+  null-space motion away from the limits and close link pairs, then the projection onto the
+  rate box ∩ joint range ∩ barrier) — the training teacher ``dls-limits``.
+* :class:`DlsBarrier` (``dls-barrier``): ``gjm-dls`` projected onto the rate box and the
+  barrier (:meth:`plant.barrier.CollisionBarrier.project`) — the earlier training teacher.
 * :class:`ApfGreedy` (``apf-greedy``): the APF planner of the paper's Figure 3: at every
   step every neighbouring joint-angle set (each joint -δ, 0, +δ with δ = q̇_max dt: 3^7 =
   2187 candidates) is scored by the potential U of Eq. (17) and the arm moves to the best
@@ -28,7 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plant.barrier import CollisionBarrier
 from plant.collision import min_link_distance, pair_distance_gradients
+from plant.controllers import LimitsConfig, dls_limits_rates
 from plant.dynamics import Kinematics, PlantState, kinematics
 from plant.kinematics import arm_pose_B, base_position_from_com, cross, quat_exp, quat_to_rotation, rotate_vector
 from plant.observation import unpack_observation
@@ -53,6 +61,41 @@ class GjmDls:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         return unpack_observation(obs).blocks["dls_rates"].copy()
+
+
+class DlsLimits:
+    """The joint-range-aware DLS (``dls-limits``, :func:`plant.controllers.dls_limits_rates`) on the
+    state and target that the observation carries."""
+
+    name = "dls-limits"
+
+    def __init__(self, config: LimitsConfig = LimitsConfig(), params: RobotParams = DEFAULT_PARAMS) -> None:
+        self.config = config
+        self.params = params
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        parts = unpack_observation(obs)
+        kin = kinematics(parts.state, self.params)
+        return dls_limits_rates(kin, parts.state.joint_angles, parts.target_position, parts.target_direction,
+                                self.config, self.params)
+
+
+class DlsBarrier:
+    """``gjm-dls`` projected onto the rate box ``|φ̇| ≤ qdot_max`` and the self-collision barrier
+    (``dls-barrier``, the earlier training teacher)."""
+
+    name = "dls-barrier"
+
+    def __init__(self, qdot_max: float = JOINT_RATE_LIMIT, barrier: CollisionBarrier = CollisionBarrier(),
+                 params: RobotParams = DEFAULT_PARAMS) -> None:
+        self.qdot_max = float(qdot_max)
+        self.barrier = barrier
+        self.params = params
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        parts = unpack_observation(obs)
+        arm = arm_pose_B(parts.state.joint_angles, self.params)
+        return self.barrier.project(parts.blocks["dls_rates"], arm, -self.qdot_max, self.qdot_max)
 
 
 def candidate_moves() -> np.ndarray:

@@ -22,12 +22,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from plant import model_format as mf
-from plant.controllers import DLSConfig
+from plant.barrier import CollisionBarrier
+from plant.controllers import DLSConfig, LimitsConfig
 from plant.dynamics import PlantState
 from plant.observation import ObservationParams
 from plant.params import CONTROL_DT, JOINT_RATE_LIMIT, N_JOINTS
 from runtime import Controller, ControlSession, Policy, PolicyLike, RuntimeConfig, TargetDomain, resolve_model
-from validation.baselines import ApfConfig, ApfGreedy, GjmDls
+from validation.baselines import ApfConfig, ApfGreedy, DlsBarrier, DlsLimits, GjmDls
 
 
 class RatePolicy(Protocol):
@@ -79,7 +80,7 @@ class LoopController(Protocol):
         ...
 
 
-CONTROLLERS = ("policy", "gjm-dls", "apf-greedy", "zero")
+CONTROLLERS = ("policy", "gjm-dls", "dls-limits", "dls-barrier", "apf-greedy", "zero")
 """Names accepted by ``--controller`` (``zero`` commands no motion: a controller the
 validation must reject, to show that it does)."""
 
@@ -99,6 +100,10 @@ def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = 
     reads its rates from the observation, whose DLS rate limit :class:`BaselinePolicy` sets."""
     if name == "gjm-dls":
         return GjmDls()
+    if name == "dls-limits":
+        return DlsLimits(LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt)))
+    if name == "dls-barrier":
+        return DlsBarrier(qdot_max, CollisionBarrier(dt=dt))
     if name == "apf-greedy":
         return ApfGreedy(ApfConfig(qdot_max=qdot_max, dt=dt, prediction=apf_prediction))
     if name == "zero":

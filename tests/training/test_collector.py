@@ -58,7 +58,7 @@ def test_dls_teacher_reuses_the_observation_feature_or_solves_its_own():
 
 def test_teacher_refuses_an_unknown_kind():
     t = Teacher.from_config(preset("fast"), EnvConfig())
-    with pytest.raises(ValueError, match=r"teacher: expected one of \['dls-barrier', 'dls', 'none'\], got 'oracle'"):
+    with pytest.raises(ValueError, match=r"teacher: expected one of \['dls-barrier', 'dls-limits', 'dls', 'none'\], got 'oracle'"):
         replace(t, kind="oracle")
 
 
@@ -79,3 +79,19 @@ def test_collector_resumes_exactly_from_its_state_dict():
         assert fa == fb
         for k in ta:
             np.testing.assert_array_equal(ta[k], tb[k])
+
+
+def test_dls_limits_teacher_is_the_joint_range_aware_dls_with_the_configured_barrier():
+    from plant.controllers import LimitsConfig, dls_limits_rates
+
+    env = _near_collision_env(100)
+    cfg = preset("fast", teacher="dls-limits", teacher_barrier_gamma=2.0)
+    t = Teacher.from_config(cfg, env.config)
+    got = t.act(env)
+    want = dls_limits_rates(env.kin, env.state.joint_angles, env.target_position, env.target_direction,
+                            LimitsConfig(dls=t.dls, barrier=t.barrier))
+    np.testing.assert_array_equal(got, want)
+    assert t.barrier.gamma == 2.0 and t.limits.barrier == t.barrier
+    assert np.abs(got).max() <= JOINT_RATE_LIMIT + 1e-12
+    assert np.abs(got - t.barrier.project(env.derived["dls_rates"], env.kin.arm, -JOINT_RATE_LIMIT,
+                                          JOINT_RATE_LIMIT)).max() > 1e-3

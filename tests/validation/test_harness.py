@@ -306,3 +306,25 @@ def test_bad_starts_raise() -> None:
         run_closed_loop(make_controller("zero"), NumpyPlant(), np.zeros((2, 6)))
     with pytest.raises(ValueError, match="controller"):
         make_controller("nope")
+
+
+@pytest.mark.parametrize("name", ["dls-limits", "dls-barrier"])
+def test_the_classical_teachers_reach_the_target_behind_the_runtime(name: str) -> None:
+    """``dls-limits`` (the joint-range-aware DLS) and ``dls-barrier`` (the earlier teacher) run as
+    ``--controller`` behind the same runtime as the policy, from the observation alone."""
+    res = run_closed_loop(make_controller(name), NumpyPlant(), np.concatenate((MC, TEST1)))
+    assert [r["outcome"] for r in res.records] == ["success", "success"]
+    assert all(r["min_link_distance_m"] > SAFE_DISTANCE for r in res.records)
+
+
+def test_dls_limits_baseline_is_the_plant_controller_on_the_observed_state() -> None:
+    from plant.controllers import LimitsConfig, dls_limits_rates
+    from validation.baselines import DlsLimits
+
+    starts = sample_starts(20, np.random.default_rng(9), EnvConfig(start_low=-np.pi, start_high=np.pi))
+    state = PlantState(np.tile([0.0, 0.0, 1.0], (20, 1)), np.tile([1.0, 0, 0, 0], (20, 1)), starts)
+    kin = kinematics(state)
+    tp, td = np.tile(TARGET[0], (20, 1)), np.tile(TARGET[1], (20, 1))
+    obs, _ = build_observation(state, kin, np.zeros((20, 7)), tp, td)
+    want = dls_limits_rates(kin, starts, tp, td, LimitsConfig())
+    np.testing.assert_allclose(DlsLimits()(obs), want, atol=1e-9)
