@@ -161,8 +161,9 @@ class TrainConfig:
     replay states alone (DAgger-like: the student's states, the teacher's labels)."""
     bc_q_filter: bool = False
     """Q-filtered demonstrations (Nair et al. 2018): the behaviour-cloning term counts only the
-    replayed states where the critic rates the teacher's action above the actor's,
-    ``Q_1(s, a_teacher) > Q_1(s, μ(s))``, so that the student may leave a worse teacher behind."""
+    replayed states where the critics rate the teacher's action above the actor's,
+    ``min_i Q_i(s, a_teacher) > min_i Q_i(s, μ(s))`` (the ensemble's minimum: the actor climbs
+    ``Q_1``, which therefore flatters it), so that the student may leave a worse teacher behind."""
     n_step: int = 1
     """Length of the critic's returns: ``Σ_{k<n} γ^k r_{t+k} + γ^n Q'(s_{t+n})``, cut at the end of
     an episode (1: the one-step target of DDPG/TD3)."""
@@ -293,6 +294,7 @@ FAST = TrainConfig()
 RESIDUAL = replace(
     FAST,
     preset="residual",
+    teacher="dls-limits",
     residual=True,
     residual_fade_distance=0.05,
     residual_fade_angle=math.radians(1.0),
@@ -300,7 +302,7 @@ RESIDUAL = replace(
     n_step=3,
     success_hold_steps=100,
 )
-"""``fast`` with the levers that let the student pass its teacher and converge: a residual actor on
+"""``fast`` with the joint-range-aware teacher and the levers that let the student pass it and converge: a residual actor on
 the observation's DLS command (fading quadratically inside the success zone), Q-filtered
 behaviour cloning, 3-step returns, and training episodes that succeed only after holding the
 target zone 100 steps (3 s). One command per seed: ``ffsm train --preset residual --seed N``."""

@@ -7,7 +7,7 @@ smoothed target action (TD3). TD3 switches: ``twin_critics`` (two critics in the
 instead of one), ``target_policy_noise``, ``policy_delay``.
 The actor loss is ``-Q_1(s, μ(s)) / mean|Q_1|  +  β ‖μ(s) - a_teacher(s)‖² / qdot_max²``
 (TD3+BC's normalisation); β = 0 is plain DDPG / TD3. With ``bc_q_filter`` the second term counts
-only the states where ``Q_1(s, a_teacher) > Q_1(s, μ(s))`` (Nair et al. 2018). With n-step
+only the states where ``min_i Q_i(s, a_teacher) > min_i Q_i(s, μ(s))`` (Nair et al. 2018). With n-step
 batches the label is ``R + γ^m (1 - done) min_i Q'_i(s_{t+m}, ã')`` (``Batch.discount`` = γ^m).
 """
 
@@ -124,17 +124,17 @@ class Learner:
 
         λ = 1 / mean|Q_1(s, μ(s))| is a constant of the step (no gradient flows through it);
         bc = mean over the batch of ``‖μ(s) - a_teacher‖² / qdot_max²``, with ``bc_q_filter`` (and
-        ``rl``) times the mask ``Q_1(s, a_teacher) > Q_1(s, μ(s))``. Returns (loss, bc, the mask's
+        ``rl``) times the mask ``min_i Q_i(s, a_teacher) > min_i Q_i(s, μ(s))``. Returns (loss, bc, the mask's
         mean or ``None``).
         """
         pi = self.actor(b.obs)
         err = ((pi - b.teacher_action) / self.action_limit).pow(2).sum(-1)
         fraction = None
         if rl and self.cfg.bc_q_filter:
-            with torch.no_grad():
+            with torch.no_grad():  # the ensemble's minimum: Q_1 alone is what the actor climbs, so it flatters μ
                 obs_n = self._norm(b.obs)
-                q_teacher = self.critics[0](obs_n, b.teacher_action / self.action_limit)
-                q_pi = self.critics[0](obs_n, pi.detach() / self.action_limit)
+                q_teacher = torch.stack(self._q_values(self.critics, obs_n, b.teacher_action)).min(0).values
+                q_pi = torch.stack(self._q_values(self.critics, obs_n, pi.detach())).min(0).values
                 mask = (q_teacher > q_pi).to(err.dtype)
             err = err * mask
             fraction = float(mask.mean())
