@@ -26,7 +26,7 @@ WARMUP_POLICIES = ("teacher", "random")
 
 FIELD_RANGES: dict[str, str] = {
     **dict.fromkeys(("seed", "eval_seed", "learning_starts", "bc_decay_steps", "pretrain_actor_updates",
-                     "pretrain_critic_updates", "success_hold_steps"), "non_negative"),
+                     "pretrain_critic_updates", "success_hold_steps", "bc_q_filter_after_steps"), "non_negative"),
     **dict.fromkeys(("qdot_max", "wall_time_s", "updates_per_step", "obs_clip",
                      "teacher_barrier_gamma", "teacher_d_safe", "teacher_d_active", "residual_scale"), "positive"),
     **dict.fromkeys(("gamma", "tau"), "probability"),
@@ -164,6 +164,9 @@ class TrainConfig:
     replayed states where the critics rate the teacher's action above the actor's,
     ``min_i Q_i(s, a_teacher) > min_i Q_i(s, μ(s))`` (the ensemble's minimum: the actor climbs
     ``Q_1``, which therefore flatters it), so that the student may leave a worse teacher behind."""
+    bc_q_filter_after_steps: int = 0
+    """With ``bc_q_filter``: the filter applies from this many env steps on; before, every replayed
+    state is imitated (the student first reaches its teacher, then may pass it)."""
     n_step: int = 1
     """Length of the critic's returns: ``Σ_{k<n} γ^k r_{t+k} + γ^n Q'(s_{t+n})``, cut at the end of
     an episode (1: the one-step target of DDPG/TD3)."""
@@ -299,13 +302,18 @@ RESIDUAL = replace(
     residual_fade_distance=0.05,
     residual_fade_angle=math.radians(1.0),
     bc_q_filter=True,
+    bc_q_filter_after_steps=300_000,
     n_step=3,
     success_hold_steps=100,
+    eval_every_steps=50_000,
 )
-"""``fast`` with the joint-range-aware teacher and the levers that let the student pass it and converge: a residual actor on
-the observation's DLS command (fading quadratically inside the success zone), Q-filtered
-behaviour cloning, 3-step returns, and training episodes that succeed only after holding the
-target zone 100 steps (3 s). One command per seed: ``ffsm train --preset residual --seed N``."""
+"""``fast`` with the joint-range-aware teacher and the levers that let the student pass it and
+converge: a residual actor on the observation's DLS command (fading quadratically inside the
+success zone), behaviour cloning Q-filtered from 300,000 env steps on (before, the critic is too
+young to judge: filtering from the start fell to 29 % held-out success with 35 % collisions at
+50,000 steps where unfiltered cloning was at 76 % / 20 %), 3-step returns, a held-out
+evaluation every 50,000 steps, and training episodes that succeed only after holding the target
+zone 100 steps (3 s). One command per seed: ``ffsm train --preset residual --seed N``."""
 
 PRESETS = {"paper": PAPER, "fast": FAST, "residual": RESIDUAL}
 

@@ -119,18 +119,19 @@ class Learner:
         self.critic_opt.step()
         return float(loss.detach()), float(qs[0].detach().mean())
 
-    def actor_update(self, b: Batch, bc_weight: float, rl: bool = True) -> tuple[float, float, float | None]:
+    def actor_update(self, b: Batch, bc_weight: float, rl: bool = True,
+                     q_filter: bool | None = None) -> tuple[float, float, float | None]:
         """One Adam step of the actor on ``-λ Q_1(s, μ(s)) + β·bc`` (``rl=False``: on ``β·bc`` alone).
 
         λ = 1 / mean|Q_1(s, μ(s))| is a constant of the step (no gradient flows through it);
         bc = mean over the batch of ``‖μ(s) - a_teacher‖² / qdot_max²``, with ``bc_q_filter`` (and
-        ``rl``) times the mask ``min_i Q_i(s, a_teacher) > min_i Q_i(s, μ(s))``. Returns (loss, bc, the mask's
-        mean or ``None``).
+        ``rl``) times the mask ``min_i Q_i(s, a_teacher) > min_i Q_i(s, μ(s))`` (``q_filter``, default
+        ``bc_q_filter``, switches it for this step). Returns (loss, bc, the mask's mean or ``None``).
         """
         pi = self.actor(b.obs)
         err = ((pi - b.teacher_action) / self.action_limit).pow(2).sum(-1)
         fraction = None
-        if rl and self.cfg.bc_q_filter:
+        if rl and (self.cfg.bc_q_filter if q_filter is None else q_filter):
             with torch.no_grad():  # the ensemble's minimum: Q_1 alone is what the actor climbs, so it flatters μ
                 obs_n = self._norm(b.obs)
                 q_teacher = torch.stack(self._q_values(self.critics, obs_n, b.teacher_action)).min(0).values
@@ -159,13 +160,14 @@ class Learner:
             for p, pt in zip(net.parameters(), tgt.parameters(), strict=True):
                 pt.mul_(1.0 - tau).add_(p, alpha=tau)
 
-    def update(self, b: Batch, bc_weight: float, generator: torch.Generator | None = None) -> UpdateStats:
+    def update(self, b: Batch, bc_weight: float, generator: torch.Generator | None = None,
+               q_filter: bool | None = None) -> UpdateStats:
         """One learner step: a critic update; every ``policy_delay`` steps an actor and target update."""
         critic_loss, q_mean = self.critic_update(b, generator)
         self.num_updates += 1
         if self.num_updates % self.cfg.policy_delay != 0:
             return UpdateStats(critic_loss, q_mean)
-        actor_loss, bc_loss, bc_fraction = self.actor_update(b, bc_weight)
+        actor_loss, bc_loss, bc_fraction = self.actor_update(b, bc_weight, q_filter=q_filter)
         self.soft_update()
         return UpdateStats(critic_loss, q_mean, actor_loss, bc_loss, bc_fraction)
 

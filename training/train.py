@@ -235,8 +235,9 @@ class Trainer:
         if self.pretrained:
             self.update_credit += c.updates_per_step * c.num_envs
             beta = self.bc_weight()
+            q_filter = c.bc_q_filter and self.env_steps >= c.bc_q_filter_after_steps
             while self.update_credit >= 1.0:
-                self.update_means.add(self.learner.update(self._sample(), beta, self.torch_gen))
+                self.update_means.add(self.learner.update(self._sample(), beta, self.torch_gen, q_filter))
                 self.update_credit -= 1.0
         return finished
 

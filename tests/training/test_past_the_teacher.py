@@ -211,7 +211,7 @@ def _tiny_residual(**kw) -> TrainConfig:
     base = dict(num_envs=4, hidden=32, buffer_size=4000, batch_size=16, learning_starts=200, total_steps=10**6,
                 pretrain_actor_updates=10, pretrain_critic_updates=10, eval_every_steps=10**9, eval_episodes=2,
                 eval_max_steps=20, checkpoint_every_steps=10**9, max_episode_steps=60, updates_per_step=0.5,
-                success_hold_steps=5)
+                success_hold_steps=5, bc_q_filter_after_steps=0)
     base.update(kw)
     return preset("residual", **base)
 
@@ -237,6 +237,18 @@ def test_residual_preset_trains_and_resumes_exactly(tmp_path):
     # Training episodes hold the target zone; the held-out evaluation keeps the paper's criterion.
     assert a.env_cfg.success_hold_steps == 5 and a.eval_env_cfg.success_hold_steps == 0
     assert 0.0 <= a.evaluate()["success_rate"] <= 1.0
+
+
+def test_q_filter_waits_for_its_start_step(tmp_path):
+    tr = Trainer(_tiny_residual(bc_q_filter_after_steps=500), tmp_path / "run")
+    while tr.env_steps < 400:
+        tr.iteration()
+    before = tr.update_means.pop()
+    while tr.env_steps < 600:
+        tr.iteration()
+    after = tr.update_means.pop()
+    assert before["bc_fraction"] is None and before["bc_loss"] is not None
+    assert after["bc_fraction"] is not None and 0.0 <= after["bc_fraction"] <= 1.0
 
 
 def test_settle_tells_a_converging_controller_from_one_that_stops_at_the_threshold():
