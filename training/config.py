@@ -301,19 +301,19 @@ RESIDUAL = replace(
     residual=True,
     residual_fade_distance=0.05,
     residual_fade_angle=math.radians(1.0),
-    bc_q_filter=True,
-    bc_q_filter_after_steps=300_000,
     n_step=3,
     success_hold_steps=100,
     eval_every_steps=50_000,
 )
-"""``fast`` with the joint-range-aware teacher and the levers that let the student pass it and
-converge: a residual actor on the observation's DLS command (fading quadratically inside the
-success zone), behaviour cloning Q-filtered from 300,000 env steps on (before, the critic is too
-young to judge: filtering from the start fell to 29 % held-out success with 35 % collisions at
-50,000 steps where unfiltered cloning was at 76 % / 20 %), 3-step returns, a held-out
+"""``fast`` with the joint-range-aware teacher ``dls-limits`` and the levers that make the student
+converge: a residual actor on the observation's DLS command (the correction fades quadratically
+inside the success zone, so the target stays the DLS's fixed point), 3-step returns, a held-out
 evaluation every 50,000 steps, and training episodes that succeed only after holding the target
-zone 100 steps (3 s). One command per seed: ``ffsm train --preset residual --seed N``."""
+zone 100 steps (3 s). The Q-filter (``bc_q_filter``) is off: measured with this recipe, filtering
+from the start fell to 29 % held-out success / 35 % collisions at 50,000 steps where unfiltered
+cloning was at 76 % / 20 %, and switching it on at 300,000 steps took a 91 % / 4 % actor to
+61–69 % / 17–22 % within 200,000 steps (models/policy.md). One command per seed:
+``ffsm train --preset residual --seed N --out runs/residual-sN``."""
 
 PRESETS = {"paper": PAPER, "fast": FAST, "residual": RESIDUAL}
 

@@ -201,9 +201,10 @@ def test_set_of_nan_is_refused_on_the_command_line():
     args = sub.choices["train"].parse_args(["--out", "run", "--set", "gamma=NaN"])
     with pytest.raises(ValueError, match="gamma: expected a finite number"):
         preset("fast", **config_overrides(args))
-    args = sub.choices["train"].parse_args(["--out", "run", "--preset", "residual", "--n-step", "5", "--no-residual"])
+    args = sub.choices["train"].parse_args(["--out", "run", "--preset", "residual", "--n-step", "5", "--no-residual",
+                                            "--bc-q-filter", "--bc-q-filter-after-steps", "0"])
     cfg = preset("residual", **config_overrides(args))
-    assert cfg.n_step == 5 and not cfg.residual and cfg.bc_q_filter
+    assert cfg.n_step == 5 and not cfg.residual and cfg.bc_q_filter and cfg.bc_q_filter_after_steps == 0
     assert TrainConfig.from_dict({"preset": "fast"}) == preset("fast")  # older configs: the new fields' defaults
 
 
@@ -211,7 +212,7 @@ def _tiny_residual(**kw) -> TrainConfig:
     base = dict(num_envs=4, hidden=32, buffer_size=4000, batch_size=16, learning_starts=200, total_steps=10**6,
                 pretrain_actor_updates=10, pretrain_critic_updates=10, eval_every_steps=10**9, eval_episodes=2,
                 eval_max_steps=20, checkpoint_every_steps=10**9, max_episode_steps=60, updates_per_step=0.5,
-                success_hold_steps=5, bc_q_filter_after_steps=0)
+                success_hold_steps=5, bc_q_filter=True, bc_q_filter_after_steps=0)
     base.update(kw)
     return preset("residual", **base)
 
