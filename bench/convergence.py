@@ -10,7 +10,8 @@ Usage: ``python -m bench.convergence [--model FILE] [--controllers policy gjm-dl
   target or stops at the threshold (``training.evaluate.settle``);
 * **bias** (behind the runtime: estimator + safety filter, the validation harness's loop): the
   success rate with a constant +1° error on the measured angle of joint 2, and on joint 5 (the
-  plant and the judge use the true angles; the controller converges onto what it measures).
+  plant and the judge use the true angles; the controller converges onto what it measures),
+  beside the success rate on the same starts without the bias.
 
 Slow (minutes per controller), so it is a script and not a test.
 """
@@ -47,7 +48,7 @@ class JointBias:
     """A constant error on the measured angle of some joints (the fields
     :func:`validation.noise.draw_joint_errors` reads; ``NoiseConfig.bias_deg`` biases every joint alike)."""
 
-    bias_deg: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))
+    bias_deg: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS).view(_PerJoint))
     uniform_deg: float = 0.0
     gaussian_deg: float = 0.0
     outlier_prob: float = 0.0
@@ -79,11 +80,13 @@ def measure(name: str, model: str | None, episodes: int, seed: int, bias_deg: fl
     out: dict = {"controller": name, "episodes": episodes, "seed": seed,
                  "settle_60s_raw": settle(fn, starts, env_cfg).summary()}  # type: ignore[arg-type]
     loop = LoopConfig(trace_runs=0)
-    for joint in (2, 5):
+    for joint in (None, 2, 5):
         ctrl = make_controller(name, model, RuntimeConfig(), "linear", loop.dt)
-        res = run_closed_loop(ctrl, NumpyPlant(loop.dt), starts, joint_bias(joint, bias_deg), seed, loop)  # type: ignore[arg-type]
+        noise = JointBias() if joint is None else joint_bias(joint, bias_deg)
+        res = run_closed_loop(ctrl, NumpyPlant(loop.dt), starts, noise, seed, loop)  # type: ignore[arg-type]
         ok = [r["success"] for r in res.records]
-        out[f"bias_{bias_deg:+g}deg_joint{joint}_runtime_success"] = float(np.mean(ok))
+        key = "no_bias_runtime_success" if joint is None else f"bias_{bias_deg:+g}deg_joint{joint}_runtime_success"
+        out[key] = float(np.mean(ok))
     return out
 
 
