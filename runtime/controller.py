@@ -9,6 +9,7 @@ results without the batch axis).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass
 from typing import Any
@@ -305,4 +306,65 @@ class ControlSession:
         self.steps += 1
 
 
-__all__ = ["Controller", "ControlSession", "ControlResult", "OBS_DIM"]
+def _rows_of(obj: Any, part: slice) -> Any:
+    """The runs ``part`` of a frozen dataclass of ``(N, ...)`` arrays (views, no copy)."""
+    return type(obj)(*(getattr(obj, f.name)[part] for f in dataclasses.fields(obj)))
+
+
+def _stacked(obj: Any, parts: list[Any]) -> Any:
+    """One frozen dataclass of ``type(obj)`` with the runs of ``parts`` concatenated in order."""
+    return type(obj)(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(obj)))
+
+
+def step_sessions(sessions: list[ControlSession], joint_angles: ArrayLike | None = None,
+                  joint_mask: ArrayLike | None = None, base_quaternion_wxyz: ArrayLike | None = None,
+                  base_position: ArrayLike | None = None, base_linear_velocity: ArrayLike | None = None,
+                  base_angular_velocity: ArrayLike | None = None) -> ControlResult:
+    """One :meth:`ControlSession.step` of several distinct sessions of one controller in one batched
+    call (the service's micro-batch of concurrent session steps): the runs of every session stacked in
+    order, the arguments as :meth:`ControlSession.step` takes them for all those runs, the result
+    batched over them. Each session ends exactly as if it had been stepped alone (same estimate, same
+    command, one more step), at the cost of one batched step plus a stack and a split of its state."""
+    if not sessions:
+        raise ValueError("sessions: expected at least one session")
+    first = sessions[0]
+    if any(s.controller is not first.controller for s in sessions) or len({id(s) for s in sessions}) != len(sessions):
+        raise ValueError("sessions: expected distinct sessions of one controller")
+    if len(sessions) == 1:  # no stacking; batched result all the same
+        single, first.single = first.single, False
+        try:
+            return first.step(joint_angles, joint_mask, base_quaternion_wxyz, base_position, base_linear_velocity,
+                              base_angular_velocity)
+        finally:
+            first.single = single
+    merged = _merge(sessions)
+    result = merged.step(joint_angles, joint_mask, base_quaternion_wxyz, base_position, base_linear_velocity,
+                         base_angular_velocity)
+    start = 0
+    for s in sessions:  # each session takes its runs back (views of the merged state: nothing writes in place)
+        part = slice(start, start + s.num_runs)
+        s.estimator._run = _rows_of(merged.estimator._run, part)
+        s.last_command = merged.last_command[part]
+        s.run_steps = merged.run_steps[part].copy()
+        s.steps += 1
+        start = part.stop
+    return result
+
+
+def _merge(sessions: list[ControlSession]) -> ControlSession:
+    """A batched session holding the runs of ``sessions`` (their estimator state, targets, commands)."""
+    first = sessions[0]
+    merged = copy.copy(first)
+    merged.single = False
+    merged.num_runs = sum(s.num_runs for s in sessions)
+    merged.target_position = np.concatenate([s.target_position for s in sessions])
+    merged.target_direction = np.concatenate([s.target_direction for s in sessions])
+    merged.last_command = np.concatenate([s.last_command for s in sessions])
+    merged.run_steps = np.concatenate([s.run_steps for s in sessions])
+    merged.estimator = copy.copy(first.estimator)
+    merged.estimator.num_runs = merged.num_runs
+    merged.estimator._run = _stacked(first.estimator._run, [s.estimator._run for s in sessions])
+    return merged
+
+
+__all__ = ["Controller", "ControlSession", "ControlResult", "OBS_DIM", "step_sessions"]

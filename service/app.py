@@ -26,7 +26,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from plant import kernels
 from runtime import Controller, Policy, PolicyLike, PolicyLoadError, RuntimeConfig, TargetOutsideDomain
-from service.batching import ActBatcher
+from service.batching import ActBatcher, LoadGuard, SessionBatcher
 from service.deps import ServiceState, Serving, require_token
 from service.metrics import Metrics, MetricsMiddleware
 from service.responses import error
@@ -84,8 +84,11 @@ def _lifespan(state: ServiceState, policy: PolicyLike | None,
         def expired(n: int) -> None:
             metrics.sessions_expired += n
 
-        state.serving = Serving(controller, ActBatcher(controller, settings.act_max_batch),
-                                SessionStore(settings.max_sessions, settings.session_idle_s, on_expire=expired))
+        guard = LoadGuard(settings.overload_busy, retry_after_s=settings.overload_retry_after_s)
+        state.serving = Serving(controller, ActBatcher(controller, settings.act_max_batch, guard),
+                                SessionStore(settings.max_sessions, settings.session_idle_s, on_expire=expired,
+                                             max_per_owner=settings.max_sessions_per_client),
+                                SessionBatcher(settings.session_max_batch, guard))
         metrics.model = {"id": str(pol.model_id), "version": str(pol.version)}
         state.ready_reason = ""
         log.info("ffsm service: serving %s, version %s", model.describe() if model else f"model {pol.model_id}",

@@ -17,7 +17,7 @@ from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from runtime import Controller
-from service.batching import ActBatcher
+from service.batching import ActBatcher, SessionBatcher
 from service.metrics import Metrics
 from service.sessions import SessionStore
 from service.settings import ServiceSettings
@@ -30,6 +30,8 @@ class Serving:
     controller: Controller
     batcher: ActBatcher
     sessions: SessionStore
+    steps: SessionBatcher
+    """Batches the concurrent steps of sessions (sharing the batcher's load guard)."""
 
 
 @dataclass

@@ -30,6 +30,8 @@ class Metrics:
         self.sessions_created = 0
         self.sessions_expired = 0
         self.active_sessions = 0
+        self.sessions_refused = 0
+        self.shed = 0
         self.model: dict[str, str] = {}
 
     def observe_request(self, route: str, method: str, status: int, seconds: float) -> None:
@@ -75,7 +77,11 @@ class Metrics:
                 "# HELP ffsm_sessions_created_total Sessions created.", "# TYPE ffsm_sessions_created_total counter",
                 f"ffsm_sessions_created_total {self.sessions_created}",
                 "# HELP ffsm_sessions_expired_total Sessions expired after the idle time.",
-                "# TYPE ffsm_sessions_expired_total counter", f"ffsm_sessions_expired_total {self.sessions_expired}"]
+                "# TYPE ffsm_sessions_expired_total counter", f"ffsm_sessions_expired_total {self.sessions_expired}",
+                "# HELP ffsm_sessions_refused_total Session creations refused (429, a limit reached).",
+                "# TYPE ffsm_sessions_refused_total counter", f"ffsm_sessions_refused_total {self.sessions_refused}",
+                "# HELP ffsm_shed_total Commands and session steps refused while overloaded (503).",
+                "# TYPE ffsm_shed_total counter", f"ffsm_shed_total {self.shed}"]
         if self.model:
             out += ["# HELP ffsm_model_info The policy served.", "# TYPE ffsm_model_info gauge",
                     f"ffsm_model_info{_labels(**self.model)} 1"]

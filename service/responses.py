@@ -8,6 +8,7 @@ from typing import Any
 from fastapi.responses import JSONResponse, Response
 
 from service import schemas
+from service.batching import Overloaded
 from service.metrics import Metrics
 
 ERRORS: dict[int | str, dict[str, Any]] = {
@@ -19,10 +20,23 @@ ERRORS: dict[int | str, dict[str, Any]] = {
 
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": schemas.ErrorBody, "description": "Unknown or expired session."}}
 
+RETRY_AFTER = {"Retry-After": {"description": "Seconds after which a retry may succeed.", "schema": {"type": "integer"}}}
+OVERLOADED: dict[int | str, dict[str, Any]] = {503: {
+    "model": schemas.ErrorBody, "headers": RETRY_AFTER,
+    "description": "Overloaded (the server is behind, the request is shed) or the model is not loaded."}}
+"""What a batched operation (a command, a session step) declares besides :data:`ERRORS`."""
 
-def error(status_code: int, loc: list[str | int], msg: str, kind: str) -> JSONResponse:
+
+def error(status_code: int, loc: list[str | int], msg: str, kind: str,
+          headers: dict[str, str] | None = None) -> JSONResponse:
     """``{"detail": [{"loc", "msg", "type"}]}``, the shape of FastAPI's validation errors."""
-    return JSONResponse({"detail": [{"loc": loc, "msg": msg, "type": kind}]}, status_code=status_code)
+    return JSONResponse({"detail": [{"loc": loc, "msg": msg, "type": kind}]}, status_code=status_code, headers=headers)
+
+
+def overloaded(metrics: Metrics, exc: Overloaded) -> JSONResponse:
+    """503 with ``Retry-After`` for a shed request, counted in the metrics."""
+    metrics.shed += 1
+    return error(503, ["server"], str(exc), "overloaded", {"Retry-After": str(exc.retry_after_s)})
 
 
 def command(metrics: Metrics, row: dict[str, Any], extra: dict[str, Any] | None = None) -> Response:

@@ -1,7 +1,8 @@
-"""Bounded store of stateful control sessions with idle expiry."""
+"""Bounded store of stateful control sessions with idle expiry, bounded in total and per owner."""
 
 from __future__ import annotations
 
+import math
 import secrets
 import time
 from collections import OrderedDict
@@ -12,7 +13,12 @@ from runtime import ControlSession
 
 
 class SessionLimitReached(RuntimeError):
-    """The store holds ``max_sessions`` live sessions."""
+    """The store holds ``max_sessions`` live sessions, or the owner its ``max_per_owner``; a slot
+    frees by expiry in ``retry_after_s`` seconds at the latest (sooner if one is deleted)."""
+
+    def __init__(self, message: str, retry_after_s: int = 1) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
 
 
 @dataclass(frozen=True)
@@ -39,6 +45,8 @@ class SessionEntry:
     """The velocities given with the initial state: they serve the first step (the initial instant)."""
     last_used: float = 0.0
     """Clock time of the last use (the store sets it)."""
+    owner: str = ""
+    """Who created it (the service: a digest of the bearer token, or the client's address without one)."""
 
     def step_velocities(self, measured: BaseVelocities) -> BaseVelocities:
         """The base velocities of the next step: the measured ones; at the first step, the initial
@@ -47,18 +55,38 @@ class SessionEntry:
 
 
 class SessionStore:
-    """At most ``max_sessions`` sessions; one unused for ``idle_s`` seconds is gone (``get`` → None).
+    """At most ``max_sessions`` sessions, and at most ``max_per_owner`` of one owner (``None``: no
+    bound of its own); one unused for ``idle_s`` seconds is gone (``get`` → None).
 
     Ordered by last use, so expiry is a scan from the front that stops at the first live one.
     """
 
     def __init__(self, max_sessions: int, idle_s: float, clock: Callable[[], float] = time.monotonic,
-                 on_expire: Callable[[int], None] | None = None) -> None:
+                 on_expire: Callable[[int], None] | None = None, max_per_owner: int | None = None) -> None:
         self.max_sessions = max_sessions
+        self.max_per_owner = max_per_owner
         self.idle_s = idle_s
         self.clock = clock
         self.on_expire = on_expire
         self._items: OrderedDict[str, SessionEntry] = OrderedDict()
+        self._owned: dict[str, int] = {}
+
+    def owned(self, owner: str) -> int:
+        """Live sessions of ``owner``."""
+        return self._owned.get(owner, 0)
+
+    def _forget(self, entry: SessionEntry) -> None:
+        left = self._owned[entry.owner] - 1
+        if left:
+            self._owned[entry.owner] = left
+        else:
+            del self._owned[entry.owner]
+
+    def _retry_after(self, owner: str | None) -> int:
+        """Whole seconds until the least recently used session (of ``owner``; ``None``: of all) expires."""
+        oldest = next((e for e in self._items.values() if owner is None or e.owner == owner), None)
+        wait = self.idle_s if oldest is None else oldest.last_used + self.idle_s - self.clock()
+        return max(1, math.ceil(wait))
 
     def __len__(self) -> int:
         return len(self._items)
@@ -70,20 +98,27 @@ class SessionStore:
             if now - entry.last_used <= self.idle_s:
                 break
             del self._items[key]
+            self._forget(entry)
             n += 1
         if n and self.on_expire:
             self.on_expire(n)
         return n
 
     def create(self, entry: SessionEntry) -> str:
-        """Hold ``entry`` under a new random id; :class:`SessionLimitReached` when full."""
+        """Hold ``entry`` under a new random id; :class:`SessionLimitReached` when the store or the
+        entry's owner is full."""
         self.purge()
+        if self.max_per_owner is not None and self.owned(entry.owner) >= self.max_per_owner:
+            raise SessionLimitReached(f"this client holds its maximum of {self.max_per_owner} sessions; "
+                                      "delete one or wait for its idle ones to expire",
+                                      self._retry_after(entry.owner))
         if len(self._items) >= self.max_sessions:
             raise SessionLimitReached(f"the server holds its maximum of {self.max_sessions} sessions; "
-                                      "delete one or wait for idle ones to expire")
+                                      "delete one or wait for idle ones to expire", self._retry_after(None))
         sid = secrets.token_urlsafe(16)
         entry.last_used = self.clock()
         self._items[sid] = entry
+        self._owned[entry.owner] = self.owned(entry.owner) + 1
         return sid
 
     def get(self, sid: str) -> SessionEntry | None:
@@ -96,4 +131,8 @@ class SessionStore:
 
     def delete(self, sid: str) -> bool:
         self.purge()
-        return self._items.pop(sid, None) is not None
+        entry = self._items.pop(sid, None)
+        if entry is None:
+            return False
+        self._forget(entry)
+        return True

@@ -40,6 +40,15 @@ class ServiceSettings(BaseSettings):
     """Concurrent ``/v1/act`` requests stacked into one batched controller call (1: no batching)."""
     intra_op_threads: int = Field(default=1, ge=1, le=64)
     """onnxruntime threads per inference (1 is fastest for batch 1)."""
+    session_max_batch: int = Field(default=64, ge=1, le=4096)
+    """Concurrent session steps stacked into one batched controller call (1: no batching)."""
+    max_sessions_per_client: int = Field(default=256, ge=1)
+    """Most sessions one client (one bearer token from one address) holds at once; one more is 429."""
+    overload_busy: float = Field(default=0.9, gt=0, le=1)
+    """Shed load (503 + ``Retry-After``) while the event loop ran behind its schedule more than this share
+    of the last second (:class:`service.batching.LoadGuard`)."""
+    overload_retry_after_s: int = Field(default=1, ge=1, le=3600)
+    """``Retry-After`` of a shed request, s."""
 
     @field_validator("model_path", mode="before")
     @classmethod

@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import hashlib
 from typing import Any
 
 import numpy as np
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 
 from runtime import Estimate
 from service import schemas
-from service.deps import ControllerDep, MetricsDep, SessionsDep
-from service.responses import ERRORS, NOT_FOUND, command, error
-from service.sessions import BaseVelocities, SessionEntry
+from service.batching import Overloaded
+from service.body import openapi_body, parse
+from service.deps import MetricsDep, ServiceState, SessionsDep, get_serving
+from service.responses import ERRORS, NOT_FOUND, OVERLOADED, RETRY_AFTER, command, error, overloaded
+from service.sessions import BaseVelocities, SessionEntry, SessionLimitReached
 
 router = APIRouter(tags=["sessions"])
 
@@ -20,35 +23,59 @@ LINKS = {"step": {"operationId": "step_session", "parameters": {"session_id": "$
          "delete": {"operationId": "delete_session", "parameters": {"session_id": "$response.body#/id"}}}
 """OpenAPI links: a created session's id feeds step and delete (schemathesis follows them)."""
 CREATED: dict[int | str, dict[str, Any]] = {
-    429: {"model": schemas.ErrorBody, "description": "Session limit reached."},
+    429: {"model": schemas.ErrorBody, "headers": RETRY_AFTER,
+          "description": "Session limit reached (of the server, or of this client)."},
     201: {"description": "Session created.", "links": LINKS}}
 
+
+def owner(request: Request, state: ServiceState) -> str:
+    """Whose session slots a request uses: its client address, and with a token set, the token it
+    presented (a digest; any other request has been refused 401 before this)."""
+    token = "" if state.settings.token is None else \
+        hashlib.sha256(request.headers.get("authorization", "").encode()).hexdigest()[:16]
+    return f"{token}@{request.client.host if request.client else ''}"
+
+
 @router.post("/v1/sessions", response_model=schemas.SessionCreated, status_code=201, operation_id="create_session",
-             responses=ERRORS | CREATED)
-async def create_session(body: schemas.SessionCreate, controller: ControllerDep, sessions: SessionsDep,
-                         metrics: MetricsDep) -> Response:
-    session = controller.session(body.plant_state(), body.target_position, body.target_direction, body.joint_rates)
-    sid = sessions.create(SessionEntry(session, BaseVelocities(body.base_linear_velocity, body.base_angular_velocity)))
+             responses=ERRORS | CREATED, openapi_extra=openapi_body(schemas.SessionCreate))
+async def create_session(request: Request) -> Response:
+    state: ServiceState = request.app.state.ffsm
+    serving = await get_serving(state)
+    body = await parse(request, schemas.SessionCreate)
+    sessions, metrics = serving.sessions, state.metrics
+    session = serving.controller.session(body.plant_state(), body.target_position, body.target_direction,
+                                         body.joint_rates)
+    entry = SessionEntry(session, BaseVelocities(body.base_linear_velocity, body.base_angular_velocity),
+                         owner=owner(request, state))
+    try:
+        sid = sessions.create(entry)
+    except SessionLimitReached as exc:
+        metrics.sessions_refused += 1
+        return error(429, ["body"], str(exc), "session_limit", {"Retry-After": str(exc.retry_after_s)})
     metrics.sessions_created += 1
     metrics.active_sessions = len(sessions)
     return JSONResponse({"id": sid, "idle_timeout_s": sessions.idle_s}, status_code=201)
 
 
 @router.post("/v1/sessions/{session_id}/step", response_model=schemas.StepResponse, operation_id="step_session",
-             responses=ERRORS | NOT_FOUND)
-async def step_session(session_id: str, body: schemas.StepRequest, sessions: SessionsDep,
-                       metrics: MetricsDep) -> Response:
-    entry = sessions.get(session_id)
+             responses=ERRORS | NOT_FOUND | OVERLOADED, openapi_extra=openapi_body(schemas.StepRequest))
+async def step_session(session_id: str, request: Request) -> Response:
+    # Batched with the concurrent steps of other sessions (service.batching.SessionBatcher).
+    state: ServiceState = request.app.state.ffsm
+    serving = await get_serving(state)
+    body = await parse(request, schemas.StepRequest)
+    entry = serving.sessions.get(session_id)
     if entry is None:
         return _not_found()
-    velocities = entry.step_velocities(BaseVelocities(body.base_linear_velocity, body.base_angular_velocity))
-    result = entry.session.step(joint_angles=body.joint_angles, base_quaternion_wxyz=body.base_quaternion_wxyz,
-                                base_position=body.base_position, base_linear_velocity=velocities.linear,
-                                base_angular_velocity=velocities.angular)
-    if result.estimate is None:
+    try:
+        out = await serving.steps.step(entry, body)
+    except Overloaded as exc:
+        return overloaded(state.metrics, exc)
+    estimate = out.result.estimate
+    if estimate is None:
         raise RuntimeError("a session step returned no estimate")
-    return command(metrics, result.row(), {"session_id": session_id, "step": int(entry.session.steps),
-                                           "estimate": _estimate_row(result.estimate)})
+    return command(state.metrics, out.result.row(out.row), {"session_id": session_id, "step": out.steps,
+                                                            "estimate": _estimate_row(estimate, out.row)})
 
 
 @router.delete("/v1/sessions/{session_id}", status_code=204, operation_id="delete_session",
@@ -64,13 +91,13 @@ def _not_found() -> Response:
     return error(404, ["path", "session_id"], "unknown or expired session", "not_found")
 
 
-def _estimate_row(est: Estimate) -> dict[str, Any]:
-    """Run 0 of the estimate as JSON (a session of the API holds one run)."""
-    def first(x: np.ndarray) -> list[Any]:
-        return list(np.atleast_2d(x)[0].tolist())
+def _estimate_row(est: Estimate, i: int = 0) -> dict[str, Any]:
+    """Run ``i`` of the estimate as JSON (a session of the API holds one run; a batched step, one per session)."""
+    def row(x: np.ndarray) -> list[Any]:
+        return list(np.atleast_2d(x)[i].tolist())
 
-    return {"joint_angles": first(est.state.joint_angles), "joint_std": first(est.joint_std),
-            "base_position": first(est.state.base_position),
-            "base_quaternion_wxyz": first(est.state.base_quaternion_wxyz),
-            "rejected_joints": np.flatnonzero(first(est.rejected)).tolist(),
-            "missing_joints": np.flatnonzero(first(est.missing)).tolist()}
+    return {"joint_angles": row(est.state.joint_angles), "joint_std": row(est.joint_std),
+            "base_position": row(est.state.base_position),
+            "base_quaternion_wxyz": row(est.state.base_quaternion_wxyz),
+            "rejected_joints": np.flatnonzero(row(est.rejected)).tolist(),
+            "missing_joints": np.flatnonzero(row(est.missing)).tolist()}

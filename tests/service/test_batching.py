@@ -68,3 +68,58 @@ def test_batching_can_be_switched_off(model_path) -> None:
 
     assert all(r.status_code == 200 for r in asyncio.run(run()))
     assert app.state.ffsm.serving.batcher.batches == len(bodies)
+
+
+def test_concurrent_session_steps_are_batched_and_equal_steps_alone(model_path) -> None:
+    """Many sessions stepped concurrently share controller calls; each answer (command, estimate, step
+    number) equals the same session stepped alone; two steps of one session in one turn keep their order."""
+    app = create_app(ServiceSettings(model_path=model_path))
+    starts = [b for b in _bodies(24, seed=1) if "target_position" not in b]
+    rng = np.random.default_rng(2)
+    measurements = [[{"joint_angles": (np.array(b["joint_angles"]) + rng.uniform(-0.05, 0.05, 7)).tolist()}
+                     if (i + k) % 3 else {} for i, b in enumerate(starts)] for k in range(3)]
+
+    async def run() -> tuple[list[str], list[list[httpx.Response]], list[httpx.Response]]:
+        async with app.router.lifespan_context(app):
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://t") as client:
+                ids = [(await client.post("/v1/sessions", json=b)).json()["id"] for b in starts]
+                rounds = []
+                for ms in measurements:
+                    rounds.append(await asyncio.gather(*[client.post(f"/v1/sessions/{sid}/step", json=m)
+                                                         for sid, m in zip(ids, ms, strict=True)]))
+                twice = await asyncio.gather(*[client.post(f"/v1/sessions/{ids[0]}/step", json={}) for _ in range(2)])
+                return ids, rounds, twice
+
+    ids, rounds, twice = asyncio.run(run())
+    steps = app.state.ffsm.serving.steps
+    assert steps.batches < steps.batched_steps  # sessions shared a controller call
+    ctl = Controller(Policy(model_path))
+    for i, body in enumerate(starts):
+        alone = ctl.session(PlantState(np.array(body["base_position"]), np.array(body["base_quaternion_wxyz"]),
+                                       np.array(body["joint_angles"])), initial_rates=body["joint_rates"])
+        for k, responses in enumerate(rounds):
+            r = responses[i]
+            assert r.status_code == 200, r.text
+            out = r.json()
+            assert out["session_id"] == ids[i] and out["step"] == k + 1
+            single = alone.step(joint_angles=measurements[k][i].get("joint_angles"),
+                                base_angular_velocity=body.get("base_angular_velocity") if k == 0 else None)
+            np.testing.assert_allclose(out["joint_rates"], single.joint_rates, rtol=0, atol=1e-6)
+            assert single.estimate is not None
+            np.testing.assert_allclose(out["estimate"]["joint_angles"], single.estimate.state.joint_angles, atol=1e-12)
+    assert sorted(r.json()["step"] for r in twice) == [4, 5]
+
+
+def test_session_batching_can_be_switched_off(model_path) -> None:
+    app = create_app(ServiceSettings(model_path=model_path, session_max_batch=1))
+
+    async def run() -> list[httpx.Response]:
+        async with app.router.lifespan_context(app):
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://t") as client:
+                ids = [(await client.post("/v1/sessions", json=b)).json()["id"] for b in _bodies(6)
+                       if "target_position" not in b]
+                return await asyncio.gather(*[client.post(f"/v1/sessions/{sid}/step", json={}) for sid in ids])
+
+    responses = asyncio.run(run())
+    assert all(r.status_code == 200 for r in responses)
+    assert app.state.ffsm.serving.steps.batches == len(responses)
