@@ -1,5 +1,6 @@
-"""Requests/s and latency of ``POST /v1/act`` on loopback at 1 and 32 connections, next to the
-framework's floor (a constant ``GET`` of a bare FastAPI app) measured the same way.
+"""Requests/s and latency of ``POST /v1/act`` and of a session step on loopback at 1 and 32
+connections, next to the framework's floor (a constant ``GET`` of a bare FastAPI app) measured the
+same way, in rounds (medians; the machine's load average is printed before and after).
 
 Servers run as separate uvicorn processes (uvloop + httptools when installed, as ``ffsm serve``);
 the load comes from one asyncio process with raw keep-alive HTTP/1.1 connections. Also: the time from
@@ -27,7 +28,12 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "models" / "policy.onnx"
 STEP_BODY = json.dumps({"joint_angles": [0.31, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0],
                         "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}).encode()
-SESSION_COUNTS = (16, 32, 64, 128, 256)
+SESSION_COUNTS = (16, 32, 64, 96, 128, 192, 256, 384, 512)
+SESSION_LIMITS = {"FFSM_MAX_SESSIONS": "4096", "FFSM_MAX_SESSIONS_PER_CLIENT": "4096"}
+"""Every bench session comes from one loopback address: the per-client bound would cap the sweep."""
+NO_SHEDDING = {"FFSM_OVERLOAD_BUSY": "1"}
+"""The throughput points load the server closed-loop to saturation, which it would rightly shed (the
+sessions sweep keeps the default and counts the 503s)."""
 BODY = json.dumps({"joint_angles": [0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0], "base_position": [0.0, 0.0, 1.0],
                    "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}).encode()
 FLOOR_APP = """
@@ -71,40 +77,50 @@ async def _load(port: int, request: bytes, connections: int, seconds: float) -> 
             "p99_ms": round(float(np.percentile(arr, 99)), 3), "requests": len(arr)}
 
 
-async def _session_client(port: int, stop_at: float, period: float, lat: list[float]) -> None:
-    """One session: create it, then step it every ``period`` s (absolute schedule) until ``stop_at``."""
+async def _session_client(port: int, stop_at: float, period: float, lat: list[float], shed: list[int]) -> None:
+    """One session: create it, then step it every ``period`` s (absolute schedule) until ``stop_at``; a
+    step shed with 503 is counted in ``shed`` and the client waits its ``Retry-After``."""
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
 
-    async def call(request: bytes) -> bytes:
+    async def call(request: bytes) -> tuple[bytes, bytes]:
         writer.write(request)
         head = await reader.readuntil(b"\r\n\r\n")
-        if not head.startswith((b"HTTP/1.1 200", b"HTTP/1.1 201")):
+        if not head.startswith((b"HTTP/1.1 200", b"HTTP/1.1 201", b"HTTP/1.1 503")):
             raise RuntimeError(head[:100].decode(errors="replace"))
         i = head.lower().index(b"content-length:")
-        return await reader.readexactly(int(head[i + 15:head.index(b"\r\n", i)]))
+        return head, await reader.readexactly(int(head[i + 15:head.index(b"\r\n", i)]))
 
     clock = time.perf_counter
     try:
-        sid = json.loads(await call(_request("POST", "/v1/sessions", BODY)))["id"]
+        sid = json.loads((await call(_request("POST", "/v1/sessions", BODY)))[1])["id"]
         step = _request("POST", f"/v1/sessions/{sid}/step", STEP_BODY)
         t_next = clock() + period * np.random.default_rng().uniform()  # spread the phases
         while t_next < stop_at:
             await asyncio.sleep(max(0.0, t_next - clock()))
             t0 = clock()
-            await call(step)
+            head, _ = await call(step)
+            if head.startswith(b"HTTP/1.1 503"):
+                shed.append(1)
+                i = head.lower().index(b"retry-after:")
+                t_next = clock() + float(head[i + 12:head.index(b"\r\n", i)])
+                continue
             lat.append(clock() - t0)
             t_next += period
+        writer.write(_request("DELETE", f"/v1/sessions/{sid}"))  # free the slot for the next point
+        await reader.readuntil(b"\r\n\r\n")  # 204: no body
     finally:
         writer.close()
 
 
 async def _sessions(port: int, count: int, seconds: float, hz: float = 33.0) -> dict[str, float]:
     lat: list[float] = []
+    shed: list[int] = []
     stop = time.perf_counter() + seconds
-    await asyncio.gather(*[_session_client(port, stop, 1.0 / hz, lat) for _ in range(count)])
+    await asyncio.gather(*[_session_client(port, stop, 1.0 / hz, lat, shed) for _ in range(count)])
     arr = np.array(lat) * 1e3
     return {"p50_ms": round(float(np.percentile(arr, 50)), 3), "p99_ms": round(float(np.percentile(arr, 99)), 3),
-            "steps": len(arr), "steps_per_s": round(len(arr) / seconds, 1)}
+            "steps": len(arr), "steps_per_s": round(len(arr) / seconds, 1), "shed_503": len(shed),
+            "steps_per_s_asked": round(count * hz, 1)}
 
 
 def _cold_start(model: Path, env: dict[str, str]) -> dict[str, float]:
@@ -156,30 +172,49 @@ def _request(method: str, path: str, body: bytes = b"") -> bytes:
 
 def _sessions_sweep(model: Path, env: dict[str, str], seconds: float,
                     runner: Callable[[Coroutine[Any, Any, dict[str, float]]], dict[str, float]]) -> dict[str, Any]:
-    """Sessions stepping at 33 Hz on one ``ffsm serve``: more and more of them until p99 reaches 10 ms."""
+    """Sessions stepping at 33 Hz on one ``ffsm serve``: more and more of them until p99 reaches 10 ms
+    (or steps are shed), with session steps micro-batched (the default) and without (``FFSM_SESSION_MAX_BATCH=1``)."""
+    from tests._servers import free_port, wait_ready
+
+    out: dict[str, Any] = {}
+    for label, extra in (("batched", {}), ("unbatched", {"FFSM_SESSION_MAX_BATCH": "1"})):
+        port = free_port()
+        proc = subprocess.Popen([sys.executable, "-m", "service", "--model", str(model), "--port", str(port)],
+                                cwd=ROOT, env=env | SESSION_LIMITS | extra, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE)
+        try:
+            wait_ready(f"http://127.0.0.1:{port}/readyz", 60, proc)
+            sess: dict[str, Any] = {}
+            for count in SESSION_COUNTS:
+                sess[f"n{count}"] = runner(_sessions(port, count, seconds))
+                if sess[f"n{count}"]["p99_ms"] >= 10.0 or sess[f"n{count}"]["shed_503"]:
+                    break
+            ok = [int(k[1:]) for k, v in sess.items() if v["p99_ms"] < 10.0 and not v["shed_503"]]
+            out[label] = sess | {"max_sessions_p99_under_10ms": max(ok) if ok else 0}
+        finally:
+            proc.terminate()
+            proc.wait(20)
+    return out
+
+
+def _start(argv: list[str], env: dict[str, str]) -> tuple[subprocess.Popen[bytes], int]:
     from tests._servers import free_port, wait_ready
 
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "service", "--model", str(model), "--port", str(port)], cwd=ROOT,
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        wait_ready(f"http://127.0.0.1:{port}/readyz", 60, proc)
-        sess: dict[str, Any] = {}
-        for count in SESSION_COUNTS:
-            sess[f"n{count}"] = runner(_sessions(port, count, seconds))
-            if sess[f"n{count}"]["p99_ms"] >= 10.0:
-                break
-        ok = [int(k[1:]) for k, v in sess.items() if v["p99_ms"] < 10.0]
-        return sess | {"max_sessions_p99_under_10ms": max(ok) if ok else 0}
-    finally:
-        proc.terminate()
-        proc.wait(20)
+    argv = [*argv, str(port)] if argv[1] == "-c" else [*argv, "--port", str(port)]
+    proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    wait_ready(f"http://127.0.0.1:{port}/", 60, proc)
+    return proc, port
 
 
-def main(seconds: float = 3.0) -> dict:
+def _median_of(runs: list[dict[str, float]]) -> dict[str, float]:
+    return {k: round(float(np.median([r[k] for r in runs])), 3) for k in runs[0]} | {"runs": len(runs)}
+
+
+def main(seconds: float = 3.0, rounds: int = 3) -> dict:
+    """Every server started at once; ``rounds`` rounds, each measuring every target in turn, so that the
+    floor and ``/v1/act`` see the same machine load; medians over the rounds (ratios per round, then their median)."""
     sys.path.insert(0, str(ROOT))
-    from tests._servers import free_port, wait_ready  # the one readiness helper of tests and benches
-
     tmp = tempfile.TemporaryDirectory()
     if SHIPPED.exists():
         model, model_name = SHIPPED, "models/policy.onnx"
@@ -188,13 +223,15 @@ def main(seconds: float = 3.0) -> dict:
 
         model, model_name = _mlp_2x200(Path(tmp.name) / "mlp.onnx"), "2x200 MLP (stand-in)"
     env = {k: v for k, v in os.environ.items() if not k.startswith("FFSM_")} | {"FFSM_LOG_LEVEL": "warning"}
-    out: dict = {"model": model_name, "seconds_per_point": seconds}
-    targets = {
-        "floor_constant_get": ([sys.executable, "-c", FLOOR_APP], _request("GET", "/constant")),
-        "healthz": ([sys.executable, "-m", "service", "--model", str(model)], _request("GET", "/healthz")),
-        "act": ([sys.executable, "-m", "service", "--model", str(model)], _request("POST", "/v1/act", BODY)),
-        "act_without_batching": ([sys.executable, "-m", "service", "--model", str(model)],
-                                 _request("POST", "/v1/act", BODY)),
+    out: dict = {"model": model_name, "seconds_per_point": seconds, "rounds": rounds,
+                 "load_average_1min_before": round(os.getloadavg()[0], 2), "cpus": os.cpu_count()}
+    serve = [sys.executable, "-m", "service", "--model", str(model)]
+    targets = {  # name: (server, request, connection counts)
+        "floor_constant_get": ([sys.executable, "-c", FLOOR_APP], _request("GET", "/constant"), (1, 32)),
+        "healthz": (serve, _request("GET", "/healthz"), (1, 32)),
+        "act": (serve, _request("POST", "/v1/act", BODY), (1, 32)),
+        "act_without_batching": (serve, _request("POST", "/v1/act", BODY), (32,)),
+        "session_step": (serve, None, (1, 32)),
     }
     runner: Callable[[Coroutine[Any, Any, dict[str, float]]], dict[str, float]]
     try:
@@ -205,27 +242,48 @@ def main(seconds: float = 3.0) -> dict:
     except ImportError:
         out["client_loop"] = "asyncio"
         runner = asyncio.run
-    for name, (argv, request) in targets.items():
-        port = free_port()
-        argv = [*argv, str(port)] if name == "floor_constant_get" else [*argv, "--port", str(port)]
-        run_env = env | ({"FFSM_ACT_MAX_BATCH": "1"} if name == "act_without_batching" else {})
-        proc = subprocess.Popen(argv, cwd=ROOT, env=run_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        try:
-            wait_ready(f"http://127.0.0.1:{port}/", 60, proc)
-            conns = (32,) if name == "act_without_batching" else (1, 32)
-            out[name] = {f"c{c}": runner(_load(port, request, c, seconds)) for c in conns}
-        finally:
+    procs: dict[str, tuple[subprocess.Popen[bytes], int]] = {}
+    runs: dict[str, dict[str, list[dict[str, float]]]] = {name: {} for name in targets}
+    try:
+        for name, (argv, _, _) in targets.items():
+            extra = {"FFSM_ACT_MAX_BATCH": "1"} if name == "act_without_batching" else {}
+            procs[name] = _start(argv, env | SESSION_LIMITS | NO_SHEDDING | extra)
+        requests = {name: req for name, (_, req, _) in targets.items() if req is not None}
+        requests["session_step"] = _session_step_request(procs["session_step"][1])
+        for _ in range(rounds):
+            for name, (_, _, conns) in targets.items():
+                for c in conns:
+                    runs[name].setdefault(f"c{c}", []).append(runner(_load(procs[name][1], requests[name], c, seconds)))
+    finally:
+        for proc, _ in procs.values():
             proc.terminate()
             proc.wait(20)
+    for name, by_conn in runs.items():
+        out[name] = {c: _median_of(r) for c, r in by_conn.items()}
+    for conn in ("c1", "c32"):
+        for name in ("act", "session_step"):
+            ratios = [a["requests_per_s"] / f["requests_per_s"]
+                      for a, f in zip(runs[name][conn], runs["floor_constant_get"][conn], strict=True)]
+            out[f"{name}_vs_floor_{conn}"] = round(float(np.median(ratios)), 3)
+            out[f"{name}_vs_floor_{conn}_runs"] = [round(r, 3) for r in ratios]
     out["cold_start"] = _cold_start(model, env)
     out["sessions_33hz"] = _sessions_sweep(model, env, seconds, runner)
-    for c in ("c1", "c32"):
-        out[f"act_vs_floor_{c}"] = round(out["act"][c]["requests_per_s"] / out["floor_constant_get"][c]["requests_per_s"], 3)
+    out["load_average_1min_after"] = round(os.getloadavg()[0], 2)
     out["aim"] = "act >= 80% of the floor's requests/s"
     tmp.cleanup()
     print(json.dumps(out))
     return out
 
 
+def _session_step_request(port: int) -> bytes:
+    """The step request of one session created on the server at ``port`` (closed-loop load on one session)."""
+    import http.client
+
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    c.request("POST", "/v1/sessions", BODY, {"Content-Type": "application/json"})
+    sid = json.loads(c.getresponse().read())["id"]
+    return _request("POST", f"/v1/sessions/{sid}/step", STEP_BODY)
+
+
 if __name__ == "__main__":
-    main(float(sys.argv[1]) if len(sys.argv) > 1 else 3.0)
+    main(float(sys.argv[1]) if len(sys.argv) > 1 else 3.0, int(sys.argv[2]) if len(sys.argv) > 2 else 3)

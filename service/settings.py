@@ -46,7 +46,7 @@ class ServiceSettings(BaseSettings):
     """Most sessions one client (one bearer token from one address) holds at once; one more is 429."""
     overload_busy: float = Field(default=0.9, gt=0, le=1)
     """Shed load (503 + ``Retry-After``) while the event loop ran behind its schedule more than this share
-    of the last second (:class:`service.batching.LoadGuard`)."""
+    of the last second (:class:`service.batching.LoadGuard`; 1: never, the share stays below 1)."""
     overload_retry_after_s: int = Field(default=1, ge=1, le=3600)
     """``Retry-After`` of a shed request, s."""
 

@@ -130,3 +130,19 @@ def test_a_full_queue_is_refused_at_once() -> None:
 
     asyncio.run(run())
     assert batcher.guard.shed == 1
+
+
+def test_the_schema_declares_the_bodies_and_the_shedding(client) -> None:
+    from service import schemas
+
+    paths = client.get("/openapi.json").json()["paths"]
+    for path, model in (("/v1/act", schemas.ActRequest), ("/v1/sessions", schemas.SessionCreate),
+                        ("/v1/sessions/{session_id}/step", schemas.StepRequest)):
+        op = paths[path]["post"]
+        assert op["requestBody"]["required"] is True
+        schema = op["requestBody"]["content"]["application/json"]["schema"]
+        assert set(schema["properties"]) == set(model.model_fields) and schema["additionalProperties"] is False
+        assert schema.get("required", []) == [n for n, f in model.model_fields.items() if f.is_required()]
+    for path in ("/v1/act", "/v1/sessions/{session_id}/step"):
+        assert "Retry-After" in paths[path]["post"]["responses"]["503"]["headers"]
+    assert "Retry-After" in paths["/v1/sessions"]["post"]["responses"]["429"]["headers"]
