@@ -65,23 +65,25 @@ class ControlResult:
         }
 
 
-_INIT_FIELDS: dict[type, tuple[str, ...] | None] = {}
+_SQUEEZED: dict[type, bool] = {}
 
 
 def _squeeze(obj: Any) -> Any:
     """Drop the batch axis (of size 1) from every array of a (nested) frozen dataclass; the
-    estimate's B-frame kinematics (``Estimate.arm``) stay batched ``(1, ...)``."""
-    if isinstance(obj, np.ndarray):
+    estimate's B-frame kinematics (``Estimate.arm``) stay batched ``(1, ...)``. The copy is made
+    without calling the class's ``__init__`` (a frozen dataclass's sets each field through
+    ``object.__setattr__``): its instance dictionary, each array indexed."""
+    if type(obj) is np.ndarray:
         return obj[0]
     cls = type(obj)
-    try:
-        names = _INIT_FIELDS[cls]
-    except KeyError:  # once per type: its __init__ fields in order, None where it is left as it is
-        keep = issubclass(cls, ArmPoseB) or not dataclasses.is_dataclass(cls)
-        names = _INIT_FIELDS[cls] = None if keep else tuple(f.name for f in dataclasses.fields(cls) if f.init)
-    if names is None:
+    squeezed = _SQUEEZED.get(cls)
+    if squeezed is None:  # once per type: left as it is unless a dataclass other than the B-frame kinematics
+        squeezed = _SQUEEZED[cls] = dataclasses.is_dataclass(cls) and not issubclass(cls, ArmPoseB)
+    if not squeezed:
         return obj
-    return cls(*[v[0] if type(v) is np.ndarray else _squeeze(v) for v in map(obj.__getattribute__, names)])
+    out = object.__new__(cls)
+    out.__dict__.update({k: v[0] if type(v) is np.ndarray else _squeeze(v) for k, v in obj.__dict__.items()})
+    return out
 
 
 @dataclass(frozen=True)
