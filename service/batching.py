@@ -65,8 +65,9 @@ class LoadGuard:
 
     @property
     def busy(self) -> float:
-        """Share of the last ``window_s`` the loop ran behind its schedule."""
-        return self._late_sum / self.window_s
+        """Share of the last ``window_s`` the loop ran behind its schedule (at most 1, after a pause
+        longer than the window)."""
+        return min(1.0, self._late_sum / self.window_s)
 
     def _tick(self) -> None:
         loop = self._loop

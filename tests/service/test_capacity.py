@@ -146,3 +146,29 @@ def test_the_schema_declares_the_bodies_and_the_shedding(client) -> None:
     for path in ("/v1/act", "/v1/sessions/{session_id}/step"):
         assert "Retry-After" in paths[path]["post"]["responses"]["503"]["headers"]
     assert "Retry-After" in paths["/v1/sessions"]["post"]["responses"]["429"]["headers"]
+
+
+def test_the_guard_sheds_a_loop_that_stays_behind_not_one_pause() -> None:
+    guard = LoadGuard(max_busy=0.9, window_s=1.0)
+
+    async def run() -> tuple[float, bool, float]:
+        guard.check()  # arms the guard on this loop
+        await asyncio.sleep(0.05)
+        time.sleep(0.2)  # one pause: the loop is behind 20 % of the last second
+        await asyncio.sleep(0.03)
+        after_pause, refused_after_pause = guard.busy, False
+        try:
+            guard.check()
+        except Overloaded:
+            refused_after_pause = True
+        for _ in range(6):  # behind turn after turn
+            time.sleep(0.25)
+            await asyncio.sleep(0)
+            await asyncio.sleep(0.011)
+        with pytest.raises(Overloaded, match=r"the event loop ran behind \d+% of the last 1 s, limit 90%"):
+            guard.check()
+        return after_pause, refused_after_pause, guard.busy
+
+    after_pause, refused_after_pause, busy = asyncio.run(run())
+    assert 0.1 < after_pause < 0.9 and not refused_after_pause
+    assert busy > 0.9 and guard.shed == 1
