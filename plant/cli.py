@@ -1,4 +1,4 @@
-"""``ffsm urdf`` and ``ffsm fmu build`` (heavy imports inside the handlers)."""
+"""``ffsm urdf``, ``ffsm mjcf`` and ``ffsm fmu build`` (heavy imports inside the handlers)."""
 
 from __future__ import annotations
 
@@ -13,6 +13,13 @@ def _urdf(args: argparse.Namespace) -> int:
     from plant.urdf import write_urdf
 
     print(f"wrote {write_urdf(args.out, qdot_max=args.qdot_max)}")
+    return 0
+
+
+def _mjcf(args: argparse.Namespace) -> int:
+    from plant.mjcf import write_mjcf
+
+    print(f"wrote {write_mjcf(args.out, qdot_max=args.qdot_max)}")
     return 0
 
 
@@ -38,6 +45,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--qdot-max", type=positive_float, default=JOINT_RATE_LIMIT,
                    help="joint velocity limit written, rad/s (> 0; default %(default)s)")
     p.set_defaults(func=_urdf)
+
+    m = sub.add_parser("mjcf", help="write the robot as MJCF for MuJoCo (free-floating base, zero gravity, "
+                                    "capsule links, velocity actuators, end-effector site, mocap target)")
+    m.add_argument("--out", type=writable_file, default="robot.xml", help="output file (default %(default)s)")
+    m.add_argument("--qdot-max", type=positive_float, default=JOINT_RATE_LIMIT,
+                   help="actuators' joint-rate range ±, rad/s (> 0; default %(default)s)")
+    m.set_defaults(func=_mjcf)
 
     f = sub.add_parser("fmu", help="the plant as an FMI 2.0 co-simulation FMU")
     fsub = f.add_subparsers(dest="fmu_command", required=True, metavar="ACTION")
