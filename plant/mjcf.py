@@ -57,7 +57,7 @@ def _vec(v: object) -> str:
     return " ".join(_f(x) for x in np.asarray(v, dtype=float).ravel())
 
 
-def _quat_y_to(direction: np.ndarray) -> np.ndarray:
+def quat_y_to(direction: np.ndarray) -> np.ndarray:
     """Unit quaternion ``wxyz`` that turns +y onto the unit vector ``direction``."""
     y = np.array([0.0, 1.0, 0.0])
     d = direction / np.linalg.norm(direction)
@@ -115,7 +115,7 @@ def mjcf_string(params: RobotParams = DEFAULT_PARAMS, qdot_max: float = JOINT_RA
     SubElement(parent, "site", name="end_effector", pos=_vec(pos), size="0.02", rgba="0.9 0.2 0.2 1")
 
     target = SubElement(world, "body", name="target", mocap="true", pos=_vec(target_position),
-                        quat=_vec(_quat_y_to(np.asarray(target_direction, dtype=float))))
+                        quat=_vec(quat_y_to(np.asarray(target_direction, dtype=float))))
     SubElement(target, "geom", name="target", type="sphere", size="0.05", rgba="0.2 0.8 0.3 0.6", group="2")
     SubElement(target, "geom", name="target_direction", type="capsule", size="0.01",
                fromto="0 0 0 0 0.3 0", rgba="0.2 0.8 0.3 0.6", group="2")

@@ -14,6 +14,7 @@ from ffsm.args import (
     naming,
     non_negative_float,
     non_negative_int,
+    positive_float,
     positive_int,
     probability,
     readable_file,
@@ -176,7 +177,70 @@ def _demo(args: argparse.Namespace) -> int:
     summaries, traces = s1 + s2, t1 + t2
     _print_results(summaries, traces, out / "plots", out / "validation.json")
     print(f"\nplots are in {(out / 'plots').resolve()}")
+    print(f"3-D view of the paper's runs: {_view_pages(s1[0], t1[0], out / 'view').resolve()}")
     return 0 if all(s["passed"] for s in summaries) else 1
+
+
+def _view_pages(summary: dict[str, Any], traces: list[dict[str, Any]], folder: Path) -> Path:
+    """The 3-D pages of the traced runs of ``summary`` (:func:`validation.view.write_pages`); their index."""
+    from validation.view import write_pages
+
+    _need_plotly()
+    return write_pages(summary, traces, folder)
+
+
+def _need_plotly() -> None:
+    try:
+        import plotly  # noqa: F401
+    except ModuleNotFoundError:
+        raise CommandError("the 3-D view needs plotly: install the validate extra (pip install 'ffsm[validate]')") \
+            from None
+
+
+def _view(args: argparse.Namespace) -> int:
+    from validation.view import ViewError, find_run, load_report, replay, replay_in_mujoco, write_page
+
+    try:
+        report = load_report(args.report)
+        summary, index = find_run(report, args.run, args.controller)
+    except ViewError as exc:
+        raise CommandError(str(exc)) from None
+    if args.mujoco:
+        _need_viewer()
+    else:
+        _need_plotly()
+    from runtime import PolicyLoadError
+
+    model = _model(argparse.Namespace(model=args.model, controller=[summary["controller"]]), "view")
+    print(f"replaying {summary['scenario']} / {summary['controller']} run {args.run!r} "
+          f"({summary['runs']} runs, seed {summary['seed']}) ...", flush=True)
+    try:
+        history = replay(summary, index, model)
+    except PolicyLoadError as exc:
+        raise CommandError(naming("--model", args.model, str(exc))) from None
+    except ViewError as exc:
+        raise CommandError(str(exc)) from None
+    if args.mujoco:
+        try:
+            replay_in_mujoco(history, args.speed)
+        except RuntimeError as exc:  # the viewer could not open a window
+            raise CommandError(f"--mujoco: MuJoCo's viewer failed to start ({exc})") from None
+        return 0
+    print(f"wrote {write_page(history, args.out, args.stride)} ({history.steps} steps)")
+    return 0
+
+
+def _need_viewer() -> None:
+    """``--mujoco``: the mujoco package and a display for its viewer."""
+    import os
+
+    try:
+        import mujoco  # noqa: F401
+    except ModuleNotFoundError:
+        raise CommandError("--mujoco: needs MuJoCo: install the mujoco extra (pip install 'ffsm[mujoco]')") from None
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise CommandError("--mujoco: MuJoCo's viewer needs a display and none is set (DISPLAY, WAYLAND_DISPLAY); "
+                           "leave --mujoco out to write the HTML page instead")
 
 
 def _model(args: argparse.Namespace, command: str) -> Path | None:
@@ -245,3 +309,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--runs", type=positive_int, default=100, help="Monte Carlo runs (>= 1; default %(default)s)")
     d.add_argument("--out", type=writable_folder, default=str(DEMO_OUT), help="folder for the JSON report and plots (default %(default)s)")
     d.set_defaults(func=_demo)
+
+    v = sub.add_parser("view", help="a run of a validation report in 3-D: one self-contained HTML page, or MuJoCo's "
+                                    "viewer (--mujoco)",
+                       description="Replay one run of a report of ffsm validate --json (from its scenario, seed and "
+                                   "settings, checked against the report's record) and draw it: the robot in 3-D "
+                                   "with a time slider and d_et, a_et, d_min over time.")
+    v.add_argument("report", type=readable_file, help="the JSON report (ffsm validate --json, ffsm demo)")
+    v.add_argument("--run", required=True, help="the run's label in the report (table3-test1, mc17, rand3, ...)")
+    v.add_argument("--controller", help="the controller whose run it is, where the report has several")
+    _add_common(v)
+    v.add_argument("--out", type=writable_file, default="run.html", help="the HTML page (default %(default)s)")
+    v.add_argument("--stride", type=positive_int, default=1,
+                   help="one frame every this many steps (>= 1; default %(default)s: every step)")
+    v.add_argument("--mujoco", action="store_true", help="replay in MuJoCo's viewer instead (needs a display and "
+                   "the mujoco extra)")
+    v.add_argument("--speed", type=positive_float, default=1.0,
+                   help="--mujoco: playback speed, times real time (> 0; default %(default)s)")
+    v.set_defaults(func=_view)
