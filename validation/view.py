@@ -12,12 +12,13 @@ every k-th).
 **Replayed, not stored.** ``ffsm view`` replays the run from what the report already holds (scenario,
 controller, plant, number of runs, seed, measurement error, dt, max_steps) with the same policy,
 and refuses the result unless the replayed run's record equals the report's record field by field.
-The report is not made to carry per-step data: a paper run is about 850 steps of about 20 numbers,
-some 300 kB of JSON, so a 1000-run Monte Carlo report would grow from about 0.5 MB to about 300 MB
-for a view of one of its runs. A replay costs one campaign (the paper's four starts about 2 s, the
-1000-run Monte Carlo about 25 s) and needs the policy the report was made with (``--model``, else
-the usual order of :func:`runtime.resolve_model`). ``ffsm demo`` has the traces in hand and draws them
-without a replay.
+The report is not made to carry per-step data: the trace of a run is about 350 bytes of JSON per step
+(measured: 175 kB for a 505-step Monte Carlo run), so the 1000-run Monte Carlo report would grow from
+0.66 MB to about 175 MB for a view of one of its runs. A replay costs one campaign (measured here, the
+whole command: 13 s for a paper run, 23 s for ``mc0`` and 38 s for ``mc999`` of the 1000-run Monte Carlo,
+which traces every run up to the one asked for) and needs the policy the report was made with
+(``--model``, else the usual order of :func:`runtime.resolve_model`). ``ffsm demo`` has the traces in
+hand and draws them without a replay.
 
 Link positions come from the plant's kinematics (:func:`plant.kinematics.arm_pose_B`), closest pairs
 from :func:`plant.collision.pair_distances`; nothing here is a second forward kinematics.
