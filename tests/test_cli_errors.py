@@ -211,6 +211,14 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["urdf", "--qdot-max", "nan"], ("--qdot-max", "expected a finite number > 0, got 'nan'")),
     (["urdf", "--qdot-max", "inf"], ("--qdot-max", "expected a finite number > 0")),
     (["urdf", "--out", "{under_file}"], ("--out", "expected an output file", "is a file, not a folder")),
+    # mjcf, view
+    (["mjcf", "--qdot-max", "0"], ("--qdot-max", "expected a finite number > 0")),
+    (["mjcf", "--out", "{under_file}"], ("--out", "expected an output file", "is a file, not a folder")),
+    (["view", "{corrupt_json}"], ("--run", "required")),
+    (["view", "{missing}", "--run", "fig13"], ("report", "expected an existing file")),
+    (["view", "{corrupt_json}", "--run", "fig13"], ("corrupt.json", "is not JSON", "expected a report")),
+    (["view", "{corrupt_json}", "--run", "fig13", "--stride", "0"], ("--stride", "expected a positive integer")),
+    (["view", "{corrupt_json}", "--run", "fig13", "--out", "{under_file}"], ("--out", "expected an output file")),
     (["urdf", "--out", "{empty_dir}"], ("--out", "expected an output file", "is a folder")),
     # fmu build
     (["fmu", "bogus"], ("ACTION", "invalid choice: 'bogus'")),

@@ -301,8 +301,9 @@ def figure(h: RunHistory, stride: int = 1, d_active: float | None = None) -> dic
     first = moving(steps[0])
     data: list[dict[str, Any]] = [
         # moving traces, indices 0..7
-        {**mesh, **first[0], **_ijk(BOX_TRIANGLES), "color": "#d9b44a", "name": "base (1 m box)", "opacity": 1.0},
-        {**mesh, **first[1], **_ijk(tube_triangles(tubes=N_LINKS)), "color": "#9aa5b8", "name": "links 1–8 (r 0.05 m)"},
+        {**mesh, **first[0], **_ijk(BOX_TRIANGLES), "color": "#d9b44a", "name": "base (1 m box)", "showlegend": True},
+        {**mesh, **first[1], **_ijk(tube_triangles(tubes=N_LINKS)), "color": "#9aa5b8", "name": "links 1–8 (r 0.05 m)",
+         "showlegend": True},
         {**mesh, **first[2], **_ijk(tube_triangles(tubes=2)), "color": "#d62728", "opacity": 0.55,
          "name": f"closest pair (barrier active, d < {d_active:g} m)", "showlegend": True},
         {"type": "scatter3d", "mode": "lines+markers+text", **first[3], "scene": "scene", "showlegend": False,
@@ -377,7 +378,8 @@ def figure(h: RunHistory, stride: int = 1, d_active: float | None = None) -> dic
                              {"label": "❚❚ pause", "method": "animate", "args": [[None], jump]}]}],
         "sliders": [{"active": 0, "x": 0.12, "len": 0.86, "y": 0.0, "yanchor": "top", "pad": {"t": 30},
                      "currentvalue": {"prefix": "t = ", "suffix": " s", "font": {"color": "#222"}},
-                     "font": {"color": "rgba(0,0,0,0)"}, "ticklen": 0, "transition": {"duration": 0},
+                     "font": {"color": "rgba(0,0,0,0)"}, "ticklen": 0, "minorticklen": 0,
+                     "tickcolor": "rgba(0,0,0,0)", "transition": {"duration": 0},
                      "steps": [{"label": f"{h.time[k]:.2f}", "method": "animate", "args": [[str(k)], jump]}
                                for k in steps]}],
     }
