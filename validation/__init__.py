@@ -9,5 +9,6 @@
 * :mod:`validation.plants` — the NumPy plant and the FMU plant (fmpy);
 * :mod:`validation.http_client` — the same loop over the service's sessions API;
 * :mod:`validation.report`, :mod:`validation.plots` — JSON report, tables, PNG figures;
+* :mod:`validation.view` — one run replayed into a self-contained 3-D page or MuJoCo's viewer;
 * :mod:`validation.campaign`, :mod:`validation.cli` — ``ffsm validate`` and ``ffsm demo``.
 """

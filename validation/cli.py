@@ -198,6 +198,7 @@ def _need_plotly() -> None:
 
 
 def _view(args: argparse.Namespace) -> int:
+    from runtime import PolicyLoadError
     from validation.view import ViewError, find_run, load_report, replay, replay_in_mujoco, write_page
 
     try:
@@ -209,8 +210,6 @@ def _view(args: argparse.Namespace) -> int:
         _need_viewer()
     else:
         _need_plotly()
-    from runtime import PolicyLoadError
-
     model = _model(argparse.Namespace(model=args.model, controller=[summary["controller"]]), "view")
     print(f"replaying {summary['scenario']} / {summary['controller']} run {args.run!r} "
           f"({summary['runs']} runs, seed {summary['seed']}) ...", flush=True)
