@@ -47,6 +47,15 @@ uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning", a
 """
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) the process ``pid`` has used (Linux ``/proc``; NaN elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 async def _connection(port: int, request: bytes, stop_at: float, lat: list[float]) -> None:
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
     clock = time.perf_counter
@@ -65,16 +74,19 @@ async def _connection(port: int, request: bytes, stop_at: float, lat: list[float
         writer.close()
 
 
-async def _load(port: int, request: bytes, connections: int, seconds: float) -> dict[str, float]:
+async def _load(port: int, request: bytes, connections: int, seconds: float, pid: int = 0) -> dict[str, float]:
+    """Closed-loop load; also the server's CPU time per request (``pid``: the server process), which
+    the machine's other load inflates far less than the wall-clock figures."""
     lat: list[float] = []
     warm_stop = time.perf_counter() + 0.5
     await asyncio.gather(*[_connection(port, request, warm_stop, []) for _ in range(connections)])
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _cpu_s(pid)
     await asyncio.gather(*[_connection(port, request, t0 + seconds, lat) for _ in range(connections)])
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, _cpu_s(pid) - cpu0
     arr = np.array(lat) * 1e3
     return {"requests_per_s": round(len(arr) / wall, 1), "p50_ms": round(float(np.percentile(arr, 50)), 3),
-            "p99_ms": round(float(np.percentile(arr, 99)), 3), "requests": len(arr)}
+            "p99_ms": round(float(np.percentile(arr, 99)), 3), "requests": len(arr),
+            "server_cpu_us_per_request": round(cpu / len(arr) * 1e6, 1)}
 
 
 async def _session_client(port: int, stop_at: float, period: float, lat: list[float], shed: list[int]) -> None:
@@ -112,15 +124,18 @@ async def _session_client(port: int, stop_at: float, period: float, lat: list[fl
         writer.close()
 
 
-async def _sessions(port: int, count: int, seconds: float, hz: float = 33.0) -> dict[str, float]:
+async def _sessions(port: int, count: int, seconds: float, hz: float = 33.0, pid: int = 0) -> dict[str, float]:
     lat: list[float] = []
     shed: list[int] = []
     stop = time.perf_counter() + seconds
+    cpu0 = _cpu_s(pid)
     await asyncio.gather(*[_session_client(port, stop, 1.0 / hz, lat, shed) for _ in range(count)])
+    cpu = _cpu_s(pid) - cpu0  # creating and deleting the sessions included
     arr = np.array(lat) * 1e3
     return {"p50_ms": round(float(np.percentile(arr, 50)), 3), "p99_ms": round(float(np.percentile(arr, 99)), 3),
             "steps": len(arr), "steps_per_s": round(len(arr) / seconds, 1), "shed_503": len(shed),
-            "steps_per_s_asked": round(count * hz, 1)}
+            "steps_per_s_asked": round(count * hz, 1), "server_cpu_us_per_step": round(cpu / max(len(arr), 1) * 1e6, 1),
+            "server_cpu_share": round(cpu / seconds, 3)}
 
 
 def _cold_start(model: Path, env: dict[str, str]) -> dict[str, float]:
@@ -172,8 +187,8 @@ def _request(method: str, path: str, body: bytes = b"") -> bytes:
 
 def _sessions_sweep(model: Path, env: dict[str, str], seconds: float,
                     runner: Callable[[Coroutine[Any, Any, dict[str, float]]], dict[str, float]]) -> dict[str, Any]:
-    """Sessions stepping at 33 Hz on one ``ffsm serve``: more and more of them until p99 reaches 10 ms
-    (or steps are shed), with session steps micro-batched (the default) and without (``FFSM_SESSION_MAX_BATCH=1``)."""
+    """Sessions stepping at 33 Hz on one ``ffsm serve``: more and more of them until the worker sheds steps
+    or serves under 90 % of the rate asked, with the server's CPU time per step; with session steps micro-batched (the default) and without (``FFSM_SESSION_MAX_BATCH=1``)."""
     from tests._servers import free_port, wait_ready
 
     out: dict[str, Any] = {}
@@ -186,15 +201,100 @@ def _sessions_sweep(model: Path, env: dict[str, str], seconds: float,
             wait_ready(f"http://127.0.0.1:{port}/readyz", 60, proc)
             sess: dict[str, Any] = {}
             for count in SESSION_COUNTS:
-                sess[f"n{count}"] = runner(_sessions(port, count, seconds))
-                if sess[f"n{count}"]["p99_ms"] >= 10.0 or sess[f"n{count}"]["shed_503"]:
-                    break
+                sess[f"n{count}"] = runner(_sessions(port, count, seconds, pid=proc.pid))
+                point = sess[f"n{count}"]
+                if point["shed_503"] or point["steps_per_s"] < 0.9 * point["steps_per_s_asked"]:
+                    break  # past what the worker serves (on a loaded machine p99 may pass 10 ms long before)
             ok = [int(k[1:]) for k, v in sess.items() if v["p99_ms"] < 10.0 and not v["shed_503"]]
             out[label] = sess | {"max_sessions_p99_under_10ms": max(ok) if ok else 0}
         finally:
             proc.terminate()
             proc.wait(20)
     return out
+
+
+def in_process(n: int = 2000, rounds: int = 5) -> dict[str, Any]:
+    """CPU time (``time.thread_time``) per request of the ASGI app called in process, without sockets or
+    HTTP parsing: the floor app, ``/healthz``, ``/v1/act`` and a session step (one at a time, and 32
+    concurrent, i.e. batched), with and without a token, next to the controller calls alone. Medians
+    over ``rounds``; the split of the per-request cost between the framework and the controller."""
+    from fastapi import FastAPI
+    from pydantic import SecretStr
+
+    from plant.dynamics import PlantState
+    from service.app import create_app
+    from service.settings import ServiceSettings
+
+    floor = FastAPI()
+
+    @floor.get("/constant")
+    async def constant() -> dict[str, str]:
+        return {"status": "ok"}
+
+    async def call(app: Any, method: str, path: str, body: bytes, token: str | None) -> None:
+        headers = [(b"host", b"x"), (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+        if token:
+            headers.append((b"authorization", f"Bearer {token}".encode()))
+        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method, "scheme": "http",
+                 "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "", "headers": headers,
+                 "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 8000), "state": {}}
+        messages = [{"type": "http.request", "body": body, "more_body": False}]
+
+        async def receive() -> dict[str, Any]:
+            return messages.pop() if messages else {"type": "http.disconnect"}
+
+        async def send(message: dict[str, Any]) -> None:
+            if message["type"] == "http.response.start" and message["status"] not in (200, 201):
+                raise RuntimeError(f"{path}: status {message['status']}")
+
+        await app(scope, receive, send)
+
+    async def per_request(calls: list[Any], concurrent: int) -> float:
+        for _ in range(50):
+            await asyncio.gather(*[c() for c in calls[:concurrent]])
+        t0 = time.thread_time()
+        for _ in range(n // concurrent):
+            await asyncio.gather(*[c() for c in calls[:concurrent]])
+        return (time.thread_time() - t0) / (n // concurrent * concurrent) * 1e6
+
+    async def run(token: str | None) -> dict[str, list[float]]:
+        app = create_app(ServiceSettings(model_path=SHIPPED, api_token=SecretStr(token) if token else None,
+                                         max_sessions_per_client=4096, overload_busy=1.0))
+        out: dict[str, list[float]] = {}
+        async with app.router.lifespan_context(app):
+            for _ in range(32):
+                await call(app, "POST", "/v1/sessions", BODY, token)
+            sids = list(app.state.ffsm.serving.sessions._items)
+            cases: dict[str, tuple[list[Any], int]] = {"floor_constant_get": ([lambda: call(floor, "GET", "/constant", b"", None)], 1),
+                     "healthz": ([lambda: call(app, "GET", "/healthz", b"", token)], 1),
+                     "act": ([lambda: call(app, "POST", "/v1/act", BODY, token)] * 32, 1),
+                     "act_32_concurrent": ([lambda: call(app, "POST", "/v1/act", BODY, token)] * 32, 32),
+                     "session_step": ([lambda s=s: call(app, "POST", f"/v1/sessions/{s}/step", STEP_BODY, token)
+                                       for s in sids], 1),
+                     "session_step_32_sessions_concurrent": (
+                         [lambda s=s: call(app, "POST", f"/v1/sessions/{s}/step", STEP_BODY, token) for s in sids], 32)}
+            for _ in range(rounds):
+                for name, (calls, conc) in cases.items():
+                    out.setdefault(name, []).append(await per_request(calls, conc))
+            ctl = app.state.ffsm.serving.controller
+            state = PlantState(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0]),
+                               np.array([0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0]))
+            session = ctl.session(state)
+            for _ in range(rounds):
+                t0 = time.thread_time()
+                for _ in range(n):
+                    ctl.act(state)
+                out.setdefault("controller_act_alone", []).append((time.thread_time() - t0) / n * 1e6)
+                t0 = time.thread_time()
+                for _ in range(n):
+                    session.step(joint_angles=state.joint_angles, base_quaternion_wxyz=state.base_quaternion_wxyz)
+                out.setdefault("session_step_alone", []).append((time.thread_time() - t0) / n * 1e6)
+        return out
+
+    result: dict[str, Any] = {"unit": "CPU us per request, in process", "load_average_1min": round(os.getloadavg()[0], 2)}
+    for label, token in (("no_token", None), ("token", "t" * 32)):
+        result[label] = {k: round(float(np.median(v)), 1) for k, v in asyncio.run(run(token)).items()}
+    return result
 
 
 def _start(argv: list[str], env: dict[str, str]) -> tuple[subprocess.Popen[bytes], int]:
@@ -253,7 +353,8 @@ def main(seconds: float = 3.0, rounds: int = 3) -> dict:
         for _ in range(rounds):
             for name, (_, _, conns) in targets.items():
                 for c in conns:
-                    runs[name].setdefault(f"c{c}", []).append(runner(_load(procs[name][1], requests[name], c, seconds)))
+                    runs[name].setdefault(f"c{c}", []).append(
+                        runner(_load(procs[name][1], requests[name], c, seconds, procs[name][0].pid)))
     finally:
         for proc, _ in procs.values():
             proc.terminate()
@@ -286,4 +387,8 @@ def _session_step_request(port: int) -> bytes:
 
 
 if __name__ == "__main__":
-    main(float(sys.argv[1]) if len(sys.argv) > 1 else 3.0, int(sys.argv[2]) if len(sys.argv) > 2 else 3)
+    if sys.argv[1:2] == ["in-process"]:
+        sys.path.insert(0, str(ROOT))
+        print(json.dumps(in_process()))
+    else:
+        main(float(sys.argv[1]) if len(sys.argv) > 1 else 3.0, int(sys.argv[2]) if len(sys.argv) > 2 else 3)
