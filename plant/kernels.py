@@ -935,22 +935,13 @@ def project_onto(rates: np.ndarray, clipped: np.ndarray, G: np.ndarray, bound: n
 
 
 @_kernel
-def _min_distance_after(phi: np.ndarray, dt: float, u: np.ndarray, pv: np.ndarray, scratch: tuple) -> float:
-    """``d_min`` of Eq. (20) at ``phi + dt u`` (the exact forward kinematics)."""
-    R, joints, coms, z, com, p = scratch
-    for j in range(N_JOINTS):
-        p[j] = phi[j] + dt * u[j]
-    _pose_row(p, pv, R, joints, coms, z, com)
-    return _min_distance_row(joints)[0]
-
-
-@_kernel
-def _boxes_row(u: np.ndarray, phi: np.ndarray, rate_limit: float, lower: np.ndarray, upper: np.ndarray, dt: float,
-               rates: np.ndarray, finite_part: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-               u_box: np.ndarray) -> tuple[bool, bool, bool]:
-    """One run's proposal through the rate box and the joint-range box: fills ``rates`` (the proposal,
-    zero if any entry is not finite), ``finite_part``, the box ``lo``/``hi`` and ``u_box`` (the
-    proposal clipped to both); returns ``(non_finite, rate_limited, joint_limited)``."""
+def _boxes_row(u: np.ndarray, phi: np.ndarray, rate_limit: float, speed: float, lower: np.ndarray,
+               upper: np.ndarray, dt: float, rates: np.ndarray, finite_part: np.ndarray, lo: np.ndarray,
+               hi: np.ndarray, u_box: np.ndarray) -> tuple[bool, bool, bool, bool]:
+    """One run's proposal through the rate box, the caution box ``|φ̇| ≤ speed · rate_limit`` and the
+    joint-range box: fills ``rates`` (the proposal, zero if any entry is not finite), ``finite_part``, the
+    box ``lo``/``hi`` and ``u_box`` (the proposal clipped to all three); returns ``(non_finite,
+    rate_limited, joint_limited, slowed)``."""
     bad = False
     for j in range(N_JOINTS):
         if not math.isfinite(u[j]):
@@ -959,48 +950,81 @@ def _boxes_row(u: np.ndarray, phi: np.ndarray, rate_limit: float, lower: np.ndar
         v = u[j]
         finite_part[j] = v if math.isfinite(v) else 0.0
         rates[j] = 0.0 if bad else v
+    cap = rate_limit * speed
     rl = False
     jl = False
+    sl = False
     for j in range(N_JOINTS):
         lo_j = min((lower[j] - phi[j]) / dt, 0.0)
         hi_j = max((upper[j] - phi[j]) / dt, 0.0)
-        lo[j] = max(-rate_limit, lo_j)
-        hi[j] = min(rate_limit, hi_j)
+        lo[j] = max(-cap, lo_j)
+        hi[j] = min(cap, hi_j)
         ur = min(max(rates[j], -rate_limit), rate_limit)
-        ub = min(max(ur, lo[j]), hi[j])
+        us = min(max(ur, -cap), cap)
+        ub = min(max(us, lo[j]), hi[j])
         rl = rl or ur != rates[j]
-        jl = jl or ub != ur
+        sl = sl or us != ur
+        jl = jl or ub != us
         u_box[j] = ub
-    return bad, rl and not bad, jl and not bad
+    return bad, rl and not bad, jl and not bad, sl and not bad
 
 
 @_kernel
-def _barrier_row(joints: np.ndarray, z: np.ndarray, gain: float, d_target: float, d_active: float, d: np.ndarray,
-                 G: np.ndarray, bound: np.ndarray, active: np.ndarray) -> tuple[float, int]:
-    """One run's barrier half-spaces into ``d``, ``G``, ``bound``, ``active``; returns ``(d_min, closest pair)``."""
+def _barrier_row(joints: np.ndarray, z: np.ndarray, gain: float, d_target: float, d_margin: float, d_active: float,
+                 var: np.ndarray, kappa: float, d: np.ndarray, G: np.ndarray, bound: np.ndarray, active: np.ndarray,
+                 unc: np.ndarray) -> tuple[float, int, float]:
+    """One run's barrier half-spaces into ``d``, ``G``, ``bound``, ``active`` and the uncertainty margins
+    ``unc`` (``κ √(Σ_j G_kj² var_j)``, m); returns ``(d_min, closest pair, lower bound min_k (d_k - unc_k))``.
+    A pair's barrier aims at ``d_target + max(0, unc_k - d_margin)`` and is active below
+    ``d_active + max(0, unc_k - d_margin)``."""
     _gradients_row(joints, z, d, G)
     d_now = np.inf
+    lower = np.inf
     arg = 0
     for k in range(N_PAIRS):
-        bound[k] = -gain * (d[k] - d_target)
-        active[k] = d[k] < d_active
+        acc = 0.0
+        for j in range(N_JOINTS):
+            acc += G[k, j] * G[k, j] * var[j]
+        unc[k] = kappa * math.sqrt(acc)
+        extra = max(0.0, unc[k] - d_margin)
+        bound[k] = -gain * (d[k] - d_target - extra)
+        active[k] = d[k] < d_active + extra
+        lower = min(lower, d[k] - unc[k])
         if d[k] < d_now:
             d_now = d[k]
             arg = k
-    return d_now, arg
+    return d_now, arg, lower
 
 
 @_kernel
-def _verify_row(c: np.ndarray, phi: np.ndarray, d: np.ndarray, G: np.ndarray, d_now: float, dt: float,
-                d_safe: float, chain_length: np.ndarray, pv: np.ndarray, scratch: tuple) -> tuple[bool, bool, float]:
-    """The exact one-step check of command ``c`` where the displacement bound does not prove it:
-    ``(checked exactly, safe, d_min predicted)`` (first order where not checked exactly)."""
+def _lower_distance_after(phi: np.ndarray, dt: float, u: np.ndarray, pv: np.ndarray, scratch: tuple,
+                          unc: np.ndarray) -> float:
+    """``min_k (d_k - unc_k)`` at ``phi + dt u`` (the exact forward kinematics; Eq. 20 less the
+    uncertainty margins)."""
+    R, joints, coms, z, com, p = scratch
+    for j in range(N_JOINTS):
+        p[j] = phi[j] + dt * u[j]
+    _pose_row(p, pv, R, joints, coms, z, com)
+    best = np.inf
+    for k in range(N_PAIRS):
+        dk, _, _ = _segment(joints, _PAIR_A[k], _PAIR_B[k])
+        best = min(best, dk - unc[k])
+    return best
+
+
+@_kernel
+def _verify_row(c: np.ndarray, phi: np.ndarray, d: np.ndarray, G: np.ndarray, unc: np.ndarray, d_now: float,
+                dt: float, d_safe: float, chain_length: np.ndarray, pv: np.ndarray,
+                scratch: tuple) -> tuple[bool, bool, float]:
+    """The exact one-step check of command ``c`` where the displacement bound does not prove it, on the
+    lower bounds ``d_k - unc_k`` (``d_now``: their minimum now): ``(checked exactly, safe, lower bound
+    predicted)`` (first order where not checked exactly)."""
     d_next = np.inf
     for k in range(N_PAIRS):
         acc = 0.0
         for j in range(N_JOINTS):
             acc += G[k, j] * c[j]
-        d_next = min(d_next, d[k] + dt * acc)
+        d_next = min(d_next, d[k] + dt * acc - unc[k])
     nonzero = False
     drop = 0.0
     for j in range(N_JOINTS):
@@ -1009,20 +1033,20 @@ def _verify_row(c: np.ndarray, phi: np.ndarray, d: np.ndarray, G: np.ndarray, d_
     check = (d_now - drop < d_safe) if d_now >= d_safe else nonzero
     ok = True
     if check:
-        d_next = _min_distance_after(phi, dt, c, pv, scratch)
+        d_next = _lower_distance_after(phi, dt, c, pv, scratch, unc)
         ok = (d_next >= d_safe) if d_now >= d_safe else (d_next >= d_now)
     return check, ok, d_next
 
 
 @_kernel
 def _back_off_row(c: np.ndarray, phi: np.ndarray, d_now: float, dt: float, d_safe: float, backoff: np.ndarray,
-                  pv: np.ndarray, scratch: tuple, trial: np.ndarray) -> tuple[bool, float]:
-    """Scale the failed command ``c`` back by ``backoff`` until one passes the exact check, else stop
-    (``c`` = 0); returns ``(backed_off, d_min predicted)``."""
+                  pv: np.ndarray, scratch: tuple, trial: np.ndarray, unc: np.ndarray) -> tuple[bool, float]:
+    """Scale the failed command ``c`` back by ``backoff`` until one passes the exact check (on the lower
+    bounds, as :func:`_verify_row`), else stop (``c`` = 0); returns ``(backed_off, lower bound predicted)``."""
     for b in range(backoff.shape[0]):
         for j in range(N_JOINTS):
             trial[j] = backoff[b] * c[j]
-        d_trial = _min_distance_after(phi, dt, trial, pv, scratch)
+        d_trial = _lower_distance_after(phi, dt, trial, pv, scratch, unc)
         if (d_trial >= d_safe) if d_now >= d_safe else (d_trial >= d_now):
             for j in range(N_JOINTS):
                 c[j] = trial[j]
@@ -1036,38 +1060,46 @@ def _back_off_row(c: np.ndarray, phi: np.ndarray, d_now: float, dt: float, d_saf
 def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.ndarray, rate_limit: float,
                   lower: np.ndarray, upper: np.ndarray, dt: float, gain: float, d_target: float, d_active: float,
                   d_safe: float, iterations: int, chain_length: np.ndarray, backoff: np.ndarray,
-                  pv: np.ndarray) -> tuple:
+                  pv: np.ndarray, joint_var: np.ndarray, kappa: float, speed: np.ndarray) -> tuple:
     """:meth:`runtime.safety.SafetyFilter.filter_batch` on ``(N, ·)`` arrays (its docstring's steps):
-    per run the boxes, the barrier's half-spaces, the projection, the exact check, the back-off.
+    per run the boxes (rate, caution ``speed`` ``(N,)``, joint range), the barrier's half-spaces with the
+    uncertainty margins of the joint-angle variances ``joint_var`` ``(N, 7)`` (rad², ``κ = kappa``), the
+    projection, the exact check on the distances' lower bounds, the back-off.
 
     ``u_in`` may hold non-finite values (those rows are stopped); everything else is checked.
     Returns ``(command, non_finite, rate_limited, joint_limited, collision_active, backed_off,
-    stopped, d_min, d_min_predicted, predicted_exact, closest_pair, change_norm)``.
+    stopped, d_min, d_min_predicted, predicted_exact, closest_pair, change_norm, slowed, d_min_lower)``.
     """
     if not _all_finite(phi):
         raise ValueError("joint_angles: expected finite values, got NaN or infinity")
     if not (_all_finite(joints) and _all_finite(z)):
         raise ValueError("arm: expected finite joint positions and axes, got NaN or infinity")
+    if not (_all_finite(joint_var) and _all_finite(speed)):
+        raise ValueError("joint_var, speed: expected finite values, got NaN or infinity")
     n = u_in.shape[0]
     cmd = np.empty((n, N_JOINTS))
     nf, rate_l, joint_l = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
     coll, backed, stopped = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
-    d_now_all, d_pred, change = np.empty(n), np.empty(n), np.empty(n)
+    slowed = np.zeros(n, dtype=np.bool_)
+    d_now_all, d_pred, change, d_low = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     exact = np.zeros(n, dtype=np.bool_)
     closest = np.empty(n, dtype=np.int64)
     rates, finite_part, lo, hi = np.empty(N_JOINTS), np.empty(N_JOINTS), np.empty(N_JOINTS), np.empty(N_JOINTS)
     u_box, trial = np.empty(N_JOINTS), np.empty(N_JOINTS)
-    d, G, bound = np.empty(N_PAIRS), np.empty((N_PAIRS, N_JOINTS)), np.empty(N_PAIRS)
+    d, G, bound, unc = np.empty(N_PAIRS), np.empty((N_PAIRS, N_JOINTS)), np.empty(N_PAIRS), np.empty(N_PAIRS)
     active = np.empty(N_PAIRS, dtype=np.bool_)
     scratch = (np.empty((N_LINKS, 3, 3)), np.empty((N_LINKS + 1, 3)), np.empty((N_LINKS, 3)),
                np.empty((N_JOINTS, 3)), np.empty(3), np.empty(N_JOINTS))
+    d_margin = d_target - d_safe
     for i in range(n):
         c = cmd[i]
-        bad, rate_l[i], joint_l[i] = _boxes_row(u_in[i], phi[i], rate_limit, lower, upper, dt, rates, finite_part,
-                                                lo, hi, u_box)
+        bad, rate_l[i], joint_l[i], slowed[i] = _boxes_row(u_in[i], phi[i], rate_limit, min(max(speed[i], 0.0), 1.0),
+                                                           lower, upper, dt, rates, finite_part, lo, hi, u_box)
         nf[i] = bad
-        d_now, closest[i] = _barrier_row(joints[i], z[i], gain, d_target, d_active, d, G, bound, active)
+        d_now, closest[i], d_lower = _barrier_row(joints[i], z[i], gain, d_target, d_margin, d_active, joint_var[i],
+                                                  kappa, d, G, bound, active, unc)
         d_now_all[i] = d_now
+        d_low[i] = d_lower
         # step 1: the projection
         for j in range(N_JOINTS):
             c[j] = u_box[j]
@@ -1075,10 +1107,10 @@ def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.n
         if projected:
             _dykstra_row(rates, lo, hi, G, bound, active, iterations, c)
         # step 2: the exact one-step check; step 3: back off, else stop
-        check, ok, d_next = _verify_row(c, phi[i], d, G, d_now, dt, d_safe, chain_length, pv, scratch)
+        check, ok, d_next = _verify_row(c, phi[i], d, G, unc, d_lower, dt, d_safe, chain_length, pv, scratch)
         bo = False
         if not ok:
-            bo, d_next = _back_off_row(c, phi[i], d_now, dt, d_safe, backoff, pv, scratch, trial)
+            bo, d_next = _back_off_row(c, phi[i], d_lower, dt, d_safe, backoff, pv, scratch, trial, unc)
             ok = bo
         zero = True
         differs = False
@@ -1093,7 +1125,7 @@ def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.n
         stopped[i] = (not ok) or bad
         d_pred[i] = d_next
         change[i] = math.sqrt(sq)
-    return cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now_all, d_pred, exact, closest, change
+    return cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now_all, d_pred, exact, closest, change, slowed, d_low
 
 
 # -- the env's action clip -------------------------------------------------------------------------
@@ -1126,11 +1158,15 @@ def clip_action(a: np.ndarray, phi: np.ndarray, lower: np.ndarray, upper: np.nda
 
 @_kernel
 def kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u: np.ndarray, z: np.ndarray,
-                      present: np.ndarray, dt: float, process_var: float, measurement_var: float, gate_sigma: float,
-                      max_rejections: int) -> tuple:
+                      present: np.ndarray, dt: float, process_var: float, measurement_var: np.ndarray,
+                      innovation_m2: np.ndarray, gate_sigma: float, max_rejections: int, adapt_gain: float,
+                      adapt_clip: float, min_measurement_var: float) -> tuple:
     """:func:`runtime.estimator._kalman_joint_step_reference` element-wise on ``(n, 7)`` arrays: ``(phi, P,
-    rejections, accepted, rejected, reinitialised)``. ``z`` is read (and must be finite) only where
-    ``present``."""
+    rejections, accepted, rejected, reinitialised, measurement_var, innovation_m2)``. ``z`` is read (and
+    must be finite) only where ``present``. ``measurement_var`` ``(n, 7)`` is each joint's ``σ_z²``;
+    with ``adapt_gain`` > 0 it follows the innovations (covariance matching: the running mean
+    ``innovation_m2`` of ``min(y², adapt_clip² S)`` less ``P⁻``, at least ``min_measurement_var``) and
+    the estimate's variance is rescaled with it."""
     if not (_all_finite(phi) and _all_finite(P)):
         raise ValueError("joint estimate: expected finite values, got NaN or infinity")
     if not _all_finite(u):
@@ -1138,6 +1174,8 @@ def kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u:
     n, m = phi.shape
     phi_new = np.empty((n, m))
     P_new = np.empty((n, m))
+    R_new = np.empty((n, m))
+    m2_new = np.empty((n, m))
     rej_new = np.empty((n, m), dtype=np.int64)
     acc = np.zeros((n, m), dtype=np.bool_)
     rej = np.zeros((n, m), dtype=np.bool_)
@@ -1146,22 +1184,33 @@ def kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u:
         for j in range(m):
             phi_pred = phi[i, j] + dt * u[i, j]  # predict with the known command
             P_pred = P[i, j] + process_var
+            R = measurement_var[i, j]
             here = present[i, j]
             if here and not math.isfinite(z[i, j]):
                 raise ValueError("joint_angles: expected finite values where the mask marks a measurement present")
             zz = z[i, j] if here else phi_pred
             y = zz - phi_pred
-            S = P_pred + measurement_var
+            S = P_pred + R
             rejected = here and abs(y) > gate_sigma * math.sqrt(S)
             accepted = here and not rejected
             K = P_pred / S if accepted else 0.0
             r = rejections[i, j] + 1 if rejected else (0 if accepted else rejections[i, j])
             again = r >= max_rejections  # the prediction, not the sensor, is wrong: start again from z
-            phi_new[i, j] = zz if again else phi_pred + K * y
-            P_new[i, j] = measurement_var if again else (1.0 - K) * P_pred
+            ph = zz if again else phi_pred + K * y
+            pp = R if again else (1.0 - K) * P_pred
+            m2 = innovation_m2[i, j]
+            if here and adapt_gain > 0.0:  # covariance matching on the innovations
+                m2 = (1.0 - adapt_gain) * m2 + adapt_gain * min(y * y, adapt_clip * adapt_clip * S)
+                R1 = max(min_measurement_var, m2 - P_pred)
+                pp = pp * (R1 / R)  # the measurement-dominated variance scales with the sensor's
+                R = R1
+            phi_new[i, j] = ph
+            P_new[i, j] = pp
+            R_new[i, j] = R
+            m2_new[i, j] = m2
             rej_new[i, j] = 0 if again else r
             acc[i, j], rej[i, j], reinit[i, j] = accepted, rejected, again
-    return phi_new, P_new, rej_new, acc, rej, reinit
+    return phi_new, P_new, rej_new, acc, rej, reinit, R_new, m2_new
 
 
 # -- compile and warm ---------------------------------------------------------------------------
@@ -1225,12 +1274,13 @@ def warm_up() -> dict[str, Any]:
         clip_action(u, phi, np.full(7, -np.pi), np.full(7, np.pi), 0.03, 0.15)
         step_and_observe(r0, q, phi, u, 0.03, H, com, pv, tp, td, 1.0, 1.0, 0.05, 0.15, 10.0, 100.0)
         kalman_joint_step(phi, np.ones((1, 7)), np.zeros((1, 7), dtype=np.int64), u, phi,
-                          np.ones((1, 7), dtype=np.bool_), 0.03, 1e-6, 2.5e-3, 4.0, 8)
+                          np.ones((1, 7), dtype=np.bool_), 0.03, 1e-6, np.full((1, 7), 2.5e-3), np.full((1, 7), 5e-3),
+                          4.0, 8, 0.02, 3.0, 1e-8)
         lo, hi = np.full((1, 7), -0.15), np.full((1, 7), 0.15)
         project_onto(u, u, G, d, d < 0.3, lo, hi, 60, np.ones(1, dtype=np.bool_))
         lengths = np.cumsum(DEFAULT_PARAMS.lengths[::-1])[::-1][1:].copy()
         safety_filter(u, phi, joints, z, 0.15, np.full(7, -np.pi), np.full(7, np.pi), 0.03, 1.0, 0.12, 0.3, 0.1,
-                      60, lengths, np.array([0.5, 0.25, 0.1]), pv)
+                      60, lengths, np.array([0.5, 0.25, 0.1]), pv, np.zeros((1, 7)), 3.0, np.ones(1))
     seconds = time.perf_counter() - t0
     failed = [str(w.message) for w in caught if "cache" in str(w.message).lower()]
     mode = "memory" if IN_MEMORY or failed else "disk"

@@ -43,6 +43,20 @@ class RuntimeConfig:
     """If the projected command fails the exact one-step check, these fractions of it are
     tried in order before the filter stops the arm."""
 
+    # -- the filter's use of the estimate's uncertainty ---------------------------------------
+    uncertainty_kappa: float = 3.0
+    """κ of the uncertainty margin ``u_k = κ √(G_kᵀ diag(P) G_k)`` of link pair k, m (``P``: the
+    estimator's joint-angle variances, ``G_k = ∂d_k/∂φ``). The barrier aims at
+    ``d_safe + max(d_margin, u_k)`` and the exact check keeps ``d_k - u_k ≥ d_safe``; 0: off."""
+    caution_std_full: float = 0.06
+    """Full speed while every joint's estimate has a standard deviation up to this, rad (3.4°:
+    above the default first estimate's 2.9°)."""
+    caution_std_stop: float = 0.2
+    """The arm stops while some joint's standard deviation exceeds this, rad (11.5°); between the
+    two the rate box shrinks linearly."""
+    distrust_rejections: int = 3
+    """The arm stops while some joint's measurements were rejected by the gate this many times in a row."""
+
     # -- state estimator ------------------------------------------------------------------
     measurement_noise_std: float = UNIFORM_5DEG_STD
     """Standard deviation of the joint-angle measurement error, rad (default: uniform ±5°)."""
@@ -57,6 +71,24 @@ class RuntimeConfig:
     max_rejections: int = 8
     """After this many consecutive rejections of one joint the estimate of that joint is
     re-initialised from the measurement (the prediction, not the sensor, is then wrong)."""
+    noise_adapt_steps: int = 50
+    """The measurement noise ``σ_z`` of each joint follows the innovations it sees (covariance
+    matching, a running mean over about this many steps); 0: ``σ_z`` stays as configured."""
+    noise_adapt_clip: float = 3.0
+    """An innovation enters the running mean clipped at this many innovation standard deviations
+    (outliers raise ``σ_z`` by a bounded amount)."""
+    min_measurement_std: float = 1.0e-3
+    """The adapted ``σ_z`` never falls below this, rad."""
+    camera_position_std: float = 0.005
+    """Standard deviation of a hand camera's target position in the end-effector frame, m."""
+    camera_direction_std: float = math.radians(0.2)
+    """Standard deviation of its target pointing direction, rad."""
+    camera_offset_prior_std: float = math.radians(5.0)
+    """Prior standard deviation of the joint-angle offset (encoder bias) the camera corrects, rad."""
+    camera_offset_process_std: float = 1.0e-5
+    """Per-step random walk of that offset, rad."""
+    camera_gate_sigma: float = 6.0
+    """A camera measurement farther than this many standard deviations (Mahalanobis) is rejected."""
     com_gain_min: float = 0.01
     """Smallest gain of the running estimate of the conserved system CoM from measured base
     positions (the gain is 1/n for the n-th measurement until it reaches this value)."""
@@ -82,6 +114,18 @@ class RuntimeConfig:
             "initial_std": (self.initial_std is None or self.initial_std > 0, "None or > 0"),
             "gate_sigma": (self.gate_sigma > 0, "> 0"), "max_rejections": (self.max_rejections >= 1, ">= 1"),
             "com_gain_min": (0 < self.com_gain_min <= 1, "in (0, 1]"),
+            "uncertainty_kappa": (self.uncertainty_kappa >= 0, ">= 0"),
+            "caution_std_full": (self.caution_std_full > 0, "> 0"),
+            "caution_std_stop": (self.caution_std_stop > self.caution_std_full, "> caution_std_full"),
+            "distrust_rejections": (self.distrust_rejections >= 1, ">= 1"),
+            "noise_adapt_steps": (self.noise_adapt_steps >= 0, ">= 0"),
+            "noise_adapt_clip": (self.noise_adapt_clip > 0, "> 0"),
+            "min_measurement_std": (0 < self.min_measurement_std, "> 0"),
+            "camera_position_std": (self.camera_position_std > 0, "> 0"),
+            "camera_direction_std": (self.camera_direction_std > 0, "> 0"),
+            "camera_offset_prior_std": (self.camera_offset_prior_std > 0, "> 0"),
+            "camera_offset_process_std": (self.camera_offset_process_std >= 0, ">= 0"),
+            "camera_gate_sigma": (self.camera_gate_sigma > 0, "> 0"),
             "control_dt": (self.control_dt is None or self.control_dt > 0, "None or > 0"),
         }
         bad = [f"{name} = {getattr(self, name)!r} (must be {rule})" for name, (ok, rule) in rules.items() if not ok]

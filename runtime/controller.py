@@ -22,9 +22,9 @@ from plant.observation import OBS_DIM, observe
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from plant.potential import DEFAULT_SUCCESS, SuccessCriterion
 from runtime.config import RuntimeConfig
-from runtime.estimator import Estimate, StateEstimator
+from runtime.estimator import CameraMeasurement, Estimate, StateEstimator
 from runtime.policy import PolicyLike, TargetOutsideDomain, TargetViolation
-from runtime.safety import SafetyFilter, SafetyReport
+from runtime.safety import SafetyFilter, SafetyReport, caution_speed
 
 
 @dataclass(frozen=True)
@@ -238,7 +238,12 @@ class Controller:
         proposed = np.asarray(self.policy.infer(obs), dtype=float)
         if proposed.shape != (n, N_JOINTS):
             raise RuntimeError(f"policy {self.policy.model_id}: returned shape {proposed.shape}, expected ({n}, 7)")
-        command, report = self.safety.filter_batch(proposed, state.joint_angles, arm)
+        if estimate is None:  # an exact state: no uncertainty margin, full speed
+            command, report = self.safety.filter_batch(proposed, state.joint_angles, arm)
+        else:
+            command, report = self.safety.filter_batch(
+                proposed, state.joint_angles, arm, estimate.joint_std ** 2,
+                caution_speed(estimate.joint_std, estimate.rejection_streak, self.config))
         done = self.success.met(der["d_et"], der["a_et"])
         return ControlResult(command, proposed, report, obs, state, der["d_et"], der["a_et"], done,
                              str(self.policy.model_id), str(self.policy.version), estimate)
@@ -272,25 +277,55 @@ class ControlSession:
     def step(self, joint_angles: ArrayLike | None = None, joint_mask: ArrayLike | None = None,
              base_quaternion_wxyz: ArrayLike | None = None, base_position: ArrayLike | None = None,
              base_linear_velocity: ArrayLike | None = None, base_angular_velocity: ArrayLike | None = None,
-             rows: ArrayLike | None = None) -> ControlResult:
+             rows: ArrayLike | None = None, target_position_E: object = None, target_direction_E: object = None,
+             camera_std: object = None) -> ControlResult:
         """The command for this instant from a (possibly partial) measurement; every argument
         may be ``None`` (a lost measurement: the estimator predicts). ``rows`` (run indices or a
         boolean mask): step only these runs — finished Monte Carlo runs drop out of the batch —
-        with every array argument and the result for ``len(rows)`` runs."""
+        with every array argument and the result for ``len(rows)`` runs.
+
+        ``target_position_E`` / ``target_direction_E`` ``(N, 3)`` (or rows with ``None``): a hand camera's
+        view of the session's target from the end-effector (its point, m, and pointing direction in the
+        end-effector frame, link 8's); ``camera_std`` ``(N, 2)``: its noise (m, rad; default
+        :attr:`RuntimeConfig.camera_position_std`, ``camera_direction_std``). The estimator learns from
+        it the joint-angle offset (encoder bias) that the joint measurements cannot show."""
         idx = self.estimator.row_indices(rows)
         n = self.num_runs if idx is None else idx.size
         # checked before the estimator moves on
         lin = RunValues.parse("base_linear_velocity", base_linear_velocity, n, 3)
         ang = RunValues.parse("base_angular_velocity", base_angular_velocity, n, 3)
+        camera = self._camera(idx, n, target_position_E, target_direction_E, camera_std)
         last = self.last_command if idx is None else self.last_command[idx]
         first = (self.run_steps if idx is None else self.run_steps[idx]) == 0
         rates = np.where(first[:, None], 0.0, last)  # the first step is the initial instant itself
-        est = self.estimator.update(rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position, rows=idx)
+        est = self.estimator.update(rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position, rows=idx,
+                                    camera=camera)
         tp = self.target_position if idx is None else self.target_position[idx]
         td = self.target_direction if idx is None else self.target_direction[idx]
         result = self.controller.control(est.state, est.arm, last, tp, td, lin, ang, est)
         self._record(idx, result.joint_rates)
         return _squeeze(result) if self.single else result
+
+    def _camera(self, idx: np.ndarray | None, n: int, position_E: object, direction_E: object,
+                camera_std: object) -> CameraMeasurement | None:
+        """The camera inputs of :meth:`step` checked (``None`` where no run has one)."""
+        if position_E is None and direction_E is None:
+            return None
+        p = RunValues.parse("target_position_E", position_E, n, 3)
+        d = RunValues.parse("target_direction_E", direction_E, n, 3)
+        if not np.array_equal(p.given, d.given):
+            raise ValueError("target_position_E, target_direction_E: expected both or neither for each run")
+        if np.any(np.linalg.norm(d.values[d.given], axis=-1) < 1e-9):
+            raise ValueError("target_direction_E: expected a non-zero vector")
+        cfg = self.controller.config
+        std = RunValues.parse("camera_std", camera_std, n, 2).or_else(
+            np.broadcast_to([cfg.camera_position_std, cfg.camera_direction_std], (n, 2)))
+        if np.any(std <= 0):
+            raise ValueError("camera_std: expected positive standard deviations (m, rad)")
+        tp = self.target_position if idx is None else self.target_position[idx]
+        td = self.target_direction if idx is None else self.target_direction[idx]
+        return CameraMeasurement(p.values, np.where(d.given[:, None], d.values, 1.0), p.given, tp, td,
+                                 std[:, 0].copy(), std[:, 1].copy())
 
     def _record(self, idx: np.ndarray | None, joint_rates: np.ndarray) -> None:
         """Remember the commands sent to runs ``idx`` (``None``: all) and count the step."""

@@ -58,6 +58,7 @@ from plant.kinematics import (
     quat_rotate_body,
     quat_to_rotation,
     rotate_vector,
+    skew,
 )
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from runtime.config import RuntimeConfig
@@ -92,6 +93,19 @@ class Estimate:
     """Joint measurements absent ``(N, 7)``."""
     reinitialised: np.ndarray
     """Joints re-initialised from the measurement after repeated rejections ``(N, 7)``."""
+    rejection_streak: np.ndarray | None = None
+    """Consecutive gate rejections of each joint ``(N, 7)`` (the safety filter stops the arm while
+    one reaches :attr:`RuntimeConfig.distrust_rejections`)."""
+    measurement_std: np.ndarray | None = None
+    """Each joint's measurement noise ``σ_z`` as the estimator now models it ``(N, 7)``, rad (adapted to the
+    innovations unless :attr:`RuntimeConfig.noise_adapt_steps` is 0)."""
+    joint_offset: np.ndarray | None = None
+    """The joint-angle offset (encoder bias) the hand camera has revealed ``(N, 7)``, rad: the
+    estimate is the filtered measurement less it (zero without camera measurements)."""
+    camera_accepted: np.ndarray | None = None
+    """``(N,)``: a camera measurement was given and passed its gate."""
+    camera_rejected: np.ndarray | None = None
+    """``(N,)``: a camera measurement was given and rejected by its gate."""
 
 
 # -- the measurement ----------------------------------------------------------------------------
@@ -110,6 +124,69 @@ class _Measurement:
     """Measured unit attitude ``(n, 4)``, or ``None``."""
     base_position: np.ndarray | None
     """Measured base position ``(n, 3)``, m, or ``None``."""
+
+
+@dataclass(frozen=True)
+class CameraMeasurement:
+    """A hand camera's view of the target from the end-effector, for ``n`` runs (frame ``E``: link 8's,
+    its y axis the pointing vector).
+
+    ``position_E`` ``(n, 3)`` m: the target point in ``E`` (``R_I_Eᵀ (p_T - p_E)``); ``direction_E``
+    ``(n, 3)``: the target's pointing direction in ``E`` (``R_I_Eᵀ d_T``, any non-zero length); where
+    ``present`` ``(n,)`` is set. ``target_position`` / ``target_direction`` ``(n, 3)``: the target in
+    ``I`` that the camera sees (the session's). ``position_std`` m and ``direction_std`` rad ``(n,)``:
+    the camera's noise.
+    """
+
+    position_E: np.ndarray
+    direction_E: np.ndarray
+    present: np.ndarray
+    target_position: np.ndarray
+    target_direction: np.ndarray
+    position_std: np.ndarray
+    direction_std: np.ndarray
+
+    def take(self, rows: np.ndarray) -> CameraMeasurement:
+        return CameraMeasurement(*(getattr(self, f.name)[rows] for f in fields(self)))
+
+
+def _camera_offset_update(offset: np.ndarray, offset_P: np.ndarray, arm: ArmKinematicsB, R_I_B: np.ndarray,
+                          r0: np.ndarray, joint_var: np.ndarray, cam: CameraMeasurement, process_var: float,
+                          gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One extended-Kalman step of the joint-angle offset ``b`` (the estimate is ``φ̂ - b``) from the
+    camera's view of the target, for the ``m`` runs of ``cam`` (all present).
+
+    Measurement ``h = [R_B_Eᵀ (t_B - p_E__B); R_B_Eᵀ d_B]`` (target point and direction in ``E``,
+    ``t_B``, ``d_B`` the target in ``B``); with the tip twist ``[v; ω] = J_E__B δφ`` (fixed base: the base
+    attitude is measured), ``δh = [R_Eᵀ([t - p]× ω - v); R_Eᵀ [d]× ω]`` and ``δφ = -δb``, so
+    ``H = -[R_Eᵀ([t - p]× J_ω - J_v); R_Eᵀ [d]× J_ω]`` ``(6, 7)``. Noise: the camera's
+    (``σ_p² I₃``, ``σ_a² I₃``) plus the joint estimate's own ``H diag(P_φ) Hᵀ``; a measurement whose
+    Mahalanobis distance exceeds ``gate_sigma`` is rejected. Returns ``(offset, offset_P, accepted (m,),
+    rejected (m,))``.
+    """
+    R_B_E = arm.link_rotations[:, 7]
+    R_E_B = np.swapaxes(R_B_E, -1, -2)
+    t_B = np.einsum("nji,nj->ni", R_I_B, cam.target_position - r0)  # R_I_Bᵀ (t - r0)
+    d_B = np.einsum("nji,nj->ni", R_I_B, cam.target_direction / np.linalg.norm(cam.target_direction, axis=-1,
+                                                                                keepdims=True))
+    rel = t_B - arm.ee_position
+    z_d = cam.direction_E / np.linalg.norm(cam.direction_E, axis=-1, keepdims=True)
+    y = np.concatenate((cam.position_E - np.einsum("nij,nj->ni", R_E_B, rel),
+                        z_d - np.einsum("nij,nj->ni", R_E_B, d_B)), axis=-1)  # (m, 6)
+    J_v, J_w = arm.J_E__B[:, :3], arm.J_E__B[:, 3:]
+    H = -np.concatenate((R_E_B @ (skew(rel) @ J_w - J_v), R_E_B @ (skew(d_B) @ J_w)), axis=1)  # (m, 6, 7)
+    P = offset_P + process_var * np.eye(N_JOINTS)
+    noise = np.concatenate((np.repeat(cam.position_std[:, None] ** 2, 3, 1),
+                            np.repeat(cam.direction_std[:, None] ** 2, 3, 1)), axis=1)
+    Ht = np.swapaxes(H, -1, -2)
+    S = H @ P @ Ht + (H * joint_var[:, None, :]) @ Ht + noise[:, :, None] * np.eye(6)
+    Sinv_y = np.linalg.solve(S, y[:, :, None])[:, :, 0]
+    accepted = np.einsum("ni,ni->n", y, Sinv_y) <= gate_sigma ** 2
+    K = np.swapaxes(np.linalg.solve(S, H @ P), -1, -2)  # P Hᵀ S⁻¹ (S symmetric)
+    new_offset = offset + np.where(accepted[:, None], np.einsum("nij,nj->ni", K, y), 0.0)
+    P_new = P - K @ H @ P
+    P_new = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
+    return new_offset, np.where(accepted[:, None, None], P_new, P), accepted, ~accepted
 
 
 def _check_measurement(n: int, commanded_rates: ArrayLike | None, joint_angles: ArrayLike | None,
@@ -152,11 +229,18 @@ class _JointFilter:
     """Innovation gate, in innovation standard deviations."""
     max_rejections: int
     """Consecutive rejections before a joint is re-initialised from its measurement."""
+    adapt_gain: float = 0.0
+    """Gain of the running mean of the squared innovations (covariance matching); 0: ``σ_z`` fixed."""
+    adapt_clip: float = 3.0
+    """Innovations enter that mean clipped at this many innovation standard deviations."""
+    min_measurement_var: float = 1e-6
+    """Floor of the adapted ``σ_z²``, rad²."""
 
     @classmethod
     def of(cls, config: RuntimeConfig, dt: float) -> _JointFilter:
+        gain = 1.0 / config.noise_adapt_steps if config.noise_adapt_steps else 0.0
         return cls(dt, config.process_noise_std ** 2, config.measurement_noise_std ** 2, config.gate_sigma,
-                   config.max_rejections)
+                   config.max_rejections, gain, config.noise_adapt_clip, config.min_measurement_std ** 2)
 
 
 @dataclass(frozen=True)
@@ -169,38 +253,67 @@ class _JointStep:
     accepted: np.ndarray
     rejected: np.ndarray
     reinitialised: np.ndarray
+    measurement_var: np.ndarray
+    """Each joint's ``σ_z²`` after the step (adapted where ``adapt_gain`` > 0), rad²."""
+    innovation_m2: np.ndarray
+    """The running mean of the (clipped) squared innovations, rad²."""
+
+
+def _noise_state(shape: tuple[int, ...], cfg: _JointFilter, P: np.ndarray, measurement_var: np.ndarray | None,
+                 innovation_m2: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """``(σ_z², running mean of y²)`` ``(n, 7)``; by default the configured ``σ_z²`` and its innovation variance."""
+    R = np.full(shape, cfg.measurement_var) if measurement_var is None else measurement_var
+    return R, (P + cfg.process_var + R if innovation_m2 is None else innovation_m2)
 
 
 def _kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u: np.ndarray,
-                       z: np.ndarray | None, present: np.ndarray, cfg: _JointFilter) -> _JointStep:
-    """One predict → gate → correct step of the scalar Kalman filters (module docstring's table),
-    element-wise over ``(n, 7)`` arrays; pure; compiled (:func:`plant.kernels.kalman_joint_step`,
-    reference :func:`_kalman_joint_step_reference`). ``z`` ``None``: no measurement."""
+                       z: np.ndarray | None, present: np.ndarray, cfg: _JointFilter,
+                       measurement_var: np.ndarray | None = None,
+                       innovation_m2: np.ndarray | None = None) -> _JointStep:
+    """One predict → gate → correct (→ adapt) step of the scalar Kalman filters (module docstring's
+    table), element-wise over ``(n, 7)`` arrays; pure; compiled (:func:`plant.kernels.kalman_joint_step`,
+    reference :func:`_kalman_joint_step_reference`). ``z`` ``None``: no measurement.
+    ``measurement_var`` / ``innovation_m2`` ``(n, 7)``: the noise state (``None``: the configured ``σ_z²``)."""
     shape = np.shape(phi)
+    R, m2 = _noise_state(shape, cfg, P, measurement_var, innovation_m2)
+
+    def r(x: object, dtype: type = np.float64) -> np.ndarray:
+        return kernels.rows(x, shape[:1], shape[1:], dtype)
+
     out = kernels.kalman_joint_step(
-        kernels.rows(phi, shape[:1], shape[1:]), kernels.rows(P, shape[:1], shape[1:]),
-        kernels.rows(rejections, shape[:1], shape[1:], np.int64), kernels.rows(u, shape[:1], shape[1:]),
-        kernels.rows(phi if z is None else z, shape[:1], shape[1:]), kernels.rows(present, shape[:1], shape[1:], np.bool_),
-        cfg.dt, cfg.process_var, cfg.measurement_var, cfg.gate_sigma, int(cfg.max_rejections))
+        r(phi), r(P), r(rejections, np.int64), r(u), r(phi if z is None else z), r(present, np.bool_),
+        cfg.dt, cfg.process_var, r(R), r(m2), cfg.gate_sigma, int(cfg.max_rejections), cfg.adapt_gain,
+        cfg.adapt_clip, cfg.min_measurement_var)
     return _JointStep(*out)
 
 
 def _kalman_joint_step_reference(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u: np.ndarray,
-                       z: np.ndarray | None, present: np.ndarray, cfg: _JointFilter) -> _JointStep:
+                                 z: np.ndarray | None, present: np.ndarray, cfg: _JointFilter,
+                                 measurement_var: np.ndarray | None = None,
+                                 innovation_m2: np.ndarray | None = None) -> _JointStep:
     """NumPy reference of :func:`_kalman_joint_step`."""
+    R, m2 = _noise_state(np.shape(phi), cfg, P, measurement_var, innovation_m2)
     phi_pred = phi + cfg.dt * u  # predict with the known command
     P_pred = P + cfg.process_var
     z = phi_pred if z is None else np.where(present, z, phi_pred)
     y = z - phi_pred
-    S = P_pred + cfg.measurement_var
+    S = P_pred + R
     rejected = present & (np.abs(y) > cfg.gate_sigma * np.sqrt(S))
     accepted = present & ~rejected
     K = np.where(accepted, P_pred / S, 0.0)
     rej = np.where(rejected, rejections + 1, np.where(accepted, 0, rejections))
     reinit = rej >= cfg.max_rejections  # the prediction, not the sensor, is wrong: start again from z
     phi_new = np.where(reinit, z, phi_pred + K * y)
-    P_new = np.where(reinit, cfg.measurement_var, (1.0 - K) * P_pred)
-    return _JointStep(phi_new, P_new, np.where(reinit, 0, rej), accepted, rejected, reinit)
+    P_new = np.where(reinit, R, (1.0 - K) * P_pred)
+    if cfg.adapt_gain > 0:  # covariance matching: E[y²] = P⁻ + σ_z²
+        adapt = present
+        m2_new = np.where(adapt, (1.0 - cfg.adapt_gain) * m2 + cfg.adapt_gain * np.minimum(
+            y * y, cfg.adapt_clip ** 2 * S), m2)
+        R_new = np.where(adapt, np.maximum(cfg.min_measurement_var, m2_new - P_pred), R)
+        P_new = np.where(adapt, P_new * (R_new / R), P_new)  # the measurement-dominated variance scales with σ_z²
+    else:
+        m2_new, R_new = m2, R
+    return _JointStep(phi_new, P_new, np.where(reinit, 0, rej), accepted, rejected, reinit, R_new, m2_new)
 
 
 # -- the base from the model ------------------------------------------------------------------
@@ -226,6 +339,11 @@ def _base_from_model(quat0: np.ndarray, H0_base__B: np.ndarray, arm1: ArmKinemat
     return quat, quat_to_rotation(quat)
 
 
+def _take_arm(arm: ArmKinematicsB, rows: np.ndarray) -> ArmKinematicsB:
+    """The B-frame kinematics of the runs ``rows``."""
+    return ArmKinematicsB(*(getattr(arm, f.name)[rows] for f in fields(arm)))
+
+
 # -- the per-run state ------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -247,7 +365,15 @@ class _RunState:
     base_position: np.ndarray
     """Base position ``(N, 3)``, m."""
     H_base__B: np.ndarray
-    """Base twist per joint rate at ``phi`` ``(N, 6, 7)`` (the next step's start, Eq. 12)."""
+    """Base twist per joint rate at the estimate ``(N, 6, 7)`` (the next step's start, Eq. 12)."""
+    R: np.ndarray
+    """Each joint's measurement noise ``σ_z²`` ``(N, 7)``, rad² (adapted)."""
+    m2: np.ndarray
+    """Running mean of its squared innovations ``(N, 7)``, rad²."""
+    offset: np.ndarray
+    """Joint-angle offset from the camera ``(N, 7)``, rad: the estimate is ``phi - offset``."""
+    offset_P: np.ndarray
+    """Its covariance ``(N, 7, 7)``, rad²."""
 
     def take(self, idx: np.ndarray | None) -> _RunState:
         """The runs ``idx`` (``None``: all, the same object)."""
@@ -268,8 +394,13 @@ class _RunState:
         return _RunState(*out)
 
     @property
+    def estimate(self) -> np.ndarray:
+        """The joint-angle estimate ``phi - offset`` ``(N, 7)``, rad."""
+        return self.phi - self.offset
+
+    @property
     def state(self) -> PlantState:
-        return PlantState(self.base_position, self.quat, self.phi)
+        return PlantState(self.base_position, self.quat, self.estimate)
 
 
 class StateEstimator:
@@ -293,10 +424,14 @@ class StateEstimator:
         phi = state.joint_angles.copy()
         quat = state.base_quaternion_wxyz.copy()
         arm = arm_kinematics_B(phi, params)
+        P = np.full_like(phi, p0)
+        R, m2 = _noise_state(phi.shape, self._filter, P, None, None)
         self._run = _RunState(
-            phi=phi, P=np.full_like(phi, p0), rejections=np.zeros(phi.shape, dtype=np.int64), quat=quat,
+            phi=phi, P=P, rejections=np.zeros(phi.shape, dtype=np.int64), quat=quat,
             com=state.base_position + rotate_vector(quat_to_rotation(quat), arm.com),
             com_count=np.ones(self.num_runs), base_position=state.base_position, H_base__B=arm.H_base__B,
+            R=R, m2=m2, offset=np.zeros_like(phi),
+            offset_P=np.tile(config.camera_offset_prior_std ** 2 * np.eye(N_JOINTS), (self.num_runs, 1, 1)),
         )
 
     @property
@@ -312,6 +447,7 @@ class StateEstimator:
         base_quaternion_wxyz: ArrayLike | None = None,
         base_position: ArrayLike | None = None,
         rows: ArrayLike | None = None,
+        camera: CameraMeasurement | None = None,
     ) -> Estimate:
         """Advance the estimate by one step of ``dt`` and correct it with a measurement.
 
@@ -321,15 +457,17 @@ class StateEstimator:
         ``base_quaternion_wxyz`` ``(N, 4)`` and ``base_position`` ``(N, 3)`` are optional.
         ``rows`` (indices into the ``N`` runs): advance only these runs (the others are left
         as they are, e.g. finished Monte Carlo runs); every array argument then has ``len(rows)``
-        rows and so has the returned estimate.
+        rows and so has the returned estimate. ``camera``: a hand camera's view of the target for
+        these runs (:class:`CameraMeasurement`); it corrects the joint-angle offset from the next step on.
         """
         idx = self.row_indices(rows)
         n = self.num_runs if idx is None else idx.size
         m = _check_measurement(n, commanded_rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position)
         before = self._run.take(idx)
         joints = _kalman_joint_step(before.phi, before.P, before.rejections, m.rates, m.joint_angles, m.present,
-                                    self._filter)
-        arm = arm_kinematics_B(joints.phi, self.params)
+                                    self._filter, before.R, before.m2)
+        offset, offset_P = before.offset, before.offset_P
+        arm = arm_kinematics_B(joints.phi - offset, self.params)
         quat, R_I_B = _base_from_model(before.quat, before.H_base__B, arm, m.rates, self.dt, m.base_quaternion_wxyz)
         com, count = before.com, before.com_count
         if m.base_position is not None:  # refine the conserved CoM with the measured base position
@@ -337,10 +475,23 @@ class StateEstimator:
             gain = np.maximum(1.0 / count, self.config.com_gain_min)[:, None]
             com = com + gain * (m.base_position + rotate_vector(R_I_B, arm.com) - com)
         r0 = base_position_from_com(com, R_I_B, arm.com)
-        after = _RunState(joints.phi, joints.P, joints.rejections, quat, com, count, r0, arm.H_base__B)
+        cam_ok = cam_bad = np.zeros(n, dtype=bool)
+        if camera is not None and camera.present.any():
+            sel = np.flatnonzero(camera.present)
+            o, oP, ok, bad = _camera_offset_update(
+                offset[sel], offset_P[sel], _take_arm(arm, sel), R_I_B[sel], r0[sel], joints.P[sel],
+                camera.take(sel), self.config.camera_offset_process_std ** 2, self.config.camera_gate_sigma)
+            offset, offset_P = offset.copy(), offset_P.copy()
+            offset[sel], offset_P[sel] = o, oP
+            cam_ok, cam_bad = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+            cam_ok[sel], cam_bad[sel] = ok, bad
+        after = _RunState(joints.phi, joints.P, joints.rejections, quat, com, count, r0, arm.H_base__B,
+                          joints.measurement_var, joints.innovation_m2, offset, offset_P)
         self._run = self._run.put(idx, after)
-        return Estimate(after.state, arm, np.sqrt(joints.P), joints.accepted, joints.rejected, ~m.present,
-                        joints.reinitialised)
+        state = PlantState(r0, quat, joints.phi - before.offset)  # the offset learnt now acts from the next step
+        return Estimate(state, arm, np.sqrt(joints.P), joints.accepted, joints.rejected, ~m.present,
+                        joints.reinitialised, joints.rejections, np.sqrt(joints.measurement_var), offset, cam_ok,
+                        cam_bad)
 
     def row_indices(self, rows: ArrayLike | None) -> np.ndarray | None:
         """The run indices ``(M,)`` of ``rows`` (indices, or a boolean mask ``(N,)``); ``None``

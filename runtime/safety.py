@@ -51,9 +51,10 @@ from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from runtime.config import RuntimeConfig
 
 
-def _min_distance(joint_angles: np.ndarray, params: RobotParams) -> np.ndarray:
+def _lower_distance(joint_angles: np.ndarray, unc: np.ndarray, params: RobotParams) -> np.ndarray:
+    """``min_k (d_k - unc_k)`` ``(N,)`` at ``joint_angles`` ``(N, 7)`` (the exact forward kinematics)."""
     d, _, _ = pair_distances_reference(arm_pose_B_reference(joint_angles, params).joint_positions)
-    return d.min(axis=-1)
+    return (d - unc).min(axis=-1)
 
 
 @dataclass(frozen=True)
@@ -83,12 +84,21 @@ class SafetyReport:
     """Index into :data:`plant.collision.PAIR_NAMES` of the closest pair now."""
     change_norm: np.ndarray
     """``‖sent - proposed‖`` in rad/s (non-finite proposal entries counted as 0)."""
+    slowed: np.ndarray | None = None
+    """The caution box ``|φ̇| ≤ speed · rate_limit`` (an estimate the filter does not fully trust)
+    clipped the proposal."""
+    d_min_lower: np.ndarray | None = None
+    """``min_k (d_k - u_k)`` now, m: the minimum link distance less each pair's uncertainty margin
+    ``u_k`` (equal to ``d_min`` for an exact estimate); ``d_min_predicted`` is that lower bound after the step."""
+    speed: np.ndarray | None = None
+    """The caution factor of the rate box ``(N,)``, in [0, 1] (1: full speed)."""
 
     @property
     def intervened(self) -> np.ndarray:
         """``(N,)``: the command sent differs from the proposal in any way, the plain rate clip
         included (for "the safety filter intervened" see :attr:`intervened_beyond_rate_clip`)."""
-        return self.non_finite | self.rate_limited | self.joint_limited | self.collision_active | self.stopped
+        out = self.non_finite | self.rate_limited | self.joint_limited | self.collision_active | self.stopped
+        return out if self.slowed is None else out | self.slowed
 
     @property
     def intervened_beyond_rate_clip(self) -> np.ndarray:
@@ -97,13 +107,15 @@ class SafetyReport:
         the command sent is not the plain rate clip of the proposal. Clipping an over-limit
         proposal into ``|φ̇| ≤ rate_limit`` alone is not an intervention: the policy's own
         output layer saturates there. Validation, the HTTP client and the service count this."""
-        return self.non_finite | self.joint_limited | self.collision_active | self.backed_off | self.stopped
+        out = self.non_finite | self.joint_limited | self.collision_active | self.backed_off | self.stopped
+        return out if self.slowed is None else out | self.slowed
 
     def active_constraints(self, i: int = 0) -> list[str]:
         """Names of the constraints that acted on run ``i``."""
-        names = ("non_finite", "rate_limit", "joint_limit", "self_collision", "backoff", "stop")
-        flags = (self.non_finite, self.rate_limited, self.joint_limited, self.collision_active, self.backed_off,
-                 self.stopped)
+        names = ("non_finite", "rate_limit", "caution", "joint_limit", "self_collision", "backoff", "stop")
+        slowed = np.zeros_like(self.stopped) if self.slowed is None else self.slowed
+        flags = (self.non_finite, self.rate_limited, slowed, self.joint_limited, self.collision_active,
+                 self.backed_off, self.stopped)
         return [n for n, f in zip(names, flags, strict=True) if np.atleast_1d(f)[i]]
 
     def row(self, i: int = 0) -> dict[str, Any]:
@@ -116,6 +128,8 @@ class SafetyReport:
             "d_min": float(at(self.d_min)), "d_min_predicted": float(at(self.d_min_predicted)),
             "predicted_exact": bool(at(self.predicted_exact)),
             "closest_pair": PAIR_NAMES[int(at(self.closest_pair))], "change_norm": float(at(self.change_norm)),
+            "d_min_lower": float(at(self.d_min if self.d_min_lower is None else self.d_min_lower)),
+            "speed": 1.0 if self.speed is None else float(at(self.speed)),
         }
 
 
@@ -192,6 +206,19 @@ class _Verdict:
     """``(N,)``: the command passes (:meth:`SafetyFilter._safe`)."""
 
 
+def caution_speed(joint_std: np.ndarray, rejection_streak: np.ndarray | None, config: RuntimeConfig) -> np.ndarray:
+    """The fraction of the rate limit the filter allows, ``(N,)`` in [0, 1], for an estimate whose
+    joints have standard deviations ``joint_std`` ``(N, 7)`` rad and ``rejection_streak`` ``(N, 7)``
+    consecutive gate rejections: 1 while every ``σ ≤ caution_std_full``, 0 once some ``σ ≥
+    caution_std_stop`` or some streak reaches ``distrust_rejections`` (the filter does not move the
+    arm on an estimate it cannot trust), linear in the largest ``σ`` between."""
+    worst = joint_std.max(axis=-1)
+    speed = np.clip((config.caution_std_stop - worst) / (config.caution_std_stop - config.caution_std_full), 0.0, 1.0)
+    if rejection_streak is not None:
+        speed = np.where((rejection_streak >= config.distrust_rejections).any(axis=-1), 0.0, speed)
+    return speed
+
+
 class SafetyFilter:
     """Turns proposed joint rates into the command sent (see the module docstring).
 
@@ -239,45 +266,68 @@ class SafetyFilter:
         cmd, report = self.filter_batch(u_in, phi, arm)
         return (cmd[0] if single else cmd), report
 
-    def filter_batch(self, u_in: np.ndarray, phi: np.ndarray, arm: ArmPoseB) -> tuple[np.ndarray, SafetyReport]:
-        """:meth:`__call__` on already-checked ``(N, 7)`` float arrays (the controller's path); compiled."""
+    def filter_batch(self, u_in: np.ndarray, phi: np.ndarray, arm: ArmPoseB, joint_var: np.ndarray | None = None,
+                     speed: np.ndarray | None = None) -> tuple[np.ndarray, SafetyReport]:
+        """:meth:`__call__` on already-checked ``(N, 7)`` float arrays (the controller's path); compiled.
+
+        ``joint_var`` ``(N, 7)`` rad²: the variances of the joint-angle estimate ``phi`` (``None``: an
+        exact state); each link pair's margin grows by ``κ √(G_kᵀ diag(joint_var) G_k)``. ``speed``
+        ``(N,)`` in [0, 1]: the caution factor of the rate box (:func:`caution_speed`; ``None``: 1)."""
         n = u_in.shape[0]
         b = self.barrier
         joints = kernels.rows(arm.joint_positions, (n,), (9, 3))
         axes = kernels.rows(arm.joint_axes, (n,), (N_JOINTS, 3))
+        var = np.zeros((n, N_JOINTS)) if joint_var is None else kernels.rows(joint_var, (n,), (N_JOINTS,))
+        sp = np.ones(n) if speed is None else kernels.rows(speed, (n,), ())
         (cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now, d_pred, exact, closest,
-         change) = kernels.safety_filter(
+         change, slowed, d_low) = kernels.safety_filter(
             kernels.rows(u_in, (n,), (N_JOINTS,)), kernels.rows(phi, (n,), (N_JOINTS,)), joints, axes,
             self.rate_limit, self._lower, self._upper, self.dt, b.rate_gain, b.d_target, b.d_active,
             self.config.d_safe, int(self.config.projection_iterations), self.chain_length, self._backoff,
-            kernels.packed_params(self.params))
+            kernels.packed_params(self.params), var, float(self.config.uncertainty_kappa), sp)
         return cmd, SafetyReport(non_finite=nf, rate_limited=rate_l, joint_limited=joint_l, collision_active=coll,
                                  backed_off=backed, stopped=stopped, d_min=d_now, d_min_predicted=d_pred,
-                                 predicted_exact=exact, closest_pair=closest, change_norm=change)
+                                 predicted_exact=exact, closest_pair=closest, change_norm=change, slowed=slowed,
+                                 d_min_lower=d_low, speed=np.clip(sp, 0.0, 1.0))
 
-    def filter_batch_reference(self, u_in: np.ndarray, phi: np.ndarray,
-                               arm: ArmPoseB) -> tuple[np.ndarray, SafetyReport]:
+    def uncertainty_margins(self, gradients: np.ndarray, joint_var: np.ndarray) -> np.ndarray:
+        """``u_k = κ √(G_kᵀ diag(P) G_k)`` ``(N, 9)`` m of distance gradients ``(N, 9, 7)`` and joint variances ``(N, 7)``."""
+        return self.config.uncertainty_kappa * np.sqrt((gradients ** 2 * joint_var[:, None, :]).sum(-1))
+
+    def filter_batch_reference(self, u_in: np.ndarray, phi: np.ndarray, arm: ArmPoseB,
+                               joint_var: np.ndarray | None = None,
+                               speed: np.ndarray | None = None) -> tuple[np.ndarray, SafetyReport]:
         """NumPy reference of :meth:`filter_batch` (steps :meth:`_project`, :meth:`_verify`, :meth:`_back_off`)."""
+        n = u_in.shape[0]
+        var = np.zeros((n, N_JOINTS)) if joint_var is None else np.broadcast_to(joint_var, (n, N_JOINTS))
+        sp = np.ones(n) if speed is None else np.clip(np.broadcast_to(speed, (n,)), 0.0, 1.0)
         proposal = _Proposal.of(u_in)
         rate = self.rate_box.bounds()
-        box = rate.intersect(self.joint_box.bounds(phi))
+        caution = Bounds(-self.rate_limit * sp[:, None], self.rate_limit * sp[:, None])
+        box = caution.intersect(self.joint_box.bounds(phi))
         u_rate = rate.clip(proposal.rates)
-        u_box = box.clip(u_rate)
+        u_slow = caution.clip(u_rate)
+        u_box = box.clip(u_slow)
         d_pairs, grads = pair_distance_gradients_reference(arm.joint_positions, arm.joint_axes)
-        half_spaces = BarrierHalfSpaces(d_pairs, grads, -self.barrier.rate_gain * (d_pairs - self.barrier.d_target),
-                                        d_pairs < self.barrier.d_active)
-        d_now = half_spaces.distances.min(axis=-1)
+        unc = self.uncertainty_margins(grads, var)
+        extra = np.maximum(0.0, unc - self.config.d_margin)
+        half_spaces = BarrierHalfSpaces(
+            d_pairs, grads, -self.barrier.rate_gain * (d_pairs - self.barrier.d_target - extra),
+            d_pairs < self.barrier.d_active + extra)
+        d_lower = (d_pairs - unc).min(axis=-1)
         cmd, projected = self._project(proposal, u_box, box, half_spaces)
-        verdict = self._verify(cmd, phi, half_spaces, d_now)
-        final, backed_off = self._back_off(verdict, phi, d_now)
+        verdict = self._verify(cmd, phi, half_spaces, d_lower, unc)
+        final, backed_off = self._back_off(verdict, phi, d_lower, unc)
         nf = proposal.non_finite
         report = SafetyReport(
             non_finite=nf, rate_limited=(u_rate != proposal.rates).any(axis=-1) & ~nf,
-            joint_limited=(u_box != u_rate).any(axis=-1) & ~nf,
+            joint_limited=(u_box != u_slow).any(axis=-1) & ~nf,
             collision_active=(projected | backed_off) & (final.command != u_box).any(axis=-1),
-            backed_off=backed_off, stopped=~final.safe | nf, d_min=d_now, d_min_predicted=final.d_min_predicted,
-            predicted_exact=final.exact, closest_pair=half_spaces.distances.argmin(axis=-1),
+            backed_off=backed_off, stopped=~final.safe | nf, d_min=d_pairs.min(axis=-1),
+            d_min_predicted=final.d_min_predicted, predicted_exact=final.exact,
+            closest_pair=half_spaces.distances.argmin(axis=-1),
             change_norm=np.sqrt(((final.command - proposal.finite_part) ** 2).sum(axis=-1)),
+            slowed=(u_slow != u_rate).any(axis=-1) & ~nf, d_min_lower=d_lower, speed=sp,
         )
         return final.command, report
 
@@ -290,21 +340,23 @@ class SafetyFilter:
                                                    self.config.projection_iterations, eligible=~proposal.non_finite)
 
     def _verify(self, cmd: np.ndarray, phi: np.ndarray, half_spaces: BarrierHalfSpaces,
-                d_now: np.ndarray) -> _Verdict:
-        """Step 2: the exact one-step check, where the displacement bound does not already prove
+                d_now: np.ndarray, unc: np.ndarray) -> _Verdict:
+        """Step 2: the exact one-step check on the lower bounds ``d_k - u_k`` (``d_now``: their minimum
+        now, ``unc`` ``(N, 9)`` the margins ``u_k``), where the displacement bound does not already prove
         the command safe. Its mask is :attr:`_Verdict.safe`."""
         dt, d_safe = self.dt, self.config.d_safe
-        d_next = (half_spaces.distances + dt * (half_spaces.gradients @ cmd[:, :, None])[:, :, 0]).min(axis=-1)
+        d_next = (half_spaces.distances + dt * (half_spaces.gradients @ cmd[:, :, None])[:, :, 0] - unc).min(axis=-1)
         drop_bound = dt * np.abs(cmd) @ self.chain_length  # no distance falls by more than Σ_j ℓ_j |Δφ_j|
         check = np.where(d_now >= d_safe, d_now - drop_bound < d_safe, (cmd != 0).any(axis=-1))
         ok = np.ones_like(check)
         if check.any():
             rows = np.flatnonzero(check)
-            d_next[rows] = _min_distance(phi[rows] + dt * cmd[rows], self.params)
+            d_next[rows] = _lower_distance(phi[rows] + dt * cmd[rows], unc[rows], self.params)
             ok[rows] = self._safe(d_now[rows], d_next[rows])
         return _Verdict(cmd, d_next, check, ok)
 
-    def _back_off(self, verdict: _Verdict, phi: np.ndarray, d_now: np.ndarray) -> tuple[_Verdict, np.ndarray]:
+    def _back_off(self, verdict: _Verdict, phi: np.ndarray, d_now: np.ndarray,
+                  unc: np.ndarray) -> tuple[_Verdict, np.ndarray]:
         """Step 3: scale a failing command back by ``backoff_scales`` (each trial checked exactly),
         else stop the arm (zero rates keep every distance, so a stop is always safe and exact).
         Returns the final verdict (``~safe``: stopped) and the ``backed_off`` mask."""
@@ -315,7 +367,7 @@ class SafetyFilter:
             for scale in self.config.backoff_scales:
                 rows = np.flatnonzero(~ok)
                 trial = scale * cmd[rows]
-                d_trial = _min_distance(phi[rows] + self.dt * trial, self.params)
+                d_trial = _lower_distance(phi[rows] + self.dt * trial, unc[rows], self.params)
                 good = self._safe(d_now[rows], d_trial)
                 passed = rows[good]
                 cmd[passed], d_next[passed] = trial[good], d_trial[good]

@@ -18,7 +18,7 @@ from validation.noise import NoiseConfig
 from validation.pipeline import LoopController, make_controller
 from validation.plants import PLANTS, BatchPlant, FmuPlant, NumpyPlant
 from validation.report import summarize
-from validation.scenarios import make_scenario
+from validation.scenarios import CameraOptions, make_scenario
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,8 @@ class CampaignOptions:
     """Measurement error for every scenario (``None``: each scenario's default)."""
     min_success_rate: float | None = None
     """Criterion for every scenario (``None``: each scenario's default)."""
+    camera: CameraOptions | None = None
+    """A hand camera added to every scenario's measurement errors (``None``: none)."""
     loop: LoopConfig = LoopConfig()
     """Step length, step limit, success criterion."""
     runtime: RuntimeConfig = RuntimeConfig()
@@ -76,7 +78,7 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
         fmu_path = build_fmu(Path(tmp.name))
     try:
         for name in opts.scenarios:
-            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate)
+            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, opts.camera)
             for ctrl_name in opts.controllers:
                 if opts.url is not None:
                     from validation.http_client import HttpController

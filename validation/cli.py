@@ -14,6 +14,7 @@ from ffsm.args import (
     naming,
     non_negative_float,
     non_negative_int,
+    positive_float,
     positive_int,
     probability,
     readable_file,
@@ -46,6 +47,21 @@ def _noise(args: argparse.Namespace) -> NoiseConfig | None:
     if not given:
         return None
     return NoiseConfig(**given)
+
+
+def _camera(args: argparse.Namespace) -> Any:
+    """``--camera`` and its noise: a :class:`validation.scenarios.CameraOptions`, or ``None``."""
+    from validation.scenarios import CameraOptions
+
+    options = {"position_std": None if args.camera_noise_mm is None else args.camera_noise_mm / 1000.0,
+               "direction_std_deg": args.camera_noise_deg, "range": args.camera_range}
+    given = {k: v for k, v in options.items() if v is not None}
+    if not args.camera:
+        if given:
+            raise CommandError(f"--camera-noise-mm, --camera-noise-deg, --camera-range: need --camera, got "
+                               f"{', '.join(given)} without it")
+        return None
+    return CameraOptions(**given)
 
 
 def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, Any]]], plots: Path | None,
@@ -87,6 +103,7 @@ def _validate(args: argparse.Namespace) -> int:
         scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=_model(args, "validate"),
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
+        camera=_camera(args),
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
     )
     summaries, traces = _run(opts, args.model)
@@ -231,6 +248,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="probability of an outlier per joint, in [0, 1]")
     p.add_argument("--outlier-deg", dest="outlier_deg", type=non_negative_float,
                    help="outlier size, deg (>= 0; default 30)")
+    p.add_argument("--camera", action="store_true",
+                   help="a hand camera measures the target relative to the end-effector every step (on top of the "
+                        "joint-angle errors); the runtime corrects its joint-angle offset with it")
+    p.add_argument("--camera-noise-mm", type=non_negative_float, help="camera position noise, mm per axis (>= 0; default 5)")
+    p.add_argument("--camera-noise-deg", type=non_negative_float,
+                   help="camera direction noise, deg per axis (>= 0; default 0.2)")
+    p.add_argument("--camera-range", type=positive_float,
+                   help="the camera sees the target within this distance of the tip, m (> 0; default always)")
     p.add_argument("--min-success-rate", type=probability,
                    help="criterion for every scenario, in [0, 1] (default: paper and montecarlo 1.0, random 0.9)")
     p.add_argument("--apf-prediction", default="linear", choices=["linear", "exact"],

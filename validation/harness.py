@@ -41,7 +41,7 @@ from plant.params import (
     SAFE_DISTANCE,
 )
 from plant.potential import DEFAULT_SUCCESS, SuccessCriterion, task_errors
-from validation.noise import NoiseConfig, draw_joint_errors
+from validation.noise import NoiseConfig, camera_view, draw_joint_errors
 from validation.pipeline import LoopController, Measurement
 from validation.plants import BatchPlant, arm_of
 
@@ -293,6 +293,15 @@ def _measure(state: PlantState, idx: np.ndarray, errors: np.ndarray, valid: np.n
                        state.joint_angles[idx] + errors[idx], valid[idx])
 
 
+def _add_camera(meas: Measurement, noise: NoiseConfig, rng: np.random.Generator, state: PlantState,
+                idx: np.ndarray, tp: np.ndarray, td: np.ndarray) -> None:
+    """The hand camera's view of runs ``idx`` (:func:`validation.noise.camera_view`) into ``meas``."""
+    sub = PlantState(state.base_position[idx], state.base_quaternion_wxyz[idx], state.joint_angles[idx])
+    meas.target_position_E, meas.target_direction_E, meas.camera_seen = camera_view(
+        noise, rng, sub, arm_of(sub, None), tp, td)
+    meas.camera_std = (max(noise.camera_position_std, 1e-6), max(np.deg2rad(noise.camera_direction_std_deg), 1e-6))
+
+
 def run_closed_loop(
     controller: LoopController,
     plant: BatchPlant,
@@ -309,6 +318,7 @@ def run_closed_loop(
     starts = _checked_starts(starts)
     n = starts.shape[0]
     rng = np.random.default_rng(seed)
+    camera_rng = np.random.default_rng((seed, 1))  # its own stream: the joint errors stay those of the seed
     tp, td = config.targets(n)
     t_wall = time.perf_counter()
     plant.reset(starts, np.asarray(config.base_position, float))
@@ -322,6 +332,8 @@ def run_closed_loop(
             break
         loop_steps += 1
         meas = _measure(plant.state, idx, *draw_joint_errors(noise, rng, n))
+        if noise.camera:
+            _add_camera(meas, noise, camera_rng, plant.state, idx, tp[idx], td[idx])
         t0 = time.perf_counter()
         out = controller.step(idx, meas)
         controller_s += time.perf_counter() - t0

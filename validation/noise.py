@@ -6,6 +6,13 @@ joint-angle input at every step; :class:`NoiseConfig` reproduces that and goes p
 (Gaussian noise, a constant bias, dropouts, outliers). Base position and attitude are
 measured exactly (the paper perturbs only the joint angles).
 
+A hand camera (``camera=True``) adds, every step, a measurement of the target relative to the
+end-effector (:func:`camera_view`): the target point and pointing direction in the end-effector
+frame, from the *true* state, with its own noise (``camera_position_std`` m per axis,
+``camera_direction_std_deg`` per axis of the direction), seen only within ``camera_range`` m of
+the target. No joint bias shifts it. Its draws come from a generator of their own, so switching
+the camera on leaves the joint-angle errors of a seed as they are.
+
 All draws come from one explicit ``np.random.Generator``, one ``(N, 7)`` block per step for
 the whole batch, so a campaign is reproducible from its seed whatever plant or transport
 (in-process, FMU, HTTP) runs it.
@@ -13,10 +20,13 @@ the whole batch, so a campaign is reproducible from its seed whatever plant or t
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from plant.dynamics import PlantState
+from plant.kinematics import ArmPoseB, quat_to_rotation, rotate_vector
 from plant.params import N_JOINTS
 
 
@@ -36,12 +46,26 @@ class NoiseConfig:
     """Probability, per joint and step, of an outlier."""
     outlier_deg: float = 30.0
     """Size of an outlier (random sign), deg."""
+    camera: bool = False
+    """A hand camera measures the target relative to the end-effector every step (:func:`camera_view`)."""
+    camera_position_std: float = 0.005
+    """Its position noise, m per axis (5 mm)."""
+    camera_direction_std_deg: float = 0.2
+    """Its direction noise, deg per axis."""
+    camera_range: float = math.inf
+    """It sees the target only while the end-effector is within this distance of it, m."""
 
     def __post_init__(self) -> None:
         for name in ("uniform_deg", "gaussian_deg", "outlier_deg"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite value >= 0, got {v}")
+        for name in ("camera_position_std", "camera_direction_std_deg"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: expected a finite value >= 0, got {v}")
+        if not self.camera_range > 0:
+            raise ValueError(f"camera_range: expected a distance > 0 (m; inf: always), got {self.camera_range}")
         if not np.isfinite(self.bias_deg):
             raise ValueError(f"bias_deg: expected a finite value, got {self.bias_deg}")
         for name in ("dropout_prob", "outlier_prob"):
@@ -53,7 +77,7 @@ class NoiseConfig:
     def is_zero(self) -> bool:
         """True when measurements are exact."""
         return (self.uniform_deg == 0 and self.gaussian_deg == 0 and self.bias_deg == 0
-                and self.dropout_prob == 0 and self.outlier_prob == 0)
+                and self.dropout_prob == 0 and self.outlier_prob == 0 and not self.camera)
 
     def describe(self) -> str:
         """Short human-readable summary, e.g. ``"uniform ±5°"``."""
@@ -68,10 +92,16 @@ class NoiseConfig:
             parts.append(f"dropout p={self.dropout_prob:g}")
         if self.outlier_prob:
             parts.append(f"outliers p={self.outlier_prob:g} ±{self.outlier_deg:g}°")
+        if self.camera:
+            seen = "" if math.isinf(self.camera_range) else f" within {self.camera_range:g} m"
+            parts.append(f"camera {1000 * self.camera_position_std:g} mm / {self.camera_direction_std_deg:g}°{seen}")
         return ", ".join(parts) if parts else "none"
 
-    def to_dict(self) -> dict[str, float]:
-        return asdict(self)
+    def to_dict(self) -> dict[str, object]:
+        out = asdict(self)
+        if math.isinf(self.camera_range):
+            out["camera_range"] = None  # JSON has no infinity
+        return out
 
 
 PAPER_MONTECARLO_NOISE = NoiseConfig(uniform_deg=5.0)
@@ -99,3 +129,23 @@ def draw_joint_errors(config: NoiseConfig, rng: np.random.Generator, n: int) -> 
     if config.dropout_prob:
         valid = rng.random(n) >= config.dropout_prob
     return err, valid
+
+
+def camera_view(config: NoiseConfig, rng: np.random.Generator, state: PlantState, arm: ArmPoseB,
+                target_position: np.ndarray, target_direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A hand camera's view of the target from the *true* state of ``k`` runs: ``(position_E (k, 3) m,
+    direction_E (k, 3) unit, seen (k,) bool)``, in the end-effector frame ``E`` (link 8's).
+
+    ``position_E = R_I_Eᵀ (p_T - p_E) + ε_p``, ``direction_E ∝ R_I_Eᵀ d_T + ε_d`` (ε Gaussian,
+    ``camera_position_std`` m and ``camera_direction_std_deg`` per axis); ``seen`` where the tip is
+    within ``camera_range`` of the target. ``arm``: the B-frame pose of ``state``. The same number of
+    draws whatever is seen."""
+    R_I_B = quat_to_rotation(state.base_quaternion_wxyz)
+    R_I_E = R_I_B @ arm.link_rotations[:, 7]
+    p_E = state.base_position + rotate_vector(R_I_B, arm.ee_position)
+    k = p_E.shape[0]
+    pos = np.einsum("nji,nj->ni", R_I_E, target_position - p_E) + config.camera_position_std * rng.standard_normal((k, 3))
+    d = np.einsum("nji,nj->ni", R_I_E, target_direction)
+    d = d + math.radians(config.camera_direction_std_deg) * rng.standard_normal((k, 3))
+    seen = np.linalg.norm(target_position - p_E, axis=-1) <= config.camera_range
+    return pos, d / np.linalg.norm(d, axis=-1, keepdims=True), seen

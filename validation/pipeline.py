@@ -49,6 +49,22 @@ class Measurement:
     valid: np.ndarray
     """``(k,)`` bool; False where the joint-angle measurement dropped out (its values are then
     meaningless and must not be used)."""
+    target_position_E: np.ndarray | None = None
+    """A hand camera's target point in the end-effector frame ``(k, 3)`` m, or ``None`` (no camera)."""
+    target_direction_E: np.ndarray | None = None
+    """Its target pointing direction in the end-effector frame ``(k, 3)``."""
+    camera_seen: np.ndarray | None = None
+    """``(k,)`` bool: the camera saw the target (where not, its two arrays must not be used)."""
+    camera_std: tuple[float, float] | None = None
+    """The camera's noise ``(m, rad)``, as the plant's campaign declares it."""
+
+    def camera_rows(self) -> tuple[list[np.ndarray | None], list[np.ndarray | None]] | tuple[None, None]:
+        """The camera's two inputs as rows with ``None`` where it saw nothing (``(None, None)``: no camera)."""
+        if self.target_position_E is None or self.target_direction_E is None or self.camera_seen is None:
+            return None, None
+        seen = self.camera_seen
+        return ([p if s else None for p, s in zip(self.target_position_E, seen, strict=True)],
+                [d if s else None for d, s in zip(self.target_direction_E, seen, strict=True)])
 
 
 @dataclass
@@ -167,8 +183,10 @@ class RuntimeLoopController:
             self.session = self.controller.session(
                 PlantState(m.base_position.copy(), m.base_quaternion_wxyz.copy(), m.joint_angles.copy()),
                 self.target_position, self.target_direction)
+        cam_p, cam_d = m.camera_rows()
         res = self.session.step(joint_angles=m.joint_angles, joint_mask=m.valid,
-                                base_quaternion_wxyz=m.base_quaternion_wxyz, base_position=m.base_position, rows=idx)
+                                base_quaternion_wxyz=m.base_quaternion_wxyz, base_position=m.base_position, rows=idx,
+                                target_position_E=cam_p, target_direction_E=cam_d, camera_std=m.camera_std)
         return StepOutput(np.asarray(res.joint_rates), np.asarray(res.safety.intervened_beyond_rate_clip))
 
     def close(self) -> None:

@@ -7,6 +7,7 @@
 | ``random`` | N random collision-free starts (uniform ±π/2, d_min > 0.2 m) | none | success rate ≥ 90 % (the paper's training success rate) |
 
 Every scenario accepts other noise (``--noise-deg`` and the rest of :class:`NoiseConfig`), a
+hand camera on top of its joint-angle errors (``--camera``: :class:`CameraOptions`), a
 number of runs and a criterion of its own (``--min-success-rate``). A run that collides
 never counts as a success.
 """
@@ -52,9 +53,27 @@ MONTECARLO_START = "sec4.4"
 """The start of every ``montecarlo`` run (Section 4.4)."""
 
 
+@dataclass(frozen=True)
+class CameraOptions:
+    """A hand camera added to a scenario's measurement errors (``ffsm validate --camera``): the
+    camera fields of :class:`NoiseConfig`, the joint-angle errors left as they are."""
+
+    position_std: float = 0.005
+    """Position noise, m per axis."""
+    direction_std_deg: float = 0.2
+    """Direction noise, deg per axis."""
+    range: float = float("inf")
+    """The camera sees the target within this distance of the tip, m."""
+
+    def apply(self, noise: NoiseConfig) -> NoiseConfig:
+        return replace(noise, camera=True, camera_position_std=self.position_std,
+                       camera_direction_std_deg=self.direction_std_deg, camera_range=self.range)
+
+
 def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: NoiseConfig | None = None,
-                  min_success_rate: float | None = None) -> Scenario:
-    """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default)."""
+                  min_success_rate: float | None = None, camera: CameraOptions | None = None) -> Scenario:
+    """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default);
+    ``camera`` adds a hand camera to its (given or default) measurement errors."""
     if name == "paper":
         labels = PAPER_SCENARIO_STARTS
         starts = np.array([PAPER_STARTS[k] for k in labels])
@@ -82,6 +101,8 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         raise ValueError(f"scenario: expected one of {SCENARIOS}, got {name!r}")
     if noise is not None:
         sc = replace(sc, noise=noise)
+    if camera is not None:
+        sc = replace(sc, noise=camera.apply(sc.noise))
     if min_success_rate is not None:
         if not 0.0 <= min_success_rate <= 1.0:
             raise ValueError(f"min_success_rate: expected a fraction in [0, 1], got {min_success_rate}")
