@@ -85,6 +85,23 @@ class SessionCreate(ActRequest):
     """Initial state and target of a session (the same fields as ``/v1/act``)."""
 
 
+_Std = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0.0, le=10.0)]
+
+
+class TargetInEE(_Strict):
+    """A hand camera's view of the session's target from the end-effector (frame E: link 8's, its
+    y axis the pointing vector)."""
+
+    position: Annotated[list[_Big], Field(min_length=3, max_length=3, description=(
+        "Target point in E, m: R_I_Eᵀ (p_T − p_E)."))]
+    direction: Annotated[list[_Big], Field(min_length=3, max_length=3, description=(
+        "Target pointing direction in E, non-zero: R_I_Eᵀ d_T."))]
+    position_std: _Std | None = Field(None, description="Its position noise, m (default the runtime's, 0.005).")
+    direction_std: _Std | None = Field(None, description="Its direction noise, rad (default the runtime's, 0.2°).")
+
+    _d = field_validator("direction")(_check_direction)
+
+
 class StepRequest(_Strict):
     """One measurement of a session; every field is optional (``{}``: the measurement was lost)."""
 
@@ -93,6 +110,9 @@ class StepRequest(_Strict):
     base_quaternion_wxyz: Quaternion | None = None
     base_linear_velocity: LinearVelocity | None = None
     base_angular_velocity: AngularVelocity | None = None
+    target_in_ee: TargetInEE | None = Field(None, description=(
+        "A hand camera's measurement of the target relative to the end-effector; the session corrects its "
+        "joint-angle offset (encoder bias) with it."))
 
     _q = field_validator("base_quaternion_wxyz")(_check_quaternion)
 
@@ -111,6 +131,8 @@ class SafetyOut(BaseModel):
     predicted_exact: bool
     closest_pair: str
     change_norm: float = Field(description="‖sent − proposed‖, rad/s.")
+    d_min_lower: float = Field(description="Minimum link distance less each pair's uncertainty margin, m.")
+    speed: float = Field(description="The caution factor of the rate box, in [0, 1] (1: full speed).")
 
 
 class ActResponse(BaseModel):
@@ -130,6 +152,8 @@ class EstimateOut(BaseModel):
     base_quaternion_wxyz: list[float]
     rejected_joints: list[int] = Field(description="Joints (0-based) whose measurement the gate rejected.")
     missing_joints: list[int]
+    joint_offset: list[float] | None = Field(None, description=(
+        "The joint-angle offset the hand camera revealed, rad (the estimate is the filtered measurement less it)."))
 
 
 class StepResponse(ActResponse):

@@ -64,6 +64,24 @@ def _camera(args: argparse.Namespace) -> Any:
     return CameraOptions(**given)
 
 
+def _runtime(args: argparse.Namespace) -> Any:
+    """The in-process runtime's settings of ``--uncertainty-kappa``, ``--noise-adapt-steps``, ``--no-caution``."""
+    from runtime import RuntimeConfig
+
+    changes: dict[str, Any] = {}
+    if args.uncertainty_kappa is not None:
+        changes["uncertainty_kappa"] = args.uncertainty_kappa
+    if args.noise_adapt_steps is not None:
+        changes["noise_adapt_steps"] = args.noise_adapt_steps
+    if args.no_caution:  # neither slow nor stop on an uncertain estimate, no uncertainty margin
+        changes |= {"uncertainty_kappa": 0.0, "caution_std_full": 1e9, "caution_std_stop": 2e9,
+                    "distrust_rejections": 2**31}
+    if changes and args.url is not None:
+        raise CommandError("--uncertainty-kappa, --noise-adapt-steps, --no-caution: set the in-process runtime; "
+                           "over --url the service's own settings apply")
+    return RuntimeConfig(**changes)
+
+
 def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, Any]]], plots: Path | None,
                    json_path: Path | None,
                    show_runs: bool = True, markdown: Path | None = None) -> None:
@@ -103,7 +121,7 @@ def _validate(args: argparse.Namespace) -> int:
         scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=_model(args, "validate"),
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
-        camera=_camera(args),
+        camera=_camera(args), runtime=_runtime(args),
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
     )
     summaries, traces = _run(opts, args.model)
@@ -256,6 +274,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="camera direction noise, deg per axis (>= 0; default 0.2)")
     p.add_argument("--camera-range", type=positive_float,
                    help="the camera sees the target within this distance of the tip, m (> 0; default always)")
+    p.add_argument("--uncertainty-kappa", type=non_negative_float,
+                   help="κ of the safety filter's uncertainty margin (>= 0; 0: off; default 3)")
+    p.add_argument("--noise-adapt-steps", type=non_negative_int,
+                   help="the estimator's measurement noise follows the innovations over about this many steps "
+                        "(>= 0; 0: fixed; default 50)")
+    p.add_argument("--no-caution", action="store_true",
+                   help="the safety filter neither widens its margins nor slows or stops on an uncertain estimate")
     p.add_argument("--min-success-rate", type=probability,
                    help="criterion for every scenario, in [0, 1] (default: paper and montecarlo 1.0, random 0.9)")
     p.add_argument("--apf-prediction", default="linear", choices=["linear", "exact"],

@@ -67,6 +67,13 @@ class HttpController:
             body = dict(base)
             if measurement.valid[j]:
                 body["joint_angles"] = measurement.joint_angles[j].tolist()
+            m = measurement
+            if m.target_position_E is not None and m.target_direction_E is not None and m.camera_seen is not None \
+                    and m.camera_seen[j]:
+                body["target_in_ee"] = {"position": m.target_position_E[j].tolist(),
+                                        "direction": m.target_direction_E[j].tolist()} | (
+                    {} if m.camera_std is None else {"position_std": float(m.camera_std[0]),
+                                                     "direction_std": float(m.camera_std[1])})
             out = self._post(f"/v1/sessions/{self.sessions[i]}/step", body)
             rates[j] = out["joint_rates"]
             intervened[j] = bool(out["safety"]["intervened_beyond_rate_clip"])

@@ -42,9 +42,13 @@ async def step_session(session_id: str, body: schemas.StepRequest, sessions: Ses
     if entry is None:
         return _not_found()
     velocities = entry.step_velocities(BaseVelocities(body.base_linear_velocity, body.base_angular_velocity))
+    cam = body.target_in_ee
     result = entry.session.step(joint_angles=body.joint_angles, base_quaternion_wxyz=body.base_quaternion_wxyz,
                                 base_position=body.base_position, base_linear_velocity=velocities.linear,
-                                base_angular_velocity=velocities.angular)
+                                base_angular_velocity=velocities.angular,
+                                target_position_E=None if cam is None else cam.position,
+                                target_direction_E=None if cam is None else cam.direction,
+                                camera_std=None if cam is None else _camera_std(entry, cam))
     if result.estimate is None:
         raise RuntimeError("a session step returned no estimate")
     return command(metrics, result.row(), {"session_id": session_id, "step": int(entry.session.steps),
@@ -64,6 +68,13 @@ def _not_found() -> Response:
     return error(404, ["path", "session_id"], "unknown or expired session", "not_found")
 
 
+def _camera_std(entry: SessionEntry, cam: schemas.TargetInEE) -> list[float]:
+    """The camera's noise ``[m, rad]``: the request's where given, else the runtime's."""
+    cfg = entry.session.controller.config
+    return [cfg.camera_position_std if cam.position_std is None else cam.position_std,
+            cfg.camera_direction_std if cam.direction_std is None else cam.direction_std]
+
+
 def _estimate_row(est: Estimate) -> dict[str, Any]:
     """Run 0 of the estimate as JSON (a session of the API holds one run)."""
     def first(x: np.ndarray) -> list[Any]:
@@ -73,4 +84,5 @@ def _estimate_row(est: Estimate) -> dict[str, Any]:
             "base_position": first(est.state.base_position),
             "base_quaternion_wxyz": first(est.state.base_quaternion_wxyz),
             "rejected_joints": np.flatnonzero(first(est.rejected)).tolist(),
-            "missing_joints": np.flatnonzero(first(est.missing)).tolist()}
+            "missing_joints": np.flatnonzero(first(est.missing)).tolist(),
+            "joint_offset": None if est.joint_offset is None else first(est.joint_offset)}

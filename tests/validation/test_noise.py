@@ -53,3 +53,60 @@ def test_reproducible_and_zero() -> None:
 def test_bad_config_raises(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         NoiseConfig(**kwargs)
+
+
+def test_camera_view_is_the_target_in_the_end_effector_frame() -> None:
+    from plant.dynamics import PlantState
+    from plant.kinematics import arm_pose_B, quat_to_rotation, rotate_vector
+    from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+    from validation.noise import camera_view
+
+    rng = np.random.default_rng(3)
+    n = 50
+    q = rng.uniform(-1.5, 1.5, (n, 7))
+    quat = rng.normal(size=(n, 4))
+    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    state = PlantState(rng.normal(size=(n, 3)), quat, q)
+    arm = arm_pose_B(q)
+    tp, td = np.tile(PAPER_TARGET_POSITION, (n, 1)), np.tile(PAPER_TARGET_DIRECTION, (n, 1)).astype(float)
+    exact = NoiseConfig(camera=True, camera_position_std=0.0, camera_direction_std_deg=0.0)
+    pos, d, seen = camera_view(exact, rng, state, arm, tp, td)
+    R_I_B = quat_to_rotation(quat)
+    R_I_E = R_I_B @ arm.link_rotations[:, 7]
+    p_E = state.base_position + rotate_vector(R_I_B, arm.ee_position)
+    np.testing.assert_allclose(p_E + np.einsum("nij,nj->ni", R_I_E, pos), tp, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R_I_E, d), td, atol=1e-12)
+    assert seen.all()
+    noisy = NoiseConfig(camera=True, camera_range=2.0)
+    pos2, d2, seen2 = camera_view(noisy, np.random.default_rng(4), state, arm, tp, td)
+    np.testing.assert_allclose((pos2 - pos).std(), 0.005, rtol=0.2)
+    assert np.all(seen2 == (np.linalg.norm(tp - p_E, axis=-1) <= 2.0))
+    assert "camera 5 mm / 0.2° within 2 m" in noisy.describe() and not noisy.is_zero
+    with pytest.raises(ValueError, match="camera_range: expected a distance > 0"):
+        NoiseConfig(camera=True, camera_range=0.0)
+    with pytest.raises(ValueError, match="camera_position_std: expected a finite value >= 0"):
+        NoiseConfig(camera=True, camera_position_std=-1.0)
+
+
+def test_a_campaign_adds_the_camera_to_the_scenario_noise() -> None:
+    """``CampaignOptions.camera`` (``ffsm validate --camera``) adds the camera to the given joint errors,
+    which stay as they are; the report records both; the camera options need ``--camera``."""
+    import argparse
+
+    from ffsm.args import CommandError
+    from validation.cli import _camera
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.harness import LoopConfig
+    from validation.scenarios import CameraOptions
+
+    opts = CampaignOptions(scenarios=("montecarlo",), runs=3, noise=NoiseConfig(bias_deg=3.0),
+                           loop=LoopConfig(max_steps=60), min_success_rate=0.0)
+    plain, _ = run_campaign(opts)
+    cam, _ = run_campaign(CampaignOptions(**{**opts.__dict__, "camera": CameraOptions()}))
+    assert plain[0]["noise"]["camera"] is False and cam[0]["noise"]["camera"] is True
+    assert plain[0]["noise"]["bias_deg"] == cam[0]["noise"]["bias_deg"] == 3.0
+    none = argparse.Namespace(camera=False, camera_noise_mm=2.0, camera_noise_deg=None, camera_range=None)
+    with pytest.raises(CommandError, match="--camera-noise-mm, --camera-noise-deg, --camera-range: need --camera"):
+        _camera(none)
+    got = _camera(argparse.Namespace(camera=True, camera_noise_mm=2.0, camera_noise_deg=None, camera_range=0.5))
+    assert got == CameraOptions(position_std=0.002, range=0.5)

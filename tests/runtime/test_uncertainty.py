@@ -1,0 +1,224 @@
+"""The uncertainty-aware safety filter, the adaptive measurement model and the hand-camera correction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from plant.collision import pair_distance_gradients, pair_distances
+from plant.dynamics import PlantState
+from plant.kinematics import arm_kinematics_B, arm_pose_B, quat_to_rotation, rotate_vector
+from plant.params import PAPER_BASE_POSITION, PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+from runtime import Controller, RuntimeConfig, SafetyFilter, StateEstimator
+from runtime.estimator import CameraMeasurement, _JointFilter, _kalman_joint_step, _kalman_joint_step_reference
+from runtime.safety import caution_speed
+
+LIMIT, DT = 0.15, 0.03
+
+
+def _close_states(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Configurations with the elbow folded: some link pair within 0.1–0.3 m."""
+    q = rng.uniform(-1.5, 1.5, (n, 7))
+    q[:, 3] = rng.choice([-1, 1], n) * rng.uniform(2.3, 2.9, n)
+    return q
+
+
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))))
+
+
+# -- the safety filter with the estimate's covariance and the caution box ------------------------
+
+def test_filter_with_covariance_and_speed_equals_the_reference() -> None:
+    rng = np.random.default_rng(3)
+    n = 300
+    q = _close_states(rng, n)
+    arm = arm_pose_B(q)
+    d, G = pair_distance_gradients(arm.joint_positions, arm.joint_axes)
+    u = 0.3 * np.sign(-G[np.arange(n), d.argmin(-1)])  # straight at the closest pair
+    u[::9] = rng.uniform(-0.4, 0.4, (len(u[::9]), 7))
+    u[::37, 1] = np.nan
+    var = rng.uniform(0, np.deg2rad(4.0), (n, 7)) ** 2
+    var[::5] = 0.0
+    speed = rng.uniform(-0.2, 1.2, n)
+    filt = SafetyFilter(LIMIT, DT, RuntimeConfig(uncertainty_kappa=3.0))
+    cmd, rep = filt.filter_batch(u, q, arm, var, speed)
+    ref, rep_ref = filt.filter_batch_reference(u, q, arm, var, speed)
+    assert _rel(cmd, ref) <= 1e-12
+    for name in ("non_finite", "rate_limited", "joint_limited", "collision_active", "backed_off", "stopped",
+                 "predicted_exact", "closest_pair", "slowed"):
+        np.testing.assert_array_equal(getattr(rep, name), getattr(rep_ref, name), err_msg=name)
+    for name in ("d_min", "d_min_predicted", "d_min_lower", "change_norm", "speed"):
+        assert _rel(getattr(rep, name), getattr(rep_ref, name)) <= 1e-12, name
+    assert rep.slowed.any() and rep.collision_active.any() and (rep.d_min_lower < rep.d_min).any()
+    assert np.all(np.abs(cmd) <= LIMIT * np.clip(speed, 0, 1)[:, None] + 1e-15)
+    assert np.all(rep.intervened_beyond_rate_clip[rep.slowed])
+
+
+def test_an_exact_state_at_full_speed_is_filtered_as_before() -> None:
+    rng = np.random.default_rng(4)
+    q = _close_states(rng, 200)
+    arm = arm_pose_B(q)
+    u = rng.uniform(-0.3, 0.3, (200, 7))
+    filt = SafetyFilter(LIMIT, DT)
+    cmd, rep = filt.filter_batch(u, q, arm)
+    cmd0, rep0 = filt.filter_batch(u, q, arm, np.zeros((200, 7)), np.ones(200))
+    np.testing.assert_array_equal(cmd, cmd0)
+    np.testing.assert_array_equal(rep.d_min_lower, rep.d_min)
+    assert not rep.slowed.any()
+
+
+def test_the_lower_bound_never_crosses_the_contact_distance() -> None:
+    """With an uncertain estimate the exact check holds ``min_k (d_k - u_k)`` above ``d_safe`` (or lets
+    it only rise), and the barrier keeps the arm farther away than with an exact state."""
+    rng = np.random.default_rng(5)
+    q = _close_states(rng, 400)
+    arm = arm_pose_B(q)
+    d, G = pair_distance_gradients(arm.joint_positions, arm.joint_axes)
+    u = 0.15 * np.sign(-G[np.arange(400), d.argmin(-1)])
+    var = np.full((400, 7), np.deg2rad(4.0) ** 2)
+    filt = SafetyFilter(LIMIT, DT, RuntimeConfig(uncertainty_kappa=3.0))
+    cmd, rep = filt.filter_batch(u, q, arm, var)
+    unc = filt.uncertainty_margins(G, var)
+    d_after = pair_distances(arm_pose_B(q + DT * cmd).joint_positions)[0]
+    lower_now, lower_after = (d - unc).min(-1), (d_after - unc).min(-1)
+    safe_now = lower_now >= 0.1
+    assert safe_now.sum() > 50 and (~safe_now).sum() > 30
+    assert np.all(lower_after[safe_now] >= 0.1 - 1e-12)
+    assert np.all(lower_after[~safe_now] >= lower_now[~safe_now] - 1e-12)
+    exact, _ = filt.filter_batch(u, q, arm)
+    d_exact = pair_distances(arm_pose_B(q + DT * exact).joint_positions)[0].min(-1)
+    assert (d_after.min(-1) > d_exact + 1e-9).sum() > 50  # the margin widened where it mattered
+
+
+def test_caution_speed() -> None:
+    cfg = RuntimeConfig(caution_std_full=0.05, caution_std_stop=0.25, distrust_rejections=3)
+    std = np.full((5, 7), 0.01)
+    std[1, 2], std[2, 4], std[3, 0] = 0.05, 0.15, 0.3
+    streak = np.zeros((5, 7), dtype=np.int64)
+    streak[4, 6] = 3
+    np.testing.assert_allclose(caution_speed(std, streak, cfg), [1.0, 1.0, 0.5, 0.0, 0.0], rtol=1e-12)
+    with pytest.raises(ValueError, match=r"caution_std_stop = 0.01 \(must be > caution_std_full\)"):
+        RuntimeConfig(caution_std_stop=0.01)
+
+
+# -- the adaptive measurement model ---------------------------------------------------------------
+
+def test_adaptive_kalman_step_equals_the_reference() -> None:
+    rng = np.random.default_rng(11)
+    cfg = _JointFilter(0.03, 1e-6, 0.05 ** 2, 4.0, 3, adapt_gain=0.02, adapt_clip=3.0, min_measurement_var=1e-6)
+    n = 400
+    phi, P = rng.uniform(-2, 2, (n, 7)), rng.uniform(1e-6, 1e-2, (n, 7))
+    R, m2 = rng.uniform(1e-6, 0.1, (n, 7)), rng.uniform(1e-6, 0.1, (n, 7))
+    rejections = rng.integers(0, 3, (n, 7))
+    u = rng.uniform(-0.15, 0.15, (n, 7))
+    z = phi + rng.normal(0, 0.3, (n, 7))
+    present = rng.uniform(size=(n, 7)) < 0.8
+    z[~present] = np.nan
+    got = _kalman_joint_step(phi, P, rejections, u, z, present, cfg, R, m2)
+    want = _kalman_joint_step_reference(phi, P, rejections, u, z, present, cfg, R, m2)
+    for name in ("phi", "P", "measurement_var", "innovation_m2"):
+        np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-12, atol=0, err_msg=name)
+    for name in ("rejections", "accepted", "rejected", "reinitialised"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    assert (got.measurement_var != R).any() and np.all(got.measurement_var[~present] == R[~present])
+
+
+@pytest.mark.parametrize("sigma_deg", [5.0, 20.0])
+def test_the_measurement_noise_follows_the_innovations(sigma_deg: float) -> None:
+    """A still arm measured with Gaussian noise σ that the configuration does not know (it says
+    uniform ±5°): the adapted σ_z ends within 15 % of σ, and at 20° the estimate is 2× better than
+    with the fixed model, whose gate rejects most measurements."""
+    rng = np.random.default_rng(2)
+    n, sigma = 40, np.deg2rad(sigma_deg)
+    q = np.tile(PAPER_STARTS["sec4.4"], (n, 1))
+    st = PlantState(np.tile(PAPER_BASE_POSITION, (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q)
+    errors = {}
+    for steps in (50, 0):
+        est = StateEstimator(st, DT, RuntimeConfig(noise_adapt_steps=steps))
+        err = []
+        for k in range(600):
+            e = est.update(None, q + rng.normal(0, sigma, (n, 7)))
+            if k >= 300:
+                err.append(e.state.joint_angles - q)
+        errors[steps] = float(np.sqrt(np.mean(np.square(err))))
+        if steps:
+            np.testing.assert_allclose(np.median(e.measurement_std), sigma, rtol=0.15)
+    if sigma_deg == 20.0:
+        assert errors[50] < 0.5 * errors[0]
+
+
+# -- the hand camera --------------------------------------------------------------------------------
+
+def _tip(state: PlantState) -> tuple[np.ndarray, np.ndarray]:
+    arm = arm_pose_B(state.joint_angles)
+    R = quat_to_rotation(state.base_quaternion_wxyz)
+    return state.base_position + rotate_vector(R, arm.ee_position), R @ arm.link_rotations[:, 7]
+
+
+def test_the_camera_reveals_a_joint_bias() -> None:
+    """Every encoder +3°: the estimated tip is 4–12 cm off. A hand camera's view of the target (5 mm,
+    0.2°) brings the estimate's view of the target (the target in the estimated end-effector frame:
+    what the controller steers by) to the true one within 1 cm and 0.5°; the absolute tip is not
+    observable from 2 m (a roll about the target direction moves it)."""
+    rng = np.random.default_rng(0)
+    n = 20
+    q = np.tile(PAPER_STARTS["sec4.4"], (n, 1)) + rng.uniform(-0.3, 0.3, (n, 7))
+    truth = PlantState(np.tile(PAPER_BASE_POSITION, (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q)
+    bias = np.deg2rad(3.0)
+    est = StateEstimator(PlantState(truth.base_position, truth.base_quaternion_wxyz, q + bias), DT)
+    tp = np.tile(PAPER_TARGET_POSITION, (n, 1))
+    td = np.tile(PAPER_TARGET_DIRECTION, (n, 1)).astype(float)
+    p_true, R_true = _tip(truth)
+    rel_true = np.einsum("nji,nj->ni", R_true, tp - p_true)
+    dir_true = np.einsum("nji,nj->ni", R_true, td)
+    p0, _ = _tip(est.state)
+    assert np.linalg.norm(p0 - p_true, axis=-1).min() > 0.04
+    for _ in range(200):
+        cam = CameraMeasurement(rel_true + rng.normal(0, 0.005, (n, 3)), dir_true + rng.normal(0, 0.0035, (n, 3)),
+                                np.ones(n, bool), tp, td, np.full(n, 0.005), np.full(n, 0.0035))
+        e = est.update(None, q + bias, base_quaternion_wxyz=truth.base_quaternion_wxyz, camera=cam)
+    assert e.camera_accepted is not None and e.camera_accepted.all()
+    p_est, R_est = _tip(e.state)
+    rel_est = np.einsum("nji,nj->ni", R_est, tp - p_est)
+    dir_est = np.einsum("nji,nj->ni", R_est, td)
+    rel0 = np.einsum("nji,nj->ni", _tip(PlantState(truth.base_position, truth.base_quaternion_wxyz, q + bias))[1],
+                     tp - p0)
+    assert np.linalg.norm(rel0 - rel_true, axis=-1).min() > 0.04
+    assert np.linalg.norm(rel_est - rel_true, axis=-1).max() < 0.01
+    angle = np.arccos(np.clip(np.einsum("ni,ni->n", dir_est, dir_true), -1, 1))
+    assert np.rad2deg(angle).max() < 0.5
+    # a measurement far off (a wrong target) is gated out
+    far = CameraMeasurement(rel_true + 1.0, dir_true, np.ones(n, bool), tp, td, np.full(n, 0.005), np.full(n, 0.0035))
+    e2 = est.update(None, q + bias, base_quaternion_wxyz=truth.base_quaternion_wxyz, camera=far)
+    assert e2.camera_rejected is not None and e2.camera_rejected.all()
+    np.testing.assert_array_equal(e2.joint_offset, e.joint_offset)
+
+
+def test_camera_rows_jacobian_by_finite_differences() -> None:
+    """The camera's measurement model moves as its Jacobian says (the fixed-base tip Jacobian in B)."""
+    rng = np.random.default_rng(1)
+    q = rng.uniform(-1, 1, (1, 7))
+    arm = arm_kinematics_B(q)
+    dq = 1e-6 * rng.standard_normal(7)
+    arm2 = arm_kinematics_B(q + dq)
+    twist = arm.J_E__B[0] @ dq
+    np.testing.assert_allclose(arm2.ee_position[0] - arm.ee_position[0], twist[:3], atol=1e-10)
+    dn = arm2.link_rotations[0, 7][:, 1] - arm.link_rotations[0, 7][:, 1]
+    np.testing.assert_allclose(dn, np.cross(twist[3:], arm.link_rotations[0, 7][:, 1]), atol=1e-10)
+
+
+def test_session_camera_inputs_are_checked(policy, start_state) -> None:
+    session = Controller(policy).session(start_state)
+    with pytest.raises(ValueError, match="target_position_E, target_direction_E: expected both or neither"):
+        session.step(joint_angles=start_state.joint_angles, target_position_E=[0.1, 0.2, 0.3])
+    with pytest.raises(ValueError, match="target_direction_E: expected a non-zero vector"):
+        session.step(joint_angles=start_state.joint_angles, target_position_E=[0.1, 0.2, 0.3],
+                     target_direction_E=[0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="camera_std: expected positive standard deviations"):
+        session.step(joint_angles=start_state.joint_angles, target_position_E=[0.1, 0.2, 0.3],
+                     target_direction_E=[0.0, 1.0, 0.0], camera_std=[0.0, 0.01])
+    assert session.steps == 0  # checked before the estimator moved
+    out = session.step(joint_angles=start_state.joint_angles, target_position_E=[0.1, 0.2, 0.3],
+                       target_direction_E=[0.0, 1.0, 0.0])
+    assert out.estimate is not None and out.estimate.joint_offset is not None
