@@ -55,7 +55,10 @@ class RuntimeConfig:
     """The arm stops while some joint's standard deviation exceeds this, rad (11.5°); between the
     two the rate box shrinks linearly."""
     distrust_rejections: int = 3
-    """The arm stops while some joint's measurements were rejected by the gate this many times in a row."""
+    """While some joint's measurements were rejected by the gate this many times in a row, the rate
+    box shrinks to ``distrust_speed`` of the limit."""
+    distrust_speed: float = 0.1
+    """The fraction of the rate limit left while the estimate is distrusted (0: stop)."""
 
     # -- state estimator ------------------------------------------------------------------
     measurement_noise_std: float = UNIFORM_5DEG_STD
@@ -118,6 +121,7 @@ class RuntimeConfig:
             "caution_std_full": (self.caution_std_full > 0, "> 0"),
             "caution_std_stop": (self.caution_std_stop > self.caution_std_full, "> caution_std_full"),
             "distrust_rejections": (self.distrust_rejections >= 1, ">= 1"),
+            "distrust_speed": (0 <= self.distrust_speed <= 1, "in [0, 1]"),
             "noise_adapt_steps": (self.noise_adapt_steps >= 0, ">= 0"),
             "noise_adapt_clip": (self.noise_adapt_clip > 0, "> 0"),
             "min_measurement_std": (0 < self.min_measurement_std, "> 0"),

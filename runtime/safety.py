@@ -210,12 +210,14 @@ def caution_speed(joint_std: np.ndarray, rejection_streak: np.ndarray | None, co
     """The fraction of the rate limit the filter allows, ``(N,)`` in [0, 1], for an estimate whose
     joints have standard deviations ``joint_std`` ``(N, 7)`` rad and ``rejection_streak`` ``(N, 7)``
     consecutive gate rejections: 1 while every ``σ ≤ caution_std_full``, 0 once some ``σ ≥
-    caution_std_stop`` or some streak reaches ``distrust_rejections`` (the filter does not move the
-    arm on an estimate it cannot trust), linear in the largest ``σ`` between."""
+    caution_std_stop``, linear in the largest ``σ`` between; at most ``distrust_speed`` while some
+    streak reaches ``distrust_rejections`` (the filter does not move the arm fast on an estimate it
+    cannot trust)."""
     worst = joint_std.max(axis=-1)
     speed = np.clip((config.caution_std_stop - worst) / (config.caution_std_stop - config.caution_std_full), 0.0, 1.0)
     if rejection_streak is not None:
-        speed = np.where((rejection_streak >= config.distrust_rejections).any(axis=-1), 0.0, speed)
+        distrusted = (rejection_streak >= config.distrust_rejections).any(axis=-1)
+        speed = np.where(distrusted, np.minimum(speed, config.distrust_speed), speed)
     return speed
 
 

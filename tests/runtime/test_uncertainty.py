@@ -92,12 +92,14 @@ def test_the_lower_bound_never_crosses_the_contact_distance() -> None:
 
 
 def test_caution_speed() -> None:
-    cfg = RuntimeConfig(caution_std_full=0.05, caution_std_stop=0.25, distrust_rejections=3)
+    cfg = RuntimeConfig(caution_std_full=0.05, caution_std_stop=0.25, distrust_rejections=3, distrust_speed=0.0)
     std = np.full((5, 7), 0.01)
     std[1, 2], std[2, 4], std[3, 0] = 0.05, 0.15, 0.3
     streak = np.zeros((5, 7), dtype=np.int64)
     streak[4, 6] = 3
     np.testing.assert_allclose(caution_speed(std, streak, cfg), [1.0, 1.0, 0.5, 0.0, 0.0], rtol=1e-12)
+    slow = RuntimeConfig(caution_std_full=0.05, caution_std_stop=0.25, distrust_rejections=3, distrust_speed=0.1)
+    np.testing.assert_allclose(caution_speed(std, streak, slow), [1.0, 1.0, 0.5, 0.0, 0.1], rtol=1e-12)
     with pytest.raises(ValueError, match=r"caution_std_stop = 0.01 \(must be > caution_std_full\)"):
         RuntimeConfig(caution_std_stop=0.01)
 
