@@ -1060,28 +1060,31 @@ def _back_off_row(c: np.ndarray, phi: np.ndarray, d_now: float, dt: float, d_saf
 def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.ndarray, rate_limit: float,
                   lower: np.ndarray, upper: np.ndarray, dt: float, gain: float, d_target: float, d_active: float,
                   d_safe: float, iterations: int, chain_length: np.ndarray, backoff: np.ndarray,
-                  pv: np.ndarray, joint_var: np.ndarray, kappa: float, speed: np.ndarray) -> tuple:
+                  pv: np.ndarray, joint_var: np.ndarray, kappa: float, streak: np.ndarray, caution: np.ndarray) -> tuple:
     """:meth:`runtime.safety.SafetyFilter.filter_batch` on ``(N, ·)`` arrays (its docstring's steps):
-    per run the boxes (rate, caution ``speed`` ``(N,)``, joint range), the barrier's half-spaces with the
-    uncertainty margins of the joint-angle variances ``joint_var`` ``(N, 7)`` (rad², ``κ = kappa``), the
+    per run the caution factor (:func:`runtime.safety.caution_speed` of the joint-angle variances
+    ``joint_var`` ``(N, 7)`` rad² and the gate's rejection ``streak`` ``(N, 7)``, with ``caution`` =
+    ``(std_full, std_stop, distrust_rejections, distrust_speed)``), the boxes (rate, caution, joint range),
+    the barrier's half-spaces with the uncertainty margins of ``joint_var`` (``κ = kappa``), the
     projection, the exact check on the distances' lower bounds, the back-off.
 
     ``u_in`` may hold non-finite values (those rows are stopped); everything else is checked.
     Returns ``(command, non_finite, rate_limited, joint_limited, collision_active, backed_off,
-    stopped, d_min, d_min_predicted, predicted_exact, closest_pair, change_norm, slowed, d_min_lower)``.
+    stopped, d_min, d_min_predicted, predicted_exact, closest_pair, change_norm, slowed, d_min_lower, speed)``.
     """
     if not _all_finite(phi):
         raise ValueError("joint_angles: expected finite values, got NaN or infinity")
     if not (_all_finite(joints) and _all_finite(z)):
         raise ValueError("arm: expected finite joint positions and axes, got NaN or infinity")
-    if not (_all_finite(joint_var) and _all_finite(speed)):
-        raise ValueError("joint_var, speed: expected finite values, got NaN or infinity")
+    if not _all_finite(joint_var):
+        raise ValueError("joint_var: expected finite values, got NaN or infinity")
     n = u_in.shape[0]
     cmd = np.empty((n, N_JOINTS))
     nf, rate_l, joint_l = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
     coll, backed, stopped = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
     slowed = np.zeros(n, dtype=np.bool_)
-    d_now_all, d_pred, change, d_low = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    d_now_all, d_pred, change, d_low, speed = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    std_full, std_stop, distrust, distrust_speed = caution[0], caution[1], caution[2], caution[3]
     exact = np.zeros(n, dtype=np.bool_)
     closest = np.empty(n, dtype=np.int64)
     rates, finite_part, lo, hi = np.empty(N_JOINTS), np.empty(N_JOINTS), np.empty(N_JOINTS), np.empty(N_JOINTS)
@@ -1093,8 +1096,15 @@ def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.n
     d_margin = d_target - d_safe
     for i in range(n):
         c = cmd[i]
-        bad, rate_l[i], joint_l[i], slowed[i] = _boxes_row(u_in[i], phi[i], rate_limit, min(max(speed[i], 0.0), 1.0),
-                                                           lower, upper, dt, rates, finite_part, lo, hi, u_box)
+        worst = 0.0
+        distrusted = False
+        for j in range(N_JOINTS):
+            worst = max(worst, joint_var[i, j])
+            distrusted = distrusted or streak[i, j] >= distrust
+        sp = min(max((std_stop - math.sqrt(worst)) / (std_stop - std_full), 0.0), 1.0)
+        speed[i] = min(sp, distrust_speed) if distrusted else sp
+        bad, rate_l[i], joint_l[i], slowed[i] = _boxes_row(u_in[i], phi[i], rate_limit, speed[i], lower, upper, dt,
+                                                           rates, finite_part, lo, hi, u_box)
         nf[i] = bad
         d_now, closest[i], d_lower = _barrier_row(joints[i], z[i], gain, d_target, d_margin, d_active, joint_var[i],
                                                   kappa, d, G, bound, active, unc)
@@ -1125,7 +1135,8 @@ def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.n
         stopped[i] = (not ok) or bad
         d_pred[i] = d_next
         change[i] = math.sqrt(sq)
-    return cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now_all, d_pred, exact, closest, change, slowed, d_low
+    return (cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now_all, d_pred, exact, closest, change, slowed, d_low,
+            speed)
 
 
 # -- the env's action clip -------------------------------------------------------------------------
@@ -1280,7 +1291,8 @@ def warm_up() -> dict[str, Any]:
         project_onto(u, u, G, d, d < 0.3, lo, hi, 60, np.ones(1, dtype=np.bool_))
         lengths = np.cumsum(DEFAULT_PARAMS.lengths[::-1])[::-1][1:].copy()
         safety_filter(u, phi, joints, z, 0.15, np.full(7, -np.pi), np.full(7, np.pi), 0.03, 1.0, 0.12, 0.3, 0.1,
-                      60, lengths, np.array([0.5, 0.25, 0.1]), pv, np.zeros((1, 7)), 3.0, np.ones(1))
+                      60, lengths, np.array([0.5, 0.25, 0.1]), pv, np.zeros((1, 7)), 3.0,
+                      np.zeros((1, 7), dtype=np.int64), np.array([0.06, 0.2, 3.0, 0.1]))
     seconds = time.perf_counter() - t0
     failed = [str(w.message) for w in caught if "cache" in str(w.message).lower()]
     mode = "memory" if IN_MEMORY or failed else "disk"

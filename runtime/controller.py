@@ -24,7 +24,7 @@ from plant.potential import DEFAULT_SUCCESS, SuccessCriterion
 from runtime.config import RuntimeConfig
 from runtime.estimator import CameraMeasurement, Estimate, StateEstimator
 from runtime.policy import PolicyLike, TargetOutsideDomain, TargetViolation
-from runtime.safety import SafetyFilter, SafetyReport, caution_speed
+from runtime.safety import SafetyFilter, SafetyReport
 
 
 @dataclass(frozen=True)
@@ -241,9 +241,8 @@ class Controller:
         if estimate is None:  # an exact state: no uncertainty margin, full speed
             command, report = self.safety.filter_batch(proposed, state.joint_angles, arm)
         else:
-            command, report = self.safety.filter_batch(
-                proposed, state.joint_angles, arm, estimate.joint_std ** 2,
-                caution_speed(estimate.joint_std, estimate.rejection_streak, self.config))
+            command, report = self.safety.filter_batch(proposed, state.joint_angles, arm, estimate.joint_std ** 2,
+                                                       estimate.rejection_streak)
         done = self.success.met(der["d_et"], der["a_et"])
         return ControlResult(command, proposed, report, obs, state, der["d_et"], der["a_et"], done,
                              str(self.policy.model_id), str(self.policy.version), estimate)

@@ -420,6 +420,7 @@ class StateEstimator:
         self.params = params
         self.num_runs = state.joint_angles.shape[0]
         self._filter = _JointFilter.of(config, self.dt)
+        self._camera_seen = False
         p0 = (config.initial_std if config.initial_std is not None else config.measurement_noise_std) ** 2
         phi = state.joint_angles.copy()
         quat = state.base_quaternion_wxyz.copy()
@@ -467,7 +468,8 @@ class StateEstimator:
         joints = _kalman_joint_step(before.phi, before.P, before.rejections, m.rates, m.joint_angles, m.present,
                                     self._filter, before.R, before.m2)
         offset, offset_P = before.offset, before.offset_P
-        arm = arm_kinematics_B(joints.phi - offset, self.params)
+        phi = joints.phi - offset if self._camera_seen else joints.phi  # the offset is zero until a camera speaks
+        arm = arm_kinematics_B(phi, self.params)
         quat, R_I_B = _base_from_model(before.quat, before.H_base__B, arm, m.rates, self.dt, m.base_quaternion_wxyz)
         com, count = before.com, before.com_count
         if m.base_position is not None:  # refine the conserved CoM with the measured base position
@@ -477,6 +479,7 @@ class StateEstimator:
         r0 = base_position_from_com(com, R_I_B, arm.com)
         cam_ok = cam_bad = np.zeros(n, dtype=bool)
         if camera is not None and camera.present.any():
+            self._camera_seen = True
             sel = np.flatnonzero(camera.present)
             o, oP, ok, bad = _camera_offset_update(
                 offset[sel], offset_P[sel], _take_arm(arm, sel), R_I_B[sel], r0[sel], joints.P[sel],
@@ -488,7 +491,7 @@ class StateEstimator:
         after = _RunState(joints.phi, joints.P, joints.rejections, quat, com, count, r0, arm.H_base__B,
                           joints.measurement_var, joints.innovation_m2, offset, offset_P)
         self._run = self._run.put(idx, after)
-        state = PlantState(r0, quat, joints.phi - before.offset)  # the offset learnt now acts from the next step
+        state = PlantState(r0, quat, phi)  # the offset learnt now acts from the next step
         return Estimate(state, arm, np.sqrt(joints.P), joints.accepted, joints.rejected, ~m.present,
                         joints.reinitialised, joints.rejections, np.sqrt(joints.measurement_var), offset, cam_ok,
                         cam_bad)

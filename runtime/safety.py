@@ -250,6 +250,12 @@ class SafetyFilter:
         self._lower = np.ascontiguousarray(self.joint_box.lower, dtype=float)
         self._upper = np.ascontiguousarray(self.joint_box.upper, dtype=float)
         self._backoff = np.asarray(config.backoff_scales, dtype=float).reshape(-1)
+        self._packed = kernels.packed_params(params)
+        self._kappa = float(config.uncertainty_kappa)
+        self._caution = np.array([config.caution_std_full, config.caution_std_stop,
+                                  float(min(config.distrust_rejections, 2**62)), config.distrust_speed])
+        self._zero_var = np.zeros((1, N_JOINTS))
+        self._zero_streak = np.zeros((1, N_JOINTS), dtype=np.int64)
 
     def __call__(self, proposed: np.ndarray, joint_angles: np.ndarray,
                  arm: ArmPoseB | None = None) -> tuple[np.ndarray, SafetyReport]:
@@ -269,28 +275,37 @@ class SafetyFilter:
         return (cmd[0] if single else cmd), report
 
     def filter_batch(self, u_in: np.ndarray, phi: np.ndarray, arm: ArmPoseB, joint_var: np.ndarray | None = None,
-                     speed: np.ndarray | None = None) -> tuple[np.ndarray, SafetyReport]:
+                     rejection_streak: np.ndarray | None = None) -> tuple[np.ndarray, SafetyReport]:
         """:meth:`__call__` on already-checked ``(N, 7)`` float arrays (the controller's path); compiled.
 
         ``joint_var`` ``(N, 7)`` rad²: the variances of the joint-angle estimate ``phi`` (``None``: an
-        exact state); each link pair's margin grows by ``κ √(G_kᵀ diag(joint_var) G_k)``. ``speed``
-        ``(N,)`` in [0, 1]: the caution factor of the rate box (:func:`caution_speed`; ``None``: 1)."""
+        exact state); each link pair's margin grows by ``κ √(G_kᵀ diag(joint_var) G_k)`` and the rate
+        box shrinks by :func:`caution_speed` of them and of ``rejection_streak`` ``(N, 7)`` (the
+        gate's consecutive rejections; ``None``: none)."""
         n = u_in.shape[0]
         b = self.barrier
         joints = kernels.rows(arm.joint_positions, (n,), (9, 3))
         axes = kernels.rows(arm.joint_axes, (n,), (N_JOINTS, 3))
-        var = np.zeros((n, N_JOINTS)) if joint_var is None else kernels.rows(joint_var, (n,), (N_JOINTS,))
-        sp = np.ones(n) if speed is None else kernels.rows(speed, (n,), ())
+        var = self._zeros(n) if joint_var is None else kernels.rows(joint_var, (n,), (N_JOINTS,))
+        streak = self._no_streak(n) if rejection_streak is None else kernels.rows(
+            rejection_streak, (n,), (N_JOINTS,), np.int64)
         (cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now, d_pred, exact, closest,
-         change, slowed, d_low) = kernels.safety_filter(
+         change, slowed, d_low, speed) = kernels.safety_filter(
             kernels.rows(u_in, (n,), (N_JOINTS,)), kernels.rows(phi, (n,), (N_JOINTS,)), joints, axes,
             self.rate_limit, self._lower, self._upper, self.dt, b.rate_gain, b.d_target, b.d_active,
             self.config.d_safe, int(self.config.projection_iterations), self.chain_length, self._backoff,
-            kernels.packed_params(self.params), var, float(self.config.uncertainty_kappa), sp)
+            self._packed, var, self._kappa, streak, self._caution)
         return cmd, SafetyReport(non_finite=nf, rate_limited=rate_l, joint_limited=joint_l, collision_active=coll,
                                  backed_off=backed, stopped=stopped, d_min=d_now, d_min_predicted=d_pred,
                                  predicted_exact=exact, closest_pair=closest, change_norm=change, slowed=slowed,
-                                 d_min_lower=d_low, speed=np.clip(sp, 0.0, 1.0))
+                                 d_min_lower=d_low, speed=speed)
+
+    def _zeros(self, n: int) -> np.ndarray:
+        """Zero joint variances ``(n, 7)`` (an exact state); one array kept for a single run (never written)."""
+        return self._zero_var if n == 1 else np.zeros((n, N_JOINTS))
+
+    def _no_streak(self, n: int) -> np.ndarray:
+        return self._zero_streak if n == 1 else np.zeros((n, N_JOINTS), dtype=np.int64)
 
     def uncertainty_margins(self, gradients: np.ndarray, joint_var: np.ndarray) -> np.ndarray:
         """``u_k = κ √(G_kᵀ diag(P) G_k)`` ``(N, 9)`` m of distance gradients ``(N, 9, 7)`` and joint variances ``(N, 7)``."""
@@ -298,11 +313,11 @@ class SafetyFilter:
 
     def filter_batch_reference(self, u_in: np.ndarray, phi: np.ndarray, arm: ArmPoseB,
                                joint_var: np.ndarray | None = None,
-                               speed: np.ndarray | None = None) -> tuple[np.ndarray, SafetyReport]:
+                               rejection_streak: np.ndarray | None = None) -> tuple[np.ndarray, SafetyReport]:
         """NumPy reference of :meth:`filter_batch` (steps :meth:`_project`, :meth:`_verify`, :meth:`_back_off`)."""
         n = u_in.shape[0]
         var = np.zeros((n, N_JOINTS)) if joint_var is None else np.broadcast_to(joint_var, (n, N_JOINTS))
-        sp = np.ones(n) if speed is None else np.clip(np.broadcast_to(speed, (n,)), 0.0, 1.0)
+        sp = caution_speed(np.sqrt(var), rejection_streak, self.config)
         proposal = _Proposal.of(u_in)
         rate = self.rate_box.bounds()
         caution = Bounds(-self.rate_limit * sp[:, None], self.rate_limit * sp[:, None])

@@ -40,10 +40,11 @@ def test_filter_with_covariance_and_speed_equals_the_reference() -> None:
     u[::37, 1] = np.nan
     var = rng.uniform(0, np.deg2rad(4.0), (n, 7)) ** 2
     var[::5] = 0.0
-    speed = rng.uniform(-0.2, 1.2, n)
+    var[1::4, 2] = rng.uniform(0.0, 0.25, len(var[1::4])) ** 2  # some joints uncertain enough to slow or stop
+    streak = rng.integers(0, 4, (n, 7)) * (rng.random((n, 7)) < 0.05)
     filt = SafetyFilter(LIMIT, DT, RuntimeConfig(uncertainty_kappa=3.0))
-    cmd, rep = filt.filter_batch(u, q, arm, var, speed)
-    ref, rep_ref = filt.filter_batch_reference(u, q, arm, var, speed)
+    cmd, rep = filt.filter_batch(u, q, arm, var, streak)
+    ref, rep_ref = filt.filter_batch_reference(u, q, arm, var, streak)
     assert _rel(cmd, ref) <= 1e-12
     for name in ("non_finite", "rate_limited", "joint_limited", "collision_active", "backed_off", "stopped",
                  "predicted_exact", "closest_pair", "slowed"):
@@ -51,7 +52,9 @@ def test_filter_with_covariance_and_speed_equals_the_reference() -> None:
     for name in ("d_min", "d_min_predicted", "d_min_lower", "change_norm", "speed"):
         assert _rel(getattr(rep, name), getattr(rep_ref, name)) <= 1e-12, name
     assert rep.slowed.any() and rep.collision_active.any() and (rep.d_min_lower < rep.d_min).any()
-    assert np.all(np.abs(cmd) <= LIMIT * np.clip(speed, 0, 1)[:, None] + 1e-15)
+    speed = caution_speed(np.sqrt(var), streak, filt.config)
+    assert (speed == 0).any() and ((speed > 0) & (speed < 1)).any() and (speed == 0.1).any()
+    assert np.all(np.abs(cmd) <= LIMIT * speed[:, None] + 1e-15)
     assert np.all(rep.intervened_beyond_rate_clip[rep.slowed])
 
 
@@ -62,7 +65,7 @@ def test_an_exact_state_at_full_speed_is_filtered_as_before() -> None:
     u = rng.uniform(-0.3, 0.3, (200, 7))
     filt = SafetyFilter(LIMIT, DT)
     cmd, rep = filt.filter_batch(u, q, arm)
-    cmd0, rep0 = filt.filter_batch(u, q, arm, np.zeros((200, 7)), np.ones(200))
+    cmd0, rep0 = filt.filter_batch(u, q, arm, np.zeros((200, 7)), np.zeros((200, 7), dtype=np.int64))
     np.testing.assert_array_equal(cmd, cmd0)
     np.testing.assert_array_equal(rep.d_min_lower, rep.d_min)
     assert not rep.slowed.any()

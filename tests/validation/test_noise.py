@@ -94,8 +94,8 @@ def test_a_campaign_adds_the_camera_to_the_scenario_noise() -> None:
     import argparse
 
     from ffsm.args import CommandError
-    from validation.cli import _camera
     from validation.campaign import CampaignOptions, run_campaign
+    from validation.cli import _camera
     from validation.harness import LoopConfig
     from validation.scenarios import CameraOptions
 
