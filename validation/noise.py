@@ -52,8 +52,8 @@ class NoiseConfig:
     """Its position noise, m per axis (5 mm)."""
     camera_direction_std_deg: float = 0.2
     """Its direction noise, deg per axis."""
-    camera_range: float = math.inf
-    """It sees the target only while the end-effector is within this distance of it, m."""
+    camera_range: float | None = None
+    """It sees the target only while the end-effector is within this distance of it, m (``None``: always)."""
 
     def __post_init__(self) -> None:
         for name in ("uniform_deg", "gaussian_deg", "outlier_deg"):
@@ -64,8 +64,8 @@ class NoiseConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite value >= 0, got {v}")
-        if not self.camera_range > 0:
-            raise ValueError(f"camera_range: expected a distance > 0 (m; inf: always), got {self.camera_range}")
+        if self.camera_range is not None and not self.camera_range > 0:
+            raise ValueError(f"camera_range: expected a distance > 0 (m; None: always), got {self.camera_range}")
         if not np.isfinite(self.bias_deg):
             raise ValueError(f"bias_deg: expected a finite value, got {self.bias_deg}")
         for name in ("dropout_prob", "outlier_prob"):
@@ -93,15 +93,12 @@ class NoiseConfig:
         if self.outlier_prob:
             parts.append(f"outliers p={self.outlier_prob:g} ±{self.outlier_deg:g}°")
         if self.camera:
-            seen = "" if math.isinf(self.camera_range) else f" within {self.camera_range:g} m"
+            seen = "" if self.camera_range is None else f" within {self.camera_range:g} m"
             parts.append(f"camera {1000 * self.camera_position_std:g} mm / {self.camera_direction_std_deg:g}°{seen}")
         return ", ".join(parts) if parts else "none"
 
     def to_dict(self) -> dict[str, object]:
-        out = asdict(self)
-        if math.isinf(self.camera_range):
-            out["camera_range"] = None  # JSON has no infinity
-        return out
+        return asdict(self)
 
 
 PAPER_MONTECARLO_NOISE = NoiseConfig(uniform_deg=5.0)
@@ -147,5 +144,6 @@ def camera_view(config: NoiseConfig, rng: np.random.Generator, state: PlantState
     pos = np.einsum("nji,nj->ni", R_I_E, target_position - p_E) + config.camera_position_std * rng.standard_normal((k, 3))
     d = np.einsum("nji,nj->ni", R_I_E, target_direction)
     d = d + math.radians(config.camera_direction_std_deg) * rng.standard_normal((k, 3))
-    seen = np.linalg.norm(target_position - p_E, axis=-1) <= config.camera_range
+    seen = (np.ones(k, dtype=bool) if config.camera_range is None
+            else np.linalg.norm(target_position - p_E, axis=-1) <= config.camera_range)
     return pos, d / np.linalg.norm(d, axis=-1, keepdims=True), seen

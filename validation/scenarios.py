@@ -62,8 +62,8 @@ class CameraOptions:
     """Position noise, m per axis."""
     direction_std_deg: float = 0.2
     """Direction noise, deg per axis."""
-    range: float = float("inf")
-    """The camera sees the target within this distance of the tip, m."""
+    range: float | None = None
+    """The camera sees the target within this distance of the tip, m (``None``: always)."""
 
     def apply(self, noise: NoiseConfig) -> NoiseConfig:
         return replace(noise, camera=True, camera_position_std=self.position_std,
