@@ -18,6 +18,13 @@ missing measurement   keep ``φ⁻`` and ``P⁻`` (the prediction goes on)
 gain is about ``σ_q / σ_z`` ≈ 0.02 and the error about ``√(σ_q σ_z)`` ≈ 0.007 rad, 7× below
 the raw noise.
 
+The measurement noise ``σ_z`` of each joint follows the innovations (covariance matching:
+``σ_z² = max(σ_min², m₂ - P⁻)`` with ``m₂`` a running mean of ``min(y², c² S)`` over about
+:attr:`RuntimeConfig.noise_adapt_steps` steps, and ``P`` rescaled with ``σ_z²``), so a sensor
+noisier than configured widens the gate instead of being rejected. A hand camera's view of the
+target (:class:`CameraMeasurement`) feeds an extended Kalman filter of the joint-angle offset
+``b`` (encoder bias; :func:`_camera_offset_update`); the estimate is ``φ̂ - b``.
+
 The base is then re-derived from the free-floating model rather than measured noise:
 
 * attitude: the measured quaternion when one is given (attitude sensors are precise; the

@@ -11,7 +11,12 @@ In order, for every run of a batch (no loop over runs):
    ``γ' = min(γ, 1/dt)`` (so that the linear prediction ``d + dt ḋ`` does not fall below
    ``d_safe + d_margin``).
 
-The two boxes give bounds ``lo, hi``; the barrier gives half-spaces. Then three steps:
+With an estimate's joint-angle variances ``P`` (a session), each pair's target rises by
+``max(0, u_k - d_margin)``, ``u_k = κ √(G_kᵀ diag(P) G_k)``, the exact check below holds the lower
+bounds ``d_k - u_k``, and a caution box ``|φ̇| ≤ speed · rate_limit`` (:func:`caution_speed`) slows
+or stops the arm on an estimate it cannot trust.
+
+The boxes give bounds ``lo, hi``; the barrier gives half-spaces. Then three steps:
 
 * :meth:`SafetyFilter._project`: where the box clip of the proposal violates a half-space, the
   barrier's projection onto box ∩ half-spaces (:meth:`plant.barrier.CollisionBarrier.project`:
