@@ -27,7 +27,7 @@ import numpy as np
 from plant.dynamics import PlantState
 from runtime import Controller, ControlResult, TargetOutsideDomain
 from runtime.controller import step_sessions
-from service.schemas import ActRequest, StepRequest
+from service.schemas import ActRequest, StepRequest, TargetInEE
 from service.sessions import BaseVelocities, SessionEntry
 
 Pending = tuple[ActRequest, "asyncio.Future[dict[str, Any]]"]
@@ -181,6 +181,13 @@ class ActBatcher:
                 fut.set_result(result.row(k))
 
 
+def _camera_std(entry: SessionEntry, cam: TargetInEE) -> list[float]:
+    """The camera's noise ``[m, rad]``: the request's where given, else the runtime's."""
+    cfg = entry.session.controller.config
+    return [cfg.camera_position_std if cam.position_std is None else cam.position_std,
+            cfg.camera_direction_std if cam.direction_std is None else cam.direction_std]
+
+
 def _fail(fut: asyncio.Future[Any], exc: BaseException) -> None:
     if not fut.done():  # the client went away
         fut.set_exception(exc)
@@ -265,11 +272,15 @@ class SessionBatcher:
                       for entry, b, _ in items]
         first = bodies[0]
         sessions = [entry.session for entry, _, _ in items]
+        cams = [b.target_in_ee for b in bodies]  # a hand camera's view, per step where there is one
         result = step_sessions(
             sessions, joint_angles, None if all(have) else np.array(have),
             None if first.base_quaternion_wxyz is None else np.array([b.base_quaternion_wxyz for b in bodies], float),
             None if first.base_position is None else np.array([b.base_position for b in bodies], float),
-            _column([v.linear for v in velocities]), _column([v.angular for v in velocities]))
+            _column([v.linear for v in velocities]), _column([v.angular for v in velocities]),
+            _column([None if c is None else c.position for c in cams]),
+            _column([None if c is None else c.direction for c in cams]),
+            _column([None if c is None else _camera_std(entry, c) for (entry, _, _), c in zip(items, cams, strict=True)]))
         self.batches += 1
         self.batched_steps += len(items)
         for k, (session, (_, _, fut)) in enumerate(zip(sessions, items, strict=True)):
