@@ -53,6 +53,17 @@ def _in_body(item: Any) -> dict[str, Any]:
 
 
 def openapi_body(model: type[BaseModel]) -> dict[str, Any]:
-    """``openapi_extra`` of a route that parses ``model`` itself: the required JSON body, as FastAPI declares it."""
-    return {"requestBody": {"required": True, "content": {"application/json": {
-        "schema": model.model_json_schema(ref_template="#/components/schemas/{model}")}}}}
+    """``openapi_extra`` of a route that parses ``model`` itself: the required JSON body, as FastAPI declares
+    it, with the models it nests written in place (they are no components of the document)."""
+    schema = model.model_json_schema()
+    defs = schema.pop("$defs", {})
+
+    def inline(node: Any) -> Any:
+        if isinstance(node, dict):
+            ref = node.get("$ref", "")
+            if ref.startswith("#/$defs/"):
+                return inline(defs[ref.removeprefix("#/$defs/")]) | {k: inline(v) for k, v in node.items() if k != "$ref"}
+            return {k: inline(v) for k, v in node.items()}
+        return [inline(v) for v in node] if isinstance(node, list) else node
+
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": inline(schema)}}}}

@@ -4,6 +4,7 @@ shedding (503 with Retry-After) on a real uvicorn server whose controller cannot
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from typing import Any
 
@@ -143,6 +144,9 @@ def test_the_schema_declares_the_bodies_and_the_shedding(client) -> None:
         schema = op["requestBody"]["content"]["application/json"]["schema"]
         assert set(schema["properties"]) == set(model.model_fields) and schema["additionalProperties"] is False
         assert schema.get("required", []) == [n for n, f in model.model_fields.items() if f.is_required()]
+        assert "$ref" not in json.dumps(schema)  # nested models written in place: nothing left to resolve
+    camera = paths["/v1/sessions/{session_id}/step"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    assert camera["properties"]["target_in_ee"]["anyOf"][0]["required"] == ["position", "direction"]
     for path in ("/v1/act", "/v1/sessions/{session_id}/step"):
         assert "Retry-After" in paths[path]["post"]["responses"]["503"]["headers"]
     assert "Retry-After" in paths["/v1/sessions"]["post"]["responses"]["429"]["headers"]
