@@ -1,12 +1,20 @@
-"""The runtime's one configuration: limits, margins, filter gains, estimator noise."""
+"""The runtime's one configuration: limits, margins, filter gains, estimator noise; and the operator's pins
+(:class:`OperatorPins`: the plant's limits a model file must fit inside)."""
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
 
 from plant.barrier import CollisionBarrier
-from plant.params import BARRIER_MARGIN, SAFE_DISTANCE
+from plant.params import BARRIER_MARGIN, CONTROL_DT, JOINT_RATE_LIMIT, SAFE_DISTANCE
+
+if TYPE_CHECKING:
+    from runtime.policy import PolicyLike, TargetDomain
 
 UNIFORM_5DEG_STD = math.radians(5.0) / math.sqrt(3.0)
 """Standard deviation of a uniform error on [-5°, +5°] (Section 4.4), rad: a / √3."""
@@ -87,3 +95,135 @@ class RuntimeConfig:
         bad = [f"{name} = {getattr(self, name)!r} (must be {rule})" for name, (ok, rule) in rules.items() if not ok]
         if bad:
             raise ValueError(f"RuntimeConfig: {'; '.join(bad)}")
+
+
+# -- operator pins ---------------------------------------------------------------------------
+_FIT_EPS = 1e-9
+"""Slack of the fit checks (m, rad, rad/s, s), so that a model exactly at a pin fits."""
+
+
+@dataclass(frozen=True)
+class OperatorPins:
+    """What the operator of the plant fixes, whatever a model file declares (the service's
+    ``FFSM_JOINT_RATE_LIMIT``, ``FFSM_CONTROL_DT``, ``FFSM_TARGET_DOMAIN``, ``FFSM_MODEL_SHA256``).
+
+    A model must fit inside them (:meth:`mismatches`); :meth:`runtime_config` then makes the safety
+    filter's rate box the smaller of the plant's and the model's joint-rate limits and refuses a
+    policy of another control period when the controller is built."""
+
+    joint_rate_limit: float = JOINT_RATE_LIMIT
+    """The plant's joint-rate limit, rad/s: a model whose ``action_limit`` exceeds it is refused."""
+    control_dt: float = CONTROL_DT
+    """The plant's control period, s: a model whose ``dt`` differs (by more than 1e-9 s) is refused."""
+    target_domain: str | None = None
+    """The targets the operator allows, as the JSON of a :class:`runtime.TargetDomain`; a model whose
+    declared domain is not inside it is refused. ``None``: the model's own domain is the limit."""
+    model_sha256: str | None = None
+    """The sha256 (64 hex digits) the served model file must have; ``None``: any."""
+
+    def __post_init__(self) -> None:
+        bad = []
+        if not (math.isfinite(self.joint_rate_limit) and self.joint_rate_limit > 0):
+            bad.append(f"joint_rate_limit = {self.joint_rate_limit!r} (must be finite and > 0)")
+        if not (math.isfinite(self.control_dt) and self.control_dt > 0):
+            bad.append(f"control_dt = {self.control_dt!r} (must be finite and > 0)")
+        if self.model_sha256 is not None and not _is_sha256(self.model_sha256):
+            bad.append(f"model_sha256 = {self.model_sha256!r} (must be 64 hex digits)")
+        if bad:
+            raise ValueError(f"OperatorPins: {'; '.join(bad)}")
+        if self.target_domain is not None:
+            self.allowed_domain()  # ValueError naming what is wrong with the JSON
+
+    def allowed_domain(self) -> TargetDomain | None:
+        """The parsed :attr:`target_domain` (``None`` when unset)."""
+        from runtime.policy import TargetDomain
+
+        return None if self.target_domain is None else TargetDomain.from_json(self.target_domain)
+
+    def mismatches(self, policy: PolicyLike) -> list[str]:
+        """Each way ``policy`` does not fit inside the pins, one clause naming the pin (empty: it fits)."""
+        out = []
+        if self.model_sha256 is not None and str(policy.model_id).lower() != self.model_sha256.lower():
+            out.append(f"model_sha256: the model's sha256 is {policy.model_id}, the operator expects "
+                       f"{self.model_sha256.lower()}")
+        limit = float(policy.action_limit)
+        if not limit <= self.joint_rate_limit + _FIT_EPS:
+            out.append(f"joint_rate_limit: the model's action_limit {limit:g} rad/s exceeds the plant's joint-rate "
+                       f"limit {self.joint_rate_limit:g} rad/s")
+        if abs(float(policy.dt) - self.control_dt) > _FIT_EPS:
+            out.append(f"control_dt: the model's dt is {float(policy.dt):g} s, the plant runs at {self.control_dt:g} s")
+        allowed = self.allowed_domain()
+        if allowed is not None:
+            why = domain_outside(policy.target_domain, allowed)
+            if why:
+                out.append(f"target_domain: the model's target domain {json.dumps(policy.target_domain.to_json())} "
+                           f"is not inside the allowed {json.dumps(allowed.to_json())} ({why})")
+        return out
+
+    def runtime_config(self, policy: PolicyLike, base: RuntimeConfig = RuntimeConfig()) -> RuntimeConfig:
+        """``base`` with the rate box at the smallest of the plant's limit, the model's ``action_limit``
+        and ``base.rate_limit``, and ``control_dt`` pinned to the plant's period."""
+        limits = [self.joint_rate_limit, float(policy.action_limit)]
+        if base.rate_limit is not None:
+            limits.append(base.rate_limit)
+        return replace(base, rate_limit=min(limits), control_dt=self.control_dt)
+
+
+def _is_sha256(value: str) -> bool:
+    return len(value) == 64 and all(c in "0123456789abcdefABCDEF" for c in value)
+
+
+def _positions(domain: TargetDomain) -> tuple[str, np.ndarray, np.ndarray | float]:
+    """The target points of ``domain``: ``("ball", centre, radius)``, ``("box", low, high)`` or ``("all", …)``."""
+    from runtime.policy import BoxTarget, SingleTarget
+
+    if isinstance(domain, SingleTarget):
+        return "ball", np.asarray(domain.position, float), float(domain.position_tolerance)
+    if isinstance(domain, BoxTarget):
+        return "box", np.asarray(domain.position_low, float), np.asarray(domain.position_high, float)
+    return "all", np.zeros(3), math.inf
+
+
+def _directions(domain: TargetDomain) -> tuple[np.ndarray, float]:
+    """The pointing directions of ``domain`` as a cone: ``(unit axis, half-angle rad)`` (π: every direction)."""
+    from runtime.policy import BoxTarget, SingleTarget
+
+    if isinstance(domain, SingleTarget | BoxTarget):
+        axis = np.asarray(domain.direction, float)
+        half = domain.angle_tolerance if isinstance(domain, SingleTarget) else domain.max_angle
+        return axis / np.linalg.norm(axis), float(half)
+    return np.array([1.0, 0.0, 0.0]), math.pi
+
+
+def domain_outside(inner: TargetDomain, outer: TargetDomain) -> str:
+    """Why some target of ``inner`` lies outside ``outer`` (``""``: every one is inside); exact for the
+    kinds ``single`` (a ball of its position tolerance, a cone of its angle tolerance), ``box`` and ``any``."""
+    kind_in, a_in, b_in = _positions(inner)
+    kind_out, a_out, b_out = _positions(outer)
+    position = ""
+    if kind_out == "all":
+        pass
+    elif kind_in == "all":
+        position = "it allows any target position"
+    elif kind_out == "box":
+        lo, hi = (a_in - b_in, a_in + b_in) if kind_in == "ball" else (a_in, b_in)
+        if np.any(lo < np.asarray(a_out) - _FIT_EPS) or np.any(hi > np.asarray(b_out) + _FIT_EPS):
+            position = "its target positions reach outside the allowed box"
+    else:  # outer ball: the farthest point of a ball is centre + radius, of a box a corner
+        centre, radius = np.asarray(a_out), float(b_out)  # type: ignore[arg-type]
+        if kind_in == "ball":
+            far = float(np.linalg.norm(a_in - centre)) + float(b_in)  # type: ignore[arg-type]
+        else:
+            corners = np.array(np.meshgrid(*zip(a_in, b_in, strict=True))).reshape(3, -1).T  # type: ignore[arg-type]
+            far = float(np.max(np.linalg.norm(corners - centre, axis=1)))
+        if far > radius + _FIT_EPS:
+            position = f"its target positions reach {far:.4g} m from the allowed position (tolerance {radius:g} m)"
+    axis_in, half_in = _directions(inner)
+    axis_out, half_out = _directions(outer)
+    direction = ""
+    if half_out < math.pi:
+        spread = math.acos(float(np.clip(axis_in @ axis_out, -1.0, 1.0))) + half_in
+        if spread > half_out + _FIT_EPS:
+            direction = (f"its target directions reach {spread:.4g} rad from the allowed direction "
+                         f"(allowed {half_out:g} rad)")
+    return "; ".join(s for s in (position, direction) if s)

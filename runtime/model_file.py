@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import stat
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,6 +91,35 @@ def sha256_of(path: Path) -> str:
     return h.hexdigest()
 
 
+_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a named pipe"), (stat.S_ISSOCK, "a socket"),
+          (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"))
+
+
+def regular_sha256(path: Path, name: str) -> str:
+    """sha256 of ``path``, which must be a regular file: opened without blocking (a named pipe with no
+    writer would hang a plain ``open``) and checked on the open descriptor, so that nothing can swap it
+    between the check and the read. ``PolicyLoadError`` (``name`` is how messages call it) otherwise."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise PolicyLoadError(f"{name}: not found") from None
+    except OSError as exc:
+        raise PolicyLoadError(f"{name}: cannot be read: {exc.strerror or exc}") from None
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        kind = next((what for test, what in _KINDS if test(mode)), "of another kind")
+        raise PolicyLoadError(f"{name}: not a file ({kind}; expected a regular file)")
+    with os.fdopen(fd, "rb") as f:
+        h = hashlib.sha256()
+        try:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+        except OSError as exc:
+            raise PolicyLoadError(f"{name}: cannot be read: {exc.strerror or exc}") from None
+    return h.hexdigest()
+
+
 def resolve_model(explicit: str | os.PathLike[str] | None = None, *, origin: str = "--model",
                   environ: Mapping[str, str] | None = None, cwd: str | os.PathLike[str] | None = None) -> ModelFile:
     """The model file by the one resolution order (module docstring).
@@ -97,7 +127,9 @@ def resolve_model(explicit: str | os.PathLike[str] | None = None, *, origin: str
     ``explicit`` is the command's ``--model`` value (``None`` or ``""``: not given), ``origin`` names where it came
     from in messages. ``environ`` (default ``os.environ``) supplies ``FFSM_MODEL_PATH``, ``cwd`` (default the
     working folder) the folder of rule 2. Raises :class:`~runtime.policy.PolicyLoadError` when the explicit
-    file is missing, not a file or unreadable, naming the path and its origin.
+    file is missing, not a regular file (a directory, a named pipe: refused at once, never opened for
+    reading) or unreadable, and when ``./models/policy.onnx`` exists but is not a regular file, naming the
+    path and its origin.
     """
     env = os.environ if environ is None else environ
     base = Path.cwd() if cwd is None else Path(cwd)
@@ -109,19 +141,11 @@ def resolve_model(explicit: str | os.PathLike[str] | None = None, *, origin: str
     if given is not None:
         path, where = given
         full = (base / path.expanduser()).resolve()
-        if not full.exists():
-            raise PolicyLoadError(f"model file {str(path)!r} (from {where}): not found")
-        if not full.is_file():
-            raise PolicyLoadError(f"model file {str(path)!r} (from {where}): not a file")
-        try:
-            digest = sha256_of(full)
-        except OSError as exc:
-            raise PolicyLoadError(f"model file {str(path)!r} (from {where}): cannot be read: "
-                                    f"{exc.strerror or exc}") from None
-        return ModelFile(full, "explicit", where, digest)
+        return ModelFile(full, "explicit", where, regular_sha256(full, f"model file {str(path)!r} (from {where})"))
     local = base / WORKING_FOLDER_MODEL
-    if local.is_file():
+    if os.path.lexists(local):  # there but not a regular file: refused, never passed over for the shipped model
         full = local.resolve()
-        return ModelFile(full, "working folder", f"./{WORKING_FOLDER_MODEL.as_posix()}", sha256_of(full))
+        origin = f"./{WORKING_FOLDER_MODEL.as_posix()}"
+        return ModelFile(full, "working folder", origin, regular_sha256(full, f"model file {origin} (working folder)"))
     shipped = packaged_model()
     return ModelFile(shipped, "packaged", f"package {PACKAGE}", sha256_of(shipped))

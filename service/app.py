@@ -9,11 +9,20 @@ thread-pool hop); the lifespan compiles (or loads from the cache) the plant's ke
 kernel, and a failure stops start-up. Validation
 errors are 422 with the field named and the input never echoed (so a NaN in the body cannot make
 the error response itself fail); anything unexpected is a 500 without a traceback.
+
+The served model must fit inside the operator's pins (:class:`runtime.config.OperatorPins` from the
+``FFSM_*`` settings): :func:`load_model` and :func:`check_pins` raise :class:`StartupRefused` with one
+line naming the mismatch, which ``ffsm serve`` prints and, under ``uvicorn --factory``, uvicorn logs in
+place of a traceback (:class:`StartupLine`). :class:`service.deps.RequestGate` checks the token before
+any route, body or redirect; paths are matched exactly (no trailing-slash redirect, whose ``Location``
+would be built from the client's ``Host`` header).
 """
 
 from __future__ import annotations
 
 import logging
+import sys
+import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from typing import Any
@@ -23,11 +32,12 @@ from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from plant import kernels
-from runtime import Controller, Policy, PolicyLike, PolicyLoadError, RuntimeConfig, TargetOutsideDomain
+from runtime import Controller, ModelFile, Policy, PolicyLike, PolicyLoadError, RuntimeConfig, TargetOutsideDomain
 from service.batching import ActBatcher
-from service.deps import ServiceState, Serving, require_token
+from service.deps import BodyNotUTF8, RequestGate, ServiceState, Serving, require_token
 from service.metrics import Metrics, MetricsMiddleware
 from service.responses import error
 from service.routes import control, ops, sessions
@@ -46,9 +56,11 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
     settings = settings or get_settings()
     state = ServiceState(settings, Metrics())
     app = FastAPI(title="ffsm", version="1", description=DESCRIPTION, max_body_size=settings.max_body_bytes,
-                  lifespan=_lifespan(state, policy, config))
+                  lifespan=_lifespan(state, policy, config), redirect_slashes=False)
     app.state.ffsm = state
+    app.add_middleware(RequestGate, token=settings.token)
     app.add_middleware(MetricsMiddleware, metrics=state.metrics)
+    app.add_middleware(StartupLine)
     for exc_class, handler in HANDLERS.items():
         app.exception_handler(exc_class)(handler)
     # Without a token the schema declares no security (the server is loopback-only then).
@@ -60,9 +72,41 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
     return app
 
 
+class StartupRefused(RuntimeError):
+    """The service cannot start; the message is the one line that says why."""
+
+
+def load_model(settings: ServiceSettings) -> tuple[ModelFile, Policy]:
+    """The served model file and its policy, checked against the pins; :class:`StartupRefused` otherwise."""
+    try:
+        model = settings.model_file()
+        policy = Policy(model.path, intra_op_threads=settings.intra_op_threads)
+    except PolicyLoadError as exc:
+        raise StartupRefused(str(exc)) from None
+    check_pins(settings, policy)
+    return model, policy
+
+
+PIN_FLAGS = {"joint_rate_limit": "--joint-rate-limit", "control_dt": "--control-dt",
+             "target_domain": "--target-domain", "model_sha256": "--model-sha256"}
+"""The ``ffsm serve`` flag of each pin (also ``FFSM_<NAME>``)."""
+
+
+def check_pins(settings: ServiceSettings, policy: PolicyLike) -> None:
+    """:class:`StartupRefused` naming each pin (``FFSM_<NAME>`` / its flag) that ``policy`` does not fit."""
+    mismatches = settings.pins().mismatches(policy)
+    if mismatches:
+        named = []
+        for clause in mismatches:
+            pin, _, why = clause.partition(": ")
+            named.append(f"FFSM_{pin.upper()} ({PIN_FLAGS[pin]}): {why}")
+        raise StartupRefused(f"model {policy.model_id[:12]} does not fit the operator's pins: {'; '.join(named)}")
+
+
 def _lifespan(state: ServiceState, policy: PolicyLike | None,
               config: RuntimeConfig) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
-    """Load the model (or take ``policy``), self-test it and build :class:`Serving`; refuse to start otherwise."""
+    """Load the model (or take ``policy``), check it against the pins, self-test it and build
+    :class:`Serving`; refuse to start otherwise (:class:`StartupRefused`)."""
     settings, metrics = state.settings, state.metrics
 
     @asynccontextmanager
@@ -71,29 +115,54 @@ def _lifespan(state: ServiceState, policy: PolicyLike | None,
         log.info("ffsm service: plant kernels ready in %.2f s (%s cache)", warm["seconds"], warm["cache"])
         try:
             if policy is None:
-                model = settings.model_file()
-                pol: PolicyLike = Policy(model.path, intra_op_threads=settings.intra_op_threads)
+                model, pol = load_model(settings)
+                chosen: PolicyLike = pol
             else:
-                model, pol = None, policy
-            controller = Controller(pol, config)
+                model, chosen = None, policy
+                check_pins(settings, chosen)
+            controller = Controller(chosen, settings.pins().runtime_config(chosen, config))
             ops.self_test(controller)
-        except (PolicyLoadError, ValueError, RuntimeError) as exc:
-            log.error("ffsm service: cannot start: %s", exc)
-            raise RuntimeError(f"ffsm service: cannot start: {exc}") from None
+        except (StartupRefused, ValueError, RuntimeError) as exc:
+            raise StartupRefused(f"ffsm service: cannot start: {' '.join(str(exc).split())}") from None
 
         def expired(n: int) -> None:
             metrics.sessions_expired += n
 
         state.serving = Serving(controller, ActBatcher(controller, settings.act_max_batch),
                                 SessionStore(settings.max_sessions, settings.session_idle_s, on_expire=expired))
-        metrics.model = {"id": str(pol.model_id), "version": str(pol.version)}
-        state.ready_reason = ""
-        log.info("ffsm service: serving %s, version %s", model.describe() if model else f"model {pol.model_id}",
-                 pol.version)
+        metrics.model = {"id": str(chosen.model_id), "version": str(chosen.version)}
+        state.ready_reason, state.ready_checked_at = "", time.monotonic()
+        log.info("ffsm service: serving %s, version %s (rate box %g rad/s, dt %g s)",
+                 model.describe() if model else f"model {chosen.model_id}", chosen.version,
+                 controller.safety.rate_limit, controller.dt)
         yield
         state.ready_reason = "shutting down"
 
     return lifespan
+
+
+class StartupLine:
+    """Pure ASGI middleware: a lifespan that fails with :class:`StartupRefused` reports its one line to
+    the server (uvicorn logs the message of ``lifespan.startup.failed``), not Starlette's traceback."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "lifespan":
+            await self.app(scope, receive, send)
+            return
+
+        async def clean_send(message: Message) -> None:
+            refused = sys.exc_info()[1]  # Starlette sends startup.failed from inside its except block
+            if message["type"] == "lifespan.startup.failed" and isinstance(refused, StartupRefused):
+                message = {**message, "message": str(refused)}
+            await send(message)
+
+        try:
+            await self.app(scope, receive, clean_send)
+        except StartupRefused:
+            return  # reported through lifespan.startup.failed; the server stops
 
 
 async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -105,7 +174,9 @@ async def validation_error(request: Request, exc: RequestValidationError) -> JSO
 
 
 async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
-    if exc.status_code == 400:  # FastAPI's "error parsing the body" (e.g. not UTF-8): invalid input, 422
+    if exc.status_code == 400:  # FastAPI's "error parsing the body": invalid input, 422
+        if isinstance(exc.__cause__, BodyNotUTF8):
+            return error(422, ["body"], f"invalid request body: {exc.__cause__}", "body_not_utf8")
         return error(422, ["body"], f"invalid request body: {exc.detail}", "body_invalid")
     return await http_exception_handler(request, exc)
 

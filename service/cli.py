@@ -8,11 +8,12 @@ import socket
 import sys
 from typing import Any
 
-from ffsm.args import CommandError, Parser, naming, port, print_error
+from ffsm.args import CommandError, Parser, naming, port, positive_float, print_error
 
 # The settings ``ffsm serve`` sets from a flag; every other one is only an FFSM_<NAME> variable.
 _FLAGS = {"host": "--host", "port": "--port", "model_path": "--model", "allow_insecure_bind": "--allow-insecure-bind",
-          "log_level": "--log-level"}
+          "log_level": "--log-level", "joint_rate_limit": "--joint-rate-limit", "control_dt": "--control-dt",
+          "target_domain": "--target-domain", "model_sha256": "--model-sha256"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,6 +24,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-insecure-bind", action="store_true", default=None,
                         help="allow a non-loopback address without FFSM_API_TOKEN")
     parser.add_argument("--log-level", default=None, help="uvicorn log level (default FFSM_LOG_LEVEL or info)")
+    pins = parser.add_argument_group("operator pins", "the plant's limits; a model that does not fit them is refused")
+    pins.add_argument("--joint-rate-limit", type=positive_float, default=None, metavar="RAD_S",
+                      help="the plant's joint-rate limit, rad/s (default FFSM_JOINT_RATE_LIMIT or 0.15); the safety "
+                           "filter's rate box is the smaller of it and the model's action_limit")
+    pins.add_argument("--control-dt", type=positive_float, default=None, metavar="S",
+                      help="the plant's control period, s (default FFSM_CONTROL_DT or 0.03)")
+    pins.add_argument("--target-domain", default=None, metavar="JSON",
+                      help='targets allowed, a target domain as JSON, e.g. \'{"kind": "single", "position": [0.5, 1.6, '
+                           '1], "direction": [0, 1, 0]}\' (default FFSM_TARGET_DOMAIN or the model\'s own)')
+    pins.add_argument("--model-sha256", default=None, metavar="HEX",
+                      help="the sha256 the model file must have (default FFSM_MODEL_SHA256 or any)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -36,12 +48,13 @@ def serve(args: argparse.Namespace) -> int:
     """Check the settings and the model, then run uvicorn; returns a non-zero code on a bad start."""
     from pydantic import ValidationError
 
-    from runtime import Policy, PolicyLoadError, resolve_model
     from service.settings import ServiceSettings, is_loopback
 
-    overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("model_path", args.model),
-                                   ("allow_insecure_bind", args.allow_insecure_bind),
-                                   ("log_level", args.log_level)) if v is not None}
+    given = {"host": args.host, "port": args.port, "model_path": args.model,
+             "allow_insecure_bind": args.allow_insecure_bind, "log_level": args.log_level,
+             "joint_rate_limit": args.joint_rate_limit, "control_dt": args.control_dt,
+             "target_domain": args.target_domain, "model_sha256": args.model_sha256}
+    overrides = {k: v for k, v in given.items() if v is not None}
     try:
         settings = ServiceSettings(**overrides)
     except ValidationError as exc:
@@ -54,10 +67,12 @@ def serve(args: argparse.Namespace) -> int:
         _check_bind(settings.host, settings.port)
     except CommandError as exc:
         return print_error("serve", str(exc))
+
+    from service.app import StartupRefused, create_app, load_model
+
     try:
-        model = resolve_model(args.model)
-        Policy(model.path, intra_op_threads=settings.intra_op_threads)
-    except PolicyLoadError as exc:
+        model, _ = load_model(settings)  # the lifespan loads it again; this is the one-line refusal, exit 2
+    except StartupRefused as exc:
         return print_error("serve", naming("--model", args.model, str(exc)))
     print(f"ffsm serve: {model.describe()}", file=sys.stderr, flush=True)
 
@@ -65,15 +80,12 @@ def serve(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from service.app import create_app
+    from service.server import server_config
 
     level = "DEBUG" if settings.log_level == "trace" else settings.log_level.upper()
     logging.basicConfig(level=level, format="%(levelname)s:     %(name)s: %(message)s")
 
-    app = create_app(settings)
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                            access_log=False, server_header=False, lifespan="on")
-    server = uvicorn.Server(config)
+    server = uvicorn.Server(server_config(create_app(settings), settings))
     server.run()
     return 0 if server.started else 3
 

@@ -9,6 +9,8 @@ from pathlib import Path
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from plant.params import CONTROL_DT, JOINT_RATE_LIMIT
+from runtime.config import OperatorPins
 from runtime.model_file import ModelFile, resolve_model
 
 
@@ -41,10 +43,50 @@ class ServiceSettings(BaseSettings):
     intra_op_threads: int = Field(default=1, ge=1, le=64)
     """onnxruntime threads per inference (1 is fastest for batch 1)."""
 
-    @field_validator("model_path", mode="before")
+    # -- connections (service.server) ---------------------------------------------------------
+    max_header_bytes: int = Field(default=16 * 1024, ge=1024, le=1024 * 1024)
+    """Largest request head (request line and headers) accepted; more is ``431`` and the connection closed."""
+    request_timeout_s: float = Field(default=10.0, gt=0, le=3600)
+    """A request's head and body must arrive within this many seconds of the connection opening or the
+    previous response, else ``408`` and the connection is closed (partial and silent connections)."""
+    keep_alive_s: float = Field(default=5.0, gt=0, le=3600)
+    """An idle keep-alive connection is closed after this many seconds without a byte."""
+    max_connections: int = Field(default=1000, ge=1)
+    """Most open connections; one more is answered ``503`` with ``Retry-After`` and closed at once."""
+    graceful_shutdown_s: float = Field(default=5.0, ge=0, le=3600)
+    """On SIGTERM, requests still in flight after this many seconds are cancelled and the server exits."""
+    ready_check_s: float = Field(default=30.0, gt=0)
+    """``/readyz`` re-runs the controller self-test at most once per this many seconds (cached between)."""
+
+    # -- operator pins (runtime.config.OperatorPins) ------------------------------------------------------
+    joint_rate_limit: float = Field(default=JOINT_RATE_LIMIT, gt=0, le=10)
+    """The plant's joint-rate limit, rad/s: a model declaring a larger ``action_limit`` is refused at start."""
+    control_dt: float = Field(default=CONTROL_DT, gt=0, le=10)
+    """The plant's control period, s: a model declaring another ``dt`` is refused at start."""
+    target_domain: str | None = None
+    """Targets the operator allows (JSON of a target domain, e.g. ``{"kind": "box", ...}``); a model whose
+    declared domain is not inside it is refused at start. Unset: the model's own domain is the limit."""
+    model_sha256: str | None = Field(default=None, pattern="^[0-9a-fA-F]{64}$")
+    """The sha256 the served model file must have; another file is refused at start."""
+
+    @field_validator("model_path", "target_domain", "model_sha256", mode="before")
     @classmethod
-    def _empty_model_path_is_unset(cls, value: object) -> object:
+    def _empty_is_unset(cls, value: object) -> object:
         return None if value == "" else value
+
+    @field_validator("target_domain")
+    @classmethod
+    def _target_domain_parses(cls, value: str | None) -> str | None:
+        if value is not None:
+            try:
+                OperatorPins(target_domain=value)
+            except ValueError as exc:  # json.JSONDecodeError is one
+                raise ValueError(f"expected the JSON of a target domain: {exc}") from None
+        return value
+
+    def pins(self) -> OperatorPins:
+        """The operator's pins a served model must fit inside."""
+        return OperatorPins(self.joint_rate_limit, self.control_dt, self.target_domain, self.model_sha256)
 
     def model_file(self) -> ModelFile:
         """The served model file by :func:`runtime.resolve_model` (``PolicyLoadError`` naming the path if missing)."""

@@ -6,7 +6,7 @@ This is what ``ffsm validate`` and ``ffsm demo`` call; tests call it too.
 from __future__ import annotations
 
 import tempfile
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +38,8 @@ class CampaignOptions:
     """FMU file for ``plant="fmu"``; ``None``: build one into a temporary folder."""
     url: str | None = None
     """Base URL of a running service: drive its sessions API instead of the in-process controller."""
+    token: str | None = field(default=None, repr=False)
+    """Bearer token of that service (its ``FFSM_API_TOKEN``); never printed or written to a report."""
     runs: int | None = None
     """Runs per scenario (``None``: the scenario's default)."""
     seed: int = 0
@@ -81,7 +83,7 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                 if opts.url is not None:
                     from validation.http_client import HttpController
 
-                    ctrl: LoopController = HttpController(opts.url, ctrl_name)
+                    ctrl: LoopController = HttpController(opts.url, ctrl_name, token=opts.token)
                 else:
                     ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt)
                 plant = _make_plant(opts.loop, fmu_path)

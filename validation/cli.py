@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -86,6 +87,7 @@ def _validate(args: argparse.Namespace) -> int:
     opts = CampaignOptions(
         scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=_model(args, "validate"),
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
+        token=args.token if args.token is not None else os.environ.get("FFSM_API_TOKEN") or None,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
     )
@@ -212,6 +214,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", default="numpy", choices=PLANTS, help="plant (default %(default)s)")
     p.add_argument("--fmu", type=readable_file, help="FMU file for --plant fmu (default: build one into a temporary folder)")
     p.add_argument("--url", type=http_url, help="base URL of a running ffsm service: drive its sessions API over HTTP")
+    p.add_argument("--token", default=None,
+                   help="bearer token of the --url service (default: the FFSM_API_TOKEN environment variable, "
+                        "which keeps it out of the process list)")
     p.add_argument("--stack", default="runtime", type=_stack, metavar="runtime",
                    help="in-process controller stack: runtime (the runtime's estimator, policy and safety filter) "
                         "is the only one; kept so that scripts passing it keep working")

@@ -1,6 +1,7 @@
 """The closed loop over HTTP: drive a running ffsm service through its sessions API.
 
-One session per run (``POST /v1/sessions`` with the first measurement and the target), then
+With ``token`` (``ffsm validate --token``, else ``FFSM_API_TOKEN``) every request carries
+``Authorization: Bearer <token>``. One session per run (``POST /v1/sessions`` with the first measurement and the target), then
 one ``POST /v1/sessions/{id}/step`` per run and step with the measurement (the joint angles
 left out where the measurement dropped out); the command is the response's
 ``joint_rates``, and the safety filter intervened where the response's safety row says
@@ -43,7 +44,8 @@ class HttpController:
     def _post(self, path: str, body: dict[str, Any]) -> dict[str, Any]:
         r = self.client.post(path, json=body)
         if r.status_code >= 400:
-            raise ServiceError(f"service {self.client.base_url}{path}: HTTP {r.status_code}: {r.text[:500]}")
+            hint = " (pass the service's token: --token, or FFSM_API_TOKEN)" if r.status_code == 401 else ""
+            raise ServiceError(f"service {self.client.base_url}{path}: HTTP {r.status_code}: {r.text[:500]}{hint}")
         return r.json()
 
     def reset(self, n: int, target_position: np.ndarray, target_direction: np.ndarray) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
@@ -37,13 +39,22 @@ async def healthz() -> Response:
 @probes.get("/readyz", response_model=schemas.Status,
             responses={503: {"model": schemas.Status, "description": "Model not loaded or self-test failed."}})
 async def readyz(state: StateDep) -> Response:
-    if state.serving is None or state.ready_reason:
+    """Ready when the model is loaded and the last self-test passed. The self-test (one controller step)
+    ran at start and is re-run at most once per ``FFSM_READY_CHECK_S``, so a flood of probes (no token
+    needed) costs no controller step per call."""
+    if state.serving is None:
         return JSONResponse({"status": "not ready", "reason": state.ready_reason or "model not loaded"}, 503)
     controller = state.serving.controller
-    try:
-        self_test(controller)
-    except Exception as exc:  # report, never raise
-        return JSONResponse({"status": "not ready", "reason": f"self-test failed: {exc}"}, 503)
+    now = time.monotonic()
+    if state.ready_reason != "shutting down" and now - state.ready_checked_at >= state.settings.ready_check_s:
+        state.ready_checked_at = now
+        try:
+            self_test(controller)
+            state.ready_reason = ""
+        except Exception as exc:  # report, never raise
+            state.ready_reason = f"self-test failed: {exc}"
+    if state.ready_reason:
+        return JSONResponse({"status": "not ready", "reason": state.ready_reason}, 503)
     return JSONResponse({"status": "ready", "model_id": str(controller.policy.model_id)})
 
 

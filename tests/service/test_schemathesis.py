@@ -24,7 +24,8 @@ def api_schema(model_path):
 
     app = create_app(ServiceSettings(model_path=model_path, max_sessions=64, session_idle_s=30, api_token=TOKEN))
     with TestClient(app):  # runs the lifespan: the model is loaded as in production
-        yield schemathesis.openapi.from_asgi("/openapi.json", app)
+        # With a token set the schema is behind it too (docs/service.md, "Who may do what").
+        yield schemathesis.openapi.from_asgi("/openapi.json", app, headers={"Authorization": f"Bearer {TOKEN}"})
 
 
 def test_schema_lists_every_operation(api_schema) -> None:
