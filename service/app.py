@@ -76,13 +76,17 @@ class StartupRefused(RuntimeError):
     """The service cannot start; the message is the one line that says why."""
 
 
+class ModelFileRefused(StartupRefused):
+    """The model file itself is missing, not a regular file or not a loadable policy."""
+
+
 def load_model(settings: ServiceSettings) -> tuple[ModelFile, Policy]:
     """The served model file and its policy, checked against the pins; :class:`StartupRefused` otherwise."""
     try:
         model = settings.model_file()
         policy = Policy(model.path, intra_op_threads=settings.intra_op_threads)
     except PolicyLoadError as exc:
-        raise StartupRefused(str(exc)) from None
+        raise ModelFileRefused(str(exc)) from None
     check_pins(settings, policy)
     return model, policy
 

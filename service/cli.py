@@ -68,12 +68,14 @@ def serve(args: argparse.Namespace) -> int:
     except CommandError as exc:
         return print_error("serve", str(exc))
 
-    from service.app import StartupRefused, create_app, load_model
+    from service.app import ModelFileRefused, StartupRefused, create_app, load_model
 
     try:
         model, _ = load_model(settings)  # the lifespan loads it again; this is the one-line refusal, exit 2
-    except StartupRefused as exc:
+    except ModelFileRefused as exc:
         return print_error("serve", naming("--model", args.model, str(exc)))
+    except StartupRefused as exc:  # the model does not fit the pins: the line names them
+        return print_error("serve", str(exc))
     print(f"ffsm serve: {model.describe()}", file=sys.stderr, flush=True)
 
     import logging

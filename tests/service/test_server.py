@@ -12,6 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from runtime.model_file import sha256_of
 from tests._servers import free_port, wait_ready
 from tests.service.conftest import TOKEN
 
@@ -86,6 +87,7 @@ def test_uvicorn_factory_with_a_bad_model_stops_in_the_lifespan(tmp_path) -> Non
                          env=_env(FFSM_MODEL_PATH=str(tmp_path / "missing.onnx")))
     assert out.returncode != 0
     assert "cannot start" in out.stderr and "missing.onnx" in out.stderr and "not found" in out.stderr
+    assert "Traceback" not in out.stderr, out.stderr
 
 
 def test_serve_refuses_public_bind_without_token(model_path) -> None:
@@ -131,3 +133,101 @@ def test_serve_warms_the_plant_kernels_before_it_reports_ready(model_path, tmp_p
     warm = out.find("plant kernels ready")
     assert warm >= 0 and "(disk cache)" in out, out[-3000:]
     assert warm < out.find("serving model"), out[-3000:]
+
+
+# -- operator pins and model files: one line, at once, under ffsm serve and under uvicorn --factory ----------------
+
+def _pinned_models(folder: Path) -> dict[str, tuple[Path, list[str], str]]:
+    """name: (model file, extra ``ffsm serve`` flags, what the one line must name)."""
+    from plant import model_format as mf
+    from tests.runtime.models import constant_model, default_metadata, mlp_model, save
+
+    paper = '{"kind": "single", "position": [0.5, 1.6, 1.0], "direction": [0, 1, 0]}'
+    good = save(mlp_model(seed=3), folder / "good.onnx")
+    return {
+        "x10 rates": (save(constant_model([1.4975] * 7, default_metadata(**{mf.KEY_ACTION_LIMIT: "1.5"})),
+                           folder / "x10.onnx"), [], "FFSM_JOINT_RATE_LIMIT (--joint-rate-limit): the model's "
+                                                    "action_limit 1.5 rad/s exceeds the plant's joint-rate limit 0.15"),
+        "stricter plant": (good, ["--joint-rate-limit", "0.1"], "action_limit 0.15 rad/s exceeds the plant's "
+                                                               "joint-rate limit 0.1 rad/s"),
+        "dt": (save(mlp_model(metadata=default_metadata(**{mf.KEY_DT: "0.05"})), folder / "dt.onnx"), [],
+               "FFSM_CONTROL_DT (--control-dt): the model's dt is 0.05 s, the plant runs at 0.03 s"),
+        "any target": (save(mlp_model(metadata=default_metadata(**{mf.KEY_TARGET_DOMAIN: '{"kind": "any"}'})),
+                            folder / "any.onnx"), ["--target-domain", paper],
+                       "FFSM_TARGET_DOMAIN (--target-domain): the model's target domain {\"kind\": \"any\"} is not "
+                       "inside the allowed"),
+        "sha256": (good, ["--model-sha256", "0" * 64], "FFSM_MODEL_SHA256 (--model-sha256): the model's sha256 is "),
+    }
+
+
+@pytest.mark.parametrize("case", ["x10 rates", "stricter plant", "dt", "any target", "sha256"])
+def test_serve_refuses_a_model_outside_the_pins_in_one_line(tmp_path, case: str) -> None:
+    model, flags, names = _pinned_models(tmp_path)[case]
+    out = subprocess.run([sys.executable, "-m", "ffsm", "serve", "--model", str(model), "--port", str(free_port()),
+                          *flags], capture_output=True, text=True, timeout=60, env=_env(), cwd=ROOT)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ffsm serve: error: ") and names in lines[0], out.stderr
+
+
+def test_uvicorn_factory_refuses_a_model_outside_the_pins_in_one_clean_line(tmp_path) -> None:
+    model, _, names = _pinned_models(tmp_path)["x10 rates"]
+    out = subprocess.run([sys.executable, "-m", "uvicorn", "--factory", "service.app:app_from_env",
+                          "--port", str(free_port())], capture_output=True, text=True, timeout=60, cwd=ROOT,
+                         env=_env(FFSM_MODEL_PATH=str(model)))
+    assert out.returncode == 3, out.stderr
+    assert "Traceback" not in out.stderr and names in out.stderr, out.stderr
+    assert sum("cannot start" in line for line in out.stderr.splitlines()) == 1, out.stderr
+
+
+def test_serve_accepts_a_model_inside_the_pins_and_pins_its_rate_box(tmp_path) -> None:
+    """A model slower than the plant is served; its own limit (the smaller) is the filter's rate box."""
+    from plant import model_format as mf
+    from tests.runtime.models import constant_model, default_metadata, save
+
+    slow = save(constant_model([0.09] * 7, default_metadata(**{mf.KEY_ACTION_LIMIT: "0.1"})), tmp_path / "slow.onnx")
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "ffsm", "serve", "--port", str(port), "--model", str(slow),
+                             "--model-sha256", sha256_of(slow), "--target-domain",
+                             '{"kind": "box", "position_low": [0, 1, 0.5], "position_high": [1, 2, 1.5], '
+                             '"direction": [0, 1, 0], "max_angle": 0.5}'],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=_env(), cwd=ROOT, text=True)
+    try:
+        assert wait_ready(f"http://127.0.0.1:{port}/readyz", 60, proc) == 200
+        rates = httpx.post(f"http://127.0.0.1:{port}/v1/act", json=STATE, timeout=5).json()["joint_rates"]
+        assert max(abs(r) for r in rates) <= 0.1 + 1e-12
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=20)
+    assert "rate box 0.1 rad/s, dt 0.03 s" in out, out[-2000:]
+
+
+@pytest.mark.parametrize("kind", ["named pipe", "directory"])
+def test_serve_refuses_a_model_path_that_is_not_a_regular_file_at_once(tmp_path, kind: str) -> None:
+    path = tmp_path / "policy.onnx"
+    if kind == "named pipe":
+        os.mkfifo(path)  # opened for reading, it would block until a writer comes: for ever
+    else:
+        path.mkdir()
+    for argv, env in ((["-m", "ffsm", "serve", "--model", str(path)], _env()),
+                      (["-m", "uvicorn", "--factory", "service.app:app_from_env"], _env(FFSM_MODEL_PATH=str(path)))):
+        out = subprocess.run([sys.executable, *argv, "--port", str(free_port())], capture_output=True, text=True,
+                             timeout=60, env=env, cwd=ROOT)
+        assert out.returncode in (2, 3) and f"not a file (a {kind}; expected a regular file)" in out.stderr, out.stderr
+        assert "Traceback" not in out.stderr, out.stderr
+
+
+def test_validate_drives_a_token_protected_service_with_its_token(live_server, monkeypatch, capsys) -> None:
+    from ffsm.cli import main
+
+    for key in [k for k in os.environ if k.startswith("FFSM_")]:
+        monkeypatch.delenv(key)
+    argv = ["validate", "--url", live_server.url, "--scenario", "paper", "--runs", "1", "--max-steps", "5"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "HTTP 401" in err and "--token" in err, err
+    assert main([*argv, "--token", TOKEN]) in (0, 1)  # 5 steps do not reach the target: the criterion fails
+    assert "401" not in capsys.readouterr().err
+    monkeypatch.setenv("FFSM_API_TOKEN", TOKEN)
+    assert main(argv) in (0, 1)
+    assert "401" not in capsys.readouterr().err
