@@ -227,5 +227,117 @@ def main(seconds: float = 3.0) -> dict:
     return out
 
 
+PROTOCOL_SERVER = """
+import sys, uvicorn
+from service.app import create_app
+from service.server import server_config
+from service.settings import ServiceSettings
+port, http = int(sys.argv[1]), sys.argv[2]
+settings = ServiceSettings(port=port, log_level="warning")
+stock = {} if http == "limited" else {"http": http, "h11_max_incomplete_event_size": settings.max_header_bytes}
+uvicorn.Server(server_config(create_app(settings), settings, **stock)).run()
+"""
+PROTOCOLS = {"httptools": "uvicorn's httptools, no head limit or request deadline",
+             "h11": "uvicorn's h11, h11_max_incomplete_event_size = FFSM_MAX_HEADER_BYTES (16 KiB)",
+             "limited": "service.server's httptools with limits (ffsm serve)"}
+
+
+ATTACKER = """
+import socket, sys, time
+port, seconds, mebibytes, repeat = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "repeat"
+chunk, stop_at, count = b"a" * (1 << 20), time.perf_counter() + seconds, 0
+while time.perf_counter() < stop_at and (repeat or count == 0):
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+        count += 1
+        try:
+            s.sendall(b"GET /healthz HTTP/1.1\\r\\nHost: x\\r\\nX-Big: ")
+            for _ in range(mebibytes):
+                if time.perf_counter() >= stop_at:
+                    break
+                s.sendall(chunk)
+        except OSError:  # cut by the server
+            pass
+print(count)
+"""
+"""The unfinished-header attack as its own small process (no numpy, so that its start costs little):
+for ``seconds``, connect and stream an unfinished header value of ``mebibytes`` MiB, 1 MiB at a time,
+once or (``repeat``) again and again on new connections; prints how many connections it made."""
+
+
+async def _probe(port: int, seconds: float, hz: float = 33.0) -> dict[str, float]:
+    """A ``/v1/act`` client at ``hz`` on one keep-alive connection for ``seconds``: latency percentiles."""
+    lat: list[float] = []
+    await _session_free_probe(port, time.perf_counter() + seconds, 1.0 / hz, lat)
+    arr = np.array(lat) * 1e3
+    return {"p50_ms": round(float(np.percentile(arr, 50)), 3), "p99_ms": round(float(np.percentile(arr, 99)), 3),
+            "max_ms": round(float(arr.max()), 3), "requests": len(arr)}
+
+
+async def _session_free_probe(port: int, stop_at: float, period: float, lat: list[float]) -> None:
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    request, clock = _request("POST", "/v1/act", BODY), time.perf_counter
+    try:
+        t_next = clock()
+        while t_next < stop_at:
+            await asyncio.sleep(max(0.0, t_next - clock()))
+            t0 = clock()
+            writer.write(request)
+            head = await reader.readuntil(b"\r\n\r\n")
+            if not head.startswith(b"HTTP/1.1 200"):
+                raise RuntimeError(head[:100].decode(errors="replace"))
+            i = head.lower().index(b"content-length:")
+            await reader.readexactly(int(head[i + 15:head.index(b"\r\n", i)]))
+            lat.append(clock() - t0)
+            t_next += period
+    finally:
+        writer.close()
+
+
+def protocols(seconds: float = 3.0, attack_mib: int = 64, rounds: int = 2) -> dict[str, Any]:
+    """The HTTP protocol choice, measured: for uvicorn's httptools and h11 and the limited httptools of
+    ``ffsm serve``, ``POST /v1/act`` requests/s at 1 and 32 connections, and a 33 Hz ``/v1/act`` probe's
+    latency alone and while another process streams an unfinished ``attack_mib`` MiB header (``once``, the
+    issue's reproducer) or such headers one after another on new connections (``repeat``). The three
+    servers run side by side and are measured in turn, ``rounds`` times (each figure: one per round)."""
+    sys.path.insert(0, str(ROOT))
+    from tests._servers import free_port, wait_ready
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FFSM_")} | {"FFSM_MODEL_PATH": str(SHIPPED)}
+    out: dict[str, Any] = {"seconds_per_point": seconds, "attack_mib": attack_mib, "variants": PROTOCOLS}
+    servers = {}
+    logs = tempfile.TemporaryFile()
+    try:
+        for name in PROTOCOLS:
+            port = free_port()
+            # Output to a file, not a pipe: h11 logs a warning per refused head, which would fill a pipe no one reads.
+            servers[name] = port, subprocess.Popen([sys.executable, "-c", PROTOCOL_SERVER, str(port), name], cwd=ROOT,
+                                                   env=env, stdout=subprocess.DEVNULL, stderr=logs)
+        for port, proc in servers.values():
+            wait_ready(f"http://127.0.0.1:{port}/readyz", 120, proc)
+        for _ in range(rounds):
+            for name, (port, _) in servers.items():
+                row = out.setdefault(name, {})
+                for c in (1, 32):
+                    row.setdefault(f"act_c{c}", []).append(
+                        asyncio.run(_load(port, _request("POST", "/v1/act", BODY), c, seconds)))
+                row.setdefault("probe_quiet", []).append(asyncio.run(_probe(port, seconds)))
+                for mode in ("once", "repeat"):
+                    attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, str(port), str(seconds),
+                                                 str(attack_mib), mode], stdout=subprocess.PIPE, text=True)
+                    probe = asyncio.run(_probe(port, seconds))
+                    probe["attack_connections"] = int(attacker.communicate(timeout=300)[0].strip() or 0)
+                    row.setdefault(f"probe_attacked_{mode}", []).append(probe)
+    finally:
+        for _, proc in servers.values():
+            proc.terminate()
+            proc.wait(20)
+        logs.close()
+    print(json.dumps(out))
+    return out
+
+
 if __name__ == "__main__":
-    main(float(sys.argv[1]) if len(sys.argv) > 1 else 3.0)
+    if sys.argv[1:2] == ["protocols"]:  # python bench/bench_service.py protocols [seconds [attack MiB [rounds]]]
+        protocols(*(f(v) for f, v in zip((float, int, int), sys.argv[2:], strict=False)))
+    else:
+        main(float(sys.argv[1]) if len(sys.argv) > 1 else 3.0)

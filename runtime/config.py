@@ -127,7 +127,7 @@ class OperatorPins:
             bad.append(f"joint_rate_limit = {self.joint_rate_limit!r} (must be finite and > 0)")
         if not (math.isfinite(self.control_dt) and self.control_dt > 0):
             bad.append(f"control_dt = {self.control_dt!r} (must be finite and > 0)")
-        if self.model_sha256 is not None and not _is_sha256(self.model_sha256):
+        if self.model_sha256 is not None and not is_sha256(self.model_sha256):
             bad.append(f"model_sha256 = {self.model_sha256!r} (must be 64 hex digits)")
         if bad:
             raise ValueError(f"OperatorPins: {'; '.join(bad)}")
@@ -169,7 +169,8 @@ class OperatorPins:
         return replace(base, rate_limit=min(limits), control_dt=self.control_dt)
 
 
-def _is_sha256(value: str) -> bool:
+def is_sha256(value: str) -> bool:
+    """64 hex digits (either case)."""
     return len(value) == 64 and all(c in "0123456789abcdefABCDEF" for c in value)
 
 

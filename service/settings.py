@@ -10,7 +10,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from plant.params import CONTROL_DT, JOINT_RATE_LIMIT
-from runtime.config import OperatorPins
+from runtime.config import OperatorPins, is_sha256
 from runtime.model_file import ModelFile, resolve_model
 
 
@@ -66,7 +66,7 @@ class ServiceSettings(BaseSettings):
     target_domain: str | None = None
     """Targets the operator allows (JSON of a target domain, e.g. ``{"kind": "box", ...}``); a model whose
     declared domain is not inside it is refused at start. Unset: the model's own domain is the limit."""
-    model_sha256: str | None = Field(default=None, pattern="^[0-9a-fA-F]{64}$")
+    model_sha256: str | None = None
     """The sha256 the served model file must have; another file is refused at start."""
 
     @field_validator("model_path", "target_domain", "model_sha256", mode="before")
@@ -82,6 +82,13 @@ class ServiceSettings(BaseSettings):
                 OperatorPins(target_domain=value)
             except ValueError as exc:  # json.JSONDecodeError is one
                 raise ValueError(f"expected the JSON of a target domain: {exc}") from None
+        return value
+
+    @field_validator("model_sha256")
+    @classmethod
+    def _sha256_is_hex(cls, value: str | None) -> str | None:
+        if value is not None and not is_sha256(value):
+            raise ValueError("expected 64 hex digits")
         return value
 
     def pins(self) -> OperatorPins:
