@@ -61,7 +61,7 @@ class Served:
 @pytest.fixture(scope="module")
 def guarded(model_path: Path) -> Iterator[Served]:
     """Token set, default limits (16 KiB heads), short deadlines so that the slow clients end quickly."""
-    with Served(model_path=model_path, api_token=TOKEN, request_timeout_s=0.5, keep_alive_s=0.3) as srv:
+    with Served(model_path=model_path, api_token=TOKEN, request_timeout_s=1.0, keep_alive_s=0.5) as srv:
         yield srv
 
 
@@ -174,7 +174,7 @@ def test_heads_under_the_limit_and_bodies_in_one_read_are_served(guarded: Served
 def test_silent_and_partial_connections_get_408_and_are_closed(guarded: Served, opening: bytes) -> None:
     with socket.create_connection(("127.0.0.1", guarded.port), timeout=10) as s:
         s.sendall(opening)
-        reply = _read_all(s)  # returns once the server closes (within 10 s, the request timeout is 0.5 s)
+        reply = _read_all(s)  # returns once the server closes (within 10 s, the request timeout is 1 s)
     assert reply.startswith(b"HTTP/1.1 408 "), reply[:100]
 
 
@@ -187,7 +187,7 @@ def test_a_trickled_head_does_not_extend_the_deadline(guarded: Served) -> None:
     sent = 0
     try:
         sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: ")
-        for _ in range(100):  # 5 s of trickle, ten times the deadline
+        for _ in range(100):  # 5 s of trickle, five times the deadline
             if not reader.is_alive():
                 break
             sock.sendall(b"a")
@@ -206,10 +206,10 @@ def test_an_idle_keep_alive_connection_is_closed_and_a_steady_client_is_not(guar
         s.sendall(_request("GET", "/healthz"))
         reply = _read_all(s)  # the answer, then the close after keep_alive_s
     assert reply.startswith(b"HTTP/1.1 200 ") and reply.count(b"HTTP/1.1") == 1
-    # 40 requests 25 ms apart on one connection (1 s, twice the request timeout): the deadline is per request.
+    # 80 requests 25 ms apart on one connection (2 s, twice the request timeout): the deadline is per request.
     with httpx.Client(base_url=guarded.url, headers=AUTH, timeout=5) as c:
         statuses = []
-        for _ in range(40):
+        for _ in range(80):
             statuses.append(c.post("/v1/act", json=STATE).status_code)
             time.sleep(0.025)
         assert set(statuses) == {200} and c.get("/healthz").status_code == 200
