@@ -23,7 +23,8 @@ class ServiceSettings(BaseSettings):
     """The ONNX policy served; unset: ``./models/policy.onnx`` if that file exists in the working folder, else the
     shipped model (:func:`runtime.resolve_model`, the order of every ``ffsm`` command)."""
     api_token: SecretStr | None = None
-    """If set, every route except ``/healthz`` and ``/readyz`` needs ``Authorization: Bearer <token>``."""
+    """If set, every path except ``/healthz`` and ``/readyz`` (the docs and the schema included) needs
+    ``Authorization: Bearer <token>``, checked before the body is read (:class:`service.deps.RequestGate`)."""
     host: str = "127.0.0.1"
     """Bind address of ``ffsm serve``."""
     port: int = Field(default=8000, ge=0, le=65535)
