@@ -127,7 +127,7 @@ def bearer(headers: list[tuple[bytes, bytes]]) -> bytes:
     for name, value in headers:
         if name == b"authorization":
             scheme, _, credentials = value.partition(b" ")
-            return credentials.strip() if scheme.lower() == b"bearer" else b""
+            return credentials if scheme.lower() == b"bearer" else b""
     return b""
 
 
