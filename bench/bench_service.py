@@ -297,7 +297,8 @@ def protocols(seconds: float = 3.0, attack_mib: int = 64, rounds: int = 2) -> di
     """The HTTP protocol choice, measured: for uvicorn's httptools and h11 and the limited httptools of
     ``ffsm serve``, ``POST /v1/act`` requests/s at 1 and 32 connections, and a 33 Hz ``/v1/act`` probe's
     latency alone and while another process streams an unfinished ``attack_mib`` MiB header (``once``, the
-    issue's reproducer) or such headers one after another on new connections (``repeat``). The three
+    issue's reproducer) or such headers one after another on new connections (``repeat``), and, as the
+    control, while the attacker's process starts and sends no header (``control``). The three
     servers run side by side and are measured in turn, ``rounds`` times (each figure: one per round)."""
     sys.path.insert(0, str(ROOT))
     from tests._servers import free_port, wait_ready
@@ -321,9 +322,10 @@ def protocols(seconds: float = 3.0, attack_mib: int = 64, rounds: int = 2) -> di
                     row.setdefault(f"act_c{c}", []).append(
                         asyncio.run(_load(port, _request("POST", "/v1/act", BODY), c, seconds)))
                 row.setdefault("probe_quiet", []).append(asyncio.run(_probe(port, seconds)))
-                for mode in ("once", "repeat"):
+                for mode in ("control", "once", "repeat"):  # control: the attacker's process, sending no header
+                    mib = 0 if mode == "control" else attack_mib
                     attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, str(port), str(seconds),
-                                                 str(attack_mib), mode], stdout=subprocess.PIPE, text=True)
+                                                 str(mib), mode], stdout=subprocess.PIPE, text=True)
                     probe = asyncio.run(_probe(port, seconds))
                     probe["attack_connections"] = int(attacker.communicate(timeout=300)[0].strip() or 0)
                     row.setdefault(f"probe_attacked_{mode}", []).append(probe)
