@@ -50,6 +50,39 @@ def _noise(args: argparse.Namespace) -> NoiseConfig | None:
     return NoiseConfig(**given)
 
 
+def _camera(args: argparse.Namespace) -> Any:
+    """``--camera`` and its noise: a :class:`validation.scenarios.CameraOptions`, or ``None``."""
+    from validation.scenarios import CameraOptions
+
+    options = {"position_std": None if args.camera_noise_mm is None else args.camera_noise_mm / 1000.0,
+               "direction_std_deg": args.camera_noise_deg, "range": args.camera_range}
+    given = {k: v for k, v in options.items() if v is not None}
+    if not args.camera:
+        if given:
+            raise CommandError(f"--camera-noise-mm, --camera-noise-deg, --camera-range: need --camera, got "
+                               f"{', '.join(given)} without it")
+        return None
+    return CameraOptions(**given)
+
+
+def _runtime(args: argparse.Namespace) -> Any:
+    """The in-process runtime's settings of ``--uncertainty-kappa``, ``--noise-adapt-steps``, ``--no-caution``."""
+    from runtime import RuntimeConfig
+
+    changes: dict[str, Any] = {}
+    if args.uncertainty_kappa is not None:
+        changes["uncertainty_kappa"] = args.uncertainty_kappa
+    if args.noise_adapt_steps is not None:
+        changes["noise_adapt_steps"] = args.noise_adapt_steps
+    if args.no_caution:  # neither slow nor stop on an uncertain estimate, no uncertainty margin
+        changes |= {"uncertainty_kappa": 0.0, "caution_std_full": 1e9, "caution_std_stop": 2e9,
+                    "distrust_rejections": 2**31}
+    if changes and args.url is not None:
+        raise CommandError("--uncertainty-kappa, --noise-adapt-steps, --no-caution: set the in-process runtime; "
+                           "over --url the service's own settings apply")
+    return RuntimeConfig(**changes)
+
+
 def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, Any]]], plots: Path | None,
                    json_path: Path | None,
                    show_runs: bool = True, markdown: Path | None = None) -> None:
@@ -90,6 +123,7 @@ def _validate(args: argparse.Namespace) -> int:
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
         token=args.token if args.token is not None else os.environ.get("FFSM_API_TOKEN") or None,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
+        camera=_camera(args), runtime=_runtime(args),
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
     )
     summaries, traces = _run(opts, args.model)
@@ -299,6 +333,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="probability of an outlier per joint, in [0, 1]")
     p.add_argument("--outlier-deg", dest="outlier_deg", type=non_negative_float,
                    help="outlier size, deg (>= 0; default 30)")
+    p.add_argument("--camera", action="store_true",
+                   help="a hand camera measures the target relative to the end-effector every step (on top of the "
+                        "joint-angle errors); the runtime corrects its joint-angle offset with it")
+    p.add_argument("--camera-noise-mm", type=non_negative_float, help="camera position noise, mm per axis (>= 0; default 5)")
+    p.add_argument("--camera-noise-deg", type=non_negative_float,
+                   help="camera direction noise, deg per axis (>= 0; default 0.2)")
+    p.add_argument("--camera-range", type=positive_float,
+                   help="the camera sees the target within this distance of the tip, m (> 0; default always)")
+    p.add_argument("--uncertainty-kappa", type=non_negative_float,
+                   help="κ of the safety filter's uncertainty margin (>= 0; 0: off; default 3)")
+    p.add_argument("--noise-adapt-steps", type=non_negative_int,
+                   help="the estimator's measurement noise follows the innovations over about this many steps "
+                        "(>= 0; 0: fixed; default 50)")
+    p.add_argument("--no-caution", action="store_true",
+                   help="the safety filter neither widens its margins nor slows or stops on an uncertain estimate")
     p.add_argument("--min-success-rate", type=probability,
                    help="criterion for every scenario, in [0, 1] (default: paper and montecarlo 1.0, random 0.9)")
     p.add_argument("--apf-prediction", default="linear", choices=["linear", "exact"],
