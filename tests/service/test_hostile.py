@@ -50,7 +50,7 @@ class Served:
 
     def __enter__(self) -> Served:
         self.thread.start()
-        wait_ready(f"{self.url}/healthz", 30, self.thread, interval=0.02)
+        wait_ready(f"{self.url}/healthz", 180, self.thread, interval=0.02)  # a cold kernel cache compiles first
         return self
 
     def __exit__(self, *exc: object) -> None:
