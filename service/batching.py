@@ -44,9 +44,9 @@ class Overloaded(RuntimeError):
 class LoadGuard:
     """How busy the event loop is, as the measure of overload (no thread: a callback re-armed with ``call_at``).
 
-    Every ``interval_s`` the guard notes how late its callback ran; ``busy`` is the lateness summed
-    over the last ``window_s`` seconds, as a fraction of the window: the share of the time the loop
-    had more to do than it could (a request arriving then waited). One pause (a collection, a slow
+    Every ``interval_s`` the guard notes how late its callback ran, if requests were in flight then;
+    ``busy`` is the lateness summed over the last ``window_s`` seconds, as a fraction of the window:
+    the share of the time the loop had more to do than it could (a request arriving then waited). One pause (a collection, a slow
     first call) stays well below 1; a loop that stays behind, turn after turn, approaches 1.
     :meth:`check` refuses while ``busy > max_busy``; ``shed`` counts the refusals (of the guard and
     of the batchers that use it)."""
@@ -58,6 +58,8 @@ class LoadGuard:
         self.interval_s = interval_s
         self.retry_after_s = retry_after_s
         self.shed = 0
+        self.in_flight = 0
+        """Commands and steps admitted and not yet answered (the batchers count them)."""
         self._late: deque[tuple[float, float]] = deque()
         self._late_sum = 0.0
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -75,7 +77,7 @@ class LoadGuard:
             return
         now = loop.time()
         late = max(0.0, now - self._due)
-        if late > 0.0:
+        if late > 0.0 and self.in_flight:  # behind while requests wait (an idle process held off the CPU is not)
             self._late.append((now, late))
             self._late_sum += late
         while self._late and self._late[0][0] < now - self.window_s:
@@ -137,7 +139,11 @@ class ActBatcher:
         if not self._scheduled:
             self._scheduled = True
             loop.call_soon(self._flush)
-        return await fut
+        self.guard.in_flight += 1
+        try:
+            return await fut
+        finally:
+            self.guard.in_flight -= 1
 
     def _flush(self) -> None:
         self._scheduled = False
@@ -234,7 +240,11 @@ class SessionBatcher:
         if not self._scheduled:
             self._scheduled = True
             loop.call_soon(self._flush)
-        return await fut
+        self.guard.in_flight += 1
+        try:
+            return await fut
+        finally:
+            self.guard.in_flight -= 1
 
     def _flush(self) -> None:
         self._scheduled = False

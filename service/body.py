@@ -7,8 +7,8 @@ instead and call :func:`parse`: one :meth:`pydantic.BaseModel.model_validate_jso
 (the same strict schema, the same error types and locations, ``body`` first), and
 :func:`openapi_body` declares the body in the OpenAPI schema as FastAPI would. The differences from
 FastAPI's parsing, both deliberate: malformed JSON names what is wrong ("Invalid JSON: trailing comma
-at line 1 column 34") where FastAPI said "JSON decode error", and the body must be UTF-8 JSON
-(RFC 8259), where :func:`json.loads` also took UTF-16 and a byte-order mark.
+at line 1 column 34") where FastAPI said "JSON decode error"; a body that is not UTF-8 is refused as
+it is read (:class:`service.deps.BodyNotUTF8`, the same ``body_not_utf8`` answer as elsewhere).
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ from typing import Any, TypeVar
 from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
+
+from service.deps import BodyNotUTF8
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -35,7 +37,11 @@ def _is_json(content_type: str | None) -> bool:
 
 async def parse(request: Request, model: type[M]) -> M:
     """The body as ``model``; :class:`fastapi.exceptions.RequestValidationError` (the app's 422) otherwise."""
-    raw = await request.body()
+    try:
+        raw = await request.body()
+    except BodyNotUTF8 as exc:  # the gate's check as the body is read: the answer FastAPI's own parsing gives it
+        raise RequestValidationError([{"type": "body_not_utf8", "loc": ("body",),
+                                       "msg": f"invalid request body: {exc}"}]) from None
     if not _is_json(request.headers.get("content-type")):
         raise RequestValidationError([NOT_AN_OBJECT])
     try:

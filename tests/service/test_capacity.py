@@ -157,6 +157,11 @@ def test_the_guard_sheds_a_loop_that_stays_behind_not_one_pause() -> None:
 
     async def run() -> tuple[float, bool, float]:
         guard.check()  # arms the guard on this loop
+        await asyncio.sleep(0.03)
+        time.sleep(0.3)  # held off while no request is in flight: not counted
+        await asyncio.sleep(0.03)
+        assert guard.busy == 0.0
+        guard.in_flight = 1  # from now on requests wait
         await asyncio.sleep(0.05)
         time.sleep(0.2)  # one pause: the loop is behind 20 % of the last second
         await asyncio.sleep(0.03)
