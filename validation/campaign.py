@@ -13,12 +13,13 @@ from typing import Any
 import numpy as np
 
 from runtime import RuntimeConfig
-from validation.harness import LoopConfig, run_closed_loop
+from validation.harness import LoopConfig, LoopResult, run_closed_loop
 from validation.noise import NoiseConfig
 from validation.pipeline import LoopController, make_controller
-from validation.plants import PLANTS, BatchPlant, FmuPlant, NumpyPlant
+from validation.dispersion import Dispersion
+from validation.plants import PLANTS, BatchPlant, FmuPlant, NumpyPlant, PerRunParamsPlant
 from validation.report import summarize
-from validation.scenarios import make_scenario
+from validation.scenarios import Scenario, make_scenario
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,8 @@ class CampaignOptions:
     ``loop.dt``. Not used over HTTP (the service has its own)."""
     apf_prediction: str = "linear"
     """How ``apf-greedy`` scores its candidates (see :class:`validation.baselines.ApfConfig`)."""
+    dispersion: Dispersion | None = None
+    """Per-run dispersions of the ``montecarlo`` scenario (:mod:`validation.dispersion`)."""
 
 
 def _make_plant(loop: LoopConfig, fmu_path: Path | None) -> BatchPlant:
@@ -60,6 +63,25 @@ def _make_plant(loop: LoopConfig, fmu_path: Path | None) -> BatchPlant:
     if fmu_path is None:
         return NumpyPlant(loop.dt)
     return FmuPlant(fmu_path, loop.dt, loop.target_position, loop.target_direction)
+
+
+def scenario_plant(sc: Scenario, loop: LoopConfig, fmu_path: Path | None) -> BatchPlant:
+    """The plant of ``sc``'s runs: :func:`_make_plant`'s, or one robot per run where the scenario's base is dispersed."""
+    if sc.dispersed is None or not sc.dispersed.varies_params:
+        return _make_plant(loop, fmu_path)
+    if fmu_path is not None:
+        raise ValueError("dispersion mass: the FMU plant has the nominal base; use --plant numpy")
+    return PerRunParamsPlant(sc.dispersed.params(), loop.dt)
+
+
+def run_scenario(opts: CampaignOptions, sc: Scenario, ctrl: LoopController, fmu_path: Path | None,
+                 shard_of: tuple[int, int] | None = None) -> LoopResult:
+    """One scenario with one controller (``shard_of``: these are runs of a larger campaign, see
+    :func:`validation.harness.run_closed_loop`)."""
+    loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
+    targets = None if sc.dispersed is None else (sc.dispersed.target_position, sc.dispersed.target_direction)
+    return run_closed_loop(ctrl, scenario_plant(sc, opts.loop, fmu_path), sc.starts, sc.noise, opts.seed, loop,
+                           targets, shard_of)
 
 
 def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list[dict[str, np.ndarray]]]]:
@@ -76,7 +98,8 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
         fmu_path = build_fmu(Path(tmp.name))
     try:
         for name in opts.scenarios:
-            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate)
+            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate,
+                               opts.dispersion if name == "montecarlo" else None)
             for ctrl_name in opts.controllers:
                 if opts.url is not None:
                     from validation.http_client import HttpController
@@ -84,9 +107,8 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                     ctrl: LoopController = HttpController(opts.url, ctrl_name)
                 else:
                     ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt)
-                plant = _make_plant(opts.loop, fmu_path)
                 loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
-                res = run_closed_loop(ctrl, plant, sc.starts, sc.noise, opts.seed, loop)
+                res = run_scenario(opts, sc, ctrl, fmu_path)
                 summaries.append(summarize(sc, res, ctrl_name, ctrl.stack, opts.plant, opts.seed, loop))
                 traces.append(res.traces)
     finally:

@@ -41,7 +41,7 @@ from plant.params import (
     SAFE_DISTANCE,
 )
 from plant.potential import DEFAULT_SUCCESS, SuccessCriterion, task_errors
-from validation.noise import NoiseConfig, draw_joint_errors
+from validation.noise import NoiseConfig, draw_joint_error_rows, draw_joint_errors
 from validation.pipeline import LoopController, Measurement
 from validation.plants import BatchPlant, arm_of
 
@@ -300,16 +300,22 @@ def run_closed_loop(
     noise: NoiseConfig = NoiseConfig(),
     seed: int = 0,
     config: LoopConfig = LoopConfig(),
+    targets: tuple[np.ndarray, np.ndarray] | None = None,
+    shard_of: tuple[int, int] | None = None,
 ) -> LoopResult:
     """Run every start ``(n, 7)`` in closed loop until it ends; see the module docstring.
 
     The measurement errors of every step are drawn for all ``n`` runs, active or not, so that
-    a run's errors do not depend on when the others end.
+    a run's errors do not depend on when the others end. ``targets``: each run's target point and
+    unit direction, ``(n, 3)`` each (default: ``config``'s for all). ``shard_of=(first, total)``: these
+    runs are runs ``first..first+n-1`` of a campaign of ``total`` runs, and see that campaign's
+    measurement errors (:func:`validation.noise.draw_joint_error_rows`; :mod:`validation.distributed`).
     """
     starts = _checked_starts(starts)
     n = starts.shape[0]
     rng = np.random.default_rng(seed)
-    tp, td = config.targets(n)
+    tp, td = config.targets(n) if targets is None else (np.asarray(targets[0], float), np.asarray(targets[1], float))
+    first, total = (0, n) if shard_of is None else shard_of
     t_wall = time.perf_counter()
     plant.reset(starts, np.asarray(config.base_position, float))
     controller.reset(n, tp, td)
@@ -321,7 +327,9 @@ def run_closed_loop(
         if idx.size == 0:
             break
         loop_steps += 1
-        meas = _measure(plant.state, idx, *draw_joint_errors(noise, rng, n))
+        errors = draw_joint_errors(noise, rng, n) if shard_of is None else \
+            draw_joint_error_rows(noise, rng, total, first, n)
+        meas = _measure(plant.state, idx, *errors)
         t0 = time.perf_counter()
         out = controller.step(idx, meas)
         controller_s += time.perf_counter() - t0

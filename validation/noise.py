@@ -13,6 +13,7 @@ the whole batch, so a campaign is reproducible from its seed whatever plant or t
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -98,4 +99,42 @@ def draw_joint_errors(config: NoiseConfig, rng: np.random.Generator, n: int) -> 
     valid = np.ones(n, dtype=bool)
     if config.dropout_prob:
         valid = rng.random(n) >= config.dropout_prob
+    return err, valid
+
+
+def draw_joint_error_rows(config: NoiseConfig, rng: np.random.Generator, n: int, first: int,
+                          count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``first .. first + count - 1`` of :func:`draw_joint_errors` ``(config, rng, n)``, leaving ``rng``
+    where that call leaves it: what a shard of a campaign of ``n`` runs sees of the campaign's stream.
+
+    Uniform errors, outliers and dropouts take one 64-bit output per value, so the other rows are
+    skipped with the bit generator's ``advance`` (``O(count)`` per step, not ``O(n)``); Gaussian errors
+    (the ziggurat takes a varying number of outputs) draw the whole block and keep the rows."""
+    if not 0 <= first <= first + count <= n:
+        raise ValueError(f"rows: expected 0 <= first <= first + count <= n = {n}, got first={first}, count={count}")
+    if config.gaussian_deg:
+        err, valid = draw_joint_errors(config, rng, n)
+        return err[first:first + count], valid[first:first + count]
+    bitgen = rng.bit_generator
+    if not hasattr(bitgen, "advance"):
+        raise ValueError(f"rng: expected a bit generator that can advance (PCG64), got {type(bitgen).__name__}")
+
+    def rows(width: int, draw: Callable[[tuple[int, ...]], np.ndarray]) -> np.ndarray:
+        bitgen.advance(first * width)
+        out = draw((count, width) if width > 1 else (count,))
+        bitgen.advance((n - first - count) * width)
+        return out
+
+    err = np.zeros((count, N_JOINTS))
+    if config.uniform_deg:
+        err += rows(N_JOINTS, lambda size: rng.uniform(-1.0, 1.0, size=size)) * np.deg2rad(config.uniform_deg)
+    if config.bias_deg:
+        err += np.deg2rad(config.bias_deg)
+    if config.outlier_prob:
+        hit = rows(N_JOINTS, rng.random) < config.outlier_prob
+        sign = np.where(rows(N_JOINTS, rng.random) < 0.5, -1.0, 1.0)
+        err += hit * sign * np.deg2rad(config.outlier_deg)
+    valid = np.ones(count, dtype=bool)
+    if config.dropout_prob:
+        valid = rows(1, rng.random) >= config.dropout_prob
     return err, valid

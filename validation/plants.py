@@ -155,3 +155,32 @@ class FmuPlant:
 def arm_of(state: PlantState, arm: ArmPoseB | None, params: RobotParams = DEFAULT_PARAMS) -> ArmPoseB:
     """B-frame pose of ``state`` (reusing ``arm`` when the plant already computed it)."""
     return arm if arm is not None else arm_pose_B(state.joint_angles, params)
+
+
+class PerRunParamsPlant(NumpyPlant):
+    """The NumPy plant with a robot of its own for every run (a dispersed base: :mod:`validation.dispersion`).
+
+    The compiled plant takes one parameter vector per call, so each active run is its own call of
+    :func:`plant.dynamics.step` (about 30 µs per run and step, against about 5 µs batched); the
+    arithmetic of a run is that of :class:`NumpyPlant` with its parameters."""
+
+    name = "numpy"
+
+    def __init__(self, params: list[RobotParams], dt: float = CONTROL_DT) -> None:
+        super().__init__(dt)
+        self.run_params = list(params)
+
+    def reset(self, joint_angles: np.ndarray, base_position: np.ndarray) -> None:
+        if len(joint_angles) != len(self.run_params):
+            raise ValueError(f"joint_angles: expected {len(self.run_params)} runs (one per robot), "
+                             f"got {len(joint_angles)}")
+        super().reset(joint_angles, base_position)
+
+    def step(self, idx: np.ndarray, rates: np.ndarray) -> tuple[PlantState, None]:  # type: ignore[override]
+        s = self.state
+        for j, i in enumerate(idx):
+            sub = PlantState(s.base_position[i:i + 1], s.base_quaternion_wxyz[i:i + 1], s.joint_angles[i:i + 1])
+            new, _ = step(sub, rates[j:j + 1], self.dt, self.run_params[i])
+            s.base_position[i], s.base_quaternion_wxyz[i], s.joint_angles[i] = (
+                new.base_position[0], new.base_quaternion_wxyz[0], new.joint_angles[0])
+        return PlantState(s.base_position[idx], s.base_quaternion_wxyz[idx], s.joint_angles[idx]), None

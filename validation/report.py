@@ -48,6 +48,9 @@ def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: st
     recs = []
     for rec, label in zip(result.records, scenario.labels, strict=True):
         recs.append({"run": rec["run"], "label": label, **{k: v for k, v in rec.items() if k != "run"}})
+    if scenario.dispersed is not None:  # a dispersed Monte Carlo: each run's draws in its record
+        for i, r in enumerate(recs):
+            r.update(scenario.dispersed.record(i))
     n = len(recs)
     ok = [r for r in recs if r["success"]]
     times = [r["time_to_converge_s"] for r in ok]
@@ -83,6 +86,7 @@ def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: st
         "runs_per_s": n / result.wall_s if result.wall_s > 0 else None,
         "noise": scenario.noise.to_dict(),
         "noise_text": scenario.noise.describe(),
+        **({} if scenario.dispersed is None else {"dispersion": scenario.dispersed.config.to_dict()}),
         "seed": seed,
         "dt": config.dt,
         "max_steps": config.max_steps,

@@ -4,6 +4,7 @@
 |---|---|---|---|
 | ``paper`` | Table 3's two test configurations, Fig. 13's, Section 4.4's | none | every run succeeds (paper: converged after about 23 s, links always > 0.1 m apart) |
 | ``montecarlo`` | Section 4.4's start, 1000 runs | uniform ±5° on every joint angle, every step | every run succeeds (paper: all 1000 terminal states in the target zone) |
+| ``montecarlo`` with ``--dispersion`` | Section 4.4's start, dispersed start, target and base per run (:mod:`validation.dispersion`) | the same | the same |
 | ``random`` | N random collision-free starts (uniform ±π/2, d_min > 0.2 m) | none | success rate ≥ 90 % (the paper's training success rate) |
 
 Every scenario accepts other noise (``--noise-deg`` and the rest of :class:`NoiseConfig`), a
@@ -18,7 +19,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from plant.batch import EnvConfig, sample_starts
-from plant.params import PAPER_STARTS
+from plant.params import PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+from validation.dispersion import DispersedRuns, Dispersion, draw_runs
 from validation.noise import PAPER_MONTECARLO_NOISE, NoiseConfig
 
 SCENARIOS = ("paper", "montecarlo", "random")
@@ -39,6 +41,8 @@ class Scenario:
     min_success_rate: float
     """The scenario passes when at least this fraction of runs succeeds."""
     description: str
+    dispersed: DispersedRuns | None = None
+    """Per-run targets and base of a dispersed Monte Carlo (``None``: the nominal ones for every run)."""
 
     @property
     def runs(self) -> int:
@@ -53,8 +57,11 @@ MONTECARLO_START = "sec4.4"
 
 
 def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: NoiseConfig | None = None,
-                  min_success_rate: float | None = None) -> Scenario:
-    """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default)."""
+                  min_success_rate: float | None = None, dispersion: Dispersion | None = None) -> Scenario:
+    """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default);
+    ``dispersion`` (``montecarlo`` only) draws each run's start, target and base from ``seed``."""
+    if dispersion is not None and not dispersion.is_zero and name != "montecarlo":
+        raise ValueError(f"dispersion: applies to the montecarlo scenario, not to {name!r}")
     if name == "paper":
         labels = PAPER_SCENARIO_STARTS
         starts = np.array([PAPER_STARTS[k] for k in labels])
@@ -71,6 +78,11 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         starts = np.tile(PAPER_STARTS[MONTECARLO_START], (n, 1))
         sc = Scenario(name, starts, tuple(f"mc{i}" for i in range(n)), PAPER_MONTECARLO_NOISE, 1.0,
                       "Section 4.4's start, uniform ±5° error on every joint angle at every step")
+        if dispersion is not None and not dispersion.is_zero:
+            starts, dispersed = draw_runs(dispersion, n, seed, starts[0], np.asarray(PAPER_TARGET_POSITION),
+                                          np.asarray(PAPER_TARGET_DIRECTION))
+            sc = replace(sc, starts=starts, dispersed=dispersed,
+                         description=f"{sc.description}; dispersed: {dispersion.describe()}")
     elif name == "random":
         n = 200 if runs is None else runs
         if n < 1:
