@@ -172,6 +172,56 @@ def _plots(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_grid(items: list[str] | None) -> dict[str, list[Any]]:
+    """``ffsm sweep --set FIELD=V1,V2``: each value parsed and checked as ``ffsm train --FIELD V`` would
+    (``true``/``false`` for a switch); ``ValueError`` names the item and what was expected."""
+    from training.config import TrainConfig
+
+    probe = argparse.ArgumentParser(add_help=False)
+    add_config_flags(probe)
+    actions = {a.dest: a for a in probe._actions}
+    grid: dict[str, list[Any]] = {}
+    for item in items or []:
+        key, sep, text = item.partition("=")
+        if not sep or not text:
+            raise ValueError(f"--set {item!r}: expected FIELD=V1,V2,...")
+        try:
+            TrainConfig.check_names([key])
+        except ValueError as exc:
+            raise ValueError(f"--set {item}: {exc}") from None
+        if key in ("seed", "preset") or key in grid:
+            raise ValueError(f"--set {item}: {key} is set by --seeds / --preset or given twice")
+        action = actions[key]
+        values: list[Any] = []
+        for v in text.split(","):
+            try:
+                if isinstance(action, argparse.BooleanOptionalAction):
+                    if v.lower() not in ("true", "false"):
+                        raise argparse.ArgumentTypeError(f"expected true or false, got {v!r}")
+                    values.append(v.lower() == "true")
+                    continue
+                value = action.type(v) if callable(action.type) else v
+            except argparse.ArgumentTypeError as exc:
+                raise ValueError(f"--set {item}: {exc}") from None
+            if action.choices is not None and value not in action.choices:
+                raise ValueError(f"--set {item}: expected one of {list(action.choices)}, got {v!r}")
+            values.append(value)
+        grid[key] = values
+    return grid
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from training.sweep import format_summary, run_sweep
+
+    fixed = config_overrides(argparse.Namespace(**{**vars(args), "set": None}))  # the --<field> flags
+    rows = run_sweep(args.out, args.preset, args.seeds, parse_grid(args.set), fixed, args.ray or None,
+                     args.max_concurrent)
+    print(format_summary(rows))
+    print(f"summary: {Path(args.out) / 'summary.md'} (and summary.json); trials: ffsm export --run "
+          f"{Path(args.out)}/<trial>")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from training.config import PRESETS
 
@@ -184,6 +234,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_flags(p)
     p.set_defaults(func=_train)
+
+    p = sub.add_parser("sweep", help="training runs over seeds and a grid as Ray Tune trials (pip install ffsm[ray])",
+                       description="Every seed x every combination of the --set values, each an ordinary run folder "
+                                   "OUT/<trial>; rerunning the same command resumes the unfinished trials.")
+    p.add_argument("--preset", default="fast", choices=sorted(PRESETS), help="starting values (default %(default)s)")
+    p.add_argument("--out", type=writable_folder, required=True, help="sweep folder (plan, trial run folders, summary)")
+    p.add_argument("--seeds", type=non_negative_int, nargs="+", required=True, help="seeds of every configuration")
+    p.add_argument("--set", action="append", metavar="FIELD=V1,V2",
+                   help="a TrainConfig field and its values to sweep (repeatable: the grid is their product)")
+    p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                   help="the Ray cluster to run on (default: a Ray started on this machine)")
+    p.add_argument("--max-concurrent", type=positive_int, help="trials at once (default: one per CPU)")
+    add_config_flags(p)
+    p.set_defaults(func=_sweep)
 
     p = sub.add_parser("export", help="export a run's best actor to one ONNX file")
     p.add_argument("--run", type=_run_path, required=True, help="run folder (its best_actor.pt) or a best_actor.pt")

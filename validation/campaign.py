@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 
 from runtime import RuntimeConfig
+from validation.dispersion import Dispersion
 from validation.harness import LoopConfig, LoopResult, run_closed_loop
 from validation.noise import NoiseConfig
 from validation.pipeline import LoopController, make_controller
-from validation.dispersion import Dispersion
 from validation.plants import PLANTS, BatchPlant, FmuPlant, NumpyPlant, PerRunParamsPlant
 from validation.report import summarize
 from validation.scenarios import Scenario, make_scenario

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -23,6 +24,7 @@ from ffsm.args import (
 
 if TYPE_CHECKING:
     from validation.campaign import CampaignOptions
+    from validation.dispersion import Dispersion
     from validation.noise import NoiseConfig
 
 DEMO_OUT = Path("runs/demo")
@@ -83,13 +85,15 @@ def _validate(args: argparse.Namespace) -> int:
     scenarios = tuple(args.scenario or ["paper"])
     if "all" in scenarios:
         scenarios = SCENARIOS
+    model = _model(args, "validate")
     opts = CampaignOptions(
-        scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=_model(args, "validate"),
+        scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=model,
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
+        dispersion=_dispersion(args, scenarios, model),
     )
-    summaries, traces = _run(opts, args.model)
+    summaries, traces = _run(opts, args.model, getattr(args, "ray", None), getattr(args, "shard_runs", None))
     _print_results(summaries, traces, None if args.plots is None else Path(args.plots),
                    None if args.json is None else Path(args.json),
                    markdown=None if args.markdown is None else Path(args.markdown))
@@ -138,12 +142,45 @@ def _check_service(url: str) -> None:
                            f"{r.text[:200]}")
 
 
-def _run(opts: CampaignOptions, model_flag: str | None) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
+def _dispersion(args: argparse.Namespace, scenarios: tuple[str, ...], model: Path | None) -> Dispersion | None:
+    """``--dispersion``: montecarlo only; ``target=domain`` is the policy's target domain."""
+    from validation.dispersion import parse_dispersion
+
+    if not getattr(args, "dispersion", None):
+        return None
+    if "montecarlo" not in scenarios:
+        raise CommandError(f"--dispersion: applies to --scenario montecarlo, got --scenario {' '.join(scenarios)}")
+    d = parse_dispersion(args.dispersion)
+    if d.target_domain is not None:
+        if model is None:
+            raise CommandError("--dispersion target=domain: draws inside the policy's target domain, which needs "
+                               "--controller policy in process; give target=M,DEG for the baselines or --url")
+        from runtime import Policy, PolicyLoadError
+
+        try:
+            d = replace(d, target_domain=Policy(model).target_domain.to_json())
+        except PolicyLoadError as exc:
+            raise CommandError(naming("--model", args.model, str(exc))) from None
+    return d
+
+
+def _run(opts: CampaignOptions, model_flag: str | None, ray_address: str | None = None,
+         shard_runs: int | None = None) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
     """:func:`validation.campaign.run_campaign`; with ``--url`` the service is checked first, and
-    the service failing or answering an error mid-run is one line (:class:`CommandError`)."""
+    the service failing or answering an error mid-run is one line (:class:`CommandError`). With
+    ``ray_address`` (``""``: a local Ray) the campaign runs as Ray shards (:mod:`validation.distributed`)."""
     from runtime import PolicyLoadError
     from validation.campaign import run_campaign
 
+    if ray_address is not None:
+        from validation.distributed import ShardLost, run_campaign_ray
+
+        try:
+            return run_campaign_ray(opts, ray_address or None, shard_runs)
+        except PolicyLoadError as exc:
+            raise CommandError(naming("--model", model_flag, str(exc))) from None
+        except ShardLost as exc:
+            raise CommandError(f"--ray: {exc}") from None
     if opts.url is None:
         try:
             return run_campaign(opts)
@@ -238,6 +275,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=writable_file, help="write the JSON report here")
     p.add_argument("--plots", type=writable_folder, help="write PNG plots into this folder")
     p.add_argument("--markdown", type=writable_file, help="write the side-by-side Markdown table (the README's) here")
+    p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                   help="run the runs as shards of Ray tasks (pip install ffsm[ray]): on the cluster at ADDRESS, "
+                        "or on a Ray started on this machine when ADDRESS is left out; the same records")
+    p.add_argument("--shard-runs", type=positive_int,
+                   help="with --ray: most runs per shard (>= 1; default 1000, fewer to give every CPU a shard)")
+    p.add_argument("--dispersion", action="append", metavar="SPEC",
+                   help="montecarlo: disperse per run, repeatable: start=DEG (every joint ±DEG around the start), "
+                        "target=M,DEG (point within M m, direction within DEG) or target=domain (inside the "
+                        "policy's target domain), mass=PCT (base mass and inertia ±PCT %%), drawn from --seed")
     p.set_defaults(func=_validate)
 
     d = sub.add_parser("demo", help="the paper scenario and a Monte Carlo with the shipped policy")
