@@ -202,5 +202,5 @@ def _get(ref: Any, shard: Shard, pairs: list[tuple[Scenario, str]], max_retries:
             ray.exceptions.TaskUnschedulableError) as exc:
         sc, ctrl = pairs[shard.pair]
         raise ShardLost(f"shard of runs {shard.first}..{shard.first + shard.runs - 1} of {sc.name}/{ctrl} lost: its "
-                        f"worker died {max_retries + 1} times ({type(exc).__name__}); the campaign has no result "
-                        "for these runs") from None
+                        f"worker died in each of {max_retries + 1} attempts ({type(exc).__name__}); the campaign has "
+                        "no result for these runs") from None
