@@ -151,15 +151,75 @@ def bench_paper() -> dict:
             "controller_us_per_run_step": round(s["controller_us_per_step"], 1)}
 
 
+def bench_ray(runs: int, cpus: int = 2, shard_runs: int | None = None) -> dict:
+    """A Section 4.4 Monte Carlo of ``runs`` runs in process, then on a local Ray of ``cpus`` CPUs
+    (``ffsm validate --ray``), the records compared; the Ray start and the workers' first shard (imports,
+    compiled-kernel cache) timed apart from the campaign, which runs on warm workers.
+
+    ``per_shard_overhead_s`` is everything the cluster spent that was not a shard's closed loop,
+    per shard: ``(cpus × wall − Σ loop) / shards`` (submission, transfer, the shard's controller set-up,
+    merging, and the idle tail while the last shards finish). ``model_wall_s`` extrapolates
+    ``T(W) = (Σ loop + shards × overhead) / W`` to W workers from these numbers."""
+    import os
+
+    import ray
+
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.distributed import run_campaign_ray
+
+    controller = "policy" if SHIPPED.is_file() else "gjm-dls"
+    opts = CampaignOptions(scenarios=("montecarlo",), controllers=(controller,), model=SHIPPED, runs=runs)
+    load = [round(os.getloadavg()[0], 2)]
+    t0 = time.perf_counter()
+    (inproc,), _ = run_campaign(opts)
+    wall_in = time.perf_counter() - t0
+    load.append(round(os.getloadavg()[0], 2))
+    t0 = time.perf_counter()
+    ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+    init_s = time.perf_counter() - t0
+    try:
+        t0 = time.perf_counter()
+        run_campaign_ray(CampaignOptions(scenarios=("montecarlo",), controllers=(controller,), model=SHIPPED,
+                                         runs=cpus), shard_runs=1, progress=False)
+        warm_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        (dist,), _ = run_campaign_ray(opts, shard_runs=shard_runs, progress=False)
+        wall_ray = time.perf_counter() - t0
+    finally:
+        ray.shutdown()
+    load.append(round(os.getloadavg()[0], 2))
+    d = dist["distributed"]
+    loop, task, setup = (np.asarray(d[k]) for k in ("shard_loop_s", "shard_task_s", "shard_setup_s"))
+    shards = d["shards"]
+    overhead = (cpus * wall_ray - loop.sum()) / shards
+    model = {w: round((loop.sum() + shards * overhead) / w, 1) for w in (1, 2, 4, 8, 16, 64)}
+    return {"controller": controller, "runs": runs, "cpus": cpus, "shards": shards, "shard_runs": max(d["shard_runs"]),
+            "records_identical": dist["records"] == inproc["records"], "success_rate": dist["success_rate"],
+            "in_process_wall_s": round(wall_in, 1), "ray_wall_s": round(wall_ray, 1),
+            "speedup": round(wall_in / wall_ray, 2), "ray_init_s": round(init_s, 1),
+            "first_shards_cold_s": round(warm_s, 1), "shard_loop_sum_s": round(float(loop.sum()), 1),
+            "in_process_s_per_run": round(wall_in / runs, 4), "shard_s_per_run": round(float(loop.sum()) / runs, 4),
+            "shard_setup_mean_s": round(float(setup.mean()), 3),
+            "shard_in_task_overhead_mean_s": round(float((task - loop).mean()), 3),
+            "per_shard_overhead_s": round(float(overhead), 2), "model_wall_s": model, "load_avg_1min": load}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=200, help="Monte Carlo runs (paper: 1000)")
+    ap.add_argument("--ray-runs", type=int, default=0,
+                    help="also a Monte Carlo of this many runs in process vs on a local Ray (needs ffsm[ray])")
+    ap.add_argument("--ray-cpus", type=int, default=2, help="CPUs of that local Ray (default %(default)s)")
+    ap.add_argument("--only-ray", action="store_true", help="only the Ray comparison")
     args = ap.parse_args()
-    out = {"montecarlo": bench_montecarlo(args.runs), "fmu": bench_fmu(), "paper": bench_paper(),
-           "step_latency_us_batch1": bench_latency()}
+    out = {} if args.only_ray else {"montecarlo": bench_montecarlo(args.runs), "fmu": bench_fmu(),
+                                    "paper": bench_paper(), "step_latency_us_batch1": bench_latency()}
+    if args.ray_runs or args.only_ray:
+        out["ray"] = bench_ray(args.ray_runs or 2000, args.ray_cpus)
     print(json.dumps(out))
     return 0
 
 
 if __name__ == "__main__":
     raise SystemExit(main())
+

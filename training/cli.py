@@ -211,11 +211,14 @@ def parse_grid(items: list[str] | None) -> dict[str, list[Any]]:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from training.sweep import format_summary, run_sweep
+    from training.sweep import SweepFailed, format_summary, run_sweep
 
     fixed = config_overrides(argparse.Namespace(**{**vars(args), "set": None}))  # the --<field> flags
-    rows = run_sweep(args.out, args.preset, args.seeds, parse_grid(args.set), fixed, args.ray or None,
-                     args.max_concurrent)
+    try:
+        rows = run_sweep(args.out, args.preset, args.seeds, parse_grid(args.set), fixed, args.ray or None,
+                         args.max_concurrent)
+    except SweepFailed as exc:
+        raise CommandError(str(exc)) from None
     print(format_summary(rows))
     print(f"summary: {Path(args.out) / 'summary.md'} (and summary.json); trials: ffsm export --run "
           f"{Path(args.out)}/<trial>")

@@ -42,6 +42,10 @@ _RUN_FILES = ("config.json", "episodes.jsonl", "eval.jsonl", "best_actor.pt")
 """What a trial killed before its first checkpoint may have left (removed before it starts again)."""
 
 
+class SweepFailed(RuntimeError):
+    """Trials failed past their retries; the message names each and its error."""
+
+
 @dataclass(frozen=True)
 class Trial:
     """One training run of a sweep."""
@@ -162,12 +166,9 @@ def run_sweep(out: str | Path, preset_name: str, seeds: list[int], grid: dict[st
     print(f"ffsm sweep: {len(trials)} trials in {out}, {len(trials) - len(todo)} finished, {len(todo)} to run",
           flush=True)
     if todo:
-        started = not ray.is_initialized()
-        if started:
-            if address is None:
-                ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
-            else:
-                ray.init(address=address, log_to_driver=False)
+        from ffsm.ray_connect import connect_ray
+
+        started = connect_ray(address, num_cpus)
         try:
             space = [{"name": t.name, "overrides": t.overrides, "config": asdict(t.config),
                       "folder": str(out / t.name)} for t in todo]
@@ -185,7 +186,7 @@ def run_sweep(out: str | Path, preset_name: str, seeds: list[int], grid: dict[st
             if failed:
                 names = ", ".join(f"{(r.config or {}).get('trial', {}).get('name')} ({type(r.error).__name__}: "
                                   f"{str(r.error).strip().splitlines()[-1][:200]})" for r in failed)
-                raise RuntimeError(f"sweep: {len(failed)} trial(s) failed: {names}; rerun the same command to "
+                raise SweepFailed(f"{len(failed)} trial(s) failed: {names}; rerun the same command to "
                                    "resume them")
         finally:
             if started:

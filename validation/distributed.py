@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from ffsm.ray_connect import connect_ray
 from validation.campaign import CampaignOptions, run_scenario
 from validation.harness import LoopResult
 from validation.pipeline import make_controller
@@ -109,24 +110,6 @@ def _merge(parts: list[dict[str, Any]], firsts: list[int], wall_s: float) -> Loo
                       sum(p["run_steps"] for p in parts), max(p["loop_steps"] for p in parts))
 
 
-def _connect(address: str | None, num_cpus: int | None) -> bool:
-    """Join the cluster at ``address``, or start a local Ray (``num_cpus``: default all); True when this
-    call started it (and so must shut it down). A Ray already running in this process is used as it is."""
-    import ray
-
-    if ray.is_initialized():
-        return False
-    if address is None:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
-    else:
-        try:
-            ray.init(address=address, log_to_driver=False)
-        except (ConnectionError, ValueError, RuntimeError) as exc:
-            raise ValueError(f"--ray: expected a running Ray cluster at {address!r} (ray start --head), "
-                             f"could not connect ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
-    return True
-
-
 def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_runs: int | None = None,
                      progress: bool = True, max_retries: int = MAX_RETRIES, num_cpus: int | None = None,
                      ) -> tuple[list[dict[str, Any]], list[list[dict[str, np.ndarray]]]]:
@@ -143,7 +126,7 @@ def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_ru
         raise ValueError(f"--ray: runs campaigns on the NumPy plant in process (plants {PLANTS}); "
                          "leave out --url and --plant fmu")
     model = resolve_model(opts.model).path.read_bytes() if "policy" in opts.controllers else None
-    started = _connect(address, num_cpus)
+    started = connect_ray(address, num_cpus)
     try:
         cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
         model_ref = ray.put(model)
@@ -183,6 +166,7 @@ def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_ru
                 "shards": len(mine), "shard_runs": [s.runs for s in mine],
                 "workers": len({part["pid"] for part in parts}),
                 "shard_task_s": [round(part["task_s"], 3) for part in parts],
+                "shard_loop_s": [round(part["wall_s"], 3) for part in parts],
                 "shard_setup_s": [round(part["setup_s"], 3) for part in parts]}
             summaries.append(summary)
             traces.append(res.traces)

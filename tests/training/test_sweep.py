@@ -60,6 +60,7 @@ def test_the_summary_gives_mean_spread_and_range_over_seeds():
         format_summary([row])
 
 
+@pytest.mark.slow
 def test_a_sweep_runs_resumes_its_unfinished_trial_and_is_read_by_export_and_evaluate(tmp_path, capsys):
     pytest.importorskip("ray", reason="the optional extra ffsm[ray] (make install installs it)")
     from ffsm.cli import main
@@ -116,3 +117,15 @@ def test_sweep_help_does_not_import_ray_or_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[2])
     assert out.stdout.split() == ["False", "False"]
+
+
+def test_a_sweep_on_an_address_where_no_ray_answers_is_one_line(tmp_path, capsys):
+    pytest.importorskip("ray", reason="the optional extra ffsm[ray] (make install installs it)")
+    from ffsm.cli import main
+    from tests._servers import free_port
+
+    port = free_port()
+    assert main(["sweep", "--out", str(tmp_path / "s"), "--seeds", "1", "--ray", f"127.0.0.1:{port}", *TINY_FLAGS]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"ffsm sweep: error: --ray: expected a running Ray cluster at '127.0.0.1:{port}'")
+    assert "nothing answers there" in err and err.count("\n") == 1

@@ -71,6 +71,7 @@ def dispersed_in_process():
     return run_campaign(DISPERSED)
 
 
+@pytest.mark.slow
 def test_ray_records_equal_the_in_process_records(local_ray, dispersed_in_process):
     """A dispersed Monte Carlo (per-run starts, targets, base) and a noisy random campaign with outliers
     and dropouts, in uneven shards: every per-run record is the in-process one, in run order."""
@@ -144,6 +145,7 @@ def _run_and_kill(opts: CampaignOptions, max_retries: int) -> tuple[dict, int]:
     return outcome, killed
 
 
+@pytest.mark.slow
 def test_a_killed_workers_shard_is_run_again(local_ray, dispersed_in_process):
     outcome, killed = _run_and_kill(DISPERSED, max_retries=3)
     assert killed, "no worker was seen running a shard"
@@ -154,6 +156,7 @@ def test_a_killed_workers_shard_is_run_again(local_ray, dispersed_in_process):
     assert summary["distributed"]["shards"] == 2
 
 
+@pytest.mark.slow
 def test_a_shard_past_its_retries_fails_the_campaign_by_name(local_ray):
     outcome, killed = _run_and_kill(DISPERSED, max_retries=0)
     assert killed
@@ -163,6 +166,7 @@ def test_a_shard_past_its_retries_fails_the_campaign_by_name(local_ray):
     assert "the campaign has no result for these runs" in str(err)
 
 
+@pytest.mark.slow
 def test_cli_validate_ray_writes_the_same_report(local_ray, tmp_path, dispersed_in_process):
     from ffsm.cli import main
 
@@ -199,3 +203,14 @@ def test_no_other_command_imports_ray():
             "print(sorted(m for m in sys.modules if m == 'ray' or m.startswith('ray.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_an_address_where_no_ray_answers_is_one_line(tmp_path):
+    from tests._servers import free_port
+
+    res = subprocess.run([sys.executable, "-m", "ffsm", "validate", "--scenario", "montecarlo", "--runs", "2",
+                          "--controller", "gjm-dls", "--ray", f"127.0.0.1:{free_port()}"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.startswith("ffsm validate: error: --ray: expected a running Ray cluster at '127.0.0.1:")
+    assert "nothing answers there" in res.stderr and res.stderr.count("\n") == 1
