@@ -159,7 +159,11 @@ def bench_ray(runs: int, cpus: int = 2, shard_runs: int | None = None) -> dict:
     ``per_shard_overhead_s`` is everything the cluster spent that was not a shard's closed loop,
     per shard: ``(cpus × wall − Σ loop) / shards`` (submission, transfer, the shard's controller set-up,
     merging, and the idle tail while the last shards finish). ``model_wall_s`` extrapolates
-    ``T(W) = (Σ loop + shards × overhead) / W`` to W workers from these numbers."""
+    ``T(W) = (Σ loop + shards × overhead) / W`` to W workers from these numbers. On a shared machine the
+    wall times measure the share of the cores a process got; the CPU seconds (``time.process_time`` of
+    the in-process campaign, of each shard's task, of the driver) do not: ``per_shard_cpu_overhead_s`` is
+    ``(Σ shard CPU + driver CPU − in-process CPU) / shards`` and ``model_dedicated_cores_wall_s`` is
+    ``driver CPU + Σ shard CPU / W``, the campaign on W otherwise idle cores."""
     import os
 
     import ray
@@ -170,9 +174,9 @@ def bench_ray(runs: int, cpus: int = 2, shard_runs: int | None = None) -> dict:
     controller = "policy" if SHIPPED.is_file() else "gjm-dls"
     opts = CampaignOptions(scenarios=("montecarlo",), controllers=(controller,), model=SHIPPED, runs=runs)
     load = [round(os.getloadavg()[0], 2)]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     (inproc,), _ = run_campaign(opts)
-    wall_in = time.perf_counter() - t0
+    wall_in, cpu_in = time.perf_counter() - t0, time.process_time() - c0
     load.append(round(os.getloadavg()[0], 2))
     t0 = time.perf_counter()
     ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
@@ -182,17 +186,20 @@ def bench_ray(runs: int, cpus: int = 2, shard_runs: int | None = None) -> dict:
         run_campaign_ray(CampaignOptions(scenarios=("montecarlo",), controllers=(controller,), model=SHIPPED,
                                          runs=cpus), shard_runs=1, progress=False)
         warm_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         (dist,), _ = run_campaign_ray(opts, shard_runs=shard_runs, progress=False)
-        wall_ray = time.perf_counter() - t0
+        wall_ray, cpu_driver = time.perf_counter() - t0, time.process_time() - c0
     finally:
         ray.shutdown()
     load.append(round(os.getloadavg()[0], 2))
     d = dist["distributed"]
-    loop, task, setup = (np.asarray(d[k]) for k in ("shard_loop_s", "shard_task_s", "shard_setup_s"))
+    loop, task, setup, cpu = (np.asarray(d[k]) for k in ("shard_loop_s", "shard_task_s", "shard_setup_s",
+                                                         "shard_cpu_s"))
     shards = d["shards"]
     overhead = (cpus * wall_ray - loop.sum()) / shards
     model = {w: round((loop.sum() + shards * overhead) / w, 1) for w in (1, 2, 4, 8, 16, 64)}
+    cpu_overhead = (cpu.sum() + cpu_driver - cpu_in) / shards  # CPU seconds: what the load does not distort
+    cpu_model = {w: round(cpu_driver + cpu.sum() / w, 1) for w in (1, 2, 4, 8, 16, 64)}
     return {"controller": controller, "runs": runs, "cpus": cpus, "shards": shards, "shard_runs": max(d["shard_runs"]),
             "records_identical": dist["records"] == inproc["records"], "success_rate": dist["success_rate"],
             "in_process_wall_s": round(wall_in, 1), "ray_wall_s": round(wall_ray, 1),
@@ -201,7 +208,10 @@ def bench_ray(runs: int, cpus: int = 2, shard_runs: int | None = None) -> dict:
             "in_process_s_per_run": round(wall_in / runs, 4), "shard_s_per_run": round(float(loop.sum()) / runs, 4),
             "shard_setup_mean_s": round(float(setup.mean()), 3),
             "shard_in_task_overhead_mean_s": round(float((task - loop).mean()), 3),
-            "per_shard_overhead_s": round(float(overhead), 2), "model_wall_s": model, "load_avg_1min": load}
+            "per_shard_overhead_s": round(float(overhead), 2), "model_wall_s": model,
+            "in_process_cpu_s": round(cpu_in, 1), "shards_cpu_s": round(float(cpu.sum()), 1),
+            "driver_cpu_s": round(cpu_driver, 1), "per_shard_cpu_overhead_s": round(float(cpu_overhead), 3),
+            "model_dedicated_cores_wall_s": cpu_model, "load_avg_1min": load}
 
 
 def main() -> int:

@@ -165,6 +165,16 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["train", "--out", "{empty_dir}", "--shaping-gamma", "nan"], ("--shaping-gamma", "expected a finite number")),
     (["train", "--out", "{empty_dir}", "--set", "hidden=abc"], ("--set", "expected FIELD=JSON")),
     (["train", "--out", "{empty_dir}", "--set", "hiden=3"], ("--set", "unknown fields ['hiden']")),
+    # validate --ray / --dispersion, sweep (refused before Ray starts)
+    (["validate", "--ray", "--shard-runs", "0"], ("--shard-runs", "expected a positive integer")),
+    (["validate", "--scenario", "montecarlo", "--dispersion", "start=x"], ("--dispersion", "expected start=DEG")),
+    (["validate", "--dispersion", "mass=5"], ("--dispersion", "applies to --scenario montecarlo")),
+    (["sweep", "--seeds", "1"], ("--out", "required")),
+    (["sweep", "--out", "{file}", "--seeds", "1"], ("--out", "expected an output folder", "is a file")),
+    (["sweep", "--out", "{empty_dir}", "--seeds", "-1"], ("--seeds", "expected an integer >= 0")),
+    (["sweep", "--out", "{empty_dir}", "--seeds", "1", "1"], ("--seeds", "expected distinct seeds")),
+    (["sweep", "--out", "{empty_dir}", "--seeds", "1", "--set", "hidden=0"], ("--set", "expected a positive integer")),
+    (["sweep", "--out", "{empty_dir}", "--seeds", "1", "--seed", "3"], ("--seed", "the seeds of a sweep are --seeds")),
     # export
     (["export"], ("--run", "required")),
     (["export", "--run", "{missing}"], ("--run", "expected an existing folder", "does not exist")),

@@ -155,9 +155,6 @@ def run_sweep(out: str | Path, preset_name: str, seeds: list[int], grid: dict[st
     ``address``: a Ray cluster (default: a local Ray, ``num_cpus`` CPUs, default all); a Ray already
     running in this process is used as it is. ``max_concurrent``: trials at once (default: as many
     as there are CPUs)."""
-    import ray
-    from ray import tune
-
     out = Path(out).resolve()
     grid, fixed = dict(grid or {}), dict(fixed or {})
     trials = make_trials(preset_name, fixed, seeds, grid)
@@ -166,6 +163,9 @@ def run_sweep(out: str | Path, preset_name: str, seeds: list[int], grid: dict[st
     print(f"ffsm sweep: {len(trials)} trials in {out}, {len(trials) - len(todo)} finished, {len(todo)} to run",
           flush=True)
     if todo:
+        import ray
+        from ray import tune
+
         from ffsm.ray_connect import connect_ray
 
         started = connect_ray(address, num_cpus)

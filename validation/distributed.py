@@ -91,7 +91,7 @@ def _model_file(data: bytes) -> Path:
 def run_shard(opts: CampaignOptions, model: bytes | None, sc: Scenario, controller: str, first: int,
               total: int) -> dict[str, Any]:
     """One shard, in a worker: runs ``first ..`` of a scenario of ``total`` runs (``sc`` holds only them)."""
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     model_path = None if model is None else _model_file(model)
     shard_opts = replace(opts, model=model_path, loop=replace(opts.loop, trace_runs=max(0, opts.loop.trace_runs - first)))
     ctrl = make_controller(controller, model_path, opts.runtime, opts.apf_prediction, opts.loop.dt)
@@ -99,7 +99,7 @@ def run_shard(opts: CampaignOptions, model: bytes | None, sc: Scenario, controll
     res = run_scenario(shard_opts, sc, ctrl, None, (first, total))
     return {"records": res.records, "traces": res.traces, "wall_s": res.wall_s, "controller_s": res.controller_s,
             "run_steps": res.run_steps, "loop_steps": res.loop_steps, "setup_s": setup,
-            "task_s": time.perf_counter() - t0, "pid": os.getpid()}
+            "task_s": time.perf_counter() - t0, "cpu_s": time.process_time() - cpu0, "pid": os.getpid()}
 
 
 def _merge(parts: list[dict[str, Any]], firsts: list[int], wall_s: float) -> LoopResult:
@@ -167,6 +167,7 @@ def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_ru
                 "workers": len({part["pid"] for part in parts}),
                 "shard_task_s": [round(part["task_s"], 3) for part in parts],
                 "shard_loop_s": [round(part["wall_s"], 3) for part in parts],
+                "shard_cpu_s": [round(part["cpu_s"], 3) for part in parts],
                 "shard_setup_s": [round(part["setup_s"], 3) for part in parts]}
             summaries.append(summary)
             traces.append(res.traces)
