@@ -220,12 +220,13 @@ def main() -> int:
     ap.add_argument("--ray-runs", type=int, default=0,
                     help="also a Monte Carlo of this many runs in process vs on a local Ray (needs ffsm[ray])")
     ap.add_argument("--ray-cpus", type=int, default=2, help="CPUs of that local Ray (default %(default)s)")
+    ap.add_argument("--ray-shard-runs", type=int, default=None, help="most runs per shard (default: ffsm's)")
     ap.add_argument("--only-ray", action="store_true", help="only the Ray comparison")
     args = ap.parse_args()
     out = {} if args.only_ray else {"montecarlo": bench_montecarlo(args.runs), "fmu": bench_fmu(),
                                     "paper": bench_paper(), "step_latency_us_batch1": bench_latency()}
     if args.ray_runs or args.only_ray:
-        out["ray"] = bench_ray(args.ray_runs or 2000, args.ray_cpus)
+        out["ray"] = bench_ray(args.ray_runs or 2000, args.ray_cpus, args.ray_shard_runs)
     print(json.dumps(out))
     return 0
 
