@@ -10,5 +10,7 @@
 * :mod:`validation.http_client` — the same loop over the service's sessions API;
 * :mod:`validation.report`, :mod:`validation.plots` — JSON report, tables, PNG figures;
 * :mod:`validation.view` — one run replayed into a self-contained 3-D page or MuJoCo's viewer;
-* :mod:`validation.campaign`, :mod:`validation.cli` — ``ffsm validate`` and ``ffsm demo``.
+* :mod:`validation.campaign`, :mod:`validation.cli` — ``ffsm validate`` and ``ffsm demo``;
+* :mod:`validation.dispersion` — the dispersed Monte Carlo's per-run starts, targets and base;
+* :mod:`validation.distributed` — a campaign as shards of Ray tasks (``ffsm validate --ray``).
 """
