@@ -6,8 +6,8 @@
 | target point and direction | uniform in a ball of ``target_m`` around the nominal point, direction uniform in a cone of ``target_deg`` around the nominal direction; or, with ``target=domain``, uniform inside the policy's target domain (``single``: its tolerance ball and cone; ``box``: the box and its cone) | ``target=M,DEG`` or ``target=domain`` |
 | base mass and principal moments of inertia | each ``× (1 + u)``, ``u`` uniform in ±``mass_pct`` % (mass and the three moments drawn independently) | ``mass=PCT`` |
 
-Everything is drawn from the campaign's seed, one stream per quantity (``SeedSequence([seed, k])``,
-``k`` = 1 start, 2 target, 3 mass), none of them the measurement-error stream: switching one
+Everything is drawn from the campaign's seed, one stream per quantity (``SeedSequence([seed, 0x64697370, k])``,
+``k`` = 1 start, 2 target, 3 mass), none of them the measurement-error or the camera's stream: switching one
 dispersion on leaves the draws of the others, and the measurement errors, as they were.
 
 The controller keeps its nominal model (Table 1's base): a mass dispersion is a model error the
@@ -28,8 +28,9 @@ from plant.collision import min_link_distance
 from plant.kinematics import arm_pose_B
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 
+_TAG = 0x64697370  # "disp": keeps these streams apart from the others drawn from (seed, k), the camera's
 _START, _TARGET, _MASS = 1, 2, 3
-"""The spawn keys of the three streams (see the module docstring)."""
+"""The keys of the three streams (see the module docstring)."""
 MAX_MASS_PCT = 50.0
 """``mass_pct`` must stay below this: a cube's moments must keep the triangle inequality."""
 
@@ -125,7 +126,7 @@ class DispersedRuns:
 
 
 def _stream(seed: int, key: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([seed, key]))
+    return np.random.default_rng(np.random.SeedSequence([seed, _TAG, key]))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

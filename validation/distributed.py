@@ -125,6 +125,9 @@ def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_ru
     if opts.url is not None or opts.plant != "numpy":
         raise ValueError(f"--ray: runs campaigns on the NumPy plant in process (plants {PLANTS}); "
                          "leave out --url and --plant fmu")
+    if opts.camera is not None or (opts.noise is not None and opts.noise.camera):
+        raise ValueError("--ray: the hand camera's errors are drawn for the runs still going in the whole "
+                         "campaign, so a shard cannot reproduce them; leave out --camera or --ray")
     model = resolve_model(opts.model).path.read_bytes() if "policy" in opts.controllers else None
     started = connect_ray(address, num_cpus)
     try:
@@ -135,7 +138,7 @@ def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_ru
         pairs: list[tuple[Scenario, str]] = []
         shards: dict[Any, Shard] = {}
         for name in opts.scenarios:
-            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate,
+            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, opts.camera,
                                opts.dispersion if name == "montecarlo" else None)
             for ctrl_name in opts.controllers:
                 pairs.append((sc, ctrl_name))

@@ -188,6 +188,7 @@ def test_cli_validate_ray_writes_the_same_report(local_ray, tmp_path, dispersed_
     (["--scenario", "montecarlo", "--controller", "gjm-dls", "--dispersion", "target=domain"],
      "target=domain: draws inside the policy's target domain"),
     (["--scenario", "montecarlo", "--ray", "--plant", "fmu"], "--ray: runs campaigns on the NumPy plant"),
+    (["--scenario", "montecarlo", "--ray", "--camera"], "--ray: the hand camera's errors are drawn for the runs"),
 ])
 def test_cli_refuses_bad_dispersions_and_ray_options_in_one_line(capsys, argv, message):
     from ffsm.cli import main
