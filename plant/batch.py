@@ -13,10 +13,9 @@ from typing import Any
 import numpy as np
 
 from plant import kernels
-from plant.collision import min_link_distance
 from plant.controllers import DLSConfig
 from plant.dynamics import Kinematics, PlantState, kinematics
-from plant.kinematics import ArmKinematicsB, arm_kinematics_B, arm_pose_B, check_array
+from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
 from plant.observation import OBS_DIM, ObservationParams, build_observation, observation_slices
 from plant.params import (
     CONTROL_DT,
@@ -29,6 +28,8 @@ from plant.params import (
     RobotParams,
 )
 from plant.potential import DEFAULT_REWARD, DEFAULT_SUCCESS, RewardParams, SuccessCriterion, collision_penalty
+from plant.starts import START_SETS, StartDistribution
+from plant.starts import sample as sample_set
 
 REWARDS = ("apf", "potential")
 _SLICES = observation_slices()
@@ -45,12 +46,19 @@ class EnvConfig:
     """Truncation after this many steps (Section 4.1: 8000 steps = 240 s)."""
     qdot_max: float = JOINT_RATE_LIMIT
     """Joint-rate limit, rad/s, for each of joints 2..8 (the paper gives none)."""
+    start_set: str = "random"
+    """Where random starts come from (:data:`plant.starts.START_SETS`): ``"random"`` is uniform
+    in ``[start_low, start_high]`` with ``d_min > start_min_distance``; ``"near-collision"``,
+    ``"beyond"``, ``"far"`` and ``"mixed"`` are the sets of :mod:`plant.starts` (the three fields
+    below then do not apply)."""
     start_low: float = -np.pi / 2
-    """Lower bound of the uniform random start angle of every joint, rad."""
+    """``start_set="random"``: lower bound of the uniform random start angle of every joint, rad."""
     start_high: float = np.pi / 2
-    """Upper bound of the uniform random start angle of every joint, rad."""
+    """``start_set="random"``: upper bound of the uniform random start angle of every joint, rad."""
     start_min_distance: float = 0.2
-    """Random starts with ``d_min`` at or below this are rejected, m."""
+    """``start_set="random"``: starts with ``d_min`` at or below this are rejected, m (keeps
+    starts out of the collision penalty of Eq. 21; no start in ±π/2 comes this close, so it
+    rejects only where ``start_low``/``start_high`` reach beyond ±π/2)."""
     terminate_on_collision: bool = True
     """End the episode when ``d_min <= reward.d_collision`` (self-collision)."""
     reward: str = "apf"
@@ -74,6 +82,15 @@ class EnvConfig:
             raise ValueError(f"reward: expected one of {REWARDS}, got {self.reward!r}")
         if not (self.dt > 0 and self.qdot_max > 0 and self.max_steps > 0):
             raise ValueError("dt, qdot_max and max_steps must be positive")
+        if self.start_set not in START_SETS:
+            raise ValueError(f"start_set: expected one of {list(START_SETS)}, got {self.start_set!r}")
+        if self.start_set == "random":
+            self.start_distribution  # noqa: B018 (checks start_low, start_high, start_min_distance)
+
+    @property
+    def start_distribution(self) -> StartDistribution:
+        """``start_set="random"``'s distribution, from ``start_low``, ``start_high`` and ``start_min_distance``."""
+        return StartDistribution(self.start_low, self.start_high, d_min_low=self.start_min_distance)
 
     @property
     def observation_params(self) -> ObservationParams:
@@ -288,11 +305,9 @@ class ManipulatorBatch:
 
 def sample_starts(count: int, rng: np.random.Generator, config: EnvConfig = EnvConfig(),
                   params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
-    """``count`` uniform random starts in ``[start_low, start_high]^7`` with ``d_min`` above
-    ``config.start_min_distance`` (rejection sampling, vectorised)."""
-    out = np.empty((0, N_JOINTS))
-    while out.shape[0] < count:
-        q = rng.uniform(config.start_low, config.start_high, size=(max(2 * (count - out.shape[0]), 8), N_JOINTS))
-        d, _ = min_link_distance(arm_pose_B(q, params).joint_positions)
-        out = np.concatenate((out, q[d > config.start_min_distance]))
-    return out[:count]
+    """``count`` random starts ``(count, 7)`` of ``config.start_set`` (:mod:`plant.starts`;
+    ``"random"``: uniform in ``[start_low, start_high]^7`` with ``d_min`` above
+    ``config.start_min_distance``), by vectorised rejection."""
+    if config.start_set == "random":
+        return config.start_distribution.sample(count, rng, params, config.base_position, config.target_position)
+    return sample_set(config.start_set, count, rng, params, config.base_position, config.target_position)

@@ -82,7 +82,7 @@ class LimitsConfig:
     """The command keeps every joint this far inside its range, rad (the joint-range box)."""
     limit_zone: float = 0.6
     """Within this of a joint limit the joint is weighted down and pushed back, rad."""
-    min_weight: float = 0.05
+    min_weight: float = 0.3
     """Weight of a joint at its limit moving toward it (1 far from the limits)."""
     limit_gain: float = 0.1
     """Null-space rate away from a joint limit, at the limit, rad/s (linear to 0 at ``limit_zone``)."""

@@ -89,8 +89,12 @@ class SpaceManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Starting state
 
-    Base at rest at (0, 0, 1) m with identity attitude (Table 3); joint angles uniform in
-    ``[start_low, start_high]`` (default ±π/2) per joint, rejected while ``d_min ≤ 0.2 m``.
+    Base at rest at (0, 0, 1) m with identity attitude (Table 3); joint angles from
+    ``EnvConfig.start_set`` (:mod:`plant.starts`): by default ``"random"``, uniform in
+    ``[start_low, start_high]`` (default ±π/2) per joint, rejected while ``d_min ≤ 0.2 m`` (no
+    start in ±π/2 comes that close; wider ranges do); ``"near-collision"`` (``0.20 < d_min <
+    0.26 m``, joints in ±π), ``"beyond"`` (some joint beyond ±π/2, within ±π), ``"far"`` (tip
+    ≥ 3 m from the target) or ``"mixed"`` (each start from one of the four).
     ``reset(options=...)`` accepts ``joint_angles`` (6 values for joints 2..7 as the paper
     lists them, joint 8 = 0, or all 7), ``target_position`` and ``target_direction``.
 

@@ -150,7 +150,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     from training.evaluate_cli import evaluate_model
 
     try:
-        return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps)
+        return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps, starts=args.starts,
+                              controller=args.controller)
     except PolicyLoadError as exc:
         raise CommandError(naming("--model", args.model, str(exc))) from None
 
@@ -173,7 +174,9 @@ def _plots(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from plant.starts import START_SETS
     from training.config import PRESETS
+    from training.evaluate_cli import CLASSICAL
 
     p = sub.add_parser("train", help="train a policy (DDPG/TD3 + APF reward)")
     p.add_argument("--preset", default="fast", choices=sorted(PRESETS), help="starting values (default %(default)s)")
@@ -200,6 +203,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=positive_int, default=8000,
                    help="steps before an episode times out (>= 1; default %(default)s)")
     p.add_argument("--json", type=writable_file, help="write the results here")
+    p.add_argument("--starts", default="random", choices=START_SETS,
+                   help="start set of the held-out starts (plant.starts; default %(default)s)")
+    p.add_argument("--controller", default="policy", choices=("policy", *CLASSICAL),
+                   help="the ONNX policy, or a classical controller run raw (default %(default)s)")
     p.set_defaults(func=_evaluate)
 
     p = sub.add_parser("plots", help="learning curves of run folders (Figs. 6-8)")

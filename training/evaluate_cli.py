@@ -1,5 +1,7 @@
 """``ffsm evaluate``: an ONNX policy, loaded and checked by :class:`runtime.Policy`, run on the
-env through :meth:`runtime.Policy.infer` alone (no estimator, no safety filter)."""
+env through :meth:`runtime.Policy.infer` alone (no estimator, no safety filter), or a classical
+controller of ``ffsm validate`` run raw the same way (``--controller``), on the held-out starts
+of one start set (``--starts``, :mod:`plant.starts`)."""
 
 from __future__ import annotations
 
@@ -7,6 +9,8 @@ import json
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 from plant.batch import EnvConfig
 from plant.potential import DEFAULT_REWARD
@@ -32,27 +36,44 @@ def _print_table(head: tuple[str, ...], rows: Sequence[tuple[str, ...]]) -> None
         print("  ".join(x.ljust(w) for x, w in zip(row, widths, strict=True)))
 
 
+CLASSICAL = ("gjm-dls", "dls-limits", "dls-barrier")
+"""The classical controllers ``--controller`` runs raw (:func:`validation.pipeline.make_rate_policy`)."""
+
+
 def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str | None, max_steps: int = 8000,
-                   paper_max_steps: int = 8000) -> int:
-    """Run ``model`` (``None``: by :func:`runtime.resolve_model`, which the first line names) on ``episodes``
-    held-out random starts (``max_steps`` each) and on the paper's starts (``paper_max_steps``); print a table
-    and, with ``json_path``, write the summary and every episode's record there."""
-    model_file = resolve_model(model)
-    print(f"ffsm evaluate: {model_file.describe()}", flush=True)
-    policy = Policy(model_file.path)
-    env_cfg = env_of(policy)
-    starts = held_out_starts(episodes, seed, env_cfg)
-    res = run_episodes(policy.infer, starts, env_cfg, max_steps, progress=True)
-    paper = paper_configurations(policy.infer, env_cfg, paper_max_steps)
-    rows = [("random starts", f"{res.episodes}", f"{res.success_rate:.1%}", f"{res.collision_rate:.1%}",
+                   paper_max_steps: int = 8000, starts: str = "random", controller: str = "policy") -> int:
+    """Run ``model`` (``None``: by :func:`runtime.resolve_model`, which the first line names), or the
+    classical ``controller`` (one of :data:`CLASSICAL`), on ``episodes`` held-out starts of the set
+    ``starts`` (:data:`plant.starts.START_SETS`; ``max_steps`` each) and on the paper's starts
+    (``paper_max_steps``); print a table and, with ``json_path``, write the summary and every
+    episode's record there."""
+    if controller == "policy":
+        model_file = resolve_model(model)
+        print(f"ffsm evaluate: {model_file.describe()}", flush=True)
+        policy = Policy(model_file.path)
+        env_cfg, act, source = env_of(policy), policy.infer, {"model": str(model_file.path),
+                                                               "model_sha256": model_file.sha256}
+    elif controller in CLASSICAL:
+        from validation.pipeline import make_rate_policy
+
+        env_cfg = EnvConfig()
+        rates = make_rate_policy(controller, env_cfg.qdot_max, env_cfg.dt)
+        print(f"ffsm evaluate: the classical controller {controller} (raw: no estimator, no safety filter)", flush=True)
+        act, source = (lambda obs: rates(np.asarray(obs, dtype=float))), {"controller": controller}
+    else:
+        raise ValueError(f"controller: expected 'policy' or one of {list(CLASSICAL)}, got {controller!r}")
+    env_cfg = replace(env_cfg, start_set=starts)
+    start_q = held_out_starts(episodes, seed, env_cfg)
+    res = run_episodes(act, start_q, env_cfg, max_steps, progress=True)
+    paper = paper_configurations(act, env_cfg, paper_max_steps)
+    rows = [(f"{starts} starts", f"{res.episodes}", f"{res.success_rate:.1%}", f"{res.collision_rate:.1%}",
              f"{res.median_time_to_success_s or float('nan'):.1f}")]
     for name, rec in paper.items():
         rows.append((name, "1", "yes" if rec["success"] else "no", "yes" if rec["self_collision"] else "no",
                      f"{rec['time_s']:.1f}"))
     _print_table(("scenario", "episodes", "success", "self-collision", "time to converge (median) s"), rows)
     if json_path:
-        out = {"model": str(model_file.path), "model_sha256": model_file.sha256, "seed": seed,
-               "max_steps": max_steps, **res.summary(), "wall_s": res.wall_s, "paper_configurations": paper,
+        out = {**source, "starts": starts, "seed": seed, "max_steps": max_steps, **res.summary(), "wall_s": res.wall_s, "paper_configurations": paper,
                "records": res.records}
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(out, indent=1))

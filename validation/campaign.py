@@ -53,6 +53,8 @@ class CampaignOptions:
     ``loop.dt``. Not used over HTTP (the service has its own)."""
     apf_prediction: str = "linear"
     """How ``apf-greedy`` scores its candidates (see :class:`validation.baselines.ApfConfig`)."""
+    starts: str = "random"
+    """The start set of the ``random`` scenario (:data:`plant.starts.START_SETS`)."""
 
 
 def _make_plant(loop: LoopConfig, fmu_path: Path | None) -> BatchPlant:
@@ -76,7 +78,7 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
         fmu_path = build_fmu(Path(tmp.name))
     try:
         for name in opts.scenarios:
-            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate)
+            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, starts=opts.starts)
             for ctrl_name in opts.controllers:
                 if opts.url is not None:
                     from validation.http_client import HttpController

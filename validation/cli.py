@@ -87,8 +87,10 @@ def _validate(args: argparse.Namespace) -> int:
         scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=_model(args, "validate"),
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
-        loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
+        loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction, starts=args.starts,
     )
+    if args.starts != "random" and "random" not in scenarios:
+        raise CommandError(f"--starts: applies to --scenario random only, got --starts {args.starts} without it")
     summaries, traces = _run(opts, args.model)
     _print_results(summaries, traces, None if args.plots is None else Path(args.plots),
                    None if args.json is None else Path(args.json),
@@ -197,6 +199,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from plant.starts import START_SETS
     from validation.pipeline import CONTROLLERS
     from validation.plants import PLANTS
     from validation.scenarios import SCENARIOS
@@ -235,6 +238,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="criterion for every scenario, in [0, 1] (default: paper and montecarlo 1.0, random 0.9)")
     p.add_argument("--apf-prediction", default="linear", choices=["linear", "exact"],
                    help="how apf-greedy scores its 3^7 candidates (default %(default)s)")
+    p.add_argument("--starts", default="random", choices=START_SETS,
+                   help="start set of --scenario random (plant.starts: near-collision, beyond ±π/2, far from the "
+                        "target, mixed; default %(default)s)")
     p.add_argument("--json", type=writable_file, help="write the JSON report here")
     p.add_argument("--plots", type=writable_folder, help="write PNG plots into this folder")
     p.add_argument("--markdown", type=writable_file, help="write the side-by-side Markdown table (the README's) here")

@@ -4,7 +4,7 @@
 |---|---|---|---|
 | ``paper`` | Table 3's two test configurations, Fig. 13's, Section 4.4's | none | every run succeeds (paper: converged after about 23 s, links always > 0.1 m apart) |
 | ``montecarlo`` | Section 4.4's start, 1000 runs | uniform ±5° on every joint angle, every step | every run succeeds (paper: all 1000 terminal states in the target zone) |
-| ``random`` | N random collision-free starts (uniform ±π/2, d_min > 0.2 m) | none | success rate ≥ 90 % (the paper's training success rate) |
+| ``random`` | N random collision-free starts (uniform ±π/2, d_min > 0.2 m; ``--starts`` picks another set of :mod:`plant.starts`: ``near-collision``, ``beyond``, ``far``, ``mixed``) | none | success rate ≥ 90 % (the paper's training success rate) |
 
 Every scenario accepts other noise (``--noise-deg`` and the rest of :class:`NoiseConfig`), a
 number of runs and a criterion of its own (``--min-success-rate``). A run that collides
@@ -53,8 +53,10 @@ MONTECARLO_START = "sec4.4"
 
 
 def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: NoiseConfig | None = None,
-                  min_success_rate: float | None = None) -> Scenario:
-    """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default)."""
+                  min_success_rate: float | None = None, starts: str = "random") -> Scenario:
+    """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default);
+    ``starts``: the start set of the ``random`` scenario (:data:`plant.starts.START_SETS`; the
+    other scenarios have fixed starts)."""
     if name == "paper":
         labels = PAPER_SCENARIO_STARTS
         starts = np.array([PAPER_STARTS[k] for k in labels])
@@ -75,9 +77,10 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         n = 200 if runs is None else runs
         if n < 1:
             raise ValueError(f"runs: expected at least 1, got {n}")
-        starts = sample_starts(n, np.random.default_rng(seed), EnvConfig())
-        sc = Scenario(name, starts, tuple(f"rand{i}" for i in range(n)), NoiseConfig(), 0.9,
-                      "random collision-free starts, uniform in ±π/2 per joint, d_min > 0.2 m")
+        q = sample_starts(n, np.random.default_rng(seed), EnvConfig(start_set=starts))
+        what = ("random collision-free starts, uniform in ±π/2 per joint, d_min > 0.2 m" if starts == "random"
+                else f"random starts of the {starts!r} set (plant.starts)")
+        sc = Scenario(name, q, tuple(f"rand{i}" for i in range(n)), NoiseConfig(), 0.9, what)
     else:
         raise ValueError(f"scenario: expected one of {SCENARIOS}, got {name!r}")
     if noise is not None:

@@ -79,20 +79,18 @@ def test_converges_on_the_paper_starts() -> None:
 
 
 def test_joint_weights_and_null_space_keep_joints_off_their_limits() -> None:
-    """With the same task the limit-aware rates move a joint at its limit less toward it (or away)."""
+    """A joint at its limit moves toward it more slowly with the weights than without (the other
+    joints carry the task), and the null-space push moves it away."""
     env = _hard_env(300, 3)
-    phi = env.state.joint_angles
-    at_edge = np.abs(phi) > np.pi - 0.1
-    u = _act(env)
-    plain = np.clip(env.derived["dls_rates"], -JOINT_RATE_LIMIT, JOINT_RATE_LIMIT)
-    toward_plain = (np.sign(plain) == np.sign(phi)) & at_edge
-    assert toward_plain.sum() > 50
-    toward_u = (u * np.sign(phi))[toward_plain]
-    toward = (plain * np.sign(phi))[toward_plain]
-    assert toward_u.mean() < 0.5 * toward.mean(), (toward_u.mean(), toward.mean())
-    free = LimitsConfig(limit_gain=0.0, barrier_gain=0.0, min_weight=1.0, joint_margin=0.0)
-    u_free = _act(env, free)
-    assert np.abs(u - u_free).max() > 1e-3  # weights and null space change the command
+    sign = np.sign(env.state.joint_angles)
+    at_edge = np.abs(env.state.joint_angles) > np.pi - 0.1
+    unweighted = _act(env, LimitsConfig(min_weight=1.0, limit_gain=0.0))
+    toward = (unweighted * sign > 0) & at_edge
+    assert toward.sum() > 50
+    weighted = (_act(env, LimitsConfig(limit_gain=0.0)) * sign)[toward]
+    full = (_act(env) * sign)[toward]
+    assert weighted.mean() < 0.8 * (unweighted * sign)[toward].mean()
+    assert full.mean() < weighted.mean()
 
 
 def test_bad_input_is_refused() -> None:
