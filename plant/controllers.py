@@ -4,9 +4,15 @@
   (Umetani & Yoshida) on the 5-D task — tip position and pointing, roll about the
   pointing axis free — by damped least squares, rates scaled into the limit.
 
+* :func:`dls_limits_rates`: the same task by a DLS that respects the joint range and the
+  self-collision barrier (joint weights, null-space motion away from the limits and close link
+  pairs, then the projection of :class:`plant.barrier.SafeRates`): the training teacher
+  ``dls-limits`` and ``ffsm validate --controller dls-limits``.
+
 The self-collision barrier and its projection live in :mod:`plant.barrier`.
-:func:`dls_rates` runs the compiled kernel of :mod:`plant.kernels` (the 6×6 damped system solved by
-Cholesky); :func:`dls_rates_reference` is the NumPy reference the tests hold it to.
+:func:`dls_rates` and :func:`dls_limits_rates` run the compiled kernels of :mod:`plant.kernels` (the
+6×6 damped systems solved by Cholesky); :func:`dls_rates_reference` and
+:func:`dls_limits_rates_reference` are the NumPy references the tests hold them to.
 """
 
 from __future__ import annotations
@@ -16,7 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant import kernels
-from plant.barrier import CollisionBarrier, SafeRates
+from plant.barrier import BarrierHalfSpaces, CollisionBarrier, SafeRates
+from plant.collision import pair_distance_gradients_reference
 from plant.dynamics import Kinematics
 from plant.kinematics import check_array, cross
 from plant.params import DEFAULT_PARAMS, JOINT_RATE_LIMIT, N_JOINTS, RobotParams
@@ -122,48 +129,75 @@ def _weighted_dls(J: np.ndarray, w: np.ndarray, damping: float) -> np.ndarray:
 def dls_limits_rates(kin: Kinematics, joint_angles: np.ndarray, target_position: np.ndarray,
                      target_direction: np.ndarray, config: LimitsConfig = LimitsConfig(),
                      params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
-    """Joint rates ``(N, 7)`` toward the target that respect the joint range and the barrier.
+    """Joint rates ``(N, 7)`` toward the target that respect the joint range and the barrier (compiled).
 
     Generalized-Jacobian DLS on the task of :func:`dls_rates`, in four steps:
 
     1. joint weights (Chan & Dubey's weighted least norm): a joint within ``limit_zone`` of a
        limit whose plain DLS rate heads toward it gets weight ``w = max(min_weight, s / zone)``
        (``s``: its distance to that limit), so the task is carried by the other joints;
-    2. the weighted DLS ``q̇_t = W J^T (J W J^T + λ² E)^{-1} ẋ``;
-    3. null-space motion ``(E - W J^T (J W J^T + λ²)^{-1} J) W g``, ``g`` pushing each joint out of
-       its limit zone and every active link pair apart along ``∂d/∂φ``;
+    2. the weighted DLS ``W J^T (J W J^T + λ² E)^{-1} ẋ``;
+    3. null-space motion: with ``z = W g``, ``q̇ = z + W J^T (J W J^T + λ² E)^{-1} (ẋ - J z)``, where ``g``
+       pushes each joint out of its limit zone (``limit_gain``, linear in the depth) and every
+       active link pair apart along ``∂d/∂φ`` (``barrier_gain``, linear from ``d_active`` to ``d_target``);
     4. the sum scaled uniformly into the rate limit, then projected onto the rate box ∩ the joint
-       range (``joint_margin`` inside it) ∩ the barrier (:class:`plant.barrier.SafeRates`).
+       range (``joint_margin`` inside it) ∩ the barrier (:class:`plant.barrier.SafeRates`: the box
+       clip where that satisfies the barrier, else Dykstra's iterations).
 
-    ``kin``: the kinematics at ``joint_angles`` ``(N, 7)`` rad (inside the range or on its edge).
+    ``kin``: the kinematics at ``joint_angles`` ``(N, 7)`` rad. Runs the kernel
+    :func:`plant.kernels.dls_limits_rates`; :func:`dls_limits_rates_reference` is its NumPy reference.
     """
+    phi = _joint_angles(kin, joint_angles)
+    n, c, d, b = phi.shape[0], config, config.dls, config.barrier
+    lower, upper = params.joint_limits
+
+    def rows(x: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
+        return kernels.rows(x, (n,), tail)
+
+    return kernels.dls_limits_rates(
+        rows(kin.ee_position, (3,)), rows(kin.ee_direction, (3,)), rows(kin.J_gen_E__I, (6, N_JOINTS)),
+        rows(target_position, (3,)), rows(target_direction, (3,)), rows(phi, (N_JOINTS,)),
+        rows(kin.arm.joint_positions, (9, 3)), rows(kin.arm.joint_axes, (N_JOINTS, 3)), float(d.position_gain),
+        float(d.pointing_gain), float(d.damping), float(d.qdot_max), np.ascontiguousarray(lower, dtype=float),
+        np.ascontiguousarray(upper, dtype=float), float(c.joint_margin), float(b.dt), float(c.limit_zone),
+        float(c.min_weight), float(c.limit_gain), float(c.barrier_gain), float(b.rate_gain), float(b.d_target),
+        float(b.d_active), 60)
+
+
+def _joint_angles(kin: Kinematics, joint_angles: np.ndarray) -> np.ndarray:
     phi = check_array("joint_angles", joint_angles, (N_JOINTS,))
-    if phi.ndim != 2 or phi.shape[0] != kin.ee_position.shape[0]:
-        raise ValueError(f"joint_angles: expected shape ({kin.ee_position.shape[0]}, 7), got {phi.shape}")
-    c, d = config, config.dls
+    n = kin.ee_position.shape[0] if kin.ee_position.ndim == 2 else -1
+    if phi.ndim != 2 or phi.shape[0] != n:
+        raise ValueError(f"joint_angles: expected shape ({n}, 7) (one row per run of kin), got {phi.shape}")
+    return phi
+
+
+def dls_limits_rates_reference(kin: Kinematics, joint_angles: np.ndarray, target_position: np.ndarray,
+                               target_direction: np.ndarray, config: LimitsConfig = LimitsConfig(),
+                               params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
+    """NumPy reference of :func:`dls_limits_rates`."""
+    phi = _joint_angles(kin, joint_angles)
+    c, d, b = config, config.dls, config.barrier
     lower, upper = params.joint_limits
     J, x = _task(kin, target_position, target_direction, d)
     # 1. weights from the plain DLS direction
     qd0 = np.einsum("nij,nj->ni", _weighted_dls(J, np.ones_like(phi), d.damping), x)
     room = np.where(qd0 >= 0, upper - phi, phi - lower)  # distance to the limit the joint heads for
     w = np.clip(room / c.limit_zone, c.min_weight, 1.0)
-    # 2. weighted DLS
-    Jw = _weighted_dls(J, w, d.damping)
-    qd = np.einsum("nij,nj->ni", Jw, x)
-    # 3. null space: out of the limit zones, link pairs apart
+    # 3. the null-space push: out of the limit zones, link pairs apart
     g = c.limit_gain * (np.clip(1.0 - (phi - lower) / c.limit_zone, 0.0, 1.0)
                         - np.clip(1.0 - (upper - phi) / c.limit_zone, 0.0, 1.0))
-    hs = c.barrier.half_spaces(kin.arm)
-    b = c.barrier
+    dist, grad = pair_distance_gradients_reference(kin.arm.joint_positions, kin.arm.joint_axes)
+    hs = BarrierHalfSpaces(dist, grad, -b.rate_gain * (dist - b.d_target), dist < b.d_active)
     push = np.where(hs.active, np.clip((b.d_active - hs.distances) / (b.d_active - b.d_target), 0.0, 1.0), 0.0)
     G_unit = hs.gradients / np.maximum(np.linalg.norm(hs.gradients, axis=-1, keepdims=True), 1e-9)
-    g = g + c.barrier_gain * np.einsum("nk,nkj->nj", push, G_unit)
-    z = w * g
-    qd = qd + z - np.einsum("nij,njk,nk->ni", Jw, J, z)
+    z = w * (g + c.barrier_gain * np.einsum("nk,nkj->nj", push, G_unit))
+    # 2.+3. the weighted DLS of what the null-space motion leaves of the task
+    qd = z + np.einsum("nij,nj->ni", _weighted_dls(J, w, d.damping), x - np.einsum("nij,nj->ni", J, z))
     # 4. into the rate limit, then onto box ∩ range ∩ barrier
     peak = np.max(np.abs(qd), axis=-1, keepdims=True)
     qd = qd * np.minimum(1.0, d.qdot_max / np.maximum(peak, 1e-12))
     safe = SafeRates.of(d.qdot_max, b, lower + c.joint_margin, upper - c.joint_margin)
     lo, hi = safe.bounds(phi)
     lo_n, hi_n = np.broadcast_to(lo, qd.shape), np.broadcast_to(hi, qd.shape)
-    return b.project_onto(qd, np.clip(qd, lo_n, hi_n), hs, lo_n, hi_n)[0]
+    return CollisionBarrier.project_onto_reference(qd, np.clip(qd, lo_n, hi_n), hs, lo_n, hi_n)[0]

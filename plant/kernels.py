@@ -2,7 +2,7 @@
 
 One implementation per equation in production: the public functions of :mod:`plant.kinematics`
 (``arm_pose_B``, ``arm_kinematics_B``), :mod:`plant.dynamics` (``kinematics``, ``step``),
-:mod:`plant.collision`, :mod:`plant.controllers` (``dls_rates``), :mod:`plant.observation`
+:mod:`plant.collision`, :mod:`plant.controllers` (``dls_rates``, ``dls_limits_rates``), :mod:`plant.observation`
 (``build_observation``), :mod:`plant.barrier` and :mod:`runtime.safety` call the kernels below.
 The NumPy versions of the same equations stay next to them as the documented reference
 (the ``*_reference`` function or method next to each production one): the tests hold every kernel to them (1e-12 relative on
@@ -631,14 +631,14 @@ def _cholesky_solve6(A: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
 
 
 @_kernel
-def _dls_row(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td: np.ndarray, kp: float,
-             kw: float, lam: float, qmax: float, out: np.ndarray) -> None:
-    """:func:`plant.controllers.dls_rates_reference` of one run."""
+def _task_row(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td: np.ndarray, kp: float,
+              kw: float, J: np.ndarray, x: np.ndarray) -> None:
+    """The 5-D task of one run (:func:`plant.controllers.dls_rates_reference`): its Jacobian into ``J``
+    (6×7, the angular rows orthogonal to ``n_e``) and its desired rate into ``x`` (6)."""
     tn = math.sqrt(td[0] * td[0] + td[1] * td[1] + td[2] * td[2])
     t0, t1, t2 = td[0] / tn, td[1] / tn, td[2] / tn
     n0, n1, n2 = ne[0], ne[1], ne[2]
     ew0, ew1, ew2 = _cross(n0, n1, n2, t0, t1, t2)
-    J = np.empty((6, N_JOINTS))
     nv = (n0, n1, n2)
     for j in range(N_JOINTS):
         J[0, j], J[1, j], J[2, j] = Jg[0, j], Jg[1, j], Jg[2, j]
@@ -646,9 +646,17 @@ def _dls_row(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td:
             J[3 + a, j] = ((1.0 if a == 0 else 0.0) - nv[a] * n0) * Jg[3, j] \
                 + ((1.0 if a == 1 else 0.0) - nv[a] * n1) * Jg[4, j] \
                 + ((1.0 if a == 2 else 0.0) - nv[a] * n2) * Jg[5, j]
-    x = np.empty(6)
     x[0], x[1], x[2] = kp * (tp[0] - pe[0]), kp * (tp[1] - pe[1]), kp * (tp[2] - pe[2])
     x[3], x[4], x[5] = kw * ew0, kw * ew1, kw * ew2
+
+
+@_kernel
+def _dls_row(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td: np.ndarray, kp: float,
+             kw: float, lam: float, qmax: float, out: np.ndarray) -> None:
+    """:func:`plant.controllers.dls_rates_reference` of one run."""
+    J = np.empty((6, N_JOINTS))
+    x = np.empty(6)
+    _task_row(pe, ne, Jg, tp, td, kp, kw, J, x)
     A = np.empty((6, 6))
     for a in range(6):
         for b in range(6):
@@ -1096,6 +1104,106 @@ def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.n
     return cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now_all, d_pred, exact, closest, change
 
 
+# -- the joint-range-aware DLS (plant.controllers.dls_limits_rates) --------------------------------
+
+@_kernel
+def _weighted_dls_row(J: np.ndarray, w: np.ndarray, lam: float, r: np.ndarray, out: np.ndarray) -> None:
+    """``out = W J^T (J W J^T + λ² E)^{-1} r`` for ``W = diag(w)`` (6×6 Cholesky)."""
+    A = np.empty((6, 6))
+    for a in range(6):
+        for b in range(6):
+            acc = 0.0
+            for j in range(N_JOINTS):
+                acc += J[a, j] * w[j] * J[b, j]
+            A[a, b] = acc + (lam * lam if a == b else 0.0)
+    y = np.empty(6)
+    _cholesky_solve6(A, r, y)
+    for j in range(N_JOINTS):
+        acc = 0.0
+        for a in range(6):
+            acc += J[a, j] * y[a]
+        out[j] = w[j] * acc
+
+
+@_kernel
+def dls_limits_rates(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td: np.ndarray,
+                     phi: np.ndarray, joints: np.ndarray, z: np.ndarray, kp: float, kw: float, lam: float,
+                     qmax: float, lower: np.ndarray, upper: np.ndarray, margin: float, dt: float, zone: float,
+                     w_min: float, k_limit: float, k_barrier: float, gain: float, d_target: float, d_active: float,
+                     iterations: int) -> np.ndarray:
+    """:func:`plant.controllers.dls_limits_rates` on ``(N, ·)`` arrays (task in I, ``joints``/``z`` the
+    B-frame pose, ``lower``/``upper`` the joint limits ``(7,)``), ``(N, 7)``."""
+    if not (_all_finite(pe) and _all_finite(ne) and _all_finite(tp) and _all_finite(td)):
+        raise ValueError("ee_position, ee_direction, target_position, target_direction: expected finite values, "
+                         "got NaN or infinity")
+    if not _all_finite(Jg):
+        raise ValueError("J_gen_E__I: expected finite values, got NaN or infinity")
+    if not _all_finite(phi):
+        raise ValueError("joint_angles: expected finite values, got NaN or infinity")
+    if not (_all_finite(joints) and _all_finite(z)):
+        raise ValueError("joint_positions, joint_axes: expected finite values, got NaN or infinity")
+    n = pe.shape[0]
+    out = np.empty((n, N_JOINTS))
+    J = np.empty((6, N_JOINTS))
+    x = np.empty(6)
+    r = np.empty(6)
+    ones = np.ones(N_JOINTS)
+    w = np.empty(N_JOINTS)
+    g = np.empty(N_JOINTS)
+    qd = np.empty(N_JOINTS)
+    lo = np.empty(N_JOINTS)
+    hi = np.empty(N_JOINTS)
+    clipped = np.empty(N_JOINTS)
+    d = np.empty(N_PAIRS)
+    G = np.empty((N_PAIRS, N_JOINTS))
+    bound = np.empty(N_PAIRS)
+    active = np.empty(N_PAIRS, dtype=np.bool_)
+    for i in range(n):
+        p = phi[i]
+        _task_row(pe[i], ne[i], Jg[i], tp[i], td[i], kp, kw, J, x)
+        _weighted_dls_row(J, ones, lam, x, qd)  # 1. the plain DLS direction sets the weights
+        for j in range(N_JOINTS):
+            room = (upper[j] - p[j]) if qd[j] >= 0 else (p[j] - lower[j])
+            w[j] = min(max(room / zone, w_min), 1.0)
+        _barrier_row(joints[i], z[i], gain, d_target, d_active, d, G, bound, active)
+        for j in range(N_JOINTS):  # 3. the null-space push: out of the limit zones, pairs apart
+            g[j] = k_limit * (min(max(1.0 - (p[j] - lower[j]) / zone, 0.0), 1.0)
+                              - min(max(1.0 - (upper[j] - p[j]) / zone, 0.0), 1.0))
+        for k in range(N_PAIRS):
+            if active[k]:
+                push = min(max((d_active - d[k]) / (d_active - d_target), 0.0), 1.0)
+                nrm = 0.0
+                for j in range(N_JOINTS):
+                    nrm += G[k, j] * G[k, j]
+                nrm = max(math.sqrt(nrm), 1e-9)
+                for j in range(N_JOINTS):
+                    g[j] += k_barrier * push * G[k, j] / nrm
+        for j in range(N_JOINTS):
+            g[j] = w[j] * g[j]  # z = W g
+        for a in range(6):
+            acc = 0.0
+            for j in range(N_JOINTS):
+                acc += J[a, j] * g[j]
+            r[a] = x[a] - acc
+        _weighted_dls_row(J, w, lam, r, qd)  # 2.+3. q̇ = z + W J^T (J W J^T + λ²)^{-1} (ẋ - J z)
+        peak = 0.0
+        for j in range(N_JOINTS):
+            qd[j] += g[j]
+            peak = max(peak, abs(qd[j]))
+        scale = min(1.0, qmax / max(peak, 1e-12))
+        for j in range(N_JOINTS):  # 4. into the rate limit, then onto box ∩ range ∩ barrier
+            qd[j] = qd[j] * scale
+            lo[j] = max(-qmax, min(((lower[j] + margin) - p[j]) / dt, 0.0))
+            hi[j] = min(qmax, max(((upper[j] - margin) - p[j]) / dt, 0.0))
+            clipped[j] = min(max(qd[j], lo[j]), hi[j])
+        if _violated(clipped, G, bound, active, FEASIBLE_TOL):
+            _dykstra_row(qd, lo, hi, G, bound, active, iterations, out[i])
+        else:
+            for j in range(N_JOINTS):
+                out[i, j] = clipped[j]
+    return out
+
+
 # -- the env's action clip -------------------------------------------------------------------------
 
 @_kernel
@@ -1221,6 +1329,8 @@ def warm_up() -> dict[str, Any]:
         observation(r0, q, phi, u, tp, td, r0, False, r0, False, pe, ne, HI, JgI, joints, 1.0, 1.0, 0.05, 0.15,
                     10.0, 100.0)
         dls_rates(pe, ne, JgI, tp, td, 1.0, 1.0, 0.05, 0.15)
+        dls_limits_rates(pe, ne, JgI, tp, td, phi, joints, z, 1.0, 1.0, 0.05, 0.15, np.full(7, -np.pi),
+                         np.full(7, np.pi), 0.02, 0.03, 0.6, 0.3, 0.1, 0.1, 1.0, 0.12, 0.3, 60)
         observe_from_B(r0, q, phi, u, tp, td, r0, True, r0, False, R, joints, H, Jg, 1.0, 1.0, 0.05, 0.15, 10.0, 100.0)
         clip_action(u, phi, np.full(7, -np.pi), np.full(7, np.pi), 0.03, 0.15)
         step_and_observe(r0, q, phi, u, 0.03, H, com, pv, tp, td, 1.0, 1.0, 0.05, 0.15, 10.0, 100.0)

@@ -15,7 +15,7 @@ import numpy as np
 from plant.batch import EnvConfig
 from plant.potential import DEFAULT_REWARD
 from runtime import Policy, resolve_model
-from training.evaluate import held_out_starts, paper_configurations, run_episodes
+from training.evaluate import PolicyFn, held_out_starts, paper_configurations, run_episodes
 
 
 def env_of(policy: Policy) -> EnvConfig:
@@ -47,6 +47,7 @@ def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str |
     ``starts`` (:data:`plant.starts.START_SETS`; ``max_steps`` each) and on the paper's starts
     (``paper_max_steps``); print a table and, with ``json_path``, write the summary and every
     episode's record there."""
+    act: PolicyFn
     if controller == "policy":
         model_file = resolve_model(model)
         print(f"ffsm evaluate: {model_file.describe()}", flush=True)

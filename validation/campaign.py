@@ -78,7 +78,7 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
         fmu_path = build_fmu(Path(tmp.name))
     try:
         for name in opts.scenarios:
-            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, starts=opts.starts)
+            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, start_set=opts.starts)
             for ctrl_name in opts.controllers:
                 if opts.url is not None:
                     from validation.http_client import HttpController

@@ -53,9 +53,9 @@ MONTECARLO_START = "sec4.4"
 
 
 def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: NoiseConfig | None = None,
-                  min_success_rate: float | None = None, starts: str = "random") -> Scenario:
+                  min_success_rate: float | None = None, start_set: str = "random") -> Scenario:
     """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default);
-    ``starts``: the start set of the ``random`` scenario (:data:`plant.starts.START_SETS`; the
+    ``start_set``: the start set of the ``random`` scenario (:data:`plant.starts.START_SETS`; the
     other scenarios have fixed starts)."""
     if name == "paper":
         labels = PAPER_SCENARIO_STARTS
@@ -77,9 +77,9 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         n = 200 if runs is None else runs
         if n < 1:
             raise ValueError(f"runs: expected at least 1, got {n}")
-        q = sample_starts(n, np.random.default_rng(seed), EnvConfig(start_set=starts))
-        what = ("random collision-free starts, uniform in ±π/2 per joint, d_min > 0.2 m" if starts == "random"
-                else f"random starts of the {starts!r} set (plant.starts)")
+        q = sample_starts(n, np.random.default_rng(seed), EnvConfig(start_set=start_set))
+        what = ("random collision-free starts, uniform in ±π/2 per joint, d_min > 0.2 m" if start_set == "random"
+                else f"random starts of the {start_set!r} set (plant.starts)")
         sc = Scenario(name, q, tuple(f"rand{i}" for i in range(n)), NoiseConfig(), 0.9, what)
     else:
         raise ValueError(f"scenario: expected one of {SCENARIOS}, got {name!r}")

@@ -128,3 +128,32 @@ def test_a_slower_rate_limit_is_respected() -> None:
     env = _hard_env(50, 6)
     u = _act(env, LimitsConfig(dls=DLSConfig(qdot_max=0.05)))
     assert np.abs(u).max() <= 0.05 + 1e-12
+
+
+def test_the_kernel_equals_the_reference() -> None:
+    """1e-12 relative, on states near the limits and the barrier, for the default and other settings."""
+    from plant.controllers import dls_limits_rates_reference
+
+    env = _hard_env(300, 7)
+    rng = np.random.default_rng(7)
+    tp, td = rng.uniform(-1, 2, (300, 3)), rng.standard_normal((300, 3))
+    args = (env.kin, env.state.joint_angles, tp, td)
+    for cfg in (CFG, LimitsConfig(dls=DLSConfig(position_gain=3.0, damping=0.1, qdot_max=0.4), joint_margin=0.0,
+                                  limit_zone=1.0, min_weight=0.05, limit_gain=0.3, barrier_gain=0.0,
+                                  barrier=CollisionBarrier(gamma=3.0, d_active=0.35))):
+        got, want = dls_limits_rates(*args, cfg), dls_limits_rates_reference(*args, cfg)
+        assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max(), np.abs(got - want).max()
+    one = ManipulatorBatch(1, EnvConfig())
+    one.reset(joint_angles=np.array(PAPER_STARTS["fig13"]))
+    a1 = (one.kin, one.state.joint_angles, one.target_position, one.target_direction)
+    np.testing.assert_allclose(dls_limits_rates(*a1), dls_limits_rates_reference(*a1), rtol=0, atol=1e-14)
+
+
+def test_non_finite_input_is_refused_by_the_kernel() -> None:
+    env = _hard_env(3, 8)
+    phi = env.state.joint_angles.copy()
+    phi[1, 2] = np.nan
+    with pytest.raises(ValueError, match="joint_angles: expected finite values"):
+        dls_limits_rates(env.kin, phi, env.target_position, env.target_direction)
+    with pytest.raises(ValueError, match="target_position, target_direction: expected finite values"):
+        dls_limits_rates(env.kin, env.state.joint_angles, np.full((3, 3), np.inf), env.target_direction)
