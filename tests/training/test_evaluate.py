@@ -92,3 +92,20 @@ def test_evaluation_refuses_a_model_whose_observation_the_env_cannot_build(tmp_p
     onnx.save_model(proto, str(path))
     with pytest.raises(ValueError, match="the env cannot build the observation of .*'position_gain': 2.0"):
         env_of(Policy(path))
+
+
+def test_ffsm_evaluate_runs_a_classical_controller_raw_on_a_start_set(tmp_path, capsys):
+    from plant.collision import min_link_distance
+    from plant.kinematics import arm_pose_B
+
+    out = tmp_path / "eval.json"
+    assert evaluate_model(None, episodes=4, seed=3, json_path=str(out), max_steps=20, paper_max_steps=20,
+                          starts="near-collision", controller="dls-limits") == 0
+    assert "the classical controller dls-limits" in capsys.readouterr().out
+    rec = json.loads(out.read_text())
+    assert rec["controller"] == "dls-limits" and rec["starts"] == "near-collision" and "model" not in rec
+    d, _ = min_link_distance(arm_pose_B(np.array([r["start"] for r in rec["records"]])).joint_positions)
+    assert np.all((d > 0.2) & (d < 0.26))
+    with pytest.raises(ValueError, match=r"controller: expected 'policy' or one of \['gjm-dls', 'dls-limits', "
+                                         r"'dls-barrier'\], got 'oracle'"):
+        evaluate_model(None, episodes=1, seed=0, json_path=None, controller="oracle")

@@ -121,3 +121,16 @@ def test_markdown_comparison_table(tmp_path: Path) -> None:
     lines = md.read_text().splitlines()
     assert lines[0].startswith("| scenario | controller | runs | success rate")
     assert len(lines) == 4 and "`zero`" in lines[2] and "`gjm-dls`" in lines[3] and "100.0 %" in lines[3]
+
+
+def test_validate_random_starts_from_a_start_set_and_refuses_it_elsewhere(tmp_path: Path) -> None:
+    out = tmp_path / "r.json"
+    res = ffsm("validate", "--scenario", "random", "--starts", "far", "--runs", "2", "--max-steps", "5",
+               "--controller", "dls-limits", "--min-success-rate", "0", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    report = json.loads(out.read_text())
+    assert "'far' set" in json.dumps(report)
+    res = ffsm("validate", "--scenario", "paper", "--starts", "far", "--controller", "gjm-dls")
+    assert res.returncode == 2 and "--starts: applies to --scenario random only" in res.stderr
+    res = ffsm("validate", "--scenario", "random", "--starts", "hard")
+    assert res.returncode == 2 and "invalid choice: 'hard'" in res.stderr
