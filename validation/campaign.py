@@ -6,7 +6,7 @@ This is what ``ffsm validate`` and ``ffsm demo`` call; tests call it too.
 from __future__ import annotations
 
 import tempfile
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +18,7 @@ from validation.noise import NoiseConfig
 from validation.pipeline import LoopController, make_controller
 from validation.plants import PLANTS, BatchPlant, FmuPlant, NumpyPlant
 from validation.report import summarize
-from validation.scenarios import make_scenario
+from validation.scenarios import CameraOptions, make_scenario
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,8 @@ class CampaignOptions:
     """FMU file for ``plant="fmu"``; ``None``: build one into a temporary folder."""
     url: str | None = None
     """Base URL of a running service: drive its sessions API instead of the in-process controller."""
+    token: str | None = field(default=None, repr=False)
+    """Bearer token of that service (its ``FFSM_API_TOKEN``); never printed or written to a report."""
     runs: int | None = None
     """Runs per scenario (``None``: the scenario's default)."""
     seed: int = 0
@@ -46,6 +48,8 @@ class CampaignOptions:
     """Measurement error for every scenario (``None``: each scenario's default)."""
     min_success_rate: float | None = None
     """Criterion for every scenario (``None``: each scenario's default)."""
+    camera: CameraOptions | None = None
+    """A hand camera added to every scenario's measurement errors (``None``: none)."""
     loop: LoopConfig = LoopConfig()
     """Step length, step limit, success criterion."""
     runtime: RuntimeConfig = RuntimeConfig()
@@ -78,12 +82,13 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
         fmu_path = build_fmu(Path(tmp.name))
     try:
         for name in opts.scenarios:
-            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, start_set=opts.starts)
+            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, opts.camera,
+                               start_set=opts.starts)
             for ctrl_name in opts.controllers:
                 if opts.url is not None:
                     from validation.http_client import HttpController
 
-                    ctrl: LoopController = HttpController(opts.url, ctrl_name)
+                    ctrl: LoopController = HttpController(opts.url, ctrl_name, token=opts.token)
                 else:
                     ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt)
                 plant = _make_plant(opts.loop, fmu_path)
