@@ -1201,6 +1201,8 @@ def dls_limits_rates(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndar
     G = np.empty((N_PAIRS, N_JOINTS))
     bound = np.empty(N_PAIRS)
     active = np.empty(N_PAIRS, dtype=np.bool_)
+    no_var = np.zeros(N_JOINTS)  # exact joint angles: no uncertainty margin
+    unc = np.empty(N_PAIRS)
     for i in range(n):
         p = phi[i]
         _task_row(pe[i], ne[i], Jg[i], tp[i], td[i], kp, kw, J, x)
@@ -1208,7 +1210,7 @@ def dls_limits_rates(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndar
         for j in range(N_JOINTS):
             room = (upper[j] - p[j]) if qd[j] >= 0 else (p[j] - lower[j])
             w[j] = min(max(room / zone, w_min), 1.0)
-        _barrier_row(joints[i], z[i], gain, d_target, d_active, d, G, bound, active)
+        _barrier_row(joints[i], z[i], gain, d_target, 0.0, d_active, no_var, 0.0, d, G, bound, active, unc)
         for j in range(N_JOINTS):  # 3. the null-space push: out of the limit zones, pairs apart
             g[j] = k_limit * (min(max(1.0 - (p[j] - lower[j]) / zone, 0.0), 1.0)
                               - min(max(1.0 - (upper[j] - p[j]) / zone, 0.0), 1.0))
