@@ -60,6 +60,8 @@ class CampaignOptions:
     """How ``apf-greedy`` scores its candidates (see :class:`validation.baselines.ApfConfig`)."""
     dispersion: Dispersion | None = None
     """Per-run dispersions of the ``montecarlo`` scenario (:mod:`validation.dispersion`)."""
+    starts: str = "random"
+    """The start set of the ``random`` scenario (:data:`plant.starts.START_SETS`)."""
 
 
 def _make_plant(loop: LoopConfig, fmu_path: Path | None) -> BatchPlant:
@@ -103,7 +105,7 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
     try:
         for name in opts.scenarios:
             sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, opts.camera,
-                               opts.dispersion if name == "montecarlo" else None)
+                               opts.dispersion if name == "montecarlo" else None, start_set=opts.starts)
             for ctrl_name in opts.controllers:
                 if opts.url is not None:
                     from validation.http_client import HttpController

@@ -5,7 +5,7 @@
 | ``paper`` | Table 3's two test configurations, Fig. 13's, Section 4.4's | none | every run succeeds (paper: converged after about 23 s, links always > 0.1 m apart) |
 | ``montecarlo`` | Section 4.4's start, 1000 runs | uniform ±5° on every joint angle, every step | every run succeeds (paper: all 1000 terminal states in the target zone) |
 | ``montecarlo`` with ``--dispersion`` | Section 4.4's start, dispersed start, target and base per run (:mod:`validation.dispersion`) | the same | the same |
-| ``random`` | N random collision-free starts (uniform ±π/2, d_min > 0.2 m) | none | success rate ≥ 90 % (the paper's training success rate) |
+| ``random`` | N random collision-free starts (uniform ±π/2, d_min > 0.2 m; ``--starts`` picks another set of :mod:`plant.starts`: ``near-collision``, ``beyond``, ``far``, ``mixed``) | none | success rate ≥ 90 % (the paper's training success rate) |
 
 Every scenario accepts other noise (``--noise-deg`` and the rest of :class:`NoiseConfig`), a
 hand camera on top of its joint-angle errors (``--camera``: :class:`CameraOptions`), a
@@ -76,10 +76,12 @@ class CameraOptions:
 
 def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: NoiseConfig | None = None,
                   min_success_rate: float | None = None, camera: CameraOptions | None = None,
-                  dispersion: Dispersion | None = None) -> Scenario:
+                  dispersion: Dispersion | None = None, start_set: str = "random") -> Scenario:
     """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default);
     ``camera`` adds a hand camera to its (given or default) measurement errors; ``dispersion``
-    (``montecarlo`` only) draws each run's start, target and base from ``seed``."""
+    (``montecarlo`` only) draws each run's start, target and base from ``seed``; ``start_set``:
+    the start set of the ``random`` scenario (:data:`plant.starts.START_SETS`; the other
+    scenarios have fixed starts)."""
     if dispersion is not None and not dispersion.is_zero and name != "montecarlo":
         raise ValueError(f"dispersion: applies to the montecarlo scenario, not to {name!r}")
     if name == "paper":
@@ -107,9 +109,10 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         n = 200 if runs is None else runs
         if n < 1:
             raise ValueError(f"runs: expected at least 1, got {n}")
-        starts = sample_starts(n, np.random.default_rng(seed), EnvConfig())
-        sc = Scenario(name, starts, tuple(f"rand{i}" for i in range(n)), NoiseConfig(), 0.9,
-                      "random collision-free starts, uniform in ±π/2 per joint, d_min > 0.2 m")
+        q = sample_starts(n, np.random.default_rng(seed), EnvConfig(start_set=start_set))
+        what = ("random collision-free starts, uniform in ±π/2 per joint, d_min > 0.2 m" if start_set == "random"
+                else f"random starts of the {start_set!r} set (plant.starts)")
+        sc = Scenario(name, q, tuple(f"rand{i}" for i in range(n)), NoiseConfig(), 0.9, what)
     else:
         raise ValueError(f"scenario: expected one of {SCENARIOS}, got {name!r}")
     if noise is not None:
