@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 
 from plant import kernels
-from plant.collision import min_link_distance
 from plant.controllers import DLSConfig
+from plant.domain import DEFAULT_DOMAIN, ReachDomain, sample_configurations, sample_targets
 from plant.dynamics import Kinematics, PlantState, kinematics
-from plant.kinematics import ArmKinematicsB, arm_kinematics_B, arm_pose_B, check_array
+from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
 from plant.observation import OBS_DIM, ObservationParams, build_observation, observation_slices
 from plant.params import (
     CONTROL_DT,
@@ -31,6 +31,7 @@ from plant.params import (
 from plant.potential import DEFAULT_REWARD, DEFAULT_SUCCESS, RewardParams, SuccessCriterion, collision_penalty
 
 REWARDS = ("apf", "potential")
+TARGET_SAMPLING = ("fixed", "domain")
 _SLICES = observation_slices()
 _EE_POSITION, _EE_DIRECTION = _SLICES["ee_position"], _SLICES["ee_direction"]
 
@@ -68,10 +69,21 @@ class EnvConfig:
     """Base CoM at the start (Table 3), m; the base starts at rest with identity attitude."""
     reward_params: RewardParams = field(default_factory=lambda: DEFAULT_REWARD)
     """Coefficients of Eqs. (17) and (21)."""
+    target_sampling: str = "fixed"
+    """``"fixed"``: every episode's target is ``target_position`` / ``target_direction``;
+    ``"domain"``: each reset without a given target draws one from :attr:`target_domain`
+    (:func:`plant.domain.sample_targets`: from a random collision-free configuration, so reachable)."""
+    target_max_share: float = DEFAULT_DOMAIN.max_share
+    """With ``target_sampling="domain"``: the deepest wrist-point share of the reach drawn
+    (:attr:`plant.domain.ReachDomain.max_share`; the declared domain's by default)."""
 
     def __post_init__(self) -> None:
         if self.reward not in REWARDS:
             raise ValueError(f"reward: expected one of {REWARDS}, got {self.reward!r}")
+        if self.target_sampling not in TARGET_SAMPLING:
+            raise ValueError(f"target_sampling: expected one of {TARGET_SAMPLING}, got {self.target_sampling!r}")
+        if not 0.0 < self.target_max_share <= 1.0:
+            raise ValueError(f"target_max_share: expected a share of the reach in (0, 1], got {self.target_max_share}")
         if not (self.dt > 0 and self.qdot_max > 0 and self.max_steps > 0):
             raise ValueError("dt, qdot_max and max_steps must be positive")
 
@@ -80,6 +92,13 @@ class EnvConfig:
         """The parameters of this task's observation: DLS at the env's ``qdot_max``, ``K_d`` and
         ``K_a`` of its reward (an exported policy records them)."""
         return ObservationParams(DLSConfig(qdot_max=self.qdot_max), self.reward_params.K_d, self.reward_params.K_a)
+
+    @property
+    def target_domain(self) -> ReachDomain | None:
+        """The domain targets are drawn from (``None`` with ``target_sampling="fixed"``)."""
+        if self.target_sampling == "fixed":
+            return None
+        return ReachDomain(max_share=self.target_max_share, base_center=self.base_position)
 
 
 def full_joint_angles(value: object, name: str = "joint_angles") -> np.ndarray:
@@ -144,6 +163,12 @@ class ManipulatorBatch:
             q0 = self.sample_starts(k)
         else:
             q0 = np.broadcast_to(full_joint_angles(joint_angles), (k, N_JOINTS))
+        domain = self.config.target_domain
+        if domain is not None and target_position is None and target_direction is None:
+            cfg = self.config
+            drawn = sample_targets(k, self.rng, domain, cfg.start_low, cfg.start_high, cfg.start_min_distance,
+                                   self.params)
+            target_position, target_direction = drawn.position, drawn.direction
         if target_position is not None:
             self.target_position[idx] = check_array("target_position", target_position, (3,))
         if target_direction is not None:
@@ -289,10 +314,5 @@ class ManipulatorBatch:
 def sample_starts(count: int, rng: np.random.Generator, config: EnvConfig = EnvConfig(),
                   params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
     """``count`` uniform random starts in ``[start_low, start_high]^7`` with ``d_min`` above
-    ``config.start_min_distance`` (rejection sampling, vectorised)."""
-    out = np.empty((0, N_JOINTS))
-    while out.shape[0] < count:
-        q = rng.uniform(config.start_low, config.start_high, size=(max(2 * (count - out.shape[0]), 8), N_JOINTS))
-        d, _ = min_link_distance(arm_pose_B(q, params).joint_positions)
-        out = np.concatenate((out, q[d > config.start_min_distance]))
-    return out[:count]
+    ``config.start_min_distance`` (:func:`plant.domain.sample_configurations`)."""
+    return sample_configurations(count, rng, config.start_low, config.start_high, config.start_min_distance, params)

@@ -10,6 +10,12 @@ A policy is one self-contained ONNX file:
 Format history: ``"2"`` adds ``ffsm.observation_params`` (the DLS gains, damping and rate limit
 behind the ``dls_rates`` feature and ``K_d``, ``K_a`` behind ``potential``); ``"1"`` files lack it,
 so the runtime cannot know which observation they were trained on and refuses them.
+
+``ffsm.target_domain`` is one of the kinds ``single`` (what the shipped model has), ``box``,
+``reach`` (:class:`plant.domain.ReachDomain`, the goal-conditioned policy's: written by
+:func:`target_domain_json`) and ``any``. A new kind needs no new format version: format-2 files
+of the older kinds load unchanged, and a runtime that predates a kind refuses a file with it,
+naming the kinds it knows.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import json
 from collections.abc import Mapping
 from typing import Any, Protocol
 
+from plant.domain import ReachDomain
 from plant.observation import OBS_DIM, OBSERVATION_LAYOUT
 from plant.params import N_JOINTS
 
@@ -76,9 +83,16 @@ def single_target_domain(position: tuple[float, float, float], direction: tuple[
             "position_tolerance": position_tolerance, "angle_tolerance": angle_tolerance}
 
 
+def target_domain_json(domain: ReachDomain | None, position: tuple[float, float, float],
+                       direction: tuple[float, float, float]) -> str:
+    """``ffsm.target_domain`` of a policy trained on the targets of ``domain`` (``reach``), or on the
+    one target ``position`` / ``direction`` where ``domain`` is ``None`` (``single``)."""
+    return json.dumps(single_target_domain(position, direction) if domain is None else domain.to_json())
+
+
 __all__ = [
     "OBS_DIM", "OBSERVATION_LAYOUT", "FORMAT_VERSION", "INPUT_NAME", "OUTPUT_NAME", "ACTION_DIM", "REQUIRED_KEYS",
     "KEY_FORMAT_VERSION", "KEY_OBSERVATION_LAYOUT", "KEY_ACTION_LIMIT", "KEY_DT", "KEY_TARGET_DOMAIN",
     "KEY_OBSERVATION_PARAMS", "KEY_TRAINING_CONFIG", "KEY_EVALUATION", "KEY_GIT_COMMIT", "KEY_MODEL_VERSION",
-    "layout_json", "single_target_domain", "set_metadata",
+    "layout_json", "single_target_domain", "target_domain_json", "set_metadata",
 ]

@@ -23,6 +23,7 @@ import onnxruntime as ort
 from numpy.typing import ArrayLike
 
 from plant import model_format as mf
+from plant.domain import ReachDomain
 from plant.kinematics import angle_between
 from plant.observation import ObservationParams
 from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
@@ -102,7 +103,8 @@ def _known_keys(spec: Mapping[str, Any], kind: str, keys: tuple[str, ...]) -> No
 
 class TargetDomain(ABC):
     """Targets a policy was trained for (the JSON of ``ffsm.target_domain``): one of
-    :class:`SingleTarget`, :class:`BoxTarget` or :class:`AnyTarget`, made by :meth:`from_json`.
+    :class:`SingleTarget`, :class:`BoxTarget`, :class:`ReachTarget` or :class:`AnyTarget`, made by
+    :meth:`from_json`.
 
     A kind supplies :meth:`errors` (how far a target is from the domain, in position and in
     angle), the tolerances those errors are compared with, and a sentence per violation; the
@@ -118,7 +120,7 @@ class TargetDomain(ABC):
         if not isinstance(spec, Mapping):
             raise ValueError(f"target domain: expected a JSON object, got {type(spec).__name__}")
         kinds: dict[str, Callable[[Mapping[str, Any]], TargetDomain]] = {
-            "single": SingleTarget.parse, "box": BoxTarget.parse, "any": AnyTarget.parse}
+            "single": SingleTarget.parse, "box": BoxTarget.parse, "reach": ReachTarget.parse, "any": AnyTarget.parse}
         kind = spec.get("kind")
         if kind not in kinds:
             raise ValueError(f"target domain: kind must be one of {sorted(kinds)}, got {kind!r}")
@@ -284,6 +286,39 @@ class BoxTarget(TargetDomain):
     def nominal_target(self) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self._box
         return 0.5 * (lo + hi), self._d0
+
+
+@dataclass(frozen=True)
+class ReachTarget(TargetDomain):
+    """The reach domain of a goal-conditioned policy (:class:`plant.domain.ReachDomain`): targets whose
+    wrist point lies within a share of the arm's reach, clear of the base, pointing any way."""
+
+    kind: ClassVar[str] = "reach"
+    domain: ReachDomain
+    """The geometry (shared with the env's target sampling)."""
+
+    @classmethod
+    def parse(cls, spec: Mapping[str, Any]) -> ReachTarget:
+        return cls(ReachDomain.from_json(spec))
+
+    def to_json(self) -> dict[str, Any]:
+        return self.domain.to_json()
+
+    def tolerances(self) -> tuple[float, float]:
+        return 0.0, math.pi  # errors() measures the distance outside; every direction is inside
+
+    def errors(self, position: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        beyond, inside = self.domain.excess(position, direction)
+        return np.maximum(beyond, inside), np.zeros(position.shape[0])
+
+    def position_sentence(self, error: float) -> str:
+        return f"(with its target_direction) is {error:.4g} m outside the model's domain: {self.domain.describe_edge()}"
+
+    def angle_sentence(self, error: float) -> str:
+        return ""
+
+    def nominal_target(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(PAPER_TARGET_POSITION, float), _unit(np.asarray(PAPER_TARGET_DIRECTION, float))
 
 
 @dataclass(frozen=True)

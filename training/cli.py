@@ -146,13 +146,22 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from runtime import PolicyLoadError
-    from training.evaluate_cli import evaluate_model
+    from runtime import PolicyLoadError, TargetOutsideDomain
+    from training.evaluate_cli import RANDOM_TARGET_CONTROLLERS, evaluate_model, evaluate_random_targets
 
+    if args.controller and args.targets != "random":
+        raise CommandError("--controller: is used with --targets random only (the paper's target evaluates the model)")
     try:
+        if args.targets == "random":
+            return evaluate_random_targets(args.model, args.episodes, args.seed, args.json, args.max_steps,
+                                           tuple(dict.fromkeys(args.controller or RANDOM_TARGET_CONTROLLERS)))
         return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps)
     except PolicyLoadError as exc:
         raise CommandError(naming("--model", args.model, str(exc))) from None
+    except TargetOutsideDomain as exc:
+        raise CommandError(f"--targets random: the model refuses the targets of the reach domain; evaluate the "
+                           f"classical controllers alone with --controller teacher --controller gjm-dls ({exc})") \
+            from None
 
 
 def _plots(args: argparse.Namespace) -> int:
@@ -199,6 +208,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=non_negative_int, default=20_011, help="seed of the starts (default %(default)s)")
     p.add_argument("--max-steps", type=positive_int, default=8000,
                    help="steps before an episode times out (>= 1; default %(default)s)")
+    p.add_argument("--targets", default="paper", choices=["paper", "random"],
+                   help="paper: the paper's target from random starts; random: held-out (start, target) pairs of the "
+                        "reach domain, side by side with the raw classical controllers, split by the target's depth "
+                        "(default %(default)s)")
+    p.add_argument("--controller", action="append", choices=["policy", "teacher", "gjm-dls"],
+                   help="with --targets random: which to run (repeatable; default all three)")
     p.add_argument("--json", type=writable_file, help="write the results here")
     p.set_defaults(func=_evaluate)
 

@@ -13,6 +13,7 @@ from typing import Any
 from plant.barrier import CollisionBarrier
 from plant.batch import REWARDS, EnvConfig
 from plant.controllers import DLSConfig
+from plant.domain import DEFAULT_DOMAIN
 from plant.params import BARRIER_MARGIN, JOINT_RATE_LIMIT, SAFE_DISTANCE
 
 TEACHERS = ("dls-barrier", "dls", "none")
@@ -40,6 +41,12 @@ class TrainConfig:
     """Joint-rate limit of the env, rad/s: the bound of every action, the actor's output scale,
     the unit of the noises and the rate limit of the observation's ``dls_rates`` feature (the
     exported model records it as its action limit and in its observation params)."""
+    targets: str = field(default="paper", metadata={"choices": ("paper", "domain")})
+    """``"paper"``: every episode has the paper's target; ``"domain"``: goal-conditioned, each
+    episode draws its target from the reach domain (:mod:`plant.domain`), the export declares
+    that domain and the held-out evaluation draws targets too."""
+    target_max_share: float = DEFAULT_DOMAIN.max_share
+    """With ``targets="domain"``: the domain's deepest wrist-point share of the arm's reach."""
     max_episode_steps: int = 2000
     """Training episodes are truncated after this many steps (evaluation uses 8000)."""
     max_episodes: int = 100_000
@@ -134,7 +141,9 @@ class TrainConfig:
     def env_config(self) -> EnvConfig:
         """The training env: these settings, the env's defaults for everything else."""
         gs = 1.0 if self.shaping_gamma is None else float(self.shaping_gamma)
-        return EnvConfig(max_steps=self.max_episode_steps, reward=self.reward, shaping_gamma=gs, qdot_max=self.qdot_max)
+        return EnvConfig(max_steps=self.max_episode_steps, reward=self.reward, shaping_gamma=gs, qdot_max=self.qdot_max,
+                         target_sampling="fixed" if self.targets == "paper" else "domain",
+                         target_max_share=self.target_max_share)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True)

@@ -9,11 +9,14 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from plant.batch import EnvConfig, ManipulatorBatch, full_joint_angles, sample_starts
+from plant.domain import ReachDomain, TargetSample, sample_pairs, success_by_depth
 from plant.params import PAPER_STARTS
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
 """float32 observations ``(N, OBS_DIM)`` (:data:`plant.observation.OBS_DIM`, the layout of
 :func:`plant.observation.build_observation`) → joint rates ``(N, 7)`` rad/s."""
+EnvPolicyFn = Callable[[ManipulatorBatch], np.ndarray]
+"""A controller that reads the env's state itself (the training teacher): the batch → joint rates ``(N, 7)``."""
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,19 @@ def held_out_starts(n: int, seed: int, env_cfg: EnvConfig = EnvConfig()) -> np.n
     return sample_starts(n, np.random.default_rng(seed), env_cfg)
 
 
+def held_out_pairs(n: int, seed: int, domain: ReachDomain, env_cfg: EnvConfig = EnvConfig()) -> tuple[np.ndarray,
+                                                                                                     TargetSample]:
+    """``n`` (start, target) pairs from a seed that training never uses (:func:`plant.domain.sample_pairs`:
+    the starts are :func:`held_out_starts` of the same seed, the targets lie in ``domain``)."""
+    return sample_pairs(n, seed, domain, env_cfg.start_low, env_cfg.start_high, env_cfg.start_min_distance)
+
+
+def by_depth(records: list[dict]) -> list[dict]:
+    """:func:`plant.domain.success_by_depth` of records that carry ``target_depth``."""
+    return success_by_depth(np.array([r["target_depth"] for r in records], float),
+                            np.array([r["success"] for r in records]), np.array([r["self_collision"] for r in records]))
+
+
 @dataclass
 class _Rollout:
     """The per-episode outcome of a batched rollout so far, ``(N,)`` arrays (episode i ends at its
@@ -80,12 +96,15 @@ class _Rollout:
         self.collision |= live & info["self_collision"] & ~info["is_success"]
         self.done |= terminated | truncated
 
-    def result(self, dt: float, wall_s: float) -> EvalResult:
+    def result(self, dt: float, wall_s: float, targets: TargetSample | None = None) -> EvalResult:
         records = [
             {"start": self.starts[i].tolist(), "success": bool(self.success[i]),
              "self_collision": bool(self.collision[i]), "steps": int(self.steps[i]),
              "time_s": float(self.steps[i] * dt), "final_d_et": float(self.final_d[i]),
              "final_a_et_deg": float(np.rad2deg(self.final_a[i])), "min_link_distance": float(self.min_d[i])}
+            | ({} if targets is None else {"target_position": targets.position[i].tolist(),
+                                           "target_direction": targets.direction[i].tolist(),
+                                           "target_depth": float(targets.depth[i])})
             for i in range(len(self.starts))
         ]
         t_succ = self.steps[self.success] * dt
@@ -101,20 +120,28 @@ class _Rollout:
         )
 
 
-def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvConfig(),
-                 max_steps: int = 8000, progress: bool = False) -> EvalResult:
+def run_episodes(policy: PolicyFn | None, starts: np.ndarray, env_cfg: EnvConfig = EnvConfig(),
+                 max_steps: int = 8000, progress: bool = False, targets: TargetSample | None = None,
+                 env_policy: EnvPolicyFn | None = None) -> EvalResult:
     """Run one deterministic episode from each start (all together) until each ends.
 
     An episode ends at success (``env_cfg.success``, the :class:`plant.potential.SuccessCriterion`
     the env reports as ``info["is_success"]``), at self-collision (``d_min ≤ d_collision``) or
-    after ``max_steps``.
+    after ``max_steps``. ``targets``: one target per start (its records then carry the target and
+    its depth); ``None``: ``env_cfg``'s fixed target. ``env_policy`` (instead of ``policy``): a
+    controller that reads the env's state (the teacher).
     """
-    cfg = replace(env_cfg, max_steps=max_steps, terminate_on_collision=True)
+    cfg = replace(env_cfg, max_steps=max_steps, terminate_on_collision=True, target_sampling="fixed")
     starts = full_joint_angles(starts)
     if starts.ndim != 2 or len(starts) == 0:
         raise ValueError(f"starts: expected one or more start configurations (N >= 1, 7), got shape {starts.shape}")
+    if (policy is None) == (env_policy is None):
+        raise ValueError("run_episodes: expected exactly one of policy and env_policy")
+    if targets is not None and len(targets.position) != len(starts):
+        raise ValueError(f"targets: expected one per start ({len(starts)}), got {len(targets.position)}")
     env = ManipulatorBatch(len(starts), cfg)
-    obs = env.reset(joint_angles=starts)
+    obs = env.reset(joint_angles=starts, target_position=None if targets is None else targets.position,
+                    target_direction=None if targets is None else targets.direction)
     run = _Rollout.begin(starts)
     bar = None
     if progress:
@@ -123,7 +150,8 @@ def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvC
         bar = tqdm(total=max_steps, desc="evaluate", unit="step", leave=False)
     t0 = time.perf_counter()
     for _ in range(max_steps):
-        act = np.asarray(policy(obs.astype(np.float32)), dtype=float)
+        act = np.asarray(policy(obs.astype(np.float32)) if policy is not None else env_policy(env),  # type: ignore[misc]
+                         dtype=float)
         obs, _, term, trunc, info = env.step(np.where(run.done[:, None], 0.0, act))
         run.record_step(info, term, trunc)
         if bar is not None:
@@ -133,7 +161,7 @@ def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvC
             break
     if bar is not None:
         bar.close()
-    return run.result(cfg.dt, time.perf_counter() - t0)
+    return run.result(cfg.dt, time.perf_counter() - t0, targets)
 
 
 def paper_configurations(policy: PolicyFn, env_cfg: EnvConfig = EnvConfig(),

@@ -55,7 +55,8 @@ def policy_metadata(env_cfg: EnvConfig, cfg: TrainConfig | None = None, evaluati
         mf.KEY_ACTION_LIMIT: repr(float(env_cfg.qdot_max)),  # the env's limit, not its float32 copy
         mf.KEY_DT: repr(float(env_cfg.dt)),
         mf.KEY_OBSERVATION_PARAMS: json.dumps(env_cfg.observation_params.to_json()),
-        mf.KEY_TARGET_DOMAIN: json.dumps(mf.single_target_domain(env_cfg.target_position, env_cfg.target_direction)),
+        mf.KEY_TARGET_DOMAIN: mf.target_domain_json(env_cfg.target_domain, env_cfg.target_position,
+                                                    env_cfg.target_direction),
         mf.KEY_TRAINING_CONFIG: cfg.to_json() if cfg is not None else "{}",
         mf.KEY_EVALUATION: json.dumps(evaluation or {}),
         mf.KEY_GIT_COMMIT: git_commit(),

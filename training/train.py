@@ -38,7 +38,7 @@ from plant.params import N_JOINTS
 from training.atomic import atomic_write, atomic_write_text, remove_temporaries
 from training.collector import Collector, Teacher
 from training.config import TrainConfig
-from training.evaluate import held_out_starts, run_episodes
+from training.evaluate import held_out_pairs, held_out_starts, run_episodes
 from training.learner import Learner, UpdateStats
 from training.replay import REPLAY_GLOB, ReplayBuffer
 
@@ -138,6 +138,10 @@ class Trainer:
         self.ep_file: IO[str] | None = None
         """``episodes.jsonl`` while :meth:`run` appends to it."""
         self.eval_starts = held_out_starts(cfg.eval_episodes, cfg.eval_seed, self.env_cfg)
+        self.eval_targets = None  # goal-conditioned: held-out (start, target) pairs from the same seed
+        if self.env_cfg.target_domain is not None:
+            self.eval_starts, self.eval_targets = held_out_pairs(cfg.eval_episodes, cfg.eval_seed,
+                                                                 self.env_cfg.target_domain, self.env_cfg)
 
     # -- schedule ------------------------------------------------------------------------
     def bc_weight(self) -> float:
@@ -181,7 +185,7 @@ class Trainer:
             with torch.no_grad():
                 return actor(torch.from_numpy(o)).numpy()
 
-        res = run_episodes(policy, self.eval_starts, self.env_cfg, self.cfg.eval_max_steps)
+        res = run_episodes(policy, self.eval_starts, self.env_cfg, self.cfg.eval_max_steps, targets=self.eval_targets)
         rec = {"env_steps": self.env_steps, "episodes": self.episodes, "wall_s": round(self.wall_used, 1),
                "updates": self.learner.num_updates, **res.summary(), **self.update_means.pop()}
         with open(self.out / "eval.jsonl", "a") as f:

@@ -55,10 +55,14 @@ class CampaignOptions:
     """How ``apf-greedy`` scores its candidates (see :class:`validation.baselines.ApfConfig`)."""
 
 
-def _make_plant(loop: LoopConfig, fmu_path: Path | None) -> BatchPlant:
-    """The FMU plant of ``fmu_path``, or the NumPy plant where there is none."""
+def _make_plant(loop: LoopConfig, fmu_path: Path | None, targets: tuple[np.ndarray, np.ndarray] | None = None) \
+        -> BatchPlant:
+    """The FMU plant of ``fmu_path`` (its target parameters: ``targets``, one per run, else ``loop``'s),
+    or the NumPy plant where there is none."""
     if fmu_path is None:
         return NumpyPlant(loop.dt)
+    if targets is not None:
+        return FmuPlant(fmu_path, loop.dt, targets[0], targets[1])
     return FmuPlant(fmu_path, loop.dt, loop.target_position, loop.target_direction)
 
 
@@ -84,9 +88,10 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                     ctrl: LoopController = HttpController(opts.url, ctrl_name)
                 else:
                     ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt)
-                plant = _make_plant(opts.loop, fmu_path)
+                targets = None if sc.targets is None else (sc.targets.position, sc.targets.direction)
+                plant = _make_plant(opts.loop, fmu_path, targets)
                 loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
-                res = run_closed_loop(ctrl, plant, sc.starts, sc.noise, opts.seed, loop)
+                res = run_closed_loop(ctrl, plant, sc.starts, sc.noise, opts.seed, loop, targets)
                 summaries.append(summarize(sc, res, ctrl_name, ctrl.stack, opts.plant, opts.seed, loop))
                 traces.append(res.traces)
     finally:

@@ -52,9 +52,11 @@ def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, 
                    json_path: Path | None,
                    show_runs: bool = True, markdown: Path | None = None) -> None:
     from validation.plots import write_plots
-    from validation.report import format_comparison, format_runs, format_table, write_json
+    from validation.report import format_comparison, format_depth_table, format_runs, format_table, write_json
 
     print(format_table(summaries))
+    if depth := format_depth_table(summaries):
+        print(f"\nsuccess by the target's depth (the wrist point's share of the arm's reach):\n{depth}")
     if show_runs:
         for s in summaries:
             if s["runs"] <= 10:
@@ -64,7 +66,8 @@ def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, 
         print(f"\nJSON report: {write_json(json_path, summaries)}")
     if markdown is not None:
         markdown.parent.mkdir(parents=True, exist_ok=True)
-        markdown.write_text(format_comparison(summaries) + "\n")
+        depth_md = format_depth_table(summaries, markdown=True)
+        markdown.write_text(format_comparison(summaries) + "\n" + (f"\n{depth_md}\n" if depth_md else ""))
         print(f"Markdown table: {markdown}")
     if plots is not None:
         n = 0
@@ -76,13 +79,13 @@ def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, 
 def _validate(args: argparse.Namespace) -> int:
     from validation.campaign import CampaignOptions
     from validation.harness import LoopConfig
-    from validation.scenarios import SCENARIOS
+    from validation.scenarios import ALL_SCENARIOS
 
     if args.fmu is not None:
         _check_fmu(args.fmu, args.plant)
     scenarios = tuple(args.scenario or ["paper"])
     if "all" in scenarios:
-        scenarios = SCENARIOS
+        scenarios = ALL_SCENARIOS
     opts = CampaignOptions(
         scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=_model(args, "validate"),
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
@@ -141,7 +144,7 @@ def _check_service(url: str) -> None:
 def _run(opts: CampaignOptions, model_flag: str | None) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
     """:func:`validation.campaign.run_campaign`; with ``--url`` the service is checked first, and
     the service failing or answering an error mid-run is one line (:class:`CommandError`)."""
-    from runtime import PolicyLoadError
+    from runtime import PolicyLoadError, TargetOutsideDomain
     from validation.campaign import run_campaign
 
     if opts.url is None:
@@ -149,6 +152,9 @@ def _run(opts: CampaignOptions, model_flag: str | None) -> tuple[list[dict[str, 
             return run_campaign(opts)
         except PolicyLoadError as exc:
             raise CommandError(naming("--model", model_flag, str(exc))) from None
+        except TargetOutsideDomain as exc:
+            raise CommandError(f"--scenario {'/'.join(opts.scenarios)}: the policy refuses its targets ({exc})") \
+                from None
     import httpx
 
     from validation.http_client import ServiceError
@@ -205,7 +211,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Drive a controller against the plant in closed loop on the paper's scenarios; "
                                    "exit status 1 when a scenario's criterion fails.")
     p.add_argument("--scenario", action="append", choices=[*SCENARIOS, "all"],
-                   help="scenario (repeatable; default paper)")
+                   help="scenario (repeatable; default paper; all: paper, montecarlo and random)")
     p.add_argument("--controller", action="append", choices=CONTROLLERS,
                    help="controller (repeatable; default policy)")
     _add_common(p)
@@ -216,7 +222,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="in-process controller stack: runtime (the runtime's estimator, policy and safety filter) "
                         "is the only one; kept so that scripts passing it keep working")
     p.add_argument("--runs", type=positive_int,
-                   help="runs per scenario, >= 1 (default: paper 4, its most; montecarlo 1000, random 200)")
+                   help="runs per scenario, >= 1 (default: paper 4, its most; montecarlo 1000, random 200, "
+                        "random-targets 500)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of random starts and measurement errors")
     p.add_argument("--max-steps", type=positive_int, default=8000,
                    help="steps before a run times out (>= 1; default %(default)s)")
@@ -232,7 +239,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--outlier-deg", dest="outlier_deg", type=non_negative_float,
                    help="outlier size, deg (>= 0; default 30)")
     p.add_argument("--min-success-rate", type=probability,
-                   help="criterion for every scenario, in [0, 1] (default: paper and montecarlo 1.0, random 0.9)")
+                   help="criterion for every scenario, in [0, 1] (default: paper and montecarlo 1.0, random 0.9, "
+                        "random-targets 0.97)")
     p.add_argument("--apf-prediction", default="linear", choices=["linear", "exact"],
                    help="how apf-greedy scores its 3^7 candidates (default %(default)s)")
     p.add_argument("--json", type=writable_file, help="write the JSON report here")

@@ -300,8 +300,11 @@ def run_closed_loop(
     noise: NoiseConfig = NoiseConfig(),
     seed: int = 0,
     config: LoopConfig = LoopConfig(),
+    targets: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> LoopResult:
     """Run every start ``(n, 7)`` in closed loop until it ends; see the module docstring.
+
+    ``targets``: a target point ``(n, 3)`` and unit direction ``(n, 3)`` per run; ``None``: ``config``'s.
 
     The measurement errors of every step are drawn for all ``n`` runs, active or not, so that
     a run's errors do not depend on when the others end.
@@ -309,7 +312,7 @@ def run_closed_loop(
     starts = _checked_starts(starts)
     n = starts.shape[0]
     rng = np.random.default_rng(seed)
-    tp, td = config.targets(n)
+    tp, td = config.targets(n) if targets is None else (np.asarray(targets[0], float), np.asarray(targets[1], float))
     t_wall = time.perf_counter()
     plant.reset(starts, np.asarray(config.base_position, float))
     controller.reset(n, tp, td)

@@ -87,8 +87,10 @@ class FmuPlant:
     name = "fmu"
 
     def __init__(self, fmu_path: str | Path, dt: float = CONTROL_DT,
-                 target_position: tuple[float, float, float] = PAPER_TARGET_POSITION,
-                 target_direction: tuple[float, float, float] = PAPER_TARGET_DIRECTION) -> None:
+                 target_position: tuple[float, float, float] | np.ndarray = PAPER_TARGET_POSITION,
+                 target_direction: tuple[float, float, float] | np.ndarray = PAPER_TARGET_DIRECTION) -> None:
+        """``target_position`` / ``target_direction``: the FMU's target parameters, (3,) for every run
+        or ``(n, 3)``, one per run."""
         from fmpy import extract, read_model_description
 
         self.path = Path(fmu_path)
@@ -114,13 +116,15 @@ class FmuPlant:
         self.close()
         phi = np.array(joint_angles, dtype=float)
         n = phi.shape[0]
+        tp = np.broadcast_to(np.asarray(self.target_position, float), (n, 3))
+        td = np.broadcast_to(np.asarray(self.target_direction, float), (n, 3))
         for i in range(n):
             fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=self.unzipdir,
                             modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=f"run{i}")
             fmu.instantiate()
             fmu.setupExperiment(startTime=0.0)
             fmu.enterInitializationMode()
-            params = parameter_values(phi[i], base_position, self.target_position, self.target_direction)
+            params = parameter_values(phi[i], base_position, tuple(tp[i]), tuple(td[i]))
             fmu.setReal([self.vr[k] for k in params], list(params.values()))
             fmu.exitInitializationMode()
             self.instances.append(fmu)

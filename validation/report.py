@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from plant.domain import DEPTH_LABELS, success_by_depth
 from validation.harness import LoopConfig, LoopResult
 from validation.scenarios import Scenario
 
@@ -48,6 +49,11 @@ def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: st
     recs = []
     for rec, label in zip(result.records, scenario.labels, strict=True):
         recs.append({"run": rec["run"], "label": label, **{k: v for k, v in rec.items() if k != "run"}})
+    tg = scenario.targets
+    if tg is not None:  # random-targets: each record names its target and the target's depth
+        for i, r in enumerate(recs):
+            r.update(target_position=tg.position[i].tolist(), target_direction=tg.direction[i].tolist(),
+                     target_depth=float(tg.depth[i]))
     n = len(recs)
     ok = [r for r in recs if r["success"]]
     times = [r["time_to_converge_s"] for r in ok]
@@ -87,6 +93,8 @@ def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: st
         "dt": config.dt,
         "max_steps": config.max_steps,
         "records": recs,
+        "by_depth": None if tg is None else success_by_depth(tg.depth, np.array([r["success"] for r in recs]),
+                                                             np.array([r["self_collision"] for r in recs])),
     }
 
 
@@ -140,6 +148,25 @@ def format_comparison(summaries: list[dict[str, Any]]) -> str:
             _fmt(s["mean_time_to_converge_s"], ".1f"), att, _fmt(s["min_link_distance_m"], ".3f"),
             _fmt(s["controller_us_per_step"], ".0f"))) + " |")
     return "\n".join(out)
+
+
+def format_depth_table(summaries: list[dict[str, Any]], markdown: bool = False) -> str:
+    """Success rate (collisions) per target depth, one row per summary that has ``by_depth``
+    (``random-targets``); ``""`` if none has."""
+    rows = [s for s in summaries if s.get("by_depth")]
+    if not rows:
+        return ""
+    head = ("scenario", "controller", "runs", *(f"depth {label}" for label in DEPTH_LABELS))
+    body = []
+    for s in rows:
+        cells = [f"{100 * b['success_rate']:.1f} % of {b['episodes']} ({b['collision_rate']:.1%} coll.)"
+                 if b["episodes"] else "-" for b in s["by_depth"]]
+        body.append((s["scenario"], s["controller"], str(s["runs"]), *cells))
+    if markdown:
+        return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head),
+                          *("| " + " | ".join(r) + " |" for r in body)])
+    widths = [max(len(r[i]) for r in (head, *body)) for i in range(len(head))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in (head, *body))
 
 
 def format_runs(summary: dict[str, Any], limit: int = 10) -> str:

@@ -5,6 +5,7 @@
 | ``paper`` | Table 3's two test configurations, Fig. 13's, Section 4.4's | none | every run succeeds (paper: converged after about 23 s, links always > 0.1 m apart) |
 | ``montecarlo`` | Section 4.4's start, 1000 runs | uniform ±5° on every joint angle, every step | every run succeeds (paper: all 1000 terminal states in the target zone) |
 | ``random`` | N random collision-free starts (uniform ±π/2, d_min > 0.2 m) | none | success rate ≥ 90 % (the paper's training success rate) |
+| ``random-targets`` | N = 500 held-out (start, target) pairs: random starts as ``random``, each with a target of the reach domain (:mod:`plant.domain`) from a random collision-free configuration | none | success rate ≥ 97 % (the goal-conditioned policy's figure) |
 
 Every scenario accepts other noise (``--noise-deg`` and the rest of :class:`NoiseConfig`), a
 number of runs and a criterion of its own (``--min-success-rate``). A run that collides
@@ -18,10 +19,17 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from plant.batch import EnvConfig, sample_starts
+from plant.domain import DEFAULT_DOMAIN, TargetSample, sample_pairs
 from plant.params import PAPER_STARTS
 from validation.noise import PAPER_MONTECARLO_NOISE, NoiseConfig
 
-SCENARIOS = ("paper", "montecarlo", "random")
+SCENARIOS = ("paper", "montecarlo", "random", "random-targets")
+ALL_SCENARIOS = ("paper", "montecarlo", "random")
+"""``--scenario all``: the scenarios of the paper's target, which every controller accepts
+(``random-targets`` is asked for by name: a single-target policy refuses its targets)."""
+RANDOM_TARGETS_SEED = 30_011
+"""``random-targets`` draws its pairs from seed ``RANDOM_TARGETS_SEED + --seed`` (training uses 1 and
+10,007, ``ffsm evaluate`` 20,011)."""
 
 
 @dataclass(frozen=True)
@@ -39,6 +47,8 @@ class Scenario:
     min_success_rate: float
     """The scenario passes when at least this fraction of runs succeeds."""
     description: str
+    targets: TargetSample | None = None
+    """One target per run (``random-targets``); ``None``: the paper's target for every run."""
 
     @property
     def runs(self) -> int:
@@ -78,6 +88,16 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         starts = sample_starts(n, np.random.default_rng(seed), EnvConfig())
         sc = Scenario(name, starts, tuple(f"rand{i}" for i in range(n)), NoiseConfig(), 0.9,
                       "random collision-free starts, uniform in ±π/2 per joint, d_min > 0.2 m")
+    elif name == "random-targets":
+        n = 500 if runs is None else runs
+        if n < 1:
+            raise ValueError(f"runs: expected at least 1, got {n}")
+        cfg = EnvConfig()
+        starts, targets = sample_pairs(n, RANDOM_TARGETS_SEED + seed, DEFAULT_DOMAIN, cfg.start_low, cfg.start_high,
+                                       cfg.start_min_distance)
+        sc = Scenario(name, starts, tuple(f"pair{i}" for i in range(n)), NoiseConfig(), 0.97,
+                      "held-out random starts, each with a random target of the reach domain "
+                      f"(wrist point within {DEFAULT_DOMAIN.max_share:.1%} of the reach), exact measurements", targets)
     else:
         raise ValueError(f"scenario: expected one of {SCENARIOS}, got {name!r}")
     if noise is not None:
