@@ -159,7 +159,7 @@ def format_depth_table(summaries: list[dict[str, Any]], markdown: bool = False) 
     head = ("scenario", "controller", "runs", *(f"depth {label}" for label in DEPTH_LABELS))
     body = []
     for s in rows:
-        cells = [f"{100 * b['success_rate']:.1f} % of {b['episodes']} ({b['collision_rate']:.1%} coll.)"
+        cells = [f"{100 * b['success_rate']:.1f} % of {b['episodes']} ({100 * b['collision_rate']:.1f} % coll.)"
                  if b["episodes"] else "-" for b in s["by_depth"]]
         body.append((s["scenario"], s["controller"], str(s["runs"]), *cells))
     if markdown:

@@ -142,3 +142,35 @@ def test_validate_on_the_fmu_equals_the_numpy_plant(fmu_path: Path) -> None:
                 assert va == pytest.approx(rb[key], abs=1e-9), key
             else:
                 assert va == rb[key], key
+
+
+def test_the_fmu_takes_a_target_of_the_reach_domain_per_run(fmu_path: Path) -> None:
+    """Any target of the reach domain goes into the FMU's target parameters, one per run (random-targets)."""
+    from plant.domain import DEFAULT_DOMAIN, sample_pairs
+    from plant.kinematics import arm_pose_B
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.harness import LoopConfig
+    from validation.plants import FmuPlant
+
+    starts, targets = sample_pairs(3, 5, DEFAULT_DOMAIN)
+    plant = FmuPlant(fmu_path, DT, targets.position, targets.direction)
+    plant.reset(starts, np.asarray(PAPER_BASE_POSITION))
+    try:
+        d_et_vr = plant.vr["d_et"]
+        arm = arm_pose_B(starts)
+        expected, _ = task_errors(arm.ee_position + PAPER_BASE_POSITION, arm.ee_direction, targets.position,
+                                  targets.direction)
+        for i in range(3):
+            assert plant.instances[i].getReal([d_et_vr])[0] == pytest.approx(expected[i], abs=1e-9)
+        assert len(set(np.round(expected, 6))) == 3
+    finally:
+        plant.close()
+    results = {}
+    for plant_name in ("numpy", "fmu"):
+        opts = CampaignOptions(scenarios=("random-targets",), controllers=("gjm-dls",), plant=plant_name,
+                               fmu=fmu_path, runs=2, loop=LoopConfig(max_steps=60))
+        (summary,), _ = run_campaign(opts)
+        results[plant_name] = summary
+    for ra, rb in zip(results["numpy"]["records"], results["fmu"]["records"], strict=True):
+        assert ra["target_position"] == rb["target_position"]
+        assert ra["final_d_et_m"] == pytest.approx(rb["final_d_et_m"], abs=1e-9)

@@ -121,3 +121,27 @@ def test_markdown_comparison_table(tmp_path: Path) -> None:
     lines = md.read_text().splitlines()
     assert lines[0].startswith("| scenario | controller | runs | success rate")
     assert len(lines) == 4 and "`zero`" in lines[2] and "`gjm-dls`" in lines[3] and "100.0 %" in lines[3]
+
+
+def test_random_targets_scenario_reports_success_by_depth(tmp_path: Path) -> None:
+    from plant.domain import DEFAULT_DOMAIN, DEPTH_LABELS
+
+    out, md = tmp_path / "rt.json", tmp_path / "rt.md"
+    res = ffsm("validate", "--scenario", "random-targets", "--controller", "gjm-dls", "--runs", "3", "--max-steps",
+               "40", "--json", str(out), "--markdown", str(md))
+    assert res.returncode == 1 and "FAILED: random-targets/gjm-dls" in res.stderr  # 40 steps: none converges
+    assert "success by the target's depth" in res.stdout and "depth 70–85 %" in res.stdout
+    (sc,) = json.loads(out.read_text())["scenarios"]
+    assert sc["runs"] == 3 and sc["min_success_rate"] == 0.97
+    assert [b["depth"] for b in sc["by_depth"]] == list(DEPTH_LABELS) and sum(b["episodes"] for b in sc["by_depth"]) == 3
+    positions = [r["target_position"] for r in sc["records"]]
+    directions = [r["target_direction"] for r in sc["records"]]
+    assert DEFAULT_DOMAIN.contains(positions, directions).all() and len({tuple(p) for p in positions}) == 3
+    assert "| random-targets | gjm-dls | 3 |" in md.read_text()
+
+
+def test_a_single_target_policy_refuses_the_random_targets_in_one_line(shipped_policy: Path) -> None:
+    res = ffsm("validate", "--scenario", "random-targets", "--runs", "2", "--model", str(shipped_policy))
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "ffsm validate: error: --scenario random-targets: the policy refuses its targets" in res.stderr
+    assert "from the one target position [0.5, 1.6, 1.0]" in res.stderr
