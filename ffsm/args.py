@@ -91,6 +91,14 @@ def probability(text: str) -> float:
     return value
 
 
+def share(text: str) -> float:
+    """A fraction in (0, 1] (a share of the arm's reach)."""
+    value = _number(text, float, "a share in (0, 1]")
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a share in (0, 1], got {text!r}")
+    return value
+
+
 def port(text: str) -> int:
     """A TCP port, 1..65535."""
     value = int(_number(text, int, "a TCP port in 1..65535"))

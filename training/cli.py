@@ -22,6 +22,7 @@ from ffsm.args import (
     positive_int,
     probability,
     readable_file,
+    share,
     writable_file,
     writable_folder,
 )
@@ -38,6 +39,7 @@ _FIELD_TYPES: dict[str, typing.Callable[[str], Any]] = {
                      "teacher_barrier_gamma", "teacher_d_safe", "teacher_d_active"), positive_float),
     **dict.fromkeys(("gamma", "tau"), probability),
     "shaping_gamma": finite_float,
+    "target_max_share": share,
 }
 _DEFAULT_TYPES: dict[type, typing.Callable[[str], Any]] = {int: positive_int, float: non_negative_float}
 

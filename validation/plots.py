@@ -143,3 +143,60 @@ def write_plots(summary: dict[str, Any], traces: list[dict[str, np.ndarray]], ou
         fig.savefig(paths[-1], dpi=90)
         plt.close(fig)
     return paths
+
+
+def plot_target_domain(path: str | Path, samples: int = 3000, seed: int = 0) -> Path:
+    """The reach domain (:data:`plant.domain.DEFAULT_DOMAIN`) as a PNG: the wrist points of targets
+    from ``samples`` random collision-free configurations seen from +z and from +x, inside and
+    outside the domain, with the reach, the domain's edge, the base and the paper's target; and
+    the histogram of their depth with the domain's edge and the depth bins."""
+    from matplotlib.patches import Circle, Rectangle
+
+    from plant.domain import DEFAULT_DOMAIN, DEPTH_EDGES, sample_targets
+    from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+
+    plt = _plt()
+    dom = DEFAULT_DOMAIN
+    drawn = sample_targets(samples, np.random.default_rng(seed))
+    inside = dom.contains(drawn.position, drawn.direction)
+    w = dom.wrist_point(drawn.position, drawn.direction)
+    paper_w = dom.wrist_point(np.array([PAPER_TARGET_POSITION]), np.array([PAPER_TARGET_DIRECTION], float))[0]
+    s, c, h = np.array(dom.shoulder), np.array(dom.base_center), dom.base_half_size
+    fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
+    for ax, (i, j, k), view in ((axes[0], (0, 1, 2), "top view, |z - 1| < 0.4 m"),
+                                (axes[1], (1, 2, 0), "side view, |x| < 0.4 m")):
+        near = np.abs(w[:, k] - s[k]) < 0.4  # a slab through the shoulder: the circles are the domain's section
+        ax.scatter(w[near & ~inside, i], w[near & ~inside, j], s=5, c="tab:red", alpha=0.6,
+                   label="outside (beyond the edge)")
+        ax.scatter(w[near & inside, i], w[near & inside, j], s=5, c="tab:blue", alpha=0.5, label="inside")
+        ax.add_patch(Circle((s[i], s[j]), dom.reach, fill=False, ls="--", color="0.4", label="reach (2.8 m)"))
+        ax.add_patch(Circle((s[i], s[j]), dom.max_distance, fill=False, lw=2, color="k",
+                            label=f"domain edge ({dom.max_share:.1%} of the reach)"))
+        ax.add_patch(Rectangle((c[i] - h, c[j] - h), 2 * h, 2 * h, color="0.6", alpha=0.6, label="base"))
+        ax.plot(s[i], s[j], "k^", ms=8, label="shoulder (joint 2)")
+        ax.plot(paper_w[i], paper_w[j], "*", color="gold", mec="k", ms=16, label="paper's target (wrist point)")
+        ax.set_xlim(s[i] - 3.0, s[i] + 3.0)
+        ax.set_ylim(s[j] - 3.0, s[j] + 3.0)
+        ax.set_aspect("equal")
+        ax.set_xlabel(f"{'xyz'[i]} in I [m]")
+        ax.set_ylabel(f"{'xyz'[j]} in I [m]")
+        ax.set_title(f"wrist points of random reachable targets,\n{view}", fontsize=10)
+    axes[0].legend(loc="lower left", fontsize=7)
+    ax = axes[2]
+    ax.hist(drawn.depth, bins=60, color="tab:blue", alpha=0.7)
+    ax.axvline(dom.max_share, color="k", lw=2, label=f"domain edge {dom.max_share:.3f}: {inside.mean():.1%} inside")
+    for e in DEPTH_EDGES:
+        ax.axvline(e, color="0.5", ls=":")
+    ax.axvline(dom.depth(np.array([PAPER_TARGET_POSITION]), np.array([PAPER_TARGET_DIRECTION], float))[0],
+               color="gold", lw=3, label="paper's target (0.25)")
+    ax.set_xlabel("depth: wrist point's share of the reach")
+    ax.set_ylabel("targets")
+    ax.set_title(f"depth of {samples} targets of random collision-free\nconfigurations (bins at 0.70, 0.85, 0.95)",
+                 fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

@@ -145,3 +145,10 @@ def test_a_single_target_policy_refuses_the_random_targets_in_one_line(shipped_p
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert "ffsm validate: error: --scenario random-targets: the policy refuses its targets" in res.stderr
     assert "from the one target position [0.5, 1.6, 1.0]" in res.stderr
+
+
+def test_the_target_domain_plot_is_a_png(tmp_path: Path) -> None:
+    from validation.plots import plot_target_domain
+
+    plot_target_domain(tmp_path / "domain.png", samples=200)
+    assert _check_pngs(tmp_path) == [tmp_path / "domain.png"]

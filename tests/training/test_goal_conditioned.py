@@ -1,0 +1,63 @@
+"""Goal-conditioned training: ``--targets domain`` draws each episode's target from the reach domain,
+evaluates on held-out (start, target) pairs and exports a model whose target domain is that domain."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from plant.domain import DEFAULT_DOMAIN, ReachDomain
+from runtime import Policy
+from runtime.policy import ReachTarget, SingleTarget
+from training.cli import config_overrides, register
+from training.config import preset
+from training.export import export_actor
+from training.train import Trainer, train
+
+torch.set_num_threads(1)
+
+
+def _tiny(**kw):
+    base = dict(num_envs=4, hidden=32, buffer_size=5000, batch_size=16, learning_starts=200, total_steps=600,
+                pretrain_actor_updates=10, pretrain_critic_updates=10, eval_every_steps=400, eval_episodes=3,
+                eval_max_steps=20, checkpoint_every_steps=10**9, max_episode_steps=50, updates_per_step=0.5)
+    return preset("fast", **(base | kw))
+
+
+def _parse(*argv: str):
+    parser = argparse.ArgumentParser(prog="ffsm")
+    register(parser.add_subparsers(dest="command"))
+    return parser.parse_args(["train", "--out", "run", *argv])
+
+
+def test_the_flags_switch_the_env_to_the_domain() -> None:
+    args = _parse("--targets", "domain", "--target-max-share", "0.9")
+    cfg = preset(args.preset, **config_overrides(args))
+    env = cfg.env_config()
+    assert cfg.targets == "domain" and env.target_sampling == "domain"
+    assert env.target_domain == ReachDomain(max_share=0.9)
+    assert preset("fast").env_config().target_domain is None  # the default stays the paper's target
+    for bad in ("0", "1.5", "nan"):
+        with pytest.raises(SystemExit):
+            _parse("--target-max-share", bad)
+    with pytest.raises(SystemExit):
+        _parse("--targets", "anywhere")
+
+
+def test_goal_conditioned_smoke_run_and_export(tmp_path) -> None:
+    tr = train(_tiny(targets="domain"), tmp_path / "run", progress=False)
+    assert tr.eval_targets is not None and DEFAULT_DOMAIN.contains(tr.eval_targets.position,
+                                                                   tr.eval_targets.direction).all()
+    batch = Trainer(_tiny(targets="domain"), tmp_path / "fresh").collector.env
+    assert DEFAULT_DOMAIN.contains(batch.target_position, batch.target_direction).all()
+    assert len(np.unique(batch.target_position[:, 0])) == batch.num_envs
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["targets"] == "domain"
+    model = export_actor(tr.learner.actor, tmp_path / "goal.onnx", tr.cfg)
+    policy = Policy(model)
+    assert isinstance(policy.target_domain, ReachTarget) and policy.target_domain.domain == DEFAULT_DOMAIN
+    single = export_actor(tr.learner.actor, tmp_path / "single.onnx", _tiny())
+    assert isinstance(Policy(single).target_domain, SingleTarget)
