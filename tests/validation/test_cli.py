@@ -152,3 +152,15 @@ def test_the_target_domain_plot_is_a_png(tmp_path: Path) -> None:
 
     plot_target_domain(tmp_path / "domain.png", samples=200)
     assert _check_pngs(tmp_path) == [tmp_path / "domain.png"]
+
+
+def test_a_goal_conditioned_policy_takes_every_random_target(tmp_path: Path) -> None:
+    from tests.runtime.test_reach_domain import save_reach_model
+
+    model = save_reach_model(tmp_path)
+    out = tmp_path / "rt.json"
+    res = ffsm("validate", "--scenario", "random-targets", "--controller", "policy", "--model", str(model), "--runs",
+               "3", "--max-steps", "5", "--json", str(out))
+    assert res.returncode == 1 and "refuses" not in res.stderr  # accepted; 5 steps reach nothing
+    (sc,) = json.loads(out.read_text())["scenarios"]
+    assert sc["controller"] == "policy" and sc["runs"] == 3 and all(r["steps"] == 5 for r in sc["records"])
