@@ -14,7 +14,7 @@ import numpy as np
 
 from plant import kernels
 from plant.controllers import DLSConfig
-from plant.domain import DEFAULT_DOMAIN, ReachDomain, sample_configurations, sample_targets
+from plant.domain import DEFAULT_DOMAIN, ReachDomain, TargetSample, sample_targets
 from plant.dynamics import Kinematics, PlantState, kinematics
 from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
 from plant.observation import OBS_DIM, ObservationParams, build_observation, observation_slices
@@ -29,6 +29,8 @@ from plant.params import (
     RobotParams,
 )
 from plant.potential import DEFAULT_REWARD, DEFAULT_SUCCESS, RewardParams, SuccessCriterion, collision_penalty
+from plant.starts import START_SETS, StartDistribution
+from plant.starts import sample as sample_set
 
 REWARDS = ("apf", "potential")
 TARGET_SAMPLING = ("fixed", "domain")
@@ -46,12 +48,19 @@ class EnvConfig:
     """Truncation after this many steps (Section 4.1: 8000 steps = 240 s)."""
     qdot_max: float = JOINT_RATE_LIMIT
     """Joint-rate limit, rad/s, for each of joints 2..8 (the paper gives none)."""
+    start_set: str = "random"
+    """Where random starts come from (:data:`plant.starts.START_SETS`): ``"random"`` is uniform
+    in ``[start_low, start_high]`` with ``d_min > start_min_distance``; ``"near-collision"``,
+    ``"beyond"``, ``"far"`` and ``"mixed"`` are the sets of :mod:`plant.starts` (the three fields
+    below then do not apply)."""
     start_low: float = -np.pi / 2
-    """Lower bound of the uniform random start angle of every joint, rad."""
+    """``start_set="random"``: lower bound of the uniform random start angle of every joint, rad."""
     start_high: float = np.pi / 2
-    """Upper bound of the uniform random start angle of every joint, rad."""
+    """``start_set="random"``: upper bound of the uniform random start angle of every joint, rad."""
     start_min_distance: float = 0.2
-    """Random starts with ``d_min`` at or below this are rejected, m."""
+    """``start_set="random"``: starts with ``d_min`` at or below this are rejected, m (keeps
+    starts out of the collision penalty of Eq. 21; no start in ±π/2 comes this close, so it
+    rejects only where ``start_low``/``start_high`` reach beyond ±π/2)."""
     terminate_on_collision: bool = True
     """End the episode when ``d_min <= reward.d_collision`` (self-collision)."""
     reward: str = "apf"
@@ -86,6 +95,15 @@ class EnvConfig:
             raise ValueError(f"target_max_share: expected a share of the reach in (0, 1], got {self.target_max_share}")
         if not (self.dt > 0 and self.qdot_max > 0 and self.max_steps > 0):
             raise ValueError("dt, qdot_max and max_steps must be positive")
+        if self.start_set not in START_SETS:
+            raise ValueError(f"start_set: expected one of {list(START_SETS)}, got {self.start_set!r}")
+        if self.start_set == "random":
+            self.start_distribution  # noqa: B018 (checks start_low, start_high, start_min_distance)
+
+    @property
+    def start_distribution(self) -> StartDistribution:
+        """``start_set="random"``'s distribution, from ``start_low``, ``start_high`` and ``start_min_distance``."""
+        return StartDistribution(self.start_low, self.start_high, d_min_low=self.start_min_distance)
 
     @property
     def observation_params(self) -> ObservationParams:
@@ -165,9 +183,7 @@ class ManipulatorBatch:
             q0 = np.broadcast_to(full_joint_angles(joint_angles), (k, N_JOINTS))
         domain = self.config.target_domain
         if domain is not None and target_position is None and target_direction is None:
-            cfg = self.config
-            drawn = sample_targets(k, self.rng, domain, cfg.start_low, cfg.start_high, cfg.start_min_distance,
-                                   self.params)
+            drawn = sample_targets(k, self.rng, domain, params=self.params)
             target_position, target_direction = drawn.position, drawn.direction
         if target_position is not None:
             self.target_position[idx] = check_array("target_position", target_position, (3,))
@@ -313,6 +329,19 @@ class ManipulatorBatch:
 
 def sample_starts(count: int, rng: np.random.Generator, config: EnvConfig = EnvConfig(),
                   params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
-    """``count`` uniform random starts in ``[start_low, start_high]^7`` with ``d_min`` above
-    ``config.start_min_distance`` (:func:`plant.domain.sample_configurations`)."""
-    return sample_configurations(count, rng, config.start_low, config.start_high, config.start_min_distance, params)
+    """``count`` random starts ``(count, 7)`` of ``config.start_set`` (:mod:`plant.starts`;
+    ``"random"``: uniform in ``[start_low, start_high]^7`` with ``d_min`` above
+    ``config.start_min_distance``), by vectorised rejection."""
+    if config.start_set == "random":
+        return config.start_distribution.sample(count, rng, params, config.base_position, config.target_position)
+    return sample_set(config.start_set, count, rng, params, config.base_position, config.target_position)
+
+
+def sample_pairs(count: int, seed: int, domain: ReachDomain, config: EnvConfig = EnvConfig(),
+                 params: RobotParams = DEFAULT_PARAMS) -> tuple[np.ndarray, TargetSample]:
+    """``count`` (start, target) pairs of ``seed``: the starts are :func:`sample_starts` of
+    ``default_rng(seed)`` (``config``'s start set: the held-out starts of that seed), the targets
+    :func:`plant.domain.sample_targets` in ``domain`` of ``default_rng((seed, 1))``, a stream of
+    their own, from the ``random`` starts' collision-free configurations."""
+    starts = sample_starts(count, np.random.default_rng(seed), config, params)
+    return starts, sample_targets(count, np.random.default_rng((seed, 1)), domain, params=params)

@@ -18,7 +18,8 @@ link radius. Every pointing direction is in the domain: with joints in ±π, col
 configurations point every way at every depth (measured).
 
 :func:`sample_targets` draws targets from random collision-free configurations (so each is
-reachable: the configuration that reaches it is returned with it) and keeps those inside.
+reachable: the configuration that reaches it is returned with it) and keeps those inside;
+:func:`plant.batch.sample_pairs` pairs them with starts.
 The runtime's ``reach`` target domain (:class:`runtime.policy.ReachTarget`) and the env's
 ``target_sampling="domain"`` both use this module; its JSON is the model file's
 ``ffsm.target_domain`` (:mod:`plant.model_format`).
@@ -34,9 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from plant.collision import min_link_distance
 from plant.kinematics import arm_pose_B
 from plant.params import DEFAULT_PARAMS, N_JOINTS, PAPER_BASE_POSITION, RobotParams
+from plant.starts import START_DISTRIBUTIONS, StartDistribution
 
 DEFAULT_BASE_ROTATION = math.radians(12.5)
 """Base rotation the domain leaves room for, rad: the median base rotation of the classical
@@ -205,18 +206,6 @@ def target_of_configuration(joint_angles: np.ndarray, base_position: tuple[float
     return pose.ee_position + np.asarray(base_position, float), pose.ee_direction.copy()
 
 
-def sample_configurations(count: int, rng: np.random.Generator, low: float = -np.pi / 2, high: float = np.pi / 2,
-                          min_distance: float = 0.2, params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
-    """``count`` uniform random configurations in ``[low, high]^7`` with ``d_min > min_distance``
-    (rejection, vectorised): the one sampler of collision-free configurations (starts and targets)."""
-    out = np.empty((0, N_JOINTS))
-    while out.shape[0] < count:
-        q = rng.uniform(low, high, size=(max(2 * (count - out.shape[0]), 8), N_JOINTS))
-        d, _ = min_link_distance(arm_pose_B(q, params).joint_positions)
-        out = np.concatenate((out, q[d > min_distance]))
-    return out[:count]
-
-
 @dataclass(frozen=True)
 class TargetSample:
     """Targets drawn by :func:`sample_targets`, ``(N, ...)`` each."""
@@ -232,15 +221,16 @@ class TargetSample:
 
 
 def sample_targets(count: int, rng: np.random.Generator, domain: ReachDomain | None = None,
-                   low: float = -np.pi / 2, high: float = np.pi / 2, min_distance: float = 0.2,
+                   configurations: StartDistribution = START_DISTRIBUTIONS["random"],
                    params: RobotParams = DEFAULT_PARAMS) -> TargetSample:
-    """``count`` targets from random collision-free configurations (uniform in ``[low, high]^7``,
-    ``d_min > min_distance``, the random starts' distribution by default) that lie in ``domain``
-    (``None``: every such target). Each is reachable: its configuration comes with it."""
+    """``count`` targets from random collision-free configurations (drawn from ``configurations``,
+    :mod:`plant.starts`; the ``random`` starts' distribution, uniform ±π/2 with ``d_min > 0.2 m``,
+    by default) that lie in ``domain`` (``None``: every such target). Each is reachable: its
+    configuration comes with it."""
     qs, ps, ds = [], [], []
     have = 0
     while have < count:
-        q = sample_configurations(max(2 * (count - have), 16), rng, low, high, min_distance, params)
+        q = configurations.sample(max(2 * (count - have), 16), rng, params)
         p, d = target_of_configuration(q, domain.base_center if domain else PAPER_BASE_POSITION, params)
         keep = np.ones(len(q), bool) if domain is None else domain.contains(p, d)
         qs.append(q[keep])
@@ -249,15 +239,6 @@ def sample_targets(count: int, rng: np.random.Generator, domain: ReachDomain | N
         have += int(keep.sum())
     q, p, d = (np.concatenate(x)[:count] for x in (qs, ps, ds))
     return TargetSample(p, d, q, (domain or ReachDomain()).depth(p, d))
-
-
-def sample_pairs(count: int, seed: int, domain: ReachDomain, low: float = -np.pi / 2, high: float = np.pi / 2,
-                 min_distance: float = 0.2, params: RobotParams = DEFAULT_PARAMS) -> tuple[np.ndarray, TargetSample]:
-    """``count`` (start, target) pairs of ``seed``: the starts are :func:`sample_configurations` of
-    ``default_rng(seed)`` (the held-out starts of that seed), the targets :func:`sample_targets` in
-    ``domain`` of ``default_rng((seed, 1))``, a stream of their own."""
-    starts = sample_configurations(count, np.random.default_rng(seed), low, high, min_distance, params)
-    return starts, sample_targets(count, np.random.default_rng((seed, 1)), domain, low, high, min_distance, params)
 
 
 DEFAULT_DOMAIN = ReachDomain()

@@ -151,18 +151,21 @@ def _evaluate(args: argparse.Namespace) -> int:
     from runtime import PolicyLoadError, TargetOutsideDomain
     from training.evaluate_cli import RANDOM_TARGET_CONTROLLERS, evaluate_model, evaluate_random_targets
 
-    if args.controller and args.targets != "random":
-        raise CommandError("--controller: is used with --targets random only (the paper's target evaluates the model)")
     try:
         if args.targets == "random":
             return evaluate_random_targets(args.model, args.episodes, args.seed, args.json, args.max_steps,
-                                           tuple(dict.fromkeys(args.controller or RANDOM_TARGET_CONTROLLERS)))
-        return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps)
+                                           tuple(dict.fromkeys(args.controller or RANDOM_TARGET_CONTROLLERS)),
+                                           starts=args.starts)
+        if args.controller and len(args.controller) > 1:
+            raise CommandError("--controller: give one with --targets paper (several run side by side with "
+                               "--targets random)")
+        return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps, starts=args.starts,
+                              controller=(args.controller or ["policy"])[0])
     except PolicyLoadError as exc:
         raise CommandError(naming("--model", args.model, str(exc))) from None
     except TargetOutsideDomain as exc:
         raise CommandError(f"--targets random: the model refuses the targets of the reach domain; evaluate the "
-                           f"classical controllers alone with --controller teacher --controller gjm-dls ({exc})") \
+                           f"classical controllers alone with --controller dls-barrier --controller gjm-dls ({exc})") \
             from None
 
 
@@ -184,7 +187,9 @@ def _plots(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from plant.starts import START_SETS
     from training.config import PRESETS
+    from training.evaluate_cli import CLASSICAL, TARGETS
 
     p = sub.add_parser("train", help="train a policy (DDPG/TD3 + APF reward)")
     p.add_argument("--preset", default="fast", choices=sorted(PRESETS), help="starting values (default %(default)s)")
@@ -210,13 +215,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=non_negative_int, default=20_011, help="seed of the starts (default %(default)s)")
     p.add_argument("--max-steps", type=positive_int, default=8000,
                    help="steps before an episode times out (>= 1; default %(default)s)")
-    p.add_argument("--targets", default="paper", choices=["paper", "random"],
-                   help="paper: the paper's target from random starts; random: held-out (start, target) pairs of the "
+    p.add_argument("--targets", default="paper", choices=TARGETS,
+                   help="paper: the paper's target from the held-out starts; random: held-out (start, target) pairs of the "
                         "reach domain, side by side with the raw classical controllers, split by the target's depth "
                         "(default %(default)s)")
-    p.add_argument("--controller", action="append", choices=["policy", "teacher", "gjm-dls"],
-                   help="with --targets random: which to run (repeatable; default all three)")
     p.add_argument("--json", type=writable_file, help="write the results here")
+    p.add_argument("--starts", default="random", choices=START_SETS,
+                   help="start set of the held-out starts (plant.starts; default %(default)s)")
+    p.add_argument("--controller", action="append", choices=("policy", *CLASSICAL),
+                   help="the ONNX policy, or a classical controller run raw (default policy); with --targets random "
+                        "repeatable, side by side on the same pairs (default: policy and every classical one)")
     p.set_defaults(func=_evaluate)
 
     p = sub.add_parser("plots", help="learning curves of run folders (Figs. 6-8)")

@@ -8,15 +8,13 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from plant.batch import EnvConfig, ManipulatorBatch, full_joint_angles, sample_starts
-from plant.domain import ReachDomain, TargetSample, sample_pairs, success_by_depth
+from plant.batch import EnvConfig, ManipulatorBatch, full_joint_angles, sample_pairs, sample_starts
+from plant.domain import ReachDomain, TargetSample, success_by_depth
 from plant.params import PAPER_STARTS
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
 """float32 observations ``(N, OBS_DIM)`` (:data:`plant.observation.OBS_DIM`, the layout of
 :func:`plant.observation.build_observation`) → joint rates ``(N, 7)`` rad/s."""
-EnvPolicyFn = Callable[[ManipulatorBatch], np.ndarray]
-"""A controller that reads the env's state itself (the training teacher): the batch → joint rates ``(N, 7)``."""
 
 
 @dataclass(frozen=True)
@@ -55,9 +53,9 @@ def held_out_starts(n: int, seed: int, env_cfg: EnvConfig = EnvConfig()) -> np.n
 
 def held_out_pairs(n: int, seed: int, domain: ReachDomain, env_cfg: EnvConfig = EnvConfig()) -> tuple[np.ndarray,
                                                                                                      TargetSample]:
-    """``n`` (start, target) pairs from a seed that training never uses (:func:`plant.domain.sample_pairs`:
+    """``n`` (start, target) pairs from a seed that training never uses (:func:`plant.batch.sample_pairs`:
     the starts are :func:`held_out_starts` of the same seed, the targets lie in ``domain``)."""
-    return sample_pairs(n, seed, domain, env_cfg.start_low, env_cfg.start_high, env_cfg.start_min_distance)
+    return sample_pairs(n, seed, domain, env_cfg)
 
 
 def by_depth(records: list[dict]) -> list[dict]:
@@ -120,23 +118,19 @@ class _Rollout:
         )
 
 
-def run_episodes(policy: PolicyFn | None, starts: np.ndarray, env_cfg: EnvConfig = EnvConfig(),
-                 max_steps: int = 8000, progress: bool = False, targets: TargetSample | None = None,
-                 env_policy: EnvPolicyFn | None = None) -> EvalResult:
+def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvConfig(),
+                 max_steps: int = 8000, progress: bool = False, targets: TargetSample | None = None) -> EvalResult:
     """Run one deterministic episode from each start (all together) until each ends.
 
     An episode ends at success (``env_cfg.success``, the :class:`plant.potential.SuccessCriterion`
     the env reports as ``info["is_success"]``), at self-collision (``d_min ≤ d_collision``) or
     after ``max_steps``. ``targets``: one target per start (its records then carry the target and
-    its depth); ``None``: ``env_cfg``'s fixed target. ``env_policy`` (instead of ``policy``): a
-    controller that reads the env's state (the teacher).
+    its depth); ``None``: ``env_cfg``'s fixed target.
     """
     cfg = replace(env_cfg, max_steps=max_steps, terminate_on_collision=True, target_sampling="fixed")
     starts = full_joint_angles(starts)
     if starts.ndim != 2 or len(starts) == 0:
         raise ValueError(f"starts: expected one or more start configurations (N >= 1, 7), got shape {starts.shape}")
-    if (policy is None) == (env_policy is None):
-        raise ValueError("run_episodes: expected exactly one of policy and env_policy")
     if targets is not None and len(targets.position) != len(starts):
         raise ValueError(f"targets: expected one per start ({len(starts)}), got {len(targets.position)}")
     env = ManipulatorBatch(len(starts), cfg)
@@ -150,8 +144,7 @@ def run_episodes(policy: PolicyFn | None, starts: np.ndarray, env_cfg: EnvConfig
         bar = tqdm(total=max_steps, desc="evaluate", unit="step", leave=False)
     t0 = time.perf_counter()
     for _ in range(max_steps):
-        act = np.asarray(policy(obs.astype(np.float32)) if policy is not None else env_policy(env),  # type: ignore[misc]
-                         dtype=float)
+        act = np.asarray(policy(obs.astype(np.float32)), dtype=float)
         obs, _, term, trunc, info = env.step(np.where(run.done[:, None], 0.0, act))
         run.record_step(info, term, trunc)
         if bar is not None:

@@ -1,10 +1,11 @@
 """``ffsm evaluate``: an ONNX policy, loaded and checked by :class:`runtime.Policy`, run on the
-env through :meth:`runtime.Policy.infer` alone (no estimator, no safety filter).
+env through :meth:`runtime.Policy.infer` alone (no estimator, no safety filter), or a classical
+controller of ``ffsm validate`` run raw the same way (``--controller``), on the held-out starts
+of one start set (``--starts``, :mod:`plant.starts`).
 
 ``--targets random``: held-out (start, target) pairs of the reach domain (:mod:`plant.domain`),
-the policy side by side with the raw classical controllers on the same pairs (``teacher``: the
-training teacher, DLS through the self-collision barrier; ``gjm-dls``: plain DLS), success split
-by the target's depth. A model whose target domain does not hold the targets refuses them."""
+the policy side by side with the raw classical controllers on the same pairs, success split by
+the target's depth. A model whose target domain does not hold the targets refuses them."""
 
 from __future__ import annotations
 
@@ -13,17 +14,17 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from plant.batch import EnvConfig
 from plant.domain import DEFAULT_DOMAIN, DEPTH_LABELS
 from plant.potential import DEFAULT_REWARD
 from runtime import Policy, resolve_model
 from runtime.policy import ReachTarget
-from training.evaluate import by_depth, held_out_pairs, held_out_starts, paper_configurations, run_episodes
+from training.evaluate import PolicyFn, by_depth, held_out_pairs, held_out_starts, paper_configurations, run_episodes
 
 TARGETS = ("paper", "random")
-"""``--targets``: the paper's target on random starts, or random targets of the reach domain."""
-RANDOM_TARGET_CONTROLLERS = ("policy", "teacher", "gjm-dls")
-"""``--controller`` with ``--targets random``: the model, and the raw classical controllers."""
+"""``--targets``: the paper's target on held-out starts, or random targets of the reach domain."""
 
 
 def env_of(policy: Policy) -> EnvConfig:
@@ -44,27 +45,45 @@ def _print_table(head: tuple[str, ...], rows: Sequence[tuple[str, ...]]) -> None
         print("  ".join(x.ljust(w) for x, w in zip(row, widths, strict=True)))
 
 
+CLASSICAL = ("gjm-dls", "dls-limits", "dls-barrier")
+"""The classical controllers ``--controller`` runs raw (:func:`validation.pipeline.make_rate_policy`)."""
+
+
 def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str | None, max_steps: int = 8000,
-                   paper_max_steps: int = 8000) -> int:
-    """Run ``model`` (``None``: by :func:`runtime.resolve_model`, which the first line names) on ``episodes``
-    held-out random starts (``max_steps`` each) and on the paper's starts (``paper_max_steps``); print a table
-    and, with ``json_path``, write the summary and every episode's record there."""
-    model_file = resolve_model(model)
-    print(f"ffsm evaluate: {model_file.describe()}", flush=True)
-    policy = Policy(model_file.path)
-    env_cfg = env_of(policy)
-    starts = held_out_starts(episodes, seed, env_cfg)
-    res = run_episodes(policy.infer, starts, env_cfg, max_steps, progress=True)
-    paper = paper_configurations(policy.infer, env_cfg, paper_max_steps)
-    rows = [("random starts", f"{res.episodes}", f"{res.success_rate:.1%}", f"{res.collision_rate:.1%}",
+                   paper_max_steps: int = 8000, starts: str = "random", controller: str = "policy") -> int:
+    """Run ``model`` (``None``: by :func:`runtime.resolve_model`, which the first line names), or the
+    classical ``controller`` (one of :data:`CLASSICAL`), on ``episodes`` held-out starts of the set
+    ``starts`` (:data:`plant.starts.START_SETS`; ``max_steps`` each) and on the paper's starts
+    (``paper_max_steps``); print a table and, with ``json_path``, write the summary and every
+    episode's record there."""
+    act: PolicyFn
+    if controller == "policy":
+        model_file = resolve_model(model)
+        print(f"ffsm evaluate: {model_file.describe()}", flush=True)
+        policy = Policy(model_file.path)
+        env_cfg, act, source = env_of(policy), policy.infer, {"model": str(model_file.path),
+                                                               "model_sha256": model_file.sha256}
+    elif controller in CLASSICAL:
+        from validation.pipeline import make_rate_policy
+
+        env_cfg = EnvConfig()
+        rates = make_rate_policy(controller, env_cfg.qdot_max, env_cfg.dt)
+        print(f"ffsm evaluate: the classical controller {controller} (raw: no estimator, no safety filter)", flush=True)
+        act, source = (lambda obs: rates(np.asarray(obs, dtype=float))), {"controller": controller}
+    else:
+        raise ValueError(f"controller: expected 'policy' or one of {list(CLASSICAL)}, got {controller!r}")
+    env_cfg = replace(env_cfg, start_set=starts)
+    start_q = held_out_starts(episodes, seed, env_cfg)
+    res = run_episodes(act, start_q, env_cfg, max_steps, progress=True)
+    paper = paper_configurations(act, env_cfg, paper_max_steps)
+    rows = [(f"{starts} starts", f"{res.episodes}", f"{res.success_rate:.1%}", f"{res.collision_rate:.1%}",
              f"{res.median_time_to_success_s or float('nan'):.1f}")]
     for name, rec in paper.items():
         rows.append((name, "1", "yes" if rec["success"] else "no", "yes" if rec["self_collision"] else "no",
                      f"{rec['time_s']:.1f}"))
     _print_table(("scenario", "episodes", "success", "self-collision", "time to converge (median) s"), rows)
     if json_path:
-        out = {"model": str(model_file.path), "model_sha256": model_file.sha256, "seed": seed,
-               "max_steps": max_steps, **res.summary(), "wall_s": res.wall_s, "paper_configurations": paper,
+        out = {**source, "starts": starts, "seed": seed, "max_steps": max_steps, **res.summary(), "wall_s": res.wall_s, "paper_configurations": paper,
                "records": res.records}
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(out, indent=1))
@@ -72,18 +91,28 @@ def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str |
     return 0
 
 
+RANDOM_TARGET_CONTROLLERS = ("policy", *CLASSICAL)
+"""``--controller`` with ``--targets random`` (default all): the model and the classical controllers."""
+
+
+def _classical(name: str, env_cfg: EnvConfig) -> PolicyFn:
+    from validation.pipeline import make_rate_policy
+
+    rates = make_rate_policy(name, env_cfg.qdot_max, env_cfg.dt)
+    return lambda obs: rates(np.asarray(obs, dtype=float))
+
+
 def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_path: str | None,
-                            max_steps: int = 8000, controllers: Sequence[str] = RANDOM_TARGET_CONTROLLERS) -> int:
+                            max_steps: int = 8000, controllers: Sequence[str] = RANDOM_TARGET_CONTROLLERS,
+                            starts: str = "random") -> int:
     """Run ``controllers`` (raw: no estimator, no safety filter) on ``episodes`` held-out (start, target)
-    pairs of seed ``seed`` (:func:`training.evaluate.held_out_pairs`) in the model's reach domain (the
-    declared :data:`plant.domain.DEFAULT_DOMAIN` without ``policy``); print success per target depth
-    and, with ``json_path``, write every controller's summary, depth table and records there.
+    pairs of seed ``seed`` (:func:`training.evaluate.held_out_pairs`: starts of the set ``starts``) in
+    the model's reach domain (the declared :data:`plant.domain.DEFAULT_DOMAIN` without ``policy``);
+    print success per target depth and, with ``json_path``, write every controller's summary, depth
+    table and records there.
 
     Raises :class:`runtime.TargetOutsideDomain` when the model's domain does not hold the targets.
     """
-    from training.collector import Teacher
-    from training.config import TrainConfig
-
     unknown = sorted(set(controllers) - set(RANDOM_TARGET_CONTROLLERS))
     if unknown or not controllers:
         raise ValueError(f"controllers: expected some of {list(RANDOM_TARGET_CONTROLLERS)}, got {list(controllers)}")
@@ -95,20 +124,16 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
         env_cfg = env_of(policy)
         if isinstance(policy.target_domain, ReachTarget):
             domain = policy.target_domain.domain
-    starts, targets = held_out_pairs(episodes, seed, domain, env_cfg)
+    env_cfg = replace(env_cfg, start_set=starts)
+    start_q, targets = held_out_pairs(episodes, seed, domain, env_cfg)
     if policy is not None:
         policy.target_domain.check(targets.position, targets.direction)  # a single-target model refuses
-    print(f"{episodes} held-out (start, target) pairs, seed {seed}: {domain.describe_edge()}", flush=True)
+    print(f"{episodes} held-out (start, target) pairs, seed {seed}, {starts} starts: {domain.describe_edge()}",
+          flush=True)
     results = {}
     for name in controllers:
-        if name == "policy":
-            assert policy is not None
-            res = run_episodes(policy.infer, starts, env_cfg, max_steps, progress=True, targets=targets)
-        else:
-            teacher = Teacher.from_config(TrainConfig(teacher="dls-barrier" if name == "teacher" else "dls"), env_cfg)
-            res = run_episodes(None, starts, env_cfg, max_steps, progress=True, targets=targets,
-                               env_policy=teacher.act)
-        results[name] = res
+        act = policy.infer if name == "policy" and policy is not None else _classical(name, env_cfg)
+        results[name] = run_episodes(act, start_q, env_cfg, max_steps, progress=True, targets=targets)
     head = ("controller (raw)", "pairs", "success", "self-collision", "timeout",
             *(f"depth {label}" for label in DEPTH_LABELS))
     rows = []
@@ -119,8 +144,8 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
     _print_table(head, rows)
     if json_path:
         out = {"model": None if model_file is None else str(model_file.path),
-               "model_sha256": None if model_file is None else model_file.sha256, "seed": seed, "targets": "random",
-               "target_domain": domain.to_json(), "max_steps": max_steps,
+               "model_sha256": None if model_file is None else model_file.sha256, "seed": seed, "starts": starts,
+               "targets": "random", "target_domain": domain.to_json(), "max_steps": max_steps,
                "controllers": {name: {**res.summary(), "by_depth": by_depth(res.records), "wall_s": res.wall_s,
                                       "records": res.records} for name, res in results.items()}}
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)

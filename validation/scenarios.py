@@ -4,8 +4,8 @@
 |---|---|---|---|
 | ``paper`` | Table 3's two test configurations, Fig. 13's, Section 4.4's | none | every run succeeds (paper: converged after about 23 s, links always > 0.1 m apart) |
 | ``montecarlo`` | Section 4.4's start, 1000 runs | uniform ±5° on every joint angle, every step | every run succeeds (paper: all 1000 terminal states in the target zone) |
-| ``random`` | N random collision-free starts (uniform ±π/2, d_min > 0.2 m) | none | success rate ≥ 90 % (the paper's training success rate) |
-| ``random-targets`` | N = 500 held-out (start, target) pairs: random starts as ``random``, each with a target of the reach domain (:mod:`plant.domain`) from a random collision-free configuration | none | success rate ≥ 97 % (the goal-conditioned policy's figure) |
+| ``random`` | N random collision-free starts (uniform ±π/2, d_min > 0.2 m; ``--starts`` picks another set of :mod:`plant.starts`: ``near-collision``, ``beyond``, ``far``, ``mixed``) | none | success rate ≥ 90 % (the paper's training success rate) |
+| ``random-targets`` | N = 500 held-out (start, target) pairs: starts as ``random`` (``--starts`` too), each with a target of the reach domain (:mod:`plant.domain`) from a random collision-free configuration | none | success rate ≥ 97 % (the goal-conditioned policy's figure) |
 
 Every scenario accepts other noise (``--noise-deg`` and the rest of :class:`NoiseConfig`), a
 number of runs and a criterion of its own (``--min-success-rate``). A run that collides
@@ -18,8 +18,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from plant.batch import EnvConfig, sample_starts
-from plant.domain import DEFAULT_DOMAIN, TargetSample, sample_pairs
+from plant.batch import EnvConfig, sample_pairs, sample_starts
+from plant.domain import DEFAULT_DOMAIN, TargetSample
 from plant.params import PAPER_STARTS
 from validation.noise import PAPER_MONTECARLO_NOISE, NoiseConfig
 
@@ -63,8 +63,10 @@ MONTECARLO_START = "sec4.4"
 
 
 def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: NoiseConfig | None = None,
-                  min_success_rate: float | None = None) -> Scenario:
-    """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default)."""
+                  min_success_rate: float | None = None, start_set: str = "random") -> Scenario:
+    """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default);
+    ``start_set``: the start set of the ``random`` and ``random-targets`` scenarios
+    (:data:`plant.starts.START_SETS`; the other scenarios have fixed starts)."""
     if name == "paper":
         labels = PAPER_SCENARIO_STARTS
         starts = np.array([PAPER_STARTS[k] for k in labels])
@@ -85,18 +87,17 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         n = 200 if runs is None else runs
         if n < 1:
             raise ValueError(f"runs: expected at least 1, got {n}")
-        starts = sample_starts(n, np.random.default_rng(seed), EnvConfig())
-        sc = Scenario(name, starts, tuple(f"rand{i}" for i in range(n)), NoiseConfig(), 0.9,
-                      "random collision-free starts, uniform in ±π/2 per joint, d_min > 0.2 m")
+        q = sample_starts(n, np.random.default_rng(seed), EnvConfig(start_set=start_set))
+        what = ("random collision-free starts, uniform in ±π/2 per joint, d_min > 0.2 m" if start_set == "random"
+                else f"random starts of the {start_set!r} set (plant.starts)")
+        sc = Scenario(name, q, tuple(f"rand{i}" for i in range(n)), NoiseConfig(), 0.9, what)
     elif name == "random-targets":
         n = 500 if runs is None else runs
         if n < 1:
             raise ValueError(f"runs: expected at least 1, got {n}")
-        cfg = EnvConfig()
-        starts, targets = sample_pairs(n, RANDOM_TARGETS_SEED + seed, DEFAULT_DOMAIN, cfg.start_low, cfg.start_high,
-                                       cfg.start_min_distance)
+        starts, targets = sample_pairs(n, RANDOM_TARGETS_SEED + seed, DEFAULT_DOMAIN, EnvConfig(start_set=start_set))
         sc = Scenario(name, starts, tuple(f"pair{i}" for i in range(n)), NoiseConfig(), 0.97,
-                      "held-out random starts, each with a random target of the reach domain "
+                      f"held-out {start_set} starts, each with a random target of the reach domain "
                       f"(wrist point within {DEFAULT_DOMAIN.max_share:.1%} of the reach), exact measurements", targets)
     else:
         raise ValueError(f"scenario: expected one of {SCENARIOS}, got {name!r}")

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from plant.batch import EnvConfig, ManipulatorBatch, sample_starts
+from plant.batch import EnvConfig, ManipulatorBatch, sample_pairs, sample_starts
 from plant.collision import min_link_distance
 from plant.domain import (
     DEFAULT_BASE_ROTATION,
@@ -18,7 +18,6 @@ from plant.domain import (
     arm_reach,
     depth_bin,
     max_share_for_rotation,
-    sample_pairs,
     sample_targets,
     success_by_depth,
     target_of_configuration,
@@ -115,9 +114,13 @@ def test_depth_bins_and_success_by_depth() -> None:
 def test_pairs_share_the_held_out_starts_of_their_seed() -> None:
     starts, targets = sample_pairs(20, 77, DEFAULT_DOMAIN)
     np.testing.assert_array_equal(starts, sample_starts(20, np.random.default_rng(77)))
-    again_starts, again = sample_pairs(20, 77, DEFAULT_DOMAIN)
+    _, again = sample_pairs(20, 77, DEFAULT_DOMAIN)
     np.testing.assert_array_equal(again.position, targets.position)
     assert not np.allclose(sample_pairs(20, 78, DEFAULT_DOMAIN)[1].position, targets.position)
+    far = EnvConfig(start_set="far")  # a start set of plant.starts pairs with the same targets
+    far_starts, far_targets = sample_pairs(20, 77, DEFAULT_DOMAIN, far)
+    np.testing.assert_array_equal(far_starts, sample_starts(20, np.random.default_rng(77), far))
+    np.testing.assert_array_equal(far_targets.position, targets.position)
 
 
 def test_the_env_draws_goal_conditioned_targets_from_the_domain() -> None:

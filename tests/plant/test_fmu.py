@@ -146,7 +146,8 @@ def test_validate_on_the_fmu_equals_the_numpy_plant(fmu_path: Path) -> None:
 
 def test_the_fmu_takes_a_target_of_the_reach_domain_per_run(fmu_path: Path) -> None:
     """Any target of the reach domain goes into the FMU's target parameters, one per run (random-targets)."""
-    from plant.domain import DEFAULT_DOMAIN, sample_pairs
+    from plant.batch import sample_pairs
+    from plant.domain import DEFAULT_DOMAIN
     from plant.kinematics import arm_pose_B
     from validation.campaign import CampaignOptions, run_campaign
     from validation.harness import LoopConfig
