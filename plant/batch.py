@@ -14,7 +14,7 @@ import numpy as np
 
 from plant import kernels
 from plant.controllers import DLSConfig
-from plant.domain import DEFAULT_DOMAIN, ReachDomain, TargetSample, sample_targets
+from plant.domain import DEFAULT_DOMAIN, ReachDomain, TargetSample, arm_reach, sample_targets
 from plant.dynamics import Kinematics, PlantState, kinematics
 from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
 from plant.observation import OBS_DIM, ObservationParams, build_observation, observation_slices
@@ -116,7 +116,9 @@ class EnvConfig:
         """The domain targets are drawn from (``None`` with ``target_sampling="fixed"``)."""
         if self.target_sampling == "fixed":
             return None
-        return ReachDomain(max_share=self.target_max_share, base_center=self.base_position)
+        shoulder = tuple(float(v) for v in np.add(self.base_position, arm_reach()[0]))
+        return ReachDomain(max_share=self.target_max_share, shoulder=shoulder,  # type: ignore[arg-type]
+                           base_center=self.base_position)
 
 
 def full_joint_angles(value: object, name: str = "joint_angles") -> np.ndarray:
