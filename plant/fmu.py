@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 _HERE = Path(__file__).parent
-BUNDLED_MODULES = ("params", "kernels", "kinematics", "dynamics", "collision", "potential", "controllers",
+BUNDLED_MODULES = ("params", "kernels", "kinematics", "dynamics", "collision", "barrier", "potential", "controllers",
                    "observation")
 """Plant modules copied into the FMU (what :mod:`plant.fmu_slave` imports, transitively)."""
 MODEL_NAME = "SpaceManipulator"
