@@ -219,6 +219,11 @@ class TargetSample:
     depth: np.ndarray
     """Each target's wrist-point share of the reach."""
 
+    def rows(self, first: int, count: int) -> TargetSample:
+        """Targets ``first .. first + count - 1``."""
+        s = slice(first, first + count)
+        return TargetSample(self.position[s], self.direction[s], self.joint_angles[s], self.depth[s])
+
 
 def sample_targets(count: int, rng: np.random.Generator, domain: ReachDomain | None = None,
                    configurations: StartDistribution = START_DISTRIBUTIONS["random"],

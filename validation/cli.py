@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -24,6 +26,7 @@ from ffsm.args import (
 
 if TYPE_CHECKING:
     from validation.campaign import CampaignOptions
+    from validation.dispersion import Dispersion
     from validation.noise import NoiseConfig
 
 DEMO_OUT = Path("runs/demo")
@@ -47,6 +50,39 @@ def _noise(args: argparse.Namespace) -> NoiseConfig | None:
     if not given:
         return None
     return NoiseConfig(**given)
+
+
+def _camera(args: argparse.Namespace) -> Any:
+    """``--camera`` and its noise: a :class:`validation.scenarios.CameraOptions`, or ``None``."""
+    from validation.scenarios import CameraOptions
+
+    options = {"position_std": None if args.camera_noise_mm is None else args.camera_noise_mm / 1000.0,
+               "direction_std_deg": args.camera_noise_deg, "range": args.camera_range}
+    given = {k: v for k, v in options.items() if v is not None}
+    if not args.camera:
+        if given:
+            raise CommandError(f"--camera-noise-mm, --camera-noise-deg, --camera-range: need --camera, got "
+                               f"{', '.join(given)} without it")
+        return None
+    return CameraOptions(**given)
+
+
+def _runtime(args: argparse.Namespace) -> Any:
+    """The in-process runtime's settings of ``--uncertainty-kappa``, ``--noise-adapt-steps``, ``--no-caution``."""
+    from runtime import RuntimeConfig
+
+    changes: dict[str, Any] = {}
+    if args.uncertainty_kappa is not None:
+        changes["uncertainty_kappa"] = args.uncertainty_kappa
+    if args.noise_adapt_steps is not None:
+        changes["noise_adapt_steps"] = args.noise_adapt_steps
+    if args.no_caution:  # neither slow nor stop on an uncertain estimate, no uncertainty margin
+        changes |= {"uncertainty_kappa": 0.0, "caution_std_full": 1e9, "caution_std_stop": 2e9,
+                    "distrust_rejections": 2**31}
+    if changes and args.url is not None:
+        raise CommandError("--uncertainty-kappa, --noise-adapt-steps, --no-caution: set the in-process runtime; "
+                           "over --url the service's own settings apply")
+    return RuntimeConfig(**changes)
 
 
 def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, Any]]], plots: Path | None,
@@ -87,16 +123,20 @@ def _validate(args: argparse.Namespace) -> int:
     scenarios = tuple(args.scenario or ["paper"])
     if "all" in scenarios:
         scenarios = ALL_SCENARIOS
+    model = _model(args, "validate")
     opts = CampaignOptions(
-        scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=_model(args, "validate"),
+        scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=model,
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
+        token=args.token if args.token is not None else os.environ.get("FFSM_API_TOKEN") or None,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
-        loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction, starts=args.starts,
+        camera=_camera(args), runtime=_runtime(args),
+        loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
+        dispersion=_dispersion(args, scenarios, model), starts=args.starts,
     )
     if args.starts != "random" and "random" not in scenarios and "random-targets" not in scenarios:
         raise CommandError(f"--starts: applies to --scenario random and random-targets only, got --starts "
                            f"{args.starts} without them")
-    summaries, traces = _run(opts, args.model)
+    summaries, traces = _run(opts, args.model, getattr(args, "ray", None), getattr(args, "shard_runs", None))
     _print_results(summaries, traces, None if args.plots is None else Path(args.plots),
                    None if args.json is None else Path(args.json),
                    markdown=None if args.markdown is None else Path(args.markdown))
@@ -145,12 +185,45 @@ def _check_service(url: str) -> None:
                            f"{r.text[:200]}")
 
 
-def _run(opts: CampaignOptions, model_flag: str | None) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
+def _dispersion(args: argparse.Namespace, scenarios: tuple[str, ...], model: Path | None) -> Dispersion | None:
+    """``--dispersion``: montecarlo only; ``target=domain`` is the policy's target domain."""
+    from validation.dispersion import parse_dispersion
+
+    if not getattr(args, "dispersion", None):
+        return None
+    if "montecarlo" not in scenarios:
+        raise CommandError(f"--dispersion: applies to --scenario montecarlo, got --scenario {' '.join(scenarios)}")
+    d = parse_dispersion(args.dispersion)
+    if d.target_domain is not None:
+        if model is None:
+            raise CommandError("--dispersion target=domain: draws inside the policy's target domain, which needs "
+                               "--controller policy in process; give target=M,DEG for the baselines or --url")
+        from runtime import Policy, PolicyLoadError
+
+        try:
+            d = replace(d, target_domain=Policy(model).target_domain.to_json())
+        except PolicyLoadError as exc:
+            raise CommandError(naming("--model", args.model, str(exc))) from None
+    return d
+
+
+def _run(opts: CampaignOptions, model_flag: str | None, ray_address: str | None = None,
+         shard_runs: int | None = None) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
     """:func:`validation.campaign.run_campaign`; with ``--url`` the service is checked first, and
-    the service failing or answering an error mid-run is one line (:class:`CommandError`)."""
+    the service failing or answering an error mid-run is one line (:class:`CommandError`). With
+    ``ray_address`` (``""``: a local Ray) the campaign runs as Ray shards (:mod:`validation.distributed`)."""
     from runtime import PolicyLoadError, TargetOutsideDomain
     from validation.campaign import run_campaign
 
+    if ray_address is not None:
+        from validation.distributed import ShardLost, run_campaign_ray
+
+        try:
+            return run_campaign_ray(opts, ray_address or None, shard_runs)
+        except PolicyLoadError as exc:
+            raise CommandError(naming("--model", model_flag, str(exc))) from None
+        except ShardLost as exc:
+            raise CommandError(f"--ray: {exc}") from None
     if opts.url is None:
         try:
             return run_campaign(opts)
@@ -285,6 +358,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", default="numpy", choices=PLANTS, help="plant (default %(default)s)")
     p.add_argument("--fmu", type=readable_file, help="FMU file for --plant fmu (default: build one into a temporary folder)")
     p.add_argument("--url", type=http_url, help="base URL of a running ffsm service: drive its sessions API over HTTP")
+    p.add_argument("--token", default=None,
+                   help="bearer token of the --url service (default: the FFSM_API_TOKEN environment variable, "
+                        "which keeps it out of the process list)")
     p.add_argument("--stack", default="runtime", type=_stack, metavar="runtime",
                    help="in-process controller stack: runtime (the runtime's estimator, policy and safety filter) "
                         "is the only one; kept so that scripts passing it keep working")
@@ -305,6 +381,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="probability of an outlier per joint, in [0, 1]")
     p.add_argument("--outlier-deg", dest="outlier_deg", type=non_negative_float,
                    help="outlier size, deg (>= 0; default 30)")
+    p.add_argument("--camera", action="store_true",
+                   help="a hand camera measures the target relative to the end-effector every step (on top of the "
+                        "joint-angle errors); the runtime corrects its joint-angle offset with it")
+    p.add_argument("--camera-noise-mm", type=non_negative_float, help="camera position noise, mm per axis (>= 0; default 5)")
+    p.add_argument("--camera-noise-deg", type=non_negative_float,
+                   help="camera direction noise, deg per axis (>= 0; default 0.2)")
+    p.add_argument("--camera-range", type=positive_float,
+                   help="the camera sees the target within this distance of the tip, m (> 0; default always)")
+    p.add_argument("--uncertainty-kappa", type=non_negative_float,
+                   help="κ of the safety filter's uncertainty margin (>= 0; 0: off; default 3)")
+    p.add_argument("--noise-adapt-steps", type=non_negative_int,
+                   help="the estimator's measurement noise follows the innovations over about this many steps "
+                        "(>= 0; 0: fixed; default 50)")
+    p.add_argument("--no-caution", action="store_true",
+                   help="the safety filter neither widens its margins nor slows or stops on an uncertain estimate")
     p.add_argument("--min-success-rate", type=probability,
                    help="criterion for every scenario, in [0, 1] (default: paper and montecarlo 1.0, random 0.9, "
                         "random-targets 0.97)")
@@ -316,6 +407,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=writable_file, help="write the JSON report here")
     p.add_argument("--plots", type=writable_folder, help="write PNG plots into this folder")
     p.add_argument("--markdown", type=writable_file, help="write the side-by-side Markdown table (the README's) here")
+    p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                   help="run the runs as shards of Ray tasks (pip install ffsm[ray]): on the cluster at ADDRESS, "
+                        "or on a Ray started on this machine when ADDRESS is left out; the same records")
+    p.add_argument("--shard-runs", type=positive_int,
+                   help="with --ray: most runs per shard (>= 1; default 1000, fewer to give every CPU a shard)")
+    p.add_argument("--dispersion", action="append", metavar="SPEC",
+                   help="montecarlo: disperse per run, repeatable: start=DEG (every joint ±DEG around the start), "
+                        "target=M,DEG (point within M m, direction within DEG) or target=domain (inside the "
+                        "policy's target domain), mass=PCT (base mass and inertia ±PCT %%), drawn from --seed")
     p.set_defaults(func=_validate)
 
     d = sub.add_parser("demo", help="the paper scenario and a Monte Carlo with the shipped policy")

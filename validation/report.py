@@ -54,6 +54,9 @@ def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: st
         for i, r in enumerate(recs):
             r.update(target_position=tg.position[i].tolist(), target_direction=tg.direction[i].tolist(),
                      target_depth=float(tg.depth[i]))
+    if scenario.dispersed is not None:  # a dispersed Monte Carlo: each run's draws in its record
+        for i, r in enumerate(recs):
+            r.update(scenario.dispersed.record(i))
     n = len(recs)
     ok = [r for r in recs if r["success"]]
     times = [r["time_to_converge_s"] for r in ok]
@@ -89,6 +92,7 @@ def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: st
         "runs_per_s": n / result.wall_s if result.wall_s > 0 else None,
         "noise": scenario.noise.to_dict(),
         "noise_text": scenario.noise.describe(),
+        **({} if scenario.dispersed is None else {"dispersion": scenario.dispersed.config.to_dict()}),
         "seed": seed,
         "dt": config.dt,
         "max_steps": config.max_steps,
