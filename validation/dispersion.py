@@ -166,6 +166,11 @@ def _targets(config: Dispersion, rng: np.random.Generator, n: int, position: np.
         lo, hi = np.asarray(dom["position_low"], float), np.asarray(dom["position_high"], float)
         return lo + rng.random((n, 3)) * (hi - lo), in_cone(rng, n, np.asarray(dom["direction"], float),
                                                             float(dom["max_angle"]))
+    if kind == "reach":  # targets of random collision-free configurations inside the reach domain
+        from plant.domain import ReachDomain, sample_targets
+
+        drawn = sample_targets(n, rng, ReachDomain.from_json(dom))
+        return drawn.position, drawn.direction
     raise ValueError(f"dispersion target=domain: the model's target domain is of kind {kind!r}, which has no "
                      "extent to draw from; give target=M,DEG (a ball in m and a cone in deg) instead")
 

@@ -177,3 +177,14 @@ def test_a_goal_conditioned_policy_takes_every_random_target(tmp_path: Path) -> 
     assert res.returncode == 1 and "refuses" not in res.stderr  # accepted; 5 steps reach nothing
     (sc,) = json.loads(out.read_text())["scenarios"]
     assert sc["controller"] == "policy" and sc["runs"] == 3 and all(r["steps"] == 5 for r in sc["records"])
+
+
+def test_a_dispersed_monte_carlo_draws_targets_inside_a_reach_domain() -> None:
+    import numpy as np
+
+    from plant.domain import DEFAULT_DOMAIN
+    from validation.dispersion import Dispersion, _targets
+
+    p, d = _targets(Dispersion(target_domain=DEFAULT_DOMAIN.to_json()), np.random.default_rng(0), 20, np.zeros(3),
+                    np.array([0.0, 1.0, 0.0]))
+    assert DEFAULT_DOMAIN.contains(p, d).all() and len({tuple(x) for x in p.round(9)}) == 20
