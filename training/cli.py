@@ -22,6 +22,7 @@ from ffsm.args import (
     positive_int,
     probability,
     readable_file,
+    share,
     writable_file,
     writable_folder,
 )
@@ -38,6 +39,7 @@ _FIELD_TYPES: dict[str, typing.Callable[[str], Any]] = {
                      "teacher_barrier_gamma", "teacher_d_safe", "teacher_d_active"), positive_float),
     **dict.fromkeys(("gamma", "tau"), probability),
     "shaping_gamma": finite_float,
+    "target_max_share": share,
 }
 _DEFAULT_TYPES: dict[type, typing.Callable[[str], Any]] = {int: positive_int, float: non_negative_float}
 
@@ -146,14 +148,25 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from runtime import PolicyLoadError
-    from training.evaluate_cli import evaluate_model
+    from runtime import PolicyLoadError, TargetOutsideDomain
+    from training.evaluate_cli import RANDOM_TARGET_CONTROLLERS, evaluate_model, evaluate_random_targets
 
     try:
+        if args.targets == "random":
+            return evaluate_random_targets(args.model, args.episodes, args.seed, args.json, args.max_steps,
+                                           tuple(dict.fromkeys(args.controller or RANDOM_TARGET_CONTROLLERS)),
+                                           starts=args.starts)
+        if args.controller and len(args.controller) > 1:
+            raise CommandError("--controller: give one with --targets paper (several run side by side with "
+                               "--targets random)")
         return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps, starts=args.starts,
-                              controller=args.controller)
+                              controller=(args.controller or ["policy"])[0])
     except PolicyLoadError as exc:
         raise CommandError(naming("--model", args.model, str(exc))) from None
+    except TargetOutsideDomain as exc:
+        raise CommandError(f"--targets random: the model refuses the targets of the reach domain; evaluate the "
+                           f"classical controllers alone with --controller dls-barrier --controller gjm-dls ({exc})") \
+            from None
 
 
 def _plots(args: argparse.Namespace) -> int:
@@ -229,7 +242,7 @@ def _sweep(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     from plant.starts import START_SETS
     from training.config import PRESETS
-    from training.evaluate_cli import CLASSICAL
+    from training.evaluate_cli import CLASSICAL, TARGETS
 
     p = sub.add_parser("train", help="train a policy (DDPG/TD3 + APF reward)")
     p.add_argument("--preset", default="fast", choices=sorted(PRESETS), help="starting values (default %(default)s)")
@@ -269,11 +282,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=non_negative_int, default=20_011, help="seed of the starts (default %(default)s)")
     p.add_argument("--max-steps", type=positive_int, default=8000,
                    help="steps before an episode times out (>= 1; default %(default)s)")
+    p.add_argument("--targets", default="paper", choices=TARGETS,
+                   help="paper: the paper's target from the held-out starts; random: held-out (start, target) pairs of the "
+                        "reach domain, side by side with the raw classical controllers, split by the target's depth "
+                        "(default %(default)s)")
     p.add_argument("--json", type=writable_file, help="write the results here")
     p.add_argument("--starts", default="random", choices=START_SETS,
                    help="start set of the held-out starts (plant.starts; default %(default)s)")
-    p.add_argument("--controller", default="policy", choices=("policy", *CLASSICAL),
-                   help="the ONNX policy, or a classical controller run raw (default %(default)s)")
+    p.add_argument("--controller", action="append", choices=("policy", *CLASSICAL),
+                   help="the ONNX policy, or a classical controller run raw (default policy); with --targets random "
+                        "repeatable, side by side on the same pairs (default: policy and every classical one)")
     p.set_defaults(func=_evaluate)
 
     p = sub.add_parser("plots", help="learning curves of run folders (Figs. 6-8)")

@@ -58,23 +58,37 @@ class CampaignOptions:
     ``loop.dt``. Not used over HTTP (the service has its own)."""
     apf_prediction: str = "linear"
     """How ``apf-greedy`` scores its candidates (see :class:`validation.baselines.ApfConfig`)."""
+    starts: str = "random"
+    """The start set of the ``random`` and ``random-targets`` scenarios (:data:`plant.starts.START_SETS`)."""
     dispersion: Dispersion | None = None
     """Per-run dispersions of the ``montecarlo`` scenario (:mod:`validation.dispersion`)."""
-    starts: str = "random"
-    """The start set of the ``random`` scenario (:data:`plant.starts.START_SETS`)."""
 
 
-def _make_plant(loop: LoopConfig, fmu_path: Path | None) -> BatchPlant:
-    """The FMU plant of ``fmu_path``, or the NumPy plant where there is none."""
+def _make_plant(loop: LoopConfig, fmu_path: Path | None, targets: tuple[np.ndarray, np.ndarray] | None = None) \
+        -> BatchPlant:
+    """The FMU plant of ``fmu_path`` (its target parameters: ``targets``, one per run, else ``loop``'s),
+    or the NumPy plant where there is none."""
     if fmu_path is None:
         return NumpyPlant(loop.dt)
+    if targets is not None:
+        return FmuPlant(fmu_path, loop.dt, targets[0], targets[1])
     return FmuPlant(fmu_path, loop.dt, loop.target_position, loop.target_direction)
+
+
+def scenario_targets(sc: Scenario) -> tuple[np.ndarray, np.ndarray] | None:
+    """Each run's target point and unit direction ``(n, 3)`` (``random-targets``, a dispersed Monte
+    Carlo); ``None``: the loop's target for every run."""
+    if sc.targets is not None:
+        return sc.targets.position, sc.targets.direction
+    if sc.dispersed is not None:
+        return sc.dispersed.target_position, sc.dispersed.target_direction
+    return None
 
 
 def scenario_plant(sc: Scenario, loop: LoopConfig, fmu_path: Path | None) -> BatchPlant:
     """The plant of ``sc``'s runs: :func:`_make_plant`'s, or one robot per run where the scenario's base is dispersed."""
     if sc.dispersed is None or not sc.dispersed.varies_params:
-        return _make_plant(loop, fmu_path)
+        return _make_plant(loop, fmu_path, scenario_targets(sc))
     if fmu_path is not None:
         raise ValueError("dispersion mass: the FMU plant has the nominal base; use --plant numpy")
     return PerRunParamsPlant(sc.dispersed.params(), loop.dt)
@@ -85,9 +99,8 @@ def run_scenario(opts: CampaignOptions, sc: Scenario, ctrl: LoopController, fmu_
     """One scenario with one controller (``shard_of``: these are runs of a larger campaign, see
     :func:`validation.harness.run_closed_loop`)."""
     loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
-    targets = None if sc.dispersed is None else (sc.dispersed.target_position, sc.dispersed.target_direction)
     return run_closed_loop(ctrl, scenario_plant(sc, opts.loop, fmu_path), sc.starts, sc.noise, opts.seed, loop,
-                           targets, shard_of)
+                           scenario_targets(sc), shard_of)
 
 
 def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list[dict[str, np.ndarray]]]]:

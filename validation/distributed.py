@@ -73,7 +73,8 @@ def scenario_rows(sc: Scenario, first: int, runs: int) -> Scenario:
     """Runs ``first .. first + runs - 1`` of ``sc`` (its starts, labels and per-run draws)."""
     s = slice(first, first + runs)
     return replace(sc, starts=sc.starts[s], labels=sc.labels[s],
-                   dispersed=None if sc.dispersed is None else sc.dispersed.rows(first, runs))
+                   dispersed=None if sc.dispersed is None else sc.dispersed.rows(first, runs),
+                   targets=None if sc.targets is None else sc.targets.rows(first, runs))
 
 
 def _model_file(data: bytes) -> Path:
