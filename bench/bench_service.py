@@ -1,5 +1,6 @@
-"""Requests/s and latency of ``POST /v1/act`` on loopback at 1 and 32 connections, next to the
-framework's floor (a constant ``GET`` of a bare FastAPI app) measured the same way.
+"""Requests/s and latency of ``POST /v1/act`` and of a session step on loopback at 1 and 32
+connections, next to the framework's floor (a constant ``GET`` of a bare FastAPI app) measured the
+same way, in rounds (medians; the machine's load average is printed before and after).
 
 Servers run as separate uvicorn processes (uvloop + httptools when installed, as ``ffsm serve``);
 the load comes from one asyncio process with raw keep-alive HTTP/1.1 connections. Also: the time from
@@ -27,7 +28,12 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "models" / "policy.onnx"
 STEP_BODY = json.dumps({"joint_angles": [0.31, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0],
                         "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}).encode()
-SESSION_COUNTS = (16, 32, 64, 128, 256)
+SESSION_COUNTS = (16, 32, 64, 96, 128, 192, 256, 384, 512)
+SESSION_LIMITS = {"FFSM_MAX_SESSIONS": "4096", "FFSM_MAX_SESSIONS_PER_CLIENT": "4096"}
+"""Every bench session comes from one loopback address: the per-client bound would cap the sweep."""
+NO_SHEDDING = {"FFSM_OVERLOAD_BUSY": "1"}
+"""The throughput points load the server closed-loop to saturation, which it would rightly shed (the
+sessions sweep keeps the default and counts the 503s)."""
 BODY = json.dumps({"joint_angles": [0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0], "base_position": [0.0, 0.0, 1.0],
                    "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}).encode()
 FLOOR_APP = """
@@ -39,6 +45,15 @@ async def constant():
     return {"status": "ok"}
 uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning", access_log=False)
 """
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) the process ``pid`` has used (Linux ``/proc``; NaN elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 async def _connection(port: int, request: bytes, stop_at: float, lat: list[float]) -> None:
@@ -59,52 +74,68 @@ async def _connection(port: int, request: bytes, stop_at: float, lat: list[float
         writer.close()
 
 
-async def _load(port: int, request: bytes, connections: int, seconds: float) -> dict[str, float]:
+async def _load(port: int, request: bytes, connections: int, seconds: float, pid: int = 0) -> dict[str, float]:
+    """Closed-loop load; also the server's CPU time per request (``pid``: the server process), which
+    the machine's other load inflates far less than the wall-clock figures."""
     lat: list[float] = []
     warm_stop = time.perf_counter() + 0.5
     await asyncio.gather(*[_connection(port, request, warm_stop, []) for _ in range(connections)])
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _cpu_s(pid)
     await asyncio.gather(*[_connection(port, request, t0 + seconds, lat) for _ in range(connections)])
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, _cpu_s(pid) - cpu0
     arr = np.array(lat) * 1e3
     return {"requests_per_s": round(len(arr) / wall, 1), "p50_ms": round(float(np.percentile(arr, 50)), 3),
-            "p99_ms": round(float(np.percentile(arr, 99)), 3), "requests": len(arr)}
+            "p99_ms": round(float(np.percentile(arr, 99)), 3), "requests": len(arr),
+            "server_cpu_us_per_request": round(cpu / len(arr) * 1e6, 1)}
 
 
-async def _session_client(port: int, stop_at: float, period: float, lat: list[float]) -> None:
-    """One session: create it, then step it every ``period`` s (absolute schedule) until ``stop_at``."""
+async def _session_client(port: int, stop_at: float, period: float, lat: list[float], shed: list[int]) -> None:
+    """One session: create it, then step it every ``period`` s (absolute schedule) until ``stop_at``; a
+    step shed with 503 is counted in ``shed`` and the client waits its ``Retry-After``."""
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
 
-    async def call(request: bytes) -> bytes:
+    async def call(request: bytes) -> tuple[bytes, bytes]:
         writer.write(request)
         head = await reader.readuntil(b"\r\n\r\n")
-        if not head.startswith((b"HTTP/1.1 200", b"HTTP/1.1 201")):
+        if not head.startswith((b"HTTP/1.1 200", b"HTTP/1.1 201", b"HTTP/1.1 503")):
             raise RuntimeError(head[:100].decode(errors="replace"))
         i = head.lower().index(b"content-length:")
-        return await reader.readexactly(int(head[i + 15:head.index(b"\r\n", i)]))
+        return head, await reader.readexactly(int(head[i + 15:head.index(b"\r\n", i)]))
 
     clock = time.perf_counter
     try:
-        sid = json.loads(await call(_request("POST", "/v1/sessions", BODY)))["id"]
+        sid = json.loads((await call(_request("POST", "/v1/sessions", BODY)))[1])["id"]
         step = _request("POST", f"/v1/sessions/{sid}/step", STEP_BODY)
         t_next = clock() + period * np.random.default_rng().uniform()  # spread the phases
         while t_next < stop_at:
             await asyncio.sleep(max(0.0, t_next - clock()))
             t0 = clock()
-            await call(step)
+            head, _ = await call(step)
+            if head.startswith(b"HTTP/1.1 503"):
+                shed.append(1)
+                i = head.lower().index(b"retry-after:")
+                t_next = clock() + float(head[i + 12:head.index(b"\r\n", i)])
+                continue
             lat.append(clock() - t0)
             t_next += period
+        writer.write(_request("DELETE", f"/v1/sessions/{sid}"))  # free the slot for the next point
+        await reader.readuntil(b"\r\n\r\n")  # 204: no body
     finally:
         writer.close()
 
 
-async def _sessions(port: int, count: int, seconds: float, hz: float = 33.0) -> dict[str, float]:
+async def _sessions(port: int, count: int, seconds: float, hz: float = 33.0, pid: int = 0) -> dict[str, float]:
     lat: list[float] = []
+    shed: list[int] = []
     stop = time.perf_counter() + seconds
-    await asyncio.gather(*[_session_client(port, stop, 1.0 / hz, lat) for _ in range(count)])
+    cpu0 = _cpu_s(pid)
+    await asyncio.gather(*[_session_client(port, stop, 1.0 / hz, lat, shed) for _ in range(count)])
+    cpu = _cpu_s(pid) - cpu0  # creating and deleting the sessions included
     arr = np.array(lat) * 1e3
     return {"p50_ms": round(float(np.percentile(arr, 50)), 3), "p99_ms": round(float(np.percentile(arr, 99)), 3),
-            "steps": len(arr), "steps_per_s": round(len(arr) / seconds, 1)}
+            "steps": len(arr), "steps_per_s": round(len(arr) / seconds, 1), "shed_503": len(shed),
+            "steps_per_s_asked": round(count * hz, 1), "server_cpu_us_per_step": round(cpu / max(len(arr), 1) * 1e6, 1),
+            "server_cpu_share": round(cpu / seconds, 3)}
 
 
 def _cold_start(model: Path, env: dict[str, str]) -> dict[str, float]:
@@ -156,30 +187,134 @@ def _request(method: str, path: str, body: bytes = b"") -> bytes:
 
 def _sessions_sweep(model: Path, env: dict[str, str], seconds: float,
                     runner: Callable[[Coroutine[Any, Any, dict[str, float]]], dict[str, float]]) -> dict[str, Any]:
-    """Sessions stepping at 33 Hz on one ``ffsm serve``: more and more of them until p99 reaches 10 ms."""
+    """Sessions stepping at 33 Hz on one ``ffsm serve``: more and more of them until the worker sheds steps
+    or serves under 90 % of the rate asked, with the server's CPU time per step; with session steps micro-batched (the default) and without (``FFSM_SESSION_MAX_BATCH=1``)."""
+    from tests._servers import free_port, wait_ready
+
+    out: dict[str, Any] = {}
+    for label, extra in (("batched", {}), ("unbatched", {"FFSM_SESSION_MAX_BATCH": "1"})):
+        port = free_port()
+        proc = subprocess.Popen([sys.executable, "-m", "service", "--model", str(model), "--port", str(port)],
+                                cwd=ROOT, env=env | SESSION_LIMITS | extra, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE)
+        try:
+            wait_ready(f"http://127.0.0.1:{port}/readyz", 60, proc)
+            sess: dict[str, Any] = {}
+            for count in SESSION_COUNTS:
+                sess[f"n{count}"] = runner(_sessions(port, count, seconds, pid=proc.pid))
+                point = sess[f"n{count}"]
+                if point["shed_503"] or point["steps_per_s"] < 0.9 * point["steps_per_s_asked"]:
+                    break  # past what the worker serves (on a loaded machine p99 may pass 10 ms long before)
+            ok = [int(k[1:]) for k, v in sess.items() if v["p99_ms"] < 10.0 and not v["shed_503"]]
+            out[label] = sess | {"max_sessions_p99_under_10ms": max(ok) if ok else 0}
+        finally:
+            proc.terminate()
+            proc.wait(20)
+    return out
+
+
+def in_process(n: int = 2000, rounds: int = 5) -> dict[str, Any]:
+    """CPU time (``time.thread_time``) per request of the ASGI app called in process, without sockets or
+    HTTP parsing: the floor app, ``/healthz``, ``/v1/act`` and a session step (one at a time, and 32
+    concurrent, i.e. batched), with and without a token, next to the controller calls alone. Medians
+    over ``rounds``; the split of the per-request cost between the framework and the controller."""
+    from fastapi import FastAPI
+    from pydantic import SecretStr
+
+    from plant.dynamics import PlantState
+    from service.app import create_app
+    from service.settings import ServiceSettings
+
+    floor = FastAPI()
+
+    @floor.get("/constant")
+    async def constant() -> dict[str, str]:
+        return {"status": "ok"}
+
+    async def call(app: Any, method: str, path: str, body: bytes, token: str | None) -> None:
+        headers = [(b"host", b"x"), (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+        if token:
+            headers.append((b"authorization", f"Bearer {token}".encode()))
+        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method, "scheme": "http",
+                 "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "", "headers": headers,
+                 "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 8000), "state": {}}
+        messages = [{"type": "http.request", "body": body, "more_body": False}]
+
+        async def receive() -> dict[str, Any]:
+            return messages.pop() if messages else {"type": "http.disconnect"}
+
+        async def send(message: dict[str, Any]) -> None:
+            if message["type"] == "http.response.start" and message["status"] not in (200, 201):
+                raise RuntimeError(f"{path}: status {message['status']}")
+
+        await app(scope, receive, send)
+
+    async def per_request(calls: list[Any], concurrent: int) -> float:
+        for _ in range(50):
+            await asyncio.gather(*[c() for c in calls[:concurrent]])
+        t0 = time.thread_time()
+        for _ in range(n // concurrent):
+            await asyncio.gather(*[c() for c in calls[:concurrent]])
+        return (time.thread_time() - t0) / (n // concurrent * concurrent) * 1e6
+
+    async def run(token: str | None) -> dict[str, list[float]]:
+        app = create_app(ServiceSettings(model_path=SHIPPED, api_token=SecretStr(token) if token else None,
+                                         max_sessions_per_client=4096, overload_busy=1.0))
+        out: dict[str, list[float]] = {}
+        async with app.router.lifespan_context(app):
+            for _ in range(32):
+                await call(app, "POST", "/v1/sessions", BODY, token)
+            sids = list(app.state.ffsm.serving.sessions._items)
+            cases: dict[str, tuple[list[Any], int]] = {"floor_constant_get": ([lambda: call(floor, "GET", "/constant", b"", None)], 1),
+                     "healthz": ([lambda: call(app, "GET", "/healthz", b"", token)], 1),
+                     "act": ([lambda: call(app, "POST", "/v1/act", BODY, token)] * 32, 1),
+                     "act_32_concurrent": ([lambda: call(app, "POST", "/v1/act", BODY, token)] * 32, 32),
+                     "session_step": ([lambda s=s: call(app, "POST", f"/v1/sessions/{s}/step", STEP_BODY, token)
+                                       for s in sids], 1),
+                     "session_step_32_sessions_concurrent": (
+                         [lambda s=s: call(app, "POST", f"/v1/sessions/{s}/step", STEP_BODY, token) for s in sids], 32)}
+            for _ in range(rounds):
+                for name, (calls, conc) in cases.items():
+                    out.setdefault(name, []).append(await per_request(calls, conc))
+            ctl = app.state.ffsm.serving.controller
+            state = PlantState(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0]),
+                               np.array([0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0]))
+            session = ctl.session(state)
+            for _ in range(rounds):
+                t0 = time.thread_time()
+                for _ in range(n):
+                    ctl.act(state)
+                out.setdefault("controller_act_alone", []).append((time.thread_time() - t0) / n * 1e6)
+                t0 = time.thread_time()
+                for _ in range(n):
+                    session.step(joint_angles=state.joint_angles, base_quaternion_wxyz=state.base_quaternion_wxyz)
+                out.setdefault("session_step_alone", []).append((time.thread_time() - t0) / n * 1e6)
+        return out
+
+    result: dict[str, Any] = {"unit": "CPU us per request, in process", "load_average_1min": round(os.getloadavg()[0], 2)}
+    for label, token in (("no_token", None), ("token", "t" * 32)):
+        result[label] = {k: round(float(np.median(v)), 1) for k, v in asyncio.run(run(token)).items()}
+    return result
+
+
+def _start(argv: list[str], env: dict[str, str]) -> tuple[subprocess.Popen[bytes], int]:
     from tests._servers import free_port, wait_ready
 
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "service", "--model", str(model), "--port", str(port)], cwd=ROOT,
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        wait_ready(f"http://127.0.0.1:{port}/readyz", 60, proc)
-        sess: dict[str, Any] = {}
-        for count in SESSION_COUNTS:
-            sess[f"n{count}"] = runner(_sessions(port, count, seconds))
-            if sess[f"n{count}"]["p99_ms"] >= 10.0:
-                break
-        ok = [int(k[1:]) for k, v in sess.items() if v["p99_ms"] < 10.0]
-        return sess | {"max_sessions_p99_under_10ms": max(ok) if ok else 0}
-    finally:
-        proc.terminate()
-        proc.wait(20)
+    argv = [*argv, str(port)] if argv[1] == "-c" else [*argv, "--port", str(port)]
+    proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    wait_ready(f"http://127.0.0.1:{port}/", 60, proc)
+    return proc, port
 
 
-def main(seconds: float = 3.0) -> dict:
+def _median_of(runs: list[dict[str, float]]) -> dict[str, float]:
+    return {k: round(float(np.median([r[k] for r in runs])), 3) for k in runs[0]} | {"runs": len(runs)}
+
+
+def main(seconds: float = 3.0, rounds: int = 3) -> dict:
+    """Every server started at once; ``rounds`` rounds, each measuring every target in turn, so that the
+    floor and ``/v1/act`` see the same machine load; medians over the rounds (ratios per round, then their median)."""
     sys.path.insert(0, str(ROOT))
-    from tests._servers import free_port, wait_ready  # the one readiness helper of tests and benches
-
     tmp = tempfile.TemporaryDirectory()
     if SHIPPED.exists():
         model, model_name = SHIPPED, "models/policy.onnx"
@@ -188,13 +323,15 @@ def main(seconds: float = 3.0) -> dict:
 
         model, model_name = _mlp_2x200(Path(tmp.name) / "mlp.onnx"), "2x200 MLP (stand-in)"
     env = {k: v for k, v in os.environ.items() if not k.startswith("FFSM_")} | {"FFSM_LOG_LEVEL": "warning"}
-    out: dict = {"model": model_name, "seconds_per_point": seconds}
-    targets = {
-        "floor_constant_get": ([sys.executable, "-c", FLOOR_APP], _request("GET", "/constant")),
-        "healthz": ([sys.executable, "-m", "service", "--model", str(model)], _request("GET", "/healthz")),
-        "act": ([sys.executable, "-m", "service", "--model", str(model)], _request("POST", "/v1/act", BODY)),
-        "act_without_batching": ([sys.executable, "-m", "service", "--model", str(model)],
-                                 _request("POST", "/v1/act", BODY)),
+    out: dict = {"model": model_name, "seconds_per_point": seconds, "rounds": rounds,
+                 "load_average_1min_before": round(os.getloadavg()[0], 2), "cpus": os.cpu_count()}
+    serve = [sys.executable, "-m", "service", "--model", str(model)]
+    targets = {  # name: (server, request, connection counts)
+        "floor_constant_get": ([sys.executable, "-c", FLOOR_APP], _request("GET", "/constant"), (1, 32)),
+        "healthz": (serve, _request("GET", "/healthz"), (1, 32)),
+        "act": (serve, _request("POST", "/v1/act", BODY), (1, 32)),
+        "act_without_batching": (serve, _request("POST", "/v1/act", BODY), (32,)),
+        "session_step": (serve, None, (1, 32)),
     }
     runner: Callable[[Coroutine[Any, Any, dict[str, float]]], dict[str, float]]
     try:
@@ -205,27 +342,166 @@ def main(seconds: float = 3.0) -> dict:
     except ImportError:
         out["client_loop"] = "asyncio"
         runner = asyncio.run
-    for name, (argv, request) in targets.items():
-        port = free_port()
-        argv = [*argv, str(port)] if name == "floor_constant_get" else [*argv, "--port", str(port)]
-        run_env = env | ({"FFSM_ACT_MAX_BATCH": "1"} if name == "act_without_batching" else {})
-        proc = subprocess.Popen(argv, cwd=ROOT, env=run_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        try:
-            wait_ready(f"http://127.0.0.1:{port}/", 60, proc)
-            conns = (32,) if name == "act_without_batching" else (1, 32)
-            out[name] = {f"c{c}": runner(_load(port, request, c, seconds)) for c in conns}
-        finally:
+    procs: dict[str, tuple[subprocess.Popen[bytes], int]] = {}
+    runs: dict[str, dict[str, list[dict[str, float]]]] = {name: {} for name in targets}
+    try:
+        for name, (argv, _, _) in targets.items():
+            extra = {"FFSM_ACT_MAX_BATCH": "1"} if name == "act_without_batching" else {}
+            procs[name] = _start(argv, env | SESSION_LIMITS | NO_SHEDDING | extra)
+        requests = {name: req for name, (_, req, _) in targets.items() if req is not None}
+        requests["session_step"] = _session_step_request(procs["session_step"][1])
+        for _ in range(rounds):
+            for name, (_, _, conns) in targets.items():
+                for c in conns:
+                    runs[name].setdefault(f"c{c}", []).append(
+                        runner(_load(procs[name][1], requests[name], c, seconds, procs[name][0].pid)))
+    finally:
+        for proc, _ in procs.values():
             proc.terminate()
             proc.wait(20)
+    for name, by_conn in runs.items():
+        out[name] = {c: _median_of(r) for c, r in by_conn.items()}
+    for conn in ("c1", "c32"):
+        for name in ("act", "session_step"):
+            ratios = [a["requests_per_s"] / f["requests_per_s"]
+                      for a, f in zip(runs[name][conn], runs["floor_constant_get"][conn], strict=True)]
+            out[f"{name}_vs_floor_{conn}"] = round(float(np.median(ratios)), 3)
+            out[f"{name}_vs_floor_{conn}_runs"] = [round(r, 3) for r in ratios]
     out["cold_start"] = _cold_start(model, env)
     out["sessions_33hz"] = _sessions_sweep(model, env, seconds, runner)
-    for c in ("c1", "c32"):
-        out[f"act_vs_floor_{c}"] = round(out["act"][c]["requests_per_s"] / out["floor_constant_get"][c]["requests_per_s"], 3)
+    out["load_average_1min_after"] = round(os.getloadavg()[0], 2)
     out["aim"] = "act >= 80% of the floor's requests/s"
     tmp.cleanup()
     print(json.dumps(out))
     return out
 
 
+def _session_step_request(port: int) -> bytes:
+    """The step request of one session created on the server at ``port`` (closed-loop load on one session)."""
+    import http.client
+
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    c.request("POST", "/v1/sessions", BODY, {"Content-Type": "application/json"})
+    sid = json.loads(c.getresponse().read())["id"]
+    return _request("POST", f"/v1/sessions/{sid}/step", STEP_BODY)
+
+
+PROTOCOL_SERVER = """
+import sys, uvicorn
+from service.app import create_app
+from service.server import server_config
+from service.settings import ServiceSettings
+port, http = int(sys.argv[1]), sys.argv[2]
+settings = ServiceSettings(port=port, log_level="warning")
+stock = {} if http == "limited" else {"http": http, "h11_max_incomplete_event_size": settings.max_header_bytes}
+uvicorn.Server(server_config(create_app(settings), settings, **stock)).run()
+"""
+PROTOCOLS = {"httptools": "uvicorn's httptools, no head limit or request deadline",
+             "h11": "uvicorn's h11, h11_max_incomplete_event_size = FFSM_MAX_HEADER_BYTES (16 KiB)",
+             "limited": "service.server's httptools with limits (ffsm serve)"}
+
+
+ATTACKER = """
+import socket, sys, time
+port, seconds, mebibytes, repeat = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "repeat"
+chunk, stop_at, count = b"a" * (1 << 20), time.perf_counter() + seconds, 0
+while time.perf_counter() < stop_at and (repeat or count == 0):
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+        count += 1
+        try:
+            s.sendall(b"GET /healthz HTTP/1.1\\r\\nHost: x\\r\\nX-Big: ")
+            for _ in range(mebibytes):
+                if time.perf_counter() >= stop_at:
+                    break
+                s.sendall(chunk)
+        except OSError:  # cut by the server
+            pass
+print(count)
+"""
+"""The unfinished-header attack as its own small process (no numpy, so that its start costs little):
+for ``seconds``, connect and stream an unfinished header value of ``mebibytes`` MiB, 1 MiB at a time,
+once or (``repeat``) again and again on new connections; prints how many connections it made."""
+
+
+async def _probe(port: int, seconds: float, hz: float = 33.0) -> dict[str, float]:
+    """A ``/v1/act`` client at ``hz`` on one keep-alive connection for ``seconds``: latency percentiles."""
+    lat: list[float] = []
+    await _session_free_probe(port, time.perf_counter() + seconds, 1.0 / hz, lat)
+    arr = np.array(lat) * 1e3
+    return {"p50_ms": round(float(np.percentile(arr, 50)), 3), "p99_ms": round(float(np.percentile(arr, 99)), 3),
+            "max_ms": round(float(arr.max()), 3), "requests": len(arr)}
+
+
+async def _session_free_probe(port: int, stop_at: float, period: float, lat: list[float]) -> None:
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    request, clock = _request("POST", "/v1/act", BODY), time.perf_counter
+    try:
+        t_next = clock()
+        while t_next < stop_at:
+            await asyncio.sleep(max(0.0, t_next - clock()))
+            t0 = clock()
+            writer.write(request)
+            head = await reader.readuntil(b"\r\n\r\n")
+            if not head.startswith(b"HTTP/1.1 200"):
+                raise RuntimeError(head[:100].decode(errors="replace"))
+            i = head.lower().index(b"content-length:")
+            await reader.readexactly(int(head[i + 15:head.index(b"\r\n", i)]))
+            lat.append(clock() - t0)
+            t_next += period
+    finally:
+        writer.close()
+
+
+def protocols(seconds: float = 3.0, attack_mib: int = 64, rounds: int = 2) -> dict[str, Any]:
+    """The HTTP protocol choice, measured: for uvicorn's httptools and h11 and the limited httptools of
+    ``ffsm serve``, ``POST /v1/act`` requests/s at 1 and 32 connections, and a 33 Hz ``/v1/act`` probe's
+    latency alone and while another process streams an unfinished ``attack_mib`` MiB header (``once``, the
+    issue's reproducer) or such headers one after another on new connections (``repeat``), and, as the
+    control, while the attacker's process starts and sends no header (``control``). The three
+    servers run side by side and are measured in turn, ``rounds`` times (each figure: one per round)."""
+    sys.path.insert(0, str(ROOT))
+    from tests._servers import free_port, wait_ready
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FFSM_")} | {"FFSM_MODEL_PATH": str(SHIPPED)}
+    out: dict[str, Any] = {"seconds_per_point": seconds, "attack_mib": attack_mib, "variants": PROTOCOLS}
+    servers = {}
+    logs = tempfile.TemporaryFile()
+    try:
+        for name in PROTOCOLS:
+            port = free_port()
+            # Output to a file, not a pipe: h11 logs a warning per refused head, which would fill a pipe no one reads.
+            servers[name] = port, subprocess.Popen([sys.executable, "-c", PROTOCOL_SERVER, str(port), name], cwd=ROOT,
+                                                   env=env, stdout=subprocess.DEVNULL, stderr=logs)
+        for port, proc in servers.values():
+            wait_ready(f"http://127.0.0.1:{port}/readyz", 120, proc)
+        for _ in range(rounds):
+            for name, (port, _) in servers.items():
+                row = out.setdefault(name, {})
+                for c in (1, 32):
+                    row.setdefault(f"act_c{c}", []).append(
+                        asyncio.run(_load(port, _request("POST", "/v1/act", BODY), c, seconds)))
+                row.setdefault("probe_quiet", []).append(asyncio.run(_probe(port, seconds)))
+                for mode in ("control", "once", "repeat"):  # control: the attacker's process, sending no header
+                    mib = 0 if mode == "control" else attack_mib
+                    attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, str(port), str(seconds),
+                                                 str(mib), mode], stdout=subprocess.PIPE, text=True)
+                    probe = asyncio.run(_probe(port, seconds))
+                    probe["attack_connections"] = int(attacker.communicate(timeout=300)[0].strip() or 0)
+                    row.setdefault(f"probe_attacked_{mode}", []).append(probe)
+    finally:
+        for _, proc in servers.values():
+            proc.terminate()
+            proc.wait(20)
+        logs.close()
+    print(json.dumps(out))
+    return out
+
+
 if __name__ == "__main__":
-    main(float(sys.argv[1]) if len(sys.argv) > 1 else 3.0)
+    if sys.argv[1:2] == ["protocols"]:  # python bench/bench_service.py protocols [seconds [attack MiB [rounds]]]
+        protocols(*(f(v) for f, v in zip((float, int, int), sys.argv[2:], strict=False)))
+    elif sys.argv[1:2] == ["in-process"]:  # python bench/bench_service.py in-process
+        sys.path.insert(0, str(ROOT))
+        print(json.dumps(in_process()))
+    else:  # python bench/bench_service.py [seconds [rounds]]
+        main(float(sys.argv[1]) if len(sys.argv) > 1 else 3.0, int(sys.argv[2]) if len(sys.argv) > 2 else 3)

@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 
 from plant import kernels
-from plant.collision import min_link_distance
 from plant.controllers import DLSConfig
+from plant.domain import DEFAULT_DOMAIN, ReachDomain, TargetSample, arm_reach, sample_targets
 from plant.dynamics import Kinematics, PlantState, kinematics
-from plant.kinematics import ArmKinematicsB, arm_kinematics_B, arm_pose_B, check_array
+from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
 from plant.observation import OBS_DIM, ObservationParams, build_observation, observation_slices
 from plant.params import (
     CONTROL_DT,
@@ -29,8 +29,11 @@ from plant.params import (
     RobotParams,
 )
 from plant.potential import DEFAULT_REWARD, DEFAULT_SUCCESS, RewardParams, SuccessCriterion, collision_penalty
+from plant.starts import START_SETS, StartDistribution
+from plant.starts import sample as sample_set
 
 REWARDS = ("apf", "potential")
+TARGET_SAMPLING = ("fixed", "domain")
 _SLICES = observation_slices()
 _EE_POSITION, _EE_DIRECTION = _SLICES["ee_position"], _SLICES["ee_direction"]
 
@@ -45,12 +48,19 @@ class EnvConfig:
     """Truncation after this many steps (Section 4.1: 8000 steps = 240 s)."""
     qdot_max: float = JOINT_RATE_LIMIT
     """Joint-rate limit, rad/s, for each of joints 2..8 (the paper gives none)."""
+    start_set: str = "random"
+    """Where random starts come from (:data:`plant.starts.START_SETS`): ``"random"`` is uniform
+    in ``[start_low, start_high]`` with ``d_min > start_min_distance``; ``"near-collision"``,
+    ``"beyond"``, ``"far"`` and ``"mixed"`` are the sets of :mod:`plant.starts` (the three fields
+    below then do not apply)."""
     start_low: float = -np.pi / 2
-    """Lower bound of the uniform random start angle of every joint, rad."""
+    """``start_set="random"``: lower bound of the uniform random start angle of every joint, rad."""
     start_high: float = np.pi / 2
-    """Upper bound of the uniform random start angle of every joint, rad."""
+    """``start_set="random"``: upper bound of the uniform random start angle of every joint, rad."""
     start_min_distance: float = 0.2
-    """Random starts with ``d_min`` at or below this are rejected, m."""
+    """``start_set="random"``: starts with ``d_min`` at or below this are rejected, m (keeps
+    starts out of the collision penalty of Eq. 21; no start in ±π/2 comes this close, so it
+    rejects only where ``start_low``/``start_high`` reach beyond ±π/2)."""
     terminate_on_collision: bool = True
     """End the episode when ``d_min <= reward.d_collision`` (self-collision)."""
     reward: str = "apf"
@@ -73,21 +83,50 @@ class EnvConfig:
     """Base CoM at the start (Table 3), m; the base starts at rest with identity attitude."""
     reward_params: RewardParams = field(default_factory=lambda: DEFAULT_REWARD)
     """Coefficients of Eqs. (17) and (21)."""
+    target_sampling: str = "fixed"
+    """``"fixed"``: every episode's target is ``target_position`` / ``target_direction``;
+    ``"domain"``: each reset without a given target draws one from :attr:`target_domain`
+    (:func:`plant.domain.sample_targets`: from a random collision-free configuration, so reachable)."""
+    target_max_share: float = DEFAULT_DOMAIN.max_share
+    """With ``target_sampling="domain"``: the deepest wrist-point share of the reach drawn
+    (:attr:`plant.domain.ReachDomain.max_share`; the declared domain's by default)."""
 
     def __post_init__(self) -> None:
         if self.reward not in REWARDS:
             raise ValueError(f"reward: expected one of {REWARDS}, got {self.reward!r}")
+        if self.target_sampling not in TARGET_SAMPLING:
+            raise ValueError(f"target_sampling: expected one of {TARGET_SAMPLING}, got {self.target_sampling!r}")
+        if not 0.0 < self.target_max_share <= 1.0:
+            raise ValueError(f"target_max_share: expected a share of the reach in (0, 1], got {self.target_max_share}")
         if not (self.dt > 0 and self.qdot_max > 0 and self.max_steps > 0):
             raise ValueError("dt, qdot_max and max_steps must be positive")
         if isinstance(self.success_hold_steps, bool) or not isinstance(self.success_hold_steps, (int, np.integer)) \
                 or self.success_hold_steps < 0:
             raise ValueError(f"success_hold_steps: expected an integer >= 0, got {self.success_hold_steps!r}")
+        if self.start_set not in START_SETS:
+            raise ValueError(f"start_set: expected one of {list(START_SETS)}, got {self.start_set!r}")
+        if self.start_set == "random":
+            self.start_distribution  # noqa: B018 (checks start_low, start_high, start_min_distance)
+
+    @property
+    def start_distribution(self) -> StartDistribution:
+        """``start_set="random"``'s distribution, from ``start_low``, ``start_high`` and ``start_min_distance``."""
+        return StartDistribution(self.start_low, self.start_high, d_min_low=self.start_min_distance)
 
     @property
     def observation_params(self) -> ObservationParams:
         """The parameters of this task's observation: DLS at the env's ``qdot_max``, ``K_d`` and
         ``K_a`` of its reward (an exported policy records them)."""
         return ObservationParams(DLSConfig(qdot_max=self.qdot_max), self.reward_params.K_d, self.reward_params.K_a)
+
+    @property
+    def target_domain(self) -> ReachDomain | None:
+        """The domain targets are drawn from (``None`` with ``target_sampling="fixed"``)."""
+        if self.target_sampling == "fixed":
+            return None
+        shoulder = tuple(float(v) for v in np.add(self.base_position, arm_reach()[0]))
+        return ReachDomain(max_share=self.target_max_share, shoulder=shoulder,  # type: ignore[arg-type]
+                           base_center=self.base_position)
 
 
 def full_joint_angles(value: object, name: str = "joint_angles") -> np.ndarray:
@@ -154,6 +193,10 @@ class ManipulatorBatch:
             q0 = self.sample_starts(k)
         else:
             q0 = np.broadcast_to(full_joint_angles(joint_angles), (k, N_JOINTS))
+        domain = self.config.target_domain
+        if domain is not None and target_position is None and target_direction is None:
+            drawn = sample_targets(k, self.rng, domain, params=self.params)
+            target_position, target_direction = drawn.position, drawn.direction
         if target_position is not None:
             self.target_position[idx] = check_array("target_position", target_position, (3,))
         if target_direction is not None:
@@ -304,11 +347,19 @@ class ManipulatorBatch:
 
 def sample_starts(count: int, rng: np.random.Generator, config: EnvConfig = EnvConfig(),
                   params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
-    """``count`` uniform random starts in ``[start_low, start_high]^7`` with ``d_min`` above
-    ``config.start_min_distance`` (rejection sampling, vectorised)."""
-    out = np.empty((0, N_JOINTS))
-    while out.shape[0] < count:
-        q = rng.uniform(config.start_low, config.start_high, size=(max(2 * (count - out.shape[0]), 8), N_JOINTS))
-        d, _ = min_link_distance(arm_pose_B(q, params).joint_positions)
-        out = np.concatenate((out, q[d > config.start_min_distance]))
-    return out[:count]
+    """``count`` random starts ``(count, 7)`` of ``config.start_set`` (:mod:`plant.starts`;
+    ``"random"``: uniform in ``[start_low, start_high]^7`` with ``d_min`` above
+    ``config.start_min_distance``), by vectorised rejection."""
+    if config.start_set == "random":
+        return config.start_distribution.sample(count, rng, params, config.base_position, config.target_position)
+    return sample_set(config.start_set, count, rng, params, config.base_position, config.target_position)
+
+
+def sample_pairs(count: int, seed: int, domain: ReachDomain, config: EnvConfig = EnvConfig(),
+                 params: RobotParams = DEFAULT_PARAMS) -> tuple[np.ndarray, TargetSample]:
+    """``count`` (start, target) pairs of ``seed``: the starts are :func:`sample_starts` of
+    ``default_rng(seed)`` (``config``'s start set: the held-out starts of that seed), the targets
+    :func:`plant.domain.sample_targets` in ``domain`` of ``default_rng((seed, 1))``, a stream of
+    their own, from the ``random`` starts' collision-free configurations."""
+    starts = sample_starts(count, np.random.default_rng(seed), config, params)
+    return starts, sample_targets(count, np.random.default_rng((seed, 1)), domain, params=params)

@@ -22,6 +22,7 @@ from ffsm.args import (
     positive_int,
     probability,
     readable_file,
+    share,
     writable_file,
     writable_folder,
 )
@@ -33,7 +34,7 @@ _ALIASES = {"wall_time_s": ("--wall-time",)}
 _RANGE_PARSERS: dict[tuple[str, type], typing.Callable[[str], Any]] = {
     ("non_negative", int): non_negative_int, ("count", int): positive_int,
     ("non_negative", float): non_negative_float, ("positive", float): positive_float,
-    ("probability", float): probability, ("finite", float): finite_float,
+    ("probability", float): probability, ("finite", float): finite_float, ("share", float): share,
 }
 
 
@@ -141,13 +142,25 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from runtime import PolicyLoadError
-    from training.evaluate_cli import evaluate_model
+    from runtime import PolicyLoadError, TargetOutsideDomain
+    from training.evaluate_cli import RANDOM_TARGET_CONTROLLERS, evaluate_model, evaluate_random_targets
 
     try:
-        return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps)
+        if args.targets == "random":
+            return evaluate_random_targets(args.model, args.episodes, args.seed, args.json, args.max_steps,
+                                           tuple(dict.fromkeys(args.controller or RANDOM_TARGET_CONTROLLERS)),
+                                           starts=args.starts)
+        if args.controller and len(args.controller) > 1:
+            raise CommandError("--controller: give one with --targets paper (several run side by side with "
+                               "--targets random)")
+        return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps, starts=args.starts,
+                              controller=(args.controller or ["policy"])[0])
     except PolicyLoadError as exc:
         raise CommandError(naming("--model", args.model, str(exc))) from None
+    except TargetOutsideDomain as exc:
+        raise CommandError(f"--targets random: the model refuses the targets of the reach domain; evaluate the "
+                           f"classical controllers alone with --controller dls-barrier --controller gjm-dls ({exc})") \
+            from None
 
 
 def _plots(args: argparse.Namespace) -> int:
@@ -167,8 +180,63 @@ def _plots(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_grid(items: list[str] | None) -> dict[str, list[Any]]:
+    """``ffsm sweep --set FIELD=V1,V2``: each value parsed and checked as ``ffsm train --FIELD V`` would
+    (``true``/``false`` for a switch); ``ValueError`` names the item and what was expected."""
+    from training.config import TrainConfig
+
+    probe = argparse.ArgumentParser(add_help=False)
+    add_config_flags(probe)
+    actions = {a.dest: a for a in probe._actions}
+    grid: dict[str, list[Any]] = {}
+    for item in items or []:
+        key, sep, text = item.partition("=")
+        if not sep or not text:
+            raise ValueError(f"--set {item!r}: expected FIELD=V1,V2,...")
+        try:
+            TrainConfig.check_names([key])
+        except ValueError as exc:
+            raise ValueError(f"--set {item}: {exc}") from None
+        if key in ("seed", "preset") or key in grid:
+            raise ValueError(f"--set {item}: {key} is set by --seeds / --preset or given twice")
+        action = actions[key]
+        values: list[Any] = []
+        for v in text.split(","):
+            try:
+                if isinstance(action, argparse.BooleanOptionalAction):
+                    if v.lower() not in ("true", "false"):
+                        raise argparse.ArgumentTypeError(f"expected true or false, got {v!r}")
+                    values.append(v.lower() == "true")
+                    continue
+                value = action.type(v) if callable(action.type) else v
+            except argparse.ArgumentTypeError as exc:
+                raise ValueError(f"--set {item}: {exc}") from None
+            if action.choices is not None and value not in action.choices:
+                raise ValueError(f"--set {item}: expected one of {list(action.choices)}, got {v!r}")
+            values.append(value)
+        grid[key] = values
+    return grid
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from training.sweep import SweepFailed, format_summary, run_sweep
+
+    fixed = config_overrides(argparse.Namespace(**{**vars(args), "set": None}))  # the --<field> flags
+    try:
+        rows = run_sweep(args.out, args.preset, args.seeds, parse_grid(args.set), fixed, args.ray or None,
+                         args.max_concurrent)
+    except SweepFailed as exc:
+        raise CommandError(str(exc)) from None
+    print(format_summary(rows))
+    print(f"summary: {Path(args.out) / 'summary.md'} (and summary.json); trials: ffsm export --run "
+          f"{Path(args.out)}/<trial>")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
+    from plant.starts import START_SETS
     from training.config import PRESETS
+    from training.evaluate_cli import CLASSICAL, TARGETS
 
     p = sub.add_parser("train", help="train a policy (DDPG/TD3 + APF reward)")
     p.add_argument("--preset", default="fast", choices=sorted(PRESETS), help="starting values (default %(default)s)")
@@ -179,6 +247,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_flags(p)
     p.set_defaults(func=_train)
+
+    p = sub.add_parser("sweep", help="training runs over seeds and a grid as Ray Tune trials (pip install ffsm[ray])",
+                       description="Every seed x every combination of the --set values, each an ordinary run folder "
+                                   "OUT/<trial>; rerunning the same command resumes the unfinished trials.")
+    p.add_argument("--preset", default="fast", choices=sorted(PRESETS), help="starting values (default %(default)s)")
+    p.add_argument("--out", type=writable_folder, required=True, help="sweep folder (plan, trial run folders, summary)")
+    p.add_argument("--seeds", type=non_negative_int, nargs="+", required=True, help="seeds of every configuration")
+    p.add_argument("--set", action="append", metavar="FIELD=V1,V2",
+                   help="a TrainConfig field and its values to sweep (repeatable: the grid is their product)")
+    p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                   help="the Ray cluster to run on (default: a Ray started on this machine)")
+    p.add_argument("--max-concurrent", type=positive_int, help="trials at once (default: one per CPU)")
+    add_config_flags(p)
+    p.set_defaults(func=_sweep)
 
     p = sub.add_parser("export", help="export a run's best actor to one ONNX file")
     p.add_argument("--run", type=_run_path, required=True, help="run folder (its best_actor.pt) or a best_actor.pt")
@@ -194,7 +276,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=non_negative_int, default=20_011, help="seed of the starts (default %(default)s)")
     p.add_argument("--max-steps", type=positive_int, default=8000,
                    help="steps before an episode times out (>= 1; default %(default)s)")
+    p.add_argument("--targets", default="paper", choices=TARGETS,
+                   help="paper: the paper's target from the held-out starts; random: held-out (start, target) pairs of the "
+                        "reach domain, side by side with the raw classical controllers, split by the target's depth "
+                        "(default %(default)s)")
     p.add_argument("--json", type=writable_file, help="write the results here")
+    p.add_argument("--starts", default="random", choices=START_SETS,
+                   help="start set of the held-out starts (plant.starts; default %(default)s)")
+    p.add_argument("--controller", action="append", choices=("policy", *CLASSICAL),
+                   help="the ONNX policy, or a classical controller run raw (default policy); with --targets random "
+                        "repeatable, side by side on the same pairs (default: policy and every classical one)")
     p.set_defaults(func=_evaluate)
 
     p = sub.add_parser("plots", help="learning curves of run folders (Figs. 6-8)")

@@ -16,6 +16,7 @@ from typing import Any
 from plant.barrier import CollisionBarrier
 from plant.batch import REWARDS, EnvConfig
 from plant.controllers import DLSConfig
+from plant.domain import DEFAULT_DOMAIN
 from plant.params import BARRIER_MARGIN, JOINT_RATE_LIMIT, SAFE_DISTANCE
 
 TEACHERS = ("dls-barrier", "dls-limits", "dls", "none")
@@ -31,14 +32,16 @@ FIELD_RANGES: dict[str, str] = {
                      "teacher_barrier_gamma", "teacher_d_safe", "teacher_d_active", "residual_scale"), "positive"),
     **dict.fromkeys(("gamma", "tau"), "probability"),
     "shaping_gamma": "finite",
+    "target_max_share": "share",
 }
 """The accepted values of a :class:`TrainConfig` number, by field: ``"non_negative"`` (>= 0),
-``"positive"`` (> 0), ``"probability"`` (in [0, 1]), ``"finite"`` (any finite number). A field not
+``"positive"`` (> 0), ``"probability"`` (in [0, 1]), ``"share"`` (in (0, 1]), ``"finite"`` (any
+finite number). A field not
 named here: an ``int`` is a count >= 1, a ``float`` a number >= 0 (gains, weights, noise
 fractions, margins, learning rates: 0 freezes a network). Every number is finite, except ``wall_time_s`` (inf: no limit). The
 ``ffsm train`` flags parse with the same ranges."""
-_RANGE_TEXT = {"non_negative": ">= 0", "positive": "> 0", "probability": "in [0, 1]", "finite": "finite",
-               "count": ">= 1"}
+_RANGE_TEXT = {"non_negative": ">= 0", "positive": "> 0", "probability": "in [0, 1]", "share": "in (0, 1]",
+               "finite": "finite", "count": ">= 1"}
 _INFINITE_OK = frozenset({"wall_time_s"})
 
 
@@ -66,7 +69,7 @@ def check_field(name: str, kind: Any, value: Any) -> None:
     rng = field_range(name, kind)
     finite = math.isfinite(value) or (name in _INFINITE_OK and value == math.inf)
     ok = finite and {"non_negative": value >= 0, "positive": value > 0, "probability": 0 <= value <= 1,
-                     "finite": True, "count": value >= 1}[rng]
+                     "share": 0 < value <= 1, "finite": True, "count": value >= 1}[rng]
     if not ok:
         raise ValueError(f"{name}: expected {what} {_RANGE_TEXT[rng]}, got {value!r}")
 
@@ -90,6 +93,12 @@ class TrainConfig:
     """Joint-rate limit of the env, rad/s: the bound of every action, the actor's output scale,
     the unit of the noises and the rate limit of the observation's ``dls_rates`` feature (the
     exported model records it as its action limit and in its observation params)."""
+    targets: str = field(default="paper", metadata={"choices": ("paper", "domain")})
+    """``"paper"``: every episode has the paper's target; ``"domain"``: goal-conditioned, each
+    episode draws its target from the reach domain (:mod:`plant.domain`), the export declares
+    that domain and the held-out evaluation draws targets too."""
+    target_max_share: float = DEFAULT_DOMAIN.max_share
+    """With ``targets="domain"``: the domain's deepest wrist-point share of the arm's reach."""
     max_episode_steps: int = 2000
     """Training episodes are truncated after this many steps (evaluation uses 8000)."""
     max_episodes: int = 100_000
@@ -225,7 +234,8 @@ class TrainConfig:
         """The training env: these settings, the env's defaults for everything else."""
         gs = 1.0 if self.shaping_gamma is None else float(self.shaping_gamma)
         return EnvConfig(max_steps=self.max_episode_steps, reward=self.reward, shaping_gamma=gs, qdot_max=self.qdot_max,
-                         success_hold_steps=self.success_hold_steps)
+                         target_sampling="fixed" if self.targets == "paper" else "domain",
+                         target_max_share=self.target_max_share, success_hold_steps=self.success_hold_steps)
 
     def eval_env_config(self) -> EnvConfig:
         """The env of the periodic held-out evaluation: the training env, but an episode ends at

@@ -6,19 +6,20 @@ This is what ``ffsm validate`` and ``ffsm demo`` call; tests call it too.
 from __future__ import annotations
 
 import tempfile
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from runtime import RuntimeConfig
-from validation.harness import LoopConfig, run_closed_loop
+from validation.dispersion import Dispersion
+from validation.harness import LoopConfig, LoopResult, run_closed_loop
 from validation.noise import NoiseConfig
 from validation.pipeline import LoopController, make_controller
-from validation.plants import PLANTS, BatchPlant, FmuPlant, NumpyPlant
+from validation.plants import PLANTS, BatchPlant, FmuPlant, NumpyPlant, PerRunParamsPlant
 from validation.report import summarize
-from validation.scenarios import make_scenario
+from validation.scenarios import CameraOptions, Scenario, make_scenario
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,8 @@ class CampaignOptions:
     """FMU file for ``plant="fmu"``; ``None``: build one into a temporary folder."""
     url: str | None = None
     """Base URL of a running service: drive its sessions API instead of the in-process controller."""
+    token: str | None = field(default=None, repr=False)
+    """Bearer token of that service (its ``FFSM_API_TOKEN``); never printed or written to a report."""
     runs: int | None = None
     """Runs per scenario (``None``: the scenario's default)."""
     seed: int = 0
@@ -46,6 +49,8 @@ class CampaignOptions:
     """Measurement error for every scenario (``None``: each scenario's default)."""
     min_success_rate: float | None = None
     """Criterion for every scenario (``None``: each scenario's default)."""
+    camera: CameraOptions | None = None
+    """A hand camera added to every scenario's measurement errors (``None``: none)."""
     loop: LoopConfig = LoopConfig()
     """Step length, step limit, success criterion."""
     runtime: RuntimeConfig = RuntimeConfig()
@@ -53,13 +58,49 @@ class CampaignOptions:
     ``loop.dt``. Not used over HTTP (the service has its own)."""
     apf_prediction: str = "linear"
     """How ``apf-greedy`` scores its candidates (see :class:`validation.baselines.ApfConfig`)."""
+    starts: str = "random"
+    """The start set of the ``random`` and ``random-targets`` scenarios (:data:`plant.starts.START_SETS`)."""
+    dispersion: Dispersion | None = None
+    """Per-run dispersions of the ``montecarlo`` scenario (:mod:`validation.dispersion`)."""
 
 
-def _make_plant(loop: LoopConfig, fmu_path: Path | None) -> BatchPlant:
-    """The FMU plant of ``fmu_path``, or the NumPy plant where there is none."""
+def _make_plant(loop: LoopConfig, fmu_path: Path | None, targets: tuple[np.ndarray, np.ndarray] | None = None) \
+        -> BatchPlant:
+    """The FMU plant of ``fmu_path`` (its target parameters: ``targets``, one per run, else ``loop``'s),
+    or the NumPy plant where there is none."""
     if fmu_path is None:
         return NumpyPlant(loop.dt)
+    if targets is not None:
+        return FmuPlant(fmu_path, loop.dt, targets[0], targets[1])
     return FmuPlant(fmu_path, loop.dt, loop.target_position, loop.target_direction)
+
+
+def scenario_targets(sc: Scenario) -> tuple[np.ndarray, np.ndarray] | None:
+    """Each run's target point and unit direction ``(n, 3)`` (``random-targets``, a dispersed Monte
+    Carlo); ``None``: the loop's target for every run."""
+    if sc.targets is not None:
+        return sc.targets.position, sc.targets.direction
+    if sc.dispersed is not None:
+        return sc.dispersed.target_position, sc.dispersed.target_direction
+    return None
+
+
+def scenario_plant(sc: Scenario, loop: LoopConfig, fmu_path: Path | None) -> BatchPlant:
+    """The plant of ``sc``'s runs: :func:`_make_plant`'s, or one robot per run where the scenario's base is dispersed."""
+    if sc.dispersed is None or not sc.dispersed.varies_params:
+        return _make_plant(loop, fmu_path, scenario_targets(sc))
+    if fmu_path is not None:
+        raise ValueError("dispersion mass: the FMU plant has the nominal base; use --plant numpy")
+    return PerRunParamsPlant(sc.dispersed.params(), loop.dt)
+
+
+def run_scenario(opts: CampaignOptions, sc: Scenario, ctrl: LoopController, fmu_path: Path | None,
+                 shard_of: tuple[int, int] | None = None) -> LoopResult:
+    """One scenario with one controller (``shard_of``: these are runs of a larger campaign, see
+    :func:`validation.harness.run_closed_loop`)."""
+    loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
+    return run_closed_loop(ctrl, scenario_plant(sc, opts.loop, fmu_path), sc.starts, sc.noise, opts.seed, loop,
+                           scenario_targets(sc), shard_of)
 
 
 def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list[dict[str, np.ndarray]]]]:
@@ -76,17 +117,17 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
         fmu_path = build_fmu(Path(tmp.name))
     try:
         for name in opts.scenarios:
-            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate)
+            sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, opts.camera,
+                               opts.dispersion if name == "montecarlo" else None, start_set=opts.starts)
             for ctrl_name in opts.controllers:
                 if opts.url is not None:
                     from validation.http_client import HttpController
 
-                    ctrl: LoopController = HttpController(opts.url, ctrl_name)
+                    ctrl: LoopController = HttpController(opts.url, ctrl_name, token=opts.token)
                 else:
                     ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt)
-                plant = _make_plant(opts.loop, fmu_path)
                 loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
-                res = run_closed_loop(ctrl, plant, sc.starts, sc.noise, opts.seed, loop)
+                res = run_scenario(opts, sc, ctrl, fmu_path)
                 summaries.append(summarize(sc, res, ctrl_name, ctrl.stack, opts.plant, opts.seed, loop))
                 traces.append(res.traces)
     finally:

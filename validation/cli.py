@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -14,6 +16,7 @@ from ffsm.args import (
     naming,
     non_negative_float,
     non_negative_int,
+    positive_float,
     positive_int,
     probability,
     readable_file,
@@ -23,6 +26,7 @@ from ffsm.args import (
 
 if TYPE_CHECKING:
     from validation.campaign import CampaignOptions
+    from validation.dispersion import Dispersion
     from validation.noise import NoiseConfig
 
 DEMO_OUT = Path("runs/demo")
@@ -48,13 +52,48 @@ def _noise(args: argparse.Namespace) -> NoiseConfig | None:
     return NoiseConfig(**given)
 
 
+def _camera(args: argparse.Namespace) -> Any:
+    """``--camera`` and its noise: a :class:`validation.scenarios.CameraOptions`, or ``None``."""
+    from validation.scenarios import CameraOptions
+
+    options = {"position_std": None if args.camera_noise_mm is None else args.camera_noise_mm / 1000.0,
+               "direction_std_deg": args.camera_noise_deg, "range": args.camera_range}
+    given = {k: v for k, v in options.items() if v is not None}
+    if not args.camera:
+        if given:
+            raise CommandError(f"--camera-noise-mm, --camera-noise-deg, --camera-range: need --camera, got "
+                               f"{', '.join(given)} without it")
+        return None
+    return CameraOptions(**given)
+
+
+def _runtime(args: argparse.Namespace) -> Any:
+    """The in-process runtime's settings of ``--uncertainty-kappa``, ``--noise-adapt-steps``, ``--no-caution``."""
+    from runtime import RuntimeConfig
+
+    changes: dict[str, Any] = {}
+    if args.uncertainty_kappa is not None:
+        changes["uncertainty_kappa"] = args.uncertainty_kappa
+    if args.noise_adapt_steps is not None:
+        changes["noise_adapt_steps"] = args.noise_adapt_steps
+    if args.no_caution:  # neither slow nor stop on an uncertain estimate, no uncertainty margin
+        changes |= {"uncertainty_kappa": 0.0, "caution_std_full": 1e9, "caution_std_stop": 2e9,
+                    "distrust_rejections": 2**31}
+    if changes and args.url is not None:
+        raise CommandError("--uncertainty-kappa, --noise-adapt-steps, --no-caution: set the in-process runtime; "
+                           "over --url the service's own settings apply")
+    return RuntimeConfig(**changes)
+
+
 def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, Any]]], plots: Path | None,
                    json_path: Path | None,
                    show_runs: bool = True, markdown: Path | None = None) -> None:
     from validation.plots import write_plots
-    from validation.report import format_comparison, format_runs, format_table, write_json
+    from validation.report import format_comparison, format_depth_table, format_runs, format_table, write_json
 
     print(format_table(summaries))
+    if depth := format_depth_table(summaries):
+        print(f"\nsuccess by the target's depth (the wrist point's share of the arm's reach):\n{depth}")
     if show_runs:
         for s in summaries:
             if s["runs"] <= 10:
@@ -64,7 +103,8 @@ def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, 
         print(f"\nJSON report: {write_json(json_path, summaries)}")
     if markdown is not None:
         markdown.parent.mkdir(parents=True, exist_ok=True)
-        markdown.write_text(format_comparison(summaries) + "\n")
+        depth_md = format_depth_table(summaries, markdown=True)
+        markdown.write_text(format_comparison(summaries) + "\n" + (f"\n{depth_md}\n" if depth_md else ""))
         print(f"Markdown table: {markdown}")
     if plots is not None:
         n = 0
@@ -76,20 +116,27 @@ def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, 
 def _validate(args: argparse.Namespace) -> int:
     from validation.campaign import CampaignOptions
     from validation.harness import LoopConfig
-    from validation.scenarios import SCENARIOS
+    from validation.scenarios import ALL_SCENARIOS
 
     if args.fmu is not None:
         _check_fmu(args.fmu, args.plant)
     scenarios = tuple(args.scenario or ["paper"])
     if "all" in scenarios:
-        scenarios = SCENARIOS
+        scenarios = ALL_SCENARIOS
+    model = _model(args, "validate")
     opts = CampaignOptions(
-        scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=_model(args, "validate"),
+        scenarios=scenarios, controllers=tuple(args.controller or ["policy"]), model=model,
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
+        token=args.token if args.token is not None else os.environ.get("FFSM_API_TOKEN") or None,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
+        camera=_camera(args), runtime=_runtime(args),
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
+        dispersion=_dispersion(args, scenarios, model), starts=args.starts,
     )
-    summaries, traces = _run(opts, args.model)
+    if args.starts != "random" and "random" not in scenarios and "random-targets" not in scenarios:
+        raise CommandError(f"--starts: applies to --scenario random and random-targets only, got --starts "
+                           f"{args.starts} without them")
+    summaries, traces = _run(opts, args.model, getattr(args, "ray", None), getattr(args, "shard_runs", None))
     _print_results(summaries, traces, None if args.plots is None else Path(args.plots),
                    None if args.json is None else Path(args.json),
                    markdown=None if args.markdown is None else Path(args.markdown))
@@ -138,17 +185,53 @@ def _check_service(url: str) -> None:
                            f"{r.text[:200]}")
 
 
-def _run(opts: CampaignOptions, model_flag: str | None) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
+def _dispersion(args: argparse.Namespace, scenarios: tuple[str, ...], model: Path | None) -> Dispersion | None:
+    """``--dispersion``: montecarlo only; ``target=domain`` is the policy's target domain."""
+    from validation.dispersion import parse_dispersion
+
+    if not getattr(args, "dispersion", None):
+        return None
+    if "montecarlo" not in scenarios:
+        raise CommandError(f"--dispersion: applies to --scenario montecarlo, got --scenario {' '.join(scenarios)}")
+    d = parse_dispersion(args.dispersion)
+    if d.target_domain is not None:
+        if model is None:
+            raise CommandError("--dispersion target=domain: draws inside the policy's target domain, which needs "
+                               "--controller policy in process; give target=M,DEG for the baselines or --url")
+        from runtime import Policy, PolicyLoadError
+
+        try:
+            d = replace(d, target_domain=Policy(model).target_domain.to_json())
+        except PolicyLoadError as exc:
+            raise CommandError(naming("--model", args.model, str(exc))) from None
+    return d
+
+
+def _run(opts: CampaignOptions, model_flag: str | None, ray_address: str | None = None,
+         shard_runs: int | None = None) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
     """:func:`validation.campaign.run_campaign`; with ``--url`` the service is checked first, and
-    the service failing or answering an error mid-run is one line (:class:`CommandError`)."""
-    from runtime import PolicyLoadError
+    the service failing or answering an error mid-run is one line (:class:`CommandError`). With
+    ``ray_address`` (``""``: a local Ray) the campaign runs as Ray shards (:mod:`validation.distributed`)."""
+    from runtime import PolicyLoadError, TargetOutsideDomain
     from validation.campaign import run_campaign
 
+    if ray_address is not None:
+        from validation.distributed import ShardLost, run_campaign_ray
+
+        try:
+            return run_campaign_ray(opts, ray_address or None, shard_runs)
+        except PolicyLoadError as exc:
+            raise CommandError(naming("--model", model_flag, str(exc))) from None
+        except ShardLost as exc:
+            raise CommandError(f"--ray: {exc}") from None
     if opts.url is None:
         try:
             return run_campaign(opts)
         except PolicyLoadError as exc:
             raise CommandError(naming("--model", model_flag, str(exc))) from None
+        except TargetOutsideDomain as exc:
+            raise CommandError(f"--scenario {'/'.join(opts.scenarios)}: the policy refuses its targets ({exc})") \
+                from None
     import httpx
 
     from validation.http_client import ServiceError
@@ -176,7 +259,69 @@ def _demo(args: argparse.Namespace) -> int:
     summaries, traces = s1 + s2, t1 + t2
     _print_results(summaries, traces, out / "plots", out / "validation.json")
     print(f"\nplots are in {(out / 'plots').resolve()}")
+    print(f"3-D view of the paper's runs: {_view_pages(s1[0], t1[0], out / 'view').resolve()}")
     return 0 if all(s["passed"] for s in summaries) else 1
+
+
+def _view_pages(summary: dict[str, Any], traces: list[dict[str, Any]], folder: Path) -> Path:
+    """The 3-D pages of the traced runs of ``summary`` (:func:`validation.view.write_pages`); their index."""
+    from validation.view import write_pages
+
+    _need_plotly()
+    return write_pages(summary, traces, folder)
+
+
+def _need_plotly() -> None:
+    try:
+        import plotly  # noqa: F401
+    except ModuleNotFoundError:
+        raise CommandError("the 3-D view needs plotly: install the validate extra (pip install 'ffsm[validate]')") \
+            from None
+
+
+def _view(args: argparse.Namespace) -> int:
+    from runtime import PolicyLoadError
+    from validation.view import ViewError, find_run, load_report, replay, replay_in_mujoco, write_page
+
+    try:
+        report = load_report(args.report)
+        summary, index = find_run(report, args.run, args.controller)
+    except ViewError as exc:
+        raise CommandError(str(exc)) from None
+    if args.mujoco:
+        _need_viewer()
+    else:
+        _need_plotly()
+    model = _model(argparse.Namespace(model=args.model, controller=[summary["controller"]]), "view")
+    print(f"replaying {summary['scenario']} / {summary['controller']} run {args.run!r} "
+          f"({summary['runs']} runs, seed {summary['seed']}) ...", flush=True)
+    try:
+        history = replay(summary, index, model)
+    except PolicyLoadError as exc:
+        raise CommandError(naming("--model", args.model, str(exc))) from None
+    except ViewError as exc:
+        raise CommandError(str(exc)) from None
+    if args.mujoco:
+        try:
+            replay_in_mujoco(history, args.speed)
+        except RuntimeError as exc:  # the viewer could not open a window
+            raise CommandError(f"--mujoco: MuJoCo's viewer failed to start ({exc})") from None
+        return 0
+    print(f"wrote {write_page(history, args.out, args.stride)} ({history.steps} steps)")
+    return 0
+
+
+def _need_viewer() -> None:
+    """``--mujoco``: the mujoco package and a display for its viewer."""
+    import os
+
+    try:
+        import mujoco  # noqa: F401
+    except ModuleNotFoundError:
+        raise CommandError("--mujoco: needs MuJoCo: install the mujoco extra (pip install 'ffsm[mujoco]')") from None
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise CommandError("--mujoco: MuJoCo's viewer needs a display and none is set (DISPLAY, WAYLAND_DISPLAY); "
+                           "leave --mujoco out to write the HTML page instead")
 
 
 def _model(args: argparse.Namespace, command: str) -> Path | None:
@@ -197,6 +342,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from plant.starts import START_SETS
     from validation.pipeline import CONTROLLERS
     from validation.plants import PLANTS
     from validation.scenarios import SCENARIOS
@@ -205,18 +351,22 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Drive a controller against the plant in closed loop on the paper's scenarios; "
                                    "exit status 1 when a scenario's criterion fails.")
     p.add_argument("--scenario", action="append", choices=[*SCENARIOS, "all"],
-                   help="scenario (repeatable; default paper)")
+                   help="scenario (repeatable; default paper; all: paper, montecarlo and random)")
     p.add_argument("--controller", action="append", choices=CONTROLLERS,
                    help="controller (repeatable; default policy)")
     _add_common(p)
     p.add_argument("--plant", default="numpy", choices=PLANTS, help="plant (default %(default)s)")
     p.add_argument("--fmu", type=readable_file, help="FMU file for --plant fmu (default: build one into a temporary folder)")
     p.add_argument("--url", type=http_url, help="base URL of a running ffsm service: drive its sessions API over HTTP")
+    p.add_argument("--token", default=None,
+                   help="bearer token of the --url service (default: the FFSM_API_TOKEN environment variable, "
+                        "which keeps it out of the process list)")
     p.add_argument("--stack", default="runtime", type=_stack, metavar="runtime",
                    help="in-process controller stack: runtime (the runtime's estimator, policy and safety filter) "
                         "is the only one; kept so that scripts passing it keep working")
     p.add_argument("--runs", type=positive_int,
-                   help="runs per scenario, >= 1 (default: paper 4, its most; montecarlo 1000, random 200)")
+                   help="runs per scenario, >= 1 (default: paper 4, its most; montecarlo 1000, random 200, "
+                        "random-targets 500)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of random starts and measurement errors")
     p.add_argument("--max-steps", type=positive_int, default=8000,
                    help="steps before a run times out (>= 1; default %(default)s)")
@@ -231,13 +381,41 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="probability of an outlier per joint, in [0, 1]")
     p.add_argument("--outlier-deg", dest="outlier_deg", type=non_negative_float,
                    help="outlier size, deg (>= 0; default 30)")
+    p.add_argument("--camera", action="store_true",
+                   help="a hand camera measures the target relative to the end-effector every step (on top of the "
+                        "joint-angle errors); the runtime corrects its joint-angle offset with it")
+    p.add_argument("--camera-noise-mm", type=non_negative_float, help="camera position noise, mm per axis (>= 0; default 5)")
+    p.add_argument("--camera-noise-deg", type=non_negative_float,
+                   help="camera direction noise, deg per axis (>= 0; default 0.2)")
+    p.add_argument("--camera-range", type=positive_float,
+                   help="the camera sees the target within this distance of the tip, m (> 0; default always)")
+    p.add_argument("--uncertainty-kappa", type=non_negative_float,
+                   help="κ of the safety filter's uncertainty margin (>= 0; 0: off; default 3)")
+    p.add_argument("--noise-adapt-steps", type=non_negative_int,
+                   help="the estimator's measurement noise follows the innovations over about this many steps "
+                        "(>= 0; 0: fixed; default 50)")
+    p.add_argument("--no-caution", action="store_true",
+                   help="the safety filter neither widens its margins nor slows or stops on an uncertain estimate")
     p.add_argument("--min-success-rate", type=probability,
-                   help="criterion for every scenario, in [0, 1] (default: paper and montecarlo 1.0, random 0.9)")
+                   help="criterion for every scenario, in [0, 1] (default: paper and montecarlo 1.0, random 0.9, "
+                        "random-targets 0.97)")
     p.add_argument("--apf-prediction", default="linear", choices=["linear", "exact"],
                    help="how apf-greedy scores its 3^7 candidates (default %(default)s)")
+    p.add_argument("--starts", default="random", choices=START_SETS,
+                   help="start set of --scenario random and random-targets (plant.starts: near-collision, beyond ±π/2, far from the "
+                        "target, mixed; default %(default)s)")
     p.add_argument("--json", type=writable_file, help="write the JSON report here")
     p.add_argument("--plots", type=writable_folder, help="write PNG plots into this folder")
     p.add_argument("--markdown", type=writable_file, help="write the side-by-side Markdown table (the README's) here")
+    p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                   help="run the runs as shards of Ray tasks (pip install ffsm[ray]): on the cluster at ADDRESS, "
+                        "or on a Ray started on this machine when ADDRESS is left out; the same records")
+    p.add_argument("--shard-runs", type=positive_int,
+                   help="with --ray: most runs per shard (>= 1; default 1000, fewer to give every CPU a shard)")
+    p.add_argument("--dispersion", action="append", metavar="SPEC",
+                   help="montecarlo: disperse per run, repeatable: start=DEG (every joint ±DEG around the start), "
+                        "target=M,DEG (point within M m, direction within DEG) or target=domain (inside the "
+                        "policy's target domain), mass=PCT (base mass and inertia ±PCT %%), drawn from --seed")
     p.set_defaults(func=_validate)
 
     d = sub.add_parser("demo", help="the paper scenario and a Monte Carlo with the shipped policy")
@@ -245,3 +423,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--runs", type=positive_int, default=100, help="Monte Carlo runs (>= 1; default %(default)s)")
     d.add_argument("--out", type=writable_folder, default=str(DEMO_OUT), help="folder for the JSON report and plots (default %(default)s)")
     d.set_defaults(func=_demo)
+
+    v = sub.add_parser("view", help="a run of a validation report in 3-D: one self-contained HTML page, or MuJoCo's "
+                                    "viewer (--mujoco)",
+                       description="Replay one run of a report of ffsm validate --json (from its scenario, seed and "
+                                   "settings, checked against the report's record) and draw it: the robot in 3-D "
+                                   "with a time slider and d_et, a_et, d_min over time.")
+    v.add_argument("report", type=readable_file, help="the JSON report (ffsm validate --json, ffsm demo)")
+    v.add_argument("--run", required=True, help="the run's label in the report (table3-test1, mc17, rand3, ...)")
+    v.add_argument("--controller", help="the controller whose run it is, where the report has several")
+    _add_common(v)
+    v.add_argument("--out", type=writable_file, default="run.html", help="the HTML page (default %(default)s)")
+    v.add_argument("--stride", type=positive_int, default=1,
+                   help="one frame every this many steps (>= 1; default %(default)s: every step)")
+    v.add_argument("--mujoco", action="store_true", help="replay in MuJoCo's viewer instead (needs a display and "
+                   "the mujoco extra)")
+    v.add_argument("--speed", type=positive_float, default=1.0,
+                   help="--mujoco: playback speed, times real time (> 0; default %(default)s)")
+    v.set_defaults(func=_view)

@@ -121,3 +121,70 @@ def test_markdown_comparison_table(tmp_path: Path) -> None:
     lines = md.read_text().splitlines()
     assert lines[0].startswith("| scenario | controller | runs | success rate")
     assert len(lines) == 4 and "`zero`" in lines[2] and "`gjm-dls`" in lines[3] and "100.0 %" in lines[3]
+
+
+def test_validate_random_starts_from_a_start_set_and_refuses_it_elsewhere(tmp_path: Path) -> None:
+    out = tmp_path / "r.json"
+    res = ffsm("validate", "--scenario", "random", "--starts", "far", "--runs", "2", "--max-steps", "5",
+               "--controller", "dls-limits", "--min-success-rate", "0", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    report = json.loads(out.read_text())
+    assert "'far' set" in json.dumps(report)
+    res = ffsm("validate", "--scenario", "paper", "--starts", "far", "--controller", "gjm-dls")
+    assert res.returncode == 2 and "--starts: applies to --scenario random and random-targets only" in res.stderr
+    res = ffsm("validate", "--scenario", "random", "--starts", "hard")
+    assert res.returncode == 2 and "invalid choice: 'hard'" in res.stderr
+
+
+def test_random_targets_scenario_reports_success_by_depth(tmp_path: Path) -> None:
+    from plant.domain import DEFAULT_DOMAIN, DEPTH_LABELS
+
+    out, md = tmp_path / "rt.json", tmp_path / "rt.md"
+    res = ffsm("validate", "--scenario", "random-targets", "--controller", "gjm-dls", "--runs", "3", "--max-steps",
+               "40", "--json", str(out), "--markdown", str(md))
+    assert res.returncode == 1 and "FAILED: random-targets/gjm-dls" in res.stderr  # 40 steps: none converges
+    assert "success by the target's depth" in res.stdout and "depth 70–85 %" in res.stdout
+    (sc,) = json.loads(out.read_text())["scenarios"]
+    assert sc["runs"] == 3 and sc["min_success_rate"] == 0.97
+    assert [b["depth"] for b in sc["by_depth"]] == list(DEPTH_LABELS) and sum(b["episodes"] for b in sc["by_depth"]) == 3
+    positions = [r["target_position"] for r in sc["records"]]
+    directions = [r["target_direction"] for r in sc["records"]]
+    assert DEFAULT_DOMAIN.contains(positions, directions).all() and len({tuple(p) for p in positions}) == 3
+    assert "| random-targets | gjm-dls | 3 |" in md.read_text()
+
+
+def test_a_single_target_policy_refuses_the_random_targets_in_one_line(shipped_policy: Path) -> None:
+    res = ffsm("validate", "--scenario", "random-targets", "--runs", "2", "--model", str(shipped_policy))
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "ffsm validate: error: --scenario random-targets: the policy refuses its targets" in res.stderr
+    assert "from the one target position [0.5, 1.6, 1.0]" in res.stderr
+
+
+def test_the_target_domain_plot_is_a_png(tmp_path: Path) -> None:
+    from validation.plots import plot_target_domain
+
+    plot_target_domain(tmp_path / "domain.png", samples=200)
+    assert _check_pngs(tmp_path) == [tmp_path / "domain.png"]
+
+
+def test_a_goal_conditioned_policy_takes_every_random_target(tmp_path: Path) -> None:
+    from tests.runtime.test_reach_domain import save_reach_model
+
+    model = save_reach_model(tmp_path)
+    out = tmp_path / "rt.json"
+    res = ffsm("validate", "--scenario", "random-targets", "--controller", "policy", "--model", str(model), "--runs",
+               "3", "--max-steps", "5", "--json", str(out))
+    assert res.returncode == 1 and "refuses" not in res.stderr  # accepted; 5 steps reach nothing
+    (sc,) = json.loads(out.read_text())["scenarios"]
+    assert sc["controller"] == "policy" and sc["runs"] == 3 and all(r["steps"] == 5 for r in sc["records"])
+
+
+def test_a_dispersed_monte_carlo_draws_targets_inside_a_reach_domain() -> None:
+    import numpy as np
+
+    from plant.domain import DEFAULT_DOMAIN
+    from validation.dispersion import Dispersion, _targets
+
+    p, d = _targets(Dispersion(target_domain=DEFAULT_DOMAIN.to_json()), np.random.default_rng(0), 20, np.zeros(3),
+                    np.array([0.0, 1.0, 0.0]))
+    assert DEFAULT_DOMAIN.contains(p, d).all() and len({tuple(x) for x in p.round(9)}) == 20
