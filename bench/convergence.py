@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +31,7 @@ from runtime import Policy, RuntimeConfig, resolve_model
 from training.evaluate import held_out_starts, settle
 from training.evaluate_cli import env_of
 from validation.harness import LoopConfig, run_closed_loop
+from validation.noise import NoiseConfig
 from validation.pipeline import CONTROLLERS, make_controller
 from validation.plants import NumpyPlant
 
@@ -43,24 +43,16 @@ class _PerJoint(np.ndarray):
         return bool(np.any(np.asarray(self)))
 
 
-@dataclass(frozen=True)
-class JointBias:
-    """A constant error on the measured angle of some joints (the fields
-    :func:`validation.noise.draw_joint_errors` reads; ``NoiseConfig.bias_deg`` biases every joint alike)."""
-
-    bias_deg: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS).view(_PerJoint))
-    uniform_deg: float = 0.0
-    gaussian_deg: float = 0.0
-    outlier_prob: float = 0.0
-    outlier_deg: float = 0.0
-    dropout_prob: float = 0.0
-
-
-def joint_bias(joint: int, deg: float) -> JointBias:
-    """``deg`` on joint ``joint`` (the paper's numbering, 2..8)."""
+def joint_bias(joint: int | None = None, deg: float = 0.0) -> NoiseConfig:
+    """Measurements exact but for ``deg`` on joint ``joint`` (the paper's numbering, 2..8; ``None``:
+    none). ``NoiseConfig.bias_deg`` biases every joint alike, so the per-joint values are set on a
+    default ``NoiseConfig`` (whose every other error stays zero)."""
     b = np.zeros(N_JOINTS)
-    b[joint - 2] = deg
-    return JointBias(b.view(_PerJoint))
+    if joint is not None:
+        b[joint - 2] = deg
+    noise = NoiseConfig()
+    object.__setattr__(noise, "bias_deg", b.view(_PerJoint))  # frozen; draw_joint_errors adds it per joint
+    return noise
 
 
 def rate_policy(name: str, model: str | None) -> tuple[object, EnvConfig]:
@@ -82,8 +74,7 @@ def measure(name: str, model: str | None, episodes: int, seed: int, bias_deg: fl
     loop = LoopConfig(trace_runs=0)
     for joint in (None, 2, 5):
         ctrl = make_controller(name, model, RuntimeConfig(), "linear", loop.dt)
-        noise = JointBias() if joint is None else joint_bias(joint, bias_deg)
-        res = run_closed_loop(ctrl, NumpyPlant(loop.dt), starts, noise, seed, loop)  # type: ignore[arg-type]
+        res = run_closed_loop(ctrl, NumpyPlant(loop.dt), starts, joint_bias(joint, bias_deg), seed, loop)
         ok = [r["success"] for r in res.records]
         key = "no_bias_runtime_success" if joint is None else f"bias_{bias_deg:+g}deg_joint{joint}_runtime_success"
         out[key] = float(np.mean(ok))

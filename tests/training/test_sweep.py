@@ -29,7 +29,7 @@ def test_grid_values_are_parsed_as_the_train_flags_parse_them():
 @pytest.mark.parametrize(("items", "message"), [
     (["hiden=3"], r"--set hiden=3: training config: unknown fields \['hiden'\]"),
     (["hidden=16,1.5"], "--set hidden=16,1.5: expected a positive integer, got '1.5'"),
-    (["teacher=oracle"], r"--set teacher=oracle: expected one of \['dls-barrier', 'dls', 'none'\]"),
+    (["teacher=oracle"], r"--set teacher=oracle: expected one of \['dls-barrier', 'dls-limits', 'dls', 'none'\]"),
     (["twin_critics=yes"], "expected true or false, got 'yes'"),
     (["seed=1,2"], "seed is set by --seeds"),
     (["hidden"], "expected FIELD=V1,V2"),
