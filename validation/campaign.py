@@ -6,7 +6,7 @@ This is what ``ffsm validate`` and ``ffsm demo`` call; tests call it too.
 from __future__ import annotations
 
 import tempfile
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +62,31 @@ class CampaignOptions:
     """The start set of the ``random`` and ``random-targets`` scenarios (:data:`plant.starts.START_SETS`)."""
     dispersion: Dispersion | None = None
     """Per-run dispersions of the ``montecarlo`` scenario (:mod:`validation.dispersion`)."""
+
+
+def replay_settings(opts: CampaignOptions) -> dict[str, Any]:
+    """What a report entry records, beyond its scenario, noise and seed, so that ``ffsm view`` can
+    run the campaign again exactly: the start set, ``apf-greedy``'s prediction and the runtime's
+    settings."""
+    return {"starts": opts.starts, "apf_prediction": opts.apf_prediction, "runtime": asdict(opts.runtime)}
+
+
+def options_for_replay(summary: dict[str, Any]) -> dict[str, Any]:
+    """The :class:`CampaignOptions` fields that :func:`replay_settings` and the report's dispersion
+    recorded in ``summary`` (reports written before they were recorded: the defaults)."""
+    out: dict[str, Any] = {}
+    if "starts" in summary:
+        out["starts"] = str(summary["starts"])
+    if "apf_prediction" in summary:
+        out["apf_prediction"] = str(summary["apf_prediction"])
+    if "runtime" in summary:
+        rt = dict(summary["runtime"])
+        if "backoff_scales" in rt:
+            rt["backoff_scales"] = tuple(rt["backoff_scales"])
+        out["runtime"] = RuntimeConfig(**rt)
+    if summary.get("dispersion") is not None:
+        out["dispersion"] = Dispersion(**summary["dispersion"])
+    return out
 
 
 def _make_plant(loop: LoopConfig, fmu_path: Path | None, targets: tuple[np.ndarray, np.ndarray] | None = None) \
@@ -128,7 +153,8 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                     ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt)
                 loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
                 res = run_scenario(opts, sc, ctrl, fmu_path)
-                summaries.append(summarize(sc, res, ctrl_name, ctrl.stack, opts.plant, opts.seed, loop))
+                summaries.append(summarize(sc, res, ctrl_name, ctrl.stack, opts.plant, opts.seed, loop)
+                                 | replay_settings(opts))
                 traces.append(res.traces)
     finally:
         if tmp is not None:

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from ffsm.ray_connect import connect_ray
-from validation.campaign import CampaignOptions, run_scenario
+from validation.campaign import CampaignOptions, replay_settings, run_scenario
 from validation.harness import LoopResult
 from validation.pipeline import make_controller
 from validation.plants import PLANTS
@@ -164,7 +164,7 @@ def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_ru
             parts = [done[s] for s in mine]
             res = _merge(parts, [s.first for s in mine], pair_wall[p])
             loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
-            summary = summarize(sc, res, ctrl_name, "runtime", opts.plant, opts.seed, loop)
+            summary = summarize(sc, res, ctrl_name, "runtime", opts.plant, opts.seed, loop) | replay_settings(opts)
             summary["distributed"] = {
                 "engine": f"ray {ray.__version__}", "address": address or "local", "cluster_cpus": cpus,
                 "shards": len(mine), "shard_runs": [s.runs for s in mine],

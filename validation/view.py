@@ -151,8 +151,8 @@ def find_run(report: dict[str, Any], name: str, controller: str | None = None) -
 
 def replay(summary: dict[str, Any], index: int, model: Path | None = None) -> RunHistory:
     """Run the campaign of ``summary`` again (same scenario, controller, plant, runs, seed, noise, dt,
-    max_steps) tracing run ``index``; :class:`ViewError` unless its record equals the report's."""
-    from validation.campaign import CampaignOptions, run_campaign
+    max_steps, start set, dispersion, runtime settings) tracing run ``index``; :class:`ViewError` unless its record equals the report's."""
+    from validation.campaign import CampaignOptions, options_for_replay, run_campaign
     from validation.noise import NoiseConfig
 
     try:
@@ -161,7 +161,7 @@ def replay(summary: dict[str, Any], index: int, model: Path | None = None) -> Ru
                        trace_runs=index + 1)
         opts = CampaignOptions(scenarios=(summary["scenario"],), controllers=(summary["controller"],), model=model,
                                plant=summary["plant"], runs=int(summary["runs"]), seed=int(summary["seed"]),
-                               noise=noise, loop=loop)
+                               noise=noise, loop=loop, **options_for_replay(summary))
     except (KeyError, TypeError, ValueError) as exc:
         raise ViewError(f"the report's entry {summary.get('scenario')!r}/{summary.get('controller')!r} lacks what a "
                         f"replay needs ({type(exc).__name__}: {exc})") from None

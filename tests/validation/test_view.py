@@ -293,3 +293,26 @@ def test_demo_writes_the_pages_of_the_paper_runs(tmp_path: Path) -> None:
     pages = sorted(p.name for p in index.parent.glob("*.html") if p.name != "index.html")
     assert pages == sorted(f"{k}.html" for k in ("table3-test1", "table3-test2", "fig13", "sec4.4"))
     assert all(f'href="{p}"' in index.read_text() for p in pages)
+
+
+def test_replay_follows_the_start_set_the_dispersion_and_the_runtime_settings_of_the_report() -> None:
+    """A report made with a non-default start set, a dispersed Monte Carlo and changed runtime settings
+    replays to the same records; left out of the replay, each of them changes the records."""
+    from dataclasses import replace
+
+    from runtime import RuntimeConfig
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.dispersion import Dispersion
+    from validation.harness import LoopConfig
+
+    loop = replace(LoopConfig(), max_steps=40)
+    runtime = RuntimeConfig(uncertainty_kappa=1.0, noise_adapt_steps=0)
+    opts = CampaignOptions(scenarios=("random", "montecarlo"), runs=2, seed=3, loop=loop, runtime=runtime,
+                           starts="near-collision", dispersion=Dispersion(start_deg=10.0))
+    summaries, _ = run_campaign(opts)
+    for summary in json.loads(json.dumps(summaries)):
+        assert summary["starts"] == "near-collision" and summary["runtime"]["uncertainty_kappa"] == 1.0
+        replay(summary, 1)  # raises ViewError unless run 1's record is reproduced
+        for dropped in ("starts",) if summary["scenario"] == "random" else ("dispersion", "runtime"):
+            with pytest.raises(ViewError, match="does not reproduce the report"):
+                replay({k: v for k, v in summary.items() if k != dropped}, 1)
