@@ -58,7 +58,8 @@ class LiveServer:
 
     def __enter__(self) -> LiveServer:
         self.thread.start()
-        wait_ready(f"{self.url}/healthz", 20, self.thread, interval=0.02)
+        # the lifespan warms the kernels first: from a cold cache on a loaded 2-core machine that takes minutes
+        wait_ready(f"{self.url}/healthz", 180, self.thread, interval=0.02)
         return self
 
     def __exit__(self, *exc: object) -> None:
