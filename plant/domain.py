@@ -62,7 +62,8 @@ def max_share_for_rotation(base_rotation: float, params: RobotParams = DEFAULT_P
     return 1.0 - 2.0 * float(np.linalg.norm(shoulder)) * math.sin(base_rotation / 2.0) / reach
 
 
-def _triple(spec: Mapping[str, Any], key: str) -> tuple[float, float, float]:
+def spec_vector(spec: Mapping[str, Any], key: str) -> tuple[float, float, float]:
+    """``spec[key]`` of a target-domain JSON object as 3 finite numbers (every domain kind's vectors)."""
     value = spec.get(key)
     try:
         arr = np.asarray(value, dtype=float)
@@ -123,8 +124,8 @@ class ReachDomain:
         if unknown or missing:
             raise ValueError(f"target domain: kind 'reach' expects the keys {list(cls.KEYS)}"
                              + (f"; unknown {unknown}" if unknown else "") + (f"; missing {missing}" if missing else ""))
-        return cls(_positive(spec, "max_share", 1.0), _triple(spec, "shoulder"), _positive(spec, "reach"),
-                   _positive(spec, "wrist_offset", allow_zero=True), _triple(spec, "base_center"),
+        return cls(_positive(spec, "max_share", 1.0), spec_vector(spec, "shoulder"), _positive(spec, "reach"),
+                   _positive(spec, "wrist_offset", allow_zero=True), spec_vector(spec, "base_center"),
                    _positive(spec, "base_half_size", allow_zero=True), _positive(spec, "base_clearance", allow_zero=True))
 
     def to_json(self) -> dict[str, Any]:

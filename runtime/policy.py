@@ -23,7 +23,7 @@ import onnxruntime as ort
 from numpy.typing import ArrayLike
 
 from plant import model_format as mf
-from plant.domain import ReachDomain
+from plant.domain import ReachDomain, spec_vector
 from plant.kinematics import angle_between
 from plant.observation import ObservationParams
 from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
@@ -68,19 +68,8 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def _vector(spec: Mapping[str, Any], key: str) -> tuple[float, float, float]:
-    value = spec.get(key)
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        arr = np.empty(0)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"target domain: {key!r} must be 3 finite numbers, got {value!r}")
-    return float(arr[0]), float(arr[1]), float(arr[2])
-
-
 def _direction(spec: Mapping[str, Any]) -> tuple[float, float, float]:
-    d = _vector(spec, "direction")
+    d = spec_vector(spec, "direction")
     if math.hypot(*d) < 1e-9:
         raise ValueError("target domain: 'direction' must be non-zero")
     return d
@@ -202,7 +191,7 @@ class SingleTarget(TargetDomain):
     @classmethod
     def parse(cls, spec: Mapping[str, Any]) -> SingleTarget:
         _known_keys(spec, cls.kind, ("position", "direction", "position_tolerance", "angle_tolerance"))
-        return cls(_vector(spec, "position"), _direction(spec), _number(spec, "position_tolerance", 1e-3),
+        return cls(spec_vector(spec, "position"), _direction(spec), _number(spec, "position_tolerance", 1e-3),
                    _number(spec, "angle_tolerance", 1e-3))
 
     def tolerances(self) -> tuple[float, float]:
@@ -252,7 +241,7 @@ class BoxTarget(TargetDomain):
     @classmethod
     def parse(cls, spec: Mapping[str, Any]) -> BoxTarget:
         _known_keys(spec, cls.kind, ("position_low", "position_high", "direction", "max_angle"))
-        lo, hi = _vector(spec, "position_low"), _vector(spec, "position_high")
+        lo, hi = spec_vector(spec, "position_low"), spec_vector(spec, "position_high")
         if any(a > b for a, b in zip(lo, hi, strict=True)):
             raise ValueError("target domain: position_low must not exceed position_high")
         return cls(lo, hi, _direction(spec), _number(spec, "max_angle", None, math.pi, " rad"))
