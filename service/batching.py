@@ -112,30 +112,27 @@ def _column(values: list[Any]) -> list[Any] | None:
     return None if all(v is None for v in values) else values
 
 
-class ActBatcher:
-    """Stacks the ``/v1/act`` requests of one event-loop turn into batched :meth:`Controller.act`
-    calls of at most ``max_batch`` rows; counts ``batches`` and ``batched_requests``."""
+class _TurnBatcher:
+    """What both batchers share: the queue of one event-loop turn, flushed by :meth:`_flush` once the
+    turn ends, bounded by ``max_pending`` and watched by the load guard."""
 
-    def __init__(self, controller: Controller, max_batch: int = 64, guard: LoadGuard | None = None,
-                 max_pending: int = 1024) -> None:
-        self.controller = controller
+    def __init__(self, max_batch: int, guard: LoadGuard | None, max_pending: int) -> None:
         self.max_batch = max_batch
         self.guard = guard or LoadGuard()
         self.max_pending = max_pending
-        self._pending: list[Pending] = []
+        self._pending: list[Any] = []
         self._scheduled = False
         self.batches = 0
-        self.batched_requests = 0
 
-    async def act(self, body: ActRequest) -> dict[str, Any]:
-        """The command for one request as :meth:`runtime.ControlResult.row` gives it
-        (:class:`Overloaded` when the server is behind)."""
+    async def _submit(self, item: tuple[Any, ...], what: str) -> Any:
+        """Queue ``item`` (its future appended) and wait for its answer (:class:`Overloaded` when the
+        server is behind or ``max_pending`` ``what`` already wait)."""
         self.guard.check()
         if len(self._pending) >= self.max_pending:
-            raise self.guard.refuse(f"{self.max_pending} requests already wait for the controller")
+            raise self.guard.refuse(f"{self.max_pending} {what} already wait for the controller")
         loop = asyncio.get_running_loop()
-        fut: asyncio.Future[dict[str, Any]] = loop.create_future()
-        self._pending.append((body, fut))
+        fut: asyncio.Future[Any] = loop.create_future()
+        self._pending.append((*item, fut))
         if not self._scheduled:
             self._scheduled = True
             loop.call_soon(self._flush)
@@ -144,6 +141,26 @@ class ActBatcher:
             return await fut
         finally:
             self.guard.in_flight -= 1
+
+    def _flush(self) -> None:
+        raise NotImplementedError
+
+
+class ActBatcher(_TurnBatcher):
+    """Stacks the ``/v1/act`` requests of one event-loop turn into batched :meth:`Controller.act`
+    calls of at most ``max_batch`` rows; counts ``batches`` and ``batched_requests``."""
+
+    def __init__(self, controller: Controller, max_batch: int = 64, guard: LoadGuard | None = None,
+                 max_pending: int = 1024) -> None:
+        super().__init__(max_batch, guard, max_pending)
+        self.controller = controller
+        self.batched_requests = 0
+
+    async def act(self, body: ActRequest) -> dict[str, Any]:
+        """The command for one request as :meth:`runtime.ControlResult.row` gives it
+        (:class:`Overloaded` when the server is behind)."""
+        result: dict[str, Any] = await self._submit((body,), "requests")
+        return result
 
     def _flush(self) -> None:
         self._scheduled = False
@@ -211,7 +228,7 @@ class StepOutcome:
 StepPending = tuple[SessionEntry, StepRequest, "asyncio.Future[StepOutcome]"]
 
 
-class SessionBatcher:
+class SessionBatcher(_TurnBatcher):
     """Stacks the session steps of one event-loop turn into :func:`runtime.controller.step_sessions`
     calls of at most ``max_batch`` sessions; counts ``batches`` and ``batched_steps``.
 
@@ -221,30 +238,13 @@ class SessionBatcher:
     is retried step by step, so each step gets its own answer."""
 
     def __init__(self, max_batch: int = 64, guard: LoadGuard | None = None, max_pending: int = 1024) -> None:
-        self.max_batch = max_batch
-        self.guard = guard or LoadGuard()
-        self.max_pending = max_pending
-        self._pending: list[StepPending] = []
-        self._scheduled = False
-        self.batches = 0
+        super().__init__(max_batch, guard, max_pending)
         self.batched_steps = 0
 
     async def step(self, entry: SessionEntry, body: StepRequest) -> StepOutcome:
         """The step of ``entry`` for the measurement ``body`` (:class:`Overloaded` when the server is behind)."""
-        self.guard.check()
-        if len(self._pending) >= self.max_pending:
-            raise self.guard.refuse(f"{self.max_pending} steps already wait for the controller")
-        loop = asyncio.get_running_loop()
-        fut: asyncio.Future[StepOutcome] = loop.create_future()
-        self._pending.append((entry, body, fut))
-        if not self._scheduled:
-            self._scheduled = True
-            loop.call_soon(self._flush)
-        self.guard.in_flight += 1
-        try:
-            return await fut
-        finally:
-            self.guard.in_flight -= 1
+        outcome: StepOutcome = await self._submit((entry, body), "steps")
+        return outcome
 
     def _flush(self) -> None:
         self._scheduled = False
