@@ -18,7 +18,8 @@ COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
 # Only the plant modules the runtime imports (not the env, the FMU or the URDF writer).
 COPY plant/__init__.py plant/params.py plant/kernels.py plant/kinematics.py plant/dynamics.py plant/collision.py \
-     plant/potential.py plant/controllers.py plant/observation.py plant/model_format.py plant/barrier.py plant/
+     plant/potential.py plant/controllers.py plant/observation.py plant/model_format.py plant/barrier.py \
+     plant/domain.py plant/starts.py plant/
 COPY runtime/ runtime/
 # The argument checks of the command line (stdlib only).
 COPY ffsm/__init__.py ffsm/args.py ffsm/
