@@ -41,20 +41,12 @@ from plant.params import (
     PAPER_TARGET_POSITION,
     RobotParams,
 )
-from plant.urdf import JOINT_NAMES, ROBOT_NAME
+from plant.urdf import JOINT_NAMES, ROBOT_NAME, write_text, xml_float, xml_floats
 
 ACTUATOR_GAIN = 2000.0
 """Velocity-servo gain ``kv`` of the actuators, N m s/rad: the joint torque is ``kv (u - φ̇)``."""
 TIMESTEP = CONTROL_DT / 30
 """Simulation step, s: 30 steps per control step of 0.03 s."""
-
-
-def _f(x: float) -> str:
-    return repr(float(x))
-
-
-def _vec(v: object) -> str:
-    return " ".join(_f(x) for x in np.asarray(v, dtype=float).ravel())
 
 
 def quat_y_to(direction: np.ndarray) -> np.ndarray:
@@ -80,7 +72,7 @@ def mjcf_string(params: RobotParams = DEFAULT_PARAMS, qdot_max: float = JOINT_RA
         raise ValueError(f"qdot_max: expected a joint-rate limit > 0 rad/s, got {qdot_max}")
     root = Element("mujoco", model=ROBOT_NAME)
     SubElement(root, "compiler", angle="radian", fusestatic="false", inertiafromgeom="false", autolimits="true")
-    option = SubElement(root, "option", gravity="0 0 0", timestep=_f(TIMESTEP), integrator="implicitfast")
+    option = SubElement(root, "option", gravity="0 0 0", timestep=xml_float(TIMESTEP), integrator="implicitfast")
     SubElement(option, "flag", energy="enable")
     visual = SubElement(root, "visual")
     SubElement(visual, "global", offwidth="1280", offheight="960")
@@ -91,31 +83,31 @@ def mjcf_string(params: RobotParams = DEFAULT_PARAMS, qdot_max: float = JOINT_RA
 
     world = SubElement(root, "worldbody")
     SubElement(world, "light", pos="0 0 6", dir="0 0 -1", directional="true")
-    base = SubElement(world, "body", name="base", pos=_vec(PAPER_BASE_POSITION), quat="1 0 0 0")
+    base = SubElement(world, "body", name="base", pos=xml_floats(PAPER_BASE_POSITION), quat="1 0 0 0")
     SubElement(base, "freejoint", name="base")
-    SubElement(base, "inertial", pos="0 0 0", mass=_f(params.base_mass), diaginertia=_vec(params.base_inertia_diag))
+    SubElement(base, "inertial", pos="0 0 0", mass=xml_float(params.base_mass), diaginertia=xml_floats(params.base_inertia_diag))
     h = params.base_size / 2
-    SubElement(base, "geom", name="base", type="box", size=_vec((h, h, h)), rgba="0.85 0.7 0.3 1")
+    SubElement(base, "geom", name="base", type="box", size=xml_floats((h, h, h)), rgba="0.85 0.7 0.3 1")
 
     lower, upper = params.joint_limits
     parent, pos = base, np.asarray(params.mount_point_B, dtype=float)
     for k in range(N_LINKS):
         L = float(params.lengths[k])
-        body = SubElement(parent, "body", name=f"link{k + 1}", pos=_vec(pos))
+        body = SubElement(parent, "body", name=f"link{k + 1}", pos=xml_floats(pos))
         if k > 0:
             j = k - 1
-            SubElement(body, "joint", name=JOINT_NAMES[j], type="hinge", axis=_vec(params.axes_ref[j]),
-                       range=f"{_f(lower[j])} {_f(upper[j])}")
+            SubElement(body, "joint", name=JOINT_NAMES[j], type="hinge", axis=xml_floats(params.axes_ref[j]),
+                       range=f"{xml_float(lower[j])} {xml_float(upper[j])}")
         it, ia = params.link_inertia_transverse[k], params.link_inertia_axial[k]
-        SubElement(body, "inertial", pos=_vec((0.0, L / 2, 0.0)), mass=_f(params.masses[k]),
-                   diaginertia=_vec((it, ia, it)))
-        SubElement(body, "geom", name=f"link{k + 1}", type="capsule", size=_f(params.link_radius),
-                   fromto=_vec((0.0, 0.0, 0.0, 0.0, L, 0.0)))
+        SubElement(body, "inertial", pos=xml_floats((0.0, L / 2, 0.0)), mass=xml_float(params.masses[k]),
+                   diaginertia=xml_floats((it, ia, it)))
+        SubElement(body, "geom", name=f"link{k + 1}", type="capsule", size=xml_float(params.link_radius),
+                   fromto=xml_floats((0.0, 0.0, 0.0, 0.0, L, 0.0)))
         parent, pos = body, np.array([0.0, L, 0.0])
-    SubElement(parent, "site", name="end_effector", pos=_vec(pos), size="0.02", rgba="0.9 0.2 0.2 1")
+    SubElement(parent, "site", name="end_effector", pos=xml_floats(pos), size="0.02", rgba="0.9 0.2 0.2 1")
 
-    target = SubElement(world, "body", name="target", mocap="true", pos=_vec(target_position),
-                        quat=_vec(quat_y_to(np.asarray(target_direction, dtype=float))))
+    target = SubElement(world, "body", name="target", mocap="true", pos=xml_floats(target_position),
+                        quat=xml_floats(quat_y_to(np.asarray(target_direction, dtype=float))))
     SubElement(target, "geom", name="target", type="sphere", size="0.05", rgba="0.2 0.8 0.3 0.6", group="2")
     SubElement(target, "geom", name="target_direction", type="capsule", size="0.01",
                fromto="0 0 0 0 0.3 0", rgba="0.2 0.8 0.3 0.6", group="2")
@@ -126,8 +118,8 @@ def mjcf_string(params: RobotParams = DEFAULT_PARAMS, qdot_max: float = JOINT_RA
         SubElement(contact, "pair", geom1=f"link{a}", geom2=f"link{b}")
     actuator = SubElement(root, "actuator")
     for j in range(N_JOINTS):
-        SubElement(actuator, "velocity", name=JOINT_NAMES[j], joint=JOINT_NAMES[j], kv=_f(ACTUATOR_GAIN),
-                   ctrlrange=f"{_f(-qdot_max)} {_f(qdot_max)}")
+        SubElement(actuator, "velocity", name=JOINT_NAMES[j], joint=JOINT_NAMES[j], kv=xml_float(ACTUATOR_GAIN),
+                   ctrlrange=f"{xml_float(-qdot_max)} {xml_float(qdot_max)}")
     indent(root)
     header = ("<!-- ffsm: free-floating 7-DOF space manipulator (paper Table 1 and the geometry assumptions of "
               "plant/params.py) for MuJoCo: mujoco.MjModel.from_xml_path('robot.xml'). -->\n")
@@ -136,7 +128,4 @@ def mjcf_string(params: RobotParams = DEFAULT_PARAMS, qdot_max: float = JOINT_RA
 
 def write_mjcf(path: str | Path, params: RobotParams = DEFAULT_PARAMS, qdot_max: float = JOINT_RATE_LIMIT) -> Path:
     """Write the MJCF to ``path``; returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(mjcf_string(params, qdot_max))
-    return path
+    return write_text(path, mjcf_string(params, qdot_max))
