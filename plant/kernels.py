@@ -798,6 +798,37 @@ def _observation_row(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndar
 
 
 @_kernel
+def _observe_rows_from_B(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, tp: np.ndarray,
+                         td: np.ndarray, v0: np.ndarray, has_v0: np.ndarray, w0: np.ndarray, has_w0: np.ndarray,
+                         RBL: np.ndarray, joints: np.ndarray, H: np.ndarray, Jg: np.ndarray, kp: float, kw: float,
+                         lam: float, qmax: float, K_d: float, K_a: float, obs: np.ndarray, d_et: np.ndarray,
+                         a_et: np.ndarray, U: np.ndarray, d_min: np.ndarray, pair: np.ndarray, dls: np.ndarray) -> None:
+    """The rows of :func:`observe_from_B` into its outputs (of :func:`_observation_outputs`); the measured base
+    velocities ``v0`` / ``w0`` ``(1 or N, 3)`` replace the model's in the runs ``has_v0`` / ``has_w0`` ``(N,)``."""
+    tdn = np.empty(3)
+    R = np.empty((3, 3))
+    pe = np.empty(3)
+    ne = np.empty(3)
+    HI = np.empty((6, N_JOINTS))
+    JgI = np.empty((6, N_JOINTS))
+    for i in range(r0.shape[0]):
+        _quat_to_rotation(q[i], R)
+        for a in range(3):  # what the observation needs in I (as in_inertial_frame)
+            pe[a] = r0[i, a] + (R[a, 0] * joints[i, N_LINKS, 0] + R[a, 1] * joints[i, N_LINKS, 1]
+                                + R[a, 2] * joints[i, N_LINKS, 2])
+            ne[a] = R[a, 0] * RBL[i, 7, 0, 1] + R[a, 1] * RBL[i, 7, 1, 1] + R[a, 2] * RBL[i, 7, 2, 1]
+            for blk in range(0, 6, 3):
+                for j in range(N_JOINTS):
+                    HI[blk + a, j] = R[a, 0] * H[i, blk, j] + R[a, 1] * H[i, blk + 1, j] + R[a, 2] * H[i, blk + 2, j]
+                    JgI[blk + a, j] = (R[a, 0] * Jg[i, blk, j] + R[a, 1] * Jg[i, blk + 1, j]
+                                       + R[a, 2] * Jg[i, blk + 2, j])
+        d_et[i], a_et[i], U[i], d_min[i], pair[i] = _observation_row(
+            r0[i], q[i], phi[i], qd[i], tp[i], td[i], v0[min(i, v0.shape[0] - 1)], has_v0[i],
+            w0[min(i, w0.shape[0] - 1)], has_w0[i], pe, ne, HI, JgI, joints[i], kp, kw, lam, qmax, K_d, K_a, obs[i],
+            dls[i], tdn)
+
+
+@_kernel
 def observe_from_B(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, tp: np.ndarray, td: np.ndarray,
                    v0_given: np.ndarray, has_v0: bool, w0_given: np.ndarray, has_w0: bool, RBL: np.ndarray,
                    joints: np.ndarray, H: np.ndarray, Jg: np.ndarray, kp: float, kw: float, lam: float, qmax: float,
@@ -816,27 +847,8 @@ def observe_from_B(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarra
         raise ValueError("arm: expected finite kinematics, got NaN or infinity")
     n = r0.shape[0]
     obs, d_et, a_et, U, d_min, pair, dls = _observation_outputs(n)
-    tdn = np.empty(3)
-    R = np.empty((3, 3))
-    pe = np.empty(3)
-    ne = np.empty(3)
-    HI = np.empty((6, N_JOINTS))
-    JgI = np.empty((6, N_JOINTS))
-    for i in range(n):
-        _quat_to_rotation(q[i], R)
-        for a in range(3):  # what the observation needs in I (as in_inertial_frame)
-            pe[a] = r0[i, a] + (R[a, 0] * joints[i, N_LINKS, 0] + R[a, 1] * joints[i, N_LINKS, 1]
-                                + R[a, 2] * joints[i, N_LINKS, 2])
-            ne[a] = R[a, 0] * RBL[i, 7, 0, 1] + R[a, 1] * RBL[i, 7, 1, 1] + R[a, 2] * RBL[i, 7, 2, 1]
-            for blk in range(0, 6, 3):
-                for j in range(N_JOINTS):
-                    HI[blk + a, j] = R[a, 0] * H[i, blk, j] + R[a, 1] * H[i, blk + 1, j] + R[a, 2] * H[i, blk + 2, j]
-                    JgI[blk + a, j] = (R[a, 0] * Jg[i, blk, j] + R[a, 1] * Jg[i, blk + 1, j]
-                                       + R[a, 2] * Jg[i, blk + 2, j])
-        d_et[i], a_et[i], U[i], d_min[i], pair[i] = _observation_row(
-            r0[i], q[i], phi[i], qd[i], tp[i], td[i], v0_given[i if has_v0 else 0], has_v0,
-            w0_given[i if has_w0 else 0], has_w0, pe, ne, HI, JgI, joints[i], kp, kw, lam, qmax, K_d, K_a, obs[i],
-            dls[i], tdn)
+    _observe_rows_from_B(r0, q, phi, qd, tp, td, v0_given, np.full(n, has_v0), w0_given, np.full(n, has_w0), RBL,
+                         joints, H, Jg, kp, kw, lam, qmax, K_d, K_a, obs, d_et, a_et, U, d_min, pair, dls)
     return obs, d_et, a_et, U, d_min, pair, dls
 
 
@@ -1064,6 +1076,13 @@ def _back_off_row(c: np.ndarray, phi: np.ndarray, d_now: float, dt: float, d_saf
     return False, d_now  # zero rates leave every distance unchanged
 
 
+SAFETY_FLAGS = ("non_finite", "rate_limited", "joint_limited", "collision_active", "backed_off", "stopped",
+                "predicted_exact", "slowed")
+"""The rows of :func:`safety_filter`'s flag block (fields of :class:`runtime.safety.SafetyReport`)."""
+SAFETY_VALUES = ("d_min", "d_min_predicted", "change_norm", "d_min_lower", "speed")
+"""The rows of :func:`safety_filter`'s value block."""
+
+
 @_kernel
 def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.ndarray, rate_limit: float,
                   lower: np.ndarray, upper: np.ndarray, dt: float, gain: float, d_target: float, d_active: float,
@@ -1077,8 +1096,10 @@ def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.n
     projection, the exact check on the distances' lower bounds, the back-off.
 
     ``u_in`` may hold non-finite values (those rows are stopped); everything else is checked.
-    Returns ``(command, non_finite, rate_limited, joint_limited, collision_active, backed_off,
-    stopped, d_min, d_min_predicted, predicted_exact, closest_pair, change_norm, slowed, d_min_lower, speed)``.
+    Returns ``(command (N, 7), flags (8, N), values (5, N), closest_pair (N,))``: the flags ``(non_finite,
+    rate_limited, joint_limited, collision_active, backed_off, stopped, predicted_exact, slowed)`` and the values
+    ``(d_min, d_min_predicted, change_norm, d_min_lower, speed)`` as rows of one block each (:data:`SAFETY_FLAGS`,
+    :data:`SAFETY_VALUES`).
     """
     if not _all_finite(phi):
         raise ValueError("joint_angles: expected finite values, got NaN or infinity")
@@ -1088,12 +1109,12 @@ def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.n
         raise ValueError("joint_var: expected finite values, got NaN or infinity")
     n = u_in.shape[0]
     cmd = np.empty((n, N_JOINTS))
-    nf, rate_l, joint_l = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
-    coll, backed, stopped = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
-    slowed = np.zeros(n, dtype=np.bool_)
-    d_now_all, d_pred, change, d_low, speed = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    flags = np.zeros((8, n), dtype=np.bool_)  # one block each for the flags and the distances: few arrays to box
+    values = np.empty((5, n))
+    nf, rate_l, joint_l, coll, backed, stopped = flags[0], flags[1], flags[2], flags[3], flags[4], flags[5]
+    exact, slowed = flags[6], flags[7]
+    d_now_all, d_pred, change, d_low, speed = values[0], values[1], values[2], values[3], values[4]
     std_full, std_stop, distrust, distrust_speed = caution[0], caution[1], caution[2], caution[3]
-    exact = np.zeros(n, dtype=np.bool_)
     closest = np.empty(n, dtype=np.int64)
     rates, finite_part, lo, hi = np.empty(N_JOINTS), np.empty(N_JOINTS), np.empty(N_JOINTS), np.empty(N_JOINTS)
     u_box, trial = np.empty(N_JOINTS), np.empty(N_JOINTS)
@@ -1143,8 +1164,7 @@ def safety_filter(u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, z: np.n
         stopped[i] = (not ok) or bad
         d_pred[i] = d_next
         change[i] = math.sqrt(sq)
-    return (cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now_all, d_pred, exact, closest, change, slowed, d_low,
-            speed)
+    return cmd, flags, values, closest
 
 
 # -- the joint-range-aware DLS (plant.controllers.dls_limits_rates) --------------------------------
@@ -1334,6 +1354,137 @@ def kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u:
     return phi_new, P_new, rej_new, acc, rej, reinit, R_new, m2_new
 
 
+# -- the runtime's fused steps: a few kernel calls around the policy --------------------------------
+
+@_kernel
+def _check_finite_inputs(r0: np.ndarray, q: np.ndarray, qd: np.ndarray, tp: np.ndarray, td: np.ndarray,
+                         v0: np.ndarray, w0: np.ndarray) -> None:
+    """The state, command, target and measured base velocities of an observation: finite or ``ValueError``."""
+    if not (_all_finite(r0) and _all_finite(q)):
+        raise ValueError("state: expected finite values, got NaN or infinity")
+    if not _all_finite(qd):
+        raise ValueError("last_action: expected finite values, got NaN or infinity")
+    if not (_all_finite(tp) and _all_finite(td)):
+        raise ValueError("target: expected finite values, got NaN or infinity")
+    if not (_all_finite(v0) and _all_finite(w0)):
+        raise ValueError("base velocities: expected finite values, got NaN or infinity")
+
+
+@_kernel
+def kinematics_and_observe(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, tp: np.ndarray,
+                           td: np.ndarray, v0: np.ndarray, has_v0: np.ndarray, w0: np.ndarray, has_w0: np.ndarray,
+                           pv: np.ndarray, features: np.ndarray) -> tuple:
+    """:func:`arm_kinematics` of ``phi`` and :func:`observe_from_B` of the state in one call (the stateless
+    control step before the policy). ``v0`` / ``w0`` ``(1 or N, 3)``: measured base velocities, used in the runs
+    ``has_v0`` / ``has_w0`` ``(N,)``; ``features`` = ``(kp, kw, lam, qmax, K_d, K_a)``. Returns ``(arm tuple of
+    arm_kinematics, obs (N, 59), d_et (N,), a_et (N,))``."""
+    _check_finite_inputs(r0, q, qd, tp, td, v0, w0)
+    arm = arm_kinematics(phi, pv)
+    n = phi.shape[0]
+    obs, d_et, a_et, U, d_min, pair, dls = _observation_outputs(n)
+    _observe_rows_from_B(r0, q, phi, qd, tp, td, v0, has_v0, w0, has_w0, arm[0], arm[1], arm[5], arm[7],
+                         features[0], features[1], features[2], features[3], features[4], features[5],
+                         obs, d_et, a_et, U, d_min, pair, dls)
+    return arm, obs, d_et, a_et
+
+
+ESTIMATOR_CONSTANTS = ("dt", "process_var", "gate_sigma", "max_rejections", "adapt_gain", "adapt_clip",
+                       "min_measurement_var", "com_gain_min")
+"""The entries of :func:`estimate_and_observe`'s ``constants`` vector, in order."""
+
+
+@_kernel
+def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, quat0: np.ndarray,
+                         com0: np.ndarray, count0: np.ndarray, H0: np.ndarray, R: np.ndarray, m2: np.ndarray,
+                         offset: np.ndarray, use_offset: bool, u: np.ndarray, z: np.ndarray, present: np.ndarray,
+                         q_meas: np.ndarray, has_q: bool, r0_meas: np.ndarray, has_r0: bool, observe: bool,
+                         qd: np.ndarray, tp: np.ndarray, td: np.ndarray, v0: np.ndarray, has_v0: np.ndarray,
+                         w0: np.ndarray, has_w0: np.ndarray, pv: np.ndarray, constants: np.ndarray,
+                         features: np.ndarray) -> tuple:
+    """One update of :class:`runtime.estimator.StateEstimator` for ``N`` runs and, where ``observe``, the
+    observation of the estimate (the session's control step before the policy), in one call.
+
+    The run state (``phi, P, rejections, quat0, com0, count0, H0, R, m2, offset``, as ``_RunState`` keeps
+    it), the measurement (commanded rates ``u``; joint angles ``z`` read where ``present``; a measured attitude
+    ``q_meas`` (unit, checked) where ``has_q``, a base position ``r0_meas`` where ``has_r0``) and
+    ``constants`` (:data:`ESTIMATOR_CONSTANTS`). In order: :func:`kalman_joint_step`; the estimate
+    ``phi - offset`` (``use_offset``; else ``phi``); :func:`arm_kinematics` there; the attitude (the measured
+    one, else :func:`quat_rotate_body` by ``ω̄_B dt``, ``ω_B = H_base__B[3:] u`` averaged over the step's start
+    ``H0`` and end) and :func:`quat_to_rotation`; the conserved CoM refined by a measured base position (gain
+    ``max(1/count, com_gain_min)``) and the base position from it (``r_0 = r_g - R_I_B c_g``); then
+    :func:`observe_from_B` of the estimate with the last action ``qd``, the target and the measured base
+    velocities (as :func:`kinematics_and_observe`). The NumPy reference is the estimator's
+    ``_update_reference`` followed by :func:`plant.observation.build_observation_reference`.
+
+    Returns ``(joints, rejections, flags, arm, quat, com, count, r0, obs, d_et, a_et)``: ``joints`` ``(7, N, 7)``
+    the rows ``(phi, P, measurement_var, innovation_m2, estimate, joint_std, measurement_std)``, ``flags``
+    ``(4, N, 7)`` the rows ``(accepted, rejected, reinitialised, missing)``; the observation outputs have ``N``
+    rows where ``observe``, none otherwise.
+    """
+    dt, process_var, gate, max_rej = constants[0], constants[1], constants[2], int(constants[3])
+    adapt_gain, adapt_clip, min_var, com_gain_min = constants[4], constants[5], constants[6], constants[7]
+    if not (_all_finite(quat0) and _all_finite(com0) and _all_finite(H0) and _all_finite(offset)):
+        raise ValueError("estimator state: expected finite values, got NaN or infinity")
+    if has_q and not _all_finite(q_meas):
+        raise ValueError("base_quaternion_wxyz: expected finite values, got NaN or infinity")
+    if has_r0 and not _all_finite(r0_meas):
+        raise ValueError("base_position: expected finite values, got NaN or infinity")
+    n = phi.shape[0]
+    j_phi, j_P, j_rej, acc, rej, reinit, j_R, j_m2 = kalman_joint_step(
+        phi, P, rejections, u, z, present, dt, process_var, R, m2, gate, max_rej, adapt_gain, adapt_clip, min_var)
+    joints = np.empty((7, n, N_JOINTS))
+    flags = np.empty((4, n, N_JOINTS), dtype=np.bool_)
+    for i in range(n):
+        for j in range(N_JOINTS):
+            joints[0, i, j] = j_phi[i, j]
+            joints[1, i, j] = j_P[i, j]
+            joints[2, i, j] = j_R[i, j]
+            joints[3, i, j] = j_m2[i, j]
+            joints[4, i, j] = j_phi[i, j] - offset[i, j] if use_offset else j_phi[i, j]
+            joints[5, i, j] = math.sqrt(j_P[i, j])
+            joints[6, i, j] = math.sqrt(j_R[i, j])
+            flags[0, i, j], flags[1, i, j], flags[2, i, j] = acc[i, j], rej[i, j], reinit[i, j]
+            flags[3, i, j] = not present[i, j]
+    est = joints[4]
+    arm = arm_kinematics(est, pv)
+    H1, c_B = arm[5], arm[4]
+    if has_q:
+        quat = q_meas.copy()
+    else:
+        theta = np.empty((n, 3))
+        for i in range(n):
+            for a in range(3):
+                s0 = 0.0
+                s1 = 0.0
+                for j in range(N_JOINTS):
+                    s0 += H0[i, 3 + a, j] * u[i, j]
+                    s1 += H1[i, 3 + a, j] * u[i, j]
+                theta[i, a] = 0.5 * (s0 + s1) * dt
+        quat = quat_rotate_body(quat0, theta)
+    R_I_B = quat_to_rotation(quat)
+    com = com0.copy()
+    count = count0.copy()
+    r0 = np.empty((n, 3))
+    for i in range(n):
+        if has_r0:  # refine the conserved CoM with the measured base position
+            count[i] = count0[i] + 1.0
+            gain = max(1.0 / count[i], com_gain_min)
+            for a in range(3):
+                rc = R_I_B[i, a, 0] * c_B[i, 0] + R_I_B[i, a, 1] * c_B[i, 1] + R_I_B[i, a, 2] * c_B[i, 2]
+                com[i, a] = com0[i, a] + gain * (r0_meas[i, a] + rc - com0[i, a])
+        for a in range(3):  # r_0 = r_g - R_I_B c_g
+            r0[i, a] = com[i, a] - (R_I_B[i, a, 0] * c_B[i, 0] + R_I_B[i, a, 1] * c_B[i, 1]
+                                    + R_I_B[i, a, 2] * c_B[i, 2])
+    m = n if observe else 0
+    obs, d_et, a_et, U, d_min, pair, dls = _observation_outputs(m)
+    if observe:
+        _check_finite_inputs(r0, quat, qd, tp, td, v0, w0)
+        _observe_rows_from_B(r0, quat, est, qd, tp, td, v0, has_v0, w0, has_w0, arm[0], arm[1], H1, arm[7],
+                             features[0], features[1], features[2], features[3], features[4], features[5],
+                             obs, d_et, a_et, U, d_min, pair, dls)
+    return joints, j_rej, flags, arm, quat, com, count, r0, obs, d_et, a_et
+
+
 # -- compile and warm ---------------------------------------------------------------------------
 
 def rows(x: object, batch: tuple[int, ...], tail: tuple[int, ...], dtype: type = np.float64) -> np.ndarray:
@@ -1399,6 +1550,16 @@ def warm_up() -> dict[str, Any]:
         kalman_joint_step(phi, np.ones((1, 7)), np.zeros((1, 7), dtype=np.int64), u, phi,
                           np.ones((1, 7), dtype=np.bool_), 0.03, 1e-6, np.full((1, 7), 2.5e-3), np.full((1, 7), 5e-3),
                           4.0, 8, 0.02, 3.0, 1e-8)
+        no_run = np.zeros(1, dtype=np.bool_)
+        features = np.array([1.0, 1.0, 0.05, 0.15, 10.0, 100.0])
+        kinematics_and_observe(r0, q, phi, u, tp, td, r0, no_run, r0, no_run, pv, features)
+        P1 = np.full((1, 7), 1e-3)
+        m2 = np.full((1, 7), 5e-3)
+        constants = np.array([0.03, 1e-6, 4.0, 8.0, 0.02, 3.0, 1e-6, 0.01])
+        for flag in (False, True):  # each boolean argument is one type: both values run
+            estimate_and_observe(phi, P1, np.zeros((1, 7), dtype=np.int64), q, r0, np.ones(1), H, P1, m2,
+                                 np.zeros((1, 7)), flag, u, phi, np.ones((1, 7), dtype=np.bool_), q, flag, r0, flag,
+                                 flag, u, tp, td, r0, no_run, r0, no_run, pv, constants, features)
         lo, hi = np.full((1, 7), -0.15), np.full((1, 7), 0.15)
         project_onto(u, u, G, d, d < 0.3, lo, hi, 60, np.ones(1, dtype=np.bool_))
         lengths = np.cumsum(DEFAULT_PARAMS.lengths[::-1])[::-1][1:].copy()

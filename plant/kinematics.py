@@ -18,6 +18,7 @@ tests hold the kernels to, called by no production code.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +58,12 @@ def check_quaternion(name: str, value: object, tol: float = QUATERNION_NORM_TOLE
     or non-unit quaternion is refused, never normalised into NaN), and the result is normalised.
     """
     q = check_array(name, value, (4,))
+    if q.shape == (4,):  # one quaternion (a sensor's): the same arithmetic without the reductions' overhead
+        w, x, y, z = q.tolist()
+        n1 = math.sqrt(w * w + x * x + y * y + z * z)
+        if abs(n1 - 1.0) > tol:
+            raise ValueError(f"{name}: expected a unit quaternion (w, x, y, z) with norm 1 ± {tol:g}, got norm {n1:.6g}")
+        return q / n1
     norm = np.sqrt(np.add.reduce(q * q, axis=-1))  # np.linalg.norm(q, axis=-1), without its dispatch
     bad = np.abs(norm - 1.0) > tol
     if bad.any():

@@ -17,13 +17,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from plant.dynamics import PlantState, base_velocity, batched_state, kinematics
-from plant.kinematics import ArmKinematicsB, ArmPoseB, arm_kinematics_B, check_array
-from plant.observation import OBS_DIM, observe
+from plant import kernels
+from plant.dynamics import PlantState, batched_state
+from plant.kinematics import check_array
+from plant.observation import OBS_DIM
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from plant.potential import DEFAULT_SUCCESS, SuccessCriterion
 from runtime.config import RuntimeConfig
-from runtime.estimator import CameraMeasurement, Estimate, StateEstimator
+from runtime.estimator import CameraMeasurement, Estimate, StateEstimator, _check_sensors
 from runtime.policy import PolicyLike, TargetOutsideDomain, TargetViolation
 from runtime.safety import SafetyFilter, SafetyReport
 
@@ -63,27 +64,6 @@ class ControlResult:
             "d_et": float(np.atleast_1d(self.d_et)[i]), "a_et": float(np.atleast_1d(self.a_et)[i]),
             "done": bool(np.atleast_1d(self.done)[i]), "model_id": self.model_id, "model_version": self.version,
         }
-
-
-_SQUEEZED: dict[type, bool] = {}
-
-
-def _squeeze(obj: Any) -> Any:
-    """Drop the batch axis (of size 1) from every array of a (nested) frozen dataclass; the
-    estimate's B-frame kinematics (``Estimate.arm``) stay batched ``(1, ...)``. The copy is made
-    without calling the class's ``__init__`` (a frozen dataclass's sets each field through
-    ``object.__setattr__``): its instance dictionary, each array indexed."""
-    if type(obj) is np.ndarray:
-        return obj[0]
-    cls = type(obj)
-    squeezed = _SQUEEZED.get(cls)
-    if squeezed is None:  # once per type: left as it is unless a dataclass other than the B-frame kinematics
-        squeezed = _SQUEEZED[cls] = dataclasses.is_dataclass(cls) and not issubclass(cls, ArmPoseB)
-    if not squeezed:
-        return obj
-    out = object.__new__(cls)
-    out.__dict__.update({k: v[0] if type(v) is np.ndarray else _squeeze(v) for k, v in obj.__dict__.items()})
-    return out
 
 
 @dataclass(frozen=True)
@@ -137,16 +117,17 @@ class RunValues:
         return default if not self.any_given else np.where(self.given[:, None], self.values, default)
 
 
-def _base_velocities(state: PlantState, arm: ArmKinematicsB, params: RobotParams, last_action: np.ndarray,
-                     linear: RunValues, angular: RunValues) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """The measured base velocities for :func:`plant.observation.observe` (``None``: no run has one,
-    the builder derives them by Eq. 12); runs without one get the model's."""
-    if linear.all_given and angular.all_given:
-        return linear.values, angular.values
-    if not (linear.any_given or angular.any_given):
-        return None, None
-    v0, w0 = base_velocity(kinematics(state, params, arm), last_action)
-    return linear.or_else(v0), angular.or_else(w0)
+def _velocity_rows(name: str, value: object, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A measured base velocity argument (as :meth:`RunValues.parse` takes it) as the observation kernels take
+    it: ``(values (1 or N, 3), given (N,))`` (the model's velocity where a run has none)."""
+    if value is None:
+        return _NO_VELOCITY, np.zeros(n, dtype=bool)
+    v = RunValues.parse(name, value, n, 3)
+    return kernels.rows(v.values, (n,), (3,)), v.given
+
+
+_NO_VELOCITY = np.zeros((1, 3))
+"""Stands in for measured base velocities that no run has (never read)."""
 
 
 class Controller:
@@ -168,6 +149,9 @@ class Controller:
         self.safety = SafetyFilter(float(policy.action_limit), self.dt, config, params)
         self.success = success
         """What ``ControlResult.done`` reports."""
+        self._packed = kernels.packed_params(params)
+        self._features = np.array(policy.observation_params.kernel_params, dtype=float)
+        """The observation's feature parameters as the kernels take them."""
         self._default_target: tuple[np.ndarray, np.ndarray] | None = None
         tp, td, inside, _ = self.resolve_targets(None, None, 1)
         if inside.all():  # the domain's default target, resolved and checked once: (1, 3) each
@@ -221,33 +205,38 @@ class Controller:
         st, single = batched_state(state)  # checked: a zero or non-unit quaternion is refused here
         n = st.joint_angles.shape[0]
         last = RunValues.parse("last_action", last_action, n, N_JOINTS).or_else(np.zeros((n, N_JOINTS)))
-        lin = RunValues.parse("base_linear_velocity", base_linear_velocity, n, 3)
-        ang = RunValues.parse("base_angular_velocity", base_angular_velocity, n, 3)
+        lin = _velocity_rows("base_linear_velocity", base_linear_velocity, n)
+        ang = _velocity_rows("base_angular_velocity", base_angular_velocity, n)
         tp, td = self._targets_inside(target_position, target_direction, n)
-        arm = arm_kinematics_B(st.joint_angles, self.params)
-        result = self.control(st, arm, last, tp, td, lin, ang)
-        return _squeeze(result) if single else result
+        qd = kernels.rows(last, (n,), (N_JOINTS,))
+        arm_rows, obs, d_et, a_et = kernels.kinematics_and_observe(
+            st.base_position, st.base_quaternion_wxyz, st.joint_angles, qd, kernels.rows(tp, (n,), (3,)),
+            kernels.rows(td, (n,), (3,)), *lin, *ang, self._packed, self._features)
+        return self._finish(st, st.joint_angles, arm_rows[1], arm_rows[3], obs, d_et, a_et, single)
 
-    def control(self, state: PlantState, arm: ArmKinematicsB, last_action: np.ndarray, target_position: np.ndarray,
-                target_direction: np.ndarray, base_linear_velocity: RunValues | None = None,
-                base_angular_velocity: RunValues | None = None, estimate: Estimate | None = None) -> ControlResult:
-        """The step on already-checked batched inputs (``arm``: B-frame kinematics of ``state``;
-        measured base velocities where given, the model's elsewhere)."""
-        n = state.joint_angles.shape[0]
-        lin, ang = _base_velocities(state, arm, self.params, last_action, base_linear_velocity or RunValues.absent(n, 3),
-                                    base_angular_velocity or RunValues.absent(n, 3))
-        obs, der = observe(state, arm, last_action, target_position, target_direction, self.policy.observation_params,
-                           base_linear_velocity=lin, base_angular_velocity=ang)
+    def _finish(self, state: PlantState, phi: np.ndarray, joints: np.ndarray, axes: np.ndarray, obs: np.ndarray,
+                d_et: np.ndarray, a_et: np.ndarray, single: bool, estimate: Estimate | None = None,
+                joint_var: np.ndarray | None = None, streak: np.ndarray | None = None) -> ControlResult:
+        """The policy and the safety filter on an observation ``(N, OBS_DIM)`` made by a kernel (``phi``,
+        ``joints``, ``axes``: the kernel-ready joint angles and B-frame joint positions and axes; ``joint_var``,
+        ``streak``: the estimate's variances and rejection streaks, ``None`` for an exact state); the result
+        without the batch axis where ``single`` (``state`` and ``estimate`` are then given that way too,
+        ``estimate.arm`` batched)."""
+        n = obs.shape[0]
         proposed = np.asarray(self.policy.infer(obs), dtype=float)
         if proposed.shape != (n, N_JOINTS):
             raise RuntimeError(f"policy {self.policy.model_id}: returned shape {proposed.shape}, expected ({n}, 7)")
-        if estimate is None:  # an exact state: no uncertainty margin, full speed
-            command, report = self.safety.filter_batch(proposed, state.joint_angles, arm)
-        else:
-            command, report = self.safety.filter_batch(proposed, state.joint_angles, arm, estimate.joint_std ** 2,
-                                                       estimate.rejection_streak)
-        done = self.success.met(der["d_et"], der["a_et"])
-        return ControlResult(command, proposed, report, obs, state, der["d_et"], der["a_et"], done,
+        command, flags, values, closest = self.safety.filter_rows(kernels.rows(proposed, (n,), (N_JOINTS,)), phi,
+                                                                  joints, axes, joint_var, streak)
+        if single:
+            report = SafetyReport.of_blocks(flags[:, 0], values[:, 0], closest[0])
+            st = state if estimate is not None else PlantState(state.base_position[0], state.base_quaternion_wxyz[0],
+                                                               state.joint_angles[0])
+            d, a = d_et[0], a_et[0]
+            return ControlResult(command[0], proposed[0], report, obs[0], st, d, a, self.success.met(d, a),
+                                 str(self.policy.model_id), str(self.policy.version), estimate)
+        report = SafetyReport.of_blocks(flags, values, closest)
+        return ControlResult(command, proposed, report, obs, state, d_et, a_et, self.success.met(d_et, a_et),
                              str(self.policy.model_id), str(self.policy.version), estimate)
 
     def session(self, initial_state: PlantState, target_position: object = None, target_direction: object = None,
@@ -266,8 +255,9 @@ class ControlSession:
         self.controller = controller
         st, self.single = batched_state(initial_state)
         self.num_runs = st.joint_angles.shape[0]
-        self.target_position, self.target_direction = controller._targets_inside(
-            target_position, target_direction, self.num_runs)
+        tp, td = controller._targets_inside(target_position, target_direction, self.num_runs)
+        self.target_position = kernels.rows(tp, (self.num_runs,), (3,)).copy()
+        self.target_direction = kernels.rows(td, (self.num_runs,), (3,)).copy()
         self.estimator = StateEstimator(st, controller.dt, controller.config, controller.params)
         self.last_command = RunValues.parse("initial_rates", initial_rates, self.num_runs, N_JOINTS).or_else(
             np.zeros((self.num_runs, N_JOINTS))).copy()
@@ -275,6 +265,8 @@ class ControlSession:
         """Number of :meth:`step` calls."""
         self.run_steps = np.zeros(self.num_runs, dtype=np.int64)
         """Steps taken by each run."""
+        self._unstarted = True
+        """Some run has taken no step yet."""
 
     def step(self, joint_angles: ArrayLike | None = None, joint_mask: ArrayLike | None = None,
              base_quaternion_wxyz: ArrayLike | None = None, base_position: ArrayLike | None = None,
@@ -291,22 +283,28 @@ class ControlSession:
         end-effector frame, link 8's); ``camera_std`` ``(N, 2)``: its noise (m, rad; default
         :attr:`RuntimeConfig.camera_position_std`, ``camera_direction_std``). The estimator learns from
         it the joint-angle offset (encoder bias) that the joint measurements cannot show."""
-        idx = self.estimator.row_indices(rows)
+        est = self.estimator
+        idx = est.row_indices(rows)
         n = self.num_runs if idx is None else idx.size
         # checked before the estimator moves on
-        lin = RunValues.parse("base_linear_velocity", base_linear_velocity, n, 3)
-        ang = RunValues.parse("base_angular_velocity", base_angular_velocity, n, 3)
+        lin = _velocity_rows("base_linear_velocity", base_linear_velocity, n)
+        ang = _velocity_rows("base_angular_velocity", base_angular_velocity, n)
         camera = self._camera(idx, n, target_position_E, target_direction_E, camera_std)
-        last = self.last_command if idx is None else self.last_command[idx]
-        first = (self.run_steps if idx is None else self.run_steps[idx]) == 0
-        rates = np.where(first[:, None], 0.0, last)  # the first step is the initial instant itself
-        est = self.estimator.update(rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position, rows=idx,
-                                    camera=camera)
-        tp = self.target_position if idx is None else self.target_position[idx]
-        td = self.target_direction if idx is None else self.target_direction[idx]
-        result = self.controller.control(est.state, est.arm, last, tp, td, lin, ang, est)
+        if idx is None:
+            last, tp, td = self.last_command, self.target_position, self.target_direction
+        else:
+            last, tp, td = self.last_command[idx], self.target_position[idx], self.target_direction[idx]
+        rates = last
+        if self._unstarted:  # a run's first step is its initial instant: nothing was commanded before it
+            first = (self.run_steps if idx is None else self.run_steps[idx]) == 0
+            rates = np.where(first[:, None], 0.0, last)
+        m = _check_sensors(n, rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position)
+        view = (last, tp, td, *lin, *ang, self.controller._features)
+        estimate, phi, arm, var, streak, obs, d_et, a_et = est._advance(idx, m, camera, view, self.single)
+        result = self.controller._finish(estimate.state, phi, arm.joint_positions, arm.joint_axes, obs, d_et, a_et,
+                                         self.single, estimate, var, streak)
         self._record(idx, result.joint_rates)
-        return _squeeze(result) if self.single else result
+        return result
 
     def _camera(self, idx: np.ndarray | None, n: int, position_E: object, direction_E: object,
                 camera_std: object) -> CameraMeasurement | None:
@@ -331,15 +329,18 @@ class ControlSession:
 
     def _record(self, idx: np.ndarray | None, joint_rates: np.ndarray) -> None:
         """Remember the commands sent to runs ``idx`` (``None``: all) and count the step."""
-        command = self.last_command.copy()  # never write into arrays handed out with an earlier result
-        if idx is None:
-            command[:] = joint_rates
+        if idx is None:  # a copy: the session never shares an array with a result
+            self.last_command = np.array(joint_rates, dtype=float).reshape(self.num_runs, N_JOINTS)
             self.run_steps += 1
-        else:
-            command[idx] = joint_rates
-            self.run_steps[idx] += 1
+            self.steps += 1
+            self._unstarted = False
+            return
+        command = self.last_command.copy()  # never write into arrays handed out with an earlier result
+        command[idx] = joint_rates
+        self.run_steps[idx] += 1
         self.last_command = command
         self.steps += 1
+        self._unstarted = self._unstarted and not self.run_steps.all()
 
 
 def _rows_of(obj: Any, part: slice) -> Any:
@@ -384,6 +385,7 @@ def step_sessions(sessions: list[ControlSession], joint_angles: ArrayLike | None
         s.estimator._camera_seen = merged.estimator._camera_seen  # True: only the offset is no longer skipped
         s.last_command = merged.last_command[part]
         s.run_steps = merged.run_steps[part].copy()
+        s._unstarted = not s.run_steps.all()
         s.steps += 1
         start = part.stop
     return result
@@ -399,6 +401,7 @@ def _merge(sessions: list[ControlSession]) -> ControlSession:
     merged.target_direction = np.concatenate([s.target_direction for s in sessions])
     merged.last_command = np.concatenate([s.last_command for s in sessions])
     merged.run_steps = np.concatenate([s.run_steps for s in sessions])
+    merged._unstarted = any(s._unstarted for s in sessions)
     merged.estimator = copy.copy(first.estimator)
     merged.estimator.num_runs = merged.num_runs
     merged.estimator._run = _stacked(first.estimator._run, [s.estimator._run for s in sessions])

@@ -50,6 +50,7 @@ part)`` serve both the all-runs update and ``rows=``.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -59,26 +60,38 @@ from plant.dynamics import PlantState, batched_state
 from plant.kinematics import (
     ArmKinematicsB,
     arm_kinematics_B,
+    arm_kinematics_B_reference,
     base_position_from_com,
     check_array,
     check_quaternion,
-    quat_rotate_body,
+    quat_rotate_body_reference,
     quat_to_rotation,
+    quat_to_rotation_reference,
     rotate_vector,
     skew,
 )
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from runtime.config import RuntimeConfig
 
+_NO_QUAT = np.array([[1.0, 0.0, 0.0, 0.0]])
+"""Stands in for a measured attitude that was not given (never read: the kernel models the attitude)."""
+_NO_POSITION = np.zeros((1, 3))
+"""Stands in for a measured base position that was not given (never read)."""
+_ALL_PRESENT = np.ones((1, N_JOINTS), dtype=bool)
+_NO_VIEW = (np.zeros((1, N_JOINTS)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, dtype=bool),
+            np.zeros((1, 3)), np.zeros(1, dtype=bool), np.zeros(6))
+"""The observation inputs of an update that builds no observation (never read)."""
+
 
 def _row_mask(name: str, mask: object, n: int, width: int) -> np.ndarray:
-    if mask is None:
-        return np.ones((n, width), dtype=bool)
+    """``mask`` as a new boolean array ``(n, width)`` (what the compiled update takes)."""
+    if mask is None:  # every joint present (one kept for a single run: the kernel only reads it)
+        return _ALL_PRESENT if n == 1 and width == N_JOINTS else np.ones((n, width), dtype=bool)
     m = np.asarray(mask, dtype=bool)
     if m.shape == (n,):
         m = m[:, None]
     if m.shape == () or m.shape == (n, 1) or m.shape == (n, width) or m.shape == (width,):
-        return np.broadcast_to(m, (n, width))
+        return np.array(np.broadcast_to(m, (n, width)), dtype=bool)
     raise ValueError(f"{name}: expected a boolean mask of shape ({n},) or ({n}, {width}), got {m.shape}")
 
 
@@ -117,7 +130,7 @@ class Estimate:
 
 # -- the measurement ----------------------------------------------------------------------------
 
-@dataclass(frozen=True)
+@dataclass
 class _Measurement:
     """One update's inputs, checked and broadcast to the ``n`` runs it advances."""
 
@@ -202,11 +215,18 @@ def _check_measurement(n: int, commanded_rates: ArrayLike | None, joint_angles: 
     """The whole measurement checked before anything changes (``ValueError`` naming the field)."""
     u = np.zeros((n, N_JOINTS)) if commanded_rates is None else kernels.rows(
         check_array("commanded_rates", commanded_rates, (N_JOINTS,)), (n,), (N_JOINTS,))
+    return _check_sensors(n, u, joint_angles, joint_mask, base_quaternion_wxyz, base_position)
+
+
+def _check_sensors(n: int, rates: np.ndarray, joint_angles: ArrayLike | None, joint_mask: ArrayLike | None,
+                   base_quaternion_wxyz: ArrayLike | None, base_position: ArrayLike | None) -> _Measurement:
+    """:func:`_check_measurement` of what a sensor gave, with the commanded ``rates`` ``(n, 7)`` the runtime
+    itself made (a C-contiguous float array, taken as it is)."""
     qm = None if base_quaternion_wxyz is None else kernels.rows(
         check_quaternion("base_quaternion_wxyz", base_quaternion_wxyz), (n,), (4,))
     r0m = None if base_position is None else kernels.rows(check_array("base_position", base_position, (3,)), (n,), (3,))
     if joint_angles is None:
-        return _Measurement(u, None, np.zeros((n, N_JOINTS), dtype=bool), qm, r0m)
+        return _Measurement(rates, None, np.zeros((n, N_JOINTS), dtype=bool), qm, r0m)
     try:
         z = np.asarray(joint_angles, dtype=float)
     except (TypeError, ValueError):
@@ -214,10 +234,8 @@ def _check_measurement(n: int, commanded_rates: ArrayLike | None, joint_angles: 
     if z.shape not in ((N_JOINTS,), (n, N_JOINTS)):
         raise ValueError(f"joint_angles: expected shape ({n}, 7), got {z.shape}")
     z = kernels.rows(z, (n,), (N_JOINTS,))
-    present = _row_mask("joint_mask", joint_mask, n, N_JOINTS)
-    if not (np.isfinite(z) if joint_mask is None else np.isfinite(z[present])).all():
-        raise ValueError("joint_angles: expected finite values where the mask marks a measurement present")
-    return _Measurement(u, z, present, qm, r0m)
+    # finite where present: checked by the compiled update before it computes anything (the same ValueError)
+    return _Measurement(rates, z, _row_mask("joint_mask", joint_mask, n, N_JOINTS), qm, r0m)
 
 
 # -- the per-joint Kalman step ----------------------------------------------------------------
@@ -330,9 +348,10 @@ def _base_rate(H_base__B: np.ndarray, u: np.ndarray) -> np.ndarray:
     return np.einsum("nij,nj->ni", H_base__B[:, 3:, :], u)
 
 
-def _base_from_model(quat0: np.ndarray, H0_base__B: np.ndarray, arm1: ArmKinematicsB, u: np.ndarray, dt: float,
-                     measured_quat: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """The base attitude after the step, as a quaternion and as ``R_I_B``.
+def _base_from_model_reference(quat0: np.ndarray, H0_base__B: np.ndarray, arm1: ArmKinematicsB, u: np.ndarray,
+                               dt: float, measured_quat: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The base attitude after the step, as a quaternion and as ``R_I_B`` (NumPy reference of that part of
+    :func:`plant.kernels.estimate_and_observe`).
 
     The measured one if given, else ``q0 ⊗ exp(ω̄_B dt)`` with ``ω_B`` of Eq. (12) averaged over
     the estimates at the start (base map ``H0_base__B``) and the end (``arm1``) of the step.
@@ -342,8 +361,8 @@ def _base_from_model(quat0: np.ndarray, H0_base__B: np.ndarray, arm1: ArmKinemat
         quat = measured_quat
     else:
         omega_B = 0.5 * (_base_rate(H0_base__B, u) + _base_rate(arm1.H_base__B, u))
-        quat = quat_rotate_body(quat0, omega_B * dt)
-    return quat, quat_to_rotation(quat)
+        quat = quat_rotate_body_reference(quat0, omega_B * dt)
+    return quat, quat_to_rotation_reference(quat)
 
 
 def _take_arm(arm: ArmKinematicsB, rows: np.ndarray) -> ArmKinematicsB:
@@ -353,7 +372,7 @@ def _take_arm(arm: ArmKinematicsB, rows: np.ndarray) -> ArmKinematicsB:
 
 # -- the per-run state ------------------------------------------------------------------------
 
-@dataclass(frozen=True)
+@dataclass
 class _RunState:
     """Everything the estimator keeps per run, each ``(N, ...)``."""
 
@@ -427,6 +446,11 @@ class StateEstimator:
         self.params = params
         self.num_runs = state.joint_angles.shape[0]
         self._filter = _JointFilter.of(config, self.dt)
+        f = self._filter
+        self._constants = np.array([f.dt, f.process_var, f.gate_sigma, float(f.max_rejections), f.adapt_gain,
+                                    f.adapt_clip, f.min_measurement_var, config.com_gain_min])
+        """The filter's constants as :func:`plant.kernels.estimate_and_observe` takes them."""
+        self._packed = kernels.packed_params(params)
         self._camera_seen = False
         p0 = (config.initial_std if config.initial_std is not None else config.measurement_noise_std) ** 2
         phi = state.joint_angles.copy()
@@ -471,37 +495,84 @@ class StateEstimator:
         idx = self.row_indices(rows)
         n = self.num_runs if idx is None else idx.size
         m = _check_measurement(n, commanded_rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position)
+        return self._advance(idx, m, camera)[0]
+
+    def _advance(self, idx: np.ndarray | None, m: _Measurement, camera: CameraMeasurement | None,
+                 view: tuple[np.ndarray, ...] | None = None, single: bool = False) -> tuple[Any, ...]:
+        """:meth:`update` on a checked measurement of the runs ``idx``, in one compiled call
+        (:func:`plant.kernels.estimate_and_observe`) that also builds the observation of the estimate where
+        ``view`` = ``(last_action, target_position, target_direction, v0, has_v0, w0, has_w0, features)`` is
+        given (kernel-ready arrays, the controller's: :func:`plant.kernels.kinematics_and_observe`'s). Returns ``(estimate, estimated joint angles (n, 7), arm,
+        joint variances (n, 7), rejection streaks (n, 7), obs, d_et, a_et)``; the estimate without its batch
+        axis where ``single`` (its ``arm`` stays batched)."""
         before = self._run.take(idx)
-        joints = _kalman_joint_step(before.phi, before.P, before.rejections, m.rates, m.joint_angles, m.present,
-                                    self._filter, before.R, before.m2)
+        observe = view is not None
+        qd, tp, td, v0, has_v0, w0, has_w0, features = view if view is not None else _NO_VIEW
+        qm, r0m = m.base_quaternion_wxyz, m.base_position
+        joints, rejections, flags, arm_rows, quat, com, count, r0, obs, d_et, a_et = kernels.estimate_and_observe(
+            before.phi, before.P, before.rejections, before.quat, before.com, before.com_count, before.H_base__B,
+            before.R, before.m2, before.offset, self._camera_seen, m.rates,
+            before.phi if m.joint_angles is None else m.joint_angles, m.present, _NO_QUAT if qm is None else qm,
+            qm is not None, _NO_POSITION if r0m is None else r0m, r0m is not None, observe, qd, tp, td, v0, has_v0,
+            w0, has_w0, self._packed, self._constants, features)
+        arm = ArmKinematicsB(*arm_rows)
+        phi, P, R, m2 = joints[0], joints[1], joints[2], joints[3]
         offset, offset_P = before.offset, before.offset_P
-        phi = joints.phi - offset if self._camera_seen else joints.phi  # the offset is zero until a camera speaks
-        arm = arm_kinematics_B(phi, self.params)
-        quat, R_I_B = _base_from_model(before.quat, before.H_base__B, arm, m.rates, self.dt, m.base_quaternion_wxyz)
+        n = phi.shape[0]
+        cam_ok = cam_bad = np.zeros(n, dtype=bool)
+        if camera is not None and camera.present.any():
+            self._camera_seen = True
+            sel = np.flatnonzero(camera.present)
+            o, oP, ok, bad = _camera_offset_update(
+                offset[sel], offset_P[sel], _take_arm(arm, sel), quat_to_rotation(quat[sel]), r0[sel], P[sel],
+                camera.take(sel), self.config.camera_offset_process_std ** 2, self.config.camera_gate_sigma)
+            offset, offset_P = offset.copy(), offset_P.copy()
+            offset[sel], offset_P[sel] = o, oP
+            cam_ok, cam_bad = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+            cam_ok[sel], cam_bad[sel] = ok, bad
+        after = _RunState(phi, P, rejections, quat, com, count, r0, arm.H_base__B, R, m2, offset, offset_P)
+        self._run = self._run.put(idx, after)
+        est = joints[4]  # the offset learnt now acts from the next step
+        if single:
+            _, _, _, _, phi1, std1, mstd1 = joints[:, 0]
+            acc1, rej1, reinit1, missing1 = flags[:, 0]
+            estimate = Estimate(PlantState(r0[0], quat[0], phi1), arm, std1, acc1, rej1, missing1, reinit1,
+                                rejections[0], mstd1, offset[0], cam_ok[0], cam_bad[0])
+        else:
+            estimate = Estimate(PlantState(r0, quat, est), arm, joints[5], flags[0], flags[1], flags[3], flags[2],
+                                rejections, joints[6], offset, cam_ok, cam_bad)
+        return estimate, est, arm, P, rejections, obs, d_et, a_et
+
+    def _update_reference(self, commanded_rates: ArrayLike | None, joint_angles: ArrayLike | None = None,
+                          joint_mask: ArrayLike | None = None, base_quaternion_wxyz: ArrayLike | None = None,
+                          base_position: ArrayLike | None = None, rows: ArrayLike | None = None) -> Estimate:
+        """NumPy reference of :meth:`update` (without a camera): the same steps with
+        :func:`_kalman_joint_step_reference`, :func:`plant.kinematics.arm_kinematics_B_reference` and
+        :func:`_base_from_model_reference`, that the tests hold the compiled update to."""
+        idx = self.row_indices(rows)
+        n = self.num_runs if idx is None else idx.size
+        m = _check_measurement(n, commanded_rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position)
+        before = self._run.take(idx)
+        joints = _kalman_joint_step_reference(before.phi, before.P, before.rejections, m.rates, m.joint_angles,
+                                              m.present, self._filter, before.R, before.m2)
+        offset, offset_P = before.offset, before.offset_P
+        phi = joints.phi - offset if self._camera_seen else joints.phi
+        arm = arm_kinematics_B_reference(phi, self.params)
+        quat, R_I_B = _base_from_model_reference(before.quat, before.H_base__B, arm, m.rates, self.dt,
+                                                 m.base_quaternion_wxyz)
         com, count = before.com, before.com_count
         if m.base_position is not None:  # refine the conserved CoM with the measured base position
             count = count + 1.0
             gain = np.maximum(1.0 / count, self.config.com_gain_min)[:, None]
             com = com + gain * (m.base_position + rotate_vector(R_I_B, arm.com) - com)
         r0 = base_position_from_com(com, R_I_B, arm.com)
-        cam_ok = cam_bad = np.zeros(n, dtype=bool)
-        if camera is not None and camera.present.any():
-            self._camera_seen = True
-            sel = np.flatnonzero(camera.present)
-            o, oP, ok, bad = _camera_offset_update(
-                offset[sel], offset_P[sel], _take_arm(arm, sel), R_I_B[sel], r0[sel], joints.P[sel],
-                camera.take(sel), self.config.camera_offset_process_std ** 2, self.config.camera_gate_sigma)
-            offset, offset_P = offset.copy(), offset_P.copy()
-            offset[sel], offset_P[sel] = o, oP
-            cam_ok, cam_bad = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-            cam_ok[sel], cam_bad[sel] = ok, bad
         after = _RunState(joints.phi, joints.P, joints.rejections, quat, com, count, r0, arm.H_base__B,
                           joints.measurement_var, joints.innovation_m2, offset, offset_P)
         self._run = self._run.put(idx, after)
-        state = PlantState(r0, quat, phi)  # the offset learnt now acts from the next step
-        return Estimate(state, arm, np.sqrt(joints.P), joints.accepted, joints.rejected, ~m.present,
-                        joints.reinitialised, joints.rejections, np.sqrt(joints.measurement_var), offset, cam_ok,
-                        cam_bad)
+        no_camera = np.zeros(n, dtype=bool)
+        return Estimate(PlantState(r0, quat, phi), arm, np.sqrt(joints.P), joints.accepted, joints.rejected,
+                        ~m.present, joints.reinitialised, joints.rejections, np.sqrt(joints.measurement_var), offset,
+                        no_camera, no_camera)
 
     def row_indices(self, rows: ArrayLike | None) -> np.ndarray | None:
         """The run indices ``(M,)`` of ``rows`` (indices, or a boolean mask ``(N,)``); ``None``

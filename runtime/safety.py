@@ -100,6 +100,17 @@ class SafetyReport:
     speed: np.ndarray | None = None
     """The caution factor of the rate box ``(N,)``, in [0, 1] (1: full speed)."""
 
+    @classmethod
+    def of_blocks(cls, flags: Any, values: Any, closest: Any) -> SafetyReport:
+        """The report from the blocks of :func:`plant.kernels.safety_filter` (rows
+        :data:`plant.kernels.SAFETY_FLAGS` and :data:`plant.kernels.SAFETY_VALUES`): ``(8, N)``, ``(5, N)``,
+        ``(N,)`` for a batch, or one column of each, ``(8,)``, ``(5,)`` and a scalar, for one run without the
+        batch axis."""
+        non_finite, rate_limited, joint_limited, collision_active, backed_off, stopped, exact, slowed = flags
+        d_min, d_min_predicted, change_norm, d_min_lower, speed = values
+        return cls(non_finite, rate_limited, joint_limited, collision_active, backed_off, stopped, d_min,
+                   d_min_predicted, exact, closest, change_norm, slowed, d_min_lower, speed)
+
     @property
     def intervened(self) -> np.ndarray:
         """``(N,)``: the command sent differs from the proposal in any way, the plain rate clip
@@ -251,22 +262,27 @@ class SafetyFilter:
         box shrinks by :func:`caution_speed` of them and of ``rejection_streak`` ``(N, 7)`` (the
         gate's consecutive rejections; ``None``: none)."""
         n = u_in.shape[0]
+        var = None if joint_var is None else kernels.rows(joint_var, (n,), (N_JOINTS,))
+        streak = None if rejection_streak is None else kernels.rows(rejection_streak, (n,), (N_JOINTS,), np.int64)
+        cmd, flags, values, closest = self.filter_rows(
+            kernels.rows(u_in, (n,), (N_JOINTS,)), kernels.rows(phi, (n,), (N_JOINTS,)),
+            kernels.rows(arm.joint_positions, (n,), (9, 3)), kernels.rows(arm.joint_axes, (n,), (N_JOINTS, 3)), var,
+            streak)
+        return cmd, SafetyReport.of_blocks(flags, values, closest)
+
+    def filter_rows(self, u_in: np.ndarray, phi: np.ndarray, joints: np.ndarray, axes: np.ndarray,
+                    joint_var: np.ndarray | None = None, rejection_streak: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`filter_batch` on kernel-ready rows (C-contiguous ``(N, 7)``, ``(N, 9, 3)``, ``(N, 7, 3)``
+        float arrays, the streaks int64) as the kernel returns it: ``(command, flags, values, closest_pair)``
+        (:func:`plant.kernels.safety_filter`; :meth:`SafetyReport.of_blocks` makes the report)."""
+        n = u_in.shape[0]
         b = self.barrier
-        joints = kernels.rows(arm.joint_positions, (n,), (9, 3))
-        axes = kernels.rows(arm.joint_axes, (n,), (N_JOINTS, 3))
-        var = self._zeros(n) if joint_var is None else kernels.rows(joint_var, (n,), (N_JOINTS,))
-        streak = self._no_streak(n) if rejection_streak is None else kernels.rows(
-            rejection_streak, (n,), (N_JOINTS,), np.int64)
-        (cmd, nf, rate_l, joint_l, coll, backed, stopped, d_now, d_pred, exact, closest,
-         change, slowed, d_low, speed) = kernels.safety_filter(
-            kernels.rows(u_in, (n,), (N_JOINTS,)), kernels.rows(phi, (n,), (N_JOINTS,)), joints, axes,
-            self.rate_limit, self._lower, self._upper, self.dt, b.rate_gain, b.d_target, b.d_active,
-            self.config.d_safe, int(self.config.projection_iterations), self.chain_length, self._backoff,
-            self._packed, var, self._kappa, streak, self._caution)
-        return cmd, SafetyReport(non_finite=nf, rate_limited=rate_l, joint_limited=joint_l, collision_active=coll,
-                                 backed_off=backed, stopped=stopped, d_min=d_now, d_min_predicted=d_pred,
-                                 predicted_exact=exact, closest_pair=closest, change_norm=change, slowed=slowed,
-                                 d_min_lower=d_low, speed=speed)
+        return kernels.safety_filter(
+            u_in, phi, joints, axes, self.rate_limit, self._lower, self._upper, self.dt, b.rate_gain, b.d_target,
+            b.d_active, self.config.d_safe, int(self.config.projection_iterations), self.chain_length, self._backoff,
+            self._packed, self._zeros(n) if joint_var is None else joint_var, self._kappa,
+            self._no_streak(n) if rejection_streak is None else rejection_streak, self._caution)
 
     def _zeros(self, n: int) -> np.ndarray:
         """Zero joint variances ``(n, 7)`` (an exact state); one array kept for a single run (never written)."""

@@ -357,7 +357,7 @@ def test_one_compiled_signature_per_kernel_on_every_path() -> None:
     from numba.core.registry import CPUDispatcher
 
     from plant.batch import EnvConfig, ManipulatorBatch
-    from runtime.controller import Controller
+    from runtime.controller import Controller, step_sessions
     from runtime.policy import Policy
 
     kernels.warm_up()
@@ -378,6 +378,16 @@ def test_one_compiled_signature_per_kernel_on_every_path() -> None:
     session = ctl.session(st)
     for _ in range(3):
         session.step(joint_angles=st.joint_angles + 0.01, base_position=st.base_position)
+    ctl.act(st, base_linear_velocity=[0.0, 0.01, 0.0])
+    runs = PlantState(np.zeros((3, 3)), np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)), np.tile(st.joint_angles, (3, 1)))
+    ctl.act(runs, base_angular_velocity=[None, [0.0, 0.0, 0.01], None])
+    many = ctl.session(runs)
+    for k in range(3):
+        many.step(joint_angles=runs.joint_angles[:2], joint_mask=[True, False], rows=[0, 2],
+                  base_quaternion_wxyz=None if k else runs.base_quaternion_wxyz[:2])
+    many.step(joint_angles=runs.joint_angles, target_position_E=[0.1, 0.2, 0.3], target_direction_E=[0.0, 1.0, 0.0])
+    step_sessions([ctl.session(st), many], joint_angles=np.tile(st.joint_angles, (4, 1)))
+    many.estimator.update(np.zeros((3, 7)), runs.joint_angles)
     q = _close_states(rng, 8, 0.1, 0.15)
     ro = np.broadcast_to(q, q.shape)  # readonly
     arm = arm_pose_B(ro)
