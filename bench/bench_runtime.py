@@ -1,12 +1,17 @@
 """Latency of one control step of the runtime and of its parts (batch 1), plus batched throughput.
 
-Prints one JSON object: p50 / p99 in µs per part. Uses models/policy.onnx when it exists,
-else a 2×200 tanh MLP with the same contract (built with onnx.helper).
+Prints one JSON object: p50 / p99 in µs per part and the 1-min load average before and after. Uses
+models/policy.onnx when it exists, else a 2×200 tanh MLP with the same contract (built with onnx.helper).
+
+``python bench/bench_runtime.py [REPEAT] [ROUNDS]``: with ``ROUNDS`` > 1 the whole-step figures (stateless,
+session, 1000 runs in one call) are measured that many times in the one process, and their medians and
+ranges are printed under ``"rounds"``.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import tempfile
 import time
@@ -142,7 +147,19 @@ def _controller_steps(ctl: Any, state: Any, q: np.ndarray, rng: np.random.Genera
     return out
 
 
-def main(repeat: int = 2000) -> dict:
+def _rounds(ctl: Any, state: Any, q: np.ndarray, repeat: int, rounds: int, first: dict[str, Any]) -> dict[str, Any]:
+    """The whole-step figures over ``rounds`` rounds (the first one is ``first``): median and range of each."""
+    rng = np.random.default_rng(1)
+    runs = [first] + [_controller_steps(ctl, state, q, rng, repeat) for _ in range(rounds - 1)]
+    out: dict[str, Any] = {}
+    for name in first:
+        for stat in ("p50_us", "p99_us"):
+            vals = [r[name][stat] for r in runs]
+            out[f"{name}.{stat}"] = {"median": round(float(np.median(vals)), 1), "min": min(vals), "max": max(vals)}
+    return out
+
+
+def main(repeat: int = 2000, rounds: int = 1) -> dict:
     import onnxruntime as ort
 
     from plant.dynamics import PlantState
@@ -158,11 +175,16 @@ def main(repeat: int = 2000) -> dict:
     obs = ctl.act(state).observation[None].astype(np.float32)
     rng = np.random.default_rng(0)
     out: dict = {"model": "models/policy.onnx" if path == SHIPPED else "2x200 MLP (stand-in)",
-                 "onnxruntime": ort.__version__, "numpy": np.__version__}
+                 "onnxruntime": ort.__version__, "numpy": np.__version__,
+                 "load_average_1min_before": round(os.getloadavg()[0], 2)}
     out |= _ort_floor(path, policy, obs, repeat)
     out |= _estimator_and_filter(policy, state, q, rng, repeat)
     out |= _plant_parts(policy, state, q, repeat)
-    out |= _controller_steps(ctl, state, q, rng, repeat)
+    steps = _controller_steps(ctl, state, q, rng, repeat)
+    out |= steps
+    if rounds > 1:
+        out["rounds"] = {"rounds": rounds} | _rounds(ctl, state, q, repeat, rounds, steps)
+    out["load_average_1min_after"] = round(os.getloadavg()[0], 2)
     out["aim"] = "whole step <= 100 us p50, <= 300 us p99"
     tmp.cleanup()
     print(json.dumps(out))
@@ -170,4 +192,4 @@ def main(repeat: int = 2000) -> dict:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 2000)
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 2000, int(sys.argv[2]) if len(sys.argv) > 2 else 1)

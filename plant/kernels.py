@@ -8,6 +8,13 @@ The NumPy versions of the same equations stay next to them as the documented ref
 (the ``*_reference`` function or method next to each production one): the tests hold every kernel to them (1e-12 relative on
 random states, batches and edge cases); no production code calls them.
 
+The runtime's control step is two calls around the policy: :func:`estimate_and_observe` (the state
+estimator's update, the kinematics and the observation) or :func:`kinematics_and_observe` (stateless) before
+it, :func:`safety_filter` after it. They call the kernels of each equation (:func:`kalman_joint_step`,
+:func:`arm_kinematics`, :func:`quat_rotate_body`, the rows of :func:`observe_from_B`) instead of copying their
+arithmetic, and return their outputs in few arrays (numba boxes each returned array separately: ≈ 0.3 µs
+apiece).
+
 Every kernel takes batched, C-contiguous float64 arrays ``(N, ...)`` and loops over the runs in
 plain fixed-size loops over the 7 joints, 8 links and 9 pairs of Eq. (20). The loops are serial:
 at batch 1 (what flies, what the service answers) threads only cost, and the batched env at
@@ -424,6 +431,21 @@ def _attitude_rate(q: np.ndarray, w: np.ndarray, out: np.ndarray) -> None:
 
 
 @_kernel
+def _base_rate(H: np.ndarray, u: np.ndarray, a: int) -> float:
+    """Component ``a`` of ``ω_0 = H_base[3:] u`` (Eq. 12) of one run: the base map ``H`` (6, 7), joint rates ``u``."""
+    s = 0.0
+    for j in range(N_JOINTS):
+        s += H[3 + a, j] * u[j]
+    return s
+
+
+@_kernel
+def _rotated(R: np.ndarray, v: np.ndarray, a: int) -> float:
+    """Component ``a`` of ``R v`` (3×3, 3)."""
+    return R[a, 0] * v[0] + R[a, 1] * v[1] + R[a, 2] * v[2]
+
+
+@_kernel
 def integrate(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, dt: float, H_start: np.ndarray,
               com_start: np.ndarray, pv: np.ndarray) -> tuple:
     """One step of :func:`plant.dynamics.step`: ``(r0, q, phi)`` after ``dt`` and the arm's B-frame
@@ -460,14 +482,8 @@ def integrate(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, dt
     R1 = np.empty((3, 3))
     for i in range(n):
         for a in range(3):  # ω_0 in B at the start, middle and end (Eq. 12)
-            s0 = 0.0
-            s1 = 0.0
-            s2 = 0.0
-            for j in range(N_JOINTS):
-                s0 += H_start[i, 3 + a, j] * qd[i, j]
-                s1 += Hm[i, 3 + a, j] * qd[i, j]
-                s2 += He[i, 3 + a, j] * qd[i, j]
-            w[0, a], w[1, a], w[2, a] = s0, s1, s2
+            w[0, a], w[1, a], w[2, a] = (_base_rate(H_start[i], qd[i], a), _base_rate(Hm[i], qd[i], a),
+                                         _base_rate(He[i], qd[i], a))
         qi = q[i]
         _attitude_rate(qi, w[0], k1)
         for c in range(4):
@@ -489,8 +505,7 @@ def integrate(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, dt
         _quat_to_rotation(qi, R0)
         _quat_to_rotation(q_new[i], R1)
         for a in range(3):  # the system CoM is fixed: r_0 from it
-            g = r0[i, a] + (R0[a, 0] * com_start[i, 0] + R0[a, 1] * com_start[i, 1] + R0[a, 2] * com_start[i, 2])
-            r_new[i, a] = g - (R1[a, 0] * com_end[i, 0] + R1[a, 1] * com_end[i, 1] + R1[a, 2] * com_end[i, 2])
+            r_new[i, a] = (r0[i, a] + _rotated(R0, com_start[i], a)) - _rotated(R1, com_end[i], a)
     return r_new, q_new, phi_end, end
 
 
@@ -1453,13 +1468,8 @@ def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray,
     else:
         theta = np.empty((n, 3))
         for i in range(n):
-            for a in range(3):
-                s0 = 0.0
-                s1 = 0.0
-                for j in range(N_JOINTS):
-                    s0 += H0[i, 3 + a, j] * u[i, j]
-                    s1 += H1[i, 3 + a, j] * u[i, j]
-                theta[i, a] = 0.5 * (s0 + s1) * dt
+            for a in range(3):  # ω_0 in B averaged over the step's start and end (Eq. 12), times dt
+                theta[i, a] = 0.5 * (_base_rate(H0[i], u[i], a) + _base_rate(H1[i], u[i], a)) * dt
         quat = quat_rotate_body(quat0, theta)
     R_I_B = quat_to_rotation(quat)
     com = com0.copy()
@@ -1470,11 +1480,9 @@ def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray,
             count[i] = count0[i] + 1.0
             gain = max(1.0 / count[i], com_gain_min)
             for a in range(3):
-                rc = R_I_B[i, a, 0] * c_B[i, 0] + R_I_B[i, a, 1] * c_B[i, 1] + R_I_B[i, a, 2] * c_B[i, 2]
-                com[i, a] = com0[i, a] + gain * (r0_meas[i, a] + rc - com0[i, a])
+                com[i, a] = com0[i, a] + gain * (r0_meas[i, a] + _rotated(R_I_B[i], c_B[i], a) - com0[i, a])
         for a in range(3):  # r_0 = r_g - R_I_B c_g
-            r0[i, a] = com[i, a] - (R_I_B[i, a, 0] * c_B[i, 0] + R_I_B[i, a, 1] * c_B[i, 1]
-                                    + R_I_B[i, a, 2] * c_B[i, 2])
+            r0[i, a] = com[i, a] - _rotated(R_I_B[i], c_B[i], a)
     m = n if observe else 0
     obs, d_et, a_et, U, d_min, pair, dls = _observation_outputs(m)
     if observe:
@@ -1502,7 +1510,7 @@ def rows(x: object, batch: tuple[int, ...], tail: tuple[int, ...], dtype: type =
             x = np.broadcast_to(x, shape)
     if not (x.flags.c_contiguous and x.flags.writeable):
         x = np.array(x, dtype=dtype, order="C")
-    return x.reshape((-1,) + tail)
+    return x if len(batch) == 1 else x.reshape((-1,) + tail)
 
 
 def cache_dir() -> str | None:

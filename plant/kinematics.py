@@ -40,7 +40,7 @@ def check_array(name: str, value: object, tail: tuple[int, ...]) -> np.ndarray:
     if arr.ndim < len(tail) or arr.shape[arr.ndim - len(tail):] != tail:
         want = "(..., " + ", ".join(map(str, tail)) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
-    if not np.isfinite(arr).all():
+    if not (all(map(math.isfinite, arr.tolist())) if arr.ndim == 1 and arr.size <= 16 else np.isfinite(arr).all()):
         raise ValueError(f"{name}: expected finite values, got NaN or infinity in {arr.tolist()}")
     return arr
 

@@ -216,7 +216,7 @@ def observe(
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """:func:`build_observation` from the B-frame kinematics ``arm`` of ``state`` (batched ``(N, ·)``):
     the same observation and derived quantities, with only what they need moved into I, in one
-    compiled call (:func:`plant.kernels.observe_from_B`; the runtime's path)."""
+    compiled call (:func:`plant.kernels.observe_from_B`, whose rows the runtime's fused kernels share)."""
     batch = arm.com.shape[:-1]
     inputs, feature_params = _kernel_inputs(batch, state, last_action, target_position, target_direction,
                                             base_linear_velocity, base_angular_velocity, params)

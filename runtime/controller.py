@@ -5,6 +5,13 @@
 :class:`runtime.StateEstimator` between steps and remembers the commands it sent. Both are
 batched: ``N`` runs go through numpy together (a single run ``(7,)`` works too and gives
 results without the batch axis).
+
+A step is two compiled calls around the policy: before it, :func:`plant.kernels.estimate_and_observe`
+(a session: the estimator update, the kinematics and the observation of the estimate) or
+:func:`plant.kernels.kinematics_and_observe` (stateless); after it, :func:`plant.kernels.safety_filter`.
+What the caller passes is checked at the boundary, as strictly as ever (the same ``ValueError`` naming
+the argument); what the runtime made itself (its estimator state, commands, targets) goes to the kernels
+as it is. A single run's result is built without the batch axis from the kernels' outputs directly.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from plant.potential import DEFAULT_SUCCESS, SuccessCriterion
 from runtime.config import RuntimeConfig
 from runtime.estimator import CameraMeasurement, Estimate, StateEstimator, _check_sensors
 from runtime.policy import PolicyLike, TargetOutsideDomain, TargetViolation
+from runtime.records import maker
 from runtime.safety import SafetyFilter, SafetyReport
 
 
@@ -64,6 +72,9 @@ class ControlResult:
             "d_et": float(np.atleast_1d(self.d_et)[i]), "a_et": float(np.atleast_1d(self.a_et)[i]),
             "done": bool(np.atleast_1d(self.done)[i]), "model_id": self.model_id, "model_version": self.version,
         }
+
+
+_new_result, _new_state = maker(ControlResult), maker(PlantState)
 
 
 @dataclass(frozen=True)
@@ -121,13 +132,15 @@ def _velocity_rows(name: str, value: object, n: int) -> tuple[np.ndarray, np.nda
     """A measured base velocity argument (as :meth:`RunValues.parse` takes it) as the observation kernels take
     it: ``(values (1 or N, 3), given (N,))`` (the model's velocity where a run has none)."""
     if value is None:
-        return _NO_VELOCITY, np.zeros(n, dtype=bool)
+        return _NO_VELOCITY, _NO_RUN if n == 1 else np.zeros(n, dtype=bool)
     v = RunValues.parse(name, value, n, 3)
     return kernels.rows(v.values, (n,), (3,)), v.given
 
 
 _NO_VELOCITY = np.zeros((1, 3))
 """Stands in for measured base velocities that no run has (never read)."""
+_NO_RUN = np.zeros(1, dtype=bool)
+"""A single run without a measured base velocity (the kernels only read it)."""
 
 
 class Controller:
@@ -154,8 +167,8 @@ class Controller:
         """The observation's feature parameters as the kernels take them."""
         self._default_target: tuple[np.ndarray, np.ndarray] | None = None
         tp, td, inside, _ = self.resolve_targets(None, None, 1)
-        if inside.all():  # the domain's default target, resolved and checked once: (1, 3) each
-            self._default_target = (tp, td)
+        if inside.all():  # the domain's default target, resolved and checked once: (1, 3) each, kernel-ready
+            self._default_target = (kernels.rows(tp, (1,), (3,)), kernels.rows(td, (1,), (3,)))
 
     # -- targets ---------------------------------------------------------------------------
     def resolve_targets(self, target_position: object, target_direction: object, n: int
@@ -204,14 +217,19 @@ class Controller:
         """
         st, single = batched_state(state)  # checked: a zero or non-unit quaternion is refused here
         n = st.joint_angles.shape[0]
-        last = RunValues.parse("last_action", last_action, n, N_JOINTS).or_else(np.zeros((n, N_JOINTS)))
+        qd = np.zeros((n, N_JOINTS)) if last_action is None else kernels.rows(
+            RunValues.parse("last_action", last_action, n, N_JOINTS).or_else(np.zeros((n, N_JOINTS))), (n,),
+            (N_JOINTS,))
         lin = _velocity_rows("base_linear_velocity", base_linear_velocity, n)
         ang = _velocity_rows("base_angular_velocity", base_angular_velocity, n)
-        tp, td = self._targets_inside(target_position, target_direction, n)
-        qd = kernels.rows(last, (n,), (N_JOINTS,))
+        if target_position is None and target_direction is None and n == 1 and self._default_target is not None:
+            tp, td = self._default_target  # checked once; the kernel only reads them
+        else:
+            tp, td = self._targets_inside(target_position, target_direction, n)
+            tp, td = kernels.rows(tp, (n,), (3,)), kernels.rows(td, (n,), (3,))
         arm_rows, obs, d_et, a_et = kernels.kinematics_and_observe(
-            st.base_position, st.base_quaternion_wxyz, st.joint_angles, qd, kernels.rows(tp, (n,), (3,)),
-            kernels.rows(td, (n,), (3,)), *lin, *ang, self._packed, self._features)
+            st.base_position, st.base_quaternion_wxyz, st.joint_angles, qd, tp, td, *lin, *ang, self._packed,
+            self._features)
         return self._finish(st, st.joint_angles, arm_rows[1], arm_rows[3], obs, d_et, a_et, single)
 
     def _finish(self, state: PlantState, phi: np.ndarray, joints: np.ndarray, axes: np.ndarray, obs: np.ndarray,
@@ -230,14 +248,14 @@ class Controller:
                                                                   joints, axes, joint_var, streak)
         if single:
             report = SafetyReport.of_blocks(flags[:, 0], values[:, 0], closest[0])
-            st = state if estimate is not None else PlantState(state.base_position[0], state.base_quaternion_wxyz[0],
+            st = state if estimate is not None else _new_state(state.base_position[0], state.base_quaternion_wxyz[0],
                                                                state.joint_angles[0])
             d, a = d_et[0], a_et[0]
-            return ControlResult(command[0], proposed[0], report, obs[0], st, d, a, self.success.met(d, a),
-                                 str(self.policy.model_id), str(self.policy.version), estimate)
+            return _new_result(command[0], proposed[0], report, obs[0], st, d, a, self.success.met(d, a),
+                               str(self.policy.model_id), str(self.policy.version), estimate)
         report = SafetyReport.of_blocks(flags, values, closest)
-        return ControlResult(command, proposed, report, obs, state, d_et, a_et, self.success.met(d_et, a_et),
-                             str(self.policy.model_id), str(self.policy.version), estimate)
+        return _new_result(command, proposed, report, obs, state, d_et, a_et, self.success.met(d_et, a_et),
+                           str(self.policy.model_id), str(self.policy.version), estimate)
 
     def session(self, initial_state: PlantState, target_position: object = None, target_direction: object = None,
                 initial_rates: object = None) -> ControlSession:

@@ -40,11 +40,15 @@ The base is then re-derived from the free-floating model rather than measured no
 
 Everything is batched over runs: ``(N, 7)`` joint arrays, no loop over N.
 
-:meth:`StateEstimator.update` is four named parts: :func:`_check_measurement` (the whole input,
-checked before anything changes: the quaternion with :func:`plant.kinematics.check_quaternion`),
-:func:`_kalman_joint_step` (the table above, a pure array function), :func:`_base_from_model`
-(the attitude and the CoM offset) and one :class:`_RunState` whose ``take(idx)`` / ``put(idx,
-part)`` serve both the all-runs update and ``rows=``.
+:meth:`StateEstimator.update` is :func:`_check_measurement` (the whole input, checked before anything
+changes: the quaternion with :func:`plant.kinematics.check_quaternion`; a joint angle the mask marks
+present must be finite, which the compiled update checks before it computes anything), then one compiled
+call (:func:`plant.kernels.estimate_and_observe`: the per-joint Kalman step of the table above, the
+B-frame kinematics of the estimate, the attitude and the base position from the CoM; in a control session
+the observation of the estimate too), and one :class:`_RunState` whose ``take(idx)`` / ``put(idx, part)``
+serve both the all-runs update and ``rows=``. The NumPy reference is :meth:`StateEstimator._update_reference`
+(:func:`_kalman_joint_step_reference`, :func:`_base_from_model_reference`): the tests hold the compiled
+update to it over many steps. A camera measurement adds :func:`_camera_offset_update` (NumPy) after it.
 """
 
 from __future__ import annotations
@@ -72,6 +76,7 @@ from plant.kinematics import (
 )
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from runtime.config import RuntimeConfig
+from runtime.records import maker
 
 _NO_QUAT = np.array([[1.0, 0.0, 0.0, 0.0]])
 """Stands in for a measured attitude that was not given (never read: the kernel models the attitude)."""
@@ -126,6 +131,9 @@ class Estimate:
     """``(N,)``: a camera measurement was given and passed its gate."""
     camera_rejected: np.ndarray | None = None
     """``(N,)``: a camera measurement was given and rejected by its gate."""
+
+
+_new_estimate, _new_state, _new_arm = maker(Estimate), maker(PlantState), maker(ArmKinematicsB)
 
 
 # -- the measurement ----------------------------------------------------------------------------
@@ -515,7 +523,7 @@ class StateEstimator:
             before.phi if m.joint_angles is None else m.joint_angles, m.present, _NO_QUAT if qm is None else qm,
             qm is not None, _NO_POSITION if r0m is None else r0m, r0m is not None, observe, qd, tp, td, v0, has_v0,
             w0, has_w0, self._packed, self._constants, features)
-        arm = ArmKinematicsB(*arm_rows)
+        arm = _new_arm(*arm_rows)
         phi, P, R, m2 = joints[0], joints[1], joints[2], joints[3]
         offset, offset_P = before.offset, before.offset_P
         n = phi.shape[0]
@@ -536,11 +544,11 @@ class StateEstimator:
         if single:
             _, _, _, _, phi1, std1, mstd1 = joints[:, 0]
             acc1, rej1, reinit1, missing1 = flags[:, 0]
-            estimate = Estimate(PlantState(r0[0], quat[0], phi1), arm, std1, acc1, rej1, missing1, reinit1,
-                                rejections[0], mstd1, offset[0], cam_ok[0], cam_bad[0])
+            estimate = _new_estimate(_new_state(r0[0], quat[0], phi1), arm, std1, acc1, rej1, missing1, reinit1,
+                                     rejections[0], mstd1, offset[0], cam_ok[0], cam_bad[0])
         else:
-            estimate = Estimate(PlantState(r0, quat, est), arm, joints[5], flags[0], flags[1], flags[3], flags[2],
-                                rejections, joints[6], offset, cam_ok, cam_bad)
+            estimate = _new_estimate(_new_state(r0, quat, est), arm, joints[5], flags[0], flags[1], flags[3],
+                                     flags[2], rejections, joints[6], offset, cam_ok, cam_bad)
         return estimate, est, arm, P, rejections, obs, d_et, a_et
 
     def _update_reference(self, commanded_rates: ArrayLike | None, joint_angles: ArrayLike | None = None,

@@ -38,9 +38,10 @@ three steps:
 
 :attr:`SafetyReport.intervened_beyond_rate_clip` is what counts as an intervention.
 
-Production path: :meth:`SafetyFilter.filter_batch` runs the three steps in one compiled kernel
-(:func:`plant.kernels.safety_filter`, row by row); :meth:`SafetyFilter.filter_batch_reference` is
-the NumPy reference (the methods below) that the tests hold it to.
+Production path: :meth:`SafetyFilter.filter_batch` (and the controller, through :meth:`SafetyFilter.filter_rows`
+on kernel-ready rows) runs the three steps in one compiled kernel (:func:`plant.kernels.safety_filter`, row
+by row); :meth:`SafetyFilter.filter_batch_reference` is the NumPy reference (the methods below) that the
+tests hold it to.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ from plant.collision import PAIR_NAMES, pair_distance_gradients_reference, pair_
 from plant.kinematics import ArmPoseB, arm_pose_B, arm_pose_B_reference, check_array
 from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from runtime.config import RuntimeConfig
+from runtime.records import maker
 
 
 def _lower_distance(joint_angles: np.ndarray, unc: np.ndarray, params: RobotParams) -> np.ndarray:
@@ -108,8 +110,8 @@ class SafetyReport:
         batch axis."""
         non_finite, rate_limited, joint_limited, collision_active, backed_off, stopped, exact, slowed = flags
         d_min, d_min_predicted, change_norm, d_min_lower, speed = values
-        return cls(non_finite, rate_limited, joint_limited, collision_active, backed_off, stopped, d_min,
-                   d_min_predicted, exact, closest, change_norm, slowed, d_min_lower, speed)
+        return _new_report(non_finite, rate_limited, joint_limited, collision_active, backed_off, stopped, d_min,
+                           d_min_predicted, exact, closest, change_norm, slowed, d_min_lower, speed)
 
     @property
     def intervened(self) -> np.ndarray:
@@ -149,6 +151,9 @@ class SafetyReport:
             "d_min_lower": float(at(self.d_min if self.d_min_lower is None else self.d_min_lower)),
             "speed": 1.0 if self.speed is None else float(at(self.speed)),
         }
+
+
+_new_report = maker(SafetyReport)
 
 
 @dataclass(frozen=True)
