@@ -178,6 +178,13 @@ class CameraMeasurement:
         return CameraMeasurement(*(getattr(self, f.name)[rows] for f in fields(self)))
 
 
+CAMERA_STD_FLOOR = 1e-6
+"""The least camera noise (m, rad) the offset update uses: a smaller one (the sessions API takes any positive
+value) is taken as this. The direction measurement tells nothing along the direction itself (its rows of
+``H`` have rank 2), so the innovation covariance is invertible only through the noise; ``1e-6²`` keeps it so
+where a noise of, say, 1e-200 would square to 0."""
+
+
 def _camera_offset_update(offset: np.ndarray, offset_P: np.ndarray, arm: ArmKinematicsB, R_I_B: np.ndarray,
                           r0: np.ndarray, joint_var: np.ndarray, cam: CameraMeasurement, process_var: float,
                           gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -188,7 +195,8 @@ def _camera_offset_update(offset: np.ndarray, offset_P: np.ndarray, arm: ArmKine
     ``t_B``, ``d_B`` the target in ``B``); with the tip twist ``[v; ω] = J_E__B δφ`` (fixed base: the base
     attitude is measured), ``δh = [R_Eᵀ([t - p]× ω - v); R_Eᵀ [d]× ω]`` and ``δφ = -δb``, so
     ``H = -[R_Eᵀ([t - p]× J_ω - J_v); R_Eᵀ [d]× J_ω]`` ``(6, 7)``. Noise: the camera's
-    (``σ_p² I₃``, ``σ_a² I₃``) plus the joint estimate's own ``H diag(P_φ) Hᵀ``; a measurement whose
+    (``σ_p² I₃``, ``σ_a² I₃``, each ``σ`` at least :data:`CAMERA_STD_FLOOR`) plus the joint estimate's own
+    ``H diag(P_φ) Hᵀ``; a measurement whose
     Mahalanobis distance exceeds ``gate_sigma`` is rejected. Returns ``(offset, offset_P, accepted (m,),
     rejected (m,))``.
     """
@@ -204,8 +212,8 @@ def _camera_offset_update(offset: np.ndarray, offset_P: np.ndarray, arm: ArmKine
     J_v, J_w = arm.J_E__B[:, :3], arm.J_E__B[:, 3:]
     H = -np.concatenate((R_E_B @ (skew(rel) @ J_w - J_v), R_E_B @ (skew(d_B) @ J_w)), axis=1)  # (m, 6, 7)
     P = offset_P + process_var * np.eye(N_JOINTS)
-    noise = np.concatenate((np.repeat(cam.position_std[:, None] ** 2, 3, 1),
-                            np.repeat(cam.direction_std[:, None] ** 2, 3, 1)), axis=1)
+    pos_std, dir_std = np.maximum(cam.position_std, CAMERA_STD_FLOOR), np.maximum(cam.direction_std, CAMERA_STD_FLOOR)
+    noise = np.concatenate((np.repeat(pos_std[:, None] ** 2, 3, 1), np.repeat(dir_std[:, None] ** 2, 3, 1)), axis=1)
     Ht = np.swapaxes(H, -1, -2)
     S = H @ P @ Ht + (H * joint_var[:, None, :]) @ Ht + noise[:, :, None] * np.eye(6)
     Sinv_y = np.linalg.solve(S, y[:, :, None])[:, :, 0]

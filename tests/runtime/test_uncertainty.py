@@ -227,3 +227,17 @@ def test_session_camera_inputs_are_checked(policy, start_state) -> None:
     out = session.step(joint_angles=start_state.joint_angles, target_position_E=[0.1, 0.2, 0.3],
                        target_direction_E=[0.0, 1.0, 0.0])
     assert out.estimate is not None and out.estimate.joint_offset is not None
+
+
+def test_a_camera_noise_that_squares_to_zero_is_floored_not_a_singular_solve(policy, start_state) -> None:
+    """A camera noise of 1e-200 (positive, as the sessions API takes it) squares to 0: the offset update
+    takes CAMERA_STD_FLOOR instead, and the step answers with finite numbers (it raised LinAlgError)."""
+    from runtime.estimator import CAMERA_STD_FLOOR
+
+    session = Controller(policy).session(start_state)
+    for std in ([1e-200, 1e-200], [0.005, 1e-200], [CAMERA_STD_FLOOR, CAMERA_STD_FLOOR]):
+        out = session.step(joint_angles=start_state.joint_angles, target_position_E=[0.1, 0.2, 0.3],
+                           target_direction_E=[0.0, 1.0, 0.0], camera_std=std)
+        assert out.estimate is not None and np.isfinite(out.estimate.joint_offset).all()
+        assert np.isfinite(out.joint_rates).all()
+        assert bool(out.estimate.camera_accepted) or bool(out.estimate.camera_rejected)
