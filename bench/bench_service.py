@@ -1,6 +1,7 @@
 """Requests/s and latency of ``POST /v1/act`` and of a session step on loopback at 1 and 32
-connections, next to the framework's floor (a constant ``GET`` of a bare FastAPI app) measured the
-same way, in rounds (medians; the machine's load average is printed before and after).
+connections, next to the framework's floor (a constant ``GET`` of a bare FastAPI app on the same uvicorn
+settings, :data:`FLOOR_APP`) measured the same way, in rounds (medians; the machine's load average is
+printed before and after).
 
 Servers run as separate uvicorn processes (uvloop + httptools when installed, as ``ffsm serve``);
 the load comes from one asyncio process with raw keep-alive HTTP/1.1 connections. Also: the time from
@@ -39,12 +40,16 @@ BODY = json.dumps({"joint_angles": [0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.0], "base_
 FLOOR_APP = """
 import sys, uvicorn
 from fastapi import FastAPI
+from service.server import server_config
+from service.settings import ServiceSettings
 app = FastAPI()
 @app.get("/constant")
 async def constant():
     return {"status": "ok"}
-uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning", access_log=False)
+uvicorn.Server(server_config(app, ServiceSettings(port=int(sys.argv[1]), log_level="warning"))).run()
 """
+"""The framework's floor: a constant ``GET`` of a bare FastAPI app on the same uvicorn settings as
+``ffsm serve`` (:func:`service.server.server_config`: the same protocol with its limits, keep-alive, logging)."""
 
 
 def _cpu_s(pid: int) -> float:

@@ -38,6 +38,7 @@ from plant import kernels
 from runtime import Controller, ModelFile, Policy, PolicyLike, PolicyLoadError, RuntimeConfig, TargetOutsideDomain
 from service.batching import ActBatcher, LoadGuard, SessionBatcher
 from service.deps import BodyNotUTF8, RequestGate, ServiceState, Serving, require_token
+from service.hot import HotRoutes
 from service.metrics import Metrics, MetricsMiddleware
 from service.responses import error
 from service.routes import control, ops, sessions
@@ -51,13 +52,18 @@ DESCRIPTION = ("Next safe joint velocities of a free-floating 7-DOF space manipu
 
 
 def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | None = None,
-               config: RuntimeConfig = RuntimeConfig()) -> FastAPI:
-    """The app; ``policy`` (for tests and baselines) replaces loading ``settings.model_file()``."""
+               config: RuntimeConfig = RuntimeConfig(), hot_routes: bool = True) -> ServiceApp:
+    """The app; ``policy`` (for tests and baselines) replaces loading ``settings.model_file()``;
+    ``hot_routes=False`` serves ``/v1/act`` and session steps through FastAPI's stack and routes, the
+    reference that :mod:`service.hot` is held to."""
     settings = settings or get_settings()
     state = ServiceState(settings, Metrics())
-    app = FastAPI(title="ffsm", version="1", description=DESCRIPTION, max_body_size=settings.max_body_bytes,
-                  lifespan=_lifespan(state, policy, config), redirect_slashes=False)
+    app = ServiceApp(title="ffsm", version="1", description=DESCRIPTION, max_body_size=settings.max_body_bytes,
+                     lifespan=_lifespan(state, policy, config), redirect_slashes=False)
     app.state.ffsm = state
+    gate = RequestGate(app, token=settings.token)  # the hot routes' check; the middleware below is the same
+    if hot_routes:
+        app.hot = HotRoutes(state, gate, HANDLERS, settings.max_body_bytes)
     app.add_middleware(RequestGate, token=settings.token)
     app.add_middleware(MetricsMiddleware, metrics=state.metrics)
     app.add_middleware(StartupLine)
@@ -70,6 +76,23 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
     app.include_router(ops.router, dependencies=auth)
     app.include_router(sessions.router, dependencies=auth)
     return app
+
+
+class ServiceApp(FastAPI):
+    """FastAPI with the two hot routes (``POST /v1/act``, session steps) served in front of its stack
+    (:class:`service.hot.HotRoutes`, when ``hot`` is set); every other request goes through FastAPI."""
+
+    hot: HotRoutes | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        hot = self.hot
+        if hot is not None:
+            route = hot.match(scope)
+            if route is not None:
+                scope["app"] = self
+                await hot.serve(scope, receive, send, *route)
+                return
+        await super().__call__(scope, receive, send)
 
 
 class StartupRefused(RuntimeError):

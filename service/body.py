@@ -13,6 +13,7 @@ it is read (:class:`service.deps.BodyNotUTF8`, the same ``body_not_utf8`` answer
 
 from __future__ import annotations
 
+from collections.abc import Awaitable, Callable
 from typing import Any, TypeVar
 
 from fastapi import Request
@@ -35,14 +36,24 @@ def _is_json(content_type: str | None) -> bool:
     return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
 
 
+BodyReader = Callable[[], Awaitable[bytes]]
+"""Reads the whole request body (:meth:`starlette.requests.Request.body`, or :mod:`service.hot`'s reader)."""
+
+
 async def parse(request: Request, model: type[M]) -> M:
     """The body as ``model``; :class:`fastapi.exceptions.RequestValidationError` (the app's 422) otherwise."""
+    return await parse_body(request.body, request.headers.get("content-type"), model)
+
+
+async def parse_body(read: BodyReader, content_type: str | None, model: type[M]) -> M:
+    """The body that ``read`` returns, declared as ``content_type``, as ``model``: :func:`parse` for a
+    caller that holds no :class:`~starlette.requests.Request` (the hot routes of :mod:`service.hot`)."""
     try:
-        raw = await request.body()
+        raw = await read()
     except BodyNotUTF8 as exc:  # the gate's check as the body is read: the answer FastAPI's own parsing gives it
         raise RequestValidationError([{"type": "body_not_utf8", "loc": ("body",),
                                        "msg": f"invalid request body: {exc}"}]) from None
-    if not _is_json(request.headers.get("content-type")):
+    if not _is_json(content_type):
         raise RequestValidationError([NOT_AN_OBJECT])
     try:
         return model.model_validate_json(raw)

@@ -148,16 +148,22 @@ class RequestGate:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        if self.token is not None and scope["path"] not in PUBLIC_PATHS \
-                and not token_matches(bearer(scope["headers"]), self.token):
-            response = JSONResponse({"detail": UNAUTHORIZED_DETAIL}, status.HTTP_401_UNAUTHORIZED,
-                                    headers={"WWW-Authenticate": "Bearer"})
-            await response(scope, receive, send)
+        refused = self.refusal(scope)
+        if refused is not None:
+            await refused(scope, receive, send)
             return
-        await self.app(scope, _utf8_only(receive), send)
+        await self.app(scope, utf8_only(receive), send)
+
+    def refusal(self, scope: Scope) -> JSONResponse | None:
+        """The ``401`` for an HTTP request that lacks the token (``None``: it may pass); the one check,
+        which :mod:`service.hot` applies to its routes too."""
+        if self.token is None or scope["path"] in PUBLIC_PATHS or token_matches(bearer(scope["headers"]), self.token):
+            return None
+        return JSONResponse({"detail": UNAUTHORIZED_DETAIL}, status.HTTP_401_UNAUTHORIZED,
+                            headers={"WWW-Authenticate": "Bearer"})
 
 
-def _utf8_only(receive: Receive) -> Receive:
+def utf8_only(receive: Receive) -> Receive:
     """``receive`` that raises :class:`BodyNotUTF8` on a body chunk that breaks UTF-8, opens with a BOM or
     holds a NUL (which JSON text never does, and by which ``json.loads`` would detect UTF-16 or UTF-32)."""
     decoder = codecs.getincrementaldecoder("utf-8")()

@@ -9,7 +9,7 @@ from fastapi.responses import Response
 
 from service import schemas
 from service.batching import Overloaded
-from service.body import openapi_body, parse
+from service.body import BodyReader, openapi_body, parse_body
 from service.deps import ControllerDep, ServiceState, get_serving
 from service.responses import ERRORS, OVERLOADED, command, overloaded
 
@@ -25,10 +25,16 @@ async def model_info(controller: ControllerDep) -> dict[str, Any]:
              operation_id="act", openapi_extra=openapi_body(schemas.ActRequest))
 async def act(request: Request) -> Response:
     # Stateless: a whole measured state in, the safe command out (batched with concurrent requests).
-    # The body is parsed here, once, from the raw bytes, and no dependency runs (service.body).
-    state: ServiceState = request.app.state.ffsm
+    # The body is parsed once, from the raw bytes, and no dependency runs (service.body); the app
+    # serves this path through service.hot, which calls act_reply as this route does.
+    return await act_reply(request.app.state.ffsm, request.body, request.headers.get("content-type"))
+
+
+async def act_reply(state: ServiceState, read: BodyReader, content_type: str | None) -> Response:
+    """The answer to ``POST /v1/act`` with the body ``read`` gives (503 before the model is loaded, the
+    command, or 503 shed); invalid input raises for the app's error handlers."""
     serving = await get_serving(state)
-    body = await parse(request, schemas.ActRequest)
+    body = await parse_body(read, content_type, schemas.ActRequest)
     try:
         row = await serving.batcher.act(body)
     except Overloaded as exc:

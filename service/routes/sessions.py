@@ -12,7 +12,7 @@ from fastapi.responses import JSONResponse, Response
 from runtime import Estimate
 from service import schemas
 from service.batching import Overloaded
-from service.body import openapi_body, parse
+from service.body import BodyReader, openapi_body, parse, parse_body
 from service.deps import MetricsDep, ServiceState, SessionsDep, get_serving
 from service.responses import ERRORS, NOT_FOUND, OVERLOADED, RETRY_AFTER, command, error, overloaded
 from service.sessions import BaseVelocities, SessionEntry, SessionLimitReached
@@ -60,10 +60,16 @@ async def create_session(request: Request) -> Response:
 @router.post("/v1/sessions/{session_id}/step", response_model=schemas.StepResponse, operation_id="step_session",
              responses=ERRORS | NOT_FOUND | OVERLOADED, openapi_extra=openapi_body(schemas.StepRequest))
 async def step_session(session_id: str, request: Request) -> Response:
-    # Batched with the concurrent steps of other sessions (service.batching.SessionBatcher).
-    state: ServiceState = request.app.state.ffsm
+    # Batched with the concurrent steps of other sessions (service.batching.SessionBatcher). The app
+    # serves this path through service.hot, which calls step_reply as this route does.
+    return await step_reply(request.app.state.ffsm, session_id, request.body, request.headers.get("content-type"))
+
+
+async def step_reply(state: ServiceState, session_id: str, read: BodyReader, content_type: str | None) -> Response:
+    """The answer to ``POST /v1/sessions/{session_id}/step`` with the body ``read`` gives (as
+    :func:`service.routes.control.act_reply`, and 404 for an unknown or expired session)."""
     serving = await get_serving(state)
-    body = await parse(request, schemas.StepRequest)
+    body = await parse_body(read, content_type, schemas.StepRequest)
     entry = serving.sessions.get(session_id)
     if entry is None:
         return _not_found()

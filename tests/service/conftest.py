@@ -22,13 +22,13 @@ def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return save(mlp_model(seed=0), tmp_path_factory.mktemp("service-models") / "policy.onnx")
 
 
-def make_client(model_path: Path, **settings):
+def make_client(model_path: Path, hot_routes: bool = True, **settings):
     from fastapi.testclient import TestClient
 
     from service.app import create_app
     from service.settings import ServiceSettings
 
-    app = create_app(ServiceSettings(model_path=model_path, **settings))
+    app = create_app(ServiceSettings(model_path=model_path, **settings), hot_routes=hot_routes)
     return TestClient(app, raise_server_exceptions=False)
 
 
