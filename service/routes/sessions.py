@@ -100,7 +100,7 @@ def _not_found() -> Response:
 def _estimate_row(est: Estimate, i: int = 0) -> dict[str, Any]:
     """Run ``i`` of the estimate as JSON (a session of the API holds one run; a batched step, one per session)."""
     def row(x: np.ndarray) -> list[Any]:
-        return list(np.atleast_2d(x)[i].tolist())
+        return list((x[i] if x.ndim == 2 else x).tolist())
 
     return {"joint_angles": row(est.state.joint_angles), "joint_std": row(est.joint_std),
             "base_position": row(est.state.base_position),

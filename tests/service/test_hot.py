@@ -146,3 +146,46 @@ def test_hot_requests_are_counted_under_their_route(model_path: Path) -> None:
     assert 'ffsm_requests_total{route="/v1/act",method="POST",status="422"} 1' in text
     assert 'ffsm_requests_total{route="/v1/sessions/{session_id}/step",method="POST",status="200"} 1' in text
     assert "ffsm_commands_total 4" in text
+
+
+def test_a_non_finite_proposal_is_answered_in_strict_json_with_finite_numbers() -> None:
+    """A policy that proposes NaN: the stop goes out as strict JSON (no NaN, Infinity or null where the
+    schema has a number), on the stateless route and on a session step."""
+    from dataclasses import dataclass
+
+    import numpy as np
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import ServiceSettings
+    from tests.runtime.test_controller import DLSBaseline
+
+    @dataclass
+    class NaNPolicy(DLSBaseline):
+        def infer(self, observation: np.ndarray) -> np.ndarray:
+            return np.full((observation.shape[0], 7), np.nan)
+
+    def strict(text: str) -> dict:
+        def refuse(constant: str) -> None:
+            raise AssertionError(f"{constant} in a response")
+        return json.loads(text, parse_constant=refuse)
+
+    def numbers(node: object) -> Iterator[float]:
+        if isinstance(node, dict):
+            for value in node.values():
+                yield from numbers(value)
+        elif isinstance(node, list):
+            for value in node:
+                yield from numbers(value)
+        elif isinstance(node, float | int) and not isinstance(node, bool):
+            yield float(node)
+
+    with TestClient(create_app(ServiceSettings(), policy=NaNPolicy())) as c:
+        act = strict(c.post("/v1/act", json=STATE).text)
+        sid = c.post("/v1/sessions", json=STATE).json()["id"]
+        step = strict(c.post(f"/v1/sessions/{sid}/step", json={"joint_angles": STATE["joint_angles"]}).text)
+    for body in (act, step):
+        assert body["safety"]["non_finite_proposal"] and body["safety"]["stopped"]
+        assert body["joint_rates"] == [0.0] * 7
+        assert all(np.isfinite(v) for v in numbers(body)), body
+        assert None not in (body["d_et"], body["a_et"], body["safety"]["d_min"], body["safety"]["d_min_predicted"])
