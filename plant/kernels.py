@@ -1391,8 +1391,9 @@ def kinematics_and_observe(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: n
                            pv: np.ndarray, features: np.ndarray) -> tuple:
     """:func:`arm_kinematics` of ``phi`` and :func:`observe_from_B` of the state in one call (the stateless
     control step before the policy). ``v0`` / ``w0`` ``(1 or N, 3)``: measured base velocities, used in the runs
-    ``has_v0`` / ``has_w0`` ``(N,)``; ``features`` = ``(kp, kw, lam, qmax, K_d, K_a)``. Returns ``(arm tuple of
-    arm_kinematics, obs (N, 59), d_et (N,), a_et (N,))``."""
+    ``has_v0`` / ``has_w0`` ``(N,)``; ``features`` = ``(kp, kw, lam, qmax, K_d, K_a)``. Returns what the step
+    uses, in few arrays: ``(joint_positions (N, 9, 3), joint_axes (N, 7, 3), obs (N, 59), task (2, N))``, the
+    task rows ``(d_et, a_et)``."""
     _check_finite_inputs(r0, q, qd, tp, td, v0, w0)
     arm = arm_kinematics(phi, pv)
     n = phi.shape[0]
@@ -1400,7 +1401,10 @@ def kinematics_and_observe(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: n
     _observe_rows_from_B(r0, q, phi, qd, tp, td, v0, has_v0, w0, has_w0, arm[0], arm[1], arm[5], arm[7],
                          features[0], features[1], features[2], features[3], features[4], features[5],
                          obs, d_et, a_et, U, d_min, pair, dls)
-    return arm, obs, d_et, a_et
+    task = np.empty((2, n))  # one array to box instead of two
+    task[0] = d_et
+    task[1] = a_et
+    return arm[1], arm[3], obs, task
 
 
 ESTIMATOR_CONSTANTS = ("dt", "process_var", "gate_sigma", "max_rejections", "adapt_gain", "adapt_clip",
@@ -1431,10 +1435,12 @@ def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray,
     velocities (as :func:`kinematics_and_observe`). The NumPy reference is the estimator's
     ``_update_reference`` followed by :func:`plant.observation.build_observation_reference`.
 
-    Returns ``(joints, rejections, flags, arm, quat, com, count, r0, obs, d_et, a_et)``: ``joints`` ``(7, N, 7)``
-    the rows ``(phi, P, measurement_var, innovation_m2, estimate, joint_std, measurement_std)``, ``flags``
-    ``(4, N, 7)`` the rows ``(accepted, rejected, reinitialised, missing)``; the observation outputs have ``N``
-    rows where ``observe``, none otherwise.
+    Returns ``(joints, rejections, flags, arm, quat, base, obs, scalars)``, in few arrays (numba boxes each
+    returned array separately): ``joints`` ``(7, N, 7)`` the rows ``(phi, P, measurement_var, innovation_m2,
+    estimate, joint_std, measurement_std)``, ``flags`` ``(4, N, 7)`` the rows ``(accepted, rejected,
+    reinitialised, missing)``, ``base`` ``(2, N, 3)`` the rows ``(com, r0)``, ``scalars`` ``(3, N)`` the rows
+    ``(com_count, d_et, a_et)``; ``obs`` has ``N`` rows where ``observe`` (else none, and ``d_et``, ``a_et``
+    are NaN).
     """
     dt, process_var, gate, max_rej = constants[0], constants[1], constants[2], int(constants[3])
     adapt_gain, adapt_clip, min_var, com_gain_min = constants[4], constants[5], constants[6], constants[7]
@@ -1472,9 +1478,14 @@ def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray,
                 theta[i, a] = 0.5 * (_base_rate(H0[i], u[i], a) + _base_rate(H1[i], u[i], a)) * dt
         quat = quat_rotate_body(quat0, theta)
     R_I_B = quat_to_rotation(quat)
-    com = com0.copy()
-    count = count0.copy()
-    r0 = np.empty((n, 3))
+    base = np.empty((2, n, 3))  # rows (com, r0): few arrays to box
+    com, r0 = base[0], base[1]
+    scalars = np.empty((3, n))  # rows (com_count, d_et, a_et)
+    count = scalars[0]
+    for i in range(n):
+        count[i] = count0[i]
+        for a in range(3):
+            com[i, a] = com0[i, a]
     for i in range(n):
         if has_r0:  # refine the conserved CoM with the measured base position
             count[i] = count0[i] + 1.0
@@ -1490,7 +1501,12 @@ def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray,
         _observe_rows_from_B(r0, quat, est, qd, tp, td, v0, has_v0, w0, has_w0, arm[0], arm[1], H1, arm[7],
                              features[0], features[1], features[2], features[3], features[4], features[5],
                              obs, d_et, a_et, U, d_min, pair, dls)
-    return joints, j_rej, flags, arm, quat, com, count, r0, obs, d_et, a_et
+        scalars[1] = d_et
+        scalars[2] = a_et
+    else:
+        scalars[1] = np.nan  # no observation
+        scalars[2] = np.nan
+    return joints, j_rej, flags, arm, quat, base, obs, scalars
 
 
 # -- compile and warm ---------------------------------------------------------------------------

@@ -227,10 +227,10 @@ class Controller:
         else:
             tp, td = self._targets_inside(target_position, target_direction, n)
             tp, td = kernels.rows(tp, (n,), (3,)), kernels.rows(td, (n,), (3,))
-        arm_rows, obs, d_et, a_et = kernels.kinematics_and_observe(
+        joints, axes, obs, task = kernels.kinematics_and_observe(
             st.base_position, st.base_quaternion_wxyz, st.joint_angles, qd, tp, td, *lin, *ang, self._packed,
             self._features)
-        return self._finish(st, st.joint_angles, arm_rows[1], arm_rows[3], obs, d_et, a_et, single)
+        return self._finish(st, st.joint_angles, joints, axes, obs, task[0], task[1], single)
 
     def _finish(self, state: PlantState, phi: np.ndarray, joints: np.ndarray, axes: np.ndarray, obs: np.ndarray,
                 d_et: np.ndarray, a_et: np.ndarray, single: bool, estimate: Estimate | None = None,

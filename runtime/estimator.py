@@ -525,7 +525,7 @@ class StateEstimator:
         observe = view is not None
         qd, tp, td, v0, has_v0, w0, has_w0, features = view if view is not None else _NO_VIEW
         qm, r0m = m.base_quaternion_wxyz, m.base_position
-        joints, rejections, flags, arm_rows, quat, com, count, r0, obs, d_et, a_et = kernels.estimate_and_observe(
+        joints, rejections, flags, arm_rows, quat, base, obs, scalars = kernels.estimate_and_observe(
             before.phi, before.P, before.rejections, before.quat, before.com, before.com_count, before.H_base__B,
             before.R, before.m2, before.offset, self._camera_seen, m.rates,
             before.phi if m.joint_angles is None else m.joint_angles, m.present, _NO_QUAT if qm is None else qm,
@@ -533,6 +533,8 @@ class StateEstimator:
             w0, has_w0, self._packed, self._constants, features)
         arm = _new_arm(*arm_rows)
         phi, P, R, m2 = joints[0], joints[1], joints[2], joints[3]
+        com, r0 = base
+        count, d_et, a_et = scalars
         offset, offset_P = before.offset, before.offset_P
         n = phi.shape[0]
         cam_ok = cam_bad = np.zeros(n, dtype=bool)

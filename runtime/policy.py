@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -378,7 +379,8 @@ class Policy:
     """An ONNX policy file, checked against :mod:`plant.model_format` when it is loaded.
 
     The onnxruntime session is created once; :meth:`infer` is thread-safe (onnxruntime's
-    ``run`` is) and takes a single observation ``(OBS_DIM,)`` or a batch ``(N, OBS_DIM)``.
+    ``run`` is; a single observation goes through the calling thread's own IO binding) and takes a single
+    observation ``(OBS_DIM,)`` or a batch ``(N, OBS_DIM)``.
     """
 
     def __init__(self, path: str | Path, *, intra_op_threads: int = 1) -> None:
@@ -393,6 +395,8 @@ class Policy:
         if not data:
             raise PolicyLoadError(f"{where}: is empty")
         self.model_id = hashlib.sha256(data).hexdigest()
+        self._threads = threading.local()
+        """Each thread's IO binding for a single observation (:meth:`_run_one`)."""
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = intra_op_threads
         opts.inter_op_num_threads = 1
@@ -499,6 +503,22 @@ class Policy:
                                   "the graph)")
 
     # -- inference --------------------------------------------------------------------------
+    def _run_one(self, obs: np.ndarray) -> np.ndarray:
+        """One observation ``(1, OBS_DIM)``, float64 out, through this thread's IO binding: the observation
+        cast into a float32 buffer bound as the input, the output written into another (onnxruntime's floor
+        for a single run, a few µs below ``run``; the same numbers: the same cast, the same graph)."""
+        slot = getattr(self._threads, "binding", None)
+        if slot is None:
+            inp, out = np.zeros((1, mf.OBS_DIM), np.float32), np.zeros((1, mf.ACTION_DIM), np.float32)
+            binding = self._session.io_binding()
+            binding.bind_input(mf.INPUT_NAME, "cpu", 0, np.float32, [1, mf.OBS_DIM], inp.ctypes.data)
+            binding.bind_output(self._out_names[0], "cpu", 0, np.float32, [1, mf.ACTION_DIM], out.ctypes.data)
+            slot = self._threads.binding = (inp, out, binding)
+        inp, out, binding = slot
+        np.copyto(inp, obs, casting="unsafe")  # what np.ascontiguousarray(obs, dtype=np.float32) does
+        self._session.run_with_iobinding(binding)
+        return out.astype(np.float64)
+
     def _run(self, obs32: np.ndarray) -> np.ndarray:
         if self._batch_dynamic or obs32.shape[0] == 1:
             return self._session.run(self._out_names, {mf.INPUT_NAME: obs32})[0]
@@ -512,7 +532,10 @@ class Policy:
         obs2 = obs[None] if single else obs
         if obs2.ndim != 2 or obs2.shape[1] != mf.OBS_DIM:
             raise ValueError(f"observation: expected shape ({mf.OBS_DIM},) or (N, {mf.OBS_DIM}), got {obs.shape}")
-        out = self._run(np.ascontiguousarray(obs2, dtype=np.float32)).astype(np.float64)
+        if obs2.shape[0] == 1:
+            out = self._run_one(obs2)
+        else:
+            out = self._run(np.ascontiguousarray(obs2, dtype=np.float32)).astype(np.float64)
         return out[0] if single else out
 
     def describe(self) -> dict[str, Any]:

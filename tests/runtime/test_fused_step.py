@@ -193,4 +193,4 @@ def test_the_fused_kernels_refuse_non_finite_input(field: str, message: str) -> 
                                            a["has_v0"], a["w0"], a["has_w0"], a["pv"], a["features"])
     ok = _kernel_args()
     out = kernels.estimate_and_observe(*ok.values())
-    assert np.isfinite(out[8]).all() and out[8].shape == (1, 59)
+    assert np.isfinite(out[6]).all() and out[6].shape == (1, 59) and np.isfinite(out[7]).all()

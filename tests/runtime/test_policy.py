@@ -47,6 +47,22 @@ def test_infer_matches_onnxruntime_single_and_batched(policy: Policy, policy_pat
     assert np.all(np.abs(out) <= ACTION_LIMIT + 1e-7)
 
 
+def test_a_single_observation_through_the_io_binding_equals_a_plain_run(policy: Policy, policy_path: Path) -> None:
+    """One observation goes through the thread's IO binding: bit for bit what onnxruntime's ``run`` gives,
+    however its input is laid out (float64, float32, a non-contiguous row), and each call its own array."""
+    rng = np.random.default_rng(5)
+    obs = rng.standard_normal((20, 2 * mf.OBS_DIM))[:, ::2]  # non-contiguous rows
+    sess = ort.InferenceSession(str(policy_path))
+    outs = []
+    for row in obs:
+        want = sess.run(None, {"observation": np.ascontiguousarray(row[None], dtype=np.float32)})[0][0]
+        for given in (row, row.astype(np.float32), row[None]):
+            got = policy.infer(given)
+            np.testing.assert_array_equal(got.reshape(7), want.astype(np.float64))
+        outs.append(got)
+    assert len({id(o) for o in outs}) == len(outs) and not np.array_equal(outs[0], outs[1])
+
+
 def test_infer_is_thread_safe(policy: Policy) -> None:
     rng = np.random.default_rng(2)
     obs = rng.standard_normal((200, mf.OBS_DIM))
