@@ -238,8 +238,9 @@ def _check_sensors(n: int, rates: np.ndarray, joint_angles: ArrayLike | None, jo
                    base_quaternion_wxyz: ArrayLike | None, base_position: ArrayLike | None) -> _Measurement:
     """:func:`_check_measurement` of what a sensor gave, with the commanded ``rates`` ``(n, 7)`` the runtime
     itself made (a C-contiguous float array, taken as it is)."""
-    qm = None if base_quaternion_wxyz is None else kernels.rows(
-        check_quaternion("base_quaternion_wxyz", base_quaternion_wxyz), (n,), (4,))
+    qm = None if base_quaternion_wxyz is None else check_quaternion("base_quaternion_wxyz", base_quaternion_wxyz)
+    if qm is not None:  # a new array: one quaternion needs only the batch axis
+        qm = qm.reshape(1, 4) if n == 1 and qm.shape == (4,) else kernels.rows(qm, (n,), (4,))
     r0m = None if base_position is None else kernels.rows(check_array("base_position", base_position, (3,)), (n,), (3,))
     if joint_angles is None:
         return _Measurement(rates, None, np.zeros((n, N_JOINTS), dtype=bool), qm, r0m)

@@ -240,6 +240,11 @@ class SafetyFilter:
                                   float(min(config.distrust_rejections, 2**62)), config.distrust_speed])
         self._zero_var = np.zeros((1, N_JOINTS))
         self._zero_streak = np.zeros((1, N_JOINTS), dtype=np.int64)
+        b = self.barrier
+        self._kernel_constants = (self.rate_limit, self._lower, self._upper, self.dt, b.rate_gain, b.d_target,
+                                  b.d_active, config.d_safe, int(config.projection_iterations), self.chain_length,
+                                  self._backoff, self._packed)
+        """The filter's constants as :func:`plant.kernels.safety_filter` takes them (fixed at construction)."""
 
     def __call__(self, proposed: np.ndarray, joint_angles: np.ndarray,
                  arm: ArmPoseB | None = None) -> tuple[np.ndarray, SafetyReport]:
@@ -282,12 +287,9 @@ class SafetyFilter:
         float arrays, the streaks int64) as the kernel returns it: ``(command, flags, values, closest_pair)``
         (:func:`plant.kernels.safety_filter`; :meth:`SafetyReport.of_blocks` makes the report)."""
         n = u_in.shape[0]
-        b = self.barrier
         return kernels.safety_filter(
-            u_in, phi, joints, axes, self.rate_limit, self._lower, self._upper, self.dt, b.rate_gain, b.d_target,
-            b.d_active, self.config.d_safe, int(self.config.projection_iterations), self.chain_length, self._backoff,
-            self._packed, self._zeros(n) if joint_var is None else joint_var, self._kappa,
-            self._no_streak(n) if rejection_streak is None else rejection_streak, self._caution)
+            u_in, phi, joints, axes, *self._kernel_constants, self._zeros(n) if joint_var is None else joint_var,
+            self._kappa, self._no_streak(n) if rejection_streak is None else rejection_streak, self._caution)
 
     def _zeros(self, n: int) -> np.ndarray:
         """Zero joint variances ``(n, 7)`` (an exact state); one array kept for a single run (never written)."""
