@@ -452,6 +452,74 @@ async def _session_free_probe(port: int, stop_at: float, period: float, lat: lis
         writer.close()
 
 
+def header_cut(attack_mib: int = 64, tries: int = 5) -> dict[str, Any]:
+    """How early the limited protocol refuses the unfinished-header attack, seen from the server (a subclass
+    that counts what each connection reads, in process): bytes read from the socket and bytes given to the
+    parser before the ``431`` is written, the time from the first byte to it, and how long the connection is
+    held after it; and from the client: how many bytes it got into the connection before it was refused."""
+    import socket
+    import threading
+
+    import uvicorn
+
+    from service.app import create_app
+    from service.server import server_config
+    from service.settings import ServiceSettings
+    from tests._servers import free_port, wait_ready
+
+    rows: list[dict[str, float]] = []
+    settings = ServiceSettings(model_path=SHIPPED, port=free_port(), log_level="warning")
+    config = server_config(create_app(settings), settings)
+
+    class Counting(config.http):  # type: ignore[misc, name-defined]
+        def connection_made(self, transport: Any) -> None:
+            self.read, self.first, self.refused_at = 0, 0.0, 0.0
+            self.refused: dict[str, float] | None = None
+            super().connection_made(transport)
+
+        def data_received(self, data: bytes) -> None:
+            self.first = self.first or time.perf_counter()
+            self.read += len(data)
+            super().data_received(data)
+
+        def _refuse(self, reply: bytes) -> None:
+            self.refused = {"read_before_431_bytes": self.read, "parsed_before_431_bytes": self._head_bytes,
+                            "first_byte_to_431_ms": (time.perf_counter() - self.first) * 1e3}
+            self.refused_at = time.perf_counter()
+            super()._refuse(reply)
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            if self.refused is not None:
+                rows.append(self.refused | {"held_after_431_ms": (time.perf_counter() - self.refused_at) * 1e3,
+                                            "read_in_all_bytes": self.read})
+            super().connection_lost(exc)
+
+    config.http = Counting
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    wait_ready(f"http://127.0.0.1:{settings.port}/healthz", 120, thread)
+    sent_before_refused = []
+    try:
+        for _ in range(tries):
+            sent = 0
+            with socket.create_connection(("127.0.0.1", settings.port), timeout=10) as sock:
+                try:
+                    sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Big: ")
+                    for _ in range(attack_mib):
+                        sock.sendall(b"a" * (1 << 20))
+                        sent += 1 << 20
+                except OSError:  # refused: the rest cannot be sent
+                    pass
+            sent_before_refused.append(sent)
+            time.sleep(0.1)
+    finally:
+        server.should_exit = True
+        thread.join(15)
+    out: dict[str, Any] = {k: [round(r[k], 3) for r in rows] for k in rows[0]} if rows else {}
+    return out | {"client_sent_before_refused_bytes": sent_before_refused}
+
+
 def protocols(seconds: float = 3.0, attack_mib: int = 64, rounds: int = 2) -> dict[str, Any]:
     """The HTTP protocol choice, measured: for uvicorn's httptools and h11 and the limited httptools of
     ``ffsm serve``, ``POST /v1/act`` requests/s at 1 and 32 connections, and a 33 Hz ``/v1/act`` probe's
@@ -463,15 +531,18 @@ def protocols(seconds: float = 3.0, attack_mib: int = 64, rounds: int = 2) -> di
     from tests._servers import free_port, wait_ready
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("FFSM_")} | {"FFSM_MODEL_PATH": str(SHIPPED)}
-    out: dict[str, Any] = {"seconds_per_point": seconds, "attack_mib": attack_mib, "variants": PROTOCOLS}
+    out: dict[str, Any] = {"seconds_per_point": seconds, "attack_mib": attack_mib, "variants": PROTOCOLS,
+                           "load_average_1min_before": os.getloadavg()[0]}
     servers = {}
     logs = tempfile.TemporaryFile()
     try:
         for name in PROTOCOLS:
             port = free_port()
             # Output to a file, not a pipe: h11 logs a warning per refused head, which would fill a pipe no one reads.
+            # No shedding: the probe measures how long it waits, which a 503 would hide (an unlimited server
+            # stalled by the attack is behind its loop's schedule and would shed the probe).
             servers[name] = port, subprocess.Popen([sys.executable, "-c", PROTOCOL_SERVER, str(port), name], cwd=ROOT,
-                                                   env=env, stdout=subprocess.DEVNULL, stderr=logs)
+                                                   env=env | NO_SHEDDING, stdout=subprocess.DEVNULL, stderr=logs)
         for port, proc in servers.values():
             wait_ready(f"http://127.0.0.1:{port}/readyz", 120, proc)
         for _ in range(rounds):
@@ -493,6 +564,114 @@ def protocols(seconds: float = 3.0, attack_mib: int = 64, rounds: int = 2) -> di
             proc.terminate()
             proc.wait(20)
         logs.close()
+    out["limited_header_cut"] = header_cut(attack_mib)
+    out["load_average_1min_after"] = os.getloadavg()[0]
+    print(json.dumps(out))
+    return out
+
+
+CLOSE_RACE_CLIENT = """
+import socket, sys, time, random
+port, tries, keep_alive, spread = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
+get = b"GET /healthz HTTP/1.1\\r\\nHost: x\\r\\n\\r\\n"
+tally, rng = {}, random.Random(0)
+for _ in range(tries):
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        s.sendall(get)
+        reply = b""
+        while not reply.endswith(b'"ok"}'):
+            reply += s.recv(65536)
+        at = time.perf_counter() + keep_alive + rng.uniform(-spread, spread)
+        while time.perf_counter() < at:  # busy wait: sleep is too coarse for this
+            pass
+        s.setblocking(False)
+        try:
+            closed_before = s.recv(1, socket.MSG_PEEK) == b""  # the server's FIN was already here
+        except BlockingIOError:
+            closed_before = False
+        s.setblocking(True)
+        try:
+            s.sendall(get)
+            answer = s.recv(65536)
+        except OSError:
+            answer = b""
+        key = ("fin_seen_before_send" if closed_before else "sent_on_open_connection") + (
+            "_answered" if answer.startswith(b"HTTP/1.1") else "_no_reply")
+        tally[key] = tally.get(key, 0) + 1
+print(tally)
+"""
+"""One client process: ``tries`` times, a new keep-alive connection, one ``GET /healthz``, then a second one
+written ``keep_alive`` ± ``spread`` s after the first answer (as the server's idle timeout fires); counts the
+outcomes by whether the server's close (FIN) had already arrived before the second request was written."""
+
+
+LOAD_CLIENT = """
+import asyncio, sys
+sys.path.insert(0, sys.argv[3])
+import bench_service
+asyncio.run(bench_service._load(int(sys.argv[1]), bench_service._request("POST", "/v1/act", bench_service.BODY),
+                                int(sys.argv[2]), 600.0))
+"""
+"""Closed-loop ``POST /v1/act`` load on ``argv[2]`` connections until killed (the busy server of close_race)."""
+
+
+def close_race(tries: int = 300, rounds: int = 2) -> dict[str, Any]:
+    """Requests racing the close of an idle keep-alive connection (keep-alive timeout 0.1 s): the client of
+    :data:`CLOSE_RACE_CLIENT` against a server in this process whose protocol counts what its keep-alive
+    timer finds: a request already waiting in the socket (uvicorn's own handler closes, and resets, the
+    connection; ffsm's reads and serves it) or nothing (closed). Both on a quiet server and while another
+    process loads it with ``POST /v1/act`` on 8 connections (a busy loop reads its sockets later)."""
+    import ast
+    import threading
+
+    import uvicorn
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    from service.app import create_app
+    from service.server import server_config, unread_bytes
+    from service.settings import ServiceSettings
+    from tests._servers import free_port, wait_ready
+
+    out: dict[str, Any] = {"load_average_1min_before": os.getloadavg()[0], "tries": tries, "keep_alive_s": 0.1}
+    for variant in ("uvicorn_close", "ffsm_close"):
+        settings = ServiceSettings(model_path=SHIPPED, port=free_port(), log_level="warning", keep_alive_s=0.1,
+                                   request_timeout_s=60, overload_busy=1)
+        config = server_config(create_app(settings), settings)
+        found: dict[str, int] = {}
+
+        class Counting(config.http):  # type: ignore[misc, name-defined]
+            counts, uvicorns = found, variant == "uvicorn_close"
+
+            def timeout_keep_alive_handler(self) -> None:
+                key = "timer_found_a_request_waiting" if unread_bytes(self.transport) else "timer_found_nothing"
+                self.counts[key] = self.counts.get(key, 0) + 1
+                if self.uvicorns:
+                    HttpToolsProtocol.timeout_keep_alive_handler(self)
+                else:
+                    super().timeout_keep_alive_handler()
+
+        config.http = Counting
+        server = uvicorn.Server(config)
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        wait_ready(f"http://127.0.0.1:{settings.port}/healthz", 120, thread)
+        try:
+            for _ in range(rounds):
+                for load in (0, 8):
+                    loader = subprocess.Popen([sys.executable, "-c", LOAD_CLIENT, str(settings.port), str(load),
+                                               str(ROOT / "bench")], cwd=ROOT) if load else None
+                    found.clear()
+                    client = subprocess.run([sys.executable, "-c", CLOSE_RACE_CLIENT, str(settings.port), str(tries),
+                                             "0.1", "0.003"], capture_output=True, text=True, check=True)
+                    if loader is not None:
+                        loader.kill()
+                        loader.wait(10)
+                    out.setdefault(variant, {}).setdefault(f"connections_loading_{load}", []).append(
+                        dict(ast.literal_eval(client.stdout.strip())) | {"server": dict(found)})
+        finally:
+            server.should_exit = True
+            thread.join(15)
+    out["load_average_1min_after"] = os.getloadavg()[0]
     print(json.dumps(out))
     return out
 
@@ -500,6 +679,9 @@ def protocols(seconds: float = 3.0, attack_mib: int = 64, rounds: int = 2) -> di
 if __name__ == "__main__":
     if sys.argv[1:2] == ["protocols"]:  # python bench/bench_service.py protocols [seconds [attack MiB [rounds]]]
         protocols(*(f(v) for f, v in zip((float, int, int), sys.argv[2:], strict=False)))
+    elif sys.argv[1:2] == ["close-race"]:  # python bench/bench_service.py close-race [tries [rounds]]
+        sys.path.insert(0, str(ROOT))
+        close_race(*(int(v) for v in sys.argv[2:4]))
     elif sys.argv[1:2] == ["in-process"]:  # python bench/bench_service.py in-process
         sys.path.insert(0, str(ROOT))
         print(json.dumps(in_process()))

@@ -12,7 +12,13 @@ connections are held for ever. :func:`limited_protocol` returns a subclass of it
   (slowloris: partial heads, partial bodies, silent connections; uvicorn's own keep-alive timer is reset by
   any byte, so it does not bound a trickle);
 * a **connection limit**: above ``max_connections`` open connections a new one is answered ``503`` with
-  ``Retry-After`` and closed at once, so that the process keeps file descriptors to answer with.
+  ``Retry-After`` and closed at once, so that the process keeps file descriptors to answer with;
+* **closing an idle connection without losing a request** (the keep-alive timeout, graceful shutdown): not
+  while a request's bytes wait unread in the socket (a busy loop runs its due timers before it reads
+  again, and a close with unread bytes resets the connection): at the keep-alive timeout that request is
+  served, once shutdown has begun it is answered ``503`` with ``Retry-After`` and not run; else the FIN is
+  sent at once (uvloop would send it a loop turn later, and a request arriving meanwhile would get nothing).
+  Bytes that arrive after the close are never parsed, so a request that gets no reply was never run.
 
 uvicorn's h11 protocol has a head limit (``h11_max_incomplete_event_size``, answered ``400``) but no request
 deadline either, and costs throughput (``bench/bench_service.py``'s ``protocols``; docs/service.md).
@@ -24,6 +30,11 @@ servers and the benches all start uvicorn through it.
 from __future__ import annotations
 
 import asyncio
+import fcntl
+import math
+import socket
+import struct
+import termios
 from dataclasses import dataclass
 from typing import Any
 
@@ -58,6 +69,41 @@ TIMED_OUT = _reply("408 Request Timeout")
 BUSY = _reply("503 Service Unavailable", b"retry-after: 1\r\n")
 
 
+async def _shutting_down(scope: Any, receive: Any, send: Any) -> None:
+    """The ASGI app of a request that arrives on an idle connection once shutdown has begun: ``503`` with
+    ``Retry-After``, the connection closed; the request is not run, so any request (a session step too) may
+    be sent again."""
+    body = b"503 Service Unavailable"
+    await send({"type": "http.response.start", "status": 503, "headers": [
+        (b"content-type", b"text/plain; charset=utf-8"), (b"content-length", str(len(body)).encode("ascii")),
+        (b"connection", b"close"), (b"retry-after", b"1")]})
+    await send({"type": "http.response.body", "body": body})
+
+
+def unread_bytes(transport: asyncio.BaseTransport) -> int:
+    """Bytes that have reached the connection's socket and not been read yet (``FIONREAD``; 0 without one)."""
+    sock = transport.get_extra_info("socket")
+    if sock is None:
+        return 0
+    try:
+        return int(struct.unpack("i", fcntl.ioctl(sock.fileno(), termios.FIONREAD, b"\0\0\0\0"))[0])
+    except (OSError, ValueError):  # closed meanwhile
+        return 0
+
+
+def close_idle(transport: asyncio.Transport) -> None:
+    """Close an idle connection, its FIN sent now: uvloop closes the socket only a loop turn after
+    ``transport.close()``, and a request that arrives in between is neither read nor visibly refused."""
+    sock = transport.get_extra_info("socket")
+    if sock is not None:
+        try:  # uvloop's transport socket refuses shutdown(); a duplicate of its descriptor does not
+            with socket.fromfd(sock.fileno(), sock.family, sock.type) as dup:
+                dup.shutdown(socket.SHUT_WR)
+        except (OSError, ValueError):  # closed meanwhile
+            pass
+    transport.close()
+
+
 class LimitedHttpToolsProtocol(HttpToolsProtocol):
     """uvicorn's httptools protocol with the limits of :attr:`limits` (module docstring); made by
     :func:`limited_protocol`, which sets them."""
@@ -70,6 +116,7 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
         self._in_head = True
         self._completed = False
         self._deadline: asyncio.TimerHandle | None = None
+        self._shutting_down = False
 
     # -- connection ------------------------------------------------------------------------------
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
@@ -110,6 +157,8 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
 
     def on_headers_complete(self) -> None:
         self._in_head = False
+        if self._shutting_down and (self.cycle is None or self.cycle.response_complete):
+            self.app = _shutting_down  # a new request once shutdown has begun: answered, not run
         super().on_headers_complete()
 
     def on_message_complete(self) -> None:
@@ -121,6 +170,24 @@ class LimitedHttpToolsProtocol(HttpToolsProtocol):
         super().on_response_complete()
         if not self.transport.is_closing() and self.cycle.response_complete:  # no pipelined request started
             self._arm_deadline()
+
+    # -- closing an idle connection -----------------------------------------------------------------
+    def timeout_keep_alive_handler(self) -> None:
+        """The keep-alive timeout: close the idle connection, unless a request has reached its socket
+        meanwhile (a busy loop runs its due timers before it reads the sockets again): closing with unread
+        bytes would reset the connection and the request would get no reply; it is read and served instead."""
+        if not self.transport.is_closing() and not unread_bytes(self.transport):
+            close_idle(self.transport)
+
+    def shutdown(self) -> None:
+        """Graceful shutdown (uvicorn calls it on every connection): a request under way is answered with
+        ``connection: close``; an idle connection is closed, unless bytes of a new request have arrived
+        (unread, or a head partly read): that request is answered ``503`` with ``Retry-After``, not run."""
+        self._shutting_down = True
+        if self.cycle is not None and not self.cycle.response_complete:
+            self.cycle.keep_alive = False
+        elif not self.transport.is_closing() and not self._head_bytes and not unread_bytes(self.transport):
+            close_idle(self.transport)
 
     # -- limits ----------------------------------------------------------------------------------
     def _arm_deadline(self) -> None:
@@ -153,10 +220,14 @@ def limited_protocol(limits: ConnectionLimits) -> type[LimitedHttpToolsProtocol]
 
 def server_config(app: Any, settings: ServiceSettings, **overrides: Any) -> uvicorn.Config:
     """The :class:`uvicorn.Config` of ``app`` under ``settings``: host, port, the limited protocol, the
-    keep-alive timeout, the graceful-shutdown period; ``overrides`` (e.g. ``log_level``) win."""
+    keep-alive timeout (advertised on every response as ``Keep-Alive: timeout=<whole seconds>``, so that a
+    client that honours the hint closes an idle connection before the server does), the graceful-shutdown
+    period; ``overrides`` (e.g. ``log_level``) win."""
+    idle_s = math.floor(settings.keep_alive_s)  # the hint is whole seconds: never promise more than is kept
     options: dict[str, Any] = {
         "host": settings.host, "port": settings.port, "log_level": settings.log_level, "access_log": False,
         "server_header": False, "lifespan": "on", "http": limited_protocol(ConnectionLimits.of(settings)),
         "timeout_keep_alive": settings.keep_alive_s, "timeout_graceful_shutdown": settings.graceful_shutdown_s,
+        "headers": [("keep-alive", f"timeout={idle_s}")] if idle_s >= 1 else [],
     }
     return uvicorn.Config(app, **(options | overrides))
