@@ -614,8 +614,12 @@ LOAD_CLIENT = """
 import asyncio, sys
 sys.path.insert(0, sys.argv[3])
 import bench_service
-asyncio.run(bench_service._load(int(sys.argv[1]), bench_service._request("POST", "/v1/act", bench_service.BODY),
-                                int(sys.argv[2]), 600.0))
+while True:  # a connection idle past the 0.1 s keep-alive (this process held off the CPU) is closed: go on
+    try:
+        asyncio.run(bench_service._load(int(sys.argv[1]), bench_service._request("POST", "/v1/act", bench_service.BODY),
+                                        int(sys.argv[2]), 600.0))
+    except (OSError, asyncio.IncompleteReadError):
+        pass
 """
 """Closed-loop ``POST /v1/act`` load on ``argv[2]`` connections until killed (the busy server of close_race)."""
 
@@ -681,12 +685,80 @@ def close_race(tries: int = 300, rounds: int = 2) -> dict[str, Any]:
     return out
 
 
+NODE_CLIENT = """
+const [url, gap, n] = [process.argv[1], Number(process.argv[2]), Number(process.argv[3])];
+(async () => {
+  const out = [];
+  for (let i = 0; i < n; i++) {
+    try { const r = await fetch(url); await r.text(); out.push(r.status); }
+    catch (e) { out.push(String(e.cause ? e.cause.code : e.message)); }
+    await new Promise(done => setTimeout(done, gap));
+  }
+  console.log(JSON.stringify(out));
+})();
+"""
+"""Node's ``fetch`` (undici, which honours ``Keep-Alive: timeout``): ``n`` requests ``gap`` ms apart."""
+
+
+def keep_alive_hint(requests: int = 6, keep_alive_s: float = 2.0) -> dict[str, Any]:
+    """Whether a client that honours ``Keep-Alive: timeout`` closes first: Node's ``fetch`` (when ``node`` is
+    installed) sends a request every ``keep_alive_s`` less 10 ms, against a server in this process with and
+    without the hint; counts who closed each idle connection first."""
+    import shutil
+    import threading
+
+    import uvicorn
+
+    from service.app import create_app
+    from service.server import server_config
+    from service.settings import ServiceSettings
+    from tests._servers import free_port, wait_ready
+
+    if shutil.which("node") is None:
+        return {"skipped": "node is not installed"}
+    out: dict[str, Any] = {}
+    for hint in (True, False):
+        settings = ServiceSettings(model_path=SHIPPED, port=free_port(), log_level="warning", keep_alive_s=keep_alive_s)
+        config = server_config(create_app(settings), settings, **({} if hint else {"headers": []}))
+        closed = {"by_the_client": 0, "by_the_server_keep_alive_timer": 0}
+
+        class Counting(config.http):  # type: ignore[misc, name-defined]
+            counts = closed
+
+            def eof_received(self) -> bool | None:
+                self.counts["by_the_client"] += 1
+                return super().eof_received()
+
+            def timeout_keep_alive_handler(self) -> None:
+                self.counts["by_the_server_keep_alive_timer"] += 1
+                super().timeout_keep_alive_handler()
+
+        config.http = Counting
+        server = uvicorn.Server(config)
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        wait_ready(f"http://127.0.0.1:{settings.port}/healthz", 120, thread)
+        closed.update(by_the_client=0, by_the_server_keep_alive_timer=0)  # not wait_ready's connection
+        try:
+            node = subprocess.run(["node", "-e", NODE_CLIENT, f"http://127.0.0.1:{settings.port}/healthz",
+                                   str(int(keep_alive_s * 1000) - 10), str(requests)], capture_output=True, text=True,
+                                  check=True, timeout=120)
+        finally:
+            server.should_exit = True
+            thread.join(15)
+        out["with_hint" if hint else "without_hint"] = {"answers": json.loads(node.stdout), "closed": dict(closed)}
+    return out
+
+
 if __name__ == "__main__":
     if sys.argv[1:2] == ["protocols"]:  # python bench/bench_service.py protocols [seconds [attack MiB [rounds]]]
         protocols(*(f(v) for f, v in zip((float, int, int), sys.argv[2:], strict=False)))
     elif sys.argv[1:2] == ["close-race"]:  # python bench/bench_service.py close-race [tries [rounds]]
         sys.path.insert(0, str(ROOT))
         close_race(*(int(v) for v in sys.argv[2:4]))
+    elif sys.argv[1:2] == ["keep-alive-hint"]:  # python bench/bench_service.py keep-alive-hint
+        sys.path.insert(0, str(ROOT))
+        print(json.dumps(keep_alive_hint()))
     elif sys.argv[1:2] == ["in-process"]:  # python bench/bench_service.py in-process
         sys.path.insert(0, str(ROOT))
         print(json.dumps(in_process()))
