@@ -8,6 +8,10 @@ the load comes from one asyncio process with raw keep-alive HTTP/1.1 connections
 the process start to ``/readyz`` 200 and the latency of the first ``POST /v1/act`` after it (the
 plant kernels warm in the lifespan), and how many sessions stepping at 33 Hz one worker serves with a
 p99 step latency under 10 ms. Prints one JSON object.
+
+``protocols``, ``close-race`` and ``keep-alive-hint`` measure the HTTP protocol of ``ffsm serve``
+(:mod:`service.server`): the unfinished-header attack, requests racing the close of an idle connection,
+and whether a client that honours ``Keep-Alive: timeout`` closes first (docs/service.md, "Connections").
 """
 
 from __future__ import annotations
@@ -531,7 +535,8 @@ def protocols(seconds: float = 3.0, attack_mib: int = 64, rounds: int = 2) -> di
     latency alone and while another process streams an unfinished ``attack_mib`` MiB header (``once``, the
     issue's reproducer) or such headers one after another on new connections (``repeat``), and, as the
     control, while the attacker's process starts and sends no header (``control``). The three
-    servers run side by side and are measured in turn, ``rounds`` times (each figure: one per round)."""
+    servers run side by side and are measured in turn, ``rounds`` times (each figure: one per round).
+    Then :func:`header_cut`: how early the limited protocol refuses the attack."""
     sys.path.insert(0, str(ROOT))
     from tests._servers import free_port, wait_ready
 

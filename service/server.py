@@ -30,13 +30,16 @@ servers and the benches all start uvicorn through it.
 from __future__ import annotations
 
 import asyncio
-import fcntl
 import math
 import socket
 import struct
-import termios
+import sys
 from dataclasses import dataclass
 from typing import Any
+
+if sys.platform != "win32":  # how many bytes wait unread in a socket (POSIX); elsewhere unread_bytes is 0
+    import fcntl
+    import termios
 
 import uvicorn
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
@@ -83,7 +86,7 @@ async def _shutting_down(scope: Any, receive: Any, send: Any) -> None:
 def unread_bytes(transport: asyncio.BaseTransport) -> int:
     """Bytes that have reached the connection's socket and not been read yet (``FIONREAD``; 0 without one)."""
     sock = transport.get_extra_info("socket")
-    if sock is None:
+    if sock is None or sys.platform == "win32":
         return 0
     try:
         return int(struct.unpack("i", fcntl.ioctl(sock.fileno(), termios.FIONREAD, b"\0\0\0\0"))[0])

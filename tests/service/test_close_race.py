@@ -100,25 +100,30 @@ def test_a_request_that_arrives_as_the_keep_alive_timeout_fires_is_answered(mode
 
 
 def test_requests_that_arrive_on_idle_connections_as_shutdown_begins_get_503(model_path: Path) -> None:
-    """One connection idle after a response, one opened and never used (its request has a body)."""
+    """One connection idle after a response, one opened and never used (its request has a body), and one
+    whose head had partly arrived before shutdown began."""
     body = json.dumps(STATE).encode()
     with Served(model_path=model_path, keep_alive_s=30, request_timeout_s=30) as srv:
         hold = LoopHold(srv)
-        used = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
-        fresh = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+        used, fresh, partial = (socket.create_connection(("127.0.0.1", srv.port), timeout=5) for _ in range(3))
         try:
             assert _served_once(used).startswith(b"HTTP/1.1 200 ")
+            head = _request("GET", "/healthz")
+            partial.sendall(head[:20])
+            time.sleep(0.1)  # read by the server: a head under way, nothing unread
             # should_exit is set, then the loop held: uvicorn's shutdown check falls due during the hold, and
             # the requests arrive before it closes the idle connections.
             srv.server.should_exit = True
             hold.hold(0.4)
             fresh.sendall(_request("POST", "/v1/act", body, AUTH))
             replies = [_outcome(used), _read_all(fresh, 5)]
+            partial.sendall(head[20:])  # after shutdown has begun
+            replies.append(_read_all(partial, 5))
             srv.thread.join(10)
             assert not srv.thread.is_alive(), "the server did not shut down"
         finally:
-            used.close()
-            fresh.close()
+            for s in (used, fresh, partial):
+                s.close()
             hold.close()
     for reply in replies:
         head = reply.split(b"\r\n\r\n", 1)[0].lower()
