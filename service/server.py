@@ -17,7 +17,7 @@ connections are held for ever. :func:`limited_protocol` returns a subclass of it
   while a request's bytes wait unread in the socket (a busy loop runs its due timers before it reads
   again, and a close with unread bytes resets the connection): at the keep-alive timeout that request is
   served, once shutdown has begun it is answered ``503`` with ``Retry-After`` and not run; else the FIN is
-  sent at once (uvloop would send it a loop turn later, and a request arriving meanwhile would get nothing).
+  sent at once (uvloop would send it later, and a request arriving meanwhile would get nothing).
   Bytes that arrive after the close are never parsed, so a request that gets no reply was never run.
 
 uvicorn's h11 protocol has a head limit (``h11_max_incomplete_event_size``, answered ``400``) but no request
@@ -95,8 +95,9 @@ def unread_bytes(transport: asyncio.BaseTransport) -> int:
 
 
 def close_idle(transport: asyncio.Transport) -> None:
-    """Close an idle connection, its FIN sent now: uvloop closes the socket only a loop turn after
-    ``transport.close()``, and a request that arrives in between is neither read nor visibly refused."""
+    """Close an idle connection, its FIN sent now: uvloop closes the socket some time after
+    ``transport.close()`` (reads still arrive), and a request that arrives in between is neither answered nor
+    visibly refused."""
     sock = transport.get_extra_info("socket")
     if sock is not None:
         try:  # uvloop's transport socket refuses shutdown(); a duplicate of its descriptor does not
