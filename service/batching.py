@@ -190,12 +190,19 @@ class ActBatcher(_TurnBatcher):
         if rows.size == 0:
             return
         sel = [bodies[i] for i in rows]
-        state = PlantState(np.array([b.base_position for b in sel], float),
-                           np.array([b.base_quaternion_wxyz for b in sel], float),
-                           np.array([b.joint_angles for b in sel], float))
-        result = ctl.act(state, _column([b.joint_rates for b in sel]), tp, td,
-                         base_linear_velocity=_column([b.base_linear_velocity for b in sel]),
-                         base_angular_velocity=_column([b.base_angular_velocity for b in sel]))
+        if len(sel) == 1:  # a lone request: the controller's single-run path (no batch axis), the same numbers
+            b = sel[0]
+            result = ctl.act(PlantState(np.array(b.base_position, float), np.array(b.base_quaternion_wxyz, float),
+                                        np.array(b.joint_angles, float)), b.joint_rates,
+                             None if tp is None else tp[0], None if td is None else td[0],
+                             base_linear_velocity=b.base_linear_velocity, base_angular_velocity=b.base_angular_velocity)
+        else:
+            state = PlantState(np.array([b.base_position for b in sel], float),
+                               np.array([b.base_quaternion_wxyz for b in sel], float),
+                               np.array([b.joint_angles for b in sel], float))
+            result = ctl.act(state, _column([b.joint_rates for b in sel]), tp, td,
+                             base_linear_velocity=_column([b.base_linear_velocity for b in sel]),
+                             base_angular_velocity=_column([b.base_angular_velocity for b in sel]))
         self.batches += 1
         self.batched_requests += rows.size
         for k, i in enumerate(rows):

@@ -123,3 +123,30 @@ def test_session_batching_can_be_switched_off(model_path) -> None:
     responses = asyncio.run(run())
     assert all(r.status_code == 200 for r in responses)
     assert app.state.ffsm.serving.steps.batches == len(responses)
+
+
+def test_a_lone_request_and_the_same_request_in_a_batch_get_the_same_answer(model_path) -> None:
+    """A request alone takes the controller's single-run path, in a batch the batched one: every field equal."""
+    app = create_app(ServiceSettings(model_path=model_path))
+    bodies = [b for b in _bodies(24, seed=5) if "target_position" not in b]
+
+    async def run() -> tuple[list[dict], list[dict]]:
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://test") as client:
+                alone = [(await client.post("/v1/act", json=b)).json() for b in bodies]
+                together = await asyncio.gather(*[client.post("/v1/act", json=b) for b in bodies])
+                return alone, [r.json() for r in together]
+
+    alone, together = asyncio.run(run())
+    batcher = app.state.ffsm.serving.batcher
+    assert batcher.batches < batcher.batched_requests
+    for a, b in zip(alone, together, strict=True):
+        np.testing.assert_allclose(a["joint_rates"], b["joint_rates"], rtol=1e-12, atol=1e-15)
+        for key in ("d_et", "a_et"):
+            assert abs(a[key] - b[key]) <= 1e-12 * max(1.0, abs(b[key])), key
+        assert {k: v for k, v in a["safety"].items() if not isinstance(v, float)} == \
+            {k: v for k, v in b["safety"].items() if not isinstance(v, float)}
+        for key, v in b["safety"].items():
+            if isinstance(v, float):
+                assert abs(a["safety"][key] - v) <= 1e-12 * max(1.0, abs(v)), key
