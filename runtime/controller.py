@@ -34,7 +34,7 @@ from runtime.config import RuntimeConfig
 from runtime.estimator import CameraMeasurement, Estimate, StateEstimator, _check_sensors
 from runtime.policy import PolicyLike, TargetOutsideDomain, TargetViolation
 from runtime.records import maker
-from runtime.safety import SafetyFilter, SafetyReport
+from runtime.safety import SafetyFilter, SafetyReport, at_run
 
 
 @dataclass(frozen=True)
@@ -67,10 +67,10 @@ class ControlResult:
         """Run ``i`` as plain JSON-able values."""
         rates = self.joint_rates if self.joint_rates.ndim == 1 else self.joint_rates[i]
         return {
-            "joint_rates": [float(v) for v in rates],
+            "joint_rates": rates.tolist(),
             "safety": self.safety.row(i),
-            "d_et": float(np.atleast_1d(self.d_et)[i]), "a_et": float(np.atleast_1d(self.a_et)[i]),
-            "done": bool(np.atleast_1d(self.done)[i]), "model_id": self.model_id, "model_version": self.version,
+            "d_et": float(at_run(self.d_et, i)), "a_et": float(at_run(self.a_et, i)),
+            "done": bool(at_run(self.done, i)), "model_id": self.model_id, "model_version": self.version,
         }
 
 

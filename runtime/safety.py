@@ -132,25 +132,33 @@ class SafetyReport:
 
     def active_constraints(self, i: int = 0) -> list[str]:
         """Names of the constraints that acted on run ``i``."""
-        names = ("non_finite", "rate_limit", "caution", "joint_limit", "self_collision", "backoff", "stop")
-        slowed = np.zeros_like(self.stopped) if self.slowed is None else self.slowed
-        flags = (self.non_finite, self.rate_limited, slowed, self.joint_limited, self.collision_active,
+        flags = (self.non_finite, self.rate_limited, self.slowed, self.joint_limited, self.collision_active,
                  self.backed_off, self.stopped)
-        return [n for n, f in zip(names, flags, strict=True) if np.atleast_1d(f)[i]]
+        return [n for n, f in zip(CONSTRAINT_NAMES, flags, strict=True) if f is not None and at_run(f, i)]
 
     def row(self, i: int = 0) -> dict[str, Any]:
-        """Run ``i`` as plain JSON-able values."""
-        at = lambda x: np.atleast_1d(x)[i]  # noqa: E731 (works for a squeezed single-run report too)
+        """Run ``i`` as plain JSON-able values (of a batched report, or of a single run's without the batch axis)."""
+        d_min_lower = self.d_min if self.d_min_lower is None else self.d_min_lower
         return {
-            "active": self.active_constraints(i), "intervened": bool(at(self.intervened)),
-            "intervened_beyond_rate_clip": bool(at(self.intervened_beyond_rate_clip)),
-            "stopped": bool(at(self.stopped)), "non_finite_proposal": bool(at(self.non_finite)),
-            "d_min": float(at(self.d_min)), "d_min_predicted": float(at(self.d_min_predicted)),
-            "predicted_exact": bool(at(self.predicted_exact)),
-            "closest_pair": PAIR_NAMES[int(at(self.closest_pair))], "change_norm": float(at(self.change_norm)),
-            "d_min_lower": float(at(self.d_min if self.d_min_lower is None else self.d_min_lower)),
-            "speed": 1.0 if self.speed is None else float(at(self.speed)),
+            "active": self.active_constraints(i), "intervened": bool(at_run(self.intervened, i)),
+            "intervened_beyond_rate_clip": bool(at_run(self.intervened_beyond_rate_clip, i)),
+            "stopped": bool(at_run(self.stopped, i)), "non_finite_proposal": bool(at_run(self.non_finite, i)),
+            "d_min": float(at_run(self.d_min, i)), "d_min_predicted": float(at_run(self.d_min_predicted, i)),
+            "predicted_exact": bool(at_run(self.predicted_exact, i)),
+            "closest_pair": PAIR_NAMES[int(at_run(self.closest_pair, i))],
+            "change_norm": float(at_run(self.change_norm, i)), "d_min_lower": float(at_run(d_min_lower, i)),
+            "speed": 1.0 if self.speed is None else float(at_run(self.speed, i)),
         }
+
+
+CONSTRAINT_NAMES = ("non_finite", "rate_limit", "caution", "joint_limit", "self_collision", "backoff", "stop")
+"""The names :meth:`SafetyReport.active_constraints` reports, in its order."""
+
+
+def at_run(x: Any, i: int) -> Any:
+    """Run ``i`` of a per-run value: ``x[i]`` of an ``(N, ...)`` array, ``x`` itself for a single run's scalar
+    (a report or result without the batch axis); what ``np.atleast_1d(x)[i]`` gives, at a tenth of its cost."""
+    return x[i] if getattr(x, "ndim", 0) else x
 
 
 _new_report = maker(SafetyReport)

@@ -219,6 +219,12 @@ async def session_limit(request: Request, exc: SessionLimitReached) -> Response:
     return error(429, ["body"], str(exc), "session_limit")
 
 
+async def invalid_input(request: Request, exc: ValueError) -> Response:
+    """A ``ValueError`` of the runtime (its contract for input it refuses, naming the argument) is the
+    client's input, never a 500: ``422`` with the runtime's message."""
+    return error(422, ["body"], " ".join(str(exc).split()), "value_error")
+
+
 async def unexpected(request: Request, exc: Exception) -> JSONResponse:
     log.exception("ffsm service: unexpected error on %s %s", request.method, request.url.path)
     return JSONResponse({"detail": "internal error"}, status_code=500)
@@ -226,7 +232,8 @@ async def unexpected(request: Request, exc: Exception) -> JSONResponse:
 
 HANDLERS: dict[type[Exception], Callable[..., Any]] = {
     RequestValidationError: validation_error, StarletteHTTPException: http_error,
-    TargetOutsideDomain: target_outside_domain, SessionLimitReached: session_limit, Exception: unexpected}
+    TargetOutsideDomain: target_outside_domain, SessionLimitReached: session_limit, ValueError: invalid_input,
+    Exception: unexpected}
 """Error handlers by exception class (Starlette picks the most specific one)."""
 
 

@@ -8,6 +8,8 @@ from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from runtime.safety import CONSTRAINT_NAMES
+
 BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
 
 
@@ -70,7 +72,7 @@ class Metrics:
                 f"ffsm_commands_total {self.commands}",
                 "# HELP ffsm_safety_interventions_total Commands changed by the safety filter, by constraint.",
                 "# TYPE ffsm_safety_interventions_total counter"]
-        for name in ("rate_limit", "joint_limit", "self_collision", "backoff", "stop", "non_finite"):
+        for name in sorted(CONSTRAINT_NAMES):  # every constraint the filter reports, "caution" included
             out.append(f"ffsm_safety_interventions_total{_labels(constraint=name)} {self.interventions[name]}")
         out += ["# HELP ffsm_active_sessions Stateful sessions held now.", "# TYPE ffsm_active_sessions gauge",
                 f"ffsm_active_sessions {self.active_sessions}",

@@ -118,8 +118,8 @@ class StepRequest(_Strict):
 
 
 class SafetyOut(BaseModel):
-    active: list[str] = Field(description="Constraints that acted: rate_limit, joint_limit, self_collision, "
-                                          "backoff, stop, non_finite.")
+    active: list[str] = Field(description="Constraints that acted: non_finite, rate_limit, caution, joint_limit, "
+                                          "self_collision, backoff, stop.")
     intervened: bool = Field(description="The command sent differs from the proposal in any way, the rate clip included.")
     intervened_beyond_rate_clip: bool = Field(
         description="The safety filter intervened: joint limit, self-collision barrier, back-off, stop or non-finite "

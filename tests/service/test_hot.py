@@ -189,3 +189,29 @@ def test_a_non_finite_proposal_is_answered_in_strict_json_with_finite_numbers() 
         assert body["joint_rates"] == [0.0] * 7
         assert all(np.isfinite(v) for v in numbers(body)), body
         assert None not in (body["d_et"], body["a_et"], body["safety"]["d_min"], body["safety"]["d_min_predicted"])
+
+
+@pytest.mark.parametrize("hot_routes", [True, False])
+def test_a_value_error_of_the_runtime_is_422_with_its_message(hot_routes: bool) -> None:
+    """The runtime refuses input with a ValueError that names the argument: the client gets a 422 with that
+    message on both paths, never a 500."""
+    from dataclasses import dataclass
+
+    import numpy as np
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import ServiceSettings
+    from tests.runtime.test_controller import DLSBaseline
+
+    @dataclass
+    class Refusing(DLSBaseline):
+        def infer(self, observation: np.ndarray) -> np.ndarray:
+            raise ValueError("observation: expected something else,\n got this")
+
+    with TestClient(create_app(ServiceSettings(), policy=None, hot_routes=hot_routes), raise_server_exceptions=False) as c:
+        c.app.state.ffsm.serving.controller.policy = Refusing()
+        r = c.post("/v1/act", json=STATE)
+    assert r.status_code == 422, r.text
+    assert r.json() == {"detail": [{"loc": ["body"], "msg": "observation: expected something else, got this",
+                                    "type": "value_error"}]}
