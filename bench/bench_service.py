@@ -23,7 +23,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable, Coroutine, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -185,6 +186,28 @@ def _cold_start(model: Path, env: dict[str, str]) -> dict[str, float]:
     finally:
         proc.terminate()
         proc.wait(20)
+
+
+@contextmanager
+def _threaded_server(config: Any, protocol: type, port: int) -> Iterator[None]:
+    """uvicorn under ``config`` with the HTTP ``protocol`` class in a thread of this process (so that the bench
+    can count what its protocol sees), ready on ``port`` inside the block and stopped after it."""
+    import threading
+
+    import uvicorn
+
+    from tests._servers import wait_ready
+
+    config.http = protocol
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    wait_ready(f"http://127.0.0.1:{port}/healthz", 120, thread)
+    try:
+        yield
+    finally:
+        server.should_exit = True
+        thread.join(15)
 
 
 def _request(method: str, path: str, body: bytes = b"") -> bytes:
@@ -467,14 +490,11 @@ def header_cut(attack_mib: int = 64, tries: int = 5) -> dict[str, Any]:
     parser before the ``431`` is written, the time from the first byte to it, and how long the connection is
     held after it; and from the client: how many bytes it got into the connection before it was refused."""
     import socket
-    import threading
-
-    import uvicorn
 
     from service.app import create_app
     from service.server import server_config
     from service.settings import ServiceSettings
-    from tests._servers import free_port, wait_ready
+    from tests._servers import free_port
 
     rows: list[dict[str, float]] = []
     settings = ServiceSettings(model_path=SHIPPED, port=free_port(), log_level="warning")
@@ -503,13 +523,8 @@ def header_cut(attack_mib: int = 64, tries: int = 5) -> dict[str, Any]:
                                             "read_in_all_bytes": self.read})
             super().connection_lost(exc)
 
-    config.http = Counting
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    wait_ready(f"http://127.0.0.1:{settings.port}/healthz", 120, thread)
     sent_before_refused = []
-    try:
+    with _threaded_server(config, Counting, settings.port):
         for _ in range(tries):
             sent = 0
             with socket.create_connection(("127.0.0.1", settings.port), timeout=10) as sock:
@@ -522,9 +537,6 @@ def header_cut(attack_mib: int = 64, tries: int = 5) -> dict[str, Any]:
                     pass
             sent_before_refused.append(sent)
             time.sleep(0.1)
-    finally:
-        server.should_exit = True
-        thread.join(15)
     out: dict[str, Any] = {k: [round(r[k], 3) for r in rows] for k in rows[0]} if rows else {}
     return out | {"client_sent_before_refused_bytes": sent_before_refused}
 
@@ -636,15 +648,13 @@ def close_race(tries: int = 300, rounds: int = 2) -> dict[str, Any]:
     connection; ffsm's reads and serves it) or nothing (closed). Both on a quiet server and while another
     process loads it with ``POST /v1/act`` on 8 connections (a busy loop reads its sockets later)."""
     import ast
-    import threading
 
-    import uvicorn
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
     from service.app import create_app
     from service.server import server_config, unread_bytes
     from service.settings import ServiceSettings
-    from tests._servers import free_port, wait_ready
+    from tests._servers import free_port
 
     out: dict[str, Any] = {"load_average_1min_before": os.getloadavg()[0], "tries": tries, "keep_alive_s": 0.1}
     for variant in ("uvicorn_close", "ffsm_close"):
@@ -664,12 +674,7 @@ def close_race(tries: int = 300, rounds: int = 2) -> dict[str, Any]:
                 else:
                     super().timeout_keep_alive_handler()
 
-        config.http = Counting
-        server = uvicorn.Server(config)
-        thread = threading.Thread(target=server.run, daemon=True)
-        thread.start()
-        wait_ready(f"http://127.0.0.1:{settings.port}/healthz", 120, thread)
-        try:
+        with _threaded_server(config, Counting, settings.port):
             for _ in range(rounds):
                 for load in (0, 8):
                     loader = subprocess.Popen([sys.executable, "-c", LOAD_CLIENT, str(settings.port), str(load),
@@ -682,9 +687,6 @@ def close_race(tries: int = 300, rounds: int = 2) -> dict[str, Any]:
                         loader.wait(10)
                     out.setdefault(variant, {}).setdefault(f"connections_loading_{load}", []).append(
                         dict(ast.literal_eval(client.stdout.strip())) | {"server": dict(found)})
-        finally:
-            server.should_exit = True
-            thread.join(15)
     out["load_average_1min_after"] = os.getloadavg()[0]
     print(json.dumps(out))
     return out
@@ -710,14 +712,11 @@ def keep_alive_hint(requests: int = 6, keep_alive_s: float = 2.0) -> dict[str, A
     installed) sends a request every ``keep_alive_s`` less 10 ms, against a server in this process with and
     without the hint; counts who closed each idle connection first."""
     import shutil
-    import threading
-
-    import uvicorn
 
     from service.app import create_app
     from service.server import server_config
     from service.settings import ServiceSettings
-    from tests._servers import free_port, wait_ready
+    from tests._servers import free_port
 
     if shutil.which("node") is None:
         return {"skipped": "node is not installed"}
@@ -738,19 +737,11 @@ def keep_alive_hint(requests: int = 6, keep_alive_s: float = 2.0) -> dict[str, A
                 self.counts["by_the_server_keep_alive_timer"] += 1
                 super().timeout_keep_alive_handler()
 
-        config.http = Counting
-        server = uvicorn.Server(config)
-        thread = threading.Thread(target=server.run, daemon=True)
-        thread.start()
-        wait_ready(f"http://127.0.0.1:{settings.port}/healthz", 120, thread)
-        closed.update(by_the_client=0, by_the_server_keep_alive_timer=0)  # not wait_ready's connection
-        try:
+        with _threaded_server(config, Counting, settings.port):
+            closed.update(by_the_client=0, by_the_server_keep_alive_timer=0)  # not wait_ready's connection
             node = subprocess.run(["node", "-e", NODE_CLIENT, f"http://127.0.0.1:{settings.port}/healthz",
                                    str(int(keep_alive_s * 1000) - 10), str(requests)], capture_output=True, text=True,
                                   check=True, timeout=120)
-        finally:
-            server.should_exit = True
-            thread.join(15)
         out["with_hint" if hint else "without_hint"] = {"answers": json.loads(node.stdout), "closed": dict(closed)}
     return out
 

@@ -850,14 +850,9 @@ def observe_from_B(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarra
                    K_d: float, K_a: float) -> tuple:
     """:func:`observation` from the B-frame kinematics (``R_B_L``, joints, ``H_base__B``, ``J_gen_E__B``):
     only what the observation needs is moved into I (as :func:`in_inertial_frame` does)."""
-    if not (_all_finite(r0) and _all_finite(q) and _all_finite(phi)):
+    if not _all_finite(phi):
         raise ValueError("state: expected finite values, got NaN or infinity")
-    if not _all_finite(qd):
-        raise ValueError("last_action: expected finite values, got NaN or infinity")
-    if not (_all_finite(tp) and _all_finite(td)):
-        raise ValueError("target: expected finite values, got NaN or infinity")
-    if not (_all_finite(v0_given) and _all_finite(w0_given)):
-        raise ValueError("base velocities: expected finite values, got NaN or infinity")
+    _check_finite_inputs(r0, q, qd, tp, td, v0_given, w0_given)
     if not (_all_finite(RBL) and _all_finite(joints) and _all_finite(H) and _all_finite(Jg)):
         raise ValueError("arm: expected finite kinematics, got NaN or infinity")
     n = r0.shape[0]
