@@ -256,7 +256,7 @@ class ManipulatorBatch:
         self._collided |= collision
         terminated = converged | (collision & cfg.terminate_on_collision)
         truncated = (self.steps >= cfg.max_steps) & ~terminated
-        self.collision_episodes += int(np.sum(self._collided & (terminated | truncated)))
+        self.collision_episodes += int(np.count_nonzero(self._collided & (terminated | truncated)))
         info = self.info()
         info.update(
             reward_apf=r_main, reward_collision=r_col, is_success=success, converged=converged,
