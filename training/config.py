@@ -18,6 +18,7 @@ from plant.batch import REWARDS, EnvConfig
 from plant.controllers import DLSConfig
 from plant.domain import DEFAULT_DOMAIN
 from plant.params import BARRIER_MARGIN, JOINT_RATE_LIMIT, SAFE_DISTANCE
+from plant.starts import START_SETS
 
 TEACHERS = ("dls-barrier", "dls-limits", "dls", "none")
 """Demonstrators of the behaviour-cloning term (:class:`training.collector.Teacher`)."""
@@ -99,6 +100,10 @@ class TrainConfig:
     that domain and the held-out evaluation draws targets too."""
     target_max_share: float = DEFAULT_DOMAIN.max_share
     """With ``targets="domain"``: the domain's deepest wrist-point share of the arm's reach."""
+    starts: str = field(default="random", metadata={"choices": tuple(START_SETS)})
+    """Start set of the training episodes and of the held-out evaluation during training
+    (:data:`plant.starts.START_SETS`: ``random`` uniform in ±π/2, ``near-collision``, ``beyond``,
+    ``far``, or ``mixed``, a quarter of each)."""
     max_episode_steps: int = 2000
     """Training episodes are truncated after this many steps (evaluation uses 8000)."""
     max_episodes: int = 100_000
@@ -235,7 +240,8 @@ class TrainConfig:
         gs = 1.0 if self.shaping_gamma is None else float(self.shaping_gamma)
         return EnvConfig(max_steps=self.max_episode_steps, reward=self.reward, shaping_gamma=gs, qdot_max=self.qdot_max,
                          target_sampling="fixed" if self.targets == "paper" else "domain",
-                         target_max_share=self.target_max_share, success_hold_steps=self.success_hold_steps)
+                         target_max_share=self.target_max_share, success_hold_steps=self.success_hold_steps,
+                         start_set=self.starts)
 
     def eval_env_config(self) -> EnvConfig:
         """The env of the periodic held-out evaluation: the training env, but an episode ends at
