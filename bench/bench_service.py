@@ -66,19 +66,24 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+async def _exchange(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, request: bytes,
+                    ok: tuple[bytes, ...] = (b"HTTP/1.1 200",)) -> tuple[bytes, bytes]:
+    """One request on a keep-alive connection: its response head and body (``RuntimeError`` for a status not in ``ok``)."""
+    writer.write(request)
+    head = await reader.readuntil(b"\r\n\r\n")
+    if not head.startswith(ok):
+        raise RuntimeError(head[:100].decode(errors="replace"))
+    i = head.lower().index(b"content-length:")
+    return head, await reader.readexactly(int(head[i + 15:head.index(b"\r\n", i)]))
+
+
 async def _connection(port: int, request: bytes, stop_at: float, lat: list[float]) -> None:
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
     clock = time.perf_counter
     try:
         while clock() < stop_at:
             t0 = clock()
-            writer.write(request)
-            head = await reader.readuntil(b"\r\n\r\n")
-            if not head.startswith(b"HTTP/1.1 200"):
-                raise RuntimeError(head[:100].decode(errors="replace"))
-            i = head.lower().index(b"content-length:")
-            n = int(head[i + 15:head.index(b"\r\n", i)])
-            await reader.readexactly(n)
+            await _exchange(reader, writer, request)
             lat.append(clock() - t0)
     finally:
         writer.close()
@@ -105,12 +110,7 @@ async def _session_client(port: int, stop_at: float, period: float, lat: list[fl
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
 
     async def call(request: bytes) -> tuple[bytes, bytes]:
-        writer.write(request)
-        head = await reader.readuntil(b"\r\n\r\n")
-        if not head.startswith((b"HTTP/1.1 200", b"HTTP/1.1 201", b"HTTP/1.1 503")):
-            raise RuntimeError(head[:100].decode(errors="replace"))
-        i = head.lower().index(b"content-length:")
-        return head, await reader.readexactly(int(head[i + 15:head.index(b"\r\n", i)]))
+        return await _exchange(reader, writer, request, (b"HTTP/1.1 200", b"HTTP/1.1 201", b"HTTP/1.1 503"))
 
     clock = time.perf_counter
     try:
@@ -472,12 +472,7 @@ async def _session_free_probe(port: int, stop_at: float, period: float, lat: lis
         while t_next < stop_at:
             await asyncio.sleep(max(0.0, t_next - clock()))
             t0 = clock()
-            writer.write(request)
-            head = await reader.readuntil(b"\r\n\r\n")
-            if not head.startswith(b"HTTP/1.1 200"):
-                raise RuntimeError(head[:100].decode(errors="replace"))
-            i = head.lower().index(b"content-length:")
-            await reader.readexactly(int(head[i + 15:head.index(b"\r\n", i)]))
+            await _exchange(reader, writer, request)
             lat.append(clock() - t0)
             t_next += period
     finally:
