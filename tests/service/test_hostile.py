@@ -90,24 +90,36 @@ def _request(method: str, path: str, body: bytes = b"", headers: dict[str, str] 
 
 # -- 1. endless headers ----------------------------------------------------------------------------------------
 
-def _stream_header(port: int, mebibytes: int) -> tuple[int, bytes]:
-    """The issue's reproducer: an unfinished header value streamed 1 MiB at a time. Returns the bytes
-    sent before the server cut the connection and what it answered (read concurrently)."""
+def _send_while_reading(port: int, head: bytes, chunk: bytes, times: int, pause_s: float = 0.0,
+                        stop_when_answered: bool = False, join_s: float = 15.0) -> tuple[int, bytes]:
+    """Send ``head``, then ``chunk`` up to ``times`` times (``pause_s`` apart), while a thread reads what the
+    server answers; stop early once the server refuses more bytes (or, with ``stop_when_answered``, once it
+    has answered and closed). Returns the bytes of ``chunk`` sent and the server's answer."""
     sock = socket.create_connection(("127.0.0.1", port), timeout=10)
     reply: list[bytes] = []
     reader = threading.Thread(target=lambda: reply.append(_read_all(sock)), daemon=True)
     reader.start()
     sent = 0
     try:
-        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Big: ")
-        for _ in range(mebibytes):
-            sock.sendall(b"a" * MIB)
-            sent += MIB
+        sock.sendall(head)
+        for _ in range(times):
+            if stop_when_answered and not reader.is_alive():
+                break
+            sock.sendall(chunk)
+            sent += len(chunk)
+            if pause_s:
+                time.sleep(pause_s)
     except OSError:  # the server closed the connection: the rest is refused
         pass
-    reader.join(15)
+    reader.join(join_s)
     sock.close()
     return sent, reply[0] if reply else b""
+
+
+def _stream_header(port: int, mebibytes: int) -> tuple[int, bytes]:
+    """The issue's reproducer: an unfinished header value streamed 1 MiB at a time. Returns the bytes
+    sent before the server cut the connection and what it answered (read concurrently)."""
+    return _send_while_reading(port, b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Big: ", b"a" * MIB, mebibytes)
 
 
 def test_a_64_mib_unfinished_header_is_cut_early_with_431_while_a_33_hz_client_is_served(guarded: Served) -> None:
@@ -180,24 +192,9 @@ def test_silent_and_partial_connections_get_408_and_are_closed(guarded: Served, 
 
 def test_a_trickled_head_does_not_extend_the_deadline(guarded: Served) -> None:
     """Slowloris: one header byte every 50 ms would keep uvicorn's keep-alive timer from ever firing."""
-    sock = socket.create_connection(("127.0.0.1", guarded.port), timeout=10)
-    reply: list[bytes] = []
-    reader = threading.Thread(target=lambda: reply.append(_read_all(sock)), daemon=True)
-    reader.start()
-    sent = 0
-    try:
-        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: ")
-        for _ in range(100):  # 5 s of trickle, five times the deadline
-            if not reader.is_alive():
-                break
-            sock.sendall(b"a")
-            sent += 1
-            time.sleep(0.05)
-    except OSError:
-        pass
-    reader.join(10)
-    sock.close()
-    assert reply and reply[0].startswith(b"HTTP/1.1 408 "), reply
+    sent, reply = _send_while_reading(guarded.port, b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: ", b"a", 100,
+                                      pause_s=0.05, stop_when_answered=True, join_s=10)  # 5 s, five deadlines
+    assert reply.startswith(b"HTTP/1.1 408 "), reply
     assert sent < 100, "the trickle went on to its end"
 
 
