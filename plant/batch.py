@@ -13,7 +13,8 @@ from typing import Any
 import numpy as np
 
 from plant import kernels
-from plant.controllers import DLSConfig
+from plant.barrier import CollisionBarrier
+from plant.controllers import DLSConfig, LimitsConfig
 from plant.domain import DEFAULT_DOMAIN, ReachDomain, TargetSample, arm_reach, sample_targets
 from plant.dynamics import Kinematics, PlantState, kinematics
 from plant.kinematics import ArmKinematicsB, arm_kinematics_B, check_array
@@ -34,6 +35,8 @@ from plant.starts import sample as sample_set
 
 REWARDS = ("apf", "potential")
 TARGET_SAMPLING = ("fixed", "domain")
+DLS_FEATURES = ("dls", "dls-limits")
+"""What the observation's ``dls_rates`` feature can be (:attr:`EnvConfig.dls_feature`)."""
 _SLICES = observation_slices()
 _EE_POSITION, _EE_DIRECTION = _SLICES["ee_position"], _SLICES["ee_direction"]
 
@@ -90,10 +93,17 @@ class EnvConfig:
     target_max_share: float = DEFAULT_DOMAIN.max_share
     """With ``target_sampling="domain"``: the deepest wrist-point share of the reach drawn
     (:attr:`plant.domain.ReachDomain.max_share`; the declared domain's by default)."""
+    dls_feature: str = "dls"
+    """What the observation's ``dls_rates`` feature is: ``"dls"``, the plain DLS command
+    (:func:`plant.controllers.dls_rates`); ``"dls-limits"``, the DLS that respects the joint range
+    and the barrier (:func:`plant.controllers.dls_limits_rates` at its defaults, this ``dt``), the
+    teacher ``dls-limits`` itself, which a residual policy then corrects."""
 
     def __post_init__(self) -> None:
         if self.reward not in REWARDS:
             raise ValueError(f"reward: expected one of {REWARDS}, got {self.reward!r}")
+        if self.dls_feature not in DLS_FEATURES:
+            raise ValueError(f"dls_feature: expected one of {list(DLS_FEATURES)}, got {self.dls_feature!r}")
         if self.target_sampling not in TARGET_SAMPLING:
             raise ValueError(f"target_sampling: expected one of {TARGET_SAMPLING}, got {self.target_sampling!r}")
         if not 0.0 < self.target_max_share <= 1.0:
@@ -115,9 +125,11 @@ class EnvConfig:
 
     @property
     def observation_params(self) -> ObservationParams:
-        """The parameters of this task's observation: DLS at the env's ``qdot_max``, ``K_d`` and
-        ``K_a`` of its reward (an exported policy records them)."""
-        return ObservationParams(DLSConfig(qdot_max=self.qdot_max), self.reward_params.K_d, self.reward_params.K_a)
+        """The parameters of this task's observation: DLS at the env's ``qdot_max`` (joint-range-aware
+        where ``dls_feature="dls-limits"``), ``K_d`` and ``K_a`` of its reward (an exported policy records them)."""
+        dls = DLSConfig(qdot_max=self.qdot_max)
+        limits = LimitsConfig(dls=dls, barrier=CollisionBarrier(dt=self.dt)) if self.dls_feature == "dls-limits" else None
+        return ObservationParams(dls, self.reward_params.K_d, self.reward_params.K_a, limits)
 
     @property
     def target_domain(self) -> ReachDomain | None:
@@ -167,7 +179,7 @@ class ManipulatorBatch:
         self._collided = np.zeros(n, dtype=bool)
         self._arm = arm_kinematics_B(self.state.joint_angles, params)
         self._kin: Kinematics | None = None
-        self._observation_params = config.observation_params
+        self._observation_params = config.observation_params.for_robot(params)
         self.obs = np.zeros((n, OBS_DIM))
         self.derived: dict[str, np.ndarray] = {}
 
@@ -266,6 +278,11 @@ class ManipulatorBatch:
         return self.obs, reward, terminated, truncated, info
 
     @property
+    def observation_params(self) -> ObservationParams:
+        """What this env builds its observation with: its config's, at its robot's joint range."""
+        return self._observation_params
+
+    @property
     def kin(self) -> Kinematics:
         """Kinematics (in I) of the current states (computed on first access after a step)."""
         if self._kin is None:
@@ -293,14 +310,12 @@ class ManipulatorBatch:
         """:func:`plant.dynamics.step` then :meth:`_observe`, in one compiled call
         (:func:`plant.kernels.step_and_observe`: the same kernels, fused)."""
         n, rows, st, op = self.num_envs, kernels.rows, self.state, self._observation_params
-        d = op.dls
         r0, q, phi, end, obs, d_et, a_et, U, d_min, pair, dls = kernels.step_and_observe(
             rows(st.base_position, (n,), (3,)), rows(st.base_quaternion_wxyz, (n,), (4,)),
             rows(st.joint_angles, (n,), (N_JOINTS,)), rows(applied, (n,), (N_JOINTS,)), float(self.config.dt),
             rows(self._arm.H_base__B, (n,), (6, N_JOINTS)), rows(self._arm.com, (n,), (3,)),
             kernels.packed_params(self.params), rows(self.target_position, (n,), (3,)),
-            rows(self.target_direction, (n,), (3,)), float(d.position_gain), float(d.pointing_gain),
-            float(d.damping), float(d.qdot_max), float(op.K_d), float(op.K_a))
+            rows(self.target_direction, (n,), (3,)), op.kernel_params)
         self.state, self._arm, self._kin = PlantState(r0, q, phi), ArmKinematicsB(*end), None
         self.last_action = applied
         self.obs = obs

@@ -121,6 +121,9 @@ class SpaceManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Version History
 
+    * v1, later: ``EnvConfig.dls_feature`` (default ``"dls"``, so the default env is unchanged):
+      ``"dls-limits"`` makes the ``dls_rates`` block the joint-range-aware DLS command (the teacher
+      ``dls-limits``), same size and place; an exported policy records it in its observation params.
     * v1, later: ``EnvConfig.success_hold_steps`` (default 0, the paper's criterion, so the
       default env is unchanged): success after holding the target zone; ``info`` gained
       ``converged`` and ``success_steps``.

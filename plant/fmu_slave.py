@@ -105,7 +105,7 @@ class SpaceManipulator(Fmi2Slave):
         self._arm = kernels.arm_kinematics(phi, self._pv)
         R, joints, _, _, _, H, _, Jg = self._arm
         obs = kernels.observe_from_B(self._r0, self._q, phi, self._rates, self._tp, self._td, _NONE, False, _NONE,
-                                     False, R, joints, H, Jg, *DEFAULT_OBSERVATION_PARAMS.kernel_params)[0]
+                                     False, R, joints, self._arm[3], H, Jg, DEFAULT_OBSERVATION_PARAMS.kernel_params)[0]
         self._publish(obs)
 
     def _publish(self, obs: np.ndarray) -> None:
@@ -118,6 +118,6 @@ class SpaceManipulator(Fmi2Slave):
         arm = self._arm
         self._r0, self._q, self._phi, self._arm, obs, *_ = kernels.step_and_observe(
             self._r0, self._q, self._phi, self._rates, float(step_size), arm[5], arm[4], self._pv, self._tp, self._td,
-            *DEFAULT_OBSERVATION_PARAMS.kernel_params)
+            DEFAULT_OBSERVATION_PARAMS.kernel_params)
         self._publish(obs)
         return True

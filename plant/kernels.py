@@ -79,6 +79,13 @@ CONVERGED_TOL = 1e-10
 _P_MASS, _P_LEN, _P_INERT, _P_BASE_I, _P_MOUNT, _P_TOTAL, _P_REV, _P_AXIS = 0, 8, 16, 88, 97, 100, 101, 108
 _P_SIZE = 115
 
+N_FEATURES = 31
+"""Length of the observation kernels' ``features`` vector (:meth:`plant.observation.ObservationParams.kernel_params`):
+``(kp, kw, lam, qmax, K_d, K_a)``, then ``kind`` (0: the ``dls_rates`` feature is the plain DLS, 1: the
+joint-range-aware DLS of :func:`dls_limits_rates`) and that DLS's ``(margin, dt, zone, w_min, k_limit,
+k_barrier, gain, d_target, d_active, iterations)``, ``lower`` (7), ``upper`` (7)."""
+_F_KIND, _F_LIMITS, _F_LOWER, _F_UPPER = 6, 7, 17, 24
+
 
 def packed_params(params: RobotParams) -> np.ndarray:
     """The constants of ``params`` the kernels use, as one read-only float vector (kept on ``params``)."""
@@ -717,10 +724,11 @@ def dls_rates(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td
 @_kernel
 def observation(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, tp: np.ndarray, td: np.ndarray,
                 v0_given: np.ndarray, has_v0: bool, w0_given: np.ndarray, has_w0: bool, pe: np.ndarray,
-                ne: np.ndarray, HI: np.ndarray, JgI: np.ndarray, joints_B: np.ndarray, kp: float, kw: float,
-                lam: float, qmax: float, K_d: float, K_a: float) -> tuple:
+                ne: np.ndarray, HI: np.ndarray, JgI: np.ndarray, joints_B: np.ndarray, z_B: np.ndarray,
+                features: np.ndarray) -> tuple:
     """:func:`plant.observation.build_observation` on ``(N, ·)`` arrays: ``(obs (N, 59), d_et, a_et,
-    U, d_min, closest_pair, dls_rates)``; ``td`` is normalised here."""
+    U, d_min, closest_pair, dls_rates)``; ``td`` is normalised here; ``joints_B`` / ``z_B`` the B-frame
+    joint positions and axes, ``features`` (:data:`N_FEATURES`) the feature parameters."""
     if not _all_finite(r0):
         raise ValueError("base_position: expected finite values, got NaN or infinity")
     if not _all_finite(q):
@@ -741,7 +749,7 @@ def observation(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, 
         raise ValueError("ee_position: expected finite values, got NaN or infinity")
     if not _all_finite(ne):
         raise ValueError("ee_direction: expected finite values, got NaN or infinity")
-    if not (_all_finite(HI) and _all_finite(JgI) and _all_finite(joints_B)):
+    if not (_all_finite(HI) and _all_finite(JgI) and _all_finite(joints_B) and _all_finite(z_B)):
         raise ValueError("kinematics: expected finite values, got NaN or infinity")
     n = r0.shape[0]
     obs, d_et, a_et, U, d_min, pair, dls = _observation_outputs(n)
@@ -749,8 +757,8 @@ def observation(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, 
     for i in range(n):
         d_et[i], a_et[i], U[i], d_min[i], pair[i] = _observation_row(
             r0[i], q[i], phi[i], qd[i], tp[i], td[i], v0_given[i if has_v0 else 0], has_v0,
-            w0_given[i if has_w0 else 0], has_w0, pe[i], ne[i], HI[i], JgI[i], joints_B[i], kp, kw, lam, qmax, K_d,
-            K_a, obs[i], dls[i], tdn)
+            w0_given[i if has_w0 else 0], has_w0, pe[i], ne[i], HI[i], JgI[i], joints_B[i], z_B[i], features, obs[i],
+            dls[i], tdn)
     return obs, d_et, a_et, U, d_min, pair, dls
 
 
@@ -765,9 +773,9 @@ def _observation_outputs(n: int) -> tuple:
 @_kernel
 def _observation_row(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, tp: np.ndarray,
                      td: np.ndarray, v0: np.ndarray, has_v0: bool, w0: np.ndarray, has_w0: bool, pe: np.ndarray,
-                     ne: np.ndarray, HI: np.ndarray, JgI: np.ndarray, joints_B: np.ndarray, kp: float, kw: float,
-                     lam: float, qmax: float, K_d: float, K_a: float, o: np.ndarray, dls: np.ndarray,
-                     tdn: np.ndarray) -> tuple[float, float, float, float, int]:
+                     ne: np.ndarray, HI: np.ndarray, JgI: np.ndarray, joints_B: np.ndarray, z_B: np.ndarray,
+                     f: np.ndarray, o: np.ndarray, dls: np.ndarray, tdn: np.ndarray
+                     ) -> tuple[float, float, float, float, int]:
     """The observation of one run into ``o`` (59) and ``dls`` (7): ``(d_et, a_et, U, d_min, closest_pair)``."""
     tn = math.sqrt(td[0] * td[0] + td[1] * td[1] + td[2] * td[2])
     for a in range(3):
@@ -797,7 +805,7 @@ def _observation_row(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndar
     de = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
     c0, c1, c2 = _cross(ne[0], ne[1], ne[2], tdn[0], tdn[1], tdn[2])
     ae = math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), ne[0] * tdn[0] + ne[1] * tdn[1] + ne[2] * tdn[2])
-    u = -K_d * de + K_a / ((de + 1.0) * (ae + 1.0))  # Eq. (17)
+    u = -f[4] * de + f[5] / ((de + 1.0) * (ae + 1.0))  # Eq. (17)
     dm, arg = _min_distance_row(joints_B)
     for a in range(3):
         o[27 + a] = pe[a]
@@ -806,7 +814,7 @@ def _observation_row(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndar
         o[42 + a] = tdn[a]
         o[45 + a] = tp[a] - pe[a]
     o[48], o[49], o[50], o[51] = de, ae, u, dm
-    _dls_row(pe, ne, JgI, tp, tdn, kp, kw, lam, qmax, dls)
+    _dls_feature_row(pe, ne, JgI, tp, tdn, phi, joints_B, z_B, f, dls)
     for j in range(N_JOINTS):
         o[52 + j] = dls[j]
     return de, ae, u, dm, arg
@@ -815,9 +823,9 @@ def _observation_row(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndar
 @_kernel
 def _observe_rows_from_B(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, tp: np.ndarray,
                          td: np.ndarray, v0: np.ndarray, has_v0: np.ndarray, w0: np.ndarray, has_w0: np.ndarray,
-                         RBL: np.ndarray, joints: np.ndarray, H: np.ndarray, Jg: np.ndarray, kp: float, kw: float,
-                         lam: float, qmax: float, K_d: float, K_a: float, obs: np.ndarray, d_et: np.ndarray,
-                         a_et: np.ndarray, U: np.ndarray, d_min: np.ndarray, pair: np.ndarray, dls: np.ndarray) -> None:
+                         RBL: np.ndarray, joints: np.ndarray, z: np.ndarray, H: np.ndarray, Jg: np.ndarray,
+                         features: np.ndarray, obs: np.ndarray, d_et: np.ndarray, a_et: np.ndarray, U: np.ndarray,
+                         d_min: np.ndarray, pair: np.ndarray, dls: np.ndarray) -> None:
     """The rows of :func:`observe_from_B` into its outputs (of :func:`_observation_outputs`); the measured base
     velocities ``v0`` / ``w0`` ``(1 or N, 3)`` replace the model's in the runs ``has_v0`` / ``has_w0`` ``(N,)``."""
     tdn = np.empty(3)
@@ -839,39 +847,37 @@ def _observe_rows_from_B(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.
                                        + R[a, 2] * Jg[i, blk + 2, j])
         d_et[i], a_et[i], U[i], d_min[i], pair[i] = _observation_row(
             r0[i], q[i], phi[i], qd[i], tp[i], td[i], v0[min(i, v0.shape[0] - 1)], has_v0[i],
-            w0[min(i, w0.shape[0] - 1)], has_w0[i], pe, ne, HI, JgI, joints[i], kp, kw, lam, qmax, K_d, K_a, obs[i],
-            dls[i], tdn)
+            w0[min(i, w0.shape[0] - 1)], has_w0[i], pe, ne, HI, JgI, joints[i], z[i], features, obs[i], dls[i], tdn)
 
 
 @_kernel
 def observe_from_B(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, tp: np.ndarray, td: np.ndarray,
                    v0_given: np.ndarray, has_v0: bool, w0_given: np.ndarray, has_w0: bool, RBL: np.ndarray,
-                   joints: np.ndarray, H: np.ndarray, Jg: np.ndarray, kp: float, kw: float, lam: float, qmax: float,
-                   K_d: float, K_a: float) -> tuple:
-    """:func:`observation` from the B-frame kinematics (``R_B_L``, joints, ``H_base__B``, ``J_gen_E__B``):
+                   joints: np.ndarray, z: np.ndarray, H: np.ndarray, Jg: np.ndarray, features: np.ndarray) -> tuple:
+    """:func:`observation` from the B-frame kinematics (``R_B_L``, joints, joint axes, ``H_base__B``, ``J_gen_E__B``):
     only what the observation needs is moved into I (as :func:`in_inertial_frame` does)."""
     if not _all_finite(phi):
         raise ValueError("state: expected finite values, got NaN or infinity")
     _check_finite_inputs(r0, q, qd, tp, td, v0_given, w0_given)
-    if not (_all_finite(RBL) and _all_finite(joints) and _all_finite(H) and _all_finite(Jg)):
+    if not (_all_finite(RBL) and _all_finite(joints) and _all_finite(z) and _all_finite(H) and _all_finite(Jg)):
         raise ValueError("arm: expected finite kinematics, got NaN or infinity")
     n = r0.shape[0]
     obs, d_et, a_et, U, d_min, pair, dls = _observation_outputs(n)
     _observe_rows_from_B(r0, q, phi, qd, tp, td, v0_given, np.full(n, has_v0), w0_given, np.full(n, has_w0), RBL,
-                         joints, H, Jg, kp, kw, lam, qmax, K_d, K_a, obs, d_et, a_et, U, d_min, pair, dls)
+                         joints, z, H, Jg, features, obs, d_et, a_et, U, d_min, pair, dls)
     return obs, d_et, a_et, U, d_min, pair, dls
 
 
 @_kernel
 def step_and_observe(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: np.ndarray, dt: float, H_start: np.ndarray,
-                     com_start: np.ndarray, pv: np.ndarray, tp: np.ndarray, td: np.ndarray, kp: float, kw: float,
-                     lam: float, qmax: float, K_d: float, K_a: float) -> tuple:
+                     com_start: np.ndarray, pv: np.ndarray, tp: np.ndarray, td: np.ndarray,
+                     features: np.ndarray) -> tuple:
     """:func:`integrate`, then :func:`observe_from_B` of the new state with ``qd`` as the last action
     (the env's step). Returns ``(r0, q, phi, arm tuple, obs, d_et, a_et, U, d_min, closest_pair, dls)``."""
     r_new, q_new, phi_end, end = integrate(r0, q, phi, qd, dt, H_start, com_start, pv)
     none = np.zeros((1, 3))
     obs, d_et, a_et, U, d_min, pair, dls = observe_from_B(r_new, q_new, phi_end, qd, tp, td, none, False, none, False,
-                                                          end[0], end[1], end[5], end[7], kp, kw, lam, qmax, K_d, K_a)
+                                                          end[0], end[1], end[3], end[5], end[7], features)
     return r_new, q_new, phi_end, end, obs, d_et, a_et, U, d_min, pair, dls
 
 
@@ -1199,6 +1205,72 @@ def _weighted_dls_row(J: np.ndarray, w: np.ndarray, lam: float, r: np.ndarray, o
 
 
 @_kernel
+def _dls_limits_row(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td: np.ndarray, p: np.ndarray,
+                    joints: np.ndarray, z: np.ndarray, kp: float, kw: float, lam: float, qmax: float,
+                    lower: np.ndarray, upper: np.ndarray, margin: float, dt: float, zone: float, w_min: float,
+                    k_limit: float, k_barrier: float, gain: float, d_target: float, d_active: float,
+                    iterations: int, out: np.ndarray) -> None:
+    """:func:`plant.controllers.dls_limits_rates_reference` of one run into ``out`` (7)."""
+    J = np.empty((6, N_JOINTS))
+    x = np.empty(6)
+    r = np.empty(6)
+    ones = np.ones(N_JOINTS)
+    w = np.empty(N_JOINTS)
+    g = np.empty(N_JOINTS)
+    qd = np.empty(N_JOINTS)
+    lo = np.empty(N_JOINTS)
+    hi = np.empty(N_JOINTS)
+    clipped = np.empty(N_JOINTS)
+    d = np.empty(N_PAIRS)
+    G = np.empty((N_PAIRS, N_JOINTS))
+    bound = np.empty(N_PAIRS)
+    active = np.empty(N_PAIRS, dtype=np.bool_)
+    no_var = np.zeros(N_JOINTS)  # exact joint angles: no uncertainty margin
+    unc = np.empty(N_PAIRS)
+    _task_row(pe, ne, Jg, tp, td, kp, kw, J, x)
+    _weighted_dls_row(J, ones, lam, x, qd)  # 1. the plain DLS direction sets the weights
+    for j in range(N_JOINTS):
+        room = (upper[j] - p[j]) if qd[j] >= 0 else (p[j] - lower[j])
+        w[j] = min(max(room / zone, w_min), 1.0)
+    _barrier_row(joints, z, gain, d_target, 0.0, d_active, no_var, 0.0, d, G, bound, active, unc)
+    for j in range(N_JOINTS):  # 3. the null-space push: out of the limit zones, pairs apart
+        g[j] = k_limit * (min(max(1.0 - (p[j] - lower[j]) / zone, 0.0), 1.0)
+                          - min(max(1.0 - (upper[j] - p[j]) / zone, 0.0), 1.0))
+    for k in range(N_PAIRS):
+        if active[k]:
+            push = min(max((d_active - d[k]) / (d_active - d_target), 0.0), 1.0)
+            nrm = 0.0
+            for j in range(N_JOINTS):
+                nrm += G[k, j] * G[k, j]
+            nrm = max(math.sqrt(nrm), 1e-9)
+            for j in range(N_JOINTS):
+                g[j] += k_barrier * push * G[k, j] / nrm
+    for j in range(N_JOINTS):
+        g[j] = w[j] * g[j]  # z = W g
+    for a in range(6):
+        acc = 0.0
+        for j in range(N_JOINTS):
+            acc += J[a, j] * g[j]
+        r[a] = x[a] - acc
+    _weighted_dls_row(J, w, lam, r, qd)  # 2.+3. q̇ = z + W J^T (J W J^T + λ²)^{-1} (ẋ - J z)
+    peak = 0.0
+    for j in range(N_JOINTS):
+        qd[j] += g[j]
+        peak = max(peak, abs(qd[j]))
+    scale = min(1.0, qmax / max(peak, 1e-12))
+    for j in range(N_JOINTS):  # 4. into the rate limit, then onto box ∩ range ∩ barrier
+        qd[j] = qd[j] * scale
+        lo[j] = max(-qmax, min(((lower[j] + margin) - p[j]) / dt, 0.0))
+        hi[j] = min(qmax, max(((upper[j] - margin) - p[j]) / dt, 0.0))
+        clipped[j] = min(max(qd[j], lo[j]), hi[j])
+    if _violated(clipped, G, bound, active, FEASIBLE_TOL):
+        _dykstra_row(qd, lo, hi, G, bound, active, iterations, out)
+    else:
+        for j in range(N_JOINTS):
+            out[j] = clipped[j]
+
+
+@_kernel
 def dls_limits_rates(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td: np.ndarray,
                      phi: np.ndarray, joints: np.ndarray, z: np.ndarray, kp: float, kw: float, lam: float,
                      qmax: float, lower: np.ndarray, upper: np.ndarray, margin: float, dt: float, zone: float,
@@ -1217,66 +1289,25 @@ def dls_limits_rates(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndar
         raise ValueError("joint_positions, joint_axes: expected finite values, got NaN or infinity")
     n = pe.shape[0]
     out = np.empty((n, N_JOINTS))
-    J = np.empty((6, N_JOINTS))
-    x = np.empty(6)
-    r = np.empty(6)
-    ones = np.ones(N_JOINTS)
-    w = np.empty(N_JOINTS)
-    g = np.empty(N_JOINTS)
-    qd = np.empty(N_JOINTS)
-    lo = np.empty(N_JOINTS)
-    hi = np.empty(N_JOINTS)
-    clipped = np.empty(N_JOINTS)
-    d = np.empty(N_PAIRS)
-    G = np.empty((N_PAIRS, N_JOINTS))
-    bound = np.empty(N_PAIRS)
-    active = np.empty(N_PAIRS, dtype=np.bool_)
-    no_var = np.zeros(N_JOINTS)  # exact joint angles: no uncertainty margin
-    unc = np.empty(N_PAIRS)
     for i in range(n):
-        p = phi[i]
-        _task_row(pe[i], ne[i], Jg[i], tp[i], td[i], kp, kw, J, x)
-        _weighted_dls_row(J, ones, lam, x, qd)  # 1. the plain DLS direction sets the weights
-        for j in range(N_JOINTS):
-            room = (upper[j] - p[j]) if qd[j] >= 0 else (p[j] - lower[j])
-            w[j] = min(max(room / zone, w_min), 1.0)
-        _barrier_row(joints[i], z[i], gain, d_target, 0.0, d_active, no_var, 0.0, d, G, bound, active, unc)
-        for j in range(N_JOINTS):  # 3. the null-space push: out of the limit zones, pairs apart
-            g[j] = k_limit * (min(max(1.0 - (p[j] - lower[j]) / zone, 0.0), 1.0)
-                              - min(max(1.0 - (upper[j] - p[j]) / zone, 0.0), 1.0))
-        for k in range(N_PAIRS):
-            if active[k]:
-                push = min(max((d_active - d[k]) / (d_active - d_target), 0.0), 1.0)
-                nrm = 0.0
-                for j in range(N_JOINTS):
-                    nrm += G[k, j] * G[k, j]
-                nrm = max(math.sqrt(nrm), 1e-9)
-                for j in range(N_JOINTS):
-                    g[j] += k_barrier * push * G[k, j] / nrm
-        for j in range(N_JOINTS):
-            g[j] = w[j] * g[j]  # z = W g
-        for a in range(6):
-            acc = 0.0
-            for j in range(N_JOINTS):
-                acc += J[a, j] * g[j]
-            r[a] = x[a] - acc
-        _weighted_dls_row(J, w, lam, r, qd)  # 2.+3. q̇ = z + W J^T (J W J^T + λ²)^{-1} (ẋ - J z)
-        peak = 0.0
-        for j in range(N_JOINTS):
-            qd[j] += g[j]
-            peak = max(peak, abs(qd[j]))
-        scale = min(1.0, qmax / max(peak, 1e-12))
-        for j in range(N_JOINTS):  # 4. into the rate limit, then onto box ∩ range ∩ barrier
-            qd[j] = qd[j] * scale
-            lo[j] = max(-qmax, min(((lower[j] + margin) - p[j]) / dt, 0.0))
-            hi[j] = min(qmax, max(((upper[j] - margin) - p[j]) / dt, 0.0))
-            clipped[j] = min(max(qd[j], lo[j]), hi[j])
-        if _violated(clipped, G, bound, active, FEASIBLE_TOL):
-            _dykstra_row(qd, lo, hi, G, bound, active, iterations, out[i])
-        else:
-            for j in range(N_JOINTS):
-                out[i, j] = clipped[j]
+        _dls_limits_row(pe[i], ne[i], Jg[i], tp[i], td[i], phi[i], joints[i], z[i], kp, kw, lam, qmax, lower, upper,
+                        margin, dt, zone, w_min, k_limit, k_barrier, gain, d_target, d_active, iterations, out[i])
     return out
+
+
+@_kernel
+def _dls_feature_row(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, tdn: np.ndarray,
+                     phi: np.ndarray, joints: np.ndarray, z: np.ndarray, f: np.ndarray, out: np.ndarray) -> None:
+    """The observation's ``dls_rates`` feature of one run into ``out`` (7), as ``features`` ``f``
+    (:data:`N_FEATURES`) says: the plain DLS (:func:`dls_rates`) or the joint-range-aware one
+    (:func:`dls_limits_rates`)."""
+    if f[_F_KIND] == 0.0:
+        _dls_row(pe, ne, Jg, tp, tdn, f[0], f[1], f[2], f[3], out)
+        return
+    c = _F_LIMITS
+    _dls_limits_row(pe, ne, Jg, tp, tdn, phi, joints, z, f[0], f[1], f[2], f[3], f[_F_LOWER:_F_LOWER + N_JOINTS],
+                    f[_F_UPPER:_F_UPPER + N_JOINTS], f[c], f[c + 1], f[c + 2], f[c + 3], f[c + 4], f[c + 5],
+                    f[c + 6], f[c + 7], f[c + 8], int(f[c + 9]), out)
 
 
 # -- the env's action clip -------------------------------------------------------------------------
@@ -1386,16 +1417,16 @@ def kinematics_and_observe(r0: np.ndarray, q: np.ndarray, phi: np.ndarray, qd: n
                            pv: np.ndarray, features: np.ndarray) -> tuple:
     """:func:`arm_kinematics` of ``phi`` and :func:`observe_from_B` of the state in one call (the stateless
     control step before the policy). ``v0`` / ``w0`` ``(1 or N, 3)``: measured base velocities, used in the runs
-    ``has_v0`` / ``has_w0`` ``(N,)``; ``features`` = ``(kp, kw, lam, qmax, K_d, K_a)``. Returns what the step
+    ``has_v0`` / ``has_w0`` ``(N,)``; ``features``: :data:`N_FEATURES` values
+    (:meth:`plant.observation.ObservationParams.kernel_params`). Returns what the step
     uses, in few arrays: ``(joint_positions (N, 9, 3), joint_axes (N, 7, 3), obs (N, 59), task (2, N))``, the
     task rows ``(d_et, a_et)``."""
     _check_finite_inputs(r0, q, qd, tp, td, v0, w0)
     arm = arm_kinematics(phi, pv)
     n = phi.shape[0]
     obs, d_et, a_et, U, d_min, pair, dls = _observation_outputs(n)
-    _observe_rows_from_B(r0, q, phi, qd, tp, td, v0, has_v0, w0, has_w0, arm[0], arm[1], arm[5], arm[7],
-                         features[0], features[1], features[2], features[3], features[4], features[5],
-                         obs, d_et, a_et, U, d_min, pair, dls)
+    _observe_rows_from_B(r0, q, phi, qd, tp, td, v0, has_v0, w0, has_w0, arm[0], arm[1], arm[3], arm[5], arm[7],
+                         features, obs, d_et, a_et, U, d_min, pair, dls)
     task = np.empty((2, n))  # one array to box instead of two
     task[0] = d_et
     task[1] = a_et
@@ -1493,9 +1524,8 @@ def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray,
     obs, d_et, a_et, U, d_min, pair, dls = _observation_outputs(m)
     if observe:
         _check_finite_inputs(r0, quat, qd, tp, td, v0, w0)
-        _observe_rows_from_B(r0, quat, est, qd, tp, td, v0, has_v0, w0, has_w0, arm[0], arm[1], H1, arm[7],
-                             features[0], features[1], features[2], features[3], features[4], features[5],
-                             obs, d_et, a_et, U, d_min, pair, dls)
+        _observe_rows_from_B(r0, quat, est, qd, tp, td, v0, has_v0, w0, has_w0, arm[0], arm[1], arm[3], H1, arm[7],
+                             features, obs, d_et, a_et, U, d_min, pair, dls)
         scalars[1] = d_et
         scalars[2] = a_et
     else:
@@ -1558,19 +1588,23 @@ def warm_up() -> dict[str, Any]:
         d, G = pair_distance_gradients(joints, z)
         tp = np.array([[0.5, 1.6, 1.0]])
         td = np.array([[0.0, 1.0, 0.0]])
-        observation(r0, q, phi, u, tp, td, r0, False, r0, False, pe, ne, HI, JgI, joints, 1.0, 1.0, 0.05, 0.15,
-                    10.0, 100.0)
+        features = np.zeros(N_FEATURES)
+        features[:_F_KIND] = (1.0, 1.0, 0.05, 0.15, 10.0, 100.0)
+        features[_F_LIMITS:_F_LOWER] = (0.02, 0.03, 0.6, 0.3, 0.1, 0.1, 1.0, 0.12, 0.3, 60.0)
+        features[_F_LOWER:_F_UPPER], features[_F_UPPER:] = -np.pi, np.pi
+        for kind in (0.0, 1.0):  # the plain feature and the joint-range-aware one
+            features[_F_KIND] = kind
+            observation(r0, q, phi, u, tp, td, r0, False, r0, False, pe, ne, HI, JgI, joints, z, features)
         dls_rates(pe, ne, JgI, tp, td, 1.0, 1.0, 0.05, 0.15)
         dls_limits_rates(pe, ne, JgI, tp, td, phi, joints, z, 1.0, 1.0, 0.05, 0.15, np.full(7, -np.pi),
                          np.full(7, np.pi), 0.02, 0.03, 0.6, 0.3, 0.1, 0.1, 1.0, 0.12, 0.3, 60)
-        observe_from_B(r0, q, phi, u, tp, td, r0, True, r0, False, R, joints, H, Jg, 1.0, 1.0, 0.05, 0.15, 10.0, 100.0)
+        observe_from_B(r0, q, phi, u, tp, td, r0, True, r0, False, R, joints, z, H, Jg, features)
         clip_action(u, phi, np.full(7, -np.pi), np.full(7, np.pi), 0.03, 0.15)
-        step_and_observe(r0, q, phi, u, 0.03, H, com, pv, tp, td, 1.0, 1.0, 0.05, 0.15, 10.0, 100.0)
+        step_and_observe(r0, q, phi, u, 0.03, H, com, pv, tp, td, features)
         kalman_joint_step(phi, np.ones((1, 7)), np.zeros((1, 7), dtype=np.int64), u, phi,
                           np.ones((1, 7), dtype=np.bool_), 0.03, 1e-6, np.full((1, 7), 2.5e-3), np.full((1, 7), 5e-3),
                           4.0, 8, 0.02, 3.0, 1e-8)
         no_run = np.zeros(1, dtype=np.bool_)
-        features = np.array([1.0, 1.0, 0.05, 0.15, 10.0, 100.0])
         kinematics_and_observe(r0, q, phi, u, tp, td, r0, no_run, r0, no_run, pv, features)
         P1 = np.full((1, 7), 1e-3)
         m2 = np.full((1, 7), 5e-3)

@@ -9,7 +9,11 @@ A policy is one self-contained ONNX file:
 
 Format history: ``"2"`` adds ``ffsm.observation_params`` (the DLS gains, damping and rate limit
 behind the ``dls_rates`` feature and ``K_d``, ``K_a`` behind ``potential``); ``"1"`` files lack it,
-so the runtime cannot know which observation they were trained on and refuses them.
+so the runtime cannot know which observation they were trained on and refuses them. Within format
+``"2"``, ``ffsm.observation_params`` may carry ``"limits"`` (the ``dls_rates`` feature is then the
+joint-range-aware DLS, :attr:`plant.observation.ObservationParams.limits`, with its settings and the
+joint range); files without it load unchanged, and a runtime that predates it refuses such a file
+naming the unknown field, rather than build another observation than the policy's.
 
 ``ffsm.target_domain`` is one of the kinds ``single`` (what the shipped model has), ``box``,
 ``reach`` (:class:`plant.domain.ReachDomain`, the goal-conditioned policy's: written by

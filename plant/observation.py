@@ -10,10 +10,14 @@ vector, and adds four features a learner needs and the state already determines:
 * ``d_min`` (Eq. 20), so that the policy can see how close the links are to each other;
 * ``dls_rates``: the joint rates that resolved-motion-rate control with the generalized
   Jacobian would command for the current task error (:func:`plant.controllers.dls_rates`),
-  a model-based feature that tells the policy which joint motion reduces the error.
+  a model-based feature that tells the policy which joint motion reduces the error; or, where
+  :attr:`ObservationParams.limits` is set, the rates of the DLS that respects the joint range
+  and the self-collision barrier (:func:`plant.controllers.dls_limits_rates`, the teacher
+  ``dls-limits``), the base a residual policy corrects.
 
 Two features depend on parameters beyond the state and the target: ``dls_rates`` on the
-DLS gains, damping and rate limit, ``potential`` on ``K_d`` and ``K_a`` of Eq. (17). They are
+DLS gains, damping and rate limit (and the joint-range-aware DLS's settings where it is that
+one), ``potential`` on ``K_d`` and ``K_a`` of Eq. (17). They are
 :class:`ObservationParams`, which a policy file records (:mod:`plant.model_format`) so that
 the runtime builds exactly the observation the policy was trained on.
 
@@ -32,10 +36,12 @@ from typing import Any
 import numpy as np
 
 from plant import kernels
+from plant.barrier import CollisionBarrier
 from plant.collision import pair_distances_reference
-from plant.controllers import DLSConfig, dls_rates_reference
-from plant.dynamics import Kinematics, PlantState, base_velocity, ee_velocity
+from plant.controllers import DLSConfig, LimitsConfig, dls_limits_rates_reference, dls_rates_reference
+from plant.dynamics import Kinematics, PlantState, base_velocity, ee_velocity, kinematics
 from plant.kinematics import ArmKinematicsB, check_array
+from plant.params import DEFAULT_PARAMS, N_JOINTS, RobotParams
 from plant.potential import RewardParams, potential, task_errors
 
 OBSERVATION_LAYOUT: tuple[tuple[str, int, str], ...] = (
@@ -75,6 +81,16 @@ def observation_slices() -> dict[str, slice]:
 _SLICES = observation_slices()
 
 
+_LIMITS_FIELDS = ("joint_margin", "limit_zone", "min_weight", "limit_gain", "barrier_gain")
+"""The fields of :class:`plant.controllers.LimitsConfig` that ``limits`` records besides its DLS and barrier."""
+_BARRIER_FIELDS = tuple(f.name for f in dataclasses.fields(CollisionBarrier))
+
+
+def _default_range() -> tuple[tuple[float, ...], tuple[float, ...]]:
+    lower, upper = DEFAULT_PARAMS.joint_limits
+    return tuple(float(v) for v in lower), tuple(float(v) for v in upper)
+
+
 @dataclass(frozen=True)
 class ObservationParams:
     """Everything besides the state and the target that defines the observation."""
@@ -85,6 +101,12 @@ class ObservationParams:
     """Distance weight of Eq. (17) in the ``potential`` feature."""
     K_a: float = RewardParams.K_a
     """Alignment weight of Eq. (17) in the ``potential`` feature."""
+    limits: LimitsConfig | None = None
+    """``None``: ``dls_rates`` is the plain DLS (:func:`plant.controllers.dls_rates` with ``dls``).
+    Set: it is the DLS that respects the joint range and the barrier
+    (:func:`plant.controllers.dls_limits_rates` with these settings, whose ``dls`` must be ``dls``)."""
+    joint_range: tuple[tuple[float, ...], tuple[float, ...]] = field(default_factory=_default_range)
+    """``(lower, upper)`` joint limits of joints 2..8 that ``limits`` keeps to, rad (the robot's)."""
 
     def __post_init__(self) -> None:
         d = self.dls
@@ -95,13 +117,34 @@ class ObservationParams:
         if bad:
             raise ValueError(f"observation params: invalid {', '.join(bad)} (gains and qdot_max must be > 0, "
                              f"damping >= 0, K_d and K_a finite), got {self.to_json()}")
+        if self.limits is not None and self.limits.dls != self.dls:
+            raise ValueError(f"observation params: limits.dls must be the feature's dls {self.dls}, "
+                             f"got {self.limits.dls}")
+        lower, upper = (np.asarray(v, dtype=float) for v in self.joint_range)
+        if lower.shape != (N_JOINTS,) or upper.shape != (N_JOINTS,) or not np.all(lower < upper):
+            raise ValueError(f"observation params: joint_range must be (lower, upper) of {N_JOINTS} values each "
+                             f"with lower < upper, got {self.joint_range}")
+
+    def for_robot(self, params: RobotParams) -> ObservationParams:
+        """These parameters with the joint range of ``params`` (the range ``limits`` keeps to)."""
+        lower, upper = params.joint_limits
+        return dataclasses.replace(self, joint_range=(tuple(float(v) for v in lower), tuple(float(v) for v in upper)))
 
     @functools.cached_property
-    def kernel_params(self) -> tuple[float, float, float, float, float, float]:
-        """``(kp, kw, lam, qmax, K_d, K_a)``: the feature parameters the observation kernels take."""
+    def kernel_params(self) -> np.ndarray:
+        """The feature parameters as the observation kernels take them (:data:`plant.kernels.N_FEATURES`
+        values): ``(kp, kw, lam, qmax, K_d, K_a)``, the kind of ``dls_rates`` (0 plain, 1 with
+        limits), the joint-range-aware DLS's settings and the joint range."""
         d = self.dls
-        return (float(d.position_gain), float(d.pointing_gain), float(d.damping), float(d.qdot_max),
-                float(self.K_d), float(self.K_a))
+        f = np.zeros(kernels.N_FEATURES)
+        f[:6] = (d.position_gain, d.pointing_gain, d.damping, d.qdot_max, self.K_d, self.K_a)
+        c = self.limits if self.limits is not None else LimitsConfig(dls=d)
+        b = c.barrier
+        f[6] = 0.0 if self.limits is None else 1.0
+        f[7:17] = (c.joint_margin, b.dt, c.limit_zone, c.min_weight, c.limit_gain, c.barrier_gain, b.rate_gain,
+                   b.d_target, b.d_active, 60.0)
+        f[17:24], f[24:31] = self.joint_range
+        return f  # writable, so that the kernels see one array type (callers do not change it)
 
     @property
     def reward(self) -> RewardParams:
@@ -109,8 +152,14 @@ class ObservationParams:
         return RewardParams(K_d=self.K_d, K_a=self.K_a)
 
     def to_json(self) -> dict[str, Any]:
-        """Plain JSON: ``{"dls": {...}, "K_d": ..., "K_a": ...}``."""
-        return {"dls": dataclasses.asdict(self.dls), "K_d": self.K_d, "K_a": self.K_a}
+        """Plain JSON: ``{"dls": {...}, "K_d": ..., "K_a": ...}``, and ``"limits": {...}`` (its settings, barrier
+        and the joint range) where the feature is the joint-range-aware DLS."""
+        out: dict[str, Any] = {"dls": dataclasses.asdict(self.dls), "K_d": self.K_d, "K_a": self.K_a}
+        if self.limits is not None:
+            c = self.limits
+            out["limits"] = {**{k: getattr(c, k) for k in _LIMITS_FIELDS}, "barrier": dataclasses.asdict(c.barrier),
+                             "joint_lower": list(self.joint_range[0]), "joint_upper": list(self.joint_range[1])}
+        return out
 
     @classmethod
     def from_json(cls, value: object) -> ObservationParams:
@@ -118,22 +167,53 @@ class ObservationParams:
         if not isinstance(value, dict):
             raise ValueError(f"observation params: expected a JSON object, got {type(value).__name__}")
         dls_fields = {f.name for f in dataclasses.fields(DLSConfig)}
-        want = {"dls", "K_d", "K_a"}
-        missing, unknown = sorted(want - set(value)), sorted(set(value) - want)
+        want, optional = {"dls", "K_d", "K_a"}, {"limits"}
+        missing, unknown = sorted(want - set(value)), sorted(set(value) - want - optional)
         dls = value.get("dls", {})
         if not isinstance(dls, dict):
             raise ValueError(f"observation params: field 'dls' must be an object with {sorted(dls_fields)}, got {dls!r}")
         if "dls" in value:
             missing += [f"dls.{k}" for k in sorted(dls_fields - set(dls))]
             unknown += [f"dls.{k}" for k in sorted(set(dls) - dls_fields)]
+        limits = value.get("limits")
+        limit_fields = {*_LIMITS_FIELDS, "barrier", "joint_lower", "joint_upper"}
+        if limits is not None:
+            if not isinstance(limits, dict):
+                raise ValueError(f"observation params: field 'limits' must be an object with {sorted(limit_fields)}, "
+                                 f"got {limits!r}")
+            missing += [f"limits.{k}" for k in sorted(limit_fields - set(limits))]
+            unknown += [f"limits.{k}" for k in sorted(set(limits) - limit_fields)]
+            barrier = limits.get("barrier", {})
+            if not isinstance(barrier, dict):
+                raise ValueError(f"observation params: field 'limits.barrier' must be an object with "
+                                 f"{sorted(_BARRIER_FIELDS)}, got {barrier!r}")
+            missing += [f"limits.barrier.{k}" for k in sorted(set(_BARRIER_FIELDS) - set(barrier))]
+            unknown += [f"limits.barrier.{k}" for k in sorted(set(barrier) - set(_BARRIER_FIELDS))]
         if missing or unknown:
             raise ValueError(f"observation params: missing field(s) {missing}, unknown field(s) {unknown}; "
-                             f"this runtime reproduces exactly {sorted(want)} and dls.{sorted(dls_fields)}")
+                             f"this runtime reproduces exactly {sorted(want)}, dls.{sorted(dls_fields)} and the "
+                             f"optional limits.{sorted(limit_fields)}")
         numbers = {f"dls.{k}": v for k, v in dls.items()} | {"K_d": value["K_d"], "K_a": value["K_a"]}
+        if limits is not None:
+            numbers |= {f"limits.{k}": limits[k] for k in _LIMITS_FIELDS}
+            numbers |= {f"limits.barrier.{k}": v for k, v in limits["barrier"].items()}
+            for side in ("joint_lower", "joint_upper"):
+                row = limits[side]
+                if not isinstance(row, list) or len(row) != N_JOINTS:
+                    raise ValueError(f"observation params: field 'limits.{side}' must be a list of {N_JOINTS} "
+                                     f"numbers, got {row!r}")
+                numbers |= {f"limits.{side}[{j}]": v for j, v in enumerate(row)}
         for name, v in numbers.items():
             if isinstance(v, bool) or not isinstance(v, int | float):
                 raise ValueError(f"observation params: field {name!r} must be a number, got {v!r}")
-        return cls(DLSConfig(**{k: float(v) for k, v in dls.items()}), float(value["K_d"]), float(value["K_a"]))
+        dls_config = DLSConfig(**{k: float(v) for k, v in dls.items()})
+        if limits is None:
+            return cls(dls_config, float(value["K_d"]), float(value["K_a"]))
+        barrier_config = CollisionBarrier(**{k: float(v) for k, v in limits["barrier"].items()})
+        limits_config = LimitsConfig(dls=dls_config, barrier=barrier_config,
+                                     **{k: float(limits[k]) for k in _LIMITS_FIELDS})
+        joint_range = (tuple(float(v) for v in limits["joint_lower"]), tuple(float(v) for v in limits["joint_upper"]))
+        return cls(dls_config, float(value["K_d"]), float(value["K_a"]), limits_config, joint_range)
 
 
 DEFAULT_OBSERVATION_PARAMS = ObservationParams()
@@ -146,7 +226,7 @@ _NO_VELOCITY = np.zeros((1, 3))
 def _kernel_inputs(batch: tuple[int, ...], state: PlantState, last_action: np.ndarray, target_position: np.ndarray,
                    target_direction: np.ndarray, base_linear_velocity: np.ndarray | None,
                    base_angular_velocity: np.ndarray | None, params: ObservationParams
-                   ) -> tuple[tuple[Any, ...], tuple[float, ...]]:
+                   ) -> tuple[tuple[Any, ...], np.ndarray]:
     """The arguments both observation kernels share: the state, command, target and measured base
     velocities as ``(N, ·)`` rows (the state and target first, then the velocities and their
     flags), and the feature parameters."""
@@ -200,7 +280,8 @@ def build_observation(
 
     return _kernel_outputs(batch, kernels.observation(
         *inputs, rows(kin.ee_position, (3,)), rows(kin.ee_direction, (3,)), rows(kin.H_base__I, (6, 7)),
-        rows(kin.J_gen_E__I, (6, 7)), rows(kin.arm.joint_positions, (9, 3)), *feature_params))
+        rows(kin.J_gen_E__I, (6, 7)), rows(kin.arm.joint_positions, (9, 3)), rows(kin.arm.joint_axes, (7, 3)),
+        feature_params))
 
 
 def observe(
@@ -225,8 +306,8 @@ def observe(
         return kernels.rows(x, batch, tail)
 
     return _kernel_outputs(batch, kernels.observe_from_B(
-        *inputs, rows(arm.link_rotations, (8, 3, 3)), rows(arm.joint_positions, (9, 3)), rows(arm.H_base__B, (6, 7)),
-        rows(arm.J_gen_E__B, (6, 7)), *feature_params))
+        *inputs, rows(arm.link_rotations, (8, 3, 3)), rows(arm.joint_positions, (9, 3)), rows(arm.joint_axes, (7, 3)),
+        rows(arm.H_base__B, (6, 7)), rows(arm.J_gen_E__B, (6, 7)), feature_params))
 
 
 def build_observation_reference(
@@ -257,7 +338,16 @@ def build_observation_reference(
     d_pairs, _, _ = pair_distances_reference(kin.arm.joint_positions)
     pair = np.argmin(d_pairs, axis=-1)
     d_min = np.take_along_axis(d_pairs, pair[..., None], axis=-1)[..., 0]
-    rates_dls = dls_rates_reference(kin, tp, td, params.dls)
+    if params.limits is None:
+        rates_dls = dls_rates_reference(kin, tp, td, params.dls)
+    else:
+        robot = dataclasses.replace(DEFAULT_PARAMS, joint_lower=params.joint_range[0], joint_upper=params.joint_range[1])
+        k = int(np.prod(batch))
+        flat = PlantState(np.broadcast_to(state.base_position, batch + (3,)).reshape(k, 3),
+                          np.broadcast_to(state.base_quaternion_wxyz, batch + (4,)).reshape(k, 4),
+                          state.joint_angles.reshape(k, N_JOINTS))  # the reference works on rows (k, ·)
+        rates_dls = dls_limits_rates_reference(kinematics(flat, robot), flat.joint_angles, tp.reshape(k, 3),
+                                               td.reshape(k, 3), params.limits, robot).reshape(batch + (N_JOINTS,))
     parts = (
         state.base_position, state.base_quaternion_wxyz, v0, w0, state.joint_angles, qd,
         kin.ee_position, kin.ee_direction, ve, we, tp, td, tp - kin.ee_position,

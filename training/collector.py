@@ -55,9 +55,12 @@ class Teacher:
         if self.kind == "none":
             return np.zeros((env.num_envs, N_JOINTS))
         if self.kind == "dls-limits":
+            op = env.observation_params
+            if op.limits == self.limits:
+                return env.derived["dls_rates"]  # the observation's feature is this very command
             return dls_limits_rates(env.kin, env.state.joint_angles, env.target_position, env.target_direction,
                                     self.limits, env.params)
-        if self.dls == env.config.observation_params.dls:
+        if self.dls == env.observation_params.dls and env.observation_params.limits is None:
             qd = env.derived["dls_rates"]  # the observation's feature is this very DLS command
         else:
             qd = dls_rates(env.kin, env.target_position, env.target_direction, self.dls)

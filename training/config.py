@@ -184,6 +184,9 @@ class TrainConfig:
     n_step: int = 1
     """Length of the critic's returns: ``Σ_{k<n} γ^k r_{t+k} + γ^n Q'(s_{t+n})``, cut at the end of
     an episode (1: the one-step target of DDPG/TD3)."""
+    dls_feature: str = field(default="dls", metadata={"choices": ("dls", "dls-limits")})
+    """The observation's ``dls_rates`` feature (:attr:`plant.batch.EnvConfig.dls_feature`): the plain
+    DLS command, or the joint-range-aware ``dls-limits`` command; a residual actor corrects it."""
     residual: bool = False
     """Residual actor (Silver et al. 2018; Johannink et al. 2019): the output is the observation's
     ``dls_rates`` (the classical DLS command, computed by the observation builder) plus a learned
@@ -241,7 +244,7 @@ class TrainConfig:
         return EnvConfig(max_steps=self.max_episode_steps, reward=self.reward, shaping_gamma=gs, qdot_max=self.qdot_max,
                          target_sampling="fixed" if self.targets == "paper" else "domain",
                          target_max_share=self.target_max_share, success_hold_steps=self.success_hold_steps,
-                         start_set=self.starts)
+                         start_set=self.starts, dls_feature=self.dls_feature)
 
     def eval_env_config(self) -> EnvConfig:
         """The env of the periodic held-out evaluation: the training env, but an episode ends at
@@ -331,7 +334,13 @@ cloning was at 76 % / 20 %, and switching it on at 300,000 steps took a 91 % / 4
 61–69 % / 17–22 % within 200,000 steps (models/policy.md). One command per seed:
 ``ffsm train --preset residual --seed N --out runs/residual-sN``."""
 
-PRESETS = {"paper": PAPER, "fast": FAST, "residual": RESIDUAL}
+RESIDUAL_LIMITS = replace(RESIDUAL, preset="residual-limits", dls_feature="dls-limits")
+"""``residual`` with the correction on the teacher's own command: the observation's ``dls_rates``
+feature is the joint-range-aware DLS (``dls-limits``, the teacher), so the untrained actor *is* the
+teacher (joint range, barrier and all) and learning starts from its success rate, not from the plain
+DLS's. ``ffsm train --preset residual-limits --seed N --out runs/residual-limits-sN``."""
+
+PRESETS = {"paper": PAPER, "fast": FAST, "residual": RESIDUAL, "residual-limits": RESIDUAL_LIMITS}
 
 
 def preset(name: str, **overrides: Any) -> TrainConfig:

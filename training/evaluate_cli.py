@@ -32,7 +32,8 @@ def env_of(policy: Policy) -> EnvConfig:
     and observation parameters (``ValueError`` if the env cannot build that observation)."""
     op = policy.observation_params
     reward = replace(DEFAULT_REWARD, K_d=op.K_d, K_a=op.K_a)
-    env_cfg = EnvConfig(dt=policy.dt, qdot_max=policy.action_limit, reward_params=reward)
+    env_cfg = EnvConfig(dt=policy.dt, qdot_max=policy.action_limit, reward_params=reward,
+                        dls_feature="dls" if op.limits is None else "dls-limits")
     if env_cfg.observation_params != op:
         raise ValueError(f"{policy.path}: the env cannot build the observation of {op.to_json()} "
                          f"(it builds {env_cfg.observation_params.to_json()})")

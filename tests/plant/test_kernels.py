@@ -164,6 +164,48 @@ def test_dls_rates_and_the_observation_equal_the_reference() -> None:
                build_observation_reference(st, kin_ref, qd, tp[0], td[0])[0], "broadcast target")
 
 
+def test_the_joint_range_aware_feature_equals_the_reference_and_the_controller() -> None:
+    """``ObservationParams.limits``: the ``dls_rates`` feature is ``dls_limits_rates``, in every observation
+    kernel (in I, from B, the env's fused step), held to the NumPy reference on starts near the joint
+    limits and near self-collision, where the weights, the null-space push and Dykstra all act."""
+    from plant.batch import EnvConfig, ManipulatorBatch
+    from plant.controllers import LimitsConfig, dls_limits_rates, dls_limits_rates_reference
+
+    rng = np.random.default_rng(21)
+    near_limits = rng.uniform(-np.pi, np.pi, (24, 7))
+    near_limits[:, ::2] = np.sign(near_limits[:, ::2]) * rng.uniform(2.7, 3.12, (24, 4))
+    phi = np.concatenate((near_limits, _close_states(rng, 24, 0.1, 0.2), rng.uniform(-1.5, 1.5, (16, 7))))
+    n = phi.shape[0]
+    q = rng.standard_normal((n, 4))
+    st = PlantState(rng.standard_normal((n, 3)), q / np.linalg.norm(q, axis=-1, keepdims=True), phi)
+    kin, kin_ref = kinematics(st), kinematics_reference(st)
+    tp, td = rng.uniform(-1, 2, (n, 3)), rng.standard_normal((n, 3))
+    qd = rng.uniform(-0.15, 0.15, (n, 7))
+    dls = DLSConfig(damping=0.08)
+    params = ObservationParams(dls, K_d=3.0, K_a=50.0, limits=LimitsConfig(dls=dls))
+    obs, der = build_observation(st, kin, qd, tp, td, params)
+    obs_ref, der_ref = build_observation_reference(st, kin_ref, qd, tp, td, params)
+    assert_rel(obs, obs_ref, "observation with the limits feature")
+    tdn = td / np.linalg.norm(td, axis=-1, keepdims=True)
+    want = dls_limits_rates(kin, phi, tp, tdn, params.limits)
+    assert_rel(der["dls_rates"], want, "the feature is the controller's command")
+    assert_rel(want, dls_limits_rates_reference(kin_ref, phi, tp, tdn, params.limits), "controller")
+    assert not np.allclose(want, build_observation(st, kin, qd, tp, td, ObservationParams(dls))[1]["dls_rates"])
+    obs_B, _ = observe(st, arm_kinematics_B(phi), qd, tp, td, params)
+    assert_rel(obs_B, obs_ref, "observe from B with the limits feature")
+    config = EnvConfig(terminate_on_collision=False, dls_feature="dls-limits")
+    batch = ManipulatorBatch(8, config, seed=4)
+    batch.reset()
+    st, arm = batch.state, arm_kinematics_B_reference(batch.state.joint_angles)
+    for _ in range(3):
+        applied, _, _ = batch.clip_action(rng.uniform(-0.2, 0.2, (8, 7)))
+        obs, *_ = batch.step(applied)
+        st, arm = step_reference(st, applied, config.dt, arm_start=arm)
+        want, _ = build_observation_reference(st, kinematics_reference(st, arm=arm), applied, batch.target_position,
+                                              batch.target_direction, config.observation_params)
+        assert_rel(obs, want, "env observation with the limits feature")
+
+
 def _close_states(rng: np.random.Generator, n: int, lo: float = 0.08, hi: float = 0.3) -> np.ndarray:
     """``n`` random configurations whose closest link pair is ``lo``-``hi`` m apart."""
     q = rng.uniform(-np.pi, np.pi, (100 * n, 7))

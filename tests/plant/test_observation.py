@@ -93,6 +93,31 @@ def test_observation_params_json_round_trip_and_errors():
         ObservationParams.from_json({**good, "dls": {**good["dls"], "qdot_max": -1.0}})
 
 
+def test_the_limits_feature_round_trips_and_older_files_parse_unchanged():
+    from plant.barrier import CollisionBarrier
+    from plant.controllers import LimitsConfig
+
+    dls = DLSConfig(qdot_max=0.1)
+    p = ObservationParams(dls, K_d=3.0, K_a=30.0, limits=LimitsConfig(dls=dls, barrier=CollisionBarrier(gamma=2.0),
+                                                                      limit_zone=0.5))
+    js = json.loads(json.dumps(p.to_json()))
+    assert ObservationParams.from_json(js) == p
+    assert "limits" not in DEFAULT_OBSERVATION_PARAMS.to_json()  # what files without the feature record
+    assert p.kernel_params[6] == 1.0 and DEFAULT_OBSERVATION_PARAMS.kernel_params[6] == 0.0
+    with pytest.raises(ValueError, match=r"missing field\(s\) \['limits.barrier.gamma'\]"):
+        ObservationParams.from_json({**js, "limits": {**js["limits"], "barrier": {
+            k: v for k, v in js["limits"]["barrier"].items() if k != "gamma"}}})
+    with pytest.raises(ValueError, match=r"unknown field\(s\) \['limits.horizon'\]"):
+        ObservationParams.from_json({**js, "limits": {**js["limits"], "horizon": 3}})
+    with pytest.raises(ValueError, match=r"'limits.joint_lower' must be a list of 7 numbers"):
+        ObservationParams.from_json({**js, "limits": {**js["limits"], "joint_lower": [0.0]}})
+    with pytest.raises(ValueError, match="limits.dls must be the feature's dls"):
+        ObservationParams(DLSConfig(), limits=LimitsConfig(dls=dls))
+    with pytest.raises(ValueError, match="dls_feature: expected one of"):
+        EnvConfig(dls_feature="pid")
+    assert EnvConfig(dls_feature="dls-limits").observation_params.limits == LimitsConfig(dls=DLSConfig())
+
+
 def test_env_builds_its_observation_with_its_observation_params():
     cfg = EnvConfig(qdot_max=0.05)
     assert cfg.observation_params.dls.qdot_max == 0.05

@@ -173,6 +173,36 @@ def test_the_observation_is_built_with_the_models_observation_params(tmp_path, s
                            Controller(policies["default"]).act(state).observation[:, sl["potential"]])
 
 
+def test_a_model_on_the_joint_range_aware_feature_sees_it_in_the_stateless_and_the_session_step(tmp_path) -> None:
+    """A model whose ``dls_rates`` feature is the ``dls-limits`` command (``ObservationParams.limits``):
+    the stateless step and the session's fused step (estimate, then observation) build exactly the env's
+    observation, near the joint limits too, and the feature is the controller's command."""
+    from plant.controllers import LimitsConfig, dls_limits_rates
+
+    params = ObservationParams(DLSConfig(), limits=LimitsConfig())
+    pol = Policy(save(mlp_model(metadata=default_metadata(params)), tmp_path / "limits.onnx"))
+    assert pol.observation_params == params
+    n = 12
+    q = sample_starts(n, np.random.default_rng(8))
+    q[:4, 2] = np.pi - 0.05  # joint 4 at its limit
+    state = PlantState(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q)
+    sl = observation_slices()
+    ctl = Controller(pol)
+    res = ctl.act(state)
+    kin = kinematics(state)
+    env_obs, der = build_observation(state, kin, np.zeros((n, 7)), TP, TD, params)
+    np.testing.assert_array_equal(res.observation, env_obs)
+    np.testing.assert_allclose(res.observation[:, sl["dls_rates"]],
+                               dls_limits_rates(kin, q, np.tile(TP, (n, 1)), np.tile(TD, (n, 1)), params.limits),
+                               atol=1e-12, rtol=0)
+    session = ctl.session(state)
+    out = session.step(joint_angles=q)
+    assert out.estimate is not None
+    est = out.estimate.state
+    want, _ = build_observation(est, kinematics(est), np.zeros((n, 7)), TP, TD, params)
+    np.testing.assert_allclose(out.observation, want, atol=1e-12, rtol=0)
+
+
 def test_non_finite_policy_output_stops_the_arm(tmp_path, start_state: PlantState) -> None:
     policy = Policy(save(sqrt_model(), tmp_path / "sqrt.onnx"))  # NaN for a negative base x
     ctl = Controller(policy)

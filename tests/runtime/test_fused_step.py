@@ -9,7 +9,7 @@ import pytest
 
 from plant import kernels
 from plant.dynamics import PlantState, base_velocity, kinematics_reference
-from plant.observation import build_observation_reference
+from plant.observation import DEFAULT_OBSERVATION_PARAMS, build_observation_reference
 from plant.params import DEFAULT_PARAMS, PAPER_STARTS
 from runtime import Controller, Policy, RuntimeConfig, StateEstimator
 from tests.plant.test_kernels import assert_rel
@@ -168,7 +168,7 @@ def _kernel_args(n: int = 1) -> dict:
                 td=np.tile([0.0, 1.0, 0.0], (n, 1)), v0=np.zeros((n, 3)), has_v0=none, w0=np.zeros((n, 3)),
                 has_w0=none, pv=kernels.packed_params(DEFAULT_PARAMS),
                 constants=np.array([0.03, 1e-6, 4.0, 8.0, 0.02, 3.0, 1e-6, 0.01]),
-                features=np.array([1.0, 1.0, 0.05, 0.15, 10.0, 100.0]))
+                features=DEFAULT_OBSERVATION_PARAMS.kernel_params)
 
 
 @pytest.mark.parametrize(("field", "message"), [

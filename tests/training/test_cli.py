@@ -34,7 +34,7 @@ def test_every_field_has_a_docstring_and_a_flag_with_it_as_help():
     by_dest = {a.dest: a for a in sub.choices["train"]._actions}
     for name in names:
         if name == "preset":
-            assert by_dest["preset"].choices == sorted(["fast", "paper", "residual"])
+            assert by_dest["preset"].choices == sorted(["fast", "paper", "residual", "residual-limits"])
             continue
         assert f"--{name.replace('_', '-')}" in by_dest[name].option_strings
         assert by_dest[name].help.replace("%%", "%") == docs[name]

@@ -54,6 +54,30 @@ def test_residual_actor_starts_at_the_dls_command():
     assert make_actor(preset("fast"), OBS_DIM, 7, LIM).residual is None
 
 
+def test_residual_limits_actor_starts_as_its_teacher_and_the_collector_reuses_the_feature():
+    """``residual-limits``: the observation's ``dls_rates`` is the ``dls-limits`` command, so the untrained
+    actor commands exactly what the teacher commands (near the joint limits and close link pairs too),
+    and the teacher the collector labels with is that feature, equal to the controller called afresh."""
+    from plant.controllers import dls_limits_rates
+    from training.collector import Teacher
+    from training.config import RESIDUAL_LIMITS
+
+    cfg = RESIDUAL_LIMITS
+    env_cfg = replace(cfg.env_config(), start_set="mixed")
+    env = ManipulatorBatch(64, env_cfg, seed=7)
+    obs = env.reset().astype(np.float32)
+    teacher = Teacher.from_config(cfg, env_cfg)
+    labels = teacher.act(env)
+    fresh = dls_limits_rates(env.kin, env.state.joint_angles, env.target_position, env.target_direction,
+                             teacher.limits, env.params)
+    np.testing.assert_allclose(labels, fresh, atol=1e-12, rtol=0)
+    actor = make_actor(cfg, OBS_DIM, 7, LIM)
+    np.testing.assert_allclose(actor(torch.from_numpy(obs)).detach().numpy(), labels, atol=1e-7, rtol=0)
+    plain = ManipulatorBatch(64, replace(env_cfg, dls_feature="dls"), seed=7)
+    plain.reset()
+    assert np.abs(plain.derived["dls_rates"] - labels).max() > 1e-2  # the two features really differ there
+
+
 def test_residual_correction_is_bounded_and_fades_quadratically_at_the_target():
     spec = ResidualSpec(scale=0.5, fade_distance=0.05, fade_angle=math.radians(1.0))
     actor = Actor(OBS_DIM, 7, 16, LIM, 10.0, spec)
