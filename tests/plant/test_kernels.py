@@ -165,10 +165,9 @@ def test_dls_rates_and_the_observation_equal_the_reference() -> None:
 
 
 def test_the_joint_range_aware_feature_equals_the_reference_and_the_controller() -> None:
-    """``ObservationParams.limits``: the ``dls_rates`` feature is ``dls_limits_rates``, in every observation
-    kernel (in I, from B, the env's fused step), held to the NumPy reference on starts near the joint
+    """``ObservationParams.limits``: the ``dls_rates`` feature is ``dls_limits_rates``, in the observation
+    kernels in I and from B (the env's fused step: the next test), held to the NumPy reference on starts near the joint
     limits and near self-collision, where the weights, the null-space push and Dykstra all act."""
-    from plant.batch import EnvConfig, ManipulatorBatch
     from plant.controllers import LimitsConfig, dls_limits_rates, dls_limits_rates_reference
 
     rng = np.random.default_rng(21)
@@ -193,17 +192,6 @@ def test_the_joint_range_aware_feature_equals_the_reference_and_the_controller()
     assert not np.allclose(want, build_observation(st, kin, qd, tp, td, ObservationParams(dls))[1]["dls_rates"])
     obs_B, _ = observe(st, arm_kinematics_B(phi), qd, tp, td, params)
     assert_rel(obs_B, obs_ref, "observe from B with the limits feature")
-    config = EnvConfig(terminate_on_collision=False, dls_feature="dls-limits")
-    batch = ManipulatorBatch(8, config, seed=4)
-    batch.reset()
-    st, arm = batch.state, arm_kinematics_B_reference(batch.state.joint_angles)
-    for _ in range(3):
-        applied, _, _ = batch.clip_action(rng.uniform(-0.2, 0.2, (8, 7)))
-        obs, *_ = batch.step(applied)
-        st, arm = step_reference(st, applied, config.dt, arm_start=arm)
-        want, _ = build_observation_reference(st, kinematics_reference(st, arm=arm), applied, batch.target_position,
-                                              batch.target_direction, config.observation_params)
-        assert_rel(obs, want, "env observation with the limits feature")
 
 
 def _close_states(rng: np.random.Generator, n: int, lo: float = 0.08, hi: float = 0.3) -> np.ndarray:
@@ -369,13 +357,14 @@ def test_quaternion_helpers_unchanged_by_the_kernels() -> None:
     assert_rel(quat_rotate_body(qs[0, 0], theta), quat_rotate_body_reference(qs[0, 0], theta), "broadcast")
 
 
-def test_the_env_step_equals_the_reference_step_and_observation() -> None:
+@pytest.mark.parametrize("feature", ["dls", "dls-limits"])
+def test_the_env_step_equals_the_reference_step_and_observation(feature: str) -> None:
     """The batch's fused step-and-observe against step_reference + kinematics_reference +
-    build_observation_reference, over a few steps of random rates."""
+    build_observation_reference, over a few steps of random rates (with either ``dls_rates`` feature)."""
     from plant.batch import EnvConfig, ManipulatorBatch
 
     rng = np.random.default_rng(10)
-    config = EnvConfig(terminate_on_collision=False)
+    config = EnvConfig(terminate_on_collision=False, dls_feature=feature)
     batch = ManipulatorBatch(16, config, seed=3)
     batch.reset()
     st, arm = batch.state, arm_kinematics_B_reference(batch.state.joint_angles)
