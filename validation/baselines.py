@@ -9,9 +9,9 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
 * :class:`GjmDls` (``gjm-dls``): resolved-motion-rate control with the generalized
   Jacobian (Umetani & Yoshida, paper Ref. [37]) on the 5-D task (tip position and
   pointing, roll free), damped least squares, rates scaled into the limit —
-  :func:`plant.controllers.dls_rates`, which the observation already carries as its
-  ``dls_rates`` block (at the rate limit of the observation's
-  :class:`plant.observation.ObservationParams`).
+  :func:`plant.controllers.dls_rates` on the state and target the observation carries (computed
+  here, not read from the observation's ``dls_rates`` block, which a model may define as another
+  command: :attr:`plant.observation.ObservationParams.limits`).
 * :class:`DlsLimits` (``dls-limits``): the DLS that respects the joint range and the
   self-collision barrier (:func:`plant.controllers.dls_limits_rates`: joint weights and
   null-space motion away from the limits and close link pairs, then the projection onto the
@@ -36,7 +36,7 @@ import numpy as np
 
 from plant.barrier import CollisionBarrier
 from plant.collision import min_link_distance, pair_distance_gradients
-from plant.controllers import LimitsConfig, dls_limits_rates
+from plant.controllers import DLSConfig, LimitsConfig, dls_limits_rates, dls_rates
 from plant.dynamics import Kinematics, PlantState, kinematics
 from plant.kinematics import arm_pose_B, base_position_from_com, cross, quat_exp, quat_to_rotation, rotate_vector
 from plant.observation import unpack_observation
@@ -53,14 +53,18 @@ from plant.potential import DEFAULT_REWARD, RewardParams, potential, task_errors
 
 
 class GjmDls:
-    """Generalized-Jacobian damped-least-squares rate control (``gjm-dls``): the observation's
-    ``dls_rates`` block, computed by :func:`plant.observation.build_observation` with the
-    observation's DLS settings (the baseline's :attr:`BaselinePolicy.observation_params`)."""
+    """Generalized-Jacobian damped-least-squares rate control (``gjm-dls``,
+    :func:`plant.controllers.dls_rates`) on the state and target that the observation carries."""
 
     name = "gjm-dls"
 
+    def __init__(self, dls: DLSConfig = DLSConfig(), params: RobotParams = DEFAULT_PARAMS) -> None:
+        self.dls = dls
+        self.params = params
+
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        return unpack_observation(obs).blocks["dls_rates"].copy()
+        parts = unpack_observation(obs)
+        return dls_rates(kinematics(parts.state, self.params), parts.target_position, parts.target_direction, self.dls)
 
 
 class DlsLimits:
@@ -91,11 +95,12 @@ class DlsBarrier:
         self.qdot_max = float(qdot_max)
         self.barrier = barrier
         self.params = params
+        self._dls = GjmDls(DLSConfig(qdot_max=self.qdot_max), params)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         parts = unpack_observation(obs)
         arm = arm_pose_B(parts.state.joint_angles, self.params)
-        return self.barrier.project(parts.blocks["dls_rates"], arm, -self.qdot_max, self.qdot_max)
+        return self.barrier.project(self._dls(obs), arm, -self.qdot_max, self.qdot_max)
 
 
 def candidate_moves() -> np.ndarray:

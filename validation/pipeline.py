@@ -112,10 +112,10 @@ class ZeroPolicy:
 
 def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = CONTROL_DT,
                      apf_prediction: str = "linear") -> RatePolicy:
-    """The baseline called ``name`` (one of :data:`CONTROLLERS` except ``policy``); ``gjm-dls``
-    reads its rates from the observation, whose DLS rate limit :class:`BaselinePolicy` sets."""
+    """The baseline called ``name`` (one of :data:`CONTROLLERS` except ``policy``) at the rate limit
+    ``qdot_max`` and control step ``dt``."""
     if name == "gjm-dls":
-        return GjmDls()
+        return GjmDls(DLSConfig(qdot_max=qdot_max))
     if name == "dls-limits":
         return DlsLimits(LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt)))
     if name == "dls-barrier":

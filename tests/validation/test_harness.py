@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from plant.batch import EnvConfig, sample_starts
-from plant.controllers import DLSConfig, dls_rates
+from plant.controllers import DLSConfig, LimitsConfig, dls_rates
 from plant.dynamics import PlantState, kinematics, step
 from plant.model_format import FORMAT_VERSION, OBSERVATION_LAYOUT
 from plant.observation import DEFAULT_OBSERVATION_PARAMS, ObservationParams, build_observation, unpack_observation
@@ -20,10 +20,17 @@ from plant.params import (
 )
 from plant.potential import potential, task_errors
 from runtime import Controller, Policy, PolicyLoadError, RuntimeConfig, resolve_model
-from validation.baselines import ApfConfig, ApfGreedy, GjmDls, candidate_moves
+from validation.baselines import ApfConfig, ApfGreedy, candidate_moves
 from validation.harness import LoopConfig, Outcome, run_closed_loop
 from validation.noise import NoiseConfig
-from validation.pipeline import BaselinePolicy, Measurement, RuntimeLoopController, StepOutput, make_controller
+from validation.pipeline import (
+    BaselinePolicy,
+    Measurement,
+    RuntimeLoopController,
+    StepOutput,
+    make_controller,
+    make_rate_policy,
+)
 from validation.plants import NumpyPlant
 
 MC = np.array([PAPER_STARTS["sec4.4"]])
@@ -149,11 +156,17 @@ def _true_potential(state: PlantState) -> np.ndarray:
 
 
 def test_gjm_dls_commands_dls_rates_at_the_baselines_rate_limit() -> None:
-    """gjm-dls reads the observation's dls_rates; the baseline's observation computes them at its
-    rate limit, as the DLS of the state behind the observation would."""
+    """gjm-dls commands the DLS of the state and target behind the observation at its rate limit
+    (make_rate_policy's), whatever the observation's dls_rates block holds: with the joint-range-aware
+    feature (a model's ObservationParams.limits) it still commands the plain DLS."""
     q = sample_starts(5, np.random.default_rng(2), EnvConfig())
+    q[:2, 2] = np.pi - 0.05  # joint 4 at its limit: the two features differ there
+    limits_obs = _obs_of(q, ObservationParams(limits=LimitsConfig()))
+    plain = make_rate_policy("gjm-dls")(limits_obs)
+    np.testing.assert_allclose(plain, dls_rates(kinematics(unpack_observation(limits_obs).state), *TARGET), atol=1e-12)
+    assert np.abs(plain - unpack_observation(limits_obs).blocks["dls_rates"]).max() > 1e-3
     for limit in (0.15, 0.05):
-        baseline = BaselinePolicy(GjmDls(), "gjm-dls", action_limit=limit)
+        baseline = BaselinePolicy(make_rate_policy("gjm-dls", limit), "gjm-dls", action_limit=limit)
         assert baseline.observation_params == ObservationParams(dls=DLSConfig(qdot_max=limit))
         obs = _obs_of(q, baseline.observation_params)
         st = unpack_observation(obs).state
