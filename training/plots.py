@@ -77,17 +77,24 @@ def _eval_plot(evals: dict[str, list[dict]], out_dir: Path, paths: list[Path]) -
     """held_out_eval.png: held-out success and self-collision against wall time."""
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for label, rows in evals.items():
+    many = len(evals) > 3  # one colour per run; the legend goes beside the axes
+    fig, ax = plt.subplots(figsize=(10 if many else 7, 4))
+    colours = plt.get_cmap("tab20" if len(evals) > 10 else "tab10")
+    for k, (label, rows) in enumerate(evals.items()):
         t = [r["wall_s"] / 60 for r in rows]
-        ax.plot(t, [r["success_rate"] for r in rows], marker="o", label=f"{label} success")
-        ax.plot(t, [r["collision_rate"] for r in rows], marker="x", ls="--", label=f"{label} self-collision")
+        c = colours(k % colours.N)
+        ax.plot(t, [r["success_rate"] for r in rows], marker="o", ms=3, color=c, label=f"{label} success")
+        ax.plot(t, [r["collision_rate"] for r in rows], marker="x", ms=3, ls="--", color=c,
+                label=f"{label} self-collision")
     ax.set_xlabel("wall time (min)")
     ax.set_ylabel("rate on held-out starts")
     ax.set_ylim(-0.02, 1.02)
-    ax.set_title("deterministic held-out evaluation")
+    ax.set_title("deterministic held-out evaluation (solid: success, dashed: self-collision)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if many:
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    else:
+        ax.legend(fontsize=8)
     _save(fig, out_dir / "held_out_eval.png", paths)
 
 
