@@ -57,6 +57,8 @@ FEASIBLE_TOL = kernels.FEASIBLE_TOL
 this (rad/s · m/rad = m/s)."""
 CONVERGED_TOL = kernels.CONVERGED_TOL
 """Dykstra stops iterating a row once no active half-space is violated by more than this."""
+PROJECTION_ITERATIONS = 60
+"""Dykstra sweeps per row of the projection onto the rate box and the barrier half-spaces (at most)."""
 
 
 @dataclass(frozen=True)
@@ -130,7 +132,7 @@ class CollisionBarrier:
         return BarrierHalfSpaces(d, G, -self.rate_gain * (d - self.d_target), d < self.d_active)
 
     def project(self, rates: np.ndarray, arm: ArmPoseB, lo: np.ndarray | float, hi: np.ndarray | float,
-                iterations: int = 60) -> np.ndarray:
+                iterations: int = PROJECTION_ITERATIONS) -> np.ndarray:
         """``rates`` ``(N, 7)`` moved into ``lo ≤ φ̇ ≤ hi`` ∩ the barrier, ``(N, 7)`` (module docstring:
         the box clip where that is feasible, else Dykstra's first feasible iterate).
 
@@ -145,7 +147,7 @@ class CollisionBarrier:
 
     @staticmethod
     def project_onto(rates: np.ndarray, clipped: np.ndarray, half_spaces: BarrierHalfSpaces, lo: np.ndarray,
-                     hi: np.ndarray, iterations: int = 60,
+                     hi: np.ndarray, iterations: int = PROJECTION_ITERATIONS,
                      eligible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`project` with the half-spaces and the box clip ``clipped`` already computed (compiled).
 
@@ -167,7 +169,7 @@ class CollisionBarrier:
 
     @staticmethod
     def project_onto_reference(rates: np.ndarray, clipped: np.ndarray, half_spaces: BarrierHalfSpaces,
-                               lo: np.ndarray, hi: np.ndarray, iterations: int = 60,
+                               lo: np.ndarray, hi: np.ndarray, iterations: int = PROJECTION_ITERATIONS,
                                eligible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """NumPy reference of :meth:`project_onto`."""
         projected = half_spaces.violated(clipped)
@@ -248,7 +250,7 @@ class SafeRates:
         return Bounds(np.asarray(b.lo), np.asarray(b.hi))
 
     def project(self, rates: np.ndarray, joint_angles: np.ndarray, arm: ArmPoseB,
-                iterations: int = 60) -> tuple[np.ndarray, np.ndarray]:
+                iterations: int = PROJECTION_ITERATIONS) -> tuple[np.ndarray, np.ndarray]:
         """``rates`` ``(N, 7)`` moved into the set at ``joint_angles`` ``(N, 7)`` (B-frame pose ``arm``):
         the box clip where it satisfies the barrier, else :meth:`CollisionBarrier.project_onto`
         (compiled). Returns ``(command (N, 7), projected (N,))``."""

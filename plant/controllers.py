@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant import kernels
-from plant.barrier import BarrierHalfSpaces, CollisionBarrier, SafeRates
+from plant.barrier import PROJECTION_ITERATIONS, BarrierHalfSpaces, CollisionBarrier, SafeRates
 from plant.collision import pair_distance_gradients_reference
 from plant.dynamics import Kinematics
 from plant.kinematics import check_array, cross
@@ -161,7 +161,7 @@ def dls_limits_rates(kin: Kinematics, joint_angles: np.ndarray, target_position:
         float(d.pointing_gain), float(d.damping), float(d.qdot_max), np.ascontiguousarray(lower, dtype=float),
         np.ascontiguousarray(upper, dtype=float), float(c.joint_margin), float(b.dt), float(c.limit_zone),
         float(c.min_weight), float(c.limit_gain), float(c.barrier_gain), float(b.rate_gain), float(b.d_target),
-        float(b.d_active), 60)
+        float(b.d_active), PROJECTION_ITERATIONS)
 
 
 def _joint_angles(kin: Kinematics, joint_angles: np.ndarray) -> np.ndarray:

@@ -84,7 +84,8 @@ N_FEATURES = 31
 ``(kp, kw, lam, qmax, K_d, K_a)``, then ``kind`` (0: the ``dls_rates`` feature is the plain DLS, 1: the
 joint-range-aware DLS of :func:`dls_limits_rates`) and that DLS's ``(margin, dt, zone, w_min, k_limit,
 k_barrier, gain, d_target, d_active, iterations)``, ``lower`` (7), ``upper`` (7)."""
-_F_KIND, _F_LIMITS, _F_LOWER, _F_UPPER = 6, 7, 17, 24
+FEATURE_KIND, FEATURE_LIMITS, FEATURE_LOWER, FEATURE_UPPER = 6, 7, 17, 24
+"""Where the kind, the joint-range-aware DLS's settings, ``lower`` and ``upper`` start in ``features``."""
 
 
 def packed_params(params: RobotParams) -> np.ndarray:
@@ -1301,12 +1302,12 @@ def _dls_feature_row(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndar
     """The observation's ``dls_rates`` feature of one run into ``out`` (7), as ``features`` ``f``
     (:data:`N_FEATURES`) says: the plain DLS (:func:`dls_rates`) or the joint-range-aware one
     (:func:`dls_limits_rates`)."""
-    if f[_F_KIND] == 0.0:
+    if f[FEATURE_KIND] == 0.0:
         _dls_row(pe, ne, Jg, tp, tdn, f[0], f[1], f[2], f[3], out)
         return
-    c = _F_LIMITS
-    _dls_limits_row(pe, ne, Jg, tp, tdn, phi, joints, z, f[0], f[1], f[2], f[3], f[_F_LOWER:_F_LOWER + N_JOINTS],
-                    f[_F_UPPER:_F_UPPER + N_JOINTS], f[c], f[c + 1], f[c + 2], f[c + 3], f[c + 4], f[c + 5],
+    c = FEATURE_LIMITS
+    _dls_limits_row(pe, ne, Jg, tp, tdn, phi, joints, z, f[0], f[1], f[2], f[3], f[FEATURE_LOWER:FEATURE_LOWER + N_JOINTS],
+                    f[FEATURE_UPPER:FEATURE_UPPER + N_JOINTS], f[c], f[c + 1], f[c + 2], f[c + 3], f[c + 4], f[c + 5],
                     f[c + 6], f[c + 7], f[c + 8], int(f[c + 9]), out)
 
 
@@ -1589,11 +1590,11 @@ def warm_up() -> dict[str, Any]:
         tp = np.array([[0.5, 1.6, 1.0]])
         td = np.array([[0.0, 1.0, 0.0]])
         features = np.zeros(N_FEATURES)
-        features[:_F_KIND] = (1.0, 1.0, 0.05, 0.15, 10.0, 100.0)
-        features[_F_LIMITS:_F_LOWER] = (0.02, 0.03, 0.6, 0.3, 0.1, 0.1, 1.0, 0.12, 0.3, 60.0)
-        features[_F_LOWER:_F_UPPER], features[_F_UPPER:] = -np.pi, np.pi
+        features[:FEATURE_KIND] = (1.0, 1.0, 0.05, 0.15, 10.0, 100.0)
+        features[FEATURE_LIMITS:FEATURE_LOWER] = (0.02, 0.03, 0.6, 0.3, 0.1, 0.1, 1.0, 0.12, 0.3, 60.0)
+        features[FEATURE_LOWER:FEATURE_UPPER], features[FEATURE_UPPER:] = -np.pi, np.pi
         for kind in (0.0, 1.0):  # the plain feature and the joint-range-aware one
-            features[_F_KIND] = kind
+            features[FEATURE_KIND] = kind
             observation(r0, q, phi, u, tp, td, r0, False, r0, False, pe, ne, HI, JgI, joints, z, features)
         dls_rates(pe, ne, JgI, tp, td, 1.0, 1.0, 0.05, 0.15)
         dls_limits_rates(pe, ne, JgI, tp, td, phi, joints, z, 1.0, 1.0, 0.05, 0.15, np.full(7, -np.pi),

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from plant import kernels
-from plant.barrier import CollisionBarrier
+from plant.barrier import PROJECTION_ITERATIONS, CollisionBarrier
 from plant.collision import pair_distances_reference
 from plant.controllers import DLSConfig, LimitsConfig, dls_limits_rates_reference, dls_rates_reference
 from plant.dynamics import Kinematics, PlantState, base_velocity, ee_velocity, kinematics
@@ -86,8 +86,9 @@ _LIMITS_FIELDS = ("joint_margin", "limit_zone", "min_weight", "limit_gain", "bar
 _BARRIER_FIELDS = tuple(f.name for f in dataclasses.fields(CollisionBarrier))
 
 
-def _default_range() -> tuple[tuple[float, ...], tuple[float, ...]]:
-    lower, upper = DEFAULT_PARAMS.joint_limits
+def _joint_range(params: RobotParams = DEFAULT_PARAMS) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``(lower, upper)`` joint limits of ``params`` as the plain floats :attr:`ObservationParams.joint_range` holds."""
+    lower, upper = params.joint_limits
     return tuple(float(v) for v in lower), tuple(float(v) for v in upper)
 
 
@@ -105,7 +106,7 @@ class ObservationParams:
     """``None``: ``dls_rates`` is the plain DLS (:func:`plant.controllers.dls_rates` with ``dls``).
     Set: it is the DLS that respects the joint range and the barrier
     (:func:`plant.controllers.dls_limits_rates` with these settings, whose ``dls`` must be ``dls``)."""
-    joint_range: tuple[tuple[float, ...], tuple[float, ...]] = field(default_factory=_default_range)
+    joint_range: tuple[tuple[float, ...], tuple[float, ...]] = field(default_factory=_joint_range)
     """``(lower, upper)`` joint limits of joints 2..8 that ``limits`` keeps to, rad (the robot's)."""
 
     def __post_init__(self) -> None:
@@ -127,8 +128,7 @@ class ObservationParams:
 
     def for_robot(self, params: RobotParams) -> ObservationParams:
         """These parameters with the joint range of ``params`` (the range ``limits`` keeps to)."""
-        lower, upper = params.joint_limits
-        return dataclasses.replace(self, joint_range=(tuple(float(v) for v in lower), tuple(float(v) for v in upper)))
+        return dataclasses.replace(self, joint_range=_joint_range(params))
 
     @functools.cached_property
     def kernel_params(self) -> np.ndarray:
@@ -137,13 +137,14 @@ class ObservationParams:
         limits), the joint-range-aware DLS's settings and the joint range."""
         d = self.dls
         f = np.zeros(kernels.N_FEATURES)
-        f[:6] = (d.position_gain, d.pointing_gain, d.damping, d.qdot_max, self.K_d, self.K_a)
+        f[:kernels.FEATURE_KIND] = (d.position_gain, d.pointing_gain, d.damping, d.qdot_max, self.K_d, self.K_a)
         c = self.limits if self.limits is not None else LimitsConfig(dls=d)
         b = c.barrier
-        f[6] = 0.0 if self.limits is None else 1.0
-        f[7:17] = (c.joint_margin, b.dt, c.limit_zone, c.min_weight, c.limit_gain, c.barrier_gain, b.rate_gain,
-                   b.d_target, b.d_active, 60.0)
-        f[17:24], f[24:31] = self.joint_range
+        f[kernels.FEATURE_KIND] = 0.0 if self.limits is None else 1.0
+        f[kernels.FEATURE_LIMITS:kernels.FEATURE_LOWER] = (
+            c.joint_margin, b.dt, c.limit_zone, c.min_weight, c.limit_gain, c.barrier_gain, b.rate_gain, b.d_target,
+            b.d_active, PROJECTION_ITERATIONS)
+        f[kernels.FEATURE_LOWER:kernels.FEATURE_UPPER], f[kernels.FEATURE_UPPER:] = self.joint_range
         return f  # writable, so that the kernels see one array type (callers do not change it)
 
     @property

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from plant.barrier import CollisionBarrier
+from plant.barrier import PROJECTION_ITERATIONS, CollisionBarrier
 from plant.params import BARRIER_MARGIN, CONTROL_DT, JOINT_RATE_LIMIT, SAFE_DISTANCE
 
 if TYPE_CHECKING:
@@ -45,7 +45,7 @@ class RuntimeConfig:
     policy's limit is refused (the filter never widens what the policy was trained for)."""
     joint_margin: float = 0.0
     """Commands keep each joint this far inside its range at the end of the step, rad."""
-    projection_iterations: int = 60
+    projection_iterations: int = PROJECTION_ITERATIONS
     """Dykstra iterations of the projection onto the rate box and the barrier half-spaces."""
     backoff_scales: tuple[float, ...] = (0.5, 0.25, 0.1)
     """If the projected command fails the exact one-step check, these fractions of it are
