@@ -175,6 +175,9 @@ class ModelInfo(BaseModel):
     action_limit: float
     dt: float
     target_domain: dict[str, Any]
+    observation_params: dict[str, Any] | None = None
+    """The settings the ``dls_rates`` feature is built with (``ffsm.observation_params``: the plain DLS, or
+    the joint-range-aware command with its ``limits``); ``None`` for a policy that does not say."""
     training_config: Any = None
     evaluation: Any = None
     git_commit: str | None = None

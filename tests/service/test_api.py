@@ -251,6 +251,7 @@ def test_model_metadata(client, model_path) -> None:
     assert info["target_domain"]["kind"] == "single"
     assert [row[0] for row in info["observation_layout"]][:2] == ["base_position", "base_quaternion_wxyz"]
     assert info["training_config"] == {"algorithm": "test", "hidden": [16]}
+    assert info["observation_params"] == policy.observation_params.to_json()  # which dls_rates feature it reads
 
 
 def test_metrics_count_requests_statuses_and_interventions(client) -> None:
