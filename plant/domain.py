@@ -28,8 +28,8 @@ The runtime's ``reach`` target domain (:class:`runtime.policy.ReachTarget`) and 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Any
 
@@ -47,6 +47,12 @@ DEPTH_EDGES = (0.70, 0.85, 0.95)
 """Edges of the depth bins that evaluations split success by (wrist point's share of the reach)."""
 DEPTH_LABELS = ("< 70 %", "70–85 %", "85–95 %", "> 95 %")
 """Labels of the bins of :data:`DEPTH_EDGES`."""
+DOMAIN_SIZES = (0.70, 0.75, 0.80, 0.85, 0.90)
+"""Edges (depth) of the smaller domains an evaluation reports its trade-off for, beside its domain's own
+(:func:`success_by_domain_size`)."""
+RANDOM_TARGETS_SUCCESS = 0.97
+"""Success a goal-conditioned policy must reach on held-out (start, target) pairs of its domain (the
+``random-targets`` scenario's criterion)."""
 
 
 def arm_reach(params: RobotParams = DEFAULT_PARAMS) -> tuple[np.ndarray, float, float]:
@@ -249,3 +255,35 @@ def sample_targets(count: int, rng: np.random.Generator, domain: ReachDomain | N
 
 DEFAULT_DOMAIN = ReachDomain()
 """The declared domain: room for the default base rotation (:data:`DEFAULT_BASE_ROTATION`)."""
+
+
+def domain_sizes(domain: ReachDomain) -> tuple[float, ...]:
+    """The edges of :data:`DOMAIN_SIZES` inside ``domain``, then ``domain``'s own (ascending)."""
+    return tuple(sorted({m for m in DOMAIN_SIZES if m < domain.max_share} | {domain.max_share}))
+
+
+def random_target_share(max_shares: Sequence[float], domain: ReachDomain = DEFAULT_DOMAIN, count: int = 20_000,
+                        seed: int = 0) -> np.ndarray:
+    """``(len(max_shares),)``: the share of the targets of ``count`` random collision-free configurations
+    (:func:`sample_targets` without a domain) inside ``domain`` ended at each depth of ``max_shares``."""
+    drawn = sample_targets(count, np.random.default_rng(seed), params=DEFAULT_PARAMS)
+    return np.array([replace(domain, max_share=float(m)).contains(drawn.position, drawn.direction).mean()
+                     for m in max_shares])
+
+
+def success_by_domain_size(depth: np.ndarray, success: np.ndarray, collision: np.ndarray,
+                           max_shares: Sequence[float]) -> list[dict[str, Any]]:
+    """What a smaller domain would get, for each edge of ``max_shares``: of the runs ``(N,)`` whose
+    target lies at most that deep, ``max_share``, ``episodes``, ``success_rate`` and ``collision_rate``
+    (``None`` where there are none). The pairs of a domain are drawn by rejection from random
+    configurations, so those at most ``m`` deep are a sample of the same domain ended at ``m``."""
+    depth = np.asarray(depth, float)
+    success, collision = np.asarray(success, bool), np.asarray(collision, bool)
+    out = []
+    for m in max_shares:
+        k = depth <= m
+        n = int(k.sum())
+        out.append({"max_share": float(m), "episodes": n,
+                    "success_rate": int(np.sum(success[k] & ~collision[k])) / n if n else None,
+                    "collision_rate": int(np.sum(collision[k])) / n if n else None})
+    return out

@@ -145,11 +145,13 @@ def _evaluate(args: argparse.Namespace) -> int:
     from runtime import PolicyLoadError, TargetOutsideDomain
     from training.evaluate_cli import RANDOM_TARGET_CONTROLLERS, evaluate_model, evaluate_random_targets
 
+    if args.plot and args.targets != "random":
+        raise CommandError("--plot: draws the trade-off against the reach domain's size; give it with --targets random")
     try:
         if args.targets == "random":
             return evaluate_random_targets(args.model, args.episodes, args.seed, args.json, args.max_steps,
                                            tuple(dict.fromkeys(args.controller or RANDOM_TARGET_CONTROLLERS)),
-                                           starts=args.starts)
+                                           starts=args.starts, plot_path=args.plot)
         if args.controller and len(args.controller) > 1:
             raise CommandError("--controller: give one with --targets paper (several run side by side with "
                                "--targets random)")
@@ -281,6 +283,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "reach domain, side by side with the raw classical controllers, split by the target's depth "
                         "(default %(default)s)")
     p.add_argument("--json", type=writable_file, help="write the results here")
+    p.add_argument("--plot", type=writable_file, help="with --targets random: draw the trade-off against the domain's "
+                   "size (success if the domain ended at a smaller depth, and the share of random reachable targets "
+                   "it would hold) to this PNG")
     p.add_argument("--starts", default="random", choices=START_SETS,
                    help="start set of the held-out starts (plant.starts; default %(default)s)")
     p.add_argument("--controller", action="append", choices=("policy", *CLASSICAL),

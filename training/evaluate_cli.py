@@ -17,7 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from plant.batch import EnvConfig
-from plant.domain import DEFAULT_DOMAIN, DEPTH_LABELS
+from plant.domain import (
+    DEFAULT_DOMAIN,
+    DEPTH_LABELS,
+    domain_sizes,
+    random_target_share,
+    success_by_domain_size,
+)
 from plant.potential import DEFAULT_REWARD
 from runtime import Policy, resolve_model
 from runtime.policy import ReachTarget
@@ -105,12 +111,15 @@ def _classical(name: str, env_cfg: EnvConfig) -> PolicyFn:
 
 def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_path: str | None,
                             max_steps: int = 8000, controllers: Sequence[str] = RANDOM_TARGET_CONTROLLERS,
-                            starts: str = "random") -> int:
+                            starts: str = "random", plot_path: str | None = None) -> int:
     """Run ``controllers`` (raw: no estimator, no safety filter) on ``episodes`` held-out (start, target)
     pairs of seed ``seed`` (:func:`training.evaluate.held_out_pairs`: starts of the set ``starts``) in
     the model's reach domain (the declared :data:`plant.domain.DEFAULT_DOMAIN` without ``policy``);
-    print success per target depth and, with ``json_path``, write every controller's summary, depth
-    table and records there.
+    print success per target depth and the trade-off against the domain's size (the success a domain
+    ending at each depth of :func:`plant.domain.domain_sizes` would get, beside the share of random
+    reachable targets it holds); with ``json_path``, write every controller's summary, depth table,
+    trade-off and records there; with ``plot_path``, draw the trade-off
+    (:func:`validation.plots.plot_domain_tradeoff`).
 
     Raises :class:`runtime.TargetOutsideDomain` when the model's domain does not hold the targets.
     """
@@ -143,11 +152,29 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
         rows.append((name, str(res.episodes), f"{res.success_rate:.1%}", f"{res.collision_rate:.1%}",
                      f"{res.timeout_rate:.1%}", *cells))
     _print_table(head, rows)
+    edges = domain_sizes(domain)
+    shares = random_target_share(edges, domain)
+    sizes = [{"max_share": m, "random_target_share": float(sh)} for m, sh in zip(edges, shares, strict=True)]
+    tradeoff = {name: success_by_domain_size(np.array([r["target_depth"] for r in res.records]),
+                                             np.array([r["success"] for r in res.records]),
+                                             np.array([r["self_collision"] for r in res.records]), edges)
+                for name, res in results.items()}
+    print("\nthe trade-off against the domain's size (these pairs, those at most as deep as the edge):")
+    _print_table(("domain ends at depth", "random targets inside", *results),
+                 [(f"{m:.3f}", f"{sh:.1%}", *(f"{t[i]['success_rate']:.1%} of {t[i]['episodes']}"
+                                              if t[i]["episodes"] else "-" for t in tradeoff.values()))
+                  for i, (m, sh) in enumerate(zip(edges, shares, strict=True))])
+    if plot_path:
+        from validation.plots import plot_domain_tradeoff
+
+        print(f"wrote {plot_domain_tradeoff(plot_path, sizes, tradeoff, episodes, seed)}")
     if json_path:
         out = {"model": None if model_file is None else str(model_file.path),
                "model_sha256": None if model_file is None else model_file.sha256, "seed": seed, "starts": starts,
                "targets": "random", "target_domain": domain.to_json(), "max_steps": max_steps,
-               "controllers": {name: {**res.summary(), "by_depth": by_depth(res.records), "wall_s": res.wall_s,
+               "domain_sizes": sizes,
+               "controllers": {name: {**res.summary(), "by_depth": by_depth(res.records),
+                                      "by_domain_size": tradeoff[name], "wall_s": res.wall_s,
                                       "records": res.records} for name, res in results.items()}}
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(out, indent=1))

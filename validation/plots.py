@@ -200,3 +200,37 @@ def plot_target_domain(path: str | Path, samples: int = 3000, seed: int = 0) -> 
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def plot_domain_tradeoff(path: str | Path, sizes: list[dict[str, float]], tradeoff: dict[str, list[dict[str, Any]]],
+                         episodes: int, seed: int) -> Path:
+    """The trade-off against the reach domain's size as a PNG (``ffsm evaluate --targets random --plot``):
+    for each controller, the success on the held-out pairs at most as deep as each edge of ``sizes``
+    (``{"max_share", "random_target_share"}``, ascending) against the share of random reachable
+    targets such a domain holds, each point labelled with its edge; the success a goal-conditioned
+    policy must reach (:data:`plant.domain.RANDOM_TARGETS_SUCCESS`) as a line."""
+    from plant.domain import RANDOM_TARGETS_SUCCESS
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    x = np.array([s["random_target_share"] for s in sizes]) * 100
+    for name, rows in tradeoff.items():
+        y = np.array([np.nan if r["success_rate"] is None else r["success_rate"] for r in rows]) * 100
+        ax.plot(x, y, "o-", label=name)
+    top = ax.secondary_xaxis("top")
+    top.set_xticks(x, [f"{s['max_share']:.3g}" for s in sizes], fontsize=8)
+    top.set_xlabel("the domain's edge: the wrist point's share of the reach", fontsize=9)
+    ax.axhline(RANDOM_TARGETS_SUCCESS * 100, color="k", ls="--", lw=1,
+               label=f"a goal-conditioned policy's figure ({RANDOM_TARGETS_SUCCESS:.0%})")
+    ax.set_xlabel("targets of random collision-free configurations inside the domain [%]")
+    ax.set_ylabel("success on the held-out pairs inside [%]")
+    ax.set_title(f"success against the domain's size: {episodes} held-out (start, target) pairs, seed {seed}",
+                 fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

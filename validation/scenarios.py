@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from plant.batch import EnvConfig, sample_pairs, sample_starts
-from plant.domain import DEFAULT_DOMAIN, TargetSample
+from plant.domain import DEFAULT_DOMAIN, RANDOM_TARGETS_SUCCESS, TargetSample
 from plant.params import PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 from validation.dispersion import DispersedRuns, Dispersion, draw_runs
 from validation.noise import PAPER_MONTECARLO_NOISE, NoiseConfig
@@ -128,7 +128,7 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         if n < 1:
             raise ValueError(f"runs: expected at least 1, got {n}")
         starts, targets = sample_pairs(n, RANDOM_TARGETS_SEED + seed, DEFAULT_DOMAIN, EnvConfig(start_set=start_set))
-        sc = Scenario(name, starts, tuple(f"pair{i}" for i in range(n)), NoiseConfig(), 0.97,
+        sc = Scenario(name, starts, tuple(f"pair{i}" for i in range(n)), NoiseConfig(), RANDOM_TARGETS_SUCCESS,
                       f"held-out {start_set} starts, each with a random target of the reach domain "
                       f"(wrist point within {DEFAULT_DOMAIN.max_share:.1%} of the reach), exact measurements", targets)
     else:

@@ -14,12 +14,16 @@ from plant.domain import (
     DEFAULT_BASE_ROTATION,
     DEFAULT_DOMAIN,
     DEPTH_EDGES,
+    DOMAIN_SIZES,
     ReachDomain,
     arm_reach,
     depth_bin,
+    domain_sizes,
     max_share_for_rotation,
+    random_target_share,
     sample_targets,
     success_by_depth,
+    success_by_domain_size,
     target_of_configuration,
 )
 from plant.kinematics import arm_pose_B
@@ -60,6 +64,29 @@ def test_random_reachable_targets_are_mostly_inside() -> None:
     everything = sample_targets(4000, np.random.default_rng(11))
     share = DEFAULT_DOMAIN.contains(everything.position, everything.direction).mean()
     assert 0.7 <= share <= 0.9, share
+
+
+def test_the_share_of_random_targets_grows_with_the_domain_and_matches_the_domain_test() -> None:
+    edges = domain_sizes(DEFAULT_DOMAIN)
+    assert edges == (*DOMAIN_SIZES, DEFAULT_DOMAIN.max_share)  # every listed edge lies inside the declared domain
+    assert domain_sizes(ReachDomain(max_share=0.8)) == (0.70, 0.75, 0.8)
+    shares = random_target_share(edges, count=4000, seed=11)
+    assert np.all(np.diff(shares) > 0) and 0 < shares[0] < 0.15
+    everything = sample_targets(4000, np.random.default_rng(11))  # the same draws: the same share at the edge
+    assert shares[-1] == DEFAULT_DOMAIN.contains(everything.position, everything.direction).mean()
+
+
+def test_success_by_domain_size_counts_the_runs_at_most_as_deep_as_each_edge() -> None:
+    depth = np.array([0.3, 0.72, 0.72, 0.8, 0.9, 0.93])
+    success = np.array([True, True, False, True, True, False])
+    collision = np.array([False, False, True, False, False, False])
+    rows = success_by_domain_size(depth, success, collision, (0.2, 0.72, 0.85, 0.938))
+    assert [r["episodes"] for r in rows] == [0, 3, 4, 6]
+    assert rows[0]["success_rate"] is None and rows[0]["collision_rate"] is None
+    assert rows[1]["success_rate"] == pytest.approx(2 / 3) and rows[1]["collision_rate"] == pytest.approx(1 / 3)
+    assert rows[3]["success_rate"] == pytest.approx(4 / 6) and rows[3]["max_share"] == 0.938
+    both = success_by_domain_size(depth, np.ones(6, bool), collision, (1.0,))[0]
+    assert both["success_rate"] == pytest.approx(5 / 6)  # a run that collided never counts as a success
 
 
 def test_sampled_targets_lie_in_the_domain_and_are_reached_by_their_collision_free_configuration() -> None:

@@ -52,22 +52,31 @@ def test_dls_barrier_reaches_its_targets_and_records_carry_them() -> None:
 
 def test_ffsm_evaluate_random_targets_runs_the_classical_controllers_and_the_shipped_model_refuses(
         tmp_path: Path) -> None:
-    out = tmp_path / "random.json"
+    out, png = tmp_path / "random.json", tmp_path / "tradeoff.png"
     r = _ffsm("evaluate", "--targets", "random", "--episodes", "4", "--max-steps", "300", "--controller",
-              "dls-barrier", "--controller", "gjm-dls", "--starts", "far", "--json", str(out))
+              "dls-barrier", "--controller", "gjm-dls", "--starts", "far", "--json", str(out), "--plot", str(png))
     assert r.returncode == 0, r.stderr
     assert "depth 85–95 %" in r.stdout and "dls-barrier" in r.stdout and "gjm-dls" in r.stdout
+    assert "the trade-off against the domain's size" in r.stdout and png.read_bytes()[:4] == b"\x89PNG"
     data = json.loads(out.read_text())
     assert data["target_domain"] == DEFAULT_DOMAIN.to_json() and data["seed"] == 20_011 and data["starts"] == "far"
     assert set(data["controllers"]) == {"dls-barrier", "gjm-dls"}
     assert [b["depth"] for b in data["controllers"]["dls-barrier"]["by_depth"]] == list(DEPTH_LABELS)
     assert len(data["controllers"]["gjm-dls"]["records"]) == 4
+    sizes = data["domain_sizes"]  # the trade-off: smaller domains, the last one the declared domain itself
+    assert [s["max_share"] for s in sizes][-1] == DEFAULT_DOMAIN.max_share
+    assert all(a["random_target_share"] < b["random_target_share"] for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+    for name, res in data["controllers"].items():
+        full = res["by_domain_size"][-1]
+        assert full["episodes"] == 4 and full["success_rate"] == res["success_rate"], name
     r = _ffsm("evaluate", "--targets", "random", "--episodes", "2", "--max-steps", "5")  # the shipped model: single
     assert r.returncode == 2
     assert "ffsm evaluate: error: --targets random: the model refuses the targets of the reach domain" in r.stderr
     assert "from the one target position" in r.stderr and "Traceback" not in r.stderr
     r = _ffsm("evaluate", "--controller", "gjm-dls", "--controller", "dls-barrier", "--episodes", "2")
     assert r.returncode == 2 and "--controller: give one with --targets paper" in r.stderr
+    r = _ffsm("evaluate", "--controller", "gjm-dls", "--episodes", "2", "--plot", str(png))
+    assert r.returncode == 2 and "--plot: draws the trade-off against the reach domain's size" in r.stderr
 
 
 def test_ffsm_evaluate_random_targets_with_a_goal_conditioned_model(tmp_path: Path) -> None:
