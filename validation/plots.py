@@ -32,6 +32,16 @@ def _plt() -> Any:  # matplotlib.pyplot
     return plt
 
 
+def _save(plt: Any, fig: Any, path: str | Path) -> Path:
+    """Lay out ``fig``, write it to ``path`` as a PNG (its folders created) and close it."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def _slug(text: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "-" for c in text)
 
@@ -194,12 +204,7 @@ def plot_target_domain(path: str | Path, samples: int = 3000, seed: int = 0) -> 
     ax.set_title(f"depth of {samples} targets of random collision-free\nconfigurations (bins at 0.70, 0.85, 0.95)",
                  fontsize=10)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_domain_tradeoff(path: str | Path, sizes: list[dict[str, float]], tradeoff: dict[str, list[dict[str, Any]]],
@@ -228,9 +233,4 @@ def plot_domain_tradeoff(path: str | Path, sizes: list[dict[str, float]], tradeo
                  fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
