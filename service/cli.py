@@ -12,7 +12,7 @@ from ffsm.args import CommandError, Parser, naming, port, positive_float, print_
 
 # The settings ``ffsm serve`` sets from a flag; every other one is only an FFSM_<NAME> variable.
 _FLAGS = {"host": "--host", "port": "--port", "model_path": "--model", "allow_insecure_bind": "--allow-insecure-bind",
-          "log_level": "--log-level", "joint_rate_limit": "--joint-rate-limit", "control_dt": "--control-dt",
+          "log_level": "--log-level", "forwarded_allow_ips": "--forwarded-allow-ips", "joint_rate_limit": "--joint-rate-limit", "control_dt": "--control-dt",
           "target_domain": "--target-domain", "model_sha256": "--model-sha256"}
 
 
@@ -24,6 +24,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-insecure-bind", action="store_true", default=None,
                         help="allow a non-loopback address without FFSM_API_TOKEN")
     parser.add_argument("--log-level", default=None, help="uvicorn log level (default FFSM_LOG_LEVEL or info)")
+    parser.add_argument("--forwarded-allow-ips", default=None, metavar="IPS",
+                        help="proxies whose X-Forwarded-For names the client (the per-client session bound): "
+                             "comma-separated addresses or networks, or '*' (default FFSM_FORWARDED_ALLOW_IPS or "
+                             "none: the peer's address is the client's)")
     pins = parser.add_argument_group("operator pins", "the plant's limits; a model that does not fit them is refused")
     pins.add_argument("--joint-rate-limit", type=positive_float, default=None, metavar="RAD_S",
                       help="the plant's joint-rate limit, rad/s (default FFSM_JOINT_RATE_LIMIT or 0.15); the safety "
@@ -52,7 +56,7 @@ def serve(args: argparse.Namespace) -> int:
 
     given = {"host": args.host, "port": args.port, "model_path": args.model,
              "allow_insecure_bind": args.allow_insecure_bind, "log_level": args.log_level,
-             "joint_rate_limit": args.joint_rate_limit, "control_dt": args.control_dt,
+             "forwarded_allow_ips": args.forwarded_allow_ips, "joint_rate_limit": args.joint_rate_limit, "control_dt": args.control_dt,
              "target_domain": args.target_domain, "model_sha256": args.model_sha256}
     overrides = {k: v for k, v in given.items() if v is not None}
     try:

@@ -223,8 +223,8 @@ def limited_protocol(limits: ConnectionLimits) -> type[LimitedHttpToolsProtocol]
 
 
 def server_config(app: Any, settings: ServiceSettings, **overrides: Any) -> uvicorn.Config:
-    """The :class:`uvicorn.Config` of ``app`` under ``settings``: host, port, the limited protocol, the
-    keep-alive timeout (advertised on every response as ``Keep-Alive: timeout=<whole seconds>``, so that a
+    """The :class:`uvicorn.Config` of ``app`` under ``settings``: host, port, the limited protocol, the proxies
+    whose ``X-Forwarded-For`` is trusted (``forwarded_allow_ips``; none by default), the keep-alive timeout (advertised on every response as ``Keep-Alive: timeout=<whole seconds>``, so that a
     client that honours the hint closes an idle connection before the server does), the graceful-shutdown
     period; ``overrides`` (e.g. ``log_level``) win."""
     idle_s = math.floor(settings.keep_alive_s)  # the hint is whole seconds: never promise more than is kept
@@ -233,5 +233,9 @@ def server_config(app: Any, settings: ServiceSettings, **overrides: Any) -> uvic
         "server_header": False, "lifespan": "on", "http": limited_protocol(ConnectionLimits.of(settings)),
         "timeout_keep_alive": settings.keep_alive_s, "timeout_graceful_shutdown": settings.graceful_shutdown_s,
         "headers": [("keep-alive", f"timeout={idle_s}")] if idle_s >= 1 else [],
+        # X-Forwarded-For names the client only when it comes from a proxy the operator trusts (uvicorn's own
+        # default would trust any loopback peer, which lets a local client pose as many).
+        "proxy_headers": bool(settings.forwarded_allow_ips),
+        "forwarded_allow_ips": settings.forwarded_allow_ips or [],
     }
     return uvicorn.Config(app, **(options | overrides))

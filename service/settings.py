@@ -47,6 +47,10 @@ class ServiceSettings(BaseSettings):
     """Concurrent session steps stacked into one batched controller call (1: no batching)."""
     max_sessions_per_client: int = Field(default=256, ge=1)
     """Most sessions one client (one bearer token from one address) holds at once; one more is 429."""
+    forwarded_allow_ips: str = ""
+    """The proxies trusted to name the client: comma-separated addresses or networks (``*``: any peer)
+    whose ``X-Forwarded-For`` header gives the client's address (the per-client session bound, the logs);
+    empty (the default): none, the peer's own address is the client's, and the header is ignored."""
     overload_busy: float = Field(default=0.9, gt=0, le=1)
     """Shed load (503 + ``Retry-After``) while the event loop ran behind its schedule more than this share
     of the last second (:class:`service.batching.LoadGuard`; 1: never, the share stays below 1)."""
@@ -93,6 +97,22 @@ class ServiceSettings(BaseSettings):
             except ValueError as exc:  # json.JSONDecodeError is one
                 raise ValueError(f"expected the JSON of a target domain: {exc}") from None
         return value
+
+    @field_validator("forwarded_allow_ips")
+    @classmethod
+    def _forwarded_allow_ips_parse(cls, value: str) -> str:
+        items = [item.strip() for item in value.split(",") if item.strip()]
+        bad = []
+        for item in items:
+            try:
+                if item != "*":
+                    ipaddress.ip_network(item, strict=False)
+            except ValueError:
+                bad.append(item)
+        if bad:
+            raise ValueError(f"expected comma-separated addresses or networks (e.g. '10.0.0.5,192.168.0.0/24') "
+                             f"or '*'; not one: {', '.join(bad)}")
+        return ",".join(items)
 
     @field_validator("model_sha256")
     @classmethod

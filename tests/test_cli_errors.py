@@ -210,6 +210,8 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["serve", "--port", "-1"], ("--port", "expected a TCP port in 1..65535")),
     (["serve", "--port", "http"], ("--port", "expected a TCP port in 1..65535")),
     (["serve", "--log-level", "loud", "--model", "{model}"], ("--log-level", "pattern", "'loud'")),
+    (["serve", "--forwarded-allow-ips", "10.0.0.5,proxy.local", "--model", "{model}"],
+     ("--forwarded-allow-ips", "addresses or networks", "not one: proxy.local")),
     (["serve", "--model", "{missing}", "--port", "{free}"], ("--model", "missing.onnx", "not found")),
     (["serve", "--model", "{corrupt_onnx}", "--port", "{free}"], ("--model", "corrupt.onnx", "not a loadable")),
     (["serve", "--model", "{empty_dir}", "--port", "{free}"], ("--model", "not a file")),

@@ -352,3 +352,17 @@ def test_a_trailing_slash_gets_no_redirect_built_from_the_host_header(guarded: S
         reply = _read_all(s)
     head = reply.split(b"\r\n\r\n", 1)[0].lower()
     assert head.startswith(b"http/1.1 404 ") and b"location" not in head and b"evil.example" not in reply, reply
+
+
+def test_x_forwarded_for_names_the_client_only_from_a_trusted_proxy(model_path: Path) -> None:
+    """By default a loopback client cannot pose as many through ``X-Forwarded-For`` (uvicorn's own default
+    trusts loopback peers); with ``FFSM_FORWARDED_ALLOW_IPS`` naming the proxy, the header is the client."""
+    def sessions(srv: Served, forwarded: list[str]) -> list[int]:
+        with httpx.Client(base_url=srv.url, headers=AUTH, timeout=30) as c:
+            return [c.post("/v1/sessions", json=STATE, headers={"X-Forwarded-For": ip}).status_code for ip in forwarded]
+
+    with Served(model_path=model_path, api_token=TOKEN, max_sessions_per_client=1) as srv:
+        assert sessions(srv, ["10.0.0.1", "10.0.0.2"]) == [201, 429]  # one peer, one client: the header is ignored
+    with Served(model_path=model_path, api_token=TOKEN, max_sessions_per_client=1,
+                forwarded_allow_ips="127.0.0.1") as srv:
+        assert sessions(srv, ["10.0.0.1", "10.0.0.2", "10.0.0.1"]) == [201, 201, 429]  # the proxy names each client
