@@ -8,9 +8,11 @@ advances by ``dt``, and the run is judged on the *true* state:
   paper Section 4.2); the run ends;
 * ``collision`` — minimum link distance ``≤ SAFE_DISTANCE = 0.1 m`` (Eq. 20); the run ends
   (configurable);
-* ``stuck`` — the applied command was exactly zero for ``stuck_steps`` steps in a row
-  without success (with exact measurements the state then never changes again: the
-  controller is in a fixed point, e.g. the APF planner in a local maximum of U);
+* ``stuck`` — the applied command was exactly zero for ``stuck_steps`` steps in a row, all on
+  the same measurement, without success: the controller is in a fixed point (the state never
+  changes again, nor what the controller sees), e.g. the APF planner in a local maximum of U.
+  A stop on measurements that change (the safety filter's caution stop while a noisy estimate
+  settles) is not stuck: the run goes on;
 * ``timeout`` — ``max_steps`` steps (paper: 8000 = 240 s) without any of the above.
 
 Where one step meets several, :class:`Outcome` says which one counts.
@@ -61,7 +63,8 @@ class LoopConfig:
     stop_on_collision: bool = True
     """A self-collision ends the run (as a failure)."""
     stuck_steps: int = 10
-    """A run whose applied command is exactly zero this many steps in a row is ``stuck``."""
+    """A run whose applied command is exactly zero this many steps in a row, on the same measured joint
+    angles, is ``stuck``."""
     target_position: tuple[float, float, float] = PAPER_TARGET_POSITION
     """Target point in I, m (Section 4.1)."""
     target_direction: tuple[float, float, float] = PAPER_TARGET_DIRECTION
@@ -196,7 +199,9 @@ class RunTracker:
         self.steps = np.zeros(n, dtype=np.int64)
         self.interventions = np.zeros(n, dtype=np.int64)
         self.zero_run = np.zeros(n, dtype=np.int64)
-        """Consecutive steps with an exactly zero command."""
+        """Consecutive steps with an exactly zero command on the measurement of the run's first such step."""
+        self.zero_measured = np.full((n, self.starts.shape[1]), np.nan)
+        """The measured joint angles when the current run of zero commands began."""
         at_target = self.config.success.met(self.errors.d_et, self.errors.a_et)
         self.outcome = np.full(n, None, dtype=object)
         """Per run: the :class:`Outcome` so far, ``None`` while nothing has happened."""
@@ -207,13 +212,19 @@ class RunTracker:
         self._trace(np.arange(len(self._traces)), self.start, np.arange(len(self._traces)))
 
     def update(self, idx: np.ndarray, state: PlantState, errors: TrueErrors, rates: np.ndarray,
-               intervened: np.ndarray) -> None:
+               intervened: np.ndarray, measured: np.ndarray) -> None:
         """Runs ``idx`` ``(k,)`` took one step under ``rates`` ``(k, 7)`` to ``state`` ``(k, ...)``
-        with ``errors``; ``intervened`` ``(k,)``: the safety filter acted beyond the rate clip."""
+        with ``errors``; ``intervened`` ``(k,)``: the safety filter acted beyond the rate clip;
+        ``measured`` ``(k, 7)``: the joint angles the controller was given for this step."""
         cfg = self.config
         self.steps[idx] += 1
         self.interventions[idx] += np.asarray(intervened, dtype=bool)
-        self.zero_run[idx] = np.where(np.all(rates == 0.0, axis=-1), self.zero_run[idx] + 1, 0)
+        zero = np.all(rates == 0.0, axis=-1)
+        same = np.all(measured == self.zero_measured[idx], axis=-1)  # NaN (none yet, a dropout) is never the same
+        held = zero & (self.zero_run[idx] > 0) & same
+        self.zero_run[idx] = np.where(held, self.zero_run[idx] + 1, zero.astype(np.int64))
+        began = zero & ~held
+        self.zero_measured[idx[began]] = measured[began]
         for now, new in zip(self.errors, errors, strict=True):
             now[idx] = new
         self.min_d[idx] = np.minimum(self.min_d[idx], errors.d_min)
@@ -347,7 +358,8 @@ def run_closed_loop(
         controller_s += time.perf_counter() - t0
         rates = np.asarray(out.rates, dtype=float)
         new, arm = plant.step(idx, rates)
-        tracker.update(idx, new, true_errors(new, arm_of(new, arm), tp[idx], td[idx]), rates, out.intervened)
+        tracker.update(idx, new, true_errors(new, arm_of(new, arm), tp[idx], td[idx]), rates, out.intervened,
+                       meas.joint_angles)
     wall = time.perf_counter() - t_wall
     final = plant.state
     plant.close()

@@ -118,6 +118,15 @@ def test_zero_controller_is_stuck() -> None:
     assert not rec["success"] and rec["outcome"] == "stuck" and rec["steps"] == 5
 
 
+def test_a_stop_on_changing_measurements_is_not_stuck() -> None:
+    """Zero commands on noisy measurements are no fixed point (what the controller sees changes every
+    step, as while the safety filter's caution stop waits for the estimate): the run goes on."""
+    cfg = LoopConfig(stuck_steps=5, max_steps=40)
+    res = run_closed_loop(make_controller("zero"), NumpyPlant(), TEST1, NoiseConfig(uniform_deg=5.0), config=cfg)
+    rec = res.records[0]
+    assert rec["outcome"] == "timeout" and rec["steps"] == 40
+
+
 def test_timeout_and_collision_are_failures() -> None:
     res = run_closed_loop(make_controller("gjm-dls"), NumpyPlant(), TEST1, config=LoopConfig(max_steps=30))
     assert res.records[0]["outcome"] == "timeout" and not res.records[0]["success"]
