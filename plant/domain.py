@@ -194,15 +194,17 @@ def success_by_depth(depth: np.ndarray, success: np.ndarray, collision: np.ndarr
     ``success_rate``, ``collision_rate`` and ``timeout_rate`` (the rest; ``None`` in an empty bin).
     A run that collided never counts as a success."""
     bins = depth_bin(depth)
-    success, collision = np.asarray(success, bool), np.asarray(collision, bool)
-    out = []
-    for k, label in enumerate(DEPTH_LABELS):
-        m = bins == k
-        n = int(m.sum())
-        ok, hit = int(np.sum(success[m] & ~collision[m])), int(np.sum(collision[m]))
-        out.append({"depth": label, "episodes": n, "success_rate": ok / n if n else None,
-                    "collision_rate": hit / n if n else None, "timeout_rate": (n - ok - hit) / n if n else None})
-    return out
+    return [{"depth": label} | _rates(success, collision, bins == k) for k, label in enumerate(DEPTH_LABELS)]
+
+
+def _rates(success: np.ndarray, collision: np.ndarray, runs: np.ndarray) -> dict[str, Any]:
+    """``episodes``, ``success_rate``, ``collision_rate`` and ``timeout_rate`` of the ``runs`` (a mask) of
+    ``(N,)`` outcomes (``None`` without runs); a run that collided never counts as a success."""
+    success, collision, runs = np.asarray(success, bool), np.asarray(collision, bool), np.asarray(runs, bool)
+    n = int(runs.sum())
+    ok, hit = int(np.sum(success[runs] & ~collision[runs])), int(np.sum(collision[runs]))
+    return {"episodes": n, "success_rate": ok / n if n else None, "collision_rate": hit / n if n else None,
+            "timeout_rate": (n - ok - hit) / n if n else None}
 
 
 def target_of_configuration(joint_angles: np.ndarray, base_position: tuple[float, float, float] = PAPER_BASE_POSITION,
@@ -274,16 +276,8 @@ def random_target_share(max_shares: Sequence[float], domain: ReachDomain = DEFAU
 def success_by_domain_size(depth: np.ndarray, success: np.ndarray, collision: np.ndarray,
                            max_shares: Sequence[float]) -> list[dict[str, Any]]:
     """What a smaller domain would get, for each edge of ``max_shares``: of the runs ``(N,)`` whose
-    target lies at most that deep, ``max_share``, ``episodes``, ``success_rate`` and ``collision_rate``
-    (``None`` where there are none). The pairs of a domain are drawn by rejection from random
-    configurations, so those at most ``m`` deep are a sample of the same domain ended at ``m``."""
+    target lies at most that deep, ``max_share``, ``episodes``, ``success_rate``, ``collision_rate`` and
+    ``timeout_rate`` (``None`` where there are none). The pairs of a domain are drawn by rejection from
+    random configurations, so those at most ``m`` deep are a sample of the same domain ended at ``m``."""
     depth = np.asarray(depth, float)
-    success, collision = np.asarray(success, bool), np.asarray(collision, bool)
-    out = []
-    for m in max_shares:
-        k = depth <= m
-        n = int(k.sum())
-        out.append({"max_share": float(m), "episodes": n,
-                    "success_rate": int(np.sum(success[k] & ~collision[k])) / n if n else None,
-                    "collision_rate": int(np.sum(collision[k])) / n if n else None})
-    return out
+    return [{"max_share": float(m)} | _rates(success, collision, depth <= m) for m in max_shares]

@@ -12,8 +12,9 @@ from ffsm.args import CommandError, Parser, naming, port, positive_float, print_
 
 # The settings ``ffsm serve`` sets from a flag; every other one is only an FFSM_<NAME> variable.
 _FLAGS = {"host": "--host", "port": "--port", "model_path": "--model", "allow_insecure_bind": "--allow-insecure-bind",
-          "log_level": "--log-level", "forwarded_allow_ips": "--forwarded-allow-ips", "joint_rate_limit": "--joint-rate-limit", "control_dt": "--control-dt",
-          "target_domain": "--target-domain", "model_sha256": "--model-sha256"}
+          "log_level": "--log-level", "forwarded_allow_ips": "--forwarded-allow-ips",
+          "joint_rate_limit": "--joint-rate-limit", "control_dt": "--control-dt", "target_domain": "--target-domain",
+          "model_sha256": "--model-sha256"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,8 +57,8 @@ def serve(args: argparse.Namespace) -> int:
 
     given = {"host": args.host, "port": args.port, "model_path": args.model,
              "allow_insecure_bind": args.allow_insecure_bind, "log_level": args.log_level,
-             "forwarded_allow_ips": args.forwarded_allow_ips, "joint_rate_limit": args.joint_rate_limit, "control_dt": args.control_dt,
-             "target_domain": args.target_domain, "model_sha256": args.model_sha256}
+             "forwarded_allow_ips": args.forwarded_allow_ips, "joint_rate_limit": args.joint_rate_limit,
+             "control_dt": args.control_dt, "target_domain": args.target_domain, "model_sha256": args.model_sha256}
     overrides = {k: v for k, v in given.items() if v is not None}
     try:
         settings = ServiceSettings(**overrides)

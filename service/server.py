@@ -223,9 +223,10 @@ def limited_protocol(limits: ConnectionLimits) -> type[LimitedHttpToolsProtocol]
 
 
 def server_config(app: Any, settings: ServiceSettings, **overrides: Any) -> uvicorn.Config:
-    """The :class:`uvicorn.Config` of ``app`` under ``settings``: host, port, the limited protocol, the proxies
-    whose ``X-Forwarded-For`` is trusted (``forwarded_allow_ips``; none by default), the keep-alive timeout (advertised on every response as ``Keep-Alive: timeout=<whole seconds>``, so that a
-    client that honours the hint closes an idle connection before the server does), the graceful-shutdown
+    """The :class:`uvicorn.Config` of ``app`` under ``settings``: host, port, the limited protocol, the
+    proxies whose ``X-Forwarded-For`` is trusted (``forwarded_allow_ips``; none by default), the keep-alive
+    timeout (advertised on every response as ``Keep-Alive: timeout=<whole seconds>``, so that a client
+    that honours the hint closes an idle connection before the server does), the graceful-shutdown
     period; ``overrides`` (e.g. ``log_level``) win."""
     idle_s = math.floor(settings.keep_alive_s)  # the hint is whole seconds: never promise more than is kept
     options: dict[str, Any] = {
