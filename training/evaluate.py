@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
 from plant.batch import EnvConfig, ManipulatorBatch, full_joint_angles, sample_pairs, sample_starts
-from plant.domain import ReachDomain, TargetSample, success_by_depth
+from plant.domain import ReachDomain, TargetSample, success_by_depth, success_by_domain_size
 from plant.params import PAPER_STARTS
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
@@ -58,10 +58,20 @@ def held_out_pairs(n: int, seed: int, domain: ReachDomain, env_cfg: EnvConfig = 
     return sample_pairs(n, seed, domain, env_cfg)
 
 
+def _outcomes(records: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(target_depth, success, self_collision)`` ``(N,)`` of records that carry ``target_depth``."""
+    return (np.array([r["target_depth"] for r in records], float), np.array([r["success"] for r in records]),
+            np.array([r["self_collision"] for r in records]))
+
+
 def by_depth(records: list[dict]) -> list[dict]:
     """:func:`plant.domain.success_by_depth` of records that carry ``target_depth``."""
-    return success_by_depth(np.array([r["target_depth"] for r in records], float),
-                            np.array([r["success"] for r in records]), np.array([r["self_collision"] for r in records]))
+    return success_by_depth(*_outcomes(records))
+
+
+def by_domain_size(records: list[dict], max_shares: Sequence[float]) -> list[dict]:
+    """:func:`plant.domain.success_by_domain_size` of records that carry ``target_depth``."""
+    return success_by_domain_size(*_outcomes(records), max_shares)
 
 
 @dataclass

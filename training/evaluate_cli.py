@@ -17,17 +17,19 @@ from pathlib import Path
 import numpy as np
 
 from plant.batch import EnvConfig
-from plant.domain import (
-    DEFAULT_DOMAIN,
-    DEPTH_LABELS,
-    domain_sizes,
-    random_target_share,
-    success_by_domain_size,
-)
+from plant.domain import DEFAULT_DOMAIN, DEPTH_LABELS, domain_sizes, random_target_share
 from plant.potential import DEFAULT_REWARD
 from runtime import Policy, resolve_model
 from runtime.policy import ReachTarget
-from training.evaluate import PolicyFn, by_depth, held_out_pairs, held_out_starts, paper_configurations, run_episodes
+from training.evaluate import (
+    PolicyFn,
+    by_depth,
+    by_domain_size,
+    held_out_pairs,
+    held_out_starts,
+    paper_configurations,
+    run_episodes,
+)
 
 TARGETS = ("paper", "random")
 """``--targets``: the paper's target on held-out starts, or random targets of the reach domain."""
@@ -50,6 +52,12 @@ def _print_table(head: tuple[str, ...], rows: Sequence[tuple[str, ...]]) -> None
     widths = [max(len(x) for x in col) for col in zip(head, *rows, strict=True)]
     for row in (head, tuple("-" * w for w in widths), *rows):
         print("  ".join(x.ljust(w) for x, w in zip(row, widths, strict=True)))
+
+
+def _share_cell(row: dict) -> str:
+    """``"<success> of <episodes>"`` of a row of :func:`training.evaluate.by_depth` or ``by_domain_size``
+    (``-`` without runs)."""
+    return f"{row['success_rate']:.1%} of {row['episodes']}" if row["episodes"] else "-"
 
 
 CLASSICAL = ("gjm-dls", "dls-limits", "dls-barrier")
@@ -148,21 +156,17 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
             *(f"depth {label}" for label in DEPTH_LABELS))
     rows = []
     for name, res in results.items():
-        cells = [f"{b['success_rate']:.1%} of {b['episodes']}" if b["episodes"] else "-" for b in by_depth(res.records)]
+        cells = [_share_cell(b) for b in by_depth(res.records)]
         rows.append((name, str(res.episodes), f"{res.success_rate:.1%}", f"{res.collision_rate:.1%}",
                      f"{res.timeout_rate:.1%}", *cells))
     _print_table(head, rows)
     edges = domain_sizes(domain)
     shares = random_target_share(edges, domain)
     sizes = [{"max_share": m, "random_target_share": float(sh)} for m, sh in zip(edges, shares, strict=True)]
-    tradeoff = {name: success_by_domain_size(np.array([r["target_depth"] for r in res.records]),
-                                             np.array([r["success"] for r in res.records]),
-                                             np.array([r["self_collision"] for r in res.records]), edges)
-                for name, res in results.items()}
+    tradeoff = {name: by_domain_size(res.records, edges) for name, res in results.items()}
     print("\nthe trade-off against the domain's size (these pairs, those at most as deep as the edge):")
     _print_table(("domain ends at depth", "random targets inside", *results),
-                 [(f"{m:.3f}", f"{sh:.1%}", *(f"{t[i]['success_rate']:.1%} of {t[i]['episodes']}"
-                                              if t[i]["episodes"] else "-" for t in tradeoff.values()))
+                 [(f"{m:.3f}", f"{sh:.1%}", *(_share_cell(t[i]) for t in tradeoff.values()))
                   for i, (m, sh) in enumerate(zip(edges, shares, strict=True))])
     if plot_path:
         from validation.plots import plot_domain_tradeoff
