@@ -10,6 +10,7 @@ import numpy as np
 from plant.barrier import CollisionBarrier
 from plant.batch import EnvConfig, ManipulatorBatch
 from plant.controllers import DLSConfig, LimitsConfig, dls_limits_rates, dls_rates
+from plant.observation import ObservationParams
 from plant.params import N_JOINTS
 from training.config import TEACHERS, TrainConfig
 
@@ -50,18 +51,24 @@ class Teacher:
                                    d_margin=cfg.teacher_d_margin, d_active=cfg.teacher_d_active, dt=env_cfg.dt)
         return cls(cfg.teacher, dls, barrier)
 
+    def is_feature(self, params: ObservationParams) -> bool:
+        """Whether an observation built with ``params`` holds this teacher's command as its ``dls_rates``
+        (``"dls-limits"`` on its own settings, or ``"dls"`` on the plain feature's)."""
+        if self.kind == "dls-limits":
+            return params.limits == self.limits
+        return self.kind == "dls" and params.limits is None and params.dls == self.dls
+
     def act(self, env: ManipulatorBatch) -> np.ndarray:
         """The demonstrator's rates at the env's current states, ``(N, 7)`` rad/s."""
         if self.kind == "none":
             return np.zeros((env.num_envs, N_JOINTS))
+        if self.is_feature(env.observation_params):
+            return env.derived["dls_rates"]  # the observation's feature is this very command
         if self.kind == "dls-limits":
-            op = env.observation_params
-            if op.limits == self.limits:
-                return env.derived["dls_rates"]  # the observation's feature is this very command
             return dls_limits_rates(env.kin, env.state.joint_angles, env.target_position, env.target_direction,
                                     self.limits, env.params)
         if self.dls == env.observation_params.dls and env.observation_params.limits is None:
-            qd = env.derived["dls_rates"]  # the observation's feature is this very DLS command
+            qd = env.derived["dls_rates"]  # the plain feature is this DLS command, before the barrier
         else:
             qd = dls_rates(env.kin, env.target_position, env.target_direction, self.dls)
         if self.kind == "dls-barrier":

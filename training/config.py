@@ -31,9 +31,10 @@ FIELD_RANGES: dict[str, str] = {
                      "pretrain_critic_updates", "success_hold_steps", "bc_q_filter_after_steps"), "non_negative"),
     **dict.fromkeys(("qdot_max", "wall_time_s", "updates_per_step", "obs_clip",
                      "teacher_barrier_gamma", "teacher_d_safe", "teacher_d_active", "residual_scale"), "positive"),
-    **dict.fromkeys(("gamma", "tau"), "probability"),
+    **dict.fromkeys(("gamma", "tau", "her_fraction"), "probability"),
     "shaping_gamma": "finite",
     "target_max_share": "share",
+    "target_share_start": "share",
 }
 """The accepted values of a :class:`TrainConfig` number, by field: ``"non_negative"`` (>= 0),
 ``"positive"`` (> 0), ``"probability"`` (in [0, 1]), ``"share"`` (in (0, 1]), ``"finite"`` (any
@@ -100,6 +101,14 @@ class TrainConfig:
     that domain and the held-out evaluation draws targets too."""
     target_max_share: float = DEFAULT_DOMAIN.max_share
     """With ``targets="domain"``: the domain's deepest wrist-point share of the arm's reach."""
+    target_share_start: float | None = None
+    """With ``targets="domain"``: a curriculum from the inner domain outward. Training targets are
+    drawn at most this deep at the start, and the deepest share grows linearly to
+    ``target_max_share`` over ``target_curriculum_steps`` env steps (the held-out evaluation and the
+    export use the whole domain throughout); ``None``: the whole domain from the start."""
+    target_curriculum_steps: int = 1_000_000
+    """With ``target_share_start``: env steps over which the training targets' deepest share grows
+    to ``target_max_share``."""
     starts: str = field(default="random", metadata={"choices": tuple(START_SETS)})
     """Start set of the training episodes and of the held-out evaluation during training
     (:data:`plant.starts.START_SETS`: ``random`` uniform in ±π/2, ``near-collision``, ``beyond``,
@@ -200,6 +209,12 @@ class TrainConfig:
     (0: no fade)."""
     residual_fade_angle: float = 0.0
     """Residual actor: the angle scale of that fade, rad (0: no fade)."""
+    her_fraction: float = 0.0
+    """With ``targets="domain"``: hindsight relabelling (HER, :mod:`training.her`), the share of each
+    minibatch replayed toward the pose the tip reached up to ``her_horizon`` steps later in the same
+    episode (0: none)."""
+    her_horizon: int = 100
+    """With ``her_fraction``: the relabelled target is the tip's pose 1..this many steps on."""
     success_hold_steps: int = 0
     """Training episodes end in success only after the success criterion has held this many
     consecutive steps (the reward goes on meanwhile, so the policy learns to converge and stay,
@@ -234,6 +249,16 @@ class TrainConfig:
         if self.n_step > 1 and self.buffer_size % self.num_envs:
             raise ValueError(f"buffer_size: n_step > 1 needs a multiple of num_envs ({self.num_envs}), "
                              f"got {self.buffer_size}")
+        if self.target_share_start is not None and (
+                self.targets != "domain" or self.target_share_start > self.target_max_share):
+            raise ValueError(f"target_share_start: a curriculum needs targets='domain' and a start share at most "
+                             f"target_max_share ({self.target_max_share:.4g}), got targets={self.targets!r}, "
+                             f"target_share_start={self.target_share_start}")
+        if self.her_fraction > 0 and (self.targets != "domain" or self.reward != "apf"
+                                      or self.teacher not in ("dls-limits", "dls", "none")):
+            raise ValueError(f"her_fraction: hindsight relabelling needs targets='domain', reward='apf' and the teacher "
+                             f"'dls-limits', 'dls' or 'none', got targets={self.targets!r}, reward={self.reward!r}, "
+                             f"teacher={self.teacher!r}")
         if self.residual and (self.residual_fade_distance > 0) != (self.residual_fade_angle > 0):
             raise ValueError("residual_fade_distance, residual_fade_angle: expected both > 0 (a fade) or both 0 "
                              f"(none), got {self.residual_fade_distance} and {self.residual_fade_angle}")
@@ -245,6 +270,14 @@ class TrainConfig:
                          target_sampling="fixed" if self.targets == "paper" else "domain",
                          target_max_share=self.target_max_share, success_hold_steps=self.success_hold_steps,
                          start_set=self.starts, dls_feature=self.dls_feature)
+
+    def target_share(self, env_steps: int) -> float:
+        """The deepest share of the training targets after ``env_steps`` env steps (the curriculum of
+        ``target_share_start``; ``target_max_share`` without one)."""
+        if self.target_share_start is None:
+            return self.target_max_share
+        f = min(1.0, env_steps / self.target_curriculum_steps)
+        return self.target_share_start + f * (self.target_max_share - self.target_share_start)
 
     def eval_env_config(self) -> EnvConfig:
         """The env of the periodic held-out evaluation: the training env, but an episode ends at

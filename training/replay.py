@@ -81,29 +81,42 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, rng: np.random.Generator, n_step: int = 1, gamma: float = 0.99,
                stride: int = 1) -> Batch:
-        """``batch_size`` uniform random transitions; with ``n_step`` > 1 each is the n-step return
+        """``batch_size`` uniform random transitions (:meth:`batch` of uniform indices)."""
+        return self.batch(rng.integers(0, self.size, size=batch_size), n_step, gamma, stride)
+
+    def steps_after(self, idx: np.ndarray, count: int, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """``(j, ok)``, both ``(count, B)``: ``j[k]`` is where the transition ``k`` steps after ``idx``
+        ``(B,)`` of the same episode lies (``j[0] = idx``; the batched collector writes the next step
+        of an episode ``stride`` further on), ``ok[k]`` whether it is one: the episode had not ended
+        before it and the buffer already holds it."""
+        if count > 1 and self.capacity % stride:
+            raise ValueError(f"steps_after: walking episodes needs a capacity ({self.capacity}) that is a multiple of "
+                             f"the stride ({stride})")
+        j = np.empty((count, idx.size), np.int64)
+        ok = np.zeros((count, idx.size), bool)
+        j[0], ok[0] = idx, True
+        age = (self.pos - 1 - idx) % self.capacity  # transitions written after idx
+        alive = ~self.last[idx]
+        for k in range(1, count):
+            j[k] = (idx + k * stride) % self.capacity
+            alive &= age >= k * stride
+            ok[k] = alive
+            alive &= ~self.last[j[k]]
+        return j, ok
+
+    def batch(self, idx: np.ndarray, n_step: int = 1, gamma: float = 0.99, stride: int = 1) -> Batch:
+        """The transitions at ``idx``; with ``n_step`` > 1 each is the n-step return
         ``Σ_{k<m} γ^k r_{t+k}`` with ``next_obs``/``done`` of step ``t+m-1`` and ``discount = γ^m``,
-        ``m ≤ n_step`` cut where the episode ended or the buffer holds no later step yet."""
-        idx = rng.integers(0, self.size, size=batch_size)
+        ``m ≤ n_step`` cut where the episode ended or the buffer holds no later step yet
+        (:meth:`steps_after`)."""
         t = torch.from_numpy
         if n_step == 1:
             return Batch(t(self.obs[idx]), t(self.action[idx]), t(self.reward[idx]), t(self.next_obs[idx]),
                          t(self.done[idx]), t(self.teacher_action[idx]))
-        if self.capacity % stride:
-            raise ValueError(f"sample: n-step returns need a capacity ({self.capacity}) that is a multiple of the "
-                             f"stride ({stride})")
-        ret = self.reward[idx].astype(np.float64)
-        end = idx.copy()
-        m = np.ones(batch_size)
-        age = (self.pos - 1 - idx) % self.capacity  # transitions written after idx
-        alive = ~self.last[idx]
-        for k in range(1, n_step):
-            j = (idx + k * stride) % self.capacity
-            alive &= age >= k * stride
-            ret += np.where(alive, gamma ** k * self.reward[j], 0.0)
-            end = np.where(alive, j, end)
-            m += alive
-            alive &= ~self.last[j]
+        j, ok = self.steps_after(idx, n_step, stride)
+        ret = np.sum(np.where(ok, gamma ** np.arange(n_step)[:, None] * self.reward[j], 0.0), axis=0)
+        m = ok.sum(axis=0)
+        end = j[m - 1, np.arange(idx.size)]
         return Batch(t(self.obs[idx]), t(self.action[idx]), t(ret.astype(np.float32)), t(self.next_obs[end]),
                      t(self.done[end]), t(self.teacher_action[idx]), t((gamma ** m).astype(np.float32)))
 

@@ -39,6 +39,7 @@ from training.atomic import atomic_write, atomic_write_text, remove_temporaries
 from training.collector import Collector, Teacher
 from training.config import TrainConfig
 from training.evaluate import held_out_pairs, held_out_starts, run_episodes
+from training.her import Hindsight
 from training.learner import Learner, UpdateStats
 from training.networks import observation_fade
 from training.replay import REPLAY_GLOB, Batch, ReplayBuffer
@@ -118,8 +119,18 @@ class Trainer:
         torch.set_num_threads(cfg.torch_threads)
         torch.manual_seed(cfg.seed)
         self.env_cfg = cfg.env_config()
-        self.collector = Collector(cfg.num_envs, self.env_cfg, seed=cfg.seed,
-                                   teacher=Teacher.from_config(cfg, self.env_cfg))
+        # The first episodes' targets already follow the curriculum (if any).
+        self.collector = Collector(cfg.num_envs, replace(self.env_cfg, target_max_share=cfg.target_share(0)),
+                                   seed=cfg.seed, teacher=Teacher.from_config(cfg, self.env_cfg))
+        self.hindsight: Hindsight | None = None
+        if cfg.her_fraction > 0:
+            teacher, op = self.collector.teacher, self.collector.env.observation_params
+            if teacher.kind != "none" and not teacher.is_feature(op):
+                raise ValueError(f"her_fraction: hindsight relabelling needs the teacher {teacher.kind!r} to be the "
+                                 "observation's dls_rates feature (the same gains, damping and barrier)")
+            self.hindsight = Hindsight(cfg.her_fraction, cfg.her_horizon, op, self.env_cfg.reward_params,
+                                       self.env_cfg.shaping_gamma, teacher.kind != "none",
+                                       self.collector.env.params)
         self.learner = Learner(cfg, OBS_DIM, N_JOINTS, self.env_cfg.qdot_max)
         self.buffer = ReplayBuffer(cfg.buffer_size, OBS_DIM, N_JOINTS)
         self.rng = np.random.default_rng(cfg.seed + 1)
@@ -172,6 +183,8 @@ class Trainer:
     def _sample(self) -> Batch:
         """A minibatch of the run's ``batch_size``, with its ``n_step`` returns."""
         c = self.cfg
+        if self.hindsight is not None:
+            return self.hindsight.sample(self.buffer, c.batch_size, self.rng, c.n_step, c.gamma, c.num_envs)
         return self.buffer.sample(c.batch_size, self.rng, c.n_step, c.gamma, c.num_envs)
 
     # -- phases --------------------------------------------------------------------------
@@ -230,6 +243,9 @@ class Trainer:
         """One batched env step and the updates it pays for."""
         c = self.cfg
         col = self.collector
+        share = c.target_share(self.env_steps)
+        if share != col.env.config.target_max_share:  # the curriculum: episodes reset from now on draw to this depth
+            col.env.config = replace(col.env.config, target_max_share=share)
         action = self._act(col.obs, col.teacher_act)
         trans, finished = col.step(action)
         self.buffer.add(**trans)

@@ -61,3 +61,35 @@ def test_goal_conditioned_smoke_run_and_export(tmp_path) -> None:
     assert isinstance(policy.target_domain, ReachTarget) and policy.target_domain.domain == DEFAULT_DOMAIN
     single = export_actor(tr.learner.actor, tmp_path / "single.onnx", _tiny())
     assert isinstance(Policy(single).target_domain, SingleTarget)
+
+
+def test_the_curriculum_grows_the_deepest_share_linearly() -> None:
+    cfg = _tiny(targets="domain", target_max_share=0.9, target_share_start=0.7, target_curriculum_steps=1000)
+    assert [cfg.target_share(s) for s in (0, 500, 1000, 5000)] == pytest.approx([0.7, 0.8, 0.9, 0.9])
+    assert _tiny(targets="domain").target_share(0) == DEFAULT_DOMAIN.max_share  # no curriculum: the whole domain
+    assert cfg.env_config().target_domain == ReachDomain(max_share=0.9)  # the declared domain is the whole one
+    for bad in (dict(targets="paper", target_share_start=0.7),
+                dict(targets="domain", target_max_share=0.8, target_share_start=0.85)):
+        with pytest.raises(ValueError, match="target_share_start: a curriculum needs targets='domain'"):
+            _tiny(**bad)
+    with pytest.raises(ValueError, match="target_share_start: expected a finite number in \\(0, 1\\]"):
+        _tiny(targets="domain", target_share_start=0.0)
+    args = _parse("--targets", "domain", "--target-share-start", "0.7", "--target-curriculum-steps", "500000")
+    assert preset(args.preset, **config_overrides(args)).target_share(250_000) == pytest.approx(
+        0.7 + 0.5 * (DEFAULT_DOMAIN.max_share - 0.7))
+
+
+def test_the_curriculum_draws_training_targets_inside_the_grown_share(tmp_path) -> None:
+    cfg = _tiny(targets="domain", target_share_start=0.6, target_curriculum_steps=400, max_episode_steps=5,
+                total_steps=10**6, learning_starts=10**6)
+    tr = Trainer(cfg, tmp_path / "run")
+    env = tr.collector.env
+    deepest = []
+    for _ in range(60):  # 240 env steps: the episodes of 5 steps reset 12 times each on the way
+        tr.iteration()
+        assert env.config.target_max_share == pytest.approx(cfg.target_share(tr.env_steps - cfg.num_envs))
+        deepest.append(DEFAULT_DOMAIN.depth(env.target_position, env.target_direction).max())
+    grown = [cfg.target_share(tr.env_steps - cfg.num_envs * (60 - i)) for i in range(60)]
+    assert all(d <= g + 1e-9 for d, g in zip(deepest, grown, strict=True))
+    assert max(deepest) > 0.6  # the share grew, and targets were drawn deeper than at the start
+    assert DEFAULT_DOMAIN.depth(tr.eval_targets.position, tr.eval_targets.direction).max() > cfg.target_share(0)

@@ -1,0 +1,110 @@
+"""Hindsight relabelling (HER; Andrychowicz et al. 2017) of goal-conditioned transitions.
+
+A share of each minibatch is replayed toward another target than the episode's: the pose the
+tip reached a few steps later in the same episode (the "future" strategy). The observation
+holds the whole state beside the target (:data:`plant.observation.OBSERVATION_LAYOUT`), so a
+relabelled transition is rebuilt from it by the one observation builder
+(:func:`plant.observation.observe`): the target blocks, the task errors, the potential and the
+``dls_rates`` feature toward the new target, every other block as it was. Its rewards are those
+of the env toward that target (Eq. 22: ``γ_s U_{t+1} - U_t`` plus the goal-free collision
+penalty, per step of an n-step return), its teacher action is the teacher's command toward it,
+and it never terminates: the env's success ends an episode only after a hold that a relabelled
+target was not watched for, and at the target the shaping reward is zero, so bootstrapping
+there is what holding would have earned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from plant.kinematics import arm_kinematics_B
+from plant.observation import ObservationParams, observation_slices, observe, unpack_observation
+from plant.params import DEFAULT_PARAMS, RobotParams
+from plant.potential import DEFAULT_REWARD, RewardParams, collision_penalty, potential, task_errors
+from training.replay import Batch, ReplayBuffer
+
+_S = observation_slices()
+
+
+def relabel(obs: np.ndarray, target_position: np.ndarray, target_direction: np.ndarray, params: ObservationParams,
+            robot: RobotParams = DEFAULT_PARAMS) -> tuple[np.ndarray, np.ndarray]:
+    """Observations ``(B, OBS_DIM)`` rebuilt toward other targets ``(B, 3)`` (unit directions):
+    ``(obs (B, OBS_DIM), dls_rates (B, 7))``, the state, command and measured base velocities kept."""
+    parts = unpack_observation(np.asarray(obs, float))
+    b = parts.blocks
+    out, derived = observe(parts.state, arm_kinematics_B(parts.state.joint_angles, robot), parts.last_action,
+                           target_position, target_direction, params,
+                           base_linear_velocity=b["base_linear_velocity"], base_angular_velocity=b["base_angular_velocity"])
+    return out, derived["dls_rates"]
+
+
+def potential_toward(obs: np.ndarray, target_position: np.ndarray, target_direction: np.ndarray,
+                     reward: RewardParams = DEFAULT_REWARD) -> np.ndarray:
+    """Eq. (17)'s ``U`` of the tips in ``obs`` ``(..., OBS_DIM)`` toward targets ``(..., 3)``."""
+    d_et, a_et = task_errors(obs[..., _S["ee_position"]], obs[..., _S["ee_direction"]], target_position,
+                             target_direction)
+    return potential(d_et, a_et, reward)
+
+
+@dataclass(frozen=True)
+class Hindsight:
+    """Relabels ``fraction`` of each minibatch toward the tip's pose ``1..horizon`` steps later.
+
+    ``params`` is the observation's (the env's :attr:`~plant.batch.ManipulatorBatch.observation_params`),
+    ``reward`` and ``shaping_gamma`` the env's reward; the teacher of a relabelled state is the
+    observation's ``dls_rates`` toward its new target (the teacher ``dls-limits`` on its own feature)
+    or zero (no teacher)."""
+
+    fraction: float
+    horizon: int
+    params: ObservationParams
+    reward: RewardParams = DEFAULT_REWARD
+    shaping_gamma: float = 1.0
+    teacher_is_feature: bool = True
+    robot: RobotParams = DEFAULT_PARAMS
+
+    def sample(self, buffer: ReplayBuffer, batch_size: int, rng: np.random.Generator, n_step: int, gamma: float,
+               stride: int) -> Batch:
+        """A minibatch as :meth:`ReplayBuffer.sample` draws it, its first ``round(fraction × batch_size)``
+        transitions relabelled (:meth:`batch`)."""
+        return self.batch(buffer, rng.integers(0, buffer.size, size=batch_size), rng, n_step, gamma, stride)
+
+    def batch(self, buffer: ReplayBuffer, idx: np.ndarray, rng: np.random.Generator, n_step: int, gamma: float,
+              stride: int) -> Batch:
+        """:meth:`ReplayBuffer.batch` of ``idx``, its first ``round(fraction × len(idx))`` transitions
+        relabelled toward a goal drawn with ``rng``."""
+        batch = buffer.batch(idx, n_step, gamma, stride)
+        k = int(round(self.fraction * idx.size))
+        if k == 0:
+            return batch
+        rows = idx[:k]
+        # The goal: the pose after a transition 0..horizon-1 steps on, cut at the episode's end.
+        jf, okf = buffer.steps_after(rows, self.horizon, stride)
+        pick = np.minimum(rng.integers(0, self.horizon, size=k), okf.sum(axis=0) - 1)
+        goal = buffer.next_obs[jf[pick, np.arange(k)]].astype(float)
+        tp, td = goal[:, _S["ee_position"]], goal[:, _S["ee_direction"]]
+        td = td / np.linalg.norm(td, axis=-1, keepdims=True)
+        # The return toward it, step by step (the same steps as the batch's n-step return).
+        j, ok = buffer.steps_after(rows, n_step, stride)
+        m = ok.sum(axis=0)
+        before = buffer.obs[j].astype(float)
+        after = buffer.next_obs[j].astype(float)
+        r = (self.shaping_gamma * potential_toward(after, tp, td, self.reward) - potential_toward(before, tp, td, self.reward)
+             + collision_penalty(after[..., _S["d_min"]][..., 0], self.reward))
+        ret = np.sum(np.where(ok, gamma ** np.arange(n_step)[:, None] * r, 0.0), axis=0)
+        end = j[m - 1, np.arange(k)]
+        obs, teacher = relabel(buffer.obs[rows], tp, td, self.params, self.robot)
+        next_obs, _ = relabel(buffer.next_obs[end], tp, td, self.params, self.robot)
+
+        def put(t: torch.Tensor, values: np.ndarray) -> torch.Tensor:
+            t = t.clone()
+            t[:k] = torch.from_numpy(np.asarray(values, np.float32))
+            return t
+
+        if not self.teacher_is_feature:
+            teacher = np.zeros_like(teacher)
+        return Batch(put(batch.obs, obs), batch.action, put(batch.reward, ret), put(batch.next_obs, next_obs),
+                     put(batch.done, np.zeros(k)), put(batch.teacher_action, teacher), batch.discount)
