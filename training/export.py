@@ -116,10 +116,18 @@ def load_actor(checkpoint: str | Path) -> tuple[Actor, TrainConfig]:
     return actor.eval(), cfg
 
 
+def without_records(evaluation: Any) -> Any:
+    """An evaluation JSON without its per-episode ``records`` lists, at any depth (``ffsm evaluate
+    --targets random`` keeps one per controller): the summaries that the model's metadata holds."""
+    if isinstance(evaluation, dict):
+        return {k: without_records(v) for k, v in evaluation.items() if k != "records"}
+    if isinstance(evaluation, list):
+        return [without_records(v) for v in evaluation]
+    return evaluation
+
+
 def export_run(run: str | Path, out: str | Path, evaluation_json: str | None = None) -> Path:
     actor, cfg = load_actor(run)
-    evaluation = json.loads(Path(evaluation_json).read_text()) if evaluation_json else None
-    if evaluation is not None:
-        evaluation = {k: v for k, v in evaluation.items() if k != "records"}
+    evaluation = without_records(json.loads(Path(evaluation_json).read_text())) if evaluation_json else None
     return export_actor(actor, out, cfg, evaluation=evaluation)
 

@@ -79,7 +79,8 @@ def test_dockerfile_shape() -> None:
     env = _env_of(stage)
     assert env["FFSM_HOST"] == "0.0.0.0" and "FFSM_API_TOKEN" not in env  # the token comes from outside
     copies = [rest for w, rest in stage if w == "COPY" and "--from" not in rest]
-    assert "models/policy.onnx models/policy.onnx" in copies
+    assert "models/policy.onnx models/policy-any-target.onnx models/" in copies  # both shipped models
+    assert env["FFSM_MODEL_PATH"] == "/app/models/policy.onnx"  # the single-target one unless told otherwise
     assert not any(c.split()[0].rstrip("/") in ("training", "validation", ".") for c in copies)
     reqs = (ROOT / "service" / "requirements.txt").read_text()
     assert not re.search(r"^(torch|gymnasium|training)\b", reqs, re.M)

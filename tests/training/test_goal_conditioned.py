@@ -15,7 +15,7 @@ from runtime import Policy
 from runtime.policy import ReachTarget, SingleTarget
 from training.cli import config_overrides, register
 from training.config import preset
-from training.export import export_actor
+from training.export import export_actor, export_run
 from training.train import Trainer, train
 
 torch.set_num_threads(1)
@@ -93,3 +93,15 @@ def test_the_curriculum_draws_training_targets_inside_the_grown_share(tmp_path) 
     assert all(d <= g + 1e-9 for d, g in zip(deepest, grown, strict=True))
     assert max(deepest) > 0.6  # the share grew, and targets were drawn deeper than at the start
     assert DEFAULT_DOMAIN.depth(tr.eval_targets.position, tr.eval_targets.direction).max() > cfg.target_share(0)
+
+
+def test_the_exported_evaluation_keeps_every_summary_and_no_records(tmp_path) -> None:
+    tr = Trainer(_tiny(targets="domain"), tmp_path / "run")
+    tr.evaluate()
+    evaluation = {"seed": 30011, "records": [{"success": True}],
+                  "controllers": {"policy": {"success_rate": 0.76, "records": [{"success": True}] * 3,
+                                             "by_depth": [{"runs": 35, "success_rate": 1.0}]}}}
+    (tmp_path / "eval.json").write_text(json.dumps(evaluation))
+    model = export_run(tmp_path / "run", tmp_path / "goal.onnx", str(tmp_path / "eval.json"))
+    assert Policy(model).evaluation == {"seed": 30011, "controllers": {"policy": {
+        "success_rate": 0.76, "by_depth": [{"runs": 35, "success_rate": 1.0}]}}}
