@@ -129,5 +129,7 @@ def without_records(evaluation: Any) -> Any:
 def export_run(run: str | Path, out: str | Path, evaluation_json: str | None = None) -> Path:
     actor, cfg = load_actor(run)
     evaluation = without_records(json.loads(Path(evaluation_json).read_text())) if evaluation_json else None
+    if isinstance(evaluation, dict) and isinstance(evaluation.get("model"), str):
+        evaluation["model"] = Path(evaluation["model"]).name  # the file evaluated, not where it lay on that machine
     return export_actor(actor, out, cfg, evaluation=evaluation)
 

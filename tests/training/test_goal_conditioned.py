@@ -98,10 +98,10 @@ def test_the_curriculum_draws_training_targets_inside_the_grown_share(tmp_path) 
 def test_the_exported_evaluation_keeps_every_summary_and_no_records(tmp_path) -> None:
     tr = Trainer(_tiny(targets="domain"), tmp_path / "run")
     tr.evaluate()
-    evaluation = {"seed": 30011, "records": [{"success": True}],
+    evaluation = {"model": str(tmp_path / "run" / "policy.onnx"), "seed": 30011, "records": [{"success": True}],
                   "controllers": {"policy": {"success_rate": 0.76, "records": [{"success": True}] * 3,
                                              "by_depth": [{"runs": 35, "success_rate": 1.0}]}}}
     (tmp_path / "eval.json").write_text(json.dumps(evaluation))
     model = export_run(tmp_path / "run", tmp_path / "goal.onnx", str(tmp_path / "eval.json"))
-    assert Policy(model).evaluation == {"seed": 30011, "controllers": {"policy": {
+    assert Policy(model).evaluation == {"model": "policy.onnx", "seed": 30011, "controllers": {"policy": {
         "success_rate": 0.76, "by_depth": [{"runs": 35, "success_rate": 1.0}]}}}
