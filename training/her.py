@@ -76,10 +76,9 @@ class Hindsight:
               stride: int) -> Batch:
         """:meth:`ReplayBuffer.batch` of ``idx``, its first ``round(fraction × len(idx))`` transitions
         relabelled toward a goal drawn with ``rng``."""
-        batch = buffer.batch(idx, n_step, gamma, stride)
         k = int(round(self.fraction * idx.size))
         if k == 0:
-            return batch
+            return buffer.batch(idx, n_step, gamma, stride)
         rows = idx[:k]
         # The goal: the pose after a transition 0..horizon-1 steps on, cut at the episode's end.
         jf, okf = buffer.steps_after(rows, self.horizon, stride)
@@ -87,7 +86,7 @@ class Hindsight:
         goal = buffer.next_obs[jf[pick, np.arange(k)]].astype(float)
         tp, td = goal[:, _S["ee_position"]], goal[:, _S["ee_direction"]]
         td = td / np.linalg.norm(td, axis=-1, keepdims=True)
-        # The return toward it, step by step (the same steps as the batch's n-step return).
+        # The return toward it, step by step over the steps of the n-step return.
         j, ok = buffer.steps_after(rows, n_step, stride)
         m = ok.sum(axis=0)
         before = buffer.obs[j].astype(float)
@@ -95,16 +94,16 @@ class Hindsight:
         r = (self.shaping_gamma * potential_toward(after, tp, td, self.reward) - potential_toward(before, tp, td, self.reward)
              + collision_penalty(after[..., _S["d_min"]][..., 0], self.reward))
         ret = np.sum(np.where(ok, gamma ** np.arange(n_step)[:, None] * r, 0.0), axis=0)
-        end = j[m - 1, np.arange(k)]
         obs, teacher = relabel(buffer.obs[rows], tp, td, self.params, self.robot)
-        next_obs, _ = relabel(buffer.next_obs[end], tp, td, self.params, self.robot)
-
-        def put(t: torch.Tensor, values: np.ndarray) -> torch.Tensor:
-            t = t.clone()
-            t[:k] = torch.from_numpy(np.asarray(values, np.float32))
-            return t
-
+        next_obs, _ = relabel(buffer.next_obs[j[m - 1, np.arange(k)]], tp, td, self.params, self.robot)
         if not self.teacher_is_feature:
             teacher = np.zeros_like(teacher)
-        return Batch(put(batch.obs, obs), batch.action, put(batch.reward, ret), put(batch.next_obs, next_obs),
-                     put(batch.done, np.zeros(k)), put(batch.teacher_action, teacher), batch.discount)
+        kept = buffer.batch(idx[k:], n_step, gamma, stride)
+
+        def cat(relabelled: np.ndarray, rest: torch.Tensor) -> torch.Tensor:
+            return torch.cat((torch.from_numpy(np.asarray(relabelled, np.float32)), rest))
+
+        discount = None if kept.discount is None else cat(gamma ** m, kept.discount)
+        return Batch(cat(obs, kept.obs), cat(buffer.action[rows], kept.action), cat(ret, kept.reward),
+                     cat(next_obs, kept.next_obs), cat(np.zeros(k), kept.done), cat(teacher, kept.teacher_action),
+                     discount)

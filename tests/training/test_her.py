@@ -25,22 +25,18 @@ ENV = EnvConfig(target_sampling="domain", dls_feature="dls-limits", max_steps=12
 
 
 def _episodes(num_envs: int = 2, steps: int = 30, seed: int = 4):
-    """A buffer of ``steps`` batched steps (episodes of 12 steps), and what replaying needs."""
+    """The env and a buffer of its ``steps`` batched steps (episodes of 12 steps)."""
     env = ManipulatorBatch(num_envs, ENV, seed=seed)
     env.reset()
     rng = np.random.default_rng(seed)
     buf = ReplayBuffer(num_envs * 40, env.obs.shape[1], 7)
-    starts, applied = [], []
     for _ in range(steps):
-        if np.any(env.steps == 0):
-            starts.append(env.state.joint_angles.copy())
         obs, teacher = env.obs.copy(), env.derived["dls_rates"].copy()
         a = teacher + rng.normal(0, 0.03, teacher.shape)
         nxt, r, term, trunc, info = env.step(a)
-        applied.append(info["applied_action"].copy())
         buf.add(obs, info["applied_action"], r, nxt.copy(), term.astype(np.float32), teacher, term | trunc)
         env.reset(np.flatnonzero(term | trunc))
-    return env, buf, np.array(applied)
+    return env, buf
 
 
 def _replay(env: ManipulatorBatch, buf: ReplayBuffer, i: int, steps: int, tp: np.ndarray, td: np.ndarray):
@@ -64,7 +60,7 @@ def _replay(env: ManipulatorBatch, buf: ReplayBuffer, i: int, steps: int, tp: np
 
 
 def test_relabel_toward_the_same_target_is_the_stored_observation() -> None:
-    _, buf, _ = _episodes()
+    _, buf = _episodes()
     obs = buf.obs[: buf.size].astype(float)
     again, dls = relabel(obs, obs[:, S["target_position"]], obs[:, S["target_direction"]],
                          ManipulatorBatch(1, ENV).observation_params)
@@ -74,7 +70,7 @@ def test_relabel_toward_the_same_target_is_the_stored_observation() -> None:
 
 @pytest.mark.parametrize("n_step", [1, 3])
 def test_a_relabelled_transition_is_the_env_s_toward_the_new_target(n_step: int) -> None:
-    env, buf, _ = _episodes()
+    env, buf = _episodes()
     her = Hindsight(1.0, 1, env.observation_params, env.config.reward_params, env.config.shaping_gamma)
     idx = np.array([0, 3, 9, 14])  # env 0 and 1, early and late in their first episode
     b = her.batch(buf, idx, np.random.default_rng(0), n_step, 0.99, env.num_envs)
@@ -82,6 +78,7 @@ def test_a_relabelled_transition_is_the_env_s_toward_the_new_target(n_step: int)
         goal = buf.next_obs[i]  # horizon 1: the pose this very transition reached
         tp, td = goal[S["ee_position"]].astype(float), goal[S["ee_direction"]].astype(float)
         np.testing.assert_allclose(b.obs[row, S["target_position"]].numpy(), tp, atol=1e-6)
+        np.testing.assert_array_equal(b.action[row].numpy(), buf.action[i])  # what was applied stays
         m = 1 if n_step == 1 else int(round(np.log(b.discount[row].item()) / np.log(0.99)))
         obs0, teacher0, rewards, after = _replay(env, buf, int(i), m, tp, td)
         np.testing.assert_allclose(b.obs[row].numpy(), obs0, atol=3e-5)
@@ -93,7 +90,7 @@ def test_a_relabelled_transition_is_the_env_s_toward_the_new_target(n_step: int)
 
 
 def test_goals_come_from_later_in_the_same_episode() -> None:
-    env, buf, _ = _episodes()
+    env, buf = _episodes()
     her = Hindsight(0.5, 20, env.observation_params)
     n = env.num_envs
     idx = np.arange(buf.size)
