@@ -29,7 +29,14 @@ from plant.params import (
     PAPER_TARGET_POSITION,
     RobotParams,
 )
-from plant.potential import DEFAULT_REWARD, DEFAULT_SUCCESS, RewardParams, SuccessCriterion, collision_penalty
+from plant.potential import (
+    DEFAULT_REWARD,
+    DEFAULT_SUCCESS,
+    RewardParams,
+    SuccessCriterion,
+    collision_penalty,
+    shaping_reward,
+)
 from plant.starts import START_SETS, StartDistribution
 from plant.starts import sample as sample_set
 
@@ -256,7 +263,7 @@ class ManipulatorBatch:
         der = self.derived
         U = der["potential"]
         if cfg.reward == "apf":
-            r_main = cfg.shaping_gamma * U - U_prev  # Eq. (18)
+            r_main = shaping_reward(U_prev, U, cfg.shaping_gamma)  # Eq. (18)
         else:
             r_main = U.copy()  # Ref. [36]: the potential itself
         r_col = collision_penalty(der["d_min"], cfg.reward_params)  # Eq. (21)

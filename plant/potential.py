@@ -47,6 +47,12 @@ def potential(d_et: np.ndarray, a_et: np.ndarray, p: RewardParams = DEFAULT_REWA
     return -p.K_d * d_et + p.K_a / ((d_et + 1.0) * (a_et + 1.0))
 
 
+def shaping_reward(U_prev: np.ndarray, U: np.ndarray, shaping_gamma: float = 1.0) -> np.ndarray:
+    """Eq. (18): ``r = γ_s U_{t+1} - U_t`` (``γ_s = 1`` in the paper; the discount gives
+    potential-based shaping, Ng et al. 1999)."""
+    return shaping_gamma * np.asarray(U) - np.asarray(U_prev)
+
+
 def collision_penalty(d_min: np.ndarray, p: RewardParams = DEFAULT_REWARD) -> np.ndarray:
     """Eq. (21): ``r_d`` from the minimum link distance ``d_min`` (m)."""
     d = np.asarray(d_min, dtype=float)

@@ -23,8 +23,8 @@ import torch
 from plant.kinematics import arm_kinematics_B
 from plant.observation import ObservationParams, observation_slices, observe, unpack_observation
 from plant.params import DEFAULT_PARAMS, RobotParams
-from plant.potential import DEFAULT_REWARD, RewardParams, collision_penalty, potential, task_errors
-from training.replay import Batch, ReplayBuffer
+from plant.potential import DEFAULT_REWARD, RewardParams, collision_penalty, potential, shaping_reward, task_errors
+from training.replay import Batch, ReplayBuffer, n_step_return
 
 _S = observation_slices()
 
@@ -91,9 +91,10 @@ class Hindsight:
         m = ok.sum(axis=0)
         before = buffer.obs[j].astype(float)
         after = buffer.next_obs[j].astype(float)
-        r = (self.shaping_gamma * potential_toward(after, tp, td, self.reward) - potential_toward(before, tp, td, self.reward)
+        r = (shaping_reward(potential_toward(before, tp, td, self.reward), potential_toward(after, tp, td, self.reward),
+                            self.shaping_gamma)
              + collision_penalty(after[..., _S["d_min"]][..., 0], self.reward))
-        ret = np.sum(np.where(ok, gamma ** np.arange(n_step)[:, None] * r, 0.0), axis=0)
+        ret = n_step_return(r, ok, gamma)
         obs, teacher = relabel(buffer.obs[rows], tp, td, self.params, self.robot)
         next_obs, _ = relabel(buffer.next_obs[j[m - 1, np.arange(k)]], tp, td, self.params, self.robot)
         if not self.teacher_is_feature:

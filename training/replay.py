@@ -42,6 +42,12 @@ class Batch(NamedTuple):
     state after them); ``None`` for one-step transitions (the learner's ``gamma``)."""
 
 
+def n_step_return(rewards: np.ndarray, ok: np.ndarray, gamma: float) -> np.ndarray:
+    """``Σ_k γ^k r_k`` over the steps ``k`` that ``ok`` ``(n, B)`` marks (:meth:`ReplayBuffer.steps_after`)
+    of rewards ``(n, B)``, ``(B,)`` float64."""
+    return np.sum(np.where(ok, gamma ** np.arange(len(rewards))[:, None] * rewards, 0.0), axis=0)
+
+
 class ReplayBuffer:
     """Ring buffer of ``capacity`` transitions (float32).
 
@@ -114,7 +120,7 @@ class ReplayBuffer:
             return Batch(t(self.obs[idx]), t(self.action[idx]), t(self.reward[idx]), t(self.next_obs[idx]),
                          t(self.done[idx]), t(self.teacher_action[idx]))
         j, ok = self.steps_after(idx, n_step, stride)
-        ret = np.sum(np.where(ok, gamma ** np.arange(n_step)[:, None] * self.reward[j], 0.0), axis=0)
+        ret = n_step_return(self.reward[j], ok, gamma)
         m = ok.sum(axis=0)
         end = j[m - 1, np.arange(idx.size)]
         return Batch(t(self.obs[idx]), t(self.action[idx]), t(ret.astype(np.float32)), t(self.next_obs[end]),
