@@ -1,9 +1,7 @@
 # ffsm service image: the ONNX policy runtime behind FastAPI/uvicorn (no torch, no gymnasium).
 #
-#   docker build -t ffsm-service .            # needs models/policy.onnx and models/policy-any-target.onnx
+#   docker build -t ffsm-service .            # needs models/policy.onnx
 #   docker run --rm -p 8000:8000 -e FFSM_API_TOKEN="$(openssl rand -hex 32)" ffsm-service
-#   # the goal-conditioned model instead (any target of its reach domain):
-#   docker run ... -e FFSM_MODEL_PATH=/app/models/policy-any-target.onnx ffsm-service
 #
 # Inside the container the server binds 0.0.0.0:8000 and refuses to start without FFSM_API_TOKEN.
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
@@ -26,7 +24,7 @@ COPY runtime/ runtime/
 # The argument checks of the command line (stdlib only).
 COPY ffsm/__init__.py ffsm/args.py ffsm/
 COPY service/ service/
-COPY models/policy.onnx models/policy-any-target.onnx models/
+COPY models/policy.onnx models/
 ENV PATH="/opt/venv/bin:${PATH}" \
     PYTHONPATH=/app \
     PYTHONDONTWRITEBYTECODE=1 \

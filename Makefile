@@ -27,7 +27,9 @@ serve: $(STAMP)
 	$(BIN)/ffsm serve
 
 train: $(STAMP)
-	$(BIN)/ffsm train --preset fast --reward apf --out runs/fast
+	$(BIN)/ffsm train --preset residual-limits --targets domain --starts mixed --seed 1 --residual-scale 0.2 \
+		--bc-weight-end 0.3 --bc-decay-steps 600000 --her-fraction 0.5 --her-horizon 200 \
+		--wall-time-s 3900 --out runs/shipped
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

@@ -11,6 +11,7 @@ import onnxruntime as ort
 import pytest
 
 from plant import model_format as mf
+from plant.batch import EnvConfig
 from plant.controllers import DLSConfig
 from plant.observation import DEFAULT_OBSERVATION_PARAMS, ObservationParams
 from runtime import Policy, PolicyLike, PolicyLoadError, TargetDomain, TargetOutsideDomain
@@ -261,4 +262,5 @@ def test_observation_params_that_the_runtime_cannot_reproduce_are_refused(tmp_pa
 def test_shipped_model_loads() -> None:
     policy = Policy(SHIPPED)
     assert policy.infer(np.zeros(mf.OBS_DIM)).shape == (7,)
-    assert policy.observation_params == DEFAULT_OBSERVATION_PARAMS  # trained on the default env (0.15 rad/s)
+    # trained at the default env's rate limit (0.15 rad/s) and gains, with the ``dls-limits`` feature
+    assert policy.observation_params == EnvConfig(dls_feature="dls-limits").observation_params

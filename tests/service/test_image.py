@@ -79,8 +79,8 @@ def test_dockerfile_shape() -> None:
     env = _env_of(stage)
     assert env["FFSM_HOST"] == "0.0.0.0" and "FFSM_API_TOKEN" not in env  # the token comes from outside
     copies = [rest for w, rest in stage if w == "COPY" and "--from" not in rest]
-    assert "models/policy.onnx models/policy-any-target.onnx models/" in copies  # both shipped models
-    assert env["FFSM_MODEL_PATH"] == "/app/models/policy.onnx"  # the single-target one unless told otherwise
+    assert "models/policy.onnx models/" in copies  # the shipped model
+    assert env["FFSM_MODEL_PATH"] == "/app/models/policy.onnx"
     assert not any(c.split()[0].rstrip("/") in ("training", "validation", ".") for c in copies)
     reqs = (ROOT / "service" / "requirements.txt").read_text()
     assert not re.search(r"^(torch|gymnasium|training)\b", reqs, re.M)
@@ -123,7 +123,9 @@ def test_image_content_in_a_clean_virtualenv(tmp_path: Path) -> None:
             assert len(sources) == 1 or dest.endswith("/"), rest  # Docker's rule for several sources
             for src in sources:
                 src_path = ROOT / src
-                target = app / dest / Path(src).name if len(sources) > 1 else app / dest
+                # Docker: a file copied to a destination ending in "/" goes into that folder
+                into = len(sources) > 1 or (dest.endswith("/") and not src_path.is_dir())
+                target = app / dest / Path(src).name if into else app / dest
                 if src_path.is_dir():
                     shutil.copytree(src_path, target, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
                 else:

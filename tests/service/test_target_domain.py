@@ -16,14 +16,14 @@ from tests.service.conftest import make_client
 INSIDE = sample_targets(4, np.random.default_rng(9), DEFAULT_DOMAIN)
 
 
-SHIPPED_ANY_TARGET = Path(__file__).resolve().parents[2] / "models" / "policy-any-target.onnx"
+SHIPPED = Path(__file__).resolve().parents[2] / "models" / "policy.onnx"
 
 
 @pytest.fixture(scope="module", params=["small", "shipped"])
 def reach_model(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small reach-domain model, and the shipped any-target model (its feature is ``dls-limits``)."""
+    """A small reach-domain model, and the shipped model (its feature is ``dls-limits``)."""
     if request.param == "shipped":
-        return SHIPPED_ANY_TARGET
+        return SHIPPED
     return save_reach_model(tmp_path_factory.mktemp("service-reach"))
 
 

@@ -80,7 +80,7 @@ def test_ffsm_evaluate_refuses_a_missing_model(tmp_path):
 
 
 def test_the_shipped_model_is_evaluated_on_the_default_env():
-    assert env_of(Policy(SHIPPED)) == EnvConfig()
+    assert env_of(Policy(SHIPPED)) == EnvConfig(dls_feature="dls-limits")  # the residual's feature is its teacher
 
 
 def test_evaluation_refuses_a_model_whose_observation_the_env_cannot_build(tmp_path):

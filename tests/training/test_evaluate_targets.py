@@ -50,8 +50,11 @@ def test_dls_barrier_reaches_its_targets_and_records_carry_them() -> None:
         run_episodes(make_rate_policy("gjm-dls"), starts[:5], cfg, 3, targets=targets)
 
 
-def test_ffsm_evaluate_random_targets_runs_the_classical_controllers_and_the_shipped_model_refuses(
+def test_ffsm_evaluate_random_targets_runs_the_classical_controllers_and_a_single_target_model_refuses(
         tmp_path: Path) -> None:
+    from tests.runtime.models import mlp_model, save
+
+    single = save(mlp_model(seed=1), tmp_path / "single.onnx")  # target domain ``single``: the paper's target
     out, png = tmp_path / "random.json", tmp_path / "tradeoff.png"
     r = _ffsm("evaluate", "--targets", "random", "--episodes", "4", "--max-steps", "300", "--controller",
               "dls-barrier", "--controller", "gjm-dls", "--starts", "far", "--json", str(out), "--plot", str(png))
@@ -69,7 +72,7 @@ def test_ffsm_evaluate_random_targets_runs_the_classical_controllers_and_the_shi
     for name, res in data["controllers"].items():
         full = res["by_domain_size"][-1]
         assert full["episodes"] == 4 and full["success_rate"] == res["success_rate"], name
-    r = _ffsm("evaluate", "--targets", "random", "--episodes", "2", "--max-steps", "5")  # the shipped model: single
+    r = _ffsm("evaluate", "--targets", "random", "--episodes", "2", "--max-steps", "5", "--model", str(single))
     assert r.returncode == 2
     assert "ffsm evaluate: error: --targets random: the model refuses the targets of the reach domain" in r.stderr
     assert "from the one target position" in r.stderr and "Traceback" not in r.stderr

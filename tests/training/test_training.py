@@ -157,4 +157,4 @@ def test_shipped_model_matches_the_env_layout():
     assert float(meta[mf.KEY_ACTION_LIMIT]) == 0.15 and float(meta[mf.KEY_DT]) == 0.03
     assert meta[mf.KEY_FORMAT_VERSION] == mf.FORMAT_VERSION
     cfg = json.loads(meta[mf.KEY_TRAINING_CONFIG])
-    assert cfg["preset"] == "fast" and cfg["reward"] == "apf"
+    assert cfg["preset"] == "residual-limits" and cfg["reward"] == "apf" and cfg["targets"] == "domain"

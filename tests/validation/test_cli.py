@@ -153,8 +153,8 @@ def test_random_targets_scenario_reports_success_by_depth(tmp_path: Path) -> Non
     assert "| random-targets | gjm-dls | 3 |" in md.read_text()
 
 
-def test_a_single_target_policy_refuses_the_random_targets_in_one_line(shipped_policy: Path) -> None:
-    res = ffsm("validate", "--scenario", "random-targets", "--runs", "2", "--model", str(shipped_policy))
+def test_a_single_target_policy_refuses_the_random_targets_in_one_line(toy_policy: Path) -> None:
+    res = ffsm("validate", "--scenario", "random-targets", "--runs", "2", "--model", str(toy_policy))
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert "ffsm validate: error: --scenario random-targets: the policy refuses its targets" in res.stderr
     assert "from the one target position [0.5, 1.6, 1.0]" in res.stderr

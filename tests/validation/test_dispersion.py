@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from plant.collision import min_link_distance
+from plant.domain import DEFAULT_DOMAIN
 from plant.kinematics import angle_between, arm_pose_B
 from plant.params import DEFAULT_PARAMS, PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION, RobotParams
 from runtime import Policy, TargetDomain
@@ -95,7 +96,7 @@ def test_the_per_run_plant_is_the_batched_plant_with_each_runs_base():
 
 
 def test_a_dispersed_monte_carlo_with_the_shipped_policy(shipped_policy):
-    d = Dispersion(start_deg=5.0, target_domain=Policy(shipped_policy).target_domain.to_json(), mass_pct=20.0)
+    d = Dispersion(start_deg=5.0, mass_pct=20.0)  # the paper's target
     (s,), _ = run_campaign(CampaignOptions(scenarios=("montecarlo",), runs=8, seed=2, model=shipped_policy,
                                            dispersion=d))
     assert s["runs"] == 8 and s["collisions"] == 0 and s["successes"] == 8
@@ -104,6 +105,18 @@ def test_a_dispersed_monte_carlo_with_the_shipped_policy(shipped_policy):
     assert len(set(masses)) == 8 and all(2400 <= m <= 3600 for m in masses)
     starts = np.array([r["start_joint_angles"] for r in s["records"]])
     assert np.all(np.abs(starts - NOMINAL) <= np.deg2rad(5.0)) and len({tuple(x) for x in starts}) == 8
+
+
+def test_targets_dispersed_in_the_shipped_policy_s_domain(shipped_policy):
+    domain = Policy(shipped_policy).target_domain.to_json()
+    assert domain["kind"] == "reach"
+    (s,), _ = run_campaign(CampaignOptions(scenarios=("montecarlo",), runs=8, seed=2, model=shipped_policy,
+                                           dispersion=Dispersion(start_deg=5.0, target_domain=domain)))
+    assert s["runs"] == 8 and s["collisions"] == 0 and "target in the model's reach domain" in s["description"]
+    positions = np.array([r["target_position_m"] for r in s["records"]])
+    directions = np.array([r["target_direction"] for r in s["records"]])
+    assert DEFAULT_DOMAIN.contains(positions, directions).all() and len({tuple(p) for p in positions}) == 8
+    assert s["successes"] == sum(r["success"] for r in s["records"]) > 0
 
 
 def test_no_dispersion_is_the_nominal_monte_carlo_and_other_scenarios_refuse_one():

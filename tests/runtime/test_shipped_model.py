@@ -1,4 +1,4 @@
-"""The goal-conditioned model shipped beside the single-target one: ``models/policy-any-target.onnx``.
+"""The shipped model, ``models/policy.onnx``: goal-conditioned on the reach domain, a residual on ``dls-limits``.
 
 It declares the reach domain and the teacher's command as its ``dls_rates`` feature, its output
 stays within its residual bound of that command (the graph's contract, checked on the env's own
@@ -21,8 +21,8 @@ from runtime import Controller, Policy, TargetOutsideDomain
 from runtime.policy import ReachTarget
 
 ROOT = Path(__file__).resolve().parents[2]
-MODEL = ROOT / "models" / "policy-any-target.onnx"
-CARD = ROOT / "models" / "policy-any-target.md"
+MODEL = ROOT / "models" / "policy.onnx"
+CARD = ROOT / "models" / "policy.md"
 
 
 @pytest.fixture(scope="module")
