@@ -60,7 +60,7 @@ def _share_cell(row: dict) -> str:
     return f"{row['success_rate']:.1%} of {row['episodes']}" if row["episodes"] else "-"
 
 
-CLASSICAL = ("gjm-dls", "dls-limits", "dls-barrier")
+CLASSICAL = ("gjm-dls", "dls-limits", "dls-barrier", "dls-lookahead")
 """The classical controllers ``--controller`` runs raw (:func:`validation.pipeline.make_rate_policy`)."""
 
 
@@ -106,8 +106,9 @@ def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str |
     return 0
 
 
-RANDOM_TARGET_CONTROLLERS = ("policy", *CLASSICAL)
-"""``--controller`` with ``--targets random`` (default all): the model and the classical controllers."""
+RANDOM_TARGET_CONTROLLERS = ("policy", "gjm-dls", "dls-limits", "dls-barrier")
+"""``--controller`` with ``--targets random`` when none is given: the model and the classical controllers
+but ``dls-lookahead`` (its rollouts make it about 25 times slower; name it to run it)."""
 
 
 def _classical(name: str, env_cfg: EnvConfig) -> PolicyFn:

@@ -18,6 +18,11 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
   rate box ∩ joint range ∩ barrier) — the training teacher ``dls-limits``.
 * :class:`DlsBarrier` (``dls-barrier``): ``gjm-dls`` projected onto the rate box and the
   barrier (:meth:`plant.barrier.CollisionBarrier.project`) — the earlier training teacher.
+* :class:`DlsLookahead` (``dls-lookahead``): ``dls-limits`` whose gains are chosen by looking
+  ahead on the plant model: every ``replan_steps`` calls it rolls ``dls-limits`` out from the
+  current state with each of :func:`lookahead_candidates`' settings for ``horizon_steps`` steps
+  and drives the arm with the one that succeeds soonest (else ends closest) until the next
+  replan. It keeps a choice per row between calls, so it is the one stateful baseline.
 * :class:`ApfGreedy` (``apf-greedy``): the APF planner of the paper's Figure 3: at every
   step every neighbouring joint-angle set (each joint -δ, 0, +δ with δ = q̇_max dt: 3^7 =
   2187 candidates) is scored by the potential U of Eq. (17) and the arm moves to the best
@@ -30,11 +35,12 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from plant.barrier import CollisionBarrier
+from plant.batch import EnvConfig, ManipulatorBatch
 from plant.collision import min_link_distance, pair_distance_gradients
 from plant.controllers import DLSConfig, LimitsConfig, dls_limits_rates, dls_rates
 from plant.dynamics import Kinematics, PlantState, kinematics
@@ -101,6 +107,109 @@ class DlsBarrier:
         parts = unpack_observation(obs)
         arm = arm_pose_B(parts.state.joint_angles, self.params)
         return self.barrier.project(self._dls(obs), arm, -self.qdot_max, self.qdot_max)
+
+
+def lookahead_candidates(config: LimitsConfig = LimitsConfig()) -> tuple[LimitsConfig, ...]:
+    """The nine settings :class:`DlsLookahead` chooses among: ``config`` itself first, then its
+    pointing gain × 0.3, 0.5, 2 and 3, its damping 0.1 and 0.2, its position gain × 0.3 and its
+    barrier gain 1.0 (the settings that, chosen per start, avoid most of ``dls-limits``' stalls)."""
+    d = config.dls
+    return (config,
+            *(replace(config, dls=replace(d, pointing_gain=d.pointing_gain * f)) for f in (0.3, 0.5, 2.0, 3.0)),
+            *(replace(config, dls=replace(d, damping=v)) for v in (0.1, 0.2)),
+            replace(config, dls=replace(d, position_gain=d.position_gain * 0.3)),
+            replace(config, barrier_gain=1.0))
+
+
+def _rows_of(state: PlantState, rows: np.ndarray) -> PlantState:
+    return PlantState(state.base_position[rows], state.base_quaternion_wxyz[rows], state.joint_angles[rows])
+
+
+class DlsLookahead:
+    """``dls-limits`` with its gains chosen by looking ahead on the plant (``dls-lookahead``).
+
+    Every ``replan_steps`` calls (and whenever the number of rows changes: the harness drops
+    finished runs from the batch), for each row not already within the success criterion nor in
+    contact, ``dls-limits`` is rolled out on the plant model (:class:`plant.batch.ManipulatorBatch`,
+    zero momentum, the state and target the observation carries) with each candidate setting held
+    fixed for ``horizon_steps`` steps. A candidate's score is its steps to the success criterion,
+    ``inf`` if it collides first, else ``horizon_steps + 1 + 100 (d_et / 5 cm + a_et / 1°)`` at the
+    horizon; the lowest score is the row's setting until the next replan (ties: the earlier
+    candidate, so the base setting wins when nothing is better). With one candidate it is
+    ``dls-limits``, command for command.
+    """
+
+    name = "dls-lookahead"
+
+    def __init__(self, candidates: tuple[LimitsConfig, ...] = lookahead_candidates(), replan_steps: int = 66,
+                 horizon_steps: int = 600, dt: float = CONTROL_DT, params: RobotParams = DEFAULT_PARAMS) -> None:
+        if not candidates:
+            raise ValueError("candidates: expected at least one LimitsConfig")
+        if replan_steps < 1 or horizon_steps < 1:
+            raise ValueError(f"replan_steps, horizon_steps: expected >= 1, got {replan_steps}, {horizon_steps}")
+        self.candidates = tuple(candidates)
+        self.replan_steps = int(replan_steps)
+        self.horizon_steps = int(horizon_steps)
+        self.params = params
+        qdot_max = max(c.dls.qdot_max for c in self.candidates)
+        self.env_config = EnvConfig(dt=float(dt), qdot_max=qdot_max, max_steps=self.horizon_steps + 1)
+        self.choice = np.zeros(0, dtype=np.int64)
+        """The candidate each row follows, ``(n,)``."""
+        self._since = 0
+
+    def _rates(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
+               choice: np.ndarray) -> np.ndarray:
+        out = np.zeros((state.joint_angles.shape[0], N_JOINTS))
+        for k in np.unique(choice):
+            rows = np.flatnonzero(choice == k)
+            sub = _rows_of(state, rows)
+            out[rows] = dls_limits_rates(kinematics(sub, self.params), sub.joint_angles, target_position[rows],
+                                         target_direction[rows], self.candidates[k], self.params)
+        return out
+
+    def scores(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray) -> np.ndarray:
+        """Every candidate's score ``(n, K)`` from these states (lower is better; see the class)."""
+        n, K = state.joint_angles.shape[0], len(self.candidates)
+        sim = ManipulatorBatch(n * K, self.env_config, self.params)
+        rep = np.repeat(np.arange(n), K)  # row-major: row i's candidates are rows i*K .. i*K+K-1
+        sim.load_state_dict({
+            "base_position": state.base_position[rep], "base_quaternion_wxyz": state.base_quaternion_wxyz[rep],
+            "joint_angles": state.joint_angles[rep], "last_action": np.zeros((n * K, N_JOINTS)),
+            "steps": np.zeros(n * K, np.int64), "target_position": target_position[rep],
+            "target_direction": target_direction[rep], "collided": np.zeros(n * K, bool), "collision_episodes": 0,
+            "rng": sim.rng.bit_generator.state})
+        cand = np.tile(np.arange(K), n)
+        score = np.full(n * K, np.inf)
+        finished = np.zeros(n * K, bool)
+        for h in range(self.horizon_steps):
+            _, _, _, _, info = sim.step(self._rates(sim.state, sim.target_position, sim.target_direction, cand))
+            reached = info["is_success"] & ~finished
+            score[reached] = h + 1
+            finished |= reached | info["self_collision"]
+            if finished.all():
+                break
+        rest = ~finished
+        der = sim.derived
+        score[rest] = self.horizon_steps + 1 + 100.0 * (der["d_et"][rest] / 0.05 + np.rad2deg(der["a_et"][rest]))
+        return score.reshape(n, K)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        parts = unpack_observation(obs)
+        n = parts.state.joint_angles.shape[0]
+        if self.choice.shape != (n,) or self._since >= self.replan_steps:
+            self.choice = self.choice if self.choice.shape == (n,) else np.zeros(n, dtype=np.int64)
+            b = parts.blocks
+            d_et, a_et = task_errors(b["ee_position"], b["ee_direction"], parts.target_position,
+                                     parts.target_direction)
+            going = ~(self.env_config.success.met(d_et, a_et)
+                      | (b["d_min"][:, 0] <= self.env_config.reward_params.d_collision))
+            rows = np.flatnonzero(going)
+            if rows.size and len(self.candidates) > 1:
+                self.choice[rows] = np.argmin(self.scores(_rows_of(parts.state, rows), parts.target_position[rows],
+                                                          parts.target_direction[rows]), axis=1)
+            self._since = 0
+        self._since += 1
+        return self._rates(parts.state, parts.target_position, parts.target_direction, self.choice)
 
 
 def candidate_moves() -> np.ndarray:

@@ -28,7 +28,7 @@ from plant.dynamics import PlantState
 from plant.observation import ObservationParams
 from plant.params import CONTROL_DT, JOINT_RATE_LIMIT, N_JOINTS
 from runtime import Controller, ControlSession, Policy, PolicyLike, RuntimeConfig, TargetDomain, resolve_model
-from validation.baselines import ApfConfig, ApfGreedy, DlsBarrier, DlsLimits, GjmDls
+from validation.baselines import ApfConfig, ApfGreedy, DlsBarrier, DlsLimits, DlsLookahead, GjmDls, lookahead_candidates
 
 
 class RatePolicy(Protocol):
@@ -96,7 +96,7 @@ class LoopController(Protocol):
         ...
 
 
-CONTROLLERS = ("policy", "gjm-dls", "dls-limits", "dls-barrier", "apf-greedy", "zero")
+CONTROLLERS = ("policy", "gjm-dls", "dls-limits", "dls-barrier", "dls-lookahead", "apf-greedy", "zero")
 """Names accepted by ``--controller`` (``zero`` commands no motion: a controller the
 validation must reject, to show that it does)."""
 
@@ -120,6 +120,9 @@ def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = 
         return DlsLimits(LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt)))
     if name == "dls-barrier":
         return DlsBarrier(qdot_max, CollisionBarrier(dt=dt))
+    if name == "dls-lookahead":
+        base = LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt))
+        return DlsLookahead(lookahead_candidates(base), dt=dt)
     if name == "apf-greedy":
         return ApfGreedy(ApfConfig(qdot_max=qdot_max, dt=dt, prediction=apf_prediction))
     if name == "zero":
