@@ -128,8 +128,7 @@ def _rows_of(state: PlantState, rows: np.ndarray) -> PlantState:
 class DlsLookahead:
     """``dls-limits`` with its gains chosen by looking ahead on the plant (``dls-lookahead``).
 
-    Every ``replan_steps`` calls (and whenever the number of rows changes: the harness drops
-    finished runs from the batch), for each row not already within the success criterion nor in
+    Every ``replan_steps`` calls, for each row not already within the success criterion nor in
     contact, ``dls-limits`` is rolled out on the plant model (:class:`plant.batch.ManipulatorBatch`,
     zero momentum, the state and target the observation carries) with each candidate setting held
     fixed for ``horizon_steps`` steps. A candidate's score is its steps to the success criterion,
@@ -137,6 +136,10 @@ class DlsLookahead:
     horizon; the lowest score is the row's setting until the next replan (ties: the earlier
     candidate, so the base setting wins when nothing is better). With one candidate it is
     ``dls-limits``, command for command.
+
+    Which run a row is: :meth:`follow` names the runs of the next call's rows (the validation
+    harness does, as finished runs drop out of its batch); without it the rows are the runs, and a
+    call with another number of rows starts over (a new batch: every row replanned).
     """
 
     name = "dls-lookahead"
@@ -154,8 +157,13 @@ class DlsLookahead:
         qdot_max = max(c.dls.qdot_max for c in self.candidates)
         self.env_config = EnvConfig(dt=float(dt), qdot_max=qdot_max, max_steps=self.horizon_steps + 1)
         self.choice = np.zeros(0, dtype=np.int64)
-        """The candidate each row follows, ``(n,)``."""
+        """The candidate each run follows, ``(runs,)``."""
         self._since = 0
+        self._runs: np.ndarray | None = None
+
+    def follow(self, runs: np.ndarray) -> None:
+        """The next call's rows are these runs (indices into the batch of the first call)."""
+        self._runs = np.asarray(runs, dtype=np.int64).reshape(-1)
 
     def _rates(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
                choice: np.ndarray) -> np.ndarray:
@@ -193,11 +201,24 @@ class DlsLookahead:
         score[rest] = self.horizon_steps + 1 + 100.0 * (der["d_et"][rest] / 0.05 + np.rad2deg(der["a_et"][rest]))
         return score.reshape(n, K)
 
+    def _start(self, runs: int) -> None:
+        """A new batch of ``runs`` runs: every row is replanned at this call."""
+        self.choice = np.zeros(runs, dtype=np.int64)
+        self._since = self.replan_steps
+
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         parts = unpack_observation(obs)
         n = parts.state.joint_angles.shape[0]
-        if self.choice.shape != (n,) or self._since >= self.replan_steps:
-            self.choice = self.choice if self.choice.shape == (n,) else np.zeros(n, dtype=np.int64)
+        runs, self._runs = self._runs, None
+        if runs is None:
+            runs = np.arange(n)
+            if self.choice.size != n:
+                self._start(n)
+        elif runs.shape != (n,):
+            raise ValueError(f"follow: {runs.size} runs named for {n} observation rows")
+        elif self.choice.size == 0 or runs.max() >= self.choice.size:
+            self._start(int(runs.max()) + 1)
+        if self._since >= self.replan_steps:
             b = parts.blocks
             d_et, a_et = task_errors(b["ee_position"], b["ee_direction"], parts.target_position,
                                      parts.target_direction)
@@ -205,11 +226,12 @@ class DlsLookahead:
                       | (b["d_min"][:, 0] <= self.env_config.reward_params.d_collision))
             rows = np.flatnonzero(going)
             if rows.size and len(self.candidates) > 1:
-                self.choice[rows] = np.argmin(self.scores(_rows_of(parts.state, rows), parts.target_position[rows],
-                                                          parts.target_direction[rows]), axis=1)
+                self.choice[runs[rows]] = np.argmin(self.scores(_rows_of(parts.state, rows),
+                                                                parts.target_position[rows],
+                                                                parts.target_direction[rows]), axis=1)
             self._since = 0
         self._since += 1
-        return self._rates(parts.state, parts.target_position, parts.target_direction, self.choice)
+        return self._rates(parts.state, parts.target_position, parts.target_direction, self.choice[runs])
 
 
 def candidate_moves() -> np.ndarray:

@@ -153,6 +153,12 @@ class BaselinePolicy:
         """Joint rates ``(N, 7)`` rad/s of observations ``(N, OBS_DIM)`` (or ``(OBS_DIM,)``)."""
         return self.rate_policy(np.atleast_2d(observation))
 
+    def follow(self, runs: np.ndarray) -> None:
+        """The next inference's rows are these runs; passed on to a baseline that keeps a state per run
+        (``dls-lookahead``), ignored by the others."""
+        if isinstance(self.rate_policy, DlsLookahead):
+            self.rate_policy.follow(runs)
+
     def describe(self) -> dict[str, Any]:
         """What a client may see of it (``GET /v1/model``): the keys of :meth:`runtime.Policy.describe`
         that apply; the format version and layout are those of the observation it reads."""
@@ -192,6 +198,8 @@ class RuntimeLoopController:
                 PlantState(m.base_position.copy(), m.base_quaternion_wxyz.copy(), m.joint_angles.copy()),
                 self.target_position, self.target_direction)
         cam_p, cam_d = m.camera_rows()
+        if isinstance(self.controller.policy, BaselinePolicy):
+            self.controller.policy.follow(idx)
         res = self.session.step(joint_angles=m.joint_angles, joint_mask=m.valid,
                                 base_quaternion_wxyz=m.base_quaternion_wxyz, base_position=m.base_position, rows=idx,
                                 target_position_E=cam_p, target_direction_E=cam_d, camera_std=m.camera_std)

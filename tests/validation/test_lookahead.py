@@ -10,12 +10,19 @@ import pytest
 
 from plant.batch import EnvConfig, ManipulatorBatch
 from plant.controllers import LimitsConfig
+from plant.dynamics import PlantState
+from plant.observation import observation_slices, unpack_observation
 from plant.starts import START_SETS
 from tests.validation.test_cli import ffsm
 from training.evaluate import held_out_starts, run_episodes
 from validation.baselines import DlsLimits, DlsLookahead, lookahead_candidates
 
 CFG = EnvConfig()
+_S = observation_slices()
+
+
+def _state_of(obs: np.ndarray) -> PlantState:
+    return unpack_observation(obs).state
 
 
 def test_the_candidates_are_the_base_setting_and_eight_variations_of_it() -> None:
@@ -66,8 +73,30 @@ def test_it_replans_every_replan_steps_calls_and_when_the_batch_changes(monkeypa
     for _ in range(9):
         obs, *_ = env.step(look(obs))
     assert rows_rolled_out == [5, 5, 5]  # calls 1, 5 and 9
-    look(obs[:3])  # two runs dropped out: the rows no longer match the choices
+    look(obs[:3])  # another number of rows, none named: a new batch, every row replanned
     assert rows_rolled_out == [5, 5, 5, 3]
+
+
+def test_named_runs_keep_their_choice_when_others_drop_out(monkeypatch: pytest.MonkeyPatch) -> None:
+    look = DlsLookahead(lookahead_candidates(), replan_steps=4, horizon_steps=2)
+    rolled: list[int] = []
+    monkeypatch.setattr(look, "scores", lambda st, tp, td: (rolled.append(len(tp)),
+                                                            np.tile(np.arange(9.0)[::-1], (len(tp), 1)))[1])
+    env = ManipulatorBatch(5, CFG, seed=2)
+    obs = env.reset()
+    look.follow(np.arange(5))
+    look(obs)
+    assert rolled == [5] and np.all(look.choice == 8)  # the last candidate scored lowest
+    look.choice[:] = [8, 7, 6, 5, 4]
+    keep = np.array([1, 3])
+    look.follow(keep)
+    a = look(obs[keep])  # runs 0, 2 and 4 are done: no replan, runs 1 and 3 keep 7 and 5
+    assert rolled == [5]
+    np.testing.assert_array_equal(a, look._rates(_state_of(obs[keep]), obs[keep][:, _S["target_position"]],
+                                                 obs[keep][:, _S["target_direction"]], np.array([7, 5])))
+    look.follow(np.array([0, 1]))
+    with pytest.raises(ValueError, match="follow: 2 runs named for 3 observation rows"):
+        look(obs[:3])
 
 
 def test_runs_at_the_target_are_not_rolled_out(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -77,9 +106,7 @@ def test_runs_at_the_target_are_not_rolled_out(monkeypatch: pytest.MonkeyPatch) 
     env = ManipulatorBatch(3, CFG)
     obs = env.reset()
     at_target = obs.copy()
-    from plant.observation import observation_slices
-
-    sl = observation_slices()
+    sl = _S
     at_target[0, sl["ee_position"]] = at_target[0, sl["target_position"]]
     at_target[0, sl["ee_direction"]] = at_target[0, sl["target_direction"]]
     look(at_target)
