@@ -330,7 +330,7 @@ def test_bad_starts_raise() -> None:
         make_controller("nope")
 
 
-@pytest.mark.parametrize("name", ["dls-limits", "dls-barrier"])
+@pytest.mark.parametrize("name", ["dls-limits", "dls-barrier", "dls-lookahead"])
 def test_the_classical_teachers_reach_the_target_behind_the_runtime(name: str) -> None:
     """``dls-limits`` (the joint-range-aware DLS) and ``dls-barrier`` (the earlier teacher) run as
     ``--controller`` behind the same runtime as the policy, from the observation alone."""
