@@ -132,8 +132,8 @@ class DlsLookahead:
     contact, ``dls-limits`` is rolled out on the plant model (:class:`plant.batch.ManipulatorBatch`,
     zero momentum, the state and target the observation carries) with each candidate setting held
     fixed for ``horizon_steps`` steps. A candidate's score is its steps to the success criterion,
-    ``inf`` if it collides first, else ``horizon_steps + 1 + 100 (d_et / 5 cm + a_et / 1°)`` at the
-    horizon; the lowest score is the row's setting until the next replan (ties: the earlier
+    ``inf`` if it collides first, else ``horizon_steps + 1 + 100 (d_et / distance + a_et / angle)`` at
+    the horizon (the criterion's 5 cm and 1°); the lowest score is the row's setting until the next replan (ties: the earlier
     candidate, so the base setting wins when nothing is better). With one candidate it is
     ``dls-limits``, command for command.
 
@@ -196,9 +196,8 @@ class DlsLookahead:
             finished |= reached | info["self_collision"]
             if finished.all():
                 break
-        rest = ~finished
-        der = sim.derived
-        score[rest] = self.horizon_steps + 1 + 100.0 * (der["d_et"][rest] / 0.05 + np.rad2deg(der["a_et"][rest]))
+        rest, der, ok = ~finished, sim.derived, self.env_config.success
+        score[rest] = self.horizon_steps + 1 + 100.0 * (der["d_et"][rest] / ok.distance + der["a_et"][rest] / ok.angle)
         return score.reshape(n, K)
 
     def _start(self, runs: int) -> None:
