@@ -61,6 +61,10 @@ class PlantState:
         phi = check_array("joint_angles", joint_angles, (N_JOINTS,))
         return cls(r0, q, phi)
 
+    def take(self, rows: np.ndarray) -> PlantState:
+        """The states of these rows of a batch (an index array or a boolean mask)."""
+        return PlantState(self.base_position[rows], self.base_quaternion_wxyz[rows], self.joint_angles[rows])
+
 
 def batched_state(state: PlantState) -> tuple[PlantState, bool]:
     """The checked boundary form of a state given by a caller: ``(state with (N, ...) float

@@ -121,10 +121,6 @@ def lookahead_candidates(config: LimitsConfig = LimitsConfig()) -> tuple[LimitsC
             replace(config, barrier_gain=1.0))
 
 
-def _rows_of(state: PlantState, rows: np.ndarray) -> PlantState:
-    return PlantState(state.base_position[rows], state.base_quaternion_wxyz[rows], state.joint_angles[rows])
-
-
 class DlsLookahead:
     """``dls-limits`` with its gains chosen by looking ahead on the plant (``dls-lookahead``).
 
@@ -170,7 +166,7 @@ class DlsLookahead:
         out = np.zeros((state.joint_angles.shape[0], N_JOINTS))
         for k in np.unique(choice):
             rows = np.flatnonzero(choice == k)
-            sub = _rows_of(state, rows)
+            sub = state.take(rows)
             out[rows] = dls_limits_rates(kinematics(sub, self.params), sub.joint_angles, target_position[rows],
                                          target_direction[rows], self.candidates[k], self.params)
         return out
@@ -218,14 +214,12 @@ class DlsLookahead:
         elif self.choice.size == 0 or runs.max() >= self.choice.size:
             self._start(int(runs.max()) + 1)
         if self._since >= self.replan_steps:
-            b = parts.blocks
-            d_et, a_et = task_errors(b["ee_position"], b["ee_direction"], parts.target_position,
-                                     parts.target_direction)
-            going = ~(self.env_config.success.met(d_et, a_et)
+            b = parts.blocks  # the task errors and d_min as the observation carries them
+            going = ~(self.env_config.success.met(b["d_et"][:, 0], b["a_et"][:, 0])
                       | (b["d_min"][:, 0] <= self.env_config.reward_params.d_collision))
             rows = np.flatnonzero(going)
             if rows.size and len(self.candidates) > 1:
-                self.choice[runs[rows]] = np.argmin(self.scores(_rows_of(parts.state, rows),
+                self.choice[runs[rows]] = np.argmin(self.scores(parts.state.take(rows),
                                                                 parts.target_position[rows],
                                                                 parts.target_direction[rows]), axis=1)
             self._since = 0

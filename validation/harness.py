@@ -307,7 +307,7 @@ def _measure(state: PlantState, idx: np.ndarray, errors: np.ndarray, valid: np.n
 def _add_camera(meas: Measurement, noise: NoiseConfig, rng: np.random.Generator, state: PlantState,
                 idx: np.ndarray, tp: np.ndarray, td: np.ndarray) -> None:
     """The hand camera's view of runs ``idx`` (:func:`validation.noise.camera_view`) into ``meas``."""
-    sub = PlantState(state.base_position[idx], state.base_quaternion_wxyz[idx], state.joint_angles[idx])
+    sub = state.take(idx)
     meas.target_position_E, meas.target_direction_E, meas.camera_seen = camera_view(
         noise, rng, sub, arm_of(sub, None), tp, td)
     meas.camera_std = (max(noise.camera_position_std, 1e-6), max(np.deg2rad(noise.camera_direction_std_deg), 1e-6))

@@ -68,7 +68,7 @@ class NumpyPlant:
 
     def step(self, idx: np.ndarray, rates: np.ndarray) -> tuple[PlantState, ArmKinematicsB]:
         s = self.state
-        sub = PlantState(s.base_position[idx], s.base_quaternion_wxyz[idx], s.joint_angles[idx])
+        sub = s.take(idx)
         arm0 = self._arm if self._arm_idx is not None and np.array_equal(self._arm_idx, idx) else None
         new, arm = step(sub, rates, self.dt, self.params, arm0)
         s.base_position[idx] = new.base_position
@@ -147,7 +147,7 @@ class FmuPlant:
             self.time[i] += self.dt
             self._read(i)
         s = self.state
-        return PlantState(s.base_position[idx], s.base_quaternion_wxyz[idx], s.joint_angles[idx]), None
+        return s.take(idx), None
 
     def close(self) -> None:
         for fmu in self.instances:
@@ -187,4 +187,4 @@ class PerRunParamsPlant(NumpyPlant):
             new, _ = step(sub, rates[j:j + 1], self.dt, self.run_params[i])
             s.base_position[i], s.base_quaternion_wxyz[i], s.joint_angles[i] = (
                 new.base_position[0], new.base_quaternion_wxyz[0], new.joint_angles[0])
-        return PlantState(s.base_position[idx], s.base_quaternion_wxyz[idx], s.joint_angles[idx]), None
+        return s.take(idx), None

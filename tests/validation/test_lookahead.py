@@ -109,6 +109,8 @@ def test_runs_at_the_target_are_not_rolled_out(monkeypatch: pytest.MonkeyPatch) 
     sl = _S
     at_target[0, sl["ee_position"]] = at_target[0, sl["target_position"]]
     at_target[0, sl["ee_direction"]] = at_target[0, sl["target_direction"]]
+    at_target[0, sl["target_minus_ee"]] = 0.0  # the blocks an observation at its target carries
+    at_target[0, sl["d_et"]] = at_target[0, sl["a_et"]] = 0.0
     look(at_target)
     assert seen == [2]
 
