@@ -176,6 +176,18 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["sweep", "--out", "{empty_dir}", "--seeds", "1", "1"], ("--seeds", "expected distinct seeds")),
     (["sweep", "--out", "{empty_dir}", "--seeds", "1", "--set", "hidden=0"], ("--set", "expected a positive integer")),
     (["sweep", "--out", "{empty_dir}", "--seeds", "1", "--seed", "3"], ("--seed", "the seeds of a sweep are --seeds")),
+    # dagger
+    (["dagger", "--out", "{empty_dir}"], ("--init", "required")),
+    (["dagger", "--init", "{missing}", "--out", "{empty_dir}"], ("--init", "expected an existing folder")),
+    (["dagger", "--init", "{empty_dir}", "--out", "{empty_dir}"], ("--init", "expected a run folder with best_actor.pt")),
+    (["dagger", "--init", "{corrupt_run}", "--out", "{empty_dir}"], ("--init", "not a readable actor checkpoint")),
+    (["dagger", "--init", "{corrupt_run}", "--out", "{file}"], ("--out", "expected an output folder", "is a file")),
+    (["dagger", "--init", "{corrupt_run}", "--out", "{empty_dir}", "--label-every", "0"],
+     ("--label-every", "expected a positive integer")),
+    (["dagger", "--init", "{corrupt_run}", "--out", "{empty_dir}", "--paper-share", "2"],
+     ("--paper-share", "expected a probability in [0, 1]")),
+    (["dagger", "--init", "{corrupt_run}", "--out", "{empty_dir}", "--barrier-fade", "-1"],
+     ("--barrier-fade", "expected a finite number >= 0")),
     # export
     (["export"], ("--run", "required")),
     (["export", "--run", "{missing}"], ("--run", "expected an existing folder", "does not exist")),

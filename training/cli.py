@@ -101,6 +101,23 @@ def _run_path(text: str) -> str:
     return existing_folder(text) if not Path(text).is_file() else readable_file(text)
 
 
+def checkpoint_file(flag: str, run: str) -> Path:
+    """The ``best_actor.pt`` of the run folder (or file) ``run`` that ``flag`` names, checked to load
+    as an actor and its config; :class:`CommandError` naming ``flag`` otherwise."""
+    checkpoint = Path(run) / "best_actor.pt" if Path(run).is_dir() else Path(run)
+    if not checkpoint.is_file():
+        raise CommandError(f"{flag}: expected a run folder with best_actor.pt (or that file), {run!r} has none "
+                           "(a run writes it at its first held-out evaluation)")
+    try:
+        from training.export import load_actor
+
+        load_actor(checkpoint)
+    except (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, TypeError, ValueError) as exc:
+        raise CommandError(f"{flag}: {str(checkpoint)!r} is not a readable actor checkpoint "
+                           f"({type(exc).__name__}: {exc})") from None
+    return checkpoint
+
+
 def _train(args: argparse.Namespace) -> int:
     from training.config import preset
     from training.train import train
@@ -116,10 +133,6 @@ def _train(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from training.export import export_run
 
-    checkpoint = Path(args.run) / "best_actor.pt" if Path(args.run).is_dir() else Path(args.run)
-    if not checkpoint.is_file():
-        raise CommandError(f"--run: expected a run folder with best_actor.pt (or that file), {args.run!r} has none "
-                           "(a run writes it at its first held-out evaluation)")
     if args.evaluation is not None:
         try:
             evaluation = json.loads(Path(args.evaluation).read_text())
@@ -129,13 +142,7 @@ def _export(args: argparse.Namespace) -> int:
         if not isinstance(evaluation, dict):
             raise CommandError(f"--evaluation: expected a JSON object (ffsm evaluate --json), {args.evaluation!r} "
                                f"holds a {type(evaluation).__name__}")
-    try:
-        from training.export import load_actor
-
-        load_actor(checkpoint)
-    except (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, TypeError, ValueError) as exc:
-        raise CommandError(f"--run: {str(checkpoint)!r} is not a readable actor checkpoint "
-                           f"({type(exc).__name__}: {exc})") from None
+    checkpoint_file("--run", args.run)
     path = export_run(args.run, args.out, evaluation_json=args.evaluation)
     print(f"wrote {path}")
     return 0
@@ -220,6 +227,27 @@ def parse_grid(items: list[str] | None) -> dict[str, list[Any]]:
     return grid
 
 
+def _dagger(args: argparse.Namespace) -> int:
+    from training.dagger import DaggerConfig, run_dagger
+
+    try:
+        config = DaggerConfig(iterations=args.iterations, episodes=args.episodes, max_steps=args.max_steps,
+                              label_every=args.label_every, paper_share=args.paper_share,
+                              residual_scale=args.residual_scale, barrier_fade=args.barrier_fade, fit_steps=args.fit_steps, workers=args.workers,
+                              seed=args.seed)
+    except ValueError as e:
+        raise CommandError(str(e)) from e
+    init = checkpoint_file("--init", args.init)
+    from training.export import load_actor
+
+    if load_actor(init)[0].residual is None:
+        raise CommandError(f"--init: expected a run of a residual actor (--residual, e.g. --preset residual-limits), "
+                           f"{str(init)!r} holds a plain one")
+    log = run_dagger(init, args.out, config, resume=args.resume, progress=not args.no_progress)
+    print(json.dumps(log["iterations"][-1]))
+    return 0
+
+
 def _sweep(args: argparse.Namespace) -> int:
     from training.sweep import SweepFailed, format_summary, run_sweep
 
@@ -263,6 +291,33 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-concurrent", type=positive_int, help="trials at once (default: one per CPU)")
     add_config_flags(p)
     p.set_defaults(func=_sweep)
+
+    p = sub.add_parser("dagger", help="fit a residual actor to dls-lookahead at its own states (DAgger)",
+                       description="Each iteration rolls the actor out (iteration 0: the run's) from new training starts, labels its states with dls-lookahead's command there and "
+                                   "refits the actor to all the data. OUT/best_actor.pt is the last iteration's actor.")
+    p.add_argument("--init", type=_run_path, required=True, help="run folder of a residual ffsm train run (its "
+                   "best_actor.pt) or that file")
+    p.add_argument("--out", type=writable_folder, required=True, help="run folder (data set, actors, log)")
+    p.add_argument("--resume", action="store_true", help="continue from the run folder's last iteration")
+    p.add_argument("--iterations", type=non_negative_int, default=4, help="iterations after the controller's own "
+                   "(default %(default)s)")
+    p.add_argument("--episodes", type=positive_int, default=1024, help="episodes per iteration (default %(default)s)")
+    p.add_argument("--max-steps", type=positive_int, default=2000, help="steps per episode (default %(default)s)")
+    p.add_argument("--label-every", type=positive_int, default=50, help="label one state in this many (default "
+                   "%(default)s)")
+    p.add_argument("--paper-share", type=probability, default=0.5, help="share of episodes with the paper's target, the "
+                   "rest from the run's domain (default %(default)s)")
+    p.add_argument("--residual-scale", type=positive_float, default=1.0, help="bound of the correction, as a fraction "
+                   "of the rate limit (default %(default)s)")
+    p.add_argument("--barrier-fade", type=non_negative_float, default=0.0, help="fade the correction to zero at the "
+                   "feature's barrier over this band of d_min, m (default %(default)s: none)")
+    p.add_argument("--fit-steps", type=positive_int, default=5000, help="gradient steps of each fit (default "
+                   "%(default)s)")
+    p.add_argument("--workers", type=positive_int, default=2, help="labelling processes (default %(default)s)")
+    p.add_argument("--seed", type=non_negative_int, default=1, help="seed of the starts, targets and fit (default "
+                   "%(default)s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_dagger)
 
     p = sub.add_parser("export", help="export a run's best actor to one ONNX file")
     p.add_argument("--run", type=_run_path, required=True, help="run folder (its best_actor.pt) or a best_actor.pt")

@@ -28,7 +28,8 @@ WARMUP_POLICIES = ("teacher", "random")
 
 FIELD_RANGES: dict[str, str] = {
     **dict.fromkeys(("seed", "eval_seed", "learning_starts", "bc_decay_steps", "pretrain_actor_updates",
-                     "pretrain_critic_updates", "success_hold_steps", "bc_q_filter_after_steps"), "non_negative"),
+                     "pretrain_critic_updates", "success_hold_steps", "bc_q_filter_after_steps",
+                     "residual_barrier_fade"), "non_negative"),
     **dict.fromkeys(("qdot_max", "wall_time_s", "updates_per_step", "obs_clip",
                      "teacher_barrier_gamma", "teacher_d_safe", "teacher_d_active", "residual_scale"), "positive"),
     **dict.fromkeys(("gamma", "tau", "her_fraction"), "probability"),
@@ -209,6 +210,11 @@ class TrainConfig:
     (0: no fade)."""
     residual_fade_angle: float = 0.0
     """Residual actor: the angle scale of that fade, rad (0: no fade)."""
+    residual_barrier_fade: float = 0.0
+    """Residual actor: > 0 multiplies the correction by ``clip((d_min - d_barrier) / this, 0, 1)``
+    too, where ``d_barrier = teacher_d_safe + teacher_d_margin`` is the distance the ``dls-limits``
+    feature's barrier holds, so at the barrier the output is the feature itself and no correction
+    can push two links into each other, m (0: no such fade)."""
     her_fraction: float = 0.0
     """With ``targets="domain"``: hindsight relabelling (HER, :mod:`training.her`), the share of each
     minibatch replayed toward the pose the tip reached up to ``her_horizon`` steps later in the same

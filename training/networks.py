@@ -63,6 +63,11 @@ class ResidualSpec:
     a_et / fade_angle)²`` (0 and 0: no fade), m."""
     fade_angle: float = 0.0
     """The angle scale of the fade, rad."""
+    barrier_distance: float = 0.0
+    """With ``barrier_width`` > 0: the d_min at which the correction is zero, m."""
+    barrier_width: float = 0.0
+    """> 0: the correction is multiplied by ``clip((d_min - barrier_distance) / barrier_width, 0, 1)``
+    too (0: no such fade), m."""
 
     def fade(self, d_et: Any, a_et: Any) -> Any:
         """``min(1, d_et / fade_distance + a_et / fade_angle)²`` (1 without a fade), for tensors or
@@ -73,12 +78,22 @@ class ResidualSpec:
         x = torch.clamp(x, max=1.0) if isinstance(x, torch.Tensor) else np.minimum(x, 1.0)
         return x * x
 
+    def barrier(self, d_min: Any) -> Any:
+        """``clip((d_min - barrier_distance) / barrier_width, 0, 1)`` (1 without that fade), for
+        tensors or arrays of any shape."""
+        if self.barrier_width <= 0:
+            return d_min * 0 + 1
+        x = (d_min - self.barrier_distance) / self.barrier_width
+        return torch.clamp(x, 0.0, 1.0) if isinstance(x, torch.Tensor) else np.clip(x, 0.0, 1.0)
+
 
 def observation_fade(spec: ResidualSpec | None, obs: np.ndarray) -> np.ndarray:
-    """The residual fade of raw observations ``(N, OBS_DIM)``, ``(N, 1)`` (ones without a fade)."""
+    """The residual fades of raw observations ``(N, OBS_DIM)`` (at the target and at the barrier),
+    ``(N, 1)`` (ones without a fade)."""
     if spec is None:
         return np.ones((obs.shape[0], 1))
-    return np.asarray(spec.fade(obs[:, _SLICES["d_et"]].astype(float), obs[:, _SLICES["a_et"]].astype(float)))
+    return np.asarray(spec.fade(obs[:, _SLICES["d_et"]].astype(float), obs[:, _SLICES["a_et"]].astype(float))
+                      * spec.barrier(obs[:, _SLICES["d_min"]].astype(float)))
 
 
 class Actor(nn.Module):
@@ -87,8 +102,8 @@ class Actor(nn.Module):
     Plain: ``tanh(net(norm(obs))) · action_limit``. Residual (``residual`` given):
     ``clip(dls_rates + g · scale · action_limit · tanh(net(norm(obs))), ±action_limit)`` where
     ``dls_rates`` is the observation's classical DLS command (read from the raw observation, so the
-    exported graph still takes the raw observation alone), ``g`` the fade of :class:`ResidualSpec`
-    (1 without one), and the last layer starts at zero, so the untrained actor *is* the DLS command.
+    exported graph still takes the raw observation alone), ``g`` the fades of :class:`ResidualSpec`
+    (at the target and at the barrier; 1 without them), and the last layer starts at zero, so the untrained actor *is* the DLS command.
     """
 
     action_limit: torch.Tensor
@@ -114,13 +129,16 @@ class Actor(nn.Module):
         correction = out * (spec.scale * self.action_limit)
         if spec.fade_distance > 0:
             correction = correction * spec.fade(obs[..., _SLICES["d_et"]], obs[..., _SLICES["a_et"]])
+        if spec.barrier_width > 0:
+            correction = correction * spec.barrier(obs[..., _SLICES["d_min"]])
         base = obs[..., _SLICES["dls_rates"]]
         return torch.clamp(base + correction, -self.action_limit, self.action_limit)
 
 
 def make_actor(cfg: TrainConfig, obs_dim: int, act_dim: int, action_limit: float) -> Actor:
     """The actor of a run of ``cfg`` (plain, or residual with ``cfg.residual``)."""
-    residual = (ResidualSpec(cfg.residual_scale, cfg.residual_fade_distance, cfg.residual_fade_angle)
+    residual = (ResidualSpec(cfg.residual_scale, cfg.residual_fade_distance, cfg.residual_fade_angle,
+                             cfg.teacher_d_safe + cfg.teacher_d_margin, cfg.residual_barrier_fade)
                 if cfg.residual else None)
     return Actor(obs_dim, act_dim, cfg.hidden, action_limit, cfg.obs_clip, residual)
 
