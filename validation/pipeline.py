@@ -155,9 +155,10 @@ class BaselinePolicy:
 
     def follow(self, runs: np.ndarray) -> None:
         """The next inference's rows are these runs; passed on to a baseline that keeps a state per run
-        (``dls-lookahead``), ignored by the others."""
-        if isinstance(self.rate_policy, DlsLookahead):
-            self.rate_policy.follow(runs)
+        (one with a ``follow`` method of its own: ``dls-lookahead``), ignored by the others."""
+        follow = getattr(self.rate_policy, "follow", None)
+        if callable(follow):
+            follow(runs)
 
     def describe(self) -> dict[str, Any]:
         """What a client may see of it (``GET /v1/model``): the keys of :meth:`runtime.Policy.describe`
