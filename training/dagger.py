@@ -23,6 +23,9 @@ correction bound raised to ``residual_scale`` of the limit (the candidates' comm
 feature's by up to the whole limit). It starts from a run's ``best_actor.pt``; the run folder this
 writes holds ``best_actor.pt`` (the actor of the last iteration, with the run's config), so
 ``ffsm export --run`` and ``ffsm evaluate`` take it like any run.
+
+Measured (``models/policy.md``, the DAgger section): five iterations from the shipped model stay
+below the ``dls-limits`` it corrects, so no DAgger actor ships.
 """
 
 from __future__ import annotations
