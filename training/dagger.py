@@ -41,12 +41,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from plant.batch import EnvConfig, ManipulatorBatch, sample_starts
+from plant.batch import EnvConfig, sample_starts
 from plant.domain import TargetSample, sample_targets
 from plant.observation import OBS_DIM
-from plant.params import N_JOINTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+from plant.params import N_JOINTS
 from training.atomic import atomic_write, atomic_write_text
 from training.config import TrainConfig
+from training.evaluate import EvalResult, PolicyFn, run_episodes
 from training.export import load_actor
 from training.networks import Actor, make_actor
 
@@ -113,48 +114,30 @@ def label(obs: np.ndarray, workers: int = 1) -> np.ndarray:
 
 
 def draw_tasks(count: int, rng: np.random.Generator, env_cfg: EnvConfig, paper_share: float
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``count`` starts of ``env_cfg``'s start set and targets: the paper's with ``paper_share``,
-    else from ``env_cfg``'s target domain. Returns ``(starts, target_position, target_direction)``."""
+               ) -> tuple[np.ndarray, np.ndarray, TargetSample | None]:
+    """``count`` starts of ``env_cfg``'s start set, a share ``paper_share`` of them (drawn at random)
+    toward the paper's target, the rest toward targets of ``env_cfg``'s domain. Returns
+    ``(paper_starts, domain_starts, domain_targets)`` (no domain: every start is the paper's)."""
     starts = sample_starts(count, rng, env_cfg)
-    position = np.tile(np.asarray(PAPER_TARGET_POSITION, float), (count, 1))
-    direction = np.tile(np.asarray(PAPER_TARGET_DIRECTION, float), (count, 1))
     domain = env_cfg.target_domain
-    drawn = rng.random(count) >= paper_share
-    if domain is not None and drawn.any():
-        t: TargetSample = sample_targets(int(drawn.sum()), rng, domain)
-        position[drawn], direction[drawn] = t.position, t.direction
-    return starts, position, direction
+    drawn = (rng.random(count) >= paper_share) if domain is not None else np.zeros(count, bool)
+    targets = sample_targets(int(drawn.sum()), rng, domain) if drawn.any() else None
+    return starts[~drawn], starts[drawn], targets
 
 
-def rollout(policy: Any, starts: np.ndarray, target_position: np.ndarray, target_direction: np.ndarray,
-            env_cfg: EnvConfig, max_steps: int, every: int, rng: np.random.Generator
-            ) -> tuple[np.ndarray, dict[str, float]]:
-    """Run ``policy`` from each start (all together, each to its success, self-collision or
-    ``max_steps``); returns the observations of one step in ``every`` of each episode while it
-    runs (a random phase per episode) and the episodes' outcomes."""
-    cfg = replace(env_cfg, max_steps=max_steps, terminate_on_collision=True, target_sampling="fixed")
-    n = len(starts)
-    env = ManipulatorBatch(n, cfg)
-    obs = env.reset(joint_angles=starts, target_position=target_position, target_direction=target_direction)
-    phase = rng.integers(0, every, n)
-    done = np.zeros(n, bool)
-    success = np.zeros(n, bool)
-    collided = np.zeros(n, bool)
-    kept_obs: list[np.ndarray] = []
-    for step in range(max_steps):
-        act = np.asarray(policy(obs), dtype=float)
-        keep = ~done & (step % every == phase)
-        kept_obs.append(obs[keep].copy())
-        obs, _, term, trunc, info = env.step(np.where(done[:, None], 0.0, act))
-        new = ~done & (term | trunc)
-        success |= new & info["is_success"]
-        collided |= new & info["self_collision"]
-        done |= new
-        if done.all():
-            break
-    outcome = {"episodes": n, "success": float(success.mean()), "collision": float(collided.mean())}
-    return np.concatenate(kept_obs), outcome
+def rollout(policy: PolicyFn, starts: np.ndarray, targets: TargetSample | None, env_cfg: EnvConfig,
+            max_steps: int, every: int, rng: np.random.Generator) -> tuple[np.ndarray, EvalResult]:
+    """:func:`training.evaluate.run_episodes` of ``policy`` from ``starts`` (toward ``targets``;
+    ``None``: ``env_cfg``'s fixed target), keeping the observations of one step in ``every`` of
+    each episode while it runs (a random phase per episode). Returns them and the episodes' result."""
+    phase = rng.integers(0, every, len(starts))
+    kept: list[np.ndarray] = [np.zeros((0, OBS_DIM))]
+
+    def keep(step: int, obs: np.ndarray, done: np.ndarray) -> None:
+        kept.append(obs[~done & (step % every == phase)].copy())
+
+    result = run_episodes(policy, starts, env_cfg, max_steps, targets=targets, observe=keep)
+    return np.concatenate(kept), result
 
 
 def fit(actor: Actor, obs: np.ndarray, act: np.ndarray, config: DaggerConfig, rng: np.random.Generator
@@ -237,9 +220,14 @@ def run_dagger(init: str | Path, out: str | Path, config: DaggerConfig, resume: 
                    initial=first, total=config.iterations + 1):
         t0 = time.perf_counter()
         rng = np.random.default_rng((config.seed, it))
-        starts, tp, td = draw_tasks(config.episodes, rng, env_cfg, config.paper_share)
-        obs, outcome = rollout(policy, starts, tp, td, env_cfg, config.max_steps, config.label_every, rng)
+        paper, domain, targets = draw_tasks(config.episodes, rng, env_cfg, config.paper_share)
+        parts = [rollout(policy, q, t, env_cfg, config.max_steps, config.label_every, rng)
+                 for q, t in ((paper, None), (domain, targets)) if len(q)]
+        obs = np.concatenate([o for o, _ in parts])
         act = label(obs, config.workers)
+        n = sum(r.episodes for _, r in parts)
+        outcome = {"episodes": n, "success": sum(r.success_rate * r.episodes for _, r in parts) / n,
+                   "collision": sum(r.collision_rate * r.episodes for _, r in parts) / n}
         t_collect = time.perf_counter() - t0
         obs_all = np.concatenate([obs_all, obs.astype(np.float32)])
         act_all = np.concatenate([act_all, act.astype(np.float32)])

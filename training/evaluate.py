@@ -129,13 +129,16 @@ class _Rollout:
 
 
 def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvConfig(),
-                 max_steps: int = 8000, progress: bool = False, targets: TargetSample | None = None) -> EvalResult:
+                 max_steps: int = 8000, progress: bool = False, targets: TargetSample | None = None,
+                 observe: Callable[[int, np.ndarray, np.ndarray], None] | None = None) -> EvalResult:
     """Run one deterministic episode from each start (all together) until each ends.
 
     An episode ends at success (``env_cfg.success``, the :class:`plant.potential.SuccessCriterion`
     the env reports as ``info["is_success"]``), at self-collision (``d_min ≤ d_collision``) or
     after ``max_steps``. ``targets``: one target per start (its records then carry the target and
-    its depth); ``None``: ``env_cfg``'s fixed target.
+    its depth); ``None``: ``env_cfg``'s fixed target. ``observe(step, obs, done)``, if given, sees
+    each step's observations ``(N, OBS_DIM)`` before the policy acts on them, with the episodes
+    already ended ``(N,)``.
     """
     cfg = replace(env_cfg, max_steps=max_steps, terminate_on_collision=True, target_sampling="fixed")
     starts = full_joint_angles(starts)
@@ -153,7 +156,9 @@ def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvC
 
         bar = tqdm(total=max_steps, desc="evaluate", unit="step", leave=False)
     t0 = time.perf_counter()
-    for _ in range(max_steps):
+    for step in range(max_steps):
+        if observe is not None:
+            observe(step, obs, run.done)
         act = np.asarray(policy(obs.astype(np.float32)), dtype=float)
         obs, _, term, trunc, info = env.step(np.where(run.done[:, None], 0.0, act))
         run.record_step(info, term, trunc)

@@ -12,8 +12,9 @@ import pytest
 import torch
 
 from plant.batch import EnvConfig, ManipulatorBatch
+from plant.domain import sample_targets
 from plant.observation import OBS_DIM, observation_slices
-from plant.params import PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+from plant.params import PAPER_STARTS
 from training.config import RESIDUAL_LIMITS
 from training.dagger import DaggerConfig, draw_tasks, fit, label, rescaled_actor, rollout, run_dagger
 from training.export import export_actor, load_actor
@@ -82,35 +83,39 @@ def test_fit_learns_labels_beyond_the_old_bound(tmp_path):
     assert np.abs(got - want).mean() / lim < 0.1
 
 
-def test_tasks_take_the_paper_target_with_its_share_and_domain_targets_otherwise():
+def test_tasks_split_the_starts_between_the_paper_target_and_the_domain_by_share():
     env_cfg = CFG.env_config()
     rng = np.random.default_rng(0)
-    q, tp, td = draw_tasks(40, rng, env_cfg, 1.0)
-    assert q.shape == (40, 7)
-    np.testing.assert_allclose(tp, np.tile(PAPER_TARGET_POSITION, (40, 1)))
-    np.testing.assert_allclose(td, np.tile(PAPER_TARGET_DIRECTION, (40, 1)))
-    _, tp, td = draw_tasks(40, rng, env_cfg, 0.0)
-    assert env_cfg.target_domain.contains(tp, td).all()
-    assert not np.any(np.all(np.isclose(tp, PAPER_TARGET_POSITION), axis=1))
+    paper, domain, targets = draw_tasks(40, rng, env_cfg, 1.0)
+    assert paper.shape == (40, 7) and domain.shape == (0, 7) and targets is None
+    paper, domain, targets = draw_tasks(40, rng, env_cfg, 0.0)
+    assert len(paper) == 0 and len(domain) == 40 and len(targets.position) == 40
+    assert env_cfg.target_domain.contains(targets.position, targets.direction).all()
+    paper, domain, targets = draw_tasks(400, rng, env_cfg, 0.5)
+    assert 150 < len(paper) < 250 and len(paper) + len(domain) == 400 == len(paper) + len(targets.position)
+    paper, domain, targets = draw_tasks(10, rng, replace(env_cfg, target_sampling="fixed"), 0.0)
+    assert len(paper) == 10 and targets is None  # no domain: the paper's target
 
 
-def test_rollout_keeps_one_state_in_every_and_stops_recording_finished_episodes():
+def test_rollout_keeps_one_state_in_every_while_an_episode_runs():
     env_cfg = CFG.env_config()
     q = np.zeros((3, 7))
-    tp = np.tile(PAPER_TARGET_POSITION, (3, 1))
-    td = np.tile(PAPER_TARGET_DIRECTION, (3, 1))
 
     def hold(o):
         return np.zeros((len(o), 7))
 
-    obs, out = rollout(hold, q, tp, td, env_cfg, 40, 5, np.random.default_rng(0))
+    obs, res = rollout(hold, q, None, env_cfg, 40, 5, np.random.default_rng(0))
     assert obs.shape == (3 * 8, OBS_DIM)
-    assert out == {"episodes": 3, "success": 0.0, "collision": 0.0}
-    lim = env_cfg.qdot_max
+    assert res.episodes == 3 and res.success_rate == 0.0 and res.collision_rate == 0.0
+    np.testing.assert_allclose(obs[:, S["joint_angles"]], 0.0)  # holding: every kept state is the start
     start = np.asarray(PAPER_STARTS["table3-test1"], float)[None]
-    obs, out = rollout(lambda o: o[:, S["dls_rates"]], start, tp[:1], td[:1],
-                          EnvConfig(dls_feature="dls-limits", qdot_max=lim), 3000, 1, np.random.default_rng(0))
-    assert out["success"] == 1.0 and len(obs) < 3000  # recording stops at the success
+    obs, res = rollout(lambda o: o[:, S["dls_rates"]], start, None, EnvConfig(dls_feature="dls-limits"), 3000, 1,
+                       np.random.default_rng(0))
+    assert res.success_rate == 1.0 and len(obs) == res.records[0]["steps"]  # recording stops at the success
+    t = sample_targets(2, np.random.default_rng(1), CFG.env_config().target_domain)
+    obs, res = rollout(hold, np.zeros((2, 7)), t, env_cfg, 10, 1, np.random.default_rng(0))
+    np.testing.assert_allclose(obs[:2, S["target_position"]], t.position, atol=1e-9)  # step 0 of each
+    assert [r["target_position"] for r in res.records] == t.position.tolist()
 
 
 def test_dagger_run_resumes_and_exports_an_onnx_graph_equal_to_its_actor(tmp_path):
