@@ -9,7 +9,7 @@ import types
 import typing
 from dataclasses import fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ffsm.args import (
     CommandError,
@@ -26,6 +26,9 @@ from ffsm.args import (
     writable_file,
     writable_folder,
 )
+
+if TYPE_CHECKING:
+    from training.networks import Actor
 
 # Spellings kept from before the flags were generated from TrainConfig.
 _ALIASES = {"wall_time_s": ("--wall-time",)}
@@ -101,9 +104,9 @@ def _run_path(text: str) -> str:
     return existing_folder(text) if not Path(text).is_file() else readable_file(text)
 
 
-def checkpoint_file(flag: str, run: str) -> Path:
-    """The ``best_actor.pt`` of the run folder (or file) ``run`` that ``flag`` names, checked to load
-    as an actor and its config; :class:`CommandError` naming ``flag`` otherwise."""
+def checkpoint_file(flag: str, run: str) -> tuple[Path, Actor]:
+    """The ``best_actor.pt`` of the run folder (or file) ``run`` that ``flag`` names and the actor it
+    loads as (with its config); :class:`CommandError` naming ``flag`` otherwise."""
     checkpoint = Path(run) / "best_actor.pt" if Path(run).is_dir() else Path(run)
     if not checkpoint.is_file():
         raise CommandError(f"{flag}: expected a run folder with best_actor.pt (or that file), {run!r} has none "
@@ -111,11 +114,11 @@ def checkpoint_file(flag: str, run: str) -> Path:
     try:
         from training.export import load_actor
 
-        load_actor(checkpoint)
+        actor, _ = load_actor(checkpoint)
     except (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, TypeError, ValueError) as exc:
         raise CommandError(f"{flag}: {str(checkpoint)!r} is not a readable actor checkpoint "
                            f"({type(exc).__name__}: {exc})") from None
-    return checkpoint
+    return checkpoint, actor
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -233,14 +236,12 @@ def _dagger(args: argparse.Namespace) -> int:
     try:
         config = DaggerConfig(iterations=args.iterations, episodes=args.episodes, max_steps=args.max_steps,
                               label_every=args.label_every, paper_share=args.paper_share,
-                              residual_scale=args.residual_scale, barrier_fade=args.barrier_fade, fit_steps=args.fit_steps, workers=args.workers,
-                              seed=args.seed)
+                              residual_scale=args.residual_scale, barrier_fade=args.barrier_fade,
+                              fit_steps=args.fit_steps, workers=args.workers, seed=args.seed)
     except ValueError as e:
         raise CommandError(str(e)) from e
-    init = checkpoint_file("--init", args.init)
-    from training.export import load_actor
-
-    if load_actor(init)[0].residual is None:
+    init, actor = checkpoint_file("--init", args.init)
+    if actor.residual is None:
         raise CommandError(f"--init: expected a run of a residual actor (--residual, e.g. --preset residual-limits), "
                            f"{str(init)!r} holds a plain one")
     log = run_dagger(init, args.out, config, resume=args.resume, progress=not args.no_progress)
@@ -293,14 +294,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_sweep)
 
     p = sub.add_parser("dagger", help="fit a residual actor to dls-lookahead at its own states (DAgger)",
-                       description="Each iteration rolls the actor out (iteration 0: the run's) from new training starts, labels its states with dls-lookahead's command there and "
-                                   "refits the actor to all the data. OUT/best_actor.pt is the last iteration's actor.")
+                       description="Each iteration rolls the actor out (iteration 0: the run's) from new training "
+                                   "starts, labels its states with dls-lookahead's command there and refits the "
+                                   "actor to all the data. OUT/best_actor.pt is the last iteration's actor.")
     p.add_argument("--init", type=_run_path, required=True, help="run folder of a residual ffsm train run (its "
                    "best_actor.pt) or that file")
     p.add_argument("--out", type=writable_folder, required=True, help="run folder (data set, actors, log)")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's last iteration")
-    p.add_argument("--iterations", type=non_negative_int, default=4, help="iterations after the controller's own "
-                   "(default %(default)s)")
+    p.add_argument("--iterations", type=non_negative_int, default=4, help="iterations after iteration 0 (default "
+                   "%(default)s)")
     p.add_argument("--episodes", type=positive_int, default=1024, help="episodes per iteration (default %(default)s)")
     p.add_argument("--max-steps", type=positive_int, default=2000, help="steps per episode (default %(default)s)")
     p.add_argument("--label-every", type=positive_int, default=50, help="label one state in this many (default "

@@ -53,8 +53,9 @@ def field_range(name: str, kind: type) -> str:
     return FIELD_RANGES.get(name, "count" if kind is int else "non_negative")
 
 
-def check_field(name: str, kind: Any, value: Any) -> None:
-    """Raise ``ValueError`` naming ``name`` unless ``value`` is of the field's type and range."""
+def check_field(name: str, kind: Any, value: Any, rng: str | None = None) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is of the field's type and range (``rng``,
+    a key of :data:`_RANGE_TEXT`; by default the :class:`TrainConfig` field's, :func:`field_range`)."""
     if isinstance(kind, types.UnionType):  # ``float | None``
         if value is None:
             return
@@ -69,7 +70,7 @@ def check_field(name: str, kind: Any, value: Any) -> None:
     ok_type = isinstance(value, int) if kind is int else isinstance(value, (int, float))
     if isinstance(value, bool) or not ok_type:
         raise ValueError(f"{name}: expected {what}, got {value!r}")
-    rng = field_range(name, kind)
+    rng = rng or field_range(name, kind)
     finite = math.isfinite(value) or (name in _INFINITE_OK and value == math.inf)
     ok = finite and {"non_negative": value >= 0, "positive": value > 0, "probability": 0 <= value <= 1,
                      "share": 0 < value <= 1, "finite": True, "count": value >= 1}[rng]

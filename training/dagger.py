@@ -33,8 +33,9 @@ from __future__ import annotations
 import functools
 import json
 import time
+import typing
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,13 +47,19 @@ from plant.domain import TargetSample, sample_targets
 from plant.observation import OBS_DIM
 from plant.params import N_JOINTS
 from training.atomic import atomic_write, atomic_write_text
-from training.config import TrainConfig
+from training.config import TrainConfig, check_field
 from training.evaluate import EvalResult, PolicyFn, run_episodes
 from training.export import load_actor
 from training.networks import Actor, make_actor
 
 DATA_FILE = "dagger-data.npz"
 STATE_FILE = "dagger.json"
+
+
+_RANGES = {**dict.fromkeys(("episodes", "max_steps", "label_every", "fit_steps", "batch_size", "workers"), "count"),
+           **dict.fromkeys(("iterations", "seed", "barrier_fade"), "non_negative"),
+           **dict.fromkeys(("residual_scale", "lr"), "positive"), "paper_share": "probability"}
+"""The range of each :class:`DaggerConfig` number (:func:`training.config.check_field`'s names)."""
 
 
 @dataclass(frozen=True)
@@ -84,16 +91,9 @@ class DaggerConfig:
     """Seed of the starts and targets (iteration i draws from ``(seed, i)``) and of the fit."""
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "episodes", "max_steps", "label_every", "fit_steps", "batch_size", "workers"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < (0 if name == "iterations" else 1):
-                raise ValueError(f"{name}: expected an integer >= {0 if name == 'iterations' else 1}, got {v!r}")
-        if not 0.0 <= self.paper_share <= 1.0:
-            raise ValueError(f"paper_share: expected a share in [0, 1], got {self.paper_share}")
-        if not (self.residual_scale > 0 and self.lr > 0):
-            raise ValueError("residual_scale and lr: expected > 0")
-        if not self.barrier_fade >= 0:
-            raise ValueError(f"barrier_fade: expected >= 0 m, got {self.barrier_fade}")
+        hints = typing.get_type_hints(type(self))
+        for f in fields(self):
+            check_field(f.name, hints[f.name], getattr(self, f.name), _RANGES[f.name])
 
 
 def _label_chunk(obs: np.ndarray) -> np.ndarray:
@@ -212,6 +212,7 @@ def run_dagger(init: str | Path, out: str | Path, config: DaggerConfig, resume: 
         obs_all, act_all = data["obs"], data["act"]
         actor, _ = load_actor(out / "best_actor.pt")
         first = len(log["iterations"])
+
     def policy(o: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             return actor(torch.as_tensor(o, dtype=torch.float32)).numpy()
@@ -233,7 +234,8 @@ def run_dagger(init: str | Path, out: str | Path, config: DaggerConfig, resume: 
         act_all = np.concatenate([act_all, act.astype(np.float32)])
         mse = fit(actor, obs_all, act_all, config, rng)
         entry = {"iteration": it, "rollout": outcome, "labels": int(len(obs)), "data": int(len(obs_all)),
-                 "fit_mse": mse, "fit_steps": config.fit_steps, "collect_s": t_collect, "wall_s": time.perf_counter() - t0}
+                 "fit_mse": mse, "fit_steps": config.fit_steps, "collect_s": t_collect,
+                 "wall_s": time.perf_counter() - t0}
         log["iterations"].append(entry)
         np.savez(out / DATA_FILE, obs=obs_all, act=act_all)
         saved = {"config": asdict(cfg), "actor": actor.state_dict(), "dagger": log}

@@ -103,7 +103,8 @@ class Actor(nn.Module):
     ``clip(dls_rates + g · scale · action_limit · tanh(net(norm(obs))), ±action_limit)`` where
     ``dls_rates`` is the observation's classical DLS command (read from the raw observation, so the
     exported graph still takes the raw observation alone), ``g`` the fades of :class:`ResidualSpec`
-    (at the target and at the barrier; 1 without them), and the last layer starts at zero, so the untrained actor *is* the DLS command.
+    (at the target and at the barrier; 1 without them), and the last layer starts at zero, so the
+    untrained actor *is* the DLS command.
     """
 
     action_limit: torch.Tensor

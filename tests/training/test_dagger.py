@@ -2,6 +2,7 @@
 starts as the run it comes from, the fit learns the labels, the run resumes and exports like any run."""
 
 import json
+import re
 import subprocess
 import sys
 from dataclasses import asdict, replace
@@ -139,6 +140,15 @@ def test_dagger_run_resumes_and_exports_an_onnx_graph_equal_to_its_actor(tmp_pat
     got = sess.run(None, {sess.get_inputs()[0].name: obs})[0]
     with torch.no_grad():
         np.testing.assert_allclose(got, actor(torch.as_tensor(obs)).numpy(), atol=1e-5)
+
+
+@pytest.mark.parametrize(("field", "value", "expected"), [
+    ("iterations", -1, "an integer >= 0"), ("episodes", 0, "an integer >= 1"), ("label_every", 2.5, "an integer"),
+    ("paper_share", 1.5, "in [0, 1]"), ("residual_scale", 0.0, "> 0"), ("barrier_fade", -0.01, ">= 0"),
+    ("lr", float("nan"), "a finite number"), ("seed", -1, "an integer >= 0"), ("workers", True, "an integer")])
+def test_config_names_the_field_and_its_range(field, value, expected):
+    with pytest.raises(ValueError, match=rf"^{field}: expected .*{re.escape(expected)}"):
+        DaggerConfig(**{field: value})
 
 
 def test_cli_names_what_is_wrong(tmp_path):
