@@ -142,7 +142,9 @@ def test_dls_rates_and_the_observation_equal_the_reference() -> None:
     tp, td = rng.uniform(-1, 2, (64, 3)), rng.standard_normal((64, 3))
     qd = rng.uniform(-0.15, 0.15, (64, 7))
     for cfg in (DLSConfig(), DLSConfig(position_gain=3.0, pointing_gain=0.5, damping=0.1, qdot_max=1.0)):
-        assert_rel(dls_rates(kin_ref, tp, td, cfg), dls_rates_reference(kin_ref, tp, td, cfg), "dls_rates")
+        # a damped 6x6 solve (condition up to 1/λ² = 400) against NumPy's LAPACK: the rounding of either
+        # depends on the machine's BLAS build (1.5e-12 measured on one), so 1e-10 here, far below any error
+        assert_rel(dls_rates(kin_ref, tp, td, cfg), dls_rates_reference(kin_ref, tp, td, cfg), "dls_rates", 1e-10)
     params = ObservationParams(DLSConfig(damping=0.2), K_d=3.0, K_a=50.0)
     v0, w0 = rng.standard_normal((64, 3)), rng.standard_normal((64, 3))
     for kw in ({}, {"base_linear_velocity": v0}, {"base_angular_velocity": w0[0]},
