@@ -3,9 +3,10 @@
 Prints one JSON object: p50 / p99 in µs per part and the 1-min load average before and after. Uses
 models/policy.onnx when it exists, else a 2×200 tanh MLP with the same contract (built with onnx.helper).
 
-``python bench/bench_runtime.py [REPEAT] [ROUNDS]``: with ``ROUNDS`` > 1 the whole-step figures (stateless,
-session, 1000 runs in one call) are measured that many times in the one process, and their medians and
-ranges are printed under ``"rounds"``.
+``python bench/bench_runtime.py [REPEAT] [ROUNDS] [MODEL]``: with ``ROUNDS`` > 1 the whole-step figures
+(stateless, session, 1000 runs in one call) are measured that many times in the one process, and their
+medians and ranges are printed under ``"rounds"``; ``MODEL``: another ONNX policy than the shipped one (a
+choosing policy's figures then include building its candidate block, ``"policy_candidate_block"``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from plant.observation import OBS_DIM
 from plant.params import N_JOINTS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -80,12 +82,17 @@ def _ort_floor(path: Path, policy: Any, obs: np.ndarray, repeat: int) -> dict[st
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
     sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    from plant.observation import with_candidates
+
+    obs = with_candidates(obs, policy.observation_params).astype(np.float32)  # the graph's own input
     binding = sess.io_binding()
     binding.bind_cpu_input("observation", obs)
     binding.bind_output("joint_rates")
     return {"ort_run_floor": _timeit(lambda: sess.run(["joint_rates"], {"observation": obs}), repeat),
             "ort_iobinding_floor": _timeit(lambda: sess.run_with_iobinding(binding), repeat),
-            "policy_infer": _timeit(lambda: policy.infer(obs), repeat)}
+            "policy_infer": _timeit(lambda: policy.infer(obs[:, :OBS_DIM]), repeat),
+            "policy_candidate_block": _timeit(lambda: with_candidates(obs[:, :OBS_DIM], policy.observation_params),
+                                              repeat)}
 
 
 def _estimator_and_filter(policy: Any, state: Any, q: np.ndarray, rng: np.random.Generator,
@@ -159,7 +166,7 @@ def _rounds(ctl: Any, state: Any, q: np.ndarray, repeat: int, rounds: int, first
     return out
 
 
-def main(repeat: int = 2000, rounds: int = 1) -> dict:
+def main(repeat: int = 2000, rounds: int = 1, model: str | None = None) -> dict:
     import onnxruntime as ort
 
     from plant.dynamics import PlantState
@@ -167,14 +174,14 @@ def main(repeat: int = 2000, rounds: int = 1) -> dict:
     from runtime import Controller, Policy
 
     tmp = tempfile.TemporaryDirectory()
-    path = SHIPPED if SHIPPED.exists() else _mlp_2x200(Path(tmp.name) / "mlp.onnx")
+    path = Path(model) if model else SHIPPED if SHIPPED.exists() else _mlp_2x200(Path(tmp.name) / "mlp.onnx")
     policy = Policy(path)
     q = np.array(PAPER_STARTS["table3-test1"])
     state = PlantState(np.array(PAPER_BASE_POSITION, float), np.array([1.0, 0, 0, 0]), q)
     ctl = Controller(policy)
     obs = ctl.act(state).observation[None].astype(np.float32)
     rng = np.random.default_rng(0)
-    out: dict = {"model": "models/policy.onnx" if path == SHIPPED else "2x200 MLP (stand-in)",
+    out: dict = {"model": "models/policy.onnx" if path == SHIPPED else path.name if model else "2x200 MLP (stand-in)",
                  "onnxruntime": ort.__version__, "numpy": np.__version__,
                  "load_average_1min_before": round(os.getloadavg()[0], 2)}
     out |= _ort_floor(path, policy, obs, repeat)
@@ -192,4 +199,5 @@ def main(repeat: int = 2000, rounds: int = 1) -> dict:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 2000, int(sys.argv[2]) if len(sys.argv) > 2 else 1)
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 2000, int(sys.argv[2]) if len(sys.argv) > 2 else 1,
+         sys.argv[3] if len(sys.argv) > 3 else None)

@@ -9,6 +9,10 @@
   pairs, then the projection of :class:`plant.barrier.SafeRates`): the training teacher
   ``dls-limits`` and ``ffsm validate --controller dls-limits``.
 
+* :func:`candidate_settings`: the nine settings of :func:`dls_limits_rates` that
+  ``dls-lookahead`` chooses among and a choosing policy weighs (the observation's
+  ``candidate_rates`` block).
+
 The self-collision barrier and its projection live in :mod:`plant.barrier`.
 :func:`dls_rates` and :func:`dls_limits_rates` run the compiled kernels of :mod:`plant.kernels` (the
 6×6 damped systems solved by Cholesky); :func:`dls_rates_reference` and
@@ -17,7 +21,7 @@ The self-collision barrier and its projection live in :mod:`plant.barrier`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -105,6 +109,19 @@ class LimitsConfig:
         bad = [f"{name} = {getattr(self, name)!r} (must be {rule})" for name, (ok, rule) in rules.items() if not ok]
         if bad:
             raise ValueError(f"LimitsConfig: {'; '.join(bad)}")
+
+
+def candidate_settings(config: LimitsConfig = LimitsConfig()) -> tuple[LimitsConfig, ...]:
+    """Nine settings of :func:`dls_limits_rates`: ``config`` itself first, then its pointing gain
+    × 0.3, 0.5, 2 and 3, its damping 0.1 and 0.2, its position gain × 0.3 and its barrier gain 1.0
+    (the settings that, chosen per start, avoid most of ``dls-limits``' stalls). ``dls-lookahead``
+    chooses among them by rolling each out; a choosing policy weighs their commands."""
+    d = config.dls
+    return (config,
+            *(replace(config, dls=replace(d, pointing_gain=d.pointing_gain * f)) for f in (0.3, 0.5, 2.0, 3.0)),
+            *(replace(config, dls=replace(d, damping=v)) for v in (0.1, 0.2)),
+            replace(config, dls=replace(d, position_gain=d.position_gain * 0.3)),
+            replace(config, barrier_gain=1.0))
 
 
 def _task(kin: Kinematics, target_position: np.ndarray, target_direction: np.ndarray,

@@ -1311,6 +1311,27 @@ def _dls_feature_row(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndar
                     f[c + 6], f[c + 7], f[c + 8], int(f[c + 9]), out)
 
 
+@_kernel
+def candidate_rates(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td: np.ndarray, phi: np.ndarray,
+                    joints: np.ndarray, z: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """The ``dls_rates`` feature of every run ``(N, ·)`` under each row of feature parameters ``F``
+    ``(K, N_FEATURES)`` (:attr:`plant.observation.ObservationParams.candidate_kernel_params`):
+    ``(N, 7 K)``, candidate after candidate (a choosing policy's ``candidate_rates`` block)."""
+    if not (_all_finite(pe) and _all_finite(ne) and _all_finite(tp) and _all_finite(td)):
+        raise ValueError("ee_position, ee_direction, target_position, target_direction: expected finite values, "
+                         "got NaN or infinity")
+    if not (_all_finite(Jg) and _all_finite(phi) and _all_finite(joints) and _all_finite(z)):
+        raise ValueError("J_gen_E__I, joint_angles, joint_positions, joint_axes: expected finite values, "
+                         "got NaN or infinity")
+    n, k = pe.shape[0], F.shape[0]
+    out = np.empty((n, k * N_JOINTS))
+    for i in range(n):
+        for j in range(k):
+            _dls_feature_row(pe[i], ne[i], Jg[i], tp[i], td[i], phi[i], joints[i], z[i], F[j],
+                             out[i, j * N_JOINTS:(j + 1) * N_JOINTS])
+    return out
+
+
 # -- the env's action clip -------------------------------------------------------------------------
 
 @_kernel

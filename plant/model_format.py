@@ -3,7 +3,10 @@
 A policy is one self-contained ONNX file:
 
 * input ``observation``: float32 ``(batch, OBS_DIM)``, the raw observation of
-  :func:`plant.observation.build_observation` in physical units (normalisation is inside);
+  :func:`plant.observation.build_observation` in physical units (normalisation is inside); for a
+  choosing policy, whose ``ffsm.observation_params`` carry ``"candidates"``, ``(batch, OBS_DIM + 7 K)``:
+  that observation followed by the commands of its K candidate settings
+  (:func:`plant.observation.with_candidates`, which the runtime calls; the layout key says so);
 * output ``joint_rates``: float32 ``(batch, 7)``, rad/s, already scaled to the limits;
 * ``metadata_props`` with the keys below (string values; JSON where noted).
 
@@ -13,7 +16,8 @@ so the runtime cannot know which observation they were trained on and refuses th
 ``"2"``, ``ffsm.observation_params`` may carry ``"limits"`` (the ``dls_rates`` feature is then the
 joint-range-aware DLS, :attr:`plant.observation.ObservationParams.limits`, with its settings and the
 joint range); files without it load unchanged, and a runtime that predates it refuses such a file
-naming the unknown field, rather than build another observation than the policy's.
+naming the unknown field, rather than build another observation than the policy's. The same holds
+for ``"candidates"`` (a choosing policy's settings, whose commands follow the observation in its input).
 
 ``ffsm.target_domain`` is one of the kinds ``single`` (what the shipped model has), ``box``,
 ``reach`` (:class:`plant.domain.ReachDomain`, the goal-conditioned policy's: written by
@@ -29,7 +33,7 @@ from collections.abc import Mapping
 from typing import Any, Protocol
 
 from plant.domain import ReachDomain
-from plant.observation import OBS_DIM, OBSERVATION_LAYOUT
+from plant.observation import OBS_DIM, OBSERVATION_LAYOUT, ObservationParams
 from plant.params import N_JOINTS
 
 FORMAT_VERSION = "2"
@@ -70,9 +74,12 @@ def set_metadata(model: _ModelProto, meta: Mapping[str, str]) -> None:
         entry.key, entry.value = key, value
 
 
-def layout_json() -> str:
-    """The observation layout as stored in a model's metadata."""
-    return json.dumps([list(row) for row in OBSERVATION_LAYOUT])
+def layout_json(params: ObservationParams | None = None) -> str:
+    """The layout of a policy's input as stored in its metadata: the observation's
+    (:data:`OBSERVATION_LAYOUT`), followed by the ``candidate_rates`` block where ``params`` has
+    candidates (:attr:`plant.observation.ObservationParams.input_layout`)."""
+    layout = OBSERVATION_LAYOUT if params is None else params.input_layout
+    return json.dumps([list(row) for row in layout])
 
 
 def single_target_domain(position: tuple[float, float, float], direction: tuple[float, float, float],

@@ -81,6 +81,9 @@ def observation_slices() -> dict[str, slice]:
 _SLICES = observation_slices()
 
 
+CANDIDATE_BLOCK = "candidate_rates"
+"""Name of the block that follows the observation in a choosing policy's input (:attr:`ObservationParams.candidates`)."""
+
 _LIMITS_FIELDS = ("joint_margin", "limit_zone", "min_weight", "limit_gain", "barrier_gain")
 """The fields of :class:`plant.controllers.LimitsConfig` that ``limits`` records besides its DLS and barrier."""
 _BARRIER_FIELDS = tuple(f.name for f in dataclasses.fields(CollisionBarrier))
@@ -107,13 +110,18 @@ class ObservationParams:
     Set: it is the DLS that respects the joint range and the barrier
     (:func:`plant.controllers.dls_limits_rates` with these settings, whose ``dls`` must be ``dls``)."""
     joint_range: tuple[tuple[float, ...], tuple[float, ...]] = field(default_factory=_joint_range)
-    """``(lower, upper)`` joint limits of joints 2..8 that ``limits`` keeps to, rad (the robot's)."""
+    """``(lower, upper)`` joint limits of joints 2..8 that ``limits`` (and ``candidates``) keep to, rad (the robot's)."""
+    candidates: tuple[LimitsConfig, ...] = ()
+    """Empty: the policy's input is the observation of :data:`OBSERVATION_LAYOUT`. Set (a choosing
+    policy's, :mod:`training.chooser`): the input is that observation followed by the block
+    ``candidate_rates``, the command of :func:`plant.controllers.dls_limits_rates` with each of
+    these settings in turn (``7 × len(candidates)`` values, rad/s; :func:`with_candidates`)."""
 
     def __post_init__(self) -> None:
-        d = self.dls
-        checks = {"dls.position_gain": d.position_gain > 0, "dls.pointing_gain": d.pointing_gain > 0,
-                  "dls.damping": d.damping >= 0, "dls.qdot_max": d.qdot_max > 0,
-                  "K_d": np.isfinite(self.K_d), "K_a": np.isfinite(self.K_a)}
+        checks = {"K_d": np.isfinite(self.K_d), "K_a": np.isfinite(self.K_a)}
+        for name, d in (("dls", self.dls), *((f"candidates[{i}].dls", c.dls) for i, c in enumerate(self.candidates))):
+            checks |= {f"{name}.position_gain": d.position_gain > 0, f"{name}.pointing_gain": d.pointing_gain > 0,
+                       f"{name}.damping": d.damping >= 0, f"{name}.qdot_max": d.qdot_max > 0}
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"observation params: invalid {', '.join(bad)} (gains and qdot_max must be > 0, "
@@ -125,6 +133,19 @@ class ObservationParams:
         if lower.shape != (N_JOINTS,) or upper.shape != (N_JOINTS,) or not np.all(lower < upper):
             raise ValueError(f"observation params: joint_range must be (lower, upper) of {N_JOINTS} values each "
                              f"with lower < upper, got {self.joint_range}")
+
+    @property
+    def input_layout(self) -> tuple[tuple[str, int, str], ...]:
+        """(name, size, unit) of each block of a policy's input: :data:`OBSERVATION_LAYOUT`, then
+        ``candidate_rates`` where :attr:`candidates` is set."""
+        if not self.candidates:
+            return OBSERVATION_LAYOUT
+        return (*OBSERVATION_LAYOUT, (CANDIDATE_BLOCK, N_JOINTS * len(self.candidates), "rad/s"))
+
+    @property
+    def input_dim(self) -> int:
+        """Size of a policy's input: ``OBS_DIM``, plus ``7 × len(candidates)``."""
+        return OBS_DIM + N_JOINTS * len(self.candidates)
 
     def for_robot(self, params: RobotParams) -> ObservationParams:
         """These parameters with the joint range of ``params`` (the range ``limits`` keeps to)."""
@@ -147,6 +168,13 @@ class ObservationParams:
         f[kernels.FEATURE_LOWER:kernels.FEATURE_UPPER], f[kernels.FEATURE_UPPER:] = self.joint_range
         return f  # writable, so that the kernels see one array type (callers do not change it)
 
+    @functools.cached_property
+    def candidate_kernel_params(self) -> np.ndarray:
+        """:attr:`kernel_params` of each candidate's ``dls_rates`` feature, ``(K, N_FEATURES)``
+        (:func:`plant.kernels.candidate_rates`)."""
+        return np.stack([dataclasses.replace(self, dls=c.dls, limits=c, candidates=()).kernel_params
+                         for c in self.candidates]) if self.candidates else np.zeros((0, kernels.N_FEATURES))
+
     @property
     def reward(self) -> RewardParams:
         """Reward parameters with this ``K_d`` and ``K_a`` (only those enter the observation)."""
@@ -154,12 +182,15 @@ class ObservationParams:
 
     def to_json(self) -> dict[str, Any]:
         """Plain JSON: ``{"dls": {...}, "K_d": ..., "K_a": ...}``, and ``"limits": {...}`` (its settings, barrier
-        and the joint range) where the feature is the joint-range-aware DLS."""
+        and the joint range) where the feature is the joint-range-aware DLS, and ``"candidates": [...]``
+        (each one's ``dls``, settings and barrier) where a candidate block follows the observation."""
         out: dict[str, Any] = {"dls": dataclasses.asdict(self.dls), "K_d": self.K_d, "K_a": self.K_a}
         if self.limits is not None:
             c = self.limits
             out["limits"] = {**{k: getattr(c, k) for k in _LIMITS_FIELDS}, "barrier": dataclasses.asdict(c.barrier),
                              "joint_lower": list(self.joint_range[0]), "joint_upper": list(self.joint_range[1])}
+        if self.candidates:
+            out["candidates"] = [_settings_json(c) for c in self.candidates]
         return out
 
     @classmethod
@@ -167,37 +198,30 @@ class ObservationParams:
         """Parse :meth:`to_json`'s form; ``ValueError`` names a missing, unknown or invalid field."""
         if not isinstance(value, dict):
             raise ValueError(f"observation params: expected a JSON object, got {type(value).__name__}")
-        dls_fields = {f.name for f in dataclasses.fields(DLSConfig)}
-        want, optional = {"dls", "K_d", "K_a"}, {"limits"}
+        want, optional = {"dls", "K_d", "K_a"}, {"limits", "candidates"}
         missing, unknown = sorted(want - set(value)), sorted(set(value) - want - optional)
-        dls = value.get("dls", {})
-        if not isinstance(dls, dict):
-            raise ValueError(f"observation params: field 'dls' must be an object with {sorted(dls_fields)}, got {dls!r}")
-        if "dls" in value:
-            missing += [f"dls.{k}" for k in sorted(dls_fields - set(dls))]
-            unknown += [f"dls.{k}" for k in sorted(set(dls) - dls_fields)]
+        numbers: dict[str, Any] = {"K_d": value.get("K_d"), "K_a": value.get("K_a")}
+        numbers |= _fields("dls", value.get("dls", {}), _DLS_FIELDS, missing, unknown)
         limits = value.get("limits")
         limit_fields = {*_LIMITS_FIELDS, "barrier", "joint_lower", "joint_upper"}
         if limits is not None:
-            if not isinstance(limits, dict):
-                raise ValueError(f"observation params: field 'limits' must be an object with {sorted(limit_fields)}, "
-                                 f"got {limits!r}")
-            missing += [f"limits.{k}" for k in sorted(limit_fields - set(limits))]
-            unknown += [f"limits.{k}" for k in sorted(set(limits) - limit_fields)]
-            barrier = limits.get("barrier", {})
-            if not isinstance(barrier, dict):
-                raise ValueError(f"observation params: field 'limits.barrier' must be an object with "
-                                 f"{sorted(_BARRIER_FIELDS)}, got {barrier!r}")
-            missing += [f"limits.barrier.{k}" for k in sorted(set(_BARRIER_FIELDS) - set(barrier))]
-            unknown += [f"limits.barrier.{k}" for k in sorted(set(barrier) - set(_BARRIER_FIELDS))]
+            numbers |= _fields("limits", limits, limit_fields, missing, unknown, nested=("barrier",))
+            numbers |= _fields("limits.barrier", limits.get("barrier", {}), set(_BARRIER_FIELDS), missing, unknown)
+        candidates = value.get("candidates", [])
+        if not isinstance(candidates, list):
+            raise ValueError(f"observation params: field 'candidates' must be a list of settings objects with "
+                             f"{sorted(_SETTINGS_FIELDS)}, got {candidates!r}")
+        for i, c in enumerate(candidates):
+            numbers |= _fields(f"candidates[{i}]", c, _SETTINGS_FIELDS, missing, unknown, nested=("dls", "barrier"))
+            numbers |= _fields(f"candidates[{i}].dls", c.get("dls", {}), _DLS_FIELDS, missing, unknown)
+            numbers |= _fields(f"candidates[{i}].barrier", c.get("barrier", {}), set(_BARRIER_FIELDS), missing,
+                               unknown)
         if missing or unknown:
             raise ValueError(f"observation params: missing field(s) {missing}, unknown field(s) {unknown}; "
-                             f"this runtime reproduces exactly {sorted(want)}, dls.{sorted(dls_fields)} and the "
-                             f"optional limits.{sorted(limit_fields)}")
-        numbers = {f"dls.{k}": v for k, v in dls.items()} | {"K_d": value["K_d"], "K_a": value["K_a"]}
+                             f"this runtime reproduces exactly {sorted(want)}, dls.{sorted(_DLS_FIELDS)}, the "
+                             f"optional limits.{sorted(limit_fields)} and the optional candidates "
+                             f"[{{{', '.join(sorted(_SETTINGS_FIELDS))}}}, ...]")
         if limits is not None:
-            numbers |= {f"limits.{k}": limits[k] for k in _LIMITS_FIELDS}
-            numbers |= {f"limits.barrier.{k}": v for k, v in limits["barrier"].items()}
             for side in ("joint_lower", "joint_upper"):
                 row = limits[side]
                 if not isinstance(row, list) or len(row) != N_JOINTS:
@@ -207,14 +231,44 @@ class ObservationParams:
         for name, v in numbers.items():
             if isinstance(v, bool) or not isinstance(v, int | float):
                 raise ValueError(f"observation params: field {name!r} must be a number, got {v!r}")
-        dls_config = DLSConfig(**{k: float(v) for k, v in dls.items()})
+        dls_config = DLSConfig(**{k: float(v) for k, v in value["dls"].items()})
+        settings = tuple(_settings_from_json(c) for c in candidates)
         if limits is None:
-            return cls(dls_config, float(value["K_d"]), float(value["K_a"]))
-        barrier_config = CollisionBarrier(**{k: float(v) for k, v in limits["barrier"].items()})
-        limits_config = LimitsConfig(dls=dls_config, barrier=barrier_config,
-                                     **{k: float(limits[k]) for k in _LIMITS_FIELDS})
+            return cls(dls_config, float(value["K_d"]), float(value["K_a"]), candidates=settings)
+        limits_config = _settings_from_json({**limits, "dls": value["dls"]})
         joint_range = (tuple(float(v) for v in limits["joint_lower"]), tuple(float(v) for v in limits["joint_upper"]))
-        return cls(dls_config, float(value["K_d"]), float(value["K_a"]), limits_config, joint_range)
+        return cls(dls_config, float(value["K_d"]), float(value["K_a"]), limits_config, joint_range, settings)
+
+
+_DLS_FIELDS = {f.name for f in dataclasses.fields(DLSConfig)}
+_SETTINGS_FIELDS = {"dls", *_LIMITS_FIELDS, "barrier"}
+"""The fields of one candidate setting's JSON (:func:`_settings_json`)."""
+
+
+def _fields(name: str, obj: object, fields: set[str], missing: list[str], unknown: list[str],
+            nested: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Check the JSON object ``obj`` (field ``name``) against ``fields``: add its missing and unknown
+    fields to ``missing`` and ``unknown``; return its numbers by full name (all fields but ``nested``
+    objects and the joint-range lists, which the caller checks)."""
+    if not isinstance(obj, dict):
+        raise ValueError(f"observation params: field {name!r} must be an object with {sorted(fields)}, got {obj!r}")
+    missing += [f"{name}.{k}" for k in sorted(fields - set(obj))]
+    unknown += [f"{name}.{k}" for k in sorted(set(obj) - fields)]
+    skip = {*nested, "joint_lower", "joint_upper"}
+    return {f"{name}.{k}": v for k, v in obj.items() if k in fields and k not in skip}
+
+
+def _settings_json(c: LimitsConfig) -> dict[str, Any]:
+    """One setting of :func:`plant.controllers.dls_limits_rates` as plain JSON: its DLS, its own fields, its barrier."""
+    return {"dls": dataclasses.asdict(c.dls), **{k: getattr(c, k) for k in _LIMITS_FIELDS},
+            "barrier": dataclasses.asdict(c.barrier)}
+
+
+def _settings_from_json(value: dict[str, Any]) -> LimitsConfig:
+    """The inverse of :func:`_settings_json` (fields already checked)."""
+    return LimitsConfig(dls=DLSConfig(**{k: float(v) for k, v in value["dls"].items()}),
+                        barrier=CollisionBarrier(**{k: float(v) for k, v in value["barrier"].items()}),
+                        **{k: float(value[k]) for k in _LIMITS_FIELDS})
 
 
 DEFAULT_OBSERVATION_PARAMS = ObservationParams()
@@ -389,3 +443,27 @@ def unpack_observation(obs: np.ndarray) -> ObservationParts:
     td = blocks["target_direction"]
     return ObservationParts(state, blocks["last_action"], blocks["target_position"],
                             td / np.linalg.norm(td, axis=-1, keepdims=True), blocks)
+
+
+def with_candidates(obs: np.ndarray, params: ObservationParams, robot: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
+    """A choosing policy's input ``(k, params.input_dim)`` from observations ``(k, OBS_DIM)``: each
+    observation followed by its ``candidate_rates`` block, the command of
+    :func:`plant.controllers.dls_limits_rates` with each of ``params.candidates`` in turn (on the
+    state and target the observation carries, the kinematics of ``robot`` and ``params.joint_range``;
+    one compiled kernel, :func:`plant.kernels.candidate_rates`). Without candidates: ``obs`` itself.
+    The one builder of that block: the runtime, the training and the evaluation all call it."""
+    x = check_array("observation", obs, (OBS_DIM,)).reshape(-1, OBS_DIM)
+    if not params.candidates:
+        return x
+    parts = unpack_observation(x)
+    kin = kinematics(parts.state, robot)
+    n = (x.shape[0],)
+
+    def rows(v: object, tail: tuple[int, ...]) -> np.ndarray:
+        return kernels.rows(v, n, tail)
+
+    block = kernels.candidate_rates(
+        rows(kin.ee_position, (3,)), rows(kin.ee_direction, (3,)), rows(kin.J_gen_E__I, (6, N_JOINTS)),
+        rows(parts.target_position, (3,)), rows(parts.target_direction, (3,)), rows(parts.state.joint_angles, (7,)),
+        rows(kin.arm.joint_positions, (9, 3)), rows(kin.arm.joint_axes, (N_JOINTS, 3)), params.candidate_kernel_params)
+    return np.concatenate([x, block], axis=1)

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike
 from plant import model_format as mf
 from plant.domain import ReachDomain, spec_vector
 from plant.kinematics import angle_between
-from plant.observation import ObservationParams
+from plant.observation import ObservationParams, with_candidates
 from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 
 
@@ -407,10 +407,12 @@ class Policy:
         except Exception as exc:  # onnxruntime raises its own Fail / InvalidProtobuf / RuntimeException
             msg = str(exc).strip().splitlines()[0][:300] if str(exc).strip() else type(exc).__name__
             raise PolicyLoadError(f"{where}: not a loadable ONNX model (truncated or corrupt?): {msg}") from None
-        self._check_io(where)
         meta = dict(self._session.get_modelmeta().custom_metadata_map)
         self.metadata: dict[str, str] = meta
         self._check_metadata(where, meta)
+        self.input_dim = self.observation_params.input_dim
+        """Size of the graph's input: ``OBS_DIM``, plus the candidate block of a choosing policy."""
+        self._check_io(where)
         self._out_names = [mf.OUTPUT_NAME]
         self.self_test()
 
@@ -423,7 +425,7 @@ class Policy:
         if mf.OUTPUT_NAME not in [o.name for o in outs]:
             raise PolicyLoadError(f"{where}: expected an output named {mf.OUTPUT_NAME!r}, got {[o.name for o in outs]}")
         out = next(o for o in outs if o.name == mf.OUTPUT_NAME)
-        for node, size in ((ins[0], mf.OBS_DIM), (out, mf.ACTION_DIM)):
+        for node, size in ((ins[0], self.input_dim), (out, mf.ACTION_DIM)):
             if node.type != "tensor(float)":
                 raise PolicyLoadError(f"{where}: {node.name!r} must be float32 (tensor(float)), got {node.type}")
             shape = list(node.shape)
@@ -442,10 +444,14 @@ class Policy:
         if missing:
             raise PolicyLoadError(f"{where}: metadata_props lack {missing} (required: {list(mf.REQUIRED_KEYS)})")
         try:
+            self.observation_params = ObservationParams.from_json(json.loads(meta[mf.KEY_OBSERVATION_PARAMS]))
+        except ValueError as exc:  # json.JSONDecodeError is a ValueError too
+            raise PolicyLoadError(f"{where}: {mf.KEY_OBSERVATION_PARAMS}: {exc}") from None
+        try:
             layout = json.loads(meta[mf.KEY_OBSERVATION_LAYOUT])
         except json.JSONDecodeError as exc:
             raise PolicyLoadError(f"{where}: {mf.KEY_OBSERVATION_LAYOUT} is not JSON ({exc})") from None
-        expected = json.loads(mf.layout_json())
+        expected = json.loads(mf.layout_json(self.observation_params))
         if layout != expected:
             diff = next((f"block {i}: model {a!r}, runtime {b!r}" for i, (a, b) in enumerate(zip(layout, expected,
                          strict=False)) if a != b), f"model has {len(layout)} blocks, runtime {len(expected)}")
@@ -456,10 +462,6 @@ class Policy:
             self.target_domain = TargetDomain.from_json(meta[mf.KEY_TARGET_DOMAIN])
         except (ValueError, TypeError) as exc:
             raise PolicyLoadError(f"{where}: {mf.KEY_TARGET_DOMAIN}: {exc}") from None
-        try:
-            self.observation_params = ObservationParams.from_json(json.loads(meta[mf.KEY_OBSERVATION_PARAMS]))
-        except ValueError as exc:  # json.JSONDecodeError is a ValueError too
-            raise PolicyLoadError(f"{where}: {mf.KEY_OBSERVATION_PARAMS}: {exc}") from None
         self.version = meta.get(mf.KEY_MODEL_VERSION, "unversioned")
         self.git_commit = meta.get(mf.KEY_GIT_COMMIT)
         self.training_config = self._optional_json(where, meta, mf.KEY_TRAINING_CONFIG)
@@ -489,7 +491,7 @@ class Policy:
         """Run one inference on a neutral observation; raise :class:`PolicyLoadError` if it
         fails or returns the wrong shape (used at load time and by the service's readiness)."""
         try:
-            out = self._run(np.zeros((1, mf.OBS_DIM), np.float32))
+            out = self._run(np.zeros((1, self.input_dim), np.float32))
         except Exception as exc:
             raise PolicyLoadError(f"model file {str(self.path)!r}: self-test inference failed: {exc}") from None
         if out.shape != (1, mf.ACTION_DIM):
@@ -509,9 +511,9 @@ class Policy:
         for a single run, a few µs below ``run``; the same numbers: the same cast, the same graph)."""
         slot = getattr(self._threads, "binding", None)
         if slot is None:
-            inp, out = np.zeros((1, mf.OBS_DIM), np.float32), np.zeros((1, mf.ACTION_DIM), np.float32)
+            inp, out = np.zeros((1, self.input_dim), np.float32), np.zeros((1, mf.ACTION_DIM), np.float32)
             binding = self._session.io_binding()
-            binding.bind_input(mf.INPUT_NAME, "cpu", 0, np.float32, [1, mf.OBS_DIM], inp.ctypes.data)
+            binding.bind_input(mf.INPUT_NAME, "cpu", 0, np.float32, [1, self.input_dim], inp.ctypes.data)
             binding.bind_output(self._out_names[0], "cpu", 0, np.float32, [1, mf.ACTION_DIM], out.ctypes.data)
             slot = self._threads.binding = (inp, out, binding)
         inp, out, binding = slot
@@ -526,12 +528,15 @@ class Policy:
 
     def infer(self, observation: np.ndarray) -> np.ndarray:
         """Proposed joint rates, rad/s: ``(7,)`` for an observation ``(OBS_DIM,)``, ``(N, 7)`` for
-        ``(N, OBS_DIM)`` (float64 out; the model computes in float32)."""
+        ``(N, OBS_DIM)`` (float64 out; the model computes in float32). A choosing policy's graph gets
+        each observation with its candidate block (:func:`plant.observation.with_candidates`)."""
         obs = np.asarray(observation)
         single = obs.ndim == 1
         obs2 = obs[None] if single else obs
         if obs2.ndim != 2 or obs2.shape[1] != mf.OBS_DIM:
             raise ValueError(f"observation: expected shape ({mf.OBS_DIM},) or (N, {mf.OBS_DIM}), got {obs.shape}")
+        if self.observation_params.candidates:  # a choosing policy: its candidates' commands follow the observation
+            obs2 = with_candidates(obs2, self.observation_params)
         if obs2.shape[0] == 1:
             out = self._run_one(obs2)
         else:

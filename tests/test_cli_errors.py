@@ -188,6 +188,13 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
      ("--paper-share", "expected a probability in [0, 1]")),
     (["dagger", "--init", "{corrupt_run}", "--out", "{empty_dir}", "--barrier-fade", "-1"],
      ("--barrier-fade", "expected a finite number >= 0")),
+    # choose
+    (["choose"], ("--out", "required")),
+    (["choose", "--out", "{file}"], ("--out", "expected an output folder", "is a file")),
+    (["choose", "--out", "{empty_dir}", "--label-every", "0"], ("--label-every", "expected a positive integer")),
+    (["choose", "--out", "{empty_dir}", "--paper-share", "-0.5"], ("--paper-share", "expected a probability in [0, 1]")),
+    (["choose", "--out", "{empty_dir}", "--tau", "nan"], ("--tau", "expected a finite number > 0")),
+    (["choose", "--out", "{empty_dir}", "--iterations", "-1"], ("--iterations", "expected an integer >= 0")),
     # export
     (["export"], ("--run", "required")),
     (["export", "--run", "{missing}"], ("--run", "expected an existing folder", "does not exist")),

@@ -28,7 +28,7 @@ from ffsm.args import (
 )
 
 if TYPE_CHECKING:
-    from training.networks import Actor
+    from training.networks import Actor, Chooser
 
 # Spellings kept from before the flags were generated from TrainConfig.
 _ALIASES = {"wall_time_s": ("--wall-time",)}
@@ -104,16 +104,20 @@ def _run_path(text: str) -> str:
     return existing_folder(text) if not Path(text).is_file() else readable_file(text)
 
 
-def checkpoint_file(flag: str, run: str) -> tuple[Path, Actor]:
-    """The ``best_actor.pt`` of the run folder (or file) ``run`` that ``flag`` names and the actor it
-    loads as (with its config); :class:`CommandError` naming ``flag`` otherwise."""
+def checkpoint_file(flag: str, run: str) -> tuple[Path, Actor | Chooser]:
+    """The ``best_actor.pt`` of the run folder (or file) ``run`` that ``flag`` names and the actor (or a
+    chooser run's chooser) it loads as; :class:`CommandError` naming ``flag`` otherwise."""
     checkpoint = Path(run) / "best_actor.pt" if Path(run).is_dir() else Path(run)
     if not checkpoint.is_file():
         raise CommandError(f"{flag}: expected a run folder with best_actor.pt (or that file), {run!r} has none "
                            "(a run writes it at its first held-out evaluation)")
     try:
-        from training.export import load_actor
+        from training.export import is_chooser_checkpoint, load_actor
 
+        if is_chooser_checkpoint(checkpoint):
+            from training.chooser import load_chooser
+
+            return checkpoint, load_chooser(checkpoint)[0]
         actor, _ = load_actor(checkpoint)
     except (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, TypeError, ValueError) as exc:
         raise CommandError(f"{flag}: {str(checkpoint)!r} is not a readable actor checkpoint "
@@ -241,11 +245,29 @@ def _dagger(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CommandError(str(e)) from e
     init, actor = checkpoint_file("--init", args.init)
-    if actor.residual is None:
+    if getattr(actor, "residual", None) is None:
         raise CommandError(f"--init: expected a run of a residual actor (--residual, e.g. --preset residual-limits), "
-                           f"{str(init)!r} holds a plain one")
+                           f"{str(init)!r} holds " + ("a plain one" if hasattr(actor, "residual") else "a chooser (ffsm choose)"))
     log = run_dagger(init, args.out, config, resume=args.resume, progress=not args.no_progress)
     print(json.dumps(log["iterations"][-1]))
+    return 0
+
+
+_CHOOSE_FLAGS = ("iterations", "episodes", "max_steps", "label_every", "paper_share", "tau", "fit_steps", "workers",
+                 "seed")
+"""The ``ffsm choose`` flags that set :class:`training.chooser.ChooserConfig` fields of the same names."""
+
+
+def _choose(args: argparse.Namespace) -> int:
+    from training.chooser import ChooserConfig, run_chooser
+
+    given = {k: getattr(args, k) for k in _CHOOSE_FLAGS if getattr(args, k) is not None}
+    try:
+        config = ChooserConfig(**given)
+    except ValueError as e:
+        raise CommandError(str(e)) from e
+    log = run_chooser(args.out, config, resume=args.resume, progress=not args.no_progress)
+    print(json.dumps({k: v for k, v in log["iterations"][-1].items() if k != "rollout"}))
     return 0
 
 
@@ -320,6 +342,27 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "%(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_dagger)
+
+    p = sub.add_parser("choose", help="fit a policy that chooses among dls-limits' settings to dls-lookahead (DAgger)",
+                       description="Each iteration rolls the policy out (iteration 0: dls-limits) from new training "
+                                   "starts, scores every candidate setting from its states by looking ahead on the "
+                                   "plant model, and fits the chooser's weights to all the scores so far. "
+                                   "OUT/best_actor.pt is the last iteration's chooser; ffsm export --run OUT writes it. "
+                                   "Defaults: training.chooser.ChooserConfig.")
+    p.add_argument("--out", type=writable_folder, required=True, help="run folder (data set, choosers, log)")
+    p.add_argument("--resume", action="store_true", help="continue from the run folder's last iteration")
+    p.add_argument("--iterations", type=non_negative_int, help="iterations after iteration 0 (default 2)")
+    p.add_argument("--episodes", type=positive_int, help="episodes per iteration (default 1024)")
+    p.add_argument("--max-steps", type=positive_int, help="steps per episode (default 2000)")
+    p.add_argument("--label-every", type=positive_int, help="score one state in this many (default 40)")
+    p.add_argument("--paper-share", type=probability, help="share of episodes with the paper's target, the rest from "
+                   "the reach domain (default 0.5)")
+    p.add_argument("--tau", type=positive_float, help="temperature of the fitted weights, steps (default 30)")
+    p.add_argument("--fit-steps", type=positive_int, help="gradient steps of each fit (default 6000)")
+    p.add_argument("--workers", type=positive_int, help="scoring processes (default 2)")
+    p.add_argument("--seed", type=non_negative_int, help="seed of the starts, targets and fit (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_choose)
 
     p = sub.add_parser("export", help="export a run's best actor to one ONNX file")
     p.add_argument("--run", type=_run_path, required=True, help="run folder (its best_actor.pt) or a best_actor.pt")

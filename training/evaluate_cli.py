@@ -37,8 +37,9 @@ TARGETS = ("paper", "random")
 
 def env_of(policy: Policy) -> EnvConfig:
     """The env to evaluate ``policy`` on: the default task at the model's control step, rate limit
-    and observation parameters (``ValueError`` if the env cannot build that observation)."""
-    op = policy.observation_params
+    and observation parameters (``ValueError`` if the env cannot build that observation; a choosing
+    policy's candidate block is built from the observation, by :meth:`runtime.Policy.infer`)."""
+    op = replace(policy.observation_params, candidates=())
     reward = replace(DEFAULT_REWARD, K_d=op.K_d, K_a=op.K_a)
     env_cfg = EnvConfig(dt=policy.dt, qdot_max=policy.action_limit, reward_params=reward,
                         dls_feature="dls" if op.limits is None else "dls-limits")

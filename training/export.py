@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import subprocess
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import onnx
@@ -17,17 +17,25 @@ import torch
 
 from plant import model_format as mf
 from plant.batch import EnvConfig
-from plant.observation import OBS_DIM
+from plant.observation import OBS_DIM, ObservationParams
 from plant.params import N_JOINTS
 from training.atomic import atomic_write
 from training.config import TrainConfig
-from training.networks import Actor, make_actor
+from training.networks import Actor, Chooser, make_actor
 
 OPSET = 18
 
 
+class _Config(Protocol):
+    """A run's settings as :func:`policy_metadata` records them (:class:`TrainConfig`, :class:`training.chooser.ChooserConfig`)."""
+
+    def to_json(self) -> str: ...
+
+    def env_config(self) -> EnvConfig: ...
+
+
 class _Exported(torch.nn.Module):
-    def __init__(self, actor: Actor) -> None:
+    def __init__(self, actor: Actor | Chooser) -> None:
         super().__init__()
         self.actor = actor
 
@@ -44,17 +52,18 @@ def git_commit() -> str:
         return "unknown"
 
 
-def policy_metadata(env_cfg: EnvConfig, cfg: TrainConfig | None = None, evaluation: dict[str, Any] | None = None,
-                    version: str = "0.1.0") -> dict[str, str]:
+def policy_metadata(env_cfg: EnvConfig, cfg: _Config | None = None, evaluation: dict[str, Any] | None = None,
+                    version: str = "0.1.0", observation_params: ObservationParams | None = None) -> dict[str, str]:
     """The ``metadata_props`` of a policy trained on ``env_cfg`` (:mod:`plant.model_format`): its
-    action limit and control step, the parameters of its observation, its target, its training
-    config and evaluation, the commit and a version."""
+    action limit and control step, the parameters of its input (``observation_params``; default:
+    ``env_cfg``'s observation), its target, its training config and evaluation, the commit and a version."""
+    params = env_cfg.observation_params if observation_params is None else observation_params
     return {
         mf.KEY_FORMAT_VERSION: mf.FORMAT_VERSION,
-        mf.KEY_OBSERVATION_LAYOUT: mf.layout_json(),
+        mf.KEY_OBSERVATION_LAYOUT: mf.layout_json(params),
         mf.KEY_ACTION_LIMIT: repr(float(env_cfg.qdot_max)),  # the env's limit, not its float32 copy
         mf.KEY_DT: repr(float(env_cfg.dt)),
-        mf.KEY_OBSERVATION_PARAMS: json.dumps(env_cfg.observation_params.to_json()),
+        mf.KEY_OBSERVATION_PARAMS: json.dumps(params.to_json()),
         mf.KEY_TARGET_DOMAIN: mf.target_domain_json(env_cfg.target_domain, env_cfg.target_position,
                                                     env_cfg.target_direction),
         mf.KEY_TRAINING_CONFIG: cfg.to_json() if cfg is not None else "{}",
@@ -64,12 +73,15 @@ def policy_metadata(env_cfg: EnvConfig, cfg: TrainConfig | None = None, evaluati
     }
 
 
-def export_actor(actor: Actor, path: str | Path, cfg: TrainConfig | None = None, env_cfg: EnvConfig | None = None,
-                 evaluation: dict[str, Any] | None = None, version: str = "0.1.0") -> Path:
+def export_actor(actor: Actor | Chooser, path: str | Path, cfg: _Config | None = None,
+                 env_cfg: EnvConfig | None = None, evaluation: dict[str, Any] | None = None,
+                 version: str = "0.1.0") -> Path:
     """Write ``actor`` to ``path`` (one file, opset ≥ 18, dynamic batch) with its metadata.
 
-    ``env_cfg``: the env it was trained on (default: that of ``cfg``, :meth:`TrainConfig.env_config`,
-    or the default env without ``cfg``); its rate limit must be the actor's output scale.
+    ``env_cfg``: the env it was trained on (default: that of ``cfg``, its ``env_config()``, or the
+    default env without ``cfg``); its rate limit must be the actor's output scale. A
+    :class:`training.networks.Chooser` records its candidate settings, and its graph's input is the
+    observation with their commands (:func:`plant.observation.with_candidates`).
     """
     if env_cfg is None:
         env_cfg = cfg.env_config() if cfg is not None else EnvConfig()
@@ -79,7 +91,8 @@ def export_actor(actor: Actor, path: str | Path, cfg: TrainConfig | None = None,
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = _Exported(actor.eval()).eval()
-    example = torch.zeros(2, OBS_DIM)
+    params = actor.observation_params if isinstance(actor, Chooser) else None
+    example = torch.zeros(2, OBS_DIM if params is None else params.input_dim)
     batch = torch.export.Dim("batch", min=1, max=1 << 20)
     onnx_program = torch.onnx.export(
         model, (example,), dynamo=True, input_names=[mf.INPUT_NAME], output_names=[mf.OUTPUT_NAME],
@@ -97,19 +110,31 @@ def export_actor(actor: Actor, path: str | Path, cfg: TrainConfig | None = None,
     for init in proto.graph.initializer:
         del init.metadata_props[:]
     del proto.metadata_props[:]
-    mf.set_metadata(proto, policy_metadata(env_cfg, cfg, evaluation, version))
+    mf.set_metadata(proto, policy_metadata(env_cfg, cfg, evaluation, version, params))
     proto.producer_name = "ffsm"
     onnx.checker.check_model(proto, full_check=True)
     # Atomic: a kill during the export never leaves a truncated model where a good one was.
     return atomic_write(path, lambda f: f.write(proto.SerializeToString()))
 
 
-def load_actor(checkpoint: str | Path) -> tuple[Actor, TrainConfig]:
-    """The actor of a ``best_actor.pt`` file (or a run folder) and its training config."""
+def _checkpoint(checkpoint: str | Path) -> dict[str, Any]:
     p = Path(checkpoint)
     if p.is_dir():
         p = p / "best_actor.pt"
     d = torch.load(p, weights_only=False)
+    if not isinstance(d, dict):
+        raise ValueError(f"{str(p)!r}: expected a checkpoint dictionary, got {type(d).__name__}")
+    return d
+
+
+def is_chooser_checkpoint(checkpoint: str | Path) -> bool:
+    """Whether the ``best_actor.pt`` file (or run folder) ``checkpoint`` holds a :mod:`training.chooser` run's chooser."""
+    return "chooser" in _checkpoint(checkpoint)
+
+
+def load_actor(checkpoint: str | Path) -> tuple[Actor, TrainConfig]:
+    """The actor of a ``best_actor.pt`` file (or a run folder) and its training config."""
+    d = _checkpoint(checkpoint)
     cfg = TrainConfig.from_dict(d["config"])
     actor = make_actor(cfg, OBS_DIM, N_JOINTS, cfg.env_config().qdot_max)
     actor.load_state_dict(d["actor"])
@@ -127,7 +152,16 @@ def without_records(evaluation: Any) -> Any:
 
 
 def export_run(run: str | Path, out: str | Path, evaluation_json: str | None = None) -> Path:
-    actor, cfg = load_actor(run)
+    """Export the run ``run`` (a folder or its ``best_actor.pt``: a DDPG or DAgger run's actor, or a
+    :mod:`training.chooser` run's chooser) to ``out``, with the evaluation JSON ``evaluation_json``."""
+    actor: Actor | Chooser
+    cfg: _Config
+    if is_chooser_checkpoint(run):
+        from training.chooser import load_chooser
+
+        actor, cfg = load_chooser(run)
+    else:
+        actor, cfg = load_actor(run)
     evaluation = without_records(json.loads(Path(evaluation_json).read_text())) if evaluation_json else None
     if isinstance(evaluation, dict) and isinstance(evaluation.get("model"), str):
         evaluation["model"] = Path(evaluation["model"]).name  # the file evaluated, not where it lay on that machine

@@ -10,7 +10,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from plant.observation import observation_slices
+from plant.observation import OBS_DIM, ObservationParams, observation_slices
+from plant.params import N_JOINTS
 
 if TYPE_CHECKING:
     from training.config import TrainConfig
@@ -153,3 +154,45 @@ class Critic(nn.Module):
 
     def forward(self, obs_n: torch.Tensor, act_scaled: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat((obs_n, act_scaled), dim=-1)).squeeze(-1)
+
+
+class Chooser(nn.Module):
+    """A policy that chooses among the commands of K settings of ``dls-limits``
+    (:attr:`plant.observation.ObservationParams.candidates`) rather than correcting one.
+
+    Its input is the raw observation followed by the candidates' commands ``u_1 .. u_K``
+    (:func:`plant.observation.with_candidates`, ``(N, OBS_DIM + 7 K)``); an MLP on the normalised
+    observation and the commands' differences from the first, ``(u_k - u_1) / limit``, gives K
+    logits, and the output is the convex combination ``Σ softmax(logits)_k u_k``. Each command keeps
+    to the rate box, the joint range and the self-collision barrier, which are linear constraints
+    in the rates, so their convex combination keeps to them too; the final clip to the rate limit
+    only guards float32 rounding. Fitted by :mod:`training.chooser` to ``dls-lookahead``'s scores.
+    """
+
+    action_limit: torch.Tensor
+
+    def __init__(self, observation_params: ObservationParams, hidden: int, action_limit: float,
+                 obs_clip: float = 10.0) -> None:
+        super().__init__()
+        if not observation_params.candidates:
+            raise ValueError("Chooser: observation_params has no candidates to choose among")
+        self.observation_params = observation_params
+        self.k = len(observation_params.candidates)
+        self.normalizer = ObsNormalizer(OBS_DIM, obs_clip)
+        self.net = mlp(OBS_DIM + N_JOINTS * self.k, hidden, self.k)
+        self.register_buffer("action_limit", torch.tensor(float(action_limit)))
+
+    def candidates(self, x: torch.Tensor) -> torch.Tensor:
+        """The candidates' commands ``(N, K, 7)`` of inputs ``(N, OBS_DIM + 7 K)``."""
+        return x[..., OBS_DIM:].reshape(-1, self.k, N_JOINTS)
+
+    def logits(self, x: torch.Tensor) -> torch.Tensor:
+        """The K logits ``(N, K)`` of inputs ``(N, OBS_DIM + 7 K)``."""
+        u = self.candidates(x)
+        spread = ((u - u[:, :1]) / self.action_limit).reshape(-1, N_JOINTS * self.k)
+        return self.net(torch.cat([self.normalizer(x[..., :OBS_DIM]), spread], dim=-1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        w = torch.softmax(self.logits(x), dim=-1)
+        out = (w.unsqueeze(-1) * self.candidates(x)).sum(dim=1)
+        return torch.clamp(out, -self.action_limit, self.action_limit)

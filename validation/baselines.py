@@ -20,7 +20,7 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
   barrier (:meth:`plant.barrier.CollisionBarrier.project`) — the earlier training teacher.
 * :class:`DlsLookahead` (``dls-lookahead``): ``dls-limits`` whose gains are chosen by looking
   ahead on the plant model: every ``replan_steps`` calls it rolls ``dls-limits`` out from the
-  current state with each of :func:`lookahead_candidates`' settings for ``horizon_steps`` steps
+  current state with each of :func:`plant.controllers.candidate_settings` for ``horizon_steps`` steps
   and drives the arm with the one that succeeds soonest (else ends closest) until the next
   replan. It keeps a choice per row between calls, so it is the one stateful baseline.
 * :class:`ApfGreedy` (``apf-greedy``): the APF planner of the paper's Figure 3: at every
@@ -35,14 +35,14 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from plant.barrier import CollisionBarrier
 from plant.batch import EnvConfig, ManipulatorBatch
 from plant.collision import min_link_distance, pair_distance_gradients
-from plant.controllers import DLSConfig, LimitsConfig, dls_limits_rates, dls_rates
+from plant.controllers import DLSConfig, LimitsConfig, candidate_settings, dls_limits_rates, dls_rates
 from plant.dynamics import Kinematics, PlantState, kinematics
 from plant.kinematics import arm_pose_B, base_position_from_com, cross, quat_exp, quat_to_rotation, rotate_vector
 from plant.observation import unpack_observation
@@ -109,18 +109,6 @@ class DlsBarrier:
         return self.barrier.project(self._dls(obs), arm, -self.qdot_max, self.qdot_max)
 
 
-def lookahead_candidates(config: LimitsConfig = LimitsConfig()) -> tuple[LimitsConfig, ...]:
-    """The nine settings :class:`DlsLookahead` chooses among: ``config`` itself first, then its
-    pointing gain × 0.3, 0.5, 2 and 3, its damping 0.1 and 0.2, its position gain × 0.3 and its
-    barrier gain 1.0 (the settings that, chosen per start, avoid most of ``dls-limits``' stalls)."""
-    d = config.dls
-    return (config,
-            *(replace(config, dls=replace(d, pointing_gain=d.pointing_gain * f)) for f in (0.3, 0.5, 2.0, 3.0)),
-            *(replace(config, dls=replace(d, damping=v)) for v in (0.1, 0.2)),
-            replace(config, dls=replace(d, position_gain=d.position_gain * 0.3)),
-            replace(config, barrier_gain=1.0))
-
-
 class DlsLookahead:
     """``dls-limits`` with its gains chosen by looking ahead on the plant (``dls-lookahead``).
 
@@ -140,7 +128,7 @@ class DlsLookahead:
 
     name = "dls-lookahead"
 
-    def __init__(self, candidates: tuple[LimitsConfig, ...] = lookahead_candidates(), replan_steps: int = 66,
+    def __init__(self, candidates: tuple[LimitsConfig, ...] = candidate_settings(), replan_steps: int = 66,
                  horizon_steps: int = 600, dt: float = CONTROL_DT, params: RobotParams = DEFAULT_PARAMS) -> None:
         if not candidates:
             raise ValueError("candidates: expected at least one LimitsConfig")

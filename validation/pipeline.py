@@ -23,12 +23,12 @@ import numpy as np
 
 from plant import model_format as mf
 from plant.barrier import CollisionBarrier
-from plant.controllers import DLSConfig, LimitsConfig
+from plant.controllers import DLSConfig, LimitsConfig, candidate_settings
 from plant.dynamics import PlantState
 from plant.observation import ObservationParams
 from plant.params import CONTROL_DT, JOINT_RATE_LIMIT, N_JOINTS
 from runtime import Controller, ControlSession, Policy, PolicyLike, RuntimeConfig, TargetDomain, resolve_model
-from validation.baselines import ApfConfig, ApfGreedy, DlsBarrier, DlsLimits, DlsLookahead, GjmDls, lookahead_candidates
+from validation.baselines import ApfConfig, ApfGreedy, DlsBarrier, DlsLimits, DlsLookahead, GjmDls
 
 
 class RatePolicy(Protocol):
@@ -122,7 +122,7 @@ def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = 
         return DlsBarrier(qdot_max, CollisionBarrier(dt=dt))
     if name == "dls-lookahead":
         base = LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt))
-        return DlsLookahead(lookahead_candidates(base), dt=dt)
+        return DlsLookahead(candidate_settings(base), dt=dt)
     if name == "apf-greedy":
         return ApfGreedy(ApfConfig(qdot_max=qdot_max, dt=dt, prediction=apf_prediction))
     if name == "zero":

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from plant.batch import EnvConfig, ManipulatorBatch
-from plant.controllers import LimitsConfig
+from plant.controllers import LimitsConfig, candidate_settings
 from plant.dynamics import PlantState
 from plant.observation import observation_slices, unpack_observation
 from plant.starts import START_SETS
 from tests.validation.test_cli import ffsm
 from training.evaluate import held_out_starts, run_episodes
-from validation.baselines import DlsLimits, DlsLookahead, lookahead_candidates
+from validation.baselines import DlsLimits, DlsLookahead
 
 CFG = EnvConfig()
 _S = observation_slices()
@@ -27,7 +27,7 @@ def _state_of(obs: np.ndarray) -> PlantState:
 
 def test_the_candidates_are_the_base_setting_and_eight_variations_of_it() -> None:
     base = LimitsConfig()
-    cands = lookahead_candidates(base)
+    cands = candidate_settings(base)
     assert len(cands) == 9 and cands[0] == base and len(set(cands)) == 9
     assert {c.dls.pointing_gain for c in cands} == {0.3, 0.5, 1.0, 2.0, 3.0}
     assert all(c.dls.qdot_max == base.dls.qdot_max and c.barrier == base.barrier for c in cands)
@@ -47,7 +47,7 @@ def test_it_chooses_the_candidate_that_succeeds_soonest() -> None:
     """The choice at the start, against each candidate run on its own from the same starts."""
     horizon = 1200
     starts = held_out_starts(4, 11, CFG)
-    look = DlsLookahead(lookahead_candidates(), replan_steps=10_000, horizon_steps=horizon)
+    look = DlsLookahead(candidate_settings(), replan_steps=10_000, horizon_steps=horizon)
     env = ManipulatorBatch(len(starts), CFG)
     look(env.reset(joint_angles=starts))
     steps = np.array([[r["steps"] if r["success"] else np.inf for r in
@@ -59,7 +59,7 @@ def test_it_chooses_the_candidate_that_succeeds_soonest() -> None:
 
 
 def test_it_replans_every_replan_steps_calls_and_when_the_batch_changes(monkeypatch: pytest.MonkeyPatch) -> None:
-    look = DlsLookahead(lookahead_candidates(), replan_steps=4, horizon_steps=3)
+    look = DlsLookahead(candidate_settings(), replan_steps=4, horizon_steps=3)
     rows_rolled_out: list[int] = []
     scores = look.scores
 
@@ -78,7 +78,7 @@ def test_it_replans_every_replan_steps_calls_and_when_the_batch_changes(monkeypa
 
 
 def test_named_runs_keep_their_choice_when_others_drop_out(monkeypatch: pytest.MonkeyPatch) -> None:
-    look = DlsLookahead(lookahead_candidates(), replan_steps=4, horizon_steps=2)
+    look = DlsLookahead(candidate_settings(), replan_steps=4, horizon_steps=2)
     rolled: list[int] = []
     monkeypatch.setattr(look, "scores", lambda st, tp, td: (rolled.append(len(tp)),
                                                             np.tile(np.arange(9.0)[::-1], (len(tp), 1)))[1])
@@ -100,7 +100,7 @@ def test_named_runs_keep_their_choice_when_others_drop_out(monkeypatch: pytest.M
 
 
 def test_runs_at_the_target_are_not_rolled_out(monkeypatch: pytest.MonkeyPatch) -> None:
-    look = DlsLookahead(lookahead_candidates(), horizon_steps=2)
+    look = DlsLookahead(candidate_settings(), horizon_steps=2)
     seen: list[int] = []
     monkeypatch.setattr(look, "scores", lambda s, tp, td: (seen.append(len(tp)), np.zeros((len(tp), 9)))[1])
     env = ManipulatorBatch(3, CFG)
