@@ -31,9 +31,7 @@ import dataclasses
 import functools
 import json
 import time
-import typing
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,51 +42,35 @@ from plant.batch import EnvConfig
 from plant.controllers import candidate_settings
 from plant.observation import OBS_DIM, ObservationParams, observation_slices, unpack_observation, with_candidates
 from training.atomic import atomic_write, atomic_write_text
-from training.config import check_field
-from training.dagger import draw_tasks, rollout
+from training.config import check_fields
+from training.dagger import ROUND_RANGES, DaggerRounds, collect, in_processes, minimize
 from training.evaluate import PolicyFn
 from training.networks import Chooser
 
 DATA_FILE = "chooser-data.npz"
 STATE_FILE = "chooser.json"
 
-_RANGES = {**dict.fromkeys(("episodes", "max_steps", "label_every", "fit_steps", "batch_size", "workers", "hidden"),
-                           "count"),
-           **dict.fromkeys(("iterations", "seed"), "non_negative"),
-           **dict.fromkeys(("tau", "lr"), "positive"), "paper_share": "probability"}
-"""The range of each :class:`ChooserConfig` number (:func:`training.config.check_field`'s names)."""
+_RANGES = {**ROUND_RANGES, "tau": "positive", "hidden": "count"}
+"""The range of each :class:`ChooserConfig` number (:func:`training.config.check_fields`)."""
 
 
 @dataclass(frozen=True)
-class ChooserConfig:
+class ChooserConfig(DaggerRounds):
     """Settings of a chooser run (``ffsm choose``)."""
 
     iterations: int = 2
     """Iterations after iteration 0 (which rolls ``dls-limits`` out)."""
-    episodes: int = 1024
-    """Episodes per iteration, stepped together."""
-    max_steps: int = 2000
-    """Steps per episode (60 s at the paper's 30 ms)."""
     label_every: int = 40
-    """One visited state in this many is labelled (a random phase per episode)."""
-    paper_share: float = 0.5
-    """Share of episodes whose target is the paper's; the rest draw theirs from the reach domain."""
+    """One visited state in this many is scored (a random phase per episode)."""
+    fit_steps: int = 6000
+    """Gradient steps of each fit (on the whole data set so far)."""
     tau: float = 30.0
     """Temperature of the fitted weights, in steps of a candidate's score."""
     hidden: int = 256
-    fit_steps: int = 6000
-    """Gradient steps of each fit (on the whole data set so far)."""
-    batch_size: int = 512
-    lr: float = 1e-3
-    workers: int = 2
-    """Processes that score states."""
-    seed: int = 1
-    """Seed of the starts and targets (iteration i draws from ``(seed, i)``) and of the fit."""
+    """Width of the chooser's two hidden layers."""
 
     def __post_init__(self) -> None:
-        hints = typing.get_type_hints(type(self))
-        for f in fields(self):
-            check_field(f.name, hints[f.name], getattr(self, f.name), _RANGES[f.name])
+        check_fields(self, _RANGES)
 
     def env_config(self) -> EnvConfig:
         """The task the chooser is trained and exported for: mixed starts, targets of the reach domain,
@@ -116,11 +98,7 @@ def _score_chunk(obs: np.ndarray) -> np.ndarray:
 def score(obs: np.ndarray, workers: int = 1) -> np.ndarray:
     """``dls-lookahead``'s score of every candidate ``(N, K)`` from each observation (steps to success;
     ``inf`` where it collides first; see :class:`validation.baselines.DlsLookahead`), in ``workers`` processes."""
-    obs = np.asarray(obs, dtype=np.float64)
-    if workers <= 1 or len(obs) < 2 * workers:
-        return _score_chunk(obs)
-    with ProcessPoolExecutor(workers) as pool:
-        return np.concatenate(list(pool.map(_score_chunk, np.array_split(obs, workers * 8))))
+    return in_processes(_score_chunk, obs, workers)
 
 
 def soft_targets(scores: np.ndarray, tau: float) -> np.ndarray:
@@ -135,28 +113,17 @@ def soft_targets(scores: np.ndarray, tau: float) -> np.ndarray:
 def fit(chooser: Chooser, obs: np.ndarray, scores: np.ndarray, config: ChooserConfig, rng: np.random.Generator
         ) -> float:
     """Fit ``chooser`` to the scores at ``obs`` ``(N, OBS_DIM)``: its normaliser to ``obs``, then
-    ``fit_steps`` Adam steps of cross-entropy onto :func:`soft_targets`. Returns the mean loss of the
+    cross-entropy onto :func:`soft_targets` (:func:`training.dagger.minimize`). Returns the mean loss of the
     last tenth of the steps."""
     keep = np.isfinite(scores).any(axis=1)
     x = torch.as_tensor(with_candidates(obs[keep], chooser.observation_params), dtype=torch.float32)
     target = torch.as_tensor(soft_targets(scores[keep], config.tau), dtype=torch.float32)
     chooser.normalizer.fit(x[:, :OBS_DIM])
-    opt = torch.optim.Adam(chooser.net.parameters(), lr=config.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.fit_steps)
-    bs, tail = min(config.batch_size, len(x)), max(1, config.fit_steps // 10)
     chooser.train()
-    loss_sum = 0.0
-    for step in range(config.fit_steps):
-        b = torch.as_tensor(rng.integers(0, len(x), bs))
-        loss = -(target[b] * torch.log_softmax(chooser.logits(x[b]), dim=-1)).sum(dim=-1).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step >= config.fit_steps - tail:
-            loss_sum += loss.item()
+    loss = minimize(chooser.net, lambda b: -(target[b] * torch.log_softmax(chooser.logits(x[b]), dim=-1)).sum(
+        dim=-1).mean(), len(x), config, rng)
     chooser.eval()
-    return loss_sum / tail
+    return loss
 
 
 def chooser_policy(chooser: Chooser) -> PolicyFn:
@@ -220,10 +187,7 @@ def run_chooser(out: str | Path, config: ChooserConfig, resume: bool = False, pr
         t0 = time.perf_counter()
         rng = np.random.default_rng((config.seed, it))
         policy = _feature_policy if it == 0 else chooser_policy(chooser)
-        paper, domain, targets = draw_tasks(config.episodes, rng, env_cfg, config.paper_share)
-        parts = [rollout(policy, q, t, env_cfg, config.max_steps, config.label_every, rng)
-                 for q, t in ((paper, None), (domain, targets)) if len(q)]
-        obs = np.concatenate([o for o, _ in parts])
+        obs, parts = collect(policy, config, env_cfg, rng)
         scores = score(obs, config.workers)
         t_collect = time.perf_counter() - t0
         obs_all = np.concatenate([obs_all, obs.astype(np.float32)])
@@ -231,7 +195,7 @@ def run_chooser(out: str | Path, config: ChooserConfig, resume: bool = False, pr
         torch.manual_seed(config.seed * 1000 + it)
         chooser = make_chooser(config)  # each iteration's fit starts afresh on all the data so far
         loss = fit(chooser, obs_all, scores_all, config, rng)
-        entry = {"iteration": it, "rollout": [r.summary() for _, r in parts], "labels": int(len(obs)),
+        entry = {"iteration": it, "rollout": [r.summary() for r in parts], "labels": int(len(obs)),
                  "data": int(len(obs_all)), "fit_loss": loss, "collect_s": t_collect,
                  "wall_s": time.perf_counter() - t0}
         log["iterations"].append(entry)

@@ -78,6 +78,14 @@ def check_field(name: str, kind: Any, value: Any, rng: str | None = None) -> Non
         raise ValueError(f"{name}: expected {what} {_RANGE_TEXT[rng]}, got {value!r}")
 
 
+def check_fields(config: Any, ranges: dict[str, str]) -> None:
+    """:func:`check_field` on every field of the dataclass ``config``, with the range ``ranges`` names for it
+    (the one range check of the DAgger and chooser run settings)."""
+    hints = typing.get_type_hints(type(config))
+    for f in fields(config):
+        check_field(f.name, hints[f.name], getattr(config, f.name), ranges[f.name])
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Every setting of a training run (saved beside each checkpoint and in the ONNX file)."""

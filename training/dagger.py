@@ -33,9 +33,9 @@ from __future__ import annotations
 import functools
 import json
 import time
-import typing
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +47,7 @@ from plant.domain import TargetSample, sample_targets
 from plant.observation import OBS_DIM
 from plant.params import N_JOINTS
 from training.atomic import atomic_write, atomic_write_text
-from training.config import TrainConfig, check_field
+from training.config import TrainConfig, check_fields
 from training.evaluate import EvalResult, PolicyFn, run_episodes
 from training.export import load_actor
 from training.networks import Actor, make_actor
@@ -56,15 +56,17 @@ DATA_FILE = "dagger-data.npz"
 STATE_FILE = "dagger.json"
 
 
-_RANGES = {**dict.fromkeys(("episodes", "max_steps", "label_every", "fit_steps", "batch_size", "workers"), "count"),
-           **dict.fromkeys(("iterations", "seed", "barrier_fade"), "non_negative"),
-           **dict.fromkeys(("residual_scale", "lr"), "positive"), "paper_share": "probability"}
-"""The range of each :class:`DaggerConfig` number (:func:`training.config.check_field`'s names)."""
+ROUND_RANGES = {**dict.fromkeys(("episodes", "max_steps", "label_every", "fit_steps", "batch_size", "workers"), "count"),
+                **dict.fromkeys(("iterations", "seed"), "non_negative"), "lr": "positive", "paper_share": "probability"}
+"""The range of each :class:`DaggerRounds` number (:func:`training.config.check_fields`)."""
+_RANGES = {**ROUND_RANGES, "residual_scale": "positive", "barrier_fade": "non_negative"}
+"""The range of each :class:`DaggerConfig` number (:func:`training.config.check_fields`)."""
 
 
 @dataclass(frozen=True)
-class DaggerConfig:
-    """Settings of a DAgger run (``ffsm dagger``)."""
+class DaggerRounds:
+    """What every DAgger run here shares (``ffsm dagger``, ``ffsm choose``): its iterations, the
+    episodes each rolls out, the states it labels, and the fit's steps."""
 
     iterations: int = 4
     """Iterations after iteration 0."""
@@ -73,14 +75,9 @@ class DaggerConfig:
     max_steps: int = 2000
     """Steps per episode (60 s at the paper's 30 ms)."""
     label_every: int = 50
-    """Iterations >= 1: one visited state in this many is labelled (a random phase per episode)."""
+    """One visited state in this many is labelled (a random phase per episode)."""
     paper_share: float = 0.5
-    """Share of episodes whose target is the paper's; the rest draw theirs from the run's domain."""
-    residual_scale: float = 1.0
-    """Bound of the correction, as a fraction of the rate limit."""
-    barrier_fade: float = 0.0
-    """> 0: the correction also fades to zero at the feature's barrier over this band of d_min, m
-    (:attr:`training.config.TrainConfig.residual_barrier_fade`)."""
+    """Share of episodes whose target is the paper's; the rest draw theirs from the domain."""
     fit_steps: int = 5000
     """Gradient steps of each fit (on the whole data set so far)."""
     batch_size: int = 512
@@ -90,10 +87,19 @@ class DaggerConfig:
     seed: int = 1
     """Seed of the starts and targets (iteration i draws from ``(seed, i)``) and of the fit."""
 
+
+@dataclass(frozen=True)
+class DaggerConfig(DaggerRounds):
+    """Settings of a DAgger run of a residual actor (``ffsm dagger``)."""
+
+    residual_scale: float = 1.0
+    """Bound of the correction, as a fraction of the rate limit."""
+    barrier_fade: float = 0.0
+    """> 0: the correction also fades to zero at the feature's barrier over this band of d_min, m
+    (:attr:`training.config.TrainConfig.residual_barrier_fade`)."""
+
     def __post_init__(self) -> None:
-        hints = typing.get_type_hints(type(self))
-        for f in fields(self):
-            check_field(f.name, hints[f.name], getattr(self, f.name), _RANGES[f.name])
+        check_fields(self, _RANGES)
 
 
 def _label_chunk(obs: np.ndarray) -> np.ndarray:
@@ -102,15 +108,20 @@ def _label_chunk(obs: np.ndarray) -> np.ndarray:
     return np.asarray(DlsLookahead(replan_steps=1)(obs), dtype=np.float32)  # a fresh one: every row replanned
 
 
+def in_processes(fn: Callable[[np.ndarray], np.ndarray], obs: np.ndarray, workers: int) -> np.ndarray:
+    """``fn`` (a module-level function of observations ``(n, OBS_DIM)``, row by row) on ``obs``, in
+    ``workers`` processes (chunks of rows, results in order); in this process for one worker."""
+    obs = np.asarray(obs, dtype=np.float64)
+    if workers <= 1 or len(obs) < 2 * workers:
+        return fn(obs)
+    with ProcessPoolExecutor(workers) as pool:
+        return np.concatenate(list(pool.map(fn, np.array_split(obs, workers * 4))))
+
+
 def label(obs: np.ndarray, workers: int = 1) -> np.ndarray:
     """``dls-lookahead``'s command ``(N, 7)`` at each observation (each its own fresh look-ahead),
     computed in ``workers`` processes."""
-    obs = np.asarray(obs, dtype=np.float64)
-    if workers <= 1 or len(obs) < 2 * workers:
-        return _label_chunk(obs)
-    chunks = np.array_split(obs, workers * 4)
-    with ProcessPoolExecutor(workers) as pool:
-        return np.concatenate(list(pool.map(_label_chunk, chunks)))
+    return in_processes(_label_chunk, obs, workers)
 
 
 def draw_tasks(count: int, rng: np.random.Generator, env_cfg: EnvConfig, paper_share: float
@@ -140,31 +151,48 @@ def rollout(policy: PolicyFn, starts: np.ndarray, targets: TargetSample | None, 
     return np.concatenate(kept), result
 
 
-def fit(actor: Actor, obs: np.ndarray, act: np.ndarray, config: DaggerConfig, rng: np.random.Generator
-        ) -> float:
-    """Regress ``actor`` onto ``act`` at ``obs``: ``fit_steps`` Adam steps on random batches, the
-    learning rate cosine-decayed to zero; returns the mean squared error of the last tenth of the
-    steps, in fractions of the rate limit squared."""
-    o = torch.as_tensor(obs, dtype=torch.float32)
-    a = torch.as_tensor(act, dtype=torch.float32)
-    lim = float(actor.action_limit)
-    opt = torch.optim.Adam(actor.net.parameters(), lr=config.lr)
+def collect(policy: PolicyFn, config: DaggerRounds, env_cfg: EnvConfig, rng: np.random.Generator
+            ) -> tuple[np.ndarray, list[EvalResult]]:
+    """One iteration's episodes: ``policy`` from ``config.episodes`` new starts of :func:`draw_tasks`,
+    the paper-target ones and the domain-target ones as two batches of :func:`rollout`. Returns the kept
+    observations (one state in ``config.label_every``) and each batch's result."""
+    paper, domain, targets = draw_tasks(config.episodes, rng, env_cfg, config.paper_share)
+    parts = [rollout(policy, q, t, env_cfg, config.max_steps, config.label_every, rng)
+             for q, t in ((paper, None), (domain, targets)) if len(q)]
+    return np.concatenate([o for o, _ in parts]), [r for _, r in parts]
+
+
+def minimize(net: torch.nn.Module, loss_of: Callable[[torch.Tensor], torch.Tensor], n: int, config: DaggerRounds,
+             rng: np.random.Generator) -> float:
+    """``config.fit_steps`` Adam steps on ``net``'s parameters, each on the loss ``loss_of(rows)`` of a
+    random batch of ``config.batch_size`` of ``n`` rows, the learning rate cosine-decayed to zero (the
+    one fit loop of the DAgger runs); returns the mean loss of the last tenth of the steps."""
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.fit_steps)
-    bs = min(config.batch_size, len(o))
-    tail = max(1, config.fit_steps // 10)
-    actor.train()
+    bs, tail = min(config.batch_size, n), max(1, config.fit_steps // 10)
     loss_sum = 0.0
     for step in range(config.fit_steps):
-        b = torch.as_tensor(rng.integers(0, len(o), bs))
-        loss = (((actor(o[b]) - a[b]) / lim) ** 2).mean()
+        loss = loss_of(torch.as_tensor(rng.integers(0, n, bs)))
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
         if step >= config.fit_steps - tail:
             loss_sum += loss.item()
-    actor.eval()
     return loss_sum / tail
+
+
+def fit(actor: Actor, obs: np.ndarray, act: np.ndarray, config: DaggerConfig, rng: np.random.Generator
+        ) -> float:
+    """Regress ``actor`` onto ``act`` at ``obs`` (:func:`minimize`); returns the mean squared error of
+    the last tenth of the steps, in fractions of the rate limit squared."""
+    o = torch.as_tensor(obs, dtype=torch.float32)
+    a = torch.as_tensor(act, dtype=torch.float32)
+    lim = float(actor.action_limit)
+    actor.train()
+    mse = minimize(actor.net, lambda b: (((actor(o[b]) - a[b]) / lim) ** 2).mean(), len(o), config, rng)
+    actor.eval()
+    return mse
 
 
 def rescaled_actor(actor: Actor, cfg: TrainConfig, scale: float, barrier_fade: float = 0.0
@@ -221,14 +249,11 @@ def run_dagger(init: str | Path, out: str | Path, config: DaggerConfig, resume: 
                    initial=first, total=config.iterations + 1):
         t0 = time.perf_counter()
         rng = np.random.default_rng((config.seed, it))
-        paper, domain, targets = draw_tasks(config.episodes, rng, env_cfg, config.paper_share)
-        parts = [rollout(policy, q, t, env_cfg, config.max_steps, config.label_every, rng)
-                 for q, t in ((paper, None), (domain, targets)) if len(q)]
-        obs = np.concatenate([o for o, _ in parts])
+        obs, parts = collect(policy, config, env_cfg, rng)
         act = label(obs, config.workers)
-        n = sum(r.episodes for _, r in parts)
-        outcome = {"episodes": n, "success": sum(r.success_rate * r.episodes for _, r in parts) / n,
-                   "collision": sum(r.collision_rate * r.episodes for _, r in parts) / n}
+        n = sum(r.episodes for r in parts)
+        outcome = {"episodes": n, "success": sum(r.success_rate * r.episodes for r in parts) / n,
+                   "collision": sum(r.collision_rate * r.episodes for r in parts) / n}
         t_collect = time.perf_counter() - t0
         obs_all = np.concatenate([obs_all, obs.astype(np.float32)])
         act_all = np.concatenate([act_all, act.astype(np.float32)])
