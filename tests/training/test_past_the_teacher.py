@@ -114,7 +114,9 @@ def test_residual_actor_exports_to_one_onnx_graph_equal_to_torch(tmp_path, fade)
     obs[::7, S["a_et"]] = 0.0  # at the target: the fade's zero
     got = sess.run(None, {mf.INPUT_NAME: obs})[0]
     want = actor(torch.from_numpy(obs)).detach().numpy()
-    np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
+    # 1e-5 rad/s, the export's contract (README): float32 GEMMs of onnxruntime and torch round differently by
+    # CPU (2.8e-6 measured on an AMD EPYC for these off-distribution inputs, whose pre-activations are large)
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
     assert np.abs(want - obs[:, S["dls_rates"]]).max() > 1e-3  # the correction is really there
 
 
