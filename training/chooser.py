@@ -45,6 +45,7 @@ from training.atomic import atomic_write, atomic_write_text
 from training.config import check_fields
 from training.dagger import ROUND_RANGES, DaggerRounds, collect, in_processes, minimize
 from training.evaluate import PolicyFn
+from training.export import read_checkpoint
 from training.networks import Chooser
 
 DATA_FILE = "chooser-data.npz"
@@ -152,14 +153,17 @@ def make_chooser(config: ChooserConfig) -> Chooser:
     return Chooser(config.observation_params(), config.hidden, config.env_config().qdot_max)
 
 
+def chooser_from(checkpoint: dict[str, Any]) -> tuple[Chooser, ChooserConfig]:
+    """The chooser and the run's settings that a chooser run's checkpoint dictionary holds."""
+    config = ChooserConfig(**checkpoint["chooser"])
+    chooser = make_chooser(config)
+    chooser.load_state_dict(checkpoint["actor"])
+    return chooser.eval(), config
+
+
 def load_chooser(checkpoint: str | Path) -> tuple[Chooser, ChooserConfig]:
     """The chooser of a chooser run's ``best_actor.pt`` (or its folder) and the run's settings."""
-    p = Path(checkpoint)
-    d = torch.load(p / "best_actor.pt" if p.is_dir() else p, weights_only=False)
-    config = ChooserConfig(**d["chooser"])
-    chooser = make_chooser(config)
-    chooser.load_state_dict(d["actor"])
-    return chooser.eval(), config
+    return chooser_from(read_checkpoint(checkpoint))
 
 
 def run_chooser(out: str | Path, config: ChooserConfig, resume: bool = False, progress: bool = True
@@ -171,10 +175,10 @@ def run_chooser(out: str | Path, config: ChooserConfig, resume: bool = False, pr
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     env_cfg = config.env_config()
-    chooser = make_chooser(config)
+    chooser: Chooser | None = None  # iteration 0 rolls dls-limits out; each iteration fits a new one
     log: dict[str, Any] = {"config": asdict(config), "iterations": []}
     obs_all = np.zeros((0, OBS_DIM), np.float32)
-    scores_all = np.zeros((0, chooser.k))
+    scores_all = np.zeros((0, len(config.observation_params().candidates)))
     first = 0
     if resume and (out / STATE_FILE).exists():
         log = json.loads((out / STATE_FILE).read_text())
@@ -186,7 +190,7 @@ def run_chooser(out: str | Path, config: ChooserConfig, resume: bool = False, pr
                    initial=first, total=config.iterations + 1):
         t0 = time.perf_counter()
         rng = np.random.default_rng((config.seed, it))
-        policy = _feature_policy if it == 0 else chooser_policy(chooser)
+        policy = _feature_policy if chooser is None else chooser_policy(chooser)
         obs, parts = collect(policy, config, env_cfg, rng)
         scores = score(obs, config.workers)
         t_collect = time.perf_counter() - t0

@@ -112,13 +112,9 @@ def checkpoint_file(flag: str, run: str) -> tuple[Path, Actor | Chooser]:
         raise CommandError(f"{flag}: expected a run folder with best_actor.pt (or that file), {run!r} has none "
                            "(a run writes it at its first held-out evaluation)")
     try:
-        from training.export import is_chooser_checkpoint, load_actor
+        from training.export import load_run
 
-        if is_chooser_checkpoint(checkpoint):
-            from training.chooser import load_chooser
-
-            return checkpoint, load_chooser(checkpoint)[0]
-        actor, _ = load_actor(checkpoint)
+        actor, _ = load_run(checkpoint)
     except (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, TypeError, ValueError) as exc:
         raise CommandError(f"{flag}: {str(checkpoint)!r} is not a readable actor checkpoint "
                            f"({type(exc).__name__}: {exc})") from None
@@ -244,10 +240,13 @@ def _dagger(args: argparse.Namespace) -> int:
                               fit_steps=args.fit_steps, workers=args.workers, seed=args.seed)
     except ValueError as e:
         raise CommandError(str(e)) from e
+    from training.networks import Chooser
+
     init, actor = checkpoint_file("--init", args.init)
-    if getattr(actor, "residual", None) is None:
+    if isinstance(actor, Chooser) or actor.residual is None:
+        held = "a chooser (ffsm choose)" if isinstance(actor, Chooser) else "a plain one"
         raise CommandError(f"--init: expected a run of a residual actor (--residual, e.g. --preset residual-limits), "
-                           f"{str(init)!r} holds " + ("a plain one" if hasattr(actor, "residual") else "a chooser (ffsm choose)"))
+                           f"{str(init)!r} holds {held}")
     log = run_dagger(init, args.out, config, resume=args.resume, progress=not args.no_progress)
     print(json.dumps(log["iterations"][-1]))
     return 0

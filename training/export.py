@@ -117,7 +117,8 @@ def export_actor(actor: Actor | Chooser, path: str | Path, cfg: _Config | None =
     return atomic_write(path, lambda f: f.write(proto.SerializeToString()))
 
 
-def _checkpoint(checkpoint: str | Path) -> dict[str, Any]:
+def read_checkpoint(checkpoint: str | Path) -> dict[str, Any]:
+    """The dictionary of a ``best_actor.pt`` file, or of the one in the run folder ``checkpoint``."""
     p = Path(checkpoint)
     if p.is_dir():
         p = p / "best_actor.pt"
@@ -127,18 +128,27 @@ def _checkpoint(checkpoint: str | Path) -> dict[str, Any]:
     return d
 
 
-def is_chooser_checkpoint(checkpoint: str | Path) -> bool:
-    """Whether the ``best_actor.pt`` file (or run folder) ``checkpoint`` holds a :mod:`training.chooser` run's chooser."""
-    return "chooser" in _checkpoint(checkpoint)
-
-
-def load_actor(checkpoint: str | Path) -> tuple[Actor, TrainConfig]:
-    """The actor of a ``best_actor.pt`` file (or a run folder) and its training config."""
-    d = _checkpoint(checkpoint)
+def _actor_from(d: dict[str, Any]) -> tuple[Actor, TrainConfig]:
     cfg = TrainConfig.from_dict(d["config"])
     actor = make_actor(cfg, OBS_DIM, N_JOINTS, cfg.env_config().qdot_max)
     actor.load_state_dict(d["actor"])
     return actor.eval(), cfg
+
+
+def load_actor(checkpoint: str | Path) -> tuple[Actor, TrainConfig]:
+    """The actor of a ``best_actor.pt`` file (or a run folder) and its training config."""
+    return _actor_from(read_checkpoint(checkpoint))
+
+
+def load_run(checkpoint: str | Path) -> tuple[Actor | Chooser, _Config]:
+    """What a ``best_actor.pt`` file (or a run folder) holds, read once: a DDPG or DAgger run's actor
+    and its :class:`TrainConfig`, or a :mod:`training.chooser` run's chooser and its settings."""
+    d = read_checkpoint(checkpoint)
+    if "chooser" in d:
+        from training.chooser import chooser_from
+
+        return chooser_from(d)
+    return _actor_from(d)
 
 
 def without_records(evaluation: Any) -> Any:
@@ -154,14 +164,7 @@ def without_records(evaluation: Any) -> Any:
 def export_run(run: str | Path, out: str | Path, evaluation_json: str | None = None) -> Path:
     """Export the run ``run`` (a folder or its ``best_actor.pt``: a DDPG or DAgger run's actor, or a
     :mod:`training.chooser` run's chooser) to ``out``, with the evaluation JSON ``evaluation_json``."""
-    actor: Actor | Chooser
-    cfg: _Config
-    if is_chooser_checkpoint(run):
-        from training.chooser import load_chooser
-
-        actor, cfg = load_chooser(run)
-    else:
-        actor, cfg = load_actor(run)
+    actor, cfg = load_run(run)
     evaluation = without_records(json.loads(Path(evaluation_json).read_text())) if evaluation_json else None
     if isinstance(evaluation, dict) and isinstance(evaluation.get("model"), str):
         evaluation["model"] = Path(evaluation["model"]).name  # the file evaluated, not where it lay on that machine
