@@ -111,6 +111,15 @@ class LimitsConfig:
             raise ValueError(f"LimitsConfig: {'; '.join(bad)}")
 
 
+LOOKAHEAD_STEPS = 600
+"""Steps ``dls-lookahead`` rolls each of :func:`candidate_settings` out for (18 s at the paper's 30 ms),
+and the look-ahead of a choosing policy's labels unless its run sets another."""
+
+LONG_LOOKAHEAD_STEPS = 1500
+"""Steps ``dls-lookahead-long`` rolls each setting out for (45 s): it scores by their steps to success
+the starts that :data:`LOOKAHEAD_STEPS` can only score by their closeness at its horizon."""
+
+
 def candidate_settings(config: LimitsConfig = LimitsConfig()) -> tuple[LimitsConfig, ...]:
     """Nine settings of :func:`dls_limits_rates`: ``config`` itself first, then its pointing gain
     × 0.3, 0.5, 2 and 3, its damping 0.1 and 0.2, its position gain × 0.3 and its barrier gain 1.0

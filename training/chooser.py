@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from plant.batch import EnvConfig
-from plant.controllers import candidate_settings
+from plant.controllers import LOOKAHEAD_STEPS, candidate_settings
 from plant.observation import OBS_DIM, ObservationParams, observation_slices, unpack_observation, with_candidates
 from training.atomic import atomic_write, atomic_write_text
 from training.config import check_fields
@@ -51,7 +51,7 @@ from training.networks import Chooser
 DATA_FILE = "chooser-data.npz"
 STATE_FILE = "chooser.json"
 
-_RANGES = {**ROUND_RANGES, "tau": "positive", "hidden": "count"}
+_RANGES = {**ROUND_RANGES, "tau": "positive", "hidden": "count", "horizon": "count"}
 """The range of each :class:`ChooserConfig` number (:func:`training.config.check_fields`)."""
 
 
@@ -69,6 +69,9 @@ class ChooserConfig(DaggerRounds):
     """Temperature of the fitted weights, in steps of a candidate's score."""
     hidden: int = 256
     """Width of the chooser's two hidden layers."""
+    horizon: int = LOOKAHEAD_STEPS
+    """Steps each candidate is rolled out for its score (``dls-lookahead``'s ``horizon_steps``). A
+    start that no setting brings to success within it is scored by its closeness at the horizon only."""
 
     def __post_init__(self) -> None:
         check_fields(self, _RANGES)
@@ -89,17 +92,18 @@ class ChooserConfig(DaggerRounds):
         return json.dumps({"chooser": asdict(self)}, indent=2)
 
 
-def _score_chunk(obs: np.ndarray) -> np.ndarray:
+def _score_chunk(obs: np.ndarray, horizon: int) -> np.ndarray:
     from validation.baselines import DlsLookahead
 
     parts = unpack_observation(obs)
-    return DlsLookahead().scores(parts.state, parts.target_position, parts.target_direction)
+    return DlsLookahead(horizon_steps=horizon).scores(parts.state, parts.target_position, parts.target_direction)
 
 
-def score(obs: np.ndarray, workers: int = 1) -> np.ndarray:
-    """``dls-lookahead``'s score of every candidate ``(N, K)`` from each observation (steps to success;
-    ``inf`` where it collides first; see :class:`validation.baselines.DlsLookahead`), in ``workers`` processes."""
-    return in_processes(_score_chunk, obs, workers)
+def score(obs: np.ndarray, workers: int = 1, horizon: int = ChooserConfig.horizon) -> np.ndarray:
+    """``dls-lookahead``'s score of every candidate ``(N, K)`` from each observation (steps to success
+    within ``horizon`` steps; ``inf`` where it collides first; see :class:`validation.baselines.DlsLookahead`),
+    in ``workers`` processes."""
+    return in_processes(functools.partial(_score_chunk, horizon=horizon), obs, workers)
 
 
 def soft_targets(scores: np.ndarray, tau: float) -> np.ndarray:
@@ -192,7 +196,7 @@ def run_chooser(out: str | Path, config: ChooserConfig, resume: bool = False, pr
         rng = np.random.default_rng((config.seed, it))
         policy = _feature_policy if chooser is None else chooser_policy(chooser)
         obs, parts = collect(policy, config, env_cfg, rng)
-        scores = score(obs, config.workers)
+        scores = score(obs, config.workers, config.horizon)
         t_collect = time.perf_counter() - t0
         obs_all = np.concatenate([obs_all, obs.astype(np.float32)])
         scores_all = np.concatenate([scores_all, scores])

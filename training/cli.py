@@ -252,8 +252,8 @@ def _dagger(args: argparse.Namespace) -> int:
     return 0
 
 
-_CHOOSE_FLAGS = ("iterations", "episodes", "max_steps", "label_every", "paper_share", "tau", "fit_steps", "workers",
-                 "seed")
+_CHOOSE_FLAGS = ("iterations", "episodes", "max_steps", "label_every", "paper_share", "tau", "fit_steps", "horizon",
+                 "workers", "seed")
 """The ``ffsm choose`` flags that set :class:`training.chooser.ChooserConfig` fields of the same names."""
 
 
@@ -358,6 +358,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "the reach domain (default 0.5)")
     p.add_argument("--tau", type=positive_float, help="temperature of the fitted weights, steps (default 30)")
     p.add_argument("--fit-steps", type=positive_int, help="gradient steps of each fit (default 6000)")
+    p.add_argument("--horizon", type=positive_int, help="steps each setting is rolled out for its score (default 600)")
     p.add_argument("--workers", type=positive_int, help="scoring processes (default 2)")
     p.add_argument("--seed", type=non_negative_int, help="seed of the starts, targets and fit (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -109,8 +109,9 @@ def _label_chunk(obs: np.ndarray) -> np.ndarray:
 
 
 def in_processes(fn: Callable[[np.ndarray], np.ndarray], obs: np.ndarray, workers: int) -> np.ndarray:
-    """``fn`` (a module-level function of observations ``(n, OBS_DIM)``, row by row) on ``obs``, in
-    ``workers`` processes (chunks of rows, results in order); in this process for one worker."""
+    """``fn`` (a module-level function of observations ``(n, OBS_DIM)``, row by row, or a ``functools.partial``
+    of one) on ``obs``, in ``workers`` processes (chunks of rows, results in order); in this process for one
+    worker."""
     obs = np.asarray(obs, dtype=np.float64)
     if workers <= 1 or len(obs) < 2 * workers:
         return fn(obs)

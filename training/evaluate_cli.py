@@ -61,7 +61,7 @@ def _share_cell(row: dict) -> str:
     return f"{row['success_rate']:.1%} of {row['episodes']}" if row["episodes"] else "-"
 
 
-CLASSICAL = ("gjm-dls", "dls-limits", "dls-barrier", "dls-lookahead")
+CLASSICAL = ("gjm-dls", "dls-limits", "dls-barrier", "dls-lookahead", "dls-lookahead-long")
 """The classical controllers ``--controller`` runs raw (:func:`validation.pipeline.make_rate_policy`)."""
 
 

@@ -23,6 +23,9 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
   current state with each of :func:`plant.controllers.candidate_settings` for ``horizon_steps`` steps
   and drives the arm with the one that succeeds soonest (else ends closest) until the next
   replan. It keeps a choice per row between calls, so it is the one stateful baseline.
+  ``dls-lookahead-long`` is the same with a horizon of :data:`plant.controllers.LONG_LOOKAHEAD_STEPS` (45 s instead of
+  18 s): about 2.5 times its cost, and it scores by steps to success starts that the shorter
+  horizon can only score by their closeness at 18 s.
 * :class:`ApfGreedy` (``apf-greedy``): the APF planner of the paper's Figure 3: at every
   step every neighbouring joint-angle set (each joint -δ, 0, +δ with δ = q̇_max dt: 3^7 =
   2187 candidates) is scored by the potential U of Eq. (17) and the arm moves to the best
@@ -42,7 +45,14 @@ import numpy as np
 from plant.barrier import CollisionBarrier
 from plant.batch import EnvConfig, ManipulatorBatch
 from plant.collision import min_link_distance, pair_distance_gradients
-from plant.controllers import DLSConfig, LimitsConfig, candidate_settings, dls_limits_rates, dls_rates
+from plant.controllers import (
+    LOOKAHEAD_STEPS,
+    DLSConfig,
+    LimitsConfig,
+    candidate_settings,
+    dls_limits_rates,
+    dls_rates,
+)
 from plant.dynamics import Kinematics, PlantState, kinematics
 from plant.kinematics import arm_pose_B, base_position_from_com, cross, quat_exp, quat_to_rotation, rotate_vector
 from plant.observation import unpack_observation
@@ -129,7 +139,8 @@ class DlsLookahead:
     name = "dls-lookahead"
 
     def __init__(self, candidates: tuple[LimitsConfig, ...] = candidate_settings(), replan_steps: int = 66,
-                 horizon_steps: int = 600, dt: float = CONTROL_DT, params: RobotParams = DEFAULT_PARAMS) -> None:
+                 horizon_steps: int = LOOKAHEAD_STEPS, dt: float = CONTROL_DT, params: RobotParams = DEFAULT_PARAMS
+                 ) -> None:
         if not candidates:
             raise ValueError("candidates: expected at least one LimitsConfig")
         if replan_steps < 1 or horizon_steps < 1:

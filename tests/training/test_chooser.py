@@ -21,7 +21,16 @@ from plant.dynamics import kinematics
 from plant.observation import OBS_DIM, ObservationParams, observation_slices, unpack_observation, with_candidates
 from plant.params import DEFAULT_PARAMS
 from runtime.policy import Policy, PolicyLoadError
-from training.chooser import ChooserConfig, chooser_policy, fit, load_chooser, make_chooser, run_chooser, soft_targets
+from training.chooser import (
+    ChooserConfig,
+    chooser_policy,
+    fit,
+    load_chooser,
+    make_chooser,
+    run_chooser,
+    score,
+    soft_targets,
+)
 from training.export import export_actor, export_run
 from validation.baselines import DlsLookahead
 
@@ -145,6 +154,20 @@ def test_scores_are_dls_lookaheads_and_the_run_resumes_and_exports_to_the_runtim
     want = chooser_policy(chooser)(obs)
     np.testing.assert_allclose(policy.infer(obs), want, atol=1e-6)
     np.testing.assert_allclose(policy.infer(obs[3]), want[3], atol=1e-6)  # one observation, its IO binding
+
+
+def test_scores_look_ahead_by_the_runs_horizon_in_any_number_of_processes():
+    """``--horizon`` sets the look-ahead of the labels: a candidate that has not succeeded by it is scored
+    past it, by its closeness there; in one process or two the scores are the same look-ahead's."""
+    obs = _obs(6, seed=8)
+    parts = unpack_observation(obs)
+    short = DlsLookahead(horizon_steps=25).scores(parts.state, parts.target_position, parts.target_direction)
+    for workers in (1, 2):
+        np.testing.assert_allclose(score(obs, workers, horizon=25), short, rtol=1e-12)
+    assert np.all(short[np.isfinite(short)] > 26)  # none reaches the target in 0.75 s: all scored by closeness
+    assert ChooserConfig().horizon == DlsLookahead().horizon_steps
+    with pytest.raises(ValueError, match="horizon"):
+        ChooserConfig(horizon=0)
 
 
 def test_runtime_refuses_a_chooser_whose_input_does_not_match_its_candidates(tmp_path):

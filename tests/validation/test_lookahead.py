@@ -9,13 +9,15 @@ import numpy as np
 import pytest
 
 from plant.batch import EnvConfig, ManipulatorBatch
-from plant.controllers import LimitsConfig, candidate_settings
+from plant.controllers import LONG_LOOKAHEAD_STEPS, LOOKAHEAD_STEPS, LimitsConfig, candidate_settings
 from plant.dynamics import PlantState
 from plant.observation import observation_slices, unpack_observation
 from plant.starts import START_SETS
 from tests.validation.test_cli import ffsm
 from training.evaluate import held_out_starts, run_episodes
+from training.evaluate_cli import CLASSICAL
 from validation.baselines import DlsLimits, DlsLookahead
+from validation.pipeline import CONTROLLERS, make_rate_policy
 
 CFG = EnvConfig()
 _S = observation_slices()
@@ -123,6 +125,15 @@ def test_runs_at_the_target_are_not_rolled_out(monkeypatch: pytest.MonkeyPatch) 
 def test_bad_settings_are_refused(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         DlsLookahead(**kwargs)
+
+
+def test_the_long_look_ahead_is_the_same_controller_with_a_longer_horizon() -> None:
+    short, long = make_rate_policy("dls-lookahead"), make_rate_policy("dls-lookahead-long")
+    assert isinstance(short, DlsLookahead) and isinstance(long, DlsLookahead)
+    assert (short.horizon_steps, long.horizon_steps) == (LOOKAHEAD_STEPS, LONG_LOOKAHEAD_STEPS) == (600, 1500)
+    assert short.candidates == long.candidates and short.replan_steps == long.replan_steps
+    assert long.env_config.max_steps > LONG_LOOKAHEAD_STEPS  # its rollouts are not cut short by the plant
+    assert "dls-lookahead-long" in CLASSICAL and "dls-lookahead-long" in CONTROLLERS  # ffsm evaluate and validate
 
 
 def test_ffsm_validate_and_evaluate_run_it(tmp_path: Path) -> None:
