@@ -195,6 +195,7 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["choose", "--out", "{empty_dir}", "--paper-share", "-0.5"], ("--paper-share", "expected a probability in [0, 1]")),
     (["choose", "--out", "{empty_dir}", "--tau", "nan"], ("--tau", "expected a finite number > 0")),
     (["choose", "--out", "{empty_dir}", "--iterations", "-1"], ("--iterations", "expected an integer >= 0")),
+    (["choose", "--out", "{empty_dir}", "--horizon", "0"], ("--horizon", "expected a positive integer")),
     # export
     (["export"], ("--run", "required")),
     (["export", "--run", "{missing}"], ("--run", "expected an existing folder", "does not exist")),
