@@ -119,6 +119,14 @@ LONG_LOOKAHEAD_STEPS = 1500
 """Steps ``dls-lookahead-long`` rolls each setting out for (45 s): it scores by their steps to success
 the starts that :data:`LOOKAHEAD_STEPS` can only score by their closeness at its horizon."""
 
+LOOKAHEAD_HORIZONS = {"dls-lookahead": LOOKAHEAD_STEPS, "dls-lookahead-long": LONG_LOOKAHEAD_STEPS}
+"""The look-ahead controllers by name, with the steps each rolls its settings out for."""
+
+CLASSICAL_CONTROLLERS = ("gjm-dls", "dls-limits", "dls-barrier", *LOOKAHEAD_HORIZONS)
+"""The classical rate controllers by name: what ``ffsm evaluate --controller`` runs raw and ``ffsm validate
+--controller`` runs behind the runtime (``validation.pipeline.make_rate_policy`` builds each; the one list
+both commands take)."""
+
 
 def candidate_settings(config: LimitsConfig = LimitsConfig()) -> tuple[LimitsConfig, ...]:
     """Nine settings of :func:`dls_limits_rates`: ``config`` itself first, then its pointing gain

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from plant.batch import EnvConfig
+from plant.controllers import CLASSICAL_CONTROLLERS
 from plant.domain import DEFAULT_DOMAIN, DEPTH_LABELS, domain_sizes, random_target_share
 from plant.potential import DEFAULT_REWARD
 from runtime import Policy, resolve_model
@@ -61,8 +62,9 @@ def _share_cell(row: dict) -> str:
     return f"{row['success_rate']:.1%} of {row['episodes']}" if row["episodes"] else "-"
 
 
-CLASSICAL = ("gjm-dls", "dls-limits", "dls-barrier", "dls-lookahead", "dls-lookahead-long")
-"""The classical controllers ``--controller`` runs raw (:func:`validation.pipeline.make_rate_policy`)."""
+CLASSICAL = CLASSICAL_CONTROLLERS
+"""The classical controllers ``--controller`` runs raw (:data:`plant.controllers.CLASSICAL_CONTROLLERS`, built by
+:func:`validation.pipeline.make_rate_policy`)."""
 
 
 def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str | None, max_steps: int = 8000,

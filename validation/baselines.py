@@ -46,6 +46,7 @@ from plant.barrier import CollisionBarrier
 from plant.batch import EnvConfig, ManipulatorBatch
 from plant.collision import min_link_distance, pair_distance_gradients
 from plant.controllers import (
+    LOOKAHEAD_HORIZONS,
     LOOKAHEAD_STEPS,
     DLSConfig,
     LimitsConfig,
@@ -136,8 +137,6 @@ class DlsLookahead:
     call with another number of rows starts over (a new batch: every row replanned).
     """
 
-    name = "dls-lookahead"
-
     def __init__(self, candidates: tuple[LimitsConfig, ...] = candidate_settings(), replan_steps: int = 66,
                  horizon_steps: int = LOOKAHEAD_STEPS, dt: float = CONTROL_DT, params: RobotParams = DEFAULT_PARAMS
                  ) -> None:
@@ -148,6 +147,10 @@ class DlsLookahead:
         self.candidates = tuple(candidates)
         self.replan_steps = int(replan_steps)
         self.horizon_steps = int(horizon_steps)
+        self.name = next((name for name, steps in LOOKAHEAD_HORIZONS.items() if steps == self.horizon_steps),
+                         f"dls-lookahead-{self.horizon_steps}")
+        """``dls-lookahead`` or ``dls-lookahead-long`` (:data:`plant.controllers.LOOKAHEAD_HORIZONS`) by its
+        horizon; another horizon is named by its steps."""
         self.params = params
         qdot_max = max(c.dls.qdot_max for c in self.candidates)
         self.env_config = EnvConfig(dt=float(dt), qdot_max=qdot_max, max_steps=self.horizon_steps + 1)

@@ -23,7 +23,13 @@ import numpy as np
 
 from plant import model_format as mf
 from plant.barrier import CollisionBarrier
-from plant.controllers import LONG_LOOKAHEAD_STEPS, LOOKAHEAD_STEPS, DLSConfig, LimitsConfig, candidate_settings
+from plant.controllers import (
+    CLASSICAL_CONTROLLERS,
+    LOOKAHEAD_HORIZONS,
+    DLSConfig,
+    LimitsConfig,
+    candidate_settings,
+)
 from plant.dynamics import PlantState
 from plant.observation import ObservationParams
 from plant.params import CONTROL_DT, JOINT_RATE_LIMIT, N_JOINTS
@@ -96,10 +102,10 @@ class LoopController(Protocol):
         ...
 
 
-CONTROLLERS = ("policy", "gjm-dls", "dls-limits", "dls-barrier", "dls-lookahead", "dls-lookahead-long", "apf-greedy",
-               "zero")
-"""Names accepted by ``--controller`` (``zero`` commands no motion: a controller the
-validation must reject, to show that it does)."""
+CONTROLLERS = ("policy", *CLASSICAL_CONTROLLERS, "apf-greedy", "zero")
+"""Names accepted by ``--controller``: the model, :data:`plant.controllers.CLASSICAL_CONTROLLERS`, the paper's
+APF planner and ``zero``, which commands no motion (a controller the validation must reject, to show
+that it does)."""
 
 STACKS = ("runtime",)
 """The in-process stack (``--stack``): the runtime's controller, the only one."""
@@ -121,10 +127,9 @@ def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = 
         return DlsLimits(LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt)))
     if name == "dls-barrier":
         return DlsBarrier(qdot_max, CollisionBarrier(dt=dt))
-    if name in ("dls-lookahead", "dls-lookahead-long"):
+    if name in LOOKAHEAD_HORIZONS:
         base = LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt))
-        horizon = LONG_LOOKAHEAD_STEPS if name == "dls-lookahead-long" else LOOKAHEAD_STEPS
-        return DlsLookahead(candidate_settings(base), horizon_steps=horizon, dt=dt)
+        return DlsLookahead(candidate_settings(base), horizon_steps=LOOKAHEAD_HORIZONS[name], dt=dt)
     if name == "apf-greedy":
         return ApfGreedy(ApfConfig(qdot_max=qdot_max, dt=dt, prediction=apf_prediction))
     if name == "zero":

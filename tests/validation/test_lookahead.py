@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from plant.batch import EnvConfig, ManipulatorBatch
-from plant.controllers import LONG_LOOKAHEAD_STEPS, LOOKAHEAD_STEPS, LimitsConfig, candidate_settings
+from plant.controllers import (
+    CLASSICAL_CONTROLLERS,
+    LONG_LOOKAHEAD_STEPS,
+    LOOKAHEAD_STEPS,
+    LimitsConfig,
+    candidate_settings,
+)
 from plant.dynamics import PlantState
 from plant.observation import observation_slices, unpack_observation
 from plant.starts import START_SETS
@@ -133,7 +139,17 @@ def test_the_long_look_ahead_is_the_same_controller_with_a_longer_horizon() -> N
     assert (short.horizon_steps, long.horizon_steps) == (LOOKAHEAD_STEPS, LONG_LOOKAHEAD_STEPS) == (600, 1500)
     assert short.candidates == long.candidates and short.replan_steps == long.replan_steps
     assert long.env_config.max_steps > LONG_LOOKAHEAD_STEPS  # its rollouts are not cut short by the plant
-    assert "dls-lookahead-long" in CLASSICAL and "dls-lookahead-long" in CONTROLLERS  # ffsm evaluate and validate
+    assert (short.name, long.name) == ("dls-lookahead", "dls-lookahead-long")  # what reports call them
+    assert DlsLookahead(horizon_steps=900).name == "dls-lookahead-900"
+
+
+def test_evaluate_and_validate_take_the_one_list_of_classical_controllers() -> None:
+    # ffsm evaluate --controller and ffsm validate --controller name the same classical controllers, and
+    # each name builds the controller of that name
+    assert CLASSICAL == CLASSICAL_CONTROLLERS
+    assert [c for c in CONTROLLERS if c in CLASSICAL_CONTROLLERS] == list(CLASSICAL_CONTROLLERS)
+    for name in CLASSICAL_CONTROLLERS:
+        assert make_rate_policy(name).name == name
 
 
 def test_ffsm_validate_and_evaluate_run_it(tmp_path: Path) -> None:
