@@ -51,7 +51,7 @@ from training.networks import Chooser
 DATA_FILE = "chooser-data.npz"
 STATE_FILE = "chooser.json"
 
-_RANGES = {**ROUND_RANGES, "tau": "positive", "hidden": "count", "horizon": "count"}
+_RANGES = {**ROUND_RANGES, "tau": "positive", "hidden": "count", "horizon": "count", "fade": "finite"}
 """The range of each :class:`ChooserConfig` number (:func:`training.config.check_fields`)."""
 
 
@@ -72,6 +72,10 @@ class ChooserConfig(DaggerRounds):
     horizon: int = LOOKAHEAD_STEPS
     """Steps each candidate is rolled out for its score (``dls-lookahead``'s ``horizon_steps``). A
     start that no setting brings to success within it is scored by its closeness at the horizon only."""
+    fade: bool = True
+    """Inside the success zone (:attr:`plant.batch.EnvConfig.success`) the weights hand over to the first
+    setting, ``dls-limits`` itself (:class:`training.networks.Chooser`'s ``fade``), so the chooser converges
+    where ``dls-limits`` does. Runs saved before this setting existed load with ``False``, as they ran."""
 
     def __post_init__(self) -> None:
         check_fields(self, _RANGES)
@@ -154,12 +158,14 @@ def _save_to(obj: dict[str, Any], f: Any) -> None:
 
 
 def make_chooser(config: ChooserConfig) -> Chooser:
-    return Chooser(config.observation_params(), config.hidden, config.env_config().qdot_max)
+    env = config.env_config()
+    fade = (env.success.distance, env.success.angle) if config.fade else None
+    return Chooser(config.observation_params(), config.hidden, env.qdot_max, fade=fade)
 
 
 def chooser_from(checkpoint: dict[str, Any]) -> tuple[Chooser, ChooserConfig]:
     """The chooser and the run's settings that a chooser run's checkpoint dictionary holds."""
-    config = ChooserConfig(**checkpoint["chooser"])
+    config = ChooserConfig(**{"fade": False, **checkpoint["chooser"]})  # saved before the fade: none
     chooser = make_chooser(config)
     chooser.load_state_dict(checkpoint["actor"])
     return chooser.eval(), config

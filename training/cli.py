@@ -261,6 +261,8 @@ def _choose(args: argparse.Namespace) -> int:
     from training.chooser import ChooserConfig, run_chooser
 
     given = {k: getattr(args, k) for k in _CHOOSE_FLAGS if getattr(args, k) is not None}
+    if args.no_fade:
+        given["fade"] = False
     try:
         config = ChooserConfig(**given)
     except ValueError as e:
@@ -361,6 +363,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=positive_int, help="steps each setting is rolled out for its score (default 600)")
     p.add_argument("--workers", type=positive_int, help="scoring processes (default 2)")
     p.add_argument("--seed", type=non_negative_int, help="seed of the starts, targets and fit (default 1)")
+    p.add_argument("--no-fade", action="store_true", help="choose up to the target too (default: inside the success "
+                   "zone the choice hands over to dls-limits itself, so the chooser converges where it does)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_choose)
 

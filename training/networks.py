@@ -53,6 +53,15 @@ def mlp(inp: int, hidden: int, out: int, layer_norm: bool = False) -> nn.Sequent
     return nn.Sequential(*layers)
 
 
+def target_fade(d_et: Any, a_et: Any, distance: float, angle: float) -> Any:
+    """``min(1, d_et / distance + a_et / angle)²``, tensors or arrays of any shape: 1 outside the zone
+    ``d_et / distance + a_et / angle < 1`` around the target, falling quadratically to 0 at it (the
+    one fade of the learned terms near the target: the residual's correction, the chooser's choice)."""
+    x = d_et / distance + a_et / angle
+    x = torch.clamp(x, max=1.0) if isinstance(x, torch.Tensor) else np.minimum(x, 1.0)
+    return x * x
+
+
 @dataclass(frozen=True)
 class ResidualSpec:
     """How a residual actor adds its correction to the observation's ``dls_rates`` feature."""
@@ -71,13 +80,11 @@ class ResidualSpec:
     too (0: no such fade), m."""
 
     def fade(self, d_et: Any, a_et: Any) -> Any:
-        """``min(1, d_et / fade_distance + a_et / fade_angle)²`` (1 without a fade), for tensors or
+        """:func:`target_fade` at ``fade_distance`` and ``fade_angle`` (1 without a fade), for tensors or
         arrays of any shape."""
         if self.fade_distance <= 0:
             return d_et * 0 + 1
-        x = d_et / self.fade_distance + a_et / self.fade_angle
-        x = torch.clamp(x, max=1.0) if isinstance(x, torch.Tensor) else np.minimum(x, 1.0)
-        return x * x
+        return target_fade(d_et, a_et, self.fade_distance, self.fade_angle)
 
     def barrier(self, d_min: Any) -> Any:
         """``clip((d_min - barrier_distance) / barrier_width, 0, 1)`` (1 without that fade), for
@@ -163,7 +170,11 @@ class Chooser(nn.Module):
     Its input is the raw observation followed by the candidates' commands ``u_1 .. u_K``
     (:func:`plant.observation.with_candidates`, ``(N, OBS_DIM + 7 K)``); an MLP on the normalised
     observation and the commands' differences from the first, ``(u_k - u_1) / limit``, gives K
-    logits, and the output is the convex combination ``Σ softmax(logits)_k u_k``. Each command keeps
+    logits, and the output is the convex combination ``Σ w_k u_k`` of ``w = softmax(logits)``. With
+    ``fade`` ``(distance, angle)``, the weights hand over to the first setting near the target,
+    ``w = g softmax(logits) + (1 - g) e_1`` with ``g`` :func:`target_fade` of the observation's d_et and
+    a_et, so that inside that zone the chooser is the first setting's command and converges onto its
+    fixed point (as the residual actor converges onto its DLS's). Each command keeps
     to the rate box, the joint range and the self-collision barrier, which are linear constraints
     in the rates, so their convex combination keeps to them too; the final clip to the rate limit
     only guards float32 rounding. Fitted by :mod:`training.chooser` to ``dls-lookahead``'s scores.
@@ -172,11 +183,14 @@ class Chooser(nn.Module):
     action_limit: torch.Tensor
 
     def __init__(self, observation_params: ObservationParams, hidden: int, action_limit: float,
-                 obs_clip: float = 10.0) -> None:
+                 obs_clip: float = 10.0, fade: tuple[float, float] | None = None) -> None:
         super().__init__()
         if not observation_params.candidates:
             raise ValueError("Chooser: observation_params has no candidates to choose among")
+        if fade is not None and not (fade[0] > 0 and fade[1] > 0):
+            raise ValueError(f"Chooser: fade (distance, angle) must both be > 0, got {fade!r}")
         self.observation_params = observation_params
+        self.fade = fade
         self.k = len(observation_params.candidates)
         self.normalizer = ObsNormalizer(OBS_DIM, obs_clip)
         self.net = mlp(OBS_DIM + N_JOINTS * self.k, hidden, self.k)
@@ -192,7 +206,17 @@ class Chooser(nn.Module):
         spread = ((u - u[:, :1]) / self.action_limit).reshape(-1, N_JOINTS * self.k)
         return self.net(torch.cat([self.normalizer(x[..., :OBS_DIM]), spread], dim=-1))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def weights(self, x: torch.Tensor) -> torch.Tensor:
+        """The weights ``(N, K)`` of the candidates' commands (see the class)."""
         w = torch.softmax(self.logits(x), dim=-1)
+        if self.fade is None:
+            return w
+        g = target_fade(x[..., _SLICES["d_et"]], x[..., _SLICES["a_et"]], *self.fade)
+        first = torch.zeros(self.k, dtype=w.dtype)
+        first[0] = 1.0
+        return g * w + (1.0 - g) * first
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        w = self.weights(x)
         out = (w.unsqueeze(-1) * self.candidates(x)).sum(dim=1)
         return torch.clamp(out, -self.action_limit, self.action_limit)

@@ -23,6 +23,7 @@ from plant.params import DEFAULT_PARAMS
 from runtime.policy import Policy, PolicyLoadError
 from training.chooser import (
     ChooserConfig,
+    chooser_from,
     chooser_policy,
     fit,
     load_chooser,
@@ -94,7 +95,7 @@ def test_chooser_output_is_a_convex_combination_that_keeps_to_the_candidates_con
     x = with_candidates(obs, PARAMS)
     with torch.no_grad():
         out = chooser(torch.as_tensor(x, dtype=torch.float32)).numpy().astype(float)
-        w = torch.softmax(chooser.logits(torch.as_tensor(x, dtype=torch.float32)), -1).numpy()
+        w = chooser.weights(torch.as_tensor(x, dtype=torch.float32)).numpy()
     u = x[:, OBS_DIM:].reshape(-1, 9, 7)
     assert w.max(axis=1).min() < 0.99 and w.max() > 0.5  # mixed weights, not one candidate everywhere
     assert np.all(out >= u.min(axis=1) - 1e-6) and np.all(out <= u.max(axis=1) + 1e-6)
@@ -199,9 +200,46 @@ def test_chooser_with_all_weight_on_the_base_setting_is_dls_limits():
     np.testing.assert_allclose(chooser_policy(chooser)(obs), obs[:, S["dls_rates"]], atol=1e-6)
 
 
+def _near_target(n: int, seed: int, offset_m: float) -> np.ndarray:
+    """Observations of random starts whose target is the start's own tip pose moved ``offset_m`` along x."""
+    env = ManipulatorBatch(n, replace(CONFIG.env_config(), target_sampling="fixed"), seed=seed)
+    obs = env.reset()
+    tip = obs[:, S["target_position"]] - obs[:, S["target_minus_ee"]]
+    return env.reset(joint_angles=unpack_observation(obs).state.joint_angles,
+                     target_position=tip + [offset_m, 0.0, 0.0], target_direction=obs[:, S["ee_direction"]])
+
+
+def test_the_choice_hands_over_to_dls_limits_inside_the_success_zone_in_torch_and_onnx(tmp_path):
+    """With the fade (the default), inside the success zone the weights move quadratically onto the
+    first setting, dls-limits itself: at the target the chooser is dls-limits, so it converges where
+    dls-limits does; outside the zone it is the plain softmax chooser."""
+    chooser = _trained(weight=0.8)
+    plain = make_chooser(replace(CONFIG, fade=False))
+    plain.load_state_dict(chooser.state_dict())
+    plain.eval()
+    ok = CONFIG.env_config().success
+    for offset, g in ((0.0, 0.0), (0.5 * ok.distance, 0.25), (2.0 * ok.distance, 1.0)):
+        obs = _near_target(32, seed=11, offset_m=offset)
+        np.testing.assert_allclose(obs[:, S["d_et"]][:, 0], offset, atol=1e-9)
+        np.testing.assert_allclose(obs[:, S["a_et"]][:, 0], 0.0, atol=1e-6)
+        faded, soft = chooser_policy(chooser)(obs), chooser_policy(plain)(obs)
+        np.testing.assert_allclose(faded, g * soft + (1 - g) * obs[:, S["dls_rates"]], atol=1e-5)
+        assert g == 1.0 or np.abs(soft - obs[:, S["dls_rates"]]).max() > 1e-3  # the fade changed something
+    policy = Policy(export_actor(chooser, tmp_path / "c.onnx", CONFIG))
+    obs = _near_target(8, seed=12, offset_m=0.3 * ok.distance)
+    np.testing.assert_allclose(policy.infer(obs), chooser_policy(chooser)(obs), atol=1e-6)
+
+
+def test_a_run_saved_before_the_fade_loads_without_it():
+    saved = {k: v for k, v in asdict(CONFIG).items() if k != "fade"}
+    chooser, config = chooser_from({"chooser": saved, "actor": _trained().state_dict()})
+    assert config.fade is False and chooser.fade is None
+    assert make_chooser(CONFIG).fade == (CONFIG.env_config().success.distance, CONFIG.env_config().success.angle)
+
+
 @pytest.mark.parametrize(("field", "value", "expected"), [
     ("iterations", -1, "an integer >= 0"), ("label_every", 0, "an integer >= 1"), ("tau", 0.0, "> 0"),
-    ("paper_share", 1.5, "in [0, 1]"), ("workers", True, "an integer")])
+    ("paper_share", 1.5, "in [0, 1]"), ("workers", True, "an integer"), ("fade", 1, "a bool")])
 def test_config_names_the_field_and_its_range(field, value, expected):
     with pytest.raises(ValueError, match=rf"^{field}: expected .*{re.escape(expected)}"):
         ChooserConfig(**{field: value})
