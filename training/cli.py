@@ -288,9 +288,10 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from plant.controllers import CLASSICAL_CONTROLLERS
     from plant.starts import START_SETS
     from training.config import PRESETS
-    from training.evaluate_cli import CLASSICAL, TARGETS
+    from training.evaluate_cli import TARGETS
 
     p = sub.add_parser("train", help="train a policy (DDPG/TD3 + APF reward)")
     p.add_argument("--preset", default="fast", choices=sorted(PRESETS), help="starting values (default %(default)s)")
@@ -392,7 +393,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "it would hold) to this PNG")
     p.add_argument("--starts", default="random", choices=START_SETS,
                    help="start set of the held-out starts (plant.starts; default %(default)s)")
-    p.add_argument("--controller", action="append", choices=("policy", *CLASSICAL),
+    p.add_argument("--controller", action="append", choices=("policy", *CLASSICAL_CONTROLLERS),
                    help="the ONNX policy, or a classical controller run raw (default policy); with --targets random "
                         "repeatable, side by side on the same pairs (default: policy and every classical one but "
                         "dls-lookahead)")

@@ -62,15 +62,12 @@ def _share_cell(row: dict) -> str:
     return f"{row['success_rate']:.1%} of {row['episodes']}" if row["episodes"] else "-"
 
 
-CLASSICAL = CLASSICAL_CONTROLLERS
-"""The classical controllers ``--controller`` runs raw (:data:`plant.controllers.CLASSICAL_CONTROLLERS`, built by
-:func:`validation.pipeline.make_rate_policy`)."""
-
 
 def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str | None, max_steps: int = 8000,
                    paper_max_steps: int = 8000, starts: str = "random", controller: str = "policy") -> int:
     """Run ``model`` (``None``: by :func:`runtime.resolve_model`, which the first line names), or the
-    classical ``controller`` (one of :data:`CLASSICAL`), on ``episodes`` held-out starts of the set
+    classical ``controller`` (one of :data:`plant.controllers.CLASSICAL_CONTROLLERS`, built by
+    :func:`validation.pipeline.make_rate_policy`), on ``episodes`` held-out starts of the set
     ``starts`` (:data:`plant.starts.START_SETS`; ``max_steps`` each) and on the paper's starts
     (``paper_max_steps``); print a table and, with ``json_path``, write the summary and every
     episode's record there."""
@@ -81,7 +78,7 @@ def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str |
         policy = Policy(model_file.path)
         env_cfg, act, source = env_of(policy), policy.infer, {"model": str(model_file.path),
                                                                "model_sha256": model_file.sha256}
-    elif controller in CLASSICAL:
+    elif controller in CLASSICAL_CONTROLLERS:
         from validation.pipeline import make_rate_policy
 
         env_cfg = EnvConfig()
@@ -89,7 +86,7 @@ def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str |
         print(f"ffsm evaluate: the classical controller {controller} (raw: no estimator, no safety filter)", flush=True)
         act, source = (lambda obs: rates(np.asarray(obs, dtype=float))), {"controller": controller}
     else:
-        raise ValueError(f"controller: expected 'policy' or one of {list(CLASSICAL)}, got {controller!r}")
+        raise ValueError(f"controller: expected 'policy' or one of {list(CLASSICAL_CONTROLLERS)}, got {controller!r}")
     env_cfg = replace(env_cfg, start_set=starts)
     start_q = held_out_starts(episodes, seed, env_cfg)
     res = run_episodes(act, start_q, env_cfg, max_steps, progress=True)

@@ -21,7 +21,6 @@ from plant.observation import observation_slices, unpack_observation
 from plant.starts import START_SETS
 from tests.validation.test_cli import ffsm
 from training.evaluate import held_out_starts, run_episodes
-from training.evaluate_cli import CLASSICAL
 from validation.baselines import DlsLimits, DlsLookahead
 from validation.pipeline import CONTROLLERS, make_rate_policy
 
@@ -146,7 +145,6 @@ def test_the_long_look_ahead_is_the_same_controller_with_a_longer_horizon() -> N
 def test_evaluate_and_validate_take_the_one_list_of_classical_controllers() -> None:
     # ffsm evaluate --controller and ffsm validate --controller name the same classical controllers, and
     # each name builds the controller of that name
-    assert CLASSICAL == CLASSICAL_CONTROLLERS
     assert [c for c in CONTROLLERS if c in CLASSICAL_CONTROLLERS] == list(CLASSICAL_CONTROLLERS)
     for name in CLASSICAL_CONTROLLERS:
         assert make_rate_policy(name).name == name
