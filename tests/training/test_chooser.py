@@ -253,6 +253,11 @@ def test_cli_names_what_is_wrong_and_refuses_a_chooser_as_a_dagger_init(tmp_path
     assert r.returncode == 2 and "--tau" in r.stderr and "Traceback" not in r.stderr
     r = ffsm("choose", "--out", str(tmp_path / "o"), "--episodes", "0")
     assert r.returncode == 2 and "--episodes" in r.stderr
+    r = ffsm("choose", "--out", str(tmp_path / "nf"), "--no-fade", "--iterations", "0", "--episodes", "2",
+             "--max-steps", "10", "--label-every", "10", "--fit-steps", "2", "--horizon", "5", "--workers", "1",
+             "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert load_chooser(tmp_path / "nf")[0].fade is None  # --no-fade reaches the run's chooser
     run = tmp_path / "run"
     run.mkdir()
     torch.save({"chooser": asdict(CONFIG), "actor": _trained().state_dict(), "log": {}}, run / "best_actor.pt")
