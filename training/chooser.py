@@ -51,7 +51,7 @@ from training.networks import Chooser
 DATA_FILE = "chooser-data.npz"
 STATE_FILE = "chooser.json"
 
-_RANGES = {**ROUND_RANGES, "tau": "positive", "hidden": "count", "horizon": "count", "fade": "finite"}
+_RANGES = {**ROUND_RANGES, "tau": "positive", "hidden": "count", "horizon": "count"}
 """The range of each :class:`ChooserConfig` number (:func:`training.config.check_fields`)."""
 
 

@@ -79,11 +79,12 @@ def check_field(name: str, kind: Any, value: Any, rng: str | None = None) -> Non
 
 
 def check_fields(config: Any, ranges: dict[str, str]) -> None:
-    """:func:`check_field` on every field of the dataclass ``config``, with the range ``ranges`` names for it
-    (the one range check of the DAgger and chooser run settings)."""
+    """:func:`check_field` on every field of the dataclass ``config``, with the range ``ranges`` names for each
+    number (flags and names have no range; the one range check of the DAgger and chooser run settings)."""
     hints = typing.get_type_hints(type(config))
     for f in fields(config):
-        check_field(f.name, hints[f.name], getattr(config, f.name), ranges[f.name])
+        kind = hints[f.name]
+        check_field(f.name, kind, getattr(config, f.name), None if kind in (bool, str) else ranges[f.name])
 
 
 @dataclass(frozen=True)
