@@ -212,9 +212,7 @@ class Chooser(nn.Module):
         if self.fade is None:
             return w
         g = target_fade(x[..., _SLICES["d_et"]], x[..., _SLICES["a_et"]], *self.fade)
-        first = torch.zeros(self.k, dtype=w.dtype)
-        first[0] = 1.0
-        return g * w + (1.0 - g) * first
+        return torch.cat([g * w[:, :1] + (1.0 - g), g * w[:, 1:]], dim=-1)  # g w + (1 - g) e_1
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         w = self.weights(x)
