@@ -122,7 +122,7 @@ the starts that :data:`LOOKAHEAD_STEPS` can only score by their closeness at its
 LOOKAHEAD_HORIZONS = {"dls-lookahead": LOOKAHEAD_STEPS, "dls-lookahead-long": LONG_LOOKAHEAD_STEPS}
 """The look-ahead controllers by name, with the steps each rolls its settings out for."""
 
-CLASSICAL_CONTROLLERS = ("gjm-dls", "dls-limits", "dls-barrier", *LOOKAHEAD_HORIZONS)
+CLASSICAL_CONTROLLERS = ("gjm-dls", "dls-limits", "dls-barrier", *LOOKAHEAD_HORIZONS, "dls-plan")
 """The classical rate controllers by name: what ``ffsm evaluate --controller`` runs raw and ``ffsm validate
 --controller`` runs behind the runtime (``validation.pipeline.make_rate_policy`` builds each; the one list
 both commands take)."""

@@ -395,8 +395,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="start set of the held-out starts (plant.starts; default %(default)s)")
     p.add_argument("--controller", action="append", choices=("policy", *CLASSICAL_CONTROLLERS),
                    help="the ONNX policy, or a classical controller run raw (default policy); with --targets random "
-                        "repeatable, side by side on the same pairs (default: policy and every classical one but "
-                        "dls-lookahead)")
+                        "repeatable, side by side on the same pairs (default: policy and the classical ones that do "
+                        "not roll out on the plant model: all but dls-lookahead, dls-lookahead-long, dls-plan)")
     p.set_defaults(func=_evaluate)
 
     p = sub.add_parser("plots", help="learning curves of run folders (Figs. 6-8)")

@@ -108,7 +108,8 @@ def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str |
 
 RANDOM_TARGET_CONTROLLERS = ("policy", "gjm-dls", "dls-limits", "dls-barrier")
 """``--controller`` with ``--targets random`` when none is given: the model and the classical controllers
-but ``dls-lookahead`` (its rollouts make it about 25 times slower; name it to run it)."""
+but those that roll candidates out on the plant model (``dls-lookahead``, ``dls-lookahead-long``,
+``dls-plan``: 4–100 times slower; name one to run it)."""
 
 
 def _classical(name: str, env_cfg: EnvConfig) -> PolicyFn:
@@ -132,9 +133,10 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
 
     Raises :class:`runtime.TargetOutsideDomain` when the model's domain does not hold the targets.
     """
-    unknown = sorted(set(controllers) - set(RANDOM_TARGET_CONTROLLERS))
+    known = ("policy", *CLASSICAL_CONTROLLERS)
+    unknown = sorted(set(controllers) - set(known))
     if unknown or not controllers:
-        raise ValueError(f"controllers: expected some of {list(RANDOM_TARGET_CONTROLLERS)}, got {list(controllers)}")
+        raise ValueError(f"controllers: expected some of {list(known)}, got {list(controllers)}")
     policy, model_file, domain, env_cfg = None, None, DEFAULT_DOMAIN, EnvConfig()
     if "policy" in controllers:
         model_file = resolve_model(model)

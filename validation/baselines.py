@@ -26,6 +26,12 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
   ``dls-lookahead-long`` is the same with a horizon of :data:`plant.controllers.LONG_LOOKAHEAD_STEPS` (45 s instead of
   18 s): about 2.5 times its cost, and it scores by steps to success starts that the shorter
   horizon can only score by their closeness at 18 s.
+* :class:`DlsPlan` (``dls-plan``): ``dls-limits`` after a joint path planned with the base's
+  motion: at a run's start it plans straight joint paths whose ends reach the target from where
+  the path leaves the base (inverse kinematics through the plant model's simulation of each path,
+  from :attr:`PlanConfig.seeds` random seed configurations), rolls each path followed by
+  ``dls-limits``, and ``dls-limits`` alone, out on the plant model for
+  :data:`PLAN_HORIZON_STEPS` and follows the best. Stateful per run, like ``dls-lookahead``.
 * :class:`ApfGreedy` (``apf-greedy``): the APF planner of the paper's Figure 3: at every
   step every neighbouring joint-angle set (each joint -δ, 0, +δ with δ = q̇_max dt: 3^7 =
   2187 candidates) is scored by the potential U of Eq. (17) and the arm moves to the best
@@ -38,6 +44,7 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +62,7 @@ from plant.controllers import (
     dls_rates,
 )
 from plant.dynamics import Kinematics, PlantState, kinematics
+from plant.dynamics import step as plant_step
 from plant.kinematics import arm_pose_B, base_position_from_com, cross, quat_exp, quat_to_rotation, rotate_vector
 from plant.observation import unpack_observation
 from plant.params import (
@@ -67,6 +75,7 @@ from plant.params import (
     RobotParams,
 )
 from plant.potential import DEFAULT_REWARD, RewardParams, potential, task_errors
+from plant.starts import sample as sample_starts
 
 
 class GjmDls:
@@ -120,21 +129,93 @@ class DlsBarrier:
         return self.barrier.project(self._dls(obs), arm, -self.qdot_max, self.qdot_max)
 
 
-class DlsLookahead:
+def rollout_scores(state: PlantState, target_position: np.ndarray, target_direction: np.ndarray, copies: int,
+                   rates: Callable[[PlantState, np.ndarray, np.ndarray, int], np.ndarray], env_config: EnvConfig,
+                   horizon_steps: int, params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
+    """Scores ``(n * copies,)`` of rolling ``copies`` candidates out from each of ``n`` states.
+
+    Row ``i * copies + c`` is state ``i``'s candidate ``c``, run on the plant model
+    (:class:`plant.batch.ManipulatorBatch`, zero momentum) under ``rates(state, target_position,
+    target_direction, h)`` at step ``h`` for ``horizon_steps`` steps. The score is the steps to the
+    success criterion, ``inf`` if the candidate collides first, else ``horizon_steps + 1 + 100 (d_et /
+    distance + a_et / angle)`` at the horizon (the criterion's 5 cm and 1°): lower is better.
+    """
+    n = state.joint_angles.shape[0]
+    sim = ManipulatorBatch(n * copies, env_config, params)
+    rep = np.repeat(np.arange(n), copies)
+    sim.load_state_dict({
+        "base_position": state.base_position[rep], "base_quaternion_wxyz": state.base_quaternion_wxyz[rep],
+        "joint_angles": state.joint_angles[rep], "last_action": np.zeros((n * copies, N_JOINTS)),
+        "steps": np.zeros(n * copies, np.int64), "target_position": target_position[rep],
+        "target_direction": target_direction[rep], "collided": np.zeros(n * copies, bool), "collision_episodes": 0,
+        "rng": sim.rng.bit_generator.state})
+    score = np.full(n * copies, np.inf)
+    finished = np.zeros(n * copies, bool)
+    for h in range(horizon_steps):
+        _, _, _, _, info = sim.step(rates(sim.state, sim.target_position, sim.target_direction, h))
+        reached = info["is_success"] & ~finished
+        score[reached] = h + 1
+        finished |= reached | info["self_collision"]
+        if finished.all():
+            break
+    rest, der, ok = ~finished, sim.derived, env_config.success
+    score[rest] = horizon_steps + 1 + 100.0 * (der["d_et"][rest] / ok.distance + der["a_et"][rest] / ok.angle)
+    return score
+
+
+class _PerRun:
+    """What a baseline that keeps a state per run needs to know which run each row is.
+
+    :meth:`follow` names the runs of the next call's rows (the validation harness does, as finished
+    runs drop out of its batch); without it the rows are the runs, and a call with another number
+    of rows starts over (a new batch).
+    """
+
+    _runs: np.ndarray | None = None
+
+    def follow(self, runs: np.ndarray) -> None:
+        """The next call's rows are these runs (indices into the batch of the first call)."""
+        self._runs = np.asarray(runs, dtype=np.int64).reshape(-1)
+
+    def _held(self) -> int:
+        """How many runs the state is held for."""
+        raise NotImplementedError
+
+    def _start(self, runs: int) -> None:
+        """A new batch of ``runs`` runs."""
+        raise NotImplementedError
+
+    def _rows_runs(self, n: int) -> np.ndarray:
+        """The runs ``(n,)`` of this call's ``n`` rows (starting a new batch where they call for one)."""
+        runs, self._runs = self._runs, None
+        if runs is None:
+            runs = np.arange(n)
+            if self._held() != n:
+                self._start(n)
+        elif runs.shape != (n,):
+            raise ValueError(f"follow: {runs.size} runs named for {n} observation rows")
+        elif self._held() == 0 or runs.max() >= self._held():
+            self._start(int(runs.max()) + 1)
+        return runs
+
+
+def _going(blocks: dict[str, np.ndarray], env_config: EnvConfig) -> np.ndarray:
+    """Rows ``(n,)`` neither within the success criterion nor in contact, as the observation carries them."""
+    return ~(env_config.success.met(blocks["d_et"][:, 0], blocks["a_et"][:, 0])
+             | (blocks["d_min"][:, 0] <= env_config.reward_params.d_collision))
+
+
+class DlsLookahead(_PerRun):
     """``dls-limits`` with its gains chosen by looking ahead on the plant (``dls-lookahead``).
 
     Every ``replan_steps`` calls, for each row not already within the success criterion nor in
     contact, ``dls-limits`` is rolled out on the plant model (:class:`plant.batch.ManipulatorBatch`,
     zero momentum, the state and target the observation carries) with each candidate setting held
-    fixed for ``horizon_steps`` steps. A candidate's score is its steps to the success criterion,
-    ``inf`` if it collides first, else ``horizon_steps + 1 + 100 (d_et / distance + a_et / angle)`` at
-    the horizon (the criterion's 5 cm and 1°); the lowest score is the row's setting until the next replan (ties: the earlier
-    candidate, so the base setting wins when nothing is better). With one candidate it is
-    ``dls-limits``, command for command.
+    fixed for ``horizon_steps`` steps; the lowest score is the row's setting until the next replan (ties: the earlier
+    candidate, so the base setting wins when nothing is better; :func:`rollout_scores`). With one
+    candidate it is ``dls-limits``, command for command.
 
-    Which run a row is: :meth:`follow` names the runs of the next call's rows (the validation
-    harness does, as finished runs drop out of its batch); without it the rows are the runs, and a
-    call with another number of rows starts over (a new batch: every row replanned).
+    Which run a row is: :class:`_PerRun` (a new batch: every row replanned).
     """
 
     def __init__(self, candidates: tuple[LimitsConfig, ...] = candidate_settings(), replan_steps: int = 66,
@@ -157,11 +238,6 @@ class DlsLookahead:
         self.choice = np.zeros(0, dtype=np.int64)
         """The candidate each run follows, ``(runs,)``."""
         self._since = 0
-        self._runs: np.ndarray | None = None
-
-    def follow(self, runs: np.ndarray) -> None:
-        """The next call's rows are these runs (indices into the batch of the first call)."""
-        self._runs = np.asarray(runs, dtype=np.int64).reshape(-1)
 
     def _rates(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
                choice: np.ndarray) -> np.ndarray:
@@ -176,27 +252,13 @@ class DlsLookahead:
     def scores(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray) -> np.ndarray:
         """Every candidate's score ``(n, K)`` from these states (lower is better; see the class)."""
         n, K = state.joint_angles.shape[0], len(self.candidates)
-        sim = ManipulatorBatch(n * K, self.env_config, self.params)
-        rep = np.repeat(np.arange(n), K)  # row-major: row i's candidates are rows i*K .. i*K+K-1
-        sim.load_state_dict({
-            "base_position": state.base_position[rep], "base_quaternion_wxyz": state.base_quaternion_wxyz[rep],
-            "joint_angles": state.joint_angles[rep], "last_action": np.zeros((n * K, N_JOINTS)),
-            "steps": np.zeros(n * K, np.int64), "target_position": target_position[rep],
-            "target_direction": target_direction[rep], "collided": np.zeros(n * K, bool), "collision_episodes": 0,
-            "rng": sim.rng.bit_generator.state})
-        cand = np.tile(np.arange(K), n)
-        score = np.full(n * K, np.inf)
-        finished = np.zeros(n * K, bool)
-        for h in range(self.horizon_steps):
-            _, _, _, _, info = sim.step(self._rates(sim.state, sim.target_position, sim.target_direction, cand))
-            reached = info["is_success"] & ~finished
-            score[reached] = h + 1
-            finished |= reached | info["self_collision"]
-            if finished.all():
-                break
-        rest, der, ok = ~finished, sim.derived, self.env_config.success
-        score[rest] = self.horizon_steps + 1 + 100.0 * (der["d_et"][rest] / ok.distance + der["a_et"][rest] / ok.angle)
-        return score.reshape(n, K)
+        cand = np.tile(np.arange(K), n)  # row-major: row i's candidates are rows i*K .. i*K+K-1
+        return rollout_scores(state, target_position, target_direction, K,
+                              lambda s, tp, td, h: self._rates(s, tp, td, cand), self.env_config, self.horizon_steps,
+                              self.params).reshape(n, K)
+
+    def _held(self) -> int:
+        return self.choice.size
 
     def _start(self, runs: int) -> None:
         """A new batch of ``runs`` runs: every row is replanned at this call."""
@@ -205,21 +267,9 @@ class DlsLookahead:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         parts = unpack_observation(obs)
-        n = parts.state.joint_angles.shape[0]
-        runs, self._runs = self._runs, None
-        if runs is None:
-            runs = np.arange(n)
-            if self.choice.size != n:
-                self._start(n)
-        elif runs.shape != (n,):
-            raise ValueError(f"follow: {runs.size} runs named for {n} observation rows")
-        elif self.choice.size == 0 or runs.max() >= self.choice.size:
-            self._start(int(runs.max()) + 1)
+        runs = self._rows_runs(parts.state.joint_angles.shape[0])
         if self._since >= self.replan_steps:
-            b = parts.blocks  # the task errors and d_min as the observation carries them
-            going = ~(self.env_config.success.met(b["d_et"][:, 0], b["a_et"][:, 0])
-                      | (b["d_min"][:, 0] <= self.env_config.reward_params.d_collision))
-            rows = np.flatnonzero(going)
+            rows = np.flatnonzero(_going(parts.blocks, self.env_config))
             if rows.size and len(self.candidates) > 1:
                 self.choice[runs[rows]] = np.argmin(self.scores(parts.state.take(rows),
                                                                 parts.target_position[rows],
@@ -227,6 +277,179 @@ class DlsLookahead:
             self._since = 0
         self._since += 1
         return self._rates(parts.state, parts.target_position, parts.target_direction, self.choice[runs])
+
+
+PLAN_HORIZON_STEPS = 3000
+"""Steps ``dls-plan`` rolls each plan out for (90 s at the paper's 30 ms: a path of up to 2π rad at
+0.15 rad/s takes 42 s, and ``dls-limits`` finishes most reachable targets within 45 s of its end)."""
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """Settings of ``dls-plan`` (:class:`DlsPlan`)."""
+
+    seeds: int = 6
+    """Plans per run besides ``dls-limits`` itself: each one's inverse kinematics starts from a random
+    collision-free configuration (the start set ``random`` of :mod:`plant.starts`)."""
+    iterations: int = 40
+    """Damped-least-squares iterations of each plan's end configuration."""
+    ik_step: float = 0.3
+    """Largest change of a joint in one iteration, rad."""
+    substep: float = 0.05
+    """Largest change of a joint in one step of a path's simulation while planning, rad."""
+    horizon_steps: int = PLAN_HORIZON_STEPS
+    """Control steps each candidate is rolled out for, path included."""
+    seed: int = 0
+    """Seed of the random stream the seed configurations are drawn from."""
+
+    def __post_init__(self) -> None:
+        rules = {"seeds": (self.seeds >= 0, ">= 0"), "iterations": (self.iterations >= 1, ">= 1"),
+                 "ik_step": (self.ik_step > 0, "> 0"), "substep": (self.substep > 0, "> 0"),
+                 "horizon_steps": (self.horizon_steps >= 1, ">= 1")}
+        bad = [f"{name} = {getattr(self, name)!r} (must be {rule})" for name, (ok, rule) in rules.items() if not ok]
+        if bad:
+            raise ValueError(f"PlanConfig: {'; '.join(bad)}")
+
+
+class DlsPlan(_PerRun):
+    """``dls-limits`` after a joint path planned with the base's motion (``dls-plan``).
+
+    At a run's first call (its start) it plans: for each of ``config.seeds`` random collision-free
+    seed configurations, the end ``q₁`` of a straight joint path from the start ``q₀`` is found by
+    iterating ``q₁ ← q₁ + DLS(e)``, ``e`` the task error (tip position and pointing) at the end of the
+    path as the plant model ends it (:func:`plant.dynamics.step` along the path: under zero momentum the
+    base's motion depends on the path, not on its speed), so the plan accounts for how far the path
+    turns and moves the base. Each plan — move along the straight path at the rate limit, then
+    ``dls-limits`` — and ``dls-limits`` from the start are rolled out on the plant model for
+    ``config.horizon_steps`` steps (:func:`rollout_scores`); the run follows the best (ties:
+    ``dls-limits`` itself). Along the path the command tracks it in joint space (the rate that brings
+    the measured angles to the path's next point, clipped to the limit), so on the noise-free plant it
+    is the path the rollout ran. With ``seeds = 0`` it is ``dls-limits``, command for command.
+
+    It plans once, from the start: what ``dls-lookahead`` chooses every 2 s among gains, this chooses
+    once among paths. Which run a row is: :class:`_PerRun`.
+    """
+
+    name = "dls-plan"
+
+    def __init__(self, config: PlanConfig = PlanConfig(), limits: LimitsConfig = LimitsConfig(),
+                 dt: float = CONTROL_DT, params: RobotParams = DEFAULT_PARAMS) -> None:
+        self.config = config
+        self.limits = limits
+        self.params = params
+        self.dt = float(dt)
+        self.env_config = EnvConfig(dt=self.dt, qdot_max=limits.dls.qdot_max, max_steps=config.horizon_steps + 1)
+        self.rng = np.random.default_rng(config.seed)
+        self._start(0)
+
+    def _held(self) -> int:
+        return self.planned.size
+
+    def _start(self, runs: int) -> None:
+        self.origin = np.zeros((runs, N_JOINTS))
+        """Each run's start configuration ``(runs, 7)``, rad."""
+        self.goal = np.zeros((runs, N_JOINTS))
+        """The end of each run's path ``(runs, 7)`` (its start where it follows ``dls-limits`` at once)."""
+        self.path_steps = np.zeros(runs, dtype=np.int64)
+        """Control steps of each run's path (0: none)."""
+        self.calls = np.zeros(runs, dtype=np.int64)
+        """Calls each run has had since its plan."""
+        self.planned = np.zeros(runs, dtype=bool)
+        self.score = np.full(runs, np.nan)
+        """The chosen candidate's score (:func:`rollout_scores`; ``nan`` where none was rolled out)."""
+
+    def path_end(self, start: PlantState, goal: np.ndarray) -> PlantState:
+        """The state at the end of the straight joint path from ``start`` to ``goal`` ``(n, 7)``,
+        simulated in steps of at most ``config.substep`` rad."""
+        dq = goal - start.joint_angles
+        steps = max(1, int(np.ceil(np.abs(dq).max(initial=0.0) / self.config.substep)))
+        state, arm = start, None
+        for _ in range(steps):
+            state, arm = plant_step(state, dq, 1.0 / steps, self.params, arm)
+        return state
+
+    def plan_ends(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray) -> np.ndarray:
+        """Each state's ``config.seeds`` path ends ``(n, seeds, 7)`` (see the class)."""
+        n, K = state.joint_angles.shape[0], self.config.seeds
+        lower, upper = self.params.joint_limits
+        margin = self.limits.joint_margin
+        rep = np.repeat(np.arange(n), K)
+        start, tp, td = state.take(rep), target_position[rep], target_direction[rep]
+        goal = sample_starts("random", n * K, self.rng, self.params)
+        step_limit = DLSConfig(qdot_max=self.config.ik_step)
+        for _ in range(self.config.iterations):
+            end = self.path_end(start, goal)
+            goal = np.clip(goal + dls_rates(kinematics(end, self.params), tp, td, step_limit),
+                           lower + margin, upper - margin)
+        return goal.reshape(n, K, N_JOINTS)
+
+    def _steps_of(self, origin: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Control steps of the straight path ``origin → goal`` at the rate limit."""
+        step = self.limits.dls.qdot_max * self.dt
+        return np.ceil(np.abs(goal - origin).max(axis=-1) / step - 1e-9).astype(np.int64)
+
+    def _rates(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
+               origin: np.ndarray, goal: np.ndarray, path_steps: np.ndarray, calls: np.ndarray) -> np.ndarray:
+        q = state.joint_angles
+        out = np.zeros_like(q)
+        on = np.flatnonzero(calls < path_steps)
+        if on.size:  # along the path: the rate to its next point
+            frac = (calls[on] + 1) / path_steps[on]
+            ref = origin[on] + (goal[on] - origin[on]) * frac[:, None]
+            qdot_max = self.limits.dls.qdot_max
+            out[on] = np.clip((ref - q[on]) / self.dt, -qdot_max, qdot_max)
+        off = np.flatnonzero(calls >= path_steps)
+        if off.size:
+            sub = state.take(off)
+            out[off] = dls_limits_rates(kinematics(sub, self.params), sub.joint_angles, target_position[off],
+                                        target_direction[off], self.limits, self.params)
+        return out
+
+    def scores(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
+               ends: np.ndarray) -> np.ndarray:
+        """Scores ``(n, 1 + K)`` of ``dls-limits`` from these states and of the paths to ``ends``
+        ``(n, K, 7)`` (lower is better; :func:`rollout_scores`)."""
+        n, K = ends.shape[0], ends.shape[1]
+        origin = np.repeat(state.joint_angles, K + 1, axis=0)
+        goal = np.concatenate((state.joint_angles[:, None, :], ends), axis=1).reshape(n * (K + 1), N_JOINTS)
+        path_steps = self._steps_of(origin, goal)
+        return rollout_scores(
+            state, target_position, target_direction, K + 1,
+            lambda s, tp, td, h: self._rates(s, tp, td, origin, goal, path_steps, np.full(n * (K + 1), h)),
+            self.env_config, self.config.horizon_steps, self.params).reshape(n, K + 1)
+
+    def plan(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """The chosen path end ``(n, 7)`` of each state (its start: ``dls-limits`` at once) and the
+        candidates' scores ``(n, 1 + seeds)``."""
+        n = state.joint_angles.shape[0]
+        if self.config.seeds == 0 or n == 0:
+            return state.joint_angles.copy(), np.full((n, 1), np.nan)
+        ends = self.plan_ends(state, target_position, target_direction)
+        score = self.scores(state, target_position, target_direction, ends)
+        best = np.argmin(score, axis=1)
+        goal = np.concatenate((state.joint_angles[:, None, :], ends), axis=1)[np.arange(n), best]
+        return goal, score
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        parts = unpack_observation(obs)
+        runs = self._rows_runs(parts.state.joint_angles.shape[0])
+        new = np.flatnonzero(~self.planned[runs])
+        if new.size:
+            r = runs[new]
+            self.origin[r] = self.goal[r] = parts.state.joint_angles[new]
+            self.calls[r] = 0
+            rows = new[_going(parts.blocks, self.env_config)[new]]
+            if rows.size:
+                self.goal[runs[rows]], score = self.plan(parts.state.take(rows), parts.target_position[rows],
+                                                         parts.target_direction[rows])
+                self.score[runs[rows]] = score.min(axis=1)
+            self.path_steps[r] = self._steps_of(self.origin[r], self.goal[r])
+            self.planned[r] = True
+        out = self._rates(parts.state, parts.target_position, parts.target_direction, self.origin[runs],
+                          self.goal[runs], self.path_steps[runs], self.calls[runs])
+        self.calls[runs] += 1
+        return out
 
 
 def candidate_moves() -> np.ndarray:

@@ -34,7 +34,7 @@ from plant.dynamics import PlantState
 from plant.observation import ObservationParams
 from plant.params import CONTROL_DT, JOINT_RATE_LIMIT, N_JOINTS
 from runtime import Controller, ControlSession, Policy, PolicyLike, RuntimeConfig, TargetDomain, resolve_model
-from validation.baselines import ApfConfig, ApfGreedy, DlsBarrier, DlsLimits, DlsLookahead, GjmDls
+from validation.baselines import ApfConfig, ApfGreedy, DlsBarrier, DlsLimits, DlsLookahead, DlsPlan, GjmDls
 
 
 class RatePolicy(Protocol):
@@ -130,6 +130,8 @@ def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = 
     if name in LOOKAHEAD_HORIZONS:
         base = LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt))
         return DlsLookahead(candidate_settings(base), horizon_steps=LOOKAHEAD_HORIZONS[name], dt=dt)
+    if name == "dls-plan":
+        return DlsPlan(limits=LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt)), dt=dt)
     if name == "apf-greedy":
         return ApfGreedy(ApfConfig(qdot_max=qdot_max, dt=dt, prediction=apf_prediction))
     if name == "zero":
@@ -162,7 +164,7 @@ class BaselinePolicy:
 
     def follow(self, runs: np.ndarray) -> None:
         """The next inference's rows are these runs; passed on to a baseline that keeps a state per run
-        (one with a ``follow`` method of its own: ``dls-lookahead``), ignored by the others."""
+        (one with a ``follow`` method of its own: ``dls-lookahead``, ``dls-plan``), ignored by the others."""
         follow = getattr(self.rate_policy, "follow", None)
         if callable(follow):
             follow(runs)

@@ -107,5 +107,6 @@ def test_ffsm_evaluate_runs_a_classical_controller_raw_on_a_start_set(tmp_path, 
     d, _ = min_link_distance(arm_pose_B(np.array([r["start"] for r in rec["records"]])).joint_positions)
     assert np.all((d > 0.2) & (d < 0.26))
     with pytest.raises(ValueError, match=r"controller: expected 'policy' or one of \['gjm-dls', 'dls-limits', "
-                                         r"'dls-barrier', 'dls-lookahead', 'dls-lookahead-long'\], got 'oracle'"):
+                                         r"'dls-barrier', 'dls-lookahead', 'dls-lookahead-long', 'dls-plan'\], "
+                                         r"got 'oracle'"):
         evaluate_model(None, episodes=1, seed=0, json_path=None, controller="oracle")

@@ -1,0 +1,157 @@
+"""``dls-plan``: ``dls-limits`` after a joint path planned with the base's motion."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plant.batch import EnvConfig, ManipulatorBatch
+from plant.controllers import LimitsConfig
+from plant.domain import DEFAULT_DOMAIN
+from plant.dynamics import PlantState, kinematics, step
+from plant.potential import task_errors
+from tests.validation.test_cli import ffsm
+from training.evaluate import held_out_pairs, run_episodes
+from validation.baselines import DlsLimits, DlsPlan, PlanConfig
+from validation.pipeline import make_rate_policy
+
+CFG = EnvConfig()
+
+
+def _start_state(q: np.ndarray) -> PlantState:
+    n = q.shape[0]
+    return PlantState(np.tile(CFG.base_position, (n, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), q)
+
+
+def test_without_seeds_it_is_dls_limits_command_for_command() -> None:
+    env = ManipulatorBatch(6, CFG, seed=3)
+    obs = env.reset()
+    plan, plain = DlsPlan(PlanConfig(seeds=0)), DlsLimits()
+    for _ in range(30):
+        a = plan(obs)
+        np.testing.assert_array_equal(a, plain(obs))
+        obs, *_ = env.step(a)
+
+
+def test_the_planned_path_ends_where_the_plant_ends_it() -> None:
+    """The planner's coarse simulation of a path against the plant stepped at the control rate under
+    the controller's commands along it: under zero momentum the base's motion depends on the path,
+    not on its speed or its steps."""
+    rng = np.random.default_rng(5)
+    q0 = rng.uniform(-1.2, 1.2, (4, 7))
+    q1 = q0 + rng.uniform(-1.0, 1.0, (4, 7))
+    plan = DlsPlan()
+    end = plan.path_end(_start_state(q0), q1)
+    state, arm = _start_state(q0), None
+    steps = plan._steps_of(q0, q1)
+    tp, td = np.zeros((4, 3)), np.tile([0.0, 1.0, 0.0], (4, 1))  # not used along the path
+    for t in range(int(steps.max())):
+        rates = np.where((t < steps)[:, None], plan._rates(state, tp, td, q0, q1, steps, np.full(4, t)), 0.0)
+        assert np.abs(rates).max() <= plan.limits.dls.qdot_max + 1e-12
+        state, arm = step(state, rates, CFG.dt, arm_start=arm)
+    np.testing.assert_allclose(state.joint_angles, q1, atol=1e-9)
+    np.testing.assert_allclose(end.joint_angles, q1, atol=1e-12)
+    turned = np.abs(state.base_quaternion_wxyz - [1.0, 0.0, 0.0, 0.0]).max()
+    assert turned > 1e-3, "these paths turn the base"
+    np.testing.assert_allclose(end.base_quaternion_wxyz, state.base_quaternion_wxyz, atol=1e-6)
+    np.testing.assert_allclose(end.base_position, state.base_position, atol=1e-6)
+
+
+def test_the_path_ends_reach_the_target_from_the_moved_base() -> None:
+    starts, targets = held_out_pairs(3, 41, DEFAULT_DOMAIN, CFG)
+    plan = DlsPlan(PlanConfig(seeds=3))
+    state = _start_state(starts)
+    ends = plan.plan_ends(state, targets.position, targets.direction)
+    assert ends.shape == (3, 3, 7)
+    lower, upper = plan.params.joint_limits
+    assert np.all(ends >= lower + plan.limits.joint_margin) and np.all(ends <= upper - plan.limits.joint_margin)
+    rep = np.repeat(np.arange(3), 3)
+    kin = kinematics(plan.path_end(state.take(rep), ends.reshape(9, 7)))
+    d_et, a_et = task_errors(kin.ee_position, kin.ee_direction, targets.position[rep], targets.direction[rep])
+    # the IK converges for most seeds (a path's end that the arm cannot hold a pose at is left to the rollout)
+    assert np.median(d_et) < 0.01 and np.median(np.rad2deg(a_et)) < 0.5
+    # and the base's motion matters: the same joint angles with the base left at its start miss by more
+    still = kinematics(_start_state(ends.reshape(9, 7)))
+    d_still, _ = task_errors(still.ee_position, still.ee_direction, targets.position[rep], targets.direction[rep])
+    assert np.median(d_still) > 5 * np.median(d_et)
+
+
+def test_it_follows_the_candidate_that_succeeds_soonest() -> None:
+    """The chosen plan's rollout score against the run it then makes on the plant."""
+    starts, targets = held_out_pairs(6, 43, DEFAULT_DOMAIN, CFG)
+    plan = DlsPlan(PlanConfig(seeds=2, horizon_steps=2500))
+    res = run_episodes(lambda o: plan(np.asarray(o, float)), starts, CFG, 2500, targets=targets)
+    steps = np.array([r["steps"] if r["success"] else np.inf for r in res.records])
+    assert not any(r["self_collision"] for r in res.records)
+    finite = np.isfinite(plan.score) & (plan.score <= 2500)
+    assert finite.any()
+    np.testing.assert_allclose(steps[finite], plan.score[finite], atol=1)  # the run is the rollout
+    assert np.all(np.isinf(steps[~finite]))
+    # and against dls-limits alone on the same pairs: never later where both succeed, never fails where it succeeds
+    alone = np.array([r["steps"] if r["success"] else np.inf
+                      for r in run_episodes(DlsLimits(), starts, CFG, 2500, targets=targets).records])
+    assert np.all(steps <= alone + 1)
+    assert plan.path_steps.max() > 0, "some run takes a path"
+
+
+def test_runs_at_the_target_are_not_planned(monkeypatch: pytest.MonkeyPatch) -> None:
+    plan = DlsPlan(PlanConfig(seeds=1, horizon_steps=2))
+    seen: list[int] = []
+    original = plan.plan
+    monkeypatch.setattr(plan, "plan", lambda s, tp, td: (seen.append(len(tp)), original(s, tp, td))[1])
+    env = ManipulatorBatch(3, CFG)
+    obs = env.reset()
+    at_target = obs.copy()
+    env2 = ManipulatorBatch(1, CFG)
+    q = env.state.joint_angles[0]
+    kin = kinematics(_start_state(q[None]))
+    at = env2.reset(joint_angles=q[None], target_position=kin.ee_position, target_direction=kin.ee_direction)
+    at_target[0] = at[0]
+    plan(at_target)
+    assert seen == [2]
+    assert plan.path_steps[0] == 0 and plan.planned.all()
+
+
+def test_named_runs_keep_their_path_when_others_drop_out() -> None:
+    plan = DlsPlan(PlanConfig(seeds=1, horizon_steps=5))
+    env = ManipulatorBatch(4, CFG, seed=2)
+    obs = env.reset()
+    plan.follow(np.arange(4))
+    plan(obs)
+    goal = plan.goal.copy()
+    keep = np.array([1, 3])
+    plan.follow(keep)
+    plan(obs[keep])
+    np.testing.assert_array_equal(plan.goal, goal)  # no replan
+    np.testing.assert_array_equal(plan.calls, [1, 2, 1, 2])
+    plan.follow(np.array([0, 1]))
+    with pytest.raises(ValueError, match="follow: 2 runs named for 3 observation rows"):
+        plan(obs[:3])
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"seeds": -1}, "seeds = -1"), ({"iterations": 0}, "iterations = 0"), ({"ik_step": 0.0}, "ik_step"),
+    ({"substep": -0.1}, "substep"), ({"horizon_steps": 0}, "horizon_steps"),
+])
+def test_bad_settings_are_refused(kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        PlanConfig(**kwargs)
+
+
+def test_ffsm_validate_and_evaluate_run_it(tmp_path: Path) -> None:
+    assert make_rate_policy("dls-plan").limits == LimitsConfig()
+    out = tmp_path / "rt.json"
+    res = ffsm("validate", "--scenario", "random-targets", "--controller", "dls-plan", "--runs", "2", "--max-steps",
+               "40", "--min-success-rate", "0", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    assert [s["controller"] for s in json.loads(out.read_text())["scenarios"]] == ["dls-plan"]
+    res = ffsm("evaluate", "--controller", "dls-plan", "--episodes", "2", "--max-steps", "20")
+    assert res.returncode == 0 and "the classical controller dls-plan" in res.stdout, res.stderr
+    # not among --targets random's defaults (it rolls out on the plant model), but run when named
+    res = ffsm("evaluate", "--targets", "random", "--controller", "dls-plan", "--controller", "dls-limits",
+               "--episodes", "2", "--max-steps", "20", "--json", str(tmp_path / "raw.json"))
+    assert res.returncode == 0, res.stderr
+    assert list(json.loads((tmp_path / "raw.json").read_text())["controllers"]) == ["dls-plan", "dls-limits"]
