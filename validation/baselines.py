@@ -324,7 +324,9 @@ class DlsPlan(_PerRun):
     ``config.horizon_steps`` steps (:func:`rollout_scores`); the run follows the best (ties:
     ``dls-limits`` itself). Along the path the command tracks it in joint space (the rate that brings
     the measured angles to the path's next point, clipped to the limit), so on the noise-free plant it
-    is the path the rollout ran. With ``seeds = 0`` it is ``dls-limits``, command for command.
+    is the path the rollout ran. A run that meets the success criterion on its path leaves it for
+    ``dls-limits`` there (the rollout ended at success: the rest of the path is unchecked), which
+    converges onto the target. With ``seeds = 0`` it is ``dls-limits``, command for command.
 
     It plans once, from the start: what ``dls-lookahead`` chooses every 2 s among gains, this chooses
     once among paths. Which run a row is: :class:`_PerRun`.
@@ -446,6 +448,10 @@ class DlsPlan(_PerRun):
                 self.score[runs[rows]] = score.min(axis=1)
             self.path_steps[r] = self._steps_of(self.origin[r], self.goal[r])
             self.planned[r] = True
+        # At the target the path is left for dls-limits, which converges there and holds the barrier; the
+        # path was rolled out only as far as the target (the rollouts end at success).
+        arrived = runs[~_going(parts.blocks, self.env_config)]
+        self.path_steps[arrived] = np.minimum(self.path_steps[arrived], self.calls[arrived])
         out = self._rates(parts.state, parts.target_position, parts.target_direction, self.origin[runs],
                           self.goal[runs], self.path_steps[runs], self.calls[runs])
         self.calls[runs] += 1

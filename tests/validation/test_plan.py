@@ -115,6 +115,21 @@ def test_runs_at_the_target_are_not_planned(monkeypatch: pytest.MonkeyPatch) -> 
     assert plan.path_steps[0] == 0 and plan.planned.all()
 
 
+def test_a_run_at_the_target_leaves_its_path_for_dls_limits() -> None:
+    """Past the target the path was never rolled out: the run converges with dls-limits instead."""
+    q = ManipulatorBatch(1, CFG, seed=4).sample_starts(1)
+    kin = kinematics(_start_state(q))
+    at = ManipulatorBatch(1, CFG).reset(joint_angles=q, target_position=kin.ee_position,
+                                        target_direction=kin.ee_direction)
+    plan = DlsPlan(PlanConfig(seeds=1))
+    plan._start(1)
+    plan.planned[:], plan.origin[:], plan.goal[:] = True, q - 0.1, q + 0.5
+    plan.path_steps[:], plan.calls[:] = 200, 22  # on its way along a path through the target
+    a = plan(at)
+    assert plan.path_steps[0] == 22
+    np.testing.assert_array_equal(a, DlsLimits()(at))
+
+
 def test_named_runs_keep_their_path_when_others_drop_out() -> None:
     plan = DlsPlan(PlanConfig(seeds=1, horizon_steps=5))
     env = ManipulatorBatch(4, CFG, seed=2)
