@@ -22,7 +22,7 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
   ahead on the plant model: every ``replan_steps`` calls it rolls ``dls-limits`` out from the
   current state with each of :func:`plant.controllers.candidate_settings` for ``horizon_steps`` steps
   and drives the arm with the one that succeeds soonest (else ends closest) until the next
-  replan. It keeps a choice per row between calls, so it is the one stateful baseline.
+  replan. It keeps a choice per row between calls (stateful, like ``dls-plan``).
   ``dls-lookahead-long`` is the same with a horizon of :data:`plant.controllers.LONG_LOOKAHEAD_STEPS` (45 s instead of
   18 s): about 2.5 times its cost, and it scores by steps to success starts that the shorter
   horizon can only score by their closeness at 18 s.
