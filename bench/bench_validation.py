@@ -10,7 +10,10 @@ Prints one JSON object:
   step called directly, µs per step, and their difference (the FMU's overhead);
 * ``paper``: the four paper starts with gjm-dls on the NumPy plant, wall time;
 * ``step_latency_us_batch1``: median µs of one control step (estimator + controller + safety
-  filter) for a single arm, per controller.
+  filter) for a single arm, per controller;
+* ``dls_plan_planning_s``: seconds of one core that ``dls-plan`` takes to plan, per arm, for one
+  arm and for 20 at a time (held-out pairs of the reach domain), split into the inverse kinematics
+  of its paths and the rollouts that choose among them; median of 3.
 """
 
 from __future__ import annotations
@@ -143,6 +146,34 @@ def bench_latency(steps: int = 150) -> dict:
     return out
 
 
+def bench_planning(batches: tuple[int, ...] = (1, 20), repeats: int = 3) -> dict:
+    """``dls-plan``'s planning time per arm (see the module docstring)."""
+    from plant.batch import EnvConfig
+    from plant.domain import DEFAULT_DOMAIN
+    from plant.dynamics import PlantState
+    from training.evaluate import held_out_pairs
+    from validation.baselines import DlsPlan
+
+    cfg = EnvConfig()
+    out = {}
+    for n in batches:
+        starts, targets = held_out_pairs(n, 50_023, DEFAULT_DOMAIN, cfg)
+        state = PlantState(np.tile(cfg.base_position, (n, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), starts)
+        ik, roll = [], []
+        for _ in range(repeats):
+            plan = DlsPlan()
+            t0 = time.perf_counter()
+            ends = plan.plan_ends(state, targets.position, targets.direction)
+            t1 = time.perf_counter()
+            plan.scores(state, targets.position, targets.direction, ends)
+            ik.append(t1 - t0)
+            roll.append(time.perf_counter() - t1)
+        out[f"arms_{n}"] = {"ik_s_per_arm": round(float(np.median(ik)) / n, 3),
+                            "rollouts_s_per_arm": round(float(np.median(roll)) / n, 3),
+                            "total_s_per_arm": round(float(np.median(np.add(ik, roll))) / n, 3)}
+    return out
+
+
 def bench_paper() -> dict:
     from validation.campaign import CampaignOptions, run_campaign
 
@@ -224,7 +255,8 @@ def main() -> int:
     ap.add_argument("--only-ray", action="store_true", help="only the Ray comparison")
     args = ap.parse_args()
     out = {} if args.only_ray else {"montecarlo": bench_montecarlo(args.runs), "fmu": bench_fmu(),
-                                    "paper": bench_paper(), "step_latency_us_batch1": bench_latency()}
+                                    "paper": bench_paper(), "step_latency_us_batch1": bench_latency(),
+                                    "dls_plan_planning_s": bench_planning()}
     if args.ray_runs or args.only_ray:
         out["ray"] = bench_ray(args.ray_runs or 2000, args.ray_cpus, args.ray_shard_runs)
     print(json.dumps(out))
