@@ -158,7 +158,7 @@ def bench_planning(batches: tuple[int, ...] = (1, 20), repeats: int = 3) -> dict
     out = {}
     for n in batches:
         starts, targets = held_out_pairs(n, 50_023, DEFAULT_DOMAIN, cfg)
-        state = PlantState(np.tile(cfg.base_position, (n, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), starts)
+        state = PlantState.at_rest(starts, cfg.base_position)
         ik, roll = [], []
         for _ in range(repeats):
             plan = DlsPlan()

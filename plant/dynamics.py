@@ -61,6 +61,14 @@ class PlantState:
         phi = check_array("joint_angles", joint_angles, (N_JOINTS,))
         return cls(r0, q, phi)
 
+    @classmethod
+    def at_rest(cls, joint_angles: np.ndarray, base_position: np.ndarray | tuple[float, ...]) -> PlantState:
+        """The states ``(n, ...)`` in which runs start: the base's CoM at ``base_position`` ``(3,)`` with
+        the identity attitude, the arm at ``joint_angles`` ``(n, 7)``."""
+        phi = np.array(joint_angles, dtype=float)
+        n = phi.shape[0]
+        return cls(np.tile(np.asarray(base_position, float), (n, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), phi)
+
     def take(self, rows: np.ndarray) -> PlantState:
         """The states of these rows of a batch (an index array or a boolean mask)."""
         return PlantState(self.base_position[rows], self.base_quaternion_wxyz[rows], self.joint_angles[rows])

@@ -59,10 +59,7 @@ class NumpyPlant:
         self.params = params
 
     def reset(self, joint_angles: np.ndarray, base_position: np.ndarray) -> None:
-        phi = np.array(joint_angles, dtype=float)
-        n = phi.shape[0]
-        self.state = PlantState(np.tile(np.asarray(base_position, float), (n, 1)),
-                                np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), phi)
+        self.state = PlantState.at_rest(joint_angles, base_position)
         self._arm: ArmKinematicsB | None = None
         self._arm_idx: np.ndarray | None = None
 

@@ -234,3 +234,13 @@ def test_base_position_from_com_inverts_the_system_com():
 def test_params_validation():
     with pytest.raises(ValueError, match="link_masses and link_lengths must have 8 values"):
         RobotParams(link_masses=(1.0,) * 7)
+
+
+def test_a_state_at_rest_is_the_base_at_its_position_unturned_and_the_arm_at_its_angles() -> None:
+    q = np.random.default_rng(2).uniform(-1, 1, (3, 7))
+    state = PlantState.at_rest(q, (0.0, 0.0, 1.0))
+    np.testing.assert_array_equal(state.base_position, np.tile([0.0, 0.0, 1.0], (3, 1)))
+    np.testing.assert_array_equal(state.base_quaternion_wxyz, np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)))
+    np.testing.assert_array_equal(state.joint_angles, q)
+    q[0, 0] = 9.0
+    assert state.joint_angles[0, 0] != 9.0  # a copy: the caller's array may change afterwards

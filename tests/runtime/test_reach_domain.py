@@ -37,7 +37,7 @@ def reach_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _state(n: int = 1) -> PlantState:
     q = np.tile(PAPER_STARTS["table3-test1"], (n, 1))
-    return PlantState(np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), q)
+    return PlantState.at_rest(q, (0.0, 0.0, 1.0))
 
 
 def test_the_reach_kind_parses_round_trips_and_holds_the_paper_target() -> None:

@@ -59,8 +59,7 @@ def test_its_command_stays_within_the_residual_bound_of_the_teacher_s(policy: Po
 def test_the_controller_takes_any_target_of_the_domain_and_refuses_others(policy: Policy) -> None:
     ctl = Controller(policy)
     inside = sample_targets(8, np.random.default_rng(11), DEFAULT_DOMAIN)
-    state = PlantState(np.tile([0.0, 0.0, 1.0], (8, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (8, 1)),
-                       np.tile(PAPER_STARTS["table3-test1"], (8, 1)))
+    state = PlantState.at_rest(np.tile(PAPER_STARTS["table3-test1"], (8, 1)), (0.0, 0.0, 1.0))
     res = ctl.act(state, target_position=inside.position, target_direction=inside.direction)
     rates = np.asarray(res.joint_rates)
     assert rates.shape == (8, 7) and np.all(np.isfinite(rates)) and np.all(np.abs(rates) <= policy.action_limit + 1e-9)

@@ -65,8 +65,7 @@ def test_the_runtime_observation_uses_the_models_rate_limit(slow_policy):
     """For a far-away target the DLS command saturates: its peak is the model's limit (not 0.15)."""
     _, pol = slow_policy
     starts = np.array(list(PAPER_STARTS.values()))
-    n = len(starts)
-    state = PlantState(np.tile(PAPER_BASE_POSITION, (n, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), starts)
+    state = PlantState.at_rest(starts, PAPER_BASE_POSITION)
     res = Controller(pol).act(state)
     assert np.all(res.d_et > 1.0)  # far from the target: the unscaled DLS rates exceed 0.15 rad/s
     dls = res.observation[:, observation_slices()["dls_rates"]]

@@ -22,8 +22,7 @@ CFG = EnvConfig()
 
 
 def _start_state(q: np.ndarray) -> PlantState:
-    n = q.shape[0]
-    return PlantState(np.tile(CFG.base_position, (n, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), q)
+    return PlantState.at_rest(q, CFG.base_position)
 
 
 def test_without_seeds_it_is_dls_limits_command_for_command() -> None:
