@@ -407,13 +407,18 @@ class DlsPlan(_PerRun):
                                         target_direction[off], self.limits, self.params)
         return out
 
+    @staticmethod
+    def _candidates(state: PlantState, ends: np.ndarray) -> np.ndarray:
+        """The path ends ``(n, 1 + K, 7)`` of the candidates: each state itself (``dls-limits`` at once), then ``ends``."""
+        return np.concatenate((state.joint_angles[:, None, :], ends), axis=1)
+
     def scores(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
                ends: np.ndarray) -> np.ndarray:
         """Scores ``(n, 1 + K)`` of ``dls-limits`` from these states and of the paths to ``ends``
         ``(n, K, 7)`` (lower is better; :func:`rollout_scores`)."""
         n, K = ends.shape[0], ends.shape[1]
         origin = np.repeat(state.joint_angles, K + 1, axis=0)
-        goal = np.concatenate((state.joint_angles[:, None, :], ends), axis=1).reshape(n * (K + 1), N_JOINTS)
+        goal = self._candidates(state, ends).reshape(n * (K + 1), N_JOINTS)
         path_steps = self._steps_of(origin, goal)
         return rollout_scores(
             state, target_position, target_direction, K + 1,
@@ -429,19 +434,18 @@ class DlsPlan(_PerRun):
             return state.joint_angles.copy(), np.full((n, 1), np.nan)
         ends = self.plan_ends(state, target_position, target_direction)
         score = self.scores(state, target_position, target_direction, ends)
-        best = np.argmin(score, axis=1)
-        goal = np.concatenate((state.joint_angles[:, None, :], ends), axis=1)[np.arange(n), best]
-        return goal, score
+        return self._candidates(state, ends)[np.arange(n), np.argmin(score, axis=1)], score
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         parts = unpack_observation(obs)
         runs = self._rows_runs(parts.state.joint_angles.shape[0])
+        going = _going(parts.blocks, self.env_config)
         new = np.flatnonzero(~self.planned[runs])
         if new.size:
             r = runs[new]
             self.origin[r] = self.goal[r] = parts.state.joint_angles[new]
             self.calls[r] = 0
-            rows = new[_going(parts.blocks, self.env_config)[new]]
+            rows = new[going[new]]
             if rows.size:
                 self.goal[runs[rows]], score = self.plan(parts.state.take(rows), parts.target_position[rows],
                                                          parts.target_direction[rows])
@@ -450,7 +454,7 @@ class DlsPlan(_PerRun):
             self.planned[r] = True
         # At the target the path is left for dls-limits, which converges there and holds the barrier; the
         # path was rolled out only as far as the target (the rollouts end at success).
-        arrived = runs[~_going(parts.blocks, self.env_config)]
+        arrived = runs[~going]
         self.path_steps[arrived] = np.minimum(self.path_steps[arrived], self.calls[arrived])
         out = self._rates(parts.state, parts.target_position, parts.target_direction, self.origin[runs],
                           self.goal[runs], self.path_steps[runs], self.calls[runs])

@@ -121,17 +121,17 @@ def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = 
                      apf_prediction: str = "linear") -> RatePolicy:
     """The baseline called ``name`` (one of :data:`CONTROLLERS` except ``policy``) at the rate limit
     ``qdot_max`` and control step ``dt``."""
+    limits = LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt))  # dls-limits'
     if name == "gjm-dls":
         return GjmDls(DLSConfig(qdot_max=qdot_max))
     if name == "dls-limits":
-        return DlsLimits(LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt)))
+        return DlsLimits(limits)
     if name == "dls-barrier":
         return DlsBarrier(qdot_max, CollisionBarrier(dt=dt))
     if name in LOOKAHEAD_HORIZONS:
-        base = LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt))
-        return DlsLookahead(candidate_settings(base), horizon_steps=LOOKAHEAD_HORIZONS[name], dt=dt)
+        return DlsLookahead(candidate_settings(limits), horizon_steps=LOOKAHEAD_HORIZONS[name], dt=dt)
     if name == "dls-plan":
-        return DlsPlan(limits=LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt)), dt=dt)
+        return DlsPlan(limits=limits, dt=dt)
     if name == "apf-greedy":
         return ApfGreedy(ApfConfig(qdot_max=qdot_max, dt=dt, prediction=apf_prediction))
     if name == "zero":
