@@ -268,10 +268,13 @@ class ManipulatorBatch:
             r_main = U.copy()  # Ref. [36]: the potential itself
         r_col = collision_penalty(der["d_min"], cfg.reward_params)  # Eq. (21)
         reward = r_main + r_col  # Eq. (22)
-        success = cfg.success.met(der["d_et"], der["a_et"])
+        collision = der["d_min"] <= cfg.reward_params.d_collision
+        # A step in contact is a collision, never a success, even at the target (the validation
+        # harness's order of outcomes, validation.harness.Outcome): every raw evaluation, the settle
+        # figure and the planners' roll-outs read this one flag.
+        success = cfg.success.met(der["d_et"], der["a_et"]) & ~collision
         self.success_steps = np.where(success, self.success_steps + 1, 0)
         converged = self.success_steps > cfg.success_hold_steps
-        collision = der["d_min"] <= cfg.reward_params.d_collision
         self._collided |= collision
         terminated = converged | (collision & cfg.terminate_on_collision)
         truncated = (self.steps >= cfg.max_steps) & ~terminated

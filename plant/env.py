@@ -100,8 +100,9 @@ class SpaceManipulatorEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Episode end
 
-    * terminated, success: ``d_et < 0.05 m`` and ``a_et < 1°`` (``info["is_success"]``, the
-      criterion at this step); with ``success_hold_steps = k > 0`` only once it has held k more
+    * terminated, success: ``d_et < 0.05 m`` and ``a_et < 1°`` out of contact (``info["is_success"]``,
+      the criterion at this step; a step with ``d_min ≤ 0.1 m`` is a self-collision even at the
+      target); with ``success_hold_steps = k > 0`` only once it has held k more
       consecutive steps (``info["success_steps"]`` counts them, ``info["converged"]`` marks the
       step that ends the episode; with k = 0, the default, ``converged`` equals ``is_success``);
     * terminated, self-collision: ``d_min ≤ 0.1 m`` when ``terminate_on_collision``

@@ -101,7 +101,7 @@ class _Rollout:
         self.final_d[live] = info["d_et"][live]
         self.final_a[live] = info["a_et"][live]
         self.success |= live & info["is_success"]
-        self.collision |= live & info["self_collision"] & ~info["is_success"]
+        self.collision |= live & info["self_collision"]  # never with is_success (a step in contact is no success)
         self.done |= terminated | truncated
 
     def result(self, dt: float, wall_s: float, targets: TargetSample | None = None) -> EvalResult:

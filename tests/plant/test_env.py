@@ -222,3 +222,30 @@ def test_success_hold_count_restarts_when_the_zone_is_left():
 def test_success_hold_steps_is_checked(bad):
     with pytest.raises(ValueError, match="success_hold_steps: expected an integer >= 0"):
         EnvConfig(success_hold_steps=bad)
+
+
+def contact_at_its_own_tip_pose() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A configuration in contact (``d_min ≤ 0.1 m``, the elbow folded onto the upper arm) and the
+    tip's position and pointing there from the base's start pose: a target that the arm meets in
+    contact."""
+    b = ManipulatorBatch(1, EnvConfig(max_steps=4000, terminate_on_collision=False))
+    b.reset(joint_angles=PAPER_STARTS["table3-test1"])
+    for _ in range(4000):
+        _, _, _, _, info = b.step(0.15 * np.array([[0, 0, 0, 1, 0, 0, 0]]))
+        if info["self_collision"][0]:
+            break
+    assert info["self_collision"][0]
+    q = b.state.joint_angles.copy()
+    b.reset(joint_angles=q)
+    info = b.info()
+    return q, info["ee_position"], info["ee_direction"]
+
+
+def test_a_step_in_contact_is_never_a_success():
+    q, tip, pointing = contact_at_its_own_tip_pose()
+    b = ManipulatorBatch(1, EnvConfig())
+    b.reset(joint_angles=q, target_position=tip, target_direction=pointing)
+    assert b.derived["d_et"][0] < 1e-9 and b.derived["d_min"][0] <= 0.1  # at the target, in contact
+    _, _, term, _, info = b.step(np.zeros((1, 7)))
+    assert info["self_collision"][0] and term[0]
+    assert not info["is_success"][0] and not info["converged"][0] and info["success_steps"][0] == 0

@@ -13,9 +13,10 @@ from plant.controllers import LimitsConfig
 from plant.domain import DEFAULT_DOMAIN
 from plant.dynamics import PlantState, kinematics, step
 from plant.potential import task_errors
+from tests.plant.test_env import contact_at_its_own_tip_pose
 from tests.validation.test_cli import ffsm
 from training.evaluate import held_out_pairs, run_episodes
-from validation.baselines import DlsLimits, DlsPlan, PlanConfig
+from validation.baselines import DlsLimits, DlsPlan, PlanConfig, rollout_scores
 from validation.pipeline import make_rate_policy
 
 CFG = EnvConfig()
@@ -169,3 +170,15 @@ def test_ffsm_validate_and_evaluate_run_it(tmp_path: Path) -> None:
                "--episodes", "2", "--max-steps", "20", "--json", str(tmp_path / "raw.json"))
     assert res.returncode == 0, res.stderr
     assert list(json.loads((tmp_path / "raw.json").read_text())["controllers"]) == ["dls-plan", "dls-limits"]
+
+
+def test_reaching_the_target_in_contact_is_scored_a_collision_and_counted_one():
+    """A candidate that meets the success criterion in contact is no success: the roll-outs score it
+    ``inf`` (so neither planner follows it) and the raw evaluation counts a collision."""
+    q, tip, pointing = contact_at_its_own_tip_pose()
+    start = PlantState.at_rest(q, np.array([EnvConfig().base_position]))
+    score = rollout_scores(start, tip, pointing, 1, lambda s, tp, td, h: np.zeros((1, 7)), EnvConfig(), 10)
+    assert np.isinf(score[0])
+    at_tip = EnvConfig(target_position=tuple(tip[0]), target_direction=tuple(pointing[0]))
+    result = run_episodes(lambda obs: np.zeros((len(obs), 7)), q, at_tip, 10)
+    assert result.records[0]["self_collision"] and not result.records[0]["success"]
