@@ -13,7 +13,8 @@ Prints one JSON object:
   filter) for a single arm, per controller;
 * ``dls_plan_planning_s``: seconds of one core that ``dls-plan`` takes to plan, per arm, for one
   arm and for 20 at a time (held-out pairs of the reach domain), split into the inverse kinematics
-  of its paths and the rollouts that choose among them; median of 3.
+  of its paths and the rollouts that choose among them; median of 3; ``one_arm_by_plan_seeds``: the
+  same total for one arm with 6, 12 and 24 plans per run (``--plan-seeds``).
 """
 
 from __future__ import annotations
@@ -146,31 +147,38 @@ def bench_latency(steps: int = 150) -> dict:
     return out
 
 
-def bench_planning(batches: tuple[int, ...] = (1, 20), repeats: int = 3) -> dict:
-    """``dls-plan``'s planning time per arm (see the module docstring)."""
+def _planning_times(n: int, seeds: int, repeats: int) -> dict:
+    """Median seconds per arm of ``dls-plan`` planning ``n`` arms at once with ``seeds`` plans each."""
     from plant.batch import EnvConfig
     from plant.domain import DEFAULT_DOMAIN
     from plant.dynamics import PlantState
     from training.evaluate import held_out_pairs
-    from validation.baselines import DlsPlan
+    from validation.baselines import DlsPlan, PlanConfig
 
     cfg = EnvConfig()
-    out = {}
-    for n in batches:
-        starts, targets = held_out_pairs(n, 50_023, DEFAULT_DOMAIN, cfg)
-        state = PlantState.at_rest(starts, cfg.base_position)
-        ik, roll = [], []
-        for _ in range(repeats):
-            plan = DlsPlan()
-            t0 = time.perf_counter()
-            ends = plan.plan_ends(state, targets.position, targets.direction)
-            t1 = time.perf_counter()
-            plan.scores(state, targets.position, targets.direction, ends)
-            ik.append(t1 - t0)
-            roll.append(time.perf_counter() - t1)
-        out[f"arms_{n}"] = {"ik_s_per_arm": round(float(np.median(ik)) / n, 3),
-                            "rollouts_s_per_arm": round(float(np.median(roll)) / n, 3),
-                            "total_s_per_arm": round(float(np.median(np.add(ik, roll))) / n, 3)}
+    starts, targets = held_out_pairs(n, 50_023, DEFAULT_DOMAIN, cfg)
+    state = PlantState.at_rest(starts, cfg.base_position)
+    ik, roll = [], []
+    for _ in range(repeats):
+        plan = DlsPlan(PlanConfig(seeds=seeds))
+        t0 = time.perf_counter()
+        ends = plan.plan_ends(state, targets.position, targets.direction)
+        t1 = time.perf_counter()
+        plan.scores(state, targets.position, targets.direction, ends)
+        ik.append(t1 - t0)
+        roll.append(time.perf_counter() - t1)
+    return {"ik_s_per_arm": round(float(np.median(ik)) / n, 3),
+            "rollouts_s_per_arm": round(float(np.median(roll)) / n, 3),
+            "total_s_per_arm": round(float(np.median(np.add(ik, roll))) / n, 3)}
+
+
+def bench_planning(batches: tuple[int, ...] = (1, 20), repeats: int = 3, plan_seeds: tuple[int, ...] = (6, 12, 24)
+                   ) -> dict:
+    """``dls-plan``'s planning time per arm (see the module docstring)."""
+    from validation.baselines import PlanConfig
+
+    out: dict[str, Any] = {f"arms_{n}": _planning_times(n, PlanConfig.seeds, repeats) for n in batches}
+    out["one_arm_by_plan_seeds"] = {str(k): _planning_times(1, k, repeats)["total_s_per_arm"] for k in plan_seeds}
     return out
 
 

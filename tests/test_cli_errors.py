@@ -127,6 +127,7 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["validate", "--controller", "bogus"], ("--controller", "invalid choice: 'bogus'")),
     (["validate", "--plant", "bogus"], ("--plant", "invalid choice: 'bogus'")),
     (["validate", "--apf-prediction", "bogus"], ("--apf-prediction", "invalid choice: 'bogus'")),
+    (["validate", "--plan-seeds", "-1"], ("--plan-seeds", "expected an integer >= 0")),
     (["validate", "--stack", "standalone"], ("--stack", "the standalone stack was removed")),
     # validate: files, folders, the model
     (["validate", "--plant", "fmu", "--fmu", "{missing}"], ("--fmu", "expected an existing file", "does not exist")),
@@ -211,6 +212,7 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["evaluate", "--episodes", "-5"], ("--episodes", "expected a positive integer")),
     (["evaluate", "--episodes", "nan"], ("--episodes", "expected a positive integer")),
     (["evaluate", "--seed", "-2"], ("--seed", "expected an integer >= 0")),
+    (["evaluate", "--plan-seeds", "2.5"], ("--plan-seeds", "expected an integer >= 0")),
     (["evaluate", "--max-steps", "0"], ("--max-steps", "expected a positive integer")),
     (["evaluate", "--json", "{under_file}"], ("--json", "expected an output file")),
     (["evaluate", "--json", "{empty_dir}"], ("--json", "is a folder")),

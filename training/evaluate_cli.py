@@ -64,14 +64,17 @@ def _share_cell(row: dict) -> str:
 
 
 def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str | None, max_steps: int = 8000,
-                   paper_max_steps: int = 8000, starts: str = "random", controller: str = "policy") -> int:
+                   paper_max_steps: int = 8000, starts: str = "random", controller: str = "policy",
+                   plan_seeds: int | None = None) -> int:
     """Run ``model`` (``None``: by :func:`runtime.resolve_model`, which the first line names), or the
     classical ``controller`` (one of :data:`plant.controllers.CLASSICAL_CONTROLLERS`, built by
     :func:`validation.pipeline.make_rate_policy`), on ``episodes`` held-out starts of the set
     ``starts`` (:data:`plant.starts.START_SETS`; ``max_steps`` each) and on the paper's starts
     (``paper_max_steps``); print a table and, with ``json_path``, write the summary and every
-    episode's record there."""
+    episode's record there. ``plan_seeds``: the plans ``dls-plan`` makes per run (``None``: its default,
+    :attr:`validation.baselines.PlanConfig.seeds`)."""
     act: PolicyFn
+    source: dict[str, object]  # what the JSON says ran
     if controller == "policy":
         model_file = resolve_model(model)
         print(f"ffsm evaluate: {model_file.describe()}", flush=True)
@@ -79,12 +82,11 @@ def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str |
         env_cfg, act, source = env_of(policy), policy.infer, {"model": str(model_file.path),
                                                                "model_sha256": model_file.sha256}
     elif controller in CLASSICAL_CONTROLLERS:
-        from validation.pipeline import make_rate_policy
-
         env_cfg = EnvConfig()
-        rates = make_rate_policy(controller, env_cfg.qdot_max, env_cfg.dt)
-        print(f"ffsm evaluate: the classical controller {controller} (raw: no estimator, no safety filter)", flush=True)
-        act, source = (lambda obs: rates(np.asarray(obs, dtype=float))), {"controller": controller}
+        act = _classical(controller, env_cfg, plan_seeds)
+        print(f"ffsm evaluate: the classical controller {controller}{_plan_note(controller, plan_seeds)} (raw: no "
+              f"estimator, no safety filter)", flush=True)
+        source = {"controller": controller, **_plan_record(controller, plan_seeds)}
     else:
         raise ValueError(f"controller: expected 'policy' or one of {list(CLASSICAL_CONTROLLERS)}, got {controller!r}")
     env_cfg = replace(env_cfg, start_set=starts)
@@ -112,16 +114,32 @@ but those that roll candidates out on the plant model (``dls-lookahead``, ``dls-
 ``dls-plan``: 4–100 times slower; name one to run it)."""
 
 
-def _classical(name: str, env_cfg: EnvConfig) -> PolicyFn:
+def _plan_seeds(plan_seeds: int | None) -> int:
+    from validation.baselines import PlanConfig
+
+    return PlanConfig.seeds if plan_seeds is None else plan_seeds
+
+
+def _plan_record(name: str, plan_seeds: int | None) -> dict[str, int]:
+    """``{"plan_seeds": K}`` for ``dls-plan`` (what its figures depend on), ``{}`` for the others."""
+    return {"plan_seeds": _plan_seeds(plan_seeds)} if name == "dls-plan" else {}
+
+
+def _plan_note(name: str, plan_seeds: int | None) -> str:
+    record = _plan_record(name, plan_seeds)
+    return f" ({record['plan_seeds']} plans per run)" if record else ""
+
+
+def _classical(name: str, env_cfg: EnvConfig, plan_seeds: int | None = None) -> PolicyFn:
     from validation.pipeline import make_rate_policy
 
-    rates = make_rate_policy(name, env_cfg.qdot_max, env_cfg.dt)
+    rates = make_rate_policy(name, env_cfg.qdot_max, env_cfg.dt, plan_seeds=_plan_seeds(plan_seeds))
     return lambda obs: rates(np.asarray(obs, dtype=float))
 
 
 def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_path: str | None,
                             max_steps: int = 8000, controllers: Sequence[str] = RANDOM_TARGET_CONTROLLERS,
-                            starts: str = "random", plot_path: str | None = None) -> int:
+                            starts: str = "random", plot_path: str | None = None, plan_seeds: int | None = None) -> int:
     """Run ``controllers`` (raw: no estimator, no safety filter) on ``episodes`` held-out (start, target)
     pairs of seed ``seed`` (:func:`training.evaluate.held_out_pairs`: starts of the set ``starts``) in
     the model's reach domain (the declared :data:`plant.domain.DEFAULT_DOMAIN` without ``policy``);
@@ -129,7 +147,7 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
     ending at each depth of :func:`plant.domain.domain_sizes` would get, beside the share of random
     reachable targets it holds); with ``json_path``, write every controller's summary, depth table,
     trade-off and records there; with ``plot_path``, draw the trade-off
-    (:func:`validation.plots.plot_domain_tradeoff`).
+    (:func:`validation.plots.plot_domain_tradeoff`). ``plan_seeds``: :func:`evaluate_model`'s.
 
     Raises :class:`runtime.TargetOutsideDomain` when the model's domain does not hold the targets.
     """
@@ -153,7 +171,7 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
           flush=True)
     results = {}
     for name in controllers:
-        act = policy.infer if name == "policy" and policy is not None else _classical(name, env_cfg)
+        act = policy.infer if name == "policy" and policy is not None else _classical(name, env_cfg, plan_seeds)
         results[name] = run_episodes(act, start_q, env_cfg, max_steps, progress=True, targets=targets)
     head = ("controller (raw)", "pairs", "success", "self-collision", "timeout",
             *(f"depth {label}" for label in DEPTH_LABELS))
@@ -180,7 +198,7 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
                "model_sha256": None if model_file is None else model_file.sha256, "seed": seed, "starts": starts,
                "targets": "random", "target_domain": domain.to_json(), "max_steps": max_steps,
                "domain_sizes": sizes,
-               "controllers": {name: {**res.summary(), "by_depth": by_depth(res.records),
+               "controllers": {name: {**_plan_record(name, plan_seeds), **res.summary(), "by_depth": by_depth(res.records),
                                       "by_domain_size": tradeoff[name], "wall_s": res.wall_s,
                                       "records": res.records} for name, res in results.items()}}
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from runtime import RuntimeConfig
+from validation.baselines import PlanConfig
 from validation.dispersion import Dispersion
 from validation.harness import LoopConfig, LoopResult, run_closed_loop
 from validation.noise import NoiseConfig
@@ -58,6 +59,8 @@ class CampaignOptions:
     ``loop.dt``. Not used over HTTP (the service has its own)."""
     apf_prediction: str = "linear"
     """How ``apf-greedy`` scores its candidates (see :class:`validation.baselines.ApfConfig`)."""
+    plan_seeds: int = PlanConfig.seeds
+    """Plans ``dls-plan`` makes per run (:attr:`validation.baselines.PlanConfig.seeds`)."""
     starts: str = "random"
     """The start set of the ``random`` and ``random-targets`` scenarios (:data:`plant.starts.START_SETS`)."""
     dispersion: Dispersion | None = None
@@ -66,9 +69,10 @@ class CampaignOptions:
 
 def replay_settings(opts: CampaignOptions) -> dict[str, Any]:
     """What a report entry records, beyond its scenario, noise and seed, so that ``ffsm view`` can
-    run the campaign again exactly: the start set, ``apf-greedy``'s prediction and the runtime's
-    settings."""
-    return {"starts": opts.starts, "apf_prediction": opts.apf_prediction, "runtime": asdict(opts.runtime)}
+    run the campaign again exactly: the start set, ``apf-greedy``'s prediction, ``dls-plan``'s plans per
+    run and the runtime's settings."""
+    return {"starts": opts.starts, "apf_prediction": opts.apf_prediction, "plan_seeds": opts.plan_seeds,
+            "runtime": asdict(opts.runtime)}
 
 
 def options_for_replay(summary: dict[str, Any]) -> dict[str, Any]:
@@ -79,6 +83,8 @@ def options_for_replay(summary: dict[str, Any]) -> dict[str, Any]:
         out["starts"] = str(summary["starts"])
     if "apf_prediction" in summary:
         out["apf_prediction"] = str(summary["apf_prediction"])
+    if "plan_seeds" in summary:
+        out["plan_seeds"] = int(summary["plan_seeds"])
     if "runtime" in summary:
         rt = dict(summary["runtime"])
         if "backoff_scales" in rt:
@@ -150,7 +156,8 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
 
                     ctrl: LoopController = HttpController(opts.url, ctrl_name, token=opts.token)
                 else:
-                    ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt)
+                    ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt,
+                                           opts.plan_seeds)
                 loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
                 res = run_scenario(opts, sc, ctrl, fmu_path)
                 summaries.append(summarize(sc, res, ctrl_name, ctrl.stack, opts.plant, opts.seed, loop)

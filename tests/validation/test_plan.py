@@ -17,7 +17,8 @@ from tests.plant.test_env import contact_at_its_own_tip_pose
 from tests.validation.test_cli import ffsm
 from training.evaluate import held_out_pairs, run_episodes
 from validation.baselines import DlsLimits, DlsPlan, PlanConfig, rollout_scores
-from validation.pipeline import make_rate_policy
+from validation.campaign import CampaignOptions, options_for_replay, replay_settings
+from validation.pipeline import make_controller, make_rate_policy
 
 CFG = EnvConfig()
 
@@ -170,6 +171,31 @@ def test_ffsm_validate_and_evaluate_run_it(tmp_path: Path) -> None:
                "--episodes", "2", "--max-steps", "20", "--json", str(tmp_path / "raw.json"))
     assert res.returncode == 0, res.stderr
     assert list(json.loads((tmp_path / "raw.json").read_text())["controllers"]) == ["dls-plan", "dls-limits"]
+
+
+def test_the_plans_per_run_reach_the_planner_its_records_and_a_replay(tmp_path: Path) -> None:
+    """``--plan-seeds K`` sets :attr:`PlanConfig.seeds` of the planner that runs (raw and behind the runtime),
+    the evaluation and the validation report record it, ``ffsm view`` replays with it; with 0 plans the
+    raw records are ``dls-limits``' to the step."""
+    assert make_rate_policy("dls-plan", plan_seeds=3).config.seeds == 3
+    assert make_rate_policy("dls-plan").config.seeds == PlanConfig().seeds
+    assert make_controller("dls-plan", plan_seeds=2).controller.policy.rate_policy.config.seeds == 2
+    assert options_for_replay(replay_settings(CampaignOptions(plan_seeds=4)))["plan_seeds"] == 4
+    runs = {}
+    for name, extra in (("dls-plan", ["--plan-seeds", "0"]), ("dls-limits", [])):
+        out = tmp_path / f"{name}.json"
+        res = ffsm("evaluate", "--controller", name, *extra, "--starts", "near-collision", "--episodes", "3",
+                   "--max-steps", "60", "--json", str(out))
+        assert res.returncode == 0, res.stderr
+        runs[name] = json.loads(out.read_text()) | {"stdout": res.stdout}
+    assert runs["dls-plan"]["plan_seeds"] == 0 and "plan_seeds" not in runs["dls-limits"]
+    assert "dls-plan (0 plans per run)" in runs["dls-plan"]["stdout"]
+    assert runs["dls-plan"]["records"] == runs["dls-limits"]["records"]
+    out = tmp_path / "rt.json"
+    res = ffsm("validate", "--scenario", "random", "--controller", "dls-plan", "--plan-seeds", "1", "--runs", "1",
+               "--max-steps", "30", "--min-success-rate", "0", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    assert json.loads(out.read_text())["scenarios"][0]["plan_seeds"] == 1
 
 
 def test_reaching_the_target_in_contact_is_scored_a_collision_and_counted_one():
