@@ -180,6 +180,13 @@ def rotation_angle_of_quat(q_wxyz: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(np.linalg.norm(q_wxyz[..., 1:], axis=-1), np.abs(q_wxyz[..., 0]))
 
 
+def attitude_change(q_from_wxyz: np.ndarray, q_to_wxyz: np.ndarray) -> np.ndarray:
+    """The angle (rad) of the rotation from attitude ``q_from`` to ``q_to`` (unit quaternions ``wxyz``),
+    shape ``(...)``: how far a body turned between the two."""
+    conj = np.asarray(q_from_wxyz) * np.array([1.0, -1.0, -1.0, -1.0])
+    return rotation_angle_of_quat(quat_multiply(np.asarray(q_to_wxyz), conj))
+
+
 @dataclass(frozen=True)
 class ArmPoseB:
     """Pose of the arm expressed in the base frame ``B`` (origin at the base CoM).

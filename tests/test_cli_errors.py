@@ -128,6 +128,7 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["validate", "--plant", "bogus"], ("--plant", "invalid choice: 'bogus'")),
     (["validate", "--apf-prediction", "bogus"], ("--apf-prediction", "invalid choice: 'bogus'")),
     (["validate", "--plan-seeds", "-1"], ("--plan-seeds", "expected an integer >= 0")),
+    (["validate", "--plan-objective", "stillest"], ("--plan-objective", "invalid choice: 'stillest'")),
     (["validate", "--stack", "standalone"], ("--stack", "the standalone stack was removed")),
     # validate: files, folders, the model
     (["validate", "--plant", "fmu", "--fmu", "{missing}"], ("--fmu", "expected an existing file", "does not exist")),

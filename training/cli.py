@@ -154,6 +154,7 @@ def _export(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from runtime import PolicyLoadError, TargetOutsideDomain
     from training.evaluate_cli import RANDOM_TARGET_CONTROLLERS, evaluate_model, evaluate_random_targets
+    from validation.cli import plan_config
 
     if args.plot and args.targets != "random":
         raise CommandError("--plot: draws the trade-off against the reach domain's size; give it with --targets random")
@@ -161,12 +162,12 @@ def _evaluate(args: argparse.Namespace) -> int:
         if args.targets == "random":
             return evaluate_random_targets(args.model, args.episodes, args.seed, args.json, args.max_steps,
                                            tuple(dict.fromkeys(args.controller or RANDOM_TARGET_CONTROLLERS)),
-                                           starts=args.starts, plot_path=args.plot, plan_seeds=args.plan_seeds)
+                                           starts=args.starts, plot_path=args.plot, plan=plan_config(args))
         if args.controller and len(args.controller) > 1:
             raise CommandError("--controller: give one with --targets paper (several run side by side with "
                                "--targets random)")
         return evaluate_model(args.model, args.episodes, args.seed, args.json, args.max_steps, starts=args.starts,
-                              controller=(args.controller or ["policy"])[0], plan_seeds=args.plan_seeds)
+                              controller=(args.controller or ["policy"])[0], plan=plan_config(args))
     except PolicyLoadError as exc:
         raise CommandError(naming("--model", args.model, str(exc))) from None
     except TargetOutsideDomain as exc:
@@ -292,7 +293,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from plant.starts import START_SETS
     from training.config import PRESETS
     from training.evaluate_cli import TARGETS
-    from validation.baselines import PlanConfig
+    from validation.cli import add_plan_arguments
 
     p = sub.add_parser("train", help="train a policy (DDPG/TD3 + APF reward)")
     p.add_argument("--preset", default="fast", choices=sorted(PRESETS), help="starting values (default %(default)s)")
@@ -398,9 +399,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the ONNX policy, or a classical controller run raw (default policy); with --targets random "
                         "repeatable, side by side on the same pairs (default: policy and the classical ones that do "
                         "not roll out on the plant model: all but dls-lookahead, dls-lookahead-long, dls-plan)")
-    p.add_argument("--plan-seeds", type=non_negative_int, default=PlanConfig.seeds,
-                   help="plans dls-plan makes per run, each from its own random seed configuration (>= 0; 0: "
-                        "dls-limits; its planning time grows with them; default %(default)s)")
+    add_plan_arguments(p)
     p.set_defaults(func=_evaluate)
 
     p = sub.add_parser("plots", help="learning curves of run folders (Figs. 6-8)")

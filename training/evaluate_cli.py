@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -31,6 +32,9 @@ from training.evaluate import (
     paper_configurations,
     run_episodes,
 )
+
+if TYPE_CHECKING:
+    from validation.baselines import PlanConfig
 
 TARGETS = ("paper", "random")
 """``--targets``: the paper's target on held-out starts, or random targets of the reach domain."""
@@ -65,14 +69,14 @@ def _share_cell(row: dict) -> str:
 
 def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str | None, max_steps: int = 8000,
                    paper_max_steps: int = 8000, starts: str = "random", controller: str = "policy",
-                   plan_seeds: int | None = None) -> int:
+                   plan: PlanConfig | None = None) -> int:
     """Run ``model`` (``None``: by :func:`runtime.resolve_model`, which the first line names), or the
     classical ``controller`` (one of :data:`plant.controllers.CLASSICAL_CONTROLLERS`, built by
     :func:`validation.pipeline.make_rate_policy`), on ``episodes`` held-out starts of the set
     ``starts`` (:data:`plant.starts.START_SETS`; ``max_steps`` each) and on the paper's starts
     (``paper_max_steps``); print a table and, with ``json_path``, write the summary and every
-    episode's record there. ``plan_seeds``: the plans ``dls-plan`` makes per run (``None``: its default,
-    :attr:`validation.baselines.PlanConfig.seeds`)."""
+    episode's record there. ``plan``: the settings of ``dls-plan`` (``None``: its defaults,
+    :class:`validation.baselines.PlanConfig`)."""
     act: PolicyFn
     source: dict[str, object]  # what the JSON says ran
     if controller == "policy":
@@ -83,10 +87,10 @@ def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str |
                                                                "model_sha256": model_file.sha256}
     elif controller in CLASSICAL_CONTROLLERS:
         env_cfg = EnvConfig()
-        act = _classical(controller, env_cfg, plan_seeds)
-        print(f"ffsm evaluate: the classical controller {controller}{_plan_note(controller, plan_seeds)} (raw: no "
+        act = _classical(controller, env_cfg, plan)
+        print(f"ffsm evaluate: the classical controller {controller}{_plan_note(controller, plan)} (raw: no "
               f"estimator, no safety filter)", flush=True)
-        source = {"controller": controller, **_plan_record(controller, plan_seeds)}
+        source = {"controller": controller, **_plan_record(controller, plan)}
     else:
         raise ValueError(f"controller: expected 'policy' or one of {list(CLASSICAL_CONTROLLERS)}, got {controller!r}")
     env_cfg = replace(env_cfg, start_set=starts)
@@ -114,32 +118,34 @@ but those that roll candidates out on the plant model (``dls-lookahead``, ``dls-
 ``dls-plan``: 4–100 times slower; name one to run it)."""
 
 
-def _plan_seeds(plan_seeds: int | None) -> int:
+def _plan(plan: PlanConfig | None) -> PlanConfig:
     from validation.baselines import PlanConfig
 
-    return PlanConfig.seeds if plan_seeds is None else plan_seeds
+    return PlanConfig() if plan is None else plan
 
 
-def _plan_record(name: str, plan_seeds: int | None) -> dict[str, int]:
-    """``{"plan_seeds": K}`` for ``dls-plan`` (what its figures depend on), ``{}`` for the others."""
-    return {"plan_seeds": _plan_seeds(plan_seeds)} if name == "dls-plan" else {}
+def _plan_record(name: str, plan: PlanConfig | None) -> dict[str, dict]:
+    """``{"plan": its settings}`` for ``dls-plan`` (what its figures depend on), ``{}`` for the others."""
+    return {"plan": asdict(_plan(plan))} if name == "dls-plan" else {}
 
 
-def _plan_note(name: str, plan_seeds: int | None) -> str:
-    record = _plan_record(name, plan_seeds)
-    return f" ({record['plan_seeds']} plans per run)" if record else ""
+def _plan_note(name: str, plan: PlanConfig | None) -> str:
+    if name != "dls-plan":
+        return ""
+    settings = _plan(plan)
+    return f" ({settings.seeds} plans per run, objective {settings.objective})"
 
 
-def _classical(name: str, env_cfg: EnvConfig, plan_seeds: int | None = None) -> PolicyFn:
+def _classical(name: str, env_cfg: EnvConfig, plan: PlanConfig | None = None) -> PolicyFn:
     from validation.pipeline import make_rate_policy
 
-    rates = make_rate_policy(name, env_cfg.qdot_max, env_cfg.dt, plan_seeds=_plan_seeds(plan_seeds))
+    rates = make_rate_policy(name, env_cfg.qdot_max, env_cfg.dt, plan=_plan(plan))
     return lambda obs: rates(np.asarray(obs, dtype=float))
 
 
 def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_path: str | None,
                             max_steps: int = 8000, controllers: Sequence[str] = RANDOM_TARGET_CONTROLLERS,
-                            starts: str = "random", plot_path: str | None = None, plan_seeds: int | None = None) -> int:
+                            starts: str = "random", plot_path: str | None = None, plan: PlanConfig | None = None) -> int:
     """Run ``controllers`` (raw: no estimator, no safety filter) on ``episodes`` held-out (start, target)
     pairs of seed ``seed`` (:func:`training.evaluate.held_out_pairs`: starts of the set ``starts``) in
     the model's reach domain (the declared :data:`plant.domain.DEFAULT_DOMAIN` without ``policy``);
@@ -171,7 +177,7 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
           flush=True)
     results = {}
     for name in controllers:
-        act = policy.infer if name == "policy" and policy is not None else _classical(name, env_cfg, plan_seeds)
+        act = policy.infer if name == "policy" and policy is not None else _classical(name, env_cfg, plan)
         results[name] = run_episodes(act, start_q, env_cfg, max_steps, progress=True, targets=targets)
     head = ("controller (raw)", "pairs", "success", "self-collision", "timeout",
             *(f"depth {label}" for label in DEPTH_LABELS))
@@ -198,7 +204,7 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
                "model_sha256": None if model_file is None else model_file.sha256, "seed": seed, "starts": starts,
                "targets": "random", "target_domain": domain.to_json(), "max_steps": max_steps,
                "domain_sizes": sizes,
-               "controllers": {name: {**_plan_record(name, plan_seeds), **res.summary(), "by_depth": by_depth(res.records),
+               "controllers": {name: {**_plan_record(name, plan), **res.summary(), "by_depth": by_depth(res.records),
                                       "by_domain_size": tradeoff[name], "wall_s": res.wall_s,
                                       "records": res.records} for name, res in results.items()}}
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)

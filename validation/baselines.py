@@ -63,7 +63,15 @@ from plant.controllers import (
 )
 from plant.dynamics import Kinematics, PlantState, kinematics
 from plant.dynamics import step as plant_step
-from plant.kinematics import arm_pose_B, base_position_from_com, cross, quat_exp, quat_to_rotation, rotate_vector
+from plant.kinematics import (
+    arm_pose_B,
+    attitude_change,
+    base_position_from_com,
+    cross,
+    quat_exp,
+    quat_to_rotation,
+    rotate_vector,
+)
 from plant.observation import unpack_observation
 from plant.params import (
     BARRIER_MARGIN,
@@ -129,16 +137,30 @@ class DlsBarrier:
         return self.barrier.project(self._dls(obs), arm, -self.qdot_max, self.qdot_max)
 
 
-def rollout_scores(state: PlantState, target_position: np.ndarray, target_direction: np.ndarray, copies: int,
-                   rates: Callable[[PlantState, np.ndarray, np.ndarray, int], np.ndarray], env_config: EnvConfig,
-                   horizon_steps: int, params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
-    """Scores ``(n * copies,)`` of rolling ``copies`` candidates out from each of ``n`` states.
+@dataclass(frozen=True)
+class Rollouts:
+    """What :func:`roll_out` found of each candidate."""
+
+    score: np.ndarray
+    """The steps to the success criterion, ``inf`` if the candidate collides first, else ``horizon_steps +
+    1 + 100 (d_et / distance + a_et / angle)`` at the horizon (the criterion's 5 cm and 1°): lower is
+    better, and below ``horizon_steps + 1`` only for a success."""
+    base_turn: np.ndarray
+    """How far the base has turned from its attitude at the start of the roll-out (rad) where the
+    candidate ends: at its success, its collision or the horizon."""
+
+    def reshape(self, *shape: int) -> Rollouts:
+        return Rollouts(self.score.reshape(shape), self.base_turn.reshape(shape))
+
+
+def roll_out(state: PlantState, target_position: np.ndarray, target_direction: np.ndarray, copies: int,
+             rates: Callable[[PlantState, np.ndarray, np.ndarray, int], np.ndarray], env_config: EnvConfig,
+             horizon_steps: int, params: RobotParams = DEFAULT_PARAMS) -> Rollouts:
+    """Roll ``copies`` candidates out from each of ``n`` states: :class:`Rollouts` of ``(n * copies,)``.
 
     Row ``i * copies + c`` is state ``i``'s candidate ``c``, run on the plant model
     (:class:`plant.batch.ManipulatorBatch`, zero momentum) under ``rates(state, target_position,
-    target_direction, h)`` at step ``h`` for ``horizon_steps`` steps. The score is the steps to the
-    success criterion, ``inf`` if the candidate collides first, else ``horizon_steps + 1 + 100 (d_et /
-    distance + a_et / angle)`` at the horizon (the criterion's 5 cm and 1°): lower is better.
+    target_direction, h)`` at step ``h`` for ``horizon_steps`` steps.
     """
     n = state.joint_angles.shape[0]
     sim = ManipulatorBatch(n * copies, env_config, params)
@@ -150,17 +172,30 @@ def rollout_scores(state: PlantState, target_position: np.ndarray, target_direct
         "target_direction": target_direction[rep], "collided": np.zeros(n * copies, bool), "collision_episodes": 0,
         "rng": sim.rng.bit_generator.state})
     score = np.full(n * copies, np.inf)
+    start_attitude = state.base_quaternion_wxyz[rep]
+    end_attitude = start_attitude.copy()
     finished = np.zeros(n * copies, bool)
     for h in range(horizon_steps):
         _, _, _, _, info = sim.step(rates(sim.state, sim.target_position, sim.target_direction, h))
         reached = info["is_success"] & ~finished
         score[reached] = h + 1
-        finished |= reached | info["self_collision"]
+        ends = ~finished & (reached | info["self_collision"])
+        end_attitude[ends] = sim.state.base_quaternion_wxyz[ends]
+        finished |= ends
         if finished.all():
             break
     rest, der, ok = ~finished, sim.derived, env_config.success
     score[rest] = horizon_steps + 1 + 100.0 * (der["d_et"][rest] / ok.distance + der["a_et"][rest] / ok.angle)
-    return score
+    end_attitude[rest] = sim.state.base_quaternion_wxyz[rest]
+    return Rollouts(score, attitude_change(start_attitude, end_attitude))
+
+
+def rollout_scores(state: PlantState, target_position: np.ndarray, target_direction: np.ndarray, copies: int,
+                   rates: Callable[[PlantState, np.ndarray, np.ndarray, int], np.ndarray], env_config: EnvConfig,
+                   horizon_steps: int, params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
+    """The scores ``(n * copies,)`` of :func:`roll_out` (:attr:`Rollouts.score`)."""
+    return roll_out(state, target_position, target_direction, copies, rates, env_config, horizon_steps,
+                    params).score
 
 
 class _PerRun:
@@ -279,6 +314,9 @@ class DlsLookahead(_PerRun):
         return self._rates(parts.state, parts.target_position, parts.target_direction, self.choice[runs])
 
 
+PLAN_OBJECTIVES = ("time", "base-turn")
+"""What ``dls-plan`` chooses among the candidates that succeed (:attr:`PlanConfig.objective`)."""
+
 PLAN_HORIZON_STEPS = 3000
 """Steps ``dls-plan`` rolls each plan out for (90 s at the paper's 30 ms: a path of up to 2π rad at
 0.15 rad/s takes 42 s, and ``dls-limits`` finishes most reachable targets within 45 s of its end)."""
@@ -301,11 +339,16 @@ class PlanConfig:
     """Control steps each candidate is rolled out for, path included."""
     seed: int = 0
     """Seed of the random stream the seed configurations are drawn from."""
+    objective: str = "time"
+    """Which candidate a run follows: ``time``, the one that succeeds soonest; ``base-turn``, among those
+    that succeed the one whose base has turned least at its success. Where none
+    succeeds, both follow the one that ends closest to the target (:attr:`Rollouts.score`)."""
 
     def __post_init__(self) -> None:
         rules = {"seeds": (self.seeds >= 0, ">= 0"), "iterations": (self.iterations >= 1, ">= 1"),
                  "ik_step": (self.ik_step > 0, "> 0"), "substep": (self.substep > 0, "> 0"),
-                 "horizon_steps": (self.horizon_steps >= 1, ">= 1")}
+                 "horizon_steps": (self.horizon_steps >= 1, ">= 1"),
+                 "objective": (self.objective in PLAN_OBJECTIVES, f"one of {PLAN_OBJECTIVES}")}
         bad = [f"{name} = {getattr(self, name)!r} (must be {rule})" for name, (ok, rule) in rules.items() if not ok]
         if bad:
             raise ValueError(f"PlanConfig: {'; '.join(bad)}")
@@ -321,8 +364,8 @@ class DlsPlan(_PerRun):
     base's motion depends on the path, not on its speed), so the plan accounts for how far the path
     turns and moves the base. Each plan — move along the straight path at the rate limit, then
     ``dls-limits`` — and ``dls-limits`` from the start are rolled out on the plant model for
-    ``config.horizon_steps`` steps (:func:`rollout_scores`); the run follows the best (ties:
-    ``dls-limits`` itself). Along the path the command tracks it in joint space (the rate that brings
+    ``config.horizon_steps`` steps (:func:`roll_out`); the run follows the best by ``config.objective``
+    (ties: ``dls-limits`` itself). Along the path the command tracks it in joint space (the rate that brings
     the measured angles to the path's next point, clipped to the limit), so on the noise-free plant it
     is the path the rollout ran. A run that meets the success criterion on its path leaves it for
     ``dls-limits`` there (the rollout ended at success: the rest of the path is unchecked), which
@@ -412,29 +455,43 @@ class DlsPlan(_PerRun):
         """The path ends ``(n, 1 + K, 7)`` of the candidates: each state itself (``dls-limits`` at once), then ``ends``."""
         return np.concatenate((state.joint_angles[:, None, :], ends), axis=1)
 
-    def scores(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
-               ends: np.ndarray) -> np.ndarray:
-        """Scores ``(n, 1 + K)`` of ``dls-limits`` from these states and of the paths to ``ends``
-        ``(n, K, 7)`` (lower is better; :func:`rollout_scores`)."""
+    def outcomes(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
+                 ends: np.ndarray) -> Rollouts:
+        """:class:`Rollouts` ``(n, 1 + K)`` of ``dls-limits`` from these states and of the paths to ``ends``
+        ``(n, K, 7)`` (:func:`roll_out`)."""
         n, K = ends.shape[0], ends.shape[1]
         origin = np.repeat(state.joint_angles, K + 1, axis=0)
         goal = self._candidates(state, ends).reshape(n * (K + 1), N_JOINTS)
         path_steps = self._steps_of(origin, goal)
-        return rollout_scores(
+        return roll_out(
             state, target_position, target_direction, K + 1,
             lambda s, tp, td, h: self._rates(s, tp, td, origin, goal, path_steps, np.full(n * (K + 1), h)),
             self.env_config, self.config.horizon_steps, self.params).reshape(n, K + 1)
 
+    def scores(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
+               ends: np.ndarray) -> np.ndarray:
+        """Scores ``(n, 1 + K)`` of :meth:`outcomes` (lower is better; :attr:`Rollouts.score`)."""
+        return self.outcomes(state, target_position, target_direction, ends).score
+
+    def choose(self, found: Rollouts) -> np.ndarray:
+        """The candidate ``(n,)`` each run follows, by ``config.objective``, of :class:`Rollouts` ``(n, 1 + K)``."""
+        if self.config.objective == "time":
+            return np.argmin(found.score, axis=1)
+        succeeds = found.score <= self.config.horizon_steps
+        stillest = np.argmin(np.where(succeeds, found.base_turn, np.inf), axis=1)
+        return np.where(succeeds.any(axis=1), stillest, np.argmin(found.score, axis=1))
+
     def plan(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
         """The chosen path end ``(n, 7)`` of each state (its start: ``dls-limits`` at once) and the
-        candidates' scores ``(n, 1 + seeds)``."""
+        chosen candidate's score ``(n,)`` (:attr:`Rollouts.score`; ``nan`` without seeds)."""
         n = state.joint_angles.shape[0]
         if self.config.seeds == 0 or n == 0:
-            return state.joint_angles.copy(), np.full((n, 1), np.nan)
+            return state.joint_angles.copy(), np.full(n, np.nan)
         ends = self.plan_ends(state, target_position, target_direction)
-        score = self.scores(state, target_position, target_direction, ends)
-        return self._candidates(state, ends)[np.arange(n), np.argmin(score, axis=1)], score
+        found = self.outcomes(state, target_position, target_direction, ends)
+        choice = (np.arange(n), self.choose(found))
+        return self._candidates(state, ends)[choice], found.score[choice]
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         parts = unpack_observation(obs)
@@ -449,7 +506,7 @@ class DlsPlan(_PerRun):
             if rows.size:
                 self.goal[runs[rows]], score = self.plan(parts.state.take(rows), parts.target_position[rows],
                                                          parts.target_direction[rows])
-                self.score[runs[rows]] = score.min(axis=1)
+                self.score[runs[rows]] = score
             self.path_steps[r] = self._steps_of(self.origin[r], self.goal[r])
             self.planned[r] = True
         # At the target the path is left for dls-limits, which converges there and holds the barrier; the

@@ -59,8 +59,8 @@ class CampaignOptions:
     ``loop.dt``. Not used over HTTP (the service has its own)."""
     apf_prediction: str = "linear"
     """How ``apf-greedy`` scores its candidates (see :class:`validation.baselines.ApfConfig`)."""
-    plan_seeds: int = PlanConfig.seeds
-    """Plans ``dls-plan`` makes per run (:attr:`validation.baselines.PlanConfig.seeds`)."""
+    plan: PlanConfig = PlanConfig()
+    """The settings of ``dls-plan`` (its plans per run, what it chooses among them)."""
     starts: str = "random"
     """The start set of the ``random`` and ``random-targets`` scenarios (:data:`plant.starts.START_SETS`)."""
     dispersion: Dispersion | None = None
@@ -69,9 +69,9 @@ class CampaignOptions:
 
 def replay_settings(opts: CampaignOptions) -> dict[str, Any]:
     """What a report entry records, beyond its scenario, noise and seed, so that ``ffsm view`` can
-    run the campaign again exactly: the start set, ``apf-greedy``'s prediction, ``dls-plan``'s plans per
-    run and the runtime's settings."""
-    return {"starts": opts.starts, "apf_prediction": opts.apf_prediction, "plan_seeds": opts.plan_seeds,
+    run the campaign again exactly: the start set, ``apf-greedy``'s prediction, ``dls-plan``'s settings and
+    the runtime's."""
+    return {"starts": opts.starts, "apf_prediction": opts.apf_prediction, "plan": asdict(opts.plan),
             "runtime": asdict(opts.runtime)}
 
 
@@ -83,8 +83,8 @@ def options_for_replay(summary: dict[str, Any]) -> dict[str, Any]:
         out["starts"] = str(summary["starts"])
     if "apf_prediction" in summary:
         out["apf_prediction"] = str(summary["apf_prediction"])
-    if "plan_seeds" in summary:
-        out["plan_seeds"] = int(summary["plan_seeds"])
+    if "plan" in summary:
+        out["plan"] = PlanConfig(**summary["plan"])
     if "runtime" in summary:
         rt = dict(summary["runtime"])
         if "backoff_scales" in rt:
@@ -157,7 +157,7 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                     ctrl: LoopController = HttpController(opts.url, ctrl_name, token=opts.token)
                 else:
                     ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt,
-                                           opts.plan_seeds)
+                                           opts.plan)
                 loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
                 res = run_scenario(opts, sc, ctrl, fmu_path)
                 summaries.append(summarize(sc, res, ctrl_name, ctrl.stack, opts.plant, opts.seed, loop)

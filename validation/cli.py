@@ -67,6 +67,25 @@ def _camera(args: argparse.Namespace) -> Any:
     return CameraOptions(**given)
 
 
+def add_plan_arguments(p: argparse.ArgumentParser) -> None:
+    """``--plan-seeds`` and ``--plan-objective``: the settings of ``dls-plan`` (``ffsm validate``, ``ffsm evaluate``)."""
+    from validation.baselines import PLAN_OBJECTIVES, PlanConfig
+
+    p.add_argument("--plan-seeds", type=non_negative_int, default=PlanConfig.seeds,
+                   help="plans dls-plan makes per run, each from its own random seed configuration (>= 0; 0: "
+                        "dls-limits; its planning time grows with them; default %(default)s)")
+    p.add_argument("--plan-objective", default=PlanConfig.objective, choices=PLAN_OBJECTIVES,
+                   help="which plan dls-plan follows among those that reach the target on the plant model: time, "
+                        "the soonest; base-turn, the one that has turned the base least there (default %(default)s)")
+
+
+def plan_config(args: argparse.Namespace) -> Any:
+    """The :class:`validation.baselines.PlanConfig` of :func:`add_plan_arguments`' options."""
+    from validation.baselines import PlanConfig
+
+    return PlanConfig(seeds=args.plan_seeds, objective=args.plan_objective)
+
+
 def _runtime(args: argparse.Namespace) -> Any:
     """The in-process runtime's settings of ``--uncertainty-kappa``, ``--noise-adapt-steps``, ``--no-caution``."""
     from runtime import RuntimeConfig
@@ -130,7 +149,8 @@ def _validate(args: argparse.Namespace) -> int:
         token=args.token if args.token is not None else os.environ.get("FFSM_API_TOKEN") or None,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
         camera=_camera(args), runtime=_runtime(args),
-        loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction, plan_seeds=args.plan_seeds,
+        loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
+        plan=plan_config(args),
         dispersion=_dispersion(args, scenarios, model), starts=args.starts,
     )
     if args.starts != "random" and "random" not in scenarios and "random-targets" not in scenarios:
@@ -343,7 +363,6 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     from plant.starts import START_SETS
-    from validation.baselines import PlanConfig
     from validation.pipeline import CONTROLLERS
     from validation.plants import PLANTS
     from validation.scenarios import SCENARIOS
@@ -402,9 +421,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "random-targets 0.97)")
     p.add_argument("--apf-prediction", default="linear", choices=["linear", "exact"],
                    help="how apf-greedy scores its 3^7 candidates (default %(default)s)")
-    p.add_argument("--plan-seeds", type=non_negative_int, default=PlanConfig.seeds,
-                   help="plans dls-plan makes per run, each from its own random seed configuration (>= 0; 0: "
-                        "dls-limits; its planning time grows with them; default %(default)s)")
+    add_plan_arguments(p)
     p.add_argument("--starts", default="random", choices=START_SETS,
                    help="start set of --scenario random and random-targets (plant.starts: near-collision, beyond ±π/2, far from the "
                         "target, mixed; default %(default)s)")

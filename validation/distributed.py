@@ -95,7 +95,7 @@ def run_shard(opts: CampaignOptions, model: bytes | None, sc: Scenario, controll
     t0, cpu0 = time.perf_counter(), time.process_time()
     model_path = None if model is None else _model_file(model)
     shard_opts = replace(opts, model=model_path, loop=replace(opts.loop, trace_runs=max(0, opts.loop.trace_runs - first)))
-    ctrl = make_controller(controller, model_path, opts.runtime, opts.apf_prediction, opts.loop.dt, opts.plan_seeds)
+    ctrl = make_controller(controller, model_path, opts.runtime, opts.apf_prediction, opts.loop.dt, opts.plan)
     setup = time.perf_counter() - t0
     res = run_scenario(shard_opts, sc, ctrl, None, (first, total))
     return {"records": res.records, "traces": res.traces, "wall_s": res.wall_s, "controller_s": res.controller_s,

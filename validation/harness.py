@@ -33,7 +33,7 @@ import numpy as np
 
 from plant.collision import min_link_distance
 from plant.dynamics import PlantState
-from plant.kinematics import ArmPoseB, quat_multiply, quat_to_rotation, rotate_vector, rotation_angle_of_quat
+from plant.kinematics import ArmPoseB, attitude_change, quat_to_rotation, rotate_vector
 from plant.params import (
     CONTROL_DT,
     N_JOINTS,
@@ -254,8 +254,7 @@ class RunTracker:
     def records(self, final: PlantState) -> list[dict[str, Any]]:
         """One record per run (the keys of :data:`validation.report.RECORD_FIELDS` but ``label``)."""
         collided = self.min_d <= self.config.d_collision
-        conj = self.start.base_quaternion_wxyz * np.array([1.0, -1.0, -1.0, -1.0])
-        att = np.rad2deg(rotation_angle_of_quat(quat_multiply(final.base_quaternion_wxyz, conj)))
+        att = np.rad2deg(attitude_change(self.start.base_quaternion_wxyz, final.base_quaternion_wxyz))
         dpos = np.linalg.norm(final.base_position - self.start.base_position, axis=-1)
         records = []
         for i in range(self.starts.shape[0]):

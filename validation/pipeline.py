@@ -127,11 +127,11 @@ class ZeroPolicy:
 
 
 def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = CONTROL_DT,
-                     apf_prediction: str = "linear", plan_seeds: int = PlanConfig.seeds) -> RatePolicy:
+                     apf_prediction: str = "linear", plan: PlanConfig = PlanConfig()) -> RatePolicy:
     """The baseline called ``name`` (one of :data:`CONTROLLERS` except ``policy``) at the rate limit
     ``qdot_max`` and control step ``dt``; ``apf_prediction`` is ``apf-greedy``'s
-    (:attr:`validation.baselines.ApfConfig.prediction`), ``plan_seeds`` the plans ``dls-plan`` makes per
-    run (:attr:`validation.baselines.PlanConfig.seeds`: its planning time grows with them)."""
+    (:attr:`validation.baselines.ApfConfig.prediction`), ``plan`` the settings of ``dls-plan`` (its
+    plans per run and what it chooses among them)."""
     limits = LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt))  # dls-limits'
     if name == "gjm-dls":
         return GjmDls(DLSConfig(qdot_max=qdot_max))
@@ -142,7 +142,7 @@ def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = 
     if name in LOOKAHEAD_HORIZONS:
         return DlsLookahead(candidate_settings(limits), horizon_steps=LOOKAHEAD_HORIZONS[name], dt=dt)
     if name == "dls-plan":
-        return DlsPlan(PlanConfig(seeds=plan_seeds), limits=limits, dt=dt)
+        return DlsPlan(plan, limits=limits, dt=dt)
     if name == "apf-greedy":
         return ApfGreedy(ApfConfig(qdot_max=qdot_max, dt=dt, prediction=apf_prediction))
     if name == "zero":
@@ -233,13 +233,13 @@ class RuntimeLoopController:
 
 def make_controller(name: str, model: str | Path | None = None, config: RuntimeConfig = RuntimeConfig(),
                     apf_prediction: str = "linear", dt: float = CONTROL_DT,
-                    plan_seeds: int = PlanConfig.seeds) -> RuntimeLoopController:
+                    plan: PlanConfig = PlanConfig()) -> RuntimeLoopController:
     """The runtime's controller (estimator + the named policy + safety filter) for a loop of step ``dt``.
 
     ``config`` holds the runtime's settings (safety filter, estimator); its ``control_dt`` is
     set to ``dt``, so that a policy made for another step is refused. A baseline's rate limit
     is ``config.rate_limit`` (default :data:`plant.params.JOINT_RATE_LIMIT`); ``apf_prediction`` and
-    ``plan_seeds``: :func:`make_rate_policy`'s.
+    ``plan``: :func:`make_rate_policy`'s.
     """
     if name not in CONTROLLERS:
         raise ValueError(f"controller: expected one of {CONTROLLERS}, got {name!r}")
@@ -250,5 +250,5 @@ def make_controller(name: str, model: str | Path | None = None, config: RuntimeC
         pol = Policy(resolve_model(model).path)  # None: the one resolution order of every command
     else:
         qdot_max = JOINT_RATE_LIMIT if config.rate_limit is None else config.rate_limit
-        pol = BaselinePolicy(make_rate_policy(name, qdot_max, dt, apf_prediction, plan_seeds), name, qdot_max, dt)
+        pol = BaselinePolicy(make_rate_policy(name, qdot_max, dt, apf_prediction, plan), name, qdot_max, dt)
     return RuntimeLoopController(Controller(pol, replace(config, control_dt=dt)), name)

@@ -5,9 +5,9 @@ JSON report (``--json FILE``)::
     {"format": "ffsm.validation/1", "passed": bool,
      "scenarios": [{"scenario", "controller", "stack", "plant", "runs", "successes",
                     "success_rate", "passed", "criterion", ..., "records": [{...per run...}],
-                    "starts", "apf_prediction", "plan_seeds", "runtime"}]}
+                    "starts", "apf_prediction", "plan", "runtime"}]}
 
-``starts``, ``apf_prediction``, ``plan_seeds`` and ``runtime`` (the :class:`runtime.RuntimeConfig` of the
+``starts``, ``apf_prediction``, ``plan`` (``dls-plan``'s settings) and ``runtime`` (the :class:`runtime.RuntimeConfig` of the
 in-process stack) are the campaign settings ``ffsm view`` needs to replay a run (``validation.campaign.replay_settings``).
 
 A record has ``run``, ``label``, ``start_joint_angles`` (rad), ``success``, ``outcome``

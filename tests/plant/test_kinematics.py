@@ -12,10 +12,12 @@ from plant.kinematics import (
     arm_jacobians_B,
     arm_kinematics_B,
     arm_pose_B,
+    attitude_change,
     base_position_from_com,
     check_array,
     momentum,
     quat_exp,
+    quat_multiply,
     quat_rotate_body,
     quat_to_rotation,
     rotation_angle_of_quat,
@@ -244,3 +246,15 @@ def test_a_state_at_rest_is_the_base_at_its_position_unturned_and_the_arm_at_its
     np.testing.assert_array_equal(state.joint_angles, q)
     q[0, 0] = 9.0
     assert state.joint_angles[0, 0] != 9.0  # a copy: the caller's array may change afterwards
+
+
+def test_attitude_change_is_the_angle_turned_whatever_the_frame_and_the_sign():
+    rng = np.random.default_rng(4)
+    q = quat_exp(rng.normal(size=(50, 3)))
+    v = rng.normal(size=(50, 3))
+    angle = rng.uniform(0.0, np.pi - 1e-3, 50)
+    r = quat_exp(v / np.linalg.norm(v, axis=-1, keepdims=True) * angle[:, None])
+    np.testing.assert_allclose(attitude_change(q, quat_multiply(r, q)), angle, atol=1e-9)  # turned in I
+    np.testing.assert_allclose(attitude_change(q, quat_multiply(q, r)), angle, atol=1e-9)  # turned in the body
+    np.testing.assert_allclose(attitude_change(-q, quat_multiply(r, q)), angle, atol=1e-9)  # q and -q: one attitude
+    np.testing.assert_allclose(attitude_change(q, q), 0.0, atol=1e-12)

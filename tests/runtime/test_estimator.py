@@ -7,7 +7,7 @@ import pytest
 
 from plant.batch import sample_starts
 from plant.dynamics import PlantState, step
-from plant.kinematics import quat_multiply, rotation_angle_of_quat, system_com
+from plant.kinematics import attitude_change, system_com
 from runtime import RuntimeConfig, StateEstimator
 from runtime.estimator import _check_measurement, _JointFilter, _kalman_joint_step
 
@@ -32,11 +32,6 @@ def _rollout(n: int, steps: int, seed: int):
     return states, commands, rng
 
 
-def _quat_angle_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    conj = b * np.array([1.0, -1.0, -1.0, -1.0])
-    return rotation_angle_of_quat(quat_multiply(conj, a))
-
-
 def _run(states, commands, rng, config=RuntimeConfig(), outliers=0.0, drop=0.0, quat=True, gap=None):
     n = states[0].joint_angles.shape[0]
     noisy = lambda s: s.joint_angles + rng.uniform(-NOISE, NOISE, (n, 7))  # noqa: E731
@@ -55,7 +50,7 @@ def _run(states, commands, rng, config=RuntimeConfig(), outliers=0.0, drop=0.0, 
             out = est.update(u, z, mask, base_quaternion_wxyz=true.base_quaternion_wxyz if quat else None)
         raw_err.append(z - true.joint_angles)
         est_err.append(out.state.joint_angles - true.joint_angles)
-        att_err.append(_quat_angle_error(out.state.base_quaternion_wxyz, true.base_quaternion_wxyz))
+        att_err.append(attitude_change(true.base_quaternion_wxyz, out.state.base_quaternion_wxyz))
         pos_err.append(np.linalg.norm(out.state.base_position - true.base_position, axis=-1))
         flags.append((out, spikes, mask))
     return (np.array(raw_err), np.array(est_err), np.array(att_err), np.array(pos_err), flags)

@@ -12,11 +12,12 @@ from plant.batch import EnvConfig, ManipulatorBatch
 from plant.controllers import LimitsConfig
 from plant.domain import DEFAULT_DOMAIN
 from plant.dynamics import PlantState, kinematics, step
+from plant.kinematics import attitude_change
 from plant.potential import task_errors
 from tests.plant.test_env import contact_at_its_own_tip_pose
 from tests.validation.test_cli import ffsm
 from training.evaluate import held_out_pairs, run_episodes
-from validation.baselines import DlsLimits, DlsPlan, PlanConfig, rollout_scores
+from validation.baselines import DlsLimits, DlsPlan, PlanConfig, roll_out, rollout_scores
 from validation.campaign import CampaignOptions, options_for_replay, replay_settings
 from validation.pipeline import make_controller, make_rate_policy
 
@@ -151,6 +152,7 @@ def test_named_runs_keep_their_path_when_others_drop_out() -> None:
 @pytest.mark.parametrize(("kwargs", "message"), [
     ({"seeds": -1}, "seeds = -1"), ({"iterations": 0}, "iterations = 0"), ({"ik_step": 0.0}, "ik_step"),
     ({"substep": -0.1}, "substep"), ({"horizon_steps": 0}, "horizon_steps"),
+    ({"objective": "stillest"}, "objective = 'stillest' \\(must be one of \\('time', 'base-turn'\\)\\)"),
 ])
 def test_bad_settings_are_refused(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
@@ -173,14 +175,15 @@ def test_ffsm_validate_and_evaluate_run_it(tmp_path: Path) -> None:
     assert list(json.loads((tmp_path / "raw.json").read_text())["controllers"]) == ["dls-plan", "dls-limits"]
 
 
-def test_the_plans_per_run_reach_the_planner_its_records_and_a_replay(tmp_path: Path) -> None:
-    """``--plan-seeds K`` sets :attr:`PlanConfig.seeds` of the planner that runs (raw and behind the runtime),
-    the evaluation and the validation report record it, ``ffsm view`` replays with it; with 0 plans the
-    raw records are ``dls-limits``' to the step."""
-    assert make_rate_policy("dls-plan", plan_seeds=3).config.seeds == 3
-    assert make_rate_policy("dls-plan").config.seeds == PlanConfig().seeds
-    assert make_controller("dls-plan", plan_seeds=2).controller.policy.rate_policy.config.seeds == 2
-    assert options_for_replay(replay_settings(CampaignOptions(plan_seeds=4)))["plan_seeds"] == 4
+def test_the_plan_settings_reach_the_planner_its_records_and_a_replay(tmp_path: Path) -> None:
+    """``--plan-seeds K`` and ``--plan-objective`` set the :class:`PlanConfig` of the planner that runs (raw
+    and behind the runtime), the evaluation and the validation report record it, ``ffsm view`` replays
+    with it; with 0 plans the raw records are ``dls-limits``' to the step."""
+    settings = PlanConfig(seeds=3, objective="base-turn")
+    assert make_rate_policy("dls-plan", plan=settings).config == settings
+    assert make_rate_policy("dls-plan").config == PlanConfig()
+    assert make_controller("dls-plan", plan=settings).controller.policy.rate_policy.config == settings
+    assert options_for_replay(replay_settings(CampaignOptions(plan=settings)))["plan"] == settings
     runs = {}
     for name, extra in (("dls-plan", ["--plan-seeds", "0"]), ("dls-limits", [])):
         out = tmp_path / f"{name}.json"
@@ -188,14 +191,68 @@ def test_the_plans_per_run_reach_the_planner_its_records_and_a_replay(tmp_path: 
                    "--max-steps", "60", "--json", str(out))
         assert res.returncode == 0, res.stderr
         runs[name] = json.loads(out.read_text()) | {"stdout": res.stdout}
-    assert runs["dls-plan"]["plan_seeds"] == 0 and "plan_seeds" not in runs["dls-limits"]
-    assert "dls-plan (0 plans per run)" in runs["dls-plan"]["stdout"]
+    assert runs["dls-plan"]["plan"]["seeds"] == 0 and "plan" not in runs["dls-limits"]
+    assert "dls-plan (0 plans per run, objective time)" in runs["dls-plan"]["stdout"]
     assert runs["dls-plan"]["records"] == runs["dls-limits"]["records"]
     out = tmp_path / "rt.json"
-    res = ffsm("validate", "--scenario", "random", "--controller", "dls-plan", "--plan-seeds", "1", "--runs", "1",
-               "--max-steps", "30", "--min-success-rate", "0", "--json", str(out))
+    res = ffsm("validate", "--scenario", "random", "--controller", "dls-plan", "--plan-seeds", "1",
+               "--plan-objective", "base-turn", "--runs", "1", "--max-steps", "30", "--min-success-rate", "0",
+               "--json", str(out))
     assert res.returncode == 0, res.stderr
-    assert json.loads(out.read_text())["scenarios"][0]["plan_seeds"] == 1
+    recorded = json.loads(out.read_text())["scenarios"][0]["plan"]
+    assert PlanConfig(**recorded) == PlanConfig(seeds=1, objective="base-turn")
+
+
+def test_a_rollouts_base_turn_is_the_plants_where_the_candidate_ends() -> None:
+    """``Rollouts.base_turn`` against the plant stepped on its own: at the horizon for a candidate that
+    never gets there, at its success step for one that does (the target: where the same rates take the
+    tip in 40 steps, which for the arm that does not move is where it starts: a success at once, no turn)."""
+    rng = np.random.default_rng(11)
+    q0 = rng.uniform(-1.0, 1.0, (3, 7))
+    rates = np.tile(rng.uniform(-0.15, 0.15, (1, 7)), (3, 1))
+    rates[2] = 0.0
+    start = _start_state(q0)
+    states = [start]
+    for _ in range(60):
+        states.append(step(states[-1], rates, CFG.dt)[0])
+    kin = kinematics(states[40])
+    tip, pointing = kin.ee_position.copy(), kin.ee_direction.copy()
+    far = np.tile([5.0, 5.0, 5.0], (3, 1))  # out of reach: ends at the horizon
+    for target, horizon in ((far, 60), (tip, 200)):
+        found = roll_out(start, target, pointing, 1, lambda s, tp, td, h: rates, CFG, horizon)
+        end = np.minimum(found.score, horizon).astype(int) if np.all(np.isfinite(found.score)) else None
+        assert end is not None, "no candidate collides here"
+        expected = np.array([attitude_change(start.base_quaternion_wxyz[i], states[end[i]].base_quaternion_wxyz[i])
+                             for i in range(3)])
+        np.testing.assert_allclose(found.base_turn, expected, atol=1e-9)
+        assert found.base_turn[2] == 0.0 and found.base_turn[:2].min() > 1e-4
+    assert np.all(found.score[:2] <= 40), "the moving arms met the target on the way"
+    assert found.score[2] == 1, "the still arm starts at its target"
+
+
+def test_the_base_turn_objective_follows_the_stillest_success() -> None:
+    """Among the same candidates, ``base-turn`` follows the success that has turned the base least (where
+    one succeeds; else the candidate ``time`` follows), and the runs it makes succeed where ``time``'s do."""
+    starts, targets = held_out_pairs(6, 43, DEFAULT_DOMAIN, CFG)
+    soonest, stillest = (DlsPlan(PlanConfig(seeds=3, horizon_steps=2500, objective=o)) for o in ("time", "base-turn"))
+    state = PlantState.at_rest(starts, CFG.base_position)
+    ends = soonest.plan_ends(state, targets.position, targets.direction)
+    found = soonest.outcomes(state, targets.position, targets.direction, ends)
+    by_time, by_turn = soonest.choose(found), stillest.choose(found)
+    rows = np.arange(len(starts))
+    succeeds = found.score <= 2500
+    some = succeeds.any(axis=1)
+    assert some.sum() >= 4 and (found.base_turn[succeeds].max() > 0)
+    least = np.where(succeeds, found.base_turn, np.inf).min(axis=1)
+    np.testing.assert_array_equal(found.base_turn[rows, by_turn][some], least[some])
+    assert np.all(succeeds[rows, by_turn][some])
+    assert np.all(found.base_turn[rows, by_turn][some] <= found.base_turn[rows, by_time][some])
+    np.testing.assert_array_equal(by_turn[~some], by_time[~some])
+    runs = {name: run_episodes(lambda o, p=p: p(np.asarray(o, float)), starts, CFG, 2500, targets=targets)
+            for name, p in (("time", DlsPlan(PlanConfig(seeds=3, horizon_steps=2500))),
+                            ("base-turn", DlsPlan(PlanConfig(seeds=3, horizon_steps=2500, objective="base-turn"))))}
+    assert [r["success"] for r in runs["time"].records] == [r["success"] for r in runs["base-turn"].records]
+    assert [r["success"] for r in runs["time"].records] == list(some)
 
 
 def test_reaching_the_target_in_contact_is_scored_a_collision_and_counted_one():
