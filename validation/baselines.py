@@ -31,7 +31,8 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
   the path leaves the base (inverse kinematics through the plant model's simulation of each path,
   from :attr:`PlanConfig.seeds` random seed configurations), rolls each path followed by
   ``dls-limits``, and ``dls-limits`` alone, out on the plant model for
-  :data:`PLAN_HORIZON_STEPS` and follows the best. Stateful per run, like ``dls-lookahead``.
+  :data:`PLAN_HORIZON_STEPS` and follows the best (:attr:`PlanConfig.objective`: the soonest success,
+  or the one that turns the base least). Stateful per run, like ``dls-lookahead``.
 * :class:`ApfGreedy` (``apf-greedy``): the APF planner of the paper's Figure 3: at every
   step every neighbouring joint-angle set (each joint -δ, 0, +δ with δ = q̇_max dt: 3^7 =
   2187 candidates) is scored by the potential U of Eq. (17) and the arm moves to the best
