@@ -153,7 +153,7 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
     ending at each depth of :func:`plant.domain.domain_sizes` would get, beside the share of random
     reachable targets it holds); with ``json_path``, write every controller's summary, depth table,
     trade-off and records there; with ``plot_path``, draw the trade-off
-    (:func:`validation.plots.plot_domain_tradeoff`). ``plan_seeds``: :func:`evaluate_model`'s.
+    (:func:`validation.plots.plot_domain_tradeoff`). ``plan``: :func:`evaluate_model`'s.
 
     Raises :class:`runtime.TargetOutsideDomain` when the model's domain does not hold the targets.
     """
