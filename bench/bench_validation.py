@@ -14,7 +14,7 @@ Prints one JSON object:
 * ``dls_plan_planning_s``: seconds of one core that ``dls-plan`` takes to plan, per arm, for one
   arm and for 20 at a time (held-out pairs of the reach domain), split into the inverse kinematics
   of its paths and the rollouts that choose among them; median of 3; ``one_arm_by_plan_seeds``: the
-  same total for one arm with 6, 12 and 24 plans per run (``--plan-seeds``).
+  same total for one arm with 6 (the default: ``arms_1``'s), 12 and 24 plans per run (``--plan-seeds``).
 """
 
 from __future__ import annotations
@@ -178,7 +178,9 @@ def bench_planning(batches: tuple[int, ...] = (1, 20), repeats: int = 3, plan_se
     from validation.baselines import PlanConfig
 
     out: dict[str, Any] = {f"arms_{n}": _planning_times(n, PlanConfig.seeds, repeats) for n in batches}
-    out["one_arm_by_plan_seeds"] = {str(k): _planning_times(1, k, repeats)["total_s_per_arm"] for k in plan_seeds}
+    out["one_arm_by_plan_seeds"] = {  # the default's one-arm time is arms_1's, not timed again
+        str(k): (out["arms_1"] if k == PlanConfig.seeds and "arms_1" in out else _planning_times(1, k, repeats))
+        ["total_s_per_arm"] for k in plan_seeds}
     return out
 
 

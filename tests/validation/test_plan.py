@@ -220,8 +220,8 @@ def test_a_rollouts_base_turn_is_the_plants_where_the_candidate_ends() -> None:
     far = np.tile([5.0, 5.0, 5.0], (3, 1))  # out of reach: ends at the horizon
     for target, horizon in ((far, 60), (tip, 200)):
         found = roll_out(start, target, pointing, 1, lambda s, tp, td, h: rates, CFG, horizon)
-        end = np.minimum(found.score, horizon).astype(int) if np.all(np.isfinite(found.score)) else None
-        assert end is not None, "no candidate collides here"
+        assert np.all(np.isfinite(found.score)), "no candidate collides here"
+        end = np.minimum(found.score, horizon).astype(int)
         expected = np.array([attitude_change(start.base_quaternion_wxyz[i], states[end[i]].base_quaternion_wxyz[i])
                              for i in range(3)])
         np.testing.assert_allclose(found.base_turn, expected, atol=1e-9)
