@@ -83,6 +83,14 @@ def non_negative_float(text: str) -> float:
     return value
 
 
+def turn_deg(text: str) -> float:
+    """An angle a body may turn, degrees, in (0, 180]."""
+    value = _number(text, float, "an angle in (0, 180] degrees")
+    if not 0.0 < value <= 180.0:
+        raise argparse.ArgumentTypeError(f"expected an angle in (0, 180] degrees, got {text!r}")
+    return value
+
+
 def probability(text: str) -> float:
     """A number in [0, 1]."""
     value = _number(text, float, "a probability in [0, 1]")

@@ -129,6 +129,7 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["validate", "--apf-prediction", "bogus"], ("--apf-prediction", "invalid choice: 'bogus'")),
     (["validate", "--plan-seeds", "-1"], ("--plan-seeds", "expected an integer >= 0")),
     (["validate", "--plan-objective", "stillest"], ("--plan-objective", "invalid choice: 'stillest'")),
+    (["validate", "--plan-max-base-turn", "0"], ("--plan-max-base-turn", "expected an angle in (0, 180] degrees")),
     (["validate", "--stack", "standalone"], ("--stack", "the standalone stack was removed")),
     # validate: files, folders, the model
     (["validate", "--plant", "fmu", "--fmu", "{missing}"], ("--fmu", "expected an existing file", "does not exist")),
@@ -214,6 +215,7 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["evaluate", "--episodes", "nan"], ("--episodes", "expected a positive integer")),
     (["evaluate", "--seed", "-2"], ("--seed", "expected an integer >= 0")),
     (["evaluate", "--plan-seeds", "2.5"], ("--plan-seeds", "expected an integer >= 0")),
+    (["evaluate", "--plan-max-base-turn", "200"], ("--plan-max-base-turn", "expected an angle in (0, 180] degrees")),
     (["evaluate", "--max-steps", "0"], ("--max-steps", "expected a positive integer")),
     (["evaluate", "--json", "{under_file}"], ("--json", "expected an output file")),
     (["evaluate", "--json", "{empty_dir}"], ("--json", "is a folder")),

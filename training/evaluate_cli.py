@@ -10,6 +10,7 @@ the target's depth. A model whose target domain does not hold the targets refuse
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -133,7 +134,8 @@ def _plan_note(name: str, plan: PlanConfig | None) -> str:
     if name != "dls-plan":
         return ""
     settings = _plan(plan)
-    return f" ({settings.seeds} plans per run, objective {settings.objective})"
+    bound = "" if settings.max_base_turn is None else f", base turn <= {math.degrees(settings.max_base_turn):g} deg"
+    return f" ({settings.seeds} plans per run, objective {settings.objective}{bound})"
 
 
 def _classical(name: str, env_cfg: EnvConfig, plan: PlanConfig | None = None) -> PolicyFn:

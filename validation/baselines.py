@@ -32,7 +32,8 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
   from :attr:`PlanConfig.seeds` random seed configurations), rolls each path followed by
   ``dls-limits``, and ``dls-limits`` alone, out on the plant model for
   :data:`PLAN_HORIZON_STEPS` and follows the best (:attr:`PlanConfig.objective`: the soonest success,
-  or the one that turns the base least). Stateful per run, like ``dls-lookahead``.
+  or the one that turns the base least; within :attr:`PlanConfig.max_base_turn` where one is set).
+  Stateful per run, like ``dls-lookahead``.
 * :class:`ApfGreedy` (``apf-greedy``): the APF planner of the paper's Figure 3: at every
   step every neighbouring joint-angle set (each joint -δ, 0, +δ with δ = q̇_max dt: 3^7 =
   2187 candidates) is scored by the potential U of Eq. (17) and the arm moves to the best
@@ -65,6 +66,7 @@ from plant.controllers import (
 from plant.dynamics import Kinematics, PlantState, kinematics
 from plant.dynamics import step as plant_step
 from plant.kinematics import (
+    PeakTurn,
     arm_pose_B,
     attitude_change,
     base_position_from_com,
@@ -149,9 +151,11 @@ class Rollouts:
     base_turn: np.ndarray
     """How far the base has turned from its attitude at the start of the roll-out (rad) where the
     candidate ends: at its success, its collision or the horizon."""
+    peak_turn: np.ndarray
+    """The farthest the base has turned from that attitude on the way there (rad, ``>= base_turn``)."""
 
     def reshape(self, *shape: int) -> Rollouts:
-        return Rollouts(self.score.reshape(shape), self.base_turn.reshape(shape))
+        return Rollouts(self.score.reshape(shape), self.base_turn.reshape(shape), self.peak_turn.reshape(shape))
 
 
 def roll_out(state: PlantState, target_position: np.ndarray, target_direction: np.ndarray, copies: int,
@@ -175,9 +179,12 @@ def roll_out(state: PlantState, target_position: np.ndarray, target_direction: n
     score = np.full(n * copies, np.inf)
     start_attitude = state.base_quaternion_wxyz[rep]
     end_attitude = start_attitude.copy()
+    peak = PeakTurn(start_attitude)
     finished = np.zeros(n * copies, bool)
     for h in range(horizon_steps):
         _, _, _, _, info = sim.step(rates(sim.state, sim.target_position, sim.target_direction, h))
+        going = np.flatnonzero(~finished)
+        peak.update(going, sim.state.base_quaternion_wxyz[going])
         reached = info["is_success"] & ~finished
         score[reached] = h + 1
         ends = ~finished & (reached | info["self_collision"])
@@ -188,7 +195,7 @@ def roll_out(state: PlantState, target_position: np.ndarray, target_direction: n
     rest, der, ok = ~finished, sim.derived, env_config.success
     score[rest] = horizon_steps + 1 + 100.0 * (der["d_et"][rest] / ok.distance + der["a_et"][rest] / ok.angle)
     end_attitude[rest] = sim.state.base_quaternion_wxyz[rest]
-    return Rollouts(score, attitude_change(start_attitude, end_attitude))
+    return Rollouts(score, attitude_change(start_attitude, end_attitude), peak.angle)
 
 
 def rollout_scores(state: PlantState, target_position: np.ndarray, target_direction: np.ndarray, copies: int,
@@ -344,12 +351,20 @@ class PlanConfig:
     """Which candidate a run follows: ``time``, the one that succeeds soonest; ``base-turn``, among those
     that succeed the one whose base has turned least at its success. Where none
     succeeds, both follow the one that ends closest to the target (:attr:`Rollouts.score`)."""
+    max_base_turn: float | None = None
+    """A bound on how far a followed plan may turn the base on its way to the target (rad, the farthest
+    from its start attitude, :attr:`Rollouts.peak_turn`; ``None``: no bound). The objective chooses among
+    the candidates that succeed within it; where none does but some succeed, the run follows the success
+    whose base turns least on the way (the bound is then exceeded, by as little as the candidates
+    allow); where none succeeds, the closest, as without a bound."""
 
     def __post_init__(self) -> None:
         rules = {"seeds": (self.seeds >= 0, ">= 0"), "iterations": (self.iterations >= 1, ">= 1"),
                  "ik_step": (self.ik_step > 0, "> 0"), "substep": (self.substep > 0, "> 0"),
                  "horizon_steps": (self.horizon_steps >= 1, ">= 1"),
-                 "objective": (self.objective in PLAN_OBJECTIVES, f"one of {PLAN_OBJECTIVES}")}
+                 "objective": (self.objective in PLAN_OBJECTIVES, f"one of {PLAN_OBJECTIVES}"),
+                 "max_base_turn": (self.max_base_turn is None or 0 < self.max_base_turn <= np.pi,
+                                   "None or in (0, pi] rad")}
         bad = [f"{name} = {getattr(self, name)!r} (must be {rule})" for name, (ok, rule) in rules.items() if not ok]
         if bad:
             raise ValueError(f"PlanConfig: {'; '.join(bad)}")
@@ -366,7 +381,7 @@ class DlsPlan(_PerRun):
     turns and moves the base. Each plan — move along the straight path at the rate limit, then
     ``dls-limits`` — and ``dls-limits`` from the start are rolled out on the plant model for
     ``config.horizon_steps`` steps (:func:`roll_out`); the run follows the best by ``config.objective``
-    (ties: ``dls-limits`` itself). Along the path the command tracks it in joint space (the rate that brings
+    among those that succeed within ``config.max_base_turn`` (:meth:`choose`; ties: ``dls-limits`` itself). Along the path the command tracks it in joint space (the rate that brings
     the measured angles to the path's next point, clipped to the limit), so on the noise-free plant it
     is the path the rollout ran. A run that meets the success criterion on its path leaves it for
     ``dls-limits`` there (the rollout ended at success: the rest of the path is unchecked), which
@@ -475,12 +490,16 @@ class DlsPlan(_PerRun):
         return self.outcomes(state, target_position, target_direction, ends).score
 
     def choose(self, found: Rollouts) -> np.ndarray:
-        """The candidate ``(n,)`` each run follows, by ``config.objective``, of :class:`Rollouts` ``(n, 1 + K)``."""
-        if self.config.objective == "time":
-            return np.argmin(found.score, axis=1)
-        succeeds = found.score <= self.config.horizon_steps
-        stillest = np.argmin(np.where(succeeds, found.base_turn, np.inf), axis=1)
-        return np.where(succeeds.any(axis=1), stillest, np.argmin(found.score, axis=1))
+        """The candidate ``(n,)`` each run follows, by ``config.objective`` within ``config.max_base_turn``, of
+        :class:`Rollouts` ``(n, 1 + K)`` (ties: the first, ``dls-limits`` itself)."""
+        cfg = self.config
+        succeeds = found.score <= cfg.horizon_steps
+        within = succeeds if cfg.max_base_turn is None else succeeds & (found.peak_turn <= cfg.max_base_turn)
+        key = found.score if cfg.objective == "time" else found.base_turn
+        best = np.argmin(np.where(within, key, np.inf), axis=1)
+        least = np.argmin(np.where(succeeds, found.peak_turn, np.inf), axis=1)  # only where none is within
+        closest = np.argmin(found.score, axis=1)
+        return np.where(within.any(axis=1), best, np.where(succeeds.any(axis=1), least, closest))
 
     def plan(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from dataclasses import replace
@@ -20,6 +21,7 @@ from ffsm.args import (
     positive_int,
     probability,
     readable_file,
+    turn_deg,
     writable_file,
     writable_folder,
 )
@@ -68,7 +70,8 @@ def _camera(args: argparse.Namespace) -> Any:
 
 
 def add_plan_arguments(p: argparse.ArgumentParser) -> None:
-    """``--plan-seeds`` and ``--plan-objective``: the settings of ``dls-plan`` (``ffsm validate``, ``ffsm evaluate``)."""
+    """``--plan-seeds``, ``--plan-objective`` and ``--plan-max-base-turn``: the settings of ``dls-plan``
+    (``ffsm validate``, ``ffsm evaluate``)."""
     from validation.baselines import PLAN_OBJECTIVES, PlanConfig
 
     p.add_argument("--plan-seeds", type=non_negative_int, default=PlanConfig.seeds,
@@ -77,13 +80,18 @@ def add_plan_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plan-objective", default=PlanConfig.objective, choices=PLAN_OBJECTIVES,
                    help="which plan dls-plan follows among those that reach the target on the plant model: time, "
                         "the soonest; base-turn, the one that has turned the base least there (default %(default)s)")
+    p.add_argument("--plan-max-base-turn", type=turn_deg, default=None, metavar="DEG",
+                   help="dls-plan chooses by its objective among the plans that reach the target with the base "
+                        "turned at most DEG degrees; where none does, the one of those reaching it that turns it least "
+                        "(default: no bound)")
 
 
 def plan_config(args: argparse.Namespace) -> Any:
     """The :class:`validation.baselines.PlanConfig` of :func:`add_plan_arguments`' options."""
     from validation.baselines import PlanConfig
 
-    return PlanConfig(seeds=args.plan_seeds, objective=args.plan_objective)
+    bound = None if args.plan_max_base_turn is None else math.radians(args.plan_max_base_turn)
+    return PlanConfig(seeds=args.plan_seeds, objective=args.plan_objective, max_base_turn=bound)
 
 
 def _runtime(args: argparse.Namespace) -> Any:

@@ -13,7 +13,8 @@ in-process stack) are the campaign settings ``ffsm view`` needs to replay a run 
 A record has ``run``, ``label``, ``start_joint_angles`` (rad), ``success``, ``outcome``
 (``success`` / ``collision`` / ``stuck`` / ``timeout``), ``self_collision``,
 ``time_to_converge_s`` (null unless success), ``final_d_et_m``, ``final_a_et_deg``,
-``min_link_distance_m``, ``base_position_change_m``, ``base_attitude_change_deg``,
+``min_link_distance_m``, ``base_position_change_m``, ``base_attitude_change_deg`` (start to end),
+``peak_base_attitude_change_deg`` (the farthest the base turned from its start attitude on the way),
 ``safety_interventions`` (steps where the safety filter changed the command) and ``steps``.
 """
 
@@ -33,13 +34,13 @@ REPORT_FORMAT = "ffsm.validation/1"
 SCENARIO_FIELDS = ("scenario", "controller", "stack", "plant", "runs", "successes", "success_rate", "passed",
                    "criterion", "collisions", "stuck", "timeouts", "mean_time_to_converge_s",
                    "median_time_to_converge_s", "max_time_to_converge_s", "mean_base_attitude_change_deg",
-                   "max_base_attitude_change_deg", "mean_base_position_change_m", "min_link_distance_m",
+                   "max_base_attitude_change_deg", "max_peak_base_attitude_change_deg", "mean_base_position_change_m", "min_link_distance_m",
                    "runs_with_interventions", "controller_us_per_step", "wall_s", "runs_per_s", "noise", "seed",
                    "dt", "max_steps", "records")
 """Keys of every scenario entry of the JSON report."""
 RECORD_FIELDS = ("run", "label", "start_joint_angles", "success", "outcome", "self_collision", "time_to_converge_s",
                  "final_d_et_m", "final_a_et_deg", "min_link_distance_m", "base_position_change_m",
-                 "base_attitude_change_deg", "safety_interventions", "steps")
+                 "base_attitude_change_deg", "peak_base_attitude_change_deg", "safety_interventions", "steps")
 """Keys of every per-run record."""
 
 
@@ -88,6 +89,7 @@ def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: st
         "max_time_to_converge_s": _stat(times, np.max),
         "mean_base_attitude_change_deg": _stat(att, np.mean),
         "max_base_attitude_change_deg": _stat(att, np.max),
+        "max_peak_base_attitude_change_deg": _stat([r["peak_base_attitude_change_deg"] for r in recs], np.max),
         "mean_base_position_change_m": _stat([r["base_position_change_m"] for r in recs], np.mean),
         "min_link_distance_m": _stat([r["min_link_distance_m"] for r in recs], np.min),
         "runs_with_interventions": sum(r["safety_interventions"] > 0 for r in recs),

@@ -8,6 +8,7 @@ import pytest
 from plant.batch import EnvConfig, sample_starts
 from plant.controllers import DLSConfig, LimitsConfig, dls_rates
 from plant.dynamics import PlantState, kinematics, step
+from plant.kinematics import attitude_change
 from plant.model_format import FORMAT_VERSION, OBSERVATION_LAYOUT
 from plant.observation import DEFAULT_OBSERVATION_PARAMS, ObservationParams, build_observation, unpack_observation
 from plant.params import (
@@ -125,6 +126,36 @@ def test_a_stop_on_changing_measurements_is_not_stuck() -> None:
     res = run_closed_loop(make_controller("zero"), NumpyPlant(), TEST1, NoiseConfig(uniform_deg=5.0), config=cfg)
     rec = res.records[0]
     assert rec["outcome"] == "timeout" and rec["steps"] == 40
+
+
+class _ThereAndBack(Unfiltered):
+    """Joint 3 at +0.1 rad/s for 40 steps, then back at -0.1 rad/s (no estimator, no filter)."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def step(self, idx, measurement) -> StepOutput:
+        rates = np.zeros((len(idx), 7))
+        rates[:, 1] = 0.1 if self.calls < 40 else -0.1
+        self.calls += 1
+        return StepOutput(rates, np.zeros(len(idx), bool))
+
+
+def test_the_peak_base_turn_is_the_farthest_the_base_turned_on_the_way() -> None:
+    """A joint moved out and back turns the base out and back (under zero momentum the base's attitude
+    is a function of the joint path): the record's end-to-end change is about zero, its peak the turn
+    of the plant stepped on its own to the far end of the path."""
+    res = run_closed_loop(_ThereAndBack(), NumpyPlant(), TEST1, config=LoopConfig(max_steps=80))
+    rec = res.records[0]
+    state = PlantState.at_rest(TEST1, EnvConfig().base_position)  # the base's attitude does not depend on where it is
+    out = np.zeros((1, 7))
+    out[:, 1] = 0.1
+    for _ in range(40):
+        state = step(state, out, CONTROL_DT)[0]
+    far = np.rad2deg(attitude_change(np.array([1.0, 0.0, 0.0, 0.0]), state.base_quaternion_wxyz[0]))
+    assert far > 0.5
+    assert rec["peak_base_attitude_change_deg"] == pytest.approx(far, rel=1e-9)
+    assert rec["base_attitude_change_deg"] < 0.02 * far
 
 
 def test_timeout_and_collision_are_failures() -> None:

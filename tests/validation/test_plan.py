@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from plant.potential import task_errors
 from tests.plant.test_env import contact_at_its_own_tip_pose
 from tests.validation.test_cli import ffsm
 from training.evaluate import held_out_pairs, run_episodes
-from validation.baselines import DlsLimits, DlsPlan, PlanConfig, roll_out, rollout_scores
+from validation.baselines import DlsLimits, DlsPlan, PlanConfig, Rollouts, roll_out, rollout_scores
 from validation.campaign import CampaignOptions, options_for_replay, replay_settings
 from validation.pipeline import make_controller, make_rate_policy
 
@@ -153,6 +154,8 @@ def test_named_runs_keep_their_path_when_others_drop_out() -> None:
     ({"seeds": -1}, "seeds = -1"), ({"iterations": 0}, "iterations = 0"), ({"ik_step": 0.0}, "ik_step"),
     ({"substep": -0.1}, "substep"), ({"horizon_steps": 0}, "horizon_steps"),
     ({"objective": "stillest"}, "objective = 'stillest' \\(must be one of \\('time', 'base-turn'\\)\\)"),
+    ({"max_base_turn": 0.0}, "max_base_turn = 0.0 \\(must be None or in \\(0, pi\\] rad\\)"),
+    ({"max_base_turn": 4.0}, "max_base_turn = 4.0"),
 ])
 def test_bad_settings_are_refused(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
@@ -176,7 +179,7 @@ def test_ffsm_validate_and_evaluate_run_it(tmp_path: Path) -> None:
 
 
 def test_the_plan_settings_reach_the_planner_its_records_and_a_replay(tmp_path: Path) -> None:
-    """``--plan-seeds K`` and ``--plan-objective`` set the :class:`PlanConfig` of the planner that runs (raw
+    """``--plan-seeds K``, ``--plan-objective`` and ``--plan-max-base-turn`` set the :class:`PlanConfig` of the planner that runs (raw
     and behind the runtime), the evaluation and the validation report record it, ``ffsm view`` replays
     with it; with 0 plans the raw records are ``dls-limits``' to the step."""
     settings = PlanConfig(seeds=3, objective="base-turn")
@@ -196,15 +199,19 @@ def test_the_plan_settings_reach_the_planner_its_records_and_a_replay(tmp_path: 
     assert runs["dls-plan"]["records"] == runs["dls-limits"]["records"]
     out = tmp_path / "rt.json"
     res = ffsm("validate", "--scenario", "random", "--controller", "dls-plan", "--plan-seeds", "1",
-               "--plan-objective", "base-turn", "--runs", "1", "--max-steps", "30", "--min-success-rate", "0",
-               "--json", str(out))
+               "--plan-objective", "base-turn", "--plan-max-base-turn", "4", "--runs", "1", "--max-steps", "30",
+               "--min-success-rate", "0", "--json", str(out))
     assert res.returncode == 0, res.stderr
     recorded = json.loads(out.read_text())["scenarios"][0]["plan"]
-    assert PlanConfig(**recorded) == PlanConfig(seeds=1, objective="base-turn")
+    assert PlanConfig(**recorded) == PlanConfig(seeds=1, objective="base-turn", max_base_turn=math.radians(4))
+    res = ffsm("evaluate", "--controller", "dls-plan", "--plan-seeds", "1", "--plan-max-base-turn", "4",
+               "--episodes", "1", "--max-steps", "20", "--json", str(out))
+    assert res.returncode == 0 and "(1 plans per run, objective time, base turn <= 4 deg)" in res.stdout, res.stderr
+    assert json.loads(out.read_text())["plan"]["max_base_turn"] == pytest.approx(math.radians(4))
 
 
 def test_a_rollouts_base_turn_is_the_plants_where_the_candidate_ends() -> None:
-    """``Rollouts.base_turn`` against the plant stepped on its own: at the horizon for a candidate that
+    """``Rollouts.base_turn`` and ``peak_turn`` against the plant stepped on its own: at the horizon for a candidate that
     never gets there, at its success step for one that does (the target: where the same rates take the
     tip in 40 steps, which for the arm that does not move is where it starts: a success at once, no turn)."""
     rng = np.random.default_rng(11)
@@ -226,6 +233,9 @@ def test_a_rollouts_base_turn_is_the_plants_where_the_candidate_ends() -> None:
                              for i in range(3)])
         np.testing.assert_allclose(found.base_turn, expected, atol=1e-9)
         assert found.base_turn[2] == 0.0 and found.base_turn[:2].min() > 1e-4
+        farthest = np.array([max(attitude_change(start.base_quaternion_wxyz[i], states[k].base_quaternion_wxyz[i])
+                                 for k in range(1, end[i] + 1)) for i in range(3)])
+        np.testing.assert_allclose(found.peak_turn, farthest, atol=1e-9)
     assert np.all(found.score[:2] <= 40), "the moving arms met the target on the way"
     assert found.score[2] == 1, "the still arm starts at its target"
 
@@ -248,11 +258,40 @@ def test_the_base_turn_objective_follows_the_stillest_success() -> None:
     assert np.all(succeeds[rows, by_turn][some])
     assert np.all(found.base_turn[rows, by_turn][some] <= found.base_turn[rows, by_time][some])
     np.testing.assert_array_equal(by_turn[~some], by_time[~some])
+    bound = float(np.median(found.peak_turn[succeeds]))
+    bounded = DlsPlan(PlanConfig(seeds=3, horizon_steps=2500, max_base_turn=bound)).choose(found)
+    within = succeeds & (found.peak_turn <= bound)
+    ok = within.any(axis=1)
+    assert ok.any() and (some & ~ok).any(), "the bound keeps some runs' successes and none of others'"
+    np.testing.assert_array_equal(found.score[rows, bounded][ok], np.where(within, found.score, np.inf).min(axis=1)[ok])
+    least = np.where(succeeds, found.peak_turn, np.inf).min(axis=1)
+    np.testing.assert_array_equal(found.peak_turn[rows, bounded][some & ~ok], least[some & ~ok])
+    np.testing.assert_array_equal(bounded[~some], by_time[~some])
     runs = {name: run_episodes(lambda o, p=p: p(np.asarray(o, float)), starts, CFG, 2500, targets=targets)
             for name, p in (("time", DlsPlan(PlanConfig(seeds=3, horizon_steps=2500))),
                             ("base-turn", DlsPlan(PlanConfig(seeds=3, horizon_steps=2500, objective="base-turn"))))}
     assert [r["success"] for r in runs["time"].records] == [r["success"] for r in runs["base-turn"].records]
     assert [r["success"] for r in runs["time"].records] == list(some)
+
+
+def test_a_base_turn_bound_chooses_within_it_then_the_least_turn_then_the_closest() -> None:
+    """The choice among the same candidates with and without a bound, one rule per row: the objective
+    among the successes that stay within the bound on the way; where none is within, the success that
+    turns the base least on the way; where none succeeds, the closest; ties to the first (``dls-limits``
+    itself). The last row turns as far at its end on every candidate but not on the way."""
+    h = 3000
+    turn = np.array([[0.1, 0.3, 0.05], [0.3, 0.25, 0.4], [0.0, 0.1, 0.2], [0.1, 0.1, 0.1], [0.1, 0.1, 0.1]])
+    peak = turn.copy()
+    peak[4] = 0.1, 0.3, 0.15  # the last row: the same turns at the end, not on the way
+    found = Rollouts(score=np.array([[100.0, 50.0, 80.0], [100.0, 50.0, 80.0], [np.inf, h + 6.0, h + 3.0],
+                                     [100.0, 100.0, 100.0], [100.0, 50.0, 80.0]]), base_turn=turn, peak_turn=peak)
+    expected = {("time", None): [1, 1, 2, 0, 1], ("base-turn", None): [2, 1, 2, 0, 0],
+                ("time", 0.2): [2, 1, 2, 0, 2], ("base-turn", 0.2): [2, 1, 2, 0, 0],
+                ("time", 0.35): [1, 1, 2, 0, 1], ("base-turn", 0.35): [2, 1, 2, 0, 0],
+                ("time", 0.27): [2, 1, 2, 0, 2]}
+    for (objective, bound), rows in expected.items():
+        plan = DlsPlan(PlanConfig(objective=objective, max_base_turn=bound, horizon_steps=h))
+        np.testing.assert_array_equal(plan.choose(found), rows, err_msg=f"{objective}, bound {bound}")
 
 
 def test_reaching_the_target_in_contact_is_scored_a_collision_and_counted_one():
