@@ -10,6 +10,7 @@ import numpy as np
 
 from plant.batch import EnvConfig, ManipulatorBatch, full_joint_angles, sample_pairs, sample_starts
 from plant.domain import ReachDomain, TargetSample, success_by_depth, success_by_domain_size
+from plant.kinematics import PeakTurn, attitude_change
 from plant.params import PAPER_STARTS
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
@@ -33,9 +34,14 @@ class EvalResult:
     """Median simulated time to success over the successful episodes, s (``None``: none succeeded)."""
     mean_final_d_et: float
     """Mean tip-to-target distance at the end of each episode, m."""
+    median_base_attitude_change_deg: float
+    """Median over the episodes of how far the base turned from its start attitude by the episode's end, deg."""
+    max_peak_base_attitude_change_deg: float
+    """The farthest any episode's base turned from its start attitude on the way, deg."""
     records: list[dict]
     """One dict per episode: start, success, self_collision, steps, time_s, final_d_et,
-    final_a_et_deg, min_link_distance."""
+    final_a_et_deg, min_link_distance, base_attitude_change_deg (start to end),
+    peak_base_attitude_change_deg (the farthest on the way)."""
     wall_s: float
     """Wall time of the whole batched rollout, s (machine-dependent)."""
 
@@ -87,15 +93,24 @@ class _Rollout:
     final_d: np.ndarray
     final_a: np.ndarray
     min_d: np.ndarray
+    attitude: np.ndarray
+    """The base's attitude ``(N, 4)`` at the episode's end (so far)."""
+    turn: PeakTurn
+    """The farthest each base has turned from its start attitude."""
 
     @classmethod
-    def begin(cls, starts: np.ndarray) -> _Rollout:
+    def begin(cls, starts: np.ndarray, attitude: np.ndarray) -> _Rollout:
         n = len(starts)
         return cls(starts, np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, np.int64),
-                   np.zeros(n), np.zeros(n), np.full(n, np.inf))
+                   np.zeros(n), np.zeros(n), np.full(n, np.inf), np.array(attitude, dtype=float), PeakTurn(attitude))
 
-    def record_step(self, info: dict[str, np.ndarray], terminated: np.ndarray, truncated: np.ndarray) -> None:
+    def record_step(self, info: dict[str, np.ndarray], terminated: np.ndarray, truncated: np.ndarray,
+                    attitude: np.ndarray) -> None:
+        """One step: ``info`` and the flags of the env's step, ``attitude`` ``(N, 4)`` the bases' after it."""
         live = ~self.done
+        rows = np.flatnonzero(live)
+        self.attitude[rows] = attitude[rows]
+        self.turn.update(rows, attitude[rows])
         self.min_d[live] = np.minimum(self.min_d[live], info["d_min"][live])
         self.steps[live] += 1
         self.final_d[live] = info["d_et"][live]
@@ -105,11 +120,14 @@ class _Rollout:
         self.done |= terminated | truncated
 
     def result(self, dt: float, wall_s: float, targets: TargetSample | None = None) -> EvalResult:
+        turned = np.rad2deg(attitude_change(self.turn.start, self.attitude))
+        peak = np.rad2deg(self.turn.angle)
         records = [
             {"start": self.starts[i].tolist(), "success": bool(self.success[i]),
              "self_collision": bool(self.collision[i]), "steps": int(self.steps[i]),
              "time_s": float(self.steps[i] * dt), "final_d_et": float(self.final_d[i]),
-             "final_a_et_deg": float(np.rad2deg(self.final_a[i])), "min_link_distance": float(self.min_d[i])}
+             "final_a_et_deg": float(np.rad2deg(self.final_a[i])), "min_link_distance": float(self.min_d[i]),
+             "base_attitude_change_deg": float(turned[i]), "peak_base_attitude_change_deg": float(peak[i])}
             | ({} if targets is None else {"target_position": targets.position[i].tolist(),
                                            "target_direction": targets.direction[i].tolist(),
                                            "target_depth": float(targets.depth[i])})
@@ -123,6 +141,8 @@ class _Rollout:
             timeout_rate=float((~self.success & ~self.collision).mean()),
             median_time_to_success_s=float(np.median(t_succ)) if self.success.any() else None,
             mean_final_d_et=float(self.final_d.mean()),
+            median_base_attitude_change_deg=float(np.median(turned)),
+            max_peak_base_attitude_change_deg=float(peak.max()),
             records=records,
             wall_s=wall_s,
         )
@@ -149,7 +169,7 @@ def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvC
     env = ManipulatorBatch(len(starts), cfg)
     obs = env.reset(joint_angles=starts, target_position=None if targets is None else targets.position,
                     target_direction=None if targets is None else targets.direction)
-    run = _Rollout.begin(starts)
+    run = _Rollout.begin(starts, env.state.base_quaternion_wxyz)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -161,7 +181,7 @@ def run_episodes(policy: PolicyFn, starts: np.ndarray, env_cfg: EnvConfig = EnvC
             observe(step, obs, run.done)
         act = np.asarray(policy(obs.astype(np.float32)), dtype=float)
         obs, _, term, trunc, info = env.step(np.where(run.done[:, None], 0.0, act))
-        run.record_step(info, term, trunc)
+        run.record_step(info, term, trunc, env.state.base_quaternion_wxyz)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(done=f"{run.done.mean():.0%}", success=f"{run.success.mean():.0%}")

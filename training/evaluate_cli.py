@@ -99,11 +99,14 @@ def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str |
     res = run_episodes(act, start_q, env_cfg, max_steps, progress=True)
     paper = paper_configurations(act, env_cfg, paper_max_steps)
     rows = [(f"{starts} starts", f"{res.episodes}", f"{res.success_rate:.1%}", f"{res.collision_rate:.1%}",
-             f"{res.median_time_to_success_s or float('nan'):.1f}")]
+             f"{res.median_time_to_success_s or float('nan'):.1f}",
+             f"{res.median_base_attitude_change_deg:.1f} / {res.max_peak_base_attitude_change_deg:.1f}")]
     for name, rec in paper.items():
         rows.append((name, "1", "yes" if rec["success"] else "no", "yes" if rec["self_collision"] else "no",
-                     f"{rec['time_s']:.1f}"))
-    _print_table(("scenario", "episodes", "success", "self-collision", "time to converge (median) s"), rows)
+                     f"{rec['time_s']:.1f}",
+                     f"{rec['base_attitude_change_deg']:.1f} / {rec['peak_base_attitude_change_deg']:.1f}"))
+    _print_table(("scenario", "episodes", "success", "self-collision", "time to converge (median) s",
+                  "base turn deg (end, median / on the way, max)"), rows)
     if json_path:
         out = {**source, "starts": starts, "seed": seed, "max_steps": max_steps, **res.summary(), "wall_s": res.wall_s, "paper_configurations": paper,
                "records": res.records}

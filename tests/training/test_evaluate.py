@@ -11,6 +11,8 @@ import torch
 
 from plant import model_format as mf
 from plant.batch import EnvConfig
+from plant.dynamics import PlantState, step
+from plant.kinematics import attitude_change
 from plant.observation import OBS_DIM
 from plant.params import PAPER_STARTS
 from runtime import Policy
@@ -43,7 +45,30 @@ def test_run_episodes_counts_each_outcome_once():
     assert res.records[0]["time_s"] == pytest.approx(5 * EnvConfig().dt)
     assert res.wall_s > 0
     assert set(res.summary()) == {"episodes", "success_rate", "collision_rate", "timeout_rate",
-                                  "median_time_to_success_s", "mean_final_d_et"}
+                                  "median_time_to_success_s", "mean_final_d_et", "median_base_attitude_change_deg",
+                                  "max_peak_base_attitude_change_deg"}
+    assert res.max_peak_base_attitude_change_deg == 0.0  # the arms never moved
+
+
+def test_the_base_turn_of_a_record_is_the_plants_at_the_end_and_on_the_way():
+    """Joint 3 out for 20 steps and back for 20: the base turns out and back (zero momentum), so the
+    record's end-to-end turn is about zero and its peak the plant's turn after the first 20 steps."""
+    calls = []
+
+    def out_and_back(obs: np.ndarray) -> np.ndarray:
+        rates = np.zeros((len(obs), 7), np.float32)
+        rates[:, 1] = 0.1 if len(calls) < 20 else -0.1
+        calls.append(1)
+        return rates
+
+    start = np.array([PAPER_STARTS["sec4.4"]])
+    rec = run_episodes(out_and_back, start, EnvConfig(), max_steps=40).records[0]
+    state = PlantState.at_rest(start, EnvConfig().base_position)
+    for _ in range(20):
+        state = step(state, np.array([[0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0]], np.float32), EnvConfig().dt)[0]
+    far = float(np.rad2deg(attitude_change(np.array([1.0, 0.0, 0.0, 0.0]), state.base_quaternion_wxyz[0])))
+    assert far > 0.1 and rec["peak_base_attitude_change_deg"] == pytest.approx(far, rel=1e-6)
+    assert rec["base_attitude_change_deg"] < 0.02 * far
 
 
 def test_paper_configurations_are_the_plants_table_in_its_order():

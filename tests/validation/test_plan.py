@@ -182,7 +182,7 @@ def test_the_plan_settings_reach_the_planner_its_records_and_a_replay(tmp_path: 
     """``--plan-seeds K``, ``--plan-objective`` and ``--plan-max-base-turn`` set the :class:`PlanConfig` of the planner that runs (raw
     and behind the runtime), the evaluation and the validation report record it, ``ffsm view`` replays
     with it; with 0 plans the raw records are ``dls-limits``' to the step."""
-    settings = PlanConfig(seeds=3, objective="base-turn")
+    settings = PlanConfig(seeds=3, objective="base-turn", max_base_turn=0.2)
     assert make_rate_policy("dls-plan", plan=settings).config == settings
     assert make_rate_policy("dls-plan").config == PlanConfig()
     assert make_controller("dls-plan", plan=settings).controller.policy.rate_policy.config == settings
