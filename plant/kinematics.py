@@ -187,24 +187,31 @@ def attitude_change(q_from_wxyz: np.ndarray, q_to_wxyz: np.ndarray) -> np.ndarra
     return rotation_angle_of_quat(quat_multiply(np.asarray(q_to_wxyz), conj))
 
 
-class PeakTurn:
-    """The farthest each of ``n`` bodies has turned from its start attitude: :meth:`update` with the
-    attitudes of some of them after every step, :attr:`angle` at any time (rad, :func:`attitude_change`
-    from the start to the attitude farthest from it so far: the one of least ``|q_start · q|``)."""
+class TurnTracker:
+    """How far each of ``n`` bodies has turned from its start attitude: :meth:`update` with the
+    attitudes of some of them after every step; then, rad (:func:`attitude_change`), :attr:`net` from
+    the start to the latest attitude and :attr:`peak` from the start to the attitude farthest from it
+    so far (the one of least ``|q_start · q|``)."""
 
     def __init__(self, start_wxyz: np.ndarray) -> None:
         self.start = np.array(start_wxyz, dtype=float)
+        self.latest = self.start.copy()
         self.farthest = self.start.copy()
         self._nearness = np.ones(self.start.shape[:-1])
 
     def update(self, rows: np.ndarray, q_wxyz: np.ndarray) -> None:
         """Bodies ``rows`` ``(k,)`` are now at attitudes ``q_wxyz`` ``(k, 4)``."""
+        self.latest[rows] = q_wxyz
         dot = np.abs(np.einsum("ij,ij->i", self.start[rows], q_wxyz))
         farther = dot < self._nearness[rows]
         self._nearness[rows[farther]], self.farthest[rows[farther]] = dot[farther], q_wxyz[farther]
 
     @property
-    def angle(self) -> np.ndarray:
+    def net(self) -> np.ndarray:
+        return attitude_change(self.start, self.latest)
+
+    @property
+    def peak(self) -> np.ndarray:
         return attitude_change(self.start, self.farthest)
 
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from plant.batch import EnvConfig, ManipulatorBatch, full_joint_angles, sample_pairs, sample_starts
 from plant.domain import ReachDomain, TargetSample, success_by_depth, success_by_domain_size
-from plant.kinematics import PeakTurn, attitude_change
+from plant.kinematics import TurnTracker
 from plant.params import PAPER_STARTS
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
@@ -93,23 +93,20 @@ class _Rollout:
     final_d: np.ndarray
     final_a: np.ndarray
     min_d: np.ndarray
-    attitude: np.ndarray
-    """The base's attitude ``(N, 4)`` at the episode's end (so far)."""
-    turn: PeakTurn
-    """The farthest each base has turned from its start attitude."""
+    turn: TurnTracker
+    """How far each base has turned from its start attitude (to the episode's end)."""
 
     @classmethod
     def begin(cls, starts: np.ndarray, attitude: np.ndarray) -> _Rollout:
         n = len(starts)
         return cls(starts, np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, np.int64),
-                   np.zeros(n), np.zeros(n), np.full(n, np.inf), np.array(attitude, dtype=float), PeakTurn(attitude))
+                   np.zeros(n), np.zeros(n), np.full(n, np.inf), TurnTracker(attitude))
 
     def record_step(self, info: dict[str, np.ndarray], terminated: np.ndarray, truncated: np.ndarray,
                     attitude: np.ndarray) -> None:
         """One step: ``info`` and the flags of the env's step, ``attitude`` ``(N, 4)`` the bases' after it."""
         live = ~self.done
         rows = np.flatnonzero(live)
-        self.attitude[rows] = attitude[rows]
         self.turn.update(rows, attitude[rows])
         self.min_d[live] = np.minimum(self.min_d[live], info["d_min"][live])
         self.steps[live] += 1
@@ -120,8 +117,7 @@ class _Rollout:
         self.done |= terminated | truncated
 
     def result(self, dt: float, wall_s: float, targets: TargetSample | None = None) -> EvalResult:
-        turned = np.rad2deg(attitude_change(self.turn.start, self.attitude))
-        peak = np.rad2deg(self.turn.angle)
+        turned, peak = np.rad2deg(self.turn.net), np.rad2deg(self.turn.peak)
         records = [
             {"start": self.starts[i].tolist(), "success": bool(self.success[i]),
              "self_collision": bool(self.collision[i]), "steps": int(self.steps[i]),

@@ -66,9 +66,8 @@ from plant.controllers import (
 from plant.dynamics import Kinematics, PlantState, kinematics
 from plant.dynamics import step as plant_step
 from plant.kinematics import (
-    PeakTurn,
+    TurnTracker,
     arm_pose_B,
-    attitude_change,
     base_position_from_com,
     cross,
     quat_exp,
@@ -178,24 +177,21 @@ def roll_out(state: PlantState, target_position: np.ndarray, target_direction: n
         "rng": sim.rng.bit_generator.state})
     score = np.full(n * copies, np.inf)
     start_attitude = state.base_quaternion_wxyz[rep]
-    end_attitude = start_attitude.copy()
-    peak = PeakTurn(start_attitude)
+    turn = TurnTracker(start_attitude)  # updated while a candidate goes: to where it ends
     finished = np.zeros(n * copies, bool)
     for h in range(horizon_steps):
         _, _, _, _, info = sim.step(rates(sim.state, sim.target_position, sim.target_direction, h))
         going = np.flatnonzero(~finished)
-        peak.update(going, sim.state.base_quaternion_wxyz[going])
+        turn.update(going, sim.state.base_quaternion_wxyz[going])
         reached = info["is_success"] & ~finished
         score[reached] = h + 1
         ends = ~finished & (reached | info["self_collision"])
-        end_attitude[ends] = sim.state.base_quaternion_wxyz[ends]
         finished |= ends
         if finished.all():
             break
     rest, der, ok = ~finished, sim.derived, env_config.success
     score[rest] = horizon_steps + 1 + 100.0 * (der["d_et"][rest] / ok.distance + der["a_et"][rest] / ok.angle)
-    end_attitude[rest] = sim.state.base_quaternion_wxyz[rest]
-    return Rollouts(score, attitude_change(start_attitude, end_attitude), peak.angle)
+    return Rollouts(score, turn.net, turn.peak)
 
 
 def rollout_scores(state: PlantState, target_position: np.ndarray, target_direction: np.ndarray, copies: int,

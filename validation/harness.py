@@ -33,7 +33,7 @@ import numpy as np
 
 from plant.collision import min_link_distance
 from plant.dynamics import PlantState
-from plant.kinematics import ArmPoseB, PeakTurn, attitude_change, quat_to_rotation, rotate_vector
+from plant.kinematics import ArmPoseB, TurnTracker, quat_to_rotation, rotate_vector
 from plant.params import (
     CONTROL_DT,
     N_JOINTS,
@@ -196,8 +196,8 @@ class RunTracker:
                                  self.start.base_quaternion_wxyz, self.start.joint_angles)))
         self.errors = TrueErrors(*(np.array(a, dtype=float) for a in self.errors))
         self.min_d = self.errors.d_min.copy()
-        self.peak_turn = PeakTurn(self.start.base_quaternion_wxyz)
-        """The farthest each run's base has turned from its start attitude so far."""
+        self.turn = TurnTracker(self.start.base_quaternion_wxyz)
+        """How far each run's base has turned from its start attitude."""
         self.steps = np.zeros(n, dtype=np.int64)
         self.interventions = np.zeros(n, dtype=np.int64)
         self.zero_run = np.zeros(n, dtype=np.int64)
@@ -230,7 +230,7 @@ class RunTracker:
         for now, new in zip(self.errors, errors, strict=True):
             now[idx] = new
         self.min_d[idx] = np.minimum(self.min_d[idx], errors.d_min)
-        self.peak_turn.update(idx, state.base_quaternion_wxyz)
+        self.turn.update(idx, state.base_quaternion_wxyz)
         success = cfg.success.met(errors.d_et, errors.a_et)
         collision = errors.d_min <= cfg.d_collision
         stuck = (self.zero_run[idx] >= cfg.stuck_steps) & ~success
@@ -257,9 +257,9 @@ class RunTracker:
     def records(self, final: PlantState) -> list[dict[str, Any]]:
         """One record per run (the keys of :data:`validation.report.RECORD_FIELDS` but ``label``)."""
         collided = self.min_d <= self.config.d_collision
-        att = np.rad2deg(attitude_change(self.start.base_quaternion_wxyz, final.base_quaternion_wxyz))
+        att = np.rad2deg(self.turn.net)
         dpos = np.linalg.norm(final.base_position - self.start.base_position, axis=-1)
-        peak = np.rad2deg(self.peak_turn.angle)
+        peak = np.rad2deg(self.turn.peak)
         records = []
         for i in range(self.starts.shape[0]):
             ok = self.outcome[i] is Outcome.SUCCESS and not collided[i]

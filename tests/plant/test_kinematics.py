@@ -8,7 +8,7 @@ import pytest
 from plant.collision import min_link_distance
 from plant.dynamics import PlantState, base_velocity, batched_state, kinematics, step
 from plant.kinematics import (
-    PeakTurn,
+    TurnTracker,
     angle_between,
     arm_jacobians_B,
     arm_kinematics_B,
@@ -269,12 +269,13 @@ def test_peak_turn_is_the_farthest_any_step_turned_each_body_from_its_start():
     axis = rng.normal(size=(4, 3))
     axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
     amplitude = np.array([0.3, 1.2, 2.5, 1.0])
-    peak, largest = PeakTurn(start), np.zeros(4)
+    peak, largest = TurnTracker(start), np.zeros(4)
     for k in range(1, 31):
         rows = np.array([0, 2]) if k % 4 else np.array([0, 1, 2])
         angle = amplitude[rows] * np.sin(np.pi * k / 30)
         q = quat_multiply(quat_exp(axis[rows] * angle[:, None]), start[rows])
         peak.update(rows, -q if k % 2 else q)
         largest[rows] = np.maximum(largest[rows], angle)
-        np.testing.assert_allclose(peak.angle, largest, atol=1e-9)
+        np.testing.assert_allclose(peak.peak, largest, atol=1e-9)
+        np.testing.assert_allclose(peak.net[rows], angle, atol=1e-9)
     assert largest[3] == 0.0 and 0 < largest[1] < amplitude[1]  # body 1 missed its peak step
