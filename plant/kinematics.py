@@ -188,8 +188,9 @@ def attitude_change(q_from_wxyz: np.ndarray, q_to_wxyz: np.ndarray) -> np.ndarra
 
 
 class TurnTracker:
-    """How far each of ``n`` bodies has turned from its start attitude: :meth:`update` with the
-    attitudes of some of them after every step; then, rad (:func:`attitude_change`), :attr:`net` from
+    """How far each of ``n`` bodies has turned from its start attitude: :meth:`update` (some of them) or
+    :meth:`update_where` (a mask of all) with their attitudes after every step; then, rad
+    (:func:`attitude_change`), :attr:`net` from
     the start to the latest attitude and :attr:`peak` from the start to the attitude farthest from it
     so far (the one of least ``|q_start · q|``)."""
 
@@ -204,7 +205,18 @@ class TurnTracker:
         self.latest[rows] = q_wxyz
         dot = np.abs(np.einsum("ij,ij->i", self.start[rows], q_wxyz))
         farther = dot < self._nearness[rows]
-        self._nearness[rows[farther]], self.farthest[rows[farther]] = dot[farther], q_wxyz[farther]
+        if farther.any():
+            moved = rows[farther]
+            self._nearness[moved], self.farthest[moved] = dot[farther], q_wxyz[farther]
+
+    def update_where(self, going: np.ndarray, q_wxyz: np.ndarray) -> None:
+        """The bodies where ``going`` ``(n,)`` is true are now at their rows of ``q_wxyz`` ``(n, 4)``
+        (the others keep theirs): :meth:`update` without indexing, for a batch stepped as a whole."""
+        np.copyto(self.latest, q_wxyz, where=going[:, None])
+        dot = np.abs(np.einsum("ij,ij->i", self.start, q_wxyz))
+        farther = (dot < self._nearness) & going
+        if farther.any():
+            self._nearness[farther], self.farthest[farther] = dot[farther], q_wxyz[farther]
 
     @property
     def net(self) -> np.ndarray:

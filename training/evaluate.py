@@ -106,8 +106,7 @@ class _Rollout:
                     attitude: np.ndarray) -> None:
         """One step: ``info`` and the flags of the env's step, ``attitude`` ``(N, 4)`` the bases' after it."""
         live = ~self.done
-        rows = np.flatnonzero(live)
-        self.turn.update(rows, attitude[rows])
+        self.turn.update_where(live, attitude)
         self.min_d[live] = np.minimum(self.min_d[live], info["d_min"][live])
         self.steps[live] += 1
         self.final_d[live] = info["d_et"][live]

@@ -181,8 +181,7 @@ def roll_out(state: PlantState, target_position: np.ndarray, target_direction: n
     finished = np.zeros(n * copies, bool)
     for h in range(horizon_steps):
         _, _, _, _, info = sim.step(rates(sim.state, sim.target_position, sim.target_direction, h))
-        going = np.flatnonzero(~finished)
-        turn.update(going, sim.state.base_quaternion_wxyz[going])
+        turn.update_where(~finished, sim.state.base_quaternion_wxyz)
         reached = info["is_success"] & ~finished
         score[reached] = h + 1
         ends = ~finished & (reached | info["self_collision"])

@@ -263,19 +263,24 @@ def test_attitude_change_is_the_angle_turned_whatever_the_frame_and_the_sign():
 
 def test_peak_turn_is_the_farthest_any_step_turned_each_body_from_its_start():
     """Bodies turned out and back about their own axes (some steps given as ``-q``, the same attitude;
-    body 1 not stepped every time, body 3 never): the peak is each body's largest angle from its start."""
+    body 1 not stepped every time, body 3 never): the peak is each body's largest angle from its start,
+    the net its latest, fed by index or by mask alike."""
     rng = np.random.default_rng(7)
     start = quat_exp(rng.normal(size=(4, 3)))
     axis = rng.normal(size=(4, 3))
     axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
     amplitude = np.array([0.3, 1.2, 2.5, 1.0])
-    peak, largest = TurnTracker(start), np.zeros(4)
+    peak, masked, largest = TurnTracker(start), TurnTracker(start), np.zeros(4)
     for k in range(1, 31):
         rows = np.array([0, 2]) if k % 4 else np.array([0, 1, 2])
         angle = amplitude[rows] * np.sin(np.pi * k / 30)
         q = quat_multiply(quat_exp(axis[rows] * angle[:, None]), start[rows])
         peak.update(rows, -q if k % 2 else q)
+        everyone = quat_exp(rng.normal(size=(4, 3)))  # the bodies not going: ignored
+        everyone[rows] = q
+        masked.update_where(np.isin(np.arange(4), rows), everyone)
         largest[rows] = np.maximum(largest[rows], angle)
-        np.testing.assert_allclose(peak.peak, largest, atol=1e-9)
-        np.testing.assert_allclose(peak.net[rows], angle, atol=1e-9)
+        for tracker in (peak, masked):
+            np.testing.assert_allclose(tracker.peak, largest, atol=1e-9)
+            np.testing.assert_allclose(tracker.net[rows], angle, atol=1e-9)
     assert largest[3] == 0.0 and 0 < largest[1] < amplitude[1]  # body 1 missed its peak step
