@@ -188,11 +188,12 @@ def attitude_change(q_from_wxyz: np.ndarray, q_to_wxyz: np.ndarray) -> np.ndarra
 
 
 class TurnTracker:
-    """How far each of ``n`` bodies has turned from its start attitude: :meth:`update` (some of them) or
-    :meth:`update_where` (a mask of all) with their attitudes after every step; then, rad
-    (:func:`attitude_change`), :attr:`net` from
-    the start to the latest attitude and :attr:`peak` from the start to the attitude farthest from it
-    so far (the one of least ``|q_start · q|``)."""
+    """How far each of ``n`` bodies has turned from its start attitude.
+
+    After every step, :meth:`update` (some of the bodies, by index) or :meth:`update_where` (a mask of
+    all) with their attitudes; then, rad (:func:`attitude_change`), :attr:`net` from the start to the
+    latest attitude and :attr:`peak` from the start to the attitude farthest from it so far (the one of
+    least ``|q_start · q|``)."""
 
     def __init__(self, start_wxyz: np.ndarray) -> None:
         self.start = np.array(start_wxyz, dtype=float)
