@@ -82,8 +82,8 @@ def add_plan_arguments(p: argparse.ArgumentParser) -> None:
                         "the soonest; base-turn, the one that has turned the base least there (default %(default)s)")
     p.add_argument("--plan-max-base-turn", type=turn_deg, default=None, metavar="DEG",
                    help="dls-plan chooses by its objective among the plans that reach the target with the base "
-                        "turned at most DEG degrees; where none does, the one of those reaching it that turns it least "
-                        "(default: no bound)")
+                        "never turned more than DEG degrees from its start attitude on the way; where none does, the "
+                        "one of those reaching it that turns it least (default: no bound)")
 
 
 def plan_config(args: argparse.Namespace) -> Any:
