@@ -20,8 +20,11 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/ffsm demo
 
+# The suite in TEST_WORKERS processes (pytest-xdist; CI's machine has 2 cores). TEST_WORKERS=0: one process.
+TEST_WORKERS ?= 2
+
 test: lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
 
 serve: $(STAMP)
 	$(BIN)/ffsm serve
