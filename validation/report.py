@@ -113,7 +113,7 @@ def _fmt(v: float | None, spec: str) -> str:
 
 
 TABLE_HEADER = ("scenario", "controller", "plant", "runs", "success", "coll.", "stuck", "t_conv mean [s]",
-                "base att. max [deg]", "min link [m]", "µs/step", "wall [s]", "pass")
+                "base turn max [deg] end / way", "min link [m]", "µs/step", "wall [s]", "pass")
 
 
 def table_rows(summaries: list[dict[str, Any]]) -> list[tuple[str, ...]]:
@@ -122,7 +122,8 @@ def table_rows(summaries: list[dict[str, Any]]) -> list[tuple[str, ...]]:
         rows.append((
             s["scenario"], s["controller"], s["plant"], str(s["runs"]),
             f"{s['successes']} ({100 * s['success_rate']:.1f} %)", str(s["collisions"]), str(s["stuck"]),
-            _fmt(s["mean_time_to_converge_s"], ".1f"), _fmt(s["max_base_attitude_change_deg"], ".2f"),
+            _fmt(s["mean_time_to_converge_s"], ".1f"),
+            f'{_fmt(s["max_base_attitude_change_deg"], ".2f")} / {_fmt(s["max_peak_base_attitude_change_deg"], ".2f")}',
             _fmt(s["min_link_distance_m"], ".3f"), _fmt(s["controller_us_per_step"], ".0f"),
             _fmt(s["wall_s"], ".1f"), "yes" if s["passed"] else "NO",
         ))
@@ -186,7 +187,8 @@ def format_runs(summary: dict[str, Any], limit: int = 10) -> str:
         t = "-" if r["time_to_converge_s"] is None else f"{r['time_to_converge_s']:.2f} s"
         lines.append(f"  {r['label']:<14} {r['outcome']:<9} t={t:<9} d_et={r['final_d_et_m']:.4f} m "
                      f"a_et={r['final_a_et_deg']:.3f} deg  min link {r['min_link_distance_m']:.3f} m  "
-                     f"base {r['base_position_change_m']:.4f} m / {r['base_attitude_change_deg']:.2f} deg  "
+                     f"base {r['base_position_change_m']:.4f} m / {r['base_attitude_change_deg']:.2f} deg "
+                     f"(on the way {r['peak_base_attitude_change_deg']:.2f} deg)  "
                      f"filter {r['safety_interventions']}")
     return "\n".join(lines)
 

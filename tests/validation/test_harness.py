@@ -33,6 +33,8 @@ from validation.pipeline import (
     make_rate_policy,
 )
 from validation.plants import NumpyPlant
+from validation.report import TABLE_HEADER, format_runs, summarize, table_rows
+from validation.scenarios import Scenario
 
 MC = np.array([PAPER_STARTS["sec4.4"]])
 TEST1 = np.array([PAPER_STARTS["table3-test1"]])
@@ -156,6 +158,14 @@ def test_the_peak_base_turn_is_the_farthest_the_base_turned_on_the_way() -> None
     assert far > 0.5
     assert rec["peak_base_attitude_change_deg"] == pytest.approx(far, rel=1e-9)
     assert rec["base_attitude_change_deg"] < 0.02 * far
+    # The terminal's table and per-run line show both, the end's first.
+    config = LoopConfig(max_steps=80)
+    scenario = Scenario("paper", TEST1, ("there-and-back",), NoiseConfig(), 0.0, "one joint out and back")
+    summary = summarize(scenario, res, "there-and-back", "raw", "numpy", 0, config)
+    row = dict(zip(TABLE_HEADER, table_rows([summary])[0], strict=True))
+    assert row["base turn max [deg] end / way"] == (f"{rec['base_attitude_change_deg']:.2f} / "
+                                                    f"{rec['peak_base_attitude_change_deg']:.2f}")
+    assert f"(on the way {rec['peak_base_attitude_change_deg']:.2f} deg)" in format_runs(summary)
 
 
 def test_timeout_and_collision_are_failures() -> None:
