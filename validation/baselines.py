@@ -340,8 +340,16 @@ class PlanConfig:
     """Largest change of a joint in one step of a path's simulation while planning, rad."""
     horizon_steps: int = PLAN_HORIZON_STEPS
     """Control steps each candidate is rolled out for, path included."""
+    via_seeds: int = 0
+    """Plans per run, besides those, whose path goes straight to a via point first and from there
+    straight to an end found as theirs are (the base's motion along both segments included). Under
+    zero momentum the base's turn depends on the path, so a detour turns it otherwise than the straight
+    path does and can keep in reach a target that the straight path's turn takes out of it."""
+    via_spread: float = 1.0
+    """A via point moves each joint from the start by a uniform draw within ± this, rad (then kept
+    inside the joint range, as the ends are)."""
     seed: int = 0
-    """Seed of the random stream the seed configurations are drawn from."""
+    """Seed of the random stream the seed configurations and via points are drawn from."""
     objective: str = "time"
     """Which candidate a run follows: ``time``, the one that succeeds soonest; ``base-turn``, among those
     that succeed the one whose base has turned least at its success. Where none
@@ -354,7 +362,8 @@ class PlanConfig:
     allow); where none succeeds, the closest, as without a bound."""
 
     def __post_init__(self) -> None:
-        rules = {"seeds": (self.seeds >= 0, ">= 0"), "iterations": (self.iterations >= 1, ">= 1"),
+        rules = {"seeds": (self.seeds >= 0, ">= 0"), "via_seeds": (self.via_seeds >= 0, ">= 0"),
+                 "via_spread": (self.via_spread > 0, "> 0"), "iterations": (self.iterations >= 1, ">= 1"),
                  "ik_step": (self.ik_step > 0, "> 0"), "substep": (self.substep > 0, "> 0"),
                  "horizon_steps": (self.horizon_steps >= 1, ">= 1"),
                  "objective": (self.objective in PLAN_OBJECTIVES, f"one of {PLAN_OBJECTIVES}"),
@@ -380,7 +389,9 @@ class DlsPlan(_PerRun):
     the measured angles to the path's next point, clipped to the limit), so on the noise-free plant it
     is the path the rollout ran. A run that meets the success criterion on its path leaves it for
     ``dls-limits`` there (the rollout ended at success: the rest of the path is unchecked), which
-    converges onto the target. With ``seeds = 0`` it is ``dls-limits``, command for command.
+    converges onto the target. With ``seeds = 0`` (and no via points) it is ``dls-limits``, command for
+    command. ``config.via_seeds`` plans more go through a via point near the start first (a path of
+    two straight segments, :attr:`PlanConfig.via_seeds`), rolled out and chosen among with the rest.
 
     It plans once, from the start: what ``dls-lookahead`` chooses every 2 s among gains, this chooses
     once among paths. Which run a row is: :class:`_PerRun`.
@@ -404,10 +415,14 @@ class DlsPlan(_PerRun):
     def _start(self, runs: int) -> None:
         self.origin = np.zeros((runs, N_JOINTS))
         """Each run's start configuration ``(runs, 7)``, rad."""
+        self.via = np.zeros((runs, N_JOINTS))
+        """Each run's via point ``(runs, 7)`` (used only where ``via_steps > 0``)."""
         self.goal = np.zeros((runs, N_JOINTS))
         """The end of each run's path ``(runs, 7)`` (its start where it follows ``dls-limits`` at once)."""
+        self.via_steps = np.zeros(runs, dtype=np.int64)
+        """Control steps of each run's path to its via point (0: a straight path)."""
         self.path_steps = np.zeros(runs, dtype=np.int64)
-        """Control steps of each run's path (0: none)."""
+        """Control steps of each run's whole path (0: none)."""
         self.calls = np.zeros(runs, dtype=np.int64)
         """Calls each run has had since its plan."""
         self.planned = np.zeros(runs, dtype=bool)
@@ -424,25 +439,56 @@ class DlsPlan(_PerRun):
             state, arm = plant_step(state, dq, 1.0 / steps, self.params, arm)
         return state
 
-    def plan_ends(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray) -> np.ndarray:
-        """Each state's ``config.seeds`` path ends ``(n, seeds, 7)`` (see the class)."""
-        n, K = state.joint_angles.shape[0], self.config.seeds
+    def plan_paths(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Each state's planned paths: via points and ends, both ``(n, K, 7)`` with ``K = config.seeds +
+        config.via_seeds`` (see the class); the first ``config.seeds`` are straight (via point = start)."""
+        n, K, V = state.joint_angles.shape[0], self.config.seeds + self.config.via_seeds, self.config.via_seeds
         lower, upper = self.params.joint_limits
         margin = self.limits.joint_margin
         rep = np.repeat(np.arange(n), K)
         start, tp, td = state.take(rep), target_position[rep], target_direction[rep]
         goal = sample_starts("random", n * K, self.rng, self.params)
+        via = start.joint_angles.reshape(n, K, N_JOINTS).copy()
+        if V:
+            spread = self.config.via_spread
+            via[:, K - V:] = np.clip(via[:, K - V:] + self.rng.uniform(-spread, spread, (n, V, N_JOINTS)),
+                                     lower + margin, upper - margin)
+            detour = np.flatnonzero(np.tile(np.arange(K) >= K - V, n))
+            at_via = self.path_end(start.take(detour), via.reshape(n * K, N_JOINTS)[detour])
+            fields = [f.copy() for f in (start.base_position, start.base_quaternion_wxyz, start.joint_angles)]
+            for f, g in zip(fields, (at_via.base_position, at_via.base_quaternion_wxyz, at_via.joint_angles), strict=True):
+                f[detour] = g
+            start = PlantState(*fields)  # the via paths' second segment starts where their first ends
         step_limit = DLSConfig(qdot_max=self.config.ik_step)
         for _ in range(self.config.iterations):
             end = self.path_end(start, goal)
             goal = np.clip(goal + dls_rates(kinematics(end, self.params), tp, td, step_limit),
                            lower + margin, upper - margin)
-        return goal.reshape(n, K, N_JOINTS)
+        return via, goal.reshape(n, K, N_JOINTS)
+
+    def plan_ends(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray) -> np.ndarray:
+        """Each state's path ends ``(n, K, 7)`` of :meth:`plan_paths`."""
+        return self.plan_paths(state, target_position, target_direction)[1]
 
     def _steps_of(self, origin: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Control steps of the straight path ``origin → goal`` at the rate limit."""
         step = self.limits.dls.qdot_max * self.dt
         return np.ceil(np.abs(goal - origin).max(axis=-1) / step - 1e-9).astype(np.int64)
+
+    @staticmethod
+    def _segment(origin: np.ndarray, via: np.ndarray, goal: np.ndarray, via_steps: np.ndarray,
+                 path_steps: np.ndarray, calls: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The straight segment each row is on at ``calls`` of its path ``origin → via → goal``: its
+        start, its end, its steps and the calls made on it (where the path is over, no steps: ``dls-limits``)."""
+        first = calls < via_steps
+        second_start = np.where((via_steps > 0)[:, None], via, origin)
+        start = np.where(first[:, None], origin, second_start)
+        end = np.where(first[:, None], via, goal)
+        steps = np.where(first, via_steps, path_steps - via_steps)
+        done = calls >= path_steps
+        return start, end, np.where(done, 0, steps), np.where(done, 0, np.where(first, calls, calls - via_steps))
 
     def _rates(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
                origin: np.ndarray, goal: np.ndarray, path_steps: np.ndarray, calls: np.ndarray) -> np.ndarray:
@@ -467,16 +513,19 @@ class DlsPlan(_PerRun):
         return np.concatenate((state.joint_angles[:, None, :], ends), axis=1)
 
     def outcomes(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
-                 ends: np.ndarray) -> Rollouts:
+                 ends: np.ndarray, vias: np.ndarray | None = None) -> Rollouts:
         """:class:`Rollouts` ``(n, 1 + K)`` of ``dls-limits`` from these states and of the paths to ``ends``
-        ``(n, K, 7)`` (:func:`roll_out`)."""
+        ``(n, K, 7)`` through ``vias`` ``(n, K, 7)`` (``None``: straight paths) (:func:`roll_out`)."""
         n, K = ends.shape[0], ends.shape[1]
         origin = np.repeat(state.joint_angles, K + 1, axis=0)
         goal = self._candidates(state, ends).reshape(n * (K + 1), N_JOINTS)
-        path_steps = self._steps_of(origin, goal)
+        via = origin if vias is None else self._candidates(state, vias).reshape(n * (K + 1), N_JOINTS)
+        via_steps = self._steps_of(origin, via)
+        path_steps = via_steps + self._steps_of(via, goal)
         return roll_out(
             state, target_position, target_direction, K + 1,
-            lambda s, tp, td, h: self._rates(s, tp, td, origin, goal, path_steps, np.full(n * (K + 1), h)),
+            lambda s, tp, td, h: self._rates(s, tp, td, *self._segment(origin, via, goal, via_steps, path_steps,
+                                                                       np.full(n * (K + 1), h))),
             self.env_config, self.config.horizon_steps, self.params).reshape(n, K + 1)
 
     def scores(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
@@ -497,16 +546,17 @@ class DlsPlan(_PerRun):
         return np.where(within.any(axis=1), best, np.where(succeeds.any(axis=1), least, closest))
 
     def plan(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray]:
-        """The chosen path end ``(n, 7)`` of each state (its start: ``dls-limits`` at once) and the
-        chosen candidate's score ``(n,)`` (:attr:`Rollouts.score`; ``nan`` without seeds)."""
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The chosen path of each state — its via point and its end ``(n, 7)`` (both its start:
+        ``dls-limits`` at once) — and the chosen candidate's score ``(n,)`` (:attr:`Rollouts.score`;
+        ``nan`` without plans)."""
         n = state.joint_angles.shape[0]
-        if self.config.seeds == 0 or n == 0:
-            return state.joint_angles.copy(), np.full(n, np.nan)
-        ends = self.plan_ends(state, target_position, target_direction)
-        found = self.outcomes(state, target_position, target_direction, ends)
+        if self.config.seeds + self.config.via_seeds == 0 or n == 0:
+            return state.joint_angles.copy(), state.joint_angles.copy(), np.full(n, np.nan)
+        vias, ends = self.plan_paths(state, target_position, target_direction)
+        found = self.outcomes(state, target_position, target_direction, ends, vias)
         choice = (np.arange(n), self.choose(found))
-        return self._candidates(state, ends)[choice], found.score[choice]
+        return self._candidates(state, vias)[choice], self._candidates(state, ends)[choice], found.score[choice]
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         parts = unpack_observation(obs)
@@ -515,21 +565,23 @@ class DlsPlan(_PerRun):
         new = np.flatnonzero(~self.planned[runs])
         if new.size:
             r = runs[new]
-            self.origin[r] = self.goal[r] = parts.state.joint_angles[new]
+            self.origin[r] = self.via[r] = self.goal[r] = parts.state.joint_angles[new]
             self.calls[r] = 0
             rows = new[going[new]]
             if rows.size:
-                self.goal[runs[rows]], score = self.plan(parts.state.take(rows), parts.target_position[rows],
-                                                         parts.target_direction[rows])
+                self.via[runs[rows]], self.goal[runs[rows]], score = self.plan(
+                    parts.state.take(rows), parts.target_position[rows], parts.target_direction[rows])
                 self.score[runs[rows]] = score
-            self.path_steps[r] = self._steps_of(self.origin[r], self.goal[r])
+            self.via_steps[r] = self._steps_of(self.origin[r], self.via[r])
+            self.path_steps[r] = self.via_steps[r] + self._steps_of(self.via[r], self.goal[r])
             self.planned[r] = True
         # At the target the path is left for dls-limits, which converges there and holds the barrier; the
         # path was rolled out only as far as the target (the rollouts end at success).
         arrived = runs[~going]
         self.path_steps[arrived] = np.minimum(self.path_steps[arrived], self.calls[arrived])
-        out = self._rates(parts.state, parts.target_position, parts.target_direction, self.origin[runs],
-                          self.goal[runs], self.path_steps[runs], self.calls[runs])
+        out = self._rates(parts.state, parts.target_position, parts.target_direction,
+                          *self._segment(self.origin[runs], self.via[runs], self.goal[runs], self.via_steps[runs],
+                                         self.path_steps[runs], self.calls[runs]))
         self.calls[runs] += 1
         return out
 

@@ -70,13 +70,20 @@ def _camera(args: argparse.Namespace) -> Any:
 
 
 def add_plan_arguments(p: argparse.ArgumentParser) -> None:
-    """``--plan-seeds``, ``--plan-objective`` and ``--plan-max-base-turn``: the settings of ``dls-plan``
+    """``--plan-seeds``, ``--plan-via-seeds``, ``--plan-via-spread``, ``--plan-objective`` and
+    ``--plan-max-base-turn``: the settings of ``dls-plan``
     (``ffsm validate``, ``ffsm evaluate``)."""
     from validation.baselines import PLAN_OBJECTIVES, PlanConfig
 
     p.add_argument("--plan-seeds", type=non_negative_int, default=PlanConfig.seeds,
                    help="plans dls-plan makes per run, each from its own random seed configuration (>= 0; 0: "
                         "dls-limits; its planning time grows with them; default %(default)s)")
+    p.add_argument("--plan-via-seeds", type=non_negative_int, default=PlanConfig.via_seeds,
+                   help="plans dls-plan makes per run besides those whose path goes through a random via point "
+                        "near the start first (a detour turns the base otherwise: targets near the edge of the "
+                        "reach that a straight path's turn takes out of it; >= 0; default %(default)s)")
+    p.add_argument("--plan-via-spread", type=positive_float, default=PlanConfig.via_spread, metavar="RAD",
+                   help="how far a via point moves each joint from the start, at most (rad, > 0; default %(default)s)")
     p.add_argument("--plan-objective", default=PlanConfig.objective, choices=PLAN_OBJECTIVES,
                    help="which plan dls-plan follows among those that reach the target on the plant model: time, "
                         "the soonest; base-turn, the one that has turned the base least there (default %(default)s)")
@@ -91,7 +98,8 @@ def plan_config(args: argparse.Namespace) -> Any:
     from validation.baselines import PlanConfig
 
     bound = None if args.plan_max_base_turn is None else math.radians(args.plan_max_base_turn)
-    return PlanConfig(seeds=args.plan_seeds, objective=args.plan_objective, max_base_turn=bound)
+    return PlanConfig(seeds=args.plan_seeds, via_seeds=args.plan_via_seeds, via_spread=args.plan_via_spread,
+                      objective=args.plan_objective, max_base_turn=bound)
 
 
 def _runtime(args: argparse.Namespace) -> Any:

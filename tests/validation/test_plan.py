@@ -82,6 +82,73 @@ def test_the_path_ends_reach_the_target_from_the_moved_base() -> None:
     assert np.median(d_still) > 5 * np.median(d_et)
 
 
+def test_a_via_path_passes_its_via_point_and_ends_where_the_plant_ends_it() -> None:
+    """A path through a via point, commanded at the control rate, passes the via point and ends at its end
+    in the state the planner's simulation of both segments gives; the detour turns the base otherwise
+    than the straight path to the same end."""
+    rng = np.random.default_rng(6)
+    q0 = rng.uniform(-1.2, 1.2, (4, 7))
+    via, q1 = q0 + rng.uniform(-1.0, 1.0, (4, 7)), q0 + rng.uniform(-1.0, 1.0, (4, 7))
+    plan = DlsPlan()
+    start = _start_state(q0)
+    planned = plan.path_end(plan.path_end(start, via), q1)
+    straight = plan.path_end(start, q1)
+    via_steps = plan._steps_of(q0, via)
+    path_steps = via_steps + plan._steps_of(via, q1)
+    tp, td = np.zeros((4, 3)), np.tile([0.0, 1.0, 0.0], (4, 1))  # not used along the path
+    state, arm = start, None
+    for t in range(int(path_steps.max())):
+        calls = np.full(4, t)
+        rates = np.where((t < path_steps)[:, None],
+                         plan._rates(state, tp, td, *plan._segment(q0, via, q1, via_steps, path_steps, calls)), 0.0)
+        assert np.abs(rates).max() <= plan.limits.dls.qdot_max + 1e-12
+        state, arm = step(state, rates, CFG.dt, arm_start=arm)
+        at_via = t + 1 == via_steps
+        np.testing.assert_allclose(state.joint_angles[at_via], via[at_via], atol=1e-9)
+    np.testing.assert_allclose(state.joint_angles, q1, atol=1e-9)
+    np.testing.assert_allclose(planned.base_quaternion_wxyz, state.base_quaternion_wxyz, atol=1e-6)
+    np.testing.assert_allclose(planned.base_position, state.base_position, atol=1e-6)
+    detour = attitude_change(straight.base_quaternion_wxyz, planned.base_quaternion_wxyz)
+    assert detour.min() > 1e-3, "the same joint angles, another base attitude"
+
+
+def test_via_plans_start_straight_to_a_via_point_near_the_start_and_reach_the_target_from_there() -> None:
+    starts, targets = held_out_pairs(3, 41, DEFAULT_DOMAIN, CFG)
+    plan = DlsPlan(PlanConfig(seeds=2, via_seeds=3, via_spread=0.5))
+    state = _start_state(starts)
+    vias, ends = plan.plan_paths(state, targets.position, targets.direction)
+    assert vias.shape == ends.shape == (3, 5, 7)
+    np.testing.assert_array_equal(vias[:, :2], np.repeat(starts[:, None], 2, axis=1))  # the straight ones
+    lower, upper = plan.params.joint_limits
+    margin = plan.limits.joint_margin
+    moved = np.abs(vias[:, 2:] - starts[:, None])
+    assert moved.max() <= 0.5 + 1e-12 and moved.min(axis=-1).min() >= 0.0 and np.all(moved.max(axis=-1) > 0.1)
+    assert np.all(vias >= lower + margin - 1e-12) and np.all(vias <= upper - margin + 1e-12)
+    rep = np.repeat(np.arange(3), 3)
+    kin = kinematics(plan.path_end(plan.path_end(state.take(rep), vias[:, 2:].reshape(9, 7)), ends[:, 2:].reshape(9, 7)))
+    d_et, a_et = task_errors(kin.ee_position, kin.ee_direction, targets.position[rep], targets.direction[rep])
+    assert np.median(d_et) < 0.01 and np.median(np.rad2deg(a_et)) < 0.5
+    # the candidates it rolls out are the via paths too, and a run follows its chosen via point first
+    found = plan.outcomes(state, targets.position, targets.direction, ends, vias)
+    assert found.score.shape == (3, 6)
+    straight = plan.outcomes(state, targets.position, targets.direction, ends)
+    np.testing.assert_array_equal(found.score[:, :3], straight.score[:, :3])
+    assert not np.array_equal(found.score[:, 3:], straight.score[:, 3:])
+
+
+def test_a_run_follows_its_chosen_via_path_as_its_rollout_did() -> None:
+    """With via plans only, the run on the plant is the chosen candidate's rollout: it succeeds at the step
+    the rollout scored, where that is a success."""
+    starts, targets = held_out_pairs(4, 47, DEFAULT_DOMAIN, CFG)
+    plan = DlsPlan(PlanConfig(seeds=0, via_seeds=2, horizon_steps=2500))
+    res = run_episodes(lambda o: plan(np.asarray(o, float)), starts, CFG, 2500, targets=targets)
+    steps = np.array([r["steps"] if r["success"] else np.inf for r in res.records])
+    finite = np.isfinite(plan.score) & (plan.score <= 2500)
+    assert (finite & (plan.via_steps > 0)).any(), "some run succeeds on a via path"
+    np.testing.assert_allclose(steps[finite], plan.score[finite], atol=1)
+    assert np.all(np.isinf(steps[~finite]))
+
+
 def test_it_follows_the_candidate_that_succeeds_soonest() -> None:
     """The chosen plan's rollout score against the run it then makes on the plant."""
     starts, targets = held_out_pairs(6, 43, DEFAULT_DOMAIN, CFG)
@@ -151,7 +218,8 @@ def test_named_runs_keep_their_path_when_others_drop_out() -> None:
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
-    ({"seeds": -1}, "seeds = -1"), ({"iterations": 0}, "iterations = 0"), ({"ik_step": 0.0}, "ik_step"),
+    ({"seeds": -1}, "seeds = -1"), ({"via_seeds": -2}, "via_seeds = -2 \\(must be >= 0\\)"),
+    ({"via_spread": 0.0}, "via_spread = 0.0 \\(must be > 0\\)"), ({"iterations": 0}, "iterations = 0"), ({"ik_step": 0.0}, "ik_step"),
     ({"substep": -0.1}, "substep"), ({"horizon_steps": 0}, "horizon_steps"),
     ({"objective": "stillest"}, "objective = 'stillest' \\(must be one of \\('time', 'base-turn'\\)\\)"),
     ({"max_base_turn": 0.0}, "max_base_turn = 0.0 \\(must be None or in \\(0, pi\\] rad\\)"),
@@ -179,10 +247,10 @@ def test_ffsm_validate_and_evaluate_run_it(tmp_path: Path) -> None:
 
 
 def test_the_plan_settings_reach_the_planner_its_records_and_a_replay(tmp_path: Path) -> None:
-    """``--plan-seeds K``, ``--plan-objective`` and ``--plan-max-base-turn`` set the :class:`PlanConfig` of the planner that runs (raw
+    """``--plan-seeds K``, ``--plan-via-seeds``, ``--plan-via-spread``, ``--plan-objective`` and ``--plan-max-base-turn`` set the :class:`PlanConfig` of the planner that runs (raw
     and behind the runtime), the evaluation and the validation report record it, ``ffsm view`` replays
     with it; with 0 plans the raw records are ``dls-limits``' to the step."""
-    settings = PlanConfig(seeds=3, objective="base-turn", max_base_turn=0.2)
+    settings = PlanConfig(seeds=3, via_seeds=2, via_spread=0.7, objective="base-turn", max_base_turn=0.2)
     assert make_rate_policy("dls-plan", plan=settings).config == settings
     assert make_rate_policy("dls-plan").config == PlanConfig()
     assert make_controller("dls-plan", plan=settings).controller.policy.rate_policy.config == settings
@@ -199,15 +267,19 @@ def test_the_plan_settings_reach_the_planner_its_records_and_a_replay(tmp_path: 
     assert runs["dls-plan"]["records"] == runs["dls-limits"]["records"]
     out = tmp_path / "rt.json"
     res = ffsm("validate", "--scenario", "random", "--controller", "dls-plan", "--plan-seeds", "1",
-               "--plan-objective", "base-turn", "--plan-max-base-turn", "4", "--runs", "1", "--max-steps", "30",
-               "--min-success-rate", "0", "--json", str(out))
+               "--plan-via-seeds", "1", "--plan-via-spread", "0.5", "--plan-objective", "base-turn",
+               "--plan-max-base-turn", "4", "--runs", "1", "--max-steps", "30", "--min-success-rate", "0",
+               "--json", str(out))
     assert res.returncode == 0, res.stderr
     recorded = json.loads(out.read_text())["scenarios"][0]["plan"]
-    assert PlanConfig(**recorded) == PlanConfig(seeds=1, objective="base-turn", max_base_turn=math.radians(4))
+    assert PlanConfig(**recorded) == PlanConfig(seeds=1, via_seeds=1, via_spread=0.5, objective="base-turn",
+                                                max_base_turn=math.radians(4))
     res = ffsm("evaluate", "--controller", "dls-plan", "--plan-seeds", "1", "--plan-max-base-turn", "4",
-               "--episodes", "1", "--max-steps", "20", "--json", str(out))
-    assert res.returncode == 0 and "(1 plans per run, objective time, base turn <= 4 deg)" in res.stdout, res.stderr
+               "--plan-via-seeds", "2", "--episodes", "1", "--max-steps", "20", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "(1 plans per run and 2 through a via point, objective time, base turn <= 4 deg)" in res.stdout
     assert json.loads(out.read_text())["plan"]["max_base_turn"] == pytest.approx(math.radians(4))
+    assert json.loads(out.read_text())["plan"]["via_seeds"] == 2
 
 
 def test_a_rollouts_base_turn_is_the_plants_where_the_candidate_ends() -> None:
