@@ -14,7 +14,9 @@ Prints one JSON object:
 * ``dls_plan_planning_s``: seconds of one core that ``dls-plan`` takes to plan, per arm, for one
   arm and for 20 at a time (held-out pairs of the reach domain), split into the inverse kinematics
   of its paths and the rollouts that choose among them; median of 3; ``one_arm_by_plan_seeds``: the
-  same total for one arm with 6 (the default: ``arms_1``'s), 12 and 24 plans per run (``--plan-seeds``).
+  same total for one arm with 6 (the default: ``arms_1``'s), 12 and 24 plans per run (``--plan-seeds``);
+  ``one_arm_by_via_seeds``: for one arm with the default's 6 and 12 or 24 more through a via point
+  (``--plan-via-seeds``).
 """
 
 from __future__ import annotations
@@ -147,8 +149,9 @@ def bench_latency(steps: int = 150) -> dict:
     return out
 
 
-def _planning_times(n: int, seeds: int, repeats: int) -> dict:
-    """Median seconds per arm of ``dls-plan`` planning ``n`` arms at once with ``seeds`` plans each."""
+def _planning_times(n: int, seeds: int, repeats: int, via_seeds: int = 0) -> dict:
+    """Median seconds per arm of ``dls-plan`` planning ``n`` arms at once with ``seeds`` straight plans and
+    ``via_seeds`` through a via point each."""
     from plant.batch import EnvConfig
     from plant.domain import DEFAULT_DOMAIN
     from plant.dynamics import PlantState
@@ -160,11 +163,11 @@ def _planning_times(n: int, seeds: int, repeats: int) -> dict:
     state = PlantState.at_rest(starts, cfg.base_position)
     ik, roll = [], []
     for _ in range(repeats):
-        plan = DlsPlan(PlanConfig(seeds=seeds))
+        plan = DlsPlan(PlanConfig(seeds=seeds, via_seeds=via_seeds))
         t0 = time.perf_counter()
-        ends = plan.plan_ends(state, targets.position, targets.direction)
+        vias, ends = plan.plan_paths(state, targets.position, targets.direction)
         t1 = time.perf_counter()
-        plan.scores(state, targets.position, targets.direction, ends)
+        plan.outcomes(state, targets.position, targets.direction, ends, vias)
         ik.append(t1 - t0)
         roll.append(time.perf_counter() - t1)
     return {"ik_s_per_arm": round(float(np.median(ik)) / n, 3),
@@ -172,8 +175,8 @@ def _planning_times(n: int, seeds: int, repeats: int) -> dict:
             "total_s_per_arm": round(float(np.median(np.add(ik, roll))) / n, 3)}
 
 
-def bench_planning(batches: tuple[int, ...] = (1, 20), repeats: int = 3, plan_seeds: tuple[int, ...] = (6, 12, 24)
-                   ) -> dict:
+def bench_planning(batches: tuple[int, ...] = (1, 20), repeats: int = 3, plan_seeds: tuple[int, ...] = (6, 12, 24),
+                   via_seeds: tuple[int, ...] = (12, 24)) -> dict:
     """``dls-plan``'s planning time per arm (see the module docstring)."""
     from validation.baselines import PlanConfig
 
@@ -181,6 +184,8 @@ def bench_planning(batches: tuple[int, ...] = (1, 20), repeats: int = 3, plan_se
     out["one_arm_by_plan_seeds"] = {  # the default's one-arm time is arms_1's, not timed again
         str(k): (out["arms_1"] if k == PlanConfig.seeds and "arms_1" in out else _planning_times(1, k, repeats))
         ["total_s_per_arm"] for k in plan_seeds}
+    out["one_arm_by_via_seeds"] = {str(v): _planning_times(1, PlanConfig.seeds, repeats, v)["total_s_per_arm"]
+                                   for v in via_seeds}
     return out
 
 

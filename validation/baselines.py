@@ -29,7 +29,8 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
 * :class:`DlsPlan` (``dls-plan``): ``dls-limits`` after a joint path planned with the base's
   motion: at a run's start it plans straight joint paths whose ends reach the target from where
   the path leaves the base (inverse kinematics through the plant model's simulation of each path,
-  from :attr:`PlanConfig.seeds` random seed configurations), rolls each path followed by
+  from :attr:`PlanConfig.seeds` random seed configurations; :attr:`PlanConfig.via_seeds` more
+  through a via point near the start first), rolls each path followed by
   ``dls-limits``, and ``dls-limits`` alone, out on the plant model for
   :data:`PLAN_HORIZON_STEPS` and follows the best (:attr:`PlanConfig.objective`: the soonest success,
   or the one that turns the base least; within :attr:`PlanConfig.max_base_turn` where one is set).
@@ -345,9 +346,11 @@ class PlanConfig:
     straight to an end found as theirs are (the base's motion along both segments included). Under
     zero momentum the base's turn depends on the path, so a detour turns it otherwise than the straight
     path does and can keep in reach a target that the straight path's turn takes out of it."""
-    via_spread: float = 1.0
+    via_spread: float = 3.0
     """A via point moves each joint from the start by a uniform draw within ± this, rad (then kept
-    inside the joint range, as the ends are)."""
+    inside the joint range, as the ends are). Set on 500 pairs of a design seed (50021) with 12 via
+    plans: 0.5 / 1 / 2 / 3 / 5 rad gave 79.8 / 83.4 / 89.6 / 90.8 / 87.2 % behind the runtime (no via
+    plans: 76.6 %)."""
     seed: int = 0
     """Seed of the random stream the seed configurations and via points are drawn from."""
     objective: str = "time"
