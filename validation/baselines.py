@@ -531,11 +531,6 @@ class DlsPlan(_PerRun):
                                                                        np.full(n * (K + 1), h))),
             self.env_config, self.config.horizon_steps, self.params).reshape(n, K + 1)
 
-    def scores(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
-               ends: np.ndarray) -> np.ndarray:
-        """Scores ``(n, 1 + K)`` of :meth:`outcomes` (lower is better; :attr:`Rollouts.score`)."""
-        return self.outcomes(state, target_position, target_direction, ends).score
-
     def choose(self, found: Rollouts) -> np.ndarray:
         """The candidate ``(n,)`` each run follows, by ``config.objective`` within ``config.max_base_turn``, of
         :class:`Rollouts` ``(n, 1 + K)`` (ties: the first, ``dls-limits`` itself)."""

@@ -147,7 +147,8 @@ def test_the_peak_base_turn_is_the_farthest_the_base_turned_on_the_way() -> None
     """A joint moved out and back turns the base out and back (under zero momentum the base's attitude
     is a function of the joint path): the record's end-to-end change is about zero, its peak the turn
     of the plant stepped on its own to the far end of the path."""
-    res = run_closed_loop(_ThereAndBack(), NumpyPlant(), TEST1, config=LoopConfig(max_steps=80))
+    config = LoopConfig(max_steps=80)
+    res = run_closed_loop(_ThereAndBack(), NumpyPlant(), TEST1, config=config)
     rec = res.records[0]
     state = PlantState.at_rest(TEST1, EnvConfig().base_position)  # the base's attitude does not depend on where it is
     out = np.zeros((1, 7))
@@ -159,7 +160,6 @@ def test_the_peak_base_turn_is_the_farthest_the_base_turned_on_the_way() -> None
     assert rec["peak_base_attitude_change_deg"] == pytest.approx(far, rel=1e-9)
     assert rec["base_attitude_change_deg"] < 0.02 * far
     # The terminal's table and per-run line show both, the end's first.
-    config = LoopConfig(max_steps=80)
     scenario = Scenario("paper", TEST1, ("there-and-back",), NoiseConfig(), 0.0, "one joint out and back")
     summary = summarize(scenario, res, "there-and-back", "raw", "numpy", 0, config)
     row = dict(zip(TABLE_HEADER, table_rows([summary])[0], strict=True))

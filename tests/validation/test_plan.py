@@ -122,13 +122,13 @@ def test_via_plans_start_straight_to_a_via_point_near_the_start_and_reach_the_ta
     lower, upper = plan.params.joint_limits
     margin = plan.limits.joint_margin
     moved = np.abs(vias[:, 2:] - starts[:, None])
-    assert moved.max() <= 0.5 + 1e-12 and moved.min(axis=-1).min() >= 0.0 and np.all(moved.max(axis=-1) > 0.1)
+    assert moved.max() <= 0.5 + 1e-12 and np.all(moved.max(axis=-1) > 0.1)
     assert np.all(vias >= lower + margin - 1e-12) and np.all(vias <= upper - margin + 1e-12)
     rep = np.repeat(np.arange(3), 3)
     kin = kinematics(plan.path_end(plan.path_end(state.take(rep), vias[:, 2:].reshape(9, 7)), ends[:, 2:].reshape(9, 7)))
     d_et, a_et = task_errors(kin.ee_position, kin.ee_direction, targets.position[rep], targets.direction[rep])
     assert np.median(d_et) < 0.01 and np.median(np.rad2deg(a_et)) < 0.5
-    # the candidates it rolls out are the via paths too, and a run follows its chosen via point first
+    # the via paths are rolled out as candidates beside the straight ones, which they leave as they were
     found = plan.outcomes(state, targets.position, targets.direction, ends, vias)
     assert found.score.shape == (3, 6)
     straight = plan.outcomes(state, targets.position, targets.direction, ends)
