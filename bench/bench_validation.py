@@ -15,8 +15,9 @@ Prints one JSON object:
   arm and for 20 at a time (held-out pairs of the reach domain), split into the inverse kinematics
   of its paths and the rollouts that choose among them; median of 3; ``one_arm_by_plan_seeds``: the
   same total for one arm with 6 (the default: ``arms_1``'s), 12 and 24 plans per run (``--plan-seeds``);
-  ``one_arm_by_via_seeds``: for one arm with the default's 6 and 12 or 24 more through a via point
-  (``--plan-via-seeds``).
+  ``one_arm_by_via_seeds``: for one arm with the default's 6 and 12, 24 or 48 more through a via point
+  (``--plan-via-seeds``). The rollouts are timed as the planner runs them: cut short at each arm's
+  first success (``first_success``, what the default ``time`` objective needs).
 """
 
 from __future__ import annotations
@@ -167,7 +168,7 @@ def _planning_times(n: int, seeds: int, repeats: int, via_seeds: int = 0) -> dic
         t0 = time.perf_counter()
         vias, ends = plan.plan_paths(state, targets.position, targets.direction)
         t1 = time.perf_counter()
-        plan.outcomes(state, targets.position, targets.direction, ends, vias)
+        plan.outcomes(state, targets.position, targets.direction, ends, vias, first_success=True)
         ik.append(t1 - t0)
         roll.append(time.perf_counter() - t1)
     return {"ik_s_per_arm": round(float(np.median(ik)) / n, 3),
@@ -176,7 +177,7 @@ def _planning_times(n: int, seeds: int, repeats: int, via_seeds: int = 0) -> dic
 
 
 def bench_planning(batches: tuple[int, ...] = (1, 20), repeats: int = 3, plan_seeds: tuple[int, ...] = (6, 12, 24),
-                   via_seeds: tuple[int, ...] = (12, 24)) -> dict:
+                   via_seeds: tuple[int, ...] = (12, 24, 48)) -> dict:
     """``dls-plan``'s planning time per arm (see the module docstring)."""
     from validation.baselines import PlanConfig
 

@@ -7,7 +7,7 @@ ones asked for. It has no gymnasium dependency.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -338,6 +338,22 @@ class ManipulatorBatch:
             self.state, self._kin, self.last_action, self.target_position, self.target_direction,
             self._observation_params,
         )
+
+    def keep(self, rows: np.ndarray) -> None:
+        """Go on with the episodes ``rows`` alone (indices ``(k,)``, in the order given): each goes on
+        exactly as it would have in the whole batch (nothing is recomputed, the random stream and
+        ``collision_episodes`` are kept); the others are dropped."""
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.ndim != 1 or (rows.size and (rows.min() < 0 or rows.max() >= self.num_envs)):
+            raise ValueError(f"rows: expected indices into the batch of {self.num_envs} envs, got {rows!r}")
+        self.num_envs = int(rows.size)
+        self.state = self.state.take(rows)
+        self._arm = ArmKinematicsB(**{f.name: getattr(self._arm, f.name)[rows] for f in fields(self._arm)})
+        self._kin = None
+        for name in ("last_action", "target_position", "target_direction", "steps", "success_steps", "_collided",
+                     "obs"):
+            setattr(self, name, getattr(self, name)[rows])
+        self.derived = {k: v[rows] for k, v in self.derived.items()}
 
     # -- persistence (exact resume) -------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

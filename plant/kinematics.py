@@ -227,6 +227,10 @@ class TurnTracker:
     def peak(self) -> np.ndarray:
         return attitude_change(self.start, self.farthest)
 
+    def peak_of(self, rows: np.ndarray) -> np.ndarray:
+        """:attr:`peak` of bodies ``rows`` ``(k,)`` alone."""
+        return attitude_change(self.start[rows], self.farthest[rows])
+
 
 @dataclass(frozen=True)
 class ArmPoseB:

@@ -159,13 +159,21 @@ class Rollouts:
 
 
 def roll_out(state: PlantState, target_position: np.ndarray, target_direction: np.ndarray, copies: int,
-             rates: Callable[[PlantState, np.ndarray, np.ndarray, int], np.ndarray], env_config: EnvConfig,
-             horizon_steps: int, params: RobotParams = DEFAULT_PARAMS) -> Rollouts:
+             rates: Callable[[PlantState, np.ndarray, np.ndarray, int, np.ndarray], np.ndarray], env_config: EnvConfig,
+             horizon_steps: int, params: RobotParams = DEFAULT_PARAMS, *, first_success: bool = False,
+             max_turn: float | None = None) -> Rollouts:
     """Roll ``copies`` candidates out from each of ``n`` states: :class:`Rollouts` of ``(n * copies,)``.
 
     Row ``i * copies + c`` is state ``i``'s candidate ``c``, run on the plant model
     (:class:`plant.batch.ManipulatorBatch`, zero momentum) under ``rates(state, target_position,
-    target_direction, h)`` at step ``h`` for ``horizon_steps`` steps.
+    target_direction, h, rows)`` at step ``h`` for ``horizon_steps`` steps, where ``rows`` ``(k,)`` are
+    the candidates the ``k`` rows of ``state`` are (those still going: a candidate that has ended is no
+    longer stepped; what it found is the same as if it were).
+
+    ``first_success``: a state's candidates stop at the first step at which one of them succeeds (with a
+    peak turn of at most ``max_turn`` rad, where given); those still going are then scored as at the
+    horizon, by where they stand (above ``horizon_steps``: not a success). The soonest success (within
+    ``max_turn``) and its score are those of the full roll-out; the rest is cut short.
     """
     n = state.joint_angles.shape[0]
     sim = ManipulatorBatch(n * copies, env_config, params)
@@ -177,29 +185,43 @@ def roll_out(state: PlantState, target_position: np.ndarray, target_direction: n
         "target_direction": target_direction[rep], "collided": np.zeros(n * copies, bool), "collision_episodes": 0,
         "rng": sim.rng.bit_generator.state})
     score = np.full(n * copies, np.inf)
-    start_attitude = state.base_quaternion_wxyz[rep]
-    turn = TurnTracker(start_attitude)  # updated while a candidate goes: to where it ends
-    finished = np.zeros(n * copies, bool)
+    turn = TurnTracker(state.base_quaternion_wxyz[rep])  # updated while a candidate goes: to where it ends
+    live = np.arange(n * copies)  # the candidate each row of the simulation is; all of them go on
+    ok = env_config.success
+
+    def at_horizon(rows: np.ndarray) -> np.ndarray:  # the score of rows of the simulation that have not succeeded
+        der = sim.derived
+        return horizon_steps + 1 + 100.0 * (der["d_et"][rows] / ok.distance + der["a_et"][rows] / ok.angle)
+
     for h in range(horizon_steps):
-        _, _, _, _, info = sim.step(rates(sim.state, sim.target_position, sim.target_direction, h))
-        turn.update_where(~finished, sim.state.base_quaternion_wxyz)
-        reached = info["is_success"] & ~finished
-        score[reached] = h + 1
-        ends = ~finished & (reached | info["self_collision"])
-        finished |= ends
-        if finished.all():
+        _, _, _, _, info = sim.step(rates(sim.state, sim.target_position, sim.target_direction, h, live))
+        turn.update(live, sim.state.base_quaternion_wxyz)
+        reached = info["is_success"]
+        score[live[reached]] = h + 1
+        ends = reached | info["self_collision"]
+        if first_success and reached.any():
+            won = reached if max_turn is None else reached & (turn.peak_of(live) <= max_turn)
+            cut = ~ends & np.isin(rep[live], rep[live[won]])
+            score[live[cut]] = at_horizon(np.flatnonzero(cut))
+            ends |= cut
+        if ends.all():
+            live = live[:0]
             break
-    rest, der, ok = ~finished, sim.derived, env_config.success
-    score[rest] = horizon_steps + 1 + 100.0 * (der["d_et"][rest] / ok.distance + der["a_et"][rest] / ok.angle)
+        if ends.any():
+            going = np.flatnonzero(~ends)
+            sim.keep(going)
+            live = live[going]
+    score[live] = at_horizon(np.arange(live.size))
     return Rollouts(score, turn.net, turn.peak)
 
 
 def rollout_scores(state: PlantState, target_position: np.ndarray, target_direction: np.ndarray, copies: int,
-                   rates: Callable[[PlantState, np.ndarray, np.ndarray, int], np.ndarray], env_config: EnvConfig,
-                   horizon_steps: int, params: RobotParams = DEFAULT_PARAMS) -> np.ndarray:
+                   rates: Callable[[PlantState, np.ndarray, np.ndarray, int, np.ndarray], np.ndarray],
+                   env_config: EnvConfig, horizon_steps: int, params: RobotParams = DEFAULT_PARAMS, *,
+                   first_success: bool = False) -> np.ndarray:
     """The scores ``(n * copies,)`` of :func:`roll_out` (:attr:`Rollouts.score`)."""
     return roll_out(state, target_position, target_direction, copies, rates, env_config, horizon_steps,
-                    params).score
+                    params, first_success=first_success).score
 
 
 class _PerRun:
@@ -288,13 +310,16 @@ class DlsLookahead(_PerRun):
                                          target_direction[rows], self.candidates[k], self.params)
         return out
 
-    def scores(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray) -> np.ndarray:
-        """Every candidate's score ``(n, K)`` from these states (lower is better; see the class)."""
+    def scores(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
+               first_success: bool = False) -> np.ndarray:
+        """Every candidate's score ``(n, K)`` from these states (lower is better; see the class).
+        ``first_success``: only the soonest success is scored as such, the rest cut short there
+        (:func:`roll_out`): what the controller's choice needs, not what a label of every score does."""
         n, K = state.joint_angles.shape[0], len(self.candidates)
         cand = np.tile(np.arange(K), n)  # row-major: row i's candidates are rows i*K .. i*K+K-1
         return rollout_scores(state, target_position, target_direction, K,
-                              lambda s, tp, td, h: self._rates(s, tp, td, cand), self.env_config, self.horizon_steps,
-                              self.params).reshape(n, K)
+                              lambda s, tp, td, h, rows: self._rates(s, tp, td, cand[rows]), self.env_config,
+                              self.horizon_steps, self.params, first_success=first_success).reshape(n, K)
 
     def _held(self) -> int:
         return self.choice.size
@@ -312,7 +337,8 @@ class DlsLookahead(_PerRun):
             if rows.size and len(self.candidates) > 1:
                 self.choice[runs[rows]] = np.argmin(self.scores(parts.state.take(rows),
                                                                 parts.target_position[rows],
-                                                                parts.target_direction[rows]), axis=1)
+                                                                parts.target_direction[rows], first_success=True),
+                                                    axis=1)
             self._since = 0
         self._since += 1
         return self._rates(parts.state, parts.target_position, parts.target_direction, self.choice[runs])
@@ -388,7 +414,9 @@ class DlsPlan(_PerRun):
     turns and moves the base. Each plan — move along the straight path at the rate limit, then
     ``dls-limits`` — and ``dls-limits`` from the start are rolled out on the plant model for
     ``config.horizon_steps`` steps (:func:`roll_out`); the run follows the best by ``config.objective``
-    among those that succeed within ``config.max_base_turn`` (:meth:`choose`; ties: ``dls-limits`` itself). Along the path the command tracks it in joint space (the rate that brings
+    among those that succeed within ``config.max_base_turn`` (:meth:`choose`; ties: ``dls-limits`` itself); with
+    the ``time`` objective a run's roll-outs stop at its first such success, which no later one can
+    beat (``first_success`` of :func:`roll_out`). Along the path the command tracks it in joint space (the rate that brings
     the measured angles to the path's next point, clipped to the limit), so on the noise-free plant it
     is the path the rollout ran. A run that meets the success criterion on its path leaves it for
     ``dls-limits`` there (the rollout ended at success: the rest of the path is unchecked), which
@@ -516,9 +544,11 @@ class DlsPlan(_PerRun):
         return np.concatenate((state.joint_angles[:, None, :], ends), axis=1)
 
     def outcomes(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
-                 ends: np.ndarray, vias: np.ndarray | None = None) -> Rollouts:
+                 ends: np.ndarray, vias: np.ndarray | None = None, first_success: bool = False) -> Rollouts:
         """:class:`Rollouts` ``(n, 1 + K)`` of ``dls-limits`` from these states and of the paths to ``ends``
-        ``(n, K, 7)`` through ``vias`` ``(n, K, 7)`` (``None``: straight paths) (:func:`roll_out`)."""
+        ``(n, K, 7)`` through ``vias`` ``(n, K, 7)`` (``None``: straight paths) (:func:`roll_out`;
+        ``first_success``: cut short at each state's soonest success within ``config.max_base_turn``, all
+        that :meth:`choose` needs with the ``time`` objective)."""
         n, K = ends.shape[0], ends.shape[1]
         origin = np.repeat(state.joint_angles, K + 1, axis=0)
         goal = self._candidates(state, ends).reshape(n * (K + 1), N_JOINTS)
@@ -527,9 +557,10 @@ class DlsPlan(_PerRun):
         path_steps = via_steps + self._steps_of(via, goal)
         return roll_out(
             state, target_position, target_direction, K + 1,
-            lambda s, tp, td, h: self._rates(s, tp, td, *self._segment(origin, via, goal, via_steps, path_steps,
-                                                                       np.full(n * (K + 1), h))),
-            self.env_config, self.config.horizon_steps, self.params).reshape(n, K + 1)
+            lambda s, tp, td, h, rows: self._rates(s, tp, td, *self._segment(
+                origin[rows], via[rows], goal[rows], via_steps[rows], path_steps[rows], np.full(rows.size, h))),
+            self.env_config, self.config.horizon_steps, self.params, first_success=first_success,
+            max_turn=self.config.max_base_turn).reshape(n, K + 1)
 
     def choose(self, found: Rollouts) -> np.ndarray:
         """The candidate ``(n,)`` each run follows, by ``config.objective`` within ``config.max_base_turn``, of
@@ -552,7 +583,8 @@ class DlsPlan(_PerRun):
         if self.config.seeds + self.config.via_seeds == 0 or n == 0:
             return state.joint_angles.copy(), state.joint_angles.copy(), np.full(n, np.nan)
         vias, ends = self.plan_paths(state, target_position, target_direction)
-        found = self.outcomes(state, target_position, target_direction, ends, vias)
+        found = self.outcomes(state, target_position, target_direction, ends, vias,
+                              first_success=self.config.objective == "time")
         choice = (np.arange(n), self.choose(found))
         return self._candidates(state, vias)[choice], self._candidates(state, ends)[choice], found.score[choice]
 

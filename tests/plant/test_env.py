@@ -249,3 +249,26 @@ def test_a_step_in_contact_is_never_a_success():
     _, _, term, _, info = b.step(np.zeros((1, 7)))
     assert info["self_collision"][0] and term[0]
     assert not info["is_success"][0] and not info["converged"][0] and info["success_steps"][0] == 0
+
+
+def test_a_kept_subset_goes_on_exactly_as_in_the_whole_batch():
+    """``ManipulatorBatch.keep``: the rows kept step on bit for bit as they would have in the whole batch
+    (state, observation, derived quantities, hold counters), and a bad index is refused by name."""
+    whole, part = ManipulatorBatch(6, EnvConfig(), seed=4), ManipulatorBatch(6, EnvConfig(), seed=4)
+    whole.reset(), part.reset()
+    rates = np.random.default_rng(4).uniform(-0.15, 0.15, (30, 6, 7))
+    kept = np.array([4, 1, 2])
+    for t in range(30):
+        if t == 10:
+            part.keep(kept)
+        _, r_whole, term_whole, _, info_whole = whole.step(rates[t])
+        _, r_part, term_part, _, info_part = part.step(rates[t] if t < 10 else rates[t][kept])
+        rows = slice(None) if t < 10 else kept
+        for a, b in ((whole.state.joint_angles, part.state.joint_angles), (whole.state.base_position,
+                     part.state.base_position), (whole.state.base_quaternion_wxyz, part.state.base_quaternion_wxyz),
+                     (whole.obs, part.obs), (r_whole, r_part), (term_whole, term_part),
+                     (info_whole["d_min"], info_part["d_min"]), (whole.success_steps, part.success_steps)):
+            np.testing.assert_array_equal(a[rows], b)
+    assert part.num_envs == 3 and part.kin.ee_position.shape == (3, 3)
+    with pytest.raises(ValueError, match="rows: expected indices into the batch of 3 envs"):
+        part.keep(np.array([3]))

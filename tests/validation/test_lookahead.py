@@ -70,9 +70,9 @@ def test_it_replans_every_replan_steps_calls_and_when_the_batch_changes(monkeypa
     rows_rolled_out: list[int] = []
     scores = look.scores
 
-    def counting(state, tp, td):  # type: ignore[no-untyped-def]
+    def counting(state, tp, td, first_success=False):  # type: ignore[no-untyped-def]
         rows_rolled_out.append(state.joint_angles.shape[0])
-        return scores(state, tp, td)
+        return scores(state, tp, td, first_success)
 
     monkeypatch.setattr(look, "scores", counting)
     env = ManipulatorBatch(5, CFG, seed=1)
@@ -87,7 +87,7 @@ def test_it_replans_every_replan_steps_calls_and_when_the_batch_changes(monkeypa
 def test_named_runs_keep_their_choice_when_others_drop_out(monkeypatch: pytest.MonkeyPatch) -> None:
     look = DlsLookahead(candidate_settings(), replan_steps=4, horizon_steps=2)
     rolled: list[int] = []
-    monkeypatch.setattr(look, "scores", lambda st, tp, td: (rolled.append(len(tp)),
+    monkeypatch.setattr(look, "scores", lambda st, tp, td, first_success=False: (rolled.append(len(tp)),
                                                             np.tile(np.arange(9.0)[::-1], (len(tp), 1)))[1])
     env = ManipulatorBatch(5, CFG, seed=2)
     obs = env.reset()
@@ -109,7 +109,7 @@ def test_named_runs_keep_their_choice_when_others_drop_out(monkeypatch: pytest.M
 def test_runs_at_the_target_are_not_rolled_out(monkeypatch: pytest.MonkeyPatch) -> None:
     look = DlsLookahead(candidate_settings(), horizon_steps=2)
     seen: list[int] = []
-    monkeypatch.setattr(look, "scores", lambda s, tp, td: (seen.append(len(tp)), np.zeros((len(tp), 9)))[1])
+    monkeypatch.setattr(look, "scores", lambda s, tp, td, first_success=False: (seen.append(len(tp)), np.zeros((len(tp), 9)))[1])
     env = ManipulatorBatch(3, CFG)
     obs = env.reset()
     at_target = obs.copy()

@@ -298,7 +298,7 @@ def test_a_rollouts_base_turn_is_the_plants_where_the_candidate_ends() -> None:
     tip, pointing = kin.ee_position.copy(), kin.ee_direction.copy()
     far = np.tile([5.0, 5.0, 5.0], (3, 1))  # out of reach: ends at the horizon
     for target, horizon in ((far, 60), (tip, 200)):
-        found = roll_out(start, target, pointing, 1, lambda s, tp, td, h: rates, CFG, horizon)
+        found = roll_out(start, target, pointing, 1, lambda s, tp, td, h, rows: rates[rows], CFG, horizon)
         assert np.all(np.isfinite(found.score)), "no candidate collides here"
         end = np.minimum(found.score, horizon).astype(int)
         expected = np.array([attitude_change(start.base_quaternion_wxyz[i], states[end[i]].base_quaternion_wxyz[i])
@@ -371,8 +371,58 @@ def test_reaching_the_target_in_contact_is_scored_a_collision_and_counted_one():
     ``inf`` (so neither planner follows it) and the raw evaluation counts a collision."""
     q, tip, pointing = contact_at_its_own_tip_pose()
     start = PlantState.at_rest(q, np.array([EnvConfig().base_position]))
-    score = rollout_scores(start, tip, pointing, 1, lambda s, tp, td, h: np.zeros((1, 7)), EnvConfig(), 10)
+    score = rollout_scores(start, tip, pointing, 1, lambda s, tp, td, h, rows: np.zeros((1, 7)), EnvConfig(), 10)
     assert np.isinf(score[0])
     at_tip = EnvConfig(target_position=tuple(tip[0]), target_direction=tuple(pointing[0]))
     result = run_episodes(lambda obs: np.zeros((len(obs), 7)), q, at_tip, 10)
     assert result.records[0]["self_collision"] and not result.records[0]["success"]
+
+
+def _via_candidates(n: int, seed: int, horizon: int = 1200, **config: object) -> tuple[DlsPlan, PlantState, object,
+                                                                                      np.ndarray, np.ndarray]:
+    starts, targets = held_out_pairs(n, seed, DEFAULT_DOMAIN, CFG)
+    plan = DlsPlan(PlanConfig(seeds=3, via_seeds=3, horizon_steps=horizon, **config))
+    state = _start_state(starts)
+    vias, ends = plan.plan_paths(state, targets.position, targets.direction)
+    return plan, state, targets, vias, ends
+
+
+def test_a_candidate_rolled_out_among_others_finds_what_it_finds_alone() -> None:
+    """The roll-outs drop each candidate from the simulation when it ends (success, contact); the ones
+    that go on, and what each found, are those of the candidate rolled out on its own."""
+    plan, state, targets, vias, ends = _via_candidates(3, 43)
+    together = plan.outcomes(state, targets.position, targets.direction, ends, vias)
+    steps = together.score[np.isfinite(together.score)]
+    assert np.unique(np.minimum(steps, plan.config.horizon_steps + 1)).size > 3, "candidates end at many steps"
+    assert (together.score > plan.config.horizon_steps).any(), "and some never end"
+    for i in range(3):
+        for k in range(ends.shape[1]):
+            alone = plan.outcomes(state.take([i]), targets.position[[i]], targets.direction[[i]], ends[[i]][:, [k]],
+                                  vias[[i]][:, [k]])
+            for field in ("score", "base_turn", "peak_turn"):
+                assert getattr(alone, field)[0, 1] == getattr(together, field)[i, k + 1], (i, k, field)
+
+
+@pytest.mark.parametrize("bound_deg", [None, 8.0])
+def test_roll_outs_cut_short_at_the_first_success_choose_what_the_full_ones_choose(bound_deg: float | None) -> None:
+    """With the ``time`` objective ``dls-plan`` stops a run's candidates at its first success (within the
+    base-turn bound): the candidate it follows and its score are those of the full roll-outs, the
+    candidates cut short score as no success, and a run where nothing succeeds is rolled out in full."""
+    bound = None if bound_deg is None else math.radians(bound_deg)
+    plan, state, targets, vias, ends = _via_candidates(8, 47, max_base_turn=bound)
+    full = plan.outcomes(state, targets.position, targets.direction, ends, vias)
+    cut = plan.outcomes(state, targets.position, targets.direction, ends, vias, first_success=True)
+    rows = np.arange(8)
+    np.testing.assert_array_equal(plan.choose(cut), plan.choose(full))
+    np.testing.assert_array_equal(cut.score[rows, plan.choose(cut)], full.score[rows, plan.choose(full)])
+    horizon = plan.config.horizon_steps
+    won = (full.score <= horizon) & (True if bound is None else full.peak_turn <= bound)
+    soonest = np.where(won, full.score, np.inf).min(axis=1)
+    assert np.isfinite(soonest).sum() >= 2 and (~np.isfinite(soonest)).sum() >= 2, "runs of both kinds"
+    later = (full.score > soonest[:, None]) & np.isfinite(full.score)
+    assert later.any(), "some candidates succeed or time out later than the soonest success"
+    assert np.all(cut.score[later] > horizon), "cut short: not a success"
+    untouched = ~np.isfinite(soonest)[:, None] | (full.score <= soonest[:, None])
+    np.testing.assert_array_equal(cut.score[untouched], full.score[untouched])
+    collides = np.isfinite(soonest)[:, None] & ~np.isfinite(full.score)  # before the soonest success, or cut short
+    assert np.all(~np.isfinite(cut.score[collides]) | (cut.score[collides] > horizon))
