@@ -7,7 +7,7 @@ ones asked for. It has no gymnasium dependency.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -348,7 +348,7 @@ class ManipulatorBatch:
             raise ValueError(f"rows: expected indices into the batch of {self.num_envs} envs, got {rows!r}")
         self.num_envs = int(rows.size)
         self.state = self.state.take(rows)
-        self._arm = ArmKinematicsB(**{f.name: getattr(self._arm, f.name)[rows] for f in fields(self._arm)})
+        self._arm = self._arm.take(rows)
         self._kin = None
         for name in ("last_action", "target_position", "target_direction", "steps", "success_steps", "_collided",
                      "obs"):

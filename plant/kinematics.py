@@ -19,7 +19,8 @@ tests hold the kernels to, called by no production code.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import TypeVar
 
 import numpy as np
 
@@ -232,6 +233,9 @@ class TurnTracker:
         return attitude_change(self.start[rows], self.farthest[rows])
 
 
+_Arm = TypeVar("_Arm", bound="ArmPoseB")
+
+
 @dataclass(frozen=True)
 class ArmPoseB:
     """Pose of the arm expressed in the base frame ``B`` (origin at the base CoM).
@@ -259,6 +263,10 @@ class ArmPoseB:
     def ee_direction(self) -> np.ndarray:
         """Pointing vector of the end-effector (axis of link 8), ``(..., 3)``."""
         return self.link_rotations[..., 7, :, 1]
+
+    def take(self: _Arm, rows: np.ndarray) -> _Arm:
+        """The same quantities of these rows of a batch (an index array or a boolean mask), of the same class."""
+        return type(self)(*(getattr(self, f.name)[rows] for f in fields(self)))
 
 
 @dataclass(frozen=True)

@@ -382,11 +382,6 @@ def _base_from_model_reference(quat0: np.ndarray, H0_base__B: np.ndarray, arm1: 
     return quat, quat_to_rotation_reference(quat)
 
 
-def _take_arm(arm: ArmKinematicsB, rows: np.ndarray) -> ArmKinematicsB:
-    """The B-frame kinematics of the runs ``rows``."""
-    return ArmKinematicsB(*(getattr(arm, f.name)[rows] for f in fields(arm)))
-
-
 # -- the per-run state ------------------------------------------------------------------------
 
 @dataclass
@@ -543,7 +538,7 @@ class StateEstimator:
             self._camera_seen = True
             sel = np.flatnonzero(camera.present)
             o, oP, ok, bad = _camera_offset_update(
-                offset[sel], offset_P[sel], _take_arm(arm, sel), quat_to_rotation(quat[sel]), r0[sel], P[sel],
+                offset[sel], offset_P[sel], arm.take(sel), quat_to_rotation(quat[sel]), r0[sel], P[sel],
                 camera.take(sel), self.config.camera_offset_process_std ** 2, self.config.camera_gate_sigma)
             offset, offset_P = offset.copy(), offset_P.copy()
             offset[sel], offset_P[sel] = o, oP
