@@ -16,7 +16,8 @@ Prints one JSON object:
   of its paths and the rollouts that choose among them; median of 3; ``one_arm_by_plan_seeds``: the
   same total for one arm with 6 (the default: ``arms_1``'s), 12 and 24 plans per run (``--plan-seeds``);
   ``one_arm_by_via_seeds``: for one arm with the default's 6 and 12, 24 or 48 more through a via point
-  (``--plan-via-seeds``). The rollouts are timed as the planner runs them: cut short at each arm's
+  (``--plan-via-seeds``); ``one_arm_ranked_by_via_seeds``, where models/path_ranker.onnx exists: the
+  same with the path ranker keeping them from 8 times as many proposals (``--plan-ranker``). The rollouts are timed as the planner runs them: cut short at each arm's
   first success (``first_success``, what the default ``time`` objective needs).
 """
 
@@ -36,6 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 SHIPPED = ROOT / "models" / "policy.onnx"
+RANKER = ROOT / "models" / "path_ranker.onnx"
 
 
 def bench_montecarlo(runs: int) -> dict:
@@ -150,9 +152,10 @@ def bench_latency(steps: int = 150) -> dict:
     return out
 
 
-def _planning_times(n: int, seeds: int, repeats: int, via_seeds: int = 0) -> dict:
+def _planning_times(n: int, seeds: int, repeats: int, via_seeds: int = 0, ranker: Path | None = None) -> dict:
     """Median seconds per arm of ``dls-plan`` planning ``n`` arms at once with ``seeds`` straight plans and
-    ``via_seeds`` through a via point each."""
+    ``via_seeds`` through a via point each (kept by ``ranker`` from 8 times as many proposals, where given:
+    the ranking is in the inverse kinematics' time)."""
     from plant.batch import EnvConfig
     from plant.domain import DEFAULT_DOMAIN
     from plant.dynamics import PlantState
@@ -164,7 +167,7 @@ def _planning_times(n: int, seeds: int, repeats: int, via_seeds: int = 0) -> dic
     state = PlantState.at_rest(starts, cfg.base_position)
     ik, roll = [], []
     for _ in range(repeats):
-        plan = DlsPlan(PlanConfig(seeds=seeds, via_seeds=via_seeds))
+        plan = DlsPlan(PlanConfig(seeds=seeds, via_seeds=via_seeds, ranker=None if ranker is None else str(ranker)))
         t0 = time.perf_counter()
         vias, ends = plan.plan_paths(state, targets.position, targets.direction)
         t1 = time.perf_counter()
@@ -187,6 +190,9 @@ def bench_planning(batches: tuple[int, ...] = (1, 20), repeats: int = 3, plan_se
         ["total_s_per_arm"] for k in plan_seeds}
     out["one_arm_by_via_seeds"] = {str(v): _planning_times(1, PlanConfig.seeds, repeats, v)["total_s_per_arm"]
                                    for v in via_seeds}
+    if RANKER.exists():
+        out["one_arm_ranked_by_via_seeds"] = {
+            str(v): _planning_times(1, PlanConfig.seeds, repeats, v, RANKER)["total_s_per_arm"] for v in via_seeds}
     return out
 
 

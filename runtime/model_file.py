@@ -66,20 +66,29 @@ class ModelFile:
 def packaged_model() -> Path:
     """The shipped model's path: package data of :data:`PACKAGE`, or, in a source tree that is not installed,
     ``models/policy.onnx`` beside the packages (:class:`~runtime.policy.PolicyLoadError` if neither exists)."""
+    path = packaged_file(MODEL_NAME)
+    if path is None:
+        source_tree = Path(__file__).resolve().parents[1] / WORKING_FOLDER_MODEL
+        raise PolicyLoadError(f"the shipped model ({PACKAGE}/{MODEL_NAME}) is not installed and {source_tree} does "
+                              f"not exist; pass --model PATH or set {ENV_VAR}")
+    return path
+
+
+def packaged_file(name: str) -> Path | None:
+    """The path of the shipped file ``name`` (``policy.onnx``, ``path_ranker.onnx``): package data of
+    :data:`PACKAGE`, or, in a source tree that is not installed, ``models/<name>`` beside the packages;
+    ``None`` if neither exists."""
     try:
         from importlib.resources import files
 
-        resource = files(PACKAGE) / MODEL_NAME
+        resource = files(PACKAGE) / name
         path = Path(str(resource))
         if resource.is_file() and path.is_file():
             return path.resolve()
     except ModuleNotFoundError:  # ffsm is not installed with its package data (a source tree, the service image)
         pass
-    source_tree = Path(__file__).resolve().parents[1] / WORKING_FOLDER_MODEL
-    if source_tree.is_file():
-        return source_tree
-    raise PolicyLoadError(f"the shipped model ({PACKAGE}/{MODEL_NAME}) is not installed and {source_tree} does "
-                            f"not exist; pass --model PATH or set {ENV_VAR}")
+    source_tree = Path(__file__).resolve().parents[1] / "models" / name
+    return source_tree if source_tree.is_file() else None
 
 
 def sha256_of(path: Path) -> str:

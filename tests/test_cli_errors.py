@@ -133,6 +133,10 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["validate", "--plan-objective", "stillest"], ("--plan-objective", "invalid choice: 'stillest'")),
     (["validate", "--plan-max-base-turn", "0"], ("--plan-max-base-turn", "expected an angle in (0, 180] degrees")),
     (["validate", "--stack", "standalone"], ("--stack", "the standalone stack was removed")),
+    (["validate", "--plan-proposals", "0"], ("--plan-proposals", "expected a positive integer")),
+    (["validate", "--controller", "dls-plan", "--plan-ranker", "{missing}"], ("--plan-ranker", "cannot be read")),
+    (["validate", "--controller", "dls-plan", "--plan-ranker", "{corrupt_onnx}"],
+     ("--plan-ranker", "not a loadable ONNX model")),
     # validate: files, folders, the model
     (["validate", "--plant", "fmu", "--fmu", "{missing}"], ("--fmu", "expected an existing file", "does not exist")),
     (["validate", "--plant", "fmu", "--fmu", "{empty_dir}"], ("--fmu", "expected a file")),
@@ -201,6 +205,17 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["choose", "--out", "{empty_dir}", "--tau", "nan"], ("--tau", "expected a finite number > 0")),
     (["choose", "--out", "{empty_dir}", "--iterations", "-1"], ("--iterations", "expected an integer >= 0")),
     (["choose", "--out", "{empty_dir}", "--horizon", "0"], ("--horizon", "expected a positive integer")),
+    # ranker-data, fit-ranker
+    (["ranker-data", "--seed", "1", "--chunks", "1"], ("--out", "required")),
+    (["ranker-data", "--out", "{file}", "--seed", "1", "--chunks", "1"], ("--out", "expected an output folder")),
+    (["ranker-data", "--out", "{empty_dir}", "--seed", "1", "--chunks", "0"], ("--chunks", "expected a positive integer")),
+    (["ranker-data", "--out", "{empty_dir}", "--seed", "-1", "--chunks", "1"], ("--seed", "expected an integer >= 0")),
+    (["fit-ranker", "--out", "{tmp}/r.onnx"], ("--data", "required")),
+    (["fit-ranker", "--data", "{missing}", "--out", "{tmp}/r.onnx"], ("--data", "expected an existing file")),
+    (["fit-ranker", "--data", "{corrupt_json}", "--out", "{tmp}/r.onnx"], ("--data", "not an .npz file")),
+    (["fit-ranker", "--data", "{corrupt_json}", "--out", "{empty_dir}"], ("--out", "is a folder")),
+    (["fit-ranker", "--data", "{corrupt_json}", "--out", "{tmp}/r.onnx", "--epochs", "0"],
+     ("--epochs", "expected a positive integer")),
     # export
     (["export"], ("--run", "required")),
     (["export", "--run", "{missing}"], ("--run", "expected an existing folder", "does not exist")),

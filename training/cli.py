@@ -253,6 +253,36 @@ def _dagger(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ranker_data(args: argparse.Namespace) -> int:
+    from validation.plan_ranker import gather_labels
+
+    try:
+        path = gather_labels(args.out, args.seed, args.chunks, args.chunk_pairs, args.seeds, args.via_seeds,
+                             progress=not args.no_progress)
+    except ValueError as e:
+        raise CommandError(str(e)) from None
+    print(f"wrote {path}")
+    return 0
+
+
+def _fit_ranker(args: argparse.Namespace) -> int:
+    from training.plan_ranker import RankerFitConfig, export_ranker, fit_ranker, load_labels
+
+    try:
+        labels = load_labels(args.data)
+        config = RankerFitConfig(**({} if args.epochs is None else {"epochs": args.epochs}), seed=args.seed)
+    except (OSError, ValueError) as e:
+        raise CommandError(f"--data: {e}") from None
+    model, summary = fit_ranker(labels, config, progress=not args.no_progress)
+    path = export_ranker(model, args.out, summary)
+    cov = summary["held_out_coverage"]
+    print(f"held-out pairs {summary['held_out_pairs']}: a proposal kept by the ranker reaches the target in "
+          f"{cov['ranker']:.1%}, as many random ones {cov['random']:.1%}, all {cov['all']:.1%}, dls-limits "
+          f"{cov['dls_limits']:.1%}")
+    print(f"wrote {path}")
+    return 0
+
+
 _CHOOSE_FLAGS = ("iterations", "episodes", "max_steps", "label_every", "paper_share", "tau", "fit_steps", "horizon",
                  "workers", "seed")
 """The ``ffsm choose`` flags that set :class:`training.chooser.ChooserConfig` fields of the same names."""
@@ -370,6 +400,30 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "zone the choice hands over to dls-limits itself, so the chooser converges where it does)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_choose)
+
+    p = sub.add_parser("ranker-data", help="label dls-plan's random path proposals by rolling every one out (for "
+                       "ffsm fit-ranker)", description="Chunk c holds CHUNK_PAIRS (start, target) pairs of the reach "
+                       "domain of seed SEED + c; every proposal is planned and rolled out in full on the plant model. "
+                       "OUT/labels.npz is rewritten after each chunk; rerunning the command goes on from it.")
+    p.add_argument("--out", type=writable_folder, required=True, help="folder of labels.npz")
+    p.add_argument("--seed", type=non_negative_int, required=True, help="seed of the first chunk (keep SEED .. SEED + "
+                   "CHUNKS - 1 clear of the seeds planners are measured on)")
+    p.add_argument("--chunks", type=positive_int, required=True, help="chunks to label in all")
+    p.add_argument("--chunk-pairs", type=positive_int, default=20, help="pairs per chunk (default %(default)s)")
+    p.add_argument("--seeds", type=non_negative_int, default=6, help="straight proposals per pair (default %(default)s)")
+    p.add_argument("--via-seeds", type=non_negative_int, default=48, help="detour proposals per pair (default "
+                   "%(default)s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_ranker_data)
+
+    p = sub.add_parser("fit-ranker", help="fit dls-plan's path ranker to ffsm ranker-data labels and export it")
+    p.add_argument("--data", type=readable_file, nargs="+", required=True, help="labels.npz files of ffsm ranker-data")
+    p.add_argument("--out", type=writable_file, required=True, help="ONNX file of the ranker")
+    p.add_argument("--epochs", type=positive_int, help="epochs (default 30: RankerFitConfig)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the held-out split and the fit "
+                   "(default %(default)s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_fit_ranker)
 
     p = sub.add_parser("export", help="export a run's best actor to one ONNX file")
     p.add_argument("--run", type=_run_path, required=True, help="run folder (its best_actor.pt) or a best_actor.pt")

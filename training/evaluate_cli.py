@@ -139,7 +139,9 @@ def _plan_note(name: str, plan: PlanConfig | None) -> str:
     settings = _plan(plan)
     bound = "" if settings.max_base_turn is None else f", base turn <= {math.degrees(settings.max_base_turn):g} deg"
     via = "" if not settings.via_seeds else f" and {settings.via_seeds} through a via point"
-    return f" ({settings.seeds} plans per run{via}, objective {settings.objective}{bound})"
+    ranked = "" if settings.ranker is None else (f", kept by the ranker {settings.ranker} from {settings.proposals} "
+                                                 "times as many proposals")
+    return f" ({settings.seeds} plans per run{via}{ranked}, objective {settings.objective}{bound})"
 
 
 def _classical(name: str, env_cfg: EnvConfig, plan: PlanConfig | None = None) -> PolicyFn:

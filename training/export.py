@@ -6,6 +6,7 @@ size) and returns the joint rates in rad/s: normalisation and action scaling are
 
 from __future__ import annotations
 
+import inspect
 import json
 import subprocess
 from pathlib import Path
@@ -93,10 +94,21 @@ def export_actor(actor: Actor | Chooser, path: str | Path, cfg: _Config | None =
     model = _Exported(actor.eval()).eval()
     params = actor.observation_params if isinstance(actor, Chooser) else None
     example = torch.zeros(2, OBS_DIM if params is None else params.input_dim)
+    proto = onnx_graph(model, example, mf.INPUT_NAME, mf.OUTPUT_NAME,
+                       policy_metadata(env_cfg, cfg, evaluation, version, params))
+    # Atomic: a kill during the export never leaves a truncated model where a good one was.
+    return atomic_write(path, lambda f: f.write(proto.SerializeToString()))
+
+
+def onnx_graph(model: torch.nn.Module, example: torch.Tensor, input_name: str, output_name: str,
+               metadata: dict[str, str]) -> onnx.ModelProto:
+    """``model`` of one input (batch first, dynamic) and one output as a checked ONNX graph (opset
+    :data:`OPSET`, weights inside) carrying ``metadata`` as its ``metadata_props``."""
     batch = torch.export.Dim("batch", min=1, max=1 << 20)
     onnx_program = torch.onnx.export(
-        model, (example,), dynamo=True, input_names=[mf.INPUT_NAME], output_names=[mf.OUTPUT_NAME],
-        dynamic_shapes={"observation": {0: batch}}, opset_version=OPSET, external_data=False, verbose=False,
+        model, (example,), dynamo=True, input_names=[input_name], output_names=[output_name],
+        dynamic_shapes={next(iter(inspect.signature(model.forward).parameters)): {0: batch}}, opset_version=OPSET,
+        external_data=False, verbose=False,
     )
     if onnx_program is None:
         raise RuntimeError("export: torch.onnx.export returned no program")
@@ -110,11 +122,10 @@ def export_actor(actor: Actor | Chooser, path: str | Path, cfg: _Config | None =
     for init in proto.graph.initializer:
         del init.metadata_props[:]
     del proto.metadata_props[:]
-    mf.set_metadata(proto, policy_metadata(env_cfg, cfg, evaluation, version, params))
+    mf.set_metadata(proto, metadata)
     proto.producer_name = "ffsm"
     onnx.checker.check_model(proto, full_check=True)
-    # Atomic: a kill during the export never leaves a truncated model where a good one was.
-    return atomic_write(path, lambda f: f.write(proto.SerializeToString()))
+    return proto
 
 
 def read_checkpoint(checkpoint: str | Path) -> dict[str, Any]:

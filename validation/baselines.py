@@ -87,6 +87,7 @@ from plant.params import (
 )
 from plant.potential import DEFAULT_REWARD, RewardParams, potential, task_errors
 from plant.starts import sample as sample_starts
+from validation.plan_ranker import PathRanker, path_features
 
 
 class GjmDls:
@@ -390,8 +391,17 @@ class PlanConfig:
     whose base turns least on the way (the bound is then exceeded, by as little as the candidates
     allow); where none succeeds, the closest, as without a bound."""
 
+    ranker: str | None = None
+    """A path-ranker file (:mod:`validation.plan_ranker`; ``None``: none): with one, each run draws
+    :attr:`proposals` times as many random proposals of each kind, and the ranker keeps the ``seeds``
+    straight ones and the ``via_seeds`` detours it rates likeliest to reach the target; only those are
+    planned and rolled out. The roll-outs choose among them as without it."""
+    proposals: int = 8
+    """With a ranker: how many times ``seeds + via_seeds`` proposals it ranks per run."""
+
     def __post_init__(self) -> None:
         rules = {"seeds": (self.seeds >= 0, ">= 0"), "via_seeds": (self.via_seeds >= 0, ">= 0"),
+                 "proposals": (self.proposals >= 1, ">= 1"),
                  "via_spread": (self.via_spread > 0, "> 0"), "iterations": (self.iterations >= 1, ">= 1"),
                  "ik_step": (self.ik_step > 0, "> 0"), "substep": (self.substep > 0, "> 0"),
                  "horizon_steps": (self.horizon_steps >= 1, ">= 1"),
@@ -438,6 +448,7 @@ class DlsPlan(_PerRun):
         self.dt = float(dt)
         self.env_config = EnvConfig(dt=self.dt, qdot_max=limits.dls.qdot_max, max_steps=config.horizon_steps + 1)
         self.rng = np.random.default_rng(config.seed)
+        self.ranker = None if config.ranker is None else PathRanker(config.ranker)
         self._start(0)
 
     def _held(self) -> int:
@@ -470,22 +481,56 @@ class DlsPlan(_PerRun):
             state, arm = plant_step(state, dq, 1.0 / steps, self.params, arm)
         return state
 
-    def plan_paths(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray
+    def draw_paths(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
-        """Each state's planned paths: via points and ends, both ``(n, K, 7)`` with ``K = config.seeds +
-        config.via_seeds`` (see the class); the first ``config.seeds`` are straight (via point = start)."""
-        n, K, V = state.joint_angles.shape[0], self.config.seeds + self.config.via_seeds, self.config.via_seeds
+        """Path proposals for each state, as :meth:`plan_paths` takes them: via points and the seed
+        configurations of the ends' inverse kinematics, both ``(n, K, 7)`` with ``K = config.seeds +
+        config.via_seeds``; the first ``config.seeds`` are straight (via point = start), the rest detours.
+        Without a ranker (:attr:`PlanConfig.ranker`) they are random (:meth:`_draw`); with one,
+        :attr:`PlanConfig.proposals` times as many of each kind are drawn and the ranker keeps the best
+        ``config.seeds`` straight ones and ``config.via_seeds`` detours of each state, in the order they
+        were drawn (so with ``proposals = 1`` it keeps what the planner without it draws)."""
+        cfg = self.config
+        if self.ranker is None:
+            return self._draw(state, cfg.seeds, cfg.via_seeds)
+        m = cfg.proposals
+        via, seeds = self._draw(state, m * cfg.seeds, m * cfg.via_seeds)
+        logit = self.ranker(path_features(state, target_position, target_direction, via, seeds))
+        straight = np.argsort(-logit[:, :m * cfg.seeds], axis=1, kind="stable")[:, :cfg.seeds]
+        detours = m * cfg.seeds + np.argsort(-logit[:, m * cfg.seeds:], axis=1, kind="stable")[:, :cfg.via_seeds]
+        keep = np.sort(np.concatenate((straight, detours), axis=1), axis=1)  # in the order they were drawn
+        return (np.take_along_axis(via, keep[..., None], axis=1), np.take_along_axis(seeds, keep[..., None], axis=1))
+
+    def _draw(self, state: PlantState, straight: int, detours: int) -> tuple[np.ndarray, np.ndarray]:
+        """Random proposals ``(n, straight + detours, 7)`` of each state (:meth:`draw_paths`' layout): the
+        seeds random collision-free configurations (the start set ``random`` of :mod:`plant.starts`), the
+        via points the start moved by :attr:`PlanConfig.via_spread` at most (kept inside the joint range)."""
+        n, K = state.joint_angles.shape[0], straight + detours
+        lower, upper = self.params.joint_limits
+        margin = self.limits.joint_margin
+        seeds = sample_starts("random", n * K, self.rng, self.params).reshape(n, K, N_JOINTS)
+        via = np.repeat(state.joint_angles[:, None, :], K, axis=1)
+        if detours:
+            spread = self.config.via_spread
+            via[:, straight:] = np.clip(via[:, straight:] + self.rng.uniform(-spread, spread, (n, detours, N_JOINTS)),
+                                        lower + margin, upper - margin)
+        return via, seeds
+
+    def plan_paths(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
+                   proposals: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Each state's planned paths: via points and ends, both ``(n, K, 7)``, from ``proposals`` (via
+        points and seed configurations ``(n, K, 7)``; ``None``: :meth:`draw_paths`). A path whose via
+        point is its start is straight; each end is found from its seed by ``config.iterations``
+        damped-least-squares steps on the task error at the end of the path, as the plant model ends it."""
+        via, seeds = self.draw_paths(state, target_position, target_direction) if proposals is None else proposals
+        n, K = via.shape[0], via.shape[1]
         lower, upper = self.params.joint_limits
         margin = self.limits.joint_margin
         rep = np.repeat(np.arange(n), K)
         start, tp, td = state.take(rep), target_position[rep], target_direction[rep]
-        goal = sample_starts("random", n * K, self.rng, self.params)
-        via = start.joint_angles.reshape(n, K, N_JOINTS).copy()
-        if V:
-            spread = self.config.via_spread
-            via[:, K - V:] = np.clip(via[:, K - V:] + self.rng.uniform(-spread, spread, (n, V, N_JOINTS)),
-                                     lower + margin, upper - margin)
-            detour = np.flatnonzero(np.tile(np.arange(K) >= K - V, n))
+        goal = seeds.reshape(n * K, N_JOINTS)
+        detour = np.flatnonzero(np.any(via.reshape(n * K, N_JOINTS) != start.joint_angles, axis=1))
+        if detour.size:
             at_via = self.path_end(start.take(detour), via.reshape(n * K, N_JOINTS)[detour])
             fields = [f.copy() for f in (start.base_position, start.base_quaternion_wxyz, start.joint_angles)]
             for f, g in zip(fields, (at_via.base_position, at_via.base_quaternion_wxyz, at_via.joint_angles), strict=True):

@@ -70,8 +70,8 @@ def _camera(args: argparse.Namespace) -> Any:
 
 
 def add_plan_arguments(p: argparse.ArgumentParser) -> None:
-    """``--plan-seeds``, ``--plan-via-seeds``, ``--plan-via-spread``, ``--plan-objective`` and
-    ``--plan-max-base-turn``: the settings of ``dls-plan``
+    """``--plan-seeds``, ``--plan-via-seeds``, ``--plan-via-spread``, ``--plan-ranker``, ``--plan-proposals``,
+    ``--plan-objective`` and ``--plan-max-base-turn``: the settings of ``dls-plan``
     (``ffsm validate``, ``ffsm evaluate``)."""
     from validation.baselines import PLAN_OBJECTIVES, PlanConfig
 
@@ -87,6 +87,13 @@ def add_plan_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plan-objective", default=PlanConfig.objective, choices=PLAN_OBJECTIVES,
                    help="which plan dls-plan follows among those that reach the target on the plant model: time, "
                         "the soonest; base-turn, the one that has turned the base least there (default %(default)s)")
+    p.add_argument("--plan-ranker", nargs="?", const="shipped", default=None, metavar="ONNX",
+                   help="a path ranker (ffsm fit-ranker; without a value the shipped models/path_ranker.onnx): "
+                        "dls-plan draws "
+                        "--plan-proposals times as many random path proposals and plans and rolls out only those the "
+                        "ranker rates likeliest to reach the target (default: none, every proposal random)")
+    p.add_argument("--plan-proposals", type=positive_int, default=PlanConfig.proposals,
+                   help="with --plan-ranker: proposals ranked per kept one (>= 1; default %(default)s)")
     p.add_argument("--plan-max-base-turn", type=turn_deg, default=None, metavar="DEG",
                    help="dls-plan chooses by its objective among the plans that reach the target with the base "
                         "never turned more than DEG degrees from its start attitude on the way; where none does, the "
@@ -98,8 +105,18 @@ def plan_config(args: argparse.Namespace) -> Any:
     from validation.baselines import PlanConfig
 
     bound = None if args.plan_max_base_turn is None else math.radians(args.plan_max_base_turn)
+    ranker = args.plan_ranker
+    if ranker is not None:
+        from validation.plan_ranker import PathRanker, RankerLoadError, shipped_ranker
+
+        try:
+            ranker = str(shipped_ranker()) if ranker == "shipped" else ranker
+            PathRanker(ranker)
+        except RankerLoadError as e:
+            raise CommandError(f"--plan-ranker: {e}") from None
     return PlanConfig(seeds=args.plan_seeds, via_seeds=args.plan_via_seeds, via_spread=args.plan_via_spread,
-                      objective=args.plan_objective, max_base_turn=bound)
+                      objective=args.plan_objective, max_base_turn=bound, ranker=ranker,
+                      proposals=args.plan_proposals)
 
 
 def _runtime(args: argparse.Namespace) -> Any:

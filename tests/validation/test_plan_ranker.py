@@ -1,0 +1,173 @@
+"""The path ranker of ``dls-plan``: its features, its labels, its file, and the planner that uses it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plant.batch import EnvConfig, sample_pairs
+from plant.domain import ReachDomain
+from plant.dynamics import PlantState
+from plant.kinematics import quat_to_rotation
+from tests.validation.test_cli import ffsm
+from validation.baselines import DlsPlan, PlanConfig
+from validation.plan_ranker import (
+    FEATURE_LAYOUT,
+    N_FEATURES,
+    PathRanker,
+    RankerLoadError,
+    gather_labels,
+    label_proposals,
+    path_features,
+)
+
+torch = pytest.importorskip("torch")
+from training.plan_ranker import Ranker, RankerFitConfig, coverage, export_ranker, fit_ranker  # noqa: E402
+
+CFG = EnvConfig()
+
+
+def _pairs(n: int, seed: int) -> tuple[PlantState, np.ndarray, np.ndarray]:
+    starts, targets = sample_pairs(n, seed, ReachDomain())
+    return PlantState.at_rest(starts, CFG.base_position), targets.position, targets.direction
+
+
+def _ranker_file(tmp_path: Path, seed: int = 0) -> tuple[Path, Ranker]:
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(1000, N_FEATURES)).astype(np.float32)
+    model = Ranker(N_FEATURES, 16, x.mean(0), x.std(0)).eval()
+    summary = {"pairs": 0, "held_out_coverage": {}}
+    return export_ranker(model, tmp_path / "ranker.onnx", summary), model
+
+
+def test_the_features_follow_their_layout_and_the_base_frame() -> None:
+    """Moving and turning the base with the target about it leaves every feature as it was: the target
+    enters in the base frame; the layout's blocks hold what they name."""
+    state, tp, td = _pairs(3, 11)
+    planner = DlsPlan(PlanConfig(seeds=2, via_seeds=3, seed=4))
+    via, seeds = planner.draw_paths(state, tp, td)
+    f = path_features(state, tp, td, via, seeds)
+    assert f.shape == (3, 5, N_FEATURES) and f.dtype == np.float32
+    at = np.cumsum([0] + [size for _, size, _ in FEATURE_LAYOUT])
+    block = {name: f[..., at[i]:at[i + 1]] for i, (name, _, _) in enumerate(FEATURE_LAYOUT)}
+    np.testing.assert_allclose(block["via_offset"], (via - state.joint_angles[:, None]).astype(np.float32))
+    np.testing.assert_array_equal(block["detour"][..., 0], [[0, 0, 1, 1, 1]] * 3)
+    np.testing.assert_allclose(block["end_seed_cos"], np.cos(seeds), atol=1e-6)
+
+    half = 0.4
+    q = np.tile([np.cos(half), 0.3 * np.sin(half), -0.5 * np.sin(half), np.sqrt(0.66) * np.sin(half)], (3, 1))
+    R = quat_to_rotation(q)
+    shift = np.array([1.5, -2.0, 0.7])
+    moved = PlantState(state.base_position + shift, q, state.joint_angles)
+    tp_moved = np.einsum("nij,nj->ni", R, tp - state.base_position) + state.base_position + shift
+    td_moved = np.einsum("nij,nj->ni", R, td)
+    np.testing.assert_allclose(path_features(moved, tp_moved, td_moved, via, seeds), f, atol=1e-5)
+
+
+def test_the_ranker_file_computes_what_the_network_does_and_refuses_what_is_not_one(tmp_path: Path) -> None:
+    path, model = _ranker_file(tmp_path)
+    ranker = PathRanker(path)
+    x = np.random.default_rng(1).normal(size=(4, 9, N_FEATURES)).astype(np.float32)
+    with torch.no_grad():
+        expected = model(torch.as_tensor(x.reshape(-1, N_FEATURES))).numpy().reshape(4, 9)
+    np.testing.assert_allclose(ranker(x), expected, rtol=1e-5, atol=1e-5)
+    assert json.loads(ranker.metadata["ffsm.ranker_features"]) == [list(f) for f in FEATURE_LAYOUT]
+
+    with pytest.raises(RankerLoadError, match="expected 'path-ranker'"):
+        PathRanker(Path(__file__).resolve().parents[2] / "models" / "policy.onnx")
+    (tmp_path / "cut.onnx").write_bytes(path.read_bytes()[:200])
+    with pytest.raises(RankerLoadError, match="not a loadable ONNX model"):
+        PathRanker(tmp_path / "cut.onnx")
+    with pytest.raises(RankerLoadError, match="cannot be read"):
+        PathRanker(tmp_path / "missing.onnx")
+
+
+def test_with_a_ranker_the_planner_keeps_the_proposals_it_ranks_best(tmp_path: Path) -> None:
+    """From the same random pool as a planner without a ranker draws (``proposals`` times as many of
+    each kind), the ranked planner keeps the best ``seeds`` straight and ``via_seeds`` detours."""
+    path, _ = _ranker_file(tmp_path, seed=2)
+    state, tp, td = _pairs(4, 12)
+    ranked = DlsPlan(PlanConfig(seeds=2, via_seeds=3, seed=9, ranker=str(path), proposals=4))
+    pool = DlsPlan(PlanConfig(seeds=8, via_seeds=12, seed=9))
+    via, seeds = ranked.draw_paths(state, tp, td)
+    all_via, all_seeds = pool.draw_paths(state, tp, td)
+    logit = PathRanker(path)(path_features(state, tp, td, all_via, all_seeds))
+    for i in range(4):
+        for kind, (lo, hi), keep in (("straight", (0, 8), slice(0, 2)), ("detour", (8, 20), slice(2, 5))):
+            best = np.sort(lo + np.argsort(-logit[i, lo:hi], kind="stable")[:keep.stop - keep.start])
+            np.testing.assert_array_equal(via[i, keep], all_via[i, best], err_msg=kind)
+            np.testing.assert_array_equal(seeds[i, keep], all_seeds[i, best], err_msg=kind)
+    assert np.all(via[:, :2] == state.joint_angles[:, None])  # the straight ones stay straight
+    # Ranking as many as it keeps changes nothing: the same plans, the same choice, command for command.
+    one = DlsPlan(PlanConfig(seeds=2, via_seeds=3, seed=9, ranker=str(path), proposals=1))
+    plain = DlsPlan(PlanConfig(seeds=2, via_seeds=3, seed=9))
+    for a, b in zip(one.plan(state, tp, td), plain.plan(state, tp, td), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_labels_are_the_roll_outs_of_every_proposal_and_gathering_resumes(tmp_path: Path) -> None:
+    planner = DlsPlan(PlanConfig(seeds=1, via_seeds=2, seed=3))
+    state, tp, td = _pairs(2, 71000)
+    labels = label_proposals(planner, state, tp, td)
+    assert labels["features"].shape == (2, 3, N_FEATURES)
+    np.testing.assert_array_equal(labels["success"], labels["score"] <= planner.config.horizon_steps)
+    again = DlsPlan(PlanConfig(seeds=1, via_seeds=2, seed=3))
+    via, seeds = again.draw_paths(state, tp, td)
+    via, ends = again.plan_paths(state, tp, td, (via, seeds))
+    np.testing.assert_array_equal(labels["score"], again.outcomes(state, tp, td, ends, via).score[:, 1:])
+
+    small = {"chunk_pairs": 2, "seeds": 1, "via_seeds": 1}
+    gather_labels(tmp_path / "a", 71000, 1, **small)
+    gather_labels(tmp_path / "a", 71000, 2, **small)  # goes on from the chunk it holds
+    gather_labels(tmp_path / "b", 71000, 2, **small)
+    with np.load(tmp_path / "a" / "labels.npz") as a, np.load(tmp_path / "b" / "labels.npz") as b:
+        assert int(a["chunks"]) == 2 and a["features"].shape == (4, 2, N_FEATURES)
+        for k in ("features", "success", "score", "dls_limits_success"):
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    with pytest.raises(ValueError, match="holds labels of"):
+        gather_labels(tmp_path / "a", 71000, 3, chunk_pairs=2, seeds=1, via_seeds=2)
+    r = ffsm("ranker-data", "--out", str(tmp_path / "a"), "--seed", "71001", "--chunks", "3", "--chunk-pairs", "2",
+             "--seeds", "1", "--via-seeds", "1", "--no-progress")
+    assert r.returncode == 2 and "holds labels of" in r.stderr and "another folder" in r.stderr, r.stderr
+
+
+def test_coverage_is_what_keeping_the_ranked_proposals_would_reach() -> None:
+    rng = np.random.default_rng(0)
+    success = rng.random((200, 10)) < 0.2
+    detour = np.tile(np.arange(10) >= 4, (200, 1))
+    lim = rng.random(200) < 0.3
+    perfect = coverage(success.astype(float), success, detour, lim, 1, 1)
+    assert perfect == pytest.approx(float((success.any(1) | lim).mean()))
+    worst = coverage(-success.astype(float), success, detour, lim, 1, 1)
+    assert worst == pytest.approx(float((lim | (success & ~detour).all(1) | (success & detour).all(1)).mean()))
+    assert coverage(rng.random((200, 10)), success, detour, lim, 4, 6) == perfect  # keeping all of them
+
+
+def test_the_fit_learns_a_ranking_that_beats_random_proposals_on_held_out_pairs() -> None:
+    """Labels where success depends on one feature: the fitted ranker keeps the successful proposals."""
+    rng = np.random.default_rng(3)
+    n, K = 800, 12
+    x = rng.normal(size=(n, K, N_FEATURES)).astype(np.float32)
+    x[..., -1] = (np.arange(K) >= 4).astype(np.float32)
+    success = x[..., 5] > 1.2  # about 1 proposal in 9
+    lim = np.zeros(n, bool)
+    model, summary = fit_ranker({"features": x, "success": success, "dls_limits_success": lim},
+                                RankerFitConfig(epochs=20, keep_straight=1, keep_detours=1))
+    cov = summary["held_out_coverage"]
+    assert cov["ranker"] >= cov["all"] - 0.08 and cov["ranker"] > cov["random"] + 0.3, cov
+
+
+def test_the_commands_refuse_what_is_not_theirs(tmp_path: Path) -> None:
+    (tmp_path / "not.npz").write_bytes(b"")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    for bad, msg in (("not.npz", "--data"), ("other.npz", "not ranker labels")):
+        r = ffsm("fit-ranker", "--data", str(tmp_path / bad), "--out", str(tmp_path / "r.onnx"), "--no-progress")
+        assert r.returncode == 2 and msg in r.stderr, r.stderr
+    model = Path(__file__).resolve().parents[2] / "models" / "policy.onnx"
+    r = ffsm("evaluate", "--targets", "random", "--episodes", "2", "--controller", "dls-plan",
+             "--plan-ranker", str(model))
+    assert r.returncode == 2 and "--plan-ranker" in r.stderr and "path-ranker" in r.stderr, r.stderr

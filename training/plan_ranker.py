@@ -1,0 +1,185 @@
+"""Fit a path ranker for ``dls-plan`` to labelled proposals and export it (``ffsm fit-ranker``).
+
+The labels are :func:`validation.plan_ranker.label_proposals`' (``ffsm ranker-data`` writes them,
+one ``.npz`` per run folder, chunk by chunk): for each (start, target) pair every proposal's
+features and whether its plan reached the target. The network is a 2×256 ReLU MLP with the
+features' normalisation inside, fitted by binary cross-entropy with Adam; a fifth of the pairs
+(whole pairs, never split) are held out, and the epoch kept is the one whose ranking does best on
+them: the share of held-out pairs where a straight or detour proposal among the ranker's top ``k``
+of each kind reaches the target, ``k`` the planner's default counts. The export is one ONNX file of
+:mod:`validation.plan_ranker`'s format.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from training.atomic import atomic_write
+from training.export import git_commit, onnx_graph
+
+
+@dataclass(frozen=True)
+class RankerFitConfig:
+    """Settings of :func:`fit_ranker`."""
+
+    epochs: int = 30
+    batch_size: int = 512
+    learning_rate: float = 1e-3
+    weight_decay: float = 1e-5
+    hidden: int = 256
+    held_out_share: float = 0.2
+    seed: int = 0
+    keep_straight: int = 6
+    """Straight proposals kept per pair by the held-out measure (``dls-plan``'s default ``seeds``)."""
+    keep_detours: int = 12
+    """Detours kept per pair by the held-out measure."""
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1 or self.hidden < 1:
+            raise ValueError("RankerFitConfig: epochs, batch_size and hidden must be >= 1")
+        if not 0 < self.held_out_share < 1:
+            raise ValueError(f"RankerFitConfig: held_out_share = {self.held_out_share} (must be in (0, 1))")
+
+
+class Ranker(torch.nn.Module):
+    """Features ``(batch, F)`` → logit ``(batch,)``, normalisation inside."""
+
+    def __init__(self, n_features: int, hidden: int, mean: np.ndarray, std: np.ndarray) -> None:
+        super().__init__()
+        self.mean: torch.Tensor
+        self.std: torch.Tensor
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+        self.net = torch.nn.Sequential(torch.nn.Linear(n_features, hidden), torch.nn.ReLU(),
+                                       torch.nn.Linear(hidden, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, 1))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net((features - self.mean) / self.std).squeeze(-1)
+
+
+def load_labels(paths: list[str | Path]) -> dict[str, np.ndarray]:
+    """The labels of ``ffsm ranker-data`` files, pairs concatenated; each needs ``features`` ``(n, K,
+    F)``, ``success`` ``(n, K)``, ``detour`` flags within the features and ``dls_limits_success`` ``(n,)``."""
+    from validation.plan_ranker import N_FEATURES
+
+    parts = []
+    for p in paths:
+        try:
+            d = np.load(p, allow_pickle=False)
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{str(p)!r}: not an .npz file of ffsm ranker-data ({exc})") from None
+        if not isinstance(d, np.lib.npyio.NpzFile):
+            raise ValueError(f"{str(p)!r}: holds one array, not the labels of ffsm ranker-data (an .npz file)")
+        with d:
+            missing = {"features", "success", "dls_limits_success"} - set(d.files)
+            if missing:
+                raise ValueError(f"{str(p)!r}: not ranker labels (missing {sorted(missing)})")
+            if d["features"].ndim != 3 or d["features"].shape[-1] != N_FEATURES:
+                raise ValueError(f"{str(p)!r}: features of shape {d['features'].shape}, expected (n, K, {N_FEATURES})")
+            parts.append({k: d[k] for k in ("features", "success", "dls_limits_success")})
+    if not parts:
+        raise ValueError("load_labels: no files")
+    if len({p["features"].shape[1] for p in parts}) != 1:
+        raise ValueError("load_labels: files with different numbers of proposals per pair")
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def coverage(logit: np.ndarray, success: np.ndarray, detour: np.ndarray, limits_success: np.ndarray,
+             keep_straight: int, keep_detours: int) -> float:
+    """Share of pairs ``(n,)`` where ``dls-limits`` or one of the top ``keep_straight`` straight and
+    ``keep_detours`` detour proposals by ``logit`` ``(n, K)`` reaches the target (``success``, ``detour``
+    ``(n, K)``): the planner's success were it to keep those."""
+    hit = limits_success.copy()
+    for kind, k in ((~detour, keep_straight), (detour, keep_detours)):
+        score = np.where(kind, logit, -np.inf)
+        top = np.argsort(-score, axis=1, kind="stable")[:, :k]
+        hit |= np.take_along_axis(success & kind, top, axis=1).any(axis=1)
+    return float(hit.mean())
+
+
+def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitConfig(),
+               progress: bool = False) -> tuple[Ranker, dict[str, Any]]:
+    """Fit a :class:`Ranker` to ``labels`` (:func:`load_labels`); returns it (the best epoch by
+    held-out :func:`coverage`) and a summary (the held-out coverage of the ranker, of as many random
+    proposals of each kind, and of all of them)."""
+    from validation.plan_ranker import FEATURE_LAYOUT, N_FEATURES
+
+    torch.manual_seed(cfg.seed)
+    x, y, lim = labels["features"], labels["success"].astype(bool), labels["dls_limits_success"].astype(bool)
+    detour_col = sum(size for name, size, _ in FEATURE_LAYOUT[:-1])
+    detour = x[..., detour_col] > 0.5
+    n = x.shape[0]
+    perm = np.random.default_rng(cfg.seed).permutation(n)
+    n_held = max(1, int(round(cfg.held_out_share * n)))
+    held, train = perm[:n_held], perm[n_held:]
+    flat = x[train].reshape(-1, N_FEATURES)
+    mean, std = flat.mean(axis=0), flat.std(axis=0) + 1e-6
+    model = Ranker(N_FEATURES, cfg.hidden, mean, std)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    xt, yt = torch.as_tensor(flat), torch.as_tensor(y[train].reshape(-1).astype(np.float32))
+    xh = torch.as_tensor(x[held])
+    gen = torch.Generator().manual_seed(cfg.seed)
+
+    def held_coverage() -> float:
+        with torch.no_grad():
+            logit = model(xh).numpy()
+        return coverage(logit, y[held], detour[held], lim[held], cfg.keep_straight, cfg.keep_detours)
+
+    best, best_state, history = -1.0, None, []
+    epochs = range(cfg.epochs)
+    if progress:
+        from tqdm import tqdm
+        epochs = tqdm(epochs, desc="fit-ranker", unit="epoch")
+    for _ in epochs:
+        model.train()
+        order = torch.randperm(xt.shape[0], generator=gen)
+        total = 0.0
+        for i in range(0, order.numel(), cfg.batch_size):
+            b = order[i:i + cfg.batch_size]
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(model(xt[b]), yt[b])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * b.numel()
+        model.eval()
+        c = held_coverage()
+        history.append({"loss": total / order.numel(), "held_out_coverage": c})
+        if c > best:
+            best, best_state = c, {k: v.clone() for k, v in model.state_dict().items()}
+    assert best_state is not None
+    model.load_state_dict(best_state)
+    # Random proposals of each kind, as many as the ranker keeps: the first of each kind in the labels
+    # (drawn at random, in no order).
+    first = np.zeros(detour[held].shape)
+    for kind in (~detour[held], detour[held]):
+        first = np.where(kind, -np.cumsum(kind.astype(float), axis=1), first)
+    summary = {
+        "pairs": int(n), "proposals_per_pair": int(x.shape[1]), "held_out_pairs": int(n_held),
+        "proposal_success": float(y.mean()), "keep_straight": cfg.keep_straight, "keep_detours": cfg.keep_detours,
+        "held_out_coverage": {"ranker": best, "random": coverage(first, y[held], detour[held], lim[held],
+                                                                 cfg.keep_straight, cfg.keep_detours),
+                              "all": float((y[held].any(axis=1) | lim[held]).mean()),
+                              "dls_limits": float(lim[held].mean())},
+        "history": history, "config": asdict(cfg)}
+    return model, summary
+
+
+def export_ranker(model: Ranker, path: str | Path, summary: dict[str, Any]) -> Path:
+    """Write ``model`` as a path-ranker file (:mod:`validation.plan_ranker`) with ``summary`` in its metadata."""
+    from validation import plan_ranker as pr
+
+    example = torch.zeros(2, pr.N_FEATURES)
+    meta = {pr.KEY_KIND: pr.KIND, pr.KEY_FEATURES: json.dumps([list(f) for f in pr.FEATURE_LAYOUT]),
+            "ffsm.fit": json.dumps({k: v for k, v in summary.items() if k != "history"}),
+            "ffsm.git_commit": git_commit()}
+    proto = onnx_graph(model.eval(), example, pr.INPUT_NAME, pr.OUTPUT_NAME, meta)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write(path, lambda f: f.write(proto.SerializeToString()))
