@@ -34,6 +34,7 @@ the target they read from the observation (:func:`plant.observation.unpack_obser
   ``dls-limits``, and ``dls-limits`` alone, out on the plant model for
   :data:`PLAN_HORIZON_STEPS` and follows the best (:attr:`PlanConfig.objective`: the soonest success,
   or the one that turns the base least; within :attr:`PlanConfig.max_base_turn` where one is set).
+  With a path ranker (:attr:`PlanConfig.ranker`) it plans only the proposals a network rates best.
   Stateful per run, like ``dls-lookahead``.
 * :class:`ApfGreedy` (``apf-greedy``): the APF planner of the paper's Figure 3: at every
   step every neighbouring joint-angle set (each joint -δ, 0, +δ with δ = q̇_max dt: 3^7 =
@@ -433,6 +434,9 @@ class DlsPlan(_PerRun):
     converges onto the target. With ``seeds = 0`` (and no via points) it is ``dls-limits``, command for
     command. ``config.via_seeds`` plans more go through a via point near the start first (a path of
     two straight segments, :attr:`PlanConfig.via_seeds`), rolled out and chosen among with the rest.
+    With a path ranker (:attr:`PlanConfig.ranker`, :mod:`validation.plan_ranker`) the seeds and via
+    points planned are those a network rates best among :attr:`PlanConfig.proposals` times as many
+    random ones; the roll-outs still choose.
 
     It plans once, from the start: what ``dls-lookahead`` chooses every 2 s among gains, this chooses
     once among paths. Which run a row is: :class:`_PerRun`.
