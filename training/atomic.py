@@ -31,11 +31,17 @@ def fsync_folder(folder: str | Path) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | Path, write: Callable[[IO[bytes]], object]) -> Path:
     """Replace ``path`` by what ``write`` writes into the binary file it is given, atomically.
 
-    ``write`` may raise: then ``path`` is left as it was and the temporary file is removed.
-    Returns ``path``.
+    ``write`` may raise: then ``path`` is left as it was and the temporary file is removed. The file
+    gets the permissions ``open()`` would give a new one (0666 less the umask). Returns ``path``.
     """
     path = Path(path)
     fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
@@ -44,6 +50,8 @@ def atomic_write(path: str | Path, write: Callable[[IO[bytes]], object]) -> Path
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
+            # mkstemp's file is private (0600); the written file gets the mode a plain open() would give it.
+            os.fchmod(f.fileno(), 0o666 & ~_umask())
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:

@@ -46,6 +46,12 @@ def test_a_write_that_fails_midway_leaves_the_old_file_and_no_temporary(tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["best_actor.pt"]
 
 
+def test_the_written_file_has_the_mode_a_plain_open_gives(tmp_path):
+    atomic_write_text(tmp_path / "atomic.txt", "x")
+    (tmp_path / "plain.txt").write_text("x")
+    assert (tmp_path / "atomic.txt").stat().st_mode == (tmp_path / "plain.txt").stat().st_mode
+
+
 def test_a_torch_save_that_fails_midway_leaves_the_old_checkpoint_loadable(tmp_path):
     path = tmp_path / "checkpoint.pt"
     atomic_write(path, lambda f: torch.save({"w": torch.arange(5)}, f))
