@@ -171,3 +171,17 @@ def test_the_commands_refuse_what_is_not_theirs(tmp_path: Path) -> None:
     r = ffsm("evaluate", "--targets", "random", "--episodes", "2", "--controller", "dls-plan",
              "--plan-ranker", str(model))
     assert r.returncode == 2 and "--plan-ranker" in r.stderr and "path-ranker" in r.stderr, r.stderr
+
+
+def test_a_report_names_the_ranker_that_chose_its_plans(tmp_path: Path) -> None:
+    """The campaign's summary records the ranker's sha256 beside the planner's settings, and the
+    settings alone rebuild the planner (``ffsm view``'s replay)."""
+    import hashlib
+
+    from validation.campaign import CampaignOptions, options_for_replay, run_campaign
+
+    path, _ = _ranker_file(tmp_path, seed=4)
+    plan = PlanConfig(seeds=1, via_seeds=1, ranker=str(path), proposals=2)
+    (s,), _ = run_campaign(CampaignOptions(scenarios=("paper",), controllers=("dls-plan",), plan=plan))
+    assert s["plan_ranker_sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert options_for_replay(s)["plan"] == plan
