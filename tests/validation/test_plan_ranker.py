@@ -185,3 +185,18 @@ def test_a_report_names_the_ranker_that_chose_its_plans(tmp_path: Path) -> None:
     (s,), _ = run_campaign(CampaignOptions(scenarios=("paper",), controllers=("dls-plan",), plan=plan))
     assert s["plan_ranker_sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
     assert options_for_replay(s)["plan"] == plan
+
+
+def test_the_shipped_ranker_rates_the_proposals_that_reach_the_target_above_those_that_do_not() -> None:
+    """On pairs of a seed its labels never used, every proposal planned and rolled out in full: a
+    proposal that reaches the target outranks one that does not far more often than by chance (0.5);
+    the file was fitted to the features :func:`path_features` builds now (it measured 0.87 here)."""
+    from validation.plan_ranker import shipped_ranker
+
+    state, tp, td = _pairs(12, 90001)
+    labels = label_proposals(DlsPlan(PlanConfig(seeds=2, via_seeds=10, seed=5)), state, tp, td)
+    logit = PathRanker(shipped_ranker())(labels["features"])
+    reach = labels["success"]
+    assert 0.2 < reach.mean() < 0.8  # both kinds are there to compare
+    auc = float((logit[reach][:, None] > logit[~reach][None, :]).mean())
+    assert auc > 0.75, auc
