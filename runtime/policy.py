@@ -34,6 +34,33 @@ class PolicyLoadError(ValueError):
     """A model file is missing, corrupt or does not satisfy the policy file contract."""
 
 
+def open_onnx(path: Path, where: str, error: type[ValueError], *, intra_op_threads: int = 1
+              ) -> tuple[bytes, ort.InferenceSession]:
+    """The bytes of the ONNX file ``path`` and an onnxruntime CPU session of them (``intra_op_threads``
+    threads, one inter-op, sequential, warnings off): the one loader of ffsm's ONNX files (the policy, the
+    path ranker). A file that is missing, unreadable, empty or not a loadable model raises ``error`` with
+    ``where`` (how messages name the file) and the reason."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise error(f"{where}: not found") from None
+    except OSError as exc:
+        raise error(f"{where}: cannot be read ({exc.strerror or exc})") from None
+    if not data:
+        raise error(f"{where}: is empty")
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = intra_op_threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.log_severity_level = 3
+    try:
+        session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own Fail / InvalidProtobuf / RuntimeException
+        msg = str(exc).strip().splitlines()[0][:300] if str(exc).strip() else type(exc).__name__
+        raise error(f"{where}: not a loadable ONNX model (truncated or corrupt?): {msg}") from None
+    return data, session
+
+
 @dataclass(frozen=True)
 class TargetViolation:
     """Why one target lies outside a :class:`TargetDomain`."""
@@ -386,27 +413,10 @@ class Policy:
     def __init__(self, path: str | Path, *, intra_op_threads: int = 1) -> None:
         self.path = Path(path)
         where = f"model file {str(self.path)!r}"
-        try:
-            data = self.path.read_bytes()
-        except FileNotFoundError:
-            raise PolicyLoadError(f"{where}: not found") from None
-        except OSError as exc:
-            raise PolicyLoadError(f"{where}: cannot be read ({exc.strerror or exc})") from None
-        if not data:
-            raise PolicyLoadError(f"{where}: is empty")
+        data, self._session = open_onnx(self.path, where, PolicyLoadError, intra_op_threads=intra_op_threads)
         self.model_id = hashlib.sha256(data).hexdigest()
         self._threads = threading.local()
         """Each thread's IO binding for a single observation (:meth:`_run_one`)."""
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = intra_op_threads
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.log_severity_level = 3
-        try:
-            self._session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own Fail / InvalidProtobuf / RuntimeException
-            msg = str(exc).strip().splitlines()[0][:300] if str(exc).strip() else type(exc).__name__
-            raise PolicyLoadError(f"{where}: not a loadable ONNX model (truncated or corrupt?): {msg}") from None
         meta = dict(self._session.get_modelmeta().custom_metadata_map)
         self.metadata: dict[str, str] = meta
         self._check_metadata(where, meta)

@@ -113,22 +113,11 @@ class PathRanker:
     """A path-ranker ONNX file (see the module) in an onnxruntime session, one thread."""
 
     def __init__(self, path: str | Path) -> None:
-        import onnxruntime as ort
+        from runtime.policy import open_onnx
 
         self.path = Path(path)
         where = f"path ranker {str(self.path)!r}"
-        try:
-            data = self.path.read_bytes()
-        except OSError as exc:
-            raise RankerLoadError(f"{where}: cannot be read ({exc.strerror or exc})") from None
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = 1
-        opts.inter_op_num_threads = 1
-        opts.log_severity_level = 3
-        try:
-            self._session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime's own exception types
-            raise RankerLoadError(f"{where}: not a loadable ONNX model: {str(exc).strip()[:200]}") from None
+        _, self._session = open_onnx(self.path, where, RankerLoadError)
         meta = dict(self._session.get_modelmeta().custom_metadata_map)
         self.metadata = meta
         if meta.get(KEY_KIND) != KIND:

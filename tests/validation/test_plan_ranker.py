@@ -82,7 +82,7 @@ def test_the_ranker_file_computes_what_the_network_does_and_refuses_what_is_not_
     (tmp_path / "cut.onnx").write_bytes(path.read_bytes()[:200])
     with pytest.raises(RankerLoadError, match="not a loadable ONNX model"):
         PathRanker(tmp_path / "cut.onnx")
-    with pytest.raises(RankerLoadError, match="cannot be read"):
+    with pytest.raises(RankerLoadError, match="missing.onnx.*not found"):
         PathRanker(tmp_path / "missing.onnx")
 
 
