@@ -109,12 +109,11 @@ def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitCo
     """Fit a :class:`Ranker` to ``labels`` (:func:`load_labels`); returns it (the best epoch by
     held-out :func:`coverage`) and a summary (the held-out coverage of the ranker, of as many random
     proposals of each kind, and of all of them)."""
-    from validation.plan_ranker import FEATURE_LAYOUT, N_FEATURES
+    from validation.plan_ranker import N_FEATURES, feature_slice
 
     torch.manual_seed(cfg.seed)
     x, y, lim = labels["features"], labels["success"].astype(bool), labels["dls_limits_success"].astype(bool)
-    detour_col = sum(size for name, size, _ in FEATURE_LAYOUT[:-1])
-    detour = x[..., detour_col] > 0.5
+    detour = x[..., feature_slice("detour")][..., 0] > 0.5
     n = x.shape[0]
     perm = np.random.default_rng(cfg.seed).permutation(n)
     n_held = max(1, int(round(cfg.held_out_share * n)))

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from plant.dynamics import PlantState
-from plant.kinematics import quat_to_rotation
+from plant.kinematics import quat_to_rotation, rotate_vector
 from plant.params import N_JOINTS
 
 if TYPE_CHECKING:
@@ -61,15 +61,25 @@ inverse kinematics (and its sines and cosines); 1 for a detour, else 0."""
 N_FEATURES = sum(size for _, size, _ in FEATURE_LAYOUT)
 
 
+def feature_slice(name: str) -> slice:
+    """Where the block ``name`` of :data:`FEATURE_LAYOUT` lies in a feature vector."""
+    start = 0
+    for block, size, _ in FEATURE_LAYOUT:
+        if block == name:
+            return slice(start, start + size)
+        start += size
+    raise KeyError(f"no feature block {name!r}; blocks: {[b for b, _, _ in FEATURE_LAYOUT]}")
+
+
 def path_features(state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
                   via: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     """The features ``(n, K, N_FEATURES)`` float32 of :data:`FEATURE_LAYOUT` of each state's ``K``
     proposals: via points and end seeds ``(n, K, 7)`` (:meth:`DlsPlan.draw_paths`)."""
     n, K = via.shape[0], via.shape[1]
     q0 = np.broadcast_to(state.joint_angles[:, None, :], (n, K, N_JOINTS))
-    R_I_B = quat_to_rotation(state.base_quaternion_wxyz)
-    tp_B = np.einsum("nji,nj->ni", R_I_B, target_position - state.base_position)
-    td_B = np.einsum("nji,nj->ni", R_I_B, target_direction)
+    R_B_I = quat_to_rotation(state.base_quaternion_wxyz).swapaxes(-1, -2)
+    tp_B = rotate_vector(R_B_I, target_position - state.base_position)
+    td_B = rotate_vector(R_B_I, target_direction)
     offset = via - q0
     detour = np.any(offset != 0.0, axis=-1, keepdims=True)
     parts = (q0, np.sin(q0), np.cos(q0), np.broadcast_to(tp_B[:, None], (n, K, 3)),

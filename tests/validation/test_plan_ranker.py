@@ -19,6 +19,7 @@ from validation.plan_ranker import (
     N_FEATURES,
     PathRanker,
     RankerLoadError,
+    feature_slice,
     gather_labels,
     label_proposals,
     path_features,
@@ -52,8 +53,8 @@ def test_the_features_follow_their_layout_and_the_base_frame() -> None:
     via, seeds = planner.draw_paths(state, tp, td)
     f = path_features(state, tp, td, via, seeds)
     assert f.shape == (3, 5, N_FEATURES) and f.dtype == np.float32
-    at = np.cumsum([0] + [size for _, size, _ in FEATURE_LAYOUT])
-    block = {name: f[..., at[i]:at[i + 1]] for i, (name, _, _) in enumerate(FEATURE_LAYOUT)}
+    block = {name: f[..., feature_slice(name)] for name, _, _ in FEATURE_LAYOUT}
+    assert sum(b.shape[-1] for b in block.values()) == N_FEATURES
     np.testing.assert_allclose(block["via_offset"], (via - state.joint_angles[:, None]).astype(np.float32))
     np.testing.assert_array_equal(block["detour"][..., 0], [[0, 0, 1, 1, 1]] * 3)
     np.testing.assert_allclose(block["end_seed_cos"], np.cos(seeds), atol=1e-6)
