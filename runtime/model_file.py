@@ -87,7 +87,7 @@ def packaged_file(name: str) -> Path | None:
             return path.resolve()
     except ModuleNotFoundError:  # ffsm is not installed with its package data (a source tree, the service image)
         pass
-    source_tree = Path(__file__).resolve().parents[1] / "models" / name
+    source_tree = Path(__file__).resolve().parents[1] / WORKING_FOLDER_MODEL.parent / name
     return source_tree if source_tree.is_file() else None
 
 

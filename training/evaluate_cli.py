@@ -12,9 +12,9 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -128,18 +128,9 @@ def _plan(plan: PlanConfig | None) -> PlanConfig:
     return PlanConfig() if plan is None else plan
 
 
-def _plan_record(name: str, plan: PlanConfig | None) -> dict[str, dict | str]:
-    """``{"plan": its settings}`` for ``dls-plan`` (what its figures depend on; with a path ranker its
-    sha256 too), ``{}`` for the others."""
-    if name != "dls-plan":
-        return {}
-    settings = _plan(plan)
-    out: dict[str, dict | str] = {"plan": asdict(settings)}
-    if settings.ranker is not None:
-        from runtime.model_file import sha256_of
-
-        out["plan_ranker_sha256"] = sha256_of(Path(settings.ranker))
-    return out
+def _plan_record(name: str, plan: PlanConfig | None) -> dict[str, Any]:
+    """:meth:`PlanConfig.to_record` for ``dls-plan`` (what its figures depend on), ``{}`` for the others."""
+    return _plan(plan).to_record() if name == "dls-plan" else {}
 
 
 def _plan_note(name: str, plan: PlanConfig | None) -> str:

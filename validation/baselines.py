@@ -49,7 +49,9 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -399,6 +401,16 @@ class PlanConfig:
     planned and rolled out. The roll-outs choose among them as without it."""
     proposals: int = 8
     """With a ranker: how many times ``seeds + via_seeds`` proposals it ranks per run."""
+
+    def to_record(self) -> dict[str, Any]:
+        """What a report records of these settings: ``{"plan": the fields}``, and with a path ranker
+        ``"plan_ranker_sha256"``, which ranker chose the plans whatever its path becomes."""
+        out: dict[str, Any] = {"plan": asdict(self)}
+        if self.ranker is not None:
+            from runtime.model_file import sha256_of
+
+            out["plan_ranker_sha256"] = sha256_of(Path(self.ranker))
+        return out
 
     def __post_init__(self) -> None:
         rules = {"seeds": (self.seeds >= 0, ">= 0"), "via_seeds": (self.via_seeds >= 0, ">= 0"),

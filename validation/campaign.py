@@ -71,13 +71,8 @@ def replay_settings(opts: CampaignOptions) -> dict[str, Any]:
     """What a report entry records, beyond its scenario, noise and seed, so that ``ffsm view`` can
     run the campaign again exactly: the start set, ``apf-greedy``'s prediction, ``dls-plan``'s settings (and
     the sha256 of its path ranker, where it has one) and the runtime's."""
-    out = {"starts": opts.starts, "apf_prediction": opts.apf_prediction, "plan": asdict(opts.plan),
-           "runtime": asdict(opts.runtime)}
-    if opts.plan.ranker is not None:  # which ranker chose the plans, whatever its path becomes
-        from runtime.model_file import sha256_of
-
-        out["plan_ranker_sha256"] = sha256_of(Path(opts.plan.ranker))
-    return out
+    return {"starts": opts.starts, "apf_prediction": opts.apf_prediction, **opts.plan.to_record(),
+            "runtime": asdict(opts.runtime)}
 
 
 def options_for_replay(summary: dict[str, Any]) -> dict[str, Any]:
