@@ -16,15 +16,16 @@ RUN groupadd --system --gid 10001 ffsm \
     && useradd --system --uid 10001 --gid ffsm --no-create-home --shell /usr/sbin/nologin ffsm
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
-# Only the plant modules the runtime imports (not the env, the FMU or the URDF writer).
+# Only the plant modules the runtime imports (not the env, the FMU or the URDF writer); the batched
+# engine and the ranker's format for the dls-plan sessions' planner.
 COPY plant/__init__.py plant/params.py plant/kernels.py plant/kinematics.py plant/dynamics.py plant/collision.py \
      plant/potential.py plant/controllers.py plant/observation.py plant/model_format.py plant/barrier.py \
-     plant/domain.py plant/starts.py plant/
+     plant/domain.py plant/starts.py plant/batch.py plant/ranker_format.py plant/
 COPY runtime/ runtime/
 # The argument checks of the command line (stdlib only).
 COPY ffsm/__init__.py ffsm/args.py ffsm/
 COPY service/ service/
-COPY models/policy.onnx models/
+COPY models/policy.onnx models/path_ranker.onnx models/
 ENV PATH="/opt/venv/bin:${PATH}" \
     PYTHONPATH=/app \
     PYTHONDONTWRITEBYTECODE=1 \

@@ -159,8 +159,8 @@ def _planning_times(n: int, seeds: int, repeats: int, via_seeds: int = 0, ranker
     from plant.batch import EnvConfig
     from plant.domain import DEFAULT_DOMAIN
     from plant.dynamics import PlantState
+    from runtime.planner import DlsPlan, PlanConfig
     from training.evaluate import held_out_pairs
-    from validation.baselines import DlsPlan, PlanConfig
 
     cfg = EnvConfig()
     starts, targets = held_out_pairs(n, 50_023, DEFAULT_DOMAIN, cfg)
@@ -182,7 +182,7 @@ def _planning_times(n: int, seeds: int, repeats: int, via_seeds: int = 0, ranker
 def bench_planning(batches: tuple[int, ...] = (1, 20), repeats: int = 3, plan_seeds: tuple[int, ...] = (6, 12, 24),
                    via_seeds: tuple[int, ...] = (12, 24, 48)) -> dict:
     """``dls-plan``'s planning time per arm (see the module docstring)."""
-    from validation.baselines import PlanConfig
+    from runtime.planner import PlanConfig
 
     out: dict[str, Any] = {f"arms_{n}": _planning_times(n, PlanConfig.seeds, repeats) for n in batches}
     out["one_arm_by_plan_seeds"] = {  # the default's one-arm time is arms_1's, not timed again

@@ -100,6 +100,13 @@ class LimitsConfig:
     barrier_gain: float = 0.1
     """Null-space rate away from a close link pair at ``d_target``, rad/s (linear to 0 at ``d_active``)."""
 
+    @classmethod
+    def at(cls, qdot_max: float, dt: float) -> LimitsConfig:
+        """The default settings for a plant of rate limit ``qdot_max`` rad/s and control step ``dt`` s: the
+        DLS scaled into that limit, the barrier of that step (what ``dls-limits`` and ``dls-plan`` run with
+        in every closed loop, the service's ``dls-plan`` sessions included)."""
+        return cls(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt))
+
     def __post_init__(self) -> None:
         rules = {
             "joint_margin": (self.joint_margin >= 0, ">= 0"), "limit_zone": (self.limit_zone > 0, "> 0"),

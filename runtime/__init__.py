@@ -1,7 +1,8 @@
 """The deployable policy runtime: ONNX policy, state estimator, safety filter, controller.
 
 Imports numpy, onnxruntime and the plant's kinematics, collision, barrier and observation modules
-only (never torch, training or gymnasium)::
+only (the path planner, :mod:`runtime.planner`, also the plant's batched engine; never torch,
+training or gymnasium)::
 
     from runtime import Controller, Policy, resolve_model
     model = resolve_model()                   # --model / FFSM_MODEL_PATH, ./models/policy.onnx, the shipped model

@@ -215,6 +215,23 @@ class Controller:
         ``base_linear_velocity`` / ``base_angular_velocity`` ``(N, 3)`` are given. Every optional
         argument may also be a sequence of ``N`` rows with ``None`` for the runs that lack it.
         """
+        st, single, joints, axes, obs, task = self._observe(state, last_action, target_position, target_direction,
+                                                            base_linear_velocity, base_angular_velocity)
+        return self._finish(st, st.joint_angles, joints, axes, obs, task[0], task[1], single)
+
+    def observation(self, state: PlantState, last_action: object = None, target_position: object = None,
+                    target_direction: object = None, base_linear_velocity: object = None,
+                    base_angular_velocity: object = None) -> np.ndarray:
+        """The observation ``(N, OBS_DIM)`` that :meth:`act` would hand the policy for these arguments (always
+        batched; the targets checked against the domain as there), without running the policy."""
+        return self._observe(state, last_action, target_position, target_direction, base_linear_velocity,
+                             base_angular_velocity)[4]
+
+    def _observe(self, state: PlantState, last_action: object, target_position: object, target_direction: object,
+                 base_linear_velocity: object, base_angular_velocity: object
+                 ) -> tuple[PlantState, bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`act`'s checks and its observation kernel: the batched state, whether it was one run, the
+        B-frame joint positions and axes, the observation and the task errors ``(2, N)``."""
         st, single = batched_state(state)  # checked: a zero or non-unit quaternion is refused here
         n = st.joint_angles.shape[0]
         qd = np.zeros((n, N_JOINTS)) if last_action is None else kernels.rows(
@@ -230,7 +247,7 @@ class Controller:
         joints, axes, obs, task = kernels.kinematics_and_observe(
             st.base_position, st.base_quaternion_wxyz, st.joint_angles, qd, tp, td, *lin, *ang, self._packed,
             self._features)
-        return self._finish(st, st.joint_angles, joints, axes, obs, task[0], task[1], single)
+        return st, single, joints, axes, obs, task
 
     def _finish(self, state: PlantState, phi: np.ndarray, joints: np.ndarray, axes: np.ndarray, obs: np.ndarray,
                 d_et: np.ndarray, a_et: np.ndarray, single: bool, estimate: Estimate | None = None,

@@ -24,10 +24,11 @@ import onnxruntime as ort
 from numpy.typing import ArrayLike
 
 from plant import model_format as mf
+from plant.controllers import DLSConfig
 from plant.domain import ReachDomain, spec_vector
 from plant.kinematics import angle_between
 from plant.observation import ObservationParams, with_candidates
-from plant.params import PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+from plant.params import CONTROL_DT, JOINT_RATE_LIMIT, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 
 
 class PolicyLoadError(ValueError):
@@ -563,3 +564,51 @@ class Policy:
             "observation_params": self.observation_params.to_json(),
             "training_config": self.training_config, "evaluation": self.evaluation,
         }
+
+
+class RatePolicy(Protocol):
+    """Observation ``(k, OBS_DIM)`` float, physical units -> joint rates ``(k, 7)`` rad/s."""
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray: ...
+
+
+class BaselinePolicy:
+    """A classical controller (a :class:`RatePolicy`) with the attributes of :class:`PolicyLike`, so
+    that the runtime's ``Controller`` runs it exactly as it runs the ONNX policy (the validation's
+    baselines; the service's ``dls-plan`` sessions, :class:`runtime.planner.DlsPlan`).
+
+    Its observation is the plant's default but for the ``dls_rates`` feature, computed at the
+    baseline's rate limit ``action_limit`` (what ``gjm-dls`` commands). ``target_domain``: the targets
+    it takes (``None``: any); ``model_id``: what its results name it by (``None``: ``name``).
+    """
+
+    version = "baseline"
+
+    def __init__(self, rate_policy: RatePolicy, name: str, action_limit: float = JOINT_RATE_LIMIT,
+                 dt: float = CONTROL_DT, target_domain: TargetDomain | None = None, model_id: str | None = None) -> None:
+        self.rate_policy = rate_policy
+        self.name = name
+        self.model_id = name if model_id is None else model_id
+        self.action_limit = float(action_limit)
+        self.dt = float(dt)
+        self.target_domain = TargetDomain.from_json({"kind": "any"}) if target_domain is None else target_domain
+        self.observation_params = ObservationParams(dls=DLSConfig(qdot_max=self.action_limit))
+
+    def infer(self, observation: np.ndarray) -> np.ndarray:
+        """Joint rates ``(N, 7)`` rad/s of observations ``(N, OBS_DIM)`` (or ``(OBS_DIM,)``)."""
+        return self.rate_policy(np.atleast_2d(observation))
+
+    def follow(self, runs: np.ndarray) -> None:
+        """The next inference's rows are these runs; passed on to a baseline that keeps a state per run
+        (one with a ``follow`` method of its own: ``dls-lookahead``, ``dls-plan``), ignored by the others."""
+        follow = getattr(self.rate_policy, "follow", None)
+        if callable(follow):
+            follow(runs)
+
+    def describe(self) -> dict[str, Any]:
+        """What a client may see of it (``GET /v1/model``): the keys of :meth:`runtime.Policy.describe`
+        that apply; the format version and layout are those of the observation it reads."""
+        return {"id": self.model_id, "version": self.version, "kind": "baseline", "path": None,
+                "format_version": mf.FORMAT_VERSION, "observation_layout": [list(r) for r in mf.OBSERVATION_LAYOUT],
+                "action_limit": self.action_limit, "dt": self.dt, "target_domain": self.target_domain.to_json(),
+                "observation_params": self.observation_params.to_json()}

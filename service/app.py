@@ -36,10 +36,12 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from plant import kernels
 from runtime import Controller, ModelFile, Policy, PolicyLike, PolicyLoadError, RuntimeConfig, TargetOutsideDomain
+from runtime.path_ranker import RankerLoadError
 from service.batching import ActBatcher, LoadGuard, SessionBatcher
 from service.deps import BodyNotUTF8, RequestGate, ServiceState, Serving, require_token
 from service.hot import HotRoutes
 from service.metrics import Metrics, MetricsMiddleware
+from service.planning import Planning
 from service.responses import error
 from service.routes import control, ops, sessions
 from service.sessions import SessionLimitReached, SessionStore
@@ -114,6 +116,18 @@ def load_model(settings: ServiceSettings) -> tuple[ModelFile, Policy]:
     return model, policy
 
 
+def load_planning(settings: ServiceSettings) -> Planning | None:
+    """The ``dls-plan`` sessions' planner (``None`` where ``FFSM_PLAN_SESSIONS`` is off), its path ranker
+    loaded and checked; :class:`StartupRefused` naming ``FFSM_PLAN_RANKER`` where it cannot be."""
+    if not settings.plan_sessions:
+        return None
+    try:
+        return Planning(settings.plan_config(), settings.plan_workers)
+    except RankerLoadError as exc:
+        raise StartupRefused(f"FFSM_PLAN_RANKER ({settings.plan_ranker!r}): {exc} (or FFSM_PLAN_RANKER=none for "
+                             "random proposals, FFSM_PLAN_SESSIONS=false for no dls-plan sessions)") from None
+
+
 PIN_FLAGS = {"joint_rate_limit": "--joint-rate-limit", "control_dt": "--control-dt",
              "target_domain": "--target-domain", "model_sha256": "--model-sha256"}
 """The ``ffsm serve`` flag of each pin (also ``FFSM_<NAME>``)."""
@@ -149,6 +163,7 @@ def _lifespan(state: ServiceState, policy: PolicyLike | None,
                 check_pins(settings, chosen)
             controller = Controller(chosen, settings.pins().runtime_config(chosen, config))
             ops.self_test(controller)
+            planning = load_planning(settings)
         except (StartupRefused, ValueError, RuntimeError) as exc:
             raise StartupRefused(f"ffsm service: cannot start: {' '.join(str(exc).split())}") from None
 
@@ -159,12 +174,15 @@ def _lifespan(state: ServiceState, policy: PolicyLike | None,
         state.serving = Serving(controller, ActBatcher(controller, settings.act_max_batch, guard),
                                 SessionStore(settings.max_sessions, settings.session_idle_s, on_expire=expired,
                                              max_per_owner=settings.max_sessions_per_client),
-                                SessionBatcher(settings.session_max_batch, guard))
+                                SessionBatcher(settings.session_max_batch, guard), planning)
         metrics.model = {"id": str(chosen.model_id), "version": str(chosen.version)}
         state.ready_reason, state.ready_checked_at = "", time.monotonic()
         log.info("ffsm service: serving %s, version %s (rate box %g rad/s, dt %g s)",
                  model.describe() if model else f"model {chosen.model_id}", chosen.version,
                  controller.safety.rate_limit, controller.dt)
+        if planning is not None:
+            log.info("ffsm service: dls-plan sessions by %s, %d + %d plans per run", planning.model_id[:21],
+                     planning.config.seeds, planning.config.via_seeds)
         yield
         state.ready_reason = "shutting down"
 

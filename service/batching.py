@@ -240,7 +240,8 @@ class SessionBatcher(_TurnBatcher):
     calls of at most ``max_batch`` sessions; counts ``batches`` and ``batched_steps``.
 
     Steps of one session keep their order: a session stepped twice in one turn goes into two
-    successive batches. Steps are grouped by which measurements they carry (the estimator takes an
+    successive batches. Steps are grouped by their sessions' controller (the served policy's, or a
+    ``dls-plan`` session's own) and by which measurements they carry (the estimator takes an
     attitude or a base position for all runs of a call or for none); a batch that fails as a whole
     is retried step by step, so each step gets its own answer."""
 
@@ -256,7 +257,7 @@ class SessionBatcher(_TurnBatcher):
     def _flush(self) -> None:
         self._scheduled = False
         pending, self._pending = self._pending, []
-        waves: list[defaultdict[tuple[bool, bool], list[StepPending]]] = []
+        waves: list[defaultdict[tuple[int, bool, bool], list[StepPending]]] = []
         seen: defaultdict[int, int] = defaultdict(int)
         for item in pending:
             entry, body = item[0], item[1]
@@ -264,7 +265,8 @@ class SessionBatcher(_TurnBatcher):
             seen[id(entry.session)] += 1
             if wave == len(waves):
                 waves.append(defaultdict(list))
-            waves[wave][(body.base_quaternion_wxyz is None, body.base_position is None)].append(item)
+            waves[wave][(id(entry.session.controller), body.base_quaternion_wxyz is None,
+                         body.base_position is None)].append(item)
         for groups in waves:
             for group in groups.values():
                 for start in range(0, len(group), self.max_batch):

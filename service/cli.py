@@ -73,10 +73,11 @@ def serve(args: argparse.Namespace) -> int:
     except CommandError as exc:
         return print_error("serve", str(exc))
 
-    from service.app import ModelFileRefused, StartupRefused, create_app, load_model
+    from service.app import ModelFileRefused, StartupRefused, create_app, load_model, load_planning
 
     try:
         model, _ = load_model(settings)  # the lifespan loads it again; this is the one-line refusal, exit 2
+        load_planning(settings)
     except ModelFileRefused as exc:
         return print_error("serve", naming("--model", args.model, str(exc)))
     except StartupRefused as exc:  # the model does not fit the pins: the line names them

@@ -29,6 +29,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from runtime import Controller
 from service.batching import ActBatcher, SessionBatcher
 from service.metrics import Metrics
+from service.planning import Planning
 from service.sessions import SessionStore
 from service.settings import ServiceSettings
 
@@ -42,6 +43,8 @@ class Serving:
     sessions: SessionStore
     steps: SessionBatcher
     """Batches the concurrent steps of sessions (sharing the batcher's load guard)."""
+    planning: Planning | None = None
+    """Makes the ``dls-plan`` sessions (``None``: ``FFSM_PLAN_SESSIONS`` is off)."""
 
 
 @dataclass

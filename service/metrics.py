@@ -34,6 +34,8 @@ class Metrics:
         self.active_sessions = 0
         self.sessions_refused = 0
         self.shed = 0
+        self.plans = 0
+        self.planning_s = 0.0
         self.model: dict[str, str] = {}
 
     def observe_request(self, route: str, method: str, status: int, seconds: float) -> None:
@@ -83,7 +85,11 @@ class Metrics:
                 "# HELP ffsm_sessions_refused_total Session creations refused (429, a limit reached).",
                 "# TYPE ffsm_sessions_refused_total counter", f"ffsm_sessions_refused_total {self.sessions_refused}",
                 "# HELP ffsm_shed_total Commands and session steps refused while overloaded (503).",
-                "# TYPE ffsm_shed_total counter", f"ffsm_shed_total {self.shed}"]
+                "# TYPE ffsm_shed_total counter", f"ffsm_shed_total {self.shed}",
+                "# HELP ffsm_plans_total dls-plan sessions planned.", "# TYPE ffsm_plans_total counter",
+                f"ffsm_plans_total {self.plans}",
+                "# HELP ffsm_planning_seconds_total Wall time spent planning dls-plan sessions.",
+                "# TYPE ffsm_planning_seconds_total counter", f"ffsm_planning_seconds_total {self.planning_s!r}"]
         if self.model:
             out += ["# HELP ffsm_model_info The policy served.", "# TYPE ffsm_model_info gauge",
                     f"ffsm_model_info{_labels(**self.model)} 1"]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -82,7 +82,14 @@ class ActRequest(_Strict):
 
 
 class SessionCreate(ActRequest):
-    """Initial state and target of a session (the same fields as ``/v1/act``)."""
+    """Initial state and target of a session (the same fields as ``/v1/act``), and what flies it."""
+
+    controller: Literal["policy", "dls-plan"] = Field("policy", description=(
+        "What flies the session behind the estimator and the safety filter: 'policy', the served ONNX policy; "
+        "'dls-plan', the path planner (dls-limits after a joint path planned with the base's motion, its "
+        "proposals ranked by the path ranker; the controller to fly for targets deep in the reach domain). "
+        "A dls-plan session plans when it is created (about half a second of CPU), from the initial state; "
+        "its steps only follow the plan."))
 
 
 _Std = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0.0, le=10.0)]
@@ -141,7 +148,8 @@ class ActResponse(BaseModel):
     d_et: float = Field(description="Distance tip–target, m.")
     a_et: float = Field(description="Angle pointing vector–target direction, rad.")
     done: bool = Field(description="Section 4.2's success criterion met.")
-    model_id: str = Field(description="sha256 of the ONNX policy file.")
+    model_id: str = Field(description="sha256 of the ONNX policy file (a dls-plan session: 'dls-plan:' and the path "
+                                      "ranker's sha256).")
     model_version: str
 
 
@@ -162,9 +170,27 @@ class StepResponse(ActResponse):
     estimate: EstimateOut
 
 
+class PlanOut(BaseModel):
+    """A ``dls-plan`` session's plan, as its roll-out on the plant model predicted it."""
+
+    path_s: float = Field(description="How long the planned joint path takes at the rate limit, s (0: dls-limits "
+                                      "from the start).")
+    detour: bool = Field(description="The path goes through a via point first.")
+    predicted_success_s: float | None = Field(description=(
+        "When the followed plan met the success criterion in its roll-out on the plant model, s from the start; "
+        "null: no plan did within the planner's 90 s horizon (the session follows the one that ended closest)."))
+    planned: bool = Field(description="Plans were rolled out (false: the start is at the target or in contact, "
+                                      "or the operator set no plans per run).")
+    planning_s: float = Field(description="Wall time the planning took, s.")
+
+
 class SessionCreated(BaseModel):
     id: str
     idle_timeout_s: float
+    controller: str = Field(description="What flies the session: 'policy' or 'dls-plan'.")
+    model_id: str = Field(description="What its step results name the controller by: the policy file's sha256, or "
+                                      "'dls-plan:' and the path ranker's sha256 ('dls-plan' without one).")
+    plan: PlanOut | None = Field(None, description="A dls-plan session's plan (null for 'policy').")
 
 
 class ModelInfo(BaseModel):
@@ -181,6 +207,9 @@ class ModelInfo(BaseModel):
     training_config: Any = None
     evaluation: Any = None
     git_commit: str | None = None
+    planner: dict[str, Any] | None = Field(None, description=(
+        "The settings of the dls-plan sessions (\"plan\": runtime.planner.PlanConfig's fields, and "
+        "\"plan_ranker_sha256\" with a path ranker); null where the service flies none."))
 
 
 class Status(BaseModel):

@@ -104,17 +104,21 @@ class SessionStore:
             self.on_expire(n)
         return n
 
-    def create(self, entry: SessionEntry) -> str:
-        """Hold ``entry`` under a new random id; :class:`SessionLimitReached` when the store or the
-        entry's owner is full."""
+    def check_room(self, owner: str) -> None:
+        """:class:`SessionLimitReached` where a session of ``owner`` would not fit now (the store or the
+        owner is full)."""
         self.purge()
-        if self.max_per_owner is not None and self.owned(entry.owner) >= self.max_per_owner:
+        if self.max_per_owner is not None and self.owned(owner) >= self.max_per_owner:
             raise SessionLimitReached(f"this client holds its maximum of {self.max_per_owner} sessions; "
-                                      "delete one or wait for its idle ones to expire",
-                                      self._retry_after(entry.owner))
+                                      "delete one or wait for its idle ones to expire", self._retry_after(owner))
         if len(self._items) >= self.max_sessions:
             raise SessionLimitReached(f"the server holds its maximum of {self.max_sessions} sessions; "
                                       "delete one or wait for idle ones to expire", self._retry_after(None))
+
+    def create(self, entry: SessionEntry) -> str:
+        """Hold ``entry`` under a new random id; :class:`SessionLimitReached` when the store or the
+        entry's owner is full."""
+        self.check_room(entry.owner)
         sid = secrets.token_urlsafe(16)
         entry.last_used = self.clock()
         self._items[sid] = entry

@@ -12,6 +12,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from plant.params import CONTROL_DT, JOINT_RATE_LIMIT
 from runtime.config import OperatorPins, is_sha256
 from runtime.model_file import ModelFile, resolve_model
+from runtime.path_ranker import shipped_ranker
+from runtime.planner import PlanConfig
 
 
 class ServiceSettings(BaseSettings):
@@ -56,6 +58,24 @@ class ServiceSettings(BaseSettings):
     of the last second (:class:`service.batching.LoadGuard`; 1: never, the share stays below 1)."""
     overload_retry_after_s: int = Field(default=1, ge=1, le=3600)
     """``Retry-After`` of a shed request, s."""
+
+    # -- dls-plan sessions (service.planning) ---------------------------------------------------
+    plan_sessions: bool = True
+    """Serve sessions created with ``"controller": "dls-plan"`` (the ranked path planner); off: such a
+    creation is refused (422) and the service flies its policy only."""
+    plan_seeds: int = Field(default=6, ge=0, le=96)
+    """``dls-plan``'s straight plans per run (:attr:`runtime.planner.PlanConfig.seeds`)."""
+    plan_via_seeds: int = Field(default=24, ge=0, le=96)
+    """``dls-plan``'s plans through a via point per run (:attr:`runtime.planner.PlanConfig.via_seeds`; 24,
+    as the README's figures for the reach domain)."""
+    plan_proposals: int = Field(default=8, ge=1, le=32)
+    """With a path ranker: how many times as many proposals it rates per run
+    (:attr:`runtime.planner.PlanConfig.proposals`)."""
+    plan_ranker: str = "shipped"
+    """The path ranker: ``shipped`` (``models/path_ranker.onnx``, installed with ffsm), ``none`` (random
+    proposals), or the path of a path-ranker file; a file that is not one is refused at start."""
+    plan_workers: int = Field(default=1, ge=1, le=64)
+    """Plannings run at once, each in a worker thread (more wait their turn)."""
 
     # -- connections (service.server) ---------------------------------------------------------
     max_header_bytes: int = Field(default=16 * 1024, ge=1024, le=1024 * 1024)
@@ -120,6 +140,22 @@ class ServiceSettings(BaseSettings):
         if value is not None and not is_sha256(value):
             raise ValueError("expected 64 hex digits")
         return value
+
+    @field_validator("plan_ranker")
+    @classmethod
+    def _plan_ranker_named(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("expected 'shipped', 'none' or the path of a path-ranker file")
+        return value
+
+    def plan_config(self) -> PlanConfig:
+        """``dls-plan``'s settings for the sessions that ask for it (``RankerLoadError`` where the shipped
+        ranker is not installed)."""
+        ranker = {"shipped": None, "none": None}.get(self.plan_ranker, self.plan_ranker)
+        if self.plan_ranker == "shipped":
+            ranker = str(shipped_ranker())
+        return PlanConfig(seeds=self.plan_seeds, via_seeds=self.plan_via_seeds, ranker=ranker,
+                          proposals=self.plan_proposals)
 
     def pins(self) -> OperatorPins:
         """The operator's pins a served model must fit inside."""

@@ -155,6 +155,8 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["validate", "--url", "{unreachable}"], ("--url", "expected a running ffsm service", "nothing answers")),
     (["validate", "--url", "{not_a_service}"], ("--url", "expected a ready ffsm service", "HTTP 404")),
     (["validate", "--runs", "1", "--url", "{token_service}"], ("--url", "HTTP 401")),
+    (["validate", "--controller", "dls-plan", "--plan-via-seeds", "4", "--url", "{unreachable}"],
+     ("--plan-*", "over --url the service's own planner flies", "FFSM_PLAN_")),
     # train (every flag is a TrainConfig field)
     (["train"], ("--out", "required")),
     (["train", "--out", "{file}"], ("--out", "expected an output folder", "is a file")),

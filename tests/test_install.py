@@ -85,7 +85,7 @@ def test_the_installed_wheel_runs_every_command_from_an_empty_folder(tmp_path: P
     assert subprocess.run([str(py), "-c", "import torch"], env=env, cwd=work, capture_output=True).returncode != 0
     packaged = site / "ffsm" / "models" / "policy.onnx"
     assert (site / "ffsm" / "models" / "policy.md").is_file()
-    ranker = _run([str(py), "-c", "from validation.plan_ranker import PathRanker, shipped_ranker; "
+    ranker = _run([str(py), "-c", "from runtime.path_ranker import PathRanker, shipped_ranker; "
                    "print(PathRanker(shipped_ranker()).path)"], work, env, 60).stdout.strip()
     assert ranker == str(site / "ffsm" / "models" / "path_ranker.onnx"), ranker
     model_line = f"model {packaged} (sha256 {SHIPPED_SHA256[:12]}, packaged: package ffsm.models)"

@@ -35,7 +35,7 @@ from training.evaluate import (
 )
 
 if TYPE_CHECKING:
-    from validation.baselines import PlanConfig
+    from runtime.planner import PlanConfig
 
 TARGETS = ("paper", "random")
 """``--targets``: the paper's target on held-out starts, or random targets of the reach domain."""
@@ -123,7 +123,7 @@ but those that roll candidates out on the plant model (``dls-lookahead``, ``dls-
 
 
 def _plan(plan: PlanConfig | None) -> PlanConfig:
-    from validation.baselines import PlanConfig
+    from runtime.planner import PlanConfig
 
     return PlanConfig() if plan is None else plan
 

@@ -7,7 +7,7 @@ features' normalisation inside, fitted by binary cross-entropy with Adam; a fift
 (whole pairs, never split) are held out, and the epoch kept is the one whose ranking does best on
 them: the share of held-out pairs where a straight or detour proposal among the ranker's top ``k``
 of each kind reaches the target, ``k`` the planner's default counts. The export is one ONNX file of
-:mod:`validation.plan_ranker`'s format.
+:mod:`plant.ranker_format`'s format.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ class Ranker(torch.nn.Module):
 def load_labels(paths: list[str | Path]) -> dict[str, np.ndarray]:
     """The labels of ``ffsm ranker-data`` files, pairs concatenated; each needs ``features`` ``(n, K,
     F)``, ``success`` ``(n, K)``, ``detour`` flags within the features and ``dls_limits_success`` ``(n,)``."""
-    from validation.plan_ranker import N_FEATURES
+    from plant.ranker_format import N_FEATURES
 
     parts = []
     for p in paths:
@@ -109,7 +109,7 @@ def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitCo
     """Fit a :class:`Ranker` to ``labels`` (:func:`load_labels`); returns it (the best epoch by
     held-out :func:`coverage`) and a summary (the held-out coverage of the ranker, of as many random
     proposals of each kind, and of all of them)."""
-    from validation.plan_ranker import N_FEATURES, feature_slice
+    from plant.ranker_format import N_FEATURES, feature_slice
 
     torch.manual_seed(cfg.seed)
     x, y, lim = labels["features"], labels["success"].astype(bool), labels["dls_limits_success"].astype(bool)
@@ -171,8 +171,8 @@ def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitCo
 
 
 def export_ranker(model: Ranker, path: str | Path, summary: dict[str, Any]) -> Path:
-    """Write ``model`` as a path-ranker file (:mod:`validation.plan_ranker`) with ``summary`` in its metadata."""
-    from validation import plan_ranker as pr
+    """Write ``model`` as a path-ranker file (:mod:`plant.ranker_format`) with ``summary`` in its metadata."""
+    from plant import ranker_format as pr
 
     example = torch.zeros(2, pr.N_FEATURES)
     meta = {pr.KEY_KIND: pr.KIND, pr.KEY_FEATURES: json.dumps([list(f) for f in pr.FEATURE_LAYOUT]),

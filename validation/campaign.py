@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from runtime import RuntimeConfig
-from validation.baselines import PlanConfig
+from runtime.planner import PlanConfig
 from validation.dispersion import Dispersion
 from validation.harness import LoopConfig, LoopResult, run_closed_loop
 from validation.noise import NoiseConfig
@@ -160,8 +160,11 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                                            opts.plan)
                 loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
                 res = run_scenario(opts, sc, ctrl, fmu_path)
-                summaries.append(summarize(sc, res, ctrl_name, ctrl.stack, opts.plant, opts.seed, loop)
-                                 | replay_settings(opts))
+                settings = replay_settings(opts)
+                if opts.url is not None and ctrl_name == "dls-plan":  # the service's planner flew it, as it is set
+                    settings = {k: v for k, v in settings.items() if k != "plan_ranker_sha256"}
+                    settings |= ctrl.planner() or {}  # type: ignore[attr-defined]
+                summaries.append(summarize(sc, res, ctrl_name, ctrl.stack, opts.plant, opts.seed, loop) | settings)
                 traces.append(res.traces)
     finally:
         if tmp is not None:

@@ -73,7 +73,7 @@ def add_plan_arguments(p: argparse.ArgumentParser) -> None:
     """``--plan-seeds``, ``--plan-via-seeds``, ``--plan-via-spread``, ``--plan-ranker``, ``--plan-proposals``,
     ``--plan-objective`` and ``--plan-max-base-turn``: the settings of ``dls-plan``
     (``ffsm validate``, ``ffsm evaluate``)."""
-    from validation.baselines import PLAN_OBJECTIVES, PlanConfig
+    from runtime.planner import PLAN_OBJECTIVES, PlanConfig
 
     p.add_argument("--plan-seeds", type=non_negative_int, default=PlanConfig.seeds,
                    help="plans dls-plan makes per run, each from its own random seed configuration (>= 0; 0: "
@@ -102,21 +102,25 @@ def add_plan_arguments(p: argparse.ArgumentParser) -> None:
 
 def plan_config(args: argparse.Namespace) -> Any:
     """The :class:`validation.baselines.PlanConfig` of :func:`add_plan_arguments`' options."""
-    from validation.baselines import PlanConfig
+    from runtime.planner import PlanConfig
 
     bound = None if args.plan_max_base_turn is None else math.radians(args.plan_max_base_turn)
     ranker = args.plan_ranker
     if ranker is not None:
-        from validation.plan_ranker import PathRanker, RankerLoadError, shipped_ranker
+        from runtime.path_ranker import PathRanker, RankerLoadError, shipped_ranker
 
         try:
             ranker = str(shipped_ranker()) if ranker == "shipped" else ranker
             PathRanker(ranker)
         except RankerLoadError as e:
             raise CommandError(f"--plan-ranker: {e}") from None
-    return PlanConfig(seeds=args.plan_seeds, via_seeds=args.plan_via_seeds, via_spread=args.plan_via_spread,
-                      objective=args.plan_objective, max_base_turn=bound, ranker=ranker,
-                      proposals=args.plan_proposals)
+    config = PlanConfig(seeds=args.plan_seeds, via_seeds=args.plan_via_seeds, via_spread=args.plan_via_spread,
+                        objective=args.plan_objective, max_base_turn=bound, ranker=ranker,
+                        proposals=args.plan_proposals)
+    if getattr(args, "url", None) is not None and config != PlanConfig():
+        raise CommandError("--plan-*: set the in-process dls-plan; over --url the service's own planner flies "
+                           "(its FFSM_PLAN_* settings, GET /v1/model's planner)")
+    return config
 
 
 def _runtime(args: argparse.Namespace) -> Any:

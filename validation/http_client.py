@@ -6,8 +6,10 @@ one ``POST /v1/sessions/{id}/step`` per run and step with the measurement (the j
 left out where the measurement dropped out); the command is the response's
 ``joint_rates``, and the safety filter intervened where the response's safety row says
 ``intervened_beyond_rate_clip`` (:attr:`runtime.SafetyReport.intervened_beyond_rate_clip`, as in
-process). The service serves its own policy, so ``--controller`` must be ``policy``
-(the model is whatever the service loaded; its id is recorded in :attr:`model_id`).
+process). The service flies its own policy (``--controller policy``: the model is whatever the service
+loaded; its id is recorded in :attr:`model_id`) or, with ``--controller dls-plan``, its ``dls-plan``
+sessions (created with ``"controller": "dls-plan"``; the planner's settings are the service's own,
+:meth:`HttpController.planner`).
 """
 
 from __future__ import annotations
@@ -32,14 +34,16 @@ class HttpController:
     def __init__(self, url: str, name: str = "policy", token: str | None = None, timeout_s: float = 30.0) -> None:
         import httpx
 
-        if name != "policy":
-            raise ValueError(f"controller: over HTTP the service's own policy is driven; use --controller policy, "
-                             f"got {name!r}")
+        if name not in ("policy", "dls-plan"):
+            raise ValueError(f"controller: over HTTP the service flies its own policy or its dls-plan sessions; use "
+                             f"--controller policy or dls-plan, got {name!r}")
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.client = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s)
         self.name = name
         self.model_id: str | None = None
         self.sessions: list[str | None] = []
+        self.plans: list[dict[str, Any] | None] = []
+        """Each run's plan as the service reported it at the session's creation (``dls-plan``)."""
 
     def _post(self, path: str, body: dict[str, Any]) -> dict[str, Any]:
         r = self.client.post(path, json=body)
@@ -53,6 +57,7 @@ class HttpController:
         self.target_position = np.broadcast_to(np.asarray(target_position, float), (n, 3))
         self.target_direction = np.broadcast_to(np.asarray(target_direction, float), (n, 3))
         self.sessions = [None] * n
+        self.plans = [None] * n
 
     def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput:
         rates = np.zeros((len(idx), N_JOINTS))
@@ -64,8 +69,10 @@ class HttpController:
                 created = self._post("/v1/sessions", {
                     **base, "joint_angles": measurement.joint_angles[j].tolist(),
                     "target_position": self.target_position[i].tolist(),
-                    "target_direction": self.target_direction[i].tolist()})
+                    "target_direction": self.target_direction[i].tolist(),
+                    **({"controller": self.name} if self.name != "policy" else {})})
                 self.sessions[i] = created["id"]
+                self.plans[i] = created.get("plan")
             body = dict(base)
             if measurement.valid[j]:
                 body["joint_angles"] = measurement.joint_angles[j].tolist()
@@ -81,6 +88,14 @@ class HttpController:
             intervened[j] = bool(out["safety"]["intervened_beyond_rate_clip"])
             self.model_id = out.get("model_id", self.model_id)
         return StepOutput(rates, intervened)
+
+    def planner(self) -> dict[str, Any] | None:
+        """The service's ``dls-plan`` settings (``GET /v1/model``'s ``planner``; ``None`` where it flies none)."""
+        r = self.client.get("/v1/model")
+        if r.status_code >= 400:
+            raise ServiceError(f"service {self.client.base_url}/v1/model: HTTP {r.status_code}: {r.text[:500]}")
+        planner: dict[str, Any] | None = r.json().get("planner")
+        return planner
 
     def close(self) -> None:
         """Delete the sessions of the last campaign."""

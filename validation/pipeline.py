@@ -17,11 +17,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
-from plant import model_format as mf
 from plant.barrier import CollisionBarrier
 from plant.controllers import (
     CLASSICAL_CONTROLLERS,
@@ -31,25 +30,18 @@ from plant.controllers import (
     candidate_settings,
 )
 from plant.dynamics import PlantState
-from plant.observation import ObservationParams
 from plant.params import CONTROL_DT, JOINT_RATE_LIMIT, N_JOINTS
-from runtime import Controller, ControlSession, Policy, PolicyLike, RuntimeConfig, TargetDomain, resolve_model
+from runtime import Controller, ControlSession, Policy, PolicyLike, RuntimeConfig, resolve_model
+from runtime.planner import DlsPlan, PlanConfig
+from runtime.policy import BaselinePolicy, RatePolicy
 from validation.baselines import (
     ApfConfig,
     ApfGreedy,
     DlsBarrier,
     DlsLimits,
     DlsLookahead,
-    DlsPlan,
     GjmDls,
-    PlanConfig,
 )
-
-
-class RatePolicy(Protocol):
-    """Observation ``(k, OBS_DIM)`` float, physical units -> joint rates ``(k, 7)`` rad/s."""
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass
@@ -132,7 +124,7 @@ def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = 
     ``qdot_max`` and control step ``dt``; ``apf_prediction`` is ``apf-greedy``'s
     (:attr:`validation.baselines.ApfConfig.prediction`), ``plan`` the settings of ``dls-plan`` (its
     plans per run and what it chooses among them)."""
-    limits = LimitsConfig(dls=DLSConfig(qdot_max=qdot_max), barrier=CollisionBarrier(dt=dt))  # dls-limits'
+    limits = LimitsConfig.at(qdot_max, dt)  # dls-limits'
     if name == "gjm-dls":
         return GjmDls(DLSConfig(qdot_max=qdot_max))
     if name == "dls-limits":
@@ -148,45 +140,6 @@ def make_rate_policy(name: str, qdot_max: float = JOINT_RATE_LIMIT, dt: float = 
     if name == "zero":
         return ZeroPolicy()
     raise ValueError(f"controller: expected one of {CONTROLLERS}, got {name!r}")
-
-
-class BaselinePolicy:
-    """A baseline (a :class:`RatePolicy`) with the attributes of :class:`runtime.PolicyLike`, so
-    that the runtime's ``Controller`` runs it exactly as it runs the ONNX policy.
-
-    Its observation is the plant's default but for the ``dls_rates`` feature, computed at the
-    baseline's rate limit ``action_limit`` (what ``gjm-dls`` commands).
-    """
-
-    version = "baseline"
-
-    def __init__(self, rate_policy: RatePolicy, name: str, action_limit: float = JOINT_RATE_LIMIT,
-                 dt: float = CONTROL_DT) -> None:
-        self.rate_policy = rate_policy
-        self.model_id = name
-        self.action_limit = float(action_limit)
-        self.dt = float(dt)
-        self.target_domain = TargetDomain.from_json({"kind": "any"})
-        self.observation_params = ObservationParams(dls=DLSConfig(qdot_max=self.action_limit))
-
-    def infer(self, observation: np.ndarray) -> np.ndarray:
-        """Joint rates ``(N, 7)`` rad/s of observations ``(N, OBS_DIM)`` (or ``(OBS_DIM,)``)."""
-        return self.rate_policy(np.atleast_2d(observation))
-
-    def follow(self, runs: np.ndarray) -> None:
-        """The next inference's rows are these runs; passed on to a baseline that keeps a state per run
-        (one with a ``follow`` method of its own: ``dls-lookahead``, ``dls-plan``), ignored by the others."""
-        follow = getattr(self.rate_policy, "follow", None)
-        if callable(follow):
-            follow(runs)
-
-    def describe(self) -> dict[str, Any]:
-        """What a client may see of it (``GET /v1/model``): the keys of :meth:`runtime.Policy.describe`
-        that apply; the format version and layout are those of the observation it reads."""
-        return {"id": self.model_id, "version": self.version, "kind": "baseline", "path": None,
-                "format_version": mf.FORMAT_VERSION, "observation_layout": [list(r) for r in mf.OBSERVATION_LAYOUT],
-                "action_limit": self.action_limit, "dt": self.dt, "target_domain": self.target_domain.to_json(),
-                "observation_params": self.observation_params.to_json()}
 
 
 class RuntimeLoopController:

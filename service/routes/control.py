@@ -10,15 +10,16 @@ from fastapi.responses import Response
 from service import schemas
 from service.batching import Overloaded
 from service.body import BodyReader, openapi_body, parse_body
-from service.deps import ControllerDep, ServiceState, get_serving
+from service.deps import ServiceState, ServingDep, get_serving
 from service.responses import ERRORS, OVERLOADED, command, overloaded
 
 router = APIRouter()
 
 
 @router.get("/v1/model", response_model=schemas.ModelInfo, responses=ERRORS, tags=["model"])
-async def model_info(controller: ControllerDep) -> dict[str, Any]:
-    return controller.policy.describe()
+async def model_info(serving: ServingDep) -> dict[str, Any]:
+    planning = serving.planning
+    return serving.controller.policy.describe() | {"planner": None if planning is None else planning.record}
 
 
 @router.post("/v1/act", response_model=schemas.ActResponse, responses=ERRORS | OVERLOADED, tags=["control"],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -14,6 +15,7 @@ from service import schemas
 from service.batching import Overloaded
 from service.body import BodyReader, openapi_body, parse, parse_body
 from service.deps import MetricsDep, ServiceState, SessionsDep, get_serving
+from service.metrics import Metrics
 from service.responses import ERRORS, NOT_FOUND, OVERLOADED, RETRY_AFTER, command, error, overloaded
 from service.sessions import BaseVelocities, SessionEntry, SessionLimitReached
 
@@ -43,18 +45,34 @@ async def create_session(request: Request) -> Response:
     serving = await get_serving(state)
     body = await parse(request, schemas.SessionCreate)
     sessions, metrics = serving.sessions, state.metrics
-    session = serving.controller.session(body.plant_state(), body.target_position, body.target_direction,
-                                         body.joint_rates)
-    entry = SessionEntry(session, BaseVelocities(body.base_linear_velocity, body.base_angular_velocity),
-                         owner=owner(request, state))
+    who = owner(request, state)
+    plan: dict[str, Any] | None = None
+    if body.controller == "dls-plan":
+        if serving.planning is None:
+            return error(422, ["body", "controller"], "this service flies no dls-plan sessions (FFSM_PLAN_SESSIONS "
+                         "is off); expected 'policy'", "controller_unavailable")
+        try:
+            sessions.check_room(who)  # before the planning's cost, not after it
+        except SessionLimitReached as exc:
+            return _limit(metrics, exc)
+        planned = await serving.planning.session(serving.controller, body.plant_state(), body.target_position,
+                                                 body.target_direction, body.joint_rates, body.base_linear_velocity,
+                                                 body.base_angular_velocity)
+        session = planned.session
+        plan = asdict(planned.plan) | {"planning_s": planned.planning_s}
+        metrics.plans, metrics.planning_s = serving.planning.plans, serving.planning.planning_s
+    else:
+        session = serving.controller.session(body.plant_state(), body.target_position, body.target_direction,
+                                             body.joint_rates)
+    entry = SessionEntry(session, BaseVelocities(body.base_linear_velocity, body.base_angular_velocity), owner=who)
     try:
         sid = sessions.create(entry)
     except SessionLimitReached as exc:
-        metrics.sessions_refused += 1
-        return error(429, ["body"], str(exc), "session_limit", {"Retry-After": str(exc.retry_after_s)})
+        return _limit(metrics, exc)
     metrics.sessions_created += 1
     metrics.active_sessions = len(sessions)
-    return JSONResponse({"id": sid, "idle_timeout_s": sessions.idle_s}, status_code=201)
+    return JSONResponse({"id": sid, "idle_timeout_s": sessions.idle_s, "controller": body.controller,
+                         "model_id": str(session.controller.policy.model_id), "plan": plan}, status_code=201)
 
 
 @router.post("/v1/sessions/{session_id}/step", response_model=schemas.StepResponse, operation_id="step_session",
@@ -91,6 +109,11 @@ async def delete_session(session_id: str, sessions: SessionsDep, metrics: Metric
         return _not_found()
     metrics.active_sessions = len(sessions)
     return Response(status_code=204)
+
+
+def _limit(metrics: Metrics, exc: SessionLimitReached) -> Response:
+    metrics.sessions_refused += 1
+    return error(429, ["body"], str(exc), "session_limit", {"Retry-After": str(exc.retry_after_s)})
 
 
 def _not_found() -> Response:

@@ -79,7 +79,7 @@ def test_dockerfile_shape() -> None:
     env = _env_of(stage)
     assert env["FFSM_HOST"] == "0.0.0.0" and "FFSM_API_TOKEN" not in env  # the token comes from outside
     copies = [rest for w, rest in stage if w == "COPY" and "--from" not in rest]
-    assert "models/policy.onnx models/" in copies  # the shipped model
+    assert "models/policy.onnx models/path_ranker.onnx models/" in copies  # the shipped model and path ranker
     assert env["FFSM_MODEL_PATH"] == "/app/models/policy.onnx"
     assert not any(c.split()[0].rstrip("/") in ("training", "validation", ".") for c in copies)
     reqs = (ROOT / "service" / "requirements.txt").read_text()
@@ -164,6 +164,13 @@ def test_image_content_in_a_clean_virtualenv(tmp_path: Path) -> None:
         act = httpx.post(f"{url}/v1/act", json=STATE, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=10)
         assert act.status_code == 200 and len(act.json()["joint_rates"]) == 7
         assert httpx.post(f"{url}/v1/act", json=STATE, timeout=10).status_code == 401
+        # The planner flies from the image too: a dls-plan session with the shipped path ranker.
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        created = httpx.post(f"{url}/v1/sessions", json=STATE | {"controller": "dls-plan"}, headers=auth, timeout=60)
+        assert created.status_code == 201 and created.json()["model_id"].startswith("dls-plan:"), created.text
+        step = httpx.post(f"{url}/v1/sessions/{created.json()['id']}/step", json={"joint_angles": STATE["joint_angles"]},
+                          headers=auth, timeout=10)
+        assert step.status_code == 200 and len(step.json()["joint_rates"]) == 7
         # The image's HEALTHCHECK command, run with the image's python.
         health = json.loads(next(rest for w, rest in stage if w == "HEALTHCHECK").split("CMD", 1)[1])
         assert subprocess.run([str(py), *health[1:]], env=env, timeout=30).returncode == 0

@@ -22,7 +22,9 @@ OPERATIONS = [("POST", "/v1/act"), ("POST", "/v1/sessions"), ("POST", "/v1/sessi
 def api_schema(model_path):
     from fastapi.testclient import TestClient
 
-    app = create_app(ServiceSettings(model_path=model_path, max_sessions=64, session_idle_s=30, api_token=TOKEN))
+    # dls-plan sessions with one straight and one detour plan per run: what they answer, not how well they plan
+    app = create_app(ServiceSettings(model_path=model_path, max_sessions=64, session_idle_s=30, api_token=TOKEN,
+                                     plan_seeds=1, plan_via_seeds=1))
     with TestClient(app):  # runs the lifespan: the model is loaded as in production
         # With a token set the schema is behind it too (docs/service.md, "Who may do what").
         yield schemathesis.openapi.from_asgi("/openapi.json", app, headers={"Authorization": f"Bearer {TOKEN}"})

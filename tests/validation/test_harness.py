@@ -21,11 +21,11 @@ from plant.params import (
 )
 from plant.potential import potential, task_errors
 from runtime import Controller, Policy, PolicyLoadError, RuntimeConfig, resolve_model
+from runtime.policy import BaselinePolicy
 from validation.baselines import ApfConfig, ApfGreedy, candidate_moves
 from validation.harness import LoopConfig, Outcome, run_closed_loop
 from validation.noise import NoiseConfig
 from validation.pipeline import (
-    BaselinePolicy,
     Measurement,
     RuntimeLoopController,
     StepOutput,

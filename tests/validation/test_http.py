@@ -20,7 +20,8 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="module")
 def server(toy_policy: Path):
     port = free_port()
-    env = {**os.environ, "FFSM_MODEL_PATH": str(toy_policy), "FFSM_LOG_LEVEL": "warning"}
+    env = {**os.environ, "FFSM_MODEL_PATH": str(toy_policy), "FFSM_LOG_LEVEL": "warning", "FFSM_PLAN_SEEDS": "2",
+           "FFSM_PLAN_VIA_SEEDS": "2", "FFSM_PLAN_RANKER": "none"}
     env.pop("FFSM_API_TOKEN", None)
     proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.app:app_from_env", "--host",
                              "127.0.0.1", "--port", str(port), "--log-level", "warning"], cwd=ROOT, env=env,
@@ -57,8 +58,32 @@ def test_http_mode_equals_in_process(server: str, toy_policy: Path) -> None:
                 assert va == b[key], key
 
 
+def test_http_dls_plan_equals_in_process(server: str, toy_policy: Path) -> None:
+    """A run flown by the service's dls-plan sessions is the in-process planner's run, with the same
+    noise (one run: each session draws its proposals from the planner's stream as a batch's first run
+    does); the report records the service's planner settings."""
+    from runtime.planner import PlanConfig
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.harness import LoopConfig
+    from validation.noise import NoiseConfig
+
+    common = dict(scenarios=("random",), controllers=("dls-plan",), model=toy_policy, runs=1,
+                  loop=LoopConfig(max_steps=120), noise=NoiseConfig(uniform_deg=1.0, dropout_prob=0.1), seed=6)
+    (local,), _ = run_campaign(CampaignOptions(**common, plan=PlanConfig(seeds=2, via_seeds=2)))
+    (remote,), _ = run_campaign(CampaignOptions(**common, url=server))
+    assert remote["stack"] == "http" and remote["plan"] == local["plan"]
+    assert "plan_ranker_sha256" not in remote
+    (a,), (b,) = local["records"], remote["records"]
+    assert a["steps"] == b["steps"] == 120
+    for key, va in a.items():
+        if isinstance(va, float):
+            assert va == pytest.approx(b[key], rel=1e-9, abs=1e-9), key
+        else:
+            assert va == b[key], key
+
+
 def test_http_mode_refuses_a_baseline(server: str) -> None:
     from validation.http_client import HttpController
 
-    with pytest.raises(ValueError, match="--controller policy"):
+    with pytest.raises(ValueError, match="--controller policy or dls-plan"):
         HttpController(server, "gjm-dls")

@@ -15,10 +15,11 @@ from plant.domain import DEFAULT_DOMAIN
 from plant.dynamics import PlantState, kinematics, step
 from plant.kinematics import attitude_change
 from plant.potential import task_errors
+from runtime.planner import DlsPlan, PlanConfig, Rollouts, roll_out, rollout_scores
 from tests.plant.test_env import contact_at_its_own_tip_pose
 from tests.validation.test_cli import ffsm
 from training.evaluate import held_out_pairs, run_episodes
-from validation.baselines import DlsLimits, DlsPlan, PlanConfig, Rollouts, roll_out, rollout_scores
+from validation.baselines import DlsLimits
 from validation.campaign import CampaignOptions, options_for_replay, replay_settings
 from validation.pipeline import make_controller, make_rate_policy
 

@@ -12,18 +12,11 @@ from plant.batch import EnvConfig, sample_pairs
 from plant.domain import ReachDomain
 from plant.dynamics import PlantState
 from plant.kinematics import quat_to_rotation
+from plant.ranker_format import FEATURE_LAYOUT, N_FEATURES, feature_slice, path_features
+from runtime.path_ranker import PathRanker, RankerLoadError
+from runtime.planner import DlsPlan, PlanConfig
 from tests.validation.test_cli import ffsm
-from validation.baselines import DlsPlan, PlanConfig
-from validation.plan_ranker import (
-    FEATURE_LAYOUT,
-    N_FEATURES,
-    PathRanker,
-    RankerLoadError,
-    feature_slice,
-    gather_labels,
-    label_proposals,
-    path_features,
-)
+from validation.plan_ranker import gather_labels, label_proposals
 
 torch = pytest.importorskip("torch")
 from training.plan_ranker import Ranker, RankerFitConfig, coverage, export_ranker, fit_ranker  # noqa: E402
@@ -192,7 +185,7 @@ def test_the_shipped_ranker_rates_the_proposals_that_reach_the_target_above_thos
     """On pairs of a seed its labels never used, every proposal planned and rolled out in full: a
     proposal that reaches the target outranks one that does not far more often than by chance (0.5);
     the file was fitted to the features :func:`path_features` builds now (it measured 0.87 here)."""
-    from validation.plan_ranker import shipped_ranker
+    from runtime.path_ranker import shipped_ranker
 
     state, tp, td = _pairs(12, 90001)
     labels = label_proposals(DlsPlan(PlanConfig(seeds=2, via_seeds=10, seed=5)), state, tp, td)

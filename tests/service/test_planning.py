@@ -1,0 +1,196 @@
+"""``dls-plan`` sessions: the ranked path planner flown through the sessions API.
+
+The service's planning session commands what the runtime's planner behind the same estimator and
+safety filter commands in process, step for step; bad input is refused before any planning; the
+planning runs off the event loop, so other sessions are served while it plans.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plant.controllers import LimitsConfig
+from plant.dynamics import PlantState
+from plant.dynamics import step as plant_step
+from runtime import Controller
+from runtime.planner import DlsPlan, PlanConfig
+from runtime.policy import BaselinePolicy
+from tests.runtime.models import mlp_model, save
+from tests.service.conftest import TOKEN, LiveServer, make_client
+
+START = {"joint_angles": [0.635, -0.474, -0.423, -0.19, 0.727, -0.072, 0.0], "base_position": [0.0, 0.0, 1.0],
+         "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}
+SMALL = {"plan_seeds": 2, "plan_via_seeds": 2, "plan_ranker": "none"}
+"""A planner small enough for tests (two straight and two detour plans per run, random proposals)."""
+
+
+def _state(body: dict) -> PlantState:
+    return PlantState(np.array(body["base_position"], float), np.array(body["base_quaternion_wxyz"], float),
+                      np.array(body["joint_angles"], float))
+
+
+def _advance(state: PlantState, rates: list[float]) -> PlantState:
+    s, _ = plant_step(PlantState(state.base_position[None], state.base_quaternion_wxyz[None],
+                                 state.joint_angles[None]), np.array(rates, float)[None], 0.03)
+    return PlantState(s.base_position[0], s.base_quaternion_wxyz[0], s.joint_angles[0])
+
+
+def _measured(state: PlantState) -> dict:
+    return {"joint_angles": state.joint_angles.tolist(), "base_position": state.base_position.tolist(),
+            "base_quaternion_wxyz": state.base_quaternion_wxyz.tolist()}
+
+
+@pytest.mark.parametrize("ranker", ["none", "shipped"])
+def test_a_dls_plan_session_commands_what_the_runtime_planner_does(model_path: Path, ranker: str) -> None:
+    """Step for step on the plant, the service's commands equal the in-process planner's behind a controller
+    set as the service's, and the plan it reports is that planner's."""
+    settings = SMALL | {"plan_ranker": ranker}
+    with make_client(model_path, **settings) as c:
+        created = c.post("/v1/sessions", json=START | {"controller": "dls-plan"})
+        assert created.status_code == 201, created.text
+        out = created.json()
+        served = c.app.state.ffsm.serving
+        config = served.planning.config
+        assert out["controller"] == "dls-plan" and (config.ranker is None) == (ranker == "none")
+        assert out["model_id"] == served.planning.model_id
+        if ranker == "shipped":
+            assert out["model_id"].startswith("dls-plan:") and len(out["model_id"]) == len("dls-plan:") + 64
+        planner = DlsPlan(config, LimitsConfig.at(0.15, 0.03))
+        pol = served.controller.policy
+        local = Controller(BaselinePolicy(planner, "dls-plan", 0.15, 0.03, pol.target_domain),
+                           served.controller.config).session(_state(START))
+        state = _state(START)
+        for k in range(120):
+            step = c.post(f"/v1/sessions/{out['id']}/step", json=_measured(state))
+            assert step.status_code == 200, step.text
+            mine = local.step(joint_angles=state.joint_angles, base_position=state.base_position,
+                              base_quaternion_wxyz=state.base_quaternion_wxyz)
+            np.testing.assert_array_equal(step.json()["joint_rates"], mine.joint_rates)
+            assert step.json()["model_id"] == out["model_id"]
+            if k == 0:
+                plan = planner.summary(0)
+                assert plan.planned and out["plan"]["planned"]
+                assert out["plan"]["path_s"] == pytest.approx(plan.path_s)
+                assert out["plan"]["detour"] == plan.detour
+                assert out["plan"]["predicted_success_s"] == pytest.approx(plan.predicted_success_s)
+                assert out["plan"]["planning_s"] > 0
+            state = _advance(state, step.json()["joint_rates"])
+        assert np.abs(state.joint_angles - np.array(START["joint_angles"])).max() > 0.2  # it went somewhere
+        metrics = c.get("/metrics").text
+        assert "ffsm_plans_total 1" in metrics
+        info = c.get("/v1/model").json()["planner"]
+        assert info["plan"] == {**info["plan"], "seeds": 2, "via_seeds": 2}
+        assert ("plan_ranker_sha256" in info) == (ranker == "shipped")
+
+
+def test_policy_sessions_are_unchanged_and_say_so(model_path: Path) -> None:
+    with make_client(model_path, **SMALL) as c:
+        out = c.post("/v1/sessions", json=START).json()
+        assert out["controller"] == "policy" and out["plan"] is None
+        assert out["model_id"] == c.get("/v1/model").json()["id"]
+        assert "ffsm_plans_total 0" in c.get("/metrics").text
+
+
+def test_refusals_come_before_any_planning(model_path: Path) -> None:
+    with make_client(model_path, **SMALL, max_sessions=1) as c:
+        bad = c.post("/v1/sessions", json=START | {"controller": "dls-lookahead"})
+        assert bad.status_code == 422 and "controller" in bad.text and "dls-plan" in bad.text
+        far = c.post("/v1/sessions", json=START | {"controller": "dls-plan", "target_position": [3.0, 3.0, 3.0],
+                                                   "target_direction": [0.0, 1.0, 0.0]})
+        assert far.status_code == 422 and far.json()["detail"][0]["type"] == "target_outside_domain", far.text
+        assert c.post("/v1/sessions", json=START).status_code == 201  # the store is full now
+        full = c.post("/v1/sessions", json=START | {"controller": "dls-plan"})
+        assert full.status_code == 429 and "Retry-After" in full.headers
+        metrics = c.get("/metrics").text
+        assert "ffsm_plans_total 0" in metrics and "ffsm_sessions_refused_total 1" in metrics
+
+
+def test_a_service_without_planning_refuses_dls_plan_by_name(model_path: Path) -> None:
+    with make_client(model_path, plan_sessions=False) as c:
+        r = c.post("/v1/sessions", json=START | {"controller": "dls-plan"})
+        assert r.status_code == 422 and "FFSM_PLAN_SESSIONS" in r.text
+        assert r.json()["detail"][0]["loc"] == ["body", "controller"]
+        assert c.get("/v1/model").json()["planner"] is None
+        assert c.post("/v1/sessions", json=START).status_code == 201
+
+
+def test_a_bad_ranker_refuses_to_start_naming_the_setting(model_path: Path) -> None:
+    from service.app import StartupRefused, load_planning
+    from service.settings import ServiceSettings
+
+    with pytest.raises(StartupRefused, match="FFSM_PLAN_RANKER.*path-ranker"):
+        load_planning(ServiceSettings(model_path=model_path, plan_ranker=str(model_path)))  # a policy file
+    with pytest.raises(StartupRefused, match="FFSM_PLAN_RANKER.*missing.onnx"):
+        load_planning(ServiceSettings(model_path=model_path, plan_ranker="/nonexistent/missing.onnx"))
+    assert load_planning(ServiceSettings(model_path=model_path, plan_sessions=False)) is None
+
+
+def test_the_planning_runs_off_the_event_loop(tmp_path: Path) -> None:
+    """While a dls-plan session plans (a full-size planner: about a second here), a policy session's steps are
+    answered; the plan arrives after them."""
+    import httpx
+
+    from service.app import create_app
+    from service.settings import ServiceSettings
+
+    model = save(mlp_model(seed=0), tmp_path / "policy.onnx")
+    app = create_app(ServiceSettings(model_path=model, api_token=TOKEN, plan_via_seeds=48))
+    headers = {"Authorization": f"Bearer {TOKEN}"}
+    with LiveServer(app) as srv, httpx.Client(base_url=srv.url, headers=headers, timeout=60) as c:
+        sid = c.post("/v1/sessions", json=START).json()["id"]
+        done: dict[str, float] = {}
+
+        def plan() -> None:
+            with httpx.Client(base_url=srv.url, headers=headers, timeout=60) as other:
+                r = other.post("/v1/sessions", json=START | {"controller": "dls-plan"})
+                assert r.status_code == 201
+                done["planned"] = time.perf_counter()
+                done["planning_s"] = r.json()["plan"]["planning_s"]
+
+        worker = threading.Thread(target=plan)
+        worker.start()
+        time.sleep(0.1)
+        answered = []
+        while worker.is_alive() and len(answered) < 5:
+            r = c.post(f"/v1/sessions/{sid}/step", json={"joint_angles": START["joint_angles"]})
+            assert r.status_code == 200
+            answered.append(time.perf_counter())
+        worker.join()
+        assert done["planning_s"] > 0.3
+        assert len(answered) == 5 and answered[-1] < done["planned"], (answered, done)
+
+
+def test_steps_of_different_controllers_batch_apart(model_path: Path) -> None:
+    """The batcher never stacks a dls-plan session with a policy session (nor two planners): concurrent steps
+    of both kinds go into separate batched calls and each gets its own answer."""
+    from service.batching import SessionBatcher
+    from service.schemas import StepRequest
+    from service.sessions import BaseVelocities, SessionEntry
+
+    with make_client(model_path, **SMALL) as c:
+        served = c.app.state.ffsm.serving
+        planning = served.planning
+
+        async def go() -> list:
+            planned = [await planning.session(served.controller, _state(START), None, None, None, None, None)
+                       for _ in range(2)]
+            entries = [SessionEntry(served.controller.session(_state(START)), BaseVelocities())] + \
+                      [SessionEntry(p.session, BaseVelocities()) for p in planned]
+            batcher = SessionBatcher()
+            body = StepRequest(joint_angles=START["joint_angles"])
+            outs = await asyncio.gather(*(batcher.step(e, body) for e in entries))
+            return [batcher.batches, outs, planned]
+
+        batches, outs, planned = asyncio.run(go())
+        assert batches == 3
+        for out, p in zip(outs[1:], planned, strict=True):
+            assert out.result.model_id == planning.model_id
+            again = PlanConfig(**c.get("/v1/model").json()["planner"]["plan"])
+            assert again == planning.config and p.plan.planned
+        assert outs[0].result.model_id == served.controller.policy.model_id
