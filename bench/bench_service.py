@@ -9,6 +9,9 @@ the process start to ``/readyz`` 200 and the latency of the first ``POST /v1/act
 plant kernels warm in the lifespan), and how many sessions stepping at 33 Hz one worker serves with a
 p99 step latency under 10 ms. Prints one JSON object.
 
+``planning`` measures the ``dls-plan`` sessions: their creation (the planning), their steps, and a
+policy session's steps while one plans beside it.
+
 ``protocols``, ``close-race`` and ``keep-alive-hint`` measure the HTTP protocol of ``ffsm serve``
 (:mod:`service.server`): the unfinished-header attack, requests racing the close of an idle connection,
 and whether a client that honours ``Keep-Alive: timeout`` closes first (docs/service.md, "Connections").
@@ -741,6 +744,84 @@ def keep_alive_hint(requests: int = 6, keep_alive_s: float = 2.0) -> dict[str, A
     return out
 
 
+def planning(sessions: int = 20, steps: int = 300) -> dict[str, Any]:
+    """``dls-plan`` sessions on a real server (the shipped model and path ranker, the default planner: 6 + 24
+    plans per session): the latency of ``POST /v1/sessions`` with ``"controller": "dls-plan"`` for ``sessions``
+    held-out (start, target) pairs of the reach domain (one at a time), the server's own planning time, and
+    the latency of one step of a policy session and of a ``dls-plan`` session (``steps`` each, one at a time,
+    medians); then the step latency of a policy session stepped as fast as it answers while a ``dls-plan``
+    session plans beside it (the planning's worker thread against the event loop)."""
+    import httpx
+
+    sys.path.insert(0, str(ROOT))
+    from plant.batch import EnvConfig
+    from plant.domain import DEFAULT_DOMAIN
+    from training.evaluate import held_out_pairs
+
+    starts, targets = held_out_pairs(sessions, 50_023, DEFAULT_DOMAIN, EnvConfig())
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FFSM_")} | {"FFSM_LOG_LEVEL": "warning"}
+    proc, port = _start([sys.executable, "-m", "service", "--model", str(SHIPPED)], env | SESSION_LIMITS)
+    base = {"base_position": [0.0, 0.0, 1.0], "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}
+    out: dict[str, Any] = {"sessions": sessions, "load_average_1min_before": round(os.getloadavg()[0], 2)}
+
+    def body(i: int, controller: str) -> dict[str, Any]:
+        return base | {"joint_angles": starts[i].tolist(), "target_position": targets.position[i].tolist(),
+                       "target_direction": targets.direction[i].tolist(), "controller": controller}
+
+    def step_ms(c: httpx.Client, sid: str, q: list[float]) -> float:
+        t0 = time.perf_counter()
+        r = c.post(f"/v1/sessions/{sid}/step", json={"joint_angles": q})
+        r.raise_for_status()
+        return (time.perf_counter() - t0) * 1e3
+
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120) as c:
+            created, planned, predicted = [], [], 0
+            for i in range(sessions):
+                t0 = time.perf_counter()
+                r = c.post("/v1/sessions", json=body(i, "dls-plan"))
+                r.raise_for_status()
+                created.append(time.perf_counter() - t0)
+                planned.append(r.json()["plan"]["planning_s"])
+                predicted += r.json()["plan"]["predicted_success_s"] is not None
+                c.delete(f"/v1/sessions/{r.json()['id']}")
+            out["create_s"] = {"median": round(float(np.median(created)), 3), "p90": round(float(np.quantile(created, 0.9)), 3),
+                               "max": round(max(created), 3)}
+            out["planning_s_median"] = round(float(np.median(planned)), 3)
+            out["predicted_success"] = f"{predicted}/{sessions}"
+            for kind in ("policy", "dls-plan"):
+                sid = c.post("/v1/sessions", json=body(0, kind)).json()["id"]
+                lat = [step_ms(c, sid, starts[0].tolist()) for _ in range(steps)]
+                out[f"step_ms_{kind}"] = {"median": round(float(np.median(lat)), 3),
+                                          "p99": round(float(np.quantile(lat, 0.99)), 3)}
+            sid = c.post("/v1/sessions", json=body(0, "policy")).json()["id"]
+            result: dict[str, float] = {}
+
+            def plan_beside() -> None:
+                with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120) as other:
+                    t0 = time.perf_counter()
+                    other.post("/v1/sessions", json=body(1, "dls-plan")).raise_for_status()
+                    result["create_s"] = time.perf_counter() - t0
+
+            import threading
+
+            worker = threading.Thread(target=plan_beside)
+            worker.start()
+            beside = []
+            while worker.is_alive():
+                beside.append(step_ms(c, sid, starts[0].tolist()))
+            worker.join()
+            out["policy_steps_while_planning"] = {
+                "steps": len(beside), "median_ms": round(float(np.median(beside)), 3),
+                "p99_ms": round(float(np.quantile(beside, 0.99)), 3), "max_ms": round(max(beside), 3),
+                "planning_create_s": round(result["create_s"], 3)}
+    finally:
+        proc.terminate()
+        proc.wait(20)
+    out["load_average_1min_after"] = round(os.getloadavg()[0], 2)
+    return out
+
+
 if __name__ == "__main__":
     if sys.argv[1:2] == ["protocols"]:  # python bench/bench_service.py protocols [seconds [attack MiB [rounds]]]
         protocols(*(f(v) for f, v in zip((float, int, int), sys.argv[2:], strict=False)))
@@ -750,6 +831,8 @@ if __name__ == "__main__":
     elif sys.argv[1:2] == ["keep-alive-hint"]:  # python bench/bench_service.py keep-alive-hint
         sys.path.insert(0, str(ROOT))
         print(json.dumps(keep_alive_hint()))
+    elif sys.argv[1:2] == ["planning"]:  # python bench/bench_service.py planning [sessions [steps]]
+        print(json.dumps(planning(*(int(v) for v in sys.argv[2:4]))))
     elif sys.argv[1:2] == ["in-process"]:  # python bench/bench_service.py in-process
         sys.path.insert(0, str(ROOT))
         print(json.dumps(in_process()))

@@ -180,11 +180,17 @@ def _lifespan(state: ServiceState, policy: PolicyLike | None,
         log.info("ffsm service: serving %s, version %s (rate box %g rad/s, dt %g s)",
                  model.describe() if model else f"model {chosen.model_id}", chosen.version,
                  controller.safety.rate_limit, controller.dt)
+        switch = sys.getswitchinterval()
         if planning is not None:
+            # a planning thread holds the GIL for up to this long before the event loop gets it back
+            sys.setswitchinterval(settings.plan_switch_interval_s)
             log.info("ffsm service: dls-plan sessions by %s, %d + %d plans per run", planning.model_id[:21],
                      planning.config.seeds, planning.config.via_seeds)
-        yield
-        state.ready_reason = "shutting down"
+        try:
+            yield
+        finally:
+            state.ready_reason = "shutting down"
+            sys.setswitchinterval(switch)
 
     return lifespan
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant.controllers import LimitsConfig
+from plant.dynamics import PlantState
 from runtime import Controller, ControlSession
 from runtime.path_ranker import PathRanker
 from runtime.planner import DlsPlan, PlanConfig, PlanSummary
@@ -68,7 +69,7 @@ class Planning:
                                self.model_id)
         return Controller(model, served.config, served.params, served.success)
 
-    async def session(self, served: Controller, initial_state: object, target_position: object,
+    async def session(self, served: Controller, initial_state: PlantState, target_position: object,
                       target_direction: object, initial_rates: object, base_linear_velocity: object,
                       base_angular_velocity: object) -> PlannedSession:
         """A planned session from ``initial_state`` (one run) toward the target; the arguments' errors

@@ -76,6 +76,11 @@ class ServiceSettings(BaseSettings):
     proposals), or the path of a path-ranker file; a file that is not one is refused at start."""
     plan_workers: int = Field(default=1, ge=1, le=64)
     """Plannings run at once, each in a worker thread (more wait their turn)."""
+    plan_switch_interval_s: float = Field(default=0.0005, gt=0, le=0.1)
+    """The interpreter's thread switch interval while dls-plan sessions are served (``sys.setswitchinterval``):
+    how long a planning thread may hold the GIL before the event loop gets it back. Measured with a planning
+    beside a policy session stepped as fast as it answers (``bench/bench_service.py planning``): at Python's
+    default 5 ms its steps took p99 32 ms, at 0.5 ms p99 7.4 ms, and the planning 1.2 against 1.5 s."""
 
     # -- connections (service.server) ---------------------------------------------------------
     max_header_bytes: int = Field(default=16 * 1024, ge=1024, le=1024 * 1024)

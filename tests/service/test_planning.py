@@ -194,3 +194,14 @@ def test_steps_of_different_controllers_batch_apart(model_path: Path) -> None:
             again = PlanConfig(**c.get("/v1/model").json()["planner"]["plan"])
             assert again == planning.config and p.plan.planned
         assert outs[0].result.model_id == served.controller.policy.model_id
+
+
+def test_the_switch_interval_is_set_while_planning_is_served_and_restored(model_path: Path) -> None:
+    import sys
+
+    before = sys.getswitchinterval()
+    with make_client(model_path, **SMALL, plan_switch_interval_s=0.0007):
+        assert sys.getswitchinterval() == pytest.approx(0.0007)
+    assert sys.getswitchinterval() == pytest.approx(before)
+    with make_client(model_path, plan_sessions=False, plan_switch_interval_s=0.0007):
+        assert sys.getswitchinterval() == pytest.approx(before)
