@@ -79,10 +79,12 @@ class Planning:
         obs = ctl.observation(initial_state, initial_rates, session.target_position, session.target_direction,
                               base_linear_velocity, base_angular_velocity)
         planner: DlsPlan = ctl.policy.rate_policy  # type: ignore[attr-defined]
-        async with self._slots:
-            start = time.perf_counter()
-            plan = (await asyncio.to_thread(planner.prepare, np.asarray(obs)))[0]
-            took = time.perf_counter() - start
+        await self._slots.acquire()
+        start = time.perf_counter()
+        task = asyncio.ensure_future(asyncio.to_thread(planner.prepare, np.asarray(obs)))
+        task.add_done_callback(lambda _: self._slots.release())  # held until the thread is done, whoever waits
+        plan = (await asyncio.shield(task))[0]  # a client gone meanwhile: the planning ends, then frees its slot
+        took = time.perf_counter() - start
         self.plans += 1
         self.planning_s += took
         return PlannedSession(session, plan, took)

@@ -205,3 +205,45 @@ def test_the_switch_interval_is_set_while_planning_is_served_and_restored(model_
     assert sys.getswitchinterval() == pytest.approx(before)
     with make_client(model_path, plan_sessions=False, plan_switch_interval_s=0.0007):
         assert sys.getswitchinterval() == pytest.approx(before)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_plannings_run_at_most_plan_workers_at_once_even_when_a_client_leaves(
+        model_path: Path, workers: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Three sessions asked for at once, the first one's client gone while it plans: never more than
+    ``FFSM_PLAN_WORKERS`` plannings run at the same time (the abandoned one keeps its slot until it ends)."""
+    from service.planning import Planning
+
+    active, peak = [0], [0]
+    lock = threading.Lock()
+    original = DlsPlan.prepare
+
+    def slow_prepare(self: DlsPlan, obs: np.ndarray) -> list:
+        with lock:
+            active[0] += 1
+            peak[0] = max(peak[0], active[0])
+        time.sleep(0.2)
+        try:
+            return original(self, obs)
+        finally:
+            with lock:
+                active[0] -= 1
+
+    monkeypatch.setattr(DlsPlan, "prepare", slow_prepare)
+    with make_client(model_path, **SMALL) as c:
+        served = c.app.state.ffsm.serving.controller
+
+        async def go() -> int:
+            planning = Planning(PlanConfig(seeds=1, via_seeds=1), workers)
+            tasks = [asyncio.ensure_future(planning.session(served, _state(START), None, None, None, None, None))
+                     for _ in range(3)]
+            await asyncio.sleep(0.05)
+            tasks[0].cancel()
+            done = await asyncio.gather(*tasks, return_exceptions=True)
+            assert isinstance(done[0], asyncio.CancelledError) and all(d.plan.planned for d in done[1:])
+            while active[0]:  # the abandoned planning ends on its own
+                await asyncio.sleep(0.01)
+            return planning.plans
+
+        assert asyncio.run(go()) == 2
+    assert peak[0] == workers
