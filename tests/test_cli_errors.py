@@ -212,6 +212,8 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["ranker-data", "--out", "{file}", "--seed", "1", "--chunks", "1"], ("--out", "expected an output folder")),
     (["ranker-data", "--out", "{empty_dir}", "--seed", "1", "--chunks", "0"], ("--chunks", "expected a positive integer")),
     (["ranker-data", "--out", "{empty_dir}", "--seed", "-1", "--chunks", "1"], ("--seed", "expected an integer >= 0")),
+    (["ranker-data", "--out", "{empty_dir}", "--seed", "1", "--chunks", "1", "--starts", "bogus"],
+     ("--starts", "invalid choice: 'bogus'")),
     (["fit-ranker", "--out", "{tmp}/r.onnx"], ("--data", "required")),
     (["fit-ranker", "--data", "{missing}", "--out", "{tmp}/r.onnx"], ("--data", "expected an existing file")),
     (["fit-ranker", "--data", "{corrupt_json}", "--out", "{tmp}/r.onnx"], ("--data", "not an .npz file")),

@@ -258,7 +258,7 @@ def _ranker_data(args: argparse.Namespace) -> int:
 
     try:
         path = gather_labels(args.out, args.seed, args.chunks, args.chunk_pairs, args.seeds, args.via_seeds,
-                             progress=not args.no_progress)
+                             progress=not args.no_progress, starts=args.starts)
     except ValueError as e:
         raise CommandError(str(e)) from None
     print(f"wrote {path}")
@@ -413,6 +413,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=non_negative_int, default=6, help="straight proposals per pair (default %(default)s)")
     p.add_argument("--via-seeds", type=non_negative_int, default=48, help="detour proposals per pair (default "
                    "%(default)s)")
+    p.add_argument("--starts", choices=START_SETS, default="random", help="the start set of the pairs (plant.starts; "
+                   "default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_ranker_data)
 

@@ -41,10 +41,11 @@ def label_proposals(planner: DlsPlan, state: PlantState, target_position: np.nda
 
 
 def gather_labels(out: str | Path, seed: int, chunks: int, chunk_pairs: int = 20, seeds: int = 6,
-                  via_seeds: int = 48, progress: bool = False) -> Path:
+                  via_seeds: int = 48, progress: bool = False, starts: str = "random") -> Path:
     """Labels of ``chunks × chunk_pairs`` (start, target) pairs of the reach domain into
     ``out/labels.npz`` (``ffsm ranker-data``): chunk ``c`` is :func:`plant.batch.sample_pairs`
-    ``(chunk_pairs, seed + c)`` (random starts, targets of :class:`plant.domain.ReachDomain`) labelled by
+    ``(chunk_pairs, seed + c)`` (starts of the set ``starts`` of :mod:`plant.starts`, targets of
+    :class:`plant.domain.ReachDomain`) labelled by
     :func:`label_proposals` with ``dls-plan``'s ``seeds`` straight and ``via_seeds`` detour proposals
     drawn from its random stream of seed ``seed + c``. The file is rewritten after every chunk (atomically)
     and a rerun goes on from the chunks it holds, so a stopped run resumes; a rerun with other settings than
@@ -57,7 +58,10 @@ def gather_labels(out: str | Path, seed: int, chunks: int, chunk_pairs: int = 20
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "labels.npz"
-    settings = {"seed": seed, "chunk_pairs": chunk_pairs, "seeds": seeds, "via_seeds": via_seeds}
+    settings: dict[str, Any] = {"seed": seed, "chunk_pairs": chunk_pairs, "seeds": seeds, "via_seeds": via_seeds}
+    if starts != "random":  # files of random starts record no start set (they were written before there was one)
+        settings["starts"] = starts
+    config = EnvConfig(start_set=starts)
     held: dict[str, list[np.ndarray]] = {}
     done = 0
     if path.exists():
@@ -72,8 +76,8 @@ def gather_labels(out: str | Path, seed: int, chunks: int, chunk_pairs: int = 20
         from tqdm import tqdm
         chunk_range = tqdm(chunk_range, desc="ranker-data", unit="chunk", initial=done, total=chunks)
     for c in chunk_range:
-        starts, targets = sample_pairs(chunk_pairs, seed + c, ReachDomain())
-        state = PlantState.at_rest(starts, EnvConfig().base_position)
+        start, targets = sample_pairs(chunk_pairs, seed + c, ReachDomain(), config)
+        state = PlantState.at_rest(start, config.base_position)
         planner = DlsPlan(PlanConfig(seeds=seeds, via_seeds=via_seeds, seed=seed + c))
         labels = label_proposals(planner, state, targets.position, targets.direction)
         for k, v in labels.items():

@@ -127,6 +127,17 @@ def test_labels_are_the_roll_outs_of_every_proposal_and_gathering_resumes(tmp_pa
     r = ffsm("ranker-data", "--out", str(tmp_path / "a"), "--seed", "71001", "--chunks", "3", "--chunk-pairs", "2",
              "--seeds", "1", "--via-seeds", "1", "--no-progress")
     assert r.returncode == 2 and "holds labels of" in r.stderr and "another folder" in r.stderr, r.stderr
+    # another start set: its starts in the features, a file of its own (a random-start file refuses it)
+    gather_labels(tmp_path / "c", 71000, 1, starts="near-collision", **small)
+    with np.load(tmp_path / "c" / "labels.npz") as c:
+        q0 = c["features"][:, 0, feature_slice("start_joint_angles")]
+        from plant.batch import sample_starts
+
+        expected = sample_starts(2, np.random.default_rng(71000), EnvConfig(start_set="near-collision"))
+        np.testing.assert_allclose(q0, expected, atol=1e-6)  # float32 features
+        assert np.abs(q0).max() > np.pi / 2  # near self-collision needs joints beyond ±π/2
+    with pytest.raises(ValueError, match="holds labels of"):
+        gather_labels(tmp_path / "a", 71000, 3, starts="near-collision", **small)
 
 
 def test_coverage_is_what_keeping_the_ranked_proposals_would_reach() -> None:
