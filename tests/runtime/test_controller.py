@@ -95,6 +95,16 @@ def test_measured_base_velocities_replace_the_model_ones(policy: Policy, start_s
     np.testing.assert_array_equal(res.observation[sl["base_angular_velocity"]], [0, 2e-3, 0])
 
 
+def test_observation_is_what_act_hands_the_policy(policy: Policy, start_state: PlantState) -> None:
+    ctl = Controller(policy)
+    args = dict(last_action=np.full(7, 0.01), base_linear_velocity=[1e-3, 0, 0], base_angular_velocity=[0, 2e-3, 0])
+    obs = ctl.observation(start_state, **args)
+    assert obs.shape == (1, OBS_DIM)
+    np.testing.assert_array_equal(obs[0], ctl.act(start_state, **args).observation)
+    with pytest.raises(TargetOutsideDomain):
+        ctl.observation(start_state, target_position=TP + [0.3, 0, 0])
+
+
 def test_per_run_optional_inputs_equal_single_calls(policy: Policy) -> None:
     """Runs of one batch may each give or omit the command, the base velocities and the target:
     each row then equals the stateless call for that run alone."""
