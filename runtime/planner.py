@@ -13,7 +13,7 @@ on the plant model for :data:`PLAN_HORIZON_STEPS` (:func:`roll_out`) and follows
 
 It is a *rate policy* with the learned policy's contract (observations ``(k, OBS_DIM)`` of
 :func:`plant.observation.build_observation` in, joint rates ``(k, 7)`` rad/s out), stateful per run
-(:class:`PerRun`); :class:`runtime.policy.RatePolicyModel` dresses it as a :class:`runtime.PolicyLike`,
+(:class:`PerRun`); :class:`runtime.policy.BaselinePolicy` dresses it as a :class:`runtime.PolicyLike`,
 so the runtime's estimator and safety filter run around it as around the ONNX policy: in
 :mod:`validation`'s closed loops and in the service's ``dls-plan`` sessions. :func:`roll_out` is also
 what ``dls-lookahead`` (:mod:`validation.baselines`) looks ahead with.
