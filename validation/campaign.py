@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 
 from runtime import RuntimeConfig
+from runtime.model_file import sha256_of
+from runtime.path_ranker import RankerLoadError, shipped_ranker
 from runtime.planner import PlanConfig
 from validation.dispersion import Dispersion
 from validation.harness import LoopConfig, LoopResult, run_closed_loop
@@ -75,6 +77,22 @@ def replay_settings(opts: CampaignOptions) -> dict[str, Any]:
             "runtime": asdict(opts.runtime)}
 
 
+def ranker_for_replay(path: str | None, sha256: str | None) -> str | None:
+    """The path-ranker file a replay loads: the recorded ``path`` where it still holds the file of the
+    recorded ``sha256``; else the shipped ranker where that is the recorded file (a report written on another
+    machine, or of a service's ``dls-plan`` sessions, whose path is the server's); else ``path`` (its load
+    then says what is wrong with it)."""
+    if path is None or sha256 is None:
+        return path
+    if Path(path).is_file() and sha256_of(Path(path)) == sha256:
+        return path
+    try:
+        shipped = shipped_ranker()
+    except RankerLoadError:
+        return path
+    return str(shipped) if sha256_of(shipped) == sha256 else path
+
+
 def options_for_replay(summary: dict[str, Any]) -> dict[str, Any]:
     """The :class:`CampaignOptions` fields that :func:`replay_settings` and the report's dispersion
     recorded in ``summary`` (reports written before they were recorded: the defaults)."""
@@ -84,7 +102,9 @@ def options_for_replay(summary: dict[str, Any]) -> dict[str, Any]:
     if "apf_prediction" in summary:
         out["apf_prediction"] = str(summary["apf_prediction"])
     if "plan" in summary:
-        out["plan"] = PlanConfig(**summary["plan"])
+        plan = dict(summary["plan"])
+        plan["ranker"] = ranker_for_replay(plan.get("ranker"), summary.get("plan_ranker_sha256"))
+        out["plan"] = PlanConfig(**plan)
     if "runtime" in summary:
         rt = dict(summary["runtime"])
         if "backoff_scales" in rt:

@@ -190,6 +190,15 @@ def test_a_report_names_the_ranker_that_chose_its_plans(tmp_path: Path) -> None:
     (s,), _ = run_campaign(CampaignOptions(scenarios=("paper",), controllers=("dls-plan",), plan=plan))
     assert s["plan_ranker_sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
     assert options_for_replay(s)["plan"] == plan
+    # moved elsewhere (another machine, a service's path): the shipped ranker where it is that file, else the path
+    from runtime.path_ranker import shipped_ranker
+
+    shipped = shipped_ranker()
+    moved = s | {"plan": s["plan"] | {"ranker": "/elsewhere/path_ranker.onnx"},
+                 "plan_ranker_sha256": hashlib.sha256(shipped.read_bytes()).hexdigest()}
+    assert options_for_replay(moved)["plan"].ranker == str(shipped)
+    assert options_for_replay(moved | {"plan_ranker_sha256": "0" * 64})["plan"].ranker == "/elsewhere/path_ranker.onnx"
+    assert options_for_replay(s | {"plan": s["plan"] | {"ranker": str(shipped)}})["plan"].ranker == str(shipped)
 
 
 def test_the_shipped_ranker_rates_the_proposals_that_reach_the_target_above_those_that_do_not() -> None:
