@@ -107,9 +107,10 @@ async def _load(port: int, request: bytes, connections: int, seconds: float, pid
             "server_cpu_us_per_request": round(cpu / len(arr) * 1e6, 1)}
 
 
-async def _session_client(port: int, stop_at: float, period: float, lat: list[float], shed: list[int]) -> None:
-    """One session: create it, then step it every ``period`` s (absolute schedule) until ``stop_at``; a
-    step shed with 503 is counted in ``shed`` and the client waits its ``Retry-After``."""
+async def _session_client(port: int, stop_at: float, period: float, lat: list[float], shed: list[int],
+                          sid: str | None = None) -> None:
+    """One session: create it (or take the session ``sid``), then step it every ``period`` s (absolute schedule)
+    until ``stop_at``; a step shed with 503 is counted in ``shed`` and the client waits its ``Retry-After``."""
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
 
     async def call(request: bytes) -> tuple[bytes, bytes]:
@@ -117,7 +118,8 @@ async def _session_client(port: int, stop_at: float, period: float, lat: list[fl
 
     clock = time.perf_counter
     try:
-        sid = json.loads((await call(_request("POST", "/v1/sessions", BODY)))[1])["id"]
+        if sid is None:
+            sid = json.loads((await call(_request("POST", "/v1/sessions", BODY)))[1])["id"]
         step = _request("POST", f"/v1/sessions/{sid}/step", STEP_BODY)
         t_next = clock() + period * np.random.default_rng().uniform()  # spread the phases
         while t_next < stop_at:
@@ -137,12 +139,15 @@ async def _session_client(port: int, stop_at: float, period: float, lat: list[fl
         writer.close()
 
 
-async def _sessions(port: int, count: int, seconds: float, hz: float = 33.0, pid: int = 0) -> dict[str, float]:
+async def _sessions(port: int, count: int, seconds: float, hz: float = 33.0, pid: int = 0,
+                    sids: list[str] | None = None) -> dict[str, float]:
+    """``count`` sessions stepping at ``hz`` for ``seconds`` (``sids``: sessions made beforehand, one per client)."""
     lat: list[float] = []
     shed: list[int] = []
     stop = time.perf_counter() + seconds
     cpu0 = _cpu_s(pid)
-    await asyncio.gather(*[_session_client(port, stop, 1.0 / hz, lat, shed) for _ in range(count)])
+    await asyncio.gather(*[_session_client(port, stop, 1.0 / hz, lat, shed, None if sids is None else sids[i])
+                           for i in range(count)])
     cpu = _cpu_s(pid) - cpu0  # creating and deleting the sessions included
     arr = np.array(lat) * 1e3
     return {"p50_ms": round(float(np.percentile(arr, 50)), 3), "p99_ms": round(float(np.percentile(arr, 99)), 3),
@@ -744,13 +749,16 @@ def keep_alive_hint(requests: int = 6, keep_alive_s: float = 2.0) -> dict[str, A
     return out
 
 
-def planning(sessions: int = 20, steps: int = 300) -> dict[str, Any]:
+def planning(sessions: int = 20, steps: int = 300, sweep_s: float = 3.0,
+             sweep_counts: tuple[int, ...] = (8, 16, 32, 48, 64, 96)) -> dict[str, Any]:
     """``dls-plan`` sessions on a real server (the shipped model and path ranker, the default planner: 6 + 24
     plans per session): the latency of ``POST /v1/sessions`` with ``"controller": "dls-plan"`` for ``sessions``
     held-out (start, target) pairs of the reach domain (one at a time), the server's own planning time, and
     the latency of one step of a policy session and of a ``dls-plan`` session (``steps`` each, one at a time,
     medians); then the step latency of a policy session stepped as fast as it answers while a ``dls-plan``
-    session plans beside it (the planning's worker thread against the event loop)."""
+    session plans beside it (the planning's worker thread against the event loop); then how many ``dls-plan``
+    sessions (planned first) one worker steps at 33 Hz for ``sweep_s`` seconds, as the policy sessions' sweep
+    of :func:`main` (each steps alone: its own planner state)."""
     import httpx
 
     sys.path.insert(0, str(ROOT))
@@ -815,6 +823,16 @@ def planning(sessions: int = 20, steps: int = 300) -> dict[str, Any]:
                 "steps": len(beside), "median_ms": round(float(np.median(beside)), 3),
                 "p99_ms": round(float(np.quantile(beside, 0.99)), 3), "max_ms": round(max(beside), 3),
                 "planning_create_s": round(result["create_s"], 3)}
+            c.delete(f"/v1/sessions/{sid}")
+            sweep: dict[str, Any] = {}
+            for count in sweep_counts:  # dls-plan sessions planned first, then all stepping at 33 Hz
+                sids = [c.post("/v1/sessions", json=body(i % sessions, "dls-plan")).json()["id"] for i in range(count)]
+                point = asyncio.run(_sessions(port, count, sweep_s, pid=proc.pid, sids=sids))
+                sweep[f"n{count}"] = point
+                if point["shed_503"] or point["steps_per_s"] < 0.9 * point["steps_per_s_asked"]:
+                    break
+            ok = [int(k[1:]) for k, v in sweep.items() if v["p99_ms"] < 10.0 and not v["shed_503"]]
+            out["dls_plan_sessions_at_33hz"] = sweep | {"max_sessions_p99_under_10ms": max(ok) if ok else 0}
     finally:
         proc.terminate()
         proc.wait(20)
