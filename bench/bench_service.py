@@ -850,7 +850,8 @@ if __name__ == "__main__":
         sys.path.insert(0, str(ROOT))
         print(json.dumps(keep_alive_hint()))
     elif sys.argv[1:2] == ["planning"]:  # python bench/bench_service.py planning [sessions [steps]]
-        print(json.dumps(planning(*(int(v) for v in sys.argv[2:4]))))
+        given = [int(v) for v in sys.argv[2:4]] + [20, 300][len(sys.argv[2:4]):]
+        print(json.dumps(planning(given[0], given[1])))
     elif sys.argv[1:2] == ["in-process"]:  # python bench/bench_service.py in-process
         sys.path.insert(0, str(ROOT))
         print(json.dumps(in_process()))
