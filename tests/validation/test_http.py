@@ -38,6 +38,17 @@ def server(toy_policy: Path):
             proc.kill()
 
 
+def _same_records(local: dict, remote: dict, steps: int) -> None:
+    """Run for run, the in-process and the HTTP campaign recorded the same (floats to 1e-9), each ``steps`` steps."""
+    for a, b in zip(local["records"], remote["records"], strict=True):
+        assert a["steps"] == b["steps"] == steps
+        for key, va in a.items():
+            if isinstance(va, float):
+                assert va == pytest.approx(b[key], rel=1e-9, abs=1e-9), key
+            else:
+                assert va == b[key], key
+
+
 def test_http_mode_equals_in_process(server: str, toy_policy: Path) -> None:
     from validation.campaign import CampaignOptions, run_campaign
     from validation.harness import LoopConfig
@@ -49,13 +60,7 @@ def test_http_mode_equals_in_process(server: str, toy_policy: Path) -> None:
     (remote,), _ = run_campaign(CampaignOptions(**common, url=server))
     assert local["stack"] == "runtime" and remote["stack"] == "http"
     assert local["runs"] == remote["runs"] == 2
-    for a, b in zip(local["records"], remote["records"], strict=True):
-        assert a["steps"] == b["steps"] == 80
-        for key, va in a.items():
-            if isinstance(va, float):
-                assert va == pytest.approx(b[key], rel=1e-9, abs=1e-9), key
-            else:
-                assert va == b[key], key
+    _same_records(local, remote, 80)
 
 
 def test_http_dls_plan_equals_in_process(server: str, toy_policy: Path) -> None:
@@ -73,13 +78,7 @@ def test_http_dls_plan_equals_in_process(server: str, toy_policy: Path) -> None:
     (remote,), _ = run_campaign(CampaignOptions(**common, url=server))
     assert remote["stack"] == "http" and remote["plan"] == local["plan"]
     assert "plan_ranker_sha256" not in remote
-    (a,), (b,) = local["records"], remote["records"]
-    assert a["steps"] == b["steps"] == 120
-    for key, va in a.items():
-        if isinstance(va, float):
-            assert va == pytest.approx(b[key], rel=1e-9, abs=1e-9), key
-        else:
-            assert va == b[key], key
+    _same_records(local, remote, 120)
 
 
 def test_http_mode_refuses_a_baseline(server: str) -> None:
