@@ -156,8 +156,10 @@ class ServiceSettings(BaseSettings):
     def plan_config(self) -> PlanConfig:
         """``dls-plan``'s settings for the sessions that ask for it (``RankerLoadError`` where the shipped
         ranker is not installed)."""
-        ranker = {"shipped": None, "none": None}.get(self.plan_ranker, self.plan_ranker)
-        if self.plan_ranker == "shipped":
+        ranker: str | None = self.plan_ranker
+        if ranker == "none":
+            ranker = None
+        elif ranker == "shipped":
             ranker = str(shipped_ranker())
         return PlanConfig(seeds=self.plan_seeds, via_seeds=self.plan_via_seeds, ranker=ranker,
                           proposals=self.plan_proposals)
