@@ -587,7 +587,6 @@ class BaselinePolicy:
     def __init__(self, rate_policy: RatePolicy, name: str, action_limit: float = JOINT_RATE_LIMIT,
                  dt: float = CONTROL_DT, target_domain: TargetDomain | None = None, model_id: str | None = None) -> None:
         self.rate_policy = rate_policy
-        self.name = name
         self.model_id = name if model_id is None else model_id
         self.action_limit = float(action_limit)
         self.dt = float(dt)

@@ -45,7 +45,7 @@ class PlannedSession:
 
 class Planning:
     """Makes ``dls-plan`` sessions with the operator's :class:`PlanConfig` (one :class:`PathRanker` shared by
-    all of them); counts ``plans`` and ``planning_s``."""
+    all of them)."""
 
     def __init__(self, config: PlanConfig, workers: int = 1) -> None:
         self.config = config
@@ -56,8 +56,6 @@ class Planning:
         self.model_id = "dls-plan" if sha is None else f"dls-plan:{sha}"
         """What the sessions' results name their controller by: ``dls-plan`` and the path ranker's sha256."""
         self._slots = asyncio.Semaphore(workers)
-        self.plans = 0
-        self.planning_s = 0.0
 
     def controller(self, served: Controller) -> Controller:
         """A new controller for one session: a fresh planner (its own per-run state) behind an estimator and a
@@ -84,7 +82,4 @@ class Planning:
         task = asyncio.ensure_future(asyncio.to_thread(planner.prepare, np.asarray(obs)))
         task.add_done_callback(lambda _: self._slots.release())  # held until the thread is done, whoever waits
         plan = (await asyncio.shield(task))[0]  # a client gone meanwhile: the planning ends, then frees its slot
-        took = time.perf_counter() - start
-        self.plans += 1
-        self.planning_s += took
-        return PlannedSession(session, plan, took)
+        return PlannedSession(session, plan, time.perf_counter() - start)

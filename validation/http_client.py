@@ -42,8 +42,6 @@ class HttpController:
         self.name = name
         self.model_id: str | None = None
         self.sessions: list[str | None] = []
-        self.plans: list[dict[str, Any] | None] = []
-        """Each run's plan as the service reported it at the session's creation (``dls-plan``)."""
 
     def _post(self, path: str, body: dict[str, Any]) -> dict[str, Any]:
         r = self.client.post(path, json=body)
@@ -57,7 +55,6 @@ class HttpController:
         self.target_position = np.broadcast_to(np.asarray(target_position, float), (n, 3))
         self.target_direction = np.broadcast_to(np.asarray(target_direction, float), (n, 3))
         self.sessions = [None] * n
-        self.plans = [None] * n
 
     def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput:
         rates = np.zeros((len(idx), N_JOINTS))
@@ -72,7 +69,6 @@ class HttpController:
                     "target_direction": self.target_direction[i].tolist(),
                     **({"controller": self.name} if self.name != "policy" else {})})
                 self.sessions[i] = created["id"]
-                self.plans[i] = created.get("plan")
             body = dict(base)
             if measurement.valid[j]:
                 body["joint_angles"] = measurement.joint_angles[j].tolist()

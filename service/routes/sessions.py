@@ -60,7 +60,8 @@ async def create_session(request: Request) -> Response:
                                                  body.base_angular_velocity)
         session = planned.session
         plan = asdict(planned.plan) | {"planning_s": planned.planning_s}
-        metrics.plans, metrics.planning_s = serving.planning.plans, serving.planning.planning_s
+        metrics.plans += 1
+        metrics.planning_s += planned.planning_s
     else:
         session = serving.controller.session(body.plant_state(), body.target_position, body.target_direction,
                                              body.joint_rates)

@@ -233,7 +233,7 @@ def test_plannings_run_at_most_plan_workers_at_once_even_when_a_client_leaves(
     with make_client(model_path, **SMALL) as c:
         served = c.app.state.ffsm.serving.controller
 
-        async def go() -> int:
+        async def go() -> list:
             planning = Planning(PlanConfig(seeds=1, via_seeds=1), workers)
             tasks = [asyncio.ensure_future(planning.session(served, _state(START), None, None, None, None, None))
                      for _ in range(3)]
@@ -243,7 +243,8 @@ def test_plannings_run_at_most_plan_workers_at_once_even_when_a_client_leaves(
             assert isinstance(done[0], asyncio.CancelledError) and all(d.plan.planned for d in done[1:])
             while active[0]:  # the abandoned planning ends on its own
                 await asyncio.sleep(0.01)
-            return planning.plans
+            return done
 
-        assert asyncio.run(go()) == 2
+        done = asyncio.run(go())
+        assert sum(not isinstance(d, BaseException) for d in done) == 2
     assert peak[0] == workers
