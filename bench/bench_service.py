@@ -27,6 +27,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Coroutine, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -749,16 +750,37 @@ def keep_alive_hint(requests: int = 6, keep_alive_s: float = 2.0) -> dict[str, A
     return out
 
 
+PLAN_EXECUTORS = {"processes-1": {"FFSM_PLAN_PROCESSES": "true", "FFSM_PLAN_WORKERS": "1"},
+                  "threads-1": {"FFSM_PLAN_PROCESSES": "false", "FFSM_PLAN_WORKERS": "1"},
+                  "processes-2": {"FFSM_PLAN_PROCESSES": "true", "FFSM_PLAN_WORKERS": "2"},
+                  "threads-2": {"FFSM_PLAN_PROCESSES": "false", "FFSM_PLAN_WORKERS": "2"}}
+"""Where ``bench_service.py planning`` has the server plan: worker processes (the default) or threads, 1 or 2."""
+
+
 def planning(sessions: int = 20, steps: int = 300, sweep_s: float = 3.0,
-             sweep_counts: tuple[int, ...] = (8, 16, 32, 48, 64, 96)) -> dict[str, Any]:
+             sweep_counts: tuple[int, ...] = (8, 16, 32, 48, 64, 96), together: int = 8) -> dict[str, Any]:
     """``dls-plan`` sessions on a real server (the shipped model and path ranker, the default planner: 6 + 24
-    plans per session): the latency of ``POST /v1/sessions`` with ``"controller": "dls-plan"`` for ``sessions``
-    held-out (start, target) pairs of the reach domain (one at a time), the server's own planning time, and
-    the latency of one step of a policy session and of a ``dls-plan`` session (``steps`` each, one at a time,
-    medians); then the step latency of a policy session stepped as fast as it answers while a ``dls-plan``
-    session plans beside it (the planning's worker thread against the event loop); then how many ``dls-plan``
-    sessions (planned first) one worker steps at 33 Hz for ``sweep_s`` seconds, as the policy sessions' sweep
-    of :func:`main` (each steps alone: its own planner state)."""
+    plans per session), for each of :data:`PLAN_EXECUTORS` in one run: the latency of ``POST /v1/sessions``
+    with ``"controller": "dls-plan"`` for ``sessions`` held-out (start, target) pairs of the reach domain (one
+    at a time), the server's own planning time, and the wall time of ``together`` such creations asked for at
+    once (plannings per second); with one worker, also the latency of one step of a policy session and of a
+    ``dls-plan`` session (``steps`` each, one at a time, medians), the step latency of a policy session stepped
+    as fast as it answers while a ``dls-plan`` session plans beside it, and how many ``dls-plan`` sessions
+    (planned first) one server steps at 33 Hz for ``sweep_s`` seconds, as the policy sessions' sweep of
+    :func:`main` (each steps alone: its own planner state)."""
+    out: dict[str, Any] = {"sessions": sessions, "together": together,
+                           "load_average_1min_before": round(os.getloadavg()[0], 2)}
+    for name, extra in PLAN_EXECUTORS.items():
+        out[name] = _planning(sessions, steps, sweep_s, sweep_counts if name == "processes-1" else (), together,
+                              extra, full=name.endswith("-1"))
+    out["load_average_1min_after"] = round(os.getloadavg()[0], 2)
+    return out
+
+
+def _planning(sessions: int, steps: int, sweep_s: float, sweep_counts: tuple[int, ...], together: int,
+              extra: dict[str, str], full: bool) -> dict[str, Any]:
+    import threading
+
     import httpx
 
     sys.path.insert(0, str(ROOT))
@@ -768,9 +790,9 @@ def planning(sessions: int = 20, steps: int = 300, sweep_s: float = 3.0,
 
     starts, targets = held_out_pairs(sessions, 50_023, DEFAULT_DOMAIN, EnvConfig())
     env = {k: v for k, v in os.environ.items() if not k.startswith("FFSM_")} | {"FFSM_LOG_LEVEL": "warning"}
-    proc, port = _start([sys.executable, "-m", "service", "--model", str(SHIPPED)], env | SESSION_LIMITS)
+    proc, port = _start([sys.executable, "-m", "service", "--model", str(SHIPPED)], env | SESSION_LIMITS | extra)
     base = {"base_position": [0.0, 0.0, 1.0], "base_quaternion_wxyz": [1.0, 0.0, 0.0, 0.0]}
-    out: dict[str, Any] = {"sessions": sessions, "load_average_1min_before": round(os.getloadavg()[0], 2)}
+    out: dict[str, Any] = {"settings": extra}
 
     def body(i: int, controller: str) -> dict[str, Any]:
         return base | {"joint_angles": starts[i].tolist(), "target_position": targets.position[i].tolist(),
@@ -781,6 +803,14 @@ def planning(sessions: int = 20, steps: int = 300, sweep_s: float = 3.0,
         r = c.post(f"/v1/sessions/{sid}/step", json={"joint_angles": q})
         r.raise_for_status()
         return (time.perf_counter() - t0) * 1e3
+
+    def create(i: int) -> float:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120) as other:
+            t0 = time.perf_counter()
+            r = other.post("/v1/sessions", json=body(i % sessions, "dls-plan"))
+            r.raise_for_status()
+            other.delete(f"/v1/sessions/{r.json()['id']}")
+            return time.perf_counter() - t0
 
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120) as c:
@@ -797,46 +827,50 @@ def planning(sessions: int = 20, steps: int = 300, sweep_s: float = 3.0,
                                "max": round(max(created), 3)}
             out["planning_s_median"] = round(float(np.median(planned)), 3)
             out["predicted_success"] = f"{predicted}/{sessions}"
-            for kind in ("policy", "dls-plan"):
-                sid = c.post("/v1/sessions", json=body(0, kind)).json()["id"]
-                lat = [step_ms(c, sid, starts[0].tolist()) for _ in range(steps)]
-                out[f"step_ms_{kind}"] = {"median": round(float(np.median(lat)), 3),
-                                          "p99": round(float(np.quantile(lat, 0.99)), 3)}
-            sid = c.post("/v1/sessions", json=body(0, "policy")).json()["id"]
-            result: dict[str, float] = {}
+            t0 = time.perf_counter()
+            with ThreadPoolExecutor(together) as pool:
+                each = list(pool.map(create, range(together)))
+            wall = time.perf_counter() - t0
+            out["together"] = {"wall_s": round(wall, 3), "plannings_per_s": round(together / wall, 3),
+                               "create_s_max": round(max(each), 3)}
+            if full:
+                for kind in ("policy", "dls-plan"):
+                    sid = c.post("/v1/sessions", json=body(0, kind)).json()["id"]
+                    lat = [step_ms(c, sid, starts[0].tolist()) for _ in range(steps)]
+                    out[f"step_ms_{kind}"] = {"median": round(float(np.median(lat)), 3),
+                                              "p99": round(float(np.quantile(lat, 0.99)), 3)}
+                sid = c.post("/v1/sessions", json=body(0, "policy")).json()["id"]
+                result: dict[str, float] = {}
 
-            def plan_beside() -> None:
-                with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120) as other:
-                    t0 = time.perf_counter()
-                    other.post("/v1/sessions", json=body(1, "dls-plan")).raise_for_status()
-                    result["create_s"] = time.perf_counter() - t0
+                def plan_beside() -> None:
+                    result["create_s"] = create(1)
 
-            import threading
-
-            worker = threading.Thread(target=plan_beside)
-            worker.start()
-            beside = []
-            while worker.is_alive():
-                beside.append(step_ms(c, sid, starts[0].tolist()))
-            worker.join()
-            out["policy_steps_while_planning"] = {
-                "steps": len(beside), "median_ms": round(float(np.median(beside)), 3),
-                "p99_ms": round(float(np.quantile(beside, 0.99)), 3), "max_ms": round(max(beside), 3),
-                "planning_create_s": round(result["create_s"], 3)}
-            c.delete(f"/v1/sessions/{sid}")
+                worker = threading.Thread(target=plan_beside)
+                worker.start()
+                beside = []
+                while worker.is_alive():
+                    beside.append(step_ms(c, sid, starts[0].tolist()))
+                worker.join()
+                out["policy_steps_while_planning"] = {
+                    "steps": len(beside), "median_ms": round(float(np.median(beside)), 3),
+                    "p99_ms": round(float(np.quantile(beside, 0.99)), 3), "max_ms": round(max(beside), 3),
+                    "planning_create_s": round(result["create_s"], 3)}
+                c.delete(f"/v1/sessions/{sid}")
             sweep: dict[str, Any] = {}
             for count in sweep_counts:  # dls-plan sessions planned first, then all stepping at 33 Hz
                 sids = [c.post("/v1/sessions", json=body(i % sessions, "dls-plan")).json()["id"] for i in range(count)]
                 point = asyncio.run(_sessions(port, count, sweep_s, pid=proc.pid, sids=sids))
                 sweep[f"n{count}"] = point
+                for sid in sids:
+                    c.delete(f"/v1/sessions/{sid}")
                 if point["shed_503"] or point["steps_per_s"] < 0.9 * point["steps_per_s_asked"]:
                     break
-            ok = [int(k[1:]) for k, v in sweep.items() if v["p99_ms"] < 10.0 and not v["shed_503"]]
-            out["dls_plan_sessions_at_33hz"] = sweep | {"max_sessions_p99_under_10ms": max(ok) if ok else 0}
+            if sweep:
+                ok = [int(k[1:]) for k, v in sweep.items() if v["p99_ms"] < 10.0 and not v["shed_503"]]
+                out["dls_plan_sessions_at_33hz"] = sweep | {"max_sessions_p99_under_10ms": max(ok) if ok else 0}
     finally:
         proc.terminate()
         proc.wait(20)
-    out["load_average_1min_after"] = round(os.getloadavg()[0], 2)
     return out
 
 

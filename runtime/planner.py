@@ -194,6 +194,20 @@ class PlanSummary:
 
 
 @dataclass(frozen=True)
+class RunPlan:
+    """One run's chosen path as :class:`DlsPlan` follows it (:meth:`DlsPlan.run_plan`, :meth:`DlsPlan.adopt`)."""
+
+    origin: np.ndarray
+    """The run's start configuration ``(7,)``, rad."""
+    via: np.ndarray
+    """Its via point ``(7,)`` (``origin``: a straight path)."""
+    goal: np.ndarray
+    """The end of its path ``(7,)`` (``origin``: ``dls-limits`` from the start)."""
+    score: float
+    """The chosen candidate's :attr:`Rollouts.score` (``nan``: none rolled out)."""
+
+
+@dataclass(frozen=True)
 class PlanConfig:
     """Settings of ``dls-plan`` (:class:`DlsPlan`)."""
 
@@ -490,17 +504,38 @@ class DlsPlan(PerRun):
         that have no plan yet; a run at the target or in contact (not ``going``) follows ``dls-limits``."""
         new = np.flatnonzero(~self.planned[runs])
         if new.size:
-            r = runs[new]
-            self.origin[r] = self.via[r] = self.goal[r] = parts.state.joint_angles[new]
-            self.calls[r] = 0
-            rows = new[going[new]]
-            if rows.size:
-                self.via[runs[rows]], self.goal[runs[rows]], score = self.plan(
-                    parts.state.take(rows), parts.target_position[rows], parts.target_direction[rows])
-                self.score[runs[rows]] = score
-            self.via_steps[r] = self._steps_of(self.origin[r], self.via[r])
-            self.path_steps[r] = self.via_steps[r] + self._steps_of(self.via[r], self.goal[r])
-            self.planned[r] = True
+            start = parts.state.joint_angles[new]
+            via, goal, score = start.copy(), start.copy(), np.full(new.size, np.nan)
+            on = np.flatnonzero(going[new])
+            if on.size:
+                rows = new[on]
+                via[on], goal[on], score[on] = self.plan(parts.state.take(rows), parts.target_position[rows],
+                                                         parts.target_direction[rows])
+            self._follow(runs[new], start, via, goal, score)
+
+    def _follow(self, runs: np.ndarray, origin: np.ndarray, via: np.ndarray, goal: np.ndarray,
+                score: np.ndarray) -> None:
+        """From their next call on, runs ``runs`` follow the paths ``origin → via → goal`` ``(k, 7)`` (chosen
+        with ``score`` ``(k,)``, :attr:`Rollouts.score`; ``nan``: none rolled out)."""
+        self.origin[runs], self.via[runs], self.goal[runs], self.score[runs] = origin, via, goal, score
+        self.calls[runs] = 0
+        self.via_steps[runs] = self._steps_of(origin, via)
+        self.path_steps[runs] = self.via_steps[runs] + self._steps_of(via, goal)
+        self.planned[runs] = True
+
+    def run_plan(self, run: int) -> RunPlan:
+        """Run ``run``'s plan as :meth:`adopt` takes it (a planning made elsewhere, in a worker process,
+        handed to the planner that flies the run)."""
+        if not (0 <= run < self.planned.size and self.planned[run]):
+            raise ValueError(f"run_plan: run {run} has no plan yet")
+        return RunPlan(self.origin[run].copy(), self.via[run].copy(), self.goal[run].copy(), float(self.score[run]))
+
+    def adopt(self, plan: RunPlan) -> PlanSummary:
+        """Fly ``plan`` (:meth:`run_plan` of a planner with these settings) as this planner's one run, as if it
+        had planned it at its first call; the plan's summary."""
+        self._start(1)
+        self._follow(np.zeros(1, np.int64), plan.origin[None], plan.via[None], plan.goal[None], np.array([plan.score]))
+        return self.summary(0)
 
     def prepare(self, obs: np.ndarray) -> list[PlanSummary]:
         """Plan now, from observations ``(n, OBS_DIM)``, the runs of these rows that have no plan yet, as

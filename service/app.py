@@ -20,6 +20,7 @@ would be built from the client's ``Host`` header).
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import sys
 import time
@@ -41,7 +42,7 @@ from service.batching import ActBatcher, LoadGuard, SessionBatcher
 from service.deps import BodyNotUTF8, RequestGate, ServiceState, Serving, require_token
 from service.hot import HotRoutes
 from service.metrics import Metrics, MetricsMiddleware
-from service.planning import Planning
+from service.planning import PlannerUnavailable, Planning
 from service.responses import error
 from service.routes import control, ops, sessions
 from service.sessions import SessionLimitReached, SessionStore
@@ -122,7 +123,7 @@ def load_planning(settings: ServiceSettings) -> Planning | None:
     if not settings.plan_sessions:
         return None
     try:
-        return Planning(settings.plan_config(), settings.plan_workers)
+        return Planning(settings.plan_config(), settings.plan_workers, settings.plan_processes)
     except RankerLoadError as exc:
         raise StartupRefused(f"FFSM_PLAN_RANKER ({settings.plan_ranker!r}): {exc} (or FFSM_PLAN_RANKER=none for "
                              "random proposals, FFSM_PLAN_SESSIONS=false for no dls-plan sessions)") from None
@@ -182,15 +183,24 @@ def _lifespan(state: ServiceState, policy: PolicyLike | None,
                  controller.safety.rate_limit, controller.dt)
         switch = sys.getswitchinterval()
         if planning is not None:
-            # a planning thread holds the GIL for up to this long before the event loop gets it back
-            sys.setswitchinterval(settings.plan_switch_interval_s)
-            log.info("ffsm service: dls-plan sessions by %s, %d + %d plans per run", planning.model_id[:21],
-                     planning.config.seeds, planning.config.via_seeds)
+            if planning.processes:
+                try:
+                    await asyncio.to_thread(planning.start)
+                except (OSError, RuntimeError) as exc:
+                    raise StartupRefused(f"ffsm service: cannot start: the planning worker processes did not start "
+                                         f"({exc}); FFSM_PLAN_PROCESSES=false plans in threads") from None
+            else:  # a planning thread holds the GIL for up to this long before the event loop gets it back
+                sys.setswitchinterval(settings.plan_switch_interval_s)
+            log.info("ffsm service: dls-plan sessions by %s, %d + %d plans per run, %d at once in %s",
+                     planning.model_id[:21], planning.config.seeds, planning.config.via_seeds, planning.workers,
+                     "processes" if planning.processes else "threads")
         try:
             yield
         finally:
             state.ready_reason = "shutting down"
             sys.setswitchinterval(switch)
+            if planning is not None:
+                await asyncio.to_thread(planning.close)
 
     return lifespan
 
@@ -249,6 +259,10 @@ async def invalid_input(request: Request, exc: ValueError) -> Response:
     return error(422, ["body"], " ".join(str(exc).split()), "value_error")
 
 
+async def planner_unavailable(request: Request, exc: PlannerUnavailable) -> Response:
+    return error(503, ["server"], str(exc), "planner_unavailable", {"Retry-After": str(exc.retry_after_s)})
+
+
 async def unexpected(request: Request, exc: Exception) -> JSONResponse:
     log.exception("ffsm service: unexpected error on %s %s", request.method, request.url.path)
     return JSONResponse({"detail": "internal error"}, status_code=500)
@@ -256,7 +270,8 @@ async def unexpected(request: Request, exc: Exception) -> JSONResponse:
 
 HANDLERS: dict[type[Exception], Callable[..., Any]] = {
     RequestValidationError: validation_error, StarletteHTTPException: http_error,
-    TargetOutsideDomain: target_outside_domain, SessionLimitReached: session_limit, ValueError: invalid_input,
+    TargetOutsideDomain: target_outside_domain, SessionLimitReached: session_limit, PlannerUnavailable: planner_unavailable,
+    ValueError: invalid_input,
     Exception: unexpected}
 """Error handlers by exception class (Starlette picks the most specific one)."""
 

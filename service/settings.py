@@ -75,10 +75,16 @@ class ServiceSettings(BaseSettings):
     """The path ranker: ``shipped`` (``models/path_ranker.onnx``, installed with ffsm), ``none`` (random
     proposals), or the path of a path-ranker file; a file that is not one is refused at start."""
     plan_workers: int = Field(default=1, ge=1, le=64)
-    """Plannings run at once, each in a worker thread (more wait their turn)."""
+    """Plannings run at once, each in a worker process (``plan_processes``) or thread (more wait their turn)."""
+    plan_processes: bool = True
+    """Plan in ``plan_workers`` worker processes, spawned at start-up (``/readyz`` waits for them; each loads
+    its own copy of the ranker): the planning then runs on other cores and never holds the event loop's
+    interpreter lock. Off: in worker threads of the server's process (nothing spawned; the planning shares
+    the interpreter lock with the event loop, ``plan_switch_interval_s``)."""
     plan_switch_interval_s: float = Field(default=0.0005, gt=0, le=0.1)
-    """The interpreter's thread switch interval while dls-plan sessions are served (``sys.setswitchinterval``):
-    how long a planning thread may hold the GIL before the event loop gets it back. Measured with a planning
+    """The interpreter's thread switch interval while dls-plan sessions are planned in threads
+    (``plan_processes`` off; ``sys.setswitchinterval``): how long a planning thread may hold the GIL before
+    the event loop gets it back. Measured with a planning
     beside a policy session stepped as fast as it answers (``bench/bench_service.py planning``): at Python's
     default 5 ms its steps took p99 32 ms, at 0.5 ms p99 7.4 ms, and the planning 1.2 against 1.5 s."""
 

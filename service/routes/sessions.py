@@ -27,6 +27,9 @@ LINKS = {"step": {"operationId": "step_session", "parameters": {"session_id": "$
 CREATED: dict[int | str, dict[str, Any]] = {
     429: {"model": schemas.ErrorBody, "headers": RETRY_AFTER,
           "description": "Session limit reached (of the server, or of this client)."},
+    503: {"model": schemas.ErrorBody, "headers": RETRY_AFTER,
+          "description": "Not serving yet (the model is not loaded), or a dls-plan session's planning worker "
+                         "process stopped while planning it (retry)."},
     201: {"description": "Session created.", "links": LINKS}}
 
 

@@ -17,6 +17,15 @@ def pytest_configure(config: pytest.Config) -> None:
 TOKEN = "s3cret-token-for-tests"
 
 
+@pytest.fixture(autouse=True)
+def _plan_in_threads(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The apps of these tests plan ``dls-plan`` sessions in threads unless a test asks for worker processes
+    (``plan_processes=True``, the service's default, which ``tests/service/test_planning.py`` and the HTTP
+    campaigns against ``ffsm serve`` fly): spawning them for each of the suite's few hundred apps would cost
+    about 1.5 s of CPU apiece."""
+    monkeypatch.setenv("FFSM_PLAN_PROCESSES", "false")
+
+
 @pytest.fixture(scope="session")
 def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return save(mlp_model(seed=0), tmp_path_factory.mktemp("service-models") / "policy.onnx")

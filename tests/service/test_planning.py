@@ -46,11 +46,12 @@ def _measured(state: PlantState) -> dict:
             "base_quaternion_wxyz": state.base_quaternion_wxyz.tolist()}
 
 
-@pytest.mark.parametrize("ranker", ["none", "shipped"])
-def test_a_dls_plan_session_commands_what_the_runtime_planner_does(model_path: Path, ranker: str) -> None:
+@pytest.mark.parametrize(("ranker", "processes"), [("none", False), ("shipped", False), ("shipped", True)])
+def test_a_dls_plan_session_commands_what_the_runtime_planner_does(model_path: Path, ranker: str,
+                                                                   processes: bool) -> None:
     """Step for step on the plant, the service's commands equal the in-process planner's behind a controller
-    set as the service's, and the plan it reports is that planner's."""
-    settings = SMALL | {"plan_ranker": ranker}
+    set as the service's, and the plan it reports is that planner's, planned in a thread or a worker process."""
+    settings = SMALL | {"plan_ranker": ranker, "plan_processes": processes}
     with make_client(model_path, **settings) as c:
         created = c.post("/v1/sessions", json=START | {"controller": "dls-plan"})
         assert created.status_code == 201, created.text
@@ -132,15 +133,15 @@ def test_a_bad_ranker_refuses_to_start_naming_the_setting(model_path: Path) -> N
 
 
 def test_the_planning_runs_off_the_event_loop(tmp_path: Path) -> None:
-    """While a dls-plan session plans (a full-size planner: about a second here), a policy session's steps are
-    answered; the plan arrives after them."""
+    """While a dls-plan session plans (a full-size planner: about a second here, in the worker process that
+    the service's defaults spawn), a policy session's steps are answered; the plan arrives after them."""
     import httpx
 
     from service.app import create_app
     from service.settings import ServiceSettings
 
     model = save(mlp_model(seed=0), tmp_path / "policy.onnx")
-    app = create_app(ServiceSettings(model_path=model, api_token=TOKEN, plan_via_seeds=48))
+    app = create_app(ServiceSettings(model_path=model, api_token=TOKEN, plan_via_seeds=48, plan_processes=True))
     headers = {"Authorization": f"Bearer {TOKEN}"}
     with LiveServer(app) as srv, httpx.Client(base_url=srv.url, headers=headers, timeout=60) as c:
         sid = c.post("/v1/sessions", json=START).json()["id"]
@@ -200,11 +201,46 @@ def test_the_switch_interval_is_set_while_planning_is_served_and_restored(model_
     import sys
 
     before = sys.getswitchinterval()
-    with make_client(model_path, **SMALL, plan_switch_interval_s=0.0007):
+    with make_client(model_path, **SMALL, plan_switch_interval_s=0.0007, plan_processes=False):
         assert sys.getswitchinterval() == pytest.approx(0.0007)
     assert sys.getswitchinterval() == pytest.approx(before)
-    with make_client(model_path, plan_sessions=False, plan_switch_interval_s=0.0007):
-        assert sys.getswitchinterval() == pytest.approx(before)
+    for other in ({"plan_sessions": False}, {"plan_processes": True}):  # no planning threads to yield to
+        with make_client(model_path, **SMALL | other, plan_switch_interval_s=0.0007):
+            assert sys.getswitchinterval() == pytest.approx(before)
+
+
+def test_the_service_plans_in_worker_processes_by_default(model_path: Path) -> None:
+    from service.settings import ServiceSettings
+
+    assert ServiceSettings.model_fields["plan_processes"].default is True
+    with make_client(model_path, **SMALL, plan_processes=True, plan_workers=2) as c:
+        planning = c.app.state.ffsm.serving.planning
+        pids = {p.pid for p in planning._pool._processes.values()}  # spawned and started before the first request
+        assert len(pids) == 2 and all(p.is_alive() for p in planning._pool._processes.values())
+        assert c.post("/v1/sessions", json=START | {"controller": "dls-plan"}).status_code == 201
+        workers = list(planning._pool._processes.values())
+    assert all(not p.is_alive() for p in workers)  # stopped with the service
+
+
+def test_a_worker_process_that_dies_while_planning_is_a_503_and_the_next_session_plans(model_path: Path) -> None:
+    """A planning worker killed mid-planning (out of memory, an operator's kill): that creation is a 503 with
+    ``Retry-After`` naming the planning worker, nothing is stored, and the workers are started again."""
+    import os
+    import signal
+
+    with make_client(model_path, plan_via_seeds=48, plan_ranker="none", plan_processes=True) as c:
+        planning = c.app.state.ffsm.serving.planning
+        (pid,) = list(planning._pool._processes)
+        killer = threading.Timer(0.3, os.kill, (pid, signal.SIGKILL))
+        killer.start()
+        r = c.post("/v1/sessions", json=START | {"controller": "dls-plan"})
+        killer.join()
+        assert r.status_code == 503 and r.headers["Retry-After"] == "1", r.text
+        assert r.json()["detail"][0]["type"] == "planner_unavailable" and "planning worker" in r.text
+        assert "ffsm_plans_total 0" in c.get("/metrics").text and "ffsm_active_sessions 0" in c.get("/metrics").text
+        again = c.post("/v1/sessions", json=START | {"controller": "dls-plan"})
+        assert again.status_code == 201 and again.json()["plan"]["planned"], again.text
+        assert pid not in planning._pool._processes
 
 
 @pytest.mark.parametrize("workers", [1, 2])
@@ -248,3 +284,54 @@ def test_plannings_run_at_most_plan_workers_at_once_even_when_a_client_leaves(
         done = asyncio.run(go())
         assert sum(not isinstance(d, BaseException) for d in done) == 2
     assert peak[0] == workers
+
+
+def _children(pid: int) -> dict[int, str]:
+    """The processes whose parent is ``pid`` and their command lines (Linux ``/proc``)."""
+    out = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) == pid:
+                out[int(stat.parent.name)] = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_the_planning_workers_end_with_a_server_killed_outright(model_path: Path) -> None:
+    """``kill -9`` of ``python -m service`` (the image's command): its planning worker processes end too."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from tests._servers import free_port, wait_ready
+
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FFSM_")} | {
+        "FFSM_PLAN_RANKER": "none", "FFSM_PLAN_WORKERS": "2", "FFSM_LOG_LEVEL": "warning"}
+    server = subprocess.Popen([sys.executable, "-m", "service", "--model", str(model_path), "--port", str(port)],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        assert wait_ready(f"http://127.0.0.1:{port}/readyz", timeout=120, process=server) == 200
+        workers = [p for p, cmd in _children(server.pid).items() if "multiprocessing.spawn" in cmd]
+        assert len(workers) == 2, _children(server.pid)
+    finally:
+        server.send_signal(signal.SIGKILL)
+        server.communicate(timeout=30)
+
+    def running(pid: int) -> bool:  # a zombie waiting for its new parent to reap it has ended
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+
+    deadline = time.monotonic() + 20
+    while any(running(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = [p for p in workers if running(p)]
+    for p in alive:
+        os.kill(p, signal.SIGKILL)
+    assert not alive, "planning workers outlived their server"

@@ -150,6 +150,27 @@ def test_a_run_follows_its_chosen_via_path_as_its_rollout_did() -> None:
     assert np.all(np.isinf(steps[~finite]))
 
 
+def test_a_plan_adopted_from_another_planner_flies_as_the_planners_own() -> None:
+    """What the service's worker processes hand back (``run_plan``) and its sessions' planners fly
+    (``adopt``): command for command the run of the planner that planned it, through its via point, its
+    path's end and dls-limits after; ``run_plan`` of a run not planned is refused."""
+    starts, targets = held_out_pairs(3, 47, DEFAULT_DOMAIN, CFG)
+    cfg = PlanConfig(seeds=1, via_seeds=2, horizon_steps=2500)
+    for i in range(3):
+        env = ManipulatorBatch(1, CFG, seed=i)
+        obs = env.reset(joint_angles=starts[i:i + 1], target_position=targets.position[i:i + 1],
+                        target_direction=targets.direction[i:i + 1])
+        planner, flier = DlsPlan(cfg), DlsPlan(cfg)
+        with pytest.raises(ValueError, match="run 0 has no plan"):
+            planner.run_plan(0)
+        (summary,) = planner.prepare(obs)
+        assert flier.adopt(planner.run_plan(0)) == summary and summary.planned
+        for _ in range(int(planner.path_steps[0]) + 20):
+            a = planner(obs)
+            np.testing.assert_array_equal(flier(obs), a)
+            obs, *_ = env.step(a)
+
+
 def test_it_follows_the_candidate_that_succeeds_soonest() -> None:
     """The chosen plan's rollout score against the run it then makes on the plant."""
     starts, targets = held_out_pairs(6, 43, DEFAULT_DOMAIN, CFG)
