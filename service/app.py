@@ -123,7 +123,8 @@ def load_planning(settings: ServiceSettings) -> Planning | None:
     if not settings.plan_sessions:
         return None
     try:
-        return Planning(settings.plan_config(), settings.plan_workers, settings.plan_processes)
+        return Planning(settings.plan_config(), settings.plan_workers, settings.plan_processes,
+                        settings.plan_queue)
     except RankerLoadError as exc:
         raise StartupRefused(f"FFSM_PLAN_RANKER ({settings.plan_ranker!r}): {exc} (or FFSM_PLAN_RANKER=none for "
                              "random proposals, FFSM_PLAN_SESSIONS=false for no dls-plan sessions)") from None
@@ -260,7 +261,7 @@ async def invalid_input(request: Request, exc: ValueError) -> Response:
 
 
 async def planner_unavailable(request: Request, exc: PlannerUnavailable) -> Response:
-    return error(503, ["server"], str(exc), "planner_unavailable", {"Retry-After": str(exc.retry_after_s)})
+    return error(503, ["server"], str(exc), exc.kind, {"Retry-After": str(exc.retry_after_s)})
 
 
 async def unexpected(request: Request, exc: Exception) -> JSONResponse:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -57,9 +58,14 @@ class PlannedSession:
 
 
 class PlannerUnavailable(RuntimeError):
-    """A planning that could not be made for a reason not the client's (a worker process died): 503, retry."""
+    """A planning that could not be made for a reason not the client's: 503 with ``Retry-After``. ``kind``:
+    ``planner_unavailable`` (a worker process died while planning) or ``planner_busy`` (too many creations
+    already wait for a worker, :attr:`Planning.queue`)."""
 
-    retry_after_s = 1
+    def __init__(self, message: str, kind: str = "planner_unavailable", retry_after_s: int = 1) -> None:
+        super().__init__(message)
+        self.kind = kind
+        self.retry_after_s = retry_after_s
 
 
 def plan_run(config: PlanConfig, limits: LimitsConfig, dt: float, params: RobotParams, ranker: PathRanker | None,
@@ -108,7 +114,7 @@ class Planning:
     all of them): ``workers`` plannings at once, in as many worker processes (``processes``: spawned by
     :meth:`start`, each with its own copy of the ranker) or worker threads."""
 
-    def __init__(self, config: PlanConfig, workers: int = 1, processes: bool = False) -> None:
+    def __init__(self, config: PlanConfig, workers: int = 1, processes: bool = False, queue: int = 16) -> None:
         self.config = config
         self.ranker = None if config.ranker is None else PathRanker(config.ranker)
         self.record = config.to_record()
@@ -118,7 +124,13 @@ class Planning:
         """What the sessions' results name their controller by: ``dls-plan`` and the path ranker's sha256."""
         self.workers = workers
         self.processes = processes
+        self.queue = queue
+        """How many creations may wait for a worker while all of them plan; one more is refused
+        (:class:`PlannerUnavailable`, ``planner_busy``)."""
         self._slots = asyncio.Semaphore(workers)
+        self._waiting = 0
+        self._typical_s = 1.0
+        """A running mean of the plannings' wall time, s (what ``Retry-After`` of a refusal is reckoned with)."""
         self._pool: ProcessPoolExecutor | None = None
 
     def _new_pool(self) -> ProcessPoolExecutor:
@@ -173,7 +185,16 @@ class Planning:
         obs = ctl.observation(initial_state, initial_rates, session.target_position, session.target_direction,
                               base_linear_velocity, base_angular_velocity)
         planner: DlsPlan = ctl.policy.rate_policy  # type: ignore[attr-defined]
-        await self._slots.acquire()
+        if self._slots.locked() and self._waiting >= self.queue:
+            wait = math.ceil((self._waiting / self.workers + 1) * self._typical_s)
+            raise PlannerUnavailable(f"{self._waiting} dls-plan sessions already wait for the {self.workers} planning "
+                                     f"worker(s) (FFSM_PLAN_QUEUE = {self.queue}); retry in about {wait} s",
+                                     "planner_busy", wait)
+        self._waiting += 1
+        try:
+            await self._slots.acquire()
+        finally:
+            self._waiting -= 1
         start = time.perf_counter()
         pool = self._pool
         try:
@@ -189,7 +210,9 @@ class Planning:
             self._restart(pool)
             raise PlannerUnavailable("a planning worker process stopped while planning this session; the workers "
                                      "are started again, retry") from None
-        return PlannedSession(session, planner.adopt(run), time.perf_counter() - start)
+        took = time.perf_counter() - start
+        self._typical_s += 0.2 * (took - self._typical_s)
+        return PlannedSession(session, planner.adopt(run), took)
 
     def _restart(self, broken: ProcessPoolExecutor | None) -> None:
         if broken is not None and self._pool is broken:

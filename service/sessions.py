@@ -54,6 +54,21 @@ class SessionEntry:
         return measured.or_else(self.initial_velocities) if self.session.steps == 0 else measured
 
 
+class Reservation:
+    """Room for one session held in a :class:`SessionStore` (:meth:`SessionStore.reserve`)."""
+
+    def __init__(self, store: SessionStore, owner: str) -> None:
+        self.store = store
+        self.owner = owner
+        self.released = False
+
+    def release(self) -> None:
+        """Give the room back (once; :meth:`SessionStore.create` does when it fills it)."""
+        if not self.released:
+            self.released = True
+            self.store._unreserve(self.owner)
+
+
 class SessionStore:
     """At most ``max_sessions`` sessions, and at most ``max_per_owner`` of one owner (``None``: no
     bound of its own); one unused for ``idle_s`` seconds is gone (``get`` → None).
@@ -70,6 +85,8 @@ class SessionStore:
         self.on_expire = on_expire
         self._items: OrderedDict[str, SessionEntry] = OrderedDict()
         self._owned: dict[str, int] = {}
+        self._reserved: dict[str, int] = {}
+        """Sessions being made, by owner (:meth:`reserve`)."""
 
     def owned(self, owner: str) -> int:
         """Live sessions of ``owner``."""
@@ -106,23 +123,47 @@ class SessionStore:
 
     def check_room(self, owner: str) -> None:
         """:class:`SessionLimitReached` where a session of ``owner`` would not fit now (the store or the
-        owner is full)."""
+        owner is full, the sessions being made counted as held)."""
         self.purge()
-        if self.max_per_owner is not None and self.owned(owner) >= self.max_per_owner:
-            raise SessionLimitReached(f"this client holds its maximum of {self.max_per_owner} sessions; "
+        making = self._reserved.get(owner, 0)
+        if self.max_per_owner is not None and self.owned(owner) + making >= self.max_per_owner:
+            more = f" ({making} of them being planned)" if making else ""
+            raise SessionLimitReached(f"this client holds its maximum of {self.max_per_owner} sessions{more}; "
                                       "delete one or wait for its idle ones to expire", self._retry_after(owner))
-        if len(self._items) >= self.max_sessions:
+        if len(self._items) + sum(self._reserved.values()) >= self.max_sessions:
             raise SessionLimitReached(f"the server holds its maximum of {self.max_sessions} sessions; "
                                       "delete one or wait for idle ones to expire", self._retry_after(None))
 
-    def create(self, entry: SessionEntry) -> str:
-        """Hold ``entry`` under a new random id; :class:`SessionLimitReached` when the store or the
-        entry's owner is full."""
-        self.check_room(entry.owner)
+    def reserve(self, owner: str) -> Reservation:
+        """Room for one session of ``owner`` while it is being made (a ``dls-plan`` session's planning),
+        counted against both bounds as a held session is, so that creations planned side by side cannot
+        overrun them; :class:`SessionLimitReached` where there is none. :meth:`create` with the reservation
+        fills it; :meth:`Reservation.release` gives it back."""
+        self.check_room(owner)
+        self._reserved[owner] = self._reserved.get(owner, 0) + 1
+        return Reservation(self, owner)
+
+    def _unreserve(self, owner: str) -> None:
+        left = self._reserved[owner] - 1
+        if left:
+            self._reserved[owner] = left
+        else:
+            del self._reserved[owner]
+
+    def create(self, entry: SessionEntry, reservation: Reservation | None = None) -> str:
+        """Hold ``entry`` under a new random id, in the room of ``reservation`` (of this store and the
+        entry's owner, which it uses up) or else :class:`SessionLimitReached` when the store or the entry's
+        owner is full."""
+        if reservation is None:
+            self.check_room(entry.owner)
+        elif reservation.store is not self or reservation.owner != entry.owner or reservation.released:
+            raise ValueError("create: the reservation is not this store's for this owner, or was used")
         sid = secrets.token_urlsafe(16)
         entry.last_used = self.clock()
         self._items[sid] = entry
         self._owned[entry.owner] = self.owned(entry.owner) + 1
+        if reservation is not None:
+            reservation.release()
         return sid
 
     def get(self, sid: str) -> SessionEntry | None:

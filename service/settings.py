@@ -76,6 +76,9 @@ class ServiceSettings(BaseSettings):
     proposals), or the path of a path-ranker file; a file that is not one is refused at start."""
     plan_workers: int = Field(default=1, ge=1, le=64)
     """Plannings run at once, each in a worker process (``plan_processes``) or thread (more wait their turn)."""
+    plan_queue: int = Field(default=16, ge=0, le=4096)
+    """Creations of ``dls-plan`` sessions that may wait for a planning worker while all of them plan; one more
+    is refused, 503 with ``Retry-After`` (the wait reckoned from the recent plannings' time)."""
     plan_processes: bool = True
     """Plan in ``plan_workers`` worker processes, spawned at start-up (``/readyz`` waits for them; each loads
     its own copy of the ranker): the planning then runs on other cores and never holds the event loop's

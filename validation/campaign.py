@@ -5,7 +5,9 @@ This is what ``ffsm validate`` and ``ffsm demo`` call; tests call it too.
 
 from __future__ import annotations
 
+import math
 import tempfile
+import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -44,6 +46,10 @@ class CampaignOptions:
     """Base URL of a running service: drive its sessions API instead of the in-process controller."""
     token: str | None = field(default=None, repr=False)
     """Bearer token of that service (its ``FFSM_API_TOKEN``); never printed or written to a report."""
+    http_sessions: int = 128
+    """Over HTTP, the most sessions the campaign holds on the service at once: a scenario of more runs flies
+    them in consecutive shards of at most this many (:func:`run_in_shards`; each shard's sessions deleted
+    before the next), below the service's per-client bound (``FFSM_MAX_SESSIONS_PER_CLIENT``, 256 by default)."""
     runs: int | None = None
     """Runs per scenario (``None``: the scenario's default)."""
     seed: int = 0
@@ -154,6 +160,50 @@ def run_scenario(opts: CampaignOptions, sc: Scenario, ctrl: LoopController, fmu_
                            scenario_targets(sc), shard_of)
 
 
+def shard_bounds(total: int, shard_runs: int) -> list[tuple[int, int]]:
+    """``(first, runs)`` of the shards of ``total`` runs, at most ``shard_runs`` each, as even as possible."""
+    if total < 1 or shard_runs < 1:
+        raise ValueError(f"shards: expected total >= 1 and shard_runs >= 1, got {total} and {shard_runs}")
+    k = math.ceil(total / shard_runs)
+    edges = [round(i * total / k) for i in range(k + 1)]
+    return [(a, b - a) for a, b in zip(edges, edges[1:], strict=False)]
+
+
+def scenario_rows(sc: Scenario, first: int, runs: int) -> Scenario:
+    """Runs ``first .. first + runs - 1`` of ``sc`` (its starts, labels and per-run draws)."""
+    s = slice(first, first + runs)
+    return replace(sc, starts=sc.starts[s], labels=sc.labels[s],
+                   dispersed=None if sc.dispersed is None else sc.dispersed.rows(first, runs),
+                   targets=None if sc.targets is None else sc.targets.rows(first, runs))
+
+
+def shard_options(opts: CampaignOptions, first: int) -> CampaignOptions:
+    """``opts`` for the shard whose first run is run ``first``: it traces those of the campaign's traced runs it has."""
+    return replace(opts, loop=replace(opts.loop, trace_runs=max(0, opts.loop.trace_runs - first)))
+
+
+def merge_shards(parts: list[LoopResult], firsts: list[int], wall_s: float) -> LoopResult:
+    """One :class:`LoopResult` of a scenario's shards (``firsts``: each one's first run), as its unsharded run's."""
+    records = []
+    for part, first in zip(parts, firsts, strict=True):
+        records += [{**r, "run": first + r["run"]} for r in part.records]
+    return LoopResult(records, [t for p in parts for t in p.traces], wall_s, sum(p.controller_s for p in parts),
+                      sum(p.run_steps for p in parts), max(p.loop_steps for p in parts))
+
+
+def run_in_shards(opts: CampaignOptions, sc: Scenario, ctrl: LoopController, fmu_path: Path | None,
+                  shard_runs: int) -> LoopResult:
+    """:func:`run_scenario` in consecutive shards of at most ``shard_runs`` runs, one after the other, each
+    seeing the whole scenario's measurement errors (``shard_of``): the campaign over HTTP, whose sessions a
+    service bounds per client. A hand camera's errors are drawn for the runs still going in the shard, so with
+    one they are other draws than an unsharded run's."""
+    t0 = time.perf_counter()
+    bounds = shard_bounds(sc.runs, shard_runs)
+    parts = [run_scenario(shard_options(opts, first), scenario_rows(sc, first, runs), ctrl, fmu_path, (first, sc.runs))
+             for first, runs in bounds]
+    return merge_shards(parts, [first for first, _ in bounds], time.perf_counter() - t0)
+
+
 def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list[dict[str, np.ndarray]]]]:
     """Run every scenario with every controller; returns the summaries and the traces of each."""
     if opts.plant not in PLANTS:
@@ -179,8 +229,16 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                     ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt,
                                            opts.plan)
                 loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
-                res = run_scenario(opts, sc, ctrl, fmu_path)
+                sharded = opts.url is not None and sc.runs > opts.http_sessions
+                try:
+                    res = run_in_shards(opts, sc, ctrl, fmu_path, opts.http_sessions) if sharded else \
+                        run_scenario(opts, sc, ctrl, fmu_path)
+                finally:
+                    if opts.url is not None:  # a campaign that failed leaves no session on the service
+                        ctrl.close()
                 settings = replay_settings(opts)
+                if sharded:
+                    settings["http_shard_runs"] = [runs for _, runs in shard_bounds(sc.runs, opts.http_sessions)]
                 if opts.url is not None and ctrl_name == "dls-plan":  # the service's planner flew it, as it is set
                     settings = {k: v for k, v in settings.items() if k != "plan_ranker_sha256"}
                     settings |= ctrl.planner() or {}  # type: ignore[attr-defined]

@@ -34,7 +34,15 @@ from typing import Any
 import numpy as np
 
 from ffsm.ray_connect import connect_ray
-from validation.campaign import CampaignOptions, replay_settings, run_scenario
+from validation.campaign import (
+    CampaignOptions,
+    merge_shards,
+    replay_settings,
+    run_scenario,
+    scenario_rows,
+    shard_bounds,
+    shard_options,
+)
 from validation.harness import LoopResult
 from validation.pipeline import make_controller
 from validation.plants import PLANTS
@@ -60,23 +68,6 @@ class Shard:
     runs: int
 
 
-def shard_bounds(total: int, shard_runs: int) -> list[tuple[int, int]]:
-    """``(first, runs)`` of the shards of ``total`` runs, at most ``shard_runs`` each, as even as possible."""
-    if total < 1 or shard_runs < 1:
-        raise ValueError(f"shards: expected total >= 1 and shard_runs >= 1, got {total} and {shard_runs}")
-    k = math.ceil(total / shard_runs)
-    edges = [round(i * total / k) for i in range(k + 1)]
-    return [(a, b - a) for a, b in zip(edges, edges[1:], strict=False)]
-
-
-def scenario_rows(sc: Scenario, first: int, runs: int) -> Scenario:
-    """Runs ``first .. first + runs - 1`` of ``sc`` (its starts, labels and per-run draws)."""
-    s = slice(first, first + runs)
-    return replace(sc, starts=sc.starts[s], labels=sc.labels[s],
-                   dispersed=None if sc.dispersed is None else sc.dispersed.rows(first, runs),
-                   targets=None if sc.targets is None else sc.targets.rows(first, runs))
-
-
 def _model_file(data: bytes) -> Path:
     """The policy's bytes as a file of this machine (written once, named by its hash)."""
     folder = Path(tempfile.gettempdir()) / "ffsm-ray-models"
@@ -94,21 +85,13 @@ def run_shard(opts: CampaignOptions, model: bytes | None, sc: Scenario, controll
     """One shard, in a worker: runs ``first ..`` of a scenario of ``total`` runs (``sc`` holds only them)."""
     t0, cpu0 = time.perf_counter(), time.process_time()
     model_path = None if model is None else _model_file(model)
-    shard_opts = replace(opts, model=model_path, loop=replace(opts.loop, trace_runs=max(0, opts.loop.trace_runs - first)))
+    shard_opts = replace(shard_options(opts, first), model=model_path)
     ctrl = make_controller(controller, model_path, opts.runtime, opts.apf_prediction, opts.loop.dt, opts.plan)
     setup = time.perf_counter() - t0
     res = run_scenario(shard_opts, sc, ctrl, None, (first, total))
     return {"records": res.records, "traces": res.traces, "wall_s": res.wall_s, "controller_s": res.controller_s,
             "run_steps": res.run_steps, "loop_steps": res.loop_steps, "setup_s": setup,
             "task_s": time.perf_counter() - t0, "cpu_s": time.process_time() - cpu0, "pid": os.getpid()}
-
-
-def _merge(parts: list[dict[str, Any]], firsts: list[int], wall_s: float) -> LoopResult:
-    records = []
-    for part, first in zip(parts, firsts, strict=True):
-        records += [{**r, "run": first + r["run"]} for r in part["records"]]
-    return LoopResult(records, [t for p in parts for t in p["traces"]], wall_s, sum(p["controller_s"] for p in parts),
-                      sum(p["run_steps"] for p in parts), max(p["loop_steps"] for p in parts))
 
 
 def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_runs: int | None = None,
@@ -162,7 +145,9 @@ def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_ru
         for p, (sc, ctrl_name) in enumerate(pairs):
             mine = sorted((s for s in done if s.pair == p), key=lambda s: s.first)
             parts = [done[s] for s in mine]
-            res = _merge(parts, [s.first for s in mine], pair_wall[p])
+            res = merge_shards([LoopResult(part["records"], part["traces"], part["wall_s"], part["controller_s"],
+                                           part["run_steps"], part["loop_steps"]) for part in parts],
+                               [s.first for s in mine], pair_wall[p])
             loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
             summary = summarize(sc, res, ctrl_name, "runtime", opts.plant, opts.seed, loop) | replay_settings(opts)
             summary["distributed"] = {

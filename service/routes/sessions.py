@@ -17,7 +17,7 @@ from service.body import BodyReader, openapi_body, parse, parse_body
 from service.deps import MetricsDep, ServiceState, SessionsDep, get_serving
 from service.metrics import Metrics
 from service.responses import ERRORS, NOT_FOUND, OVERLOADED, RETRY_AFTER, command, error, overloaded
-from service.sessions import BaseVelocities, SessionEntry, SessionLimitReached
+from service.sessions import BaseVelocities, Reservation, SessionEntry, SessionLimitReached
 
 router = APIRouter(tags=["sessions"])
 
@@ -28,8 +28,8 @@ CREATED: dict[int | str, dict[str, Any]] = {
     429: {"model": schemas.ErrorBody, "headers": RETRY_AFTER,
           "description": "Session limit reached (of the server, or of this client)."},
     503: {"model": schemas.ErrorBody, "headers": RETRY_AFTER,
-          "description": "Not serving yet (the model is not loaded), or a dls-plan session's planning worker "
-                         "process stopped while planning it (retry)."},
+          "description": "Not serving yet (the model is not loaded), or a dls-plan session could not be planned "
+                         "now: its planning worker process stopped, or too many creations wait for one (retry)."},
     201: {"description": "Session created.", "links": LINKS}}
 
 
@@ -50,17 +50,22 @@ async def create_session(request: Request) -> Response:
     sessions, metrics = serving.sessions, state.metrics
     who = owner(request, state)
     plan: dict[str, Any] | None = None
+    room: Reservation | None = None
     if body.controller == "dls-plan":
         if serving.planning is None:
             return error(422, ["body", "controller"], "this service flies no dls-plan sessions (FFSM_PLAN_SESSIONS "
                          "is off); expected 'policy'", "controller_unavailable")
         try:
-            sessions.check_room(who)  # before the planning's cost, not after it
+            room = sessions.reserve(who)  # before the planning's cost, and held while it plans
         except SessionLimitReached as exc:
             return _limit(metrics, exc)
-        planned = await serving.planning.session(serving.controller, body.plant_state(), body.target_position,
-                                                 body.target_direction, body.joint_rates, body.base_linear_velocity,
-                                                 body.base_angular_velocity)
+        try:
+            planned = await serving.planning.session(serving.controller, body.plant_state(), body.target_position,
+                                                     body.target_direction, body.joint_rates,
+                                                     body.base_linear_velocity, body.base_angular_velocity)
+        except BaseException:  # refused, the planner unavailable, or the client gone
+            room.release()
+            raise
         session = planned.session
         plan = asdict(planned.plan) | {"planning_s": planned.planning_s}
         metrics.plans += 1
@@ -70,7 +75,7 @@ async def create_session(request: Request) -> Response:
                                              body.joint_rates)
     entry = SessionEntry(session, BaseVelocities(body.base_linear_velocity, body.base_angular_velocity), owner=who)
     try:
-        sid = sessions.create(entry)
+        sid = sessions.create(entry, room)
     except SessionLimitReached as exc:
         return _limit(metrics, exc)
     metrics.sessions_created += 1

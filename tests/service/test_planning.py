@@ -335,3 +335,74 @@ def test_the_planning_workers_end_with_a_server_killed_outright(model_path: Path
     for p in alive:
         os.kill(p, signal.SIGKILL)
     assert not alive, "planning workers outlived their server"
+
+
+def _slow_planning(monkeypatch: pytest.MonkeyPatch, seconds: float) -> list[int]:
+    """Threads' plannings take at least ``seconds``; the list counts those begun."""
+    import service.planning as planning_module
+
+    begun: list[int] = []
+    original = planning_module.plan_run
+
+    def slow(*args: object):
+        begun.append(1)
+        time.sleep(seconds)
+        return original(*args)
+
+    monkeypatch.setattr(planning_module, "plan_run", slow)
+    return begun
+
+
+def _create_together(srv: LiveServer, n: int) -> list:
+    import httpx
+
+    headers = {"Authorization": f"Bearer {TOKEN}"}
+
+    def create(_: int):
+        with httpx.Client(base_url=srv.url, headers=headers, timeout=60) as c:
+            return c.post("/v1/sessions", json=START | {"controller": "dls-plan"})
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(n) as pool:
+        return list(pool.map(create, range(n)))
+
+
+def test_sessions_being_planned_count_against_the_bounds(model_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """One client asking for four dls-plan sessions at once with room for two: two are planned and made, two
+    are refused 429 before they plan (the two being planned hold their room), none is planned in vain."""
+    from service.app import create_app
+    from service.settings import ServiceSettings
+
+    begun = _slow_planning(monkeypatch, 0.4)
+    app = create_app(ServiceSettings(model_path=model_path, api_token=TOKEN, **SMALL, plan_workers=4,
+                                     max_sessions_per_client=2))
+    with LiveServer(app) as srv:
+        answers = _create_together(srv, 4)
+        codes = sorted(r.status_code for r in answers)
+        assert codes == [201, 201, 429, 429], [r.text for r in answers]
+        refused = [r for r in answers if r.status_code == 429]
+        assert all("being planned" in r.text or "maximum of 2" in r.text for r in refused)
+        assert len(begun) == 2
+        store = app.state.ffsm.serving.sessions
+        assert len(store) == 2 and not store._reserved
+
+
+def test_creations_beyond_the_planning_queue_are_503_with_retry_after(model_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """One worker, a queue of one: of three creations at once one plans, one waits and is then planned, one is
+    refused at once (503 ``planner_busy`` with ``Retry-After``), holding no room; the next creation plans."""
+    from service.app import create_app
+    from service.settings import ServiceSettings
+
+    begun = _slow_planning(monkeypatch, 0.5)
+    app = create_app(ServiceSettings(model_path=model_path, api_token=TOKEN, **SMALL, plan_workers=1, plan_queue=1))
+    with LiveServer(app) as srv:
+        answers = _create_together(srv, 3)
+        codes = sorted(r.status_code for r in answers)
+        assert codes == [201, 201, 503], [r.text for r in answers]
+        (busy,) = [r for r in answers if r.status_code == 503]
+        assert busy.json()["detail"][0]["type"] == "planner_busy" and "FFSM_PLAN_QUEUE" in busy.text
+        assert int(busy.headers["Retry-After"]) >= 1
+        assert len(begun) == 2 and not app.state.ffsm.serving.sessions._reserved
+        assert _create_together(srv, 1)[0].status_code == 201

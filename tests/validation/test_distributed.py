@@ -23,7 +23,8 @@ from validation.noise import NoiseConfig, draw_joint_error_rows, draw_joint_erro
 
 ray = pytest.importorskip("ray", reason="the optional extra ffsm[ray] (make install installs it)")
 
-from validation.distributed import ShardLost, run_campaign_ray, shard_bounds  # noqa: E402
+from validation.campaign import shard_bounds  # noqa: E402
+from validation.distributed import ShardLost, run_campaign_ray  # noqa: E402
 
 
 @pytest.fixture(scope="module")
