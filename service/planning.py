@@ -179,17 +179,18 @@ class Planning:
                       base_angular_velocity: object) -> PlannedSession:
         """A planned session from ``initial_state`` (one run) toward the target; the arguments' errors
         (``ValueError``, :class:`runtime.TargetOutsideDomain`) are raised before any planning;
-        :class:`PlannerUnavailable` where a worker process died while planning (the workers are started again)."""
+        :class:`PlannerUnavailable` where :attr:`queue` creations already wait for a worker (``planner_busy``) or
+        a worker process died while planning this one (``planner_unavailable``; the workers are started again)."""
         ctl = self.controller(served)
         session = ctl.session(initial_state, target_position, target_direction, initial_rates)
         obs = ctl.observation(initial_state, initial_rates, session.target_position, session.target_direction,
                               base_linear_velocity, base_angular_velocity)
         planner: DlsPlan = ctl.policy.rate_policy  # type: ignore[attr-defined]
         if self._slots.locked() and self._waiting >= self.queue:
-            wait = math.ceil((self._waiting / self.workers + 1) * self._typical_s)
+            retry_s = math.ceil((self._waiting / self.workers + 1) * self._typical_s)
             raise PlannerUnavailable(f"{self._waiting} dls-plan sessions already wait for the {self.workers} planning "
-                                     f"worker(s) (FFSM_PLAN_QUEUE = {self.queue}); retry in about {wait} s",
-                                     "planner_busy", wait)
+                                     f"worker(s) (FFSM_PLAN_QUEUE = {self.queue}); retry in about {retry_s} s",
+                                     "planner_busy", retry_s)
         self._waiting += 1
         try:
             await self._slots.acquire()
