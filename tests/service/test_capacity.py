@@ -181,3 +181,39 @@ def test_the_guard_sheds_a_loop_that_stays_behind_not_one_pause() -> None:
     after_pause, refused_after_pause, busy = asyncio.run(run())
     assert 0.1 < after_pause < 0.9 and not refused_after_pause
     assert busy > 0.9 and guard.shed == 1
+
+
+def test_a_reservation_holds_room_against_both_bounds_until_it_is_filled_or_given_back(model_path) -> None:
+    import numpy as np
+
+    from plant.dynamics import PlantState
+    from service.sessions import BaseVelocities, SessionEntry, SessionLimitReached, SessionStore
+
+    store = SessionStore(max_sessions=3, idle_s=60, max_per_owner=2)
+    with make_client(model_path) as c:
+        served = c.app.state.ffsm.serving.controller
+
+        def entry(owner: str) -> SessionEntry:
+            state = PlantState(*(np.array(STATE[k], float) for k in ("base_position", "base_quaternion_wxyz",
+                                                                       "joint_angles")))
+            return SessionEntry(served.session(state), BaseVelocities(), owner=owner)
+
+        a1, a2 = store.reserve("a"), store.reserve("a")
+        with pytest.raises(SessionLimitReached, match="maximum of 2 sessions \\(2 of them being planned\\)"):
+            store.reserve("a")
+        b1 = store.reserve("b")
+        with pytest.raises(SessionLimitReached, match="the server holds its maximum of 3"):
+            store.create(entry("c"))  # three rooms held, none filled yet
+        store.create(entry("a"), a1)
+        with pytest.raises(ValueError, match="was used"):
+            store.create(entry("a"), a1)
+        with pytest.raises(ValueError, match="not this store's for this owner"):
+            store.create(entry("b"), a2)
+        a2.release()
+        a2.release()  # once
+        b1.release()
+        assert len(store) == 1 and not store._reserved
+        store.create(entry("c"))
+        store.create(entry("a"))
+        with pytest.raises(SessionLimitReached):
+            store.reserve("d")
