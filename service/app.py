@@ -261,6 +261,7 @@ async def invalid_input(request: Request, exc: ValueError) -> Response:
 
 
 async def planner_unavailable(request: Request, exc: PlannerUnavailable) -> Response:
+    request.app.state.ffsm.metrics.plans_refused[exc.kind] += 1
     return error(503, ["server"], str(exc), exc.kind, {"Retry-After": str(exc.retry_after_s)})
 
 

@@ -36,6 +36,9 @@ class Metrics:
         self.shed = 0
         self.plans = 0
         self.planning_s = 0.0
+        self.plans_refused: defaultdict[str, int] = defaultdict(int)
+        """dls-plan creations refused with 503, by reason (``planner_busy``, ``planner_unavailable``)."""
+        self.plans_waiting = 0
         self.model: dict[str, str] = {}
 
     def observe_request(self, route: str, method: str, status: int, seconds: float) -> None:
@@ -89,7 +92,13 @@ class Metrics:
                 "# HELP ffsm_plans_total dls-plan sessions planned.", "# TYPE ffsm_plans_total counter",
                 f"ffsm_plans_total {self.plans}",
                 "# HELP ffsm_planning_seconds_total Wall time spent planning dls-plan sessions.",
-                "# TYPE ffsm_planning_seconds_total counter", f"ffsm_planning_seconds_total {self.planning_s!r}"]
+                "# TYPE ffsm_planning_seconds_total counter", f"ffsm_planning_seconds_total {self.planning_s!r}",
+                "# HELP ffsm_plans_waiting dls-plan creations waiting now for a planning worker.",
+                "# TYPE ffsm_plans_waiting gauge", f"ffsm_plans_waiting {self.plans_waiting}",
+                "# HELP ffsm_plans_refused_total dls-plan creations refused (503), by reason.",
+                "# TYPE ffsm_plans_refused_total counter"]
+        for reason in ("planner_busy", "planner_unavailable"):
+            out.append(f"ffsm_plans_refused_total{_labels(reason=reason)} {self.plans_refused[reason]}")
         if self.model:
             out += ["# HELP ffsm_model_info The policy served.", "# TYPE ffsm_model_info gauge",
                     f"ffsm_model_info{_labels(**self.model)} 1"]

@@ -133,6 +133,11 @@ class Planning:
         """A running mean of the plannings' wall time, s (what ``Retry-After`` of a refusal is reckoned with)."""
         self._pool: ProcessPoolExecutor | None = None
 
+    @property
+    def waiting(self) -> int:
+        """Creations waiting now for a worker."""
+        return self._waiting
+
     def _new_pool(self) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(self.workers, multiprocessing.get_context("spawn"), initializer=_start_worker,
                                    initargs=(self.config.ranker,))

@@ -63,4 +63,6 @@ async def metrics_text(state: StateDep, metrics: MetricsDep) -> PlainTextRespons
     if state.serving is not None:
         state.serving.sessions.purge()
         metrics.active_sessions = len(state.serving.sessions)
+        if state.serving.planning is not None:
+            metrics.plans_waiting = state.serving.planning.waiting
     return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4")

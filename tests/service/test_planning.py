@@ -237,7 +237,9 @@ def test_a_worker_process_that_dies_while_planning_is_a_503_and_the_next_session
         killer.join()
         assert r.status_code == 503 and r.headers["Retry-After"] == "1", r.text
         assert r.json()["detail"][0]["type"] == "planner_unavailable" and "planning worker" in r.text
-        assert "ffsm_plans_total 0" in c.get("/metrics").text and "ffsm_active_sessions 0" in c.get("/metrics").text
+        metrics = c.get("/metrics").text
+        assert "ffsm_plans_total 0" in metrics and "ffsm_active_sessions 0" in metrics
+        assert 'ffsm_plans_refused_total{reason="planner_unavailable"} 1' in metrics
         again = c.post("/v1/sessions", json=START | {"controller": "dls-plan"})
         assert again.status_code == 201 and again.json()["plan"]["planned"], again.text
         assert pid not in planning._pool._processes
@@ -406,3 +408,7 @@ def test_creations_beyond_the_planning_queue_are_503_with_retry_after(model_path
         assert int(busy.headers["Retry-After"]) >= 1
         assert len(begun) == 2 and not app.state.ffsm.serving.sessions._reserved
         assert _create_together(srv, 1)[0].status_code == 201
+        import httpx
+
+        metrics = httpx.get(f"{srv.url}/metrics", headers={"Authorization": f"Bearer {TOKEN}"}).text
+        assert 'ffsm_plans_refused_total{reason="planner_busy"} 1' in metrics and "ffsm_plans_waiting 0" in metrics
