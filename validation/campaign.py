@@ -192,13 +192,12 @@ def merge_shards(parts: list[LoopResult], firsts: list[int], wall_s: float) -> L
 
 
 def run_in_shards(opts: CampaignOptions, sc: Scenario, ctrl: LoopController, fmu_path: Path | None,
-                  shard_runs: int) -> LoopResult:
-    """:func:`run_scenario` in consecutive shards of at most ``shard_runs`` runs, one after the other, each
+                  bounds: list[tuple[int, int]]) -> LoopResult:
+    """:func:`run_scenario` in consecutive shards (``bounds``: :func:`shard_bounds`), one after the other, each
     seeing the whole scenario's measurement errors (``shard_of``): the campaign over HTTP, whose sessions a
     service bounds per client. A hand camera's errors are drawn for the runs still going in the shard, so with
     one they are other draws than an unsharded run's."""
     t0 = time.perf_counter()
-    bounds = shard_bounds(sc.runs, shard_runs)
     parts = [run_scenario(shard_options(opts, first), scenario_rows(sc, first, runs), ctrl, fmu_path, (first, sc.runs))
              for first, runs in bounds]
     return merge_shards(parts, [first for first, _ in bounds], time.perf_counter() - t0)
@@ -229,16 +228,16 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                     ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt,
                                            opts.plan)
                 loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
-                sharded = opts.url is not None and sc.runs > opts.http_sessions
+                shards = shard_bounds(sc.runs, opts.http_sessions) if opts.url is not None else []
                 try:
-                    res = run_in_shards(opts, sc, ctrl, fmu_path, opts.http_sessions) if sharded else \
+                    res = run_in_shards(opts, sc, ctrl, fmu_path, shards) if len(shards) > 1 else \
                         run_scenario(opts, sc, ctrl, fmu_path)
                 finally:
                     if opts.url is not None:  # a campaign that failed leaves no session on the service
                         ctrl.close()
                 settings = replay_settings(opts)
-                if sharded:
-                    settings["http_shard_runs"] = [runs for _, runs in shard_bounds(sc.runs, opts.http_sessions)]
+                if len(shards) > 1:
+                    settings["http_shard_runs"] = [runs for _, runs in shards]
                 if opts.url is not None and ctrl_name == "dls-plan":  # the service's planner flew it, as it is set
                     settings = {k: v for k, v in settings.items() if k != "plan_ranker_sha256"}
                     settings |= ctrl.planner() or {}  # type: ignore[attr-defined]
