@@ -763,10 +763,10 @@ def planning(sessions: int = 20, steps: int = 300, sweep_s: float = 3.0,
     plans per session), for each of :data:`PLAN_EXECUTORS` in one run: the latency of ``POST /v1/sessions``
     with ``"controller": "dls-plan"`` for ``sessions`` held-out (start, target) pairs of the reach domain (one
     at a time), the server's own planning time, and the wall time of ``together`` such creations asked for at
-    once (plannings per second); with one worker, also the latency of one step of a policy session and of a
-    ``dls-plan`` session (``steps`` each, one at a time, medians), the step latency of a policy session stepped
-    as fast as it answers while a ``dls-plan`` session plans beside it, and how many ``dls-plan`` sessions
-    (planned first) one server steps at 33 Hz for ``sweep_s`` seconds, as the policy sessions' sweep of
+    once (plannings per second), and the step latency of a policy session stepped as fast as it answers while as
+    many ``dls-plan`` sessions plan beside it as the server has workers; with one worker, also the latency of one
+    step of a policy session and of a ``dls-plan`` session (``steps`` each, one at a time, medians); with one
+    worker process, how many ``dls-plan`` sessions (planned first) one server steps at 33 Hz for ``sweep_s`` seconds, as the policy sessions' sweep of
     :func:`main` (each steps alone: its own planner state)."""
     out: dict[str, Any] = {"sessions": sessions, "together": together,
                            "load_average_1min_before": round(os.getloadavg()[0], 2)}
@@ -839,23 +839,23 @@ def _planning(sessions: int, steps: int, sweep_s: float, sweep_counts: tuple[int
                     lat = [step_ms(c, sid, starts[0].tolist()) for _ in range(steps)]
                     out[f"step_ms_{kind}"] = {"median": round(float(np.median(lat)), 3),
                                               "p99": round(float(np.quantile(lat, 0.99)), 3)}
-                sid = c.post("/v1/sessions", json=body(0, "policy")).json()["id"]
-                result: dict[str, float] = {}
-
-                def plan_beside() -> None:
-                    result["create_s"] = create(1)
-
-                worker = threading.Thread(target=plan_beside)
-                worker.start()
-                beside = []
-                while worker.is_alive():
-                    beside.append(step_ms(c, sid, starts[0].tolist()))
-                worker.join()
-                out["policy_steps_while_planning"] = {
-                    "steps": len(beside), "median_ms": round(float(np.median(beside)), 3),
-                    "p99_ms": round(float(np.quantile(beside, 0.99)), 3), "max_ms": round(max(beside), 3),
-                    "planning_create_s": round(result["create_s"], 3)}
-                c.delete(f"/v1/sessions/{sid}")
+            # a policy session stepped flat out while as many sessions plan as the server has workers
+            sid = c.post("/v1/sessions", json=body(0, "policy")).json()["id"]
+            beside_plans = int(extra["FFSM_PLAN_WORKERS"])
+            result: list[float] = []
+            planners = [threading.Thread(target=lambda i=i: result.append(create(1 + i))) for i in range(beside_plans)]
+            for t in planners:
+                t.start()
+            beside = []
+            while any(t.is_alive() for t in planners):
+                beside.append(step_ms(c, sid, starts[0].tolist()))
+            for t in planners:
+                t.join()
+            out["policy_steps_while_planning"] = {
+                "plannings": beside_plans, "steps": len(beside), "median_ms": round(float(np.median(beside)), 3),
+                "p99_ms": round(float(np.quantile(beside, 0.99)), 3), "max_ms": round(max(beside), 3),
+                "planning_create_s": round(max(result), 3)}
+            c.delete(f"/v1/sessions/{sid}")
             sweep: dict[str, Any] = {}
             for count in sweep_counts:  # dls-plan sessions planned first, then all stepping at 33 Hz
                 sids = [c.post("/v1/sessions", json=body(i % sessions, "dls-plan")).json()["id"] for i in range(count)]
