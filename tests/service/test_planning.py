@@ -397,7 +397,7 @@ def test_creations_beyond_the_planning_queue_are_503_with_retry_after(model_path
     from service.app import create_app
     from service.settings import ServiceSettings
 
-    begun = _slow_planning(monkeypatch, 0.5)
+    begun = _slow_planning(monkeypatch, 1.0)  # the three arrive well within the first planning
     app = create_app(ServiceSettings(model_path=model_path, api_token=TOKEN, **SMALL, plan_workers=1, plan_queue=1))
     with LiveServer(app) as srv:
         answers = _create_together(srv, 3)
