@@ -14,6 +14,9 @@ sessions (created with ``"controller": "dls-plan"``; the planner's settings are 
 
 from __future__ import annotations
 
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -31,24 +34,64 @@ class HttpController:
 
     stack: str = "http"
 
-    def __init__(self, url: str, name: str = "policy", token: str | None = None, timeout_s: float = 30.0) -> None:
+    def __init__(self, url: str, name: str = "policy", token: str | None = None, timeout_s: float = 30.0,
+                 creations: int = 4, retries: int = 5) -> None:
         import httpx
 
         if name not in ("policy", "dls-plan"):
             raise ValueError(f"controller: over HTTP the service flies its own policy or its dls-plan sessions; use "
                              f"--controller policy or dls-plan, got {name!r}")
         headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self.client = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s)
+        self._connect = lambda: httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s)
+        self.client = self._connect()
         self.name = name
         self.model_id: str | None = None
         self.sessions: list[str | None] = []
+        self.creations = creations
+        """Sessions asked for at once where several runs start together (a service plans its ``dls-plan``
+        sessions ``FFSM_PLAN_WORKERS`` at a time; each session's plan depends only on its start and target)."""
+        self.retries = retries
+        """How often a request the service answers ``503`` is sent again, after its ``Retry-After``."""
+        self._local = threading.local()  # the creating threads' own clients (httpx does not promise to share one)
 
     def _post(self, path: str, body: dict[str, Any]) -> dict[str, Any]:
-        r = self.client.post(path, json=body)
+        client = getattr(self._local, "client", self.client)
+        for attempt in range(self.retries + 1):
+            r = client.post(path, json=body)
+            if r.status_code != 503 or attempt == self.retries:
+                break
+            time.sleep(min(float(r.headers.get("retry-after", "1")), 30.0))  # shed, or no planning worker free
         if r.status_code >= 400:
             hint = " (pass the service's token: --token, or FFSM_API_TOKEN)" if r.status_code == 401 else ""
-            raise ServiceError(f"service {self.client.base_url}{path}: HTTP {r.status_code}: {r.text[:500]}{hint}")
-        return r.json()
+            raise ServiceError(f"service {client.base_url}{path}: HTTP {r.status_code}: {r.text[:500]}{hint}")
+        out: dict[str, Any] = r.json()
+        return out
+
+    def _create(self, i: int, j: int, measurement: Measurement) -> None:
+        """Run ``i``'s session, from row ``j`` of ``measurement`` (its first)."""
+        self.sessions[i] = self._post("/v1/sessions", {
+            "base_position": measurement.base_position[j].tolist(),
+            "base_quaternion_wxyz": measurement.base_quaternion_wxyz[j].tolist(),
+            "joint_angles": measurement.joint_angles[j].tolist(),
+            "target_position": self.target_position[i].tolist(), "target_direction": self.target_direction[i].tolist(),
+            **({"controller": self.name} if self.name != "policy" else {})})["id"]
+
+    def _create_together(self, rows: list[tuple[int, int]], measurement: Measurement) -> None:
+        """The sessions of runs ``(i, j)`` that start now, ``creations`` at a time, each thread with its own client."""
+        clients = []
+
+        def create(row: tuple[int, int]) -> None:
+            if not hasattr(self._local, "client"):
+                self._local.client = self._connect()
+                clients.append(self._local.client)
+            self._create(*row, measurement)
+
+        try:
+            with ThreadPoolExecutor(min(self.creations, len(rows)), thread_name_prefix="ffsm-http-create") as pool:
+                list(pool.map(create, rows))
+        finally:
+            for client in clients:
+                client.close()
 
     def reset(self, n: int, target_position: np.ndarray, target_direction: np.ndarray) -> None:
         self.close()
@@ -59,17 +102,15 @@ class HttpController:
     def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput:
         rates = np.zeros((len(idx), N_JOINTS))
         intervened = np.zeros(len(idx), dtype=bool)
-        for j, i in enumerate(idx):
-            base = {"base_position": measurement.base_position[j].tolist(),
-                    "base_quaternion_wxyz": measurement.base_quaternion_wxyz[j].tolist()}
+        starting = [(int(i), j) for j, i in enumerate(idx) if self.sessions[i] is None]
+        if len(starting) > 1 and self.creations > 1:
+            self._create_together(starting, measurement)
+        for i, j in starting:
             if self.sessions[i] is None:
-                created = self._post("/v1/sessions", {
-                    **base, "joint_angles": measurement.joint_angles[j].tolist(),
-                    "target_position": self.target_position[i].tolist(),
-                    "target_direction": self.target_direction[i].tolist(),
-                    **({"controller": self.name} if self.name != "policy" else {})})
-                self.sessions[i] = created["id"]
-            body = dict(base)
+                self._create(i, j, measurement)
+        for j, i in enumerate(idx):
+            body = {"base_position": measurement.base_position[j].tolist(),
+                    "base_quaternion_wxyz": measurement.base_quaternion_wxyz[j].tolist()}
             if measurement.valid[j]:
                 body["joint_angles"] = measurement.joint_angles[j].tolist()
             m = measurement

@@ -110,3 +110,39 @@ def test_http_mode_refuses_a_baseline(server: str) -> None:
 
     with pytest.raises(ValueError, match="--controller policy or dls-plan"):
         HttpController(server, "gjm-dls")
+
+
+def test_sessions_created_together_fly_as_those_created_one_by_one(server: str, toy_policy: Path) -> None:
+    """Each dls-plan session's plan depends only on its start and target, so creating the runs' sessions
+    together (up to four at a time, the default) gives the records of creating them one after the other."""
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.harness import LoopConfig
+
+    common = dict(scenarios=("random",), controllers=("dls-plan",), model=toy_policy, runs=3,
+                  loop=LoopConfig(max_steps=50), seed=3, url=server)
+    (together,), _ = run_campaign(CampaignOptions(**common))
+    (one_by_one,), _ = run_campaign(CampaignOptions(**common, http_creations=1))
+    _same_records(one_by_one, together, 50)
+
+
+def test_a_creation_refused_for_want_of_a_planning_worker_is_sent_again(toy_policy: Path) -> None:
+    """Against a service with one planning worker and no queue, three of four sessions asked for at once are
+    refused 503 ``planner_busy``; the campaign sends each again after its ``Retry-After`` and flies all four."""
+    import httpx
+
+    from service.app import create_app
+    from service.settings import ServiceSettings
+    from tests.service.conftest import LiveServer
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.harness import LoopConfig
+
+    app = create_app(ServiceSettings(model_path=toy_policy, plan_seeds=2, plan_via_seeds=2, plan_ranker="none",
+                                     plan_workers=1, plan_queue=0, plan_processes=False))
+    with LiveServer(app) as srv:
+        common = dict(scenarios=("random",), controllers=("dls-plan",), model=toy_policy, runs=4,
+                      loop=LoopConfig(max_steps=30), seed=3, url=srv.url)
+        (summary,), _ = run_campaign(CampaignOptions(**common))
+        metrics = httpx.get(f"{srv.url}/metrics").text
+    assert summary["runs"] == 4 and all(r["steps"] == 30 for r in summary["records"])
+    refused = next(line for line in metrics.splitlines() if line.startswith('ffsm_plans_refused_total{reason="planner_busy"}'))
+    assert int(refused.split()[-1]) >= 1 and "ffsm_plans_total 4" in metrics
