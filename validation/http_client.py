@@ -9,7 +9,9 @@ left out where the measurement dropped out); the command is the response's
 process). The service flies its own policy (``--controller policy``: the model is whatever the service
 loaded; its id is recorded in :attr:`model_id`) or, with ``--controller dls-plan``, its ``dls-plan``
 sessions (created with ``"controller": "dls-plan"``; the planner's settings are the service's own,
-:meth:`HttpController.planner`).
+:meth:`HttpController.planner`). The sessions of runs that start together are asked for
+:attr:`HttpController.creations` at a time; a request answered ``503`` (shed, or no planning worker free) is
+sent again after its ``Retry-After``, :attr:`HttpController.retries` times at most.
 """
 
 from __future__ import annotations
