@@ -158,7 +158,7 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["validate", "--controller", "dls-plan", "--plan-via-seeds", "4", "--url", "{unreachable}"],
      ("--plan-*", "over --url the service's own planner flies", "FFSM_PLAN_")),
     (["validate", "--http-sessions", "8"], ("--http-sessions", "applies to campaigns over --url only")),
-    (["validate", "--http-creations", "2"], ("--http-creations", "applies to campaigns over --url only")),
+    (["validate", "--http-concurrency", "2"], ("--http-concurrency", "applies to campaigns over --url only")),
     (["validate", "--http-sessions", "0", "--url", "{unreachable}"], ("--http-sessions", "expected a positive integer")),
     # train (every flag is a TrainConfig field)
     (["train"], ("--out", "required")),

@@ -50,10 +50,10 @@ class CampaignOptions:
     """Over HTTP, the most sessions the campaign holds on the service at once: a scenario of more runs flies
     them in consecutive shards of at most this many (:func:`run_in_shards`; each shard's sessions deleted
     before the next), below the service's per-client bound (``FFSM_MAX_SESSIONS_PER_CLIENT``, 256 by default)."""
-    http_creations: int = 4
-    """Over HTTP, the sessions asked for at once where runs start together (a service plans ``dls-plan``
-    sessions ``FFSM_PLAN_WORKERS`` at a time, the rest wait or are refused ``503``, which the campaign retries
-    after its ``Retry-After``); 1: one after the other."""
+    http_concurrency: int = 4
+    """Over HTTP, the requests in flight at once (the runs' session creations, then their steps; a service
+    batches concurrent policy steps and plans ``dls-plan`` sessions ``FFSM_PLAN_WORKERS`` at a time, a ``503``
+    is sent again after its ``Retry-After``); 1: one after the other."""
     runs: int | None = None
     """Runs per scenario (``None``: the scenario's default)."""
     seed: int = 0
@@ -228,7 +228,7 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                     from validation.http_client import HttpController
 
                     ctrl: LoopController = HttpController(opts.url, ctrl_name, token=opts.token,
-                                                          creations=opts.http_creations)
+                                                          concurrency=opts.http_concurrency)
                 else:
                     ctrl = make_controller(ctrl_name, opts.model, opts.runtime, opts.apf_prediction, opts.loop.dt,
                                            opts.plan)

@@ -189,9 +189,9 @@ def _validate(args: argparse.Namespace) -> int:
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
         plan=plan_config(args),
         dispersion=_dispersion(args, scenarios, model), starts=args.starts,
-        **{name: getattr(args, name) for name in ("http_sessions", "http_creations") if getattr(args, name) is not None},
+        **{name: getattr(args, name) for name in ("http_sessions", "http_concurrency") if getattr(args, name) is not None},
     )
-    for name in ("http_sessions", "http_creations"):
+    for name in ("http_sessions", "http_concurrency"):
         if getattr(args, name) is not None and args.url is None:
             flag = "--" + name.replace("_", "-")
             raise CommandError(f"{flag}: applies to campaigns over --url only, got {flag} {getattr(args, name)} "
@@ -428,10 +428,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --url: the most sessions the campaign holds on the service at once, >= 1; more runs "
                         "fly in consecutive shards of at most this many (default 128, below the service's "
                         "per-client bound FFSM_MAX_SESSIONS_PER_CLIENT, 256 by default)")
-    p.add_argument("--http-creations", type=positive_int, default=None,
-                   help="with --url: sessions asked for at once where runs start together, >= 1 (default 4; a "
-                        "service plans FFSM_PLAN_WORKERS dls-plan sessions at a time, and a 503 is sent again "
-                        "after its Retry-After)")
+    p.add_argument("--http-concurrency", type=positive_int, default=None,
+                   help="with --url: requests in flight at once (the runs' session creations, then their steps), "
+                        ">= 1 (default 4; a 503 is sent again after its Retry-After)")
     p.add_argument("--stack", default="runtime", type=_stack, metavar="runtime",
                    help="in-process controller stack: runtime (the runtime's estimator, policy and safety filter) "
                         "is the only one; kept so that scripts passing it keep working")

@@ -9,15 +9,16 @@ left out where the measurement dropped out); the command is the response's
 process). The service flies its own policy (``--controller policy``: the model is whatever the service
 loaded; its id is recorded in :attr:`model_id`) or, with ``--controller dls-plan``, its ``dls-plan``
 sessions (created with ``"controller": "dls-plan"``; the planner's settings are the service's own,
-:meth:`HttpController.planner`). The sessions of runs that start together are asked for
-:attr:`HttpController.creations` at a time; a request answered ``503`` (shed, or no planning worker free) is
-sent again after its ``Retry-After``, :attr:`HttpController.retries` times at most.
+:meth:`HttpController.planner`). The requests of a step go :attr:`HttpController.concurrency` at a time; a
+request answered ``503`` (shed, or no planning worker free) is sent again after its ``Retry-After``,
+:attr:`HttpController.retries` times at most.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -37,24 +38,43 @@ class HttpController:
     stack: str = "http"
 
     def __init__(self, url: str, name: str = "policy", token: str | None = None, timeout_s: float = 30.0,
-                 creations: int = 4, retries: int = 5) -> None:
+                 concurrency: int = 4, retries: int = 5) -> None:
         import httpx
 
         if name not in ("policy", "dls-plan"):
             raise ValueError(f"controller: over HTTP the service flies its own policy or its dls-plan sessions; use "
                              f"--controller policy or dls-plan, got {name!r}")
+        if concurrency < 1:
+            raise ValueError(f"concurrency: expected >= 1 requests at once, got {concurrency}")
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         self._connect = lambda: httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s)
         self.client = self._connect()
         self.name = name
         self.model_id: str | None = None
         self.sessions: list[str | None] = []
-        self.creations = creations
-        """Sessions asked for at once where several runs start together (a service plans its ``dls-plan``
-        sessions ``FFSM_PLAN_WORKERS`` at a time; each session's plan depends only on its start and target)."""
+        self.concurrency = concurrency
+        """Requests in flight at once: the runs' session creations, then their steps, each thread with its own
+        client (httpx does not promise to share one). Each session is the service's own state, so the order
+        of the requests does not enter what they answer; the service batches concurrent policy steps and plans
+        ``dls-plan`` sessions ``FFSM_PLAN_WORKERS`` at a time."""
         self.retries = retries
         """How often a request the service answers ``503`` is sent again, after its ``Retry-After``."""
-        self._local = threading.local()  # the creating threads' own clients (httpx does not promise to share one)
+        self._local = threading.local()
+        self._pool: ThreadPoolExecutor | None = None
+        self._clients: list[Any] = []
+
+    def _open(self) -> None:
+        """A request thread's start: its own client."""
+        self._local.client = self._connect()
+        self._clients.append(self._local.client)
+
+    def _map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
+        """``fn`` of each item, :attr:`concurrency` at once, in the items' order."""
+        if self.concurrency == 1 or len(items) < 2:
+            return [fn(x) for x in items]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.concurrency, "ffsm-http", initializer=self._open)
+        return list(self._pool.map(fn, items))
 
     def _post(self, path: str, body: dict[str, Any]) -> dict[str, Any]:
         client = getattr(self._local, "client", self.client)
@@ -78,22 +98,20 @@ class HttpController:
             "target_position": self.target_position[i].tolist(), "target_direction": self.target_direction[i].tolist(),
             **({"controller": self.name} if self.name != "policy" else {})})["id"]
 
-    def _create_together(self, rows: list[tuple[int, int]], measurement: Measurement) -> None:
-        """The sessions of runs ``(i, j)`` that start now, ``creations`` at a time, each thread with its own client."""
-        clients = []
-
-        def create(row: tuple[int, int]) -> None:
-            if not hasattr(self._local, "client"):
-                self._local.client = self._connect()
-                clients.append(self._local.client)
-            self._create(*row, measurement)
-
-        try:
-            with ThreadPoolExecutor(min(self.creations, len(rows)), thread_name_prefix="ffsm-http-create") as pool:
-                list(pool.map(create, rows))
-        finally:
-            for client in clients:
-                client.close()
+    @staticmethod
+    def _step_body(j: int, m: Measurement) -> dict[str, Any]:
+        """Row ``j`` of ``m`` as a session step's body (the joint angles left out where they dropped out)."""
+        body: dict[str, Any] = {"base_position": m.base_position[j].tolist(),
+                                "base_quaternion_wxyz": m.base_quaternion_wxyz[j].tolist()}
+        if m.valid[j]:
+            body["joint_angles"] = m.joint_angles[j].tolist()
+        if m.target_position_E is not None and m.target_direction_E is not None and m.camera_seen is not None \
+                and m.camera_seen[j]:
+            body["target_in_ee"] = {"position": m.target_position_E[j].tolist(),
+                                    "direction": m.target_direction_E[j].tolist()} | (
+                {} if m.camera_std is None else {"position_std": float(m.camera_std[0]),
+                                                 "direction_std": float(m.camera_std[1])})
+        return body
 
     def reset(self, n: int, target_position: np.ndarray, target_direction: np.ndarray) -> None:
         self.close()
@@ -102,29 +120,13 @@ class HttpController:
         self.sessions = [None] * n
 
     def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput:
-        rates = np.zeros((len(idx), N_JOINTS))
-        intervened = np.zeros(len(idx), dtype=bool)
-        starting = [(int(i), j) for j, i in enumerate(idx) if self.sessions[i] is None]
-        if len(starting) > 1 and self.creations > 1:
-            self._create_together(starting, measurement)
-        for i, j in starting:
-            if self.sessions[i] is None:
-                self._create(i, j, measurement)
-        for j, i in enumerate(idx):
-            body = {"base_position": measurement.base_position[j].tolist(),
-                    "base_quaternion_wxyz": measurement.base_quaternion_wxyz[j].tolist()}
-            if measurement.valid[j]:
-                body["joint_angles"] = measurement.joint_angles[j].tolist()
-            m = measurement
-            if m.target_position_E is not None and m.target_direction_E is not None and m.camera_seen is not None \
-                    and m.camera_seen[j]:
-                body["target_in_ee"] = {"position": m.target_position_E[j].tolist(),
-                                        "direction": m.target_direction_E[j].tolist()} | (
-                    {} if m.camera_std is None else {"position_std": float(m.camera_std[0]),
-                                                     "direction_std": float(m.camera_std[1])})
-            out = self._post(f"/v1/sessions/{self.sessions[i]}/step", body)
-            rates[j] = out["joint_rates"]
-            intervened[j] = bool(out["safety"]["intervened_beyond_rate_clip"])
+        rows = [(int(i), j) for j, i in enumerate(idx)]
+        self._map(lambda r: self._create(r[0], r[1], measurement), [r for r in rows if self.sessions[r[0]] is None])
+        outs = self._map(lambda r: self._post(f"/v1/sessions/{self.sessions[r[0]]}/step",
+                                              self._step_body(r[1], measurement)), rows)
+        rates = np.array([out["joint_rates"] for out in outs], float).reshape(len(idx), N_JOINTS)
+        intervened = np.array([bool(out["safety"]["intervened_beyond_rate_clip"]) for out in outs], bool)
+        for out in outs:
             self.model_id = out.get("model_id", self.model_id)
         return StepOutput(rates, intervened)
 
@@ -137,7 +139,14 @@ class HttpController:
         return planner
 
     def close(self) -> None:
-        """Delete the sessions of the last campaign."""
+        """Stop the request threads (after the requests they have begun) and their clients; delete the sessions
+        of the last campaign, those made by requests still in flight when a step failed included."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        for client in self._clients:
+            client.close()
+        self._clients = []
         for sid in self.sessions:
             if sid is not None:
                 self.client.delete(f"/v1/sessions/{sid}")

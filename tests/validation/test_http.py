@@ -112,16 +112,17 @@ def test_http_mode_refuses_a_baseline(server: str) -> None:
         HttpController(server, "gjm-dls")
 
 
-def test_sessions_created_together_fly_as_those_created_one_by_one(server: str, toy_policy: Path) -> None:
-    """Each dls-plan session's plan depends only on its start and target, so creating the runs' sessions
-    together (up to four at a time, the default) gives the records of creating them one after the other."""
+def test_requests_sent_together_fly_as_those_sent_one_by_one(server: str, toy_policy: Path) -> None:
+    """Each dls-plan session's plan depends only on its start and target, and each step on its session, so
+    creating and stepping the runs' sessions four requests at a time (the default) gives the records of one
+    request after the other."""
     from validation.campaign import CampaignOptions, run_campaign
     from validation.harness import LoopConfig
 
     common = dict(scenarios=("random",), controllers=("dls-plan",), model=toy_policy, runs=3,
                   loop=LoopConfig(max_steps=50), seed=3, url=server)
     (together,), _ = run_campaign(CampaignOptions(**common))
-    (one_by_one,), _ = run_campaign(CampaignOptions(**common, http_creations=1))
+    (one_by_one,), _ = run_campaign(CampaignOptions(**common, http_concurrency=1))
     _same_records(one_by_one, together, 50)
 
 
