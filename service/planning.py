@@ -161,14 +161,11 @@ class Planning:
         """A new controller for one session: a fresh planner (its own per-run state) behind an estimator and a
         safety filter set as ``served``'s, taking the targets ``served``'s policy takes."""
         pol = served.policy
-        planner = DlsPlan(self.config, self._limits(served), float(pol.dt), served.params, ranker=self.ranker)
+        planner = DlsPlan(self.config, LimitsConfig.at(float(pol.action_limit), float(pol.dt)), float(pol.dt),
+                          served.params, ranker=self.ranker)
         model = BaselinePolicy(planner, "dls-plan", float(pol.action_limit), float(pol.dt), pol.target_domain,
                                self.model_id)
         return Controller(model, served.config, served.params, served.success)
-
-    @staticmethod
-    def _limits(served: Controller) -> LimitsConfig:
-        return LimitsConfig.at(float(served.policy.action_limit), float(served.policy.dt))
 
     def _job(self, planner: DlsPlan, obs: np.ndarray) -> tuple[Executor | None, Callable[..., RunPlan], tuple]:
         """Where the planning runs (``None``: a thread) and what it calls."""
