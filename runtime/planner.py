@@ -21,6 +21,7 @@ what ``dls-lookahead`` (:mod:`validation.baselines`) looks ahead with.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -207,6 +208,17 @@ class RunPlan:
     """The chosen candidate's :attr:`Rollouts.score` (``nan``: none rolled out)."""
 
 
+def run_stream(seed: int, start: PlantState, target_position: np.ndarray,
+               target_direction: np.ndarray) -> np.random.Generator:
+    """The random stream one run's path proposals are drawn from: seeded by ``seed`` and the run's start
+    ``start`` (one state: base position and attitude, joint angles) and target ``(3,)``, ``(3,)``, each
+    rounded to 1e-9 of its unit, so that a run draws the same proposals wherever it is planned."""
+    key = np.concatenate([np.ravel(x) for x in (start.base_position, start.base_quaternion_wxyz,
+                                                 start.joint_angles, target_position, target_direction)])
+    digest = hashlib.blake2b((np.round(np.asarray(key, float), 9) + 0.0).tobytes(), digest_size=16).digest()
+    return np.random.default_rng([int(seed), *np.frombuffer(digest, dtype=np.uint32).tolist()])
+
+
 @dataclass(frozen=True)
 class PlanConfig:
     """Settings of ``dls-plan`` (:class:`DlsPlan`)."""
@@ -233,7 +245,10 @@ class PlanConfig:
     plans: 0.5 / 1 / 2 / 3 / 5 rad gave 79.8 / 83.4 / 89.6 / 90.8 / 87.2 % behind the runtime (no via
     plans: 76.6 %)."""
     seed: int = 0
-    """Seed of the random stream the seed configurations and via points are drawn from."""
+    """Seed of the random streams the seed configurations and via points are drawn from: each run draws
+    its own from a stream seeded by this and the run's start state and target (:func:`run_stream`), so a
+    run's plan is the same however it is planned, alone or in a batch of any runs, in a campaign, in a
+    service session or in a planning worker."""
     objective: str = "time"
     """Which candidate a run follows: ``time``, the one that succeeds soonest; ``base-turn``, among those
     that succeed the one whose base has turned least at its success. Where none
@@ -312,7 +327,6 @@ class DlsPlan(PerRun):
         self.params = params
         self.dt = float(dt)
         self.env_config = EnvConfig(dt=self.dt, qdot_max=limits.dls.qdot_max, max_steps=config.horizon_steps + 1)
-        self.rng = np.random.default_rng(config.seed)
         self.ranker = ranker if ranker is not None or config.ranker is None else PathRanker(config.ranker)
         """The path ranker (``ranker``, one several planners may share, else :attr:`PlanConfig.ranker`'s file)."""
         self._start(0)
@@ -347,38 +361,49 @@ class DlsPlan(PerRun):
             state, arm = plant_step(state, dq, 1.0 / steps, self.params, arm)
         return state
 
-    def draw_paths(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
+    def draw_paths(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
+                   rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Path proposals for each state, as :meth:`plan_paths` takes them: via points and the seed
         configurations of the ends' inverse kinematics, both ``(n, K, 7)`` with ``K = config.seeds +
         config.via_seeds``; the first ``config.seeds`` are straight (via point = start), the rest detours.
         Without a ranker (:attr:`PlanConfig.ranker`) they are random (:meth:`_draw`); with one,
         :attr:`PlanConfig.proposals` times as many of each kind are drawn and the ranker keeps the best
         ``config.seeds`` straight ones and ``config.via_seeds`` detours of each state, in the order they
-        were drawn (so with ``proposals = 1`` it keeps what the planner without it draws)."""
+        were drawn (so with ``proposals = 1`` it keeps what the planner without it draws). Each state's
+        are drawn from its own stream (:func:`run_stream`), or, given ``rng``, all from that one in turn
+        (how ``ffsm ranker-data`` draws a chunk's: :func:`validation.plan_ranker.label_proposals`)."""
         cfg = self.config
         if self.ranker is None:
-            return self._draw(state, cfg.seeds, cfg.via_seeds)
+            return self._draw(state, target_position, target_direction, cfg.seeds, cfg.via_seeds, rng)
         m = cfg.proposals
-        via, seeds = self._draw(state, m * cfg.seeds, m * cfg.via_seeds)
+        via, seeds = self._draw(state, target_position, target_direction, m * cfg.seeds, m * cfg.via_seeds, rng)
         logit = self.ranker(path_features(state, target_position, target_direction, via, seeds))
         straight = np.argsort(-logit[:, :m * cfg.seeds], axis=1, kind="stable")[:, :cfg.seeds]
         detours = m * cfg.seeds + np.argsort(-logit[:, m * cfg.seeds:], axis=1, kind="stable")[:, :cfg.via_seeds]
         keep = np.sort(np.concatenate((straight, detours), axis=1), axis=1)  # in the order they were drawn
         return (np.take_along_axis(via, keep[..., None], axis=1), np.take_along_axis(seeds, keep[..., None], axis=1))
 
-    def _draw(self, state: PlantState, straight: int, detours: int) -> tuple[np.ndarray, np.ndarray]:
+    def _draw(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray, straight: int,
+              detours: int, rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Random proposals ``(n, straight + detours, 7)`` of each state (:meth:`draw_paths`' layout): the
         seeds random collision-free configurations (the start set ``random`` of :mod:`plant.starts`), the
-        via points the start moved by :attr:`PlanConfig.via_spread` at most (kept inside the joint range)."""
+        via points the start moved by :attr:`PlanConfig.via_spread` at most (kept inside the joint range);
+        each state's from its own :func:`run_stream`, or all from ``rng`` where given."""
         n, K = state.joint_angles.shape[0], straight + detours
+        if rng is None:
+            via, seeds = np.zeros((n, K, N_JOINTS)), np.zeros((n, K, N_JOINTS))
+            for i in range(n):
+                one, tp, td = state.take(np.array([i])), target_position[i], target_direction[i]
+                via[i], seeds[i] = (x[0] for x in self._draw(one, tp[None], td[None], straight, detours,
+                                                             run_stream(self.config.seed, one, tp, td)))
+            return via, seeds
         lower, upper = self.params.joint_limits
         margin = self.limits.joint_margin
-        seeds = sample_starts("random", n * K, self.rng, self.params).reshape(n, K, N_JOINTS)
+        seeds = sample_starts("random", n * K, rng, self.params).reshape(n, K, N_JOINTS)
         via = np.repeat(state.joint_angles[:, None, :], K, axis=1)
         if detours:
             spread = self.config.via_spread
-            via[:, straight:] = np.clip(via[:, straight:] + self.rng.uniform(-spread, spread, (n, detours, N_JOINTS)),
+            via[:, straight:] = np.clip(via[:, straight:] + rng.uniform(-spread, spread, (n, detours, N_JOINTS)),
                                         lower + margin, upper - margin)
         return via, seeds
 

@@ -12,8 +12,9 @@ on another core, never holding the event loop's interpreter lock; its steps then
 path, then ``dls-limits``), at about a policy step's cost, in the server's process.
 
 The planner's settings are the operator's (``FFSM_PLAN_*``, :class:`service.settings.ServiceSettings`),
-the same for every session; each session's random proposals come from the stream of
-:attr:`runtime.planner.PlanConfig.seed`, so one start and target give one plan.
+the same for every session; each session's random proposals come from its run's own stream
+(:func:`runtime.planner.run_stream`: the seed, the start and the target), so one start and target give one
+plan, the one the in-process planner makes of them in a campaign's batch.
 """
 
 from __future__ import annotations
@@ -71,8 +72,8 @@ class PlannerUnavailable(RuntimeError):
 def plan_run(config: PlanConfig, limits: LimitsConfig, dt: float, params: RobotParams, ranker: PathRanker | None,
              obs: np.ndarray) -> RunPlan:
     """One run's plan from its first observation ``(1, OBS_DIM)``, made by a fresh :class:`DlsPlan` (its random
-    proposals from the start of ``config.seed``'s stream, so one start and target give one plan, wherever it
-    is made), ranked by ``ranker``: what a session's own planner then flies (:meth:`DlsPlan.adopt`)."""
+    proposals from the run's own stream, so one start and target give one plan, wherever it is made),
+    ranked by ``ranker``: what a session's own planner then flies (:meth:`DlsPlan.adopt`)."""
     planner = DlsPlan(config, limits, dt, params, ranker=ranker)
     planner.prepare(obs)
     return planner.run_plan(0)

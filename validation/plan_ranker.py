@@ -25,13 +25,14 @@ if TYPE_CHECKING:
 
 
 def label_proposals(planner: DlsPlan, state: PlantState, target_position: np.ndarray,
-                    target_direction: np.ndarray) -> dict[str, np.ndarray]:
-    """Draw ``planner``'s random proposals for each state, plan every one and roll it out in full
+                    target_direction: np.ndarray, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+    """Draw ``planner``'s random proposals for each state (each from its run's stream, or all from
+    ``rng``: :meth:`DlsPlan.draw_paths`), plan every one and roll it out in full
     (:meth:`DlsPlan.outcomes`, no cut): the labels a ranker is fitted to. Returns ``features`` ``(n, K,
     N_FEATURES)``, ``success`` ``(n, K)`` (the plan reaches the target within the planner's horizon),
     ``score`` ``(n, K)`` (:attr:`Rollouts.score`), ``peak_turn`` ``(n, K)`` rad, and
     ``dls_limits_success`` ``(n,)`` (``dls-limits`` from the start, the candidate every run has)."""
-    via, seeds = planner.draw_paths(state, target_position, target_direction)
+    via, seeds = planner.draw_paths(state, target_position, target_direction, rng)
     via, ends = planner.plan_paths(state, target_position, target_direction, (via, seeds))
     found = planner.outcomes(state, target_position, target_direction, ends, via)
     horizon = planner.config.horizon_steps
@@ -47,7 +48,8 @@ def gather_labels(out: str | Path, seed: int, chunks: int, chunk_pairs: int = 20
     ``(chunk_pairs, seed + c)`` (starts of the set ``starts`` of :mod:`plant.starts`, targets of
     :class:`plant.domain.ReachDomain`) labelled by
     :func:`label_proposals` with ``dls-plan``'s ``seeds`` straight and ``via_seeds`` detour proposals
-    drawn from its random stream of seed ``seed + c``. The file is rewritten after every chunk (atomically)
+    drawn in turn from one random stream of seed ``seed + c`` (the chunk's, not each run's: so the labels of
+    ``models/path_ranker.onnx`` are drawn again as they were). The file is rewritten after every chunk (atomically)
     and a rerun goes on from the chunks it holds, so a stopped run resumes; a rerun with other settings than
     the file's is refused. Choose ``seed`` so that ``seed .. seed + chunks - 1`` avoid the seeds of the sets a
     planner is measured on."""
@@ -79,7 +81,7 @@ def gather_labels(out: str | Path, seed: int, chunks: int, chunk_pairs: int = 20
         start, targets = sample_pairs(chunk_pairs, seed + c, ReachDomain(), config)
         state = PlantState.at_rest(start, config.base_position)
         planner = DlsPlan(PlanConfig(seeds=seeds, via_seeds=via_seeds, seed=seed + c))
-        labels = label_proposals(planner, state, targets.position, targets.direction)
+        labels = label_proposals(planner, state, targets.position, targets.direction, np.random.default_rng(seed + c))
         for k, v in labels.items():
             held.setdefault(k, []).append(v)
         arrays: dict[str, Any] = {k: np.concatenate(v) for k, v in held.items()}

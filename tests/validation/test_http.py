@@ -64,15 +64,15 @@ def test_http_mode_equals_in_process(server: str, toy_policy: Path) -> None:
 
 
 def test_http_dls_plan_equals_in_process(server: str, toy_policy: Path) -> None:
-    """A run flown by the service's dls-plan sessions is the in-process planner's run, with the same
-    noise (one run: each session draws its proposals from the planner's stream as a batch's first run
-    does); the report records the service's planner settings."""
+    """Runs flown by the service's dls-plan sessions, each planned alone, are the in-process planner's runs,
+    planned as one batch, with the same noise (each run draws its proposals from its own stream); the report
+    records the service's planner settings."""
     from runtime.planner import PlanConfig
     from validation.campaign import CampaignOptions, run_campaign
     from validation.harness import LoopConfig
     from validation.noise import NoiseConfig
 
-    common = dict(scenarios=("random",), controllers=("dls-plan",), model=toy_policy, runs=1,
+    common = dict(scenarios=("random",), controllers=("dls-plan",), model=toy_policy, runs=3,
                   loop=LoopConfig(max_steps=120), noise=NoiseConfig(uniform_deg=1.0, dropout_prob=0.1), seed=6)
     (local,), _ = run_campaign(CampaignOptions(**common, plan=PlanConfig(seeds=2, via_seeds=2)))
     (remote,), _ = run_campaign(CampaignOptions(**common, url=server))

@@ -171,6 +171,36 @@ def test_a_plan_adopted_from_another_planner_flies_as_the_planners_own() -> None
             obs, *_ = env.step(a)
 
 
+def test_a_runs_plan_is_the_same_alone_as_in_any_batch() -> None:
+    """Each run draws its proposals from its own stream, seeded by the planner's seed, its start and its
+    target: planned alone, in a batch in any order, or by a planner that has planned other runs before, it
+    gets the same plan (with the shipped path ranker rating them, so its batched inference too); a start
+    that differs below the stream's rounding draws the same proposals; another seed draws others."""
+    from runtime.planner import run_stream
+
+    starts, targets = held_out_pairs(3, 48, DEFAULT_DOMAIN, CFG)
+    ranker = str(Path(__file__).resolve().parents[2] / "models" / "path_ranker.onnx")
+    cfg = PlanConfig(seeds=2, via_seeds=2, horizon_steps=600, ranker=ranker, proposals=2)
+    state, tp, td = _start_state(starts), targets.position, targets.direction
+    used = DlsPlan(cfg)
+    used.plan(state.take([2, 0]), tp[[2, 0]], td[[2, 0]])
+    batch = used.plan(state.take([1, 2, 0]), tp[[1, 2, 0]], td[[1, 2, 0]])
+    for row, i in enumerate((1, 2, 0)):
+        alone = DlsPlan(cfg).plan(state.take([i]), tp[[i]], td[[i]])
+        for a, b, name in zip(alone, batch, ("via", "goal", "score"), strict=True):
+            np.testing.assert_array_equal(a[0], b[row], err_msg=f"run {i}: {name}")
+    plan = DlsPlan(cfg)
+    via, seeds = plan.draw_paths(state, tp, td)
+    nudged = PlantState(state.base_position, state.base_quaternion_wxyz, state.joint_angles + 1e-13)
+    nudged_via, nudged_seeds = plan.draw_paths(nudged, tp, td)
+    np.testing.assert_array_equal(nudged_seeds, seeds)
+    np.testing.assert_allclose(nudged_via, via, rtol=0, atol=1e-12)  # via points: the (nudged) start moved
+    other = DlsPlan(PlanConfig(seeds=2, via_seeds=2, seed=1)).draw_paths(state, tp, td)
+    assert not np.allclose(other[1], DlsPlan(PlanConfig(seeds=2, via_seeds=2)).draw_paths(state, tp, td)[1])
+    a, b = (run_stream(0, state.take([0]), tp[0], td[0]).uniform(size=4) for _ in range(2))
+    np.testing.assert_array_equal(a, b)
+
+
 def test_it_follows_the_candidate_that_succeeds_soonest() -> None:
     """The chosen plan's rollout score against the run it then makes on the plant."""
     starts, targets = held_out_pairs(6, 43, DEFAULT_DOMAIN, CFG)
@@ -431,7 +461,7 @@ def test_roll_outs_cut_short_at_the_first_success_choose_what_the_full_ones_choo
     base-turn bound): the candidate it follows and its score are those of the full roll-outs, the
     candidates cut short score as no success, and a run where nothing succeeds is rolled out in full."""
     bound = None if bound_deg is None else math.radians(bound_deg)
-    plan, state, targets, vias, ends = _via_candidates(8, 47, max_base_turn=bound)
+    plan, state, targets, vias, ends = _via_candidates(8, 48, max_base_turn=bound)
     full = plan.outcomes(state, targets.position, targets.direction, ends, vias)
     cut = plan.outcomes(state, targets.position, targets.direction, ends, vias, first_success=True)
     rows = np.arange(8)
