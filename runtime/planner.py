@@ -278,6 +278,7 @@ class PlanConfig:
 
     def __post_init__(self) -> None:
         rules = {"seeds": (self.seeds >= 0, ">= 0"), "via_seeds": (self.via_seeds >= 0, ">= 0"),
+                 "seed": (self.seed >= 0, ">= 0"),
                  "proposals": (self.proposals >= 1, ">= 1"),
                  "via_spread": (self.via_spread > 0, "> 0"), "iterations": (self.iterations >= 1, ">= 1"),
                  "ik_step": (self.ik_step > 0, "> 0"), "substep": (self.substep > 0, "> 0"),

@@ -134,6 +134,7 @@ CASES: list[tuple[list[str], tuple[str, ...]]] = [
     (["validate", "--plan-max-base-turn", "0"], ("--plan-max-base-turn", "expected an angle in (0, 180] degrees")),
     (["validate", "--stack", "standalone"], ("--stack", "the standalone stack was removed")),
     (["validate", "--plan-proposals", "0"], ("--plan-proposals", "expected a positive integer")),
+    (["validate", "--plan-rng-seed", "-2"], ("--plan-rng-seed", "expected an integer >= 0")),
     (["validate", "--controller", "dls-plan", "--plan-ranker", "{missing}"], ("--plan-ranker", "not found")),
     (["validate", "--controller", "dls-plan", "--plan-ranker", "{corrupt_onnx}"],
      ("--plan-ranker", "not a loadable ONNX model")),

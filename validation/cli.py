@@ -71,7 +71,7 @@ def _camera(args: argparse.Namespace) -> Any:
 
 def add_plan_arguments(p: argparse.ArgumentParser) -> None:
     """``--plan-seeds``, ``--plan-via-seeds``, ``--plan-via-spread``, ``--plan-ranker``, ``--plan-proposals``,
-    ``--plan-objective`` and ``--plan-max-base-turn``: the settings of ``dls-plan``
+    ``--plan-objective``, ``--plan-max-base-turn`` and ``--plan-rng-seed``: the settings of ``dls-plan``
     (``ffsm validate``, ``ffsm evaluate``)."""
     from runtime.planner import PLAN_OBJECTIVES, PlanConfig
 
@@ -98,6 +98,10 @@ def add_plan_arguments(p: argparse.ArgumentParser) -> None:
                    help="dls-plan chooses by its objective among the plans that reach the target with the base "
                         "never turned more than DEG degrees from its start attitude on the way; where none does, the "
                         "one of those reaching it that turns it least (default: no bound)")
+    p.add_argument("--plan-rng-seed", type=non_negative_int, default=PlanConfig.seed, metavar="S",
+                   help="seed of dls-plan's random path proposals: each run draws its own from S, its start and its "
+                        "target, so another S measures how much a campaign's figures owe to the draws (>= 0; "
+                        "default %(default)s)")
 
 
 def plan_config(args: argparse.Namespace) -> Any:
@@ -116,7 +120,7 @@ def plan_config(args: argparse.Namespace) -> Any:
             raise CommandError(f"--plan-ranker: {e}") from None
     config = PlanConfig(seeds=args.plan_seeds, via_seeds=args.plan_via_seeds, via_spread=args.plan_via_spread,
                         objective=args.plan_objective, max_base_turn=bound, ranker=ranker,
-                        proposals=args.plan_proposals)
+                        proposals=args.plan_proposals, seed=args.plan_rng_seed)
     if getattr(args, "url", None) is not None and config != PlanConfig():
         raise CommandError("--plan-*: set the in-process dls-plan; over --url the service's own planner flies "
                            "(its FFSM_PLAN_* settings, GET /v1/model's planner)")

@@ -275,7 +275,7 @@ def test_named_runs_keep_their_path_when_others_drop_out() -> None:
     ({"substep": -0.1}, "substep"), ({"horizon_steps": 0}, "horizon_steps"),
     ({"objective": "stillest"}, "objective = 'stillest' \\(must be one of \\('time', 'base-turn'\\)\\)"),
     ({"max_base_turn": 0.0}, "max_base_turn = 0.0 \\(must be None or in \\(0, pi\\] rad\\)"),
-    ({"max_base_turn": 4.0}, "max_base_turn = 4.0"),
+    ({"max_base_turn": 4.0}, "max_base_turn = 4.0"), ({"seed": -1}, "seed = -1 \\(must be >= 0\\)"),
 ])
 def test_bad_settings_are_refused(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
@@ -299,7 +299,8 @@ def test_ffsm_validate_and_evaluate_run_it(tmp_path: Path) -> None:
 
 
 def test_the_plan_settings_reach_the_planner_its_records_and_a_replay(tmp_path: Path) -> None:
-    """``--plan-seeds K``, ``--plan-via-seeds``, ``--plan-via-spread``, ``--plan-objective`` and ``--plan-max-base-turn`` set the :class:`PlanConfig` of the planner that runs (raw
+    """``--plan-seeds K``, ``--plan-via-seeds``, ``--plan-via-spread``, ``--plan-objective``, ``--plan-max-base-turn``
+    and ``--plan-rng-seed`` set the :class:`PlanConfig` of the planner that runs (raw
     and behind the runtime), the evaluation and the validation report record it, ``ffsm view`` replays
     with it; with 0 plans the raw records are ``dls-limits``' to the step."""
     settings = PlanConfig(seeds=3, via_seeds=2, via_spread=0.7, objective="base-turn", max_base_turn=0.2)
@@ -320,12 +321,12 @@ def test_the_plan_settings_reach_the_planner_its_records_and_a_replay(tmp_path: 
     out = tmp_path / "rt.json"
     res = ffsm("validate", "--scenario", "random", "--controller", "dls-plan", "--plan-seeds", "1",
                "--plan-via-seeds", "1", "--plan-via-spread", "0.5", "--plan-objective", "base-turn",
-               "--plan-max-base-turn", "4", "--runs", "1", "--max-steps", "30", "--min-success-rate", "0",
-               "--json", str(out))
+               "--plan-max-base-turn", "4", "--plan-rng-seed", "7", "--runs", "1", "--max-steps", "30",
+               "--min-success-rate", "0", "--json", str(out))
     assert res.returncode == 0, res.stderr
     recorded = json.loads(out.read_text())["scenarios"][0]["plan"]
     assert PlanConfig(**recorded) == PlanConfig(seeds=1, via_seeds=1, via_spread=0.5, objective="base-turn",
-                                                max_base_turn=math.radians(4))
+                                                max_base_turn=math.radians(4), seed=7)
     res = ffsm("evaluate", "--controller", "dls-plan", "--plan-seeds", "1", "--plan-max-base-turn", "4",
                "--plan-via-seeds", "2", "--episodes", "1", "--max-steps", "20", "--json", str(out))
     assert res.returncode == 0, res.stderr
