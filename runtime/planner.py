@@ -353,14 +353,30 @@ class DlsPlan(PerRun):
         """The chosen candidate's score (:func:`rollout_scores`; ``nan`` where none was rolled out)."""
 
     def path_end(self, start: PlantState, goal: np.ndarray) -> PlantState:
-        """The state at the end of the straight joint path from ``start`` to ``goal`` ``(n, 7)``,
-        simulated in steps of at most ``config.substep`` rad."""
+        """The state at the end of the straight joint path from ``start`` to ``goal`` ``(n, 7)``, each row
+        simulated in its own number of equal steps, the fewest of at most ``config.substep`` rad (so a row's
+        end does not depend on the other rows of the batch)."""
         dq = goal - start.joint_angles
-        steps = max(1, int(np.ceil(np.abs(dq).max(initial=0.0) / self.config.substep)))
+        steps = np.maximum(1, np.ceil(np.abs(dq).max(axis=-1, initial=0.0) / self.config.substep)).astype(np.int64)
+        rates = dq / steps[:, None]
+        end = [f.copy() for f in (start.base_position, start.base_quaternion_wxyz, start.joint_angles)]
+        moving = np.arange(dq.shape[0])
         state, arm = start, None
-        for _ in range(steps):
-            state, arm = plant_step(state, dq, 1.0 / steps, self.params, arm)
-        return state
+        for done_steps in range(int(steps.max(initial=0))):
+            keep = steps[moving] > done_steps
+            if not keep.all():  # rows at the end of their path leave the simulation
+                self._store(end, moving[~keep], state.take(np.flatnonzero(~keep)))
+                rows, moving = np.flatnonzero(keep), moving[keep]
+                state, arm = state.take(rows), None if arm is None else arm.take(rows)
+            state, arm = plant_step(state, rates[moving], 1.0, self.params, arm)
+        self._store(end, moving, state)
+        return PlantState(*end)
+
+    @staticmethod
+    def _store(fields: list[np.ndarray], rows: np.ndarray, state: PlantState) -> None:
+        """Write ``state`` ``(k, ·)`` into rows ``rows`` of the state's ``fields`` (base position, attitude, joints)."""
+        for f, g in zip(fields, (state.base_position, state.base_quaternion_wxyz, state.joint_angles), strict=True):
+            f[rows] = g
 
     def draw_paths(self, state: PlantState, target_position: np.ndarray, target_direction: np.ndarray,
                    rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -425,8 +441,7 @@ class DlsPlan(PerRun):
         if detour.size:
             at_via = self.path_end(start.take(detour), via.reshape(n * K, N_JOINTS)[detour])
             fields = [f.copy() for f in (start.base_position, start.base_quaternion_wxyz, start.joint_angles)]
-            for f, g in zip(fields, (at_via.base_position, at_via.base_quaternion_wxyz, at_via.joint_angles), strict=True):
-                f[detour] = g
+            self._store(fields, detour, at_via)
             start = PlantState(*fields)  # the via paths' second segment starts where their first ends
         step_limit = DLSConfig(qdot_max=self.config.ik_step)
         for _ in range(self.config.iterations):

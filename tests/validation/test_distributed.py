@@ -75,8 +75,9 @@ def dispersed_in_process():
 @pytest.mark.slow
 def test_ray_records_equal_the_in_process_records(local_ray, dispersed_in_process):
     """A dispersed Monte Carlo (per-run starts, targets, base) and a noisy random campaign with outliers
-    and dropouts, in uneven shards: every per-run record is the in-process one, in run order."""
-    noisy = CampaignOptions(scenarios=("random",), runs=5, seed=1, controllers=("policy", "gjm-dls"),
+    and dropouts, in uneven shards: every per-run record is the in-process one, in run order; ``dls-plan``'s
+    too, each run drawing its path proposals from its own stream whichever shard plans it."""
+    noisy = CampaignOptions(scenarios=("random",), runs=5, seed=1, controllers=("policy", "gjm-dls", "dls-plan"),
                             noise=NoiseConfig(uniform_deg=2.0, outlier_prob=0.05, dropout_prob=0.1),
                             min_success_rate=0.0, loop=LoopConfig(max_steps=300))
     for opts, expected, shard_runs in [(DISPERSED, dispersed_in_process, 4), (noisy, run_campaign(noisy), 2)]:

@@ -173,19 +173,21 @@ def test_a_plan_adopted_from_another_planner_flies_as_the_planners_own() -> None
 
 def test_a_runs_plan_is_the_same_alone_as_in_any_batch() -> None:
     """Each run draws its proposals from its own stream, seeded by the planner's seed, its start and its
-    target: planned alone, in a batch in any order, or by a planner that has planned other runs before, it
-    gets the same plan (with the shipped path ranker rating them, so its batched inference too); a start
+    target, and simulates each path in its own steps: planned alone, in a batch in any order, or by a planner
+    that has planned other runs before, it gets the same plan to the bit (with the shipped path ranker rating
+    them, so its batched inference too); a start
     that differs below the stream's rounding draws the same proposals; another seed draws others."""
     from runtime.planner import run_stream
 
-    starts, targets = held_out_pairs(3, 48, DEFAULT_DOMAIN, CFG)
+    starts, targets = held_out_pairs(8, 48, DEFAULT_DOMAIN, CFG)
     ranker = str(Path(__file__).resolve().parents[2] / "models" / "path_ranker.onnx")
     cfg = PlanConfig(seeds=2, via_seeds=2, horizon_steps=600, ranker=ranker, proposals=2)
     state, tp, td = _start_state(starts), targets.position, targets.direction
     used = DlsPlan(cfg)
     used.plan(state.take([2, 0]), tp[[2, 0]], td[[2, 0]])
-    batch = used.plan(state.take([1, 2, 0]), tp[[1, 2, 0]], td[[1, 2, 0]])
-    for row, i in enumerate((1, 2, 0)):
+    order = [1, 2, 0, 7, 3, 6, 5, 4]  # rows whose paths take other numbers of simulation steps than their batch's
+    batch = used.plan(state.take(order), tp[order], td[order])
+    for row, i in enumerate(order):
         alone = DlsPlan(cfg).plan(state.take([i]), tp[[i]], td[[i]])
         for a, b, name in zip(alone, batch, ("via", "goal", "score"), strict=True):
             np.testing.assert_array_equal(a[0], b[row], err_msg=f"run {i}: {name}")
