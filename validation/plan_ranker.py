@@ -48,8 +48,9 @@ def gather_labels(out: str | Path, seed: int, chunks: int, chunk_pairs: int = 20
     ``(chunk_pairs, seed + c)`` (starts of the set ``starts`` of :mod:`plant.starts`, targets of
     :class:`plant.domain.ReachDomain`) labelled by
     :func:`label_proposals` with ``dls-plan``'s ``seeds`` straight and ``via_seeds`` detour proposals
-    drawn in turn from one random stream of seed ``seed + c`` (the chunk's, not each run's: so the labels of
-    ``models/path_ranker.onnx`` are drawn again as they were). The file is rewritten after every chunk (atomically)
+    drawn in turn from one random stream of seed ``seed + c`` (the chunk's, not each run's: so the proposals
+    behind the labels of ``models/path_ranker.onnx`` are drawn again as they were; their roll-outs' scores
+    can differ in the last digits since each path is simulated in its own steps). The file is rewritten after every chunk (atomically)
     and a rerun goes on from the chunks it holds, so a stopped run resumes; a rerun with other settings than
     the file's is refused. Choose ``seed`` so that ``seed .. seed + chunks - 1`` avoid the seeds of the sets a
     planner is measured on."""
