@@ -411,8 +411,8 @@ class DlsPlan(PerRun):
             via, seeds = np.zeros((n, K, N_JOINTS)), np.zeros((n, K, N_JOINTS))
             for i in range(n):
                 one, tp, td = state.take(np.array([i])), target_position[i], target_direction[i]
-                via[i], seeds[i] = (x[0] for x in self._draw(one, tp[None], td[None], straight, detours,
-                                                             run_stream(self.config.seed, one, tp, td)))
+                v, e = self._draw(one, tp[None], td[None], straight, detours, run_stream(self.config.seed, one, tp, td))
+                via[i], seeds[i] = v[0], e[0]
             return via, seeds
         lower, upper = self.params.joint_limits
         margin = self.limits.joint_margin
