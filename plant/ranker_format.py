@@ -2,13 +2,19 @@
 
 A *path ranker* rates a proposal of ``dls-plan`` (:class:`runtime.planner.DlsPlan`) — the seed
 configuration of a path end's inverse kinematics and, for a detour, a via point — with its start and
-target: a logit, higher where the proposal's plan is likelier to reach the target. Its file is one ONNX
+target: a rating, higher where the proposal is the better one to plan. What the rating is, is the
+ranker's *objective* (:data:`OBJECTIVES`): ``reach``, the log-odds that the proposal's plan reaches the
+target; ``time``, minus the log of its roll-out's predicted score
+(:attr:`runtime.planner.Rollouts.score`: the steps it takes to reach the target, more than the horizon
+where it does not), so the proposals kept are those predicted to reach soonest. Its file is one ONNX
 graph (normalisation inside): input ``features`` float32 ``(batch, N_FEATURES)``, output ``logit``
-float32 ``(batch,)``; metadata ``ffsm.kind = "path-ranker"`` and ``ffsm.ranker_features``, the layout of
-:data:`FEATURE_LAYOUT` it was fitted on. Like :mod:`plant.model_format` for the policy, this module is
-the one home of that contract: the fit and export (``training/plan_ranker.py``) write it, the runtime's
-loader (:class:`runtime.path_ranker.PathRanker`) checks it, and :func:`path_features` builds the
-features both read.
+float32 ``(batch,)`` (the rating, whatever the objective); metadata ``ffsm.kind = "path-ranker"``,
+``ffsm.ranker_features``, the layout of :data:`FEATURE_LAYOUT` it was fitted on, and
+``ffsm.ranker_objective`` (files without it are ``reach`` rankers: the first ones were written before
+there was another objective). Like :mod:`plant.model_format` for the policy, this module is the one home
+of that contract: the fit and export (``training/plan_ranker.py``) write it, the runtime's loader
+(:class:`runtime.path_ranker.PathRanker`) checks it, and :func:`path_features` builds the features both
+read.
 """
 
 from __future__ import annotations
@@ -24,6 +30,9 @@ KEY_KIND = "ffsm.kind"
 KEY_FEATURES = "ffsm.ranker_features"
 INPUT_NAME = "features"
 OUTPUT_NAME = "logit"
+KEY_OBJECTIVE = "ffsm.ranker_objective"
+OBJECTIVES = ("reach", "time")
+"""What a ranker's rating is (see the module); ``reach`` where a file does not say."""
 RANKER_NAME = "path_ranker.onnx"
 """The shipped ranker's file name in ``models/`` (package data ``ffsm.models``)."""
 

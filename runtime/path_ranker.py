@@ -19,8 +19,10 @@ from plant.ranker_format import (
     INPUT_NAME,
     KEY_FEATURES,
     KEY_KIND,
+    KEY_OBJECTIVE,
     KIND,
     N_FEATURES,
+    OBJECTIVES,
     OUTPUT_NAME,
     RANKER_NAME,
 )
@@ -61,12 +63,19 @@ class PathRanker:
             found = None
         if found != layout:
             raise RankerLoadError(f"{where}: feature layout {found!r} is not this planner's {layout!r}")
+        self.objective = meta.get(KEY_OBJECTIVE, "reach")
+        """What its rating is (:data:`plant.ranker_format.OBJECTIVES`): the log-odds of reaching the target, or
+        minus the log of the roll-out's predicted score."""
+        if self.objective not in OBJECTIVES:
+            raise RankerLoadError(f"{where}: metadata {KEY_OBJECTIVE} is {self.objective!r}, expected one of "
+                                  f"{list(OBJECTIVES)}")
         names = ([i.name for i in self._session.get_inputs()], [o.name for o in self._session.get_outputs()])
         if names != ([INPUT_NAME], [OUTPUT_NAME]):
             raise RankerLoadError(f"{where}: inputs / outputs {names}, expected [{INPUT_NAME!r}] / [{OUTPUT_NAME!r}]")
 
     def __call__(self, features: np.ndarray) -> np.ndarray:
-        """Logits ``(...)`` of features ``(..., N_FEATURES)``: higher, likelier to reach the target."""
+        """Ratings ``(...)`` of features ``(..., N_FEATURES)``: higher, the better to plan (by :attr:`objective`:
+        likelier to reach the target, or sooner)."""
         flat = np.ascontiguousarray(features.reshape(-1, N_FEATURES), dtype=np.float32)
         out = self._session.run([OUTPUT_NAME], {INPUT_NAME: flat})[0]
         return np.asarray(out, dtype=float).reshape(features.shape[:-1])

@@ -263,7 +263,8 @@ class PlanConfig:
     ranker: str | None = None
     """A path-ranker file (:class:`runtime.path_ranker.PathRanker`; ``None``: none): with one, each run draws
     :attr:`proposals` times as many random proposals of each kind, and the ranker keeps the ``seeds``
-    straight ones and the ``via_seeds`` detours it rates likeliest to reach the target; only those are
+    straight ones and the ``via_seeds`` detours it rates best (by its objective,
+    :attr:`runtime.path_ranker.PathRanker.objective`: likeliest to reach the target, or soonest); only those are
     planned and rolled out. The roll-outs choose among them as without it."""
     proposals: int = 8
     """With a ranker: how many times ``seeds + via_seeds`` proposals it ranks per run."""

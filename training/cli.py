@@ -270,7 +270,8 @@ def _fit_ranker(args: argparse.Namespace) -> int:
 
     try:
         labels = load_labels(args.data)
-        config = RankerFitConfig(**({} if args.epochs is None else {"epochs": args.epochs}), seed=args.seed)
+        config = RankerFitConfig(**({} if args.epochs is None else {"epochs": args.epochs}), seed=args.seed,
+                                 objective=args.objective)
     except (OSError, ValueError) as e:
         raise CommandError(f"--data: {e}") from None
     model, summary = fit_ranker(labels, config, progress=not args.no_progress)
@@ -279,6 +280,10 @@ def _fit_ranker(args: argparse.Namespace) -> int:
     print(f"held-out pairs {summary['held_out_pairs']}: a proposal kept by the ranker reaches the target in "
           f"{cov['ranker']:.1%}, as many random ones {cov['random']:.1%}, all {cov['all']:.1%}, dls-limits "
           f"{cov['dls_limits']:.1%}")
+    steps = summary.get("held_out_median_steps")
+    if steps is not None:
+        print(f"median steps of the best kept proposal's roll-out: ranker {steps['ranker']:.0f}, as many random ones "
+              f"{steps['random']:.0f}, all {steps['all']:.0f}")
     print(f"wrote {path}")
     return 0
 
@@ -320,6 +325,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     from plant.controllers import CLASSICAL_CONTROLLERS
+    from plant.ranker_format import OBJECTIVES as RANKER_OBJECTIVES
     from plant.starts import START_SETS
     from training.config import PRESETS
     from training.evaluate_cli import TARGETS
@@ -424,6 +430,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=positive_int, help="epochs (default 30: RankerFitConfig)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the held-out split and the fit "
                    "(default %(default)s)")
+    p.add_argument("--objective", choices=RANKER_OBJECTIVES, default="reach",
+                   help="reach: rate proposals by how likely their plans reach the target; time: by how soon, "
+                        "the roll-outs' steps (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_fit_ranker)
 

@@ -2,12 +2,16 @@
 
 The labels are :func:`validation.plan_ranker.label_proposals`' (``ffsm ranker-data`` writes them,
 one ``.npz`` per run folder, chunk by chunk): for each (start, target) pair every proposal's
-features and whether its plan reached the target. The network is a 2×256 ReLU MLP with the
-features' normalisation inside, fitted by binary cross-entropy with Adam; a fifth of the pairs
-(whole pairs, never split) are held out, and the epoch kept is the one whose ranking does best on
-them: the share of held-out pairs where a straight or detour proposal among the ranker's top ``k``
-of each kind reaches the target, ``k`` the planner's default counts. The export is one ONNX file of
-:mod:`plant.ranker_format`'s format.
+features, whether its plan reached the target and its roll-out's score (the steps it took; more than
+the horizon where it did not reach). The network is a 2×256 ReLU MLP with the features'
+normalisation inside, fitted with Adam to the ranker's objective (:data:`plant.ranker_format.OBJECTIVES`):
+``reach`` by binary cross-entropy on reaching, ``time`` by least squares on minus the log of the score
+(a roll-out that ends in self-collision counting as the worst score of the labels), so it rates the
+proposals that reach soonest best. A fifth of the pairs (whole pairs, never split) are
+held out, and the epoch kept is the one whose ranking does best on them, keeping the ranker's top ``k``
+of each kind, ``k`` the planner's default counts: for ``reach`` the share of held-out pairs where a kept
+proposal reaches the target, for ``time`` the mean log of the best kept proposal's score. The export is
+one ONNX file of :mod:`plant.ranker_format`'s format.
 """
 
 from __future__ import annotations
@@ -40,8 +44,14 @@ class RankerFitConfig:
     """Straight proposals kept per pair by the held-out measure (``dls-plan``'s default ``seeds``)."""
     keep_detours: int = 12
     """Detours kept per pair by the held-out measure."""
+    objective: str = "reach"
+    """What the rating is fitted to (:data:`plant.ranker_format.OBJECTIVES`; see the module)."""
 
     def __post_init__(self) -> None:
+        from plant.ranker_format import OBJECTIVES
+
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"RankerFitConfig: objective = {self.objective!r} (must be one of {list(OBJECTIVES)})")
         if self.epochs < 1 or self.batch_size < 1 or self.hidden < 1:
             raise ValueError("RankerFitConfig: epochs, batch_size and hidden must be >= 1")
         if not 0 < self.held_out_share < 1:
@@ -49,7 +59,7 @@ class RankerFitConfig:
 
 
 class Ranker(torch.nn.Module):
-    """Features ``(batch, F)`` → logit ``(batch,)``, normalisation inside."""
+    """Features ``(batch, F)`` → rating ``(batch,)`` (the file's ``logit``), normalisation inside."""
 
     def __init__(self, n_features: int, hidden: int, mean: np.ndarray, std: np.ndarray) -> None:
         super().__init__()
@@ -66,7 +76,8 @@ class Ranker(torch.nn.Module):
 
 def load_labels(paths: list[str | Path]) -> dict[str, np.ndarray]:
     """The labels of ``ffsm ranker-data`` files, pairs concatenated; each needs ``features`` ``(n, K,
-    F)``, ``success`` ``(n, K)``, ``detour`` flags within the features and ``dls_limits_success`` ``(n,)``."""
+    F)``, ``success`` ``(n, K)``, ``detour`` flags within the features and ``dls_limits_success`` ``(n,)``;
+    ``score`` ``(n, K)`` is kept where every file holds it (``ranker-data`` writes it)."""
     from plant.ranker_format import N_FEATURES
 
     parts = []
@@ -83,9 +94,11 @@ def load_labels(paths: list[str | Path]) -> dict[str, np.ndarray]:
                 raise ValueError(f"{str(p)!r}: not ranker labels (missing {sorted(missing)})")
             if d["features"].ndim != 3 or d["features"].shape[-1] != N_FEATURES:
                 raise ValueError(f"{str(p)!r}: features of shape {d['features'].shape}, expected (n, K, {N_FEATURES})")
-            parts.append({k: d[k] for k in ("features", "success", "dls_limits_success")})
+            parts.append({k: d[k] for k in ("features", "success", "dls_limits_success", "score") if k in d.files})
     if not parts:
         raise ValueError("load_labels: no files")
+    if len({"score" in p for p in parts}) != 1:
+        raise ValueError("load_labels: some files hold roll-out scores and some do not")
     if len({p["features"].shape[1] for p in parts}) != 1:
         raise ValueError("load_labels: files with different numbers of proposals per pair")
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -104,13 +117,31 @@ def coverage(logit: np.ndarray, success: np.ndarray, detour: np.ndarray, limits_
     return float(hit.mean())
 
 
+def kept_score(rating: np.ndarray, score: np.ndarray, detour: np.ndarray, keep_straight: int,
+               keep_detours: int) -> np.ndarray:
+    """The best (lowest) roll-out score ``(n,)`` among the top ``keep_straight`` straight and ``keep_detours``
+    detour proposals by ``rating`` ``(n, K)`` (``score``, ``detour`` ``(n, K)``): the score of the plan the
+    planner would follow among those, ``dls-limits`` aside."""
+    best = np.full(score.shape[0], np.inf)
+    for kind, k in ((~detour, keep_straight), (detour, keep_detours)):
+        if k == 0:
+            continue
+        top = np.argsort(-np.where(kind, rating, -np.inf), axis=1, kind="stable")[:, :k]
+        best = np.minimum(best, np.take_along_axis(np.where(kind, score, np.inf), top, axis=1).min(axis=1))
+    return best
+
+
 def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitConfig(),
                progress: bool = False) -> tuple[Ranker, dict[str, Any]]:
-    """Fit a :class:`Ranker` to ``labels`` (:func:`load_labels`); returns it (the best epoch by
-    held-out :func:`coverage`) and a summary (the held-out coverage of the ranker, of as many random
-    proposals of each kind, and of all of them)."""
+    """Fit a :class:`Ranker` to ``labels`` (:func:`load_labels`) by ``cfg.objective``; returns it (the best
+    epoch by the held-out measure of the module) and a summary: the held-out coverage of the ranker, of as
+    many random proposals of each kind, and of all of them, and where the labels hold scores, the median
+    steps of the best kept proposal's roll-out (``held_out_median_steps``; pairs none reaches count at their
+    score, above the horizon)."""
     from plant.ranker_format import N_FEATURES, feature_slice
 
+    if cfg.objective == "time" and "score" not in labels:
+        raise ValueError("fit_ranker: the time objective needs the labels' roll-out scores (ffsm ranker-data's score)")
     torch.manual_seed(cfg.seed)
     x, y, lim = labels["features"], labels["success"].astype(bool), labels["dls_limits_success"].astype(bool)
     detour = x[..., feature_slice("detour")][..., 0] > 0.5
@@ -122,16 +153,23 @@ def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitCo
     mean, std = flat.mean(axis=0), flat.std(axis=0) + 1e-6
     model = Ranker(N_FEATURES, cfg.hidden, mean, std)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
-    xt, yt = torch.as_tensor(flat), torch.as_tensor(y[train].reshape(-1).astype(np.float32))
+    if "score" in labels:  # a roll-out that ends in self-collision (score inf) counts as the worst that ended
+        raw = labels["score"]
+        score = np.minimum(raw, raw[np.isfinite(raw)].max(initial=1.0))
+    target = y[train] if cfg.objective == "reach" else -np.log(score[train])
+    xt, yt = torch.as_tensor(flat), torch.as_tensor(target.reshape(-1).astype(np.float32))
     xh = torch.as_tensor(x[held])
     gen = torch.Generator().manual_seed(cfg.seed)
+    keep = (detour[held], cfg.keep_straight, cfg.keep_detours)
 
-    def held_coverage() -> float:
+    def held_measure() -> float:  # higher is better
         with torch.no_grad():
-            logit = model(xh).numpy()
-        return coverage(logit, y[held], detour[held], lim[held], cfg.keep_straight, cfg.keep_detours)
+            rating = model(xh).numpy()
+        if cfg.objective == "reach":
+            return coverage(rating, y[held], keep[0], lim[held], keep[1], keep[2])
+        return -float(np.mean(np.log(kept_score(rating, score[held], *keep))))
 
-    best, best_state, history = -1.0, None, []
+    best, best_state, history = -np.inf, None, []
     epochs = range(cfg.epochs)
     if progress:
         from tqdm import tqdm
@@ -142,18 +180,23 @@ def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitCo
         total = 0.0
         for i in range(0, order.numel(), cfg.batch_size):
             b = order[i:i + cfg.batch_size]
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(model(xt[b]), yt[b])
+            out = model(xt[b])
+            loss = (torch.nn.functional.binary_cross_entropy_with_logits(out, yt[b]) if cfg.objective == "reach"
+                    else torch.nn.functional.mse_loss(out, yt[b]))
             opt.zero_grad()
             loss.backward()
             opt.step()
             total += float(loss.detach()) * b.numel()
         model.eval()
-        c = held_coverage()
-        history.append({"loss": total / order.numel(), "held_out_coverage": c})
+        c = held_measure()
+        history.append({"loss": total / order.numel(),
+                        ("held_out_coverage" if cfg.objective == "reach" else "held_out_minus_mean_log_score"): c})
         if c > best:
             best, best_state = c, {k: v.clone() for k, v in model.state_dict().items()}
     assert best_state is not None
     model.load_state_dict(best_state)
+    with torch.no_grad():
+        rating = model(xh).numpy()
     # Random proposals of each kind, as many as the ranker keeps: the first of each kind in the labels
     # (drawn at random, in no order).
     first = np.zeros(detour[held].shape)
@@ -162,11 +205,17 @@ def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitCo
     summary = {
         "pairs": int(n), "proposals_per_pair": int(x.shape[1]), "held_out_pairs": int(n_held),
         "proposal_success": float(y.mean()), "keep_straight": cfg.keep_straight, "keep_detours": cfg.keep_detours,
-        "held_out_coverage": {"ranker": best, "random": coverage(first, y[held], detour[held], lim[held],
-                                                                 cfg.keep_straight, cfg.keep_detours),
+        "objective": cfg.objective,
+        "held_out_coverage": {"ranker": coverage(rating, y[held], keep[0], lim[held], keep[1], keep[2]),
+                              "random": coverage(first, y[held], keep[0], lim[held], keep[1], keep[2]),
                               "all": float((y[held].any(axis=1) | lim[held]).mean()),
                               "dls_limits": float(lim[held].mean())},
         "history": history, "config": asdict(cfg)}
+    if "score" in labels:
+        summary["held_out_median_steps"] = {
+            "ranker": float(np.median(kept_score(rating, score[held], *keep))),
+            "random": float(np.median(kept_score(first, score[held], *keep))),
+            "all": float(np.median(score[held].min(axis=1)))}
     return model, summary
 
 
@@ -176,6 +225,7 @@ def export_ranker(model: Ranker, path: str | Path, summary: dict[str, Any]) -> P
 
     example = torch.zeros(2, pr.N_FEATURES)
     meta = {pr.KEY_KIND: pr.KIND, pr.KEY_FEATURES: json.dumps([list(f) for f in pr.FEATURE_LAYOUT]),
+            pr.KEY_OBJECTIVE: summary.get("objective", "reach"),
             "ffsm.fit": json.dumps({k: v for k, v in summary.items() if k != "history"}),
             "ffsm.git_commit": git_commit()}
     proto = onnx_graph(model.eval(), example, pr.INPUT_NAME, pr.OUTPUT_NAME, meta)

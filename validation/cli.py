@@ -91,7 +91,8 @@ def add_plan_arguments(p: argparse.ArgumentParser) -> None:
                    help="a path ranker (ffsm fit-ranker; without a value the shipped models/path_ranker.onnx): "
                         "dls-plan draws "
                         "--plan-proposals times as many random path proposals and plans and rolls out only those the "
-                        "ranker rates likeliest to reach the target (default: none, every proposal random)")
+                        "ranker rates best: likeliest to reach the target, or for a ranker fitted with --objective time the "
+                        "soonest (default: none, every proposal random)")
     p.add_argument("--plan-proposals", type=positive_int, default=PlanConfig.proposals,
                    help="with --plan-ranker: proposals ranked per kept one (>= 1; default %(default)s)")
     p.add_argument("--plan-max-base-turn", type=turn_deg, default=None, metavar="DEG",

@@ -19,7 +19,15 @@ from tests.validation.test_cli import ffsm
 from validation.plan_ranker import gather_labels, label_proposals
 
 torch = pytest.importorskip("torch")
-from training.plan_ranker import Ranker, RankerFitConfig, coverage, export_ranker, fit_ranker  # noqa: E402
+from training.plan_ranker import (  # noqa: E402
+    Ranker,
+    RankerFitConfig,
+    coverage,
+    export_ranker,
+    fit_ranker,
+    kept_score,
+    load_labels,
+)
 
 CFG = EnvConfig()
 
@@ -78,6 +86,11 @@ def test_the_ranker_file_computes_what_the_network_does_and_refuses_what_is_not_
         PathRanker(tmp_path / "cut.onnx")
     with pytest.raises(RankerLoadError, match="missing.onnx.*not found"):
         PathRanker(tmp_path / "missing.onnx")
+    assert ranker.objective == "reach"
+    timed = PathRanker(export_ranker(model, tmp_path / "time.onnx", {"objective": "time"}))
+    assert timed.objective == "time" and timed.metadata["ffsm.ranker_objective"] == "time"
+    with pytest.raises(RankerLoadError, match="ranker_objective is 'soon', expected one of"):
+        PathRanker(export_ranker(model, tmp_path / "soon.onnx", {"objective": "soon"}))
 
 
 def test_with_a_ranker_the_planner_keeps_the_proposals_it_ranks_best(tmp_path: Path) -> None:
@@ -164,6 +177,51 @@ def test_the_fit_learns_a_ranking_that_beats_random_proposals_on_held_out_pairs(
                                 RankerFitConfig(epochs=20, keep_straight=1, keep_detours=1))
     cov = summary["held_out_coverage"]
     assert cov["ranker"] >= cov["all"] - 0.08 and cov["ranker"] > cov["random"] + 0.3, cov
+
+
+def test_kept_score_is_the_best_roll_out_among_the_kept_proposals() -> None:
+    score = np.array([[30.0, 10.0, 50.0, 20.0, 40.0]])
+    detour = np.array([[False, False, True, True, True]])
+    rating = np.array([[2.0, 1.0, 0.0, -1.0, 3.0]])  # keeps straight 0, detour 4 (then 2)
+    assert kept_score(rating, score, detour, 1, 1)[0] == 30.0
+    assert kept_score(rating, score, detour, 2, 1)[0] == 10.0
+    assert kept_score(rating, score, detour, 1, 2)[0] == 30.0
+    assert kept_score(rating, score, detour, 0, 3)[0] == 20.0
+    assert kept_score(-score, score, detour, 1, 1)[0] == 10.0
+
+
+def test_the_time_objective_learns_which_proposals_reach_soonest() -> None:
+    """Labels where the roll-out's steps depend on one feature: the time ranker keeps the fast proposals,
+    far sooner than random ones and near the best of all; the reach ranker of the same labels cannot tell
+    a fast success from a slow one."""
+    rng = np.random.default_rng(5)
+    n, K = 600, 12
+    x = rng.normal(size=(n, K, N_FEATURES)).astype(np.float32)
+    x[..., -1] = (np.arange(K) >= 4).astype(np.float32)
+    score = np.exp(6.0 + 1.0 * x[..., 7])  # every proposal reaches; some far sooner
+    labels = {"features": x, "success": np.ones((n, K), bool), "dls_limits_success": np.zeros(n, bool), "score": score}
+    cfg = {"epochs": 15, "keep_straight": 1, "keep_detours": 1}
+    _, timed = fit_ranker(labels, RankerFitConfig(objective="time", **cfg))
+    _, reach = fit_ranker(labels, RankerFitConfig(**cfg))
+    steps = timed["held_out_median_steps"]
+    assert timed["objective"] == "time"
+    assert steps["ranker"] < 0.6 * steps["random"] and steps["ranker"] < 1.25 * steps["all"], steps
+    assert reach["held_out_median_steps"]["ranker"] > 0.9 * steps["random"], reach["held_out_median_steps"]
+    with pytest.raises(ValueError, match="time objective needs the labels' roll-out scores"):
+        fit_ranker({k: v for k, v in labels.items() if k != "score"}, RankerFitConfig(objective="time"))
+    with pytest.raises(ValueError, match="objective = 'soon'"):
+        RankerFitConfig(objective="soon")
+
+
+def test_labels_of_mixed_files_are_refused(tmp_path: Path) -> None:
+    x = np.zeros((2, 3, N_FEATURES), np.float32)
+    common = {"features": x, "success": np.zeros((2, 3), bool), "dls_limits_success": np.zeros(2, bool)}
+    np.savez(tmp_path / "a.npz", **common, score=np.ones((2, 3)))
+    np.savez(tmp_path / "b.npz", **common)
+    assert load_labels([tmp_path / "a.npz"])["score"].shape == (2, 3)
+    assert "score" not in load_labels([tmp_path / "b.npz"])
+    with pytest.raises(ValueError, match="some files hold roll-out scores and some do not"):
+        load_labels([tmp_path / "a.npz", tmp_path / "b.npz"])
 
 
 def test_the_commands_refuse_what_is_not_theirs(tmp_path: Path) -> None:
