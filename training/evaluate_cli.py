@@ -141,7 +141,7 @@ def _plan_note(name: str, plan: PlanConfig | None) -> str:
     via = "" if not settings.via_seeds else f" and {settings.via_seeds} through a via point"
     ranked = "" if settings.ranker is None else (f", kept by the ranker {settings.ranker} from {settings.proposals} "
                                                  "times as many proposals")
-    return f" ({settings.seeds} plans per run{via}{ranked}, objective {settings.objective}{bound})"
+    return f" ({settings.seeds} plans per run{via}{ranked}, plan objective {settings.objective}{bound})"
 
 
 def _classical(name: str, env_cfg: EnvConfig, plan: PlanConfig | None = None) -> PolicyFn:

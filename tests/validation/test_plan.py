@@ -318,7 +318,7 @@ def test_the_plan_settings_reach_the_planner_its_records_and_a_replay(tmp_path: 
         assert res.returncode == 0, res.stderr
         runs[name] = json.loads(out.read_text()) | {"stdout": res.stdout}
     assert runs["dls-plan"]["plan"]["seeds"] == 0 and "plan" not in runs["dls-limits"]
-    assert "dls-plan (0 plans per run, objective time)" in runs["dls-plan"]["stdout"]
+    assert "dls-plan (0 plans per run, plan objective time)" in runs["dls-plan"]["stdout"]
     assert runs["dls-plan"]["records"] == runs["dls-limits"]["records"]
     out = tmp_path / "rt.json"
     res = ffsm("validate", "--scenario", "random", "--controller", "dls-plan", "--plan-seeds", "1",
@@ -332,7 +332,7 @@ def test_the_plan_settings_reach_the_planner_its_records_and_a_replay(tmp_path: 
     res = ffsm("evaluate", "--controller", "dls-plan", "--plan-seeds", "1", "--plan-max-base-turn", "4",
                "--plan-via-seeds", "2", "--episodes", "1", "--max-steps", "20", "--json", str(out))
     assert res.returncode == 0, res.stderr
-    assert "(1 plans per run and 2 through a via point, objective time, base turn <= 4 deg)" in res.stdout
+    assert "(1 plans per run and 2 through a via point, plan objective time, base turn <= 4 deg)" in res.stdout
     assert json.loads(out.read_text())["plan"]["max_base_turn"] == pytest.approx(math.radians(4))
     assert json.loads(out.read_text())["plan"]["via_seeds"] == 2
 
