@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 from plant.batch import EnvConfig
-from plant.params import N_JOINTS
 from runtime import Policy, RuntimeConfig, resolve_model
 from training.evaluate import held_out_starts, settle
 from training.evaluate_cli import env_of
@@ -36,23 +35,9 @@ from validation.pipeline import CONTROLLERS, make_controller
 from validation.plants import NumpyPlant
 
 
-class _PerJoint(np.ndarray):
-    """Per-joint values whose truth is "any non-zero" (``draw_joint_errors`` tests ``if bias_deg``)."""
-
-    def __bool__(self) -> bool:
-        return bool(np.any(np.asarray(self)))
-
-
 def joint_bias(joint: int | None = None, deg: float = 0.0) -> NoiseConfig:
-    """Measurements exact but for ``deg`` on joint ``joint`` (the paper's numbering, 2..8; ``None``:
-    none). ``NoiseConfig.bias_deg`` biases every joint alike, so the per-joint values are set on a
-    default ``NoiseConfig`` (whose every other error stays zero)."""
-    b = np.zeros(N_JOINTS)
-    if joint is not None:
-        b[joint - 2] = deg
-    noise = NoiseConfig()
-    object.__setattr__(noise, "bias_deg", b.view(_PerJoint))  # frozen; draw_joint_errors adds it per joint
-    return noise
+    """Measurements exact but for ``deg`` on joint ``joint`` (the paper's numbering, 2..8; ``None``: none)."""
+    return NoiseConfig() if joint is None else NoiseConfig(bias_deg=deg, bias_joint=joint)
 
 
 def rate_policy(name: str, model: str | None) -> tuple[object, EnvConfig]:

@@ -49,6 +49,11 @@ def _noise(args: argparse.Namespace) -> NoiseConfig | None:
 
     given = {k: getattr(args, k) for k in ("uniform_deg", "gaussian_deg", "bias_deg", "dropout_prob", "outlier_prob",
                                            "outlier_deg") if getattr(args, k) is not None}
+    if args.bias_joint is not None:
+        if not given.get("bias_deg"):
+            raise CommandError(f"--bias-joint: puts the bias of --bias-deg on one joint; give --bias-deg D (D != 0) "
+                               f"with it, got --bias-joint {args.bias_joint} and --bias-deg {args.bias_deg}")
+        given["bias_joint"] = args.bias_joint
     if not given:
         return None
     return NoiseConfig(**given)
@@ -411,6 +416,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     from plant.starts import START_SETS
+    from validation.noise import BIAS_JOINTS
     from validation.pipeline import CONTROLLERS
     from validation.plants import PLANTS
     from validation.scenarios import SCENARIOS
@@ -450,6 +456,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gaussian-deg", dest="gaussian_deg", type=non_negative_float,
                    help="Gaussian joint-angle error σ, deg (>= 0)")
     p.add_argument("--bias-deg", dest="bias_deg", type=finite_float, help="constant joint-angle bias, deg")
+    p.add_argument("--bias-joint", dest="bias_joint", type=int, choices=BIAS_JOINTS, metavar="J",
+                   help="the bias of --bias-deg on joint J alone, the paper's numbering 2..8 (2: the shoulder; "
+                        "default: every joint)")
     p.add_argument("--dropout", dest="dropout_prob", type=probability,
                    help="probability a measurement is missing, in [0, 1]")
     p.add_argument("--outlier-prob", dest="outlier_prob", type=probability,

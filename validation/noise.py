@@ -30,6 +30,9 @@ from plant.dynamics import PlantState
 from plant.kinematics import ArmPoseB, quat_to_rotation, rotate_vector
 from plant.params import N_JOINTS
 
+BIAS_JOINTS = tuple(range(2, 2 + N_JOINTS))
+"""The joints :attr:`NoiseConfig.bias_joint` names, in the paper's numbering (link 1 is the base)."""
+
 
 @dataclass(frozen=True)
 class NoiseConfig:
@@ -40,7 +43,10 @@ class NoiseConfig:
     gaussian_deg: float = 0.0
     """Standard deviation of a zero-mean Gaussian error, deg."""
     bias_deg: float = 0.0
-    """Constant error added to every joint angle at every step, deg."""
+    """Constant error added to every joint angle (or to :attr:`bias_joint`'s alone) at every step, deg."""
+    bias_joint: int | None = None
+    """The one joint the bias is on, in the paper's numbering (2..8: joint 2 the shoulder, ``joint_angles[:,
+    0]``); ``None``: every joint."""
     dropout_prob: float = 0.0
     """Probability that a whole measurement is missing at a step (the estimator must cope)."""
     outlier_prob: float = 0.0
@@ -69,6 +75,9 @@ class NoiseConfig:
             raise ValueError(f"camera_range: expected a distance > 0 (m; None: always), got {self.camera_range}")
         if not np.isfinite(self.bias_deg):
             raise ValueError(f"bias_deg: expected a finite value, got {self.bias_deg}")
+        if self.bias_joint is not None and self.bias_joint not in BIAS_JOINTS:
+            raise ValueError(f"bias_joint: expected a joint of the paper's numbering, one of {list(BIAS_JOINTS)} "
+                             f"(None: every joint), got {self.bias_joint!r}")
         for name in ("dropout_prob", "outlier_prob"):
             v = getattr(self, name)
             if not (0.0 <= v <= 1.0):
@@ -88,7 +97,7 @@ class NoiseConfig:
         if self.gaussian_deg:
             parts.append(f"gaussian σ={self.gaussian_deg:g}°")
         if self.bias_deg:
-            parts.append(f"bias {self.bias_deg:+g}°")
+            parts.append(f"bias {self.bias_deg:+g}°" + ("" if self.bias_joint is None else f" on joint {self.bias_joint}"))
         if self.dropout_prob:
             parts.append(f"dropout p={self.dropout_prob:g}")
         if self.outlier_prob:
@@ -118,7 +127,8 @@ def draw_joint_errors(config: NoiseConfig, rng: np.random.Generator, n: int) -> 
     if config.gaussian_deg:
         err += rng.standard_normal((n, N_JOINTS)) * np.deg2rad(config.gaussian_deg)
     if config.bias_deg:
-        err += np.deg2rad(config.bias_deg)
+        joints = slice(None) if config.bias_joint is None else config.bias_joint - BIAS_JOINTS[0]
+        err[:, joints] += np.deg2rad(config.bias_deg)
     if config.outlier_prob:
         hit = rng.random((n, N_JOINTS)) < config.outlier_prob
         sign = np.where(rng.random((n, N_JOINTS)) < 0.5, -1.0, 1.0)

@@ -80,6 +80,21 @@ def test_bad_arguments_are_refused() -> None:
     assert res.returncode == 2 and "argument --dropout: expected a probability in [0, 1]" in res.stderr
     res = ffsm("validate", "--scenario", "paper", "--stack", "standalone")
     assert res.returncode == 2 and "the standalone stack was removed" in res.stderr
+    res = ffsm("validate", "--scenario", "paper", "--controller", "gjm-dls", "--bias-joint", "2")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "--bias-joint: puts the bias of --bias-deg on one joint; give --bias-deg D (D != 0) with it" in res.stderr
+    res = ffsm("validate", "--scenario", "paper", "--controller", "gjm-dls", "--bias-deg", "1", "--bias-joint", "9")
+    assert res.returncode == 2 and "argument --bias-joint: invalid choice: 9" in res.stderr
+
+
+def test_a_bias_on_one_joint_is_recorded(tmp_path: Path) -> None:
+    out = tmp_path / "bias.json"
+    res = ffsm("validate", "--scenario", "paper", "--controller", "gjm-dls", "--max-steps", "20", "--bias-deg", "1",
+               "--bias-joint", "5", "--json", str(out))
+    assert res.returncode == 1, res.stderr  # 20 steps reach nothing
+    sc = json.loads(out.read_text())["scenarios"][0]
+    assert sc["noise"]["bias_deg"] == 1 and sc["noise"]["bias_joint"] == 5
+    assert sc["noise_text"] == "bias +1° on joint 5"
 
 
 def test_paper_scenario_with_the_shipped_policy(shipped_policy: Path, tmp_path: Path) -> None:

@@ -32,6 +32,25 @@ def test_gaussian_bias_dropout_outliers() -> None:
     np.testing.assert_allclose(np.abs(err[hit]), np.deg2rad(30.0))
 
 
+def test_a_bias_on_one_joint_moves_that_joint_alone() -> None:
+    rng = np.random.default_rng(2)
+    for joint in (2, 5, 8):  # the paper's numbering: joint 2 is joint_angles[:, 0]
+        cfg = NoiseConfig(bias_deg=1.5, bias_joint=joint)
+        err, valid = draw_joint_errors(cfg, rng, 4)
+        expected = np.zeros((4, 7))
+        expected[:, joint - 2] = np.deg2rad(1.5)
+        np.testing.assert_array_equal(err, expected)
+        assert valid.all() and not cfg.is_zero and cfg.describe() == f"bias +1.5° on joint {joint}"
+    # the same draws with the bias on one joint as without it: the other errors are unchanged
+    noisy = dict(uniform_deg=2.0, outlier_prob=0.2)
+    a, _ = draw_joint_errors(NoiseConfig(**noisy, bias_deg=-1.0, bias_joint=3), np.random.default_rng(5), 30)
+    b, _ = draw_joint_errors(NoiseConfig(**noisy), np.random.default_rng(5), 30)
+    d = a - b
+    np.testing.assert_allclose(d[:, 1], np.deg2rad(-1.0), atol=1e-15)
+    assert not np.delete(d, 1, axis=1).any()
+    assert NoiseConfig(bias_joint=4).is_zero  # a joint without a bias is no error
+
+
 def test_reproducible_and_zero() -> None:
     cfg = NoiseConfig(uniform_deg=5, gaussian_deg=1, dropout_prob=0.1, outlier_prob=0.05)
     a = draw_joint_errors(cfg, np.random.default_rng(7), 50)
@@ -49,6 +68,9 @@ def test_reproducible_and_zero() -> None:
     ({"outlier_prob": -0.1}, r"outlier_prob: expected a probability in \[0, 1\], got -0.1"),
     ({"gaussian_deg": float("nan")}, "gaussian_deg: expected a finite value >= 0, got nan"),
     ({"bias_deg": float("inf")}, "bias_deg: expected a finite value, got inf"),
+    ({"bias_deg": 1.0, "bias_joint": 1}, r"bias_joint: expected a joint of the paper's numbering, one of \[2, 3, 4, 5, "
+                                         r"6, 7, 8\] \(None: every joint\), got 1"),
+    ({"bias_deg": 1.0, "bias_joint": 9}, "bias_joint: .* got 9"),
 ])
 def test_bad_config_raises(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
