@@ -89,6 +89,13 @@ class NoiseConfig:
         return (self.uniform_deg == 0 and self.gaussian_deg == 0 and self.bias_deg == 0
                 and self.dropout_prob == 0 and self.outlier_prob == 0 and not self.camera)
 
+    @property
+    def bias_rad(self) -> np.ndarray:
+        """The constant error of each joint ``(7,)``, rad: :attr:`bias_deg` on :attr:`bias_joint`, or on every joint."""
+        bias = np.zeros(N_JOINTS)
+        bias[slice(None) if self.bias_joint is None else self.bias_joint - BIAS_JOINTS[0]] = np.deg2rad(self.bias_deg)
+        return bias
+
     def describe(self) -> str:
         """Short human-readable summary, e.g. ``"uniform ±5°"``."""
         parts = []
@@ -127,8 +134,7 @@ def draw_joint_errors(config: NoiseConfig, rng: np.random.Generator, n: int) -> 
     if config.gaussian_deg:
         err += rng.standard_normal((n, N_JOINTS)) * np.deg2rad(config.gaussian_deg)
     if config.bias_deg:
-        joints = slice(None) if config.bias_joint is None else config.bias_joint - BIAS_JOINTS[0]
-        err[:, joints] += np.deg2rad(config.bias_deg)
+        err += config.bias_rad
     if config.outlier_prob:
         hit = rng.random((n, N_JOINTS)) < config.outlier_prob
         sign = np.where(rng.random((n, N_JOINTS)) < 0.5, -1.0, 1.0)
@@ -187,7 +193,7 @@ def draw_joint_error_rows(config: NoiseConfig, rng: np.random.Generator, n: int,
     if config.uniform_deg:
         err += rows(N_JOINTS, lambda size: rng.uniform(-1.0, 1.0, size=size)) * np.deg2rad(config.uniform_deg)
     if config.bias_deg:
-        err += np.deg2rad(config.bias_deg)
+        err += config.bias_rad
     if config.outlier_prob:
         hit = rows(N_JOINTS, rng.random) < config.outlier_prob
         sign = np.where(rows(N_JOINTS, rng.random) < 0.5, -1.0, 1.0)

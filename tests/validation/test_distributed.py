@@ -37,6 +37,7 @@ def local_ray():
 
 @pytest.mark.parametrize("noise", [NoiseConfig(uniform_deg=5.0),
                                    NoiseConfig(uniform_deg=2.0, bias_deg=0.5, outlier_prob=0.1, dropout_prob=0.2),
+                                   NoiseConfig(uniform_deg=2.0, bias_deg=-1.0, bias_joint=7, outlier_prob=0.1),
                                    NoiseConfig(gaussian_deg=1.0, dropout_prob=0.1), NoiseConfig()])
 def test_a_shard_draws_its_rows_of_the_campaign_stream(noise):
     n, steps = 11, 4
