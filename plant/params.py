@@ -26,6 +26,8 @@ N_LINKS = 8
 """Links 1..8; link 1 is fixed to the base."""
 N_JOINTS = 7
 """Revolute joints 2..8 (joint 1 is fixed)."""
+JOINT_NUMBERS = tuple(range(2, 2 + N_JOINTS))
+"""The paper's number of each joint: ``joint_angles[..., i]`` is joint ``JOINT_NUMBERS[i]`` (2: the shoulder)."""
 
 LINK_PAIRS = ((1, 4), (1, 5), (1, 6), (1, 7), (1, 8), (2, 8), (3, 8), (4, 8), (5, 8))
 """Link pairs of Eq. (20) (Table 2) whose distance is checked, 1-based link numbers."""

@@ -160,14 +160,20 @@ def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitCo
     xt, yt = torch.as_tensor(flat), torch.as_tensor(target.reshape(-1).astype(np.float32))
     xh = torch.as_tensor(x[held])
     gen = torch.Generator().manual_seed(cfg.seed)
-    keep = (detour[held], cfg.keep_straight, cfg.keep_detours)
+
+    def held_rating() -> np.ndarray:
+        with torch.no_grad():
+            return model(xh).numpy()
+
+    def held_coverage(rating: np.ndarray) -> float:
+        return coverage(rating, y[held], detour[held], lim[held], cfg.keep_straight, cfg.keep_detours)
+
+    def held_steps(rating: np.ndarray) -> np.ndarray:
+        return kept_score(rating, score[held], detour[held], cfg.keep_straight, cfg.keep_detours)
 
     def held_measure() -> float:  # higher is better
-        with torch.no_grad():
-            rating = model(xh).numpy()
-        if cfg.objective == "reach":
-            return coverage(rating, y[held], keep[0], lim[held], keep[1], keep[2])
-        return -float(np.mean(np.log(kept_score(rating, score[held], *keep))))
+        rating = held_rating()
+        return held_coverage(rating) if cfg.objective == "reach" else -float(np.mean(np.log(held_steps(rating))))
 
     best, best_state, history = -np.inf, None, []
     epochs = range(cfg.epochs)
@@ -195,8 +201,7 @@ def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitCo
             best, best_state = c, {k: v.clone() for k, v in model.state_dict().items()}
     assert best_state is not None
     model.load_state_dict(best_state)
-    with torch.no_grad():
-        rating = model(xh).numpy()
+    rating = held_rating()
     # Random proposals of each kind, as many as the ranker keeps: the first of each kind in the labels
     # (drawn at random, in no order).
     first = np.zeros(detour[held].shape)
@@ -206,15 +211,13 @@ def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitCo
         "pairs": int(n), "proposals_per_pair": int(x.shape[1]), "held_out_pairs": int(n_held),
         "proposal_success": float(y.mean()), "keep_straight": cfg.keep_straight, "keep_detours": cfg.keep_detours,
         "objective": cfg.objective,
-        "held_out_coverage": {"ranker": coverage(rating, y[held], keep[0], lim[held], keep[1], keep[2]),
-                              "random": coverage(first, y[held], keep[0], lim[held], keep[1], keep[2]),
+        "held_out_coverage": {"ranker": held_coverage(rating), "random": held_coverage(first),
                               "all": float((y[held].any(axis=1) | lim[held]).mean()),
                               "dls_limits": float(lim[held].mean())},
         "history": history, "config": asdict(cfg)}
     if "score" in labels:
         summary["held_out_median_steps"] = {
-            "ranker": float(np.median(kept_score(rating, score[held], *keep))),
-            "random": float(np.median(kept_score(first, score[held], *keep))),
+            "ranker": float(np.median(held_steps(rating))), "random": float(np.median(held_steps(first))),
             "all": float(np.median(score[held].min(axis=1)))}
     return model, summary
 

@@ -415,8 +415,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from plant.params import JOINT_NUMBERS
     from plant.starts import START_SETS
-    from validation.noise import BIAS_JOINTS
     from validation.pipeline import CONTROLLERS
     from validation.plants import PLANTS
     from validation.scenarios import SCENARIOS
@@ -456,7 +456,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gaussian-deg", dest="gaussian_deg", type=non_negative_float,
                    help="Gaussian joint-angle error σ, deg (>= 0)")
     p.add_argument("--bias-deg", dest="bias_deg", type=finite_float, help="constant joint-angle bias, deg")
-    p.add_argument("--bias-joint", dest="bias_joint", type=int, choices=BIAS_JOINTS, metavar="J",
+    p.add_argument("--bias-joint", dest="bias_joint", type=int, choices=JOINT_NUMBERS, metavar="J",
                    help="the bias of --bias-deg on joint J alone, the paper's numbering 2..8 (2: the shoulder; "
                         "default: every joint)")
     p.add_argument("--dropout", dest="dropout_prob", type=probability,

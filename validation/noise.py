@@ -28,10 +28,7 @@ import numpy as np
 
 from plant.dynamics import PlantState
 from plant.kinematics import ArmPoseB, quat_to_rotation, rotate_vector
-from plant.params import N_JOINTS
-
-BIAS_JOINTS = tuple(range(2, 2 + N_JOINTS))
-"""The joints :attr:`NoiseConfig.bias_joint` names, in the paper's numbering (link 1 is the base)."""
+from plant.params import JOINT_NUMBERS, N_JOINTS
 
 
 @dataclass(frozen=True)
@@ -75,8 +72,8 @@ class NoiseConfig:
             raise ValueError(f"camera_range: expected a distance > 0 (m; None: always), got {self.camera_range}")
         if not np.isfinite(self.bias_deg):
             raise ValueError(f"bias_deg: expected a finite value, got {self.bias_deg}")
-        if self.bias_joint is not None and self.bias_joint not in BIAS_JOINTS:
-            raise ValueError(f"bias_joint: expected a joint of the paper's numbering, one of {list(BIAS_JOINTS)} "
+        if self.bias_joint is not None and self.bias_joint not in JOINT_NUMBERS:
+            raise ValueError(f"bias_joint: expected a joint of the paper's numbering, one of {list(JOINT_NUMBERS)} "
                              f"(None: every joint), got {self.bias_joint!r}")
         for name in ("dropout_prob", "outlier_prob"):
             v = getattr(self, name)
@@ -93,7 +90,7 @@ class NoiseConfig:
     def bias_rad(self) -> np.ndarray:
         """The constant error of each joint ``(7,)``, rad: :attr:`bias_deg` on :attr:`bias_joint`, or on every joint."""
         bias = np.zeros(N_JOINTS)
-        bias[slice(None) if self.bias_joint is None else self.bias_joint - BIAS_JOINTS[0]] = np.deg2rad(self.bias_deg)
+        bias[slice(None) if self.bias_joint is None else self.bias_joint - JOINT_NUMBERS[0]] = np.deg2rad(self.bias_deg)
         return bias
 
     def describe(self) -> str:
