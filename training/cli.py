@@ -282,8 +282,13 @@ def _fit_ranker(args: argparse.Namespace) -> int:
           f"{cov['dls_limits']:.1%}")
     steps = summary.get("held_out_median_steps")
     if steps is not None:
-        print(f"median steps of the best kept proposal's roll-out: ranker {steps['ranker']:.0f}, as many random ones "
-              f"{steps['random']:.0f}, all {steps['all']:.0f}")
+        geo = summary["held_out_geomean_steps"]
+        print(f"steps of the best kept proposal's roll-out, median / geometric mean: ranker {steps['ranker']:.0f} / "
+              f"{geo['ranker']:.0f}, as many random ones {steps['random']:.0f} / {geo['random']:.0f}, all "
+              f"{steps['all']:.0f} / {geo['all']:.0f}")
+    if summary["keeps_every_straight"]:
+        print(f"note: every straight proposal of each pair is kept (keep_straight {summary['keep_straight']}), so "
+              "the ranking of straight proposals changes nothing on these labels")
     print(f"wrote {path}")
     return 0
 

@@ -136,8 +136,10 @@ def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitCo
     """Fit a :class:`Ranker` to ``labels`` (:func:`load_labels`) by ``cfg.objective``; returns it (the best
     epoch by the held-out measure of the module) and a summary: the held-out coverage of the ranker, of as
     many random proposals of each kind, and of all of them, and where the labels hold scores, the median
-    steps of the best kept proposal's roll-out (``held_out_median_steps``; pairs none reaches count at their
-    score, above the horizon)."""
+    steps of the best kept proposal's roll-out and their geometric mean (``held_out_median_steps``,
+    ``held_out_geomean_steps``; pairs none reaches count at their score, above the horizon), and whether
+    ``cfg.keep_straight`` keeps every straight proposal of each pair (``keeps_every_straight``: then the
+    ranking of straight proposals changes nothing, and neither figure can tell rankers apart on them)."""
     from plant.ranker_format import N_FEATURES, feature_slice
 
     if cfg.objective == "time" and "score" not in labels:
@@ -216,9 +218,13 @@ def fit_ranker(labels: dict[str, np.ndarray], cfg: RankerFitConfig = RankerFitCo
                               "dls_limits": float(lim[held].mean())},
         "history": history, "config": asdict(cfg)}
     if "score" in labels:
-        summary["held_out_median_steps"] = {
-            "ranker": float(np.median(held_steps(rating))), "random": float(np.median(held_steps(first))),
-            "all": float(np.median(score[held].min(axis=1)))}
+        kept = {"ranker": held_steps(rating), "random": held_steps(first), "all": score[held].min(axis=1)}
+        summary["held_out_median_steps"] = {k: float(np.median(v)) for k, v in kept.items()}
+        # The time objective's own measure: every pair's kept score counts, where the median sits on the
+        # pairs whose kept proposals all reach alike.
+        summary["held_out_geomean_steps"] = {k: float(np.exp(np.mean(np.log(v)))) for k, v in kept.items()}
+    straight = int((~detour).sum(axis=1).min())  # straight proposals of the pair with the fewest
+    summary["keeps_every_straight"] = cfg.keep_straight >= straight
     return model, summary
 
 

@@ -207,10 +207,31 @@ def test_the_time_objective_learns_which_proposals_reach_soonest() -> None:
     assert timed["objective"] == "time"
     assert steps["ranker"] < 0.6 * steps["random"] and steps["ranker"] < 1.25 * steps["all"], steps
     assert reach["held_out_median_steps"]["ranker"] > 0.9 * steps["random"], reach["held_out_median_steps"]
+    geo = timed["held_out_geomean_steps"]
+    assert geo["ranker"] < 0.6 * geo["random"] and geo["all"] <= geo["ranker"], geo
+    assert not timed["keeps_every_straight"]  # 4 straight proposals per pair, 1 kept
     with pytest.raises(ValueError, match="time objective needs the labels' roll-out scores"):
         fit_ranker({k: v for k, v in labels.items() if k != "score"}, RankerFitConfig(objective="time"))
     with pytest.raises(ValueError, match="objective = 'soon'"):
         RankerFitConfig(objective="soon")
+
+
+def test_the_summary_says_when_every_straight_proposal_is_kept() -> None:
+    """Keeping all of a pair's straight proposals makes their ranking moot: the summary says so, and its
+    geometric mean still separates the ranker from random proposals through the detours, where the
+    median does not."""
+    rng = np.random.default_rng(9)
+    n, K = 400, 12
+    x = rng.normal(size=(n, K, N_FEATURES)).astype(np.float32)
+    x[..., -1] = (np.arange(K) >= 2).astype(np.float32)  # 2 straight, 10 detours
+    score = np.where(np.arange(K) < 2, 500.0, 600.0 + np.exp(5.0 + 1.5 * x[..., 7]))
+    score[: n // 4, :2] = 5000.0  # a quarter of the pairs need a detour
+    labels = {"features": x, "success": score < 1000, "dls_limits_success": np.zeros(n, bool), "score": score}
+    _, summary = fit_ranker(labels, RankerFitConfig(objective="time", epochs=15, keep_straight=2, keep_detours=1))
+    assert summary["keeps_every_straight"]
+    geo, med = summary["held_out_geomean_steps"], summary["held_out_median_steps"]
+    assert geo["random"] - geo["ranker"] > 0.5 * (geo["random"] - geo["all"]) > 0, geo
+    assert med["ranker"] == med["random"] == 500.0, med
 
 
 def test_labels_of_mixed_files_are_refused(tmp_path: Path) -> None:
