@@ -101,6 +101,9 @@ class LoopResult:
     loop_steps: int
     """Iterations of the batched loop (the longest run's steps)."""
     extra: dict[str, Any] = field(default_factory=dict)
+    final_state: PlantState | None = None
+    """The true plant state of every run ``(n, ·)`` where it ended (its last step); ``None`` for a campaign
+    merged from shards."""
 
     @property
     def controller_us_per_step(self) -> float:
@@ -370,4 +373,4 @@ def run_closed_loop(
     controller.close()
     tracker.finish()
     return LoopResult(tracker.records(final), tracker.traces(), wall, controller_s, int(tracker.steps.sum()),
-                      loop_steps)
+                      loop_steps, final_state=final.take(np.arange(n)))

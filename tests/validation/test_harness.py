@@ -178,6 +178,17 @@ def test_timeout_and_collision_are_failures() -> None:
     assert rec["min_link_distance_m"] <= SAFE_DISTANCE
 
 
+def test_the_final_state_is_each_runs_state_where_it_ended() -> None:
+    """Runs that end at different steps: the result's final state is each one's last traced state."""
+    starts = sample_starts(4, np.random.default_rng(11), EnvConfig())
+    res = run_closed_loop(make_controller("dls-limits"), NumpyPlant(), starts, config=LoopConfig(max_steps=700,
+                                                                                                 trace_runs=4))
+    assert res.final_state is not None and len({r["steps"] for r in res.records}) > 1, res.records
+    for i, tr in enumerate(res.traces):
+        np.testing.assert_array_equal(res.final_state.joint_angles[i], tr["joint_angles"][-1])
+        np.testing.assert_array_equal(res.final_state.base_position[i], tr["base_position"][-1])
+
+
 def test_noise_reaches_the_controller_not_the_judge() -> None:
     """With ±5° errors the same start still converges; the judged state is the true one."""
     res = run_closed_loop(make_controller("gjm-dls"), NumpyPlant(), np.repeat(MC, 4, axis=0),
