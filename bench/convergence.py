@@ -1,7 +1,7 @@
 """Does a controller converge onto the target, and what does that buy under a joint-angle bias?
 
 Usage: ``python -m bench.convergence [--model FILE] [--controllers policy gjm-dls ...] [--episodes N]
-[--seed S] [--plan-ranker [ONNX]] [--json FILE]``. Two figures per controller, on ``--episodes`` held-out random starts
+[--seed S] [--plan-ranker [ONNX]] [--json FILE]``. Three figures per controller, on ``--episodes`` held-out random starts
 (uniform in ±π/2, collision-free; seed 30011 by default, which neither training nor any test uses):
 
 * **settle** (raw controller on the env, no estimator, no safety filter; the ONNX policy through
