@@ -1,7 +1,7 @@
 """Does a controller converge onto the target, and what does that buy under a joint-angle bias?
 
 Usage: ``python -m bench.convergence [--model FILE] [--controllers policy gjm-dls ...] [--episodes N]
-[--seed S] [--plan-ranker [ONNX]] [--json FILE]``. Three figures per controller, on ``--episodes`` held-out random starts
+[--seed S] [--plan-ranker [ONNX]] [--plan-* ...] [--json FILE]``. Three figures per controller, on ``--episodes`` held-out random starts
 (uniform in ±π/2, collision-free; seed 30011 by default, which neither training nor any test uses):
 
 * **settle** (raw controller on the env, no estimator, no safety filter; the ONNX policy through
@@ -27,10 +27,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
+from ffsm.args import CommandError
 from plant.batch import EnvConfig
 from plant.dynamics import PlantState
 from plant.kinematics import arm_pose_B, quat_to_rotation, rotate_vector
@@ -39,6 +41,7 @@ from runtime import Policy, RuntimeConfig, resolve_model
 from runtime.planner import PlanConfig
 from training.evaluate import held_out_starts, settle
 from training.evaluate_cli import env_of
+from validation.cli import add_plan_arguments, plan_config
 from validation.harness import LoopConfig, run_closed_loop
 from validation.noise import NoiseConfig
 from validation.pipeline import CONTROLLERS, make_controller
@@ -107,21 +110,18 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--seed", type=int, default=30_011)
     ap.add_argument("--bias-deg", type=float, default=1.0)
-    ap.add_argument("--plan-ranker", nargs="?", const="shipped", default=None, metavar="ONNX",
-                    help="dls-plan with this path ranker (without a value the shipped one)")
     ap.add_argument("--json", help="write the results here")
+    add_plan_arguments(ap)  # dls-plan's settings, as ffsm validate and ffsm evaluate take them
     args = ap.parse_args()
-    ranker = args.plan_ranker
-    if ranker == "shipped":
-        from runtime.path_ranker import shipped_ranker
-
-        ranker = str(shipped_ranker())
-    plan = PlanConfig(ranker=ranker)
+    try:
+        plan = plan_config(args)
+    except CommandError as e:
+        ap.error(str(e))
     results = []
     for name in args.controllers:
         r = measure(name, args.model, args.episodes, args.seed, args.bias_deg, plan)
-        if name == "dls-plan" and ranker is not None:
-            r["plan_ranker"] = ranker
+        if name == "dls-plan":
+            r["plan"] = asdict(plan)
         print(json.dumps(r), flush=True)
         results.append(r)
     if args.json:
