@@ -301,11 +301,10 @@ def test_readyz_reruns_its_self_test_after_the_interval(model_path: Path) -> Non
 
 @pytest.mark.parametrize("path", ["/openapi.json", "/docs", "/redoc", "/docs/oauth2-redirect", "/nowhere"])
 def test_docs_and_unknown_paths_need_the_token(guarded: Served, path: str) -> None:
-    with httpx.Client(base_url=guarded.url, timeout=5) as c:
-        r = c.get(path)
-        assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", (path, r.status_code)
-        assert r.json() == {"detail": "missing or wrong bearer token"}
-        assert c.get(path, headers=AUTH).status_code == (404 if path == "/nowhere" else 200)
+    r = httpx.get(f"{guarded.url}{path}", timeout=5)  # a connection each: test_bodies_not_in_utf8_are_422 says why
+    assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", (path, r.status_code)
+    assert r.json() == {"detail": "missing or wrong bearer token"}
+    assert httpx.get(f"{guarded.url}{path}", headers=AUTH, timeout=5).status_code == (404 if path == "/nowhere" else 200)
 
 
 def test_docs_are_public_on_a_server_without_a_token(model_path: Path) -> None:
@@ -329,12 +328,15 @@ def test_a_body_without_the_token_is_401_before_it_is_parsed(guarded: Served, bo
                                      json.dumps(STATE).encode("utf-32")],
                          ids=["utf-8 bom", "utf-16 bom", "utf-16-le", "utf-32"])
 def test_bodies_not_in_utf8_are_422(guarded: Served, encoded: bytes) -> None:
+    # Each request on a connection of its own: this fixture closes a connection idle for 0.5 s, and a
+    # client stalled that long between two requests (a loaded CI machine) would see its second one
+    # dropped, the keep-alive race that is the steady-client test's subject, not this one's.
     headers = AUTH | {"content-type": "application/json"}
-    with httpx.Client(base_url=guarded.url, headers=headers, timeout=5) as c:
-        r = c.post("/v1/act", content=encoded)
-        assert r.status_code == 422, r.text
-        assert r.json()["detail"][0]["loc"] == ["body"], r.text
-        assert c.post("/v1/act", content=json.dumps(STATE).encode()).status_code == 200  # the same, in UTF-8
+    r = httpx.post(f"{guarded.url}/v1/act", content=encoded, headers=headers, timeout=5)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"] == ["body"], r.text
+    same = httpx.post(f"{guarded.url}/v1/act", content=json.dumps(STATE).encode(), headers=headers, timeout=5)
+    assert same.status_code == 200  # the same, in UTF-8
 
 
 def test_bodies_with_a_byte_order_mark_name_it(guarded: Served) -> None:
