@@ -159,6 +159,18 @@ def quat_exp(rotation_vector: np.ndarray) -> np.ndarray:
     return np.concatenate((np.cos(half), k * theta), axis=-1)
 
 
+def quat_log(q_wxyz: np.ndarray) -> np.ndarray:
+    """The rotation vector θ ``(..., 3)`` of the unit quaternion ``wxyz`` ``(..., 4)``, angle in ``[0, π]``
+    (``q`` and ``-q`` give the same): the inverse of :func:`quat_exp`, exact at the identity."""
+    q = np.asarray(q_wxyz, dtype=float)
+    q = np.where(q[..., :1] < 0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., :1])
+    # angle / sin(angle/2) with its limit 2 at 0.
+    return np.where(s > 1e-15, angle / np.where(s > 1e-15, s, 1.0), 2.0) * v
+
+
 def quat_rotate_body(q_wxyz: np.ndarray, rotation_vector_B: np.ndarray) -> np.ndarray:
     """``q ⊗ exp(θ)``: attitude ``q`` (wxyz) turned by the body-frame rotation vector θ ``(..., 3)``,
     renormalised (compiled; :func:`quat_rotate_body_reference`)."""

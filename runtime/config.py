@@ -100,6 +100,21 @@ class RuntimeConfig:
     """Per-step random walk of that offset, rad."""
     camera_gate_sigma: float = 6.0
     """A camera measurement farther than this many standard deviations (Mahalanobis) is rejected."""
+    attitude_offset: bool = False
+    """Learn the joint-angle offset (encoder bias) from the base's measured attitude as well: the base turns
+    as momentum conservation says the true joint motion turns it (Eq. 12), so a measured attitude that
+    turns otherwise than the measured joints predict reveals their offset."""
+    attitude_offset_prior_std: float = math.radians(1.0)
+    """Prior standard deviation of the joint-angle offset where it is learnt from the attitude
+    (:attr:`attitude_offset`; in place of :attr:`camera_offset_prior_std`), rad: a calibrated encoder's
+    residual bias. The base's turn tells little of the wrist's offsets, and under ±5° joint noise a wide
+    prior lets them wander by the noise the filtered joints still carry."""
+    attitude_increment_std: float = 1.0e-5
+    """Standard deviation of the base's measured turn over one step, per axis, rad (attitude sensor noise
+    and what the model of the base's rate leaves out)."""
+    attitude_gate_sigma: float = 6.0
+    """A step whose measured turn is farther than this many standard deviations (Mahalanobis) from the
+    predicted one is not used (a joint held at its stop, a push on the base)."""
     com_gain_min: float = 0.01
     """Smallest gain of the running estimate of the conserved system CoM from measured base
     positions (the gain is 1/n for the n-th measurement until it reaches this value)."""
@@ -138,6 +153,9 @@ class RuntimeConfig:
             "camera_offset_prior_std": (self.camera_offset_prior_std > 0, "> 0"),
             "camera_offset_process_std": (self.camera_offset_process_std >= 0, ">= 0"),
             "camera_gate_sigma": (self.camera_gate_sigma > 0, "> 0"),
+            "attitude_offset_prior_std": (self.attitude_offset_prior_std > 0, "> 0"),
+            "attitude_increment_std": (self.attitude_increment_std > 0, "> 0"),
+            "attitude_gate_sigma": (self.attitude_gate_sigma > 0, "> 0"),
             "control_dt": (self.control_dt is None or self.control_dt > 0, "None or > 0"),
         }
         bad = [f"{name} = {getattr(self, name)!r} (must be {rule})" for name, (ok, rule) in rules.items() if not ok]

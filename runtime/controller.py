@@ -417,7 +417,7 @@ def step_sessions(sessions: list[ControlSession], joint_angles: ArrayLike | None
     for s in sessions:  # each session takes its runs back (views of the merged state: nothing writes in place)
         part = slice(start, start + s.num_runs)
         s.estimator._run = _rows_of(merged.estimator._run, part)
-        s.estimator._camera_seen = merged.estimator._camera_seen  # True: only the offset is no longer skipped
+        s.estimator._offset_applied = merged.estimator._offset_applied  # True: only the offset is no longer skipped
         s.last_command = merged.last_command[part]
         s.run_steps = merged.run_steps[part].copy()
         s._unstarted = not s.run_steps.all()
@@ -440,7 +440,7 @@ def _merge(sessions: list[ControlSession]) -> ControlSession:
     merged.estimator = copy.copy(first.estimator)
     merged.estimator.num_runs = merged.num_runs
     merged.estimator._run = _stacked(first.estimator._run, [s.estimator._run for s in sessions])
-    merged.estimator._camera_seen = any(s.estimator._camera_seen for s in sessions)
+    merged.estimator._offset_applied = any(s.estimator._offset_applied for s in sessions)
     return merged
 
 

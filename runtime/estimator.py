@@ -23,7 +23,12 @@ The measurement noise ``σ_z`` of each joint follows the innovations (covariance
 :attr:`RuntimeConfig.noise_adapt_steps` steps, and ``P`` rescaled with ``σ_z²``), so a sensor
 noisier than configured widens the gate instead of being rejected. A hand camera's view of the
 target (:class:`CameraMeasurement`) feeds an extended Kalman filter of the joint-angle offset
-``b`` (encoder bias; :func:`_camera_offset_update`); the estimate is ``φ̂ - b``.
+``b`` (encoder bias; :func:`_camera_offset_update`); the estimate is ``φ̂ - b``. With
+:attr:`RuntimeConfig.attitude_offset` the base's measured attitude feeds the same offset
+(:func:`_attitude_offset_update`): a free-floating base turns as momentum conservation says the *true*
+joint motion turns it (Eq. 12), so a measured turn that differs from the one the measured joints predict
+reveals their offset, without a camera (the shoulder's and the elbow's within seconds of motion; the
+wrist's roll, which hardly turns the base, not at all).
 
 The base is then re-derived from the free-floating model rather than measured noise:
 
@@ -68,6 +73,8 @@ from plant.kinematics import (
     base_position_from_com,
     check_array,
     check_quaternion,
+    quat_log,
+    quat_multiply,
     quat_rotate_body_reference,
     quat_to_rotation,
     quat_to_rotation_reference,
@@ -131,6 +138,9 @@ class Estimate:
     """``(N,)``: a camera measurement was given and passed its gate."""
     camera_rejected: np.ndarray | None = None
     """``(N,)``: a camera measurement was given and rejected by its gate."""
+    attitude_rejected: np.ndarray | None = None
+    """``(N,)``: with :attr:`RuntimeConfig.attitude_offset`, the base's measured turn over the step was too far
+    from the model's prediction to learn the offset from (its gate)."""
 
 
 _new_estimate, _new_state, _new_arm = maker(Estimate), maker(PlantState), maker(ArmKinematicsB)
@@ -219,6 +229,47 @@ def _camera_offset_update(offset: np.ndarray, offset_P: np.ndarray, arm: ArmKine
     Sinv_y = np.linalg.solve(S, y[:, :, None])[:, :, 0]
     accepted = np.einsum("ni,ni->n", y, Sinv_y) <= gate_sigma ** 2
     K = np.swapaxes(np.linalg.solve(S, H @ P), -1, -2)  # P Hᵀ S⁻¹ (S symmetric)
+    new_offset = offset + np.where(accepted[:, None], np.einsum("nij,nj->ni", K, y), 0.0)
+    P_new = P - K @ H @ P
+    P_new = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
+    return new_offset, np.where(accepted[:, None, None], P_new, P), accepted, ~accepted
+
+
+def _attitude_offset_update(offset: np.ndarray, offset_P: np.ndarray, phi0: np.ndarray, phi1: np.ndarray,
+                            H0_w: np.ndarray, H1_w: np.ndarray, quat0: np.ndarray, quat1: np.ndarray,
+                            rates: np.ndarray, joint_var: np.ndarray, dt: float, params: RobotParams,
+                            increment_var: float, process_var: float,
+                            gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One extended-Kalman step of the joint-angle offset ``b`` from the base's measured turn over the step,
+    for ``m`` runs (momentum conservation, Eq. 12: the base turns by ``ω_B = H_ω(φ) φ̇`` with the true ``φ``).
+
+    ``phi0``, ``phi1`` ``(m, 7)``: the filtered joint measurements at the step's start and end (the offset
+    still in them); ``H0_w``, ``H1_w`` ``(m, 3, 7)``: the angular rows of ``H_base__B`` at ``phi0 - b`` and
+    ``phi1 - b``; ``quat0``, ``quat1``: the measured attitudes at the step's start and end. Measurement: the
+    body-frame rotation vector ``θ`` of ``quat0⁻¹ ⊗ quat1``; prediction ``θ̂ = dt (ω₀ + 4 ω½ + ω₁) / 6``
+    (Simpson, as the plant's integration) with ``ω = H_ω(φ - b) φ̇_cmd``; ``H = -dt ∂(H_ω(φ½ - b) φ̇)/∂φ``
+    ``(3, 7)`` by forward differences. Noise: ``increment_var`` ``I₃`` plus the joint estimate's own
+    ``H diag(P_φ) Hᵀ``; a measurement whose Mahalanobis distance exceeds ``gate_sigma`` is rejected
+    (e.g. a joint held at its stop, where the plant did not move as commanded). Returns ``(offset, offset_P,
+    accepted (m,), rejected (m,))``."""
+    m = offset.shape[0]
+    mid = 0.5 * (phi0 + phi1) - offset
+    eps = 1e-6
+    probes = np.concatenate((mid[:, None, :], mid[:, None, :] + eps * np.eye(N_JOINTS)[None]), axis=1)
+    H_probe = arm_kinematics_B(probes.reshape(-1, N_JOINTS), params).H_base__B.reshape(m, N_JOINTS + 1, 6, N_JOINTS)
+    w_probe = np.einsum("npij,nj->npi", H_probe[:, :, 3:, :], rates)  # (m, 8, 3)
+    w0 = np.einsum("nij,nj->ni", H0_w, rates)
+    w1 = np.einsum("nij,nj->ni", H1_w, rates)
+    theta_hat = dt * (w0 + 4.0 * w_probe[:, 0] + w1) / 6.0
+    G = dt * np.swapaxes(w_probe[:, 1:] - w_probe[:, :1], -1, -2) / eps  # ∂θ̂/∂φ (m, 3, 7)
+    y = quat_log(quat_multiply(quat0 * np.array([1.0, -1.0, -1.0, -1.0]), quat1)) - theta_hat
+    H = -G
+    P = offset_P + process_var * np.eye(N_JOINTS)
+    Ht = np.swapaxes(H, -1, -2)
+    S = H @ P @ Ht + (H * joint_var[:, None, :]) @ Ht + increment_var * np.eye(3)
+    Sinv_y = np.linalg.solve(S, y[:, :, None])[:, :, 0]
+    accepted = np.einsum("ni,ni->n", y, Sinv_y) <= gate_sigma ** 2
+    K = np.swapaxes(np.linalg.solve(S, H @ P), -1, -2)
     new_offset = offset + np.where(accepted[:, None], np.einsum("nij,nj->ni", K, y), 0.0)
     P_new = P - K @ H @ P
     P_new = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
@@ -463,19 +514,20 @@ class StateEstimator:
                                     f.adapt_clip, f.min_measurement_var, config.com_gain_min])
         """The filter's constants as :func:`plant.kernels.estimate_and_observe` takes them."""
         self._packed = kernels.packed_params(params)
-        self._camera_seen = False
+        self._offset_applied = config.attitude_offset
         p0 = (config.initial_std if config.initial_std is not None else config.measurement_noise_std) ** 2
         phi = state.joint_angles.copy()
         quat = state.base_quaternion_wxyz.copy()
         arm = arm_kinematics_B(phi, params)
         P = np.full_like(phi, p0)
         R, m2 = _noise_state(phi.shape, self._filter, P, None, None)
+        offset_prior = config.attitude_offset_prior_std if config.attitude_offset else config.camera_offset_prior_std
         self._run = _RunState(
             phi=phi, P=P, rejections=np.zeros(phi.shape, dtype=np.int64), quat=quat,
             com=state.base_position + rotate_vector(quat_to_rotation(quat), arm.com),
             com_count=np.ones(self.num_runs), base_position=state.base_position, H_base__B=arm.H_base__B,
             R=R, m2=m2, offset=np.zeros_like(phi),
-            offset_P=np.tile(config.camera_offset_prior_std ** 2 * np.eye(N_JOINTS), (self.num_runs, 1, 1)),
+            offset_P=np.tile(offset_prior ** 2 * np.eye(N_JOINTS), (self.num_runs, 1, 1)),
         )
 
     @property
@@ -523,7 +575,7 @@ class StateEstimator:
         qm, r0m = m.base_quaternion_wxyz, m.base_position
         joints, rejections, flags, arm_rows, quat, base, obs, scalars = kernels.estimate_and_observe(
             before.phi, before.P, before.rejections, before.quat, before.com, before.com_count, before.H_base__B,
-            before.R, before.m2, before.offset, self._camera_seen, m.rates,
+            before.R, before.m2, before.offset, self._offset_applied, m.rates,
             before.phi if m.joint_angles is None else m.joint_angles, m.present, _NO_QUAT if qm is None else qm,
             qm is not None, _NO_POSITION if r0m is None else r0m, r0m is not None, observe, qd, tp, td, v0, has_v0,
             w0, has_w0, self._packed, self._constants, features)
@@ -535,7 +587,7 @@ class StateEstimator:
         n = phi.shape[0]
         cam_ok = cam_bad = np.zeros(n, dtype=bool)
         if camera is not None and camera.present.any():
-            self._camera_seen = True
+            self._offset_applied = True
             sel = np.flatnonzero(camera.present)
             o, oP, ok, bad = _camera_offset_update(
                 offset[sel], offset_P[sel], arm.take(sel), quat_to_rotation(quat[sel]), r0[sel], P[sel],
@@ -544,6 +596,15 @@ class StateEstimator:
             offset[sel], offset_P[sel] = o, oP
             cam_ok, cam_bad = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
             cam_ok[sel], cam_bad[sel] = ok, bad
+        att_bad = np.zeros(n, dtype=bool)
+        if self.config.attitude_offset and qm is not None:
+            # The filtered joints' error is correlated over about 1/K steps (K = P/R, the joint filter's
+            # gain), so each step's share of it counts as 2R - P, not P: the information of a running mean
+            # of the measurements, never more than the measurements hold.
+            offset, offset_P, _, att_bad = _attitude_offset_update(
+                offset, offset_P, before.phi, phi, before.H_base__B[:, 3:], arm.H_base__B[:, 3:], before.quat, quat,
+                m.rates, np.maximum(2.0 * R - P, P), self.dt, self.params, self.config.attitude_increment_std ** 2,
+                self.config.camera_offset_process_std ** 2, self.config.attitude_gate_sigma)
         after = _RunState(phi, P, rejections, quat, com, count, r0, arm.H_base__B, R, m2, offset, offset_P)
         self._run = self._run.put(idx, after)
         est = joints[4]  # the offset learnt now acts from the next step
@@ -551,16 +612,16 @@ class StateEstimator:
             _, _, _, _, phi1, std1, mstd1 = joints[:, 0]
             acc1, rej1, reinit1, missing1 = flags[:, 0]
             estimate = _new_estimate(_new_state(r0[0], quat[0], phi1), arm, std1, acc1, rej1, missing1, reinit1,
-                                     rejections[0], mstd1, offset[0], cam_ok[0], cam_bad[0])
+                                     rejections[0], mstd1, offset[0], cam_ok[0], cam_bad[0], att_bad[0])
         else:
             estimate = _new_estimate(_new_state(r0, quat, est), arm, joints[5], flags[0], flags[1], flags[3],
-                                     flags[2], rejections, joints[6], offset, cam_ok, cam_bad)
+                                     flags[2], rejections, joints[6], offset, cam_ok, cam_bad, att_bad)
         return estimate, est, arm, P, rejections, obs, d_et, a_et
 
     def _update_reference(self, commanded_rates: ArrayLike | None, joint_angles: ArrayLike | None = None,
                           joint_mask: ArrayLike | None = None, base_quaternion_wxyz: ArrayLike | None = None,
                           base_position: ArrayLike | None = None, rows: ArrayLike | None = None) -> Estimate:
-        """NumPy reference of :meth:`update` (without a camera): the same steps with
+        """NumPy reference of :meth:`update` (without a camera or the attitude's offset): the same steps with
         :func:`_kalman_joint_step_reference`, :func:`plant.kinematics.arm_kinematics_B_reference` and
         :func:`_base_from_model_reference`, that the tests hold the compiled update to."""
         idx = self.row_indices(rows)
@@ -570,7 +631,7 @@ class StateEstimator:
         joints = _kalman_joint_step_reference(before.phi, before.P, before.rejections, m.rates, m.joint_angles,
                                               m.present, self._filter, before.R, before.m2)
         offset, offset_P = before.offset, before.offset_P
-        phi = joints.phi - offset if self._camera_seen else joints.phi
+        phi = joints.phi - offset if self._offset_applied else joints.phi
         arm = arm_kinematics_B_reference(phi, self.params)
         quat, R_I_B = _base_from_model_reference(before.quat, before.H_base__B, arm, m.rates, self.dt,
                                                  m.base_quaternion_wxyz)

@@ -26,6 +26,7 @@ import sys
 import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
+from dataclasses import replace
 from typing import Any
 
 from fastapi import Depends, FastAPI, Request
@@ -60,6 +61,8 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
     ``hot_routes=False`` serves ``/v1/act`` and session steps through FastAPI's stack and routes, the
     reference that :mod:`service.hot` is held to."""
     settings = settings or get_settings()
+    if settings.attitude_offset:
+        config = replace(config, attitude_offset=True)
     state = ServiceState(settings, Metrics())
     app = ServiceApp(title="ffsm", version="1", description=DESCRIPTION, max_body_size=settings.max_body_bytes,
                      lifespan=_lifespan(state, policy, config), redirect_slashes=False)

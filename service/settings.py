@@ -53,6 +53,9 @@ class ServiceSettings(BaseSettings):
     """The proxies trusted to name the client: comma-separated addresses or networks (``*``: any peer)
     whose ``X-Forwarded-For`` header gives the client's address (the per-client session bound, the logs);
     empty (the default): none, the peer's own address is the client's, and the header is ignored."""
+    attitude_offset: bool = False
+    """The runtime learns the joint-angle offset (encoder bias) from the base attitude the clients send
+    (:attr:`runtime.RuntimeConfig.attitude_offset`)."""
     overload_busy: float = Field(default=0.9, gt=0, le=1)
     """Shed load (503 + ``Retry-After``) while the event loop ran behind its schedule more than this share
     of the last second (:class:`service.batching.LoadGuard`; 1: never, the share stays below 1)."""

@@ -134,7 +134,8 @@ def plan_config(args: argparse.Namespace) -> Any:
 
 
 def _runtime(args: argparse.Namespace) -> Any:
-    """The in-process runtime's settings of ``--uncertainty-kappa``, ``--noise-adapt-steps``, ``--no-caution``."""
+    """The in-process runtime's settings of ``--uncertainty-kappa``, ``--noise-adapt-steps``, ``--no-caution``,
+    ``--attitude-offset``."""
     from runtime import RuntimeConfig
 
     changes: dict[str, Any] = {}
@@ -142,11 +143,13 @@ def _runtime(args: argparse.Namespace) -> Any:
         changes["uncertainty_kappa"] = args.uncertainty_kappa
     if args.noise_adapt_steps is not None:
         changes["noise_adapt_steps"] = args.noise_adapt_steps
+    if args.attitude_offset:
+        changes["attitude_offset"] = True
     if args.no_caution:  # neither slow nor stop on an uncertain estimate, no uncertainty margin
         changes |= {"uncertainty_kappa": 0.0, "caution_std_full": 1e9, "caution_std_stop": 2e9,
                     "distrust_rejections": 2**31}
     if changes and args.url is not None:
-        raise CommandError("--uncertainty-kappa, --noise-adapt-steps, --no-caution: set the in-process runtime; "
+        raise CommandError("--uncertainty-kappa, --noise-adapt-steps, --no-caution, --attitude-offset: set the in-process runtime; "
                            "over --url the service's own settings apply")
     return RuntimeConfig(**changes)
 
@@ -473,6 +476,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="camera direction noise, deg per axis (>= 0; default 0.2)")
     p.add_argument("--camera-range", type=positive_float,
                    help="the camera sees the target within this distance of the tip, m (> 0; default always)")
+    p.add_argument("--attitude-offset", action="store_true",
+                   help="the runtime learns the joint-angle offset (encoder bias) from the base's measured attitude "
+                        "too (momentum conservation; no camera needed)")
     p.add_argument("--uncertainty-kappa", type=non_negative_float,
                    help="κ of the safety filter's uncertainty margin (>= 0; 0: off; default 3)")
     p.add_argument("--noise-adapt-steps", type=non_negative_int,

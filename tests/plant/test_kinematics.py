@@ -18,6 +18,7 @@ from plant.kinematics import (
     check_array,
     momentum,
     quat_exp,
+    quat_log,
     quat_multiply,
     quat_rotate_body,
     quat_to_rotation,
@@ -207,6 +208,18 @@ def test_quat_exp_matches_a_rotation_about_an_axis():
     # q ⊗ exp(θ) composes: two half turns make the whole one.
     half = quat_rotate_body(quat_rotate_body(np.array([1.0, 0, 0, 0]), theta[1] / 2), theta[1] / 2)
     np.testing.assert_allclose(half, q[1], atol=1e-15)
+
+
+def test_quat_log_inverts_quat_exp():
+    rng = np.random.default_rng(4)
+    axis = rng.standard_normal((200, 3))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    theta = axis * rng.uniform(0.0, np.pi - 1e-6, (200, 1))
+    theta[:3] = [[0.0, 0.0, 0.0], [1e-13, 0.0, 0.0], [0.0, -3e-9, 2e-9]]
+    q = quat_exp(theta)
+    np.testing.assert_allclose(quat_log(q), theta, atol=1e-12)
+    np.testing.assert_allclose(quat_log(-q), theta, atol=1e-12)  # q and -q are one rotation
+    np.testing.assert_array_equal(quat_log(np.array([1.0, 0.0, 0.0, 0.0])), np.zeros(3))
 
 
 def test_angle_between_is_scale_free_and_accurate_near_zero_and_pi():

@@ -1,4 +1,5 @@
-"""The uncertainty-aware safety filter, the adaptive measurement model and the hand-camera correction."""
+"""The uncertainty-aware safety filter, the adaptive measurement model, the hand-camera correction and the
+joint offset learnt from the base's attitude."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import pytest
 
 from plant.collision import pair_distance_gradients, pair_distances
 from plant.dynamics import PlantState
-from plant.kinematics import arm_kinematics_B, arm_pose_B, quat_to_rotation, rotate_vector
+from plant.kinematics import arm_kinematics_B, arm_pose_B, quat_rotate_body, quat_to_rotation, rotate_vector
 from plant.params import PAPER_BASE_POSITION, PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 from runtime import Controller, RuntimeConfig, SafetyFilter, StateEstimator
 from runtime.estimator import CameraMeasurement, _JointFilter, _kalman_joint_step, _kalman_joint_step_reference
@@ -241,3 +242,93 @@ def test_a_camera_noise_that_squares_to_zero_is_floored_not_a_singular_solve(pol
         assert out.estimate is not None and np.isfinite(out.estimate.joint_offset).all()
         assert np.isfinite(out.joint_rates).all()
         assert bool(out.estimate.camera_accepted) or bool(out.estimate.camera_rejected)
+
+
+# -- the offset from the base's attitude ----------------------------------------------------------
+
+def _fly(n: int, steps: int, bias: np.ndarray, noise_deg: float, config: RuntimeConfig, seed: int = 0,
+         push_at: int | None = None) -> tuple[StateEstimator, list, PlantState]:
+    """``n`` arms moved by smooth joint rates (up to 0.15 rad/s) on the plant, their encoders off by ``bias``
+    (rad, per joint) plus a uniform error of ±``noise_deg``, the base attitude measured exactly; the
+    estimates of every step and the last true state."""
+    from plant.dynamics import step as plant_step
+
+    rng = np.random.default_rng(seed)
+    truth = PlantState(np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)), rng.uniform(-1, 1, (n, 7)))
+    a = np.deg2rad(noise_deg)
+
+    def measured(s: PlantState) -> np.ndarray:
+        return s.joint_angles + bias + (rng.uniform(-a, a, (n, 7)) if a else 0.0)
+
+    est = StateEstimator(PlantState(truth.base_position, truth.base_quaternion_wxyz, measured(truth)), DT, config)
+    freq, phase = rng.uniform(0.05, 0.3, (n, 7)), rng.uniform(0, 2 * np.pi, (n, 7))
+    out = []
+    for k in range(steps):
+        u = LIMIT * np.sin(freq * k * DT + phase)
+        truth, _ = plant_step(truth, u, DT)
+        if k == push_at:  # something turned the base that the joints did not: a push, a thruster
+            truth = PlantState(truth.base_position, quat_rotate_body(truth.base_quaternion_wxyz,
+                                                                     np.tile([0.0, 0.0, 0.01], (n, 1))),
+                               truth.joint_angles)
+        out.append(est.update(u, measured(truth), base_quaternion_wxyz=truth.base_quaternion_wxyz,
+                              base_position=truth.base_position))
+    return est, out, truth
+
+
+@pytest.mark.parametrize("joint", [2, 5])
+def test_the_base_attitude_reveals_a_shoulder_or_elbow_bias(joint: int) -> None:
+    """+1° on joint 2 (the shoulder) or joint 5 (the elbow), no other error: the base turns as the true
+    joints turn it, so within 700 steps (21 s) of motion the learnt offset is that joint's 1° to 0.05°,
+    every other joint's within 0.05° of 0, and the estimate is the true angle to 0.05°."""
+    bias = np.zeros(7)
+    bias[joint - 2] = np.deg2rad(1.0)
+    _, out, truth = _fly(6, 700, bias, 0.0, RuntimeConfig(attitude_offset=True))
+    offset = np.rad2deg(out[-1].joint_offset)
+    np.testing.assert_allclose(offset[:, joint - 2], 1.0, atol=0.05)
+    others = np.delete(offset, joint - 2, axis=1)
+    assert np.abs(others).max() < 0.05
+    error = np.rad2deg(out[-1].state.joint_angles - truth.joint_angles)
+    assert np.abs(error[:, :4]).max() < 0.05  # the joints that turn the base; the wrist's stay near their prior
+    # without the attitude the offset stays unknown: the estimate keeps the whole degree
+    _, plain, truth = _fly(6, 700, bias, 0.0, RuntimeConfig())
+    np.testing.assert_allclose(np.rad2deg(plain[-1].state.joint_angles - truth.joint_angles)[:, joint - 2], 1.0,
+                               atol=1e-6)
+
+
+def test_the_attitude_prediction_is_the_plants_own() -> None:
+    """No bias, no noise: the base's measured turn is the predicted one step by step (Simpson's rule on the
+    plant's own momentum map), so the offset stays zero to 1e-4°, every step accepted."""
+    _, out, _ = _fly(6, 300, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True))
+    assert max(np.abs(np.rad2deg(e.joint_offset)).max() for e in out) < 1e-4
+    assert not any(e.attitude_rejected.any() for e in out)
+
+
+def test_under_joint_noise_the_attitude_offset_costs_little() -> None:
+    """Uniform ±5° on every joint (the paper's Section 4.4), no bias: the filtered joints' error is
+    correlated over many steps and the update counts it so; after 1000 steps the learnt offsets stay
+    within 0.25° (rms) of zero and the estimate is at most 0.1° (rms) worse than without them."""
+    n = 48
+    _, att, truth = _fly(n, 1000, np.zeros(7), 5.0, RuntimeConfig(attitude_offset=True), seed=1)
+    _, plain, truth_plain = _fly(n, 1000, np.zeros(7), 5.0, RuntimeConfig(), seed=1)
+    np.testing.assert_array_equal(truth.joint_angles, truth_plain.joint_angles)
+    assert np.sqrt(np.mean(np.rad2deg(att[-1].joint_offset) ** 2, axis=0)).max() < 0.25
+
+    def rms(e, t: PlantState) -> float:
+        return float(np.sqrt(np.mean(np.rad2deg(e.state.joint_angles - t.joint_angles) ** 2)))
+
+    assert rms(att[-1], truth) < rms(plain[-1], truth_plain) + 0.1
+
+
+def test_a_turn_the_joints_did_not_make_is_not_learnt_from() -> None:
+    """A 0.01 rad turn of the base that no joint motion made (a push) is gated out: that step's offset
+    update is skipped, and the offset stays where it was."""
+    _, out, _ = _fly(4, 60, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True), push_at=40)
+    assert out[40].attitude_rejected.all() and not out[39].attitude_rejected.any()
+    np.testing.assert_array_equal(out[40].joint_offset, out[39].joint_offset)
+    assert not out[41].attitude_rejected.any()  # the next step is measured from the pushed attitude
+
+
+@pytest.mark.parametrize("field", ["attitude_offset_prior_std", "attitude_increment_std", "attitude_gate_sigma"])
+def test_attitude_offset_settings_are_checked(field: str) -> None:
+    with pytest.raises(ValueError, match=f"{field} = 0.0 \\(must be > 0\\)"):
+        RuntimeConfig(**{field: 0.0})
