@@ -154,6 +154,31 @@ def _controller_steps(ctl: Any, state: Any, q: np.ndarray, rng: np.random.Genera
     return out
 
 
+def _attitude_offset_steps(policy: Any, state: Any, q: np.ndarray, rng: np.random.Generator,
+                           repeat: int) -> dict[str, Any]:
+    """A session step with the base attitude measured, without and with the offset learnt from it
+    (``RuntimeConfig(attitude_offset=True)``), at batch 1 and 1000, in one run: what the learning costs."""
+    from plant.dynamics import PlantState
+    from runtime import Controller, RuntimeConfig
+
+    out: dict[str, Any] = {}
+    n = 1000
+    batch = PlantState(np.tile(state.base_position, (n, 1)), np.tile(state.base_quaternion_wxyz, (n, 1)),
+                       np.tile(q, (n, 1)))
+    qn, quat_n = np.tile(q, (n, 1)), np.tile(state.base_quaternion_wxyz, (n, 1))
+    for name, config in (("", RuntimeConfig()), ("_attitude_offset", RuntimeConfig(attitude_offset=True))):
+        ctl = Controller(policy, config)
+        session = ctl.session(state)
+        out[f"session_step_with_attitude{name}"] = _timeit(lambda s=session: s.step(
+            joint_angles=q + rng.uniform(-0.087, 0.087, N_JOINTS), base_quaternion_wxyz=state.base_quaternion_wxyz),
+            repeat)
+        bs = ctl.session(batch)
+        r = _timeit(lambda s=bs: s.step(joint_angles=qn + rng.uniform(-0.087, 0.087, (n, N_JOINTS)),
+                                        base_quaternion_wxyz=quat_n), 30, warmup=3)
+        out[f"session_step_batch1000_with_attitude{name}"] = r | {"per_run_us": round(r["p50_us"] / n, 2)}
+    return out
+
+
 def _rounds(ctl: Any, state: Any, q: np.ndarray, repeat: int, rounds: int, first: dict[str, Any]) -> dict[str, Any]:
     """The whole-step figures over ``rounds`` rounds (the first one is ``first``): median and range of each."""
     rng = np.random.default_rng(1)
@@ -189,6 +214,7 @@ def main(repeat: int = 2000, rounds: int = 1, model: str | None = None) -> dict:
     out |= _plant_parts(policy, state, q, repeat)
     steps = _controller_steps(ctl, state, q, rng, repeat)
     out |= steps
+    out |= _attitude_offset_steps(policy, state, q, rng, repeat)
     if rounds > 1:
         out["rounds"] = {"rounds": rounds} | _rounds(ctl, state, q, repeat, rounds, steps)
     out["load_average_1min_after"] = round(os.getloadavg()[0], 2)

@@ -161,7 +161,8 @@ class EstimateOut(BaseModel):
     rejected_joints: list[int] = Field(description="Joints (0-based) whose measurement the gate rejected.")
     missing_joints: list[int]
     joint_offset: list[float] | None = Field(None, description=(
-        "The joint-angle offset the hand camera revealed, rad (the estimate is the filtered measurement less it)."))
+        "The joint-angle offset the hand camera (or, where the service runs with FFSM_ATTITUDE_OFFSET, the base's "
+        "measured attitude) revealed, rad (the estimate is the filtered measurement less it)."))
 
 
 class StepResponse(ActResponse):

@@ -1,4 +1,5 @@
-"""The sessions API's hand-camera field: a step's ``target_in_ee`` reaches the session's estimator."""
+"""The sessions API's hand-camera field: a step's ``target_in_ee`` reaches the session's estimator; and the
+offset the service learns from the base's attitude with ``FFSM_ATTITUDE_OFFSET``."""
 
 from __future__ import annotations
 
@@ -65,6 +66,30 @@ def test_a_camera_view_corrects_a_biased_encoder(client) -> None:
     err_plain = np.linalg.norm(_view(_estimated(plain)) - _view(plain["truth"]))
     assert err_plain > 0.05 and err_cam < 0.01
     assert {"d_min_lower", "speed"} <= cam["safety"].keys()
+
+
+def test_with_the_attitude_offset_a_session_learns_a_shoulder_bias_without_a_camera(model_path) -> None:
+    """``FFSM_ATTITUDE_OFFSET``: the same loop, the shoulder's encoder +1° and no camera; the base's attitude
+    in each step's body shows the offset, which the served estimate takes out; the default service's stays 0."""
+    from tests.service.conftest import make_client
+
+    bias = np.zeros(7)
+    bias[0] = np.deg2rad(1.0)
+    offsets = {}
+    for on in (True, False):
+        with make_client(model_path, attitude_offset=on) as client:
+            t = PlantState(np.array(STATE["base_position"]), np.array(STATE["base_quaternion_wxyz"]),
+                           np.array(STATE["joint_angles"]))
+            sid = client.post("/v1/sessions", json={**STATE, "joint_angles": (t.joint_angles + bias).tolist()}).json()["id"]
+            for _ in range(300):
+                r = client.post(f"/v1/sessions/{sid}/step", json={
+                    "joint_angles": (t.joint_angles + bias).tolist(), "base_position": t.base_position.tolist(),
+                    "base_quaternion_wxyz": t.base_quaternion_wxyz.tolist()})
+                assert r.status_code == 200, r.text
+                t = step(t, np.array(r.json()["joint_rates"]), 0.03)[0]
+            offsets[on] = np.rad2deg(r.json()["estimate"]["joint_offset"])
+    assert offsets[False].tolist() == [0.0] * 7
+    assert abs(offsets[True][0] - 1.0) < 0.05 and np.abs(offsets[True][1:]).max() < 0.1
 
 
 @pytest.mark.parametrize(("field", "loc"), [

@@ -97,6 +97,18 @@ def test_a_bias_on_one_joint_is_recorded(tmp_path: Path) -> None:
     assert sc["noise_text"] == "bias +1° on joint 5"
 
 
+def test_the_attitude_offset_reaches_the_runtime_and_the_report(tmp_path: Path) -> None:
+    out = tmp_path / "attitude.json"
+    res = ffsm("validate", "--scenario", "paper", "--controller", "dls-limits", "--max-steps", "20", "--bias-deg", "1",
+               "--bias-joint", "2", "--attitude-offset", "--json", str(out))
+    assert res.returncode == 1, res.stderr  # 20 steps reach nothing
+    sc = json.loads(out.read_text())["scenarios"][0]
+    assert sc["runtime"]["attitude_offset"] is True
+    res = ffsm("validate", "--scenario", "paper", "--url", "http://127.0.0.1:1", "--attitude-offset")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "--attitude-offset: set the in-process runtime; over --url the service's own settings apply" in res.stderr
+
+
 def test_paper_scenario_with_the_shipped_policy(shipped_policy: Path, tmp_path: Path) -> None:
     out = tmp_path / "policy.json"
     res = ffsm("validate", "--scenario", "paper", "--controller", "policy", "--model", str(shipped_policy),
