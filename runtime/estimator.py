@@ -195,6 +195,26 @@ value) is taken as this. The direction measurement tells nothing along the direc
 where a noise of, say, 1e-200 would square to 0."""
 
 
+def _offset_update(offset: np.ndarray, offset_P: np.ndarray, y: np.ndarray, H: np.ndarray, joint_var: np.ndarray,
+                   noise: np.ndarray, process_var: float,
+                   gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The extended-Kalman step of the joint-angle offset ``b`` that every offset measurement shares, for ``m``
+    runs: innovation ``y`` ``(m, k)``, its Jacobian in ``b`` ``H`` ``(m, k, 7)``, noise ``diag(noise)`` ``(m, k)``
+    plus the joint estimate's own ``H diag(joint_var) Hᵀ``, the offset's random walk ``process_var``; a
+    measurement whose Mahalanobis distance exceeds ``gate_sigma`` leaves ``b`` where it was. Returns ``(offset,
+    offset_P, accepted (m,), rejected (m,))``."""
+    P = offset_P + process_var * np.eye(N_JOINTS)
+    Ht = np.swapaxes(H, -1, -2)
+    S = H @ P @ Ht + (H * joint_var[:, None, :]) @ Ht + noise[:, :, None] * np.eye(noise.shape[1])
+    Sinv_y = np.linalg.solve(S, y[:, :, None])[:, :, 0]
+    accepted = np.einsum("ni,ni->n", y, Sinv_y) <= gate_sigma ** 2
+    K = np.swapaxes(np.linalg.solve(S, H @ P), -1, -2)  # P Hᵀ S⁻¹ (S symmetric)
+    new_offset = offset + np.where(accepted[:, None], np.einsum("nij,nj->ni", K, y), 0.0)
+    P_new = P - K @ H @ P
+    P_new = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
+    return new_offset, np.where(accepted[:, None, None], P_new, P), accepted, ~accepted
+
+
 def _camera_offset_update(offset: np.ndarray, offset_P: np.ndarray, arm: ArmKinematicsB, R_I_B: np.ndarray,
                           r0: np.ndarray, joint_var: np.ndarray, cam: CameraMeasurement, process_var: float,
                           gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -221,18 +241,9 @@ def _camera_offset_update(offset: np.ndarray, offset_P: np.ndarray, arm: ArmKine
                         z_d - np.einsum("nij,nj->ni", R_E_B, d_B)), axis=-1)  # (m, 6)
     J_v, J_w = arm.J_E__B[:, :3], arm.J_E__B[:, 3:]
     H = -np.concatenate((R_E_B @ (skew(rel) @ J_w - J_v), R_E_B @ (skew(d_B) @ J_w)), axis=1)  # (m, 6, 7)
-    P = offset_P + process_var * np.eye(N_JOINTS)
     pos_std, dir_std = np.maximum(cam.position_std, CAMERA_STD_FLOOR), np.maximum(cam.direction_std, CAMERA_STD_FLOOR)
     noise = np.concatenate((np.repeat(pos_std[:, None] ** 2, 3, 1), np.repeat(dir_std[:, None] ** 2, 3, 1)), axis=1)
-    Ht = np.swapaxes(H, -1, -2)
-    S = H @ P @ Ht + (H * joint_var[:, None, :]) @ Ht + noise[:, :, None] * np.eye(6)
-    Sinv_y = np.linalg.solve(S, y[:, :, None])[:, :, 0]
-    accepted = np.einsum("ni,ni->n", y, Sinv_y) <= gate_sigma ** 2
-    K = np.swapaxes(np.linalg.solve(S, H @ P), -1, -2)  # P Hᵀ S⁻¹ (S symmetric)
-    new_offset = offset + np.where(accepted[:, None], np.einsum("nij,nj->ni", K, y), 0.0)
-    P_new = P - K @ H @ P
-    P_new = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
-    return new_offset, np.where(accepted[:, None, None], P_new, P), accepted, ~accepted
+    return _offset_update(offset, offset_P, y, H, joint_var, noise, process_var, gate_sigma)
 
 
 def _attitude_offset_update(offset: np.ndarray, offset_P: np.ndarray, phi0: np.ndarray, phi1: np.ndarray,
@@ -263,17 +274,7 @@ def _attitude_offset_update(offset: np.ndarray, offset_P: np.ndarray, phi0: np.n
     theta_hat = dt * (w0 + 4.0 * w_probe[:, 0] + w1) / 6.0
     G = dt * np.swapaxes(w_probe[:, 1:] - w_probe[:, :1], -1, -2) / eps  # ∂θ̂/∂φ (m, 3, 7)
     y = quat_log(quat_multiply(quat0 * np.array([1.0, -1.0, -1.0, -1.0]), quat1)) - theta_hat
-    H = -G
-    P = offset_P + process_var * np.eye(N_JOINTS)
-    Ht = np.swapaxes(H, -1, -2)
-    S = H @ P @ Ht + (H * joint_var[:, None, :]) @ Ht + increment_var * np.eye(3)
-    Sinv_y = np.linalg.solve(S, y[:, :, None])[:, :, 0]
-    accepted = np.einsum("ni,ni->n", y, Sinv_y) <= gate_sigma ** 2
-    K = np.swapaxes(np.linalg.solve(S, H @ P), -1, -2)
-    new_offset = offset + np.where(accepted[:, None], np.einsum("nij,nj->ni", K, y), 0.0)
-    P_new = P - K @ H @ P
-    P_new = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
-    return new_offset, np.where(accepted[:, None, None], P_new, P), accepted, ~accepted
+    return _offset_update(offset, offset_P, y, -G, joint_var, np.full((m, 3), increment_var), process_var, gate_sigma)
 
 
 def _check_measurement(n: int, commanded_rates: ArrayLike | None, joint_angles: ArrayLike | None,
