@@ -211,6 +211,9 @@ class ModelInfo(BaseModel):
     planner: dict[str, Any] | None = Field(None, description=(
         "The settings of the dls-plan sessions (\"plan\": runtime.planner.PlanConfig's fields, and "
         "\"plan_ranker_sha256\" with a path ranker); null where the service flies none."))
+    attitude_offset: bool = Field(False, description=(
+        "The sessions' estimator learns the joint-angle offset from the base attitude of each step "
+        "(FFSM_ATTITUDE_OFFSET)."))
 
 
 class Status(BaseModel):

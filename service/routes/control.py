@@ -19,7 +19,8 @@ router = APIRouter()
 @router.get("/v1/model", response_model=schemas.ModelInfo, responses=ERRORS, tags=["model"])
 async def model_info(serving: ServingDep) -> dict[str, Any]:
     planning = serving.planning
-    return serving.controller.policy.describe() | {"planner": None if planning is None else planning.record}
+    return serving.controller.policy.describe() | {"planner": None if planning is None else planning.record,
+                                                    "attitude_offset": serving.controller.config.attitude_offset}
 
 
 @router.post("/v1/act", response_model=schemas.ActResponse, responses=ERRORS | OVERLOADED, tags=["control"],

@@ -78,6 +78,7 @@ def test_with_the_attitude_offset_a_session_learns_a_shoulder_bias_without_a_cam
     offsets = {}
     for on in (True, False):
         with make_client(model_path, attitude_offset=on) as client:
+            assert client.get("/v1/model").json()["attitude_offset"] is on
             t = PlantState(np.array(STATE["base_position"]), np.array(STATE["base_quaternion_wxyz"]),
                            np.array(STATE["joint_angles"]))
             sid = client.post("/v1/sessions", json={**STATE, "joint_angles": (t.joint_angles + bias).tolist()}).json()["id"]
