@@ -464,6 +464,9 @@ class _RunState:
     """Joint-angle offset from the camera ``(N, 7)``, rad: the estimate is ``phi - offset``."""
     offset_P: np.ndarray
     """Its covariance ``(N, 7, 7)``, rad²."""
+    quat_measured: np.ndarray
+    """``(N,)`` bool: ``quat`` is a measured attitude (the initial one, or the last update's), not the model's
+    prediction: only a step between two measured attitudes shows the offset (:attr:`RuntimeConfig.attitude_offset`)."""
 
     def take(self, idx: np.ndarray | None) -> _RunState:
         """The runs ``idx`` (``None``: all, the same object)."""
@@ -529,6 +532,7 @@ class StateEstimator:
             com_count=np.ones(self.num_runs), base_position=state.base_position, H_base__B=arm.H_base__B,
             R=R, m2=m2, offset=np.zeros_like(phi),
             offset_P=np.tile(offset_prior ** 2 * np.eye(N_JOINTS), (self.num_runs, 1, 1)),
+            quat_measured=np.ones(self.num_runs, dtype=bool),
         )
 
     @property
@@ -598,15 +602,22 @@ class StateEstimator:
             cam_ok, cam_bad = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
             cam_ok[sel], cam_bad[sel] = ok, bad
         att_bad = np.zeros(n, dtype=bool)
-        if self.config.attitude_offset and qm is not None:
+        if self.config.attitude_offset and qm is not None and before.quat_measured.any():
             # The filtered joints' error is correlated over about 1/K steps (K = P/R, the joint filter's
             # gain), so each step's share of it counts as 2R - P, not P: the information of a running mean
             # of the measurements, never more than the measurements hold.
-            offset, offset_P, _, att_bad = _attitude_offset_update(
-                offset, offset_P, before.phi, phi, before.H_base__B[:, 3:], arm.H_base__B[:, 3:], before.quat, quat,
-                m.rates, np.maximum(2.0 * R - P, P), self.dt, self.params, self.config.attitude_increment_std ** 2,
-                self.config.camera_offset_process_std ** 2, self.config.attitude_gate_sigma)
-        after = _RunState(phi, P, rejections, quat, com, count, r0, arm.H_base__B, R, m2, offset, offset_P)
+            sel = np.flatnonzero(before.quat_measured)
+            o, oP, _, bad = _attitude_offset_update(
+                offset[sel], offset_P[sel], before.phi[sel], phi[sel], before.H_base__B[sel, 3:], arm.H_base__B[sel, 3:],
+                before.quat[sel], quat[sel], m.rates[sel], np.maximum(2.0 * R - P, P)[sel], self.dt, self.params,
+                self.config.attitude_increment_std ** 2, self.config.camera_offset_process_std ** 2,
+                self.config.attitude_gate_sigma)
+            offset, offset_P = offset.copy(), offset_P.copy()
+            offset[sel], offset_P[sel] = o, oP
+            att_bad = np.zeros(n, dtype=bool)
+            att_bad[sel] = bad
+        measured = np.full(n, qm is not None)
+        after = _RunState(phi, P, rejections, quat, com, count, r0, arm.H_base__B, R, m2, offset, offset_P, measured)
         self._run = self._run.put(idx, after)
         est = joints[4]  # the offset learnt now acts from the next step
         if single:
@@ -643,7 +654,8 @@ class StateEstimator:
             com = com + gain * (m.base_position + rotate_vector(R_I_B, arm.com) - com)
         r0 = base_position_from_com(com, R_I_B, arm.com)
         after = _RunState(joints.phi, joints.P, joints.rejections, quat, com, count, r0, arm.H_base__B,
-                          joints.measurement_var, joints.innovation_m2, offset, offset_P)
+                          joints.measurement_var, joints.innovation_m2, offset, offset_P,
+                          np.full(n, m.base_quaternion_wxyz is not None))
         self._run = self._run.put(idx, after)
         no_camera = np.zeros(n, dtype=bool)
         return Estimate(PlantState(r0, quat, phi), arm, np.sqrt(joints.P), joints.accepted, joints.rejected,

@@ -328,6 +328,29 @@ def test_a_turn_the_joints_did_not_make_is_not_learnt_from() -> None:
     assert not out[41].attitude_rejected.any()  # the next step is measured from the pushed attitude
 
 
+def test_only_a_step_between_two_measured_attitudes_is_learnt_from() -> None:
+    """A step without the base attitude leaves the offset as it was, and so does the next one, whose start
+    attitude is the model's prediction rather than a measurement; from then on it learns again."""
+    from plant.dynamics import step as plant_step
+
+    bias = np.zeros(7)
+    bias[0] = np.deg2rad(1.0)
+    rng = np.random.default_rng(2)
+    truth = PlantState(np.zeros((3, 3)), np.tile([1.0, 0, 0, 0], (3, 1)), rng.uniform(-1, 1, (3, 7)))
+    est = StateEstimator(PlantState(truth.base_position, truth.base_quaternion_wxyz, truth.joint_angles + bias), DT,
+                         RuntimeConfig(attitude_offset=True))
+    u = np.full((3, 7), 0.1)
+    offsets = []
+    for k in range(40):
+        truth, _ = plant_step(truth, u, DT)
+        quat = None if k == 30 else truth.base_quaternion_wxyz
+        offsets.append(est.update(u, truth.joint_angles + bias, base_quaternion_wxyz=quat).joint_offset)
+    assert np.abs(offsets[29] - offsets[28]).max() > 0  # learning
+    np.testing.assert_array_equal(offsets[30], offsets[29])  # no attitude
+    np.testing.assert_array_equal(offsets[31], offsets[30])  # from a predicted attitude
+    assert np.abs(offsets[32] - offsets[31]).max() > 0  # learning again
+
+
 @pytest.mark.parametrize("field", ["attitude_offset_prior_std", "attitude_increment_std", "attitude_gate_sigma"])
 def test_attitude_offset_settings_are_checked(field: str) -> None:
     with pytest.raises(ValueError, match=f"{field} = 0.0 \\(must be > 0\\)"):
