@@ -243,6 +243,9 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                 settings = replay_settings(opts)
                 if len(shards) > 1:
                     settings["http_shard_runs"] = [runs for _, runs in shards]
+                if opts.url is not None:  # the service's estimator flew it, as it is set: so does a replay
+                    settings["runtime"] = settings["runtime"] | {
+                        "attitude_offset": ctrl.attitude_offset()}  # type: ignore[attr-defined]
                 if opts.url is not None and ctrl_name == "dls-plan":  # the service's planner flew it, as it is set
                     settings = {k: v for k, v in settings.items() if k != "plan_ranker_sha256"}
                     settings |= ctrl.planner() or {}  # type: ignore[attr-defined]

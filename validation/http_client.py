@@ -130,13 +130,23 @@ class HttpController:
             self.model_id = out.get("model_id", self.model_id)
         return StepOutput(rates, intervened)
 
-    def planner(self) -> dict[str, Any] | None:
-        """The service's ``dls-plan`` settings (``GET /v1/model``'s ``planner``; ``None`` where it flies none)."""
+    def model_info(self) -> dict[str, Any]:
+        """The service's ``GET /v1/model``."""
         r = self.client.get("/v1/model")
         if r.status_code >= 400:
             raise ServiceError(f"service {self.client.base_url}/v1/model: HTTP {r.status_code}: {r.text[:500]}")
-        planner: dict[str, Any] | None = r.json().get("planner")
+        info: dict[str, Any] = r.json()
+        return info
+
+    def planner(self) -> dict[str, Any] | None:
+        """The service's ``dls-plan`` settings (``GET /v1/model``'s ``planner``; ``None`` where it flies none)."""
+        planner: dict[str, Any] | None = self.model_info().get("planner")
         return planner
+
+    def attitude_offset(self) -> bool:
+        """Whether the service's sessions learn the joint-angle offset from the base attitude
+        (``FFSM_ATTITUDE_OFFSET``; ``False`` for a service that does not say)."""
+        return bool(self.model_info().get("attitude_offset", False))
 
     def close(self) -> None:
         """Stop the request threads (after the requests they have begun) and their clients; delete the sessions

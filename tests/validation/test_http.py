@@ -63,6 +63,30 @@ def test_http_mode_equals_in_process(server: str, toy_policy: Path) -> None:
     _same_records(local, remote, 80)
 
 
+def test_a_service_learning_the_offset_from_the_attitude_flies_as_the_runtime_does(toy_policy: Path) -> None:
+    """A service run with ``attitude_offset`` (``FFSM_ATTITUDE_OFFSET``), a +1° bias on joint 2: run for run the
+    campaign over HTTP records what the in-process runtime with ``--attitude-offset`` records, and its report
+    says the service's estimator learnt the offset (so a replay in-process flies the same runtime)."""
+    from runtime import RuntimeConfig
+    from service.app import create_app
+    from service.settings import ServiceSettings
+    from tests.service.conftest import LiveServer
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.harness import LoopConfig
+    from validation.noise import NoiseConfig
+
+    common = dict(scenarios=("paper",), controllers=("policy",), model=toy_policy, runs=2,
+                  loop=LoopConfig(max_steps=80), noise=NoiseConfig(bias_deg=1.0, bias_joint=2), seed=4)
+    (local,), _ = run_campaign(CampaignOptions(**common, runtime=RuntimeConfig(attitude_offset=True)))
+    (plain,), _ = run_campaign(CampaignOptions(**common))
+    app = create_app(ServiceSettings(model_path=toy_policy, attitude_offset=True, plan_sessions=False))
+    with LiveServer(app) as srv:
+        (remote,), _ = run_campaign(CampaignOptions(**common, url=srv.url))
+    _same_records(local, remote, 80)
+    assert remote["runtime"]["attitude_offset"] is True and local["runtime"]["attitude_offset"] is True
+    assert plain["records"][0]["final_a_et_deg"] != local["records"][0]["final_a_et_deg"]
+
+
 def test_http_dls_plan_equals_in_process(server: str, toy_policy: Path) -> None:
     """Runs flown by the service's dls-plan sessions, each planned alone, are the in-process planner's runs,
     planned as one batch, with the same noise (each run draws its proposals from its own stream); the report
