@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from plant.dynamics import PlantState
 from runtime import RuntimeConfig
 from runtime.model_file import sha256_of
 from runtime.path_ranker import RankerLoadError, shipped_ranker
@@ -187,12 +188,17 @@ def shard_options(opts: CampaignOptions, first: int) -> CampaignOptions:
 
 
 def merge_shards(parts: list[LoopResult], firsts: list[int], wall_s: float) -> LoopResult:
-    """One :class:`LoopResult` of a scenario's shards (``firsts``: each one's first run), as its unsharded run's."""
+    """One :class:`LoopResult` of a scenario's shards (``firsts``: each one's first run), as its unsharded run's
+    (its final states those of the shards in order, where every shard has them)."""
     records = []
     for part, first in zip(parts, firsts, strict=True):
         records += [{**r, "run": first + r["run"]} for r in part.records]
+    finals = [p.final_state for p in parts]
+    final = None if any(f is None for f in finals) else PlantState(
+        *(np.concatenate([getattr(f, name) for f in finals]) for name in ("base_position", "base_quaternion_wxyz",
+                                                                          "joint_angles")))
     return LoopResult(records, [t for p in parts for t in p.traces], wall_s, sum(p.controller_s for p in parts),
-                      sum(p.run_steps for p in parts), max(p.loop_steps for p in parts))
+                      sum(p.run_steps for p in parts), max(p.loop_steps for p in parts), final_state=final)
 
 
 def run_in_shards(opts: CampaignOptions, sc: Scenario, ctrl: LoopController, fmu_path: Path | None,

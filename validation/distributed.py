@@ -90,7 +90,7 @@ def run_shard(opts: CampaignOptions, model: bytes | None, sc: Scenario, controll
     setup = time.perf_counter() - t0
     res = run_scenario(shard_opts, sc, ctrl, None, (first, total))
     return {"records": res.records, "traces": res.traces, "wall_s": res.wall_s, "controller_s": res.controller_s,
-            "run_steps": res.run_steps, "loop_steps": res.loop_steps, "setup_s": setup,
+            "run_steps": res.run_steps, "loop_steps": res.loop_steps, "setup_s": setup, "final_state": res.final_state,
             "task_s": time.perf_counter() - t0, "cpu_s": time.process_time() - cpu0, "pid": os.getpid()}
 
 
@@ -146,7 +146,8 @@ def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_ru
             mine = sorted((s for s in done if s.pair == p), key=lambda s: s.first)
             parts = [done[s] for s in mine]
             res = merge_shards([LoopResult(part["records"], part["traces"], part["wall_s"], part["controller_s"],
-                                           part["run_steps"], part["loop_steps"]) for part in parts],
+                                           part["run_steps"], part["loop_steps"], final_state=part.get("final_state"))
+                                for part in parts],
                                [s.first for s in mine], pair_wall[p])
             loop = replace(opts.loop, trace_runs=min(opts.loop.trace_runs, sc.runs))
             summary = summarize(sc, res, ctrl_name, "runtime", opts.plant, opts.seed, loop) | replay_settings(opts)

@@ -102,8 +102,8 @@ class LoopResult:
     """Iterations of the batched loop (the longest run's steps)."""
     extra: dict[str, Any] = field(default_factory=dict)
     final_state: PlantState | None = None
-    """The true plant state of every run ``(n, ·)`` where it ended (its last step); ``None`` for a campaign
-    merged from shards."""
+    """The true plant state of every run ``(n, ·)`` where it ended (its last step); a campaign merged from shards
+    has its shards' in order."""
 
     @property
     def controller_us_per_step(self) -> float:

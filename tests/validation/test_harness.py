@@ -189,6 +189,25 @@ def test_the_final_state_is_each_runs_state_where_it_ended() -> None:
         np.testing.assert_array_equal(res.final_state.base_position[i], tr["base_position"][-1])
 
 
+def test_shards_merge_their_final_states_in_order() -> None:
+    """The same runs in two shards: the merged result's final states are the unsharded run's; a shard without
+    them (an older worker) leaves the merged result without them."""
+    from dataclasses import replace
+
+    from validation.campaign import merge_shards
+
+    starts = sample_starts(5, np.random.default_rng(12), EnvConfig())
+    whole = run_closed_loop(make_controller("dls-limits"), NumpyPlant(), starts, config=LoopConfig(max_steps=300))
+    parts = [run_closed_loop(make_controller("dls-limits"), NumpyPlant(), starts[s], config=LoopConfig(max_steps=300))
+             for s in (slice(0, 2), slice(2, 5))]
+    merged = merge_shards(parts, [0, 2], 1.0)
+    assert merged.final_state is not None and whole.final_state is not None
+    for name in ("base_position", "base_quaternion_wxyz", "joint_angles"):
+        np.testing.assert_array_equal(getattr(merged.final_state, name), getattr(whole.final_state, name))
+    assert [r["run"] for r in merged.records] == list(range(5))
+    assert merge_shards([parts[0], replace(parts[1], final_state=None)], [0, 2], 1.0).final_state is None
+
+
 def test_noise_reaches_the_controller_not_the_judge() -> None:
     """With ±5° errors the same start still converges; the judged state is the true one."""
     res = run_closed_loop(make_controller("gjm-dls"), NumpyPlant(), np.repeat(MC, 4, axis=0),
