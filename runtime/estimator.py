@@ -260,7 +260,7 @@ def _attitude_offset_update(offset: np.ndarray, offset_P: np.ndarray, phi0: np.n
     body-frame rotation vector ``θ`` of ``quat0⁻¹ ⊗ quat1``; prediction ``θ̂ = dt (ω₀ + 4 ω½ + ω₁) / 6``
     (Simpson, as the plant's integration) with ``ω = H_ω(φ - b) φ̇_cmd``; ``H = -dt ∂(H_ω(φ½ - b) φ̇)/∂φ``
     ``(3, 7)`` by forward differences. Noise: ``increment_var`` ``I₃`` plus the joint estimate's own
-    ``H diag(P_φ) Hᵀ``; a measurement whose Mahalanobis distance exceeds ``gate_sigma`` is rejected
+    ``H diag(joint_var) Hᵀ`` (the caller's measure of that error); a measurement whose Mahalanobis distance exceeds ``gate_sigma`` is rejected
     (e.g. a joint held at its stop, where the plant did not move as commanded). Returns ``(offset, offset_P,
     accepted (m,), rejected (m,))``."""
     m = offset.shape[0]
@@ -461,7 +461,8 @@ class _RunState:
     m2: np.ndarray
     """Running mean of its squared innovations ``(N, 7)``, rad²."""
     offset: np.ndarray
-    """Joint-angle offset from the camera ``(N, 7)``, rad: the estimate is ``phi - offset``."""
+    """Joint-angle offset learnt from the camera or the base attitude ``(N, 7)``, rad: the estimate is
+    ``phi - offset``."""
     offset_P: np.ndarray
     """Its covariance ``(N, 7, 7)``, rad²."""
     quat_measured: np.ndarray
@@ -614,7 +615,6 @@ class StateEstimator:
                 self.config.attitude_gate_sigma)
             offset, offset_P = offset.copy(), offset_P.copy()
             offset[sel], offset_P[sel] = o, oP
-            att_bad = np.zeros(n, dtype=bool)
             att_bad[sel] = bad
         measured = np.full(n, qm is not None)
         after = _RunState(phi, P, rejections, quat, com, count, r0, arm.H_base__B, R, m2, offset, offset_P, measured)
