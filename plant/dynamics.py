@@ -20,7 +20,7 @@ reference the tests hold them to.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -72,6 +72,11 @@ class PlantState:
     def take(self, rows: np.ndarray) -> PlantState:
         """The states of these rows of a batch (an index array or a boolean mask)."""
         return PlantState(self.base_position[rows], self.base_quaternion_wxyz[rows], self.joint_angles[rows])
+
+    @classmethod
+    def concatenate(cls, states: list[PlantState]) -> PlantState:
+        """The batches ``states`` (each ``(n_i, ...)``) as one, in order: :meth:`take`'s inverse."""
+        return cls(*(np.concatenate([getattr(s, f.name) for s in states]) for f in fields(cls)))
 
 
 def batched_state(state: PlantState) -> tuple[PlantState, bool]:

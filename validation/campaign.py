@@ -194,9 +194,7 @@ def merge_shards(parts: list[LoopResult], firsts: list[int], wall_s: float) -> L
     for part, first in zip(parts, firsts, strict=True):
         records += [{**r, "run": first + r["run"]} for r in part.records]
     finals = [p.final_state for p in parts]
-    final = None if any(f is None for f in finals) else PlantState(
-        *(np.concatenate([getattr(f, name) for f in finals]) for name in ("base_position", "base_quaternion_wxyz",
-                                                                          "joint_angles")))
+    final = None if any(f is None for f in finals) else PlantState.concatenate(finals)  # type: ignore[arg-type]
     return LoopResult(records, [t for p in parts for t in p.traces], wall_s, sum(p.controller_s for p in parts),
                       sum(p.run_steps for p in parts), max(p.loop_steps for p in parts), final_state=final)
 
@@ -249,12 +247,12 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                 settings = replay_settings(opts)
                 if len(shards) > 1:
                     settings["http_shard_runs"] = [runs for _, runs in shards]
-                if opts.url is not None:  # the service's estimator flew it, as it is set: so does a replay
-                    settings["runtime"] = settings["runtime"] | {
-                        "attitude_offset": ctrl.attitude_offset()}  # type: ignore[attr-defined]
-                if opts.url is not None and ctrl_name == "dls-plan":  # the service's planner flew it, as it is set
-                    settings = {k: v for k, v in settings.items() if k != "plan_ranker_sha256"}
-                    settings |= ctrl.planner() or {}  # type: ignore[attr-defined]
+                if opts.url is not None:  # the service's estimator (and planner) flew it, as it is set: so does a replay
+                    info = ctrl.model_info()  # type: ignore[attr-defined]
+                    settings["runtime"] = settings["runtime"] | {"attitude_offset": bool(info.get("attitude_offset"))}
+                    if ctrl_name == "dls-plan":
+                        settings = {k: v for k, v in settings.items() if k != "plan_ranker_sha256"}
+                        settings |= info.get("planner") or {}
                 summaries.append(summarize(sc, res, ctrl_name, ctrl.stack, opts.plant, opts.seed, loop) | settings)
                 traces.append(res.traces)
     finally:

@@ -9,7 +9,7 @@ left out where the measurement dropped out); the command is the response's
 process). The service flies its own policy (``--controller policy``: the model is whatever the service
 loaded; its id is recorded in :attr:`model_id`) or, with ``--controller dls-plan``, its ``dls-plan``
 sessions (created with ``"controller": "dls-plan"``; the planner's settings are the service's own,
-:meth:`HttpController.planner`). The requests of a step go :attr:`HttpController.concurrency` at a time; a
+:meth:`HttpController.model_info`). The requests of a step go :attr:`HttpController.concurrency` at a time; a
 request answered ``503`` (shed, or no planning worker free) is sent again after its ``Retry-After``,
 :attr:`HttpController.retries` times at most.
 """
@@ -131,22 +131,14 @@ class HttpController:
         return StepOutput(rates, intervened)
 
     def model_info(self) -> dict[str, Any]:
-        """The service's ``GET /v1/model``."""
+        """The service's ``GET /v1/model``: its model, its ``dls-plan`` settings (``planner``; ``None`` where it flies
+        none) and whether its sessions learn the offset from the base attitude (``attitude_offset``)."""
         r = self.client.get("/v1/model")
         if r.status_code >= 400:
             raise ServiceError(f"service {self.client.base_url}/v1/model: HTTP {r.status_code}: {r.text[:500]}")
         info: dict[str, Any] = r.json()
         return info
 
-    def planner(self) -> dict[str, Any] | None:
-        """The service's ``dls-plan`` settings (``GET /v1/model``'s ``planner``; ``None`` where it flies none)."""
-        planner: dict[str, Any] | None = self.model_info().get("planner")
-        return planner
-
-    def attitude_offset(self) -> bool:
-        """Whether the service's sessions learn the joint-angle offset from the base attitude
-        (``FFSM_ATTITUDE_OFFSET``; ``False`` for a service that does not say)."""
-        return bool(self.model_info().get("attitude_offset", False))
 
     def close(self) -> None:
         """Stop the request threads (after the requests they have begun) and their clients; delete the sessions

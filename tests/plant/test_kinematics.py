@@ -198,6 +198,14 @@ def test_quaternion_within_tolerance_is_normalised():
         batched_state(PlantState(np.zeros(3), np.zeros(4), np.zeros(7)))
 
 
+def test_plant_states_concatenate_as_take_splits_them():
+    rng = np.random.default_rng(5)
+    st = PlantState(rng.normal(size=(5, 3)), rng.normal(size=(5, 4)), rng.normal(size=(5, 7)))
+    back = PlantState.concatenate([st.take(np.arange(2)), st.take(np.arange(2, 5))])
+    for name in ("base_position", "base_quaternion_wxyz", "joint_angles"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(st, name))
+
+
 def test_quat_exp_matches_a_rotation_about_an_axis():
     theta = np.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.5], [1e-14, 0.0, 0.0]])
     q = quat_exp(theta)
