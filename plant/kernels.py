@@ -628,28 +628,30 @@ def pair_distance_gradients(joints: np.ndarray, z: np.ndarray) -> tuple[np.ndarr
 # -- the task, U (Eq. 17), dls_rates and the observation ------------------------------------------
 
 @_kernel
-def _cholesky_solve6(A: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
-    """``out = A^{-1} b`` for a symmetric positive definite 6×6 ``A`` (Cholesky)."""
-    L = np.zeros((6, 6))
-    for i in range(6):
+def _cholesky_solve(A: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """``out = A^{-1} b`` for a symmetric positive definite ``k×k`` ``A`` (Cholesky): the DLS's 6×6 systems
+    and the joint offset's innovation covariance."""
+    k = A.shape[0]
+    L = np.zeros((k, k))
+    for i in range(k):
         for j in range(i + 1):
             acc = A[i, j]
-            for k in range(j):
-                acc -= L[i, k] * L[j, k]
+            for m in range(j):
+                acc -= L[i, m] * L[j, m]
             if i == j:
                 L[i, i] = math.sqrt(acc)
             else:
                 L[i, j] = acc / L[j, j]
-    y = np.empty(6)
-    for i in range(6):
+    y = np.empty(k)
+    for i in range(k):
         acc = b[i]
-        for k in range(i):
-            acc -= L[i, k] * y[k]
+        for m in range(i):
+            acc -= L[i, m] * y[m]
         y[i] = acc / L[i, i]
-    for i in range(5, -1, -1):
+    for i in range(k - 1, -1, -1):
         acc = y[i]
-        for k in range(i + 1, 6):
-            acc -= L[k, i] * out[k]
+        for m in range(i + 1, k):
+            acc -= L[m, i] * out[m]
         out[i] = acc / L[i, i]
 
 
@@ -688,7 +690,7 @@ def _dls_row(pe: np.ndarray, ne: np.ndarray, Jg: np.ndarray, tp: np.ndarray, td:
                 acc += J[a, j] * J[b, j]
             A[a, b] = acc + (lam * lam if a == b else 0.0)
     y = np.empty(6)
-    _cholesky_solve6(A, x, y)
+    _cholesky_solve(A, x, y)
     peak = 0.0
     for j in range(N_JOINTS):
         acc = 0.0
@@ -1197,7 +1199,7 @@ def _weighted_dls_row(J: np.ndarray, w: np.ndarray, lam: float, r: np.ndarray, o
                 acc += J[a, j] * w[j] * J[b, j]
             A[a, b] = acc + (lam * lam if a == b else 0.0)
     y = np.empty(6)
-    _cholesky_solve6(A, r, y)
+    _cholesky_solve(A, r, y)
     for j in range(N_JOINTS):
         acc = 0.0
         for a in range(6):
@@ -1417,6 +1419,192 @@ def kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u:
     return phi_new, P_new, rej_new, acc, rej, reinit, R_new, m2_new
 
 
+# -- the runtime's joint-angle offset: its extended-Kalman step -------------------------------------
+
+@_kernel
+def _offset_ekf_row(x: np.ndarray, Px: np.ndarray, y: np.ndarray, H: np.ndarray, joint_var: np.ndarray,
+                    noise: np.ndarray, process_var: np.ndarray, gate_sigma: float, out_x: np.ndarray,
+                    out_P: np.ndarray) -> bool:
+    """One run of :func:`runtime.estimator._offset_update_reference`: the state ``x`` (``nx``) and its
+    covariance into ``out_x``, ``out_P``; ``joint_var`` (the first ``len(joint_var)`` states' measurement
+    error), ``process_var`` (``nx``). Returns whether the measurement passed the gate."""
+    k, nx = H.shape
+    P = Px.copy()
+    for j in range(nx):
+        P[j, j] += process_var[j]
+    HP = np.empty((k, nx))
+    for a in range(k):
+        for j in range(nx):
+            acc = 0.0
+            for i in range(nx):
+                acc += H[a, i] * P[i, j]
+            HP[a, j] = acc
+    S = np.empty((k, k))
+    nv = joint_var.shape[0]
+    for a in range(k):
+        for b in range(k):
+            acc = 0.0
+            for j in range(nx):
+                acc += HP[a, j] * H[b, j]
+            for j in range(nv):
+                acc += H[a, j] * joint_var[j] * H[b, j]
+            S[a, b] = acc + (noise[a] if a == b else 0.0)
+    sol = np.empty(k)
+    _cholesky_solve(S, y, sol)
+    m2 = 0.0
+    for a in range(k):
+        m2 += y[a] * sol[a]
+    if not m2 <= gate_sigma * gate_sigma:
+        out_x[:] = x
+        out_P[:, :] = P
+        return False
+    X = np.empty((k, nx))  # S⁻¹ H P; the gain K = Xᵀ (S and P symmetric)
+    col = np.empty(k)
+    for j in range(nx):
+        for a in range(k):
+            col[a] = HP[a, j]
+        _cholesky_solve(S, col, sol)
+        for a in range(k):
+            X[a, j] = sol[a]
+    for j in range(nx):
+        acc = 0.0
+        for a in range(k):
+            acc += X[a, j] * y[a]
+        out_x[j] = x[j] + acc
+    for i in range(nx):
+        for j in range(nx):
+            acc = 0.0
+            for a in range(k):
+                acc += X[a, i] * HP[a, j]
+            out_P[i, j] = P[i, j] - acc
+    for i in range(nx):
+        for j in range(i + 1, nx):
+            v = 0.5 * (out_P[i, j] + out_P[j, i])
+            out_P[i, j] = v
+            out_P[j, i] = v
+    return True
+
+
+@_kernel
+def offset_ekf_step(x: np.ndarray, Px: np.ndarray, y: np.ndarray, H: np.ndarray, joint_var: np.ndarray,
+                    noise: np.ndarray, process_var: np.ndarray, gate_sigma: float) -> tuple:
+    """:func:`runtime.estimator._offset_update_reference` of ``m`` runs: the offset's state ``x`` ``(m, nx)``
+    and its covariance ``(m, nx, nx)``, the innovation ``y`` ``(m, k)``, its Jacobian in the state ``H``
+    ``(m, k, nx)``, the joint estimate's variance ``(m, 7)``, the measurement noise ``(m, k)`` and the
+    state's random walk ``process_var`` ``(nx,)``. Returns ``(x, Px, accepted (m,))``."""
+    if not (_all_finite(y) and _all_finite(H)):
+        raise ValueError("offset measurement: expected finite values, got NaN or infinity")
+    m = x.shape[0]
+    new_x = np.empty_like(x)
+    new_P = np.empty_like(Px)
+    accepted = np.zeros(m, dtype=np.bool_)
+    for i in range(m):
+        accepted[i] = _offset_ekf_row(x[i], Px[i], y[i], H[i], joint_var[i], noise[i], process_var, gate_sigma,
+                                      new_x[i], new_P[i])
+    return new_x, new_P, accepted
+
+
+ATTITUDE_PROBE_STEP = 1e-6
+"""The forward-difference step of the base's predicted turn in the joint angles (rad) and in the base's
+relative moments of inertia (the attitude's measurement Jacobian)."""
+
+
+@_kernel
+def _base_turn_rate(phi: np.ndarray, pv: np.ndarray, rates: np.ndarray, scratch: tuple, w: np.ndarray) -> None:
+    """``w = H_ω(phi) rates`` (3) with the parameters ``pv``: the base's angular rate in B (Eq. 12)."""
+    R, joints, coms, z, com, Hb, Jf, Jg = scratch
+    _pose_row(phi, pv, R, joints, coms, z, com)
+    _jacobians_row(pv, R, joints, coms, z, com, Hb, Jf, Jg)
+    for a in range(3):
+        acc = 0.0
+        for j in range(N_JOINTS):
+            acc += Hb[3 + a, j] * rates[j]
+        w[a] = acc
+
+
+@_kernel
+def _attitude_innovation_row(x: np.ndarray, phi0: np.ndarray, phi1: np.ndarray, q0: np.ndarray, q1: np.ndarray,
+                             rates: np.ndarray, dt: float, pv: np.ndarray, y: np.ndarray, Hy: np.ndarray) -> None:
+    """One run of the innovation of :func:`runtime.estimator._attitude_offset_update_reference`. ``x``: the
+    joint-angle offset (7) and the base's principal moments' relative error (3). The measured turn (the
+    body-frame rotation vector of ``q0⁻¹ ⊗ q1``) less Simpson's ``dt (ω₀ + 4 ω½ + ω₁) / 6`` at the joints
+    ``phi - offset`` and the base's moments ``I (1 + s)`` into ``y`` (3); its Jacobian in ``x`` into ``Hy``
+    (3×10; forward differences at the step's middle)."""
+    scratch = (np.empty((N_LINKS, 3, 3)), np.empty((N_LINKS + 1, 3)), np.empty((N_LINKS, 3)),
+               np.empty((N_JOINTS, 3)), np.empty(3), np.empty((6, N_JOINTS)), np.empty((6, N_JOINTS)),
+               np.empty((6, N_JOINTS)))
+    p = pv.copy()
+    for a in range(3):  # the diagonal of the base's inertia, at the estimate
+        p[_P_BASE_I + 4 * a] = pv[_P_BASE_I + 4 * a] * (1.0 + x[N_JOINTS + a])
+    probe = np.empty(N_JOINTS)
+    w0 = np.empty(3)
+    w1 = np.empty(3)
+    wm = np.empty(3)
+    wd = np.empty(3)
+    for j in range(N_JOINTS):
+        probe[j] = phi0[j] - x[j]
+    _base_turn_rate(probe, p, rates, scratch, w0)
+    for j in range(N_JOINTS):
+        probe[j] = phi1[j] - x[j]
+    _base_turn_rate(probe, p, rates, scratch, w1)
+    for j in range(N_JOINTS):
+        probe[j] = 0.5 * (phi0[j] + phi1[j]) - x[j]
+    _base_turn_rate(probe, p, rates, scratch, wm)
+    for j in range(N_JOINTS):  # the estimate is φ - b: the turn's Jacobian in b is minus that in φ
+        probe[j] += ATTITUDE_PROBE_STEP
+        _base_turn_rate(probe, p, rates, scratch, wd)
+        probe[j] -= ATTITUDE_PROBE_STEP
+        for a in range(3):
+            Hy[a, j] = -dt * (wd[a] - wm[a]) / ATTITUDE_PROBE_STEP
+    for c in range(3):
+        k = _P_BASE_I + 4 * c
+        p[k] += pv[k] * ATTITUDE_PROBE_STEP
+        _base_turn_rate(probe, p, rates, scratch, wd)
+        p[k] -= pv[k] * ATTITUDE_PROBE_STEP
+        for a in range(3):
+            Hy[a, N_JOINTS + c] = dt * (wd[a] - wm[a]) / ATTITUDE_PROBE_STEP
+    # q0⁻¹ ⊗ q1, then its rotation vector (angle in [0, π]; the limit 2 v at the identity)
+    aw, ax, ay, az = q0[0], -q0[1], -q0[2], -q0[3]
+    bw, bx, by, bz = q1[0], q1[1], q1[2], q1[3]
+    rw = aw * bw - ax * bx - ay * by - az * bz
+    rx = aw * bx + ax * bw + ay * bz - az * by
+    ry = aw * by - ax * bz + ay * bw + az * bx
+    rz = aw * bz + ax * by - ay * bx + az * bw
+    if rw < 0.0:
+        rw, rx, ry, rz = -rw, -rx, -ry, -rz
+    s = math.sqrt(rx * rx + ry * ry + rz * rz)
+    f = 2.0 * math.atan2(s, rw) / s if s > 1e-15 else 2.0
+    y[0] = f * rx - dt * (w0[0] + 4.0 * wm[0] + w1[0]) / 6.0
+    y[1] = f * ry - dt * (w0[1] + 4.0 * wm[1] + w1[1]) / 6.0
+    y[2] = f * rz - dt * (w0[2] + 4.0 * wm[2] + w1[2]) / 6.0
+
+
+@_kernel
+def attitude_offset_step(x: np.ndarray, Px: np.ndarray, phi0: np.ndarray, phi1: np.ndarray, q0: np.ndarray,
+                         q1: np.ndarray, rates: np.ndarray, joint_var: np.ndarray, dt: float, pv: np.ndarray,
+                         increment_var: float, process_var: np.ndarray, gate_sigma: float) -> tuple:
+    """:func:`runtime.estimator._attitude_offset_update_reference` of ``m`` runs: the base's measured turn
+    over the step (``q0``, ``q1`` ``(m, 4)``, the measured attitudes) against the turn that the filtered
+    joints ``phi0``, ``phi1`` ``(m, 7)`` less the offset, under the commanded ``rates``, give a base of
+    moments ``I (1 + s)``, then :func:`offset_ekf_step`'s row with the noise ``increment_var`` per axis.
+    ``x`` ``(m, 10)``: the offset and ``s``; ``Px`` their covariance. Returns ``(x, Px, accepted (m,))``."""
+    if not (_all_finite(phi0) and _all_finite(phi1) and _all_finite(x) and _all_finite(q0)
+            and _all_finite(q1) and _all_finite(rates)):
+        raise ValueError("attitude offset: expected finite values, got NaN or infinity")
+    m = x.shape[0]
+    new_x = np.empty_like(x)
+    new_P = np.empty_like(Px)
+    accepted = np.zeros(m, dtype=np.bool_)
+    y = np.empty(3)
+    Hy = np.empty((3, x.shape[1]))
+    noise = np.full(3, increment_var)
+    for i in range(m):
+        _attitude_innovation_row(x[i], phi0[i], phi1[i], q0[i], q1[i], rates[i], dt, pv, y, Hy)
+        accepted[i] = _offset_ekf_row(x[i], Px[i], y, Hy, joint_var[i], noise, process_var, gate_sigma,
+                                      new_x[i], new_P[i])
+    return new_x, new_P, accepted
+
+
 # -- the runtime's fused steps: a few kernel calls around the policy --------------------------------
 
 @_kernel
@@ -1626,6 +1814,10 @@ def warm_up() -> dict[str, Any]:
         kalman_joint_step(phi, np.ones((1, 7)), np.zeros((1, 7), dtype=np.int64), u, phi,
                           np.ones((1, 7), dtype=np.bool_), 0.03, 1e-6, np.full((1, 7), 2.5e-3), np.full((1, 7), 5e-3),
                           4.0, 8, 0.02, 3.0, 1e-8)
+        xo, Po, walk = np.zeros((1, 10)), np.eye(10)[None] * 1e-4, np.full(10, 1e-10)
+        offset_ekf_step(xo, Po, np.zeros((1, 6)), np.zeros((1, 6, 10)), np.full((1, 7), 1e-6), np.full((1, 6), 1e-6),
+                        walk, 6.0)
+        attitude_offset_step(xo, Po, phi, phi, q, q, u, np.full((1, 7), 1e-6), 0.03, pv, 1e-10, walk, 6.0)
         no_run = np.zeros(1, dtype=np.bool_)
         kinematics_and_observe(r0, q, phi, u, tp, td, r0, no_run, r0, no_run, pv, features)
         P1 = np.full((1, 7), 1e-3)

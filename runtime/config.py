@@ -109,6 +109,12 @@ class RuntimeConfig:
     (:attr:`attitude_offset`; in place of :attr:`camera_offset_prior_std`), rad: a calibrated encoder's
     residual bias. The base's turn tells little of the wrist's offsets, and under ±5° joint noise a wide
     prior lets them wander by the noise the filtered joints still carry."""
+    attitude_inertia_prior_std: float = 0.2
+    """Prior standard deviation of the relative error of each of the base's principal moments of inertia,
+    learnt with the offset where it is learnt from the attitude (:attr:`attitude_offset`; 0: the model's
+    moments are taken as exact). The base's turn scales with its inertia, so a base whose moments are off
+    the model's by a few percent turns otherwise than the model predicts too; learnt as an offset alone,
+    that difference would drive the joints' offset away."""
     attitude_increment_std: float = 1.0e-5
     """Standard deviation of the base's measured turn over one step, per axis, rad (attitude sensor noise
     and what the model of the base's rate leaves out)."""
@@ -154,6 +160,7 @@ class RuntimeConfig:
             "camera_offset_process_std": (self.camera_offset_process_std >= 0, ">= 0"),
             "camera_gate_sigma": (self.camera_gate_sigma > 0, "> 0"),
             "attitude_offset_prior_std": (self.attitude_offset_prior_std > 0, "> 0"),
+            "attitude_inertia_prior_std": (0 <= self.attitude_inertia_prior_std < 1, ">= 0 and < 1"),
             "attitude_increment_std": (self.attitude_increment_std > 0, "> 0"),
             "attitude_gate_sigma": (self.attitude_gate_sigma > 0, "> 0"),
             "control_dt": (self.control_dt is None or self.control_dt > 0, "None or > 0"),

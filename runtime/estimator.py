@@ -25,10 +25,12 @@ noisier than configured widens the gate instead of being rejected. A hand camera
 target (:class:`CameraMeasurement`) feeds an extended Kalman filter of the joint-angle offset
 ``b`` (encoder bias; :func:`_camera_offset_update`); the estimate is ``φ̂ - b``. With
 :attr:`RuntimeConfig.attitude_offset` the base's measured attitude feeds the same offset
-(:func:`_attitude_offset_update`): a free-floating base turns as momentum conservation says the *true*
-joint motion turns it (Eq. 12), so a measured turn that differs from the one the measured joints predict
-reveals their offset, without a camera (the shoulder's and the elbow's within seconds of motion; the
-wrist's roll, which hardly turns the base, not at all).
+(:func:`plant.kernels.attitude_offset_step`; reference :func:`_attitude_offset_update_reference`): a
+free-floating base turns as momentum conservation says the *true* joint motion turns it (Eq. 12), so a
+measured turn that differs from the one the measured joints predict reveals their offset, without a camera
+(the shoulder's and the elbow's within seconds of motion; the wrist's roll, which hardly turns the base, not
+at all). The base's principal moments of inertia are learnt with it (``[b; s]``, the moments ``I (1 + s)``):
+a base off the model's turns otherwise too, and would otherwise be taken for a bias.
 
 The base is then re-derived from the free-floating model rather than measured noise:
 
@@ -53,12 +55,14 @@ B-frame kinematics of the estimate, the attitude and the base position from the 
 the observation of the estimate too), and one :class:`_RunState` whose ``take(idx)`` / ``put(idx, part)``
 serve both the all-runs update and ``rows=``. The NumPy reference is :meth:`StateEstimator._update_reference`
 (:func:`_kalman_joint_step_reference`, :func:`_base_from_model_reference`): the tests hold the compiled
-update to it over many steps. A camera measurement adds :func:`_camera_offset_update` (NumPy) after it.
+update to it over many steps. A camera measurement adds :func:`_camera_offset_update` (its innovation in
+NumPy, the update in :func:`plant.kernels.offset_ekf_step`) after it; the attitude's offset one compiled call,
+:func:`plant.kernels.attitude_offset_step`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
@@ -141,6 +145,9 @@ class Estimate:
     attitude_rejected: np.ndarray | None = None
     """``(N,)``: with :attr:`RuntimeConfig.attitude_offset`, the base's measured turn over the step was too far
     from the model's prediction to learn the offset from (its gate)."""
+    base_inertia_error: np.ndarray | None = None
+    """``(N, 3)``: with :attr:`RuntimeConfig.attitude_offset`, the relative error of the base's principal
+    moments of inertia learnt with the offset (the moments are ``I (1 + s)``; zero otherwise)."""
 
 
 _new_estimate, _new_state, _new_arm = maker(Estimate), maker(PlantState), maker(ArmKinematicsB)
@@ -195,31 +202,35 @@ value) is taken as this. The direction measurement tells nothing along the direc
 where a noise of, say, 1e-200 would square to 0."""
 
 
-def _offset_update(offset: np.ndarray, offset_P: np.ndarray, y: np.ndarray, H: np.ndarray, joint_var: np.ndarray,
-                   noise: np.ndarray, process_var: float,
-                   gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The extended-Kalman step of the joint-angle offset ``b`` that every offset measurement shares, for ``m``
-    runs: innovation ``y`` ``(m, k)``, its Jacobian in ``b`` ``H`` ``(m, k, 7)``, noise ``diag(noise)`` ``(m, k)``
-    plus the joint estimate's own ``H diag(joint_var) Hᵀ``, the offset's random walk ``process_var``; a
-    measurement whose Mahalanobis distance exceeds ``gate_sigma`` leaves ``b`` where it was. Returns ``(offset,
-    offset_P, accepted (m,), rejected (m,))``."""
-    P = offset_P + process_var * np.eye(N_JOINTS)
+def _offset_update_reference(x: np.ndarray, Px: np.ndarray, y: np.ndarray, H: np.ndarray, joint_var: np.ndarray,
+                             noise: np.ndarray, process_var: np.ndarray,
+                             gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """NumPy reference of :func:`plant.kernels.offset_ekf_step`, the extended-Kalman step that every offset
+    measurement shares, for ``m`` runs: the state ``x`` ``(m, nx)`` (the joint-angle offset ``b``, then the
+    base's relative moments of inertia ``s``) and its covariance ``Px``, innovation ``y`` ``(m, k)``, its
+    Jacobian in ``x`` ``H`` ``(m, k, nx)``, noise ``diag(noise)`` ``(m, k)`` plus the joint estimate's own
+    ``H_b diag(joint_var) H_bᵀ``, the state's random walk ``process_var`` ``(nx,)``; a measurement whose
+    Mahalanobis distance exceeds ``gate_sigma`` leaves ``x`` where it was. Returns ``(x, Px, accepted (m,),
+    rejected (m,))``."""
+    P = Px + np.diag(process_var)
     Ht = np.swapaxes(H, -1, -2)
-    S = H @ P @ Ht + (H * joint_var[:, None, :]) @ Ht + noise[:, :, None] * np.eye(noise.shape[1])
+    Hb = H[:, :, :joint_var.shape[1]]
+    S = H @ P @ Ht + (Hb * joint_var[:, None, :]) @ np.swapaxes(Hb, -1, -2) + noise[:, :, None] * np.eye(noise.shape[1])
     Sinv_y = np.linalg.solve(S, y[:, :, None])[:, :, 0]
     accepted = np.einsum("ni,ni->n", y, Sinv_y) <= gate_sigma ** 2
     K = np.swapaxes(np.linalg.solve(S, H @ P), -1, -2)  # P Hᵀ S⁻¹ (S symmetric)
-    new_offset = offset + np.where(accepted[:, None], np.einsum("nij,nj->ni", K, y), 0.0)
+    new_x = x + np.where(accepted[:, None], np.einsum("nij,nj->ni", K, y), 0.0)
     P_new = P - K @ H @ P
     P_new = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
-    return new_offset, np.where(accepted[:, None, None], P_new, P), accepted, ~accepted
+    return new_x, np.where(accepted[:, None, None], P_new, P), accepted, ~accepted
 
 
-def _camera_offset_update(offset: np.ndarray, offset_P: np.ndarray, arm: ArmKinematicsB, R_I_B: np.ndarray,
-                          r0: np.ndarray, joint_var: np.ndarray, cam: CameraMeasurement, process_var: float,
+def _camera_offset_update(x: np.ndarray, Px: np.ndarray, arm: ArmKinematicsB, R_I_B: np.ndarray,
+                          r0: np.ndarray, joint_var: np.ndarray, cam: CameraMeasurement, process_var: np.ndarray,
                           gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One extended-Kalman step of the joint-angle offset ``b`` (the estimate is ``φ̂ - b``) from the
-    camera's view of the target, for the ``m`` runs of ``cam`` (all present).
+    camera's view of the target, for the ``m`` runs of ``cam`` (all present); ``x`` ``(m, 10)`` is ``b`` and
+    the base's relative moments of inertia, which the camera does not see (their columns of ``H`` are 0).
 
     Measurement ``h = [R_B_Eᵀ (t_B - p_E__B); R_B_Eᵀ d_B]`` (target point and direction in ``E``,
     ``t_B``, ``d_B`` the target in ``B``); with the tip twist ``[v; ω] = J_E__B δφ`` (fixed base: the base
@@ -227,8 +238,7 @@ def _camera_offset_update(offset: np.ndarray, offset_P: np.ndarray, arm: ArmKine
     ``H = -[R_Eᵀ([t - p]× J_ω - J_v); R_Eᵀ [d]× J_ω]`` ``(6, 7)``. Noise: the camera's
     (``σ_p² I₃``, ``σ_a² I₃``, each ``σ`` at least :data:`CAMERA_STD_FLOOR`) plus the joint estimate's own
     ``H diag(P_φ) Hᵀ``; a measurement whose
-    Mahalanobis distance exceeds ``gate_sigma`` is rejected. Returns ``(offset, offset_P, accepted (m,),
-    rejected (m,))``.
+    Mahalanobis distance exceeds ``gate_sigma`` is rejected. Returns ``(x, Px, accepted (m,), rejected (m,))``.
     """
     R_B_E = arm.link_rotations[:, 7]
     R_E_B = np.swapaxes(R_B_E, -1, -2)
@@ -240,41 +250,53 @@ def _camera_offset_update(offset: np.ndarray, offset_P: np.ndarray, arm: ArmKine
     y = np.concatenate((cam.position_E - np.einsum("nij,nj->ni", R_E_B, rel),
                         z_d - np.einsum("nij,nj->ni", R_E_B, d_B)), axis=-1)  # (m, 6)
     J_v, J_w = arm.J_E__B[:, :3], arm.J_E__B[:, 3:]
-    H = -np.concatenate((R_E_B @ (skew(rel) @ J_w - J_v), R_E_B @ (skew(d_B) @ J_w)), axis=1)  # (m, 6, 7)
+    H = np.zeros((y.shape[0], 6, x.shape[1]))
+    H[:, :, :N_JOINTS] = -np.concatenate((R_E_B @ (skew(rel) @ J_w - J_v), R_E_B @ (skew(d_B) @ J_w)), axis=1)
     pos_std, dir_std = np.maximum(cam.position_std, CAMERA_STD_FLOOR), np.maximum(cam.direction_std, CAMERA_STD_FLOOR)
     noise = np.concatenate((np.repeat(pos_std[:, None] ** 2, 3, 1), np.repeat(dir_std[:, None] ** 2, 3, 1)), axis=1)
-    return _offset_update(offset, offset_P, y, H, joint_var, noise, process_var, gate_sigma)
+    xo, Po, accepted = kernels.offset_ekf_step(x, Px, y, H, joint_var, noise, process_var, gate_sigma)
+    return xo, Po, accepted, ~accepted
 
 
-def _attitude_offset_update(offset: np.ndarray, offset_P: np.ndarray, phi0: np.ndarray, phi1: np.ndarray,
-                            H0_w: np.ndarray, H1_w: np.ndarray, quat0: np.ndarray, quat1: np.ndarray,
-                            rates: np.ndarray, joint_var: np.ndarray, dt: float, params: RobotParams,
-                            increment_var: float, process_var: float,
-                            gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One extended-Kalman step of the joint-angle offset ``b`` from the base's measured turn over the step,
-    for ``m`` runs (momentum conservation, Eq. 12: the base turns by ``ω_B = H_ω(φ) φ̇`` with the true ``φ``).
+def _attitude_offset_update_reference(x: np.ndarray, Px: np.ndarray, phi0: np.ndarray, phi1: np.ndarray,
+                                      quat0: np.ndarray, quat1: np.ndarray, rates: np.ndarray, joint_var: np.ndarray,
+                                      dt: float, params: RobotParams, increment_var: float, process_var: np.ndarray,
+                                      gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """NumPy reference of :func:`plant.kernels.attitude_offset_step`: one extended-Kalman step of the
+    joint-angle offset ``b`` and the base's relative moments of inertia ``s`` (``x = [b; s]`` ``(m, 10)``)
+    from the base's measured turn over the step, for ``m`` runs (momentum conservation, Eq. 12: the base
+    turns by ``ω_B = H_ω(φ) φ̇`` with the true ``φ`` and the true base).
 
     ``phi0``, ``phi1`` ``(m, 7)``: the filtered joint measurements at the step's start and end (the offset
-    still in them); ``H0_w``, ``H1_w`` ``(m, 3, 7)``: the angular rows of ``H_base__B`` at ``phi0 - b`` and
-    ``phi1 - b``; ``quat0``, ``quat1``: the measured attitudes at the step's start and end. Measurement: the
-    body-frame rotation vector ``θ`` of ``quat0⁻¹ ⊗ quat1``; prediction ``θ̂ = dt (ω₀ + 4 ω½ + ω₁) / 6``
-    (Simpson, as the plant's integration) with ``ω = H_ω(φ - b) φ̇_cmd``; ``H = -dt ∂(H_ω(φ½ - b) φ̇)/∂φ``
-    ``(3, 7)`` by forward differences. Noise: ``increment_var`` ``I₃`` plus the joint estimate's own
-    ``H diag(joint_var) Hᵀ`` (the caller's measure of that error); a measurement whose Mahalanobis distance exceeds ``gate_sigma`` is rejected
-    (e.g. a joint held at its stop, where the plant did not move as commanded). Returns ``(offset, offset_P,
-    accepted (m,), rejected (m,))``."""
-    m = offset.shape[0]
-    mid = 0.5 * (phi0 + phi1) - offset
-    eps = 1e-6
-    probes = np.concatenate((mid[:, None, :], mid[:, None, :] + eps * np.eye(N_JOINTS)[None]), axis=1)
-    H_probe = arm_kinematics_B(probes.reshape(-1, N_JOINTS), params).H_base__B.reshape(m, N_JOINTS + 1, 6, N_JOINTS)
-    w_probe = np.einsum("npij,nj->npi", H_probe[:, :, 3:, :], rates)  # (m, 8, 3)
-    w0 = np.einsum("nij,nj->ni", H0_w, rates)
-    w1 = np.einsum("nij,nj->ni", H1_w, rates)
-    theta_hat = dt * (w0 + 4.0 * w_probe[:, 0] + w1) / 6.0
-    G = dt * np.swapaxes(w_probe[:, 1:] - w_probe[:, :1], -1, -2) / eps  # ∂θ̂/∂φ (m, 3, 7)
-    y = quat_log(quat_multiply(quat0 * np.array([1.0, -1.0, -1.0, -1.0]), quat1)) - theta_hat
-    return _offset_update(offset, offset_P, y, -G, joint_var, np.full((m, 3), increment_var), process_var, gate_sigma)
+    still in them); ``quat0``, ``quat1``: the measured attitudes at the step's start and end. Measurement:
+    the body-frame rotation vector ``θ`` of ``quat0⁻¹ ⊗ quat1``; prediction ``θ̂ = dt (ω₀ + 4 ω½ + ω₁) / 6``
+    (Simpson, as the plant's integration) with ``ω = H_ω(φ - b; I (1 + s)) φ̇_cmd``, ``I`` the model's
+    principal moments; ``H = dt ∂ω½/∂[b; s]`` ``(3, 10)`` by forward differences. Noise: ``increment_var``
+    ``I₃`` plus the joint estimate's own ``H_b diag(joint_var) H_bᵀ`` (the caller's measure of that
+    error); a measurement whose Mahalanobis distance exceeds ``gate_sigma`` is rejected (e.g. a joint held
+    at its stop, where the plant did not move as commanded). Returns ``(x, Px, accepted (m,), rejected
+    (m,))``."""
+    m = x.shape[0]
+    b, s = x[:, :N_JOINTS], x[:, N_JOINTS:]
+    eps = kernels.ATTITUDE_PROBE_STEP
+    mid = 0.5 * (phi0 + phi1) - b
+    y, H = np.empty((m, 3)), np.empty((m, 3, x.shape[1]))
+    nominal = np.asarray(params.base_inertia_diag, dtype=float)
+
+    def turn_rate(phi: np.ndarray, s_run: np.ndarray, rate: np.ndarray) -> np.ndarray:
+        run_params = replace(params, base_inertia_diag=tuple(nominal * (1.0 + s_run)))
+        return arm_kinematics_B(phi, run_params).H_base__B[:, 3:] @ rate
+
+    for i in range(m):
+        r, si = rates[i], s[i]
+        w0, w1 = turn_rate(phi0[i:i + 1] - b[i], si, r)[0], turn_rate(phi1[i:i + 1] - b[i], si, r)[0]
+        w = turn_rate(mid[i] + np.vstack((np.zeros(N_JOINTS), eps * np.eye(N_JOINTS))), si, r)  # (8, 3)
+        ws = np.stack([turn_rate(mid[i:i + 1], si + eps * np.eye(3)[c], r)[0] for c in range(3)])
+        y[i] = quat_log(quat_multiply(quat0[i] * np.array([1.0, -1.0, -1.0, -1.0]), quat1[i])) \
+            - dt * (w0 + 4.0 * w[0] + w1) / 6.0
+        H[i, :, :N_JOINTS] = -dt * (w[1:] - w[:1]).T / eps  # the estimate is φ - b
+        H[i, :, N_JOINTS:] = dt * (ws - w[:1]).T / eps
+    return _offset_update_reference(x, Px, y, H, joint_var, np.full((m, 3), increment_var), process_var, gate_sigma)
 
 
 def _check_measurement(n: int, commanded_rates: ArrayLike | None, joint_angles: ArrayLike | None,
@@ -463,8 +485,11 @@ class _RunState:
     offset: np.ndarray
     """Joint-angle offset learnt from the camera or the base attitude ``(N, 7)``, rad: the estimate is
     ``phi - offset``."""
+    inertia: np.ndarray
+    """The base's principal moments' relative error learnt with the offset from the attitude ``(N, 3)``
+    (:attr:`RuntimeConfig.attitude_offset`; the moments are ``I (1 + s)``)."""
     offset_P: np.ndarray
-    """Its covariance ``(N, 7, 7)``, rad²."""
+    """The covariance of ``[offset; inertia]`` ``(N, 10, 10)``."""
     quat_measured: np.ndarray
     """``(N,)`` bool: ``quat`` is a measured attitude (the initial one, or the last update's), not the model's
     prediction: only a step between two measured attitudes shows the offset (:attr:`RuntimeConfig.attitude_offset`)."""
@@ -519,6 +544,8 @@ class StateEstimator:
                                     f.adapt_clip, f.min_measurement_var, config.com_gain_min])
         """The filter's constants as :func:`plant.kernels.estimate_and_observe` takes them."""
         self._packed = kernels.packed_params(params)
+        self._offset_walk = np.r_[np.full(N_JOINTS, config.camera_offset_process_std ** 2), np.zeros(3)]
+        """The random walk per step of ``[offset; inertia]`` (the base's moments are constant)."""
         self._offset_applied = config.attitude_offset
         p0 = (config.initial_std if config.initial_std is not None else config.measurement_noise_std) ** 2
         phi = state.joint_angles.copy()
@@ -531,8 +558,10 @@ class StateEstimator:
             phi=phi, P=P, rejections=np.zeros(phi.shape, dtype=np.int64), quat=quat,
             com=state.base_position + rotate_vector(quat_to_rotation(quat), arm.com),
             com_count=np.ones(self.num_runs), base_position=state.base_position, H_base__B=arm.H_base__B,
-            R=R, m2=m2, offset=np.zeros_like(phi),
-            offset_P=np.tile(offset_prior ** 2 * np.eye(N_JOINTS), (self.num_runs, 1, 1)),
+            R=R, m2=m2, offset=np.zeros_like(phi), inertia=np.zeros((self.num_runs, 3)),
+            offset_P=np.tile(np.diag(np.r_[np.full(N_JOINTS, offset_prior ** 2),
+                                           np.full(3, config.attitude_inertia_prior_std ** 2)]),
+                             (self.num_runs, 1, 1)),
             quat_measured=np.ones(self.num_runs, dtype=bool),
         )
 
@@ -589,53 +618,59 @@ class StateEstimator:
         phi, P, R, m2 = joints[0], joints[1], joints[2], joints[3]
         com, r0 = base
         count, d_et, a_et = scalars
-        offset, offset_P = before.offset, before.offset_P
         n = phi.shape[0]
-        cam_ok = cam_bad = np.zeros(n, dtype=bool)
+        x, x_P = np.concatenate((before.offset, before.inertia), axis=1), before.offset_P
+        cam_ok = cam_bad = att_bad = np.zeros(n, dtype=bool)
         if camera is not None and camera.present.any():
             self._offset_applied = True
             sel = np.flatnonzero(camera.present)
-            o, oP, ok, bad = _camera_offset_update(
-                offset[sel], offset_P[sel], arm.take(sel), quat_to_rotation(quat[sel]), r0[sel], P[sel],
-                camera.take(sel), self.config.camera_offset_process_std ** 2, self.config.camera_gate_sigma)
-            offset, offset_P = offset.copy(), offset_P.copy()
-            offset[sel], offset_P[sel] = o, oP
+            xs, Ps, ok, bad = _camera_offset_update(
+                x[sel], x_P[sel], arm.take(sel), quat_to_rotation(quat[sel]), r0[sel], P[sel], camera.take(sel),
+                self._offset_walk, self.config.camera_gate_sigma)
+            x, x_P = x.copy(), x_P.copy()
+            x[sel], x_P[sel] = xs, Ps
             cam_ok, cam_bad = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
             cam_ok[sel], cam_bad[sel] = ok, bad
-        att_bad = np.zeros(n, dtype=bool)
         if self.config.attitude_offset and qm is not None and before.quat_measured.any():
             # The filtered joints' error is correlated over about 1/K steps (K = P/R, the joint filter's
             # gain), so each step's share of it counts as 2R - P, not P: the information of a running mean
             # of the measurements, never more than the measurements hold.
-            sel = np.flatnonzero(before.quat_measured)
-            o, oP, _, bad = _attitude_offset_update(
-                offset[sel], offset_P[sel], before.phi[sel], phi[sel], before.H_base__B[sel, 3:], arm.H_base__B[sel, 3:],
-                before.quat[sel], quat[sel], m.rates[sel], np.maximum(2.0 * R - P, P)[sel], self.dt, self.params,
-                self.config.attitude_increment_std ** 2, self.config.camera_offset_process_std ** 2,
-                self.config.attitude_gate_sigma)
-            offset, offset_P = offset.copy(), offset_P.copy()
-            offset[sel], offset_P[sel] = o, oP
-            att_bad[sel] = bad
+            joint_var = np.maximum(2.0 * R - P, P)
+            cfg = self.config
+            every = bool(before.quat_measured.all())
+            rows: slice | np.ndarray = slice(None) if every else np.flatnonzero(before.quat_measured)
+            xs, Ps, ok = kernels.attitude_offset_step(
+                x[rows], x_P[rows], before.phi[rows], phi[rows], before.quat[rows], quat[rows], m.rates[rows],
+                joint_var[rows], self.dt, self._packed, cfg.attitude_increment_std ** 2, self._offset_walk,
+                cfg.attitude_gate_sigma)
+            if every:
+                x, x_P, att_bad = xs, Ps, ~ok
+            else:
+                x, x_P, att_bad = x.copy(), x_P.copy(), np.zeros(n, dtype=bool)
+                x[rows], x_P[rows], att_bad[rows] = xs, Ps, ~ok
+        offset, inertia, offset_P = np.ascontiguousarray(x[:, :N_JOINTS]), np.ascontiguousarray(x[:, N_JOINTS:]), x_P
         measured = np.full(n, qm is not None)
-        after = _RunState(phi, P, rejections, quat, com, count, r0, arm.H_base__B, R, m2, offset, offset_P, measured)
+        after = _RunState(phi, P, rejections, quat, com, count, r0, arm.H_base__B, R, m2, offset, inertia, offset_P,
+                          measured)
         self._run = self._run.put(idx, after)
         est = joints[4]  # the offset learnt now acts from the next step
         if single:
             _, _, _, _, phi1, std1, mstd1 = joints[:, 0]
             acc1, rej1, reinit1, missing1 = flags[:, 0]
             estimate = _new_estimate(_new_state(r0[0], quat[0], phi1), arm, std1, acc1, rej1, missing1, reinit1,
-                                     rejections[0], mstd1, offset[0], cam_ok[0], cam_bad[0], att_bad[0])
+                                     rejections[0], mstd1, offset[0], cam_ok[0], cam_bad[0], att_bad[0], inertia[0])
         else:
             estimate = _new_estimate(_new_state(r0, quat, est), arm, joints[5], flags[0], flags[1], flags[3],
-                                     flags[2], rejections, joints[6], offset, cam_ok, cam_bad, att_bad)
+                                     flags[2], rejections, joints[6], offset, cam_ok, cam_bad, att_bad, inertia)
         return estimate, est, arm, P, rejections, obs, d_et, a_et
 
     def _update_reference(self, commanded_rates: ArrayLike | None, joint_angles: ArrayLike | None = None,
                           joint_mask: ArrayLike | None = None, base_quaternion_wxyz: ArrayLike | None = None,
                           base_position: ArrayLike | None = None, rows: ArrayLike | None = None) -> Estimate:
-        """NumPy reference of :meth:`update` (without a camera or the attitude's offset): the same steps with
-        :func:`_kalman_joint_step_reference`, :func:`plant.kinematics.arm_kinematics_B_reference` and
-        :func:`_base_from_model_reference`, that the tests hold the compiled update to."""
+        """NumPy reference of :meth:`update` (without a camera): the same steps with
+        :func:`_kalman_joint_step_reference`, :func:`plant.kinematics.arm_kinematics_B_reference`,
+        :func:`_base_from_model_reference` and, with :attr:`RuntimeConfig.attitude_offset`,
+        :func:`_attitude_offset_update_reference`, that the tests hold the compiled update to."""
         idx = self.row_indices(rows)
         n = self.num_runs if idx is None else idx.size
         m = _check_measurement(n, commanded_rates, joint_angles, joint_mask, base_quaternion_wxyz, base_position)
@@ -653,14 +688,26 @@ class StateEstimator:
             gain = np.maximum(1.0 / count, self.config.com_gain_min)[:, None]
             com = com + gain * (m.base_position + rotate_vector(R_I_B, arm.com) - com)
         r0 = base_position_from_com(com, R_I_B, arm.com)
+        inertia, att_bad = before.inertia, np.zeros(n, dtype=bool)
+        both = before.quat_measured & (m.base_quaternion_wxyz is not None)
+        if self.config.attitude_offset and both.any():
+            x = np.concatenate((offset, inertia), axis=1)
+            joint_var = np.maximum(2.0 * joints.measurement_var - joints.P, joints.P)
+            xs, Ps, _, bad = _attitude_offset_update_reference(
+                x[both], offset_P[both], before.phi[both], joints.phi[both], before.quat[both], quat[both],
+                m.rates[both], joint_var[both], self.dt, self.params, self.config.attitude_increment_std ** 2,
+                self._offset_walk, self.config.attitude_gate_sigma)
+            x, offset_P = x.copy(), offset_P.copy()
+            x[both], offset_P[both], att_bad[both] = xs, Ps, bad
+            offset, inertia = x[:, :N_JOINTS], x[:, N_JOINTS:]
         after = _RunState(joints.phi, joints.P, joints.rejections, quat, com, count, r0, arm.H_base__B,
-                          joints.measurement_var, joints.innovation_m2, offset, offset_P,
+                          joints.measurement_var, joints.innovation_m2, offset, inertia, offset_P,
                           np.full(n, m.base_quaternion_wxyz is not None))
         self._run = self._run.put(idx, after)
         no_camera = np.zeros(n, dtype=bool)
         return Estimate(PlantState(r0, quat, phi), arm, np.sqrt(joints.P), joints.accepted, joints.rejected,
                         ~m.present, joints.reinitialised, joints.rejections, np.sqrt(joints.measurement_var), offset,
-                        no_camera, no_camera)
+                        no_camera, no_camera, att_bad, inertia)
 
     def row_indices(self, rows: ArrayLike | None) -> np.ndarray | None:
         """The run indices ``(M,)`` of ``rows`` (indices, or a boolean mask ``(N,)``); ``None``

@@ -163,6 +163,10 @@ class EstimateOut(BaseModel):
     joint_offset: list[float] | None = Field(None, description=(
         "The joint-angle offset the hand camera (or, where the service runs with FFSM_ATTITUDE_OFFSET, the base's "
         "measured attitude) revealed, rad (the estimate is the filtered measurement less it)."))
+    base_inertia_error: list[float] | None = Field(None, description=(
+        "Where the service runs with FFSM_ATTITUDE_OFFSET: the relative error of the base's three principal "
+        "moments of inertia learnt with the offset from the base's attitude (the moments are I (1 + s)); zeros "
+        "otherwise."))
 
 
 class StepResponse(ActResponse):

@@ -139,4 +139,5 @@ def _estimate_row(est: Estimate, i: int = 0) -> dict[str, Any]:
             "base_quaternion_wxyz": row(est.state.base_quaternion_wxyz),
             "rejected_joints": np.flatnonzero(row(est.rejected)).tolist(),
             "missing_joints": np.flatnonzero(row(est.missing)).tolist(),
-            "joint_offset": None if est.joint_offset is None else row(est.joint_offset)}
+            "joint_offset": None if est.joint_offset is None else row(est.joint_offset),
+            "base_inertia_error": None if est.base_inertia_error is None else row(est.base_inertia_error)}

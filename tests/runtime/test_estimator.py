@@ -276,3 +276,67 @@ def test_kalman_joint_step_equals_the_reference() -> None:
     bad[present.nonzero()[0][0], present.nonzero()[1][0]] = np.nan
     with pytest.raises(ValueError, match="joint_angles: expected finite values where the mask"):
         _kalman_joint_step(phi, P, rejections, u, bad, present, cfg)
+
+
+def _offset_covariance(rng: np.random.Generator, n: int, nx: int) -> np.ndarray:
+    A = rng.normal(0, 1e-2, (n, nx, nx))
+    return A @ np.swapaxes(A, -1, -2) + 1e-6 * np.eye(nx)
+
+
+def test_the_offset_step_equals_the_reference() -> None:
+    """The compiled extended-Kalman step of the offset's state (production; the camera's and the
+    attitude's) against its NumPy reference to 1e-12, 6- and 3-row measurements, the gate rejecting about
+    half of them; a NaN innovation is refused."""
+    from plant import kernels
+    from runtime.estimator import _offset_update_reference
+
+    rng = np.random.default_rng(5)
+    n, nx = 300, 10
+    x, P = rng.normal(0, 0.02, (n, nx)), _offset_covariance(rng, n, nx)
+    walk = np.r_[np.full(7, 1e-10), np.zeros(3)]
+    for k in (6, 3):
+        H = rng.normal(0, 1.0, (n, k, nx))
+        y = rng.normal(0, 1.0, (n, k)) * np.where(np.arange(n) % 2, 0.01, 0.3)[:, None]  # near and far
+        jv, noise = rng.uniform(1e-8, 1e-4, (n, 7)), rng.uniform(1e-6, 1e-4, (n, k))
+        got = kernels.offset_ekf_step(x, P, y, H, jv, noise, walk, 3.0)
+        want = _offset_update_reference(x, P, y, H, jv, noise, walk, 3.0)
+        np.testing.assert_array_equal(got[2], want[2])
+        assert 0.2 < want[2].mean() < 0.8, "the gate should pass some measurements and reject others"
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-12, atol=1e-18)
+    y[0, 1] = np.nan
+    with pytest.raises(ValueError, match="offset measurement: expected finite values"):
+        kernels.offset_ekf_step(x, P, y, H, jv, noise, walk, 3.0)
+
+
+def test_the_attitude_offset_step_equals_the_reference() -> None:
+    """The compiled attitude update (production) against its NumPy reference: the same measured turn,
+    prediction at the runs' own base moments and forward-difference Jacobian, so the same state to 1e-8
+    relative (the differences' rounding: their step is 1e-6), passes and rejections alike."""
+    from plant import kernels
+    from plant.kinematics import arm_kinematics_B, quat_rotate_body
+    from plant.params import DEFAULT_PARAMS
+    from runtime.estimator import _attitude_offset_update_reference
+
+    rng = np.random.default_rng(8)
+    n = 40
+    phi0 = rng.uniform(-2.5, 2.5, (n, 7))
+    rates = rng.uniform(-0.15, 0.15, (n, 7))
+    phi1 = phi0 + DT * rates
+    x = np.c_[rng.normal(0, 0.01, (n, 7)), rng.normal(0, 0.1, (n, 3))]
+    P = _offset_covariance(rng, n, 10)
+    q0 = rng.normal(size=(n, 4))
+    q0 /= np.linalg.norm(q0, axis=1, keepdims=True)
+    # turned as joints 2 mrad off the estimate would turn the model's base, or pushed by 0.01 rad (every 4th)
+    w = arm_kinematics_B(0.5 * (phi0 + phi1) - x[:, :7] - 0.002).H_base__B[:, 3:] @ rates[:, :, None]
+    turn = DT * w[:, :, 0] + np.where(np.arange(n)[:, None] % 4 == 0, 0.01, 0.0)
+    q1 = quat_rotate_body(q0, turn)
+    jv = rng.uniform(1e-8, 1e-5, (n, 7))
+    walk = np.r_[np.full(7, 1e-10), np.zeros(3)]
+    args = (x, P, phi0, phi1, q0, q1, rates, jv, DT)
+    want = _attitude_offset_update_reference(*args, DEFAULT_PARAMS, 1e-10, walk, 6.0)
+    got = kernels.attitude_offset_step(*args, kernels.packed_params(DEFAULT_PARAMS), 1e-10, walk, 6.0)
+    np.testing.assert_array_equal(got[2], want[2])
+    assert want[2].any() and not want[2][::4].any()
+    assert np.abs(got[0] - want[0]).max() <= 1e-8 * np.abs(want[0] - x).max()
+    assert np.abs(got[1] - want[1]).max() <= 1e-8 * np.abs(want[1]).max()

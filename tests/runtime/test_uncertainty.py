@@ -3,13 +3,22 @@ joint offset learnt from the base's attitude."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from plant.collision import pair_distance_gradients, pair_distances
 from plant.dynamics import PlantState
 from plant.kinematics import arm_kinematics_B, arm_pose_B, quat_rotate_body, quat_to_rotation, rotate_vector
-from plant.params import PAPER_BASE_POSITION, PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
+from plant.params import (
+    DEFAULT_PARAMS,
+    PAPER_BASE_POSITION,
+    PAPER_STARTS,
+    PAPER_TARGET_DIRECTION,
+    PAPER_TARGET_POSITION,
+    RobotParams,
+)
 from runtime import Controller, RuntimeConfig, SafetyFilter, StateEstimator
 from runtime.estimator import CameraMeasurement, _JointFilter, _kalman_joint_step, _kalman_joint_step_reference
 from runtime.safety import caution_speed
@@ -247,10 +256,11 @@ def test_a_camera_noise_that_squares_to_zero_is_floored_not_a_singular_solve(pol
 # -- the offset from the base's attitude ----------------------------------------------------------
 
 def _fly(n: int, steps: int, bias: np.ndarray, noise_deg: float, config: RuntimeConfig, seed: int = 0,
-         push_at: int | None = None) -> tuple[StateEstimator, list, PlantState]:
-    """``n`` arms moved by smooth joint rates (up to 0.15 rad/s) on the plant, their encoders off by ``bias``
-    (rad, per joint) plus a uniform error of ±``noise_deg``, the base attitude measured exactly; the
-    estimates of every step and the last true state."""
+         push_at: int | None = None,
+         plant_params: RobotParams = DEFAULT_PARAMS) -> tuple[StateEstimator, list, PlantState]:
+    """``n`` arms moved by smooth joint rates (up to 0.15 rad/s) on the plant (of ``plant_params``; the
+    estimator keeps the model's), their encoders off by ``bias`` (rad, per joint) plus a uniform error of
+    ±``noise_deg``, the base attitude measured exactly; the estimates of every step and the last true state."""
     from plant.dynamics import step as plant_step
 
     rng = np.random.default_rng(seed)
@@ -265,7 +275,7 @@ def _fly(n: int, steps: int, bias: np.ndarray, noise_deg: float, config: Runtime
     out = []
     for k in range(steps):
         u = LIMIT * np.sin(freq * k * DT + phase)
-        truth, _ = plant_step(truth, u, DT)
+        truth, _ = plant_step(truth, u, DT, plant_params)
         if k == push_at:  # something turned the base that the joints did not: a push, a thruster
             truth = PlantState(truth.base_position, quat_rotate_body(truth.base_quaternion_wxyz,
                                                                      np.tile([0.0, 0.0, 0.01], (n, 1))),
@@ -278,21 +288,55 @@ def _fly(n: int, steps: int, bias: np.ndarray, noise_deg: float, config: Runtime
 @pytest.mark.parametrize("joint", [2, 5])
 def test_the_base_attitude_reveals_a_shoulder_or_elbow_bias(joint: int) -> None:
     """+1° on joint 2 (the shoulder) or joint 5 (the elbow), no other error: the base turns as the true
-    joints turn it, so within 700 steps (21 s) of motion the learnt offset is that joint's 1° to 0.05°,
-    every other joint's within 0.05° of 0, and the estimate is the true angle to 0.05°."""
+    joints turn it, so within 1000 steps (30 s) of motion, the base's moments of inertia learnt with it,
+    the learnt offset is that joint's 1° to 0.05°, joints 2–6's within 0.05° of 0, the wrist's (7, 8),
+    which hardly turn the base, within 0.1°, and the estimate of joints 2–6 is the true angle to 0.05°."""
     bias = np.zeros(7)
     bias[joint - 2] = np.deg2rad(1.0)
-    _, out, truth = _fly(6, 700, bias, 0.0, RuntimeConfig(attitude_offset=True))
+    _, out, truth = _fly(6, 1000, bias, 0.0, RuntimeConfig(attitude_offset=True))
     offset = np.rad2deg(out[-1].joint_offset)
     np.testing.assert_allclose(offset[:, joint - 2], 1.0, atol=0.05)
-    others = np.delete(offset, joint - 2, axis=1)
-    assert np.abs(others).max() < 0.05
+    others = offset - np.rad2deg(bias)
+    assert np.abs(others[:, :5]).max() < 0.05
+    assert np.abs(others[:, 5:]).max() < 0.1
+    assert np.abs(out[-1].base_inertia_error).max() < 0.01  # the model's base is the plant's
     error = np.rad2deg(out[-1].state.joint_angles - truth.joint_angles)
-    assert np.abs(error[:, :4]).max() < 0.05  # the joints that turn the base; the wrist's stay near their prior
+    assert np.abs(error[:, :5]).max() < 0.05
     # without the attitude the offset stays unknown: the estimate keeps the whole degree
     _, plain, truth = _fly(6, 700, bias, 0.0, RuntimeConfig())
     np.testing.assert_allclose(np.rad2deg(plain[-1].state.joint_angles - truth.joint_angles)[:, joint - 2], 1.0,
                                atol=1e-6)
+
+
+def _base_off_the_model(scale: tuple[float, float, float]) -> RobotParams:
+    return replace(DEFAULT_PARAMS, base_inertia_diag=tuple(np.multiply(DEFAULT_PARAMS.base_inertia_diag, scale)))
+
+
+def test_a_base_heavier_or_lighter_than_the_model_is_learnt_not_taken_for_a_bias() -> None:
+    """The plant's base moments of inertia +15 %, -10 %, +5 % off the model's (a mass-properties error), no
+    encoder bias: its turn differs from the model's prediction by about a tenth. Learnt as an offset alone
+    (``attitude_inertia_prior_std=0``) that difference drives the offsets degrees away; learnt with the
+    base's moments, the moments come out within 1 % of the truth and the offsets stay within 0.05°."""
+    plant = _base_off_the_model((1.15, 0.9, 1.05))
+    _, out, truth = _fly(6, 1000, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True), plant_params=plant)
+    np.testing.assert_allclose(out[-1].base_inertia_error, np.tile([0.15, -0.1, 0.05], (6, 1)), atol=0.01)
+    assert np.abs(np.rad2deg(out[-1].joint_offset)).max() < 0.05
+    assert np.abs(np.rad2deg(out[-1].state.joint_angles - truth.joint_angles)).max() < 0.05
+    _, fixed, _ = _fly(6, 1000, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True, attitude_inertia_prior_std=0.0),
+                       plant_params=plant)
+    assert np.abs(np.rad2deg(fixed[-1].joint_offset)).max() > 0.5
+    assert not fixed[-1].base_inertia_error.any()
+
+
+def test_a_bias_on_a_base_off_the_model_is_learnt_with_it() -> None:
+    """+1° on joint 2 on a base whose moments are +15 %, -10 %, +5 % off the model's: both are learnt, the
+    offset to 0.05° and the moments to 1 %, within 1000 steps."""
+    bias = np.zeros(7)
+    bias[0] = np.deg2rad(1.0)
+    _, out, _ = _fly(6, 1000, bias, 0.0, RuntimeConfig(attitude_offset=True),
+                     plant_params=_base_off_the_model((1.15, 0.9, 1.05)))
+    np.testing.assert_allclose(np.rad2deg(out[-1].joint_offset[:, :5]), np.tile([1.0, 0, 0, 0, 0], (6, 1)), atol=0.05)
+    np.testing.assert_allclose(out[-1].base_inertia_error, np.tile([0.15, -0.1, 0.05], (6, 1)), atol=0.01)
 
 
 def test_the_attitude_prediction_is_the_plants_own() -> None:
@@ -355,3 +399,43 @@ def test_only_a_step_between_two_measured_attitudes_is_learnt_from() -> None:
 def test_attitude_offset_settings_are_checked(field: str) -> None:
     with pytest.raises(ValueError, match=f"{field} = 0.0 \\(must be > 0\\)"):
         RuntimeConfig(**{field: 0.0})
+
+
+def test_the_compiled_attitude_offset_update_equals_the_reference_over_many_steps() -> None:
+    """The estimator with the attitude's offset (production: one compiled attitude step) against its NumPy
+    reference (``_update_reference``), fed the same measurements for 400 steps: +1° on joint 2, ±2° noise,
+    a base off the model's by +10 % in one moment, every 7th step without a quaternion (that step and the
+    next learn nothing), a push at step 201 (gated out). The offsets, the base's moments and the estimate
+    stay equal to 1e-7 relative (the forward differences' rounding, 1e-9 a step), every gate flag equal."""
+    from plant.dynamics import step as plant_step
+
+    rng = np.random.default_rng(4)
+    n = 4
+    plant = _base_off_the_model((1.1, 1.0, 1.0))
+    truth = PlantState(np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)), rng.uniform(-1, 1, (n, 7)))
+    bias = np.zeros(7)
+    bias[0] = np.deg2rad(1.0)
+    config = RuntimeConfig(attitude_offset=True)
+    start = PlantState(truth.base_position, truth.base_quaternion_wxyz, truth.joint_angles + bias)
+    est, ref = StateEstimator(start, DT, config), StateEstimator(start, DT, config)
+    freq, phase = rng.uniform(0.05, 0.3, (n, 7)), rng.uniform(0, 2 * np.pi, (n, 7))
+    rejected = 0
+    for k in range(400):
+        u = LIMIT * np.sin(freq * k * DT + phase)
+        truth, _ = plant_step(truth, u, DT, plant)
+        if k == 201:
+            truth = PlantState(truth.base_position, quat_rotate_body(truth.base_quaternion_wxyz,
+                                                                     np.tile([0.0, 0.0, 0.01], (n, 1))),
+                               truth.joint_angles)
+        z = truth.joint_angles + bias + rng.uniform(-1, 1, (n, 7)) * np.deg2rad(2.0)
+        q = None if k % 7 == 3 else truth.base_quaternion_wxyz
+        got = est.update(u, z, base_quaternion_wxyz=q, base_position=truth.base_position)
+        want = ref._update_reference(u, z, base_quaternion_wxyz=q, base_position=truth.base_position)
+        np.testing.assert_array_equal(got.attitude_rejected, want.attitude_rejected, err_msg=f"step {k}")
+        rejected += int(got.attitude_rejected.sum())
+        for name, a, b in (("offset", got.joint_offset, want.joint_offset),
+                           ("inertia", got.base_inertia_error, want.base_inertia_error),
+                           ("joints", got.state.joint_angles, want.state.joint_angles)):
+            assert np.abs(a - b).max() <= 1e-7 * max(np.abs(b).max(), 1e-3), f"step {k}: {name}"
+    assert rejected >= n  # the push, in every run
+    assert np.abs(np.rad2deg(got.joint_offset[:, 0]) - 1.0).max() < 0.3

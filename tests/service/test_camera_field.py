@@ -70,12 +70,13 @@ def test_a_camera_view_corrects_a_biased_encoder(client) -> None:
 
 def test_with_the_attitude_offset_a_session_learns_a_shoulder_bias_without_a_camera(model_path) -> None:
     """``FFSM_ATTITUDE_OFFSET``: the same loop, the shoulder's encoder +1° and no camera; the base's attitude
-    in each step's body shows the offset, which the served estimate takes out; the default service's stays 0."""
+    in each step's body shows the offset, which the served estimate takes out, and the base's moments of inertia
+    learnt with it stay the model's; the default service's offset and moments stay 0."""
     from tests.service.conftest import make_client
 
     bias = np.zeros(7)
     bias[0] = np.deg2rad(1.0)
-    offsets = {}
+    offsets, inertia = {}, {}
     for on in (True, False):
         with make_client(model_path, attitude_offset=on) as client:
             assert client.get("/v1/model").json()["attitude_offset"] is on
@@ -89,8 +90,10 @@ def test_with_the_attitude_offset_a_session_learns_a_shoulder_bias_without_a_cam
                 assert r.status_code == 200, r.text
                 t = step(t, np.array(r.json()["joint_rates"]), 0.03)[0]
             offsets[on] = np.rad2deg(r.json()["estimate"]["joint_offset"])
-    assert offsets[False].tolist() == [0.0] * 7
+            inertia[on] = r.json()["estimate"]["base_inertia_error"]
+    assert offsets[False].tolist() == [0.0] * 7 and inertia[False] == [0.0] * 3
     assert abs(offsets[True][0] - 1.0) < 0.05 and np.abs(offsets[True][1:]).max() < 0.1
+    assert len(inertia[True]) == 3 and np.abs(inertia[True]).max() < 0.02  # the plant's base is the model's
 
 
 @pytest.mark.parametrize(("field", "loc"), [
