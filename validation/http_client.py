@@ -62,6 +62,7 @@ class HttpController:
         self._local = threading.local()
         self._pool: ThreadPoolExecutor | None = None
         self._clients: list[Any] = []
+        self._info: dict[str, Any] | None = None
 
     def _open(self) -> None:
         """A request thread's start: its own client."""
@@ -128,16 +129,21 @@ class HttpController:
         intervened = np.array([bool(out["safety"]["intervened_beyond_rate_clip"]) for out in outs], bool)
         for out in outs:
             self.model_id = out.get("model_id", self.model_id)
-        return StepOutput(rates, intervened)
+        step = StepOutput(rates, intervened)
+        if self.model_info().get("attitude_offset") or measurement.camera_seen is not None:  # what it learnt
+            step.joint_offset = np.array([out["estimate"]["joint_offset"] for out in outs], float)
+            step.base_inertia_error = np.array([out["estimate"]["base_inertia_error"] for out in outs], float)
+        return step
 
     def model_info(self) -> dict[str, Any]:
         """The service's ``GET /v1/model``: its model, its ``dls-plan`` settings (``planner``; ``None`` where it flies
         none) and whether its sessions learn the offset from the base attitude (``attitude_offset``)."""
-        r = self.client.get("/v1/model")
-        if r.status_code >= 400:
-            raise ServiceError(f"service {self.client.base_url}/v1/model: HTTP {r.status_code}: {r.text[:500]}")
-        info: dict[str, Any] = r.json()
-        return info
+        if self._info is None:  # read once: a service's model and settings do not change while it runs
+            r = self.client.get("/v1/model")
+            if r.status_code >= 400:
+                raise ServiceError(f"service {self.client.base_url}/v1/model: HTTP {r.status_code}: {r.text[:500]}")
+            self._info = r.json()
+        return self._info
 
 
     def close(self) -> None:

@@ -84,6 +84,12 @@ class StepOutput:
     intervened: np.ndarray
     """``(k,)`` bool: the safety filter intervened beyond the rate clip
     (:attr:`runtime.SafetyReport.intervened_beyond_rate_clip`)."""
+    joint_offset: np.ndarray | None = None
+    """Where the runtime learns the joint-angle offset (from a hand camera or the base's attitude): its
+    estimate ``(k, 7)`` rad after this step (:attr:`runtime.Estimate.joint_offset`); ``None`` otherwise."""
+    base_inertia_error: np.ndarray | None = None
+    """With it, the base's principal moments' relative error learnt from the attitude ``(k, 3)``
+    (:attr:`runtime.Estimate.base_inertia_error`)."""
 
 
 class LoopController(Protocol):
@@ -177,7 +183,12 @@ class RuntimeLoopController:
         res = self.session.step(joint_angles=m.joint_angles, joint_mask=m.valid,
                                 base_quaternion_wxyz=m.base_quaternion_wxyz, base_position=m.base_position, rows=idx,
                                 target_position_E=cam_p, target_direction_E=cam_d, camera_std=m.camera_std)
-        return StepOutput(np.asarray(res.joint_rates), np.asarray(res.safety.intervened_beyond_rate_clip))
+        out = StepOutput(np.asarray(res.joint_rates), np.asarray(res.safety.intervened_beyond_rate_clip))
+        est = res.estimate
+        if (self.controller.config.attitude_offset or cam_p is not None) and est is not None \
+                and est.joint_offset is not None and est.base_inertia_error is not None:
+            out.joint_offset, out.base_inertia_error = np.asarray(est.joint_offset), np.asarray(est.base_inertia_error)
+        return out
 
     def close(self) -> None:
         """Drop the session of the last campaign."""

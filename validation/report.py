@@ -15,7 +15,11 @@ A record has ``run``, ``label``, ``start_joint_angles`` (rad), ``success``, ``ou
 ``time_to_converge_s`` (null unless success), ``final_d_et_m``, ``final_a_et_deg``,
 ``min_link_distance_m``, ``base_position_change_m``, ``base_attitude_change_deg`` (start to end),
 ``peak_base_attitude_change_deg`` (the farthest the base turned from its start attitude on the way),
-``safety_interventions`` (steps where the safety filter changed the command) and ``steps``.
+``safety_interventions`` (steps where the safety filter changed the command) and ``steps``. Where the
+runtime learns the joint-angle offset (``--camera``, ``--attitude-offset``, a service with
+``FFSM_ATTITUDE_OFFSET``) a record also has ``final_joint_offset_deg`` (7) and ``final_base_inertia_error`` (3),
+what it had learnt at the run's end; on a dispersed base (``--dispersion mass=PCT``) the scenario then has
+``learnt_base_inertia`` (:func:`learnt_inertia`: the model's error of the moments and what the runtime left of it).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from plant.domain import DEPTH_LABELS, success_by_depth
+from plant.params import DEFAULT_PARAMS
 from validation.harness import LoopConfig, LoopResult
 from validation.scenarios import Scenario
 
@@ -48,6 +53,21 @@ def _stat(values: list[float], fn: Any) -> float | None:
     return float(fn(values)) if values else None
 
 
+def learnt_inertia(learnt: np.ndarray, true_diag: np.ndarray, model_diag: Any = DEFAULT_PARAMS.base_inertia_diag
+                   ) -> dict[str, Any]:
+    """How well the runtime learnt each run's base moments of inertia (``learnt`` ``(n, 3)``, the relative error
+    of the model's ``model_diag`` it learnt; ``true_diag`` ``(n, 3)`` kg m², the dispersed plant's): the model's
+    own error and what is left of it, each as the median and 90th percentile of ``|error|`` over every run and
+    axis, a share (0.1 = 10 %)."""
+    true_error = np.asarray(true_diag, float) / np.asarray(model_diag, float) - 1.0
+    left = np.abs((1.0 + np.asarray(learnt, float)) / (1.0 + true_error) - 1.0)
+
+    def stats(x: np.ndarray) -> dict[str, float]:
+        return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90))}
+
+    return {"model_error": stats(np.abs(true_error)), "error_left": stats(left)}
+
+
 def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: str, plant: str, seed: int,
               config: LoopConfig) -> dict[str, Any]:
     """The scenario entry of the report (see the module docstring)."""
@@ -62,6 +82,11 @@ def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: st
     if scenario.dispersed is not None:  # a dispersed Monte Carlo: each run's draws in its record
         for i, r in enumerate(recs):
             r.update(scenario.dispersed.record(i))
+    learnt = None
+    if scenario.dispersed is not None and scenario.dispersed.varies_params and recs \
+            and "final_base_inertia_error" in recs[0]:
+        learnt = learnt_inertia(np.array([r["final_base_inertia_error"] for r in recs]),
+                                scenario.dispersed.base_inertia_diag)
     n = len(recs)
     ok = [r for r in recs if r["success"]]
     times = [r["time_to_converge_s"] for r in ok]
@@ -99,6 +124,7 @@ def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: st
         "noise": scenario.noise.to_dict(),
         "noise_text": scenario.noise.describe(),
         **({} if scenario.dispersed is None else {"dispersion": scenario.dispersed.config.to_dict()}),
+        **({} if learnt is None else {"learnt_base_inertia": learnt}),
         "seed": seed,
         "dt": config.dt,
         "max_steps": config.max_steps,

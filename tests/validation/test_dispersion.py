@@ -10,7 +10,7 @@ from plant.collision import min_link_distance
 from plant.domain import DEFAULT_DOMAIN
 from plant.kinematics import angle_between, arm_pose_B
 from plant.params import DEFAULT_PARAMS, PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION, RobotParams
-from runtime import Policy, TargetDomain
+from runtime import Policy, RuntimeConfig, TargetDomain
 from validation.campaign import CampaignOptions, run_campaign
 from validation.dispersion import Dispersion, draw_runs, parse_dispersion
 from validation.plants import NumpyPlant, PerRunParamsPlant
@@ -105,6 +105,27 @@ def test_a_dispersed_monte_carlo_with_the_shipped_policy(shipped_policy):
     assert len(set(masses)) == 8 and all(2400 <= m <= 3600 for m in masses)
     starts = np.array([r["start_joint_angles"] for r in s["records"]])
     assert np.all(np.abs(starts - NOMINAL) <= np.deg2rad(5.0)) and len({tuple(x) for x in starts}) == 8
+
+
+def test_a_base_off_the_model_is_learnt_by_the_attitude_offset_and_recorded(shipped_policy):
+    """The base's mass and moments ±20 % per run, the runtime learning the offset from the attitude: every
+    run succeeds (taken for an encoder bias, the same base lost 95 % of the runs), each record holds what
+    the runtime learnt, and the learnt moments leave a tenth of the model's error (median of the runs and
+    axes); without the flag the records hold nothing learnt."""
+    d = Dispersion(mass_pct=20.0)
+    (s,), _ = run_campaign(CampaignOptions(scenarios=("montecarlo",), runs=8, seed=2, model=shipped_policy,
+                                           dispersion=d, runtime=RuntimeConfig(attitude_offset=True)))
+    assert s["successes"] == 8 and s["collisions"] == 0
+    rec = s["records"][0]
+    assert len(rec["final_joint_offset_deg"]) == 7 and len(rec["final_base_inertia_error"]) == 3
+    learnt = s["learnt_base_inertia"]
+    assert learnt["model_error"]["median"] > 0.05
+    assert learnt["error_left"]["median"] < 0.1 * learnt["model_error"]["median"]
+    true = np.array([r["base_inertia_diag_kgm2"] for r in s["records"]]) / DEFAULT_PARAMS.base_inertia_diag - 1
+    np.testing.assert_allclose(np.array([r["final_base_inertia_error"] for r in s["records"]]), true, atol=0.05)
+    (plain,), _ = run_campaign(CampaignOptions(scenarios=("montecarlo",), runs=2, seed=2, model=shipped_policy,
+                                               dispersion=d))
+    assert "final_joint_offset_deg" not in plain["records"][0] and "learnt_base_inertia" not in plain
 
 
 def test_targets_dispersed_in_the_shipped_policy_s_domain(shipped_policy):

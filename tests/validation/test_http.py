@@ -65,8 +65,9 @@ def test_http_mode_equals_in_process(server: str, toy_policy: Path) -> None:
 
 def test_a_service_learning_the_offset_from_the_attitude_flies_as_the_runtime_does(toy_policy: Path) -> None:
     """A service run with ``attitude_offset`` (``FFSM_ATTITUDE_OFFSET``), a +1° bias on joint 2: run for run the
-    campaign over HTTP records what the in-process runtime with ``--attitude-offset`` records, and its report
-    says the service's estimator learnt the offset (so a replay in-process flies the same runtime)."""
+    campaign over HTTP records what the in-process runtime with ``--attitude-offset`` records (the offset learnt
+    by each run's end included), and its report says the service's estimator learnt the offset (so a replay
+    in-process flies the same runtime)."""
     from runtime import RuntimeConfig
     from service.app import create_app
     from service.settings import ServiceSettings
@@ -84,6 +85,8 @@ def test_a_service_learning_the_offset_from_the_attitude_flies_as_the_runtime_do
         (remote,), _ = run_campaign(CampaignOptions(**common, url=srv.url))
     _same_records(local, remote, 80)
     assert remote["runtime"]["attitude_offset"] is True and local["runtime"]["attitude_offset"] is True
+    learnt = remote["records"][0]["final_joint_offset_deg"]  # what the service learnt, as the runtime did
+    assert len(learnt) == 7 and learnt[0] > 0.1 and "final_joint_offset_deg" not in plain["records"][0]
     assert plain["records"][0]["final_a_et_deg"] != local["records"][0]["final_a_et_deg"]
 
 
