@@ -135,7 +135,7 @@ def plan_config(args: argparse.Namespace) -> Any:
 
 def _runtime(args: argparse.Namespace) -> Any:
     """The in-process runtime's settings of ``--uncertainty-kappa``, ``--noise-adapt-steps``, ``--no-caution``,
-    ``--attitude-offset``."""
+    ``--attitude-offset``, ``--attitude-inertia-std``."""
     from runtime import RuntimeConfig
 
     changes: dict[str, Any] = {}
@@ -145,11 +145,20 @@ def _runtime(args: argparse.Namespace) -> Any:
         changes["noise_adapt_steps"] = args.noise_adapt_steps
     if args.attitude_offset:
         changes["attitude_offset"] = True
+    if args.attitude_inertia_std is not None:
+        if not args.attitude_offset:
+            raise CommandError("--attitude-inertia-std: the base's moments are learnt with the offset from the "
+                               "attitude; add --attitude-offset")
+        if not args.attitude_inertia_std < 1:
+            raise CommandError(f"--attitude-inertia-std: expected a relative error in [0, 1), got "
+                               f"{args.attitude_inertia_std}")
+        changes["attitude_inertia_prior_std"] = args.attitude_inertia_std
     if args.no_caution:  # neither slow nor stop on an uncertain estimate, no uncertainty margin
         changes |= {"uncertainty_kappa": 0.0, "caution_std_full": 1e9, "caution_std_stop": 2e9,
                     "distrust_rejections": 2**31}
     if changes and args.url is not None:
-        raise CommandError("--uncertainty-kappa, --noise-adapt-steps, --no-caution, --attitude-offset: set the in-process runtime; "
+        raise CommandError("--uncertainty-kappa, --noise-adapt-steps, --no-caution, --attitude-offset, "
+                           "--attitude-inertia-std: set the in-process runtime; "
                            "over --url the service's own settings apply")
     return RuntimeConfig(**changes)
 
@@ -478,7 +487,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the camera sees the target within this distance of the tip, m (> 0; default always)")
     p.add_argument("--attitude-offset", action="store_true",
                    help="the runtime learns the joint-angle offset (encoder bias) from the base's measured attitude "
-                        "too (momentum conservation; no camera needed)")
+                        "too (momentum conservation; no camera needed), and the base's principal moments of inertia "
+                        "with it")
+    p.add_argument("--attitude-inertia-std", type=non_negative_float, metavar="S",
+                   help="with --attitude-offset: the prior standard deviation of the base's principal moments' "
+                        "relative error learnt with the offset (default 0.2; 0: the model's moments taken as exact)")
     p.add_argument("--uncertainty-kappa", type=non_negative_float,
                    help="κ of the safety filter's uncertainty margin (>= 0; 0: off; default 3)")
     p.add_argument("--noise-adapt-steps", type=non_negative_int,
