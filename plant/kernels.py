@@ -1580,29 +1580,73 @@ def _attitude_innovation_row(x: np.ndarray, phi0: np.ndarray, phi1: np.ndarray, 
 
 
 @_kernel
+def _innovation_spread(H: np.ndarray, Px: np.ndarray, joint_var: np.ndarray, process_var: np.ndarray) -> float:
+    """The innovation's variance per row that the state's and the joints' uncertainty explain,
+    ``tr(H (Px + diag(process_var)) Hᵀ + H_b diag(joint_var) H_bᵀ) / k``: what is left of ``E[yᵀy] / k`` is
+    the sensor's."""
+    k, nx = H.shape
+    acc = 0.0
+    for a in range(k):
+        for i in range(nx):
+            hp = 0.0
+            for j in range(nx):
+                hp += H[a, j] * Px[j, i]
+            acc += (hp + H[a, i] * process_var[i]) * H[a, i]
+        for j in range(joint_var.shape[0]):
+            acc += H[a, j] * H[a, j] * joint_var[j]
+    return acc / k
+
+
+@_kernel
 def attitude_offset_step(x: np.ndarray, Px: np.ndarray, phi0: np.ndarray, phi1: np.ndarray, q0: np.ndarray,
                          q1: np.ndarray, rates: np.ndarray, joint_var: np.ndarray, dt: float, pv: np.ndarray,
-                         increment_var: float, process_var: np.ndarray, gate_sigma: float) -> tuple:
+                         increment_var: np.ndarray, increment_m2: np.ndarray, turns: np.ndarray, adapt_gain: float,
+                         adapt_clip: float, min_increment_var: float, process_var: np.ndarray,
+                         gate_sigma: float) -> tuple:
     """:func:`runtime.estimator._attitude_offset_update_reference` of ``m`` runs: the base's measured turn
     over the step (``q0``, ``q1`` ``(m, 4)``, the measured attitudes) against the turn that the filtered
     joints ``phi0``, ``phi1`` ``(m, 7)`` less the offset, under the commanded ``rates``, give a base of
-    moments ``I (1 + s)``, then :func:`offset_ekf_step`'s row with the noise ``increment_var`` per axis.
-    ``x`` ``(m, 10)``: the offset and ``s``; ``Px`` their covariance. Returns ``(x, Px, accepted (m,))``."""
+    moments ``I (1 + s)``, then :func:`offset_ekf_step`'s row with each run's noise ``increment_var`` ``(m,)``
+    per axis. ``x`` ``(m, 10)``: the offset and ``s``; ``Px`` their covariance. With ``adapt_gain`` > 0 the
+    noise follows the innovations (covariance matching, as the joints' does: ``increment_m2`` the running mean
+    of ``min(|y|²/3, adapt_clip² S)``, the noise that less what the state and the joints explain, at least
+    ``min_increment_var``), for the next step; and the first ``1 / adapt_gain`` measured turns of a run
+    (``turns`` ``(m,)``, counted) only measure the noise (their plain mean) and leave ``x`` alone: a sensor
+    noisier than modelled would otherwise be learnt from at once (their ``|y|²/3`` clipped as after). Returns ``(x, Px, rejected (m,): the gate
+    refused the step, increment_var, increment_m2, turns)``."""
     if not (_all_finite(phi0) and _all_finite(phi1) and _all_finite(x) and _all_finite(q0)
             and _all_finite(q1) and _all_finite(rates)):
         raise ValueError("attitude offset: expected finite values, got NaN or infinity")
     m = x.shape[0]
     new_x = np.empty_like(x)
     new_P = np.empty_like(Px)
-    accepted = np.zeros(m, dtype=np.bool_)
+    rejected = np.zeros(m, dtype=np.bool_)
+    new_var = increment_var.copy()
+    new_m2 = increment_m2.copy()
+    new_turns = turns + 1
+    warmup = int(round(1.0 / adapt_gain)) if adapt_gain > 0.0 else 0
     y = np.empty(3)
     Hy = np.empty((3, x.shape[1]))
-    noise = np.full(3, increment_var)
+    noise = np.empty(3)
     for i in range(m):
         _attitude_innovation_row(x[i], phi0[i], phi1[i], q0[i], q1[i], rates[i], dt, pv, y, Hy)
-        accepted[i] = _offset_ekf_row(x[i], Px[i], y, Hy, joint_var[i], noise, process_var, gate_sigma,
-                                      new_x[i], new_P[i])
-    return new_x, new_P, accepted
+        explained = _innovation_spread(Hy, Px[i], joint_var[i], process_var)
+        r2 = min((y[0] * y[0] + y[1] * y[1] + y[2] * y[2]) / 3.0,
+                 adapt_clip * adapt_clip * (explained + increment_var[i]))  # a push is not noise
+        if turns[i] < warmup:  # measure the sensor's noise first
+            new_x[i] = x[i]
+            new_P[i] = Px[i]
+            new_m2[i] = increment_m2[i] + (r2 - increment_m2[i]) / (turns[i] + 1.0)
+            new_var[i] = max(min_increment_var, new_m2[i] - explained)
+            continue
+        noise[:] = increment_var[i]
+        rejected[i] = not _offset_ekf_row(x[i], Px[i], y, Hy, joint_var[i], noise, process_var, gate_sigma,
+                                          new_x[i], new_P[i])
+        if adapt_gain > 0.0:
+            m2 = (1.0 - adapt_gain) * increment_m2[i] + adapt_gain * r2
+            new_m2[i] = m2
+            new_var[i] = max(min_increment_var, m2 - explained)
+    return new_x, new_P, rejected, new_var, new_m2, new_turns
 
 
 # -- the runtime's fused steps: a few kernel calls around the policy --------------------------------
@@ -1817,7 +1861,9 @@ def warm_up() -> dict[str, Any]:
         xo, Po, walk = np.zeros((1, 10)), np.eye(10)[None] * 1e-4, np.full(10, 1e-10)
         offset_ekf_step(xo, Po, np.zeros((1, 6)), np.zeros((1, 6, 10)), np.full((1, 7), 1e-6), np.full((1, 6), 1e-6),
                         walk, 6.0)
-        attitude_offset_step(xo, Po, phi, phi, q, q, u, np.full((1, 7), 1e-6), 0.03, pv, 1e-10, walk, 6.0)
+        for turns in (0, 99):  # measuring the noise, then learning
+            attitude_offset_step(xo, Po, phi, phi, q, q, u, np.full((1, 7), 1e-6), 0.03, pv, np.full(1, 1e-10),
+                                 np.full(1, 1e-10), np.full(1, turns, dtype=np.int64), 0.02, 3.0, 1e-10, walk, 6.0)
         no_run = np.zeros(1, dtype=np.bool_)
         kinematics_and_observe(r0, q, phi, u, tp, td, r0, no_run, r0, no_run, pv, features)
         P1 = np.full((1, 7), 1e-3)

@@ -260,8 +260,10 @@ def _camera_offset_update(x: np.ndarray, Px: np.ndarray, arm: ArmKinematicsB, R_
 
 def _attitude_offset_update_reference(x: np.ndarray, Px: np.ndarray, phi0: np.ndarray, phi1: np.ndarray,
                                       quat0: np.ndarray, quat1: np.ndarray, rates: np.ndarray, joint_var: np.ndarray,
-                                      dt: float, params: RobotParams, increment_var: float, process_var: np.ndarray,
-                                      gate_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                                      dt: float, params: RobotParams, increment_var: np.ndarray,
+                                      increment_m2: np.ndarray, turns: np.ndarray, adapt_gain: float,
+                                      adapt_clip: float, min_increment_var: float, process_var: np.ndarray,
+                                      gate_sigma: float) -> tuple[np.ndarray, ...]:
     """NumPy reference of :func:`plant.kernels.attitude_offset_step`: one extended-Kalman step of the
     joint-angle offset ``b`` and the base's relative moments of inertia ``s`` (``x = [b; s]`` ``(m, 10)``)
     from the base's measured turn over the step, for ``m`` runs (momentum conservation, Eq. 12: the base
@@ -271,11 +273,15 @@ def _attitude_offset_update_reference(x: np.ndarray, Px: np.ndarray, phi0: np.nd
     still in them); ``quat0``, ``quat1``: the measured attitudes at the step's start and end. Measurement:
     the body-frame rotation vector ``θ`` of ``quat0⁻¹ ⊗ quat1``; prediction ``θ̂ = dt (ω₀ + 4 ω½ + ω₁) / 6``
     (Simpson, as the plant's integration) with ``ω = H_ω(φ - b; I (1 + s)) φ̇_cmd``, ``I`` the model's
-    principal moments; ``H = dt ∂ω½/∂[b; s]`` ``(3, 10)`` by forward differences. Noise: ``increment_var``
-    ``I₃`` plus the joint estimate's own ``H_b diag(joint_var) H_bᵀ`` (the caller's measure of that
-    error); a measurement whose Mahalanobis distance exceeds ``gate_sigma`` is rejected (e.g. a joint held
-    at its stop, where the plant did not move as commanded). Returns ``(x, Px, accepted (m,), rejected
-    (m,))``."""
+    principal moments; ``H = dt ∂ω½/∂[b; s]`` ``(3, 10)`` by forward differences. Noise: each run's
+    ``increment_var`` ``(m,)`` ``I₃`` plus the joint estimate's own ``H_b diag(joint_var) H_bᵀ`` (the caller's
+    measure of that error); a measurement whose Mahalanobis distance exceeds ``gate_sigma`` is rejected (e.g. a
+    joint held at its stop, where the plant did not move as commanded). With ``adapt_gain`` > 0 the noise
+    follows the innovations for the next step (covariance matching: ``increment_m2``, the running mean of
+    ``min(|y|²/3, adapt_clip² S)``, less the share the state and the joints explain, at least
+    ``min_increment_var``), and a run's first ``1 / adapt_gain`` measured turns (``turns``, counted) only
+    measure the noise (the plain mean of the same clipped ``|y|²/3``), leaving ``x`` alone. Returns ``(x, Px, accepted (m,), rejected (m,),
+    increment_var, increment_m2, turns)``."""
     m = x.shape[0]
     b, s = x[:, :N_JOINTS], x[:, N_JOINTS:]
     eps = kernels.ATTITUDE_PROBE_STEP
@@ -296,7 +302,20 @@ def _attitude_offset_update_reference(x: np.ndarray, Px: np.ndarray, phi0: np.nd
             - dt * (w0 + 4.0 * w[0] + w1) / 6.0
         H[i, :, :N_JOINTS] = -dt * (w[1:] - w[:1]).T / eps  # the estimate is φ - b
         H[i, :, N_JOINTS:] = dt * (ws - w[:1]).T / eps
-    return _offset_update_reference(x, Px, y, H, joint_var, np.full((m, 3), increment_var), process_var, gate_sigma)
+    Hb = H[:, :, :N_JOINTS]
+    explained = (np.einsum("nai,nij,naj->n", H, Px + np.diag(process_var), H)
+                 + np.einsum("naj,nj,naj->n", Hb, joint_var, Hb)) / 3.0
+    xs, Ps, ok, bad = _offset_update_reference(x, Px, y, H, joint_var, np.repeat(increment_var[:, None], 3, 1),
+                                               process_var, gate_sigma)
+    var, m2 = increment_var, increment_m2
+    warm = turns < (round(1.0 / adapt_gain) if adapt_gain > 0 else 0)
+    xs, Ps = np.where(warm[:, None], x, xs), np.where(warm[:, None, None], Px, Ps)
+    ok, bad = ok & ~warm, bad & ~warm
+    r2 = np.minimum(np.einsum("na,na->n", y, y) / 3.0, adapt_clip ** 2 * (explained + var))
+    if adapt_gain > 0:
+        m2 = np.where(warm, m2 + (r2 - m2) / (turns + 1.0), (1.0 - adapt_gain) * m2 + adapt_gain * r2)
+        var = np.maximum(min_increment_var, m2 - explained)
+    return xs, Ps, ok, bad, var, m2, turns + 1
 
 
 def _check_measurement(n: int, commanded_rates: ArrayLike | None, joint_angles: ArrayLike | None,
@@ -490,6 +509,14 @@ class _RunState:
     (:attr:`RuntimeConfig.attitude_offset`; the moments are ``I (1 + s)``)."""
     offset_P: np.ndarray
     """The covariance of ``[offset; inertia]`` ``(N, 10, 10)``."""
+    turn_var: np.ndarray
+    """The measured turn's noise per axis and step as the attitude update models it ``(N,)``, rad² (adapted
+    to its innovations, at least :attr:`RuntimeConfig.attitude_increment_std` ²)."""
+    turn_m2: np.ndarray
+    """Running mean of its squared innovations per axis ``(N,)``, rad²."""
+    turns: np.ndarray
+    """The measured turns the attitude update has seen ``(N,)`` (the first ``noise_adapt_steps`` only measure
+    the turn's noise)."""
     quat_measured: np.ndarray
     """``(N,)`` bool: ``quat`` is a measured attitude (the initial one, or the last update's), not the model's
     prediction: only a step between two measured attitudes shows the offset (:attr:`RuntimeConfig.attitude_offset`)."""
@@ -562,6 +589,9 @@ class StateEstimator:
             offset_P=np.tile(np.diag(np.r_[np.full(N_JOINTS, offset_prior ** 2),
                                            np.full(3, config.attitude_inertia_prior_std ** 2)]),
                              (self.num_runs, 1, 1)),
+            turn_var=np.full(self.num_runs, config.attitude_increment_std ** 2),
+            turn_m2=np.full(self.num_runs, config.attitude_increment_std ** 2),
+            turns=np.zeros(self.num_runs, dtype=np.int64),
             quat_measured=np.ones(self.num_runs, dtype=bool),
         )
 
@@ -620,6 +650,7 @@ class StateEstimator:
         count, d_et, a_et = scalars
         n = phi.shape[0]
         x, x_P = np.concatenate((before.offset, before.inertia), axis=1), before.offset_P
+        turn_var, turn_m2, turns = before.turn_var, before.turn_m2, before.turns
         cam_ok = cam_bad = att_bad = np.zeros(n, dtype=bool)
         if camera is not None and camera.present.any():
             self._offset_applied = True
@@ -639,19 +670,21 @@ class StateEstimator:
             cfg = self.config
             every = bool(before.quat_measured.all())
             rows: slice | np.ndarray = slice(None) if every else np.flatnonzero(before.quat_measured)
-            xs, Ps, ok = kernels.attitude_offset_step(
+            f = self._filter
+            xs, Ps, bad, tv, tm, tc = kernels.attitude_offset_step(
                 x[rows], x_P[rows], before.phi[rows], phi[rows], before.quat[rows], quat[rows], m.rates[rows],
-                joint_var[rows], self.dt, self._packed, cfg.attitude_increment_std ** 2, self._offset_walk,
-                cfg.attitude_gate_sigma)
+                joint_var[rows], self.dt, self._packed, turn_var[rows], turn_m2[rows], turns[rows], f.adapt_gain,
+                f.adapt_clip, cfg.attitude_increment_std ** 2, self._offset_walk, cfg.attitude_gate_sigma)
             if every:
-                x, x_P, att_bad = xs, Ps, ~ok
+                x, x_P, att_bad, turn_var, turn_m2, turns = xs, Ps, bad, tv, tm, tc
             else:
                 x, x_P, att_bad = x.copy(), x_P.copy(), np.zeros(n, dtype=bool)
-                x[rows], x_P[rows], att_bad[rows] = xs, Ps, ~ok
+                turn_var, turn_m2, turns = turn_var.copy(), turn_m2.copy(), turns.copy()
+                x[rows], x_P[rows], att_bad[rows], turn_var[rows], turn_m2[rows], turns[rows] = xs, Ps, bad, tv, tm, tc
         offset, inertia, offset_P = np.ascontiguousarray(x[:, :N_JOINTS]), np.ascontiguousarray(x[:, N_JOINTS:]), x_P
         measured = np.full(n, qm is not None)
         after = _RunState(phi, P, rejections, quat, com, count, r0, arm.H_base__B, R, m2, offset, inertia, offset_P,
-                          measured)
+                          turn_var, turn_m2, turns, measured)
         self._run = self._run.put(idx, after)
         est = joints[4]  # the offset learnt now acts from the next step
         if single:
@@ -689,20 +722,24 @@ class StateEstimator:
             com = com + gain * (m.base_position + rotate_vector(R_I_B, arm.com) - com)
         r0 = base_position_from_com(com, R_I_B, arm.com)
         inertia, att_bad = before.inertia, np.zeros(n, dtype=bool)
+        turn_var, turn_m2, turns = before.turn_var, before.turn_m2, before.turns
         both = before.quat_measured & (m.base_quaternion_wxyz is not None)
         if self.config.attitude_offset and both.any():
             x = np.concatenate((offset, inertia), axis=1)
             joint_var = np.maximum(2.0 * joints.measurement_var - joints.P, joints.P)
-            xs, Ps, _, bad = _attitude_offset_update_reference(
+            f = self._filter
+            xs, Ps, _, bad, tv, tm, tc = _attitude_offset_update_reference(
                 x[both], offset_P[both], before.phi[both], joints.phi[both], before.quat[both], quat[both],
-                m.rates[both], joint_var[both], self.dt, self.params, self.config.attitude_increment_std ** 2,
-                self._offset_walk, self.config.attitude_gate_sigma)
-            x, offset_P = x.copy(), offset_P.copy()
-            x[both], offset_P[both], att_bad[both] = xs, Ps, bad
+                m.rates[both], joint_var[both], self.dt, self.params, turn_var[both], turn_m2[both], turns[both],
+                f.adapt_gain, f.adapt_clip, self.config.attitude_increment_std ** 2, self._offset_walk,
+                self.config.attitude_gate_sigma)
+            x, offset_P, turn_var, turn_m2 = x.copy(), offset_P.copy(), turn_var.copy(), turn_m2.copy()
+            turns = turns.copy()
+            x[both], offset_P[both], att_bad[both], turn_var[both], turn_m2[both], turns[both] = xs, Ps, bad, tv, tm, tc
             offset, inertia = x[:, :N_JOINTS], x[:, N_JOINTS:]
         after = _RunState(joints.phi, joints.P, joints.rejections, quat, com, count, r0, arm.H_base__B,
-                          joints.measurement_var, joints.innovation_m2, offset, inertia, offset_P,
-                          np.full(n, m.base_quaternion_wxyz is not None))
+                          joints.measurement_var, joints.innovation_m2, offset, inertia, offset_P, turn_var, turn_m2,
+                          turns, np.full(n, m.base_quaternion_wxyz is not None))
         self._run = self._run.put(idx, after)
         no_camera = np.zeros(n, dtype=bool)
         return Estimate(PlantState(r0, quat, phi), arm, np.sqrt(joints.P), joints.accepted, joints.rejected,

@@ -65,6 +65,9 @@ class CampaignOptions:
     """Criterion for every scenario (``None``: each scenario's default)."""
     camera: CameraOptions | None = None
     """A hand camera added to every scenario's measurement errors (``None``: none)."""
+    attitude_noise_arcsec: float = 0.0
+    """The attitude sensor's white noise added to every scenario's measurement errors, arcsec per body axis
+    (:attr:`validation.noise.NoiseConfig.attitude_std_arcsec`; 0: exact)."""
     loop: LoopConfig = LoopConfig()
     """Step length, step limit, success criterion."""
     runtime: RuntimeConfig = RuntimeConfig()
@@ -226,7 +229,8 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
     try:
         for name in opts.scenarios:
             sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, opts.camera,
-                               opts.dispersion if name == "montecarlo" else None, start_set=opts.starts)
+                               opts.dispersion if name == "montecarlo" else None, start_set=opts.starts,
+                               attitude_noise_arcsec=opts.attitude_noise_arcsec)
             for ctrl_name in opts.controllers:
                 if opts.url is not None:
                     from validation.http_client import HttpController

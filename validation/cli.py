@@ -207,7 +207,7 @@ def _validate(args: argparse.Namespace) -> int:
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
         token=args.token if args.token is not None else os.environ.get("FFSM_API_TOKEN") or None,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
-        camera=_camera(args), runtime=_runtime(args),
+        camera=_camera(args), runtime=_runtime(args), attitude_noise_arcsec=args.attitude_noise_arcsec,
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
         plan=plan_config(args),
         dispersion=_dispersion(args, scenarios, model), starts=args.starts,
@@ -477,6 +477,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="probability of an outlier per joint, in [0, 1]")
     p.add_argument("--outlier-deg", dest="outlier_deg", type=non_negative_float,
                    help="outlier size, deg (>= 0; default 30)")
+    p.add_argument("--attitude-noise-arcsec", type=non_negative_float, default=0.0, metavar="A",
+                   help="white noise of each measured base attitude, arcsec per body axis (a star tracker's), on top "
+                        "of the scenario's joint-angle errors (default 0: exact)")
     p.add_argument("--camera", action="store_true",
                    help="a hand camera measures the target relative to the end-effector every step (on top of the "
                         "joint-angle errors); the runtime corrects its joint-angle offset with it")

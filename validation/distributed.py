@@ -123,7 +123,8 @@ def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_ru
         shards: dict[Any, Shard] = {}
         for name in opts.scenarios:
             sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, opts.camera,
-                               opts.dispersion if name == "montecarlo" else None, start_set=opts.starts)
+                               opts.dispersion if name == "montecarlo" else None, start_set=opts.starts,
+                               attitude_noise_arcsec=opts.attitude_noise_arcsec)
             for ctrl_name in opts.controllers:
                 pairs.append((sc, ctrl_name))
                 size = shard_runs or min(DEFAULT_SHARD_RUNS, max(1, math.ceil(sc.runs / cpus)))

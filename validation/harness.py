@@ -33,7 +33,7 @@ import numpy as np
 
 from plant.collision import min_link_distance
 from plant.dynamics import PlantState
-from plant.kinematics import ArmPoseB, TurnTracker, quat_to_rotation, rotate_vector
+from plant.kinematics import ArmPoseB, TurnTracker, quat_rotate_body, quat_to_rotation, rotate_vector
 from plant.params import (
     CONTROL_DT,
     N_JOINTS,
@@ -43,7 +43,7 @@ from plant.params import (
     SAFE_DISTANCE,
 )
 from plant.potential import DEFAULT_SUCCESS, SuccessCriterion, task_errors
-from validation.noise import NoiseConfig, camera_view, draw_joint_error_rows, draw_joint_errors
+from validation.noise import NoiseConfig, camera_view, draw_attitude_errors, draw_joint_error_rows, draw_joint_errors
 from validation.pipeline import LoopController, Measurement
 from validation.plants import BatchPlant, arm_of
 
@@ -357,6 +357,7 @@ def run_closed_loop(
     n = starts.shape[0]
     rng = np.random.default_rng(seed)
     camera_rng = np.random.default_rng((seed, 1))  # its own stream: the joint errors stay those of the seed
+    attitude_rng = np.random.default_rng((seed, 2))  # the attitude sensor's, likewise
     tp, td = config.targets(n) if targets is None else (np.asarray(targets[0], float), np.asarray(targets[1], float))
     first, total = (0, n) if shard_of is None else shard_of
     t_wall = time.perf_counter()
@@ -373,6 +374,8 @@ def run_closed_loop(
         errors = draw_joint_errors(noise, rng, n) if shard_of is None else \
             draw_joint_error_rows(noise, rng, total, first, n)
         meas = _measure(plant.state, idx, *errors)
+        if (att := draw_attitude_errors(noise, attitude_rng, total)) is not None:
+            meas.base_quaternion_wxyz = quat_rotate_body(meas.base_quaternion_wxyz, att[first + idx])
         if noise.camera:
             _add_camera(meas, noise, camera_rng, plant.state, idx, tp[idx], td[idx])
         t0 = time.perf_counter()

@@ -4,7 +4,9 @@ The controller never sees the plant's true state: it sees a *measurement* of it.
 paper's robustness test (Section 4.4) adds a uniform random error in [-5°, +5°] to every
 joint-angle input at every step; :class:`NoiseConfig` reproduces that and goes past it
 (Gaussian noise, a constant bias, dropouts, outliers). Base position and attitude are
-measured exactly (the paper perturbs only the joint angles).
+measured exactly (the paper perturbs only the joint angles), unless ``attitude_std_arcsec`` gives the
+attitude sensor a white noise of its own (a star tracker's: each measured attitude turned by a rotation
+vector of that standard deviation per body axis, :func:`draw_attitude_errors`), from a generator of its own.
 
 A hand camera (``camera=True``) adds, every step, a measurement of the target relative to the
 end-effector (:func:`camera_view`): the target point and pointing direction in the end-effector
@@ -58,13 +60,16 @@ class NoiseConfig:
     """Its direction noise, deg per axis."""
     camera_range: float | None = None
     """It sees the target only while the end-effector is within this distance of it, m (``None``: always)."""
+    attitude_std_arcsec: float = 0.0
+    """White noise of each measured base attitude, standard deviation per body axis, arcsec (a star tracker's:
+    a few arcsec; 0: exact)."""
 
     def __post_init__(self) -> None:
         for name in ("uniform_deg", "gaussian_deg", "outlier_deg"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite value >= 0, got {v}")
-        for name in ("camera_position_std", "camera_direction_std_deg"):
+        for name in ("camera_position_std", "camera_direction_std_deg", "attitude_std_arcsec"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite value >= 0, got {v}")
@@ -84,7 +89,8 @@ class NoiseConfig:
     def is_zero(self) -> bool:
         """True when measurements are exact."""
         return (self.uniform_deg == 0 and self.gaussian_deg == 0 and self.bias_deg == 0
-                and self.dropout_prob == 0 and self.outlier_prob == 0 and not self.camera)
+                and self.dropout_prob == 0 and self.outlier_prob == 0 and not self.camera
+                and self.attitude_std_arcsec == 0)
 
     @property
     def bias_rad(self) -> np.ndarray:
@@ -109,6 +115,8 @@ class NoiseConfig:
         if self.camera:
             seen = "" if self.camera_range is None else f" within {self.camera_range:g} m"
             parts.append(f"camera {1000 * self.camera_position_std:g} mm / {self.camera_direction_std_deg:g}°{seen}")
+        if self.attitude_std_arcsec:
+            parts.append(f"attitude σ={self.attitude_std_arcsec:g}″")
         return ", ".join(parts) if parts else "none"
 
     def to_dict(self) -> dict[str, object]:
@@ -140,6 +148,19 @@ def draw_joint_errors(config: NoiseConfig, rng: np.random.Generator, n: int) -> 
     if config.dropout_prob:
         valid = rng.random(n) >= config.dropout_prob
     return err, valid
+
+
+ARCSEC = math.pi / (180.0 * 3600.0)
+"""One arcsecond, rad."""
+
+
+def draw_attitude_errors(config: NoiseConfig, rng: np.random.Generator, n: int) -> np.ndarray | None:
+    """One step's attitude-sensor errors for ``n`` runs: rotation vectors in the body frame ``(n, 3)`` rad
+    (:attr:`NoiseConfig.attitude_std_arcsec` per axis), or ``None`` where the attitude is exact (nothing drawn).
+    Drawn for every run of the campaign, so that a shard takes its rows of the same block."""
+    if not config.attitude_std_arcsec:
+        return None
+    return rng.standard_normal((n, 3)) * (config.attitude_std_arcsec * ARCSEC)
 
 
 def camera_view(config: NoiseConfig, rng: np.random.Generator, state: PlantState, arm: ArmPoseB,

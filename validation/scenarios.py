@@ -86,9 +86,11 @@ class CameraOptions:
 
 def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: NoiseConfig | None = None,
                   min_success_rate: float | None = None, camera: CameraOptions | None = None,
-                  dispersion: Dispersion | None = None, start_set: str = "random") -> Scenario:
+                  dispersion: Dispersion | None = None, start_set: str = "random",
+                  attitude_noise_arcsec: float = 0.0) -> Scenario:
     """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default);
-    ``camera`` adds a hand camera to its (given or default) measurement errors; ``dispersion``
+    ``camera`` adds a hand camera to its (given or default) measurement errors, ``attitude_noise_arcsec``
+    the attitude sensor's white noise (arcsec per body axis); ``dispersion``
     (``montecarlo`` only) draws each run's start, target and base from ``seed``; ``start_set``: the
     start set of the ``random`` and ``random-targets`` scenarios (:data:`plant.starts.START_SETS`;
     the other scenarios have fixed starts)."""
@@ -137,6 +139,8 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         sc = replace(sc, noise=noise)
     if camera is not None:
         sc = replace(sc, noise=camera.apply(sc.noise))
+    if attitude_noise_arcsec:
+        sc = replace(sc, noise=replace(sc.noise, attitude_std_arcsec=attitude_noise_arcsec))
     if min_success_rate is not None:
         if not 0.0 <= min_success_rate <= 1.0:
             raise ValueError(f"min_success_rate: expected a fraction in [0, 1], got {min_success_rate}")

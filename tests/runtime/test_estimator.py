@@ -334,9 +334,18 @@ def test_the_attitude_offset_step_equals_the_reference() -> None:
     jv = rng.uniform(1e-8, 1e-5, (n, 7))
     walk = np.r_[np.full(7, 1e-10), np.zeros(3)]
     args = (x, P, phi0, phi1, q0, q1, rates, jv, DT)
-    want = _attitude_offset_update_reference(*args, DEFAULT_PARAMS, 1e-10, walk, 6.0)
-    got = kernels.attitude_offset_step(*args, kernels.packed_params(DEFAULT_PARAMS), 1e-10, walk, 6.0)
-    np.testing.assert_array_equal(got[2], want[2])
-    assert want[2].any() and not want[2][::4].any()
+    var, m2 = rng.uniform(1e-11, 1e-9, n), rng.uniform(1e-11, 1e-9, n)
+    turns = np.where(np.arange(n) % 5 == 1, 10, 60)  # every fifth run still measuring the sensor's noise
+    noise = (var, m2, turns, 0.02, 3.0, 1e-10, walk, 6.0)
+    want = _attitude_offset_update_reference(*args, DEFAULT_PARAMS, *noise)
+    got = kernels.attitude_offset_step(*args, kernels.packed_params(DEFAULT_PARAMS), *noise)
+    np.testing.assert_array_equal(got[2], want[3])
+    pushed, warm = np.arange(n) % 4 == 0, turns < 50
+    assert want[2].any() and want[3][pushed & ~warm].all() and not want[3][warm].any()
     assert np.abs(got[0] - want[0]).max() <= 1e-8 * np.abs(want[0] - x).max()
     assert np.abs(got[1] - want[1]).max() <= 1e-8 * np.abs(want[1]).max()
+    np.testing.assert_array_equal(got[0][1::5], x[1::5])  # measuring the noise, nothing learnt
+    np.testing.assert_allclose(got[3], want[4], rtol=1e-8)  # the turn's noise, adapted to the innovations
+    np.testing.assert_allclose(got[4], want[5], rtol=1e-8)
+    np.testing.assert_array_equal(got[5], turns + 1)
+    assert (want[4] >= 1e-10).all() and not np.array_equal(want[4], var)

@@ -256,11 +256,12 @@ def test_a_camera_noise_that_squares_to_zero_is_floored_not_a_singular_solve(pol
 # -- the offset from the base's attitude ----------------------------------------------------------
 
 def _fly(n: int, steps: int, bias: np.ndarray, noise_deg: float, config: RuntimeConfig, seed: int = 0,
-         push_at: int | None = None,
-         plant_params: RobotParams = DEFAULT_PARAMS) -> tuple[StateEstimator, list, PlantState]:
+         push_at: int | None = None, plant_params: RobotParams = DEFAULT_PARAMS,
+         attitude_std: float = 0.0) -> tuple[StateEstimator, list, PlantState]:
     """``n`` arms moved by smooth joint rates (up to 0.15 rad/s) on the plant (of ``plant_params``; the
     estimator keeps the model's), their encoders off by ``bias`` (rad, per joint) plus a uniform error of
-    ±``noise_deg``, the base attitude measured exactly; the estimates of every step and the last true state."""
+    ±``noise_deg``, the base attitude measured with a white error of ``attitude_std`` rad per body axis (0:
+    exactly); the estimates of every step and the last true state."""
     from plant.dynamics import step as plant_step
 
     rng = np.random.default_rng(seed)
@@ -280,8 +281,10 @@ def _fly(n: int, steps: int, bias: np.ndarray, noise_deg: float, config: Runtime
             truth = PlantState(truth.base_position, quat_rotate_body(truth.base_quaternion_wxyz,
                                                                      np.tile([0.0, 0.0, 0.01], (n, 1))),
                                truth.joint_angles)
-        out.append(est.update(u, measured(truth), base_quaternion_wxyz=truth.base_quaternion_wxyz,
-                              base_position=truth.base_position))
+        q = truth.base_quaternion_wxyz
+        if attitude_std:
+            q = quat_rotate_body(q, rng.standard_normal((n, 3)) * attitude_std)
+        out.append(est.update(u, measured(truth), base_quaternion_wxyz=q, base_position=truth.base_position))
     return est, out, truth
 
 
@@ -339,6 +342,31 @@ def test_a_bias_on_a_base_off_the_model_is_learnt_with_it() -> None:
     np.testing.assert_allclose(out[-1].base_inertia_error, np.tile([0.15, -0.1, 0.05], (6, 1)), atol=0.01)
 
 
+ARCSEC = np.deg2rad(1.0 / 3600.0)
+
+
+@pytest.mark.parametrize("arcsec", [5.0, 20.0])
+def test_a_star_tracker_noisier_than_modelled_is_measured_before_it_is_learnt_from(arcsec: float) -> None:
+    """The attitude measured with 5″ or 20″ of white noise per axis, 2 to 10 times the modelled 1e-5 rad of a
+    step's turn, no bias: the first 50 turns measure the noise (the model's √2 σ of a turn, to 20 %), and
+    after 1000 steps the offsets stay within 0.1° rms of zero. Learnt from at once at the modelled noise
+    (what the update did before it measured the noise) they went degrees astray: the test pins that too."""
+    est, out, _ = _fly(8, 1000, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True), attitude_std=arcsec * ARCSEC)
+    np.testing.assert_allclose(np.sqrt(est._run.turn_var), np.sqrt(2.0) * arcsec * ARCSEC, rtol=0.2)
+    assert np.sqrt(np.mean(np.rad2deg(out[-1].joint_offset) ** 2)) < 0.1
+    _, blind, _ = _fly(8, 1000, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True, noise_adapt_steps=0),
+                       attitude_std=arcsec * ARCSEC)
+    assert np.sqrt(np.mean(np.rad2deg(blind[-1].joint_offset) ** 2)) > 0.2
+
+
+def test_a_bias_is_learnt_through_a_noisy_star_tracker() -> None:
+    """+1° on joint 2 with the attitude measured to 5″ per axis: learnt to 0.1° within 1000 steps."""
+    bias = np.zeros(7)
+    bias[0] = np.deg2rad(1.0)
+    _, out, _ = _fly(6, 1000, bias, 0.0, RuntimeConfig(attitude_offset=True), attitude_std=5.0 * ARCSEC)
+    np.testing.assert_allclose(np.rad2deg(out[-1].joint_offset[:, 0]), 1.0, atol=0.1)
+
+
 def test_the_attitude_prediction_is_the_plants_own() -> None:
     """No bias, no noise: the base's measured turn is the predicted one step by step (Simpson's rule on the
     plant's own momentum map), so the offset stays zero to 1e-4°, every step accepted."""
@@ -365,16 +393,21 @@ def test_under_joint_noise_the_attitude_offset_costs_little() -> None:
 
 def test_a_turn_the_joints_did_not_make_is_not_learnt_from() -> None:
     """A 0.01 rad turn of the base that no joint motion made (a push) is gated out: that step's offset
-    update is skipped, and the offset stays where it was."""
-    _, out, _ = _fly(4, 60, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True), push_at=40)
-    assert out[40].attitude_rejected.all() and not out[39].attitude_rejected.any()
-    np.testing.assert_array_equal(out[40].joint_offset, out[39].joint_offset)
-    assert not out[41].attitude_rejected.any()  # the next step is measured from the pushed attitude
+    update is skipped, and the offset stays where it was; one in the first 50 steps, which only measure the
+    turn's noise, does not inflate that noise (clipped)."""
+    _, out, _ = _fly(4, 100, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True), push_at=80)
+    assert out[80].attitude_rejected.all() and not out[79].attitude_rejected.any()
+    np.testing.assert_array_equal(out[80].joint_offset, out[79].joint_offset)
+    assert not out[81].attitude_rejected.any()  # the next step is measured from the pushed attitude
+    est, early, _ = _fly(4, 60, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True), push_at=20)
+    assert not any(e.attitude_rejected.any() for e in early[:50])  # measuring, not learning
+    assert (np.sqrt(est._run.turn_var) < 3e-5).all()
 
 
 def test_only_a_step_between_two_measured_attitudes_is_learnt_from() -> None:
-    """A step without the base attitude leaves the offset as it was, and so does the next one, whose start
-    attitude is the model's prediction rather than a measurement; from then on it learns again."""
+    """The first 50 measured turns only measure the turn's noise; then a step without the base attitude leaves
+    the offset as it was, and so does the next one, whose start attitude is the model's prediction rather than
+    a measurement; from then on it learns again."""
     from plant.dynamics import step as plant_step
 
     bias = np.zeros(7)
@@ -385,14 +418,15 @@ def test_only_a_step_between_two_measured_attitudes_is_learnt_from() -> None:
                          RuntimeConfig(attitude_offset=True))
     u = np.full((3, 7), 0.1)
     offsets = []
-    for k in range(40):
+    for k in range(90):
         truth, _ = plant_step(truth, u, DT)
-        quat = None if k == 30 else truth.base_quaternion_wxyz
+        quat = None if k == 80 else truth.base_quaternion_wxyz
         offsets.append(est.update(u, truth.joint_angles + bias, base_quaternion_wxyz=quat).joint_offset)
-    assert np.abs(offsets[29] - offsets[28]).max() > 0  # learning
-    np.testing.assert_array_equal(offsets[30], offsets[29])  # no attitude
-    np.testing.assert_array_equal(offsets[31], offsets[30])  # from a predicted attitude
-    assert np.abs(offsets[32] - offsets[31]).max() > 0  # learning again
+    np.testing.assert_array_equal(offsets[49], 0.0)  # the first 50 turns measure the turn's noise
+    assert np.abs(offsets[79] - offsets[78]).max() > 0  # learning
+    np.testing.assert_array_equal(offsets[80], offsets[79])  # no attitude
+    np.testing.assert_array_equal(offsets[81], offsets[80])  # from a predicted attitude
+    assert np.abs(offsets[82] - offsets[81]).max() > 0  # learning again
 
 
 @pytest.mark.parametrize("field", ["attitude_offset_prior_std", "attitude_increment_std", "attitude_gate_sigma"])
