@@ -116,8 +116,11 @@ class RuntimeConfig:
     the model's by a few percent turns otherwise than the model predicts too; learnt as an offset alone,
     that difference would drive the joints' offset away."""
     attitude_increment_std: float = 1.0e-5
-    """Standard deviation of the base's measured turn over one step, per axis, rad (attitude sensor noise
-    and what the model of the base's rate leaves out)."""
+    """The least standard deviation of the base's measured turn over one step, per axis, rad (attitude sensor
+    noise and what the model of the base's rate leaves out). The update measures the turn's noise from its
+    innovations (covariance matching over :attr:`noise_adapt_steps`, its first that many turns only
+    measuring), so a star tracker noisier than this is not over-trusted; with :attr:`noise_adapt_steps` 0
+    this is the noise."""
     attitude_gate_sigma: float = 6.0
     """A step whose measured turn is farther than this many standard deviations (Mahalanobis) from the
     predicted one is not used (a joint held at its stop, a push on the base)."""
