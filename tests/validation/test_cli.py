@@ -100,15 +100,19 @@ def test_a_bias_on_one_joint_is_recorded(tmp_path: Path) -> None:
 def test_the_attitude_offset_reaches_the_runtime_and_the_report(tmp_path: Path) -> None:
     out = tmp_path / "attitude.json"
     res = ffsm("validate", "--scenario", "paper", "--controller", "dls-limits", "--max-steps", "20", "--bias-deg", "1",
-               "--bias-joint", "2", "--attitude-offset", "--attitude-inertia-std", "0.1", "--json", str(out))
+               "--bias-joint", "2", "--attitude-offset", "--attitude-inertia-std", "0.1", "--attitude-noise-arcsec", "5",
+               "--json", str(out))
     assert res.returncode == 1, res.stderr  # 20 steps reach nothing
     sc = json.loads(out.read_text())["scenarios"][0]
     assert sc["runtime"]["attitude_offset"] is True and sc["runtime"]["attitude_inertia_prior_std"] == 0.1
+    assert sc["noise"]["attitude_std_arcsec"] == 5.0 and sc["noise"]["bias_deg"] == 1.0  # on top of the bias
     assert len(sc["records"][0]["final_joint_offset_deg"]) == 7  # what the runtime learnt, in each record
     res = ffsm("validate", "--scenario", "paper", "--url", "http://127.0.0.1:1", "--attitude-offset")
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert "--attitude-offset, --attitude-inertia-std: set the in-process runtime; over --url the service's own " \
            "settings apply" in res.stderr
+    res = ffsm("validate", "--scenario", "paper", "--attitude-noise-arcsec", "-1")
+    assert res.returncode == 2 and "--attitude-noise-arcsec" in res.stderr and "Traceback" not in res.stderr
     for bad, says in ((["--attitude-inertia-std", "0.1"], "add --attitude-offset"),
                       (["--attitude-offset", "--attitude-inertia-std", "1.5"], "expected a relative error in [0, 1)")):
         res = ffsm("validate", "--scenario", "paper", *bad)

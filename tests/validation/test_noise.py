@@ -60,6 +60,8 @@ def test_reproducible_and_zero() -> None:
     err, valid = draw_joint_errors(NoiseConfig(), np.random.default_rng(0), 5)
     assert NoiseConfig().is_zero and not err.any() and valid.all()
     assert cfg.describe().startswith("uniform ±5°")
+    assert NoiseConfig(attitude_std_arcsec=5.0).describe() == "attitude σ=5″"
+    assert not NoiseConfig(attitude_std_arcsec=5.0).is_zero
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
@@ -71,6 +73,7 @@ def test_reproducible_and_zero() -> None:
     ({"bias_deg": 1.0, "bias_joint": 1}, r"bias_joint: expected a joint of the paper's numbering, one of \[2, 3, 4, 5, "
                                          r"6, 7, 8\] \(None: every joint\), got 1"),
     ({"bias_deg": 1.0, "bias_joint": 9}, "bias_joint: .* got 9"),
+    ({"attitude_std_arcsec": -2.0}, "attitude_std_arcsec: expected a finite value >= 0, got -2.0"),
 ])
 def test_bad_config_raises(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
@@ -132,3 +135,69 @@ def test_a_campaign_adds_the_camera_to_the_scenario_noise() -> None:
         _camera(none)
     got = _camera(argparse.Namespace(camera=True, camera_noise_mm=2.0, camera_noise_deg=None, camera_range=0.5))
     assert got == CameraOptions(position_std=0.002, range=0.5)
+
+
+class _Watcher:
+    """A controller that commands a fixed rate and keeps every measurement it is given."""
+
+    name, stack = "watch", "runtime"
+
+    def __init__(self) -> None:
+        self.seen: list = []
+
+    def reset(self, n, target_position, target_direction) -> None:
+        pass
+
+    def step(self, idx, measurement):
+        from validation.pipeline import StepOutput
+
+        self.seen.append((idx.copy(), measurement.base_quaternion_wxyz.copy(), measurement.joint_angles.copy()))
+        rates = np.zeros((len(idx), 7))
+        rates[:, 1] = 0.1
+        return StepOutput(rates, np.zeros(len(idx), bool))
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_attitude_sensor_noise_has_its_stated_spread_and_a_stream_of_its_own() -> None:
+    """``attitude_std_arcsec``: each measured base attitude is the true one turned by a body-frame rotation
+    vector of that spread per axis; the joint-angle errors of the seed are those without it; a shard of the
+    campaign sees its rows of the same draws."""
+    from plant.kinematics import quat_log, quat_multiply
+    from plant.params import PAPER_STARTS
+    from validation.harness import LoopConfig, run_closed_loop
+    from validation.noise import ARCSEC
+    from validation.plants import NumpyPlant
+
+    starts = np.tile(PAPER_STARTS["sec4.4"], (6, 1))
+    config = LoopConfig(max_steps=200)
+    runs = {}
+    for arcsec in (0.0, 20.0):
+        w = _Watcher()
+        plant = NumpyPlant()
+        truth: list = []
+        orig = plant.step
+
+        def step(idx, rates, orig=orig, truth=truth, plant=plant):
+            out = orig(idx, rates)
+            truth.append(plant.state.base_quaternion_wxyz[idx].copy())
+            return out
+
+        plant.step = step  # type: ignore[method-assign]
+        run_closed_loop(w, plant, starts, NoiseConfig(uniform_deg=1.0, attitude_std_arcsec=arcsec), seed=3,
+                        config=config)
+        runs[arcsec] = (w.seen, truth)
+    (clean, _), (noisy, truth) = runs[0.0], runs[20.0]
+    for (_, _, z0), (_, _, z1) in zip(clean, noisy, strict=True):
+        np.testing.assert_array_equal(z0, z1)  # the joint errors are the seed's
+    # the measurement at step k is of the state after step k - 1
+    err = np.concatenate([quat_log(quat_multiply(t * np.array([1.0, -1, -1, -1]), q))
+                          for t, (_, q, _) in zip(truth[:-1], noisy[1:], strict=True)])
+    np.testing.assert_allclose(err.std(axis=0), 20.0 * ARCSEC, rtol=0.1)
+    assert np.abs(err.mean(axis=0)).max() < 0.2 * 20.0 * ARCSEC
+    w = _Watcher()
+    run_closed_loop(w, NumpyPlant(), starts[2:5], NoiseConfig(uniform_deg=1.0, attitude_std_arcsec=20.0), seed=3,
+                    config=config, shard_of=(2, 6))
+    for (_, q_full, _), (_, q_shard, _) in zip(noisy, w.seen, strict=True):
+        np.testing.assert_array_equal(q_full[2:5], q_shard)
