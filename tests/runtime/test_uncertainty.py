@@ -342,15 +342,14 @@ def test_a_bias_on_a_base_off_the_model_is_learnt_with_it() -> None:
     np.testing.assert_allclose(out[-1].base_inertia_error, np.tile([0.15, -0.1, 0.05], (6, 1)), atol=0.01)
 
 
-ARCSEC = np.deg2rad(1.0 / 3600.0)
-
-
 @pytest.mark.parametrize("arcsec", [5.0, 20.0])
 def test_a_star_tracker_noisier_than_modelled_is_measured_before_it_is_learnt_from(arcsec: float) -> None:
     """The attitude measured with 5″ or 20″ of white noise per axis, 2 to 10 times the modelled 1e-5 rad of a
     step's turn, no bias: the first 50 turns measure the noise (the model's √2 σ of a turn, to 20 %), and
     after 1000 steps the offsets stay within 0.1° rms of zero. Learnt from at once at the modelled noise
-    (what the update did before it measured the noise) they went degrees astray: the test pins that too."""
+    (what the update did before it measured the noise) they went astray: the test pins that too."""
+    from validation.noise import ARCSEC
+
     est, out, _ = _fly(8, 1000, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True), attitude_std=arcsec * ARCSEC)
     np.testing.assert_allclose(np.sqrt(est._run.turn_var), np.sqrt(2.0) * arcsec * ARCSEC, rtol=0.2)
     assert np.sqrt(np.mean(np.rad2deg(out[-1].joint_offset) ** 2)) < 0.1
@@ -361,6 +360,8 @@ def test_a_star_tracker_noisier_than_modelled_is_measured_before_it_is_learnt_fr
 
 def test_a_bias_is_learnt_through_a_noisy_star_tracker() -> None:
     """+1° on joint 2 with the attitude measured to 5″ per axis: learnt to 0.1° within 1000 steps."""
+    from validation.noise import ARCSEC
+
     bias = np.zeros(7)
     bias[0] = np.deg2rad(1.0)
     _, out, _ = _fly(6, 1000, bias, 0.0, RuntimeConfig(attitude_offset=True), attitude_std=5.0 * ARCSEC)
