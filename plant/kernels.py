@@ -1363,6 +1363,17 @@ def clip_action(a: np.ndarray, phi: np.ndarray, lower: np.ndarray, upper: np.nda
 # -- the runtime's per-joint Kalman step -----------------------------------------------------------
 
 @_kernel
+def _matched_noise(m2: float, r2: float, explained: float, noise_var: float, adapt_gain: float, adapt_clip: float,
+                   min_var: float) -> tuple[float, float]:
+    """Covariance matching, one step: the running mean ``m2`` of the squared innovation ``r2`` (clipped at
+    ``adapt_clip²`` times its predicted variance ``explained + noise_var``), and the sensor's variance it
+    gives, ``m2 - explained``, at least ``min_var``. Returns ``(m2, noise_var)``; the joints' filter and the
+    attitude's offset update share it."""
+    m2 = (1.0 - adapt_gain) * m2 + adapt_gain * min(r2, adapt_clip * adapt_clip * (explained + noise_var))
+    return m2, max(min_var, m2 - explained)
+
+
+@_kernel
 def kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u: np.ndarray, z: np.ndarray,
                       present: np.ndarray, dt: float, process_var: float, measurement_var: np.ndarray,
                       innovation_m2: np.ndarray, gate_sigma: float, max_rejections: int, adapt_gain: float,
@@ -1406,8 +1417,7 @@ def kalman_joint_step(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, u:
             pp = R if again else (1.0 - K) * P_pred
             m2 = innovation_m2[i, j]
             if here and adapt_gain > 0.0:  # covariance matching on the innovations
-                m2 = (1.0 - adapt_gain) * m2 + adapt_gain * min(y * y, adapt_clip * adapt_clip * S)
-                R1 = max(min_measurement_var, m2 - P_pred)
+                m2, R1 = _matched_noise(m2, y * y, P_pred, R, adapt_gain, adapt_clip, min_measurement_var)
                 pp = pp * (R1 / R)  # the measurement-dominated variance scales with the sensor's
                 R = R1
             phi_new[i, j] = ph
@@ -1631,21 +1641,19 @@ def attitude_offset_step(x: np.ndarray, Px: np.ndarray, phi0: np.ndarray, phi1: 
     for i in range(m):
         _attitude_innovation_row(x[i], phi0[i], phi1[i], q0[i], q1[i], rates[i], dt, pv, y, Hy)
         explained = _innovation_spread(Hy, Px[i], joint_var[i], process_var)
-        r2 = min((y[0] * y[0] + y[1] * y[1] + y[2] * y[2]) / 3.0,
-                 adapt_clip * adapt_clip * (explained + increment_var[i]))  # a push is not noise
-        if turns[i] < warmup:  # measure the sensor's noise first
+        r2 = (y[0] * y[0] + y[1] * y[1] + y[2] * y[2]) / 3.0
+        if turns[i] < warmup:  # measure the sensor's noise first: the plain mean, clipped (a push is not noise)
             new_x[i] = x[i]
             new_P[i] = Px[i]
-            new_m2[i] = increment_m2[i] + (r2 - increment_m2[i]) / (turns[i] + 1.0)
-            new_var[i] = max(min_increment_var, new_m2[i] - explained)
+            new_m2[i], new_var[i] = _matched_noise(increment_m2[i], r2, explained, increment_var[i],
+                                                   1.0 / (turns[i] + 1.0), adapt_clip, min_increment_var)
             continue
         noise[:] = increment_var[i]
         rejected[i] = not _offset_ekf_row(x[i], Px[i], y, Hy, joint_var[i], noise, process_var, gate_sigma,
                                           new_x[i], new_P[i])
         if adapt_gain > 0.0:
-            m2 = (1.0 - adapt_gain) * increment_m2[i] + adapt_gain * r2
-            new_m2[i] = m2
-            new_var[i] = max(min_increment_var, m2 - explained)
+            new_m2[i], new_var[i] = _matched_noise(increment_m2[i], r2, explained, increment_var[i], adapt_gain,
+                                                   adapt_clip, min_increment_var)
     return new_x, new_P, rejected, new_var, new_m2, new_turns
 
 
