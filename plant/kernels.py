@@ -314,6 +314,31 @@ def arm_jacobians(R: np.ndarray, joints: np.ndarray, coms: np.ndarray, z: np.nda
 
 
 @_kernel
+def _with_base_moments(pv: np.ndarray, s: np.ndarray, out: np.ndarray) -> None:
+    """``out`` = ``pv`` with the base's principal moments ``I (1 + s)`` (``s`` (3): their relative errors, as the
+    estimator learns them from the attitude); ``s = 0`` gives ``pv`` to the bit."""
+    out[:] = pv
+    for a in range(3):  # the diagonal of the base's inertia
+        out[_P_BASE_I + 4 * a] = pv[_P_BASE_I + 4 * a] * (1.0 + s[a])
+
+
+@_kernel
+def arm_kinematics_of_runs(phi: np.ndarray, pv: np.ndarray, base_moments: np.ndarray) -> tuple:
+    """:func:`arm_kinematics` with run ``i``'s base moments ``I (1 + base_moments[i])`` ``(N, 3)``
+    (:func:`_with_base_moments`: the base the estimator has learnt)."""
+    R, joints, coms, z, com = arm_pose(phi, pv)
+    n = phi.shape[0]
+    H = np.empty((n, 6, N_JOINTS))
+    Jf = np.empty((n, 6, N_JOINTS))
+    Jg = np.empty((n, 6, N_JOINTS))
+    p = np.empty_like(pv)
+    for i in range(n):
+        _with_base_moments(pv, base_moments[i], p)
+        _jacobians_row(p, R[i], joints[i], coms[i], z[i], com[i], H[i], Jf[i], Jg[i])
+    return R, joints, coms, z, com, H, Jf, Jg
+
+
+@_kernel
 def arm_kinematics(phi: np.ndarray, pv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                                               np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`arm_pose` and :func:`arm_jacobians`: ``(R_B_L, joints, coms, axes, com, H_base, J_E, J_gen_E)``."""
@@ -1543,9 +1568,8 @@ def _attitude_innovation_row(x: np.ndarray, phi0: np.ndarray, phi1: np.ndarray, 
     scratch = (np.empty((N_LINKS, 3, 3)), np.empty((N_LINKS + 1, 3)), np.empty((N_LINKS, 3)),
                np.empty((N_JOINTS, 3)), np.empty(3), np.empty((6, N_JOINTS)), np.empty((6, N_JOINTS)),
                np.empty((6, N_JOINTS)))
-    p = pv.copy()
-    for a in range(3):  # the diagonal of the base's inertia, at the estimate
-        p[_P_BASE_I + 4 * a] = pv[_P_BASE_I + 4 * a] * (1.0 + x[N_JOINTS + a])
+    p = np.empty_like(pv)
+    _with_base_moments(pv, x[N_JOINTS:], p)  # the base's inertia at the estimate
     probe = np.empty(N_JOINTS)
     w0 = np.empty(3)
     w1 = np.empty(3)
@@ -1703,7 +1727,8 @@ ESTIMATOR_CONSTANTS = ("dt", "process_var", "gate_sigma", "max_rejections", "ada
 @_kernel
 def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, quat0: np.ndarray,
                          com0: np.ndarray, count0: np.ndarray, H0: np.ndarray, R: np.ndarray, m2: np.ndarray,
-                         offset: np.ndarray, use_offset: bool, u: np.ndarray, z: np.ndarray, present: np.ndarray,
+                         offset: np.ndarray, base_moments: np.ndarray, use_offset: bool, u: np.ndarray, z: np.ndarray,
+                         present: np.ndarray,
                          q_meas: np.ndarray, has_q: bool, r0_meas: np.ndarray, has_r0: bool, observe: bool,
                          qd: np.ndarray, tp: np.ndarray, td: np.ndarray, v0: np.ndarray, has_v0: np.ndarray,
                          w0: np.ndarray, has_w0: np.ndarray, pv: np.ndarray, constants: np.ndarray,
@@ -1711,11 +1736,13 @@ def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray,
     """One update of :class:`runtime.estimator.StateEstimator` for ``N`` runs and, where ``observe``, the
     observation of the estimate (the session's control step before the policy), in one call.
 
-    The run state (``phi, P, rejections, quat0, com0, count0, H0, R, m2, offset``, as ``_RunState`` keeps
-    it), the measurement (commanded rates ``u``; joint angles ``z`` read where ``present``; a measured attitude
-    ``q_meas`` (unit, checked) where ``has_q``, a base position ``r0_meas`` where ``has_r0``) and
-    ``constants`` (:data:`ESTIMATOR_CONSTANTS`). In order: :func:`kalman_joint_step`; the estimate
-    ``phi - offset`` (``use_offset``; else ``phi``); :func:`arm_kinematics` there; the attitude (the measured
+    The run state (``phi, P, rejections, quat0, com0, count0, H0, R, m2, offset, base_moments``, as ``_RunState``
+    keeps it: ``base_moments`` ``(N, 3)`` its ``inertia``), the measurement (commanded rates ``u``; joint angles
+    ``z`` read where ``present``; a measured attitude ``q_meas`` (unit, checked) where ``has_q``, a base position
+    ``r0_meas`` where ``has_r0``) and ``constants`` (:data:`ESTIMATOR_CONSTANTS`). In order:
+    :func:`kalman_joint_step`; the estimate ``phi - offset`` (``use_offset``; else ``phi``); the arm's kinematics
+    there, with the base's moments ``I (1 + base_moments)`` where ``use_offset``
+    (:func:`arm_kinematics_of_runs`; else the model's, :func:`arm_kinematics`); the attitude (the measured
     one, else :func:`quat_rotate_body` by ``ω̄_B dt``, ``ω_B = H_base__B[3:] u`` averaged over the step's start
     ``H0`` and end) and :func:`quat_to_rotation`; the conserved CoM refined by a measured base position (gain
     ``max(1/count, com_gain_min)``) and the base position from it (``r_0 = r_g - R_I_B c_g``); then
@@ -1732,7 +1759,8 @@ def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray,
     """
     dt, process_var, gate, max_rej = constants[0], constants[1], constants[2], int(constants[3])
     adapt_gain, adapt_clip, min_var, com_gain_min = constants[4], constants[5], constants[6], constants[7]
-    if not (_all_finite(quat0) and _all_finite(com0) and _all_finite(H0) and _all_finite(offset)):
+    if not (_all_finite(quat0) and _all_finite(com0) and _all_finite(H0) and _all_finite(offset)
+            and _all_finite(base_moments)):
         raise ValueError("estimator state: expected finite values, got NaN or infinity")
     if has_q and not _all_finite(q_meas):
         raise ValueError("base_quaternion_wxyz: expected finite values, got NaN or infinity")
@@ -1755,7 +1783,7 @@ def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray,
             flags[0, i, j], flags[1, i, j], flags[2, i, j] = acc[i, j], rej[i, j], reinit[i, j]
             flags[3, i, j] = not present[i, j]
     est = joints[4]
-    arm = arm_kinematics(est, pv)
+    arm = arm_kinematics_of_runs(est, pv, base_moments) if use_offset else arm_kinematics(est, pv)
     H1, c_B = arm[5], arm[4]
     if has_q:
         quat = q_meas.copy()
@@ -1879,7 +1907,7 @@ def warm_up() -> dict[str, Any]:
         constants = np.array([0.03, 1e-6, 4.0, 8.0, 0.02, 3.0, 1e-6, 0.01])
         for flag in (False, True):  # each boolean argument is one type: both values run
             estimate_and_observe(phi, P1, np.zeros((1, 7), dtype=np.int64), q, r0, np.ones(1), H, P1, m2,
-                                 np.zeros((1, 7)), flag, u, phi, np.ones((1, 7), dtype=np.bool_), q, flag, r0, flag,
+                                 np.zeros((1, 7)), np.zeros((1, 3)), flag, u, phi, np.ones((1, 7), dtype=np.bool_), q, flag, r0, flag,
                                  flag, u, tp, td, r0, no_run, r0, no_run, pv, constants, features)
         lo, hi = np.full((1, 7), -0.15), np.full((1, 7), 0.15)
         project_onto(u, u, G, d, d < 0.3, lo, hi, 60, np.ones(1, dtype=np.bool_))

@@ -258,6 +258,20 @@ def _camera_offset_update(x: np.ndarray, Px: np.ndarray, arm: ArmKinematicsB, R_
     return xo, Po, accepted, ~accepted
 
 
+def _with_base_moments_reference(params: RobotParams, s: np.ndarray) -> RobotParams:
+    """``params`` with the base's principal moments ``I (1 + s)`` (``s`` (3), the relative errors the estimator
+    learns from the attitude): NumPy reference of :func:`plant.kernels._with_base_moments`."""
+    return replace(params, base_inertia_diag=tuple(np.asarray(params.base_inertia_diag, dtype=float) * (1.0 + s)))
+
+
+def _arm_of_runs_reference(phi: np.ndarray, params: RobotParams, base_moments: np.ndarray) -> ArmKinematicsB:
+    """NumPy reference of :func:`plant.kernels.arm_kinematics_of_runs`: run ``i``'s kinematics at ``phi[i]``
+    with its base's moments ``I (1 + base_moments[i])``, batched ``(N, ...)``."""
+    rows = [arm_kinematics_B_reference(phi[i:i + 1], _with_base_moments_reference(params, base_moments[i]))
+            for i in range(phi.shape[0])]
+    return ArmKinematicsB(*(np.concatenate([getattr(r, f.name) for r in rows]) for f in fields(ArmKinematicsB)))
+
+
 def _attitude_offset_update_reference(x: np.ndarray, Px: np.ndarray, phi0: np.ndarray, phi1: np.ndarray,
                                       quat0: np.ndarray, quat1: np.ndarray, rates: np.ndarray, joint_var: np.ndarray,
                                       dt: float, params: RobotParams, increment_var: np.ndarray,
@@ -287,11 +301,9 @@ def _attitude_offset_update_reference(x: np.ndarray, Px: np.ndarray, phi0: np.nd
     eps = kernels.ATTITUDE_PROBE_STEP
     mid = 0.5 * (phi0 + phi1) - b
     y, H = np.empty((m, 3)), np.empty((m, 3, x.shape[1]))
-    nominal = np.asarray(params.base_inertia_diag, dtype=float)
 
     def turn_rate(phi: np.ndarray, s_run: np.ndarray, rate: np.ndarray) -> np.ndarray:
-        run_params = replace(params, base_inertia_diag=tuple(nominal * (1.0 + s_run)))
-        return arm_kinematics_B(phi, run_params).H_base__B[:, 3:] @ rate
+        return arm_kinematics_B(phi, _with_base_moments_reference(params, s_run)).H_base__B[:, 3:] @ rate
 
     for i in range(m):
         r, si = rates[i], s[i]
@@ -640,7 +652,7 @@ class StateEstimator:
         qm, r0m = m.base_quaternion_wxyz, m.base_position
         joints, rejections, flags, arm_rows, quat, base, obs, scalars = kernels.estimate_and_observe(
             before.phi, before.P, before.rejections, before.quat, before.com, before.com_count, before.H_base__B,
-            before.R, before.m2, before.offset, self._offset_applied, m.rates,
+            before.R, before.m2, before.offset, before.inertia, self._offset_applied, m.rates,
             before.phi if m.joint_angles is None else m.joint_angles, m.present, _NO_QUAT if qm is None else qm,
             qm is not None, _NO_POSITION if r0m is None else r0m, r0m is not None, observe, qd, tp, td, v0, has_v0,
             w0, has_w0, self._packed, self._constants, features)
@@ -712,7 +724,8 @@ class StateEstimator:
                                               m.present, self._filter, before.R, before.m2)
         offset, offset_P = before.offset, before.offset_P
         phi = joints.phi - offset if self._offset_applied else joints.phi
-        arm = arm_kinematics_B_reference(phi, self.params)
+        arm = (_arm_of_runs_reference(phi, self.params, before.inertia) if self._offset_applied
+               else arm_kinematics_B_reference(phi, self.params))
         quat, R_I_B = _base_from_model_reference(before.quat, before.H_base__B, arm, m.rates, self.dt,
                                                  m.base_quaternion_wxyz)
         com, count = before.com, before.com_count

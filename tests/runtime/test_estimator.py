@@ -349,3 +349,30 @@ def test_the_attitude_offset_step_equals_the_reference() -> None:
     np.testing.assert_allclose(got[4], want[5], rtol=1e-8)
     np.testing.assert_array_equal(got[5], turns + 1)
     assert (want[4] >= 1e-10).all() and not np.array_equal(want[4], var)
+
+
+def test_the_kinematics_at_each_runs_learnt_base_moments_equal_the_reference() -> None:
+    """``plant.kernels.arm_kinematics_of_runs``, each run at its own base moments ``I (1 + s)``: with ``s = 0``
+    the model's kinematics to the bit; else each run's kinematics at those moments (its NumPy reference), to
+    1e-12, the geometry untouched and the base's turn per joint rate scaled as the moments say."""
+    from dataclasses import fields
+
+    from plant import kernels
+    from plant.kinematics import ArmKinematicsB, arm_kinematics_B
+    from plant.params import DEFAULT_PARAMS
+    from runtime.estimator import _arm_of_runs_reference
+
+    rng = np.random.default_rng(4)
+    phi = rng.uniform(-1.5, 1.5, (5, 7))
+    pv = kernels.packed_params(DEFAULT_PARAMS)
+    zero = kernels.arm_kinematics_of_runs(phi, pv, np.zeros((5, 3)))
+    for a, b in zip(zero, kernels.arm_kinematics(phi, pv), strict=True):
+        np.testing.assert_array_equal(a, b)
+    s = rng.uniform(-0.3, 0.3, (5, 3))
+    got = ArmKinematicsB(*kernels.arm_kinematics_of_runs(phi, pv, s))
+    ref = _arm_of_runs_reference(phi, DEFAULT_PARAMS, s)
+    for f in fields(ArmKinematicsB):
+        np.testing.assert_allclose(getattr(got, f.name), getattr(ref, f.name), rtol=0, atol=1e-12, err_msg=f.name)
+    nominal = arm_kinematics_B(phi)
+    np.testing.assert_array_equal(got.joint_positions, nominal.joint_positions)
+    assert np.abs(got.H_base__B - nominal.H_base__B).max() > 1e-4  # the base turns otherwise

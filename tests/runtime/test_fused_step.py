@@ -161,7 +161,8 @@ def _kernel_args(n: int = 1) -> dict:
     none = np.zeros(n, dtype=np.bool_)
     return dict(phi=phi, P=np.full((n, 7), 1e-3), rejections=np.zeros((n, 7), dtype=np.int64),
                 quat0=np.tile([1.0, 0, 0, 0], (n, 1)), com0=np.zeros((n, 3)), count0=np.ones(n), H0=arm[5],
-                R=np.full((n, 7), 2.5e-3), m2=np.full((n, 7), 5e-3), offset=np.zeros((n, 7)), use_offset=False,
+                R=np.full((n, 7), 2.5e-3), m2=np.full((n, 7), 5e-3), offset=np.zeros((n, 7)),
+                base_moments=np.zeros((n, 3)), use_offset=False,
                 u=np.zeros((n, 7)), z=phi.copy(), present=np.ones((n, 7), dtype=np.bool_),
                 q_meas=np.tile([1.0, 0, 0, 0], (n, 1)), has_q=True, r0_meas=np.zeros((n, 3)), has_r0=True,
                 observe=True, qd=np.zeros((n, 7)), tp=np.tile([0.5, 1.6, 1.0], (n, 1)),
@@ -175,7 +176,8 @@ def _kernel_args(n: int = 1) -> dict:
     ("z", "joint_angles: expected finite values where the mask"), ("u", "commanded_rates: expected finite"),
     ("q_meas", "base_quaternion_wxyz: expected finite"), ("r0_meas", "base_position: expected finite"),
     ("v0", "base velocities: expected finite"), ("tp", "target: expected finite"), ("qd", "last_action: expected"),
-    ("phi", "joint estimate: expected finite"), ("com0", "estimator state: expected finite")])
+    ("phi", "joint estimate: expected finite"), ("com0", "estimator state: expected finite"),
+    ("base_moments", "estimator state: expected finite")])
 def test_the_fused_kernels_refuse_non_finite_input(field: str, message: str) -> None:
     """A NaN in any array argument of the fused kernels raises ``ValueError`` naming it (the kernels check
     before they compute), never a number."""
