@@ -107,6 +107,21 @@ def share(text: str) -> float:
     return value
 
 
+def time_window(text: str) -> tuple[float, float]:
+    """``START:DURATION`` in seconds, ``START > 0``, ``DURATION > 0`` (a sensor outage)."""
+    expected = f"expected START:DURATION in seconds, both > 0 (e.g. 20:30), got {text!r}"
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(expected)
+    try:
+        start, duration = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise argparse.ArgumentTypeError(expected) from None
+    if not (math.isfinite(start) and math.isfinite(duration) and start > 0 and duration > 0):
+        raise argparse.ArgumentTypeError(expected)
+    return start, duration
+
+
 def port(text: str) -> int:
     """A TCP port, 1..65535."""
     value = int(_number(text, int, "a TCP port in 1..65535"))

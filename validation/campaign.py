@@ -25,7 +25,7 @@ from validation.noise import NoiseConfig
 from validation.pipeline import LoopController, make_controller
 from validation.plants import PLANTS, BatchPlant, FmuPlant, NumpyPlant, PerRunParamsPlant
 from validation.report import summarize
-from validation.scenarios import CameraOptions, Scenario, make_scenario
+from validation.scenarios import AttitudeOptions, CameraOptions, Scenario, make_scenario
 
 
 @dataclass(frozen=True)
@@ -65,9 +65,9 @@ class CampaignOptions:
     """Criterion for every scenario (``None``: each scenario's default)."""
     camera: CameraOptions | None = None
     """A hand camera added to every scenario's measurement errors (``None``: none)."""
-    attitude_noise_arcsec: float = 0.0
-    """The attitude sensor's white noise added to every scenario's measurement errors, arcsec per body axis
-    (:attr:`validation.noise.NoiseConfig.attitude_std_arcsec`; 0: exact)."""
+    attitude: AttitudeOptions | None = None
+    """The attitude sensor's white noise and outages added to every scenario's measurement errors
+    (``None``: exact, every step)."""
     loop: LoopConfig = LoopConfig()
     """Step length, step limit, success criterion."""
     runtime: RuntimeConfig = RuntimeConfig()
@@ -230,7 +230,7 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
         for name in opts.scenarios:
             sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, opts.camera,
                                opts.dispersion if name == "montecarlo" else None, start_set=opts.starts,
-                               attitude_noise_arcsec=opts.attitude_noise_arcsec)
+                               attitude=opts.attitude)
             for ctrl_name in opts.controllers:
                 if opts.url is not None:
                     from validation.http_client import HttpController
@@ -253,7 +253,10 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                     settings["http_shard_runs"] = [runs for _, runs in shards]
                 if opts.url is not None:  # the service's estimator (and planner) flew it, as it is set: so does a replay
                     info = ctrl.model_info()  # type: ignore[attr-defined]
-                    settings["runtime"] = settings["runtime"] | {"attitude_offset": bool(info.get("attitude_offset"))}
+                    learns = bool(info.get("attitude_offset"))
+                    settings["runtime"] = settings["runtime"] | {"attitude_offset": learns} | (
+                        {"attitude_inertia_prior_std": info["attitude_inertia_prior_std"]}
+                        if learns and info.get("attitude_inertia_prior_std") is not None else {})
                     if ctrl_name == "dls-plan":
                         settings = {k: v for k, v in settings.items() if k != "plan_ranker_sha256"}
                         settings |= info.get("planner") or {}

@@ -21,6 +21,7 @@ from ffsm.args import (
     positive_int,
     probability,
     readable_file,
+    time_window,
     turn_deg,
     writable_file,
     writable_folder,
@@ -72,6 +73,17 @@ def _camera(args: argparse.Namespace) -> Any:
                                f"{', '.join(given)} without it")
         return None
     return CameraOptions(**given)
+
+
+def _attitude(args: argparse.Namespace) -> Any:
+    """``--attitude-noise-arcsec`` and ``--attitude-outage``: a :class:`validation.scenarios.AttitudeOptions`,
+    or ``None`` (an exact attitude every step)."""
+    from validation.scenarios import AttitudeOptions
+
+    outages = tuple(args.attitude_outage or ())
+    if not args.attitude_noise_arcsec and not outages:
+        return None
+    return AttitudeOptions(noise_arcsec=args.attitude_noise_arcsec, outages=outages)
 
 
 def add_plan_arguments(p: argparse.ArgumentParser) -> None:
@@ -207,7 +219,7 @@ def _validate(args: argparse.Namespace) -> int:
         plant=args.plant, fmu=None if args.fmu is None else Path(args.fmu), url=args.url,
         token=args.token if args.token is not None else os.environ.get("FFSM_API_TOKEN") or None,
         runs=args.runs, seed=args.seed, noise=_noise(args), min_success_rate=args.min_success_rate,
-        camera=_camera(args), runtime=_runtime(args), attitude_noise_arcsec=args.attitude_noise_arcsec,
+        camera=_camera(args), runtime=_runtime(args), attitude=_attitude(args),
         loop=LoopConfig(max_steps=args.max_steps), apf_prediction=args.apf_prediction,
         plan=plan_config(args),
         dispersion=_dispersion(args, scenarios, model), starts=args.starts,
@@ -480,6 +492,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--attitude-noise-arcsec", type=non_negative_float, default=0.0, metavar="A",
                    help="white noise of each measured base attitude, arcsec per body axis (a star tracker's), on top "
                         "of the scenario's joint-angle errors (default 0: exact)")
+    p.add_argument("--attitude-outage", action="append", type=time_window, metavar="START:DURATION",
+                   help="no base attitude is measured from START for DURATION seconds (both > 0; a star tracker "
+                        "blinded by the Sun): the runtime predicts it from its model of the base; repeatable")
     p.add_argument("--camera", action="store_true",
                    help="a hand camera measures the target relative to the end-effector every step (on top of the "
                         "joint-angle errors); the runtime corrects its joint-angle offset with it")

@@ -124,7 +124,7 @@ def run_campaign_ray(opts: CampaignOptions, address: str | None = None, shard_ru
         for name in opts.scenarios:
             sc = make_scenario(name, opts.runs, opts.seed, opts.noise, opts.min_success_rate, opts.camera,
                                opts.dispersion if name == "montecarlo" else None, start_set=opts.starts,
-                               attitude_noise_arcsec=opts.attitude_noise_arcsec)
+                               attitude=opts.attitude)
             for ctrl_name in opts.controllers:
                 pairs.append((sc, ctrl_name))
                 size = shard_runs or min(DEFAULT_SHARD_RUNS, max(1, math.ceil(sc.runs / cpus)))

@@ -366,7 +366,7 @@ def run_closed_loop(
     s0 = plant.state
     tracker = RunTracker(config, starts, s0, true_errors(s0, arm_of(s0, None), tp, td))
     controller_s, loop_steps = 0.0, 0
-    for _ in range(config.max_steps):
+    for k in range(config.max_steps):
         idx = np.flatnonzero(tracker.active)
         if idx.size == 0:
             break
@@ -376,6 +376,8 @@ def run_closed_loop(
         meas = _measure(plant.state, idx, *errors)
         if (att := draw_attitude_errors(noise, attitude_rng, total)) is not None:
             meas.base_quaternion_wxyz = quat_rotate_body(meas.base_quaternion_wxyz, att[first + idx])
+        if not noise.attitude_measured(k * config.dt):
+            meas.base_quaternion_wxyz = None  # an outage: the runtime predicts the attitude
         if noise.camera:
             _add_camera(meas, noise, camera_rng, plant.state, idx, tp[idx], td[idx])
         t0 = time.perf_counter()

@@ -92,6 +92,8 @@ class HttpController:
 
     def _create(self, i: int, j: int, measurement: Measurement) -> None:
         """Run ``i``'s session, from row ``j`` of ``measurement`` (its first)."""
+        if measurement.base_quaternion_wxyz is None:
+            raise ValueError("the first step must measure every run, its base attitude included")
         self.sessions[i] = self._post("/v1/sessions", {
             "base_position": measurement.base_position[j].tolist(),
             "base_quaternion_wxyz": measurement.base_quaternion_wxyz[j].tolist(),
@@ -102,8 +104,9 @@ class HttpController:
     @staticmethod
     def _step_body(j: int, m: Measurement) -> dict[str, Any]:
         """Row ``j`` of ``m`` as a session step's body (the joint angles left out where they dropped out)."""
-        body: dict[str, Any] = {"base_position": m.base_position[j].tolist(),
-                                "base_quaternion_wxyz": m.base_quaternion_wxyz[j].tolist()}
+        body: dict[str, Any] = {"base_position": m.base_position[j].tolist()}
+        if m.base_quaternion_wxyz is not None:  # else an outage: the service predicts it
+            body["base_quaternion_wxyz"] = m.base_quaternion_wxyz[j].tolist()
         if m.valid[j]:
             body["joint_angles"] = m.joint_angles[j].tolist()
         if m.target_position_E is not None and m.target_direction_E is not None and m.camera_seen is not None \

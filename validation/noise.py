@@ -6,7 +6,8 @@ joint-angle input at every step; :class:`NoiseConfig` reproduces that and goes p
 (Gaussian noise, a constant bias, dropouts, outliers). Base position and attitude are
 measured exactly (the paper perturbs only the joint angles), unless ``attitude_std_arcsec`` gives the
 attitude sensor a white noise of its own (a star tracker's: each measured attitude turned by a rotation
-vector of that standard deviation per body axis, :func:`draw_attitude_errors`), from a generator of its own.
+vector of that standard deviation per body axis, :func:`draw_attitude_errors`), from a generator of its own,
+or ``attitude_outages`` takes the attitude away for a while (no draw: the same errors of a seed otherwise).
 
 A hand camera (``camera=True``) adds, every step, a measurement of the target relative to the
 end-effector (:func:`camera_view`): the target point and pointing direction in the end-effector
@@ -63,8 +64,23 @@ class NoiseConfig:
     attitude_std_arcsec: float = 0.0
     """White noise of each measured base attitude, standard deviation per body axis, arcsec (a star tracker's:
     a few arcsec; 0: exact)."""
+    attitude_outages: tuple[tuple[float, float], ...] = ()
+    """Windows ``(start, duration)`` in s, ``start > 0``, in which no base attitude is measured (a star tracker
+    blinded by the Sun or the Earth's limb, or in a reset): the runtime predicts the attitude from its model
+    of the base. The base position stays measured."""
 
     def __post_init__(self) -> None:
+        outages = []
+        for w in self.attitude_outages:
+            try:
+                start, duration = (float(v) for v in w)
+            except (TypeError, ValueError):
+                raise ValueError(f"attitude_outages: expected (start, duration) pairs in s, got {w!r}") from None
+            if not (math.isfinite(start) and math.isfinite(duration) and start > 0 and duration > 0):
+                raise ValueError(f"attitude_outages: expected a start > 0 s (the first step measures the attitude) "
+                                 f"and a duration > 0 s, got ({start:g}, {duration:g})")
+            outages.append((start, duration))
+        object.__setattr__(self, "attitude_outages", tuple(outages))  # a report's lists read back as pairs
         for name in ("uniform_deg", "gaussian_deg", "outlier_deg"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -90,7 +106,11 @@ class NoiseConfig:
         """True when measurements are exact."""
         return (self.uniform_deg == 0 and self.gaussian_deg == 0 and self.bias_deg == 0
                 and self.dropout_prob == 0 and self.outlier_prob == 0 and not self.camera
-                and self.attitude_std_arcsec == 0)
+                and self.attitude_std_arcsec == 0 and not self.attitude_outages)
+
+    def attitude_measured(self, t: float) -> bool:
+        """Whether the base attitude is measured at time ``t`` s (outside every :attr:`attitude_outages`)."""
+        return not any(start <= t < start + duration for start, duration in self.attitude_outages)
 
     @property
     def bias_rad(self) -> np.ndarray:
@@ -117,6 +137,8 @@ class NoiseConfig:
             parts.append(f"camera {1000 * self.camera_position_std:g} mm / {self.camera_direction_std_deg:g}°{seen}")
         if self.attitude_std_arcsec:
             parts.append(f"attitude σ={self.attitude_std_arcsec:g}″")
+        for start, duration in self.attitude_outages:
+            parts.append(f"no attitude {start:g}–{start + duration:g} s")
         return ", ".join(parts) if parts else "none"
 
     def to_dict(self) -> dict[str, object]:

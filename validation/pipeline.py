@@ -50,8 +50,9 @@ class Measurement:
 
     base_position: np.ndarray
     """``(k, 3)`` m."""
-    base_quaternion_wxyz: np.ndarray
-    """``(k, 4)``."""
+    base_quaternion_wxyz: np.ndarray | None
+    """``(k, 4)``; ``None`` where the attitude is not measured at this step (an outage,
+    :attr:`validation.noise.NoiseConfig.attitude_outages`; never at the first step)."""
     joint_angles: np.ndarray
     """``(k, 7)`` rad, with the measurement error already added."""
     valid: np.ndarray
@@ -172,8 +173,8 @@ class RuntimeLoopController:
     def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput:
         m = measurement
         if self.session is None:
-            if idx.size != self.n:
-                raise ValueError("the first step must measure every run")
+            if idx.size != self.n or m.base_quaternion_wxyz is None:
+                raise ValueError("the first step must measure every run, its base attitude included")
             self.session = self.controller.session(
                 PlantState(m.base_position.copy(), m.base_quaternion_wxyz.copy(), m.joint_angles.copy()),
                 self.target_position, self.target_direction)

@@ -9,7 +9,8 @@
 | ``random-targets`` | N = 500 held-out (start, target) pairs: starts as ``random`` (``--starts`` too), each with a target of the reach domain (:mod:`plant.domain`) from a random collision-free configuration | none | success rate ≥ 97 % (the goal-conditioned policy's figure) |
 
 Every scenario accepts other noise (``--noise-deg`` and the rest of :class:`NoiseConfig`), a
-hand camera on top of its joint-angle errors (``--camera``: :class:`CameraOptions`), a
+hand camera on top of its joint-angle errors (``--camera``: :class:`CameraOptions`), a noisy or
+interrupted attitude sensor (``--attitude-noise-arcsec``, ``--attitude-outage``: :class:`AttitudeOptions`), a
 number of runs and a criterion of its own (``--min-success-rate``). A run that collides
 never counts as a success.
 """
@@ -84,13 +85,27 @@ class CameraOptions:
                        camera_direction_std_deg=self.direction_std_deg, camera_range=self.range)
 
 
+@dataclass(frozen=True)
+class AttitudeOptions:
+    """The base's attitude sensor made worse than exact (``ffsm validate --attitude-noise-arcsec``,
+    ``--attitude-outage``): the attitude fields of :class:`NoiseConfig`, the joint-angle errors left as they are."""
+
+    noise_arcsec: float = 0.0
+    """White noise of each measured attitude, arcsec per body axis (:attr:`NoiseConfig.attitude_std_arcsec`)."""
+    outages: tuple[tuple[float, float], ...] = ()
+    """Windows ``(start, duration)`` s without an attitude (:attr:`NoiseConfig.attitude_outages`)."""
+
+    def apply(self, noise: NoiseConfig) -> NoiseConfig:
+        return replace(noise, attitude_std_arcsec=self.noise_arcsec, attitude_outages=self.outages)
+
+
 def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: NoiseConfig | None = None,
                   min_success_rate: float | None = None, camera: CameraOptions | None = None,
                   dispersion: Dispersion | None = None, start_set: str = "random",
-                  attitude_noise_arcsec: float = 0.0) -> Scenario:
+                  attitude: AttitudeOptions | None = None) -> Scenario:
     """The scenario ``name`` with its defaults, each overridable (``None`` keeps the default);
-    ``camera`` adds a hand camera to its (given or default) measurement errors, ``attitude_noise_arcsec``
-    the attitude sensor's white noise (arcsec per body axis); ``dispersion``
+    ``camera`` adds a hand camera to its (given or default) measurement errors, ``attitude`` the attitude
+    sensor's noise and outages; ``dispersion``
     (``montecarlo`` only) draws each run's start, target and base from ``seed``; ``start_set``: the
     start set of the ``random`` and ``random-targets`` scenarios (:data:`plant.starts.START_SETS`;
     the other scenarios have fixed starts)."""
@@ -139,8 +154,8 @@ def make_scenario(name: str, runs: int | None = None, seed: int = 0, noise: Nois
         sc = replace(sc, noise=noise)
     if camera is not None:
         sc = replace(sc, noise=camera.apply(sc.noise))
-    if attitude_noise_arcsec:
-        sc = replace(sc, noise=replace(sc.noise, attitude_std_arcsec=attitude_noise_arcsec))
+    if attitude is not None:
+        sc = replace(sc, noise=attitude.apply(sc.noise))
     if min_success_rate is not None:
         if not 0.0 <= min_success_rate <= 1.0:
             raise ValueError(f"min_success_rate: expected a fraction in [0, 1], got {min_success_rate}")

@@ -257,11 +257,12 @@ def test_a_camera_noise_that_squares_to_zero_is_floored_not_a_singular_solve(pol
 
 def _fly(n: int, steps: int, bias: np.ndarray, noise_deg: float, config: RuntimeConfig, seed: int = 0,
          push_at: int | None = None, plant_params: RobotParams = DEFAULT_PARAMS,
-         attitude_std: float = 0.0) -> tuple[StateEstimator, list, PlantState]:
+         attitude_std: float = 0.0, outage_from: int | None = None) -> tuple[StateEstimator, list, PlantState]:
     """``n`` arms moved by smooth joint rates (up to 0.15 rad/s) on the plant (of ``plant_params``; the
     estimator keeps the model's), their encoders off by ``bias`` (rad, per joint) plus a uniform error of
     ±``noise_deg``, the base attitude measured with a white error of ``attitude_std`` rad per body axis (0:
-    exactly); the estimates of every step and the last true state."""
+    exactly), and not at all from step ``outage_from`` on; the estimates of every step and the last true
+    state."""
     from plant.dynamics import step as plant_step
 
     rng = np.random.default_rng(seed)
@@ -284,6 +285,8 @@ def _fly(n: int, steps: int, bias: np.ndarray, noise_deg: float, config: Runtime
         q = truth.base_quaternion_wxyz
         if attitude_std:
             q = quat_rotate_body(q, rng.standard_normal((n, 3)) * attitude_std)
+        if outage_from is not None and k >= outage_from:
+            q = None
         out.append(est.update(u, measured(truth), base_quaternion_wxyz=q, base_position=truth.base_position))
     return est, out, truth
 
@@ -329,6 +332,28 @@ def test_a_base_heavier_or_lighter_than_the_model_is_learnt_not_taken_for_a_bias
                        plant_params=plant)
     assert np.abs(np.rad2deg(fixed[-1].joint_offset)).max() > 0.5
     assert not fixed[-1].base_inertia_error.any()
+
+
+def test_through_a_star_tracker_outage_the_attitude_is_predicted_with_the_learnt_moments() -> None:
+    """The base +15 %, -10 %, +5 % off the model's, its attitude measured for 30 s, then not for 30 s (an
+    outage, through 7-22° of base turn): the estimator predicts the attitude with the moments it learnt, to
+    0.01° of the truth at the outage's end and the base position to 0.01 mm; with the model's moments (no
+    attitude offset learnt) the same prediction ends 0.5-2.5° off."""
+    from plant.kinematics import quat_log, quat_multiply
+
+    def attitude_error_deg(e, truth: PlantState) -> np.ndarray:
+        dq = quat_multiply(e.state.base_quaternion_wxyz * np.array([1.0, -1, -1, -1]), truth.base_quaternion_wxyz)
+        return np.rad2deg(np.linalg.norm(quat_log(dq), axis=1))
+
+    plant = _base_off_the_model((1.15, 0.9, 1.05))
+    _, out, truth = _fly(6, 2000, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True), plant_params=plant,
+                         outage_from=1000)
+    np.testing.assert_allclose(out[999].base_inertia_error, np.tile([0.15, -0.1, 0.05], (6, 1)), atol=0.01)
+    assert attitude_error_deg(out[-1], truth).max() < 0.01
+    assert np.abs(out[-1].state.base_position - truth.base_position).max() < 1e-5
+    _, nominal, truth = _fly(6, 2000, np.zeros(7), 0.0, RuntimeConfig(), plant_params=plant, outage_from=1000)
+    err = attitude_error_deg(nominal[-1], truth)
+    assert err.min() > 0.5 and err.max() < 2.5
 
 
 def test_a_bias_on_a_base_off_the_model_is_learnt_with_it() -> None:

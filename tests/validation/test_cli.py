@@ -101,11 +101,13 @@ def test_the_attitude_offset_reaches_the_runtime_and_the_report(tmp_path: Path) 
     out = tmp_path / "attitude.json"
     res = ffsm("validate", "--scenario", "paper", "--controller", "dls-limits", "--max-steps", "20", "--bias-deg", "1",
                "--bias-joint", "2", "--attitude-offset", "--attitude-inertia-std", "0.1", "--attitude-noise-arcsec", "5",
-               "--json", str(out))
+               "--attitude-outage", "0.2:0.1", "--attitude-outage", "0.4:1", "--json", str(out))
     assert res.returncode == 1, res.stderr  # 20 steps reach nothing
     sc = json.loads(out.read_text())["scenarios"][0]
     assert sc["runtime"]["attitude_offset"] is True and sc["runtime"]["attitude_inertia_prior_std"] == 0.1
     assert sc["noise"]["attitude_std_arcsec"] == 5.0 and sc["noise"]["bias_deg"] == 1.0  # on top of the bias
+    assert sc["noise"]["attitude_outages"] == [[0.2, 0.1], [0.4, 1.0]]
+    assert sc["noise_text"].endswith("attitude σ=5″, no attitude 0.2–0.3 s, no attitude 0.4–1.4 s")
     assert len(sc["records"][0]["final_joint_offset_deg"]) == 7  # what the runtime learnt, in each record
     res = ffsm("validate", "--scenario", "paper", "--url", "http://127.0.0.1:1", "--attitude-offset")
     assert res.returncode == 2 and "Traceback" not in res.stderr
@@ -113,6 +115,11 @@ def test_the_attitude_offset_reaches_the_runtime_and_the_report(tmp_path: Path) 
            "settings apply" in res.stderr
     res = ffsm("validate", "--scenario", "paper", "--attitude-noise-arcsec", "-1")
     assert res.returncode == 2 and "--attitude-noise-arcsec" in res.stderr and "Traceback" not in res.stderr
+    for bad in ("0:5", "5", "2:-1", "a:b", "1:2:3", "nan:1"):
+        res = ffsm("validate", "--scenario", "paper", "--attitude-outage", bad)
+        assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+        assert f"argument --attitude-outage: expected START:DURATION in seconds, both > 0 (e.g. 20:30), got {bad!r}" \
+            in res.stderr
     for bad, says in ((["--attitude-inertia-std", "0.1"], "add --attitude-offset"),
                       (["--attitude-offset", "--attitude-inertia-std", "1.5"], "expected a relative error in [0, 1)")):
         res = ffsm("validate", "--scenario", "paper", *bad)

@@ -63,11 +63,40 @@ def test_http_mode_equals_in_process(server: str, toy_policy: Path) -> None:
     _same_records(local, remote, 80)
 
 
-def test_a_service_learning_the_offset_from_the_attitude_flies_as_the_runtime_does(toy_policy: Path) -> None:
+def test_through_an_attitude_outage_the_service_predicts_the_attitude_as_the_runtime_does(server: str,
+                                                                                          toy_policy: Path) -> None:
+    """With the star tracker out from 0.6 s to 1.8 s (``--attitude-outage 0.6:1.2``), the steps' bodies leave the
+    attitude out and the service predicts it from its model as the in-process runtime does: run for run the same
+    records; on a base whose moments are off the model's, the runs end where they would not without the outage
+    (the prediction is the model's, the measurement the truth)."""
+    from validation.campaign import CampaignOptions, run_campaign
+    from validation.dispersion import Dispersion
+    from validation.harness import LoopConfig
+    from validation.scenarios import AttitudeOptions
+
+    common = dict(scenarios=("montecarlo",), controllers=("policy",), model=toy_policy, runs=2,
+                  loop=LoopConfig(max_steps=80), seed=4, dispersion=Dispersion(mass_pct=30.0),
+                  attitude=AttitudeOptions(outages=((0.6, 1.2),)))
+    (local,), _ = run_campaign(CampaignOptions(**common))
+    (remote,), _ = run_campaign(CampaignOptions(**common, url=server))
+    (measured,), _ = run_campaign(CampaignOptions(**{**common, "attitude": None}))
+    assert local["noise"]["attitude_outages"] == ((0.6, 1.2),) == remote["noise"]["attitude_outages"]
+    _same_records(local, remote, 80)
+    for a, b in zip(local["records"], measured["records"], strict=True):
+        assert a["final_a_et_deg"] != pytest.approx(b["final_a_et_deg"], rel=1e-6)
+
+
+@pytest.mark.parametrize("inertia_std", [None, 0.0])
+def test_a_service_learning_the_offset_from_the_attitude_flies_as_the_runtime_does(toy_policy: Path,
+                                                                                   inertia_std: float | None) -> None:
     """A service run with ``attitude_offset`` (``FFSM_ATTITUDE_OFFSET``), a +1° bias on joint 2: run for run the
     campaign over HTTP records what the in-process runtime with ``--attitude-offset`` records (the offset learnt
     by each run's end included), and its report says the service's estimator learnt the offset (so a replay
-    in-process flies the same runtime)."""
+    in-process flies the same runtime), with the moments' prior it was set with (``FFSM_ATTITUDE_INERTIA_STD``;
+    unset: the runtime's default)."""
+    import httpx
+    import numpy as np
+
     from runtime import RuntimeConfig
     from service.app import create_app
     from service.settings import ServiceSettings
@@ -78,13 +107,20 @@ def test_a_service_learning_the_offset_from_the_attitude_flies_as_the_runtime_do
 
     common = dict(scenarios=("paper",), controllers=("policy",), model=toy_policy, runs=2,
                   loop=LoopConfig(max_steps=80), noise=NoiseConfig(bias_deg=1.0, bias_joint=2), seed=4)
-    (local,), _ = run_campaign(CampaignOptions(**common, runtime=RuntimeConfig(attitude_offset=True)))
+    prior = RuntimeConfig().attitude_inertia_prior_std if inertia_std is None else inertia_std
+    runtime = RuntimeConfig(attitude_offset=True, attitude_inertia_prior_std=prior)
+    (local,), _ = run_campaign(CampaignOptions(**common, runtime=runtime))
     (plain,), _ = run_campaign(CampaignOptions(**common))
-    app = create_app(ServiceSettings(model_path=toy_policy, attitude_offset=True, plan_sessions=False))
+    app = create_app(ServiceSettings(model_path=toy_policy, attitude_offset=True, plan_sessions=False,
+                                     **({} if inertia_std is None else {"attitude_inertia_std": inertia_std})))
     with LiveServer(app) as srv:
         (remote,), _ = run_campaign(CampaignOptions(**common, url=srv.url))
+        info = httpx.get(f"{srv.url}/v1/model").json()
+    assert info["attitude_offset"] is True and info["attitude_inertia_prior_std"] == prior
     _same_records(local, remote, 80)
     assert remote["runtime"]["attitude_offset"] is True and local["runtime"]["attitude_offset"] is True
+    assert remote["runtime"]["attitude_inertia_prior_std"] == prior == local["runtime"]["attitude_inertia_prior_std"]
+    assert (np.abs(remote["records"][0]["final_base_inertia_error"]).max() > 0) == (prior > 0)
     learnt = remote["records"][0]["final_joint_offset_deg"]  # what the service learnt, as the runtime did
     assert len(learnt) == 7 and learnt[0] > 0.1 and "final_joint_offset_deg" not in plain["records"][0]
     assert plain["records"][0]["final_a_et_deg"] != local["records"][0]["final_a_et_deg"]

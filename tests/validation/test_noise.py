@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -74,6 +76,12 @@ def test_reproducible_and_zero() -> None:
                                          r"6, 7, 8\] \(None: every joint\), got 1"),
     ({"bias_deg": 1.0, "bias_joint": 9}, "bias_joint: .* got 9"),
     ({"attitude_std_arcsec": -2.0}, "attitude_std_arcsec: expected a finite value >= 0, got -2.0"),
+    ({"attitude_outages": ((0.0, 5.0),)}, r"attitude_outages: expected a start > 0 s \(the first step measures the "
+                                          r"attitude\) and a duration > 0 s, got \(0, 5\)"),
+    ({"attitude_outages": ((2.0, -1.0),)}, r"attitude_outages: .* got \(2, -1\)"),
+    ({"attitude_outages": ((2.0, float("inf")),)}, r"attitude_outages: .* got \(2, inf\)"),
+    ({"attitude_outages": ((2.0,),)}, r"attitude_outages: expected \(start, duration\) pairs in s, got \(2.0,\)"),
+    ({"attitude_outages": (5.0,)}, r"attitude_outages: expected \(start, duration\) pairs in s, got 5.0"),
 ])
 def test_bad_config_raises(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
@@ -151,7 +159,8 @@ class _Watcher:
     def step(self, idx, measurement):
         from validation.pipeline import StepOutput
 
-        self.seen.append((idx.copy(), measurement.base_quaternion_wxyz.copy(), measurement.joint_angles.copy()))
+        q = measurement.base_quaternion_wxyz
+        self.seen.append((idx.copy(), None if q is None else q.copy(), measurement.joint_angles.copy()))
         rates = np.zeros((len(idx), 7))
         rates[:, 1] = 0.1
         return StepOutput(rates, np.zeros(len(idx), bool))
@@ -201,3 +210,34 @@ def test_the_attitude_sensor_noise_has_its_stated_spread_and_a_stream_of_its_own
                     config=config, shard_of=(2, 6))
     for (_, q_full, _), (_, q_shard, _) in zip(noisy, w.seen, strict=True):
         np.testing.assert_array_equal(q_full[2:5], q_shard)
+
+
+def test_an_attitude_outage_takes_the_attitude_away_in_its_window_and_nothing_else() -> None:
+    """``attitude_outages``: no attitude reaches the controller at the steps whose time lies in a window
+    (``start <= k dt < start + duration``), every other step measures it as without the outage, and the
+    joint-angle errors of the seed are those without it (an outage draws nothing). A report's lists read back
+    as pairs."""
+    from plant.params import CONTROL_DT, PAPER_STARTS
+    from validation.harness import LoopConfig, run_closed_loop
+    from validation.plants import NumpyPlant
+
+    cfg = NoiseConfig(uniform_deg=1.0, attitude_outages=((0.285, 0.6), (1.485, 0.09)))  # edges between steps
+    assert NoiseConfig(attitude_outages=[[0.285, 0.6], [1.485, 0.09]]) == replace(cfg, uniform_deg=0.0)
+    assert not replace(cfg, uniform_deg=0.0).is_zero
+    assert cfg.describe() == "uniform ±1°, no attitude 0.285–0.885 s, no attitude 1.485–1.575 s"
+    assert [cfg.attitude_measured(t) for t in (0.0, 0.2849, 0.285, 0.8849, 0.8851, 1.5, 1.5751)] == \
+        [True, True, False, False, True, False, True]
+    starts = np.tile(PAPER_STARTS["sec4.4"], (3, 1))
+    seen = {}
+    for noise in (replace(cfg, attitude_outages=()), cfg):
+        w = _Watcher()
+        run_closed_loop(w, NumpyPlant(), starts, noise, seed=5, config=LoopConfig(max_steps=70))
+        seen[noise.attitude_outages] = w.seen
+    full, cut = seen[()], seen[cfg.attitude_outages]
+    lost = [k for k, (_, q, _) in enumerate(cut) if q is None]
+    assert lost == [k for k in range(70) if cfg.attitude_measured(k * CONTROL_DT) is False]
+    assert lost == [*range(10, 30), *range(50, 53)]
+    for (_, q0, z0), (_, q1, z1) in zip(full, cut, strict=True):
+        np.testing.assert_array_equal(z0, z1)
+        if q1 is not None:
+            np.testing.assert_array_equal(q0, q1)
