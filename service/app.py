@@ -63,6 +63,8 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
     settings = settings or get_settings()
     if settings.attitude_offset:
         config = replace(config, attitude_offset=True)
+        if settings.attitude_inertia_std is not None:
+            config = replace(config, attitude_inertia_prior_std=settings.attitude_inertia_std)
     state = ServiceState(settings, Metrics())
     app = ServiceApp(title="ffsm", version="1", description=DESCRIPTION, max_body_size=settings.max_body_bytes,
                      lifespan=_lifespan(state, policy, config), redirect_slashes=False)

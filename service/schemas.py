@@ -218,6 +218,9 @@ class ModelInfo(BaseModel):
     attitude_offset: bool = Field(False, description=(
         "The sessions' estimator learns the joint-angle offset from the base attitude of each step "
         "(FFSM_ATTITUDE_OFFSET)."))
+    attitude_inertia_prior_std: float | None = Field(None, description=(
+        "Where it does: the prior standard deviation of the base's principal moments' relative error it learns "
+        "with the offset (FFSM_ATTITUDE_INERTIA_STD; 0: the model's moments taken as exact); null otherwise."))
 
 
 class Status(BaseModel):

@@ -6,7 +6,7 @@ import ipaddress
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from plant.params import CONTROL_DT, JOINT_RATE_LIMIT
@@ -56,6 +56,10 @@ class ServiceSettings(BaseSettings):
     attitude_offset: bool = False
     """The runtime learns the joint-angle offset (encoder bias) from the base attitude the clients send
     (:attr:`runtime.RuntimeConfig.attitude_offset`)."""
+    attitude_inertia_std: float | None = Field(default=None, ge=0, lt=1)
+    """With ``attitude_offset``: the prior standard deviation of the base's principal moments' relative error,
+    learnt with the offset (:attr:`runtime.RuntimeConfig.attitude_inertia_prior_std`, whose default applies where
+    unset; 0: the model's moments are exact). Set without ``attitude_offset``, the service refuses to start."""
     overload_busy: float = Field(default=0.9, gt=0, le=1)
     """Shed load (503 + ``Retry-After``) while the event loop ran behind its schedule more than this share
     of the last second (:class:`service.batching.LoadGuard`; 1: never, the share stays below 1)."""
@@ -119,6 +123,14 @@ class ServiceSettings(BaseSettings):
     declared domain is not inside it is refused at start. Unset: the model's own domain is the limit."""
     model_sha256: str | None = None
     """The sha256 the served model file must have; another file is refused at start."""
+
+    @field_validator("attitude_inertia_std")
+    @classmethod
+    def _inertia_needs_the_offset(cls, value: float | None, info: ValidationInfo) -> float | None:
+        if value is not None and not info.data.get("attitude_offset"):
+            raise ValueError("the base's moments are learnt with the offset from the attitude: set "
+                             "FFSM_ATTITUDE_OFFSET=1 too, or leave this unset")
+        return value
 
     @field_validator("model_path", "target_domain", "model_sha256", mode="before")
     @classmethod

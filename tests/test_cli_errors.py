@@ -353,6 +353,20 @@ def test_a_bad_setting_from_the_environment_is_one_line(paths: Paths, monkeypatc
     check_refused(status, err, ["serve"], ("FFSM_PORT", "less than or equal to 65535", "99999"))
 
 
+@pytest.mark.parametrize(("env", "names"), [
+    ({"FFSM_ATTITUDE_INERTIA_STD": "0.1"}, ("FFSM_ATTITUDE_INERTIA_STD", "learnt with the offset from the attitude",
+                                            "ffsm_attitude_offset=1", "'0.1'")),
+    ({"FFSM_ATTITUDE_OFFSET": "1", "FFSM_ATTITUDE_INERTIA_STD": "1"}, ("FFSM_ATTITUDE_INERTIA_STD", "less than 1")),
+])
+def test_the_inertia_prior_needs_the_attitude_offset_and_a_relative_error(
+        env: dict[str, str], names: tuple[str, ...], paths: Paths, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    status, err = run_in_process(["serve", "--model", str(paths.model)], capsys)
+    check_refused(status, err, ["serve"], names)
+
+
 @pytest.mark.skipif(not Path("/sys/kernel").is_dir(), reason="needs Linux sysfs")
 def test_an_output_refused_by_the_system_while_writing(capsys: pytest.CaptureFixture[str]) -> None:
     """sysfs refuses to create a file even for root; whether the check or the write finds it, one line."""

@@ -19,8 +19,10 @@ router = APIRouter()
 @router.get("/v1/model", response_model=schemas.ModelInfo, responses=ERRORS, tags=["model"])
 async def model_info(serving: ServingDep) -> dict[str, Any]:
     planning = serving.planning
-    return serving.controller.policy.describe() | {"planner": None if planning is None else planning.record,
-                                                    "attitude_offset": serving.controller.config.attitude_offset}
+    config = serving.controller.config
+    return serving.controller.policy.describe() | {
+        "planner": None if planning is None else planning.record, "attitude_offset": config.attitude_offset,
+        "attitude_inertia_prior_std": config.attitude_inertia_prior_std if config.attitude_offset else None}
 
 
 @router.post("/v1/act", response_model=schemas.ActResponse, responses=ERRORS | OVERLOADED, tags=["control"],
