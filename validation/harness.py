@@ -374,10 +374,11 @@ def run_closed_loop(
         errors = draw_joint_errors(noise, rng, n) if shard_of is None else \
             draw_joint_error_rows(noise, rng, total, first, n)
         meas = _measure(plant.state, idx, *errors)
-        if (att := draw_attitude_errors(noise, attitude_rng, total)) is not None:
-            meas.base_quaternion_wxyz = quat_rotate_body(meas.base_quaternion_wxyz, att[first + idx])
+        att = draw_attitude_errors(noise, attitude_rng, total)  # drawn in an outage too: the stream stays aligned
         if not noise.attitude_measured(k * config.dt):
             meas.base_quaternion_wxyz = None  # an outage: the runtime predicts the attitude
+        elif att is not None:
+            meas.base_quaternion_wxyz = quat_rotate_body(plant.state.base_quaternion_wxyz[idx], att[first + idx])
         if noise.camera:
             _add_camera(meas, noise, camera_rng, plant.state, idx, tp[idx], td[idx])
         t0 = time.perf_counter()
