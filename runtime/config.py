@@ -124,6 +124,13 @@ class RuntimeConfig:
     attitude_gate_sigma: float = 6.0
     """A step whose measured turn is farther than this many standard deviations (Mahalanobis) from the
     predicted one is not used (a joint held at its stop, a push on the base)."""
+    attitude_offset_limit: float = math.radians(2.0)
+    """The largest offset the attitude may teach, rad (twice :attr:`attitude_offset_prior_std`): a run whose
+    learnt offset passes it on any joint is refused the update for the rest of the run, its offset and moments
+    set back to zero (:attr:`runtime.Estimate.attitude_refused`). A calibrated encoder is not that far off; an
+    update that goes there is fitting a base its model does not describe (moments taken as exact on a base off
+    them drove offsets 10-16° astray, and the safety filter, which trusts the estimate, let links touch).
+    ``inf``: never refused."""
     com_gain_min: float = 0.01
     """Smallest gain of the running estimate of the conserved system CoM from measured base
     positions (the gain is 1/n for the n-th measurement until it reaches this value)."""
@@ -166,6 +173,7 @@ class RuntimeConfig:
             "attitude_inertia_prior_std": (0 <= self.attitude_inertia_prior_std < 1, ">= 0 and < 1"),
             "attitude_increment_std": (self.attitude_increment_std > 0, "> 0"),
             "attitude_gate_sigma": (self.attitude_gate_sigma > 0, "> 0"),
+            "attitude_offset_limit": (self.attitude_offset_limit > 0, "> 0"),
             "control_dt": (self.control_dt is None or self.control_dt > 0, "None or > 0"),
         }
         bad = [f"{name} = {getattr(self, name)!r} (must be {rule})" for name, (ok, rule) in rules.items() if not ok]

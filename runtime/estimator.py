@@ -148,6 +148,10 @@ class Estimate:
     base_inertia_error: np.ndarray | None = None
     """``(N, 3)``: with :attr:`RuntimeConfig.attitude_offset`, the relative error of the base's principal
     moments of inertia learnt with the offset (the moments are ``I (1 + s)``; zero otherwise)."""
+    attitude_refused: np.ndarray | None = None
+    """``(N,)``: with :attr:`RuntimeConfig.attitude_offset`, the run's offset learnt from the attitude passed
+    :attr:`RuntimeConfig.attitude_offset_limit` (at this step or before): the run learns no more from the
+    attitude, its offset and moments set back to zero (the model of the base does not describe the plant)."""
 
 
 _new_estimate, _new_state, _new_arm = maker(Estimate), maker(PlantState), maker(ArmKinematicsB)
@@ -487,6 +491,19 @@ def _base_from_model_reference(quat0: np.ndarray, H0_base__B: np.ndarray, arm1: 
     return quat, quat_to_rotation_reference(quat)
 
 
+def _refuse_implausible(x: np.ndarray, Px: np.ndarray, refused: np.ndarray, informed: np.ndarray, limit: float,
+                        prior_P: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refuse the attitude's offset to the runs whose learnt offset ``x[:, :7]`` passes ``limit`` (rad) on any
+    joint, unless a camera has informed it (``informed``): their ``[offset; inertia]`` set back to zero and its
+    covariance to ``prior_P``, ``refused`` set. Returns ``(x, Px, refused)`` (new arrays where any changed)."""
+    over = ~refused & ~informed & (np.abs(x[:, :N_JOINTS]).max(axis=1) > limit)
+    if not over.any():
+        return x, Px, refused
+    x, Px = x.copy(), Px.copy()
+    x[over], Px[over] = 0.0, prior_P
+    return x, Px, refused | over
+
+
 # -- the per-run state ------------------------------------------------------------------------
 
 @dataclass
@@ -532,6 +549,12 @@ class _RunState:
     quat_measured: np.ndarray
     """``(N,)`` bool: ``quat`` is a measured attitude (the initial one, or the last update's), not the model's
     prediction: only a step between two measured attitudes shows the offset (:attr:`RuntimeConfig.attitude_offset`)."""
+    attitude_refused: np.ndarray
+    """``(N,)`` bool: the offset learnt from the attitude passed :attr:`RuntimeConfig.attitude_offset_limit`; the
+    run learns no more from the attitude."""
+    camera_informed: np.ndarray
+    """``(N,)`` bool: a camera measurement has been accepted in the run (its offset is the camera's too, which
+    the attitude's limit does not judge)."""
 
     def take(self, idx: np.ndarray | None) -> _RunState:
         """The runs ``idx`` (``None``: all, the same object)."""
@@ -605,7 +628,11 @@ class StateEstimator:
             turn_m2=np.full(self.num_runs, config.attitude_increment_std ** 2),
             turns=np.zeros(self.num_runs, dtype=np.int64),
             quat_measured=np.ones(self.num_runs, dtype=bool),
+            attitude_refused=np.zeros(self.num_runs, dtype=bool),
+            camera_informed=np.zeros(self.num_runs, dtype=bool),
         )
+        self._offset_prior_P = self._run.offset_P[0].copy() if self.num_runs else None
+        """The prior covariance of ``[offset; inertia]`` (a refused run's is set back to it)."""
 
     @property
     def state(self) -> PlantState:
@@ -674,14 +701,15 @@ class StateEstimator:
             x[sel], x_P[sel] = xs, Ps
             cam_ok, cam_bad = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
             cam_ok[sel], cam_bad[sel] = ok, bad
-        if self.config.attitude_offset and qm is not None and before.quat_measured.any():
+        learn = before.quat_measured & ~before.attitude_refused
+        if self.config.attitude_offset and qm is not None and learn.any():
             # The filtered joints' error is correlated over about 1/K steps (K = P/R, the joint filter's
             # gain), so each step's share of it counts as 2R - P, not P: the information of a running mean
             # of the measurements, never more than the measurements hold.
             joint_var = np.maximum(2.0 * R - P, P)
             cfg = self.config
-            every = bool(before.quat_measured.all())
-            rows: slice | np.ndarray = slice(None) if every else np.flatnonzero(before.quat_measured)
+            every = bool(learn.all())
+            rows: slice | np.ndarray = slice(None) if every else np.flatnonzero(learn)
             f = self._filter
             xs, Ps, bad, tv, tm, tc = kernels.attitude_offset_step(
                 x[rows], x_P[rows], before.phi[rows], phi[rows], before.quat[rows], quat[rows], m.rates[rows],
@@ -693,20 +721,26 @@ class StateEstimator:
                 x, x_P, att_bad = x.copy(), x_P.copy(), np.zeros(n, dtype=bool)
                 turn_var, turn_m2, turns = turn_var.copy(), turn_m2.copy(), turns.copy()
                 x[rows], x_P[rows], att_bad[rows], turn_var[rows], turn_m2[rows], turns[rows] = xs, Ps, bad, tv, tm, tc
+        informed = before.camera_informed | cam_ok
+        refused = before.attitude_refused
+        if self.config.attitude_offset:
+            x, x_P, refused = _refuse_implausible(x, x_P, refused, informed, self.config.attitude_offset_limit,
+                                                  self._offset_prior_P)
         offset, inertia, offset_P = np.ascontiguousarray(x[:, :N_JOINTS]), np.ascontiguousarray(x[:, N_JOINTS:]), x_P
         measured = np.full(n, qm is not None)
         after = _RunState(phi, P, rejections, quat, com, count, r0, arm.H_base__B, R, m2, offset, inertia, offset_P,
-                          turn_var, turn_m2, turns, measured)
+                          turn_var, turn_m2, turns, measured, refused, informed)
         self._run = self._run.put(idx, after)
         est = joints[4]  # the offset learnt now acts from the next step
         if single:
             _, _, _, _, phi1, std1, mstd1 = joints[:, 0]
             acc1, rej1, reinit1, missing1 = flags[:, 0]
             estimate = _new_estimate(_new_state(r0[0], quat[0], phi1), arm, std1, acc1, rej1, missing1, reinit1,
-                                     rejections[0], mstd1, offset[0], cam_ok[0], cam_bad[0], att_bad[0], inertia[0])
+                                     rejections[0], mstd1, offset[0], cam_ok[0], cam_bad[0], att_bad[0], inertia[0],
+                                     refused[0])
         else:
             estimate = _new_estimate(_new_state(r0, quat, est), arm, joints[5], flags[0], flags[1], flags[3],
-                                     flags[2], rejections, joints[6], offset, cam_ok, cam_bad, att_bad, inertia)
+                                     flags[2], rejections, joints[6], offset, cam_ok, cam_bad, att_bad, inertia, refused)
         return estimate, est, arm, P, rejections, obs, d_et, a_et
 
     def _update_reference(self, commanded_rates: ArrayLike | None, joint_angles: ArrayLike | None = None,
@@ -736,7 +770,7 @@ class StateEstimator:
         r0 = base_position_from_com(com, R_I_B, arm.com)
         inertia, att_bad = before.inertia, np.zeros(n, dtype=bool)
         turn_var, turn_m2, turns = before.turn_var, before.turn_m2, before.turns
-        both = before.quat_measured & (m.base_quaternion_wxyz is not None)
+        both = before.quat_measured & ~before.attitude_refused & (m.base_quaternion_wxyz is not None)
         if self.config.attitude_offset and both.any():
             x = np.concatenate((offset, inertia), axis=1)
             joint_var = np.maximum(2.0 * joints.measurement_var - joints.P, joints.P)
@@ -750,14 +784,20 @@ class StateEstimator:
             turns = turns.copy()
             x[both], offset_P[both], att_bad[both], turn_var[both], turn_m2[both], turns[both] = xs, Ps, bad, tv, tm, tc
             offset, inertia = x[:, :N_JOINTS], x[:, N_JOINTS:]
+        refused = before.attitude_refused
+        if self.config.attitude_offset:
+            x, offset_P, refused = _refuse_implausible(np.concatenate((offset, inertia), axis=1), offset_P, refused,
+                                                       before.camera_informed, self.config.attitude_offset_limit,
+                                                       self._offset_prior_P)
+            offset, inertia = x[:, :N_JOINTS], x[:, N_JOINTS:]
         after = _RunState(joints.phi, joints.P, joints.rejections, quat, com, count, r0, arm.H_base__B,
                           joints.measurement_var, joints.innovation_m2, offset, inertia, offset_P, turn_var, turn_m2,
-                          turns, np.full(n, m.base_quaternion_wxyz is not None))
+                          turns, np.full(n, m.base_quaternion_wxyz is not None), refused, before.camera_informed)
         self._run = self._run.put(idx, after)
         no_camera = np.zeros(n, dtype=bool)
         return Estimate(PlantState(r0, quat, phi), arm, np.sqrt(joints.P), joints.accepted, joints.rejected,
                         ~m.present, joints.reinitialised, joints.rejections, np.sqrt(joints.measurement_var), offset,
-                        no_camera, no_camera, att_bad, inertia)
+                        no_camera, no_camera, att_bad, inertia, refused)
 
     def row_indices(self, rows: ArrayLike | None) -> np.ndarray | None:
         """The run indices ``(M,)`` of ``rows`` (indices, or a boolean mask ``(N,)``); ``None``

@@ -167,6 +167,10 @@ class EstimateOut(BaseModel):
         "Where the service runs with FFSM_ATTITUDE_OFFSET: the relative error of the base's three principal "
         "moments of inertia learnt with the offset from the base's attitude (the moments are I (1 + s)); zeros "
         "otherwise."))
+    attitude_refused: bool = Field(False, description=(
+        "Where the service runs with FFSM_ATTITUDE_OFFSET: the offset the attitude taught this session passed the "
+        "runtime's limit (2°, twice a calibrated encoder's prior), so the session learns no more from the attitude "
+        "and its offset and moments are back at zero: the model of the base does not describe this spacecraft."))
 
 
 class StepResponse(ActResponse):

@@ -145,9 +145,16 @@ def plan_config(args: argparse.Namespace) -> Any:
     return config
 
 
+def _limit_deg(text: str) -> float:
+    """An angle > 0 in degrees, or ``inf``."""
+    if text.strip().lower() in ("inf", "infinity"):
+        return math.inf
+    return positive_float(text)
+
+
 def _runtime(args: argparse.Namespace) -> Any:
     """The in-process runtime's settings of ``--uncertainty-kappa``, ``--noise-adapt-steps``, ``--no-caution``,
-    ``--attitude-offset``, ``--attitude-inertia-std``."""
+    ``--attitude-offset``, ``--attitude-inertia-std``, ``--attitude-offset-limit``."""
     from runtime import RuntimeConfig
 
     changes: dict[str, Any] = {}
@@ -165,12 +172,17 @@ def _runtime(args: argparse.Namespace) -> Any:
             raise CommandError(f"--attitude-inertia-std: expected a relative error in [0, 1), got "
                                f"{args.attitude_inertia_std}")
         changes["attitude_inertia_prior_std"] = args.attitude_inertia_std
+    if args.attitude_offset_limit is not None:
+        if not args.attitude_offset:
+            raise CommandError("--attitude-offset-limit: limits the offset learnt from the attitude; add "
+                               "--attitude-offset")
+        changes["attitude_offset_limit"] = math.radians(args.attitude_offset_limit)
     if args.no_caution:  # neither slow nor stop on an uncertain estimate, no uncertainty margin
         changes |= {"uncertainty_kappa": 0.0, "caution_std_full": 1e9, "caution_std_stop": 2e9,
                     "distrust_rejections": 2**31}
     if changes and args.url is not None:
         raise CommandError("--uncertainty-kappa, --noise-adapt-steps, --no-caution, --attitude-offset, "
-                           "--attitude-inertia-std: set the in-process runtime; "
+                           "--attitude-inertia-std, --attitude-offset-limit: set the in-process runtime; "
                            "over --url the service's own settings apply")
     return RuntimeConfig(**changes)
 
@@ -510,6 +522,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--attitude-inertia-std", type=non_negative_float, metavar="S",
                    help="with --attitude-offset: the prior standard deviation of the base's principal moments' "
                         "relative error learnt with the offset (default 0.2; 0: the model's moments taken as exact)")
+    p.add_argument("--attitude-offset-limit", type=_limit_deg, metavar="DEG",
+                   help="with --attitude-offset: a run whose offset learnt from the attitude passes DEG on any joint "
+                        "learns no more from it, its offset set back to zero (> 0, or inf: never; default 2)")
     p.add_argument("--uncertainty-kappa", type=non_negative_float,
                    help="κ of the safety filter's uncertainty margin (>= 0; 0: off; default 3)")
     p.add_argument("--noise-adapt-steps", type=non_negative_int,

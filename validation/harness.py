@@ -218,22 +218,29 @@ class RunTracker:
         reports one (:attr:`validation.pipeline.StepOutput.joint_offset`); ``None`` where it does not."""
         self.base_inertia_error: np.ndarray | None = None
         """``(n, 3)``: with it, the base's principal moments' relative error learnt from the attitude."""
+        self.attitude_refused: np.ndarray | None = None
+        """``(n,)`` bool: with it, the runtime refused the run the attitude's offset (its limit)."""
         self._traces = [_Trace() for _ in range(min(n, self.config.trace_runs))]
         self._trace(np.arange(len(self._traces)), self.start, np.arange(len(self._traces)))
 
     def update(self, idx: np.ndarray, state: PlantState, errors: TrueErrors, rates: np.ndarray,
                intervened: np.ndarray, measured: np.ndarray,
-               learnt: tuple[np.ndarray | None, np.ndarray | None] = (None, None)) -> None:
+               learnt: tuple[np.ndarray | None, ...] = (None, None, None)) -> None:
         """Runs ``idx`` ``(k,)`` took one step under ``rates`` ``(k, 7)`` to ``state`` ``(k, ...)``
         with ``errors``; ``intervened`` ``(k,)``: the safety filter acted beyond the rate clip;
         ``measured`` ``(k, 7)``: the joint angles the controller was given for this step; ``learnt``: the
-        runtime's joint-angle offset ``(k, 7)`` and base moments' error ``(k, 3)`` after it, where reported."""
+        runtime's joint-angle offset ``(k, 7)``, base moments' error ``(k, 3)`` and whether it refused the attitude's
+        offset ``(k,)`` after it, where reported."""
         cfg = self.config
-        if learnt[0] is not None and learnt[1] is not None:
+        offset, inertia, refused = learnt
+        if offset is not None and inertia is not None:
             n = self.starts.shape[0]
-            if self.joint_offset is None or self.base_inertia_error is None:
+            if self.joint_offset is None or self.base_inertia_error is None or self.attitude_refused is None:
                 self.joint_offset, self.base_inertia_error = np.zeros((n, 7)), np.zeros((n, 3))
-            self.joint_offset[idx], self.base_inertia_error[idx] = learnt
+                self.attitude_refused = np.zeros(n, dtype=bool)
+            self.joint_offset[idx], self.base_inertia_error[idx] = offset, inertia
+            if refused is not None:
+                self.attitude_refused[idx] = refused
         self.steps[idx] += 1
         self.interventions[idx] += np.asarray(intervened, dtype=bool)
         zero = np.all(rates == 0.0, axis=-1)
@@ -294,9 +301,11 @@ class RunTracker:
                 "safety_interventions": int(self.interventions[i]),
                 "steps": int(self.steps[i]),
             })
-            if self.joint_offset is not None and self.base_inertia_error is not None:
+            if self.joint_offset is not None and self.base_inertia_error is not None \
+                    and self.attitude_refused is not None:
                 records[-1] |= {"final_joint_offset_deg": [float(v) for v in np.rad2deg(self.joint_offset[i])],
-                                "final_base_inertia_error": [float(v) for v in self.base_inertia_error[i]]}
+                                "final_base_inertia_error": [float(v) for v in self.base_inertia_error[i]],
+                                "attitude_refused": bool(self.attitude_refused[i])}
         return records
 
     def traces(self) -> list[dict[str, np.ndarray]]:
@@ -387,7 +396,7 @@ def run_closed_loop(
         rates = np.asarray(out.rates, dtype=float)
         new, arm = plant.step(idx, rates)
         tracker.update(idx, new, true_errors(new, arm_of(new, arm), tp[idx], td[idx]), rates, out.intervened,
-                       meas.joint_angles, (out.joint_offset, out.base_inertia_error))
+                       meas.joint_angles, (out.joint_offset, out.base_inertia_error, out.attitude_refused))
     wall = time.perf_counter() - t_wall
     final = plant.state
     plant.close()

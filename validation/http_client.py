@@ -136,6 +136,7 @@ class HttpController:
         if self.model_info().get("attitude_offset") or measurement.camera_seen is not None:  # what it learnt
             step.joint_offset = np.array([out["estimate"]["joint_offset"] for out in outs], float)
             step.base_inertia_error = np.array([out["estimate"]["base_inertia_error"] for out in outs], float)
+            step.attitude_refused = np.array([bool(out["estimate"].get("attitude_refused")) for out in outs], bool)
         return step
 
     def model_info(self) -> dict[str, Any]:

@@ -91,6 +91,9 @@ class StepOutput:
     base_inertia_error: np.ndarray | None = None
     """With it, the base's principal moments' relative error learnt from the attitude ``(k, 3)``
     (:attr:`runtime.Estimate.base_inertia_error`)."""
+    attitude_refused: np.ndarray | None = None
+    """With it, ``(k,)`` bool: the runtime refused the run the attitude's offset
+    (:attr:`runtime.Estimate.attitude_refused`)."""
 
 
 class LoopController(Protocol):
@@ -189,6 +192,8 @@ class RuntimeLoopController:
         if (self.controller.config.attitude_offset or cam_p is not None) and est is not None \
                 and est.joint_offset is not None and est.base_inertia_error is not None:
             out.joint_offset, out.base_inertia_error = np.asarray(est.joint_offset), np.asarray(est.base_inertia_error)
+            if est.attitude_refused is not None:
+                out.attitude_refused = np.asarray(est.attitude_refused, dtype=bool)
         return out
 
     def close(self) -> None:

@@ -18,7 +18,9 @@ A record has ``run``, ``label``, ``start_joint_angles`` (rad), ``success``, ``ou
 ``safety_interventions`` (steps where the safety filter changed the command) and ``steps``. Where the
 runtime learns the joint-angle offset (``--camera``, ``--attitude-offset``, a service with
 ``FFSM_ATTITUDE_OFFSET``) a record also has ``final_joint_offset_deg`` (7) and ``final_base_inertia_error`` (3),
-what it had learnt at the run's end; on a dispersed base (``--dispersion mass=PCT``) the scenario then has
+what it had learnt at the run's end, and ``attitude_refused`` (the runtime refused the run the attitude's offset,
+:attr:`runtime.RuntimeConfig.attitude_offset_limit`; the scenario counts them in ``attitude_refused_runs``); on a
+dispersed base (``--dispersion mass=PCT``) the scenario then has
 ``learnt_base_inertia`` (:func:`learnt_inertia`: the model's error of the moments and what the runtime left of it).
 """
 
@@ -125,6 +127,8 @@ def summarize(scenario: Scenario, result: LoopResult, controller: str, stack: st
         "noise_text": scenario.noise.describe(),
         **({} if scenario.dispersed is None else {"dispersion": scenario.dispersed.config.to_dict()}),
         **({} if learnt is None else {"learnt_base_inertia": learnt}),
+        **({"attitude_refused_runs": sum(r["attitude_refused"] for r in recs)} if recs and "attitude_refused" in recs[0]
+           else {}),
         "seed": seed,
         "dt": config.dt,
         "max_steps": config.max_steps,

@@ -140,4 +140,5 @@ def _estimate_row(est: Estimate, i: int = 0) -> dict[str, Any]:
             "rejected_joints": np.flatnonzero(row(est.rejected)).tolist(),
             "missing_joints": np.flatnonzero(row(est.missing)).tolist(),
             "joint_offset": None if est.joint_offset is None else row(est.joint_offset),
-            "base_inertia_error": None if est.base_inertia_error is None else row(est.base_inertia_error)}
+            "base_inertia_error": None if est.base_inertia_error is None else row(est.base_inertia_error),
+            "attitude_refused": est.attitude_refused is not None and bool(np.atleast_1d(est.attitude_refused)[i])}

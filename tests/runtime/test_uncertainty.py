@@ -210,6 +210,28 @@ def test_the_camera_reveals_a_joint_bias() -> None:
     np.testing.assert_array_equal(e2.joint_offset, e.joint_offset)
 
 
+def test_an_offset_the_camera_taught_is_not_refused_by_the_attitudes_limit() -> None:
+    """Every encoder +3°, the camera's view every step and the offset learnt from the attitude too: the camera's
+    offsets pass the attitude's 2° limit and stay, no run refused (the limit judges what the attitude alone
+    taught)."""
+    rng = np.random.default_rng(0)
+    n = 20
+    q = np.tile(PAPER_STARTS["sec4.4"], (n, 1)) + rng.uniform(-0.3, 0.3, (n, 7))
+    truth = PlantState(np.tile(PAPER_BASE_POSITION, (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)), q)
+    bias = np.deg2rad(3.0)
+    est = StateEstimator(PlantState(truth.base_position, truth.base_quaternion_wxyz, q + bias), DT,
+                         RuntimeConfig(attitude_offset=True))
+    tp, td = np.tile(PAPER_TARGET_POSITION, (n, 1)), np.tile(PAPER_TARGET_DIRECTION, (n, 1)).astype(float)
+    p_true, R_true = _tip(truth)
+    rel_true, dir_true = np.einsum("nji,nj->ni", R_true, tp - p_true), np.einsum("nji,nj->ni", R_true, td)
+    for _ in range(200):
+        cam = CameraMeasurement(rel_true + rng.normal(0, 0.005, (n, 3)), dir_true + rng.normal(0, 0.0035, (n, 3)),
+                                np.ones(n, bool), tp, td, np.full(n, 0.005), np.full(n, 0.0035))
+        e = est.update(None, q + bias, base_quaternion_wxyz=truth.base_quaternion_wxyz, camera=cam)
+    assert e.attitude_refused is not None and not e.attitude_refused.any()
+    assert np.rad2deg(np.abs(e.joint_offset).max()) > 2.0
+
+
 def test_camera_rows_jacobian_by_finite_differences() -> None:
     """The camera's measurement model moves as its Jacobian says (the fixed-base tip Jacobian in B)."""
     rng = np.random.default_rng(1)
@@ -320,18 +342,28 @@ def _base_off_the_model(scale: tuple[float, float, float]) -> RobotParams:
 
 def test_a_base_heavier_or_lighter_than_the_model_is_learnt_not_taken_for_a_bias() -> None:
     """The plant's base moments of inertia +15 %, -10 %, +5 % off the model's (a mass-properties error), no
-    encoder bias: its turn differs from the model's prediction by about a tenth. Learnt as an offset alone
-    (``attitude_inertia_prior_std=0``) that difference drives the offsets degrees away; learnt with the
-    base's moments, the moments come out within 1 % of the truth and the offsets stay within 0.05°."""
+    encoder bias: its turn differs from the model's prediction by about a tenth. Learnt with the base's moments,
+    the moments come out within 1 % of the truth and the offsets stay within 0.05°. Learnt as an offset alone
+    (``attitude_inertia_prior_std=0``) that difference drives the offsets degrees away (with no limit, more than
+    10°); the limit (``attitude_offset_limit``, 2°) refuses every run within 1 s of learning, its offset set back
+    to zero and its estimate the filtered measurement again."""
     plant = _base_off_the_model((1.15, 0.9, 1.05))
     _, out, truth = _fly(6, 1000, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True), plant_params=plant)
     np.testing.assert_allclose(out[-1].base_inertia_error, np.tile([0.15, -0.1, 0.05], (6, 1)), atol=0.01)
     assert np.abs(np.rad2deg(out[-1].joint_offset)).max() < 0.05
     assert np.abs(np.rad2deg(out[-1].state.joint_angles - truth.joint_angles)).max() < 0.05
-    _, fixed, _ = _fly(6, 1000, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True, attitude_inertia_prior_std=0.0),
-                       plant_params=plant)
-    assert np.abs(np.rad2deg(fixed[-1].joint_offset)).max() > 0.5
-    assert not fixed[-1].base_inertia_error.any()
+    assert not out[-1].attitude_refused.any()
+    fixed_moments = RuntimeConfig(attitude_offset=True, attitude_inertia_prior_std=0.0)
+    _, astray, _ = _fly(6, 1000, np.zeros(7), 0.0, replace(fixed_moments, attitude_offset_limit=np.inf),
+                        plant_params=plant)
+    assert np.abs(np.rad2deg(astray[-1].joint_offset)).max() > 10.0 and not astray[-1].attitude_refused.any()
+    _, fixed, truth = _fly(6, 1000, np.zeros(7), 0.0, fixed_moments, plant_params=plant)
+    first = [next(k for k, e in enumerate(fixed) if e.attitude_refused[i]) for i in range(6)]
+    assert max(first) < 50 + 33  # the 50 turns that measure the noise, then less than a second
+    assert max(np.abs(np.rad2deg(e.joint_offset)).max() for e in fixed) <= 2.0 + 0.1  # refused as it passes 2°
+    assert all(e.attitude_refused[i] for e in fixed[max(first):] for i in range(6))  # for the rest of the run
+    assert not fixed[-1].joint_offset.any() and not fixed[-1].base_inertia_error.any()
+    np.testing.assert_allclose(fixed[-1].state.joint_angles, truth.joint_angles, atol=1e-9)
 
 
 def test_through_a_star_tracker_outage_the_attitude_is_predicted_with_the_learnt_moments() -> None:
@@ -372,13 +404,16 @@ def test_a_star_tracker_noisier_than_modelled_is_measured_before_it_is_learnt_fr
     """The attitude measured with 5″ or 20″ of white noise per axis, 2 to 10 times the modelled 1e-5 rad of a
     step's turn, no bias: the first 50 turns measure the noise (the model's √2 σ of a turn, to 20 %), and
     after 1000 steps the offsets stay within 0.1° rms of zero. Learnt from at once at the modelled noise
-    (what the update did before it measured the noise) they went astray: the test pins that too."""
+    (what the update did before it measured the noise) they went astray: the test pins that too (with no limit
+    on the offset, which would refuse the runs that go farthest)."""
     from validation.noise import ARCSEC
 
     est, out, _ = _fly(8, 1000, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True), attitude_std=arcsec * ARCSEC)
     np.testing.assert_allclose(np.sqrt(est._run.turn_var), np.sqrt(2.0) * arcsec * ARCSEC, rtol=0.2)
     assert np.sqrt(np.mean(np.rad2deg(out[-1].joint_offset) ** 2)) < 0.1
-    _, blind, _ = _fly(8, 1000, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True, noise_adapt_steps=0),
+    assert not out[-1].attitude_refused.any()
+    _, blind, _ = _fly(8, 1000, np.zeros(7), 0.0, RuntimeConfig(attitude_offset=True, noise_adapt_steps=0,
+                                                               attitude_offset_limit=np.inf),
                        attitude_std=arcsec * ARCSEC)
     assert np.sqrt(np.mean(np.rad2deg(blind[-1].joint_offset) ** 2)) > 0.2
 
@@ -455,7 +490,8 @@ def test_only_a_step_between_two_measured_attitudes_is_learnt_from() -> None:
     assert np.abs(offsets[82] - offsets[81]).max() > 0  # learning again
 
 
-@pytest.mark.parametrize("field", ["attitude_offset_prior_std", "attitude_increment_std", "attitude_gate_sigma"])
+@pytest.mark.parametrize("field", ["attitude_offset_prior_std", "attitude_increment_std", "attitude_gate_sigma",
+                                   "attitude_offset_limit"])
 def test_attitude_offset_settings_are_checked(field: str) -> None:
     with pytest.raises(ValueError, match=f"{field} = 0.0 \\(must be > 0\\)"):
         RuntimeConfig(**{field: 0.0})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -101,18 +102,21 @@ def test_the_attitude_offset_reaches_the_runtime_and_the_report(tmp_path: Path) 
     out = tmp_path / "attitude.json"
     res = ffsm("validate", "--scenario", "paper", "--controller", "dls-limits", "--max-steps", "20", "--bias-deg", "1",
                "--bias-joint", "2", "--attitude-offset", "--attitude-inertia-std", "0.1", "--attitude-noise-arcsec", "5",
-               "--attitude-outage", "0.2:0.1", "--attitude-outage", "0.4:1", "--json", str(out))
+               "--attitude-outage", "0.2:0.1", "--attitude-outage", "0.4:1", "--attitude-offset-limit", "3",
+               "--json", str(out))
     assert res.returncode == 1, res.stderr  # 20 steps reach nothing
     sc = json.loads(out.read_text())["scenarios"][0]
     assert sc["runtime"]["attitude_offset"] is True and sc["runtime"]["attitude_inertia_prior_std"] == 0.1
+    assert sc["runtime"]["attitude_offset_limit"] == pytest.approx(math.radians(3.0))
+    assert sc["records"][0]["attitude_refused"] is False and sc["attitude_refused_runs"] == 0
     assert sc["noise"]["attitude_std_arcsec"] == 5.0 and sc["noise"]["bias_deg"] == 1.0  # on top of the bias
     assert sc["noise"]["attitude_outages"] == [[0.2, 0.1], [0.4, 1.0]]
     assert sc["noise_text"].endswith("attitude σ=5″, no attitude 0.2–0.3 s, no attitude 0.4–1.4 s")
     assert len(sc["records"][0]["final_joint_offset_deg"]) == 7  # what the runtime learnt, in each record
     res = ffsm("validate", "--scenario", "paper", "--url", "http://127.0.0.1:1", "--attitude-offset")
     assert res.returncode == 2 and "Traceback" not in res.stderr
-    assert "--attitude-offset, --attitude-inertia-std: set the in-process runtime; over --url the service's own " \
-           "settings apply" in res.stderr
+    assert "--attitude-offset, --attitude-inertia-std, --attitude-offset-limit: set the in-process runtime; over --url " \
+           "the service's own settings apply" in res.stderr
     res = ffsm("validate", "--scenario", "paper", "--attitude-noise-arcsec", "-1")
     assert res.returncode == 2 and "--attitude-noise-arcsec" in res.stderr and "Traceback" not in res.stderr
     for bad in ("0:5", "5", "2:-1", "a:b", "1:2:3", "nan:1"):
@@ -120,10 +124,15 @@ def test_the_attitude_offset_reaches_the_runtime_and_the_report(tmp_path: Path) 
         assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
         assert f"argument --attitude-outage: expected START:DURATION in seconds, both > 0 (e.g. 20:30), got {bad!r}" \
             in res.stderr
-    for bad, says in ((["--attitude-inertia-std", "0.1"], "add --attitude-offset"),
-                      (["--attitude-offset", "--attitude-inertia-std", "1.5"], "expected a relative error in [0, 1)")):
+    for bad, says in ((["--attitude-offset-limit", "2"], "--attitude-offset-limit: limits the offset learnt from the "
+                                                         "attitude; add --attitude-offset"),
+                      (["--attitude-offset", "--attitude-offset-limit", "0"], "--attitude-offset-limit: expected a "
+                                                                            "finite number > 0, got '0'"),
+                      (["--attitude-inertia-std", "0.1"], "--attitude-inertia-std: the base's moments are learnt with the offset"),
+                      (["--attitude-offset", "--attitude-inertia-std", "1.5"],
+                       "--attitude-inertia-std: expected a relative error in [0, 1)")):
         res = ffsm("validate", "--scenario", "paper", *bad)
-        assert res.returncode == 2 and "--attitude-inertia-std: " in res.stderr and says in res.stderr, res.stderr
+        assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr, res.stderr
 
 
 def test_paper_scenario_with_the_shipped_policy(shipped_policy: Path, tmp_path: Path) -> None:

@@ -128,6 +128,28 @@ def test_a_base_off_the_model_is_learnt_by_the_attitude_offset_and_recorded(ship
     assert "final_joint_offset_deg" not in plain["records"][0] and "learnt_base_inertia" not in plain
 
 
+def test_a_base_taken_as_exact_that_is_not_is_refused_the_attitude_offset(shipped_policy):
+    """The base ±30 % per run, its moments taken as exact (``attitude_inertia_prior_std=0``): the offsets the
+    attitude teaches run past the runtime's 2° limit within the first seconds, every run is refused the update
+    (its record says so, the scenario counts it) and ends with nothing learnt, flying on its joint measurements
+    as without the flag; with no limit the same runs end with offsets degrees astray."""
+    from dataclasses import replace
+
+    from validation.harness import LoopConfig
+
+    common = dict(scenarios=("montecarlo",), runs=4, seed=2, model=shipped_policy,
+                  dispersion=Dispersion(mass_pct=30.0), loop=LoopConfig(max_steps=300))
+    fixed = RuntimeConfig(attitude_offset=True, attitude_inertia_prior_std=0.0)
+    (s,), _ = run_campaign(CampaignOptions(**common, runtime=fixed))
+    assert s["attitude_refused_runs"] == 4 and all(r["attitude_refused"] for r in s["records"])
+    assert all(not any(r["final_joint_offset_deg"]) for r in s["records"])
+    (free,), _ = run_campaign(CampaignOptions(**common, runtime=replace(fixed, attitude_offset_limit=np.inf)))
+    assert free["attitude_refused_runs"] == 0
+    assert max(max(abs(v) for v in r["final_joint_offset_deg"]) for r in free["records"]) > 2.0
+    (learnt,), _ = run_campaign(CampaignOptions(**common, runtime=RuntimeConfig(attitude_offset=True)))
+    assert learnt["attitude_refused_runs"] == 0  # the moments learnt: nothing to refuse
+
+
 def test_targets_dispersed_in_the_shipped_policy_s_domain(shipped_policy):
     domain = Policy(shipped_policy).target_domain.to_json()
     assert domain["kind"] == "reach"
