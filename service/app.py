@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import sys
 import time
 from collections.abc import AsyncIterator, Callable
@@ -65,6 +66,8 @@ def create_app(settings: ServiceSettings | None = None, policy: PolicyLike | Non
         config = replace(config, attitude_offset=True)
         if settings.attitude_inertia_std is not None:
             config = replace(config, attitude_inertia_prior_std=settings.attitude_inertia_std)
+        if settings.attitude_offset_limit_deg is not None:
+            config = replace(config, attitude_offset_limit=math.radians(settings.attitude_offset_limit_deg))
     state = ServiceState(settings, Metrics())
     app = ServiceApp(title="ffsm", version="1", description=DESCRIPTION, max_body_size=settings.max_body_bytes,
                      lifespan=_lifespan(state, policy, config), redirect_slashes=False)

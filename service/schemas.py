@@ -225,6 +225,9 @@ class ModelInfo(BaseModel):
     attitude_inertia_prior_std: float | None = Field(None, description=(
         "Where it does: the prior standard deviation of the base's principal moments' relative error it learns "
         "with the offset (FFSM_ATTITUDE_INERTIA_STD; 0: the model's moments taken as exact); null otherwise."))
+    attitude_offset_limit_deg: float | None = Field(None, description=(
+        "Where it does: the largest offset the attitude may teach a session, deg, past which the session is refused "
+        "the update (FFSM_ATTITUDE_OFFSET_LIMIT_DEG); null otherwise."))
 
 
 class Status(BaseModel):

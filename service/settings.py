@@ -60,6 +60,11 @@ class ServiceSettings(BaseSettings):
     """With ``attitude_offset``: the prior standard deviation of the base's principal moments' relative error,
     learnt with the offset (:attr:`runtime.RuntimeConfig.attitude_inertia_prior_std`, whose default applies where
     unset; 0: the model's moments are exact). Set without ``attitude_offset``, the service refuses to start."""
+    attitude_offset_limit_deg: float | None = Field(default=None, gt=0, allow_inf_nan=False)
+    """With ``attitude_offset``: the largest offset the attitude may teach a session, deg, past which the session
+    is refused the update (:attr:`runtime.RuntimeConfig.attitude_offset_limit`, whose 2° applies where unset; a
+    finite angle: a service always refuses a run away). Set without ``attitude_offset``, the service refuses to
+    start."""
     overload_busy: float = Field(default=0.9, gt=0, le=1)
     """Shed load (503 + ``Retry-After``) while the event loop ran behind its schedule more than this share
     of the last second (:class:`service.batching.LoadGuard`; 1: never, the share stays below 1)."""
@@ -124,12 +129,12 @@ class ServiceSettings(BaseSettings):
     model_sha256: str | None = None
     """The sha256 the served model file must have; another file is refused at start."""
 
-    @field_validator("attitude_inertia_std")
+    @field_validator("attitude_inertia_std", "attitude_offset_limit_deg")
     @classmethod
     def _inertia_needs_the_offset(cls, value: float | None, info: ValidationInfo) -> float | None:
         if value is not None and not info.data.get("attitude_offset"):
-            raise ValueError("the base's moments are learnt with the offset from the attitude: set "
-                             "FFSM_ATTITUDE_OFFSET=1 too, or leave this unset")
+            raise ValueError("it sets how the offset is learnt from the attitude: set FFSM_ATTITUDE_OFFSET=1 too, "
+                             "or leave this unset")
         return value
 
     @field_validator("model_path", "target_domain", "model_sha256", mode="before")

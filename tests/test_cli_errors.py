@@ -354,11 +354,16 @@ def test_a_bad_setting_from_the_environment_is_one_line(paths: Paths, monkeypatc
 
 
 @pytest.mark.parametrize(("env", "names"), [
-    ({"FFSM_ATTITUDE_INERTIA_STD": "0.1"}, ("FFSM_ATTITUDE_INERTIA_STD", "learnt with the offset from the attitude",
+    ({"FFSM_ATTITUDE_INERTIA_STD": "0.1"}, ("FFSM_ATTITUDE_INERTIA_STD", "how the offset is learnt from the attitude",
                                             "ffsm_attitude_offset=1", "'0.1'")),
     ({"FFSM_ATTITUDE_OFFSET": "1", "FFSM_ATTITUDE_INERTIA_STD": "1"}, ("FFSM_ATTITUDE_INERTIA_STD", "less than 1")),
+    ({"FFSM_ATTITUDE_OFFSET_LIMIT_DEG": "3"}, ("FFSM_ATTITUDE_OFFSET_LIMIT_DEG", "ffsm_attitude_offset=1", "'3'")),
+    ({"FFSM_ATTITUDE_OFFSET": "1", "FFSM_ATTITUDE_OFFSET_LIMIT_DEG": "inf"}, ("FFSM_ATTITUDE_OFFSET_LIMIT_DEG",
+                                                                            "finite number")),
+    ({"FFSM_ATTITUDE_OFFSET": "1", "FFSM_ATTITUDE_OFFSET_LIMIT_DEG": "0"}, ("FFSM_ATTITUDE_OFFSET_LIMIT_DEG",
+                                                                          "greater than 0")),
 ])
-def test_the_inertia_prior_needs_the_attitude_offset_and_a_relative_error(
+def test_the_attitude_settings_need_the_attitude_offset_and_sound_values(
         env: dict[str, str], names: tuple[str, ...], paths: Paths, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:
     for k, v in env.items():

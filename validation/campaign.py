@@ -256,7 +256,9 @@ def run_campaign(opts: CampaignOptions) -> tuple[list[dict[str, Any]], list[list
                     learns = bool(info.get("attitude_offset"))
                     settings["runtime"] = settings["runtime"] | {"attitude_offset": learns} | (
                         {"attitude_inertia_prior_std": info["attitude_inertia_prior_std"]}
-                        if learns and info.get("attitude_inertia_prior_std") is not None else {})
+                        if learns and info.get("attitude_inertia_prior_std") is not None else {}) | (
+                        {"attitude_offset_limit": math.radians(info["attitude_offset_limit_deg"])}
+                        if learns and info.get("attitude_offset_limit_deg") is not None else {})
                     if ctrl_name == "dls-plan":
                         settings = {k: v for k, v in settings.items() if k != "plan_ranker_sha256"}
                         settings |= info.get("planner") or {}

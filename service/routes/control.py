@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from fastapi import APIRouter, Request
@@ -22,7 +23,8 @@ async def model_info(serving: ServingDep) -> dict[str, Any]:
     config = serving.controller.config
     return serving.controller.policy.describe() | {
         "planner": None if planning is None else planning.record, "attitude_offset": config.attitude_offset,
-        "attitude_inertia_prior_std": config.attitude_inertia_prior_std if config.attitude_offset else None}
+        "attitude_inertia_prior_std": config.attitude_inertia_prior_std if config.attitude_offset else None,
+        "attitude_offset_limit_deg": math.degrees(config.attitude_offset_limit) if config.attitude_offset else None}
 
 
 @router.post("/v1/act", response_model=schemas.ActResponse, responses=ERRORS | OVERLOADED, tags=["control"],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -86,14 +87,15 @@ def test_through_an_attitude_outage_the_service_predicts_the_attitude_as_the_run
         assert a["final_a_et_deg"] != pytest.approx(b["final_a_et_deg"], rel=1e-6)
 
 
-@pytest.mark.parametrize("inertia_std", [None, 0.0])
-def test_a_service_learning_the_offset_from_the_attitude_flies_as_the_runtime_does(toy_policy: Path,
-                                                                                   inertia_std: float | None) -> None:
+@pytest.mark.parametrize(("inertia_std", "limit_deg"), [(None, None), (0.0, 0.5)])
+def test_a_service_learning_the_offset_from_the_attitude_flies_as_the_runtime_does(
+        toy_policy: Path, inertia_std: float | None, limit_deg: float | None) -> None:
     """A service run with ``attitude_offset`` (``FFSM_ATTITUDE_OFFSET``), a +1° bias on joint 2: run for run the
     campaign over HTTP records what the in-process runtime with ``--attitude-offset`` records (the offset learnt
     by each run's end included), and its report says the service's estimator learnt the offset (so a replay
-    in-process flies the same runtime), with the moments' prior it was set with (``FFSM_ATTITUDE_INERTIA_STD``;
-    unset: the runtime's default)."""
+    in-process flies the same runtime), with the moments' prior and the offset's limit it was set with
+    (``FFSM_ATTITUDE_INERTIA_STD``, ``FFSM_ATTITUDE_OFFSET_LIMIT_DEG``; unset: the runtime's defaults); a limit
+    below the 1° bias refuses the runs the update, over HTTP as in-process."""
     import httpx
     import numpy as np
 
@@ -108,21 +110,30 @@ def test_a_service_learning_the_offset_from_the_attitude_flies_as_the_runtime_do
     common = dict(scenarios=("paper",), controllers=("policy",), model=toy_policy, runs=2,
                   loop=LoopConfig(max_steps=80), noise=NoiseConfig(bias_deg=1.0, bias_joint=2), seed=4)
     prior = RuntimeConfig().attitude_inertia_prior_std if inertia_std is None else inertia_std
-    runtime = RuntimeConfig(attitude_offset=True, attitude_inertia_prior_std=prior)
+    limit = RuntimeConfig().attitude_offset_limit if limit_deg is None else math.radians(limit_deg)
+    runtime = RuntimeConfig(attitude_offset=True, attitude_inertia_prior_std=prior, attitude_offset_limit=limit)
     (local,), _ = run_campaign(CampaignOptions(**common, runtime=runtime))
     (plain,), _ = run_campaign(CampaignOptions(**common))
     app = create_app(ServiceSettings(model_path=toy_policy, attitude_offset=True, plan_sessions=False,
-                                     **({} if inertia_std is None else {"attitude_inertia_std": inertia_std})))
+                                     **({} if inertia_std is None else {"attitude_inertia_std": inertia_std}),
+                                     **({} if limit_deg is None else {"attitude_offset_limit_deg": limit_deg})))
     with LiveServer(app) as srv:
         (remote,), _ = run_campaign(CampaignOptions(**common, url=srv.url))
         info = httpx.get(f"{srv.url}/v1/model").json()
     assert info["attitude_offset"] is True and info["attitude_inertia_prior_std"] == prior
+    assert info["attitude_offset_limit_deg"] == pytest.approx(math.degrees(limit))
     _same_records(local, remote, 80)
     assert remote["runtime"]["attitude_offset"] is True and local["runtime"]["attitude_offset"] is True
     assert remote["runtime"]["attitude_inertia_prior_std"] == prior == local["runtime"]["attitude_inertia_prior_std"]
-    assert (np.abs(remote["records"][0]["final_base_inertia_error"]).max() > 0) == (prior > 0)
+    assert remote["runtime"]["attitude_offset_limit"] == pytest.approx(limit) == local["runtime"]["attitude_offset_limit"]
+    assert remote["attitude_refused_runs"] == local["attitude_refused_runs"] == (2 if limit_deg else 0)
+    assert "final_joint_offset_deg" not in plain["records"][0]
     learnt = remote["records"][0]["final_joint_offset_deg"]  # what the service learnt, as the runtime did
-    assert len(learnt) == 7 and learnt[0] > 0.1 and "final_joint_offset_deg" not in plain["records"][0]
+    if limit_deg:  # refused: back at zero
+        assert learnt == [0.0] * 7 and remote["records"][0]["final_base_inertia_error"] == [0.0] * 3
+        return
+    assert (np.abs(remote["records"][0]["final_base_inertia_error"]).max() > 0) == (prior > 0)
+    assert len(learnt) == 7 and learnt[0] > 0.1
     assert plain["records"][0]["final_a_et_deg"] != local["records"][0]["final_a_et_deg"]
 
 
