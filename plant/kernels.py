@@ -1728,9 +1728,8 @@ ESTIMATOR_CONSTANTS = ("dt", "process_var", "gate_sigma", "max_rejections", "ada
 def estimate_and_observe(phi: np.ndarray, P: np.ndarray, rejections: np.ndarray, quat0: np.ndarray,
                          com0: np.ndarray, count0: np.ndarray, H0: np.ndarray, R: np.ndarray, m2: np.ndarray,
                          offset: np.ndarray, base_moments: np.ndarray, use_offset: bool, u: np.ndarray, z: np.ndarray,
-                         present: np.ndarray,
-                         q_meas: np.ndarray, has_q: bool, r0_meas: np.ndarray, has_r0: bool, observe: bool,
-                         qd: np.ndarray, tp: np.ndarray, td: np.ndarray, v0: np.ndarray, has_v0: np.ndarray,
+                         present: np.ndarray, q_meas: np.ndarray, has_q: bool, r0_meas: np.ndarray, has_r0: bool,
+                         observe: bool, qd: np.ndarray, tp: np.ndarray, td: np.ndarray, v0: np.ndarray, has_v0: np.ndarray,
                          w0: np.ndarray, has_w0: np.ndarray, pv: np.ndarray, constants: np.ndarray,
                          features: np.ndarray) -> tuple:
     """One update of :class:`runtime.estimator.StateEstimator` for ``N`` runs and, where ``observe``, the
@@ -1907,8 +1906,8 @@ def warm_up() -> dict[str, Any]:
         constants = np.array([0.03, 1e-6, 4.0, 8.0, 0.02, 3.0, 1e-6, 0.01])
         for flag in (False, True):  # each boolean argument is one type: both values run
             estimate_and_observe(phi, P1, np.zeros((1, 7), dtype=np.int64), q, r0, np.ones(1), H, P1, m2,
-                                 np.zeros((1, 7)), np.zeros((1, 3)), flag, u, phi, np.ones((1, 7), dtype=np.bool_), q, flag, r0, flag,
-                                 flag, u, tp, td, r0, no_run, r0, no_run, pv, constants, features)
+                                 np.zeros((1, 7)), np.zeros((1, 3)), flag, u, phi, np.ones((1, 7), dtype=np.bool_),
+                                 q, flag, r0, flag, flag, u, tp, td, r0, no_run, r0, no_run, pv, constants, features)
         lo, hi = np.full((1, 7), -0.15), np.full((1, 7), 0.15)
         project_onto(u, u, G, d, d < 0.3, lo, hi, 60, np.ones(1, dtype=np.bool_))
         lengths = np.cumsum(DEFAULT_PARAMS.lengths[::-1])[::-1][1:].copy()

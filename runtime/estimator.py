@@ -492,7 +492,7 @@ def _base_from_model_reference(quat0: np.ndarray, H0_base__B: np.ndarray, arm1: 
 
 
 def _refuse_implausible(x: np.ndarray, Px: np.ndarray, refused: np.ndarray, informed: np.ndarray, limit: float,
-                        prior_P: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        prior_P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refuse the attitude's offset to the runs whose learnt offset ``x[:, :7]`` passes ``limit`` (rad) on any
     joint, unless a camera has informed it (``informed``): their ``[offset; inertia]`` set back to zero and its
     covariance to ``prior_P``, ``refused`` set. Returns ``(x, Px, refused)`` (new arrays where any changed)."""
@@ -616,14 +616,15 @@ class StateEstimator:
         P = np.full_like(phi, p0)
         R, m2 = _noise_state(phi.shape, self._filter, P, None, None)
         offset_prior = config.attitude_offset_prior_std if config.attitude_offset else config.camera_offset_prior_std
+        self._offset_prior_P = np.diag(np.r_[np.full(N_JOINTS, offset_prior ** 2),
+                                             np.full(3, config.attitude_inertia_prior_std ** 2)])
+        """The prior covariance of ``[offset; inertia]`` (a refused run's is set back to it)."""
         self._run = _RunState(
             phi=phi, P=P, rejections=np.zeros(phi.shape, dtype=np.int64), quat=quat,
             com=state.base_position + rotate_vector(quat_to_rotation(quat), arm.com),
             com_count=np.ones(self.num_runs), base_position=state.base_position, H_base__B=arm.H_base__B,
             R=R, m2=m2, offset=np.zeros_like(phi), inertia=np.zeros((self.num_runs, 3)),
-            offset_P=np.tile(np.diag(np.r_[np.full(N_JOINTS, offset_prior ** 2),
-                                           np.full(3, config.attitude_inertia_prior_std ** 2)]),
-                             (self.num_runs, 1, 1)),
+            offset_P=np.tile(self._offset_prior_P, (self.num_runs, 1, 1)),
             turn_var=np.full(self.num_runs, config.attitude_increment_std ** 2),
             turn_m2=np.full(self.num_runs, config.attitude_increment_std ** 2),
             turns=np.zeros(self.num_runs, dtype=np.int64),
@@ -631,8 +632,6 @@ class StateEstimator:
             attitude_refused=np.zeros(self.num_runs, dtype=bool),
             camera_informed=np.zeros(self.num_runs, dtype=bool),
         )
-        self._offset_prior_P = self._run.offset_P[0].copy() if self.num_runs else None
-        """The prior covariance of ``[offset; inertia]`` (a refused run's is set back to it)."""
 
     @property
     def state(self) -> PlantState:
