@@ -194,6 +194,11 @@ def _print_results(summaries: list[dict[str, Any]], traces: list[list[dict[str, 
     from validation.report import format_comparison, format_depth_table, format_runs, format_table, write_json
 
     print(format_table(summaries))
+    for s in summaries:
+        if s.get("attitude_refused_runs"):
+            print(f"{s['scenario']} / {s['controller']}: the attitude's offset refused in {s['attitude_refused_runs']} of "
+                  f"{s['runs']} runs (it passed the runtime's limit: the model of the base does not describe these "
+                  "runs; they flew on their joint measurements)")
     if depth := format_depth_table(summaries):
         print(f"\nsuccess by the target's depth (the wrist point's share of the arm's reach):\n{depth}")
     if show_runs:

@@ -109,6 +109,11 @@ def test_the_attitude_offset_reaches_the_runtime_and_the_report(tmp_path: Path) 
     assert sc["runtime"]["attitude_offset"] is True and sc["runtime"]["attitude_inertia_prior_std"] == 0.1
     assert sc["runtime"]["attitude_offset_limit"] == pytest.approx(math.radians(3.0))
     assert sc["records"][0]["attitude_refused"] is False and sc["attitude_refused_runs"] == 0
+    assert "the attitude's offset refused" not in res.stdout
+    res = ffsm("validate", "--scenario", "paper", "--runs", "1", "--controller", "dls-limits", "--max-steps", "120",
+               "--bias-deg", "1", "--attitude-offset", "--attitude-offset-limit", "0.1")
+    assert res.returncode == 1, res.stderr  # 120 steps reach nothing; the 1° bias passes the 0.1° limit
+    assert "paper / dls-limits: the attitude's offset refused in 1 of 1 runs" in res.stdout
     assert sc["noise"]["attitude_std_arcsec"] == 5.0 and sc["noise"]["bias_deg"] == 1.0  # on top of the bias
     assert sc["noise"]["attitude_outages"] == [[0.2, 0.1], [0.4, 1.0]]
     assert sc["noise_text"].endswith("attitude σ=5″, no attitude 0.2–0.3 s, no attitude 0.4–1.4 s")
