@@ -75,6 +75,13 @@ def positive_float(text: str) -> float:
     return value
 
 
+def positive_float_or_inf(text: str) -> float:
+    """A finite number > 0, or ``inf`` (a limit that may be switched off)."""
+    if text.strip().lower() in ("inf", "infinity"):
+        return math.inf
+    return positive_float(text)
+
+
 def non_negative_float(text: str) -> float:
     """A finite number >= 0."""
     value = _number(text, float, "a finite number >= 0")

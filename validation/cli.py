@@ -18,6 +18,7 @@ from ffsm.args import (
     non_negative_float,
     non_negative_int,
     positive_float,
+    positive_float_or_inf,
     positive_int,
     probability,
     readable_file,
@@ -143,13 +144,6 @@ def plan_config(args: argparse.Namespace) -> Any:
         raise CommandError("--plan-*: set the in-process dls-plan; over --url the service's own planner flies "
                            "(its FFSM_PLAN_* settings, GET /v1/model's planner)")
     return config
-
-
-def _limit_deg(text: str) -> float:
-    """An angle > 0 in degrees, or ``inf``."""
-    if text.strip().lower() in ("inf", "infinity"):
-        return math.inf
-    return positive_float(text)
 
 
 def _runtime(args: argparse.Namespace) -> Any:
@@ -527,7 +521,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--attitude-inertia-std", type=non_negative_float, metavar="S",
                    help="with --attitude-offset: the prior standard deviation of the base's principal moments' "
                         "relative error learnt with the offset (default 0.2; 0: the model's moments taken as exact)")
-    p.add_argument("--attitude-offset-limit", type=_limit_deg, metavar="DEG",
+    p.add_argument("--attitude-offset-limit", type=positive_float_or_inf, metavar="DEG",
                    help="with --attitude-offset: a run whose offset learnt from the attitude passes DEG on any joint "
                         "learns no more from it, its offset set back to zero (> 0, or inf: never; default 2)")
     p.add_argument("--uncertainty-kappa", type=non_negative_float,

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from plant.params import N_JOINTS
-from validation.pipeline import Measurement, StepOutput
+from validation.pipeline import Measurement, StepOutput, check_first_measurement
 
 
 class ServiceError(RuntimeError):
@@ -92,11 +92,10 @@ class HttpController:
 
     def _create(self, i: int, j: int, measurement: Measurement) -> None:
         """Run ``i``'s session, from row ``j`` of ``measurement`` (its first)."""
-        if measurement.base_quaternion_wxyz is None:
-            raise ValueError("the first step must measure every run, its base attitude included")
+        quat = check_first_measurement(measurement, len(self.sessions))
         self.sessions[i] = self._post("/v1/sessions", {
             "base_position": measurement.base_position[j].tolist(),
-            "base_quaternion_wxyz": measurement.base_quaternion_wxyz[j].tolist(),
+            "base_quaternion_wxyz": quat[j].tolist(),
             "joint_angles": measurement.joint_angles[j].tolist(),
             "target_position": self.target_position[i].tolist(), "target_direction": self.target_direction[i].tolist(),
             **({"controller": self.name} if self.name != "policy" else {})})["id"]

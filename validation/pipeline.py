@@ -96,6 +96,16 @@ class StepOutput:
     (:attr:`runtime.Estimate.attitude_refused`)."""
 
 
+def check_first_measurement(measurement: Measurement, runs: int) -> np.ndarray:
+    """A loop's first step measures all ``runs`` runs, their base attitude included (a session starts from it):
+    its attitudes ``(runs, 4)``, else ``ValueError``. Every :class:`LoopController` checks it before it starts
+    its runs."""
+    q = measurement.base_quaternion_wxyz
+    if measurement.joint_angles.shape[0] != runs or q is None:
+        raise ValueError("the first step must measure every run, its base attitude included")
+    return q
+
+
 class LoopController(Protocol):
     """A batch controller the harness drives; ``idx`` selects the active runs (0..n-1)."""
 
@@ -176,10 +186,9 @@ class RuntimeLoopController:
     def step(self, idx: np.ndarray, measurement: Measurement) -> StepOutput:
         m = measurement
         if self.session is None:
-            if idx.size != self.n or m.base_quaternion_wxyz is None:
-                raise ValueError("the first step must measure every run, its base attitude included")
+            quat = check_first_measurement(m, self.n)
             self.session = self.controller.session(
-                PlantState(m.base_position.copy(), m.base_quaternion_wxyz.copy(), m.joint_angles.copy()),
+                PlantState(m.base_position.copy(), quat.copy(), m.joint_angles.copy()),
                 self.target_position, self.target_direction)
         cam_p, cam_d = m.camera_rows()
         if isinstance(self.controller.policy, BaselinePolicy):

@@ -421,3 +421,18 @@ def test_dls_limits_baseline_is_the_plant_controller_on_the_observed_state() -> 
     obs, _ = build_observation(state, kin, np.zeros((20, 7)), tp, td)
     want = dls_limits_rates(kin, starts, tp, td, LimitsConfig())
     np.testing.assert_allclose(DlsLimits()(obs), want, atol=1e-9)
+
+
+def test_a_first_step_without_every_run_or_its_attitude_is_refused() -> None:
+    """Every loop controller starts its runs from the first measurement: one that misses a run or the base
+    attitude is refused with the reason (``validation.pipeline.check_first_measurement``), never started from."""
+    from validation.pipeline import Measurement, check_first_measurement
+
+    def first(n: int, quat: bool) -> Measurement:
+        return Measurement(np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)) if quat else None, np.zeros((n, 7)),
+                           np.ones(n, bool))
+
+    np.testing.assert_array_equal(check_first_measurement(first(3, True), 3), np.tile([1.0, 0, 0, 0], (3, 1)))
+    for m in (first(3, False), first(2, True)):
+        with pytest.raises(ValueError, match="the first step must measure every run, its base attitude included"):
+            check_first_measurement(m, 3)
