@@ -31,7 +31,8 @@ FIELD_RANGES: dict[str, str] = {
                      "pretrain_critic_updates", "success_hold_steps", "bc_q_filter_after_steps",
                      "residual_barrier_fade"), "non_negative"),
     **dict.fromkeys(("qdot_max", "wall_time_s", "updates_per_step", "obs_clip",
-                     "teacher_barrier_gamma", "teacher_d_safe", "teacher_d_active", "residual_scale"), "positive"),
+                     "teacher_barrier_gamma", "teacher_d_safe", "teacher_d_active", "residual_scale",
+                     "awr_temperature", "awr_max_weight"), "positive"),
     **dict.fromkeys(("gamma", "tau", "her_fraction"), "probability"),
     "shaping_gamma": "finite",
     "target_max_share": "share",
@@ -193,6 +194,18 @@ class TrainConfig:
     actor_q_weight: float = 1.0
     """Weight of the critic's -Q/|Q| term in the actor loss; 0 leaves behaviour cloning on the
     replay states alone (DAgger-like: the student's states, the teacher's labels)."""
+    actor_awr_weight: float = 0.0
+    """Weight α of the advantage-weighted regression onto the replayed actions in the actor loss
+    (AWAC, Nair et al. 2020; CRR, Wang et al. 2020; :mod:`training.learner`): the actor moves toward
+    the actions it took (exploration noise included) that the critics rate above its own, weighted by
+    ``exp(A / (awr_temperature σ_A))``, and never off the data's support, where the ``-Q`` term's
+    gradient can lead it; 0: off (set ``actor_q_weight`` 0 for the regression alone)."""
+    awr_temperature: float = 1.0
+    """With ``actor_awr_weight``: the temperature T of the weights, in units of the minibatch's standard
+    deviation of the advantage (smaller: only the best replayed actions count)."""
+    awr_max_weight: float = 20.0
+    """With ``actor_awr_weight``: the largest weight of one replayed action (before the weights are
+    normalised over the minibatch)."""
     bc_q_filter: bool = False
     """Q-filtered demonstrations (Nair et al. 2018): the behaviour-cloning term counts only the
     replayed states where the critics rate the teacher's action above the actor's,

@@ -9,11 +9,17 @@ The actor loss is ``-Q_1(s, μ(s)) / mean|Q_1|  +  β ‖μ(s) - a_teacher(s)‖
 (TD3+BC's normalisation); β = 0 is plain DDPG / TD3. With ``bc_q_filter`` the second term counts
 only the states where ``min_i Q_i(s, a_teacher) > min_i Q_i(s, μ(s))`` (Nair et al. 2018). With n-step
 batches the label is ``R + γ^m (1 - done) min_i Q'_i(s_{t+m}, ã')`` (``Batch.discount`` = γ^m).
+With ``actor_awr_weight`` the actor loss gains an advantage-weighted regression onto the replayed
+actions, ``α Σ_j w_j ‖μ(s_j) - a_j‖² / (qdot_max² Σ_j w_j)`` with ``w_j = min(exp(A_j / (T σ_A)), w_max)``
+and ``A_j = min_i Q_i(s_j, a_j) - min_i Q_i(s_j, μ(s_j))`` (AWAC, Nair et al. 2020; CRR, Wang et al.
+2020): the actor moves toward the actions it was seen to take that the critics rate above its own,
+and never off the data, where the ``-Q`` term's gradient can lead it.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,6 +48,9 @@ class UpdateStats:
     bc_fraction: float | None = None
     """With ``bc_q_filter``: the fraction of the minibatch where the critic preferred the teacher's
     action (the states imitated); ``None`` without the filter or without an actor step."""
+    awr_improving: float | None = None
+    """With ``actor_awr_weight``: the fraction of the minibatch whose replayed action the critics rate
+    above the actor's (``A_j > 0``); ``None`` without the term or without an actor step."""
 
 
 class Learner:
@@ -119,24 +128,40 @@ class Learner:
         self.critic_opt.step()
         return float(loss.detach()), float(qs[0].detach().mean())
 
+    def _min_q(self, obs_n: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """``min_i Q_i(s, a)`` over the critics, ``(B,)`` (the ensemble's minimum: ``Q_1`` alone is what
+        the actor climbs, so it flatters μ)."""
+        return torch.stack(self._q_values(self.critics, obs_n, act)).min(0).values
+
+    def awr_term(self, b: Batch, pi: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """The advantage-weighted regression of μ(s) = ``pi`` onto the replayed actions (module
+        docstring), and the fraction of the batch with ``A_j > 0``. σ_A is the batch's standard
+        deviation of ``A``; weights and advantages carry no gradient."""
+        with torch.no_grad():
+            obs_n = self._norm(b.obs)
+            adv = self._min_q(obs_n, b.action) - self._min_q(obs_n, pi.detach())
+            scale = self.cfg.awr_temperature * adv.std(unbiased=False).clamp_min(1e-8)
+            w = torch.exp((adv / scale).clamp(max=math.log(self.cfg.awr_max_weight)))
+        err = ((pi - b.action) / self.action_limit).pow(2).sum(-1)
+        return (w * err).sum() / w.sum(), float((adv > 0).to(err.dtype).mean())
+
     def actor_update(self, b: Batch, bc_weight: float, rl: bool = True,
-                     q_filter: bool | None = None) -> tuple[float, float, float | None]:
-        """One Adam step of the actor on ``-λ Q_1(s, μ(s)) + β·bc`` (``rl=False``: on ``β·bc`` alone).
+                     q_filter: bool | None = None) -> tuple[float, float, float | None, float | None]:
+        """One Adam step of the actor on ``-λ Q_1(s, μ(s)) + β·bc + α·awr`` (``rl=False``: on ``β·bc`` alone).
 
         λ = 1 / mean|Q_1(s, μ(s))| is a constant of the step (no gradient flows through it);
         bc = mean over the batch of ``‖μ(s) - a_teacher‖² / qdot_max²``, with ``bc_q_filter`` (and
         ``rl``) times the mask ``min_i Q_i(s, a_teacher) > min_i Q_i(s, μ(s))`` (``q_filter``, default
-        ``bc_q_filter``, switches it for this step). Returns (loss, bc, the mask's mean or ``None``).
+        ``bc_q_filter``, switches it for this step); α = ``actor_awr_weight`` and awr :meth:`awr_term`.
+        Returns (loss, bc, the mask's mean or ``None``, the share of ``A_j > 0`` or ``None``).
         """
         pi = self.actor(b.obs)
         err = ((pi - b.teacher_action) / self.action_limit).pow(2).sum(-1)
         fraction = None
         if rl and (self.cfg.bc_q_filter if q_filter is None else q_filter):
-            with torch.no_grad():  # the ensemble's minimum: Q_1 alone is what the actor climbs, so it flatters μ
+            with torch.no_grad():
                 obs_n = self._norm(b.obs)
-                q_teacher = torch.stack(self._q_values(self.critics, obs_n, b.teacher_action)).min(0).values
-                q_pi = torch.stack(self._q_values(self.critics, obs_n, pi.detach())).min(0).values
-                mask = (q_teacher > q_pi).to(err.dtype)
+                mask = (self._min_q(obs_n, b.teacher_action) > self._min_q(obs_n, pi.detach())).to(err.dtype)
             err = err * mask
             fraction = float(mask.mean())
         bc = err.mean()
@@ -145,10 +170,14 @@ class Learner:
             q1 = self.critics[0](self._norm(b.obs), pi / self.action_limit)
             lam = 1.0 / q1.abs().mean().detach().clamp_min(1e-6)
             loss = loss - self.cfg.actor_q_weight * lam * q1.mean()
+        improving = None
+        if rl and self.cfg.actor_awr_weight > 0:
+            awr, improving = self.awr_term(b, pi)
+            loss = loss + self.cfg.actor_awr_weight * awr
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.actor_opt.step()
-        return float(loss.detach()), float(bc.detach()), fraction
+        return float(loss.detach()), float(bc.detach()), fraction, improving
 
     @torch.no_grad()
     def soft_update(self, actor: bool = True) -> None:
@@ -167,9 +196,9 @@ class Learner:
         self.num_updates += 1
         if self.num_updates % self.cfg.policy_delay != 0:
             return UpdateStats(critic_loss, q_mean)
-        actor_loss, bc_loss, bc_fraction = self.actor_update(b, bc_weight, q_filter=q_filter)
+        actor_loss, bc_loss, bc_fraction, awr_improving = self.actor_update(b, bc_weight, q_filter=q_filter)
         self.soft_update()
-        return UpdateStats(critic_loss, q_mean, actor_loss, bc_loss, bc_fraction)
+        return UpdateStats(critic_loss, q_mean, actor_loss, bc_loss, bc_fraction, awr_improving)
 
     # -- persistence ---------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

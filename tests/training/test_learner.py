@@ -152,7 +152,7 @@ def test_actor_loss_normalises_q_and_the_bc_term():
     ln.critics = nn.ModuleList([LinearQ([0.5, -1.0, 0.0], [2.0, -3.0], -0.4)])
     b = _batch()
     beta = 1.7
-    loss, bc, _ = ln.actor_update(b, bc_weight=beta)
+    loss, bc, _, _ = ln.actor_update(b, bc_weight=beta)
 
     pi = torch.tanh(tb) * LIM                                      # the same for every row
     bc_want = (((pi - b.teacher_action) / LIM) ** 2).sum(-1).mean()
@@ -167,11 +167,62 @@ def test_actor_loss_normalises_q_and_the_bc_term():
     torch.testing.assert_close(ln.actor.net[-1].bias.grad, want_grad, rtol=1e-5, atol=1e-7)
 
 
+def test_awr_term_weights_the_replayed_actions_by_their_advantage():
+    """awr = Σ w ‖π(s) - a‖²/L² / Σ w, w = min(exp(A / (T σ_A)), w_max), A = min_i Q_i(s, a) - min_i Q_i(s, π(s))."""
+    ln = _learner(actor_q_weight=0.0, actor_awr_weight=0.8, awr_temperature=0.5, awr_max_weight=50.0,
+                  twin_critics=True, actor_lr=0.0)
+    tb = torch.tensor([-1.0, -1.0])
+    _set_constant_actor(ln.actor, tb.tolist())
+    q1, q2 = LinearQ([0.0, 0.0, 0.0], [1.0, 0.0], 0.0), LinearQ([0.0, 0.0, 0.0], [0.0, 2.0], 0.0)
+    ln.critics = nn.ModuleList([q1, q2])
+    b = _batch()
+    beta = 0.3
+    loss, bc, fraction, improving = ln.actor_update(b, bc_weight=beta)
+
+    pi = torch.tanh(tb) * LIM
+
+    def qmin(a):
+        return torch.minimum(a[..., 0] / LIM, 2.0 * a[..., 1] / LIM)
+
+    adv = qmin(b.action) - qmin(pi)
+    w = torch.exp(adv / (0.5 * adv.std(unbiased=False))).clamp(max=50.0)
+    assert (w == 50.0).any() and (w < 50.0).any()         # the case exercises the cap and the exponential
+    err = (((pi - b.action) / LIM) ** 2).sum(-1)
+    awr_want = (w * err).sum() / w.sum()
+    bc_want = (((pi - b.teacher_action) / LIM) ** 2).sum(-1).mean()
+    assert fraction is None and improving == pytest.approx(float((adv > 0).float().mean()))
+    assert 0 < improving < 1
+    assert loss == pytest.approx(float(beta * bc_want + 0.8 * awr_want), rel=1e-6)
+    # No gradient flows through the weights: d awr / d π = 2 Σ w (π - a) / (L² Σ w).
+    dloss_dpi = 2 * beta * (pi - 0.1) / LIM**2 + 0.8 * 2 * (w[:, None] * (pi - b.action)).sum(0) / (LIM**2 * w.sum())
+    torch.testing.assert_close(ln.actor.net[-1].bias.grad, dloss_dpi * LIM * (1 - torch.tanh(tb) ** 2),
+                               rtol=1e-5, atol=1e-7)
+    # Off by default, and never in pretraining (rl=False).
+    assert _learner().actor_update(b, bc_weight=1.0)[3] is None
+    assert ln.actor_update(b, bc_weight=beta, rl=False)[3] is None
+
+
+def test_awr_alone_pulls_the_actor_toward_the_better_replayed_actions():
+    """With the critic's −Q term off, the regression moves μ toward the replayed action the critic
+    prefers, never past the data: 400 steps from μ = 0 with replayed actions ±0.2 and Q = a_1."""
+    ln = _learner(actor_q_weight=0.0, actor_awr_weight=1.0, awr_temperature=0.2, actor_lr=0.05)
+    _set_constant_actor(ln.actor, [0.0, 0.0])
+    ln.critics = nn.ModuleList([LinearQ([0.0, 0.0, 0.0], [1.0, 0.0], 0.0)])
+    n = 64
+    sign = torch.where(torch.arange(n) % 2 == 0, 1.0, -1.0)
+    b = Batch(obs=torch.zeros(n, OBS), action=torch.stack([0.2 * sign, torch.zeros(n)], -1), reward=torch.zeros(n),
+              next_obs=torch.zeros(n, OBS), done=torch.zeros(n), teacher_action=torch.zeros(n, ACT))
+    for _ in range(400):
+        ln.actor_update(b, bc_weight=0.0)
+    mu = ln.actor(torch.zeros(1, OBS))[0]
+    assert 0.1 < float(mu[0]) <= 0.2 + 1e-3 and abs(float(mu[1])) < 1e-3
+
+
 def test_actor_loss_without_rl_is_behaviour_cloning_alone():
     ln = _learner(actor_lr=0.0)
     _set_constant_actor(ln.actor, [0.0, 0.0])
     b = _batch()
-    loss, bc, _ = ln.actor_update(b, bc_weight=2.0, rl=False)
+    loss, bc, _, _ = ln.actor_update(b, bc_weight=2.0, rl=False)
     assert bc == pytest.approx(2 * (0.1 / LIM) ** 2, rel=1e-6)
     assert loss == pytest.approx(2.0 * bc, rel=1e-6)
 

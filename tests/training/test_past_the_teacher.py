@@ -142,14 +142,14 @@ def test_q_filter_imitates_only_where_the_critic_prefers_the_teacher():
     teacher = torch.tensor([[0.2, 0.1], [-0.2, 0.0], [0.1, -0.3], [0.0, 0.05]])
     b = Batch(obs=torch.zeros(4, 3), action=torch.zeros(4, 2), reward=torch.zeros(4), next_obs=torch.zeros(4, 3),
               done=torch.zeros(4), teacher_action=teacher)
-    _, bc, fraction = ln.actor_update(b, bc_weight=1.0)
+    _, bc, fraction, _ = ln.actor_update(b, bc_weight=1.0)
     preferred = teacher.sum(-1) > 0  # Q(s, a_T) > Q(s, μ(s)) = 0: rows 0 and 3
     want = ((teacher / 0.5) ** 2).sum(-1) * preferred
     assert fraction == pytest.approx(0.5)
     assert bc == pytest.approx(float(want.mean()), rel=1e-6)
     # Without the filter (and in pretraining, rl=False) every row counts.
-    _, bc_all, none = ln.actor_update(b, bc_weight=1.0, rl=False)
-    assert none is None and bc_all == pytest.approx(float(((teacher / 0.5) ** 2).sum(-1).mean()), rel=1e-6)
+    _, bc_all, none, no_awr = ln.actor_update(b, bc_weight=1.0, rl=False)
+    assert none is None and no_awr is None and bc_all == pytest.approx(float(((teacher / 0.5) ** 2).sum(-1).mean()), rel=1e-6)
 
 
 def _buffer_two_envs() -> ReplayBuffer:
