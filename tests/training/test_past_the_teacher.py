@@ -278,6 +278,31 @@ def test_q_filter_waits_for_its_start_step(tmp_path):
     assert after["bc_fraction"] is not None and 0.0 <= after["bc_fraction"] <= 1.0
 
 
+def test_advantage_weighted_regression_trains_in_the_trainer_and_parses_from_the_command_line(tmp_path):
+    import argparse
+
+    from training.cli import config_overrides, register
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    register(sub)
+    args = sub.choices["train"].parse_args(["--out", "run", "--preset", "residual-limits", "--actor-q-weight", "0",
+                                            "--actor-awr-weight", "1", "--awr-temperature", "0.5"])
+    cfg = preset("residual-limits", **config_overrides(args))
+    assert (cfg.actor_q_weight, cfg.actor_awr_weight, cfg.awr_temperature, cfg.awr_max_weight) == (0.0, 1.0, 0.5, 20.0)
+    for name in ("awr_temperature", "awr_max_weight"):
+        with pytest.raises(ValueError, match=f"{name}: expected a finite number > 0"):
+            preset("fast", **{name: 0.0})
+    tr = Trainer(_tiny_residual(bc_q_filter=False, actor_q_weight=0.0, actor_awr_weight=1.0), tmp_path / "run")
+    while tr.env_steps < 400:
+        tr.iteration()
+    stats = tr.update_means.pop()
+    assert stats["bc_fraction"] is None and stats["awr_improving"] is not None and 0.0 <= stats["awr_improving"] <= 1.0
+    plain = Trainer(_tiny_residual(bc_q_filter=False), tmp_path / "plain")
+    while plain.env_steps < 400:
+        plain.iteration()
+    assert plain.update_means.pop()["awr_improving"] is None
+
+
 def test_settle_tells_a_converging_controller_from_one_that_stops_at_the_threshold():
     starts = np.array([PAPER_STARTS["table3-test1"], PAPER_STARTS["fig13"]])
 
