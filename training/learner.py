@@ -133,12 +133,12 @@ class Learner:
         the actor climbs, so it flatters μ)."""
         return torch.stack(self._q_values(self.critics, obs_n, act)).min(0).values
 
-    def awr_term(self, b: Batch, pi: torch.Tensor) -> tuple[torch.Tensor, float]:
+    def awr_term(self, b: Batch, obs_n: torch.Tensor, pi: torch.Tensor) -> tuple[torch.Tensor, float]:
         """The advantage-weighted regression of μ(s) = ``pi`` onto the replayed actions (module
-        docstring), and the fraction of the batch with ``A_j > 0``. σ_A is the batch's standard
-        deviation of ``A``; weights and advantages carry no gradient."""
+        docstring; ``obs_n`` the batch's normalised observations), and the fraction of the batch with
+        ``A_j > 0``. σ_A is the batch's standard deviation of ``A``; weights and advantages carry no
+        gradient."""
         with torch.no_grad():
-            obs_n = self._norm(b.obs)
             adv = self._min_q(obs_n, b.action) - self._min_q(obs_n, pi.detach())
             scale = self.cfg.awr_temperature * adv.std(unbiased=False).clamp_min(1e-8)
             w = torch.exp((adv / scale).clamp(max=math.log(self.cfg.awr_max_weight)))
@@ -156,23 +156,23 @@ class Learner:
         Returns (loss, bc, the mask's mean or ``None``, the share of ``A_j > 0`` or ``None``).
         """
         pi = self.actor(b.obs)
+        obs_n = self._norm(b.obs)  # the normaliser is frozen: one evaluation serves every critic call
         err = ((pi - b.teacher_action) / self.action_limit).pow(2).sum(-1)
         fraction = None
         if rl and (self.cfg.bc_q_filter if q_filter is None else q_filter):
             with torch.no_grad():
-                obs_n = self._norm(b.obs)
                 mask = (self._min_q(obs_n, b.teacher_action) > self._min_q(obs_n, pi.detach())).to(err.dtype)
             err = err * mask
             fraction = float(mask.mean())
         bc = err.mean()
         loss = bc_weight * bc
         if rl and self.cfg.actor_q_weight > 0:
-            q1 = self.critics[0](self._norm(b.obs), pi / self.action_limit)
+            q1 = self.critics[0](obs_n, pi / self.action_limit)
             lam = 1.0 / q1.abs().mean().detach().clamp_min(1e-6)
             loss = loss - self.cfg.actor_q_weight * lam * q1.mean()
         improving = None
         if rl and self.cfg.actor_awr_weight > 0:
-            awr, improving = self.awr_term(b, pi)
+            awr, improving = self.awr_term(b, obs_n, pi)
             loss = loss + self.cfg.actor_awr_weight * awr
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()
