@@ -31,6 +31,9 @@ from training.config import TrainConfig
 from training.networks import Critic, make_actor
 from training.replay import Batch
 
+_AWR_LOG_FLOOR = -50.0
+"""The smallest log-weight of the advantage-weighted regression (a weight of about 2e-22)."""
+
 
 @dataclass(frozen=True)
 class UpdateStats:
@@ -137,11 +140,12 @@ class Learner:
         """The advantage-weighted regression of μ(s) = ``pi`` onto the replayed actions (module
         docstring; ``obs_n`` the batch's normalised observations), and the fraction of the batch with
         ``A_j > 0``. σ_A is the batch's standard deviation of ``A``; weights and advantages carry no
-        gradient."""
+        gradient. Each weight is at least ``exp(_AWR_LOG_FLOOR)``, so a batch whose advantages are all
+        equal (σ_A = 0) regresses onto the plain mean instead of dividing zero by zero."""
         with torch.no_grad():
             adv = self._min_q(obs_n, b.action) - self._min_q(obs_n, pi.detach())
             scale = self.cfg.awr_temperature * adv.std(unbiased=False).clamp_min(1e-8)
-            w = torch.exp((adv / scale).clamp(max=math.log(self.cfg.awr_max_weight)))
+            w = torch.exp((adv / scale).clamp(_AWR_LOG_FLOOR, math.log(self.cfg.awr_max_weight)))
         err = ((pi - b.action) / self.action_limit).pow(2).sum(-1)
         return (w * err).sum() / w.sum(), float((adv > 0).to(err.dtype).mean())
 

@@ -197,6 +197,14 @@ def test_awr_term_weights_the_replayed_actions_by_their_advantage():
     dloss_dpi = 2 * beta * (pi - 0.1) / LIM**2 + 0.8 * 2 * (w[:, None] * (pi - b.action)).sum(0) / (LIM**2 * w.sum())
     torch.testing.assert_close(ln.actor.net[-1].bias.grad, dloss_dpi * LIM * (1 - torch.tanh(tb) ** 2),
                                rtol=1e-5, atol=1e-7)
+    # A batch whose advantages are all equal (σ_A = 0, here every replayed action is the actor's) is a plain
+    # mean, not 0/0.
+    same = b._replace(action=pi.expand(4, ACT).clone())
+    awr_same, _ = ln.awr_term(same, ln.actor.normalizer(same.obs), ln.actor(same.obs))
+    assert float(awr_same) == pytest.approx(0.0, abs=1e-12)
+    shifted = same._replace(action=same.action - 0.05)    # every advantage the same and negative
+    awr_shifted, share = ln.awr_term(shifted, ln.actor.normalizer(shifted.obs), ln.actor(shifted.obs))
+    assert share == 0.0 and float(awr_shifted) == pytest.approx(ACT * (0.05 / LIM) ** 2, rel=1e-5)
     # Off by default, and never in pretraining (rl=False).
     assert _learner().actor_update(b, bc_weight=1.0)[3] is None
     assert ln.actor_update(b, bc_weight=beta, rl=False)[3] is None
