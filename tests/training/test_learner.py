@@ -201,10 +201,10 @@ def test_awr_term_weights_the_replayed_actions_by_their_advantage():
     # mean, not 0/0.
     same = b._replace(action=pi.expand(4, ACT).clone())
     awr_same, _ = ln.awr_term(same, ln.actor.normalizer(same.obs), ln.actor(same.obs))
-    assert float(awr_same) == pytest.approx(0.0, abs=1e-12)
+    assert float(awr_same.detach()) == pytest.approx(0.0, abs=1e-12)
     shifted = same._replace(action=same.action - 0.05)    # every advantage the same and negative
     awr_shifted, share = ln.awr_term(shifted, ln.actor.normalizer(shifted.obs), ln.actor(shifted.obs))
-    assert share == 0.0 and float(awr_shifted) == pytest.approx(ACT * (0.05 / LIM) ** 2, rel=1e-5)
+    assert share == 0.0 and float(awr_shifted.detach()) == pytest.approx(ACT * (0.05 / LIM) ** 2, rel=1e-5)
     # Off by default, and never in pretraining (rl=False).
     assert _learner().actor_update(b, bc_weight=1.0)[3] is None
     assert ln.actor_update(b, bc_weight=beta, rl=False)[3] is None
@@ -222,7 +222,7 @@ def test_awr_alone_pulls_the_actor_toward_the_better_replayed_actions():
               next_obs=torch.zeros(n, OBS), done=torch.zeros(n), teacher_action=torch.zeros(n, ACT))
     for _ in range(400):
         ln.actor_update(b, bc_weight=0.0)
-    mu = ln.actor(torch.zeros(1, OBS))[0]
+    mu = ln.actor(torch.zeros(1, OBS))[0].detach()
     assert 0.1 < float(mu[0]) <= 0.2 + 1e-3 and abs(float(mu[1])) < 1e-3
 
 
