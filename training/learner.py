@@ -136,14 +136,19 @@ class Learner:
         the actor climbs, so it flatters μ)."""
         return torch.stack(self._q_values(self.critics, obs_n, act)).min(0).values
 
-    def awr_term(self, b: Batch, obs_n: torch.Tensor, pi: torch.Tensor) -> tuple[torch.Tensor, float]:
+    def awr_term(self, b: Batch, obs_n: torch.Tensor, pi: torch.Tensor,
+                 q_pi: torch.Tensor | None = None) -> tuple[torch.Tensor, float]:
         """The advantage-weighted regression of μ(s) = ``pi`` onto the replayed actions (module
         docstring; ``obs_n`` the batch's normalised observations), and the fraction of the batch with
-        ``A_j > 0``. σ_A is the batch's standard deviation of ``A``; weights and advantages carry no
-        gradient. Each weight is at least ``exp(_AWR_LOG_FLOOR)``, so a batch whose advantages are all
-        equal (σ_A = 0) regresses onto the plain mean instead of dividing zero by zero."""
+        ``A_j > 0``. ``q_pi`` is ``min_i Q_i(s, μ(s))`` where the caller has it already (the Q-filter
+        computes the same), else it is computed here. σ_A is the batch's standard deviation of ``A``;
+        weights and advantages carry no gradient. Each weight is at least ``exp(_AWR_LOG_FLOOR)``, so a
+        batch whose advantages are all equal (σ_A = 0) regresses onto the plain mean instead of
+        dividing zero by zero."""
         with torch.no_grad():
-            adv = self._min_q(obs_n, b.action) - self._min_q(obs_n, pi.detach())
+            if q_pi is None:
+                q_pi = self._min_q(obs_n, pi.detach())
+            adv = self._min_q(obs_n, b.action) - q_pi
             scale = self.cfg.awr_temperature * adv.std(unbiased=False).clamp_min(1e-8)
             w = torch.exp((adv / scale).clamp(_AWR_LOG_FLOOR, math.log(self.cfg.awr_max_weight)))
         err = ((pi - b.action) / self.action_limit).pow(2).sum(-1)
@@ -162,10 +167,11 @@ class Learner:
         pi = self.actor(b.obs)
         obs_n = self._norm(b.obs)  # the normaliser is frozen: one evaluation serves every critic call
         err = ((pi - b.teacher_action) / self.action_limit).pow(2).sum(-1)
-        fraction = None
+        fraction = q_pi = None
         if rl and (self.cfg.bc_q_filter if q_filter is None else q_filter):
             with torch.no_grad():
-                mask = (self._min_q(obs_n, b.teacher_action) > self._min_q(obs_n, pi.detach())).to(err.dtype)
+                q_pi = self._min_q(obs_n, pi.detach())  # the regression below reuses it
+                mask = (self._min_q(obs_n, b.teacher_action) > q_pi).to(err.dtype)
             err = err * mask
             fraction = float(mask.mean())
         bc = err.mean()
@@ -176,7 +182,7 @@ class Learner:
             loss = loss - self.cfg.actor_q_weight * lam * q1.mean()
         improving = None
         if rl and self.cfg.actor_awr_weight > 0:
-            awr, improving = self.awr_term(b, obs_n, pi)
+            awr, improving = self.awr_term(b, obs_n, pi, q_pi)
             loss = loss + self.cfg.actor_awr_weight * awr
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -210,6 +210,45 @@ def test_awr_term_weights_the_replayed_actions_by_their_advantage():
     assert ln.actor_update(b, bc_weight=beta, rl=False)[3] is None
 
 
+def test_q_filter_and_awr_together_share_the_actors_value():
+    """With both the Q-filter and the regression on, the loss is the two hand-computed terms, and
+    ``min_i Q_i(s, μ(s))`` is evaluated once: each critic sees μ(s), the teacher's and the replayed
+    actions, three calls per step."""
+    ln = _learner(actor_q_weight=0.0, actor_awr_weight=0.6, awr_temperature=1.0, awr_max_weight=20.0,
+                  bc_q_filter=True, twin_critics=True, actor_lr=0.0)
+    tb = torch.tensor([0.2, -0.4])
+    _set_constant_actor(ln.actor, tb.tolist())
+    calls = []
+
+    class Counted(LinearQ):
+        def forward(self, obs_n, act_scaled):
+            calls.append(1)
+            return super().forward(obs_n, act_scaled)
+
+    ln.critics = nn.ModuleList([Counted([0.1, 0.0, 0.0], [1.0, 0.0], 0.0), Counted([0.0, 0.0, 0.0], [0.0, -1.0], 0.0)])
+    b = _batch()._replace(teacher_action=torch.tensor([[0.1, -0.3], [0.3, -0.3], [-0.2, 0.1], [0.0, 0.0]]),
+                          action=torch.tensor([[0.3, -0.4], [0.0, 0.2], [0.2, -0.3], [-0.3, 0.0]]))
+    beta = 0.9
+    loss, bc, fraction, improving = ln.actor_update(b, bc_weight=beta)
+    assert len(calls) == 3 * 2
+
+    pi = (torch.tanh(tb) * LIM).expand(4, ACT)
+    obs_n = ln.actor.normalizer(b.obs)
+
+    def qmin(a):
+        return torch.minimum(0.1 * obs_n[:, 0] + a[..., 0] / LIM, -a[..., 1] / LIM)
+
+    mask = (qmin(b.teacher_action) > qmin(pi)).float()
+    bc_want = ((((pi - b.teacher_action) / LIM) ** 2).sum(-1) * mask).mean()
+    adv = qmin(b.action) - qmin(pi)
+    assert 0 < float(mask.mean()) < 1 and 0 < float((adv > 0).float().mean()) < 1   # both terms select
+    w = torch.exp(adv / adv.std(unbiased=False)).clamp(max=20.0)
+    awr_want = (w * (((pi - b.action) / LIM) ** 2).sum(-1)).sum() / w.sum()
+    assert fraction == pytest.approx(float(mask.mean())) and improving == pytest.approx(float((adv > 0).float().mean()))
+    assert bc == pytest.approx(float(bc_want), rel=1e-6)
+    assert loss == pytest.approx(float(beta * bc_want + 0.6 * awr_want), rel=1e-6)
+
+
 def test_awr_alone_pulls_the_actor_toward_the_better_replayed_actions():
     """With the critic's −Q term off, the regression moves μ toward the replayed action the critic
     prefers, never past the data: 400 steps from μ = 0 with replayed actions ±0.2 and Q = a_1."""
