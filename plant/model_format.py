@@ -51,6 +51,10 @@ KEY_TRAINING_CONFIG = "ffsm.training_config"  # JSON
 KEY_EVALUATION = "ffsm.evaluation"  # JSON
 KEY_GIT_COMMIT = "ffsm.git_commit"
 KEY_MODEL_VERSION = "ffsm.model_version"
+# JSON, optional: the training config's fields that the export changed, {field: [trained, exported]}
+# (``ffsm export --target-fade``); ``ffsm.training_config`` holds the exported values, so that it
+# rebuilds the graph.
+KEY_EXPORT_OVERRIDES = "ffsm.export_overrides"
 
 REQUIRED_KEYS = (KEY_FORMAT_VERSION, KEY_OBSERVATION_LAYOUT, KEY_ACTION_LIMIT, KEY_DT, KEY_TARGET_DOMAIN,
                  KEY_OBSERVATION_PARAMS)
@@ -105,5 +109,5 @@ __all__ = [
     "OBS_DIM", "OBSERVATION_LAYOUT", "FORMAT_VERSION", "INPUT_NAME", "OUTPUT_NAME", "ACTION_DIM", "REQUIRED_KEYS",
     "KEY_FORMAT_VERSION", "KEY_OBSERVATION_LAYOUT", "KEY_ACTION_LIMIT", "KEY_DT", "KEY_TARGET_DOMAIN",
     "KEY_OBSERVATION_PARAMS", "KEY_TRAINING_CONFIG", "KEY_EVALUATION", "KEY_GIT_COMMIT", "KEY_MODEL_VERSION",
-    "layout_json", "single_target_domain", "target_domain_json", "set_metadata",
+    "KEY_EXPORT_OVERRIDES", "layout_json", "single_target_domain", "target_domain_json", "set_metadata",
 ]

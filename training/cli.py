@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pickle
 import types
 import typing
@@ -146,7 +147,16 @@ def _export(args: argparse.Namespace) -> int:
             raise CommandError(f"--evaluation: expected a JSON object (ffsm evaluate --json), {args.evaluation!r} "
                                f"holds a {type(evaluation).__name__}")
     checkpoint_file("--run", args.run)
-    path = export_run(args.run, args.out, evaluation_json=args.evaluation)
+    fade = None
+    if args.target_fade is not None:
+        distance, angle_deg = args.target_fade
+        fade = (distance, math.radians(angle_deg))
+    try:
+        path = export_run(args.run, args.out, evaluation_json=args.evaluation, target_fade=fade)
+    except ValueError as exc:
+        if fade is None:
+            raise
+        raise CommandError(f"--target-fade: {exc}") from None
     print(f"wrote {path}")
     return 0
 
@@ -446,6 +456,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=writable_file, default="models/policy.onnx", help="ONNX file (default %(default)s)")
     p.add_argument("--evaluation", type=readable_file,
                    help="JSON file of an evaluation (ffsm evaluate --json) to store in the metadata")
+    p.add_argument("--target-fade", type=positive_float, nargs=2, metavar=("DISTANCE_M", "ANGLE_DEG"),
+                   help="a residual actor only: its correction fades at the target as min(1, d_et / DISTANCE_M + "
+                        "a_et / ANGLE_DEG)^2 instead of its training fade, so the DLS command rules the last approach "
+                        "from further out (the weights are unchanged; the metadata records both fades)")
     p.set_defaults(func=_export)
 
     p = sub.add_parser("evaluate", help="evaluate an ONNX policy on random held-out starts (no safety filter)")

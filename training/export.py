@@ -9,6 +9,7 @@ from __future__ import annotations
 import inspect
 import json
 import subprocess
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -76,13 +77,15 @@ def policy_metadata(env_cfg: EnvConfig, cfg: _Config | None = None, evaluation: 
 
 def export_actor(actor: Actor | Chooser, path: str | Path, cfg: _Config | None = None,
                  env_cfg: EnvConfig | None = None, evaluation: dict[str, Any] | None = None,
-                 version: str = "0.1.0") -> Path:
+                 version: str = "0.1.0", overrides: dict[str, list[Any]] | None = None) -> Path:
     """Write ``actor`` to ``path`` (one file, opset ≥ 18, dynamic batch) with its metadata.
 
     ``env_cfg``: the env it was trained on (default: that of ``cfg``, its ``env_config()``, or the
     default env without ``cfg``); its rate limit must be the actor's output scale. A
     :class:`training.networks.Chooser` records its candidate settings, and its graph's input is the
-    observation with their commands (:func:`plant.observation.with_candidates`).
+    observation with their commands (:func:`plant.observation.with_candidates`). ``overrides``: the
+    fields of ``cfg`` that the export changed from training, ``{field: [trained, exported]}``
+    (:func:`with_target_fade`), written as ``ffsm.export_overrides``.
     """
     if env_cfg is None:
         env_cfg = cfg.env_config() if cfg is not None else EnvConfig()
@@ -94,8 +97,10 @@ def export_actor(actor: Actor | Chooser, path: str | Path, cfg: _Config | None =
     model = _Exported(actor.eval()).eval()
     params = actor.observation_params if isinstance(actor, Chooser) else None
     example = torch.zeros(2, OBS_DIM if params is None else params.input_dim)
-    proto = onnx_graph(model, example, mf.INPUT_NAME, mf.OUTPUT_NAME,
-                       policy_metadata(env_cfg, cfg, evaluation, version, params))
+    metadata = policy_metadata(env_cfg, cfg, evaluation, version, params)
+    if overrides:
+        metadata[mf.KEY_EXPORT_OVERRIDES] = json.dumps(overrides)
+    proto = onnx_graph(model, example, mf.INPUT_NAME, mf.OUTPUT_NAME, metadata)
     # Atomic: a kill during the export never leaves a truncated model where a good one was.
     return atomic_write(path, lambda f: f.write(proto.SerializeToString()))
 
@@ -139,6 +144,25 @@ def read_checkpoint(checkpoint: str | Path) -> dict[str, Any]:
     return d
 
 
+def with_target_fade(d: dict[str, Any], distance: float, angle: float) -> tuple[dict[str, Any], dict[str, list[Any]]]:
+    """A residual actor's checkpoint ``d`` whose correction fades at the target over ``distance`` (m)
+    and ``angle`` (rad) instead of the fade it was trained with (the weights are the same: the fade
+    is a fixed factor of the graph, :class:`training.networks.ResidualSpec`), and the fields changed,
+    ``{field: [trained, exported]}``. A wider fade hands the last approach to the DLS command sooner."""
+    if "chooser" in d:
+        raise ValueError("target fade: a chooser's run has no residual correction to fade")
+    cfg = TrainConfig.from_dict(d["config"])
+    if not cfg.residual:
+        raise ValueError("target fade: the run's actor is not residual (its config has residual = false), so it has "
+                         "no correction to fade")
+    if not (distance > 0 and angle > 0):
+        raise ValueError(f"target fade: expected a distance > 0 m and an angle > 0 rad, got {distance!r} and {angle!r}")
+    changed = {"residual_fade_distance": [cfg.residual_fade_distance, float(distance)],
+               "residual_fade_angle": [cfg.residual_fade_angle, float(angle)]}
+    faded = replace(cfg, residual_fade_distance=float(distance), residual_fade_angle=float(angle))
+    return {**d, "config": asdict(faded)}, changed
+
+
 def _actor_from(d: dict[str, Any]) -> tuple[Actor, TrainConfig]:
     cfg = TrainConfig.from_dict(d["config"])
     actor = make_actor(cfg, OBS_DIM, N_JOINTS, cfg.env_config().qdot_max)
@@ -172,12 +196,20 @@ def without_records(evaluation: Any) -> Any:
     return evaluation
 
 
-def export_run(run: str | Path, out: str | Path, evaluation_json: str | None = None) -> Path:
+def export_run(run: str | Path, out: str | Path, evaluation_json: str | None = None,
+               target_fade: tuple[float, float] | None = None) -> Path:
     """Export the run ``run`` (a folder or its ``best_actor.pt``: a DDPG or DAgger run's actor, or a
-    :mod:`training.chooser` run's chooser) to ``out``, with the evaluation JSON ``evaluation_json``."""
-    actor, cfg = load_run(run)
+    :mod:`training.chooser` run's chooser) to ``out``, with the evaluation JSON ``evaluation_json``;
+    ``target_fade`` (m, rad): a residual actor's fade at the target in place of its training one
+    (:func:`with_target_fade`)."""
+    overrides = None
+    if target_fade is None:
+        actor, cfg = load_run(run)
+    else:
+        d, overrides = with_target_fade(read_checkpoint(run), *target_fade)
+        actor, cfg = _actor_from(d)
     evaluation = without_records(json.loads(Path(evaluation_json).read_text())) if evaluation_json else None
     if isinstance(evaluation, dict) and isinstance(evaluation.get("model"), str):
         evaluation["model"] = Path(evaluation["model"]).name  # the file evaluated, not where it lay on that machine
-    return export_actor(actor, out, cfg, evaluation=evaluation)
+    return export_actor(actor, out, cfg, evaluation=evaluation, overrides=overrides)
 

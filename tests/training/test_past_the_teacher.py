@@ -120,6 +120,58 @@ def test_residual_actor_exports_to_one_onnx_graph_equal_to_torch(tmp_path, fade)
     assert np.abs(want - obs[:, S["dls_rates"]]).max() > 1e-3  # the correction is really there
 
 
+def test_export_target_fade_widens_the_residual_fade_and_records_both(tmp_path, capsys):
+    """``ffsm export --target-fade 0.05 2``: the graph is the trained weights with the correction fading
+    over 2° instead of 1° (equal to that torch actor, and to the trained one wherever both fades are 1),
+    the metadata's training config rebuilds it, ``ffsm.export_overrides`` records both fades; a
+    non-residual run is refused with a message naming the flag."""
+    import json
+    from dataclasses import asdict
+
+    from ffsm.cli import main
+
+    cfg = replace(RESIDUAL, residual_fade_distance=0.05, residual_fade_angle=math.radians(1.0))
+    actor = _trained_looking(make_actor(cfg, OBS_DIM, 7, LIM))
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save({"actor": actor.state_dict(), "eval": {}, "config": asdict(cfg)}, run / "best_actor.pt")
+    out = tmp_path / "wide.onnx"
+    assert main(["export", "--run", str(run), "--out", str(out), "--target-fade", "0.05", "2"]) == 0
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    meta = sess.get_modelmeta().custom_metadata_map
+    assert json.loads(meta[mf.KEY_EXPORT_OVERRIDES]) == {
+        "residual_fade_distance": [0.05, 0.05], "residual_fade_angle": [math.radians(1.0), math.radians(2.0)]}
+    wide_cfg = TrainConfig.from_dict(json.loads(meta[mf.KEY_TRAINING_CONFIG]))
+    assert wide_cfg == replace(cfg, residual_fade_angle=math.radians(2.0))
+    wide = make_actor(wide_cfg, OBS_DIM, 7, LIM)
+    wide.load_state_dict(actor.state_dict())
+    obs, _ = _env_obs(64)
+    obs[:32, S["d_et"]], obs[:32, S["a_et"]] = 0.01, math.radians(1.2)  # inside the 2° fade, outside the 1° one
+    got = sess.run(None, {mf.INPUT_NAME: obs})[0]
+    np.testing.assert_allclose(got, wide(torch.from_numpy(obs)).detach().numpy(), atol=1e-5, rtol=0)
+    trained = actor(torch.from_numpy(obs)).detach().numpy()
+    far = (obs[32:, S["d_et"]][:, 0] > 0.05) | (obs[32:, S["a_et"]][:, 0] > math.radians(2.0))
+    assert far.any()
+    np.testing.assert_allclose(got[32:][far], trained[32:][far], atol=1e-5, rtol=0)  # both fades are 1 there
+    # Near the target the correction is (0.2 + 0.6)² = 0.64 of the trained one's.
+    dls = obs[:32, S["dls_rates"]]
+    inside = (np.abs(trained[:32]) < LIM - 1e-4) & (np.abs(got[:32]) < LIM - 1e-4)  # left alone by the output clip
+    assert inside.sum() > 32
+    np.testing.assert_allclose((got[:32] - dls)[inside], 0.64 * (trained[:32] - dls)[inside], atol=2e-5, rtol=0)
+    # Without the flag: no overrides key. A run without a residual is refused, naming the flag.
+    assert main(["export", "--run", str(run), "--out", str(tmp_path / "same.onnx")]) == 0
+    plain = ort.InferenceSession(str(tmp_path / "same.onnx"), providers=["CPUExecutionProvider"])
+    assert mf.KEY_EXPORT_OVERRIDES not in plain.get_modelmeta().custom_metadata_map
+    fast = preset("fast", hidden=8)
+    torch.save({"actor": make_actor(fast, OBS_DIM, 7, LIM).state_dict(), "eval": {}, "config": asdict(fast)},
+               tmp_path / "fast.pt")
+    capsys.readouterr()
+    assert main(["export", "--run", str(tmp_path / "fast.pt"), "--out", str(tmp_path / "f.onnx"),
+                 "--target-fade", "0.05", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "--target-fade" in err and "not residual" in err and not (tmp_path / "f.onnx").exists()
+
+
 class LinearQ(nn.Module):
     """Q(s_n, a_scaled) = a_scaled · w: the critic prefers actions along ``w``."""
 
