@@ -152,11 +152,13 @@ def _export(args: argparse.Namespace) -> int:
         distance, angle_deg = args.target_fade
         fade = (distance, math.radians(angle_deg))
     try:
-        path = export_run(args.run, args.out, evaluation_json=args.evaluation, target_fade=fade)
+        path = export_run(args.run, args.out, evaluation_json=args.evaluation, target_fade=fade,
+                          barrier_fade=args.barrier_fade)
     except ValueError as exc:
-        if fade is None:
+        flags = [f for f, v in (("--target-fade", fade), ("--barrier-fade", args.barrier_fade)) if v is not None]
+        if not flags:
             raise
-        raise CommandError(f"--target-fade: {exc}") from None
+        raise CommandError(f"{', '.join(flags)}: {exc}") from None
     print(f"wrote {path}")
     return 0
 
@@ -460,6 +462,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a residual actor only: its correction fades at the target as min(1, d_et / DISTANCE_M + "
                         "a_et / ANGLE_DEG)^2 instead of its training fade, so the DLS command rules the last approach "
                         "from further out (the weights are unchanged; the metadata records both fades)")
+    p.add_argument("--barrier-fade", type=positive_float, metavar="WIDTH_M",
+                   help="a residual actor only: its correction also fades to 0 over WIDTH_M m of d_min down to the "
+                        "dls-limits barrier (d_safe + d_margin), so there the output is the DLS command itself "
+                        "(the weights are unchanged; the metadata records both settings)")
     p.set_defaults(func=_export)
 
     p = sub.add_parser("evaluate", help="evaluate an ONNX policy on random held-out starts (no safety filter)")

@@ -85,7 +85,7 @@ def export_actor(actor: Actor | Chooser, path: str | Path, cfg: _Config | None =
     :class:`training.networks.Chooser` records its candidate settings, and its graph's input is the
     observation with their commands (:func:`plant.observation.with_candidates`). ``overrides``: the
     fields of ``cfg`` that the export changed from training, ``{field: [trained, exported]}``
-    (:func:`with_target_fade`), written as ``ffsm.export_overrides``.
+    (:func:`with_fades`), written as ``ffsm.export_overrides``.
     """
     if env_cfg is None:
         env_cfg = cfg.env_config() if cfg is not None else EnvConfig()
@@ -144,23 +144,34 @@ def read_checkpoint(checkpoint: str | Path) -> dict[str, Any]:
     return d
 
 
-def with_target_fade(d: dict[str, Any], distance: float, angle: float) -> tuple[dict[str, Any], dict[str, list[Any]]]:
-    """A residual actor's checkpoint ``d`` whose correction fades at the target over ``distance`` (m)
-    and ``angle`` (rad) instead of the fade it was trained with (the weights are the same: the fade
-    is a fixed factor of the graph, :class:`training.networks.ResidualSpec`), and the fields changed,
-    ``{field: [trained, exported]}``. A wider fade hands the last approach to the DLS command sooner."""
+def with_fades(d: dict[str, Any], target: tuple[float, float] | None = None,
+               barrier: float | None = None) -> tuple[dict[str, Any], dict[str, list[Any]]]:
+    """A residual actor's checkpoint ``d`` whose correction fades differently from its training: at
+    the target over ``target`` = (distance m, angle rad) (``residual_fade_distance`` /
+    ``residual_fade_angle``), at the ``dls-limits`` barrier over ``barrier`` m
+    (``residual_barrier_fade``); ``None`` keeps the trained one. The weights are the same: a fade is
+    a fixed factor of the graph (:class:`training.networks.ResidualSpec`). Returns the checkpoint
+    and the fields changed, ``{field: [trained, exported]}``. A wider fade at the target hands the last
+    approach to the DLS command sooner; one at the barrier makes the output the command itself there."""
     if "chooser" in d:
-        raise ValueError("target fade: a chooser's run has no residual correction to fade")
+        raise ValueError("fade: a chooser's run has no residual correction to fade")
     cfg = TrainConfig.from_dict(d["config"])
     if not cfg.residual:
-        raise ValueError("target fade: the run's actor is not residual (its config has residual = false), so it has "
-                         "no correction to fade")
-    if not (distance > 0 and angle > 0):
-        raise ValueError(f"target fade: expected a distance > 0 m and an angle > 0 rad, got {distance!r} and {angle!r}")
-    changed = {"residual_fade_distance": [cfg.residual_fade_distance, float(distance)],
-               "residual_fade_angle": [cfg.residual_fade_angle, float(angle)]}
-    faded = replace(cfg, residual_fade_distance=float(distance), residual_fade_angle=float(angle))
-    return {**d, "config": asdict(faded)}, changed
+        raise ValueError("fade: the run's actor is not residual (its config has residual = false), so it has no "
+                         "correction to fade")
+    new: dict[str, float] = {}
+    if target is not None:
+        distance, angle = target
+        if not (distance > 0 and angle > 0):
+            raise ValueError(f"target fade: expected a distance > 0 m and an angle > 0 rad, got {distance!r} and "
+                             f"{angle!r}")
+        new |= {"residual_fade_distance": float(distance), "residual_fade_angle": float(angle)}
+    if barrier is not None:
+        if not barrier > 0:
+            raise ValueError(f"barrier fade: expected a width > 0 m, got {barrier!r}")
+        new["residual_barrier_fade"] = float(barrier)
+    changed = {k: [getattr(cfg, k), v] for k, v in new.items()}
+    return {**d, "config": asdict(replace(cfg, **new))}, changed
 
 
 def _actor_from(d: dict[str, Any]) -> tuple[Actor, TrainConfig]:
@@ -197,16 +208,16 @@ def without_records(evaluation: Any) -> Any:
 
 
 def export_run(run: str | Path, out: str | Path, evaluation_json: str | None = None,
-               target_fade: tuple[float, float] | None = None) -> Path:
+               target_fade: tuple[float, float] | None = None, barrier_fade: float | None = None) -> Path:
     """Export the run ``run`` (a folder or its ``best_actor.pt``: a DDPG or DAgger run's actor, or a
     :mod:`training.chooser` run's chooser) to ``out``, with the evaluation JSON ``evaluation_json``;
-    ``target_fade`` (m, rad): a residual actor's fade at the target in place of its training one
-    (:func:`with_target_fade`)."""
+    ``target_fade`` (m, rad) and ``barrier_fade`` (m): a residual actor's fades in place of its
+    training ones (:func:`with_fades`)."""
     overrides = None
-    if target_fade is None:
+    if target_fade is None and barrier_fade is None:
         actor, cfg = load_run(run)
     else:
-        d, overrides = with_target_fade(read_checkpoint(run), *target_fade)
+        d, overrides = with_fades(read_checkpoint(run), target_fade, barrier_fade)
         actor, cfg = _actor_from(d)
     evaluation = without_records(json.loads(Path(evaluation_json).read_text())) if evaluation_json else None
     if isinstance(evaluation, dict) and isinstance(evaluation.get("model"), str):

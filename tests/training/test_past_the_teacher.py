@@ -120,11 +120,12 @@ def test_residual_actor_exports_to_one_onnx_graph_equal_to_torch(tmp_path, fade)
     assert np.abs(want - obs[:, S["dls_rates"]]).max() > 1e-3  # the correction is really there
 
 
-def test_export_target_fade_widens_the_residual_fade_and_records_both(tmp_path, capsys):
+def test_export_fades_widen_the_residual_fades_and_record_both(tmp_path, capsys):
     """``ffsm export --target-fade 0.05 2``: the graph is the trained weights with the correction fading
     over 2° instead of 1° (equal to that torch actor, and to the trained one wherever both fades are 1),
-    the metadata's training config rebuilds it, ``ffsm.export_overrides`` records both fades; a
-    non-residual run is refused with a message naming the flag."""
+    the metadata's training config rebuilds it, ``ffsm.export_overrides`` records both fades;
+    ``--barrier-fade`` makes the output the DLS command at the barrier; a non-residual run is refused
+    with a message naming the flag."""
     import json
     from dataclasses import asdict
 
@@ -158,7 +159,24 @@ def test_export_target_fade_widens_the_residual_fade_and_records_both(tmp_path, 
     inside = (np.abs(trained[:32]) < LIM - 1e-4) & (np.abs(got[:32]) < LIM - 1e-4)  # left alone by the output clip
     assert inside.sum() > 32
     np.testing.assert_allclose((got[:32] - dls)[inside], 0.64 * (trained[:32] - dls)[inside], atol=2e-5, rtol=0)
-    # Without the flag: no overrides key. A run without a residual is refused, naming the flag.
+    # --barrier-fade 0.02: at d_min = d_safe + d_margin the output is the feature, 0.01 m above it half the correction.
+    bar = tmp_path / "bar.onnx"
+    assert main(["export", "--run", str(run), "--out", str(bar), "--barrier-fade", "0.02"]) == 0
+    bsess = ort.InferenceSession(str(bar), providers=["CPUExecutionProvider"])
+    assert json.loads(bsess.get_modelmeta().custom_metadata_map[mf.KEY_EXPORT_OVERRIDES]) == {
+        "residual_barrier_fade": [0.0, 0.02]}
+    o = obs.copy()
+    o[:, S["d_et"]], o[:, S["a_et"]] = 1.0, 1.0                     # the target fade is 1
+    o[:32, S["d_min"]] = cfg.teacher_d_safe + cfg.teacher_d_margin
+    o[32:, S["d_min"]] = cfg.teacher_d_safe + cfg.teacher_d_margin + 0.01
+    got = bsess.run(None, {mf.INPUT_NAME: o})[0]
+    np.testing.assert_allclose(got[:32], o[:32, S["dls_rates"]], atol=1e-6, rtol=0)
+    trained = actor(torch.from_numpy(o)).detach().numpy()
+    inside = (np.abs(trained[32:]) < LIM - 1e-4) & (np.abs(got[32:]) < LIM - 1e-4)
+    assert inside.sum() > 32
+    dls = o[32:, S["dls_rates"]]
+    np.testing.assert_allclose((got[32:] - dls)[inside], 0.5 * (trained[32:] - dls)[inside], atol=2e-5, rtol=0)
+    # Without the flags: no overrides key. A run without a residual is refused, naming the flag.
     assert main(["export", "--run", str(run), "--out", str(tmp_path / "same.onnx")]) == 0
     plain = ort.InferenceSession(str(tmp_path / "same.onnx"), providers=["CPUExecutionProvider"])
     assert mf.KEY_EXPORT_OVERRIDES not in plain.get_modelmeta().custom_metadata_map
@@ -170,6 +188,9 @@ def test_export_target_fade_widens_the_residual_fade_and_records_both(tmp_path, 
                  "--target-fade", "0.05", "2"]) == 2
     err = capsys.readouterr().err
     assert "--target-fade" in err and "not residual" in err and not (tmp_path / "f.onnx").exists()
+    assert main(["export", "--run", str(tmp_path / "fast.pt"), "--out", str(tmp_path / "f.onnx"),
+                 "--barrier-fade", "0.02"]) == 2
+    assert "--barrier-fade" in capsys.readouterr().err
 
 
 class LinearQ(nn.Module):
