@@ -159,7 +159,7 @@ def with_fades(d: dict[str, Any], target: tuple[float, float] | None = None,
     if not cfg.residual:
         raise ValueError("fade: the run's actor is not residual (its config has residual = false), so it has no "
                          "correction to fade")
-    new: dict[str, float] = {}
+    new: dict[str, Any] = {}
     if target is not None:
         distance, angle = target
         if not (distance > 0 and angle > 0):
