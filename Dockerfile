@@ -25,7 +25,7 @@ COPY runtime/ runtime/
 # The argument checks of the command line (stdlib only).
 COPY ffsm/__init__.py ffsm/args.py ffsm/
 COPY service/ service/
-COPY models/policy.onnx models/path_ranker.onnx models/
+COPY models/policy.onnx models/policy_paper_target.onnx models/path_ranker.onnx models/
 ENV PATH="/opt/venv/bin:${PATH}" \
     PYTHONPATH=/app \
     PYTHONDONTWRITEBYTECODE=1 \

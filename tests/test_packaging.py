@@ -53,7 +53,7 @@ def test_every_package_folder_is_in_the_explicit_package_list() -> None:
 def test_the_shipped_model_and_its_card_are_package_data_of_ffsm_models() -> None:
     assert SETUPTOOLS["package-dir"]["ffsm.models"] == "models"
     data = SETUPTOOLS["package-data"]["ffsm.models"]
-    assert {"policy.onnx", "policy.md", "path_ranker.onnx"} <= set(data)
+    assert {"policy.onnx", "policy.md", "path_ranker.onnx", "policy_paper_target.onnx"} <= set(data)
     for name in data:
         assert (ROOT / "models" / name).is_file(), name
 

@@ -79,7 +79,8 @@ def test_dockerfile_shape() -> None:
     env = _env_of(stage)
     assert env["FFSM_HOST"] == "0.0.0.0" and "FFSM_API_TOKEN" not in env  # the token comes from outside
     copies = [rest for w, rest in stage if w == "COPY" and "--from" not in rest]
-    assert "models/policy.onnx models/path_ranker.onnx models/" in copies  # the shipped model and path ranker
+    # the shipped models (any target, the paper's target) and the path ranker
+    assert "models/policy.onnx models/policy_paper_target.onnx models/path_ranker.onnx models/" in copies
     assert env["FFSM_MODEL_PATH"] == "/app/models/policy.onnx"
     assert not any(c.split()[0].rstrip("/") in ("training", "validation", ".") for c in copies)
     reqs = (ROOT / "service" / "requirements.txt").read_text()
