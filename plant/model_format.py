@@ -52,7 +52,7 @@ KEY_EVALUATION = "ffsm.evaluation"  # JSON
 KEY_GIT_COMMIT = "ffsm.git_commit"
 KEY_MODEL_VERSION = "ffsm.model_version"
 # JSON, optional: the training config's fields that the export changed, {field: [trained, exported]}
-# (``ffsm export --target-fade``); ``ffsm.training_config`` holds the exported values, so that it
+# (``ffsm export --target-fade`` / ``--barrier-fade``); ``ffsm.training_config`` holds the exported values, so it
 # rebuilds the graph.
 KEY_EXPORT_OVERRIDES = "ffsm.export_overrides"
 

@@ -161,17 +161,11 @@ def with_fades(d: dict[str, Any], target: tuple[float, float] | None = None,
                          "correction to fade")
     new: dict[str, Any] = {}
     if target is not None:
-        distance, angle = target
-        if not (distance > 0 and angle > 0):
-            raise ValueError(f"target fade: expected a distance > 0 m and an angle > 0 rad, got {distance!r} and "
-                             f"{angle!r}")
-        new |= {"residual_fade_distance": float(distance), "residual_fade_angle": float(angle)}
+        new |= {"residual_fade_distance": float(target[0]), "residual_fade_angle": float(target[1])}
     if barrier is not None:
-        if not barrier > 0:
-            raise ValueError(f"barrier fade: expected a width > 0 m, got {barrier!r}")
         new["residual_barrier_fade"] = float(barrier)
-    changed = {k: [getattr(cfg, k), v] for k, v in new.items()}
-    return {**d, "config": asdict(replace(cfg, **new))}, changed
+    faded = replace(cfg, **new)  # TrainConfig's own range checks judge the new values
+    return {**d, "config": asdict(faded)}, {k: [getattr(cfg, k), v] for k, v in new.items()}
 
 
 def _actor_from(d: dict[str, Any]) -> tuple[Actor, TrainConfig]:
