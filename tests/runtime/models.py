@@ -122,3 +122,22 @@ def sqrt_model(metadata: dict[str, str] | None = None) -> onnx.ModelProto:
         inits,
     )
     return _model(graph, metadata)
+
+
+def deviation_from_teacher(policy, env_cfg, steps: int = 40, n: int = 64, seed: int = 5) -> tuple[float, np.ndarray]:
+    """A shipped residual policy (a :class:`runtime.Policy`) flying ``n`` envs of ``env_cfg`` for
+    ``steps`` steps: the largest deviation of its command from the observation's clipped
+    ``dls_rates`` (its teacher's command), and the last observations."""
+    from plant.batch import ManipulatorBatch
+    from plant.observation import observation_slices
+
+    dls = observation_slices()["dls_rates"]
+    env = ManipulatorBatch(n, env_cfg, seed=seed)
+    obs = env.reset()
+    deviation = 0.0
+    for _ in range(steps):
+        out = policy.infer(obs)
+        teacher = np.clip(obs[:, dls], -policy.action_limit, policy.action_limit)
+        deviation = max(deviation, float(np.abs(out - teacher).max()))
+        obs, *_ = env.step(out)
+    return deviation, obs

@@ -15,10 +15,10 @@ import pytest
 from plant.batch import EnvConfig, ManipulatorBatch
 from plant.domain import DEFAULT_DOMAIN, sample_targets
 from plant.dynamics import PlantState
-from plant.observation import observation_slices
 from plant.params import PAPER_STARTS
 from runtime import Controller, Policy, TargetOutsideDomain
 from runtime.policy import ReachTarget
+from tests.runtime.models import deviation_from_teacher
 
 ROOT = Path(__file__).resolve().parents[2]
 MODEL = ROOT / "models" / "policy.onnx"
@@ -43,17 +43,10 @@ def test_it_declares_the_reach_domain_and_the_teacher_s_feature(policy: Policy) 
 def test_its_command_stays_within_the_residual_bound_of_the_teacher_s(policy: Policy) -> None:
     cfg = policy.training_config
     bound = cfg["residual_scale"] * policy.action_limit
-    env = ManipulatorBatch(64, EnvConfig(target_sampling="domain", dls_feature="dls-limits", start_set="mixed"), seed=5)
-    obs = env.reset()
-    dls = observation_slices()["dls_rates"]
-    deviation = []
-    for _ in range(40):
-        out = policy.infer(obs)
-        teacher = np.clip(obs[:, dls], -policy.action_limit, policy.action_limit)
-        deviation.append(np.abs(out - teacher).max())
-        obs, *_ = env.step(out)
-    assert max(deviation) <= bound + 1e-6
-    assert max(deviation) > 0  # a learned correction, not the teacher itself
+    deviation, _ = deviation_from_teacher(policy, EnvConfig(target_sampling="domain", dls_feature="dls-limits",
+                                                            start_set="mixed"))
+    assert deviation <= bound + 1e-6
+    assert deviation > 0  # a learned correction, not the teacher itself
 
 
 def test_the_controller_takes_any_target_of_the_domain_and_refuses_others(policy: Policy) -> None:

@@ -26,6 +26,7 @@ from plant.observation import observation_slices
 from plant.params import PAPER_STARTS, PAPER_TARGET_DIRECTION, PAPER_TARGET_POSITION
 from runtime import Controller, Policy, TargetOutsideDomain
 from runtime.policy import SingleTarget
+from tests.runtime.models import deviation_from_teacher
 
 ROOT = Path(__file__).resolve().parents[2]
 MODEL = ROOT / "models" / "policy_paper_target.onnx"
@@ -63,15 +64,8 @@ def test_its_metadata_records_the_fades_it_was_exported_with(policy: Policy) -> 
 def test_its_command_is_within_the_residual_bound_and_the_teacher_s_at_the_barrier(policy: Policy) -> None:
     cfg = policy.training_config
     bound = cfg["residual_scale"] * policy.action_limit
-    env = ManipulatorBatch(64, EnvConfig(dls_feature="dls-limits", start_set="mixed"), seed=5)
-    obs = env.reset()
-    deviation = []
-    for _ in range(40):
-        out = policy.infer(obs)
-        teacher = np.clip(obs[:, S["dls_rates"]], -policy.action_limit, policy.action_limit)
-        deviation.append(np.abs(out - teacher).max())
-        obs, *_ = env.step(out)
-    assert 0 < max(deviation) <= bound + 1e-6  # a learned correction, within its bound
+    deviation, obs = deviation_from_teacher(policy, EnvConfig(dls_feature="dls-limits", start_set="mixed"))
+    assert 0 < deviation <= bound + 1e-6  # a learned correction, within its bound
     at_barrier = obs.copy()
     at_barrier[:, S["d_min"]] = cfg["teacher_d_safe"] + cfg["teacher_d_margin"]
     teacher = np.clip(at_barrier[:, S["dls_rates"]], -policy.action_limit, policy.action_limit)
