@@ -21,6 +21,11 @@ from typing import NoReturn
 USAGE_ERROR = 2
 """Exit status of a refused argument or a user's fault found while running (argparse's own)."""
 
+MODEL_HELP = ("ONNX policy file, or the name of a shipped policy: any-target, paper-target (default FFSM_MODEL_PATH, "
+              "else ./models/policy.onnx if present, else the shipped any-target model)")
+"""The help of every command's ``--model`` (``evaluate``, ``validate``, ``serve``, ...); the names are those of
+:data:`runtime.model_file.SHIPPED_MODELS`, spelt here so that building a parser imports no runtime."""
+
 
 class CommandError(Exception):
     """A fault of the user found while a command runs; the message names the argument and what

@@ -1,7 +1,9 @@
 """Which ONNX policy file a command uses: the one resolution order of every ``ffsm`` command and the service.
 
 1. an explicit file: the command's ``--model`` flag, else the ``FFSM_MODEL_PATH`` environment variable
-   (an empty value counts as unset); a missing explicit file is an error naming the path and where it came from;
+   (an empty value counts as unset); a missing explicit file is an error naming the path and where it came from.
+   The value may also be the name of a shipped policy (:data:`SHIPPED_MODELS`: ``any-target``,
+   ``paper-target``), which names that file of the package (a file called so is ``./paper-target``);
 2. else ``models/policy.onnx`` in the working folder, if it is a file (a repository checkout, or a model the user
    put there);
 3. else the shipped model, package data of the distribution (``ffsm.models``: ``policy.onnx`` and its card
@@ -32,6 +34,11 @@ PACKAGE = "ffsm.models"
 MODEL_NAME = "policy.onnx"
 """The shipped model's file name inside :data:`PACKAGE` (its card is ``policy.md``)."""
 
+SHIPPED_MODELS = {"any-target": MODEL_NAME, "paper-target": "policy_paper_target.onnx"}
+"""The shipped policies by name, as ``--model`` and ``FFSM_MODEL_PATH`` take them: ``any-target``, the
+default (every target of its reach domain), and ``paper-target`` (the paper's target alone; the card's
+"For the paper's target alone"). Each is package data of :data:`PACKAGE`."""
+
 RULES = ("explicit", "working folder", "packaged")
 """The values of :attr:`ModelFile.rule`, in resolution order."""
 
@@ -45,7 +52,8 @@ class ModelFile:
     rule: str
     """Which rule chose it: one of :data:`RULES`."""
     origin: str
-    """Where it came from, in words: ``--model``, ``FFSM_MODEL_PATH``, ``./models/policy.onnx``, ``package ffsm.models``."""
+    """Where it came from, in words: ``--model``, ``FFSM_MODEL_PATH``, ``./models/policy.onnx``, ``package ffsm.models``
+    (``--model paper-target, package ffsm.models`` for a shipped policy named explicitly)."""
     sha256: str
     """sha256 of the file's bytes, 64 hex digits."""
 
@@ -63,13 +71,14 @@ class ModelFile:
         return {"path": str(self.path), "rule": self.rule, "origin": self.origin, "sha256": self.sha256}
 
 
-def packaged_model() -> Path:
-    """The shipped model's path: package data of :data:`PACKAGE`, or, in a source tree that is not installed,
-    ``models/policy.onnx`` beside the packages (:class:`~runtime.policy.PolicyLoadError` if neither exists)."""
-    path = packaged_file(MODEL_NAME)
+def packaged_model(name: str = MODEL_NAME) -> Path:
+    """The path of the shipped policy file ``name`` (default: the default model, ``policy.onnx``): package
+    data of :data:`PACKAGE`, or, in a source tree that is not installed, ``models/<name>`` beside the
+    packages (:class:`~runtime.policy.PolicyLoadError` if neither exists)."""
+    path = packaged_file(name)
     if path is None:
-        source_tree = Path(__file__).resolve().parents[1] / WORKING_FOLDER_MODEL
-        raise PolicyLoadError(f"the shipped model ({PACKAGE}/{MODEL_NAME}) is not installed and {source_tree} does "
+        source_tree = Path(__file__).resolve().parents[1] / WORKING_FOLDER_MODEL.parent / name
+        raise PolicyLoadError(f"the shipped model ({PACKAGE}/{name}) is not installed and {source_tree} does "
                               f"not exist; pass --model PATH or set {ENV_VAR}")
     return path
 
@@ -134,7 +143,8 @@ def resolve_model(explicit: str | os.PathLike[str] | None = None, *, origin: str
     """The model file by the one resolution order (module docstring).
 
     ``explicit`` is the command's ``--model`` value (``None`` or ``""``: not given), ``origin`` names where it came
-    from in messages. ``environ`` (default ``os.environ``) supplies ``FFSM_MODEL_PATH``, ``cwd`` (default the
+    from in messages; the name of a shipped policy (:data:`SHIPPED_MODELS`) names that file of the package.
+    ``environ`` (default ``os.environ``) supplies ``FFSM_MODEL_PATH``, ``cwd`` (default the
     working folder) the folder of rule 2. Raises :class:`~runtime.policy.PolicyLoadError` when the explicit
     file is missing, not a regular file (a directory, a named pipe: refused at once, never opened for
     reading) or unreadable, and when ``./models/policy.onnx`` exists but is not a regular file, naming the
@@ -142,15 +152,18 @@ def resolve_model(explicit: str | os.PathLike[str] | None = None, *, origin: str
     """
     env = os.environ if environ is None else environ
     base = Path.cwd() if cwd is None else Path(cwd)
-    given: tuple[Path, str] | None = None
+    given: tuple[str, str] | None = None
     if explicit is not None and str(explicit) != "":
-        given = Path(explicit), origin
+        given = str(explicit), origin
     elif env.get(ENV_VAR, ""):
-        given = Path(env[ENV_VAR]), ENV_VAR
+        given = env[ENV_VAR], ENV_VAR
     if given is not None:
-        path, where = given
-        full = (base / path.expanduser()).resolve()
-        return ModelFile(full, "explicit", where, regular_sha256(full, f"model file {str(path)!r} (from {where})"))
+        value, where = given
+        if value in SHIPPED_MODELS:  # the raw value: "./paper-target" is a file of that name
+            shipped = packaged_model(SHIPPED_MODELS[value])
+            return ModelFile(shipped, "explicit", f"{where} {value}, package {PACKAGE}", sha256_of(shipped))
+        full = (base / Path(value).expanduser()).resolve()
+        return ModelFile(full, "explicit", where, regular_sha256(full, f"model file {value!r} (from {where})"))
     local = base / WORKING_FOLDER_MODEL
     if os.path.lexists(local):  # there but not a regular file: refused, never passed over for the shipped model
         full = local.resolve()

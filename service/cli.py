@@ -8,7 +8,7 @@ import socket
 import sys
 from typing import Any
 
-from ffsm.args import CommandError, Parser, naming, port, positive_float, print_error
+from ffsm.args import MODEL_HELP, CommandError, Parser, naming, port, positive_float, print_error
 
 # The settings ``ffsm serve`` sets from a flag; every other one is only an FFSM_<NAME> variable.
 _FLAGS = {"host": "--host", "port": "--port", "model_path": "--model", "allow_insecure_bind": "--allow-insecure-bind",
@@ -20,8 +20,7 @@ _FLAGS = {"host": "--host", "port": "--port", "model_path": "--model", "allow_in
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default=None, help="bind address (default FFSM_HOST or 127.0.0.1)")
     parser.add_argument("--port", type=port, default=None, help="TCP port, 1..65535 (default FFSM_PORT or 8000)")
-    parser.add_argument("--model", default=None, help="ONNX policy (default FFSM_MODEL_PATH, else ./models/policy.onnx "
-                        "if present, else the shipped model)")
+    parser.add_argument("--model", default=None, help=MODEL_HELP)
     parser.add_argument("--allow-insecure-bind", action="store_true", default=None,
                         help="allow a non-loopback address without FFSM_API_TOKEN")
     parser.add_argument("--log-level", default=None, help="uvicorn log level (default FFSM_LOG_LEVEL or info)")

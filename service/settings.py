@@ -21,9 +21,10 @@ class ServiceSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="FFSM_", frozen=True, extra="ignore")
 
-    model_path: Path | None = None
-    """The ONNX policy served; unset: ``./models/policy.onnx`` if that file exists in the working folder, else the
-    shipped model (:func:`runtime.resolve_model`, the order of every ``ffsm`` command)."""
+    model_path: str | Path | None = None
+    """The ONNX policy served, a file or the name of a shipped policy (``any-target``, ``paper-target``); unset:
+    ``./models/policy.onnx`` if that file exists in the working folder, else the shipped model
+    (:func:`runtime.resolve_model`, the order of every ``ffsm`` command)."""
     api_token: SecretStr | None = None
     """If set, every path except ``/healthz`` and ``/readyz`` (the docs and the schema included) needs
     ``Authorization: Bearer <token>``, checked before the body is read (:class:`service.deps.RequestGate`)."""

@@ -88,8 +88,8 @@ def test_the_installed_wheel_runs_every_command_from_an_empty_folder(tmp_path: P
     ranker = _run([str(py), "-c", "from runtime.path_ranker import PathRanker, shipped_ranker; "
                    "print(PathRanker(shipped_ranker()).path)"], work, env, 60).stdout.strip()
     assert ranker == str(site / "ffsm" / "models" / "path_ranker.onnx"), ranker
-    paper = _run([str(py), "-c", "from runtime.model_file import packaged_file; from runtime import Policy; "
-                  "p = packaged_file('policy_paper_target.onnx'); print(p, Policy(p).target_domain.kind)"],
+    paper = _run([str(py), "-c", "from runtime import Policy, resolve_model; "  # the second policy by its name
+                  "p = resolve_model('paper-target').path; print(p, Policy(p).target_domain.kind)"],
                  work, env, 60).stdout.split()
     assert paper == [str(site / "ffsm" / "models" / "policy_paper_target.onnx"), "single"], paper
     model_line = f"model {packaged} (sha256 {SHIPPED_SHA256[:12]}, packaged: package ffsm.models)"

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ffsm.args import (
+    MODEL_HELP,
     CommandError,
     finite_float,
     http_url,
@@ -445,8 +446,7 @@ def _model(args: argparse.Namespace, command: str) -> Path | None:
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default=None, help="ONNX policy file (default FFSM_MODEL_PATH, else ./models/policy.onnx "
-                   "if present, else the shipped model)")
+    p.add_argument("--model", default=None, help=MODEL_HELP)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from runtime import ModelFile, PolicyLoadError, resolve_model
-from runtime.model_file import ENV_VAR, RULES, packaged_model
+from runtime.model_file import ENV_VAR, RULES, SHIPPED_MODELS, packaged_model
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "models" / "policy.onnx"
@@ -91,3 +91,36 @@ def test_the_description_names_path_sha256_prefix_and_rule(tmp_path: Path) -> No
     assert m.describe() == f"model {m.path} (sha256 {m.sha256_prefix}, packaged: package ffsm.models)"
     assert m.to_json() == {"path": str(m.path), "rule": "packaged", "origin": "package ffsm.models",
                            "sha256": m.sha256}
+
+
+@pytest.mark.parametrize(("name", "file"), sorted(SHIPPED_MODELS.items()))
+@pytest.mark.parametrize("via", ["flag", "env"])
+def test_a_shipped_policy_is_named_by_its_short_name(workdir: Path, name: str, file: str, via: str) -> None:
+    # The working folder holds a model of its own: the name still picks the package's file.
+    flag, environ = (name, {}) if via == "flag" else (None, {ENV_VAR: name})
+    m = resolve_model(flag, environ=environ, cwd=workdir)
+    where = "--model" if via == "flag" else ENV_VAR
+    assert m.rule == "explicit" and m.origin == f"{where} {name}, package ffsm.models"
+    assert m.path == packaged_model(file) and m.path.name == file
+    assert m.sha256 == _sha(ROOT / "models" / file)
+
+
+def test_the_two_shipped_policies_are_different_files() -> None:
+    paths = {resolve_model(name, environ={}).path for name in SHIPPED_MODELS}
+    assert len(paths) == len(SHIPPED_MODELS) == 2
+    assert resolve_model("any-target", environ={}).path == packaged_model()  # the default model
+
+
+def test_a_path_spelt_like_a_name_is_a_file(workdir: Path) -> None:
+    with pytest.raises(PolicyLoadError, match=r"model file '\./paper-target' \(from --model\): not found"):
+        resolve_model("./paper-target", environ={}, cwd=workdir)
+    (workdir / "paper-target").write_bytes(SHIPPED.read_bytes())
+    m = resolve_model("./paper-target", environ={}, cwd=workdir)
+    assert m.path == workdir / "paper-target" and m.origin == "--model"
+
+
+def test_every_commands_model_help_names_the_shipped_policies() -> None:
+    from ffsm.args import MODEL_HELP
+
+    listed = MODEL_HELP.split("shipped policy: ")[1].split(" (")[0].split(", ")
+    assert listed == list(SHIPPED_MODELS)

@@ -301,6 +301,25 @@ def test_default_model_path_is_the_shipped_model(monkeypatch, tmp_path) -> None:
         ServiceSettings().model_file()
 
 
+def test_a_shipped_policy_is_served_by_its_name(monkeypatch, tmp_path) -> None:
+    from runtime.model_file import packaged_model
+    from service.settings import ServiceSettings
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("FFSM_MODEL_PATH", "paper-target")
+    model = ServiceSettings().model_file()
+    assert model.path == packaged_model("policy_paper_target.onnx")
+    assert model.origin == "FFSM_MODEL_PATH or --model paper-target, package ffsm.models"
+    monkeypatch.setenv("FFSM_MODEL_PATH", "./paper-target")  # spelt as a path: a file of that name, kept as given
+    with pytest.raises(PolicyLoadError, match=r"'\./paper-target' \(from FFSM_MODEL_PATH or --model\): not found"):
+        ServiceSettings().model_file()
+    monkeypatch.delenv("FFSM_MODEL_PATH")
+    with make_client("paper-target") as c:  # type: ignore[arg-type]
+        info = c.get("/v1/model").json()
+        assert info["target_domain"]["kind"] == "single" and c.get("/readyz").json()["status"] == "ready"
+        assert c.post("/v1/act", json=STATE).status_code == 200
+
+
 def test_shipped_model_serves() -> None:
     from pathlib import Path
 
