@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ffsm.tables import text_table
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -47,13 +49,8 @@ def main() -> int:
             print(f"{name} failed (exit {res.returncode}):\n{res.stderr[-2000:]}", file=sys.stderr)
     rows = [(name, k, v) for name, d in results.items() for k, v in _flatten(d)]
     if rows:
-        w0 = max(len(r[0]) for r in rows)
-        w1 = max(len(r[1]) for r in rows)
-        print(f"{'bench'.ljust(w0)}  {'figure'.ljust(w1)}  value")
-        print(f"{'-' * w0}  {'-' * w1}  -----")
-        for name, k, v in rows:
-            val = f"{v:.4g}" if isinstance(v, float) else str(v)
-            print(f"{name.ljust(w0)}  {k.ljust(w1)}  {val}")
+        print(text_table(("bench", "figure", "value"),
+                         [(name, k, f"{v:.4g}" if isinstance(v, float) else str(v)) for name, k, v in rows]))
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 1 if failed else 0

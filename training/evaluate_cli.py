@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ffsm.tables import text_table
 from plant.batch import EnvConfig
 from plant.controllers import CLASSICAL_CONTROLLERS
 from plant.domain import DEFAULT_DOMAIN, DEPTH_LABELS, domain_sizes, random_target_share
@@ -56,9 +57,7 @@ def env_of(policy: Policy) -> EnvConfig:
 
 
 def _print_table(head: tuple[str, ...], rows: Sequence[tuple[str, ...]]) -> None:
-    widths = [max(len(x) for x in col) for col in zip(head, *rows, strict=True)]
-    for row in (head, tuple("-" * w for w in widths), *rows):
-        print("  ".join(x.ljust(w) for x, w in zip(row, widths, strict=True)))
+    print(text_table(head, rows))
 
 
 def _share_cell(row: dict) -> str:

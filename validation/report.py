@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from ffsm.tables import markdown_table, text_table
 from plant.domain import DEPTH_LABELS, success_by_depth
 from plant.params import DEFAULT_PARAMS
 from validation.harness import LoopConfig, LoopResult
@@ -162,15 +163,7 @@ def table_rows(summaries: list[dict[str, Any]]) -> list[tuple[str, ...]]:
 
 def format_table(summaries: list[dict[str, Any]]) -> str:
     """A plain-text table of the scenario summaries."""
-    rows = [TABLE_HEADER, *table_rows(summaries)]
-    widths = [max(len(r[i]) for r in rows) for i in range(len(TABLE_HEADER))]
-
-    def line(r: tuple[str, ...]) -> str:
-        return "  ".join(c.rjust(w) if i >= 3 else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True)))
-
-    out = [line(rows[0]), "  ".join("-" * w for w in widths)]
-    out += [line(r) for r in rows[1:]]
-    return "\n".join(out)
+    return text_table(TABLE_HEADER, table_rows(summaries), right_from=3)
 
 
 COMPARISON_HEADER = ("scenario", "controller", "runs", "success rate", "collisions", "stuck / timeout",
@@ -180,15 +173,15 @@ COMPARISON_HEADER = ("scenario", "controller", "runs", "success rate", "collisio
 
 def format_comparison(summaries: list[dict[str, Any]]) -> str:
     """The side-by-side Markdown table of policy vs baselines (the README's)."""
-    out = ["| " + " | ".join(COMPARISON_HEADER) + " |", "|" + "---|" * len(COMPARISON_HEADER)]
+    rows = []
     for s in summaries:
         att = f"{_fmt(s['mean_base_attitude_change_deg'], '.2f')} / {_fmt(s['max_base_attitude_change_deg'], '.2f')}"
-        out.append("| " + " | ".join((
+        rows.append((
             s["scenario"] + ("" if s["noise_text"] == "none" else f" ({s['noise_text']})"), f"`{s['controller']}`",
             str(s["runs"]), f"{100 * s['success_rate']:.1f} %", str(s["collisions"]), f"{s['stuck']} / {s['timeouts']}",
             _fmt(s["mean_time_to_converge_s"], ".1f"), att, _fmt(s["min_link_distance_m"], ".3f"),
-            _fmt(s["controller_us_per_step"], ".0f"))) + " |")
-    return "\n".join(out)
+            _fmt(s["controller_us_per_step"], ".0f")))
+    return markdown_table(COMPARISON_HEADER, rows)
 
 
 def format_depth_table(summaries: list[dict[str, Any]], markdown: bool = False) -> str:
@@ -203,11 +196,7 @@ def format_depth_table(summaries: list[dict[str, Any]], markdown: bool = False) 
         cells = [f"{100 * b['success_rate']:.1f} % of {b['episodes']} ({100 * b['collision_rate']:.1f} % coll.)"
                  if b["episodes"] else "-" for b in s["by_depth"]]
         body.append((s["scenario"], s["controller"], str(s["runs"]), *cells))
-    if markdown:
-        return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head),
-                          *("| " + " | ".join(r) + " |" for r in body)])
-    widths = [max(len(r[i]) for r in (head, *body)) for i in range(len(head))]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in (head, *body))
+    return markdown_table(head, body) if markdown else text_table(head, body)
 
 
 def format_runs(summary: dict[str, Any], limit: int = 10) -> str:
