@@ -77,8 +77,7 @@ def packaged_model(name: str = MODEL_NAME) -> Path:
     packages (:class:`~runtime.policy.PolicyLoadError` if neither exists)."""
     path = packaged_file(name)
     if path is None:
-        source_tree = Path(__file__).resolve().parents[1] / WORKING_FOLDER_MODEL.parent / name
-        raise PolicyLoadError(f"the shipped model ({PACKAGE}/{name}) is not installed and {source_tree} does "
+        raise PolicyLoadError(f"the shipped model ({PACKAGE}/{name}) is not installed and {_source_tree(name)} does "
                               f"not exist; pass --model PATH or set {ENV_VAR}")
     return path
 
@@ -96,8 +95,13 @@ def packaged_file(name: str) -> Path | None:
             return path.resolve()
     except ModuleNotFoundError:  # ffsm is not installed with its package data (a source tree, the service image)
         pass
-    source_tree = Path(__file__).resolve().parents[1] / WORKING_FOLDER_MODEL.parent / name
+    source_tree = _source_tree(name)
     return source_tree if source_tree.is_file() else None
+
+
+def _source_tree(name: str) -> Path:
+    """Where the shipped file ``name`` lies in a source tree: ``models/<name>`` beside the packages."""
+    return Path(__file__).resolve().parents[1] / WORKING_FOLDER_MODEL.parent / name
 
 
 def sha256_of(path: Path) -> str:
