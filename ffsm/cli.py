@@ -15,7 +15,7 @@ from pathlib import Path
 from ffsm.args import CommandError, Parser, print_error
 
 # Packages whose cli module adds subcommands, in the order of the help text.
-_COMMAND_MODULES = ("plant.cli", "training.cli", "validation.cli", "service.cli")
+_COMMAND_MODULES = ("plant.cli", "training.cli", "validation.cli", "runtime.cli", "service.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -34,6 +34,9 @@ PACKAGE = "ffsm.models"
 MODEL_NAME = "policy.onnx"
 """The shipped model's file name inside :data:`PACKAGE` (its card is ``policy.md``)."""
 
+CARD_NAME = "policy.md"
+"""The shipped models' card, beside them in :data:`PACKAGE`."""
+
 SHIPPED_MODELS = {"any-target": MODEL_NAME, "paper-target": "policy_paper_target.onnx"}
 """The shipped policies by name, as ``--model`` and ``FFSM_MODEL_PATH`` take them: ``any-target``, the
 default (every target of its reach domain), and ``paper-target`` (the paper's target alone; the card's

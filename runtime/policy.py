@@ -97,6 +97,11 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
+def _short(v: Sequence[float] | np.ndarray) -> str:
+    """A vector as ``(0.5, 1.6, 1)``: each value to 4 significant digits."""
+    return "(" + ", ".join(f"{float(x):.4g}" for x in v) + ")"
+
+
 def _direction(spec: Mapping[str, Any]) -> tuple[float, float, float]:
     d = spec_vector(spec, "direction")
     if math.hypot(*d) < 1e-9:
@@ -167,6 +172,10 @@ class TargetDomain(ABC):
     @abstractmethod
     def nominal_target(self) -> tuple[np.ndarray, np.ndarray]:
         """A target inside the domain (used when the paper's is not)."""
+
+    @abstractmethod
+    def summary(self) -> str:
+        """The domain in one short phrase (``ffsm models``' table)."""
 
     @cached_property
     def default_target(self) -> tuple[np.ndarray, np.ndarray]:
@@ -249,6 +258,9 @@ class SingleTarget(TargetDomain):
         return (f"is {error:.4g} rad from the trained target direction {self._d0.tolist()} "
                 f"(tolerance {self.angle_tolerance} rad)")
 
+    def summary(self) -> str:
+        return f"one target: {_short(self.position)} m, pointing {_short(self._d0)}"
+
     def nominal_target(self) -> tuple[np.ndarray, np.ndarray]:
         return self._p0, self._d0
 
@@ -301,6 +313,10 @@ class BoxTarget(TargetDomain):
     def angle_sentence(self, error: float) -> str:
         return f"is {error:.4g} rad from {self._d0.tolist()} (trained up to {self.max_angle} rad)"
 
+    def summary(self) -> str:
+        return (f"box {_short(self.position_low)} to {_short(self.position_high)} m, pointing within "
+                f"{math.degrees(self.max_angle):.3g}° of {_short(self._d0)}")
+
     def nominal_target(self) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self._box
         return 0.5 * (lo + hi), self._d0
@@ -338,6 +354,10 @@ class ReachTarget(TargetDomain):
     def nominal_target(self) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(PAPER_TARGET_POSITION, float), _unit(np.asarray(PAPER_TARGET_DIRECTION, float))
 
+    def summary(self) -> str:
+        return (f"reach: wrist point within {100 * self.domain.max_share:.1f} % of the {self.domain.reach:g} m reach, "
+                "any pointing")
+
 
 @dataclass(frozen=True)
 class AnyTarget(TargetDomain):
@@ -368,6 +388,9 @@ class AnyTarget(TargetDomain):
 
     def nominal_target(self) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(PAPER_TARGET_POSITION, float), _unit(np.asarray(PAPER_TARGET_DIRECTION, float))
+
+    def summary(self) -> str:
+        return "any target"
 
 
 

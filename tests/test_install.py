@@ -93,6 +93,11 @@ def test_the_installed_wheel_runs_every_command_from_an_empty_folder(tmp_path: P
                  work, env, 60).stdout.split()
     assert paper == [str(site / "ffsm" / "models" / "policy_paper_target.onnx"), "single"], paper
     model_line = f"model {packaged} (sha256 {SHIPPED_SHA256[:12]}, packaged: package ffsm.models)"
+    listed = json.loads(_run([str(venv / "bin" / "ffsm"), "models", "--json"], work, env, 60).stdout)
+    assert [(m["name"], m["model_file"]["path"]) for m in listed["models"]] == [
+        ("any-target", str(packaged)), ("paper-target", str(site / "ffsm" / "models" / "policy_paper_target.onnx"))]
+    assert (listed["default"]["rule"], listed["default"]["sha256"]) == ("packaged", SHIPPED_SHA256)
+    assert listed["card"] == str(site / "ffsm" / "models" / "policy.md"), listed["card"]
 
     demo = _run([str(venv / "bin" / "ffsm"), "demo"], work, env, 300)
     assert demo.stdout.splitlines()[0] == f"ffsm demo: {model_line}", demo.stdout[:500]

@@ -11,7 +11,7 @@ FORBIDDEN = ("torch", "training", "gymnasium", "fastapi")
 
 
 @pytest.mark.parametrize("module", ["runtime", "runtime.controller", "runtime.policy", "runtime.safety",
-                                    "runtime.estimator", "runtime.model_file"])
+                                    "runtime.estimator", "runtime.model_file", "runtime.cli"])
 def test_runtime_import_leaves_forbidden_modules_out(module: str) -> None:
     code = (f"import sys, {module}; bad = [m for m in {FORBIDDEN!r} if m in sys.modules "
             f"or any(k.startswith(m + '.') for k in sys.modules)]; print(','.join(bad))")

@@ -1,0 +1,120 @@
+"""``ffsm models``: which policies ship, what each is for, and what its file records.
+
+For each model (by default every shipped policy, :data:`runtime.model_file.SHIPPED_MODELS`; else the names or
+files given, resolved as ``--model`` resolves them), the file and its sha256, the targets it accepts (its
+``ffsm.target_domain``), how it acts (a residual on the ``dls-limits`` command, or the rates themselves) and the
+evaluation its export recorded (``ffsm.evaluation``), with the model every other command would pick from this
+folder. The model is loaded as the runtime loads it, so a file that the runtime would refuse is refused here
+with the same message. ``--json``: the same, with every model's full metadata (``GET /v1/model``'s), for
+machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from ffsm.args import CommandError, naming
+from ffsm.tables import text_table
+
+_HEAD = ("model", "file", "sha256", "targets", "acts as", "recorded evaluation (raw, no safety filter)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    parser = sub.add_parser("models", help="the shipped policies (or given files): targets, evaluation, sha256",
+                            description=__doc__.splitlines()[0] if __doc__ else None)
+    parser.add_argument("models", nargs="*", metavar="MODEL",
+                        help="a shipped policy's name (any-target, paper-target) or an ONNX policy file (default: "
+                             "every shipped policy)")
+    parser.add_argument("--json", action="store_true", help="print JSON (with each model's full metadata)")
+    parser.set_defaults(func=models)
+
+
+def _percent(rate: float) -> str:
+    return f"{100 * rate:.1f} %"
+
+
+def evaluation_headline(evaluation: Any) -> str:
+    """The recorded evaluation of a model file's ``ffsm.evaluation`` in one phrase: the policy's success and
+    self-collision rates, on how many starts (and targets) of which seed; ``"none recorded"`` without one.
+
+    Reads both shapes ``ffsm evaluate --json`` writes: one controller's figures at the top level
+    (``--targets paper``), or per controller under ``controllers`` (``--targets random``: the policy's row)."""
+    if not isinstance(evaluation, dict):
+        return "none recorded"
+    row = evaluation.get("controllers", {}).get("policy") if "controllers" in evaluation else evaluation
+    if not isinstance(row, dict) or not isinstance(row.get("success_rate"), int | float):
+        return "none recorded"
+    collisions = row.get("collision_rate")
+    figures = f"{_percent(row['success_rate'])} success" + (
+        f", {_percent(collisions)} self-collision" if isinstance(collisions, int | float) else "")
+    starts = evaluation.get("starts", "random")
+    what = f"{starts} starts" + (", targets of its domain" if evaluation.get("targets") == "random" else "")
+    episodes = row.get("episodes", evaluation.get("episodes"))
+    seed = evaluation.get("seed")
+    return (f"{figures} of {episodes if episodes is not None else '?'} ({what}"
+            + (f", seed {seed}" if seed is not None else "") + ")")
+
+
+def acts_as(policy: Any) -> str:
+    """How the graph makes its rates: a chooser's convex combination of its settings' commands, a residual
+    actor's correction of the observation's ``dls_rates`` command (``dls-limits`` where that respects the joint
+    range and the barrier, else the plain ``dls``) with the correction's bound from the recorded training
+    config, or the rates themselves, up to the action limit."""
+    params, config, limit = policy.observation_params, policy.training_config, policy.action_limit
+    if params.candidates:
+        return f"a choice among {len(params.candidates)} dls-limits settings"
+    if isinstance(config, dict) and config.get("residual"):
+        base = "dls-limits" if params.limits is not None else "dls"
+        scale = config.get("residual_scale")
+        return f"{base} + correction" + (f" ≤ {scale * limit:.3g} rad/s" if isinstance(scale, int | float) else "")
+    return f"rates ≤ {limit:g} rad/s"
+
+
+def describe_models(values: list[str]) -> dict[str, Any]:
+    """The JSON of ``ffsm models`` for ``values`` (empty: every shipped policy): ``default``, the model file that
+    a command without ``--model`` uses from this folder (:func:`runtime.resolve_model`), ``card``, the path of the
+    shipped models' card (``None`` if it is not installed), and ``models``, each
+    with its ``name`` (as given), ``model_file``, ``summary`` (the table's cells) and ``metadata``."""
+    from runtime import Policy, PolicyLoadError, resolve_model
+    from runtime.model_file import CARD_NAME, SHIPPED_MODELS, packaged_file
+
+    rows = []
+    for value in values or list(SHIPPED_MODELS):
+        try:
+            model_file = resolve_model(value, origin="MODEL")
+            policy = Policy(model_file.path)
+        except PolicyLoadError as exc:
+            raise CommandError(naming("MODEL", value, str(exc))) from None
+        meta = policy.describe()
+        summary = {"file": model_file.path.name, "sha256": model_file.sha256_prefix,
+                   "targets": policy.target_domain.summary(),
+                   "acts_as": acts_as(policy),
+                   "evaluation": evaluation_headline(policy.evaluation),
+                   "git_commit": policy.git_commit}
+        rows.append({"name": value, "model_file": model_file.to_json(), "summary": summary, "metadata": meta})
+    try:
+        default: dict[str, str] | str = resolve_model().to_json()
+    except PolicyLoadError as exc:  # e.g. ./models/policy.onnx is a folder: every command would refuse it too
+        default = f"none: {exc}"
+    card = packaged_file(CARD_NAME)
+    return {"default": default, "card": None if card is None else str(card), "models": rows}
+
+
+def models(args: argparse.Namespace) -> int:
+    """Print the table (or ``--json``) of the models."""
+    report = describe_models(list(args.models))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    rows = [(m["name"], s["file"], s["sha256"], s["targets"], s["acts_as"], s["evaluation"])
+            for m in report["models"] for s in [m["summary"]]]
+    print(text_table(_HEAD, rows))
+    default = report["default"]
+    where = (f"{default['path']} (sha256 {default['sha256'][:12]}, {default['rule']}: {default['origin']})"
+             if isinstance(default, dict) else default)
+    print(f"\nwithout --model, commands here use: {where}")
+    if report["card"] is not None:
+        print(f"their card: {report['card']}")
+    return 0
