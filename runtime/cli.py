@@ -77,6 +77,11 @@ def describe_models(values: list[str]) -> dict[str, Any]:
     a command without ``--model`` uses from this folder (:func:`runtime.resolve_model`), ``card``, the path of the
     shipped models' card (``None`` if it is not installed), and ``models``, each
     with its ``name`` (as given), ``model_file``, ``summary`` (the table's cells) and ``metadata``."""
+    try:
+        import onnxruntime  # noqa: F401
+    except ModuleNotFoundError:
+        raise CommandError("reading a model needs onnxruntime: install the validate or the serve extra (pip install "
+                           "'ffsm[validate]')") from None
     from runtime import Policy, PolicyLoadError, resolve_model
     from runtime.model_file import CARD_NAME, SHIPPED_MODELS, packaged_file
 

@@ -94,3 +94,13 @@ def test_the_headline_reads_both_shapes_of_an_evaluation() -> None:
                                             "its domain, seed 30011)")
     for missing in (None, [], {}, {"controllers": {"dls-limits": {"success_rate": 1.0}}}, {"success_rate": "high"}):
         assert evaluation_headline(missing) == "none recorded"
+
+
+def test_without_onnxruntime_it_says_which_extra_to_install(capsys: pytest.CaptureFixture[str],
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # what an environment without it does on import
+    assert main(["models"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ffsm models: error: reading a model needs onnxruntime") and "ffsm[validate]" in err, err
