@@ -31,6 +31,8 @@ KEY_FEATURES = "ffsm.ranker_features"
 INPUT_NAME = "features"
 OUTPUT_NAME = "logit"
 KEY_OBJECTIVE = "ffsm.ranker_objective"
+KEY_FIT = "ffsm.fit"
+"""JSON: the fit's summary (pairs, held-out coverage against random proposals, its settings; ``ffsm fit-ranker``)."""
 OBJECTIVES = ("reach", "time")
 """What a ranker's rating is (see the module); ``reach`` where a file does not say."""
 RANKER_NAME = "path_ranker.onnx"

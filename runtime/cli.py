@@ -104,7 +104,35 @@ def describe_models(values: list[str]) -> dict[str, Any]:
     except PolicyLoadError as exc:  # e.g. ./models/policy.onnx is a folder: every command would refuse it too
         default = f"none: {exc}"
     card = packaged_file(CARD_NAME)
-    return {"default": default, "card": None if card is None else str(card), "models": rows}
+    return {"default": default, "card": None if card is None else str(card), "models": rows,
+            "path_ranker": _shipped_ranker()}
+
+
+def _shipped_ranker() -> dict[str, Any] | None:
+    """The shipped path ranker of ``dls-plan --plan-ranker`` (``None`` if it is not installed): its file, sha256,
+    objective, commit and the fit record of its metadata (``ffsm.fit``, :data:`plant.ranker_format.KEY_FIT`), with the held-out coverage in words."""
+    from plant.model_format import KEY_GIT_COMMIT
+    from plant.ranker_format import KEY_FIT, RANKER_NAME
+    from runtime.model_file import packaged_file, sha256_of
+    from runtime.path_ranker import PathRanker
+
+    path = packaged_file(RANKER_NAME)
+    if path is None:
+        return None
+    ranker = PathRanker(path)
+    try:
+        fit = json.loads(ranker.metadata.get(KEY_FIT, "null"))
+    except json.JSONDecodeError:
+        fit = None
+    coverage = fit.get("held_out_coverage") if isinstance(fit, dict) else None
+    summary = f"objective {ranker.objective}"
+    if isinstance(coverage, dict) and {"ranker", "random"} <= set(coverage):
+        summary += (f"; on {fit.get('held_out_pairs', '?')} held-out pairs, dls-limits or one of its "
+                    f"{fit.get('keep_straight')} + {fit.get('keep_detours')} best-rated proposals reaches the target in "
+                    f"{_percent(coverage['ranker'])}, or one of as many random proposals in "
+                    f"{_percent(coverage['random'])}")
+    return {"path": str(path), "sha256": sha256_of(path), "objective": ranker.objective,
+            "git_commit": ranker.metadata.get(KEY_GIT_COMMIT), "fit": fit, "summary": summary}
 
 
 def models(args: argparse.Namespace) -> int:
@@ -120,6 +148,10 @@ def models(args: argparse.Namespace) -> int:
     where = (f"{default['path']} (sha256 {default['sha256'][:12]}, {default['rule']}: {default['origin']})"
              if isinstance(default, dict) else default)
     print(f"\nwithout --model, commands here use: {where}")
+    ranker = report["path_ranker"]
+    if ranker is not None:
+        print(f"the path ranker of dls-plan --plan-ranker: {ranker['path']} (sha256 {ranker['sha256'][:12]}; "
+              f"{ranker['summary']})")
     if report["card"] is not None:
         print(f"their card: {report['card']}")
     return 0

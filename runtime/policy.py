@@ -24,6 +24,7 @@ import onnxruntime as ort
 from numpy.typing import ArrayLike
 
 from plant import model_format as mf
+from plant import ranker_format
 from plant.controllers import DLSConfig
 from plant.domain import ReachDomain, spec_vector
 from plant.kinematics import angle_between
@@ -470,6 +471,9 @@ class Policy:
             raise PolicyLoadError(f"{where}: input batch axis must be dynamic or 1, got {ins[0].shape[0]}")
 
     def _check_metadata(self, where: str, meta: dict[str, str]) -> None:
+        if meta.get(ranker_format.KEY_KIND) == ranker_format.KIND:  # before the keys: it has none of a policy's
+            raise PolicyLoadError(f"{where}: a path ranker ({ranker_format.KEY_KIND} {ranker_format.KIND!r}, the "
+                                  "proposals' rating of dls-plan --plan-ranker), not a policy")
         version = meta.get(mf.KEY_FORMAT_VERSION, mf.FORMAT_VERSION)
         if version != mf.FORMAT_VERSION:  # before the keys: an older format lacks some
             raise PolicyLoadError(f"{where}: {mf.KEY_FORMAT_VERSION} is {version!r}, "

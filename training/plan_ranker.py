@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from plant.model_format import KEY_GIT_COMMIT
 from training.atomic import atomic_write
 from training.export import git_commit, onnx_graph
 
@@ -235,8 +236,8 @@ def export_ranker(model: Ranker, path: str | Path, summary: dict[str, Any]) -> P
     example = torch.zeros(2, pr.N_FEATURES)
     meta = {pr.KEY_KIND: pr.KIND, pr.KEY_FEATURES: json.dumps([list(f) for f in pr.FEATURE_LAYOUT]),
             pr.KEY_OBJECTIVE: summary.get("objective", "reach"),
-            "ffsm.fit": json.dumps({k: v for k, v in summary.items() if k != "history"}),
-            "ffsm.git_commit": git_commit()}
+            pr.KEY_FIT: json.dumps({k: v for k, v in summary.items() if k != "history"}),
+            KEY_GIT_COMMIT: git_commit()}
     proto = onnx_graph(model.eval(), example, pr.INPUT_NAME, pr.OUTPUT_NAME, meta)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -104,3 +104,20 @@ def test_without_onnxruntime_it_says_which_extra_to_install(capsys: pytest.Captu
     assert main(["models"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("ffsm models: error: reading a model needs onnxruntime") and "ffsm[validate]" in err, err
+
+
+def test_the_path_ranker_is_listed_and_refused_as_a_policy(capsys: pytest.CaptureFixture[str]) -> None:
+    from plant.ranker_format import KEY_FIT
+    from runtime import Policy, PolicyLoadError
+    from runtime.path_ranker import shipped_ranker
+
+    path = shipped_ranker()
+    ranker = json.loads(_run(["models", "--json"], capsys))["path_ranker"]
+    assert ranker["path"] == str(path) and ranker["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    coverage = json.loads(_metadata(path)[KEY_FIT])["held_out_coverage"]
+    assert f"in {100 * coverage['ranker']:.1f} %, or one of as many random proposals in " \
+           f"{100 * coverage['random']:.1f} %" in ranker["summary"]
+    with pytest.raises(PolicyLoadError, match="a path ranker .* not a policy"):
+        Policy(path)
+    assert main(["models", str(path)]) == 2
+    assert "MODEL: model file" in capsys.readouterr().err
