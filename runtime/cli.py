@@ -74,7 +74,8 @@ def acts_as(policy: Any) -> str:
 
 def describe_models(values: list[str]) -> dict[str, Any]:
     """The JSON of ``ffsm models`` for ``values`` (empty: every shipped policy): ``default``, the model file that
-    a command without ``--model`` uses from this folder (:func:`runtime.resolve_model`), ``card``, the path of the
+    a command without ``--model`` uses from this folder (:func:`runtime.resolve_model`; ``{"error": ...}`` where
+    every command would stop on it), ``card``, the path of the
     shipped models' card (``None`` if it is not installed), and ``models``, each
     with its ``name`` (as given), ``model_file``, ``summary`` (the table's cells) and ``metadata``."""
     try:
@@ -100,9 +101,9 @@ def describe_models(values: list[str]) -> dict[str, Any]:
                    "git_commit": policy.git_commit}
         rows.append({"name": value, "model_file": model_file.to_json(), "summary": summary, "metadata": meta})
     try:
-        default: dict[str, str] | str = resolve_model().to_json()
+        default = resolve_model().to_json()
     except PolicyLoadError as exc:  # e.g. ./models/policy.onnx is a folder: every command would refuse it too
-        default = f"none: {exc}"
+        default = {"error": str(exc)}
     card = packaged_file(CARD_NAME)
     return {"default": default, "card": None if card is None else str(card), "models": rows,
             "path_ranker": _shipped_ranker()}
@@ -145,9 +146,11 @@ def models(args: argparse.Namespace) -> int:
             for m in report["models"] for s in [m["summary"]]]
     print(text_table(_HEAD, rows))
     default = report["default"]
-    where = (f"{default['path']} (sha256 {default['sha256'][:12]}, {default['rule']}: {default['origin']})"
-             if isinstance(default, dict) else default)
-    print(f"\nwithout --model, commands here use: {where}")
+    if "error" in default:
+        print(f"\nwithout --model, commands here stop: {default['error']}")
+    else:
+        print(f"\nwithout --model, commands here use: {default['path']} (sha256 {default['sha256'][:12]}, "
+              f"{default['rule']}: {default['origin']})")
     ranker = report["path_ranker"]
     if ranker is not None:
         print(f"the path ranker of dls-plan --plan-ranker: {ranker['path']} (sha256 {ranker['sha256'][:12]}; "

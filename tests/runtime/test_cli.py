@@ -121,3 +121,14 @@ def test_the_path_ranker_is_listed_and_refused_as_a_policy(capsys: pytest.Captur
         Policy(path)
     assert main(["models", str(path)]) == 2
     assert "MODEL: model file" in capsys.readouterr().err
+
+
+def test_a_default_that_every_command_would_refuse_is_said_so(capsys: pytest.CaptureFixture[str],
+                                                              monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("FFSM_MODEL_PATH", str(tmp_path / "gone.onnx"))
+    out = _run(["models", "any-target"], capsys)  # a name given is still listed
+    assert "any-target" in out
+    assert f"without --model, commands here stop: model file '{tmp_path / 'gone.onnx'}' (from FFSM_MODEL_PATH): " \
+           "not found" in out
+    assert json.loads(_run(["models", "any-target", "--json"], capsys))["default"] == {
+        "error": f"model file '{tmp_path / 'gone.onnx'}' (from FFSM_MODEL_PATH): not found"}
