@@ -22,8 +22,8 @@ COPY plant/__init__.py plant/params.py plant/kernels.py plant/kinematics.py plan
      plant/potential.py plant/controllers.py plant/observation.py plant/model_format.py plant/barrier.py \
      plant/domain.py plant/starts.py plant/batch.py plant/ranker_format.py plant/
 COPY runtime/ runtime/
-# The argument checks of the command line (stdlib only).
-COPY ffsm/__init__.py ffsm/args.py ffsm/
+# The argument checks and the tables of the command line (stdlib only; runtime/cli.py imports them).
+COPY ffsm/__init__.py ffsm/args.py ffsm/tables.py ffsm/
 COPY service/ service/
 COPY models/policy.onnx models/policy_paper_target.onnx models/path_ranker.onnx models/
 ENV PATH="/opt/venv/bin:${PATH}" \
