@@ -13,17 +13,24 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from ffsm.args import CommandError, naming
 from ffsm.tables import text_table
+
+if TYPE_CHECKING:
+    from runtime.policy import Policy
 
 _HEAD = ("model", "file", "sha256", "targets", "acts as", "recorded evaluation (raw, no safety filter)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     parser = sub.add_parser("models", help="the shipped policies (or given files): targets, evaluation, sha256",
-                            description=__doc__.splitlines()[0] if __doc__ else None)
+                            description="The shipped policies (or the names and files given): the file and its "
+                                        "sha256, the targets each accepts, how it acts and the evaluation its file "
+                                        "records; the model the other commands use from this folder; the path "
+                                        "ranker of dls-plan --plan-ranker.")
     parser.add_argument("models", nargs="*", metavar="MODEL",
                         help="a shipped policy's name (any-target, paper-target) or an ONNX policy file (default: "
                              "every shipped policy)")
@@ -57,7 +64,7 @@ def evaluation_headline(evaluation: Any) -> str:
             + (f", seed {seed}" if seed is not None else "") + ")")
 
 
-def acts_as(policy: Any) -> str:
+def acts_as(policy: Policy) -> str:
     """How the graph makes its rates: a chooser's convex combination of its settings' commands, a residual
     actor's correction of the observation's ``dls_rates`` command (``dls-limits`` where that respects the joint
     range and the barrier, else the plain ``dls``) with the correction's bound from the recorded training
@@ -111,7 +118,8 @@ def describe_models(values: list[str]) -> dict[str, Any]:
 
 def _shipped_ranker() -> dict[str, Any] | None:
     """The shipped path ranker of ``dls-plan --plan-ranker`` (``None`` if it is not installed): its file, sha256,
-    objective, commit and the fit record of its metadata (``ffsm.fit``, :data:`plant.ranker_format.KEY_FIT`), with the held-out coverage in words."""
+    objective, commit and the fit record of its metadata (``ffsm.fit``, :data:`plant.ranker_format.KEY_FIT`),
+    with the held-out coverage in words."""
     from plant.model_format import KEY_GIT_COMMIT
     from plant.ranker_format import KEY_FIT, RANKER_NAME
     from runtime.model_file import packaged_file, sha256_of
@@ -145,12 +153,14 @@ def models(args: argparse.Namespace) -> int:
     rows = [(m["name"], s["file"], s["sha256"], s["targets"], s["acts_as"], s["evaluation"])
             for m in report["models"] for s in [m["summary"]]]
     print(text_table(_HEAD, rows))
+    from runtime import ModelFile
+
     default = report["default"]
     if "error" in default:
         print(f"\nwithout --model, commands here stop: {default['error']}")
-    else:
-        print(f"\nwithout --model, commands here use: {default['path']} (sha256 {default['sha256'][:12]}, "
-              f"{default['rule']}: {default['origin']})")
+    else:  # the line each command prints first
+        used = ModelFile(Path(default["path"]), default["rule"], default["origin"], default["sha256"])
+        print(f"\nwithout --model, commands here use: {used.describe()}")
     ranker = report["path_ranker"]
     if ranker is not None:
         print(f"the path ranker of dls-plan --plan-ranker: {ranker['path']} (sha256 {ranker['sha256'][:12]}; "

@@ -59,7 +59,7 @@ def test_the_table_names_each_model_and_the_default(capsys: pytest.CaptureFixtur
         digest = hashlib.sha256(packaged_model(file).read_bytes()).hexdigest()
         assert any(line.split()[:3] == [name, file, digest[:12]] for line in lines[2:]), out
     default = hashlib.sha256(packaged_model().read_bytes()).hexdigest()[:12]
-    assert f"without --model, commands here use: {packaged_model()} (sha256 {default}, packaged" in out
+    assert f"without --model, commands here use: model {packaged_model()} (sha256 {default}, packaged" in out
 
 
 def test_a_given_file_is_described_from_its_own_metadata(capsys: pytest.CaptureFixture[str],
