@@ -56,10 +56,6 @@ def env_of(policy: Policy) -> EnvConfig:
     return env_cfg
 
 
-def _print_table(head: tuple[str, ...], rows: Sequence[tuple[str, ...]]) -> None:
-    print(text_table(head, rows))
-
-
 def _share_cell(row: dict) -> str:
     """``"<success> of <episodes>"`` of a row of :func:`training.evaluate.by_depth` or ``by_domain_size``
     (``-`` without runs)."""
@@ -104,8 +100,8 @@ def evaluate_model(model: str | None, episodes: int, seed: int, json_path: str |
         rows.append((name, "1", "yes" if rec["success"] else "no", "yes" if rec["self_collision"] else "no",
                      f"{rec['time_s']:.1f}",
                      f"{rec['base_attitude_change_deg']:.1f} / {rec['peak_base_attitude_change_deg']:.1f}"))
-    _print_table(("scenario", "episodes", "success", "self-collision", "time to converge (median) s",
-                  "base turn deg (end, median / on the way, max)"), rows)
+    print(text_table(("scenario", "episodes", "success", "self-collision", "time to converge (median) s",
+                      "base turn deg (end, median / on the way, max)"), rows))
     if json_path:
         out = {**source, "starts": starts, "seed": seed, "max_steps": max_steps, **res.summary(), "wall_s": res.wall_s, "paper_configurations": paper,
                "records": res.records}
@@ -193,15 +189,15 @@ def evaluate_random_targets(model: str | None, episodes: int, seed: int, json_pa
         cells = [_share_cell(b) for b in by_depth(res.records)]
         rows.append((name, str(res.episodes), f"{res.success_rate:.1%}", f"{res.collision_rate:.1%}",
                      f"{res.timeout_rate:.1%}", *cells))
-    _print_table(head, rows)
+    print(text_table(head, rows))
     edges = domain_sizes(domain)
     shares = random_target_share(edges, domain)
     sizes = [{"max_share": m, "random_target_share": float(sh)} for m, sh in zip(edges, shares, strict=True)]
     tradeoff = {name: by_domain_size(res.records, edges) for name, res in results.items()}
     print("\nthe trade-off against the domain's size (these pairs, those at most as deep as the edge):")
-    _print_table(("domain ends at depth", "random targets inside", *results),
-                 [(f"{m:.3f}", f"{sh:.1%}", *(_share_cell(t[i]) for t in tradeoff.values()))
-                  for i, (m, sh) in enumerate(zip(edges, shares, strict=True))])
+    print(text_table(("domain ends at depth", "random targets inside", *results),
+                     [(f"{m:.3f}", f"{sh:.1%}", *(_share_cell(t[i]) for t in tradeoff.values()))
+                      for i, (m, sh) in enumerate(zip(edges, shares, strict=True))]))
     if plot_path:
         from validation.plots import plot_domain_tradeoff
 
